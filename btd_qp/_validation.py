@@ -1,0 +1,81 @@
+"""Input checks shared by the public entry points (shapes, finiteness, ordering)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .exceptions import InvalidInputError
+
+
+def as_float_array(
+    value: ArrayLike,
+    name: str,
+    *,
+    ndim: int | Sequence[int] | None = None,
+    shape: Sequence[int | None] | None = None,
+    finite: bool = True,
+) -> NDArray[np.float64]:
+    """Convert ``value`` to a float64 array and check it.
+
+    Parameters
+    ----------
+    value : array_like
+        The input.
+    name : str
+        Name used in error messages.
+    ndim : int or sequence of int, optional
+        Allowed numbers of dimensions.
+    shape : sequence of (int or None), optional
+        Expected shape; ``None`` entries match any length.
+    finite : bool
+        Reject NaN and infinity.
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a numeric array, got {type(value).__name__}") from exc
+    if ndim is not None:
+        allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
+        if arr.ndim not in allowed:
+            raise InvalidInputError(
+                f"{name} must have {' or '.join(map(str, allowed))} dimension(s), "
+                f"got shape {arr.shape}"
+            )
+    if shape is not None:
+        if arr.ndim != len(shape) or any(
+            s is not None and s != a for s, a in zip(shape, arr.shape, strict=False)
+        ):
+            want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+            raise InvalidInputError(f"{name} must have shape {want}, got {arr.shape}")
+    if finite and not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))
+        raise InvalidInputError(
+            f"{name} contains NaN or infinity (first at index {tuple(int(i) for i in bad[0])})"
+        )
+    return arr
+
+
+def strictly_increasing(times: NDArray[np.float64], name: str) -> None:
+    """Raise unless ``times`` (1-D) is strictly increasing."""
+    diffs = np.diff(times)
+    if (diffs <= 0).any():
+        i = int(np.argmax(diffs <= 0))
+        raise InvalidInputError(
+            f"{name} must be strictly increasing; {name}[{i}] = {times[i]!r} and "
+            f"{name}[{i + 1}] = {times[i + 1]!r}"
+        )
+
+
+def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as float after checking it is finite and positive."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a number, got {value!r}") from exc
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        kind = "non-negative" if allow_zero else "positive"
+        raise InvalidInputError(f"{name} must be finite and {kind}, got {value!r}")
+    return v

@@ -1,0 +1,57 @@
+"""The ``btd-qp`` command: ``demo``, ``simulate``, ``montecarlo``, ``compare``.
+
+Each sub-command lives in its own module that provides ``add_arguments(parser)`` and
+``run(args) -> int``; this file only wires them, importing each lazily so that
+``btd-qp --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("btd_qp.demo", "deform the paper's Fig. 2/3 examples, cross-check solvers, simulate"),
+    "simulate": ("btd_qp.sim.cli", "run one section-VI simulation: metrics, animation, snapshots"),
+    "montecarlo": ("btd_qp.sim.montecarlo_cli", "many seeded scenarios for every planner"),
+    "compare": ("btd_qp.compare.cli", "compare every installed solver on BTD problem families"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser with every sub-command registered."""
+    parser = argparse.ArgumentParser(
+        prog="btd-qp",
+        description="Bézier Trajectory Deformation as convex optimisation (Hilario et al., 2011).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as exc:  # a sub-command whose module is missing is reported, not fatal
+            p.set_defaults(_missing=f"{name} is unavailable: {exc}")
+            continue
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``btd-qp`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    if getattr(args, "_missing", None):
+        print(args._missing, file=sys.stderr)
+        return 2
+    return int(args._run(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
