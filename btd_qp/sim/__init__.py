@@ -1,0 +1,1 @@
+"""The section-VI simulation: world, sensing, control loop, metrics, pictures, Monte Carlo."""

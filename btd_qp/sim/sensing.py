@@ -1,0 +1,255 @@
+"""Noisy multi-rate sensing and the Kalman filters that turn it into estimates.
+
+Why PFP needs multi-rate Kalman filters (paper section IV): the robot's own position comes
+from a fast sensor (localisation / odometry, every control period), the obstacles from a slow
+one (e.g. a camera or a laser scan processed every ``m``-th period), and some measurements are
+lost. One :class:`btd_qp.pfp.MultiRateKalmanFilter` per object runs at the control period
+``dt``: it predicts every period (with the particle model of eq. (13) built for ``dt``) and
+corrects only in the periods where a measurement of that object arrived (the paper's
+``Δ = I``; ``Δ = 0`` otherwise). The planner receives the filtered state and covariance and
+makes its own prediction over the horizon with its spacing ``T`` (a different particle model;
+see :mod:`btd_qp.sim.loop`).
+
+Measurement model
+-----------------
+* Robot: position + Gaussian noise of standard deviation ``robot_noise`` [m], every
+  ``robot_every`` periods.
+* Obstacle ``i``: position + Gaussian noise ``obstacle_noise`` [m], every ``obstacle_every``
+  periods, at phase ``i mod obstacle_every`` when ``stagger`` is set (a rotating sensor sees
+  the objects at different instants).
+* Each scheduled measurement is lost with probability ``dropout``.
+* Every object is measured at ``t = 0`` (no dropout) to initialise its filter.
+
+The random numbers are drawn in a fixed-size block every period whatever the schedule, so the
+noise sequence depends only on the seed, never on the planner: two planners run on the same
+seed see the same noise for as long as both runs last.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import ConfigurationError
+from ..pfp.kalman import MultiRateKalmanFilter
+from ..pfp.model import particle_model, white_noise_acceleration
+
+__all__ = ["Measurements", "SensorConfig", "SensorSuite", "StateEstimator"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor rates and noise, and the filters' noise models.
+
+    Parameters
+    ----------
+    robot_noise : float
+        Standard deviation of a robot position measurement [m].
+    obstacle_noise : float
+        Standard deviation of an obstacle position measurement [m].
+    robot_every : int
+        The robot is measured every ``robot_every`` control periods.
+    obstacle_every : int
+        Obstacles are measured every ``obstacle_every`` control periods (the multi-rate part).
+    dropout : float
+        Probability, in ``[0, 1)``, that a scheduled measurement is lost.
+    stagger : bool
+        Measure obstacle ``i`` at phase ``i mod obstacle_every`` rather than all together.
+    robot_accel_density : float
+        Spectral density of the white-noise acceleration of the robot's filter [m²/s³].
+    obstacle_accel_density : float
+        Same for the obstacles' filters [m²/s³]; large enough to follow a wall rebound.
+    initial_velocity_std : float
+        Prior standard deviation of an obstacle's velocity at ``t = 0`` [m/s] (the robot
+        starts at rest, known).
+    """
+
+    robot_noise: float = 0.05
+    obstacle_noise: float = 0.10
+    robot_every: int = 1
+    obstacle_every: int = 3
+    dropout: float = 0.1
+    stagger: bool = True
+    robot_accel_density: float = 0.5
+    obstacle_accel_density: float = 0.2
+    initial_velocity_std: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("robot_noise", "obstacle_noise", "initial_velocity_std"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigurationError(f"{name} must be finite and positive, got {v!r}")
+        for name in ("robot_accel_density", "obstacle_accel_density"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigurationError(f"{name} must be finite and non-negative, got {v!r}")
+        for name in ("robot_every", "obstacle_every"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= 1):
+                raise ConfigurationError(f"{name} must be an integer >= 1, got {v!r}")
+        if not (np.isfinite(self.dropout) and 0 <= self.dropout < 1):
+            raise ConfigurationError(f"dropout must be in [0, 1), got {self.dropout!r}")
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """The measurements that arrived in one control period.
+
+    Attributes
+    ----------
+    robot : ndarray (2,) or None
+        Measured robot position [m], ``None`` if none arrived.
+    obstacles : tuple of (ndarray (2,) or None)
+        Measured obstacle positions [m], one entry per obstacle.
+    """
+
+    robot: FloatArray | None
+    obstacles: tuple[FloatArray | None, ...]
+
+    @property
+    def count(self) -> int:
+        """Number of measurements that arrived."""
+        return int(self.robot is not None) + sum(z is not None for z in self.obstacles)
+
+
+class SensorSuite:
+    """Generates noisy, multi-rate, lossy position measurements.
+
+    Parameters
+    ----------
+    config : SensorConfig
+        Rates and noise.
+    n_obstacles : int
+        Number of obstacles.
+    rng : numpy.random.Generator
+        Source of the noise and dropouts (the only randomness of the sensing).
+    """
+
+    def __init__(self, config: SensorConfig, n_obstacles: int, rng: np.random.Generator) -> None:
+        self.config = config
+        self.n_obstacles = int(n_obstacles)
+        self._rng = rng
+
+    def scheduled(self, step: int) -> tuple[bool, FloatArray]:
+        """Which objects the sensors try to measure at period ``step`` (before dropouts).
+
+        Returns
+        -------
+        (bool, ndarray of bool, shape (n,))
+            Robot flag and obstacle flags.
+        """
+        cfg = self.config
+        robot = step % cfg.robot_every == 0
+        phases = (
+            np.arange(self.n_obstacles) % cfg.obstacle_every
+            if cfg.stagger
+            else np.zeros(self.n_obstacles, dtype=int)
+        )
+        return robot, (step - phases) % cfg.obstacle_every == 0
+
+    def measure(
+        self, step: int, robot_position: ArrayLike, obstacle_positions: ArrayLike
+    ) -> Measurements:
+        """Measurements of period ``step`` given the true positions.
+
+        Parameters
+        ----------
+        step : int
+            Index of the control period (``0`` at ``t = 0``, where everything is measured).
+        robot_position : array_like, shape (2,)
+            True robot position [m].
+        obstacle_positions : array_like, shape (n, 2)
+            True obstacle positions [m].
+        """
+        cfg = self.config
+        n = self.n_obstacles
+        # Fixed-size draws every period keep the noise independent of the planner.
+        noise = self._rng.standard_normal((1 + n, 2))
+        lost = self._rng.random(1 + n) < cfg.dropout
+        robot_due, obstacle_due = self.scheduled(step)
+        if step == 0:
+            robot_due, obstacle_due = True, np.ones(n, dtype=bool)
+            lost[:] = False
+        robot = None
+        if robot_due and not lost[0]:
+            robot = np.asarray(robot_position, dtype=np.float64) + cfg.robot_noise * noise[0]
+        obstacles = np.asarray(obstacle_positions, dtype=np.float64).reshape(n, 2)
+        seen: list[FloatArray | None] = []
+        for i in range(n):
+            if obstacle_due[i] and not lost[1 + i]:
+                seen.append(obstacles[i] + cfg.obstacle_noise * noise[1 + i])
+            else:
+                seen.append(None)
+        return Measurements(robot=robot, obstacles=tuple(seen))
+
+
+class StateEstimator:
+    """One multi-rate Kalman filter per object, all running at the control period.
+
+    Parameters
+    ----------
+    dt : float
+        Control period [s]; the filters use ``particle_model(dt)``.
+    config : SensorConfig
+        Noise levels (``R``) and process-noise densities (``Q``).
+    robot_start : array_like, shape (2,)
+        Robot position at ``t = 0`` [m]; the robot starts at rest and knows it.
+    first : Measurements
+        Measurements of period 0 (every obstacle measured), used as the obstacles' priors.
+    """
+
+    def __init__(
+        self, dt: float, config: SensorConfig, robot_start: ArrayLike, first: Measurements
+    ) -> None:
+        if not (np.isfinite(dt) and dt > 0):
+            raise ConfigurationError(f"control period dt must be positive, got {dt!r}")
+        A, B, C = particle_model(dt)
+        self.dt = float(dt)
+        self.config = config
+        r_robot = config.robot_noise**2 * np.eye(2)
+        r_obs = config.obstacle_noise**2 * np.eye(2)
+        q_robot = white_noise_acceleration(dt, config.robot_accel_density)
+        q_obs = white_noise_acceleration(dt, config.obstacle_accel_density)
+        x0 = np.concatenate([np.asarray(robot_start, dtype=np.float64), np.zeros(2)])
+        P0 = np.diag([config.robot_noise**2] * 2 + [1e-4] * 2)
+        self.robot = MultiRateKalmanFilter(A, B, C, q_robot, r_robot, x0, P0)
+        if first.robot is not None:
+            self.robot.update(first.robot)
+        self.obstacles: list[MultiRateKalmanFilter] = []
+        v0 = config.initial_velocity_std**2
+        for i, z in enumerate(first.obstacles):
+            if z is None:
+                raise ConfigurationError(f"obstacle {i} has no measurement at t = 0")
+            x = np.concatenate([z, np.zeros(2)])
+            P = np.diag([config.obstacle_noise**2] * 2 + [v0, v0])
+            self.obstacles.append(MultiRateKalmanFilter(A, B, C, q_obs, r_obs, x, P))
+
+    def step(self, robot_input: ArrayLike | None, measurements: Measurements) -> None:
+        """Advance every filter one period and fuse what arrived.
+
+        Parameters
+        ----------
+        robot_input : array_like, shape (2,), or None
+            The robot's commanded acceleration over the period [m/s²] (it knows its own
+            commands); the obstacles' inputs are unknown (zero, the constant-velocity model).
+        measurements : Measurements
+            Measurements taken at the end of the period.
+        """
+        self.robot.step(robot_input, measurements.robot)
+        for kf, z in zip(self.obstacles, measurements.obstacles, strict=True):
+            kf.step(None, z)
+
+    def robot_state(self) -> tuple[FloatArray, FloatArray]:
+        """Robot estimate: state (4,) [m, m, m/s, m/s] and covariance (4, 4)."""
+        return self.robot.x.copy(), self.robot.P.copy()
+
+    def obstacle_states(self) -> tuple[FloatArray, FloatArray]:
+        """Obstacle estimates: states (n, 4) and covariances (n, 4, 4)."""
+        n = len(self.obstacles)
+        xs = np.array([kf.x for kf in self.obstacles]).reshape(n, 4)
+        Ps = np.array([kf.P for kf in self.obstacles]).reshape(n, 4, 4)
+        return xs, Ps
