@@ -1,0 +1,291 @@
+"""All parameters of the PFP and BTD-PFP planners in one frozen dataclass.
+
+The paper (section IV) defers the potentials to its reference [25], which is not available;
+the forms and gains here are the standard ones documented in ``docs/pfp.md``:
+
+* attractive, PD-like: ``F_att = −k_p (p − g) − k_v v`` [N];
+* repulsive, FIRAS (Khatib 1986): ``F_rep = η (1/ρ − 1/ρ₀) ρ⁻² û`` [N] for ``ρ ≤ ρ₀``;
+* forces become accelerations through the particle mass ``m`` (``a = F/m``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import ConfigurationError, InvalidInputError
+from .kalman import MultiRateKalmanFilter, check_covariance
+from .model import ParticleModel, particle_model, white_noise_acceleration
+
+__all__ = ["Matrix", "PFPConfig"]
+
+#: A covariance given explicitly: nested sequence of floats (stored as nested tuples).
+Matrix = Sequence[Sequence[float]] | NDArray[np.float64]
+
+# Relative tolerance when checking that the horizon is a whole number of periods.
+_MULTIPLE_RTOL = 1e-9
+
+
+def _as_matrix_tuple(value: ArrayLike) -> tuple[tuple[float, ...], ...]:
+    arr = np.asarray(value, dtype=np.float64)
+    return tuple(tuple(float(v) for v in row) for row in arr)
+
+
+@dataclass(frozen=True)
+class PFPConfig:
+    """Parameters of the Potential Field Projection planners (paper sections IV–V), SI units.
+
+    Parameters
+    ----------
+    period : float
+        Control / estimation / prediction period ``T`` [s] (paper: 2 s).
+    horizon : float
+        Prediction horizon ``T_h`` [s], a whole multiple of ``period`` (paper: 14 s). The
+        planners predict ``horizon/period + 1`` points at ``t_now + j T``, ``j = 0 … T_h/T``.
+    robot_mass : float
+        Mass ``m`` [kg] of the particle model that turns forces into accelerations.
+    robot_radius : float
+        Radius of the robot's disc [m], ≥ 0.
+    attractive_gain : float
+        Proportional gain ``k_p`` [N/m] of the attractive force ``−k_p (p − g) − k_v v``.
+    damping_gain : float
+        Velocity gain ``k_v`` [N·s/m] of the attractive force.
+    max_attractive_force : float or None
+        Saturation of ``|F_att|`` [N] (the direction is kept); ``None`` disables it. With no
+        saturation the attractive prediction is linear and its convergence is checked here.
+    repulsive_gain : float
+        FIRAS gain ``η`` [N·m³].
+    influence_distance : float
+        FIRAS influence distance ``ρ₀`` [m]: no repulsion at clearances beyond it.
+    max_repulsive_force : float
+        Saturation of the repulsive force of one obstacle [N]. FIRAS grows like ``ρ⁻³`` as the
+        clearance ``ρ → 0`` and is undefined for overlapping discs (``ρ ≤ 0``); the magnitude
+        is capped here, which is the same as using the clearance ``max(ρ, ρ_sat)`` with
+        ``η (1/ρ_sat − 1/ρ₀) ρ_sat⁻² = max_repulsive_force``.
+    k_sigma : float
+        Number of standard deviations of the position uncertainty added to each radius:
+        ``r_eff = r + k_sigma·sqrt(λ_max(P_pos))`` (paper: "uncertainties … are considered
+        restricted areas").
+    robot_process_noise : float or (4, 4) matrix
+        Scalar: spectral density ``q`` [m²/s³] of a white-noise acceleration (see
+        :func:`~btd_qp.pfp.model.white_noise_acceleration`); matrix: ``Q`` itself, symmetric
+        positive definite, in state units.
+    obstacle_process_noise : float or (4, 4) matrix
+        The same for every obstacle (they manoeuvre unpredictably: larger by default).
+    measurement_noise : float or (2, 2) matrix
+        Scalar: standard deviation ``σ`` [m] of a position measurement, ``R = σ² I``; matrix:
+        ``R`` [m²] itself, symmetric positive definite.
+    displacement : {"period", "accumulated"}
+        How a repulsive force becomes the displacement of a target point (see
+        :func:`~btd_qp.pfp.fields.displacement_matrix`): ``"period"`` (default) the
+        displacement ``½ (F_j/m) T²`` of a constant acceleration over one period, applied at
+        the instant of the force; ``"accumulated"`` the particle model driven by all earlier
+        forces. Either way the current position is pinned (``Δ_0 = 0``).
+    start_velocity : {"estimate", "polyline"}
+        Start velocity of the Bézier trajectory built on the predicted points. ``"estimate"``
+        (default) uses the robot's estimated velocity, so consecutive plans join without a
+        velocity jump; ``"polyline"`` is the paper's Fig. 3 layout, ``(S_1 − S_0)/T``. BTD keeps
+        the start velocity either way (eq. 8).
+    degree : int
+        Degree ``n`` ≥ 2 of the Bézier segments of BTD (paper: 2).
+    continuity : {"time", "parametric"}
+        Joint continuity passed to :class:`btd_qp.DeformationOperator`: ``"time"`` (C1 in
+        time, default) or ``"parametric"`` (the paper's literal H₁, DESIGN §1 fact 2).
+
+    Raises
+    ------
+    ConfigurationError
+        On any invalid value; the message names the parameter and what is expected.
+
+    Examples
+    --------
+    >>> cfg = PFPConfig()
+    >>> cfg.num_points, cfg.steps
+    (8, 7)
+    """
+
+    period: float = 2.0
+    horizon: float = 14.0
+    robot_mass: float = 1.0
+    robot_radius: float = 0.3
+    attractive_gain: float = 0.1
+    damping_gain: float = 0.5
+    max_attractive_force: float | None = None
+    repulsive_gain: float = 0.5
+    influence_distance: float = 2.0
+    max_repulsive_force: float = 1.0
+    k_sigma: float = 2.0
+    robot_process_noise: float | Matrix = 1e-4
+    obstacle_process_noise: float | Matrix = 1e-3
+    measurement_noise: float | Matrix = 0.05
+    displacement: Literal["period", "accumulated"] = "period"
+    start_velocity: Literal["estimate", "polyline"] = "estimate"
+    degree: int = 2
+    continuity: Literal["time", "parametric"] = "time"
+
+    # ------------------------------------------------------------------ validation
+    def __post_init__(self) -> None:
+        self._positive("period")
+        self._positive("horizon")
+        self._positive("robot_mass")
+        self._positive("robot_radius", allow_zero=True)
+        self._positive("attractive_gain", allow_zero=True)
+        self._positive("damping_gain", allow_zero=True)
+        if self.max_attractive_force is not None:
+            self._positive("max_attractive_force")
+        self._positive("repulsive_gain", allow_zero=True)
+        self._positive("influence_distance")
+        self._positive("max_repulsive_force")
+        self._positive("k_sigma", allow_zero=True)
+
+        ratio = self.horizon / self.period
+        steps = round(ratio)
+        if steps < 1 or abs(ratio - steps) > _MULTIPLE_RTOL * max(1.0, ratio):
+            raise ConfigurationError(
+                f"horizon ({self.horizon!r} s) must be a whole multiple (>= 1) of period "
+                f"({self.period!r} s); got horizon/period = {ratio:.6g}. E.g. period=2.0, "
+                f"horizon=14.0 gives the paper's 8 predicted points"
+            )
+
+        self._noise("robot_process_noise", 4)
+        self._noise("obstacle_process_noise", 4)
+        self._noise("measurement_noise", 2)
+
+        if self.displacement not in ("period", "accumulated"):
+            raise ConfigurationError(
+                f"displacement must be 'period' or 'accumulated', got {self.displacement!r}"
+            )
+        if self.start_velocity not in ("estimate", "polyline"):
+            raise ConfigurationError(
+                f"start_velocity must be 'estimate' or 'polyline', got {self.start_velocity!r}"
+            )
+        if isinstance(self.degree, bool) or not isinstance(self.degree, (int, np.integer)):
+            raise ConfigurationError(f"degree must be an integer >= 2, got {self.degree!r}")
+        if self.degree < 2:
+            raise ConfigurationError(
+                f"degree must be >= 2 (BTD on the Fig. 3 layout needs quadratic or higher "
+                f"segments), got {self.degree!r}"
+            )
+        object.__setattr__(self, "degree", int(self.degree))
+        if self.continuity not in ("time", "parametric"):
+            raise ConfigurationError(
+                f"continuity must be 'time' (C1 in time, the default) or 'parametric' (the "
+                f"paper's literal H₁, DESIGN §1 fact 2), got {self.continuity!r}"
+            )
+
+        if self.max_attractive_force is None:
+            rho = self.attractive_spectral_radius()
+            if rho >= 1.0:
+                raise ConfigurationError(
+                    f"the attractive prediction diverges: spectral radius {rho:.4g} >= 1 for "
+                    f"attractive_gain={self.attractive_gain}, damping_gain={self.damping_gain}, "
+                    f"robot_mass={self.robot_mass}, period={self.period}. Reduce the gains "
+                    f"(k_p T²/m and k_v T/m must be small enough) or increase robot_mass"
+                )
+
+    def _positive(self, name: str, *, allow_zero: bool = False) -> None:
+        value = getattr(self, name)
+        if isinstance(value, bool):
+            raise ConfigurationError(f"{name} must be a number, got {value!r}")
+        try:
+            v = float(value)
+        except (TypeError, ValueError) as exc:
+            raise ConfigurationError(f"{name} must be a number, got {value!r}") from exc
+        if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+            kind = ">= 0" if allow_zero else "> 0"
+            raise ConfigurationError(f"{name} must be finite and {kind}, got {value!r}")
+        object.__setattr__(self, name, v)
+
+    def _noise(self, name: str, size: int) -> None:
+        value = getattr(self, name)
+        if np.ndim(value) == 0:
+            self._positive(name)
+            return
+        try:
+            M = check_covariance(value, name, size, definite=True)
+        except InvalidInputError as exc:
+            raise ConfigurationError(
+                f"{exc} (give a scalar noise level or a symmetric positive definite "
+                f"{size}×{size} matrix)"
+            ) from exc
+        object.__setattr__(self, name, _as_matrix_tuple(M))
+
+    # ------------------------------------------------------------------ derived values
+    @property
+    def steps(self) -> int:
+        """Number of prediction periods ``T_h / T`` (paper: 7)."""
+        return round(self.horizon / self.period)
+
+    @property
+    def num_points(self) -> int:
+        """Number of predicted points ``m = T_h / T + 1`` (paper: 8)."""
+        return self.steps + 1
+
+    def relative_times(self) -> NDArray[np.float64]:
+        """Predicted instants relative to ``t_now``, ``j T`` for ``j = 0 … m−1``, shape (m,) [s]."""
+        return np.arange(self.num_points) * self.period
+
+    def model(self) -> ParticleModel:
+        """The particle model ``(A, B, C)`` of eq. (13) for :attr:`period`."""
+        return particle_model(self.period)
+
+    def robot_process_covariance(self) -> NDArray[np.float64]:
+        """Process-noise covariance ``Q`` of the robot, shape (4, 4)."""
+        return self._process(self.robot_process_noise)
+
+    def obstacle_process_covariance(self) -> NDArray[np.float64]:
+        """Process-noise covariance ``Q`` of every obstacle, shape (4, 4)."""
+        return self._process(self.obstacle_process_noise)
+
+    def measurement_covariance(self) -> NDArray[np.float64]:
+        """Measurement-noise covariance ``R`` [m²], shape (2, 2)."""
+        value = self.measurement_noise
+        if np.ndim(value) == 0:
+            return float(value) ** 2 * np.eye(2)  # type: ignore[arg-type]
+        return np.array(value, dtype=np.float64)
+
+    def _process(self, value: float | Matrix) -> NDArray[np.float64]:
+        if np.ndim(value) == 0:
+            return np.array(white_noise_acceleration(self.period, float(value)))  # type: ignore[arg-type]
+        return np.array(value, dtype=np.float64)
+
+    def attractive_closed_loop(self) -> NDArray[np.float64]:
+        """Closed-loop transition of the unsaturated attractive prediction, shape (4, 4).
+
+        With ``u = (−k_p (p − g) − k_v v)/m`` the error ``[p − g, v]`` evolves as
+        ``e_{j+1} = (A − B K) e_j`` with ``K = [k_p I, k_v I]/m`` (eqs. 13, 15).
+        """
+        A, B, _ = self.model()
+        K = np.hstack([self.attractive_gain * np.eye(2), self.damping_gain * np.eye(2)])
+        return A - B @ K / self.robot_mass
+
+    def attractive_spectral_radius(self) -> float:
+        """Spectral radius of :meth:`attractive_closed_loop`; < 1 means convergence to the goal."""
+        return float(np.max(np.abs(np.linalg.eigvals(self.attractive_closed_loop()))))
+
+    def make_filter(
+        self, x0: ArrayLike, P0: ArrayLike, *, obstacle: bool = False
+    ) -> MultiRateKalmanFilter:
+        """A :class:`MultiRateKalmanFilter` with this configuration's model and noises.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (4,)
+            Initial state ``[x, y, vx, vy]`` [m, m, m/s, m/s].
+        P0 : array_like, shape (4, 4)
+            Initial covariance.
+        obstacle : bool
+            Use :attr:`obstacle_process_noise` instead of :attr:`robot_process_noise`.
+        """
+        A, B, C = self.model()
+        Q = self.obstacle_process_covariance() if obstacle else self.robot_process_covariance()
+        return MultiRateKalmanFilter(A, B, C, Q, self.measurement_covariance(), x0, P0)
+
+    def as_dict(self) -> dict[str, object]:
+        """Field name → value (matrices as nested tuples), e.g. for logging a run."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}

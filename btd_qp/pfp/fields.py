@@ -1,0 +1,445 @@
+"""Potential fields with object volume and location uncertainty, and forces → target points.
+
+The paper (section IV) takes its potentials from its reference [25], which is not
+available. These are the standard, well-cited forms (see ``docs/pfp.md``):
+
+* **Attractive**, PD-like (Khatib 1986, eq. 5 with velocity damping)::
+
+      F_att = −k_p (p − g) − k_v v                          [N]
+
+  optionally saturated in norm.
+* **Repulsive**, FIRAS (Khatib, "Real-time obstacle avoidance for manipulators and mobile
+  robots", IJRR 5(1), 1986, eq. 17)::
+
+      F_rep = η (1/ρ − 1/ρ₀) ρ⁻² û      for ρ ≤ ρ₀,  0 beyond    [N]
+
+  with ``û`` the unit vector from the obstacle's centre to the robot's centre and ``ρ`` the
+  *clearance*: centre distance minus both radii minus both uncertainty radii
+  ``k_σ·sqrt(λ_max(P_pos))`` of the predicted 2×2 position covariances. Locations are
+  uncertain, so each object occupies its disc grown by ``k_σ`` standard deviations along its
+  most uncertain direction (a circle that contains the ``k_σ``-sigma ellipse).
+  As ``ρ → 0`` FIRAS grows like ``ρ⁻³`` and it is undefined for ``ρ ≤ 0`` (the grown discs
+  overlap): the magnitude is saturated at ``F_max``, and ``F_max`` is used for every
+  ``ρ ≤ 0``. Coincident centres have no defined ``û``; the +x axis is used (a measure-zero
+  event, but the result stays finite).
+
+The repulsive forces along the horizon become displacements of the predicted points through
+the particle model (eq. 13), :func:`displacement_matrix`, and the targets of BTD are
+``T_j = S_j + Δ_j`` (section IV, last paragraph).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .._validation import as_float_array
+from ..exceptions import InvalidInputError
+
+__all__ = [
+    "attractive_force",
+    "clearance",
+    "displacement_matrix",
+    "firas_magnitude",
+    "repulsive_force",
+    "targets_from_forces",
+    "uncertainty_radius",
+]
+
+# Clearances below this are treated as this (only to keep 1/ρ³ finite before saturation).
+_RHO_FLOOR = 1e-12
+
+
+def _nonneg(value: float, name: str, *, allow_zero: bool = True) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a number, got {value!r}") from exc
+    if not np.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+        kind = ">= 0" if allow_zero else "> 0"
+        raise InvalidInputError(f"{name} must be finite and {kind}, got {value!r}")
+    return v
+
+
+# ---------------------------------------------------------------------- attractive
+def _attractive(
+    positions: NDArray[np.float64],
+    velocities: NDArray[np.float64],
+    goal: NDArray[np.float64],
+    k_p: float,
+    k_v: float,
+    max_force: float | None,
+) -> NDArray[np.float64]:
+    force = -k_p * (positions - goal) - k_v * velocities
+    if max_force is not None:
+        norm = np.sqrt(np.sum(force * force, axis=-1, keepdims=True))
+        force = force * np.minimum(1.0, max_force / np.maximum(norm, 1e-300))
+    return force
+
+
+def attractive_force(
+    positions: ArrayLike,
+    velocities: ArrayLike,
+    goal: ArrayLike,
+    k_p: float,
+    k_v: float,
+    max_force: float | None = None,
+) -> NDArray[np.float64]:
+    """PD-like attractive force ``F_att = −k_p (p − g) − k_v v``, optionally saturated.
+
+    It is the gradient force ``−∇U_att`` of the quadratic well ``U_att = ½ k_p |p − g|²`` plus
+    velocity damping; it has "the structure of a PD controller" (paper, section IV).
+
+    Parameters
+    ----------
+    positions : array_like, shape (..., 2)
+        Robot positions ``p`` [m].
+    velocities : array_like, shape (..., 2)
+        Robot velocities ``v`` [m/s].
+    goal : array_like, shape (2,)
+        Goal ``g`` [m].
+    k_p : float
+        Position gain [N/m], ≥ 0.
+    k_v : float
+        Velocity gain [N·s/m], ≥ 0.
+    max_force : float, optional
+        Norm saturation [N]; the direction is kept.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        Force [N].
+    """
+    p = as_float_array(positions, "positions")
+    v = as_float_array(velocities, "velocities")
+    if p.shape != v.shape or p.ndim < 1 or p.shape[-1] != 2:
+        raise InvalidInputError(
+            f"positions and velocities must have the same shape (..., 2), got {p.shape} "
+            f"and {v.shape}"
+        )
+    g = as_float_array(goal, "goal", shape=(2,))
+    fmax = None if max_force is None else _nonneg(max_force, "max_force", allow_zero=False)
+    return _attractive(p, v, g, _nonneg(k_p, "k_p"), _nonneg(k_v, "k_v"), fmax)
+
+
+# ---------------------------------------------------------------------- uncertainty
+def _uncertainty_radius(cov: NDArray[np.float64], k_sigma: float) -> NDArray[np.float64]:
+    a = cov[..., 0, 0]
+    b = 0.5 * (cov[..., 0, 1] + cov[..., 1, 0])
+    c = cov[..., 1, 1]
+    lam_max = 0.5 * (a + c) + np.hypot(0.5 * (a - c), b)
+    return k_sigma * np.sqrt(np.maximum(lam_max, 0.0))
+
+
+def uncertainty_radius(cov: ArrayLike, k_sigma: float) -> NDArray[np.float64]:
+    """Radius ``k_σ·sqrt(λ_max(P))`` of the circle around a ``k_σ``-sigma position ellipse.
+
+    Parameters
+    ----------
+    cov : array_like, shape (..., 2, 2)
+        Position covariances [m²], symmetric positive semi-definite.
+    k_sigma : float
+        Number of standard deviations, ≥ 0.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        Radii [m].
+    """
+    P = as_float_array(cov, "cov")
+    if P.ndim < 2 or P.shape[-2:] != (2, 2):
+        raise InvalidInputError(f"cov must have shape (..., 2, 2), got {P.shape}")
+    if (P[..., 0, 0] < 0).any() or (P[..., 1, 1] < 0).any():
+        raise InvalidInputError("cov has a negative variance on its diagonal")
+    return _uncertainty_radius(P, _nonneg(k_sigma, "k_sigma"))
+
+
+# ---------------------------------------------------------------------- repulsive
+def firas_magnitude(
+    rho: ArrayLike, gain: float, influence_distance: float, max_force: float
+) -> NDArray[np.float64]:
+    """Magnitude of the FIRAS repulsion (Khatib 1986) with saturation, elementwise.
+
+    ``|F| = min(F_max, η (1/ρ − 1/ρ₀) ρ⁻²)`` for ``0 < ρ ≤ ρ₀``, ``0`` for ``ρ > ρ₀`` and
+    ``F_max`` for ``ρ ≤ 0``. Non-increasing and continuous in ``ρ``.
+
+    Parameters
+    ----------
+    rho : array_like
+        Clearances ``ρ`` [m] (may be negative: overlap).
+    gain : float
+        ``η`` [N·m³], ≥ 0.
+    influence_distance : float
+        ``ρ₀`` [m], > 0.
+    max_force : float
+        ``F_max`` [N], > 0.
+
+    Returns
+    -------
+    ndarray
+        Magnitudes [N], same shape as ``rho``.
+    """
+    r = as_float_array(rho, "rho", finite=False)
+    if np.isnan(r).any():
+        raise InvalidInputError("rho contains NaN")
+    return _firas(
+        r,
+        _nonneg(gain, "gain"),
+        _nonneg(influence_distance, "influence_distance", allow_zero=False),
+        _nonneg(max_force, "max_force", allow_zero=False),
+    )
+
+
+def _firas(rho: NDArray[np.float64], gain: float, rho0: float, fmax: float) -> NDArray[np.float64]:
+    r = np.maximum(rho, _RHO_FLOOR)
+    inv = 1.0 / r
+    mag = gain * (inv - 1.0 / rho0) * inv * inv
+    return np.clip(mag, 0.0, fmax)
+
+
+def _repulsion(
+    robot_pos: NDArray[np.float64],
+    obs_pos: NDArray[np.float64],
+    reach: NDArray[np.float64],
+    gain: float,
+    rho0: float,
+    fmax: float,
+) -> NDArray[np.float64]:
+    """Total FIRAS force; ``robot_pos (..., 2)``, ``obs_pos (n, ..., 2)``, ``reach (n, ...)``."""
+    dx = robot_pos[..., 0] - obs_pos[..., 0]
+    dy = robot_pos[..., 1] - obs_pos[..., 1]
+    dist = np.hypot(dx, dy)
+    mag = _firas(dist - reach, gain, rho0, fmax)
+    pos = dist > 0.0
+    scale = mag / np.where(pos, dist, 1.0)
+    fx = np.where(pos, scale * dx, mag)  # coincident centres: push along +x
+    fy = scale * dy
+    return np.stack([fx.sum(axis=0), fy.sum(axis=0)], axis=-1)
+
+
+def _reach(
+    robot_radius: float,
+    robot_cov: NDArray[np.float64] | None,
+    obs_radii: NDArray[np.float64],
+    obs_cov: NDArray[np.float64] | None,
+    k_sigma: float,
+    shape: tuple[int, ...],
+) -> NDArray[np.float64]:
+    """Sum of radii and uncertainty radii, shape ``shape = (n, m)``."""
+    reach = np.broadcast_to(robot_radius + obs_radii.reshape(-1, *([1] * (len(shape) - 1))), shape)
+    if robot_cov is not None:
+        reach = reach + _uncertainty_radius(robot_cov, k_sigma)
+    if obs_cov is not None:
+        reach = reach + _uncertainty_radius(obs_cov, k_sigma)
+    return np.asarray(reach, dtype=np.float64)
+
+
+def _check_geometry(
+    robot_positions: ArrayLike,
+    obstacle_positions: ArrayLike,
+    obstacle_radii: ArrayLike,
+    robot_radius: float,
+    robot_cov: ArrayLike | None,
+    obstacle_cov: ArrayLike | None,
+) -> tuple[
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    float,
+    NDArray[np.float64] | None,
+    NDArray[np.float64] | None,
+]:
+    rp = as_float_array(robot_positions, "robot_positions", shape=(None, 2))
+    m = rp.shape[0]
+    op = as_float_array(obstacle_positions, "obstacle_positions", shape=(None, m, 2))
+    n = op.shape[0]
+    radii = as_float_array(obstacle_radii, "obstacle_radii", shape=(n,))
+    if (radii < 0).any():
+        raise InvalidInputError("obstacle_radii must be >= 0")
+    rr = _nonneg(robot_radius, "robot_radius")
+    rc = None if robot_cov is None else as_float_array(robot_cov, "robot_cov", shape=(m, 2, 2))
+    oc = (
+        None
+        if obstacle_cov is None
+        else as_float_array(obstacle_cov, "obstacle_cov", shape=(n, m, 2, 2))
+    )
+    return rp, op, radii, rr, rc, oc
+
+
+def clearance(
+    robot_positions: ArrayLike,
+    obstacle_positions: ArrayLike,
+    obstacle_radii: ArrayLike,
+    *,
+    robot_radius: float = 0.0,
+    robot_cov: ArrayLike | None = None,
+    obstacle_cov: ArrayLike | None = None,
+    k_sigma: float = 0.0,
+) -> NDArray[np.float64]:
+    """Clearance ``ρ`` between the robot and every obstacle at every predicted instant.
+
+    ``ρ = |p_r − p_o| − r_r − r_o − k_σ (sqrt(λ_max(P_r)) + sqrt(λ_max(P_o)))``.
+
+    Parameters
+    ----------
+    robot_positions : array_like, shape (m, 2)
+        Predicted robot positions [m].
+    obstacle_positions : array_like, shape (n, m, 2)
+        Predicted obstacle positions [m].
+    obstacle_radii : array_like, shape (n,)
+        Obstacle radii [m].
+    robot_radius : float
+        Robot radius [m].
+    robot_cov : array_like, shape (m, 2, 2), optional
+        Predicted robot position covariances [m²]; ``None``: no robot uncertainty.
+    obstacle_cov : array_like, shape (n, m, 2, 2), optional
+        Predicted obstacle position covariances [m²]; ``None``: no obstacle uncertainty.
+    k_sigma : float
+        Number of standard deviations.
+
+    Returns
+    -------
+    ndarray, shape (n, m)
+        Clearances [m]; negative when the grown discs overlap.
+    """
+    rp, op, radii, rr, rc, oc = _check_geometry(
+        robot_positions, obstacle_positions, obstacle_radii, robot_radius, robot_cov, obstacle_cov
+    )
+    reach = _reach(rr, rc, radii, oc, _nonneg(k_sigma, "k_sigma"), op.shape[:2])
+    return np.hypot(rp[..., 0] - op[..., 0], rp[..., 1] - op[..., 1]) - reach
+
+
+def repulsive_force(
+    robot_positions: ArrayLike,
+    obstacle_positions: ArrayLike,
+    obstacle_radii: ArrayLike,
+    *,
+    gain: float,
+    influence_distance: float,
+    max_force: float,
+    robot_radius: float = 0.0,
+    robot_cov: ArrayLike | None = None,
+    obstacle_cov: ArrayLike | None = None,
+    k_sigma: float = 0.0,
+) -> NDArray[np.float64]:
+    """Total FIRAS repulsion on the robot at every predicted instant, ``−∇U_rep,j``.
+
+    Sum over obstacles of ``firas_magnitude(ρ) û`` with ``ρ`` from :func:`clearance` and
+    ``û`` the unit vector from the obstacle's centre to the robot's centre.
+
+    Parameters
+    ----------
+    robot_positions : array_like, shape (m, 2)
+        Predicted robot positions [m].
+    obstacle_positions : array_like, shape (n, m, 2)
+        Predicted obstacle positions [m] (``n`` may be 0).
+    obstacle_radii : array_like, shape (n,)
+        Obstacle radii [m].
+    gain : float
+        FIRAS gain ``η`` [N·m³].
+    influence_distance : float
+        ``ρ₀`` [m].
+    max_force : float
+        Saturation per obstacle [N].
+    robot_radius, robot_cov, obstacle_cov, k_sigma
+        As in :func:`clearance`.
+
+    Returns
+    -------
+    ndarray, shape (m, 2)
+        Force [N].
+    """
+    rp, op, radii, rr, rc, oc = _check_geometry(
+        robot_positions, obstacle_positions, obstacle_radii, robot_radius, robot_cov, obstacle_cov
+    )
+    reach = _reach(rr, rc, radii, oc, _nonneg(k_sigma, "k_sigma"), op.shape[:2])
+    return _repulsion(
+        rp,
+        op,
+        reach,
+        _nonneg(gain, "gain"),
+        _nonneg(influence_distance, "influence_distance", allow_zero=False),
+        _nonneg(max_force, "max_force", allow_zero=False),
+    )
+
+
+# ---------------------------------------------------------------------- forces → targets
+def displacement_matrix(
+    num_points: int,
+    period: float,
+    mass: float,
+    model: Literal["period", "accumulated"] = "period",
+) -> NDArray[np.float64]:
+    """Linear map ``W`` from repulsive forces to target displacements, ``Δ = W F``.
+
+    Each force acts on the particle model (eq. 13) as the constant acceleration ``F_j/m``.
+
+    * ``"period"`` (default): ``Δ_j = ½ (F_j/m) T²``, the displacement that acceleration
+      produces over one period, placed at the instant ``j`` of the force. This is the
+      paper's "field of vectors plotted on the positions of the predicted trajectory"
+      (section V): the vector at ``S_j`` comes from the field at ``S_j``, and BTD itself
+      spreads its effect smoothly to the neighbouring instants.
+    * ``"accumulated"``: ``Δ_j = Σ_{i<j} T² (j − i − ½) F_i/m``, the position offset of the
+      particle model driven open-loop by all earlier forces. It is causal (a force moves only
+      later points), so the deviation lags the obstacle by a period and keeps growing after
+      it; it is offered for comparison.
+
+    Row 0 is zero in both: the current position is pinned (DESIGN §1 fact 7).
+
+    Parameters
+    ----------
+    num_points : int
+        ``m`` ≥ 2 predicted instants.
+    period : float
+        ``T`` [s] > 0.
+    mass : float
+        ``m`` [kg] > 0.
+    model : {"period", "accumulated"}
+
+    Returns
+    -------
+    ndarray, shape (m, m)
+        ``W`` in [s²/kg] (= m/N).
+    """
+    if int(num_points) != num_points or num_points < 2:
+        raise InvalidInputError(f"num_points must be an integer >= 2, got {num_points!r}")
+    m = int(num_points)
+    T = _nonneg(period, "period", allow_zero=False)
+    mass_ = _nonneg(mass, "mass", allow_zero=False)
+    if model == "period":
+        W = np.diag(np.full(m, 0.5 * T * T / mass_))
+        W[0, 0] = 0.0
+    elif model == "accumulated":
+        lag = np.arange(m)[:, None] - np.arange(m)[None, :]  # j − i
+        W = np.where(lag > 0, T * T * (lag - 0.5) / mass_, 0.0)
+    else:
+        raise InvalidInputError(f"model must be 'period' or 'accumulated', got {model!r}")
+    return W
+
+
+def targets_from_forces(
+    start_points: ArrayLike, forces: ArrayLike, W: ArrayLike
+) -> NDArray[np.float64]:
+    """Target points ``T_j = S_j + Δ_j`` with ``Δ = W F`` (section IV).
+
+    Parameters
+    ----------
+    start_points : array_like, shape (m, 2)
+        Predicted robot positions ``S_j`` [m].
+    forces : array_like, shape (m, 2)
+        Repulsive forces [N].
+    W : array_like, shape (m, m)
+        From :func:`displacement_matrix`.
+
+    Returns
+    -------
+    ndarray, shape (m, 2)
+        Targets [m].
+    """
+    S = as_float_array(start_points, "start_points", shape=(None, 2))
+    m = S.shape[0]
+    F = as_float_array(forces, "forces", shape=(m, 2))
+    W_ = as_float_array(W, "W", shape=(m, m))
+    return S + W_ @ F
