@@ -57,7 +57,9 @@ class PFPConfig:
         Velocity gain ``k_v`` [N·s/m] of the attractive force.
     max_attractive_force : float or None
         Saturation of ``|F_att|`` [N] (the direction is kept); ``None`` disables it. With no
-        saturation the attractive prediction is linear and its convergence is checked here.
+        saturation the attractive prediction is linear and its stability is checked here: a
+        spectral radius of the closed loop above 1 is rejected (exactly 1, e.g. ``k_p = 0``,
+        is allowed: no attraction, constant-velocity prediction when also ``k_v = 0``).
     repulsive_gain : float
         FIRAS gain ``η`` [N·m³].
     influence_distance : float
@@ -113,12 +115,12 @@ class PFPConfig:
     horizon: float = 14.0
     robot_mass: float = 1.0
     robot_radius: float = 0.3
-    attractive_gain: float = 0.1
-    damping_gain: float = 0.5
+    attractive_gain: float = 0.05
+    damping_gain: float = 0.4
     max_attractive_force: float | None = None
-    repulsive_gain: float = 0.5
+    repulsive_gain: float = 0.25
     influence_distance: float = 2.0
-    max_repulsive_force: float = 1.0
+    max_repulsive_force: float = 0.5
     k_sigma: float = 2.0
     robot_process_noise: float | Matrix = 1e-4
     obstacle_process_noise: float | Matrix = 1e-3
@@ -180,7 +182,7 @@ class PFPConfig:
 
         if self.max_attractive_force is None:
             rho = self.attractive_spectral_radius()
-            if rho >= 1.0:
+            if rho > 1.0 + 1e-12:
                 raise ConfigurationError(
                     f"the attractive prediction diverges: spectral radius {rho:.4g} >= 1 for "
                     f"attractive_gain={self.attractive_gain}, damping_gain={self.damping_gain}, "

@@ -1,0 +1,54 @@
+"""Potential Field Projection (PFP) and BTD-PFP planners (paper sections IV–V).
+
+* :func:`particle_model` — the particle model of eq. (13)/(14);
+* :class:`MultiRateKalmanFilter` — the multi-rate Kalman filter of eq. (15);
+* :class:`HorizonPredictor` — prediction of the robot (attractive input) and the obstacles
+  (no input) over the horizon, with growing covariances;
+* :mod:`~btd_qp.pfp.fields` — attractive (PD-like) and repulsive (FIRAS) fields with object
+  volume and location uncertainty, forces → target points;
+* :class:`BTDPFPPlanner` and :class:`PFPPlanner` — one planning cycle each, returning a
+  :class:`Plan`; :func:`plot_plan` draws a Fig. 3-like picture of a plan.
+
+All parameters live in :class:`PFPConfig`. See ``docs/pfp.md``.
+"""
+
+from __future__ import annotations
+
+from .config import PFPConfig
+from .fields import (
+    attractive_force,
+    clearance,
+    displacement_matrix,
+    firas_magnitude,
+    repulsive_force,
+    targets_from_forces,
+    uncertainty_radius,
+)
+from .kalman import MultiRateKalmanFilter
+from .model import ParticleModel, particle_model, white_noise_acceleration
+from .planner import BTDPFPPlanner, PFPPlanner, Plan, Planner
+from .plotting import plot_plan
+from .prediction import HorizonPredictor, ObjectEstimate, prediction_times
+
+__all__ = [
+    "BTDPFPPlanner",
+    "HorizonPredictor",
+    "MultiRateKalmanFilter",
+    "ObjectEstimate",
+    "PFPConfig",
+    "PFPPlanner",
+    "ParticleModel",
+    "Plan",
+    "Planner",
+    "attractive_force",
+    "clearance",
+    "displacement_matrix",
+    "firas_magnitude",
+    "particle_model",
+    "plot_plan",
+    "prediction_times",
+    "repulsive_force",
+    "targets_from_forces",
+    "uncertainty_radius",
+    "white_noise_acceleration",
+]

@@ -1,0 +1,493 @@
+"""The BTD-PFP planner (paper section V) and the plain PFP planner it is compared with.
+
+One planning cycle, from the Kalman estimates at ``t_now``:
+
+1. predict every obstacle over the horizon with no input, and the robot with its attractive
+   force as input (eq. 15 with ``Δ = 0``; :class:`~btd_qp.pfp.prediction.HorizonPredictor`):
+   the start points ``S_j`` at ``t_j = t_now + j T`` and their covariances;
+2. evaluate the repulsive FIRAS field at every ``S_j`` against the obstacles predicted for
+   the same instant, with radii grown by the uncertainties (:mod:`btd_qp.pfp.fields`);
+3. turn the forces into displacements through the particle model, ``Δ = W F`` with
+   ``Δ_0 = 0`` (the current position is pinned, DESIGN §1 fact 7), targets ``T_j = S_j + Δ_j``;
+4. build the Bézier trajectory on the predicted points (the Fig. 3 layout:
+   :meth:`btd_qp.PiecewiseBezier.through_points`) and deform it through the targets with
+   the precomputed :class:`btd_qp.DeformationOperator` (built once, in the constructor), or
+   with :func:`btd_qp.deform` when constraint plugins are configured.
+
+:class:`PFPPlanner` is the original PFP: the repulsive forces are inputs of the robot's
+prediction, and the path is the polyline (degree-1 :class:`~btd_qp.PiecewiseBezier`) through
+the predicted points.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .._validation import as_float_array
+from ..exceptions import ConfigurationError, InvalidInputError
+from ..operator import DeformationOperator
+from ..trajectory import PiecewiseBezier
+from .config import PFPConfig
+from .fields import _reach, _repulsion, _uncertainty_radius, displacement_matrix
+from .prediction import HorizonPredictor, ObjectEstimate
+
+__all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """Result of one planning cycle. Arrays are read-only; times are absolute [s].
+
+    Attributes
+    ----------
+    trajectory : PiecewiseBezier
+        Planned trajectory over ``[t_now, t_now + T_h]``; ``trajectory(t) -> (2,)`` [m].
+    predicted_times : ndarray, shape (m,)
+        ``t_now + j T``, ``j = 0 … T_h/T`` [s].
+    predicted_robot : ndarray, shape (m, 2)
+        Predicted robot positions [m]: the start points ``S_j`` of BTD (attractive input
+        only) for BTD-PFP, the PFP prediction (attractive + repulsive input) for PFP.
+    predicted_robot_cov : ndarray, shape (m, 2, 2)
+        Their position covariances [m²].
+    targets : ndarray, shape (m, 2)
+        Target points ``T_j = S_j + Δ_j`` [m] (``= predicted_robot`` for PFP).
+    predicted_obstacles : ndarray, shape (n_obs, m, 2)
+        Predicted obstacle positions [m].
+    predicted_obstacle_cov : ndarray, shape (n_obs, m, 2, 2)
+        Their position covariances [m²].
+    repulsive_forces : ndarray, shape (m, 2)
+        Total repulsive force on the robot at each predicted position [N].
+    cycle_time : float
+        Wall time of the ``plan()`` call [s].
+    planner : str
+        Name of the planner that made the plan.
+    t_now : float
+        Planning instant [s].
+    goal : ndarray, shape (2,)
+        Goal [m].
+    displacements : ndarray, shape (m, 2)
+        ``Δ_j = T_j − S_j`` [m] (zeros for PFP).
+    attractive_forces : ndarray, shape (m, 2)
+        Attractive force at each predicted position [N].
+    robot_radius : float
+        [m].
+    obstacle_radii : ndarray, shape (n_obs,)
+        [m].
+    k_sigma : float
+        Standard deviations used for the uncertainty circles.
+    """
+
+    trajectory: PiecewiseBezier
+    predicted_times: FloatArray
+    predicted_robot: FloatArray
+    predicted_robot_cov: FloatArray
+    targets: FloatArray
+    predicted_obstacles: FloatArray
+    predicted_obstacle_cov: FloatArray
+    repulsive_forces: FloatArray
+    cycle_time: float
+    planner: str
+    t_now: float
+    goal: FloatArray
+    displacements: FloatArray
+    attractive_forces: FloatArray
+    robot_radius: float
+    obstacle_radii: FloatArray
+    k_sigma: float
+
+    @property
+    def num_obstacles(self) -> int:
+        """Number of obstacles the plan accounted for."""
+        return int(self.predicted_obstacles.shape[0])
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """What the simulation needs from a planner."""
+
+    name: str
+
+    def plan(
+        self,
+        t_now: float,
+        robot: ObjectEstimate,
+        obstacles: Sequence[ObjectEstimate],
+        goal: ArrayLike,
+    ) -> Plan:
+        """One planning cycle."""
+        ...
+
+
+class _HorizonPlanner:
+    """Shared input handling and obstacle prediction of the two planners."""
+
+    name = "abstract"
+
+    def __init__(self, config: PFPConfig | None = None) -> None:
+        if config is None:
+            config = PFPConfig()
+        if not isinstance(config, PFPConfig):
+            raise ConfigurationError(f"config must be a PFPConfig, got {type(config).__name__}")
+        self.config = config
+        self.predictor = HorizonPredictor(config)
+        self._rel_times = config.relative_times()
+        self._m = config.num_points
+
+    # ------------------------------------------------------------------ inputs
+    @staticmethod
+    def _gather(
+        t_now: float,
+        robot: ObjectEstimate,
+        obstacles: Sequence[ObjectEstimate],
+        goal: ArrayLike,
+    ) -> tuple[float, ObjectEstimate, FloatArray, FloatArray, FloatArray, FloatArray]:
+        try:
+            t = float(t_now)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"t_now must be a number [s], got {t_now!r}") from exc
+        if not np.isfinite(t):
+            raise InvalidInputError(f"t_now must be finite, got {t_now!r}")
+        if not isinstance(robot, ObjectEstimate):
+            raise InvalidInputError(f"robot must be an ObjectEstimate, got {type(robot).__name__}")
+        obs = list(obstacles)
+        for i, o in enumerate(obs):
+            if not isinstance(o, ObjectEstimate):
+                raise InvalidInputError(
+                    f"obstacles[{i}] must be an ObjectEstimate, got {type(o).__name__}"
+                )
+        n = len(obs)
+        if n:
+            X = np.array([o.x for o in obs])
+            P = np.array([o.P for o in obs])
+            radii = np.array([o.radius for o in obs])
+        else:
+            X, P, radii = np.empty((0, 4)), np.empty((0, 4, 4)), np.empty(0)
+        g = as_float_array(goal, "goal", shape=(2,))
+        return t, robot, X, P, radii, g
+
+    def plan(
+        self,
+        t_now: float,
+        robot: ObjectEstimate,
+        obstacles: Sequence[ObjectEstimate],
+        goal: ArrayLike,
+    ) -> Plan:
+        """One planning cycle from the estimates at ``t_now``.
+
+        Parameters
+        ----------
+        t_now : float
+            Current time [s].
+        robot : ObjectEstimate
+            Kalman estimate of the robot.
+        obstacles : sequence of ObjectEstimate
+            Kalman estimates of the obstacles (may be empty).
+        goal : array_like, shape (2,)
+            Goal position [m].
+
+        Returns
+        -------
+        Plan
+
+        Raises
+        ------
+        InvalidInputError
+            Non-finite time or goal, wrong types.
+        """
+        start = time.perf_counter()
+        t, rob, X, P, radii, g = self._gather(t_now, robot, obstacles, goal)
+        return self._plan(start, t, rob, X, P, radii, g)
+
+    def plan_arrays(
+        self,
+        t_now: float,
+        robot: ObjectEstimate,
+        obstacle_states: ArrayLike,
+        obstacle_covariances: ArrayLike,
+        obstacle_radii: ArrayLike,
+        goal: ArrayLike,
+    ) -> Plan:
+        """:meth:`plan` with the obstacles given as stacked arrays (no per-object objects).
+
+        Parameters
+        ----------
+        t_now : float
+            Current time [s].
+        robot : ObjectEstimate
+            Kalman estimate of the robot.
+        obstacle_states : array_like, shape (n, 4)
+            ``[x, y, vx, vy]`` of every obstacle [m, m, m/s, m/s].
+        obstacle_covariances : array_like, shape (n, 4, 4)
+            Their covariances (symmetric positive semi-definite; only shape, finiteness
+            and non-negative position variances are checked here).
+        obstacle_radii : array_like, shape (n,)
+            Radii [m], ≥ 0.
+        goal : array_like, shape (2,)
+            Goal [m].
+        """
+        start = time.perf_counter()
+        t, rob, _, _, _, g = self._gather(t_now, robot, (), goal)
+        X = as_float_array(obstacle_states, "obstacle_states", shape=(None, 4))
+        n = X.shape[0]
+        P = as_float_array(obstacle_covariances, "obstacle_covariances", shape=(n, 4, 4))
+        radii = as_float_array(obstacle_radii, "obstacle_radii", shape=(n,)).copy()
+        if (radii < 0).any():
+            raise InvalidInputError("obstacle_radii must be >= 0")
+        if (P[:, 0, 0] < 0).any() or (P[:, 1, 1] < 0).any():
+            raise InvalidInputError("obstacle_covariances has a negative position variance")
+        return self._plan(start, t, rob, X, P, radii, g)
+
+    def _plan(
+        self,
+        start: float,
+        t: float,
+        robot: ObjectEstimate,
+        X: FloatArray,
+        P: FloatArray,
+        radii: FloatArray,
+        goal: FloatArray,
+    ) -> Plan:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _predict_obstacles(self, X: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
+        pred = self.predictor
+        return pred._positions(X), pred._covariances(P, obstacle=True)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(config={self.config!r})"
+
+
+class BTDPFPPlanner(_HorizonPlanner):
+    """BTD-PFP: PFP prediction deformed by BTD through the repulsive field (section V).
+
+    Parameters
+    ----------
+    config : PFPConfig, optional
+        Planner parameters (defaults: the paper's ``T = 2 s``, ``T_h = 14 s``).
+    constraints : sequence, optional
+        Constraint plugins passed to :func:`btd_qp.deform`; when given (or when ``method``
+        is not ``"kkt"``) each cycle solves the deformation with ``deform`` on absolute
+        times, otherwise with the precomputed operator.
+    method : str
+        Solution method of :func:`btd_qp.deform` (``"kkt"``, ``"cvxpy:CLARABEL"``, …).
+    **deform_options
+        Extra keyword arguments for :func:`btd_qp.deform` (ignored on the operator path).
+
+    Attributes
+    ----------
+    name : str
+        ``"btd-pfp"``.
+    operator : DeformationOperator
+        The precomputed solution map of the Fig. 3 layout, on times relative to ``t_now``.
+
+    Notes
+    -----
+    The layout (breakpoints and target times relative to ``t_now``) is the same every cycle,
+    so the operator is built once; the solution map does not depend on a time offset, so the
+    deformed trajectory is built on relative times and shifted by ``t_now``.
+    """
+
+    name = "btd-pfp"
+
+    def __init__(
+        self,
+        config: PFPConfig | None = None,
+        constraints: Sequence[Any] = (),
+        method: str = "kkt",
+        **deform_options: Any,
+    ) -> None:
+        super().__init__(config)
+        cfg = self.config
+        if not isinstance(method, str):
+            raise ConfigurationError(f"method must be a string, got {method!r}")
+        self.constraints = tuple(constraints)
+        self.method = method
+        self.deform_options = dict(deform_options)
+        self._use_operator = not self.constraints and method == "kkt"
+        self._W = displacement_matrix(self._m, cfg.period, cfg.robot_mass, cfg.displacement)
+        # The layout of section V on relative times: built from a dummy straight line.
+        dummy = np.column_stack([self._rel_times, np.zeros(self._m)])
+        layout = PiecewiseBezier.through_points(dummy, self._rel_times, degree=cfg.degree)
+        self._target_times_rel = layout.fig3_target_times()
+        if not np.allclose(self._target_times_rel, self._rel_times):
+            raise ConfigurationError(  # pragma: no cover - guaranteed by through_points
+                "the Fig. 3 target times do not match the predicted instants"
+            )
+        self._breakpoints_rel = np.array(layout.breakpoints)
+        self._h0 = float(layout.durations[0])
+        self.operator = DeformationOperator(
+            self._breakpoints_rel,
+            self._target_times_rel,
+            degree=cfg.degree,
+            continuity=cfg.continuity,
+            fix_end_velocity=True,
+            pin_start=False,
+        )
+
+    def reference_trajectory(
+        self, start_points: ArrayLike, start_velocity: ArrayLike | None = None
+    ) -> PiecewiseBezier:
+        """Bézier trajectory on the predicted points, on times relative to ``t_now``.
+
+        The Fig. 3 layout (:meth:`PiecewiseBezier.through_points`). With
+        ``config.start_velocity == "estimate"`` and a ``start_velocity``, the second control
+        point of the first segment is moved so the curve starts with that velocity
+        (``n (Q_1 − Q_0)/h_1 = v_0``); BTD repairs the joint it perturbs (the ``H`` terms).
+
+        Parameters
+        ----------
+        start_points : array_like, shape (m, 2)
+            ``S_j`` [m].
+        start_velocity : array_like, shape (2,), optional
+            Robot velocity estimate [m/s].
+        """
+        S = as_float_array(start_points, "start_points", shape=(self._m, 2))
+        v0 = (
+            None
+            if start_velocity is None
+            else as_float_array(start_velocity, "start_velocity", shape=(2,))
+        )
+        return self._reference(S, v0)
+
+    def _reference(self, S: FloatArray, v0: FloatArray | None) -> PiecewiseBezier:
+        cfg = self.config
+        ref = PiecewiseBezier.through_points(S, self._rel_times, degree=cfg.degree)
+        if v0 is None or cfg.start_velocity == "polyline":
+            return ref
+        cp = np.array(ref.control_points)
+        cp[0, 1] = cp[0, 0] + v0 * (self._h0 / cfg.degree)
+        return PiecewiseBezier(cp, ref.breakpoints, copy=False)
+
+    def _plan(
+        self,
+        start: float,
+        t: float,
+        robot: ObjectEstimate,
+        X: FloatArray,
+        P: FloatArray,
+        radii: FloatArray,
+        goal: FloatArray,
+    ) -> Plan:
+        cfg = self.config
+        pred = self.predictor
+        obs_pos, obs_cov = self._predict_obstacles(X, P)
+        states, f_att = pred._robot_attractive(robot.x, goal)
+        rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
+        S = states[:, :2]
+        reach = _reach(cfg.robot_radius, rob_cov, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
+        f_rep = _repulsion(
+            S, obs_pos, reach, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force
+        )
+        delta = self._W @ f_rep
+        targets = S + delta
+        reference = self._reference(S, states[0, 2:])
+        if self._use_operator:
+            trajectory = self.operator.deform(reference, targets).shifted(t)
+        else:
+            from ..solve import deform  # the general path (constraint plugins, QP backends)
+
+            result = deform(
+                reference.shifted(t),
+                self._target_times_rel + t,
+                targets,
+                method=self.method,
+                constraints=self.constraints,
+                continuity=cfg.continuity,
+                fix_end_velocity=True,
+                **self.deform_options,
+            )
+            trajectory = result.trajectory
+        return Plan(
+            trajectory=trajectory,
+            predicted_times=_frozen(self._rel_times + t),
+            predicted_robot=_frozen(np.ascontiguousarray(S)),
+            predicted_robot_cov=_frozen(rob_cov),
+            targets=_frozen(targets),
+            predicted_obstacles=_frozen(obs_pos),
+            predicted_obstacle_cov=_frozen(obs_cov),
+            repulsive_forces=_frozen(f_rep),
+            cycle_time=time.perf_counter() - start,
+            planner=self.name,
+            t_now=t,
+            goal=_frozen(goal.copy()),
+            displacements=_frozen(delta),
+            attractive_forces=_frozen(f_att),
+            robot_radius=cfg.robot_radius,
+            obstacle_radii=_frozen(radii),
+            k_sigma=cfg.k_sigma,
+        )
+
+
+class PFPPlanner(_HorizonPlanner):
+    """The original PFP: repulsive forces as inputs of the prediction, polyline path.
+
+    The robot is predicted with ``u_j = (F_att,j + F_rep,j)/m`` where both forces are
+    evaluated at the robot's own predicted position (the repulsion against the obstacles
+    predicted for the same instant, radii grown by the uncertainties). The path is the
+    degree-1 :class:`~btd_qp.PiecewiseBezier` through the predicted points.
+
+    Parameters
+    ----------
+    config : PFPConfig, optional
+        Planner parameters.
+
+    Attributes
+    ----------
+    name : str
+        ``"pfp"``.
+    """
+
+    name = "pfp"
+
+    def _plan(
+        self,
+        start: float,
+        t: float,
+        robot: ObjectEstimate,
+        X: FloatArray,
+        P: FloatArray,
+        radii: FloatArray,
+        goal: FloatArray,
+    ) -> Plan:
+        cfg = self.config
+        pred = self.predictor
+        obs_pos, obs_cov = self._predict_obstacles(X, P)
+        rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
+        sigma = _uncertainty_radius(rob_cov, cfg.k_sigma)
+        reach = _reach(cfg.robot_radius, None, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
+        states, f_att, f_rep = pred._robot_with_repulsion(robot.x, goal, sigma, obs_pos, reach)
+        S = np.ascontiguousarray(states[:, :2])
+        times = self._rel_times + t
+        trajectory = PiecewiseBezier.through_points(S, times, degree=1)
+        return Plan(
+            trajectory=trajectory,
+            predicted_times=_frozen(times),
+            predicted_robot=_frozen(S),
+            predicted_robot_cov=_frozen(rob_cov),
+            targets=_frozen(S.copy()),
+            predicted_obstacles=_frozen(obs_pos),
+            predicted_obstacle_cov=_frozen(obs_cov),
+            repulsive_forces=_frozen(f_rep),
+            cycle_time=time.perf_counter() - start,
+            planner=self.name,
+            t_now=t,
+            goal=_frozen(goal.copy()),
+            displacements=_frozen(np.zeros_like(S)),
+            attractive_forces=_frozen(f_att),
+            robot_radius=cfg.robot_radius,
+            obstacle_radii=_frozen(radii),
+            k_sigma=cfg.k_sigma,
+        )
