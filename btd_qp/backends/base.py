@@ -1,0 +1,54 @@
+"""What every backend returns, and the solver classes that set tolerances."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["FIRST_ORDER", "BackendSolution", "solver_class"]
+
+# First-order (ADMM / splitting) solvers reach moderate accuracy; the rest are interior-point
+# or active-set/direct methods. Tolerances of agreement with the closed form differ per class.
+FIRST_ORDER = frozenset({"osqp", "scs", "cosmo", "pdlp", "qpalm", "mpax", "pdcs"})
+
+
+def solver_class(method: str) -> str:
+    """``"closed-form"``, ``"first-order"`` or ``"interior-point/direct"`` for a method string."""
+    if method in ("kkt", "operator"):
+        return "closed-form"
+    solver = method.split(":", 1)[-1].lower()
+    return "first-order" if solver in FIRST_ORDER else "interior-point/direct"
+
+
+@dataclass
+class BackendSolution:
+    """Raw answer of a backend on a :class:`~btd_qp.qp.ConvexProgram`.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n_vars,) or None
+        The point found (``None`` when the solver returned none).
+    status : str
+        The solver's own status string.
+    success : bool
+        Whether the solver itself claims an optimal solution.
+    eq_duals : ndarray, shape (n_eq,) or None
+        Multipliers ``ν`` of ``A x = b`` with ``P x + q + Aᵀν + … = 0``.
+    iterations : int or None
+    setup_time, solve_time : float
+        Seconds spent building the solver's problem and solving it.
+    info : dict
+        Anything else the solver reports.
+    """
+
+    x: NDArray[np.float64] | None
+    status: str
+    success: bool
+    eq_duals: NDArray[np.float64] | None = None
+    iterations: int | None = None
+    setup_time: float = 0.0
+    solve_time: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)

@@ -1,0 +1,221 @@
+"""The closed form: the paper's linear system ``D X = b`` (section III).
+
+``D = [[2M, Aᵀ], [A, 0]]``, ``X = [ε; λ]``, ``b = [q; v; 0; H]`` (``q = 0`` without soft
+targets). ``D`` is nonsingular exactly when ``A`` has full row rank, ``M`` being positive
+definite. Internally the system is scaled so that results do not depend on the time unit
+(DESIGN §1, fact 5) and, for large ``k``, reordered segment by segment into a banded matrix
+whose LU factorisation costs O(k) (fact 6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from .exceptions import SingularLayoutError
+from .problem import DeformationLayout, DeformationProblem
+
+__all__ = ["KKTSystem", "kkt_blocks"]
+
+# Below this size of D a dense LU is faster than building the banded form.
+_DENSE_LIMIT = 600
+
+
+def _segment_order(layout: DeformationLayout) -> NDArray[np.intp]:
+    """Permutation of ``[ε; λ]`` that makes ``D`` banded.
+
+    Unknowns of segment ``l`` first, then rows touching only segment ``l`` (targets, end
+    conditions), then the joint rows between ``l`` and ``l+1``.
+    """
+    n1 = layout.degree + 1
+    N = layout.n_control
+    A = layout.A.tocsr()
+    key_var = np.arange(N) // n1 * 3.0
+    rows = np.arange(A.shape[0])
+    first = np.minimum.reduceat(A.indices, A.indptr[:-1]) // n1
+    last = np.maximum.reduceat(A.indices, A.indptr[:-1]) // n1
+    key_row = first * 3.0 + np.where(first == last, 1.0, 2.0)
+    keys = np.concatenate([key_var, key_row])
+    # stable sort: ties keep natural order (variables in segment order, rows in block order)
+    tie = np.concatenate([np.arange(N), N + rows])
+    return np.lexsort((tie, keys))
+
+
+@dataclass
+class _Banded:
+    perm: NDArray[np.intp]
+    inv: NDArray[np.intp]
+    lower: int
+    upper: int
+    lu: NDArray[np.float64]  # LAPACK gbtrf factors, shape (2·lower + upper + 1, size)
+    piv: NDArray[np.int32]
+
+
+class KKTSystem:
+    """The scaled KKT matrix of a layout, factorised once, solved for many right-hand sides.
+
+    Parameters
+    ----------
+    layout : DeformationLayout
+
+    Notes
+    -----
+    Scaling: the cost is multiplied by ``c = 1/mean(h)`` and every row of ``A`` by
+    ``r_i = 1/max|A_i|``. The scaled system ``[[2cM, (RA)ᵀ], [RA, 0]] [ε; μ] = [cq; R rhs]``
+    has the same ``ε``, and the paper's multipliers are ``λ = R μ / c``.
+    """
+
+    def __init__(self, layout: DeformationLayout) -> None:
+        self.layout = layout
+        c = layout.cost_scale
+        r = layout.row_scale
+        ra = sp.diags(r) @ layout.A
+        self._c = c
+        self._r = r
+        d_scaled = sp.bmat([[2.0 * c * layout.cost_matrix, ra.T], [ra, None]], format="csr")
+        self.size = d_scaled.shape[0]
+        self._dense_lu = None
+        self._banded: _Banded | None = None
+        try:
+            if self.size <= _DENSE_LIMIT:
+                self._dense_lu = sla.lu_factor(d_scaled.toarray(), check_finite=False)
+                piv = np.abs(np.diag(self._dense_lu[0]))
+                if piv.min() <= 1e-13 * piv.max():
+                    raise np.linalg.LinAlgError("singular")
+            else:
+                self._banded = self._make_banded(d_scaled)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise SingularLayoutError(
+                "the KKT matrix D of this layout is singular: some hard constraints are "
+                f"dependent ({exc}). Check for targets at the same instant or too many "
+                "targets per segment.",
+            ) from exc
+
+    def _make_banded(self, d_scaled: sp.csr_matrix) -> _Banded:
+        perm = _segment_order(self.layout)
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(perm.size)
+        coo = d_scaled.tocoo()
+        i, j = inv[coo.row], inv[coo.col]
+        lower = int(max((i - j).max(), 0))
+        upper = int(max((j - i).max(), 0))
+        # gbtrf storage: `lower` extra rows on top for the fill-in of partial pivoting
+        ab = np.zeros((2 * lower + upper + 1, self.size), order="F")
+        ab[lower + upper + i - j, j] = coo.data
+        lu, piv, info = sla.lapack.dgbtrf(ab, lower, upper, overwrite_ab=True)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"zero pivot at position {info}")
+        diag = np.abs(lu[lower + upper])
+        if diag.min() <= 1e-13 * diag.max():
+            raise np.linalg.LinAlgError("numerically zero pivot")
+        return _Banded(perm, inv, lower, upper, lu, piv)
+
+    def solve_scaled(self, top: NDArray[np.float64], bottom: NDArray[np.float64]) -> NDArray:
+        """Solve the scaled system for right-hand sides given in *unscaled* units.
+
+        Parameters
+        ----------
+        top : ndarray, shape (N, p)
+            ``q`` (the cost's linear term).
+        bottom : ndarray, shape (rows, p)
+            Right-hand side of ``A ε = rhs``.
+
+        Returns
+        -------
+        ndarray, shape (N + rows, p)
+            ``[ε; μ]`` with scaled multipliers ``μ``.
+        """
+        rhs = np.concatenate([self._c * top, self._r[:, None] * bottom])
+        if self._dense_lu is not None:
+            return sla.lu_solve(self._dense_lu, rhs, check_finite=False)
+        b = self._banded
+        assert b is not None
+        x, info = sla.lapack.dgbtrs(b.lu, b.lower, b.upper, rhs[b.perm], b.piv)
+        if info != 0:  # pragma: no cover - LAPACK argument error
+            raise RuntimeError(f"dgbtrs failed with info={info}")
+        return x[b.inv]
+
+    def solve(self, problem: DeformationProblem) -> tuple[NDArray, NDArray]:
+        """Displacements and the paper's multipliers of one problem.
+
+        Returns
+        -------
+        eps : ndarray, shape (k, n+1, d)
+        lam : ndarray, shape (rows, d)
+            Multipliers ``λ`` of ``D X = b`` in the paper's convention.
+        """
+        lay = self.layout
+        x = self.solve_scaled(problem.cost_linear(), problem.equality_rhs())
+        N = lay.n_control
+        eps = x[:N].reshape(lay.k, lay.degree + 1, problem.dim)
+        lam = self._r[:, None] * x[N:] / self._c
+        return eps, lam
+
+    def solution_maps(self) -> tuple[NDArray, NDArray]:
+        """Dense linear maps ``ε = G_v v + G_Q Q`` per coordinate.
+
+        Returns
+        -------
+        G_v : ndarray, shape (N, m)
+            Response of the control-point displacements to the field of vectors.
+        G_Q : ndarray, shape (N, N)
+            Response to the reference control points (through ``H``; zero on a curve that
+            already satisfies the continuity constraints).
+        """
+        lay = self.layout
+        N, m = lay.n_control, lay.m
+        rows = lay.n_rows
+        # columns for v: hard targets hit their row of A; soft targets enter q = 2 J_sᵀ W v
+        top_v = np.zeros((N, m))
+        bot_v = np.zeros((rows, m))
+        tb = next((b for b in lay.blocks if b.kind == "target"), None)
+        if tb is not None:
+            bot_v[tb.start + np.arange(lay.hard_index.size), lay.hard_index] = 1.0
+        if lay.soft_index.size:
+            js = lay.J[lay.soft_index].toarray()
+            top_v[:, lay.soft_index] = 2.0 * js.T * lay.target_weights[lay.soft_index]
+        # columns for Q: H = −C Q on joint rows
+        bot_q = np.zeros((rows, N))
+        if lay.structural.any():
+            bot_q[lay.structural] = -lay.A[lay.structural].toarray()
+        x = self.solve_scaled(
+            np.concatenate([top_v, np.zeros((N, N))], axis=1), np.concatenate([bot_v, bot_q], axis=1)
+        )
+        return x[:N, :m], x[:N, m:]
+
+
+def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
+    """The paper's ``D`` and ``b`` with their blocks, unscaled, for teaching and checks.
+
+    Returns
+    -------
+    dict
+        ``"D"`` (q×q), ``"b"`` (q×d), and the blocks ``"D11"`` (= 2M, plus the soft-target
+        penalty), ``"D21"`` (targets, eq. 9), ``"D31"`` (end velocities, eq. 8, and the pin),
+        ``"D41"`` (joints, eqs. 6–7, rows interleaved C0/C1), ``"v"``, ``"H"``. With ``n = 2``
+        and one hard target per segment, ``q = 6k`` per coordinate.
+    """
+    lay = problem.layout
+    A = lay.A.toarray()
+    rhs = problem.equality_rhs()
+    D11 = 2.0 * lay.cost_matrix.toarray()
+    D = np.block([[D11, A.T], [A, np.zeros((A.shape[0], A.shape[0]))]])
+    b = np.concatenate([problem.cost_linear(), rhs])
+    out: dict[str, NDArray[np.float64]] = {"D": D, "b": b, "D11": D11}
+    names = {"target": "D21", "joints": "D41"}
+    end_rows = [blk for blk in lay.blocks if blk.kind in ("start velocity", "end velocity", "pin start")]
+    for blk in lay.blocks:
+        if blk.kind in names:
+            out[names[blk.kind]] = A[blk.start : blk.stop]
+    if end_rows:
+        out["D31"] = np.concatenate([A[blk.start : blk.stop] for blk in end_rows])
+    else:
+        out["D31"] = np.zeros((0, lay.n_control))
+    tb = next((blk for blk in lay.blocks if blk.kind == "target"), None)
+    out["v"] = rhs[tb.start : tb.stop] if tb else np.zeros((0, problem.dim))
+    out["H"] = rhs[lay.structural]
+    return out

@@ -1,0 +1,226 @@
+"""The precomputed solution map of a fixed layout — the paper's offline ``D⁻¹``.
+
+For a fixed degree, breakpoints, target times and options, the KKT matrix ``D`` is fixed
+(DESIGN §1, fact 4), so the deformation is a linear map of the data:
+``ε = G_v v + G_Q Q`` with ``v = T − α(t_j)`` the field of vectors and ``Q`` the reference
+control points (through the ``H`` terms). Once ``G_v, G_Q`` are known a deformation is one
+small matrix product, and many deformations batch into one product.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import as_float_array
+from .exceptions import ConfigurationError, InvalidInputError
+from .kkt import KKTSystem
+from .problem import Continuity, DeformationLayout, EndVelocity
+from .trajectory import PiecewiseBezier
+
+__all__ = ["DeformationOperator"]
+
+# A dense solution map above this many entries would need gigabytes: use deform(method="kkt").
+_MAX_MAP_ENTRIES = 50_000_000
+
+
+class DeformationOperator:
+    """Solution map of BTD for one layout, precomputed once.
+
+    Parameters
+    ----------
+    breakpoints : array_like, shape (k+1,)
+        Segment boundary times [s].
+    target_times : array_like, shape (m,)
+        Instants of the target points [s].
+    degree : int
+        Degree ``n`` of the segments.
+    continuity, fix_end_velocity, pin_start, target_weights
+        As in :class:`~btd_qp.problem.DeformationLayout`.
+    soft_weight : float, optional
+        Shorthand for ``target_weights=soft_weight`` (every target soft).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from btd_qp import PiecewiseBezier, DeformationOperator
+    >>> traj = PiecewiseBezier.through_points(np.c_[np.arange(8) * 2.0, np.zeros(8)],
+    ...                                       np.arange(8) * 2.0)
+    >>> op = DeformationOperator(traj.breakpoints, traj.fig3_target_times())
+    >>> vectors = np.zeros((8, 2)); vectors[3] = [0.0, 1.0]
+    >>> eps = op.apply(vectors)                 # (8, 3, 2) control-point displacements
+    >>> deformed = traj.with_control_points(traj.control_points + eps)
+    >>> bool(np.allclose(deformed(6.0), [6.0, 1.0]))
+    True
+    """
+
+    __slots__ = ("_apply_cache", "_k_q", "_k_t", "g_q", "g_v", "kkt", "layout")
+
+    def __init__(
+        self,
+        breakpoints: ArrayLike,
+        target_times: ArrayLike,
+        degree: int = 2,
+        *,
+        continuity: Continuity = "time",
+        fix_end_velocity: bool | EndVelocity = True,
+        pin_start: bool = False,
+        target_weights: float | ArrayLike | None = None,
+        soft_weight: float | None = None,
+    ) -> None:
+        if soft_weight is not None:
+            if target_weights is not None:
+                raise InvalidInputError("give soft_weight or target_weights, not both")
+            if not np.isfinite(soft_weight) or soft_weight <= 0:
+                raise InvalidInputError(f"soft_weight must be finite and > 0, got {soft_weight!r}")
+            target_weights = soft_weight
+        layout = DeformationLayout(
+            breakpoints,
+            target_times,
+            degree,
+            continuity=continuity,
+            fix_end_velocity=fix_end_velocity,
+            pin_start=pin_start,
+            target_weights=target_weights,
+        )
+        self._init_from_layout(layout)
+
+    @classmethod
+    def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
+        """Operator of an existing :class:`~btd_qp.problem.DeformationLayout`."""
+        self = cls.__new__(cls)
+        self._init_from_layout(layout)
+        return self
+
+    def _init_from_layout(self, layout: DeformationLayout) -> None:
+        N, m = layout.n_control, layout.m
+        if N * (m + N) > _MAX_MAP_ENTRIES:
+            raise ConfigurationError(
+                f"the dense solution map of this layout would have {N * (m + N):,} entries; "
+                "for very large k use btd_qp.deform(..., method='kkt'), which factorises the "
+                "banded KKT system instead"
+            )
+        self.layout = layout
+        self.kkt = KKTSystem(layout)
+        g_v, g_q = self.kkt.solution_maps()
+        j = layout.J.toarray()
+        # New control points P = Q + ε = K_T T + K_Q Q, with v = T − J Q.
+        k_t = g_v
+        k_q = np.eye(N) + g_q - g_v @ j
+        for arr in (g_v, g_q, k_t, k_q):
+            arr.setflags(write=False)
+        self.g_v: NDArray[np.float64] = g_v
+        self.g_q: NDArray[np.float64] = g_q
+        self._k_t = k_t
+        self._k_q = k_q
+        self._apply_cache: dict[int, NDArray[np.float64]] = {}
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def k(self) -> int:
+        """Number of segments."""
+        return self.layout.k
+
+    @property
+    def degree(self) -> int:
+        """Degree ``n``."""
+        return self.layout.degree
+
+    @property
+    def m(self) -> int:
+        """Number of targets."""
+        return self.layout.m
+
+    def __repr__(self) -> str:
+        lay = self.layout
+        return (
+            f"DeformationOperator(k={lay.k}, degree={lay.degree}, m={lay.m}, "
+            f"continuity={lay.continuity!r}, fix_end_velocity={lay.fix_end_velocity!r}, "
+            f"pin_start={lay.pin_start})"
+        )
+
+    def _kron(self, d: int) -> NDArray[np.float64]:
+        """``(G_v ⊗ I_d)ᵀ``, shape (m·d, N·d): one GEMM per batch, no transposes."""
+        mat = self._apply_cache.get(d)
+        if mat is None:
+            mat = np.ascontiguousarray(np.kron(self.g_v, np.eye(d)).T)
+            mat.setflags(write=False)
+            self._apply_cache[d] = mat
+        return mat
+
+    # ------------------------------------------------------------------ application
+    def apply(self, vectors: ArrayLike, *, check: bool = True) -> NDArray[np.float64]:
+        """Control-point displacements for a field of vectors (eqs. 9–12 solved).
+
+        Exact for a reference that already satisfies the continuity constraints (as every
+        :meth:`PiecewiseBezier.through_points`/:meth:`~PiecewiseBezier.line` does); use
+        :meth:`deform` otherwise.
+
+        Parameters
+        ----------
+        vectors : array_like, shape (..., m, d)
+            Displacements ``v_j = T_j − α(t_j)`` [m], batched over leading axes.
+        check : bool, keyword-only
+            Validate shape and finiteness (default). Disable only in trusted hot loops.
+
+        Returns
+        -------
+        ndarray, shape (..., k, n+1, d)
+        """
+        v = np.asarray(vectors, dtype=np.float64)
+        m = self.layout.m
+        if check:
+            if v.ndim < 2 or v.shape[-2] != m:
+                raise InvalidInputError(
+                    f"vectors must have shape (..., m, d) with m = {m}, got {v.shape}"
+                )
+            if not np.isfinite(v).all():
+                raise InvalidInputError("vectors contain NaN or infinity")
+        d = v.shape[-1]
+        lead = v.shape[:-2]
+        out = v.reshape(-1, m * d) @ self._kron(d)
+        return out.reshape((*lead, self.layout.k, self.layout.degree + 1, d))
+
+    def deform(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> PiecewiseBezier:
+        """Deformed trajectory through ``targets`` (general case, discontinuous originals too).
+
+        Parameters
+        ----------
+        trajectory : PiecewiseBezier
+            Reference with this operator's breakpoints (any time offset is *not* allowed:
+            use :meth:`PiecewiseBezier.shifted` to align) and degree.
+        targets : array_like, shape (m, d)
+            Target points [m].
+
+        Returns
+        -------
+        PiecewiseBezier
+        """
+        return PiecewiseBezier(
+            self.deform_control_points(trajectory, targets), trajectory.breakpoints, copy=False
+        )
+
+    def deform_control_points(
+        self, trajectory: PiecewiseBezier, targets: ArrayLike
+    ) -> NDArray[np.float64]:
+        """New control points ``Q + ε = K_T T + K_Q Q``, shape (k, n+1, d)."""
+        lay = self.layout
+        if not isinstance(trajectory, PiecewiseBezier):
+            raise InvalidInputError(
+                f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
+            )
+        if trajectory.degree != lay.degree or trajectory.k != lay.k:
+            raise InvalidInputError(
+                f"trajectory has k={trajectory.k}, degree={trajectory.degree}; this operator "
+                f"was built for k={lay.k}, degree={lay.degree}"
+            )
+        bp = trajectory.breakpoints
+        if not np.allclose(bp, lay.breakpoints, rtol=1e-12, atol=1e-12 * np.abs(bp).max()):
+            raise InvalidInputError(
+                "trajectory breakpoints differ from the operator's; build the operator on the "
+                "same breakpoints (or on relative times and use trajectory.shifted(-t0))"
+            )
+        tg = as_float_array(targets, "targets", shape=(lay.m, trajectory.dim))
+        q = trajectory.control_points.reshape(-1, trajectory.dim)
+        new = self._k_t @ tg + self._k_q @ q
+        return new.reshape(trajectory.control_points.shape)

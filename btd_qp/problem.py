@@ -1,0 +1,587 @@
+"""The BTD problem (paper, section III, eqs. 4–12) as matrices.
+
+Unknowns are the control-point displacements ``ε`` of shape ``(k, n+1, d)``. Per coordinate
+they form a vector of length ``N = k(n+1)`` ordered segment by segment; all ``d``
+coordinates share the same matrices, so right-hand sides carry ``d`` columns.
+
+Two objects:
+
+* :class:`DeformationLayout` — everything the KKT matrix ``D`` depends on: degree,
+  breakpoints, target times, options (DESIGN §1, fact 4). It does not know control points
+  or target positions, so it can be reused (the paper's offline ``D⁻¹``).
+* :class:`DeformationProblem` — a layout plus a reference trajectory and targets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import as_float_array, strictly_increasing
+from .bernstein import bernstein_basis, bernstein_gram
+from .exceptions import InvalidInputError, SingularLayoutError
+from .trajectory import PiecewiseBezier
+
+__all__ = ["DeformationLayout", "DeformationProblem", "EndVelocity", "gram_matrix"]
+
+Continuity = Literal["time", "parametric"]
+EndVelocity = Literal["both", "start", "end", "none"]
+
+# Two hard targets closer than this fraction of their segment's duration are "the same
+# instant" (their rows would make D numerically singular).
+_SAME_INSTANT = 1e-9
+# Dense rank checks of A are cheap up to this many unknowns per coordinate.
+_DENSE_RANK_LIMIT = 600
+
+
+def block_diagonal(blocks: NDArray[np.float64]) -> sp.csr_matrix:
+    """Sparse block-diagonal matrix from a stack of equal blocks, shape (k, a, b) -> (ka, kb)."""
+    k, a, b = blocks.shape
+    base_r = np.arange(k)[:, None, None] * a + np.arange(a)[None, :, None]
+    base_c = np.arange(k)[:, None, None] * b + np.arange(b)[None, None, :]
+    rows = np.broadcast_to(base_r, blocks.shape).ravel()
+    cols = np.broadcast_to(base_c, blocks.shape).ravel()
+    return sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(k * a, k * b))
+
+
+def gram_matrix(degree: int, durations: NDArray[np.float64]) -> sp.csr_matrix:
+    """Block-diagonal Gram matrix of all segments (eq. 11), shape (N, N)."""
+    unit = bernstein_gram(degree, 1.0)
+    return block_diagonal(durations[:, None, None] * unit[None])
+
+
+def _normalise_end_velocity(value: bool | str) -> EndVelocity:
+    if value is True:
+        return "both"
+    if value is False or value is None:
+        return "none"
+    if value in ("both", "start", "end", "none"):
+        return value  # type: ignore[return-value]
+    raise InvalidInputError(
+        f"fix_end_velocity must be True, False, 'both', 'start', 'end' or 'none', got {value!r}"
+    )
+
+
+@dataclass(frozen=True)
+class _RowBlock:
+    """Rows of ``A`` of one kind (for labels, the paper's block structure and diagnostics)."""
+
+    kind: str  # "target", "start velocity", "end velocity", "pin start", "C0", "C1"
+    start: int
+    stop: int
+
+
+class DeformationLayout:
+    """The fixed part of a BTD problem: what the KKT matrix ``D`` depends on.
+
+    Parameters
+    ----------
+    breakpoints : array_like, shape (k+1,)
+        Strictly increasing segment boundary times [s].
+    target_times : array_like, shape (m,)
+        Instants ``t_j`` of the target points, inside ``[τ_0, τ_k]`` [s]. A target at a
+        joint belongs to the later segment. Any number per segment, including none.
+    degree : int
+        Degree ``n ≥ 1`` of every segment (the paper: 2).
+    continuity : {"time", "parametric"}
+        ``"time"`` (default) imposes C1 in time at joints:
+        ``(n/h_l)(ε_n − ε_{n−1})^(l) − (n/h_{l+1})(ε_1 − ε_0)^(l+1) = H₁``.
+        ``"parametric"`` is the paper's literal eq. (7) with its ``H₁`` (no ``1/h``
+        factors): C1 in the intrinsic parameter, identical when all durations are equal
+        (DESIGN §1, fact 2).
+    fix_end_velocity : bool or {"both", "start", "end", "none"}
+        Preserve the start and/or end velocity (eq. 8). ``True`` means ``"both"``.
+    pin_start : bool
+        Keep the start position (``ε_0^(1) = 0``, DESIGN §1, fact 7). Do not combine with a
+        hard target at ``τ_0``: that target already pins it.
+    target_weights : float or array_like, shape (m,), optional
+        ``inf`` (default): hard target, ``S_ε(α(t_j)) = T_j`` (eq. 9). A finite positive
+        ``w``: soft target, adding ``w ||S_ε(α(t_j)) − T_j||²`` [1/s] to the cost (eq. 4).
+        ``0``: released — the target enters only through constraint plugins
+        (e.g. a tolerance ball).
+
+    Raises
+    ------
+    InvalidInputError
+        Malformed arrays, targets outside the horizon, negative weights.
+    SingularLayoutError
+        Hard constraints that are linearly dependent (``D`` singular), naming them.
+    """
+
+    def __init__(
+        self,
+        breakpoints: ArrayLike,
+        target_times: ArrayLike,
+        degree: int = 2,
+        *,
+        continuity: Continuity = "time",
+        fix_end_velocity: bool | EndVelocity = True,
+        pin_start: bool = False,
+        target_weights: float | ArrayLike | None = None,
+    ) -> None:
+        bp = as_float_array(breakpoints, "breakpoints", ndim=1)
+        if bp.shape[0] < 2:
+            raise InvalidInputError(f"breakpoints needs at least 2 entries, got {bp.shape[0]}")
+        strictly_increasing(bp, "breakpoints")
+        if not isinstance(degree, (int, np.integer)) or degree < 1:
+            raise InvalidInputError(f"degree must be an integer >= 1, got {degree!r}")
+        if continuity not in ("time", "parametric"):
+            raise InvalidInputError(
+                f"continuity must be 'time' or 'parametric', got {continuity!r}"
+            )
+        tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
+        self.breakpoints: NDArray[np.float64] = bp
+        self.degree: int = int(degree)
+        self.continuity: Continuity = continuity
+        self.fix_end_velocity: EndVelocity = _normalise_end_velocity(fix_end_velocity)
+        self.pin_start: bool = bool(pin_start)
+        self.target_times: NDArray[np.float64] = tt
+        self.durations: NDArray[np.float64] = np.diff(bp)
+        for arr in (self.breakpoints, self.target_times, self.durations):
+            arr.setflags(write=False)
+
+        if target_weights is None:
+            w = np.full(tt.shape, np.inf)
+        else:
+            w = np.broadcast_to(np.asarray(target_weights, dtype=np.float64), tt.shape).copy()
+            if np.isnan(w).any() or (w < 0).any():
+                raise InvalidInputError(
+                    "target_weights must be >= 0 (inf: hard, 0: released), got "
+                    f"{np.asarray(target_weights)!r}"
+                )
+        self.target_weights: NDArray[np.float64] = w
+        self.target_weights.setflags(write=False)
+
+        self._locate_targets()
+        self._build_rows()
+        self._check_singular()
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def k(self) -> int:
+        """Number of segments."""
+        return self.breakpoints.shape[0] - 1
+
+    @property
+    def n_control(self) -> int:
+        """Unknowns per coordinate, ``N = k (n+1)``."""
+        return self.k * (self.degree + 1)
+
+    @property
+    def m(self) -> int:
+        """Number of targets."""
+        return self.target_times.shape[0]
+
+    @property
+    def n_rows(self) -> int:
+        """Number of equality constraints (rows of ``A``) per coordinate."""
+        return self.A.shape[0]
+
+    @property
+    def hard(self) -> NDArray[np.bool_]:
+        """Mask of hard targets, shape (m,)."""
+        return np.isinf(self.target_weights)
+
+    @property
+    def soft(self) -> NDArray[np.bool_]:
+        """Mask of soft (penalised) targets, shape (m,)."""
+        return np.isfinite(self.target_weights) & (self.target_weights > 0)
+
+    def key(self) -> tuple:
+        """Hashable identity of the layout (two equal keys give the same ``D``)."""
+        return (
+            self.degree,
+            self.continuity,
+            self.fix_end_velocity,
+            self.pin_start,
+            self.breakpoints.tobytes(),
+            self.target_times.tobytes(),
+            self.target_weights.tobytes(),
+        )
+
+    # ------------------------------------------------------------------ construction
+    def _locate_targets(self) -> None:
+        bp, tt = self.breakpoints, self.target_times
+        slack = 1e-12 * max(1.0, abs(bp[0]), abs(bp[-1]))
+        outside = np.flatnonzero((tt < bp[0] - slack) | (tt > bp[-1] + slack))
+        if outside.size:
+            j = int(outside[0])
+            raise InvalidInputError(
+                f"target {j} at t = {tt[j]!r} s is outside the horizon [{bp[0]!r}, {bp[-1]!r}] s"
+                + (f" ({outside.size} targets outside in all)" if outside.size > 1 else "")
+            )
+        seg = np.clip(np.searchsorted(bp, tt, side="right") - 1, 0, self.k - 1)
+        self.target_segments: NDArray[np.intp] = seg
+        self.target_u: NDArray[np.float64] = np.clip((tt - bp[seg]) / self.durations[seg], 0, 1)
+
+    def _build_rows(self) -> None:
+        """Assemble ``A`` (eqs. 6–9) in the paper's block order and the Gram matrix."""
+        n, k, N = self.degree, self.k, self.n_control
+        h = self.durations
+        rows: list[NDArray] = []
+        cols: list[NDArray] = []
+        vals: list[NDArray] = []
+        blocks: list[_RowBlock] = []
+        r = 0
+
+        def add(kind: str, rr: NDArray, cc: NDArray, vv: NDArray, count: int) -> None:
+            nonlocal r
+            rows.append(rr + r)
+            cols.append(cc)
+            vals.append(vv)
+            blocks.append(_RowBlock(kind, r, r + count))
+            r += count
+
+        # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
+        self.J: sp.csr_matrix = self._evaluation_matrix(self.target_segments, self.target_u)
+        hard_idx = np.flatnonzero(self.hard)
+        self.hard_index: NDArray[np.intp] = hard_idx
+        jh = self.J[hard_idx].tocoo()
+        add("target", jh.row, jh.col, jh.data, hard_idx.size)
+
+        # eq. (8): preserved end velocities
+        if self.fix_end_velocity in ("both", "start"):
+            add("start velocity", np.array([0, 0]), np.array([1, 0]), np.array([1.0, -1.0]), 1)
+        if self.fix_end_velocity in ("both", "end"):
+            last = (k - 1) * (n + 1)
+            add(
+                "end velocity",
+                np.array([0, 0]),
+                np.array([last + n, last + n - 1]),
+                np.array([1.0, -1.0]),
+                1,
+            )
+        if self.pin_start:
+            add("pin start", np.array([0]), np.array([0]), np.array([1.0]), 1)
+
+        # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector.
+        if k > 1:
+            j = np.arange(k - 1)
+            base_l = j * (n + 1)  # first unknown of segment l
+            base_r = (j + 1) * (n + 1)  # first unknown of segment l+1
+            c0 = 2 * j
+            c1 = 2 * j + 1
+            if self.continuity == "time":
+                sl, sr = n / h[:-1], n / h[1:]
+            else:
+                sl = sr = np.full(k - 1, float(n))
+            rr = np.concatenate([c0, c0, c1, c1, c1, c1])
+            cc = np.concatenate(
+                [base_l + n, base_r, base_l + n, base_l + n - 1, base_r + 1, base_r]
+            )
+            vv = np.concatenate([np.ones(k - 1), -np.ones(k - 1), sl, -sl, -sr, sr])
+            rows.append(rr + r)
+            cols.append(cc)
+            vals.append(vv)
+            blocks.append(_RowBlock("joints", r, r + 2 * (k - 1)))
+            r += 2 * (k - 1)
+
+        self.A: sp.csr_matrix = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r, N)
+        )
+        self.blocks: tuple[_RowBlock, ...] = tuple(blocks)
+        # Rows whose right-hand side depends on the control points (joints): H = −C Q.
+        self.structural = np.zeros(r, dtype=bool)
+        for b in blocks:
+            if b.kind == "joints":
+                self.structural[b.start : b.stop] = True
+
+        # eq. (11): Gram blocks, plus the soft-target penalty J_sᵀ W J_s.
+        gram = gram_matrix(n, h)
+        soft = np.flatnonzero(self.soft)
+        self.soft_index: NDArray[np.intp] = soft
+        if soft.size:
+            js = self.J[soft]
+            gram = gram + js.T @ sp.diags(self.target_weights[soft]) @ js
+        self.cost_matrix: sp.csr_matrix = sp.csr_matrix(gram)
+
+    def _evaluation_matrix(self, seg: NDArray[np.intp], u: NDArray[np.float64]) -> sp.csr_matrix:
+        """Rows mapping ε (per coordinate) to curve displacements at (segment, u) pairs."""
+        n = self.degree
+        basis = bernstein_basis(n, u)  # (m, n+1)
+        m = seg.shape[0]
+        rows = np.repeat(np.arange(m), n + 1)
+        cols = (seg[:, None] * (n + 1) + np.arange(n + 1)[None, :]).ravel()
+        return sp.csr_matrix((basis.ravel(), (rows, cols)), shape=(m, self.n_control))
+
+    def evaluation_matrix(self, times: ArrayLike) -> sp.csr_matrix:
+        """Sparse ``E`` with ``E @ ε[:, c]`` = displacement of the curve at ``times``.
+
+        Parameters
+        ----------
+        times : array_like, shape (p,) [s]
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix, shape (p, N)
+        """
+        ts = np.atleast_1d(as_float_array(times, "times", ndim=(0, 1)))
+        bp = self.breakpoints
+        slack = 1e-12 * max(1.0, abs(bp[0]), abs(bp[-1]))
+        if ts.size and (ts.min() < bp[0] - slack or ts.max() > bp[-1] + slack):
+            raise InvalidInputError(f"times must lie in [{bp[0]!r}, {bp[-1]!r}] s")
+        seg = np.clip(np.searchsorted(bp, ts, side="right") - 1, 0, self.k - 1)
+        u = np.clip((ts - bp[seg]) / self.durations[seg], 0, 1)
+        return self._evaluation_matrix(seg, u)
+
+    # ------------------------------------------------------------------ diagnostics
+    def row_label(self, i: int) -> str:
+        """Human-readable name of row ``i`` of ``A``."""
+        for b in self.blocks:
+            if b.start <= i < b.stop:
+                if b.kind == "target":
+                    j = int(self.hard_index[i - b.start])
+                    return (
+                        f"target {j} at t = {self.target_times[j]:g} s "
+                        f"(segment {int(self.target_segments[j])})"
+                    )
+                if b.kind == "joints":
+                    joint = (i - b.start) // 2
+                    order = (i - b.start) % 2
+                    return (
+                        f"C{order} at joint {joint} (t = {self.breakpoints[joint + 1]:g} s, "
+                        f"segments {joint}/{joint + 1})"
+                    )
+                return b.kind
+        raise IndexError(i)
+
+    def _check_singular(self) -> None:
+        """Raise :class:`SingularLayoutError` when the hard constraints are dependent."""
+        n = self.degree
+        hard = self.hard_index
+        tt = self.target_times[hard]
+        seg = self.target_segments[hard]
+        # 1. two hard targets at the same instant (also across a joint, where C0 links them)
+        if hard.size > 1:
+            order = np.argsort(tt, kind="stable")
+            gaps = np.diff(tt[order])
+            scale = self.durations[seg[order][1:]]
+            close = np.flatnonzero(gaps <= _SAME_INSTANT * scale)
+            if close.size:
+                a, b = hard[order[close[0]]], hard[order[close[0] + 1]]
+                names = [
+                    f"target {a} at t = {self.target_times[a]:g} s",
+                    f"target {b} at t = {self.target_times[b]:g} s",
+                ]
+                raise SingularLayoutError(
+                    f"{names[0]} and {names[1]} are at the same instant: the deformed curve "
+                    "cannot pass through two points at once (their rows of D are dependent). "
+                    "Merge them, move one, or make them soft (target_weights).",
+                    offending=names,
+                )
+        if self.pin_start and hard.size and np.any(np.abs(tt - self.breakpoints[0]) <= (
+            _SAME_INSTANT * self.durations[0]
+        )):
+            j = int(hard[np.argmin(np.abs(tt - self.breakpoints[0]))])
+            names = ["pin start", f"target {j} at t = {self.target_times[j]:g} s"]
+            raise SingularLayoutError(
+                f"pin_start=True and target {j} at t = {self.target_times[j]:g} s both fix the "
+                "start position; drop one (a target at the start with zero displacement is a pin).",
+                offending=names,
+            )
+        # 2. more local conditions in a segment than it has control points
+        local = np.bincount(seg, minlength=self.k)
+        if self.fix_end_velocity in ("both", "start"):
+            local[0] += 1
+        if self.fix_end_velocity in ("both", "end"):
+            local[-1] += 1
+        if self.pin_start:
+            local[0] += 1
+        over = np.flatnonzero(local > n + 1)
+        if over.size:
+            s = int(over[0])
+            js = [int(j) for j in hard[seg == s]]
+            names = [f"target {j} at t = {self.target_times[j]:g} s" for j in js]
+            raise SingularLayoutError(
+                f"segment {s} [{self.breakpoints[s]:g}, {self.breakpoints[s + 1]:g}] s carries "
+                f"{int(local[s])} conditions (targets {js} plus end conditions) but has only "
+                f"n+1 = {n + 1} control points; use a higher degree, more segments, or soft "
+                "targets.",
+                offending=names,
+            )
+        # 3. exact rank check (small layouts) — catches subtler dependencies
+        if self.A.shape[0] > self.n_control:
+            raise SingularLayoutError(
+                f"{self.A.shape[0]} hard constraints on {self.n_control} control points per "
+                "coordinate: the system is over-determined. Remove targets or raise the degree.",
+                offending=[],
+            )
+        if self.n_control <= _DENSE_RANK_LIMIT and self.A.shape[0]:
+            self._dense_rank_check()
+
+    def _dense_rank_check(self) -> None:
+        import scipy.linalg as sla
+
+        a = self.A.toarray()
+        a = a / np.abs(a).max(axis=1, keepdims=True)
+        _, rdiag, piv = sla.qr(a.T, mode="economic", pivoting=True)
+        diag = np.abs(np.diag(rdiag))
+        tol = 1e-10 * max(diag.max(), 1.0)
+        rank = int((diag > tol).sum())
+        if rank < a.shape[0]:
+            dependent = sorted(int(i) for i in piv[rank:])
+            names = [self.row_label(i) for i in dependent]
+            raise SingularLayoutError(
+                "the hard constraints are linearly dependent, so D is singular: "
+                + "; ".join(names)
+                + " depend(s) on the others. Remove or soften these targets, or use more "
+                "segments / a higher degree.",
+                offending=names,
+            )
+
+    # ------------------------------------------------------------------ scaling
+    @cached_property
+    def cost_scale(self) -> float:
+        """``c = 1/mean(h)``: makes the scaled cost independent of the time unit (fact 5)."""
+        return float(1.0 / self.durations.mean())
+
+    @cached_property
+    def row_scale(self) -> NDArray[np.float64]:
+        """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``)."""
+        a = abs(self.A).max(axis=1).toarray().ravel()
+        return 1.0 / np.where(a > 0, a, 1.0)
+
+
+class DeformationProblem:
+    """One BTD instance: a reference trajectory, target times and target points.
+
+    Parameters
+    ----------
+    trajectory : PiecewiseBezier
+        Reference (original) trajectory ``α``; may be discontinuous (repaired via ``H``).
+    target_times : array_like, shape (m,) [s]
+    targets : array_like, shape (m, d)
+        Target points ``T_j`` [m].
+    **options
+        Passed to :class:`DeformationLayout` (``continuity``, ``fix_end_velocity``,
+        ``pin_start``, ``target_weights``); or give ``layout=`` directly.
+
+    Attributes
+    ----------
+    layout : DeformationLayout
+    vectors : ndarray, shape (m, d)
+        The field of vectors ``v_j = T_j − α(t_j)`` (the paper's ``v``).
+    """
+
+    def __init__(
+        self,
+        trajectory: PiecewiseBezier,
+        target_times: ArrayLike,
+        targets: ArrayLike,
+        *,
+        layout: DeformationLayout | None = None,
+        **options: object,
+    ) -> None:
+        if not isinstance(trajectory, PiecewiseBezier):
+            raise InvalidInputError(
+                f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
+            )
+        if layout is None:
+            layout = DeformationLayout(
+                trajectory.breakpoints, target_times, trajectory.degree, **options  # type: ignore[arg-type]
+            )
+        elif options:
+            raise InvalidInputError("give either layout= or layout options, not both")
+        if layout.degree != trajectory.degree or not np.array_equal(
+            layout.breakpoints, trajectory.breakpoints
+        ):
+            raise InvalidInputError(
+                "the layout's degree/breakpoints do not match the trajectory's "
+                f"(layout: degree {layout.degree}, k {layout.k}; trajectory: degree "
+                f"{trajectory.degree}, k {trajectory.k})"
+            )
+        tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
+        if tt.shape != layout.target_times.shape or not np.array_equal(tt, layout.target_times):
+            raise InvalidInputError("target_times do not match the layout's target times")
+        tg = as_float_array(targets, "targets", ndim=2)
+        if tg.shape != (layout.m, trajectory.dim):
+            raise InvalidInputError(
+                f"targets must have shape (m, d) = ({layout.m}, {trajectory.dim}), got {tg.shape}"
+            )
+        self.layout = layout
+        self.trajectory = trajectory
+        self.target_times = layout.target_times
+        self.targets = tg
+        self.vectors: NDArray[np.float64] = tg - trajectory(layout.target_times) if layout.m else tg
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension ``d``."""
+        return self.trajectory.dim
+
+    @property
+    def n_vars(self) -> int:
+        """Number of scalar unknowns ``N d`` (x = ε.ravel(), C order)."""
+        return self.layout.n_control * self.dim
+
+    @property
+    def control_points(self) -> NDArray[np.float64]:
+        """Reference control points as an ``(N, d)`` array."""
+        return self.trajectory.control_points.reshape(-1, self.dim)
+
+    def equality_rhs(self) -> NDArray[np.float64]:
+        """Right-hand side of ``A ε = rhs``, shape (rows, d) (the paper's ``[v; 0; H]``)."""
+        lay = self.layout
+        rhs = np.zeros((lay.n_rows, self.dim))
+        tb = next((b for b in lay.blocks if b.kind == "target"), None)
+        if tb is not None and tb.stop > tb.start:
+            rhs[tb.start : tb.stop] = self.vectors[lay.hard_index]
+        if lay.structural.any():
+            # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0.
+            rhs[lay.structural] = -(lay.A[lay.structural] @ self.control_points)
+        return rhs
+
+    def cost_linear(self) -> NDArray[np.float64]:
+        """Top block of ``b``: ``2 J_sᵀ W v_s``, shape (N, d) (zero without soft targets)."""
+        lay = self.layout
+        if not lay.soft_index.size:
+            return np.zeros((lay.n_control, self.dim))
+        js = lay.J[lay.soft_index]
+        w = lay.target_weights[lay.soft_index][:, None]
+        return 2.0 * (js.T @ (w * self.vectors[lay.soft_index]))
+
+    def cost(self, displacements: ArrayLike) -> float:
+        """BTD cost (eqs. 4/11) of displacements (k, n+1, d), soft-target penalties included.
+
+        ``Σ_c ε_cᵀ M ε_c + Σ_soft w_j ||S_ε(α(t_j)) − T_j||²`` [m²·s].
+        """
+        eps = np.asarray(displacements, dtype=np.float64).reshape(-1, self.dim)
+        lay = self.layout
+        gram = gram_matrix(lay.degree, lay.durations)
+        value = float(np.sum(eps * (gram @ eps)))
+        if lay.soft_index.size:
+            res = lay.J[lay.soft_index] @ eps - self.vectors[lay.soft_index]
+            value += float(np.sum(lay.target_weights[lay.soft_index] * np.sum(res**2, axis=1)))
+        return value
+
+    def residuals(self, displacements: ArrayLike) -> dict[str, float]:
+        """Largest violation of each constraint family by displacements (k, n+1, d).
+
+        Returns
+        -------
+        dict
+            ``{"target": …, "C0": …, "C1": …, "start velocity": …, ...}`` — max norms in the
+            constraint's own units (m, m/s).
+        """
+        eps = np.asarray(displacements, dtype=np.float64).reshape(-1, self.dim)
+        lay = self.layout
+        res = lay.A @ eps - self.equality_rhs()
+        out: dict[str, float] = {}
+        for b in lay.blocks:
+            block = res[b.start : b.stop]
+            if b.kind == "joints":
+                out["C0"] = float(np.abs(block[0::2]).max(initial=0.0))
+                out["C1"] = float(np.abs(block[1::2]).max(initial=0.0))
+            else:
+                out[b.kind] = float(np.abs(block).max(initial=0.0))
+        return out
+
+    def deformed(self, displacements: ArrayLike) -> PiecewiseBezier:
+        """The deformed trajectory ``S_ε(α)`` (eq. 3) for displacements (k, n+1, d)."""
+        eps = as_float_array(displacements, "displacements", shape=self.trajectory.control_points.shape)
+        return PiecewiseBezier(self.trajectory.control_points + eps, self.trajectory.breakpoints)
