@@ -36,7 +36,9 @@ def as_float_array(
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be a numeric array, got {type(value).__name__}") from exc
+        raise InvalidInputError(
+            f"{name} must be a numeric array, got {type(value).__name__}"
+        ) from exc
     if ndim is not None:
         allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
         if arr.ndim not in allowed:

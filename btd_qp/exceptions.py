@@ -97,4 +97,4 @@ class InfeasibleError(SolverFailedError):
 
 
 class UnsupportedConstraintError(BTDError, ValueError):
-    """A backend was asked for a constraint kind it cannot represent (e.g. a cone on a QP solver)."""
+    """A backend was asked for a constraint kind it cannot represent (a cone on a QP solver)."""

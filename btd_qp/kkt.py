@@ -183,7 +183,8 @@ class KKTSystem:
         if lay.structural.any():
             bot_q[lay.structural] = -lay.A[lay.structural].toarray()
         x = self.solve_scaled(
-            np.concatenate([top_v, np.zeros((N, N))], axis=1), np.concatenate([bot_v, bot_q], axis=1)
+            np.concatenate([top_v, np.zeros((N, N))], axis=1),
+            np.concatenate([bot_v, bot_q], axis=1),
         )
         return x[:N, :m], x[:N, m:]
 
@@ -207,7 +208,9 @@ def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
     b = np.concatenate([problem.cost_linear(), rhs])
     out: dict[str, NDArray[np.float64]] = {"D": D, "b": b, "D11": D11}
     names = {"target": "D21", "joints": "D41"}
-    end_rows = [blk for blk in lay.blocks if blk.kind in ("start velocity", "end velocity", "pin start")]
+    end_rows = [
+        blk for blk in lay.blocks if blk.kind in ("start velocity", "end velocity", "pin start")
+    ]
     for blk in lay.blocks:
         if blk.kind in names:
             out[names[blk.kind]] = A[blk.start : blk.stop]

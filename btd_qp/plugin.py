@@ -245,7 +245,9 @@ class Constraint(ABC):
         """
 
     @abstractmethod
-    def violation(self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None) -> float:
+    def violation(
+        self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None
+    ) -> float:
         """Largest violation of the *real* quantity on ``trajectory`` (≤ 0 when it holds).
 
         Measured by dense sampling, independently of the convex formulation.
@@ -273,8 +275,9 @@ def discover_constraints() -> dict[str, type[Constraint]]:
         try:
             obj = ep.load()
         except Exception as exc:  # a broken third-party plugin must not break the library
-            warnings.warn(f"constraint plugin {ep.name!r} ({ep.value}) failed to load: {exc}",
-                          stacklevel=2)
+            warnings.warn(
+                f"constraint plugin {ep.name!r} ({ep.value}) failed to load: {exc}", stacklevel=2
+            )
             continue
         if isinstance(obj, type) and issubclass(obj, Constraint):
             found[ep.name] = obj

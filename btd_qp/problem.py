@@ -374,9 +374,11 @@ class DeformationLayout:
                     "Merge them, move one, or make them soft (target_weights).",
                     offending=names,
                 )
-        if self.pin_start and hard.size and np.any(np.abs(tt - self.breakpoints[0]) <= (
-            _SAME_INSTANT * self.durations[0]
-        )):
+        if (
+            self.pin_start
+            and hard.size
+            and np.any(np.abs(tt - self.breakpoints[0]) <= (_SAME_INSTANT * self.durations[0]))
+        ):
             j = int(hard[np.argmin(np.abs(tt - self.breakpoints[0]))])
             names = ["pin start", f"target {j} at t = {self.target_times[j]:g} s"]
             raise SingularLayoutError(
@@ -483,7 +485,10 @@ class DeformationProblem:
             )
         if layout is None:
             layout = DeformationLayout(
-                trajectory.breakpoints, target_times, trajectory.degree, **options  # type: ignore[arg-type]
+                trajectory.breakpoints,
+                target_times,
+                trajectory.degree,
+                **options,  # type: ignore[arg-type]
             )
         elif options:
             raise InvalidInputError("give either layout= or layout options, not both")
@@ -583,5 +588,7 @@ class DeformationProblem:
 
     def deformed(self, displacements: ArrayLike) -> PiecewiseBezier:
         """The deformed trajectory ``S_ε(α)`` (eq. 3) for displacements (k, n+1, d)."""
-        eps = as_float_array(displacements, "displacements", shape=self.trajectory.control_points.shape)
+        eps = as_float_array(
+            displacements, "displacements", shape=self.trajectory.control_points.shape
+        )
         return PiecewiseBezier(self.trajectory.control_points + eps, self.trajectory.breakpoints)

@@ -1,4 +1,4 @@
-"""``deform()``: one BTD problem, any method; ``cross_check()``: every method against the closed form."""
+"""``deform()``: one BTD problem, any method; ``cross_check()``: all methods vs the closed form."""
 
 from __future__ import annotations
 
@@ -38,12 +38,14 @@ __all__ = [
 TOLERANCES: dict[str, float] = {
     "closed-form": 1e-9,
     "interior-point/direct": 1e-6,
+    "interior-point (SOCP reformulation)": 1e-5,
     "first-order": 1e-4,
 }
 # Largest constraint violation accepted from a solver, relative to max(1, |b|, |h|).
 FEASIBILITY_TOL: dict[str, float] = {
     "closed-form": 1e-8,
     "interior-point/direct": 1e-6,
+    "interior-point (SOCP reformulation)": 1e-5,
     "first-order": 1e-4,
 }
 
@@ -118,7 +120,10 @@ def _as_constraints(constraints: Sequence[Constraint] | Constraint | None) -> li
 
 
 def _dispatch(
-    program: ConvexProgram, method: str, settings: str, solver_options: dict[str, Any] | None,
+    program: ConvexProgram,
+    method: str,
+    settings: str,
+    solver_options: dict[str, Any] | None,
     warm_start: bool = False,
 ) -> BackendSolution:
     family, solver = parse_method(method)
@@ -346,7 +351,11 @@ def find_conflicting(
         except BTDError:
             return False
 
-    single = [c.name for i, c in enumerate(constraints) if feasible(constraints[:i] + constraints[i + 1 :])]
+    single = [
+        c.name
+        for i, c in enumerate(constraints)
+        if feasible(constraints[:i] + constraints[i + 1 :])
+    ]
     if single:
         return single
     # deletion filter: drop members while the rest stays infeasible
@@ -380,7 +389,10 @@ class CrossCheckReport:
 
     def table(self) -> str:
         """Markdown table of the rows."""
-        head = "| method | class | status | deviation [m] | tolerance | agrees | setup [ms] | solve [ms] |"
+        head = (
+            "| method | class | status | deviation [m] | tolerance | agrees "
+            "| setup [ms] | solve [ms] |"
+        )
         sep = "|---|---|---|---:|---:|:---:|---:|---:|"
         lines = [head, sep]
         for r in self.rows:
@@ -443,7 +455,9 @@ def cross_check(
             "status": "",
         }
         try:
-            res = solve_program(program, method, settings=settings, constraints=cons, diagnose=False)
+            res = solve_program(
+                program, method, settings=settings, constraints=cons, diagnose=False
+            )
         except BTDError as exc:
             row["status"] = getattr(exc, "status", "") or type(exc).__name__
             row["error"] = str(exc)

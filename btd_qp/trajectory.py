@@ -254,7 +254,9 @@ class PiecewiseBezier:
         cross product, ``nan`` where both vanish.
         """
         if self.dim != 2:
-            raise InvalidInputError(f"curvature is defined here for 2D trajectories, dim={self.dim}")
+            raise InvalidInputError(
+                f"curvature is defined here for 2D trajectories, dim={self.dim}"
+            )
         v = np.atleast_2d(self.derivative(1)(t))
         a = np.atleast_2d(self.derivative(2)(t))
         cross = v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]
@@ -350,13 +352,14 @@ class PiecewiseBezier:
         """Trajectory built on a sequence of predicted points (the paper's section V layout).
 
         With ``m`` points at times ``t_0 < … < t_{m−1}``: ``k = m`` quadratic segments with
-        joints midway between consecutive points (``τ = t_0, (t_0+t_1)/2, …, t_{m−1}``), and
-        control points on the polyline: segment ``l`` has ``(P_{l−1}+P_l)/2, P_l,
-        (P_l+P_{l+1})/2`` (first and last segments start/end at ``P_0``/``P_{m−1}`` with their
-        middle control point halfway). The result is C1 in time, starts at ``P_0`` with
-        velocity ``(P_1−P_0)/(t_1−t_0)``, ends at ``P_{m−1}``, and passes through every
-        ``P_l`` when the points are collinear and uniformly spaced in time (Fig. 3); in
-        general it is the smooth quadratic approximation of the polyline.
+        joints midway in time between consecutive points (``τ = t_0, (t_0+t_1)/2, …,
+        t_{m−1}``), and every control point on the polyline: inner segment ``l`` has
+        ``J_{l−1}, P_l, J_l`` where the joint point ``J_l`` lies on the edge ``P_l P_{l+1}``
+        (its midpoint for uniform times); the first and last segments run from ``P_0`` and to
+        ``P_{m−1}`` with equally spaced control points. The result is C1 in time, starts at
+        ``P_0``, ends at ``P_{m−1}``, and passes through every ``P_l`` when the points are
+        collinear and uniformly spaced in time (Fig. 3); in general it is a smooth quadratic
+        approximation of the polyline (corners are cut).
 
         Parameters
         ----------
@@ -379,13 +382,24 @@ class PiecewiseBezier:
             return cls(cp, ts, copy=False)
         if degree < 1:
             raise InvalidInputError(f"degree must be >= 1, got {degree}")
-        mid = 0.5 * (pts[:-1] + pts[1:])  # (m-1, d)
         bp = np.concatenate(([ts[0]], 0.5 * (ts[:-1] + ts[1:]), [ts[-1]]))
-        q0 = np.concatenate((pts[:1], mid))
-        q2 = np.concatenate((mid, pts[-1:]))
+        h = np.diff(bp)  # (m,)
+        # Joint J_l between segments l and l+1 lies on edge P_l P_{l+1}. Inner joints split
+        # the edge in the ratio h_l : h_{l+1}, which makes the curve C1 in time; the first and
+        # last joints are placed so that the end segments have equally spaced control points.
+        edge = pts[1:] - pts[:-1]  # (m-1, d)
+        frac = h[:-1] / (h[:-1] + h[1:])  # (m-1,) position of J_l along the edge
+        if m == 2:
+            frac[:] = 0.5
+        else:
+            frac[0] = 2 * h[0] / (h[1] + 2 * h[0])
+            frac[-1] = 1.0 - 2 * h[-1] / (h[-2] + 2 * h[-1])
+        joints = pts[:-1] + frac[:, None] * edge
+        q0 = np.concatenate((pts[:1], joints))
+        q2 = np.concatenate((joints, pts[-1:]))
         q1 = pts.copy()
-        q1[0] = 0.5 * (pts[0] + mid[0])
-        q1[-1] = 0.5 * (mid[-1] + pts[-1])
+        q1[0] = 0.5 * (pts[0] + joints[0])
+        q1[-1] = 0.5 * (joints[-1] + pts[-1])
         cp = np.stack([q0, q1, q2], axis=1)
         traj = cls(cp, bp, copy=False)
         return traj.elevate(degree) if degree > 2 else traj

@@ -15,10 +15,22 @@ __all__ = ["FIRST_ORDER", "BackendSolution", "solver_class"]
 FIRST_ORDER = frozenset({"osqp", "scs", "cosmo", "pdlp", "qpalm", "mpax", "pdcs"})
 
 
+# qpsolvers hands a QP to ECOS as an epigraph SOCP through a Cholesky factor of P; its
+# accuracy on ε then stalls near 1e-6 relative even at tight settings (measured), so it has a
+# class of its own rather than loosening the interior-point tolerance for everyone.
+SOCP_REFORMULATED = frozenset({"qpsolvers:ecos"})
+
+
 def solver_class(method: str) -> str:
-    """``"closed-form"``, ``"first-order"`` or ``"interior-point/direct"`` for a method string."""
+    """Solver class of a method string, which sets its tolerances.
+
+    ``"closed-form"``, ``"first-order"``, ``"interior-point/direct"``, or
+    ``"interior-point (SOCP reformulation)"``.
+    """
     if method in ("kkt", "operator"):
         return "closed-form"
+    if method in SOCP_REFORMULATED:
+        return "interior-point (SOCP reformulation)"
     solver = method.split(":", 1)[-1].lower()
     return "first-order" if solver in FIRST_ORDER else "interior-point/direct"
 

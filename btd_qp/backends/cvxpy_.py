@@ -56,7 +56,7 @@ def high_accuracy_cvxpy(solver: str) -> dict[str, Any]:
         "OSQP": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, "polish": True},
         "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
         "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-        "ECOS": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10},
+        "ECOS": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
         "PIQP": {"eps_abs": 1e-10, "eps_rel": 1e-10},
         "PROXQP": {"eps_abs": 1e-10, "eps_rel": 0.0},
     }.get(solver, {})
@@ -101,8 +101,9 @@ def cvxpy_solve(
         prob.solve(solver=solver, warm_start=warm_start, **options)
     except cp.error.SolverError as exc:
         t2 = time.perf_counter()
-        return BackendSolution(None, f"solver error: {exc}", False, setup_time=t1 - t0,
-                               solve_time=t2 - t1)
+        return BackendSolution(
+            None, f"solver error: {exc}", False, setup_time=t1 - t0, solve_time=t2 - t1
+        )
     t2 = time.perf_counter()
     stats = prob.solver_stats
     status = str(prob.status)
@@ -115,6 +116,8 @@ def cvxpy_solve(
         iterations=getattr(stats, "num_iters", None),
         setup_time=t1 - t0,
         solve_time=t2 - t1,
-        info={"solver_time": getattr(stats, "solve_time", None), "inaccurate":
-              status == cp.OPTIMAL_INACCURATE},
+        info={
+            "solver_time": getattr(stats, "solve_time", None),
+            "inaccurate": status == cp.OPTIMAL_INACCURATE,
+        },
     )

@@ -31,7 +31,7 @@ def high_accuracy_qpsolvers(solver: str) -> dict[str, Any]:
         "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
         "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
         "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
-        "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10},
+        "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
     }.get(solver, {})
 
 
@@ -66,8 +66,13 @@ def qpsolvers_solve(
         sol = qpsolvers.solve_problem(problem, solver=solver, initvals=initvals, **options)
     except Exception as exc:  # a backend crash is a failed solve, not a crash of the caller
         t2 = time.perf_counter()
-        return BackendSolution(None, f"solver error: {type(exc).__name__}: {exc}", False,
-                               setup_time=t1 - t0, solve_time=t2 - t1)
+        return BackendSolution(
+            None,
+            f"solver error: {type(exc).__name__}: {exc}",
+            False,
+            setup_time=t1 - t0,
+            solve_time=t2 - t1,
+        )
     t2 = time.perf_counter()
     x = None if sol.x is None else np.asarray(sol.x, dtype=np.float64).ravel()
     found = bool(sol.found) and x is not None and bool(np.isfinite(x).all())

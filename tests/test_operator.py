@@ -1,0 +1,93 @@
+"""DeformationOperator: the precomputed map equals the closed form, batched and general."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btd_qp import DeformationOperator, PiecewiseBezier, deform
+from btd_qp.exceptions import ConfigurationError, InvalidInputError
+
+from .conftest import random_curve
+
+
+def test_apply_equals_closed_form(fig3_trajectory: PiecewiseBezier, rng) -> None:
+    traj = fig3_trajectory
+    times = traj.fig3_target_times()
+    op = DeformationOperator(traj.breakpoints, times)
+    v = rng.normal(size=(8, 2))
+    ref = deform(traj, times, traj(times) + v).displacements
+    np.testing.assert_allclose(op.apply(v), ref, atol=1e-12)
+
+
+def test_batched_apply_equals_loop(fig3_trajectory: PiecewiseBezier, rng) -> None:
+    traj = fig3_trajectory
+    op = DeformationOperator(traj.breakpoints, traj.fig3_target_times())
+    batch = rng.normal(size=(4, 3, 8, 2))
+    out = op.apply(batch)
+    assert out.shape == (4, 3, 8, 3, 2)
+    for i in range(4):
+        for j in range(3):
+            np.testing.assert_allclose(out[i, j], op.apply(batch[i, j]), atol=1e-13)
+
+
+def test_deform_handles_discontinuous_originals(rng) -> None:
+    traj = random_curve(rng, 6, 3)
+    broken = traj.with_control_points(
+        traj.control_points + rng.normal(scale=0.3, size=traj.control_points.shape)
+    )
+    times = np.linspace(traj.t0, traj.tf, 5)
+    targets = broken(times) + rng.normal(size=(5, 2))
+    op = DeformationOperator(traj.breakpoints, times, degree=3)
+    ref = deform(broken, times, targets).trajectory
+    np.testing.assert_allclose(
+        op.deform(broken, targets).control_points, ref.control_points, atol=1e-10
+    )
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"soft_weight": 10.0},
+        {"continuity": "parametric"},
+        {"fix_end_velocity": "start", "pin_start": True},
+    ],
+)
+def test_operator_options_match_deform(rng, options) -> None:
+    traj = random_curve(rng, 5, 3)
+    times = np.linspace(traj.t0 + 0.2, traj.tf, 4)
+    targets = traj(times) + rng.normal(size=(4, 2))
+    op = DeformationOperator(traj.breakpoints, times, degree=3, **options)
+    np.testing.assert_allclose(
+        op.deform(traj, targets).control_points,
+        deform(traj, times, targets, **options).trajectory.control_points,
+        atol=1e-10,
+    )
+
+
+def test_operator_is_time_shift_invariant(fig3_trajectory: PiecewiseBezier, rng) -> None:
+    traj = fig3_trajectory
+    times = traj.fig3_target_times()
+    v = rng.normal(size=(8, 2))
+    a = DeformationOperator(traj.breakpoints, times).apply(v)
+    b = DeformationOperator(traj.breakpoints + 1234.5, times + 1234.5).apply(v)
+    np.testing.assert_allclose(a, b, atol=1e-10)
+
+
+def test_apply_validates_input(fig3_trajectory: PiecewiseBezier) -> None:
+    op = DeformationOperator(fig3_trajectory.breakpoints, fig3_trajectory.fig3_target_times())
+    with pytest.raises(InvalidInputError, match="m = 8"):
+        op.apply(np.zeros((7, 2)))
+    bad = np.zeros((8, 2))
+    bad[2, 1] = np.nan
+    with pytest.raises(InvalidInputError, match="NaN"):
+        op.apply(bad)
+    with pytest.raises(InvalidInputError, match="breakpoints differ"):
+        op.deform(fig3_trajectory.shifted(1.0), np.zeros((8, 2)))
+
+
+def test_huge_dense_map_is_refused() -> None:
+    k = 10_000
+    bp = np.arange(k + 1, dtype=float)
+    with pytest.raises(ConfigurationError, match="method='kkt'"):
+        DeformationOperator(bp, np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)])

@@ -1,0 +1,110 @@
+"""PiecewiseBezier: evaluation, derivatives, arc length, curvature, constructors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btd_qp import PiecewiseBezier, de_casteljau
+from btd_qp.exceptions import InvalidInputError
+
+from .conftest import random_curve
+
+
+def test_evaluation_matches_de_casteljau_per_segment(rng: np.random.Generator) -> None:
+    cp = rng.normal(size=(4, 4, 2))
+    bp = np.array([0.0, 0.5, 2.0, 2.2, 3.0])
+    traj = PiecewiseBezier(cp, bp)
+    for t in rng.uniform(0, 3, 50):
+        seg = min(np.searchsorted(bp, t, side="right") - 1, 3)
+        u = (t - bp[seg]) / (bp[seg + 1] - bp[seg])
+        np.testing.assert_allclose(traj(t), de_casteljau(cp[seg], u), atol=1e-13)
+
+
+def test_vector_and_scalar_evaluation_agree(rng: np.random.Generator) -> None:
+    traj = random_curve(rng, 5, 3)
+    ts = np.linspace(traj.t0, traj.tf, 17)
+    np.testing.assert_allclose(traj(ts), np.stack([traj(t) for t in ts]), atol=1e-14)
+
+
+def test_line_has_constant_velocity_and_exact_length() -> None:
+    traj = PiecewiseBezier.line([1.0, 2.0], [4.0, 6.0], 0.0, 10.0, k=5, degree=3)
+    np.testing.assert_allclose(traj(5.0), [2.5, 4.0])
+    vel = traj.derivative()(np.linspace(0, 10, 33))
+    np.testing.assert_allclose(vel, np.tile([0.3, 0.4], (33, 1)), atol=1e-13)
+    assert traj.arc_length() == pytest.approx(5.0, rel=1e-12)
+
+
+def test_arc_length_against_dense_polyline(rng: np.random.Generator) -> None:
+    traj = random_curve(rng, 6, 2)
+    _, pts = traj.sample(200_001)
+    polyline = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
+    assert traj.arc_length() == pytest.approx(polyline, rel=1e-8)
+
+
+def test_curvature_of_a_parabola() -> None:
+    # x = u, y = u^2 on [0, 1]: kappa = 2 / (1 + 4u^2)^(3/2)
+    traj = PiecewiseBezier([[[0.0, 0.0], [0.5, 0.0], [1.0, 1.0]]], [0.0, 1.0])
+    u = np.linspace(0, 1, 21)
+    np.testing.assert_allclose(traj.curvature(u), 2 / (1 + 4 * u**2) ** 1.5, rtol=1e-12)
+    # curvature does not depend on the time parametrisation
+    slow = PiecewiseBezier(traj.control_points, [0.0, 7.0])
+    np.testing.assert_allclose(slow.curvature(u * 7), traj.curvature(u), rtol=1e-12)
+
+
+def test_through_points_layout_of_the_paper() -> None:
+    times = np.arange(8) * 2.0
+    pts = np.c_[times, 0.3 * times]
+    traj = PiecewiseBezier.through_points(pts, times)
+    np.testing.assert_allclose(traj.breakpoints, [0, 1, 3, 5, 7, 9, 11, 13, 14])
+    np.testing.assert_allclose(traj.fig3_target_times(), times)
+    np.testing.assert_allclose(traj(times), pts, atol=1e-13)  # collinear: passes through all
+    assert np.abs(traj.joint_jumps(0)).max() < 1e-13
+    assert np.abs(traj.joint_jumps(1)).max() < 1e-13  # C1 in time
+    cp = traj.control_points.reshape(-1, 2)
+    # control points lie on the polyline (here the line y = 0.3 x)
+    np.testing.assert_allclose(cp[:, 1], 0.3 * cp[:, 0], atol=1e-13)
+
+
+def test_through_points_is_c1_on_curved_polylines(rng: np.random.Generator) -> None:
+    traj = random_curve(rng, 9, 2)
+    assert np.abs(traj.joint_jumps(0)).max() < 1e-12
+    assert np.abs(traj.joint_jumps(1)).max() < 1e-12
+    elevated = traj.elevate(5)
+    ts = np.linspace(traj.t0, traj.tf, 50)
+    np.testing.assert_allclose(elevated(ts), traj(ts), atol=1e-12)
+
+
+def test_derivative_across_joints_measured_by_jumps() -> None:
+    cp = np.array([[[0.0], [1.0], [2.0]], [[2.5], [3.0], [4.0]]])
+    traj = PiecewiseBezier(cp, [0.0, 1.0, 2.0])
+    np.testing.assert_allclose(traj.joint_jumps(0), [[0.5]])
+    # left velocity 2*(2-1)/1 = 2, right 2*(3-2.5)/1 = 1
+    np.testing.assert_allclose(traj.joint_jumps(1), [[-1.0]])
+
+
+@pytest.mark.parametrize(
+    "cp,bp,match",
+    [
+        (np.zeros((2, 3)), [0, 1], "dimension"),
+        (np.zeros((2, 3, 2)), [0, 1], r"\(k\+1,\)"),
+        (np.zeros((2, 3, 2)), [0, 1, 1], "strictly increasing"),
+        (np.full((1, 3, 2), np.nan), [0, 1], "NaN"),
+        (np.zeros((1, 3, 2)), [0, np.inf], "NaN or infinity"),
+    ],
+)
+def test_constructor_rejects_bad_input(cp, bp, match) -> None:
+    with pytest.raises(InvalidInputError, match=match):
+        PiecewiseBezier(cp, bp)
+
+
+def test_evaluation_outside_horizon_raises() -> None:
+    traj = PiecewiseBezier.line([0.0], [1.0], 0.0, 1.0, k=2)
+    with pytest.raises(InvalidInputError, match="outside"):
+        traj(1.5)
+
+
+def test_arrays_are_read_only() -> None:
+    traj = PiecewiseBezier.line([0.0], [1.0], 0.0, 1.0, k=2)
+    with pytest.raises(ValueError):
+        traj.control_points[0, 0, 0] = 5.0
