@@ -395,7 +395,9 @@ class BTDPFPPlanner(_HorizonPlanner):
         targets = S + delta
         reference = self._reference(S, states[0, 2:])
         if self._use_operator:
-            trajectory = self.operator.deform(reference, targets).shifted(t)
+            # the map does not depend on a time offset: deform on relative times, then shift
+            cp = self.operator.deform_control_points(reference, targets)
+            trajectory = PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
         else:
             from ..solve import deform  # the general path (constraint plugins, QP backends)
 

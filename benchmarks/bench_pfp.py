@@ -1,0 +1,157 @@
+"""Benchmark of one PFP / BTD-PFP planning cycle (prediction of all objects, fields, BTD).
+
+The paper reports 11 ms mean per BTD-PFP cycle (Matlab, section VI); the goal here is a mean
+of at most 0.5 ms with 5 obstacles. Prints markdown tables: the cycle time against the number
+of obstacles, for ``plan()`` (a list of :class:`ObjectEstimate`) and ``plan_arrays()``
+(stacked arrays), and a breakdown of one BTD-PFP cycle into its stages.
+
+Usage::
+
+    python benchmarks/bench_pfp.py                       # 5, 50, 500 obstacles
+    python benchmarks/bench_pfp.py --obstacles 5 --repeats 5000
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import platform
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate, PFPConfig, PFPPlanner
+from btd_qp.pfp.fields import _reach, _repulsion
+
+
+def scenario(n: int, seed: int) -> tuple[ObjectEstimate, list[ObjectEstimate], np.ndarray]:
+    """Robot at the origin heading to a goal 12 m away; ``n`` moving obstacles around it."""
+    rng = np.random.default_rng(seed)
+    robot = ObjectEstimate(x=[0.0, 0.0, 0.5, 0.0], P=np.diag([1e-3, 1e-3, 1e-3, 1e-3]), radius=0.3)
+    obstacles = []
+    for _ in range(n):
+        L = rng.normal(size=(4, 4)) * 0.05
+        obstacles.append(
+            ObjectEstimate(
+                x=np.concatenate([rng.uniform(-2.0, 14.0, 2) - [0.0, 6.0], rng.normal(0, 0.5, 2)]),
+                P=L @ L.T + 1e-4 * np.eye(4),
+                radius=float(rng.uniform(0.2, 0.6)),
+            )
+        )
+    return robot, obstacles, np.array([12.0, 0.0])
+
+
+def measure(fn: Callable[[], object], repeats: int, warmup: int) -> np.ndarray:
+    """Wall times [s] of ``repeats`` calls after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    out = np.empty(repeats)
+    clock = time.perf_counter
+    for i in range(repeats):
+        t0 = clock()
+        fn()
+        out[i] = clock() - t0
+    return out
+
+
+def row(label: str, times: np.ndarray) -> str:
+    ms = times * 1e3
+    return (
+        f"| {label} | {ms.mean():.3f} | {np.median(ms):.3f} | "
+        f"{np.percentile(ms, 99):.3f} | {ms.min():.3f} |"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 50, 500])
+    parser.add_argument("--repeats", type=int, default=2000, help="timed cycles per case")
+    parser.add_argument("--warmup", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
+    parser.add_argument("--no-breakdown", action="store_true")
+    args = parser.parse_args(argv)
+    if args.no_gc:
+        gc.disable()
+
+    cfg = PFPConfig()
+    planners = {"btd-pfp": BTDPFPPlanner(cfg), "pfp": PFPPlanner(cfg)}
+    print(
+        f"PFP planning cycle, T = {cfg.period:g} s, T_h = {cfg.horizon:g} s "
+        f"({cfg.num_points} points); {args.repeats} cycles after {args.warmup} warm-up; "
+        f"numpy {np.__version__}, {platform.python_implementation()} "
+        f"{platform.python_version()}, {platform.machine()}\n"
+    )
+    print("| planner / obstacles / entry | mean [ms] | median [ms] | p99 [ms] | min [ms] |")
+    print("|---|---|---|---|---|")
+    for n in args.obstacles:
+        robot, obstacles, goal = scenario(n, args.seed)
+        X = np.array([o.x for o in obstacles]).reshape(n, 4)
+        P = np.array([o.P for o in obstacles]).reshape(n, 4, 4)
+        radii = np.array([o.radius for o in obstacles])
+        repeats = args.repeats if n <= 50 else max(args.repeats // 4, 50)
+        for name, planner in planners.items():
+            t_plan = measure(
+                lambda p=planner, r=robot, o=obstacles, g=goal: p.plan(0.0, r, o, g),
+                repeats,
+                args.warmup,
+            )
+            print(row(f"{name} / {n} / plan()", t_plan))
+            t_arr = measure(
+                lambda p=planner, r=robot, x=X, c=P, rad=radii, g=goal: p.plan_arrays(
+                    0.0, r, x, c, rad, g
+                ),
+                repeats,
+                args.warmup,
+            )
+            print(row(f"{name} / {n} / plan_arrays()", t_arr))
+
+    if not args.no_breakdown:
+        n = args.obstacles[0]
+        robot, obstacles, goal = scenario(n, args.seed)
+        planner = planners["btd-pfp"]
+        pred = planner.predictor
+        X = np.array([o.x for o in obstacles]).reshape(n, 4)
+        P = np.array([o.P for o in obstacles]).reshape(n, 4, 4)
+        radii = np.array([o.radius for o in obstacles])
+        obs_pos, obs_cov = pred._positions(X), pred._covariances(P, obstacle=True)
+        states, _ = pred._robot_attractive(robot.x, goal)
+        rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
+        S = states[:, :2]
+
+        def fields():
+            reach = _reach(cfg.robot_radius, rob_cov, radii, obs_cov, cfg.k_sigma, (n, 8))
+            return _repulsion(S, obs_pos, reach, cfg.repulsive_gain, cfg.influence_distance,
+                              cfg.max_repulsive_force)  # fmt: skip
+
+        targets = S + planner._W @ fields()
+        reference = planner._reference(S, robot.velocity)
+        stages = {
+            "gather estimates (list → arrays)": lambda: planner._gather(
+                0.0, robot, obstacles, goal
+            ),
+            "predict obstacles (positions + covariances)": lambda: (
+                pred._positions(X),
+                pred._covariances(P, obstacle=True),
+            ),
+            "predict robot (attractive input + covariance)": lambda: (
+                pred._robot_attractive(robot.x, goal),
+                pred._covariances(robot.P[None], obstacle=False),
+            ),
+            "repulsive field with uncertainty radii": fields,
+            "reference Bézier (through_points)": lambda: planner._reference(S, robot.velocity),
+            "BTD deformation (operator), reference given": lambda: planner.operator.deform(
+                reference, targets
+            ),
+        }
+        print(f"\nBreakdown of one btd-pfp cycle with {n} obstacles (stages timed alone)\n")
+        print("| stage | mean [ms] | median [ms] | p99 [ms] | min [ms] |")
+        print("|---|---|---|---|---|")
+        for label, fn in stages.items():
+            print(row(label, measure(fn, args.repeats, args.warmup)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
