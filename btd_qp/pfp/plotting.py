@@ -150,7 +150,16 @@ def plot_plan(
     )
     ax.plot(*plan.goal, marker="*", color="k", ms=12, ls="none", label="goal", zorder=8)
 
-    ax.set_aspect("equal", adjustable="datalim")
+    # frame the plan (robot, targets, trajectory, goal, obstacles now); far predictions clip
+    core = [S, plan.targets, pts, plan.goal[None]]
+    if n_obs:
+        core.append(plan.predicted_obstacles[:, 0])
+    box = np.concatenate(core)
+    lo, hi = box.min(axis=0), box.max(axis=0)
+    margin = 0.15 * float(np.max(hi - lo)) + 1.0
+    ax.set_xlim(lo[0] - margin, hi[0] + margin)
+    ax.set_ylim(lo[1] - margin, hi[1] + margin)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(True, lw=0.3, alpha=0.5)
@@ -162,7 +171,15 @@ def plot_plan(
         )
     ax.set_title(title, fontsize=10)
     if legend:
+        from matplotlib.lines import Line2D
+
         handles: list[Any]
         handles, labels = ax.get_legend_handles_labels()
+        if n_obs:
+            handles += [
+                Line2D([], [], marker="o", ls="none", mfc="gold", mec="tab:orange", ms=9),
+                Line2D([], [], ls="--", color="tab:orange", lw=0.8),
+            ]
+            labels += ["obstacle now", f"r + {ks:g}σ along the horizon"]
         ax.legend(handles, labels, loc="best", fontsize=8)
     return ax
