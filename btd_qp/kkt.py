@@ -78,14 +78,18 @@ class KKTSystem:
         self._r = r
         d_scaled = sp.bmat([[2.0 * c * layout.cost_matrix, ra.T], [ra, None]], format="csr")
         self.size = d_scaled.shape[0]
-        self._dense_lu = None
+        self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
         try:
             if self.size <= _DENSE_LIMIT:
-                self._dense_lu = sla.lu_factor(d_scaled.toarray(), check_finite=False)
-                piv = np.abs(np.diag(self._dense_lu[0]))
+                # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
+                # D⁻¹ offline: a solve is then one GEMV/GEMM, which stays fast even when the
+                # BLAS thread pool is contended (LAPACK getrs is not, for tiny systems).
+                lu = sla.lu_factor(d_scaled.toarray(), check_finite=False)
+                piv = np.abs(np.diag(lu[0]))
                 if piv.min() <= 1e-13 * piv.max():
                     raise np.linalg.LinAlgError("singular")
+                self._dense_inv = sla.lu_solve(lu, np.eye(self.size), check_finite=False)
             else:
                 self._banded = self._make_banded(d_scaled)
         except (np.linalg.LinAlgError, ValueError) as exc:
@@ -130,8 +134,8 @@ class KKTSystem:
             ``[ε; μ]`` with scaled multipliers ``μ``.
         """
         rhs = np.concatenate([self._c * top, self._r[:, None] * bottom])
-        if self._dense_lu is not None:
-            return sla.lu_solve(self._dense_lu, rhs, check_finite=False)
+        if self._dense_inv is not None:
+            return self._dense_inv @ rhs
         b = self._banded
         assert b is not None
         x, info = sla.lapack.dgbtrs(b.lu, b.lower, b.upper, rhs[b.perm], b.piv)

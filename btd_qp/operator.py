@@ -215,7 +215,11 @@ class DeformationOperator:
                 f"was built for k={lay.k}, degree={lay.degree}"
             )
         bp = trajectory.breakpoints
-        if not np.allclose(bp, lay.breakpoints, rtol=1e-12, atol=1e-12 * np.abs(bp).max()):
+        if (
+            bp is not lay.breakpoints
+            and not np.array_equal(bp, lay.breakpoints)
+            and not np.allclose(bp, lay.breakpoints, rtol=1e-12, atol=1e-12 * np.abs(bp).max())
+        ):
             raise InvalidInputError(
                 "trajectory breakpoints differ from the operator's; build the operator on the "
                 "same breakpoints (or on relative times and use trajectory.shifted(-t0))"

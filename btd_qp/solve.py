@@ -314,6 +314,8 @@ def deform(
     parse_method(method)
     t0 = time.perf_counter()
     problem = _problem_with_plugins(trajectory, target_times, targets, cons, options)
+    if method == "kkt" and not cons:
+        return _plain_kkt(problem, t0)
     program = build_program(problem, cons)
     t1 = time.perf_counter()
     result = solve_program(
@@ -326,6 +328,44 @@ def deform(
     )
     result.setup_time += t1 - t0
     return result
+
+
+def _plain_kkt(problem: DeformationProblem, t0: float) -> DeformationResult:
+    """Closed form without plugins: no conic program is assembled (the fast path)."""
+    from .kkt import KKTSystem
+
+    system = KKTSystem(problem.layout)
+    t1 = time.perf_counter()
+    eps, lam = system.solve(problem)
+    t2 = time.perf_counter()
+    residuals = problem.residuals(eps)
+    scale = max(1.0, float(np.abs(problem.equality_rhs()).max(initial=0.0)))
+    worst = max(residuals.values(), default=0.0)
+    if not np.isfinite(eps).all() or worst > FEASIBILITY_TOL["closed-form"] * scale:
+        raise SolverFailedError(  # only on a numerically singular layout the checks missed
+            f"the closed form lost accuracy (largest residual {worst:.3g}); the layout is "
+            "numerically singular — check for nearly coincident targets",
+            method="kkt",
+            status="constraint violation",
+            details=residuals,
+        )
+    factorisation = "dense LU" if system._dense_inv is not None else "banded LU"
+    return DeformationResult(
+        trajectory=problem.deformed(eps),
+        displacements=eps,
+        cost=problem.cost(eps),
+        objective=problem.cost(eps),
+        multipliers=lam,
+        residuals=residuals,
+        plugin_violations={},
+        status="optimal",
+        method="kkt",
+        setup_time=t1 - t0,
+        solve_time=t2 - t1,
+        iterations=None,
+        problem=problem,
+        info={"factorisation": factorisation},
+    )
 
 
 def find_conflicting(

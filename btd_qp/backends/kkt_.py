@@ -49,7 +49,7 @@ def kkt_solve(program: ConvexProgram, kkt: KKTSystem | None = None) -> BackendSo
             iterations=None,
             setup_time=t1 - t0,
             solve_time=t2 - t1,
-            info={"factorisation": "dense LU" if system._dense_lu is not None else "banded LU"},
+            info={"factorisation": "dense LU" if system._dense_inv is not None else "banded LU"},
         )
     n, me = program.n_vars, program.A.shape[0]
     kkt_mat = sp.bmat([[program.P, program.A.T], [program.A, None]], format="csc")

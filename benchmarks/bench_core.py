@@ -1,0 +1,181 @@
+"""Benchmarks of the core (issue: speed of BTD). Prints a markdown report.
+
+Run: ``python benchmarks/bench_core.py`` (``--quick`` for a smoke run).
+
+Measured, all medians, in one process so ratios share a baseline:
+1. k = 8 (the paper's layout): one ``op.apply`` with the precomputed map, one
+   ``op.deform``, a closed-form ``deform`` from scratch, and the same problem re-solved by the
+   compiled (DPP) cvxpy problem — the ratio is against ``op.apply``.
+2. Batched ``op.apply``: deformations per second.
+3. The closed form at k = 10³, 10⁴, 10⁵: setup (layout + banded factorisation) and solve
+   (one right-hand side) per segment, and peak memory (tracemalloc), showing linear growth.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# The matrices here are tiny (k = 8: 16×48): a multi-threaded BLAS only adds synchronisation,
+# and on a contended 2-core machine it costs milliseconds per call. One thread is the right
+# setting for real-time BTD; pass --blas-threads N to measure another. Must precede numpy.
+_threads = "1"
+if "--blas-threads" in sys.argv:
+    _threads = sys.argv[sys.argv.index("--blas-threads") + 1]
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = _threads
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from btd_qp import (  # noqa: E402
+    DeformationOperator,
+    DeformationProblem,
+    KKTSystem,
+    PiecewiseBezier,
+    deform,
+)
+from btd_qp.examples import fig3_example  # noqa: E402
+from btd_qp.problem import DeformationLayout  # noqa: E402
+
+
+def median_time(fn: Callable[[], object], repeats: int, inner: int = 1) -> float:
+    """Median over ``repeats`` of the mean time of ``inner`` calls [s]."""
+    fn()
+    samples = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        samples[i] = (time.perf_counter() - t0) / inner
+    return float(np.median(samples))
+
+
+def machine() -> str:
+    """One-line description of the machine."""
+    import os
+
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}, numpy {np.__version__}"
+    )
+
+
+def bench_small(quick: bool) -> list[tuple[str, float]]:
+    ex = fig3_example()
+    traj, tt, targets = ex.trajectory, ex.target_times, ex.targets
+    op = DeformationOperator(traj.breakpoints, tt)
+    v = ex.vectors
+    reps = 50 if quick else 400
+    rows = [
+        ("op.apply (precomputed map)", median_time(lambda: op.apply(v), reps, 50)),
+        ("op.apply, check=False", median_time(lambda: op.apply(v, check=False), reps, 50)),
+        ("op.deform (general case)", median_time(lambda: op.deform(traj, targets), reps, 20)),
+        (
+            "deform(method='kkt') from scratch",
+            median_time(lambda: deform(traj, tt, targets), max(reps // 10, 5)),
+        ),
+    ]
+    try:
+        from btd_qp.compiled import CompiledDeformation
+    except ImportError:
+        rows.append(("compiled cvxpy re-solve (unavailable)", float("nan")))
+    else:
+        comp = CompiledDeformation(traj, tt)
+        rng = np.random.default_rng(0)
+        new_targets = [targets + 0.1 * rng.normal(size=targets.shape) for _ in range(16)]
+        it = iter(range(10**9))
+        rows.append(
+            (
+                "compiled cvxpy DPP re-solve (CLARABEL)",
+                median_time(
+                    lambda: comp.solve(traj, new_targets[next(it) % 16]), 20 if quick else 100
+                ),
+            )
+        )
+    rows.append(
+        (
+            "deform(method='cvxpy:CLARABEL') afresh",
+            median_time(
+                lambda: deform(traj, tt, targets, method="cvxpy:CLARABEL"), 5 if quick else 30
+            ),
+        )
+    )
+    return rows
+
+
+def bench_batch(quick: bool) -> tuple[int, float]:
+    ex = fig3_example()
+    op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
+    batch = 20_000 if quick else 200_000
+    vs = np.random.default_rng(1).normal(size=(batch, 8, 2))
+    t = median_time(lambda: op.apply(vs), 3 if quick else 7)
+    return batch, batch / t
+
+
+def bench_one_size(k: int, rng: np.random.Generator) -> dict[str, float]:
+    """Setup, solve and total time of the closed form at ``k`` segments, and peak memory."""
+    traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 0.0], 0.0, float(k), k=k)
+    tt = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
+    targets = traj(tt) + rng.normal(size=(k, 2))
+    reps = 3 if k >= 10**5 else 7
+
+    def setup() -> KKTSystem:
+        return KKTSystem(DeformationLayout(traj.breakpoints, tt))
+
+    t_setup = median_time(setup, reps)
+    system = setup()
+    problem = DeformationProblem(traj, tt, targets, layout=system.layout)
+    t_solve = median_time(lambda: system.solve(problem), reps)
+    t_total = median_time(lambda: deform(traj, tt, targets), reps)
+    tracemalloc.start()
+    deform(traj, tt, targets)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return {"k": k, "setup": t_setup, "solve": t_solve, "total": t_total, "peak_mb": peak / 2**20}
+
+
+def bench_large(sizes: list[int]) -> list[dict[str, float]]:
+    """:func:`bench_one_size` for every size."""
+    rng = np.random.default_rng(2)
+    return [bench_one_size(k, rng) for k in sizes]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller sizes")
+    parser.add_argument("--blas-threads", default="1", help="BLAS threads (default 1)")
+    args = parser.parse_args()
+    print(f"Machine: {machine()}; BLAS threads: {os.environ['OPENBLAS_NUM_THREADS']}\n")
+    small = bench_small(args.quick)
+    base = small[0][1]
+    print("### k = 8, one deformation (median)\n")
+    print("| method | median [µs] | × op.apply |\n|---|---:|---:|")
+    for name, t in small:
+        print(f"| {name} | {1e6 * t:,.2f} | {t / base:,.1f} |")
+    batch, rate = bench_batch(args.quick)
+    print(
+        f"\n### Batched op.apply\n\n{batch:,} deformations in one call: "
+        f"**{rate / 1e6:,.1f} million deformations/s**\n"
+    )
+    sizes = [1000, 10_000] if args.quick else [1000, 10_000, 100_000]
+    print("### Closed form at large k (banded LU)\n")
+    print(
+        "| k | setup [ms] | solve [ms] | deform() total [ms] | total per segment [µs] "
+        "| solve per segment [µs] | peak memory [MB] |\n|---:|---:|---:|---:|---:|---:|---:|"
+    )
+    for r in bench_large(sizes):
+        print(
+            f"| {r['k']:,} | {1e3 * r['setup']:,.1f} | {1e3 * r['solve']:,.2f} | "
+            f"{1e3 * r['total']:,.1f} | {1e6 * r['total'] / r['k']:.2f} | "
+            f"{1e6 * r['solve'] / r['k']:.3f} | {r['peak_mb']:,.1f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()

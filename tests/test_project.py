@@ -1,0 +1,48 @@
+"""The project's promises about itself: README commands, CI script, packaging."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _readme_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"```bash\n(.*?)```", text, re.S)
+    assert block, "README must start with a bash block of the two commands"
+    return [line.split("#")[0].strip() for line in block.group(1).splitlines() if line.strip()]
+
+
+def test_readme_starts_with_the_two_commands() -> None:
+    first_lines = (ROOT / "README.md").read_text().splitlines()[:6]
+    assert any("btd-qp demo" in line for line in first_lines)
+    assert any("pytest" in line for line in first_lines)
+    demo, tests = _readme_commands()[:2]
+    assert demo.startswith("pip install") and demo.endswith("btd-qp demo")
+    assert tests.startswith("pip install") and "pytest" in tests
+
+
+def test_ci_runs_exactly_the_readme_test_command() -> None:
+    ci = (ROOT / ".ci" / "run").read_text()
+    test_command = _readme_commands()[1]
+    assert test_command in ci.splitlines()
+
+
+def test_console_script_and_entry_points_are_declared() -> None:
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert meta["project"]["scripts"]["btd-qp"] == "btd_qp.cli:main"
+    eps = meta["project"]["entry-points"]["btd_qp.constraints"]
+    import constraints
+
+    for name, target in eps.items():
+        module, attr = target.split(":")
+        assert module == "constraints"
+        assert hasattr(constraints, attr), f"entry point {name} -> {target} does not resolve"
+
+
+def test_package_is_typed() -> None:
+    assert (ROOT / "btd_qp" / "py.typed").exists()
+    assert (ROOT / "constraints" / "py.typed").exists()
