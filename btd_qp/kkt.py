@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .exceptions import SingularLayoutError
@@ -73,11 +72,17 @@ class KKTSystem:
         self.layout = layout
         c = layout.cost_scale
         r = layout.row_scale
-        ra = sp.diags(r) @ layout.A
         self._c = c
         self._r = r
-        d_scaled = sp.bmat([[2.0 * c * layout.cost_matrix, ra.T], [ra, None]], format="csr")
-        self.size = d_scaled.shape[0]
+        self.size = layout.n_control + layout.n_rows
+        # entries of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]] as coordinate triplets
+        m_coo = layout.cost_matrix.tocoo()
+        a_coo = layout.A.tocoo()
+        a_val = r[a_coo.row] * a_coo.data
+        N = layout.n_control
+        self._rows = np.concatenate([m_coo.row, N + a_coo.row, a_coo.col])
+        self._cols = np.concatenate([m_coo.col, a_coo.col, N + a_coo.row])
+        self._vals = np.concatenate([2.0 * c * m_coo.data, a_val, a_val])
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
         try:
@@ -85,13 +90,15 @@ class KKTSystem:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
                 # D⁻¹ offline: a solve is then one GEMV/GEMM, which stays fast even when the
                 # BLAS thread pool is contended (LAPACK getrs is not, for tiny systems).
-                lu = sla.lu_factor(d_scaled.toarray(), check_finite=False)
+                dense = np.zeros((self.size, self.size))
+                dense[self._rows, self._cols] = self._vals
+                lu = sla.lu_factor(dense, check_finite=False)
                 piv = np.abs(np.diag(lu[0]))
                 if piv.min() <= 1e-13 * piv.max():
                     raise np.linalg.LinAlgError("singular")
                 self._dense_inv = sla.lu_solve(lu, np.eye(self.size), check_finite=False)
             else:
-                self._banded = self._make_banded(d_scaled)
+                self._banded = self._make_banded()
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise SingularLayoutError(
                 "the KKT matrix D of this layout is singular: some hard constraints are "
@@ -99,17 +106,19 @@ class KKTSystem:
                 "targets per segment.",
             ) from exc
 
-    def _make_banded(self, d_scaled: sp.csr_matrix) -> _Banded:
+    def _make_banded(self) -> _Banded:
         perm = _segment_order(self.layout)
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
-        coo = d_scaled.tocoo()
-        i, j = inv[coo.row], inv[coo.col]
+        i, j = inv[self._rows], inv[self._cols]
         lower = int(max((i - j).max(), 0))
         upper = int(max((j - i).max(), 0))
-        # gbtrf storage: `lower` extra rows on top for the fill-in of partial pivoting
-        ab = np.zeros((2 * lower + upper + 1, self.size), order="F")
-        ab[lower + upper + i - j, j] = coo.data
+        # gbtrf storage, Fortran order: `lower` extra rows on top for the fill-in of partial
+        # pivoting. Filled through its C-ordered transpose, one contiguous row per column.
+        width = 2 * lower + upper + 1
+        ab_t = np.zeros((self.size, width))
+        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = self._vals  # no duplicates
+        ab = ab_t.T
         lu, piv, info = sla.lapack.dgbtrf(ab, lower, upper, overwrite_ab=True)
         if info != 0:
             raise np.linalg.LinAlgError(f"zero pivot at position {info}")
