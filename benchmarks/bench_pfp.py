@@ -140,7 +140,9 @@ def main(argv: list[str] | None = None) -> int:
                 pred._covariances(robot.P[None], obstacle=False),
             ),
             "repulsive field with uncertainty radii": fields,
-            "reference Bézier (through_points)": lambda: planner._reference(S, robot.velocity),
+            "reference Bézier (precomputed through_points map)": lambda: planner._reference(
+                S, robot.velocity
+            ),
             "BTD deformation (operator), reference given": lambda: planner.operator.deform(
                 reference, targets
             ),

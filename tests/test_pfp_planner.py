@@ -165,6 +165,22 @@ def test_start_velocity_options():
         np.testing.assert_allclose(plan.trajectory.joint_jumps(1), 0.0, atol=1e-9)
 
 
+@pytest.mark.parametrize("degree", [2, 3])
+@given(seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=10, deadline=None)
+def test_reference_is_the_fig3_layout_of_the_predicted_points(degree, seed):
+    planner = BTDPFPPlanner(dataclasses.replace(FIG3, degree=degree))
+    S = np.random.default_rng(seed).normal(size=(8, 2)) * 5.0
+    ref = planner.reference_trajectory(S)
+    direct = PiecewiseBezier.through_points(S, 2.0 * np.arange(8), degree=degree)
+    np.testing.assert_allclose(ref.control_points, direct.control_points, atol=1e-12)
+    np.testing.assert_allclose(ref.breakpoints, direct.breakpoints)
+    v0 = np.array([0.3, -0.7])
+    moved = planner.reference_trajectory(S, v0)
+    np.testing.assert_allclose(moved.derivative()(0.0), v0, atol=1e-12)
+    np.testing.assert_allclose(moved(0.0), S[0], atol=1e-12)
+
+
 @pytest.mark.parametrize("kwargs", [{"displacement": "accumulated"}, {"degree": 3}])
 def test_variants_keep_the_start_and_hit_the_targets(kwargs):
     plan = BTDPFPPlanner(dataclasses.replace(FIG3, **kwargs)).plan(0.0, ROBOT, [OBSTACLE], GOAL)

@@ -328,6 +328,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             )
         self._breakpoints_rel = np.array(layout.breakpoints)
         self._h0 = float(layout.durations[0])
+        self._ref_map = self._linear_reference_map()
         self.operator = DeformationOperator(
             self._breakpoints_rel,
             self._target_times_rel,
@@ -362,14 +363,35 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
         return self._reference(S, v0)
 
+    def _linear_reference_map(self) -> FloatArray | None:
+        """``through_points`` on fixed times as a matrix ``(k·(n+1), m)``, or ``None``.
+
+        The layout's control points are fixed combinations of the points, the same for every
+        coordinate, so probing ``through_points`` once with the ``m`` unit points (one per
+        coordinate of an ``m``-dimensional probe) gives the map; a cycle then builds the
+        reference with one small product instead of re-deriving the layout. A random probe
+        checks the linearity; if it fails, the planner calls ``through_points`` every cycle.
+        """
+        m, deg = self._m, self.config.degree
+        probe = PiecewiseBezier.through_points(np.eye(m), self._rel_times, degree=deg)
+        ref_map = np.ascontiguousarray(probe.control_points.reshape(-1, m))
+        S = np.random.default_rng(0).normal(size=(m, 2)) * 10.0
+        direct = PiecewiseBezier.through_points(S, self._rel_times, degree=deg).control_points
+        if not np.allclose(ref_map @ S, direct.reshape(-1, 2), rtol=1e-12, atol=1e-10):
+            return None  # pragma: no cover - through_points is linear in the points
+        return ref_map
+
     def _reference(self, S: FloatArray, v0: FloatArray | None) -> PiecewiseBezier:
         cfg = self.config
-        ref = PiecewiseBezier.through_points(S, self._rel_times, degree=cfg.degree)
-        if v0 is None or cfg.start_velocity == "polyline":
-            return ref
-        cp = np.array(ref.control_points)
-        cp[0, 1] = cp[0, 0] + v0 * (self._h0 / cfg.degree)
-        return PiecewiseBezier(cp, ref.breakpoints, copy=False)
+        if self._ref_map is None:  # pragma: no cover
+            cp = np.array(
+                PiecewiseBezier.through_points(S, self._rel_times, degree=cfg.degree).control_points
+            )
+        else:
+            cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
+        if v0 is not None and cfg.start_velocity == "estimate":
+            cp[0, 1] = cp[0, 0] + v0 * (self._h0 / cfg.degree)
+        return PiecewiseBezier(cp, self._breakpoints_rel, copy=False)
 
     def _plan(
         self,
