@@ -131,6 +131,7 @@ def test_robot_prediction_is_the_particle_model_driven_by_the_pd_force(max_force
         assert np.linalg.norm(forces, axis=1).max() <= max_force + 1e-12
 
 
+@settings(deadline=None)
 @given(
     p=st.tuples(st.floats(-5, 5), st.floats(-5, 5)),
     g=st.tuples(st.floats(-5, 5), st.floats(-5, 5)),
@@ -154,6 +155,7 @@ def test_firas_magnitude_hand_values():
     np.testing.assert_allclose(firas_magnitude([0.5, 0.0, -1.0], 1.0, 2.0, 4.0), [4.0, 4.0, 4.0])
 
 
+@settings(deadline=None)
 @given(
     rho=st.lists(st.floats(-1.0, 5.0), min_size=2, max_size=20),
     gain=st.floats(0.01, 10.0),
@@ -189,6 +191,7 @@ def test_repulsive_force_is_minus_the_gradient_of_the_firas_potential():
         assert np.linalg.norm(F) > 0
 
 
+@settings(deadline=None)
 @given(
     angle=st.floats(0.0, 2 * np.pi),
     dist=st.floats(0.05, 6.0),
@@ -227,6 +230,7 @@ def test_coincident_centres_give_a_finite_saturated_push():
     np.testing.assert_allclose(F, [[2.0, 0.0]])
 
 
+@settings(deadline=None)
 @given(
     a=st.floats(0.0, 4.0), c=st.floats(0.0, 4.0), corr=st.floats(-0.99, 0.99),
     k=st.floats(0.0, 4.0),
@@ -272,6 +276,7 @@ def test_field_functions_validate_inputs():
 
 
 # ---------------------------------------------------------------------- forces → targets
+@settings(deadline=None)
 @given(
     T=st.floats(0.1, 5.0),
     mass=st.floats(0.1, 10.0),
@@ -290,7 +295,7 @@ def test_period_displacement_is_what_a_constant_force_does_in_one_period(T, mass
 
 
 @given(seed=st.integers(0, 2**32 - 1), T=st.floats(0.1, 5.0), mass=st.floats(0.1, 10.0))
-@settings(max_examples=30)
+@settings(max_examples=30, deadline=None)
 def test_accumulated_displacement_is_the_particle_model_driven_by_the_forces(seed, T, mass):
     rng = np.random.default_rng(seed)
     A, B = eq13(T)

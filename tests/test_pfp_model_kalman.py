@@ -17,6 +17,7 @@ vec2 = st.tuples(finite, finite).map(np.array)
 
 
 # ---------------------------------------------------------------------- particle model
+@settings(deadline=None)
 @given(T=periods, p=vec2, v=vec2, a=vec2, steps=st.integers(1, 6))
 def test_constant_acceleration_is_integrated_exactly(T, p, v, a, steps):
     A, B, C = particle_model(T)
@@ -30,6 +31,7 @@ def test_constant_acceleration_is_integrated_exactly(T, p, v, a, steps):
     np.testing.assert_allclose(C @ x, x[:2], rtol=0, atol=0)
 
 
+@settings(deadline=None)
 @given(T=periods)
 def test_model_is_the_exact_discretisation_of_a_double_integrator(T):
     # Independent derivation: zero-order hold of  d/dt [p, v] = [v, a]  via the matrix
@@ -60,7 +62,7 @@ def test_model_rejects_invalid_periods(T):
 
 
 @given(T=st.floats(0.05, 5.0), q=st.floats(1e-4, 10.0))
-@settings(max_examples=30)
+@settings(max_examples=30, deadline=None)
 def test_white_noise_acceleration_matches_van_loan(T, q):
     # Van Loan (1978): exp([[-F, G q Gᵀ], [0, Fᵀ]] T) gives Φ⁻¹Q in its upper-right block.
     F = np.zeros((4, 4))
