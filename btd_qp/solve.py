@@ -190,7 +190,7 @@ def solve_program(
     violations = program.violations(x)
     worst = max(violations.values(), default=0.0)
     if not np.isfinite(x).all() or worst > tol * scale:
-        bad = max(violations, key=violations.get) if violations else "?"
+        bad = max(violations, key=lambda name: violations[name]) if violations else "?"
         raise SolverFailedError(
             f"{method} reported '{sol.status}' but its point violates the constraints "
             f"(largest violation {worst:.3g} in {bad!r}, tolerance {tol * scale:.3g}); the "
