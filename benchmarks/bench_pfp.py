@@ -9,6 +9,7 @@ Usage::
 
     python benchmarks/bench_pfp.py                       # 5, 50, 500 obstacles
     python benchmarks/bench_pfp.py --obstacles 5 --repeats 5000
+    python benchmarks/bench_pfp.py --clock cpu             # CPU time: ignores other jobs
 """
 
 from __future__ import annotations
@@ -42,12 +43,20 @@ def scenario(n: int, seed: int) -> tuple[ObjectEstimate, list[ObjectEstimate], n
     return robot, obstacles, np.array([12.0, 0.0])
 
 
+CLOCKS: dict[str, Callable[[], float]] = {
+    "wall": time.perf_counter,
+    # CPU time of this thread: excludes the time other processes hold the core
+    "cpu": lambda: time.clock_gettime(time.CLOCK_THREAD_CPUTIME_ID),
+}
+_clock = CLOCKS["wall"]
+
+
 def measure(fn: Callable[[], object], repeats: int, warmup: int) -> np.ndarray:
-    """Wall times [s] of ``repeats`` calls after ``warmup`` untimed ones."""
+    """Times [s] of ``repeats`` calls after ``warmup`` untimed ones (clock of ``--clock``)."""
     for _ in range(warmup):
         fn()
     out = np.empty(repeats)
-    clock = time.perf_counter
+    clock = _clock
     for i in range(repeats):
         t0 = clock()
         fn()
@@ -71,7 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
     parser.add_argument("--no-breakdown", action="store_true")
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="wall time (default) or this thread's CPU time (ignores preemption by other jobs)",
+    )
     args = parser.parse_args(argv)
+    global _clock
+    _clock = CLOCKS[args.clock]
     if args.no_gc:
         gc.disable()
 
@@ -80,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"PFP planning cycle, T = {cfg.period:g} s, T_h = {cfg.horizon:g} s "
         f"({cfg.num_points} points); {args.repeats} cycles after {args.warmup} warm-up; "
+        f"{args.clock} clock; "
         f"numpy {np.__version__}, {platform.python_implementation()} "
         f"{platform.python_version()}, {platform.machine()}\n"
     )
