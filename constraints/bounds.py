@@ -1,0 +1,150 @@
+"""Bounds on the velocity and acceleration of the deformed trajectory.
+
+The ``r``-th time derivative of a degree-``n`` Bézier segment of duration ``h`` is a Bézier
+curve of degree ``n − r`` whose control points (the hodograph control points) are linear in
+the control points: ``v_i = (n/h)(Q_{i+1} − Q_i)``, ``a_i = (n(n−1)/h²)(Q_{i+2} − 2Q_{i+1} + Q_i)``.
+The curve stays in the convex hull of its control points, and a norm ball is convex, so
+
+    ||v_i|| ≤ v_max for every hodograph control point  ⇒  ||α'(t)|| ≤ v_max for every t.
+
+The bound is exact at the segment ends (where the curve passes through its first and last
+control points) and conservative in between.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, ClassVar, Literal
+
+import numpy as np
+
+from btd_qp._validation import positive
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext
+
+from ._common import SAFETY, check_int, check_norm, norm_ball, segment_values
+
+if TYPE_CHECKING:
+    from btd_qp.problem import DeformationProblem
+    from btd_qp.trajectory import PiecewiseBezier
+
+__all__ = ["AccelerationBound", "VelocityBound"]
+
+
+class _DerivativeBound(Constraint):
+    """``||α^(r)(t)|| ≤ bound`` on the whole horizon, through the hodograph control points."""
+
+    order: ClassVar[int] = 1
+    quantity: ClassVar[str] = "derivative"
+    uses_targets: ClassVar[bool] = False
+
+    def __init__(self, bound: float, norm: int | str = 2, *, samples: int = 257) -> None:
+        self.bound = positive(bound, self._bound_name())
+        self.norm: Literal[2, "inf"] = check_norm(norm)
+        self.samples = check_int(samples, "samples", 2)
+
+    @classmethod
+    def _bound_name(cls) -> str:
+        return "v_max" if cls.order == 1 else "a_max"
+
+    @property
+    def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
+        """``"conic"`` for the Euclidean norm (one SOC per control point), else ``"linear"``."""
+        return "conic" if self.norm == 2 else "linear"
+
+    def terms(self, ctx: FormulationContext) -> ConstraintTerms | None:
+        """``||c_i|| ≤ bound·(1 − SAFETY)`` for every hodograph control point ``c_i``."""
+        if ctx.degree < self.order:
+            return None  # the derivative is identically zero inside every segment
+        hod = ctx.hodograph(self.order)  # (k, n−r+1, d)
+        flat = hod.reshape(hod.shape[0] * hod.shape[1], hod.shape[2])
+        form = "2" if self.norm == 2 else "inf"
+        rows, cones = norm_ball(flat, self.bound * (1.0 - SAFETY), form, self.quantity)
+        return ConstraintTerms(inequalities=rows, cones=cones)
+
+    def violation(
+        self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None
+    ) -> float:
+        """``max_t ||α^(r)(t)|| − bound`` over dense samples of every segment [m/s^r]."""
+        if trajectory.degree < self.order:
+            return -self.bound
+        vals = segment_values(trajectory, self.order, self.samples)
+        ord_ = 2 if self.norm == 2 else np.inf
+        return float(np.linalg.norm(vals, ord=ord_, axis=-1).max() - self.bound)
+
+
+class VelocityBound(_DerivativeBound):
+    """Speed limit ``||α'(t)|| ≤ v_max`` over the whole horizon.
+
+    Parameters
+    ----------
+    v_max : float
+        Bound [m/s], ``> 0``.
+    norm : {2, "inf"}
+        ``2``: Euclidean speed, one second-order cone per hodograph control point
+        (``kind = "conic"``). ``"inf"``: per-axis speed ``max_c |α'_c(t)| ≤ v_max``, two
+        linear rows per coordinate and control point (``kind = "linear"``, any QP solver).
+    samples : int, keyword-only
+        Samples per segment used by :meth:`violation`.
+
+    Notes
+    -----
+    Math: ``α'`` on segment ``l`` is the Bézier curve with control points
+    ``v_i = (n/h_l)(P_{i+1} − P_i)``, ``P = Q + ε``; these are the rows of
+    ``ctx.hodograph(1)``. Soundness: ``α'(t) = Σ_i B_{i,n−1}(u) v_i`` is a convex
+    combination (``B ≥ 0``, ``Σ B = 1``) and the norm ball is convex, so the bound on every
+    ``v_i`` bounds ``α'(t)`` for all ``t``. The bound is tightened by a relative ``1e-6``
+    so that solver tolerances cannot push the true speed over ``v_max``. It is infeasible
+    only when other constraints force a faster curve (e.g. hard targets farther apart than
+    ``v_max`` times their time gap, or a preserved end velocity above ``v_max``).
+
+    Examples
+    --------
+    >>> import constraints
+    >>> constraints.VelocityBound(2.0).kind, constraints.VelocityBound(2.0, norm="inf").kind
+    ('conic', 'linear')
+    """
+
+    order = 1
+    quantity = "velocity"
+
+    def __init__(self, v_max: float, norm: int | str = 2, *, samples: int = 257) -> None:
+        super().__init__(v_max, norm, samples=samples)
+
+    @property
+    def v_max(self) -> float:
+        """The bound [m/s]."""
+        return self.bound
+
+
+class AccelerationBound(_DerivativeBound):
+    """Acceleration limit ``||α''(t)|| ≤ a_max`` over the whole horizon.
+
+    Parameters
+    ----------
+    a_max : float
+        Bound [m/s²], ``> 0``.
+    norm : {2, "inf"}
+        ``2``: Euclidean norm, second-order cones (``kind = "conic"``). ``"inf"``: per-axis
+        bound, linear rows (``kind = "linear"``).
+    samples : int, keyword-only
+        Samples per segment used by :meth:`violation`.
+
+    Notes
+    -----
+    Math: the control points of ``α''`` on segment ``l`` are
+    ``a_i = (n(n−1)/h_l²)(P_{i+2} − 2P_{i+1} + P_i)`` (rows of ``ctx.hodograph(2)``); the
+    same convex-hull argument as :class:`VelocityBound` makes the bound hold for every
+    ``t``. At a joint ``α''`` may jump (the curve is C1): both one-sided values are
+    bounded. For degree ``n < 2`` the acceleration is zero inside every segment and the
+    plugin adds nothing.
+    """
+
+    order = 2
+    quantity = "acceleration"
+
+    def __init__(self, a_max: float, norm: int | str = 2, *, samples: int = 257) -> None:
+        super().__init__(a_max, norm, samples=samples)
+
+    @property
+    def a_max(self) -> float:
+        """The bound [m/s²]."""
+        return self.bound

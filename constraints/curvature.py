@@ -1,0 +1,245 @@
+"""A convex, conservative curvature bound for non-holonomic robots (paper, section VII).
+
+Curvature ``κ = ||α' × α''|| / ||α'||³`` is not a convex function of the control points, so
+the bound ``|κ(t)| ≤ κ_max`` is replaced by two convex conditions that imply it: a floor on
+the speed along a fixed direction, and a ceiling on the acceleration.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, ClassVar, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from btd_qp._validation import positive
+from btd_qp.bernstein import derivative_matrix
+from btd_qp.exceptions import ConfigurationError, InvalidInputError
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
+
+from ._common import (
+    SAFETY,
+    block_map,
+    blossom_restriction,
+    check_int,
+    norm_ball,
+    segment_values,
+    weighted_rows,
+)
+
+if TYPE_CHECKING:
+    from btd_qp.problem import DeformationProblem
+    from btd_qp.trajectory import PiecewiseBezier
+
+__all__ = ["CurvatureBound", "curvature_samples"]
+
+# A reference whose velocity control points on a piece are not inside an open half-plane
+# (relative margin below this) has no usable tangent direction there.
+_MIN_RELATIVE_SPEED = 1e-6
+
+
+def curvature_samples(trajectory: PiecewiseBezier, samples: int = 257) -> NDArray[np.float64]:
+    """Unsigned curvature on every segment, ``κ = sqrt(|v|²|a|² − (v·a)²)/|v|³`` [1/m].
+
+    Any dimension ``d ≥ 2``; each segment is sampled at ``samples`` uniform ``u`` from its
+    own control points (both sides of every joint). ``inf`` where the speed vanishes.
+
+    Returns
+    -------
+    ndarray, shape (k, samples)
+    """
+    v = segment_values(trajectory, 1, samples)
+    a = segment_values(trajectory, 2, samples)
+    vv = np.einsum("lud,lud->lu", v, v)
+    aa = np.einsum("lud,lud->lu", a, a)
+    va = np.einsum("lud,lud->lu", v, a)
+    cross = np.sqrt(np.maximum(vv * aa - va**2, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kappa = np.where(vv > 0, cross / np.maximum(vv, 1e-300) ** 1.5, np.inf)
+    return kappa
+
+
+class CurvatureBound(Constraint):
+    """Curvature of the deformed path at most ``κ_max`` everywhere (a convex surrogate).
+
+    Parameters
+    ----------
+    kappa_max : float
+        Curvature bound [1/m] (minimum turning radius ``1/κ_max``), ``> 0``.
+    speed_fraction : float, keyword-only
+        ``ρ ∈ (0, 1]``: the speed floor of each piece is ``ρ`` times the reference's own speed
+        along the piece's direction (default 0.7). Larger ``ρ`` allows more acceleration
+        (``a_max ∝ ρ²``) but keeps the speed closer to the reference.
+    subdivisions : int, keyword-only
+        Pieces per segment, each with its own direction (default 1). Raise it when the
+        reference turns sharply within a segment: the bound gets less conservative and a
+        reference turning by up to ``180°·subdivisions`` per segment becomes usable.
+    linear : bool, keyword-only
+        ``False`` (default): acceleration ball as second-order cones (``kind = "conic"``).
+        ``True``: the inscribed regular ``sides``-gon instead (``kind = "linear"``, any QP
+        solver; more conservative by the factor ``cos(π/sides)``).
+    sides : int, keyword-only
+        Sides of the inscribed polygon of the linear variant (default 8).
+    samples : int, keyword-only
+        Samples per segment used by :meth:`violation`.
+
+    Notes
+    -----
+    **Surrogate.** Split each segment into ``P = subdivisions`` pieces ``u ∈ [p/P, (p+1)/P]``.
+    A piece is itself a Bézier curve of degree ``n``; its control points are an exact linear
+    map of the segment's (:func:`~constraints._common.blossom_restriction`), and so are the
+    control points ``v_i`` (``i < n``) of its velocity and ``a_i`` (``i < n−1``) of its
+    acceleration, in time units. From the reference ``α`` choose, per piece:
+
+    * the direction ``t̂`` = normalised mean of the unit reference velocity control points;
+    * the speed floor ``s = ρ · min_i t̂ᵀ v_i^ref`` (``> 0`` required, see below);
+    * the acceleration ceiling ``A = κ_max s²``.
+
+    and impose, on the deformed control points (all linear/SOC in ``ε``)::
+
+        t̂ᵀ v_i ≥ s     for every velocity control point of the piece      (linear)
+        ||a_i||₂ ≤ A   for every acceleration control point of the piece  (SOC)
+
+    **Proof that it implies the bound.** On the piece, ``α'(t) = Σ_i B_{i,n−1}(u) v_i`` with
+    ``B ≥ 0, Σ B = 1``; hence ``t̂ᵀα'(t) ≥ s`` and ``||α'(t)|| ≥ |t̂ᵀα'(t)| ≥ s > 0`` (any
+    fixed unit ``t̂`` works: no assumption on how much the tangent turns is needed for
+    soundness). Likewise ``α''(t)`` is a convex combination of the ``a_i``, so
+    ``||α''(t)|| ≤ A``. Then ``κ(t) = ||α'×α''||/||α'||³ ≤ ||α''||/||α'||² ≤ A/s² = κ_max``.
+    Every ``t`` lies in some piece (joints: both one-sided limits are covered), so the whole
+    deformed curve satisfies ``κ ≤ κ_max``. The ceiling is tightened by a relative ``1e-6``
+    to absorb solver tolerances.
+
+    **When it fails or binds.** The direction choice matters only for feasibility: if the
+    reference's velocity control points on a piece do not lie in an open half-plane (the
+    reference turns by ≥ 180° on the piece or stops), no floor ``s > 0`` exists and
+    :class:`~btd_qp.exceptions.ConfigurationError` asks for more ``subdivisions``. The
+    surrogate is conservative: it also limits tangential acceleration, and targets that need
+    a large speed change, a sharp turn or a stop make it infeasible before the true curvature
+    would be. The reference itself need not satisfy it.
+    """
+
+    uses_targets: ClassVar[bool] = False
+
+    def __init__(
+        self,
+        kappa_max: float,
+        *,
+        speed_fraction: float = 0.7,
+        subdivisions: int = 1,
+        linear: bool = False,
+        sides: int = 8,
+        samples: int = 257,
+    ) -> None:
+        self.kappa_max = positive(kappa_max, "kappa_max")
+        rho = positive(speed_fraction, "speed_fraction")
+        if rho > 1.0:
+            raise InvalidInputError(f"speed_fraction must be in (0, 1], got {speed_fraction!r}")
+        self.speed_fraction = rho
+        self.subdivisions = check_int(subdivisions, "subdivisions", 1)
+        self.linear = bool(linear)
+        self.sides = check_int(sides, "sides", 4)
+        self.samples = check_int(samples, "samples", 2)
+        self._blocks: dict[tuple, tuple[NDArray, NDArray]] = {}
+
+    @property
+    def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
+        """``"linear"`` with ``linear=True`` (polygon), else ``"conic"``."""
+        return "linear" if self.linear else "conic"
+
+    # ------------------------------------------------------------------ the surrogate
+    def _piece_blocks(self, degree: int, durations: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+        """Per-segment maps to the pieces' velocity and acceleration control points.
+
+        Returns arrays of shape (k, P·n, n+1) and (k, P·(n−1), n+1) (time derivatives).
+        """
+        key = (degree, durations.tobytes())
+        hit = self._blocks.get(key)
+        if hit is not None:
+            return hit
+        n, P = degree, self.subdivisions
+        knots = np.linspace(0.0, 1.0, P + 1)
+        restr = [blossom_restriction(n, knots[p], knots[p + 1]) for p in range(P)]
+        vel, acc = [], []
+        for h in durations:
+            hp = float(h) / P
+            vel.append(np.concatenate([derivative_matrix(n, hp, 1) @ r for r in restr]))
+            if n >= 2:
+                acc.append(np.concatenate([derivative_matrix(n, hp, 2) @ r for r in restr]))
+        vel_b = np.stack(vel)
+        acc_b = np.stack(acc) if acc else np.zeros((len(durations), 0, n + 1))
+        self._blocks[key] = (vel_b, acc_b)
+        return vel_b, acc_b
+
+    def design(
+        self, reference: PiecewiseBezier
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Directions, speed floors and acceleration ceilings chosen from ``reference``.
+
+        Returns
+        -------
+        directions : ndarray, shape (k, P, d)
+            Unit vectors ``t̂`` per segment and piece.
+        speed_floor : ndarray, shape (k, P)
+            ``s`` [m/s].
+        accel_ceiling : ndarray, shape (k, P)
+            ``A = κ_max s²`` [m/s²] (before the ``1e-6`` tightening).
+
+        Raises
+        ------
+        InvalidInputError
+            ``d < 2``.
+        ConfigurationError
+            A piece of the reference has no direction with positive speed along it.
+        """
+        if reference.dim < 2:
+            raise InvalidInputError(f"curvature needs dimension >= 2, got d = {reference.dim}")
+        n, k, d, P = reference.degree, reference.k, reference.dim, self.subdivisions
+        vel_b, _ = self._piece_blocks(n, reference.durations)
+        v = np.einsum("lij,ljd->lid", vel_b, reference.control_points).reshape(k, P, n, d)
+        speed = np.linalg.norm(v, axis=-1)
+        unit = np.where(speed[..., None] > 0, v / np.where(speed > 0, speed, 1.0)[..., None], 0.0)
+        mean = unit.sum(axis=2)
+        norm = np.linalg.norm(mean, axis=-1)
+        dirs = mean / np.where(norm > 0, norm, 1.0)[..., None]
+        along = np.einsum("lpid,lpd->lpi", v, dirs).min(axis=2)
+        bad = np.argwhere(
+            (norm <= 0) | (along <= _MIN_RELATIVE_SPEED * np.maximum(speed.max(axis=2), 1e-300))
+        )
+        if bad.size:
+            seg, piece = (int(i) for i in bad[0])
+            raise ConfigurationError(
+                f"CurvatureBound: on segment {seg} (piece {piece} of {P}) the reference's "
+                "velocity control points do not lie in an open half-plane (it turns by 180° or "
+                "more, or stops), so no speed floor along one direction exists there. Raise "
+                "subdivisions= (pieces per segment) or use a reference that keeps moving."
+            )
+        floor = self.speed_fraction * along
+        return dirs, floor, self.kappa_max * floor**2
+
+    def terms(self, ctx: FormulationContext) -> ConstraintTerms:
+        """Speed-floor rows and acceleration cones (or polygon rows); see the class notes."""
+        n, k, d, P = ctx.degree, ctx.k, ctx.dim, self.subdivisions
+        dirs, floor, ceiling = self.design(ctx.reference)
+        vel_b, acc_b = self._piece_blocks(n, ctx.layout.durations)
+        cp = ctx.control_points()
+        vel = block_map(cp, vel_b).reshape(k * P * n, d)
+        # −t̂ᵀ v_i ≤ −s for every velocity control point of every piece
+        w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)[None]
+        mat, off = weighted_rows(vel, w)
+        rows = [LinearRows(mat, -np.repeat(floor.ravel(), n) - off, name="speed floor")]
+        cones = []
+        if n >= 2:
+            acc = block_map(cp, acc_b).reshape(k * P * (n - 1), d)
+            radius = np.repeat(ceiling.ravel() * (1.0 - SAFETY), n - 1)
+            form = "polygon" if self.linear else "2"
+            acc_rows, cones = norm_ball(acc, radius, form, "acceleration ceiling", self.sides)
+            rows += acc_rows
+        return ConstraintTerms(inequalities=rows, cones=cones)
+
+    def violation(
+        self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None
+    ) -> float:
+        """``max_t κ(t) − κ_max`` over dense samples of every segment [1/m] (``inf`` at a stop)."""
+        if trajectory.dim < 2:
+            raise InvalidInputError(f"curvature needs dimension >= 2, got d = {trajectory.dim}")
+        return float(curvature_samples(trajectory, self.samples).max() - self.kappa_max)
