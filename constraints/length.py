@@ -63,7 +63,12 @@ class LengthBound(Constraint):
     even when others have room. It is infeasible when the targets cannot be reached with
     every edge within its share (e.g. a hard target far from the reference with ``L`` close to
     the reference's length), and always when ``L`` is below the distance between hard
-    targets. Budgets are tightened by a relative ``1e-6`` for solver tolerances.
+    targets. With soft targets and ``L`` above the reference's control-polygon length (by more
+    than the tightening) the problem is always feasible: ``ε = 0`` meets every budget. A
+    budget split along the unconstrained deformation instead of the reference was tried and
+    rejected: it loses that guarantee and was not more often feasible. The exact polygon
+    bound needs per-edge epigraph variables (an extension of the plugin contract). Budgets
+    are tightened by a relative ``1e-6`` for solver tolerances.
     """
 
     uses_targets: ClassVar[bool] = False
