@@ -473,7 +473,19 @@ class _DirectEngine:
         self.cone_dims = cone_dims
         self._solver: Any = None
         self._last_terms: list[int] = []
-        self._pv0 = None if self.has_costs else self.P_pattern.values(sp.triu(st.P0))
+        # OSQP/Clarabel take P's values in CSC order; the pattern keeps them row-major
+        pat = self.P_pattern
+        marks = sp.csc_matrix(
+            (np.arange(1.0, pat.nnz + 1.0), (pat.rows, pat.cols)), shape=pat.shape
+        )
+        self._P_indices, self._P_indptr = marks.indices, marks.indptr
+        self._P_order = marks.data.astype(np.intp) - 1
+        self._pv0 = None if self.has_costs else self._csc_values(pat.values(sp.triu(st.P0)))
+
+    def _csc_values(self, row_major: NDArray[np.float64] | None) -> NDArray[np.float64]:
+        if row_major is None:  # pragma: no cover - the P pattern covers every FᵀF
+            raise ConfigurationError("internal error: P pattern too small")
+        return row_major[self._P_order]
 
     def _data(
         self,
@@ -508,21 +520,22 @@ class _DirectEngine:
                 F = st.patterns[i][0].matrix(values[i][0])
                 q_tot -= 2.0 * (F.T @ vecs[i][0])
         if self.has_costs:
-            pv = self.P_pattern.values(sp.triu(st.total_P(values)))
-            if pv is None:  # pragma: no cover - the P pattern covers every FᵀF
-                raise ConfigurationError("internal error: P pattern too small")
+            pv = self._csc_values(self.P_pattern.values(sp.triu(st.total_P(values))))
         else:
             pv = self._pv0
         return pv, q_tot, self.Kdata, lo, hi
 
     def _setup(self, pv: NDArray, q: NDArray, kd: NDArray, lo: NDArray, hi: NDArray) -> None:
-        P = sp.csc_matrix(self.P_pattern.matrix(pv))
+        P = sp.csc_matrix((pv, self._P_indices, self._P_indptr), shape=self.P_pattern.shape)
         K = sp.csc_matrix((kd, self.K.indices, self.K.indptr), shape=self.K.shape)
         if self.solver == "osqp":
             import osqp
 
+            opts = {"verbose": False, **self.options}
+            if "polish" in opts:  # osqp >= 1.0 renamed it
+                opts.setdefault("polishing", opts.pop("polish"))
             s = osqp.OSQP()
-            s.setup(P=P, q=q, A=K, l=lo, u=hi, **{"verbose": False, **self.options})
+            s.setup(P=P, q=q, A=K, l=lo, u=hi, **opts)
         else:
             import clarabel
 
