@@ -1,0 +1,1163 @@
+"""The measurement loop of the solver comparison: :func:`run_comparison`.
+
+Three passes over a grid of problems (``family × k × seed``), methods and settings:
+
+1. **Problems** (parallel on the executor): generate every problem and its ground truth —
+   the closed form (``"kkt"``) for equality-only families, otherwise CLARABEL through
+   cvxpy at ``settings="high"``, the most accurate interior-point solution.
+2. **Accuracy** (parallel on the executor, sizes in increasing order): each
+   ``(problem, method, settings)`` is solved once, cold then warm, in a forked child process
+   with a time limit. Deviation from the ground truth, largest constraint violation, status
+   and iterations are recorded. A method that times out, or whose cold solve takes longer
+   than ``skip_above_s``, is skipped at the larger sizes of that family, with the reason.
+3. **Timing** (serial, in the calling process, nothing else running): every combination
+   that finished in pass 2 is solved ``repeats`` times; setup and solve times are recorded
+   for each repeat and summarised by the median. Timing runs never share the machine with
+   each other or with pass 2, so measurements do not disturb each other.
+
+What "cold" and "warm" mean depends on the method (see :data:`WARM_MEANING`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fnmatch
+import gc
+import importlib
+import os
+import pickle
+import platform
+import select
+import signal
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..backends import available_methods, conic_methods, settings_for, solver_class
+from ..backends.cvxpy_ import cvxpy_solvers
+from ..backends.qpsolvers_ import qpsolvers_solve
+from ..exceptions import (
+    BTDError,
+    InvalidInputError,
+    SolverFailedError,
+    UnknownMethodError,
+    UnsupportedConstraintError,
+)
+from ..kkt import KKTSystem
+from ..operator import DeformationOperator
+from ..qp import ConvexProgram, build_program
+from ..solve import FEASIBILITY_TOL, TOLERANCES, solve_program
+from .families import FAMILIES, ProblemSpec, family_available, make_problem, resolve_families
+
+__all__ = [
+    "DEFAULT_SIZES",
+    "QUICK_SIZES",
+    "SETTINGS",
+    "WARM_MEANING",
+    "Attempt",
+    "ComparisonResult",
+    "MethodSpec",
+    "comparison_methods",
+    "parse_method_spec",
+    "resolve_methods",
+    "run_comparison",
+    "run_isolated",
+]
+
+#: Sizes ``k`` of the default grid.
+DEFAULT_SIZES: tuple[int, ...] = (4, 16, 64, 256, 1024)
+#: Sizes of ``--quick``.
+QUICK_SIZES: tuple[int, ...] = (4, 8)
+#: The named solver settings (:func:`btd_qp.backends.settings_for`).
+SETTINGS: tuple[str, ...] = ("default", "high")
+#: Ground truth of the families with inequalities.
+REFERENCE_CONIC = "cvxpy:CLARABEL"
+
+#: What the warm start is, per kind of method.
+WARM_MEANING: dict[str, str] = {
+    "kkt": "re-solve with the KKT factorisation of the cold run (no new assembly or "
+    "factorisation); setup 0",
+    "operator": "second op.deform() with the already built operator; setup 0",
+    "cvxpy": "second prob.solve(warm_start=True) of the same cvxpy Problem: no "
+    "re-canonicalisation; solvers that accept a starting point (OSQP, SCS, PROXQP, …) start "
+    "from the cold solution, the others start from scratch",
+    "qpsolvers": "second solve of the same program with initvals = the cold solution "
+    "(used by the backends that accept one, ignored by the others); qpsolvers rebuilds "
+    "the solver's matrices, which is the warm setup time",
+    "compiled": "second CompiledDeformation.solve(): the DPP program is only re-parametrised",
+}
+
+
+# --------------------------------------------------------------------------- methods
+@dataclass(frozen=True)
+class MethodSpec:
+    """A method of the comparison, optionally with solver options.
+
+    Attributes
+    ----------
+    name : str
+        As written in the output, e.g. ``"cvxpy:OSQP"`` or ``"cvxpy:OSQP(max_iter=1)"``.
+    base : str
+        ``"kkt"``, ``"operator"``, ``"cvxpy:<SOLVER>"``, ``"qpsolvers:<solver>"`` or
+        ``"compiled:<SOLVER>"``.
+    options : dict
+        Solver options added on top of the settings preset.
+    """
+
+    name: str
+    base: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        """``"kkt"``, ``"operator"``, ``"cvxpy"``, ``"qpsolvers"`` or ``"compiled"``."""
+        return self.base.split(":", 1)[0]
+
+    @property
+    def solver(self) -> str:
+        """The solver after the colon (empty for the closed forms)."""
+        return self.base.split(":", 1)[1] if ":" in self.base else ""
+
+    @property
+    def solver_class(self) -> str:
+        """Tolerance class (:func:`btd_qp.backends.solver_class`)."""
+        if self.kind in ("kkt", "operator"):
+            return "closed-form"
+        if self.kind == "compiled":
+            engine, _, name = self.solver.partition(":")
+            return solver_class(f"qpsolvers:{name}" if engine == "direct" else f"cvxpy:{engine}")
+        return solver_class(self.base)
+
+
+def _compiled_available() -> tuple[bool, str]:
+    try:
+        module = importlib.import_module("btd_qp.compiled")
+    except ImportError as exc:
+        return False, f"btd_qp.compiled is not available ({exc})"
+    if not hasattr(module, "CompiledDeformation"):
+        return False, "btd_qp.compiled has no CompiledDeformation"
+    return True, ""
+
+
+#: Compiled (re-solve) variants in the default method set; ``'compiled:*'`` selects all.
+DEFAULT_COMPILED: tuple[str, ...] = (
+    "compiled:CLARABEL",
+    "compiled:OSQP",
+    "compiled:direct:clarabel",
+    "compiled:direct:osqp",
+)
+
+
+def comparison_methods(*, default_only: bool = False) -> list[str]:
+    """Every method the comparison can run here: closed form, operator, solvers, compiled.
+
+    Parameters
+    ----------
+    default_only : bool, keyword-only
+        Only the compiled variants of :data:`DEFAULT_COMPILED` (the default method set);
+        otherwise the compiled path with every cvxpy solver and both direct engines.
+    """
+    out = ["kkt", "operator", *available_methods()[1:]]
+    if _compiled_available()[0]:
+        compiled = [f"compiled:{s}" for s in cvxpy_solvers()]
+        compiled += ["compiled:direct:clarabel", "compiled:direct:osqp"]
+        if default_only:
+            compiled = [c for c in compiled if c in DEFAULT_COMPILED]
+        out += compiled
+    return out
+
+
+def _parse_options(text: str, method: str) -> dict[str, Any]:
+    import ast
+
+    try:
+        call = ast.parse(f"f({text})", mode="eval").body
+        if not isinstance(call, ast.Call) or call.args:
+            raise ValueError("positional arguments")
+        return {kw.arg: ast.literal_eval(kw.value) for kw in call.keywords if kw.arg}
+    except (SyntaxError, ValueError) as exc:
+        raise UnknownMethodError(
+            f"cannot read the options of {method!r}: write them as name(key=value, ...), "
+            f"e.g. 'cvxpy:OSQP(max_iter=1)' ({exc})"
+        ) from exc
+
+
+def parse_method_spec(text: str) -> MethodSpec:
+    """``"cvxpy:OSQP"`` or ``"cvxpy:OSQP(max_iter=1, eps_abs=1e-3)"`` → :class:`MethodSpec`.
+
+    Raises
+    ------
+    UnknownMethodError
+        The base method is not available here (the message lists the valid ones), or the
+        options cannot be read.
+    """
+    text = text.strip()
+    options: dict[str, Any] = {}
+    base = text
+    if text.endswith(")") and "(" in text:
+        base, _, rest = text.partition("(")
+        options = _parse_options(rest[:-1], text)
+    valid = comparison_methods()
+    lowered = {m.lower(): m for m in valid}
+    if base.lower() not in lowered:
+        raise UnknownMethodError(
+            f"unknown or unavailable method {base!r}; valid methods here: {', '.join(valid)}"
+        )
+    return MethodSpec(text if options else lowered[base.lower()], lowered[base.lower()], options)
+
+
+def _split_top_level(text: str) -> list[str]:
+    """Split on commas that are not inside parentheses."""
+    parts, depth, cur = [], 0, []
+    for ch in text:
+        if ch == "(":
+            depth += 1
+        elif ch == ")":
+            depth -= 1
+        if ch == "," and depth == 0:
+            parts.append("".join(cur))
+            cur = []
+        else:
+            cur.append(ch)
+    parts.append("".join(cur))
+    return [p.strip() for p in parts if p.strip()]
+
+
+def resolve_methods(patterns: Sequence[str] | str | None) -> list[MethodSpec]:
+    """Methods matching names or glob patterns (``'cvxpy:*'``, ``'*osqp*'``), in order.
+
+    Parameters
+    ----------
+    patterns : sequence of str or comma-separated str, optional
+        ``None`` or ``"all"``: every method of :func:`comparison_methods`. A name may carry
+        options: ``"cvxpy:OSQP(max_iter=1)"`` (a variant, compared under that name).
+
+    Raises
+    ------
+    UnknownMethodError
+        A name or pattern that matches no available method; the message lists the valid
+        ones.
+    """
+    valid = comparison_methods()
+    if patterns is None or patterns in ("all", ["all"]):
+        return [MethodSpec(m, m) for m in comparison_methods(default_only=True)]
+    items = _split_top_level(patterns) if isinstance(patterns, str) else list(patterns)
+    out: list[MethodSpec] = []
+    seen: set[str] = set()
+    for item in items:
+        if item == "all":
+            matched = [MethodSpec(m, m) for m in comparison_methods(default_only=True)]
+        elif any(c in item for c in "*?[") and not item.endswith(")"):
+            names = [m for m in valid if fnmatch.fnmatch(m.lower(), item.lower())]
+            if not names:
+                raise UnknownMethodError(
+                    f"method pattern {item!r} matches nothing; valid methods here: "
+                    f"{', '.join(valid)}"
+                )
+            matched = [MethodSpec(m, m) for m in names]
+        else:
+            matched = [parse_method_spec(item)]
+        for spec in matched:
+            if spec.name not in seen:
+                seen.add(spec.name)
+                out.append(spec)
+    if not out:
+        raise UnknownMethodError(f"no method given; valid methods here: {', '.join(valid)}")
+    return out
+
+
+# --------------------------------------------------------------------------- runners
+@dataclass
+class Attempt:
+    """One solve of one method on one problem.
+
+    Attributes
+    ----------
+    start : {"cold", "warm"}
+    setup_time_s : float
+        Seconds from the problem data to a solver ready to run (assembly included).
+    solve_time_s : float
+        Seconds of the solve call.
+    assembly_time_s : float
+        Part of the setup spent assembling the BTD program (common to all QP methods).
+    solver_time_s : float or None
+        The solver's own report of its solve time, where it gives one.
+    iterations : int or None
+    status : str
+        The solver's own status.
+    converged : bool
+        The solver claims a solution and returned a point.
+    x : ndarray, shape (n_vars,) or None
+        ``ε.ravel()`` [m].
+    """
+
+    start: str
+    setup_time_s: float
+    solve_time_s: float
+    assembly_time_s: float = 0.0
+    solver_time_s: float | None = None
+    iterations: int | None = None
+    status: str = ""
+    converged: bool = False
+    x: NDArray[np.float64] | None = None
+
+
+class NotApplicableError(BTDError):
+    """The method cannot take this problem (e.g. the closed form with inequalities)."""
+
+
+def _assemble(spec: ProblemSpec) -> tuple[ConvexProgram, float]:
+    t0 = time.perf_counter()
+    cons = spec.constraints()
+    program = build_program(spec.problem(cons), cons)
+    return program, time.perf_counter() - t0
+
+
+def _run_kkt(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    if spec.plugins:
+        raise NotApplicableError("the closed form takes equality-constrained BTD only")
+    # the closed form needs no QP assembly: layout + problem, factorise D, solve (eqs. 9-12)
+    t0 = time.perf_counter()
+    problem = spec.problem([])
+    system = KKTSystem(problem.layout)
+    t1 = time.perf_counter()
+    cold, _ = system.solve(problem)
+    t2 = time.perf_counter()
+    warm, _ = system.solve(problem)
+    t3 = time.perf_counter()
+    return [
+        Attempt("cold", t1 - t0, t2 - t1, 0.0, None, None, "optimal", True, cold.ravel()),
+        Attempt("warm", 0.0, t3 - t2, 0.0, None, None, "optimal", True, warm.ravel()),
+    ]
+
+
+def _run_operator(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    if spec.plugins:
+        raise NotApplicableError("the precomputed operator takes equality-constrained BTD only")
+    traj = spec.trajectory()
+    ref = np.asarray(traj.control_points)
+    t0 = time.perf_counter()
+    op = DeformationOperator(
+        spec.breakpoints, spec.target_times, spec.degree, **spec.layout_options()
+    )
+    t1 = time.perf_counter()
+    cold = op.deform(traj, spec.targets)
+    t2 = time.perf_counter()
+    warm = op.deform(traj, spec.targets)
+    t3 = time.perf_counter()
+    return [
+        Attempt(
+            "cold",
+            t1 - t0,
+            t2 - t1,
+            0.0,
+            None,
+            None,
+            "optimal",
+            True,
+            (np.asarray(cold.control_points) - ref).ravel(),
+        ),
+        Attempt(
+            "warm",
+            0.0,
+            t3 - t2,
+            0.0,
+            None,
+            None,
+            "optimal",
+            True,
+            (np.asarray(warm.control_points) - ref).ravel(),
+        ),
+    ]
+
+
+def _cvxpy_model(program: ConvexProgram) -> tuple[Any, Any]:
+    """The cvxpy model of ``program`` — the same one ``btd_qp.backends.cvxpy_`` builds —
+    kept so that it can be re-solved warm."""
+    import cvxpy as cp
+
+    x = cp.Variable(program.n_vars)
+    objective = 0.5 * cp.quad_form(x, cp.psd_wrap(program.P)) + program.q @ x
+    cons: list[Any] = [program.A @ x == program.b]
+    if program.G.shape[0]:
+        cons.append(program.G @ x <= program.h)
+    for cone in program.cones:
+        lhs = cp.reshape(cone.F @ x + cone.g, (cone.count, cone.dim), order="C")
+        cons.append(cp.SOC(cone.c @ x + cone.e, lhs, axis=1))
+    return cp.Problem(cp.Minimize(objective), cons), x
+
+
+def _run_cvxpy(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    import cvxpy as cp
+
+    solver = method.solver.upper()
+    family = FAMILIES[spec.family]
+    if family.conic and f"cvxpy:{solver}" not in conic_methods():
+        raise NotApplicableError(f"cvxpy:{solver} is a QP solver; this family has cones")
+    opts = {**settings_for(method.base, settings), **method.options}
+    t0 = time.perf_counter()
+    program, assembly = _assemble(spec)
+    prob, x = _cvxpy_model(program)
+    prob.get_problem_data(solver)  # canonicalisation, cached by the Problem for the solves
+    t1 = time.perf_counter()
+    out: list[Attempt] = []
+    for start, setup, warm in (("cold", t1 - t0, False), ("warm", 0.0, True)):
+        ts = time.perf_counter()
+        try:
+            prob.solve(solver=solver, warm_start=warm, **opts)
+            status = str(prob.status)
+        except cp.error.SolverError as exc:
+            status = f"solver error: {exc}"
+        te = time.perf_counter()
+        stats = prob.solver_stats
+        ok = status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x.value is not None
+        out.append(
+            Attempt(
+                start,
+                setup,
+                te - ts,
+                assembly if start == "cold" else 0.0,
+                getattr(stats, "solve_time", None) if stats is not None else None,
+                getattr(stats, "num_iters", None) if stats is not None else None,
+                status,
+                ok,
+                None if x.value is None else np.asarray(x.value, dtype=np.float64).ravel(),
+            )
+        )
+    return out
+
+
+def _run_qpsolvers(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    if FAMILIES[spec.family].conic:
+        raise NotApplicableError(f"{method.base} is a QP solver; this family has cones")
+    opts = {**settings_for(method.base, settings), **method.options}
+    program, assembly = _assemble(spec)
+    cold = qpsolvers_solve(program, method.solver, **opts)
+    warm = qpsolvers_solve(program, method.solver, initvals=cold.x, **opts)
+    return [
+        Attempt(
+            "cold",
+            assembly + cold.setup_time,
+            cold.solve_time,
+            assembly,
+            None,
+            cold.iterations,
+            cold.status,
+            cold.success,
+            cold.x,
+        ),
+        Attempt(
+            "warm",
+            warm.setup_time,
+            warm.solve_time,
+            0.0,
+            None,
+            warm.iterations,
+            warm.status,
+            warm.success,
+            warm.x,
+        ),
+    ]
+
+
+def _run_compiled(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    from ..compiled import CompiledDeformation
+
+    traj = spec.trajectory()
+    t0 = time.perf_counter()
+    comp = CompiledDeformation(
+        traj,
+        spec.target_times,
+        spec.constraints(),
+        method.solver,
+        settings=settings,
+        solver_options=dict(method.options) or None,
+        **spec.layout_options(),
+    )
+    t1 = time.perf_counter()
+    out: list[Attempt] = []
+    for start, setup, warm in (("cold", t1 - t0, False), ("warm", 0.0, True)):
+        ts = time.perf_counter()
+        try:
+            res = comp.solve(traj, spec.targets, warm_start=warm, diagnose=False)
+        except SolverFailedError as exc:  # the compiled path checks its answers itself
+            te = time.perf_counter()
+            out.append(
+                Attempt(
+                    start,
+                    setup,
+                    te - ts,
+                    0.0,
+                    None,
+                    None,
+                    exc.status or type(exc).__name__,
+                    False,
+                    None,
+                )
+            )
+            continue
+        te = time.perf_counter()
+        x = np.asarray(res.displacements, dtype=np.float64).ravel()
+        out.append(
+            Attempt(start, setup, te - ts, 0.0, None, res.iterations, str(res.status), True, x)
+        )
+    return out
+
+
+#: Runner of each kind of method: ``(spec, method, settings) -> [cold, warm]``.
+RUNNERS: dict[str, Callable[[ProblemSpec, MethodSpec, str], list[Attempt]]] = {
+    "kkt": _run_kkt,
+    "operator": _run_operator,
+    "cvxpy": _run_cvxpy,
+    "qpsolvers": _run_qpsolvers,
+    "compiled": _run_compiled,
+}
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence file descriptor 1 (solvers that print banners from C, e.g. HiGHS)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured)
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _run(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    with warnings.catch_warnings(), _quiet_stdout():
+        warnings.simplefilter("ignore")
+        return RUNNERS[method.kind](spec, method, settings)
+
+
+# --------------------------------------------------------------------------- isolation
+def run_isolated(
+    fn: Callable[..., Any], args: tuple[Any, ...], timeout_s: float | None
+) -> tuple[str, Any]:
+    """Run ``fn(*args)`` in a forked child process with a time limit.
+
+    Parameters
+    ----------
+    fn : callable
+        Its return value must pickle.
+    args : tuple
+    timeout_s : float or None
+        Seconds before the child is killed. ``None``, or a platform without ``os.fork``,
+        runs ``fn`` in this process without a limit.
+
+    Returns
+    -------
+    kind : {"ok", "error", "timeout", "crashed"}
+    value : Any
+        The return value (``"ok"``), the error message (``"error"``), or a description.
+    """
+    if timeout_s is None or not hasattr(os, "fork"):
+        try:
+            return "ok", fn(*args)
+        except Exception as exc:
+            return "error", f"{type(exc).__name__}: {exc}"
+    read_fd, write_fd = os.pipe()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # child: never return into the caller's stack
+        os.close(read_fd)
+        try:
+            try:
+                payload = pickle.dumps(("ok", fn(*args)))
+            except BaseException as exc:
+                payload = pickle.dumps(("error", f"{type(exc).__name__}: {exc}"))
+            with os.fdopen(write_fd, "wb") as fh:
+                fh.write(payload)
+        finally:
+            os._exit(0)
+    os.close(write_fd)
+    chunks: list[bytes] = []
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                return "timeout", f"timed out after {timeout_s:g} s"
+            ready, _, _ = select.select([read_fd], [], [], left)
+            if ready:
+                data = os.read(read_fd, 1 << 20)
+                if not data:
+                    break
+                chunks.append(data)
+    finally:
+        os.close(read_fd)
+    _, code = os.waitpid(pid, 0)
+    if not chunks:
+        sig = os.WTERMSIG(code) if os.WIFSIGNALED(code) else None
+        return "crashed", f"the solver process died ({'signal ' + str(sig) if sig else code})"
+    return pickle.loads(b"".join(chunks))
+
+
+# --------------------------------------------------------------------------- evaluation
+def _scale(program: ConvexProgram) -> float:
+    return max(
+        1.0,
+        float(np.abs(program.b).max(initial=0.0)),
+        float(np.abs(program.h).max(initial=0.0)),
+    )
+
+
+def _evaluate(
+    attempt: Attempt,
+    method: MethodSpec,
+    program: ConvexProgram,
+    reference: NDArray[np.float64],
+) -> dict[str, Any]:
+    """Accuracy fields of one attempt (everything but the times)."""
+    klass = method.solver_class
+    tol = TOLERANCES[klass]
+    feas_tol = FEASIBILITY_TOL[klass]
+    rec: dict[str, Any] = {
+        "status": attempt.status,
+        "converged": attempt.converged,
+        "iterations": attempt.iterations,
+        "deviation_m": np.nan,
+        "deviation_rel": np.nan,
+        "max_violation_rel": np.nan,
+        "tolerance_rel": tol,
+        "feasibility_tol_rel": feas_tol,
+        "within_tolerance": False,
+        "feasible": False,
+    }
+    x = attempt.x
+    if x is None or x.shape != reference.shape:
+        # the compiled path rejects a point that violates the constraints itself
+        rec["outcome"] = "rejected" if attempt.status == "constraint violation" else "failed"
+        return rec
+    finite = bool(np.isfinite(x).all())
+    dev = float(np.abs(x - reference).max()) if finite else np.inf
+    viol = program.max_violation(x) / _scale(program) if finite else np.inf
+    rec.update(
+        deviation_m=dev,
+        deviation_rel=dev / max(1.0, float(np.abs(reference).max())),
+        max_violation_rel=viol,
+    )
+    rec["within_tolerance"] = bool(rec["deviation_rel"] <= tol)
+    rec["feasible"] = bool(viol <= feas_tol)
+    if not attempt.converged:
+        rec["outcome"] = "failed"
+    elif not rec["feasible"]:
+        rec["outcome"] = "rejected"
+    elif not rec["within_tolerance"]:
+        rec["outcome"] = "inaccurate"
+    else:
+        rec["outcome"] = "ok"
+    return rec
+
+
+def _check(
+    spec: ProblemSpec, method: MethodSpec, settings: str, reference: NDArray[np.float64]
+) -> list[dict[str, Any]]:
+    """Solve cold and warm once and evaluate (runs in the child process)."""
+    try:
+        attempts = _run(spec, method, settings)
+    except (NotApplicableError, UnsupportedConstraintError) as exc:
+        return [{"outcome": "not applicable", "status": f"not applicable: {exc}"}]
+    except Exception as exc:  # a crashing solver is a recorded failure, not a crashed sweep
+        return [{"outcome": "error", "status": f"error: {type(exc).__name__}: {exc}"}]
+    program, _ = _assemble(spec)
+    out = []
+    for a in attempts:
+        rec = _evaluate(a, method, program, reference)
+        rec.update(
+            start=a.start, screen_setup_time_s=a.setup_time_s, screen_solve_time_s=a.solve_time_s
+        )
+        out.append(rec)
+    return out
+
+
+@dataclass(frozen=True)
+class _CheckItem:
+    spec: ProblemSpec
+    method: MethodSpec
+    settings: str
+    reference: NDArray[np.float64]
+    timeout_s: float | None
+
+
+def _check_task(item: _CheckItem) -> list[dict[str, Any]]:
+    """Executor task of the accuracy pass (module level, so that it pickles)."""
+    kind, value = run_isolated(
+        _check, (item.spec, item.method, item.settings, item.reference), item.timeout_s
+    )
+    if kind == "ok":
+        return value
+    outcome = "timeout" if kind == "timeout" else "error"
+    return [{"outcome": outcome, "status": f"{kind}: {value}"}]
+
+
+@dataclass(frozen=True)
+class _ProblemItem:
+    family: str
+    k: int
+    seed: int
+
+
+def _problem_task(item: _ProblemItem) -> dict[str, Any]:
+    """Executor task of pass 1: the problem, its ground truth and its description."""
+    try:
+        spec = make_problem(item.family, item.k, item.seed)
+    except BTDError as exc:
+        return {"item": item, "error": f"{type(exc).__name__}: {exc}"}
+    program, _ = _assemble(spec)
+    ref_method = "kkt" if FAMILIES[item.family].equality_only else REFERENCE_CONIC
+    try:
+        res = solve_program(
+            program, ref_method, settings="high", constraints=spec.constraints(), diagnose=False
+        )
+    except BTDError as exc:
+        return {"item": item, "spec": spec, "error": f"ground truth failed: {exc}"}
+    x = np.asarray(res.displacements, dtype=np.float64).ravel()
+    active = 0
+    if program.G.shape[0]:
+        slack = program.h - program.G @ x
+        active = int(np.sum(slack <= 1e-6 * _scale(program)))
+    for cone in program.cones:
+        lhs = np.linalg.norm((cone.F @ x + cone.g).reshape(cone.count, cone.dim), axis=1)
+        active += int(np.sum((cone.c @ x + cone.e) - lhs <= 1e-6 * _scale(program)))
+    return {
+        "item": item,
+        "spec": spec,
+        "reference": x,
+        "reference_method": ref_method + ("" if ref_method == "kkt" else " (settings=high)"),
+        "n_vars": program.n_vars,
+        "n_eq": int(program.A.shape[0]),
+        "n_ineq": int(program.G.shape[0]),
+        "n_cones": int(sum(c.count for c in program.cones)),
+        "active_constraints": active,
+        "error": None,
+    }
+
+
+def _time_combo(
+    spec: ProblemSpec, method: MethodSpec, settings: str, repeats: int, slow_s: float
+) -> tuple[list[list[Attempt]], str]:
+    """Timing pass of one combination, in this process; returns the attempts per repeat."""
+    out: list[list[Attempt]] = []
+    note = ""
+    for r in range(repeats):
+        gc.collect()
+        gc.disable()
+        try:
+            attempts = _run(spec, method, settings)
+        except Exception as exc:
+            return out, f"timing run {r} raised {type(exc).__name__}: {exc}"
+        finally:
+            gc.enable()
+        for a in attempts:
+            a.x = None
+        out.append(attempts)
+        slowest = max(a.setup_time_s + a.solve_time_s for a in attempts)
+        if slowest > slow_s and r + 1 < repeats:
+            note = f"repeats reduced to {r + 1}: a solve took {slowest:.2g} s (> {slow_s:g} s)"
+            break
+    return out, note
+
+
+# --------------------------------------------------------------------------- the sweep
+@dataclass
+class ComparisonResult:
+    """Everything a comparison measured.
+
+    Attributes
+    ----------
+    rows : list of dict
+        Every measurement: one row per problem, method, settings, start (cold/warm) and
+        timing repeat (see :data:`btd_qp.compare.report.COLUMNS`).
+    problems : list of dict
+        One per problem: family, k, seed, sizes, ground truth method, bounds chosen.
+    notes : list of str
+        Families skipped, problems that could not be generated, other remarks.
+    config : dict
+        The grid and options of the run.
+    machine : dict
+        Where it ran.
+    elapsed_s : float
+        Wall-clock duration of the run [s].
+    """
+
+    rows: list[dict[str, Any]]
+    problems: list[dict[str, Any]]
+    notes: list[str]
+    config: dict[str, Any]
+    machine: dict[str, Any]
+    elapsed_s: float = 0.0
+
+    def summary(self) -> list[dict[str, Any]]:
+        """Medians over the repeats (see :func:`btd_qp.compare.report.summarise`)."""
+        from .report import summarise
+
+        return summarise(self.rows)
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU, cores, Python and solver versions of this machine."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    versions: dict[str, str] = {}
+    for pkg in (
+        "numpy",
+        "scipy",
+        "cvxpy",
+        "qpsolvers",
+        "clarabel",
+        "osqp",
+        "scs",
+        "ecos",
+        "piqp",
+        "proxsuite",
+        "daqp",
+        "quadprog",
+        "highspy",
+    ):
+        try:
+            from importlib.metadata import version
+
+            versions[pkg] = version(pkg)
+        except Exception:
+            continue
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "versions": versions,
+    }
+
+
+def _as_executor(executor: Any, workers: int | None, scheduler: Any) -> tuple[Any, bool]:
+    from ..sim.executors import Executor, make_executor
+
+    if isinstance(executor, Executor):
+        return executor, False
+    return make_executor(executor, workers=workers, scheduler=scheduler), True
+
+
+def _sizes(sizes: Iterable[int] | None) -> list[int]:
+    if sizes is None:
+        return list(DEFAULT_SIZES)
+    out = sorted({int(k) for k in sizes})
+    if not out or out[0] < 4:
+        raise InvalidInputError(f"sizes must be integers >= 4, got {list(sizes)!r}")
+    return out
+
+
+def run_comparison(
+    families: Sequence[str] | str | None = None,
+    sizes: Iterable[int] | None = None,
+    methods: Sequence[str] | str | None = None,
+    settings: Sequence[str] | str = SETTINGS,
+    *,
+    repeats: int = 3,
+    seeds: Sequence[int] = (0,),
+    executor: Any = None,
+    workers: int | None = None,
+    scheduler: Any = None,
+    timeout_s: float | None = 30.0,
+    skip_above_s: float = 1.0,
+    progress: bool = True,
+) -> ComparisonResult:
+    """Compare methods on a grid of BTD problems (the library call behind ``btd-qp compare``).
+
+    Parameters
+    ----------
+    families : sequence of str, optional
+        Problem families (:data:`~btd_qp.compare.families.FAMILIES`); default all. A family
+        whose plugins are missing is skipped with a note.
+    sizes : iterable of int, optional
+        Numbers of segments ``k``; default :data:`DEFAULT_SIZES`.
+    methods : sequence of str, optional
+        Names or glob patterns (``"cvxpy:*"``); default every available method. Options in
+        parentheses make a variant: ``"cvxpy:OSQP(max_iter=1)"``.
+    settings : sequence of {"default", "high"}
+        Named solver settings (:func:`btd_qp.backends.settings_for`).
+    repeats : int
+        Timing repeats per combination (medians are reported); ``0`` skips the timing pass.
+    seeds : sequence of int
+        One problem per seed for every family and size.
+    executor : {"process", "dask", "serial"} or Executor, optional
+        Where the problem and accuracy passes run (default: local process pool, or Dask when
+        ``scheduler`` is given). The timing pass always runs serially in this process.
+    workers : int, optional
+        Processes of the local pool.
+    scheduler : str, optional
+        Dask scheduler address.
+    timeout_s : float or None
+        Time limit of one method on one problem (cold + warm solve) in the accuracy pass
+        [s]; the solve runs in a forked child that is killed at the limit. ``None``: no limit
+        (and no child process).
+    skip_above_s : float
+        A method whose cold solve (setup + solve) took longer than this on a family at some
+        size is skipped at the larger sizes of that family, with the reason recorded [s].
+        Timing repeats of solves slower than this are reduced to one.
+    progress : bool
+        Show tqdm progress bars on stderr.
+
+    Returns
+    -------
+    ComparisonResult
+
+    Raises
+    ------
+    InvalidInputError
+        Unknown family, bad sizes or repeats.
+    UnknownMethodError
+        Unknown method or settings name (the message lists the valid ones).
+    ConfigurationError
+        Bad executor options.
+    """
+    from tqdm import tqdm
+
+    started = time.perf_counter()
+    fams = resolve_families(families)
+    ks = _sizes(sizes)
+    specs = resolve_methods(methods)
+    sets = [s.strip() for s in settings.split(",")] if isinstance(settings, str) else list(settings)
+    for s in sets:
+        if s not in SETTINGS:
+            raise UnknownMethodError(
+                f"unknown settings {s!r}; valid settings: {', '.join(SETTINGS)}"
+            )
+    if not isinstance(repeats, int) or repeats < 0:
+        raise InvalidInputError(f"repeats must be an integer >= 0, got {repeats!r}")
+    if timeout_s is not None and timeout_s <= 0:
+        raise InvalidInputError(f"timeout_s must be > 0 or None, got {timeout_s!r}")
+    notes: list[str] = []
+    usable = []
+    for f in fams:
+        ok, reason = family_available(f)
+        if ok:
+            usable.append(f)
+        else:
+            notes.append(reason)
+    compiled_ok, reason = _compiled_available()
+    if not compiled_ok:
+        notes.append(f"compiled (DPP) re-solve path not compared: {reason}")
+
+    ex, owned = _as_executor(executor, workers, scheduler)
+    config = {
+        "families": fams,
+        "sizes": ks,
+        "methods": [m.name for m in specs],
+        "settings": sets,
+        "repeats": repeats,
+        "seeds": list(seeds),
+        "timeout_s": timeout_s,
+        "skip_above_s": skip_above_s,
+        "executor": ex.describe(),
+        "warm_meaning": WARM_MEANING,
+        "reference": {
+            f: ("kkt" if FAMILIES[f].equality_only else f"{REFERENCE_CONIC} (settings=high)")
+            for f in fams
+        },
+    }
+    try:
+        # ---- pass 1: problems and ground truths
+        items = [_ProblemItem(f, k, s) for f in usable for k in ks for s in seeds]
+        bar = tqdm(total=len(items), desc="problems", file=sys.stderr, disable=not progress)
+        probs = ex.map(_problem_task, items, progress=lambda: bar.update(1))
+        bar.close()
+        problems: list[dict[str, Any]] = []
+        for p in probs:
+            it = p["item"]
+            if p["error"]:
+                notes.append(f"{it.family}/k={it.k}/seed={it.seed}: {p['error']}")
+                continue
+            problems.append(p)
+
+        # ---- pass 2: accuracy, parallel, sizes in increasing order
+        checks: dict[tuple, list[dict[str, Any]]] = {}
+        skip: dict[tuple, str] = {}
+        total = len(problems) * len(specs) * len(sets)
+        bar = tqdm(total=total, desc="accuracy (parallel)", file=sys.stderr, disable=not progress)
+        for k in ks:
+            wave: list[tuple[tuple, _CheckItem]] = []
+            for p in (q for q in problems if q["item"].k == k):
+                spec = p["spec"]
+                for m in specs:
+                    for s in sets:
+                        key = (spec.family, k, spec.seed, m.name, s)
+                        why = skip.get((spec.family, m.name, s))
+                        if why:
+                            checks[key] = [{"outcome": "skipped", "status": f"skipped: {why}"}]
+                            bar.update(1)
+                            continue
+                        wave.append((key, _CheckItem(spec, m, s, p["reference"], timeout_s)))
+            results = ex.map(_check_task, [w[1] for w in wave], progress=lambda: bar.update(1))
+            for (key, _), res in zip(wave, results, strict=True):
+                checks[key] = res
+                fam, _, _, name, s = key
+                cold = next((r for r in res if r.get("start") == "cold"), res[0])
+                if cold["outcome"] == "timeout":
+                    skip[(fam, name, s)] = f"timed out at k={k} (limit {timeout_s:g} s)"
+                elif "screen_solve_time_s" in cold:
+                    took = cold["screen_setup_time_s"] + cold["screen_solve_time_s"]
+                    if took > skip_above_s:
+                        skip[(fam, name, s)] = (
+                            f"took {took:.2g} s at k={k} (> {skip_above_s:g} s limit)"
+                        )
+        bar.close()
+    finally:
+        if owned:
+            ex.close()
+
+    # ---- pass 3: timing, serial, in this process
+    timed = [
+        (key, p, m)
+        for p in problems
+        for m in specs
+        for s in sets
+        if (key := (p["spec"].family, p["item"].k, p["spec"].seed, m.name, s)) in checks
+        and checks[key][0]["outcome"] in ("ok", "inaccurate", "rejected", "failed")
+    ]
+    timings: dict[tuple, tuple[list[list[Attempt]], str]] = {}
+    if repeats:
+        bar = tqdm(total=len(timed), desc="timing (serial)", file=sys.stderr, disable=not progress)
+        warmed: set[tuple] = set()
+        for key, p, m in timed:
+            if (key[0], m.name, key[4]) not in warmed:
+                # one untimed run per family, method and settings: imports, first-call caches
+                warmed.add((key[0], m.name, key[4]))
+                with contextlib.suppress(Exception):
+                    _run(p["spec"], m, key[4])
+            timings[key] = _time_combo(p["spec"], m, key[4], repeats, skip_above_s)
+            bar.update(1)
+        bar.close()
+
+    rows = _assemble_rows(problems, specs, sets, checks, timings)
+    problem_rows = [
+        {
+            "family": p["spec"].family,
+            "k": p["spec"].k,
+            "seed": p["spec"].seed,
+            "degree": p["spec"].degree,
+            "n_targets": p["spec"].m,
+            "n_vars": p["n_vars"],
+            "n_eq": p["n_eq"],
+            "n_ineq": p["n_ineq"],
+            "n_cones": p["n_cones"],
+            "active_constraints": p["active_constraints"],
+            "reference_method": p["reference_method"],
+            "bounds": p["spec"].info,
+        }
+        for p in problems
+    ]
+    return ComparisonResult(
+        rows=rows,
+        problems=problem_rows,
+        notes=notes,
+        config=config,
+        machine=machine_info(),
+        elapsed_s=time.perf_counter() - started,
+    )
+
+
+def _assemble_rows(
+    problems: list[dict[str, Any]],
+    specs: list[MethodSpec],
+    sets: list[str],
+    checks: dict[tuple, list[dict[str, Any]]],
+    timings: dict[tuple, tuple[list[list[Attempt]], str]],
+) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for p in problems:
+        spec: ProblemSpec = p["spec"]
+        base = {
+            "family": spec.family,
+            "k": spec.k,
+            "seed": spec.seed,
+            "degree": spec.degree,
+            "n_targets": spec.m,
+            "n_vars": p["n_vars"],
+            "n_eq": p["n_eq"],
+            "n_ineq": p["n_ineq"],
+            "n_cones": p["n_cones"],
+            "reference_method": p["reference_method"],
+        }
+        for m in specs:
+            for s in sets:
+                key = (spec.family, spec.k, spec.seed, m.name, s)
+                if key not in checks:
+                    continue
+                head = {
+                    **base,
+                    "method": m.name,
+                    "method_kind": m.kind,
+                    "solver_class": m.solver_class,
+                    "settings": s,
+                }
+                attempts, note = timings.get(key, ([], ""))
+                records = checks[key]
+                if "start" not in records[0]:  # one record for both starts (n/a, error, ...)
+                    records = [{**records[0], "start": st} for st in ("cold", "warm")]
+                for check in records:
+                    start = check["start"]
+                    acc = {c: check.get(c) for c in _ACCURACY_FIELDS}
+                    acc["success"] = check["outcome"] in ("ok", "inaccurate")
+                    if not attempts:
+                        rows.append({**head, "start": start, "repeat": None, **acc, "note": note})
+                        continue
+                    for r, rep in enumerate(attempts):
+                        a = next(x for x in rep if x.start == start)
+                        rows.append(
+                            {
+                                **head,
+                                "start": start,
+                                "repeat": r,
+                                "setup_time_s": a.setup_time_s,
+                                "solve_time_s": a.solve_time_s,
+                                "total_time_s": a.setup_time_s + a.solve_time_s,
+                                "assembly_time_s": a.assembly_time_s,
+                                "solver_time_s": a.solver_time_s,
+                                **acc,
+                                "note": note,
+                            }
+                        )
+    return rows
+
+
+_ACCURACY_FIELDS = (
+    "outcome",
+    "status",
+    "converged",
+    "iterations",
+    "deviation_m",
+    "deviation_rel",
+    "tolerance_rel",
+    "within_tolerance",
+    "max_violation_rel",
+    "feasibility_tol_rel",
+    "feasible",
+)
