@@ -12,8 +12,11 @@ Conventions
 
   - curvature at an interior vertex = turning angle / mean length of the two adjacent
     segments [1/m] (exact ``1/R`` in the limit for a circle of radius ``R``); vertices where
-    either adjacent speed is below ``min_speed`` are skipped, because the heading of a robot
-    at rest is meaningless and its curvature unbounded;
+    either adjacent speed is below ``min_speed`` (default 0.5 m/s, a third of the cruise
+    speed) are skipped: the heading of a robot at rest is meaningless and its curvature
+    unbounded, and without the threshold the maximum is always the stop-and-turn at a goal
+    (measured: 20–67 1/m at 0.1–0.3 m/s), the same for every planner, not the avoidance
+    manoeuvres the comparison is about;
   - jerk = third finite difference of position / ``dt³`` [m/s³]; RMS over the run.
 """
 
@@ -139,7 +142,7 @@ def path_length(points: ArrayLike) -> float:
     return float(np.hypot(d[:, 0], d[:, 1]).sum())
 
 
-def max_curvature(points: ArrayLike, dt: float, min_speed: float = 0.1) -> float:
+def max_curvature(points: ArrayLike, dt: float, min_speed: float = 0.5) -> float:
     """Maximum discrete curvature of a path sampled every ``dt`` seconds.
 
     Parameters
@@ -283,7 +286,7 @@ class RunMetrics:
 
 
 def compute_metrics(
-    run: SimulationRun, *, run_index: int = 0, min_speed: float = 0.1
+    run: SimulationRun, *, run_index: int = 0, min_speed: float = 0.5
 ) -> RunMetrics:
     """Compute the :class:`RunMetrics` of a finished simulation.
 

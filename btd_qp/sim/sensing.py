@@ -18,7 +18,22 @@ Measurement model
   periods, at phase ``i mod obstacle_every`` when ``stagger`` is set (a rotating sensor sees
   the objects at different instants).
 * Each scheduled measurement is lost with probability ``dropout``.
-* Every object is measured at ``t = 0`` (no dropout) to initialise its filter.
+* Every object is measured at ``t = 0`` (no dropout) to initialise its filter. The robot
+  starts at rest and knows it; the obstacles' velocities start from a prior of standard
+  deviation ``initial_velocity_std`` around the truth, as if they had been tracked for a
+  while before the robot sets off (a cold start with an unknown velocity would make the
+  first plans react to obstacles whose predicted uncertainty covers the whole room).
+
+Rebounds
+--------
+An obstacle's velocity jumps at a wall, which a constant-velocity filter tuned for straight
+motion follows only slowly (its process noise is small so that the predicted uncertainty
+over a 14 s horizon stays useful). Each obstacle filter therefore runs a standard manoeuvre
+detector (Bar-Shalom, Li & Kirubarajan 2001, §11.2): when the normalised innovation squared
+``yᵀ S⁻¹ y`` of a measurement exceeds ``maneuver_threshold`` (default: the 0.99 quantile of
+χ²₂), the velocity variance is raised by ``maneuver_velocity_std²`` before the update, so the
+next measurements re-estimate the velocity quickly. The filter itself is the unchanged
+:class:`btd_qp.pfp.MultiRateKalmanFilter`; only its covariance is inflated.
 
 The random numbers are drawn in a fixed-size block every period whatever the schedule, so the
 noise sequence depends only on the seed, never on the planner: two planners run on the same
@@ -33,8 +48,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import ConfigurationError
-from ..pfp.kalman import MultiRateKalmanFilter
-from ..pfp.model import particle_model, white_noise_acceleration
+from ..pfp import MultiRateKalmanFilter, particle_model, white_noise_acceleration
 
 __all__ = ["Measurements", "SensorConfig", "SensorSuite", "StateEstimator"]
 
@@ -61,11 +75,18 @@ class SensorConfig:
         Measure obstacle ``i`` at phase ``i mod obstacle_every`` rather than all together.
     robot_accel_density : float
         Spectral density of the white-noise acceleration of the robot's filter [m²/s³].
+        Small: the robot's filter knows its commanded acceleration (the input ``u``), so the
+        model is nearly exact; a large value lets measurement noise into the velocity
+        estimate, which the planners feed back into the robot's motion as jitter.
     obstacle_accel_density : float
         Same for the obstacles' filters [m²/s³]; large enough to follow a wall rebound.
     initial_velocity_std : float
-        Prior standard deviation of an obstacle's velocity at ``t = 0`` [m/s] (the robot
-        starts at rest, known).
+        Standard deviation of the obstacles' velocity prior at ``t = 0`` around the true
+        velocity [m/s] (the robot starts at rest, known).
+    maneuver_threshold : float or None
+        Normalised-innovation threshold of the rebound detector; ``None`` disables it.
+    maneuver_velocity_std : float
+        Velocity standard deviation added when a rebound is detected [m/s].
     """
 
     robot_noise: float = 0.05
@@ -74,12 +95,19 @@ class SensorConfig:
     obstacle_every: int = 3
     dropout: float = 0.1
     stagger: bool = True
-    robot_accel_density: float = 0.5
-    obstacle_accel_density: float = 0.2
-    initial_velocity_std: float = 1.0
+    robot_accel_density: float = 0.01
+    obstacle_accel_density: float = 0.02
+    initial_velocity_std: float = 0.2
+    maneuver_threshold: float | None = 9.21
+    maneuver_velocity_std: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("robot_noise", "obstacle_noise", "initial_velocity_std"):
+        for name in (
+            "robot_noise",
+            "obstacle_noise",
+            "initial_velocity_std",
+            "maneuver_velocity_std",
+        ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigurationError(f"{name} must be finite and positive, got {v!r}")
@@ -91,6 +119,12 @@ class SensorConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= 1):
                 raise ConfigurationError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.maneuver_threshold is not None and not (
+            np.isfinite(self.maneuver_threshold) and self.maneuver_threshold > 0
+        ):
+            raise ConfigurationError(
+                f"maneuver_threshold must be None or positive, got {self.maneuver_threshold!r}"
+            )
         if not (np.isfinite(self.dropout) and 0 <= self.dropout < 1):
             raise ConfigurationError(f"dropout must be in [0, 1), got {self.dropout!r}")
 
@@ -186,6 +220,22 @@ class SensorSuite:
                 seen.append(None)
         return Measurements(robot=robot, obstacles=tuple(seen))
 
+    def velocity_prior(self, obstacle_velocities: ArrayLike) -> FloatArray:
+        """Prior obstacle velocities at ``t = 0``: truth + noise of ``initial_velocity_std``.
+
+        Parameters
+        ----------
+        obstacle_velocities : array_like, shape (n, 2)
+            True velocities [m/s].
+
+        Returns
+        -------
+        ndarray, shape (n, 2)
+            The prior means [m/s].
+        """
+        v = np.asarray(obstacle_velocities, dtype=np.float64).reshape(self.n_obstacles, 2)
+        return v + self.config.initial_velocity_std * self._rng.standard_normal(v.shape)
+
 
 class StateEstimator:
     """One multi-rate Kalman filter per object, all running at the control period.
@@ -199,11 +249,19 @@ class StateEstimator:
     robot_start : array_like, shape (2,)
         Robot position at ``t = 0`` [m]; the robot starts at rest and knows it.
     first : Measurements
-        Measurements of period 0 (every obstacle measured), used as the obstacles' priors.
+        Measurements of period 0 (every obstacle measured), the obstacles' position priors.
+    velocity_prior : array_like, shape (n, 2), optional
+        The obstacles' velocity priors [m/s] (:meth:`SensorSuite.velocity_prior`); zero
+        when not given.
     """
 
     def __init__(
-        self, dt: float, config: SensorConfig, robot_start: ArrayLike, first: Measurements
+        self,
+        dt: float,
+        config: SensorConfig,
+        robot_start: ArrayLike,
+        first: Measurements,
+        velocity_prior: ArrayLike | None = None,
     ) -> None:
         if not (np.isfinite(dt) and dt > 0):
             raise ConfigurationError(f"control period dt must be positive, got {dt!r}")
@@ -220,11 +278,19 @@ class StateEstimator:
         if first.robot is not None:
             self.robot.update(first.robot)
         self.obstacles: list[MultiRateKalmanFilter] = []
+        #: Number of rebounds the manoeuvre detector flagged so far.
+        self.maneuvers = 0
         v0 = config.initial_velocity_std**2
+        n = len(first.obstacles)
+        vel = (
+            np.zeros((n, 2))
+            if velocity_prior is None
+            else np.asarray(velocity_prior, dtype=np.float64).reshape(n, 2)
+        )
         for i, z in enumerate(first.obstacles):
             if z is None:
                 raise ConfigurationError(f"obstacle {i} has no measurement at t = 0")
-            x = np.concatenate([z, np.zeros(2)])
+            x = np.concatenate([z, vel[i]])
             P = np.diag([config.obstacle_noise**2] * 2 + [v0, v0])
             self.obstacles.append(MultiRateKalmanFilter(A, B, C, q_obs, r_obs, x, P))
 
@@ -240,8 +306,17 @@ class StateEstimator:
             Measurements taken at the end of the period.
         """
         self.robot.step(robot_input, measurements.robot)
+        threshold = self.config.maneuver_threshold
+        boost = np.diag([0.0, 0.0, 1.0, 1.0]) * self.config.maneuver_velocity_std**2
         for kf, z in zip(self.obstacles, measurements.obstacles, strict=True):
-            kf.step(None, z)
+            kf.predict(None)
+            if z is not None and threshold is not None:
+                y = z - kf.C @ kf.x
+                S = kf.C @ kf.P @ kf.C.T + kf.R
+                if float(y @ np.linalg.solve(S, y)) > threshold:
+                    kf.P = kf.P + boost  # a rebound (or a very unlikely measurement)
+                    self.maneuvers += 1
+            kf.update(z)
 
     def robot_state(self) -> tuple[FloatArray, FloatArray]:
         """Robot estimate: state (4,) [m, m, m/s, m/s] and covariance (4, 4)."""

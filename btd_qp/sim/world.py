@@ -375,9 +375,11 @@ class ObstacleField:
         while True:
             t_hit = np.full(2, np.inf)
             for a in range(2):
-                if v[a] > 0:
+                # Below 1e-15 m/s an axis cannot reach a wall within any sensible run
+                # (the final clip absorbs its drift); the guard avoids dividing by ~0.
+                if v[a] > 1e-15:
                     t_hit[a] = max((hi[a] - p[a]) / v[a], 0.0)
-                elif v[a] < 0:
+                elif v[a] < -1e-15:
                     t_hit[a] = max((lo[a] - p[a]) / v[a], 0.0)
             t_next = float(t_hit.min())
             if t_next >= remaining:
@@ -402,21 +404,31 @@ class ObstacleField:
 def default_scenario() -> Scenario:
     """The fixed scenario resembling the paper's Fig. 4.
 
-    A 20 m × 20 m room; the robot starts near the lower-left corner, goal 1 is near the
-    lower-right corner and goal 2 near the upper-left one, so the robot crosses the room twice
-    (about 30 m of path, about 25 s at the default speed). Five obstacles of radius 0.6–1 m
-    move at 0.6–1 m/s on courses that cross the robot's way to both goals.
+    A 20 m × 20 m room; the robot starts near the lower-left corner, goal 1 is on the right
+    and goal 2 in the upper left, about 29 m of route in all (the paper's run lasts 25 s).
+    Five obstacles of radius 0.6–1 m move at 0.6–1 m/s on courses that cross the robot's
+    route to both goals, so both goals need avoidance manoeuvres.
+
+    The layout was picked by hand among random ones with this start and these goals (see
+    ``docs/simulation.md``); the Monte Carlo statistics are on random scenarios, never on
+    this one.
 
     Returns
     -------
     Scenario
     """
     return Scenario(
-        robot_start=[2.0, 2.0],
-        goals=[[18.0, 6.0], [5.0, 17.0]],
-        obstacle_positions=[[7.0, 7.0], [12.0, 2.5], [15.0, 12.0], [9.0, 15.0], [4.0, 11.0]],
-        obstacle_velocities=[[0.6, -0.45], [-0.5, 0.5], [-0.1, -0.85], [0.7, -0.3], [0.5, 0.6]],
-        obstacle_radii=[0.8, 0.7, 1.0, 0.6, 0.9],
+        robot_start=[3.0, 3.0],
+        goals=[[17.0, 7.0], [6.0, 16.0]],
+        obstacle_positions=[[11.4, 4.2], [6.3, 14.3], [5.8, 6.2], [13.2, 7.0], [9.9, 6.5]],
+        obstacle_velocities=[
+            [-0.47, 0.86],
+            [0.82, 0.39],
+            [-0.44, 0.47],
+            [0.95, -0.13],
+            [-0.58, 0.48],
+        ],
+        obstacle_radii=[0.7, 1.0, 0.6, 0.7, 0.7],
         robot_radius=0.4,
         width=20.0,
         height=20.0,
