@@ -12,6 +12,7 @@ plugin can do the same. Two conventions matter for the compiled (re-solvable) pa
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 from typing import Literal
 
@@ -29,6 +30,7 @@ from btd_qp.trajectory import PiecewiseBezier
 __all__ = [
     "SAFETY",
     "BallForm",
+    "BlockMapCache",
     "block_map",
     "blossom_restriction",
     "check_int",
@@ -112,6 +114,37 @@ def block_map(ctx_control_points: AffineMap, blocks: NDArray[np.float64]) -> Aff
         lifted @ ctx_control_points.offset,
         (k, r, d),
     )
+
+
+class BlockMapCache:
+    """Per-plugin cache of :func:`block_map` results for repeated calls on one layout.
+
+    The lifted matrix ``(B ⊗ I_d)`` depends only on the layout (``key``); its product with
+    ``ctx.control_points().matrix`` is reused while the context hands out the same matrix
+    object (the compiled path's cached context does). Only the offset is recomputed.
+    """
+
+    _LIMIT = 16
+
+    def __init__(self) -> None:
+        self._store: dict[tuple, list] = {}
+
+    def apply(self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]) -> AffineMap:
+        """``block_map(cp, make_blocks())``, cached under ``key`` (which must fix the blocks)."""
+        d = cp.shape[-1]
+        entry = self._store.get((key, d))
+        if entry is None:
+            if len(self._store) >= self._LIMIT:
+                self._store.clear()
+            blocks = make_blocks()
+            lifted = sp.kron(block_diagonal(blocks), sp.identity(d), format="csr")
+            entry = [blocks.shape, lifted, None, None]
+            self._store[(key, d)] = entry
+        shape, lifted, source, composed = entry
+        if source is not cp.matrix:
+            composed = sp.csr_matrix(lifted @ cp.matrix)
+            entry[2], entry[3] = cp.matrix, composed
+        return AffineMap(composed, lifted @ cp.offset, (shape[0], shape[1], d))
 
 
 def weighted_rows(

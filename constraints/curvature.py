@@ -19,7 +19,7 @@ from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, Linea
 
 from ._common import (
     SAFETY,
-    block_map,
+    BlockMapCache,
     blossom_restriction,
     check_int,
     norm_ball,
@@ -59,6 +59,48 @@ def curvature_samples(trajectory: PiecewiseBezier, samples: int = 257) -> NDArra
     return kappa
 
 
+def _best_directions(
+    v: NDArray[np.float64], unit: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per piece, the candidate unit direction ``t̂`` with the largest ``min_i t̂ᵀ v_i``.
+
+    Candidates: the normalised mean of the unit velocity control points, each unit control
+    point itself, and in 2D the bisector of the smallest arc containing their angles (which
+    exists with a positive floor whenever the control points lie in an open half-plane, e.g.
+    on any curve that a previous ``CurvatureBound`` produced).
+
+    Parameters
+    ----------
+    v, unit : ndarray, shape (k, P, n, d)
+        Velocity control points and their unit vectors (0 where ``v_i = 0``).
+
+    Returns
+    -------
+    dirs : ndarray, shape (k, P, d)
+    along : ndarray, shape (k, P)
+        ``min_i t̂ᵀ v_i`` for the chosen ``t̂`` [m/s].
+    """
+    mean = unit.sum(axis=2, keepdims=True)
+    cands = [mean, unit]
+    if v.shape[-1] == 2:
+        ang = np.sort(np.arctan2(unit[..., 1], unit[..., 0]), axis=-1)  # (k, P, n)
+        gaps = np.diff(np.concatenate([ang, ang[..., :1] + 2 * np.pi], axis=-1), axis=-1)
+        j = np.argmax(gaps, axis=-1)  # the arc starts after the largest gap
+        start = np.take_along_axis(ang, ((j + 1) % ang.shape[-1])[..., None], axis=-1)
+        width = 2 * np.pi - np.take_along_axis(gaps, j[..., None], axis=-1)
+        mid = start + 0.5 * width
+        cands.append(np.stack([np.cos(mid), np.sin(mid)], axis=-1))
+    cand = np.concatenate(cands, axis=2)  # (k, P, C, d)
+    norm = np.linalg.norm(cand, axis=-1, keepdims=True)
+    cand = np.where(norm > 0, cand / np.where(norm > 0, norm, 1.0), 0.0)
+    score = np.einsum("lpcd,lpid->lpci", cand, v).min(axis=-1)  # (k, P, C)
+    score = np.where(norm[..., 0] > 0, score, -np.inf)
+    best = np.argmax(score, axis=-1)
+    dirs = np.take_along_axis(cand, best[..., None, None], axis=2)[:, :, 0]
+    along = np.take_along_axis(score, best[..., None], axis=-1)[..., 0]
+    return dirs, along
+
+
 class CurvatureBound(Constraint):
     """Curvature of the deformed path at most ``κ_max`` everywhere (a convex surrogate).
 
@@ -91,7 +133,9 @@ class CurvatureBound(Constraint):
     control points ``v_i`` (``i < n``) of its velocity and ``a_i`` (``i < n−1``) of its
     acceleration, in time units. From the reference ``α`` choose, per piece:
 
-    * the direction ``t̂`` = normalised mean of the unit reference velocity control points;
+    * the direction ``t̂``: among the normalised mean of the unit reference velocity control
+      points, each of them, and (2D) the bisector of the smallest arc holding them, the one
+      with the largest ``min_i t̂ᵀ v_i^ref``;
     * the speed floor ``s = ρ · min_i t̂ᵀ v_i^ref`` (``> 0`` required, see below);
     * the acceleration ceiling ``A = κ_max s²``.
 
@@ -140,6 +184,7 @@ class CurvatureBound(Constraint):
         self.sides = check_int(sides, "sides", 4)
         self.samples = check_int(samples, "samples", 2)
         self._blocks: dict[tuple, tuple[NDArray, NDArray]] = {}
+        self._maps = BlockMapCache()
 
     @property
     def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
@@ -198,13 +243,8 @@ class CurvatureBound(Constraint):
         v = np.einsum("lij,ljd->lid", vel_b, reference.control_points).reshape(k, P, n, d)
         speed = np.linalg.norm(v, axis=-1)
         unit = np.where(speed[..., None] > 0, v / np.where(speed > 0, speed, 1.0)[..., None], 0.0)
-        mean = unit.sum(axis=2)
-        norm = np.linalg.norm(mean, axis=-1)
-        dirs = mean / np.where(norm > 0, norm, 1.0)[..., None]
-        along = np.einsum("lpid,lpd->lpi", v, dirs).min(axis=2)
-        bad = np.argwhere(
-            (norm <= 0) | (along <= _MIN_RELATIVE_SPEED * np.maximum(speed.max(axis=2), 1e-300))
-        )
+        dirs, along = _best_directions(v, unit)
+        bad = np.argwhere(along <= _MIN_RELATIVE_SPEED * np.maximum(speed.max(axis=2), 1e-300))
         if bad.size:
             seg, piece = (int(i) for i in bad[0])
             raise ConfigurationError(
@@ -220,16 +260,19 @@ class CurvatureBound(Constraint):
         """Speed-floor rows and acceleration cones (or polygon rows); see the class notes."""
         n, k, d, P = ctx.degree, ctx.k, ctx.dim, self.subdivisions
         dirs, floor, ceiling = self.design(ctx.reference)
-        vel_b, acc_b = self._piece_blocks(n, ctx.layout.durations)
+        durations = ctx.layout.durations
+        key = (n, durations.tobytes())
         cp = ctx.control_points()
-        vel = block_map(cp, vel_b).reshape(k * P * n, d)
+        vel = self._maps.apply(cp, ("v", *key), lambda: self._piece_blocks(n, durations)[0])
+        vel = vel.reshape(k * P * n, d)
         # −t̂ᵀ v_i ≤ −s for every velocity control point of every piece
         w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)[None]
         mat, off = weighted_rows(vel, w)
         rows = [LinearRows(mat, -np.repeat(floor.ravel(), n) - off, name="speed floor")]
         cones = []
         if n >= 2:
-            acc = block_map(cp, acc_b).reshape(k * P * (n - 1), d)
+            acc = self._maps.apply(cp, ("a", *key), lambda: self._piece_blocks(n, durations)[1])
+            acc = acc.reshape(k * P * (n - 1), d)
             radius = np.repeat(ceiling.ravel() * (1.0 - SAFETY), n - 1)
             form = "polygon" if self.linear else "2"
             acc_rows, cones = norm_ball(acc, radius, form, "acceleration ceiling", self.sides)

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from btd_qp._validation import positive
 from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext
 
-from ._common import SAFETY, block_map, check_int, norm_ball
+from ._common import SAFETY, BlockMapCache, check_int, norm_ball
 
 if TYPE_CHECKING:
     from btd_qp.problem import DeformationProblem
@@ -80,6 +80,7 @@ class LengthBound(Constraint):
         self.linear = bool(linear)
         self.sides = check_int(sides, "sides", 4)
         self.nodes = check_int(nodes, "nodes", 2)
+        self._maps = BlockMapCache()
 
     @property
     def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
@@ -97,10 +98,14 @@ class LengthBound(Constraint):
     def terms(self, ctx: FormulationContext) -> ConstraintTerms:
         """``||P_{i+1} − P_i|| ≤ b_e`` for every edge of every segment's control polygon."""
         n, k, d = ctx.degree, ctx.k, ctx.dim
-        diff = np.zeros((n, n + 1))
-        diff[np.arange(n), np.arange(n)] = -1.0
-        diff[np.arange(n), np.arange(n) + 1] = 1.0
-        edges = block_map(ctx.control_points(), np.broadcast_to(diff, (k, n, n + 1)).copy())
+
+        def blocks() -> NDArray[np.float64]:
+            diff = np.zeros((n, n + 1))
+            diff[np.arange(n), np.arange(n)] = -1.0
+            diff[np.arange(n), np.arange(n) + 1] = 1.0
+            return np.broadcast_to(diff, (k, n, n + 1)).copy()
+
+        edges = self._maps.apply(ctx.control_points(), (n, k), blocks)
         radius = self.budgets(ctx.reference).ravel() * (1.0 - SAFETY)
         form = "polygon" if self.linear else "2"
         rows, cones = norm_ball(edges.reshape(k * n, d), radius, form, "edge length", self.sides)

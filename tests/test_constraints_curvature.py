@@ -78,6 +78,21 @@ def test_reference_turning_back_needs_subdivisions() -> None:
     assert (floor > 0).all()
 
 
+def test_a_bounded_result_is_a_usable_next_reference() -> None:
+    # receding horizon: the result of one deformation is the next reference
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    plugin = CurvatureBound(1.0)
+    ref = traj
+    for shift in (0.0, 0.3, -0.3):
+        res = deform(
+            ref, times, targets + [0.0, shift], CONIC, constraints=[plugin, SoftTargets(3.0)]
+        )
+        _, floor, _ = plugin.design(res.trajectory)
+        assert (floor > 0).all()
+        ref = res.trajectory
+
+
 def test_stationary_reference_is_refused() -> None:
     still = PiecewiseBezier(np.zeros((2, 4, 2)), [0.0, 1.0, 2.0])
     with pytest.raises(ConfigurationError):
