@@ -1,0 +1,209 @@
+"""Benchmark of the real-time path with constraint plugins. Prints a markdown report.
+
+Run: ``python benchmarks/bench_constraints.py`` (``--quick`` for a smoke run, ``--clock cpu``
+to time the process's CPU only, which ignores other jobs on a shared machine).
+
+The problem: the paper's k = 8 layout (Fig. 3 example) elevated to degree 3, soft targets
+(``SoftTargets(10)``), a curvature bound and a velocity bound chosen so that both bind. Each
+timed call gets *new targets* (the Fig. 3 field plus noise). Rows, all medians in one
+process so the ratios share a baseline:
+
+* afresh: ``btd_qp.deform`` — build the program (plugins' terms, assembly) and solve it;
+* compiled: ``CompiledDeformation.solve`` on the same problem, compiled once before timing
+  (cvxpy DPP, and the direct Clarabel / OSQP engines);
+* the same with a new *reference* each call too (a receding-horizon loop: the plugins'
+  terms are re-evaluated every time);
+* the linear variants (``CurvatureBound(linear=True)``, ``VelocityBound(norm="inf")``),
+  which a QP solver (OSQP) can take.
+
+Goal of the issue: re-solve ≤ 1 ms and ≥ 10× faster than afresh.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# Tiny matrices: a multi-threaded BLAS only adds synchronisation (see bench_core.py).
+_threads = sys.argv[sys.argv.index("--blas-threads") + 1] if "--blas-threads" in sys.argv else "1"
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = _threads
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from btd_qp import PiecewiseBezier, deform  # noqa: E402
+from btd_qp.compiled import CompiledDeformation  # noqa: E402
+from btd_qp.examples import fig3_example  # noqa: E402
+from btd_qp.plugin import Constraint  # noqa: E402
+from constraints import CurvatureBound, SoftTargets, VelocityBound, curvature_samples  # noqa: E402
+
+CLOCKS: dict[str, Callable[[], float]] = {
+    "wall": time.perf_counter,
+    "cpu": time.process_time,
+}
+
+
+def machine() -> str:
+    """One-line description of the machine."""
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}, numpy {np.__version__}"
+    )
+
+
+def problem(seed: int, count: int):
+    """Reference, target times, a list of target sets, and the binding plugin sets."""
+    ex = fig3_example()
+    traj = ex.trajectory.elevate(3)
+    tt = ex.target_times
+    rng = np.random.default_rng(seed)
+    targets = []
+    for _ in range(count):
+        noise = rng.normal(scale=0.2, size=ex.vectors.shape)
+        noise[0] = 0.0  # the start stays where the robot is
+        targets.append(ex.targets + noise)
+    soft = SoftTargets(10.0)
+    free = deform(traj, tt, ex.targets, constraints=[soft])
+    kappa_free = float(curvature_samples(free.trajectory).max())
+    speed_free = float(np.linalg.norm(free.trajectory.derivative(1).sample(2001)[1], axis=1).max())
+    # a 0.5 m turning radius and 0.8 m/s (start speed 0.5 m/s): both bind on this problem
+    kappa_max, v_max = 2.0, 0.8
+    conic = [CurvatureBound(kappa_max), VelocityBound(v_max), soft]
+    linear = [CurvatureBound(kappa_max, linear=True), VelocityBound(v_max, norm="inf"), soft]
+    for plugins in (conic, linear):  # each bound changes the answer: it is active
+        both = deform(traj, tt, ex.targets, "cvxpy:CLARABEL", constraints=plugins)
+        for drop in plugins[:2]:
+            rest = [p for p in plugins if p is not drop]
+            other = deform(traj, tt, ex.targets, "cvxpy:CLARABEL", constraints=rest)
+            if np.abs(other.displacements - both.displacements).max() < 1e-6:
+                raise RuntimeError(f"{drop!r} does not bind on the benchmark problem")
+    return traj, tt, targets, conic, linear, (kappa_free, kappa_max, speed_free, v_max)
+
+
+def timed(fn: Callable[[int], object], repeats: int, clock: Callable[[], float]) -> np.ndarray:
+    """Times [s] of ``fn(i)`` for ``i = 0 … repeats−1`` after two untimed warm-up calls."""
+    fn(0)
+    fn(1)
+    out = np.empty(repeats)
+    for i in range(repeats):
+        t0 = clock()
+        fn(i)
+        out[i] = clock() - t0
+    return out
+
+
+def run(args: argparse.Namespace) -> str:
+    clock = CLOCKS[args.clock]
+    reps = 20 if args.quick else args.repeats
+    fresh_reps = max(reps // 5, 10)
+    traj, tt, targets, conic, linear, info = problem(args.seed, 64)
+    n_t = len(targets)
+
+    def afresh(method: str, plugins: Sequence[Constraint]) -> Callable[[int], object]:
+        return lambda i: deform(traj, tt, targets[i % n_t], method, constraints=plugins)
+
+    def compiled(
+        comp: CompiledDeformation, references: Sequence[PiecewiseBezier] | None
+    ) -> Callable[[int], object]:
+        if references is None:
+            return lambda i: comp.solve(traj, targets[i % n_t])
+        # a new reference every call, as in a receding-horizon loop (earlier results)
+        return lambda i: comp.solve(references[i % len(references)], targets[i % n_t])
+
+    rows: list[tuple[str, str, float, float, float, float | None]] = []
+
+    def deviation(comp: CompiledDeformation, method: str, plugins: Sequence[Constraint]) -> float:
+        worst = 0.0
+        for t in targets[:8]:
+            a = comp.solve(traj, t).displacements
+            b = deform(traj, tt, t, method, constraints=plugins).displacements
+            worst = max(worst, float(np.abs(a - b).max()))
+        return worst
+
+    for label, plugins, fresh_methods, engines in (
+        ("conic (SOC)", conic, ["cvxpy:CLARABEL", "cvxpy:ECOS"], ["CLARABEL", "direct:clarabel"]),
+        (
+            "linear (polygon/box)",
+            linear,
+            ["cvxpy:CLARABEL", "qpsolvers:clarabel", "qpsolvers:osqp"],
+            ["OSQP", "direct:osqp", "direct:clarabel"],
+        ),
+    ):
+        # the speed-up is against the fastest way of building and solving afresh
+        fresh = {
+            m: float(np.median(timed(afresh(m, plugins), fresh_reps, clock))) for m in fresh_methods
+        }
+        base_med = min(fresh.values())
+        fresh_method = min(fresh, key=fresh.get)
+        for m, med in fresh.items():
+            rows.append((label, f"afresh: deform({m!r})", med, base_med / med, 0.0, None))
+        pool = [
+            deform(traj, tt, t, "cvxpy:CLARABEL", constraints=plugins).trajectory
+            for t in targets[-8:]
+        ]
+        for engine in engines:
+            t0 = clock()
+            comp = CompiledDeformation(traj, tt, plugins, engine)
+            compile_time = clock() - t0
+            dev = deviation(comp, fresh_method, plugins)
+            for moving in (False, True):
+                times = timed(compiled(comp, pool if moving else None), reps, clock)
+                med = float(np.median(times))
+                what = "new reference + targets" if moving else "new targets"
+                rows.append(
+                    (
+                        label,
+                        f"{comp.method} — {what}",
+                        med,
+                        base_med / med,
+                        dev,
+                        compile_time if not moving else None,
+                    )
+                )
+            if comp.compilations != 1:
+                raise RuntimeError(f"{engine}: recompiled {comp.compilations - 1} times")
+
+    kappa_free, kappa_max, speed_free, v_max = info
+    lines = [
+        "# bench_constraints: compiled re-solve vs building afresh",
+        "",
+        f"- machine: {machine()}; clock: {args.clock}; BLAS threads: {_threads}",
+        f"- problem: k = {traj.k}, degree {traj.degree}, m = {len(tt)} soft targets (w = 10), "
+        f"{traj.k * (traj.degree + 1) * traj.dim} unknowns; CurvatureBound({kappa_max:.3f} 1/m) "
+        f"(free: {kappa_free:.3f}), VelocityBound({v_max:.3f} m/s) (free: {speed_free:.3f})",
+        f"- medians over {reps} re-solves ({fresh_reps} afresh), new targets every call",
+        "",
+        "| constraints | path | median [ms] | speed-up vs fastest afresh | max |Δε| vs it [m] "
+        "| compile [ms] |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for label, path, med, speedup, dev, comp_t in rows:
+        lines.append(
+            f"| {label} | {path} | {1e3 * med:.3f} | {speedup:.1f}× | "
+            f"{'—' if path.startswith('afresh') else f'{dev:.1e}'} | "
+            f"{'—' if comp_t is None else f'{1e3 * comp_t:.1f}'} |"
+        )
+    best = min(r[2] for r in rows if not r[1].startswith("afresh"))
+    lines += ["", f"Fastest re-solve: {1e3 * best:.3f} ms (goal ≤ 1 ms, ≥ 10× afresh)."]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=300, help="timed re-solves per row")
+    parser.add_argument("--quick", action="store_true", help="smoke run (few repeats)")
+    parser.add_argument("--seed", type=int, default=2011, help="seed of the target noise")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
+    parser.add_argument("--blas-threads", default="1", help="BLAS threads (read before numpy)")
+    args = parser.parse_args(argv)
+    print(run(args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
