@@ -86,7 +86,11 @@ def test_a_bounded_result_is_a_usable_next_reference() -> None:
     ref = traj
     for shift in (0.0, 0.3, -0.3):
         res = deform(
-            ref, times, targets + [0.0, shift], CONIC, constraints=[plugin, SoftTargets(3.0)]
+            ref,
+            times,
+            targets + np.array([0.0, shift]),
+            CONIC,
+            constraints=[plugin, SoftTargets(3.0)],
         )
         _, floor, _ = plugin.design(res.trajectory)
         assert (floor > 0).all()
