@@ -255,6 +255,9 @@ class _CachedContext(FormulationContext):
 # ---------------------------------------------------------------------- engines
 @dataclass
 class _Raw:
+    """An engine's answer before checking (``eq_duals``: ``ν`` of the BTD rows, ``P x + q +
+    Aᵀν = 0``, as the backends report them)."""
+
     x: NDArray[np.float64] | None
     status: str
     success: bool
@@ -273,9 +276,9 @@ class _Structure:
     A0: sp.csr_matrix
     terms: list[_Term]
     patterns: list[tuple[_Pattern, ...]]
-    cost_pattern: _Pattern | None = None  # of the full P when plugins add costs
 
     def total_P(self, values: list[tuple[NDArray, ...]]) -> sp.csc_matrix:
+        """``P0 + Σ 2 F'ᵀF'`` over the cost terms (values on the compiled patterns)."""
         P = self.P0
         for t, pats, vals in zip(self.terms, self.patterns, values, strict=True):
             if t.kind == "cost":
@@ -751,7 +754,6 @@ class CompiledDeformation:
         self._ctx_cache: dict[Any, sp.csr_matrix] = {}
         self._ref_cp: NDArray[np.float64] | None = None
         self._plugin_terms: list[list[_Term]] = []
-        self._plugin_values: list[list[tuple[tuple[NDArray, ...], tuple[NDArray, ...]]]] = []
         if isinstance(layout_or_reference, PiecewiseBezier):
             ref = layout_or_reference
             self._dim = ref.dim
