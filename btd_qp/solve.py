@@ -191,11 +191,16 @@ def solve_program(
     worst = max(violations.values(), default=0.0)
     if not np.isfinite(x).all() or worst > tol * scale:
         bad = max(violations, key=lambda name: violations[name]) if violations else "?"
+        advice = (
+            "The system is ill-conditioned: very heavy soft targets (weights ≫ 1e6) behave "
+            "like hard ones — make them hard."
+            if klass == "closed-form"
+            else "Tighten the solver's tolerances (settings='high') or use another method."
+        )
         raise SolverFailedError(
             f"{method} reported '{sol.status}' but its point violates the constraints "
             f"(largest violation {worst:.3g} in {bad!r}, tolerance {tol * scale:.3g}); the "
-            "answer is rejected. Tighten the solver's tolerances (settings='high') or use "
-            "another method.",
+            f"answer is rejected. {advice}",
             method=method,
             status="constraint violation",
             details=violations,

@@ -13,6 +13,7 @@ import pytest
 from btd_qp import PiecewiseBezier, available_methods, cross_check, deform
 from btd_qp.backends import BackendSolution, solver_class
 from btd_qp.exceptions import (
+    InfeasibleError,
     SolverFailedError,
     SolverNotInstalledError,
     UnknownMethodError,
@@ -145,3 +146,29 @@ def test_missing_solver_says_how_to_install(method: str) -> None:
     traj, tt, targets, _ = _square_problem()
     with pytest.raises(SolverNotInstalledError, match="pip install"):
         deform(traj, tt, targets, method=method)
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        "qpsolvers:clarabel",
+        "qpsolvers:osqp",
+        "qpsolvers:piqp",
+        "qpsolvers:proxqp",
+        "qpsolvers:scs",
+        "qpsolvers:quadprog",
+        "cvxpy:CLARABEL",
+        "cvxpy:OSQP",
+    ],
+)
+def test_infeasibility_is_classified_on_every_backend(method: str) -> None:
+    """Hard targets outside a corridor: the solver's own status must surface as infeasible."""
+    _skip_missing(method)
+    import constraints
+
+    traj, tt, targets, _ = _freedom_problem()
+    # the corridor y <= min(target y) - 1 excludes every hard target
+    corridor = constraints.Corridor(np.array([[0.0, 1.0]]), np.array([targets[:, 1].min() - 1]))
+    with pytest.raises(InfeasibleError) as info:
+        deform(traj, tt, targets, method=method, constraints=[corridor])
+    assert info.value.method == method

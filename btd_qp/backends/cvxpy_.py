@@ -10,6 +10,7 @@ import numpy as np
 from ..exceptions import SolverNotInstalledError, UnknownMethodError, UnsupportedConstraintError
 from ..qp import ConvexProgram
 from .base import BackendSolution
+from .qpsolvers_ import _osqp_polish_key
 
 __all__ = ["cvxpy_conic_solvers", "cvxpy_solve", "cvxpy_solvers", "high_accuracy_cvxpy"]
 
@@ -53,7 +54,7 @@ def cvxpy_conic_solvers() -> list[str]:
 def high_accuracy_cvxpy(solver: str) -> dict[str, Any]:
     """Tight tolerances for ``solver`` (the ``settings="high"`` preset)."""
     return {
-        "OSQP": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, "polish": True},
+        "OSQP": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, _osqp_polish_key(): True},
         "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
         "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
         "ECOS": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},

@@ -26,13 +26,36 @@ def qpsolvers_solvers() -> list[str]:
 def high_accuracy_qpsolvers(solver: str) -> dict[str, Any]:
     """Tight tolerances for ``solver`` (the ``settings="high"`` preset)."""
     return {
-        "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, "polish": True},
+        "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, _osqp_polish_key(): True},
         "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
         "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
         "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
         "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
         "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
     }.get(solver, {})
+
+
+def _status(extras: dict[str, Any]) -> str:
+    """The backend's own status from qpsolvers' ``extras`` (their layouts differ)."""
+    for key in ("status", "infostring"):
+        if key in extras:
+            return str(extras[key])
+    info = extras.get("info")
+    status = getattr(info, "status", None)
+    if status is not None:
+        return str(getattr(status, "name", status))
+    return ""
+
+
+def _osqp_polish_key() -> str:
+    """osqp >= 1.0 renamed ``polish`` to ``polishing``."""
+    try:
+        from importlib.metadata import version
+
+        major = int(version("osqp").split(".")[0])
+    except Exception:  # pragma: no cover - metadata unavailable
+        return "polish"
+    return "polishing" if major >= 1 else "polish"
 
 
 def qpsolvers_solve(
@@ -85,7 +108,7 @@ def qpsolvers_solve(
             break
     return BackendSolution(
         x=x,
-        status="optimal" if found else "not found",
+        status="optimal" if found else (_status(extras) or "not found"),
         success=found,
         eq_duals=None if sol.y is None else np.asarray(sol.y, dtype=np.float64).ravel(),
         iterations=None if iters is None else int(iters),
