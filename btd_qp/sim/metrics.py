@@ -41,6 +41,7 @@ __all__ = [
     "bootstrap_interval",
     "compute_metrics",
     "disc_gaps",
+    "json_safe",
     "max_curvature",
     "min_gap_linear",
     "path_length",
@@ -196,6 +197,24 @@ def rms_jerk(points: ArrayLike, dt: float) -> float:
 # --------------------------------------------------------------------------- per-run metrics
 
 
+def _json_value(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinite float (in nested dicts, lists and tuples, and
+    NumPy scalars) replaced by ``None``, so ``json.dumps(..., allow_nan=False)`` accepts it."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    return _json_value(value)
+
+
 @dataclass(frozen=True)
 class RunMetrics:
     """Metrics of one simulation run.
@@ -271,8 +290,13 @@ class RunMetrics:
         return asdict(self)
 
     def deterministic_dict(self) -> dict[str, Any]:
-        """All fields except the wall-clock ones: equal for equal seeds on any executor."""
-        return {k: v for k, v in asdict(self).items() if k not in self.TIMING_FIELDS}
+        """All fields except the wall-clock ones, NaN/inf as ``None`` (so ``==`` works):
+        equal for equal seeds on any executor."""
+        return {k: _json_value(v) for k, v in asdict(self).items() if k not in self.TIMING_FIELDS}
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """All fields, NaN and infinities as ``None`` (valid JSON)."""
+        return {k: _json_value(v) for k, v in asdict(self).items()}
 
     @classmethod
     def field_names(cls) -> list[str]:

@@ -1,0 +1,233 @@
+"""``btd-qp simulate``: one section-VI run per planner, its metrics and its pictures.
+
+Examples
+--------
+``btd-qp simulate`` runs BTD-PFP in the default (Fig. 4-like) scenario, prints its metrics
+and writes ``btd-pfp_seed0.gif`` and ``btd-pfp_seed0_snapshots.png`` into
+``./btd-qp-output``. ``btd-qp simulate --planner all --json`` runs the three planners (in
+parallel on the chosen executor) and prints one JSON object.
+
+The workers render the pictures and send back their bytes, so the files are written by this
+process into ``--out`` whichever executor (local pool or a remote Dask cluster) ran them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..exceptions import BTDError
+from .executors import EXECUTOR_KINDS, SerialExecutor, make_executor
+from .loop import PLANNER_NAMES, SimulationConfig, make_planner, simulate, simulation_pfp_config
+from .metrics import json_safe
+from .world import Scenario, default_scenario, random_scenario
+
+__all__ = ["SimulateTask", "add_arguments", "add_execution_arguments", "run", "run_one"]
+
+
+def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options shared with ``btd-qp montecarlo``: ``--workers``, ``--executor``, ``--scheduler``."""
+    group = parser.add_argument_group("execution")
+    group.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="processes of the local pool (default: number of CPUs)",
+    )
+    group.add_argument(
+        "--executor",
+        choices=EXECUTOR_KINDS,
+        default=None,
+        help="where runs execute (default: dask with --scheduler, else process)",
+    )
+    group.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="Dask scheduler address, e.g. tcp://10.0.0.5:8786 (implies --executor dask)",
+    )
+
+
+def _planner_list(values: list[str] | None, default: tuple[str, ...]) -> tuple[str, ...]:
+    if not values:
+        return default
+    names: list[str] = []
+    for v in values:
+        for name in v.split(","):
+            name = name.strip()
+            if name == "all":
+                names.extend(PLANNER_NAMES)
+            elif name:
+                names.append(name)
+    unknown = [n for n in names if n not in PLANNER_NAMES]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown planner(s) {', '.join(unknown)}; choose from {', '.join(PLANNER_NAMES)}"
+            " or all"
+        )
+    return tuple(dict.fromkeys(names))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``btd-qp simulate``."""
+    parser.add_argument(
+        "--planner",
+        action="append",
+        metavar="NAME",
+        help=f"planner(s): {', '.join(PLANNER_NAMES)} or all; repeat or comma-separate "
+        "(default: btd-pfp)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the sensor noise (and of a random scenario)"
+    )
+    parser.add_argument(
+        "--scenario",
+        choices=("default", "random"),
+        default="default",
+        help="the Fig. 4-like default scenario or a random one drawn from --seed",
+    )
+    parser.add_argument(
+        "--time-limit", type=float, default=60.0, metavar="S", help="simulated seconds at most"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("btd-qp-output"),
+        help="directory for the animation and the snapshot sheet (default: ./btd-qp-output)",
+    )
+    parser.add_argument(
+        "--no-animation", action="store_true", help="skip the animation (much faster)"
+    )
+    parser.add_argument(
+        "--format",
+        choices=("auto", "gif", "mp4"),
+        default="auto",
+        help="animation format; auto = gif (mp4 only if asked and ffmpeg exists)",
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print the metrics as one JSON object (only that)"
+    )
+    add_execution_arguments(parser)
+
+
+@dataclass(frozen=True)
+class SimulateTask:
+    """One run of ``btd-qp simulate`` (picklable, for the executors)."""
+
+    planner: str
+    scenario: Scenario
+    seed: int
+    time_limit: float
+    animation: str | None  # "gif", "mp4" or None
+    snapshots: bool = True
+
+
+def run_one(task: SimulateTask) -> dict[str, Any]:
+    """Simulate and render one task; returns metrics and the pictures' bytes.
+
+    Returns
+    -------
+    dict
+        ``{"metrics": {...}, "files": {filename: bytes}}``.
+    """
+    from .render import animate, snapshot_sheet
+
+    config = SimulationConfig(time_limit=task.time_limit)
+    planner = make_planner(task.planner, simulation_pfp_config(task.scenario.robot_radius))
+    run = simulate(task.scenario, planner, config=config, seed=task.seed)
+    files: dict[str, bytes] = {}
+    stem = f"{task.planner}_seed{task.seed}"
+    with tempfile.TemporaryDirectory() as tmp:
+        if task.snapshots:
+            p = snapshot_sheet(run, Path(tmp) / f"{stem}_snapshots.png")
+            files[p.name] = p.read_bytes()
+        if task.animation:
+            p = animate(run, Path(tmp) / f"{stem}.{task.animation}")
+            files[p.name] = p.read_bytes()
+    return {"metrics": run.metrics().to_json_dict(), "files": files}
+
+
+def _format_metrics(m: dict[str, Any]) -> str:
+    def f(key: str, scale: float = 1.0, fmt: str = "{:.3f}") -> str:
+        v = m[key]
+        return "–" if v is None else fmt.format(v * scale)
+
+    goals = m["goal_times"].replace(";", " s, ") + " s" if m["goal_times"] else "none"
+    collision = (
+        f"yes, with {m['collision_with']} at {f('collision_time', fmt='{:.2f}')} s"
+        if m["collided"]
+        else "no"
+    )
+    return "\n".join(
+        [
+            f"planner            {m['planner']}  (seed {m['seed']})",
+            f"outcome            {m['end_reason']}; goals reached {m['goals_reached']}/"
+            f"{m['n_goals']} at {goals}",
+            f"collision          {collision}",
+            f"min clearance      {f('min_clearance')} m   (walls {f('min_wall_clearance')} m)",
+            f"path length        {f('path_length', fmt='{:.2f}')} m in {m['duration']:.1f} s",
+            f"max curvature      {f('max_curvature')} 1/m",
+            f"RMS jerk           {f('rms_jerk')} m/s³",
+            f"planner cycle      mean {f('cycle_time_mean', 1e3)} ms, p99 "
+            f"{f('cycle_time_p99', 1e3)} ms over {m['n_cycles']} cycles",
+        ]
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute ``btd-qp simulate``; returns the exit code."""
+    from .render import ffmpeg_available
+
+    try:
+        planners = _planner_list(args.planner, ("btd-pfp",))
+    except argparse.ArgumentTypeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    fmt = args.format
+    if fmt == "mp4" and not ffmpeg_available():
+        print("error: --format mp4 needs ffmpeg on the PATH; use gif", file=sys.stderr)
+        return 2
+    animation = None if args.no_animation else ("gif" if fmt == "auto" else fmt)
+    try:
+        scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
+        SimulationConfig(time_limit=args.time_limit)  # validate before starting workers
+        tasks = [SimulateTask(p, scenario, args.seed, args.time_limit, animation) for p in planners]
+        explicit = args.executor is not None or args.scheduler is not None
+        executor = (
+            make_executor(args.executor, args.workers, args.scheduler)
+            if explicit or len(tasks) > 1
+            else SerialExecutor()
+        )
+        with executor:
+            results = executor.map(run_one, tasks)
+    except BTDError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for result in results:
+        paths = []
+        for name, data in result["files"].items():
+            path = out / name
+            path.write_bytes(data)
+            paths.append(str(path))
+        runs.append({**result["metrics"], "files": paths})
+
+    if args.json:
+        payload = {"command": "simulate", "scenario": scenario.to_dict(), "runs": runs}
+        print(json.dumps(json_safe(payload), allow_nan=False))
+    else:
+        for r in runs:
+            print(_format_metrics(r))
+            for p in r["files"]:
+                print(f"wrote              {p}")
+            print()
+    return 0

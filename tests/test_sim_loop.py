@@ -1,0 +1,234 @@
+"""The control loop: collisions, clearance, goals, determinism, the default scenario."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from btd_qp import PiecewiseBezier
+from btd_qp.exceptions import ConfigurationError
+from btd_qp.pfp import PFPConfig
+from btd_qp.sim.baselines import KhatibPlanner
+from btd_qp.sim.loop import (
+    SimulationConfig,
+    make_planner,
+    simulate,
+    simulation_pfp_config,
+    wall_estimates,
+)
+from btd_qp.sim.world import Scenario, default_scenario
+
+
+class _Plan:
+    def __init__(self, trajectory, m=2, n=0):
+        self.trajectory = trajectory
+        self.predicted_times = np.zeros(m)
+        self.predicted_robot = np.zeros((m, 2))
+        self.predicted_robot_cov = np.zeros((m, 2, 2))
+        self.targets = np.zeros((m, 2))
+        self.predicted_obstacles = np.zeros((n, m, 2))
+        self.predicted_obstacle_cov = np.zeros((n, m, 2, 2))
+        self.repulsive_forces = np.zeros((m, 2))
+
+
+class ConstantVelocityPlanner:
+    """Test double: a straight line at a fixed velocity, whatever the world does."""
+
+    name = "constant"
+
+    def __init__(self, velocity):
+        self.velocity = np.asarray(velocity, dtype=float)
+
+    def plan(self, t_now, robot, obstacles, goal):
+        p0 = np.asarray(robot.x[:2])
+        line = PiecewiseBezier([[p0, p0 + 10.0 * self.velocity]], [t_now, t_now + 10.0])
+        return _Plan(line, n=len(obstacles))
+
+
+class TowardsGoalPlanner(ConstantVelocityPlanner):
+    """Test double: 1 m/s straight at the goal it is given."""
+
+    def plan(self, t_now, robot, obstacles, goal):
+        d = np.asarray(goal) - robot.x[:2]
+        self.velocity = d / max(np.hypot(*d), 1e-9)
+        return super().plan(t_now, robot, obstacles, goal)
+
+
+def _room(obstacles=(), velocities=None, radii=None, start=(2.0, 5.0), goals=((18.0, 5.0),)):
+    n = len(obstacles)
+    return Scenario(
+        robot_start=start,
+        goals=goals,
+        obstacle_positions=np.reshape(obstacles, (n, 2)),
+        obstacle_velocities=np.zeros((n, 2)) if velocities is None else velocities,
+        obstacle_radii=np.full(n, 1.0) if radii is None else radii,
+        robot_radius=0.5,
+        width=20.0,
+        height=20.0,
+    )
+
+
+NO_WALLS = SimulationConfig(wall_radius=None, time_limit=20.0)
+
+
+def test_head_on_collision_with_a_static_obstacle_at_the_analytic_time():
+    # Robot (r = 0.5) at x = 2 moving +x at 1 m/s, disc (r = 1) at x = 10: contact at x = 8.5.
+    run = simulate(_room([[10.0, 5.0]]), ConstantVelocityPlanner([1.0, 0.0]), config=NO_WALLS)
+    assert run.collided and run.collision_with == "obstacle 0" and run.end_reason == "collision"
+    assert run.collision_time == pytest.approx(6.5, abs=1e-9)
+    assert run.min_clearance < 0
+    assert run.metrics().success is False
+
+
+def test_wall_collision():
+    run = simulate(_room(start=(5.0, 5.0)), ConstantVelocityPlanner([-1.0, 0.0]), config=NO_WALLS)
+    assert run.collided and run.collision_with == "wall"
+    assert 4.5 - 1e-9 <= run.collision_time <= 4.6 + 1e-9  # contact at x = 0.5, t = 4.5 s
+
+
+def test_clearance_is_continuous_in_time_between_control_instants():
+    # Robot (r = 0.5) at rest at (10, 10); a disc of radius 0.5 passes at 1 m/s along
+    # y = 11.5, closest at t = 5 s (centre distance 1.5 m, gap 0.5 m), which is not a
+    # multiple of dt = 0.3 s.
+    scenario = _room([[5.0, 11.5]], velocities=[[1.0, 0.0]], radii=[0.5], start=(10.0, 10.0))
+    cfg = SimulationConfig(control_period=0.3, time_limit=9.0, wall_radius=None)
+    run = simulate(scenario, ConstantVelocityPlanner([0.0, 0.0]), config=cfg)
+    assert not run.collided
+    np.testing.assert_allclose(run.robot_path, np.tile([10.0, 10.0], (len(run.times), 1)))
+    assert run.min_clearance == pytest.approx(0.5, abs=1e-9)
+    assert run.gaps.min() > 0.5 + 1e-3  # the samples alone would overestimate it
+
+
+def test_goals_are_visited_in_order():
+    scenario = _room(start=(2.0, 2.0), goals=((10.0, 2.0), (10.0, 10.0)))
+    run = simulate(scenario, TowardsGoalPlanner([0, 0]), config=NO_WALLS)
+    assert run.end_reason == "goals" and run.goals_reached == 2
+    # 8 m at 1 m/s, reached within 0.5 m: about 7.5 s, then 8 m more.
+    assert run.goal_times[0] == pytest.approx(7.5, abs=0.25)
+    assert run.goal_times[1] == pytest.approx(15.0, abs=0.5)
+    assert np.hypot(*(run.robot_path[-1] - [10.0, 10.0])) <= 0.5
+
+
+def test_speed_limit_is_enforced():
+    cfg = SimulationConfig(max_speed=0.7, time_limit=3.0, wall_radius=None)
+    run = simulate(_room(), ConstantVelocityPlanner([3.0, 0.0]), config=cfg)
+    speeds = np.hypot(*np.diff(run.robot_path, axis=0).T) / cfg.control_period
+    assert speeds.max() == pytest.approx(0.7)
+
+
+def test_same_seed_same_run_and_other_seed_other_run():
+    s = default_scenario()
+    cfg = SimulationConfig(time_limit=8.0)
+    a = simulate(s, make_planner("btd-pfp"), config=cfg, seed=3)
+    b = simulate(s, make_planner("btd-pfp"), config=cfg, seed=3)
+    c = simulate(s, make_planner("btd-pfp"), config=cfg, seed=4)
+    np.testing.assert_array_equal(a.robot_path, b.robot_path)
+    np.testing.assert_array_equal(a.obstacle_paths, b.obstacle_paths)
+    assert a.metrics().deterministic_dict() == b.metrics().deterministic_dict()
+    assert not np.array_equal(a.robot_path, c.robot_path)
+    np.testing.assert_array_equal(a.obstacle_paths, c.obstacle_paths)  # the world is the same
+
+
+def test_default_scenario_btd_pfp_reaches_both_goals_in_about_25_s():
+    run = simulate(default_scenario(), make_planner("btd-pfp"), seed=0)
+    m = run.metrics()
+    assert m.success and not m.collided and m.goals_reached == 2
+    assert 18.0 <= run.goal_times[-1] <= 32.0  # the paper's run lasts 25 s
+    assert m.min_clearance > 0.3 and m.min_wall_clearance > 0
+    assert len(run.plans) == m.n_cycles == len(run.times) - 1
+
+
+def test_recorded_run_shapes():
+    run = simulate(default_scenario(), make_planner("pfp"), config=SimulationConfig(time_limit=2.0))
+    k, n = len(run.times), run.scenario.n_obstacles
+    assert run.robot_path.shape == (k, 2) and run.obstacle_paths.shape == (k, n, 2)
+    assert run.robot_estimates.shape == (k, 4) and run.obstacle_covariances.shape == (k, n, 4, 4)
+    m = simulation_pfp_config().num_points
+    assert run.plans[0].predicted_obstacles.shape == (n, m, 2)  # the wall discs are not kept
+
+
+def test_unrecorded_run_keeps_only_what_metrics_need():
+    run = simulate(
+        default_scenario(),
+        make_planner("khatib"),
+        config=SimulationConfig(time_limit=2.0),
+        record=False,
+    )
+    assert run.plans == [] and run.robot_estimates.shape == (0, 4)
+    assert math.isfinite(run.metrics().min_clearance)
+
+
+def test_wall_discs_touch_the_walls_at_the_nearest_points():
+    walls = wall_estimates(np.array([3.0, 4.0]), 20.0, 10.0, 100.0)
+    gaps = [np.hypot(*(w.x[:2] - [3.0, 4.0])) - w.radius for w in walls]
+    np.testing.assert_allclose(gaps, [3.0, 17.0, 4.0, 6.0])
+    assert all(np.all(w.x[2:] == 0) and np.all(w.P == 0) for w in walls)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"control_period": 0.0},
+        {"time_limit": 0.05},
+        {"max_speed": -1.0},
+        {"goal_tolerance": 0.0},
+        {"wall_radius": 0.0},
+    ],
+)
+def test_bad_simulation_configs(kwargs):
+    with pytest.raises(ConfigurationError):
+        SimulationConfig(**kwargs)
+
+
+def test_unknown_planner():
+    with pytest.raises(ConfigurationError, match="unknown planner"):
+        make_planner("dwa")
+
+
+# ----------------------------------------------------------------- Khatib baseline
+
+
+def _estimate(x, radius=0.4):
+    from btd_qp.pfp import ObjectEstimate
+
+    return ObjectEstimate(np.asarray(x, float), np.eye(4) * 1e-4, radius)
+
+
+def test_khatib_first_step_is_the_reactive_command_of_the_attractive_field():
+    cfg = PFPConfig(attractive_gain=0.5, damping_gain=1.2, max_attractive_force=1.8)
+    planner = KhatibPlanner(cfg, step=0.1)
+    x = np.array([2.0, 3.0, 0.4, -0.2])
+    goal = np.array([12.0, 8.0])
+    plan = planner.plan(5.0, _estimate(x), [], goal)
+    force = -0.5 * (x[:2] - goal) - 1.2 * x[2:]
+    force *= min(1.0, 1.8 / np.hypot(*force))  # saturated, direction kept
+    expected = x[:2] + 0.1 * x[2:] + 0.5 * force * 0.1**2
+    np.testing.assert_allclose(plan.trajectory(5.1), expected, atol=1e-12)
+    np.testing.assert_allclose(plan.trajectory(5.0), x[:2], atol=1e-12)
+    assert plan.trajectory.degree == 1 and plan.trajectory.tf == pytest.approx(5.0 + cfg.horizon)
+    m = cfg.num_points
+    assert plan.predicted_robot.shape == (m, 2) and plan.predicted_obstacles.shape == (0, m, 2)
+    assert planner.name == "khatib"
+
+
+def test_khatib_pushes_away_from_an_obstacle_ahead():
+    cfg = PFPConfig(max_attractive_force=1.0)
+    planner = KhatibPlanner(cfg)
+    x = np.array([5.0, 5.0, 0.0, 0.0])
+    goal = np.array([15.0, 5.0])
+    free = planner.plan(0.0, _estimate(x), [], goal).trajectory(0.1)
+    near = planner.plan(0.0, _estimate(x), [_estimate([6.8, 5.0, 0, 0], 1.0)], goal)
+    assert near.trajectory(0.1)[0] < free[0]  # repelled backwards (FIRAS along the centres)
+    assert near.repulsive_forces[0, 0] < 0
+    np.testing.assert_allclose(
+        near.predicted_obstacles[0], np.tile([6.8, 5.0], (cfg.num_points, 1))
+    )
+
+
+def test_khatib_rejects_bad_settings():
+    with pytest.raises(ConfigurationError):
+        KhatibPlanner(PFPConfig(), step=0.0)
+    with pytest.raises(ConfigurationError):
+        KhatibPlanner(PFPConfig(), step=100.0)
