@@ -1055,7 +1055,8 @@ except UnsupportedConstraintError as exc:
             """
             ## 6. Writing a plugin
 
-            The whole contract is in `btd_qp/plugin.py`: a `Constraint` subclass with
+            The whole contract is in `btd_qp/plugin.py` (rules and the built-ins' surrogates:
+            `docs/plugins.md`): a `Constraint` subclass with
 
             * `kind` — `"linear"` or `"conic"`;
             * `terms(ctx)` — the plugin's rows on the stacked unknown `x = ε.ravel()`, built from
@@ -1143,10 +1144,599 @@ show(fig)
     ]
 
 
+# ---------------------------------------------------------------------------------------
+# 04 — PFP-BTD simulation
+# ---------------------------------------------------------------------------------------
+ELLIPSE_HELPER = """
+
+def ellipse(ax, centre, cov, k_sigma=2.0, **style):
+    \"\"\"Draw the k-sigma ellipse of a 2×2 position covariance [m²] around ``centre`` [m].\"\"\"
+    from matplotlib.patches import Ellipse
+
+    values, vectors = np.linalg.eigh(cov)
+    angle = np.degrees(np.arctan2(vectors[1, -1], vectors[0, -1]))
+    width, height = 2 * k_sigma * np.sqrt(np.maximum(values[::-1], 0.0))
+    ax.add_patch(Ellipse(centre, width, height, angle=angle, fill=False, **style))
+"""
+
+
+def nb04() -> list[nbformat.NotebookNode]:
+    return [
+        md(
+            """
+            # 04 — PFP-BTD: prediction, fields, one planner cycle, the simulation
+
+            **What this notebook shows.** The planner of sections IV–V and the simulation of
+            section VI: the particle model and the multi-rate Kalman filter (eqs. 13–15) with
+            growing uncertainty; prediction over the horizon with uncertainty ellipses; the
+            attractive and repulsive fields; one BTD-PFP planning cycle next to the plain PFP
+            prediction; then the full simulation in a room with five moving obstacles and two
+            goals, with Fig. 4-style snapshots, an animation (a GIF written by this notebook
+            into a temporary folder), and the metrics of BTD-PFP against the baselines.
+
+            **Run time:** about 30–40 s on a laptop (most of it drawing the animation), under
+            two minutes on CI's 2-core machine. Simulations are capped by a time limit.
+
+            The paper's potentials are in its reference [25], which is unavailable; btd-qp uses
+            the PD-like attractive force and Khatib's FIRAS repulsion with radii and k-sigma
+            uncertainty (`docs/pfp.md`).
+            """
+        ),
+        code(
+            SETUP
+            + ELLIPSE_HELPER
+            + """
+from btd_qp.pfp import (BTDPFPPlanner, HorizonPredictor, MultiRateKalmanFilter, ObjectEstimate,
+                        PFPConfig, PFPPlanner, attractive_force, firas_magnitude,
+                        particle_model, plot_plan, repulsive_force, white_noise_acceleration)
+
+cfg = PFPConfig()          # the paper's T = 2 s, T_h = 14 s; documented gains (docs/pfp.md)
+print(f"T = {cfg.period} s, T_h = {cfg.horizon} s, m = {cfg.num_points} predicted points")
+"""
+        ),
+        md(
+            """
+            ## 1. Particle model and multi-rate Kalman filter (eqs. 13–15)
+
+            Robot and obstacles are particles: state `[x, y, vx, vy]`, input the acceleration,
+            period `T` (eq. 13, in state-space form eq. 14). The multi-rate Kalman filter
+            (eq. 15) predicts every period and corrects only when a measurement arrived — the
+            paper's switch `Δ_j` is `z=None` here. Below, an obstacle tracked at `dt = 0.1 s`
+            by a 2 Hz sensor that drops a third of its readings and is blind from 6 to 9 s.
+            """
+        ),
+        code(
+            """
+A, B, C = particle_model(2.0)
+print("eq. (13) with T = 2 s:\\nA =\\n", A, "\\nB =\\n", B, "\\nC =\\n", C)
+
+dt, duration = 0.1, 12.0
+rng = np.random.default_rng(4)
+steps = round(duration / dt)
+Ad, Bd, Cd = particle_model(dt)
+truth = np.zeros((steps + 1, 4))
+truth[0] = [1.0, 1.0, 0.6, 0.3]
+for j in range(steps):                                   # a gently manoeuvring obstacle
+    truth[j + 1] = Ad @ truth[j] + Bd @ rng.normal(scale=0.05, size=2)
+times = np.arange(steps + 1) * dt
+sigma_z = 0.10                                           # measurement noise [m]
+arrives = (np.arange(steps + 1) % 5 == 0) & (rng.random(steps + 1) > 1 / 3)   # 2 Hz, dropouts
+arrives[(times > 6.0) & (times < 9.0)] = False           # occlusion
+arrives[0] = True
+z = truth[:, :2] + rng.normal(scale=sigma_z, size=(steps + 1, 2))
+
+kf = MultiRateKalmanFilter(Ad, Bd, Cd, Q=white_noise_acceleration(dt, 5e-3),
+                           R=sigma_z**2 * np.eye(2), x0=[*z[0], 0.0, 0.0],
+                           P0=np.diag([sigma_z**2, sigma_z**2, 1.0, 1.0]))
+est, cov = [kf.x.copy()], [kf.P[:2, :2].copy()]
+for j in range(1, steps + 1):
+    kf.step(u=None, z=z[j] if arrives[j] else None)     # z=None: Δ_j = 0, no correction
+    est.append(kf.x.copy())
+    cov.append(kf.P[:2, :2].copy())
+est, cov = np.array(est), np.array(cov)
+sigma = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])          # largest position std [m]
+print(f"{arrives.sum()} measurements in {duration:g} s; final errors: position "
+      f"{np.linalg.norm(est[-1, :2] - truth[-1, :2]):.3f} m, velocity "
+      f"{np.linalg.norm(est[-1, 2:] - truth[-1, 2:]):.3f} m/s")
+
+fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 4))
+ax0.plot(truth[:, 0], truth[:, 1], color="0.3", lw=2, label="true track")
+ax0.plot(z[arrives, 0], z[arrives, 1], "x", color="C3", ms=5, label="measurements")
+ax0.plot(est[:, 0], est[:, 1], color="C0", lw=1.5, label="Kalman estimate")
+for j in range(0, steps + 1, 10):
+    ellipse(ax0, est[j, :2], cov[j], color="C0", lw=0.8)
+ax0.plot([], [], color="C0", lw=0.8, label="2σ ellipse, every second")
+ax0.set(xlabel="x [m]", ylabel="y [m]", title="Tracking an obstacle at 2 Hz with dropouts")
+ax0.set_aspect("equal", adjustable="datalim")
+ax0.legend(fontsize=8)
+ax0.grid(alpha=0.3)
+ax1.plot(times, sigma, color="C0", lw=2, label="position σ of the estimate (largest axis)")
+ax1.plot(times[arrives], np.full(arrives.sum(), 0.005), "|", color="C3", ms=12,
+         label="a measurement arrived")
+ax1.axvspan(6.0, 9.0, color="0.9", label="occlusion")
+ax1.axhline(sigma_z, color="C3", ls=":", label=f"sensor σ = {sigma_z} m")
+ax1.set(xlabel="time t [s]", ylabel="σ [m]", title="Uncertainty grows between measurements")
+ax1.legend(fontsize=8)
+ax1.grid(alpha=0.3)
+show(fig)
+"""
+        ),
+        md(
+            """
+            ## 2. Prediction over the horizon
+
+            PFP predicts every object over `T_h = 14 s` at `T = 2 s` with `Δ = 0` (no future
+            measurements): the obstacles with no input (constant velocity), the robot driven by
+            its attractive force `F_att = −k_p (p − g) − k_v v` as the input of eq. (15). The
+            covariances grow along the horizon — far-future obstacles occupy more room.
+            `HorizonPredictor` precomputes the matrix powers, so predicting all obstacles is
+            two batched products.
+            """
+        ),
+        code(
+            """
+goal = np.array([14.0, 0.0])
+robot = ObjectEstimate(x=[0.0, 0.0, 0.5, 0.0], P=1e-3 * np.eye(4), radius=cfg.robot_radius)
+obstacles = [
+    ObjectEstimate(x=[7.5, -4.0, 0.0, 0.55], P=np.diag([0.01, 0.01, 0.004, 0.004]), radius=0.6),
+    ObjectEstimate(x=[12.0, 2.5, -0.3, -0.1], P=np.diag([0.01, 0.01, 0.004, 0.004]), radius=0.5),
+]
+predictor = HorizonPredictor(cfg)
+obs_pos, obs_cov = predictor.obstacles(np.array([o.x for o in obstacles]),
+                                       np.array([o.P for o in obstacles]))
+rob_states, rob_cov, f_att = predictor.robot(robot.x, robot.P, goal)
+t_pred = cfg.relative_times()
+print("predicted instants [s]:", t_pred)
+print("robot start points S_j [m]:\\n", rob_states[:, :2])
+print("obstacle 0: 2σ radius along the horizon [m]:",
+      (2 * np.sqrt(np.linalg.eigvalsh(obs_cov[0])[:, -1])).round(2))
+
+fig, ax = plt.subplots(figsize=(11, 5))
+for i, o in enumerate(obstacles):
+    ax.plot(obs_pos[i, :, 0], obs_pos[i, :, 1], ".-", color="C1", lw=0.8)
+    for j in range(cfg.num_points):
+        ellipse(ax, obs_pos[i, j], obs_cov[i, j], color="C1", lw=0.8, alpha=0.9 - 0.1 * j)
+        ax.annotate(f"{t_pred[j]:g} s", obs_pos[i, j], fontsize=6, color="C1",
+                    xytext=(3, 3), textcoords="offset points")
+    ax.add_patch(plt.Circle(o.position, o.radius, color="gold", ec="C1", zorder=3))
+ax.plot(rob_states[:, 0], rob_states[:, 1], "o-", color="C0", ms=4,
+        label="robot prediction S_j (attractive input)")
+for j in range(cfg.num_points):
+    ellipse(ax, rob_states[j, :2], rob_cov[j], color="C0", lw=0.8)
+ax.quiver(rob_states[:, 0], rob_states[:, 1], f_att[:, 0], f_att[:, 1], color="C2",
+          angles="xy", scale_units="xy", scale=0.25, width=0.003, label="F_att [N] (×4 m/N)")
+ax.plot(*goal, "k*", ms=14, label="goal")
+ax.plot([], [], color="C1", lw=0.8, label="obstacles: 2σ ellipses of the prediction")
+ax.set(xlabel="x [m]", ylabel="y [m]", title="Prediction over T_h = 14 s with growing uncertainty")
+ax.set_aspect("equal", adjustable="datalim")
+ax.legend(fontsize=8, loc="lower left")
+ax.grid(alpha=0.3)
+show(fig)
+"""
+        ),
+        md(
+            """
+            ## 3. The repulsive field with volume and uncertainty
+
+            FIRAS (Khatib 1986): `|F| = η (1/ρ − 1/ρ₀) ρ⁻²` for a clearance `ρ ≤ ρ₀`, zero beyond,
+            saturated at `F_max` (it grows like `ρ⁻³`). The clearance subtracts both radii and
+            `k_σ` standard deviations of both objects' predicted positions:
+            `ρ = |p_r − p_o| − r_r − r_o − k_σ(σ_r + σ_o)`. So the same obstacle repels from
+            farther away at the end of the horizon than now.
+            """
+        ),
+        code(
+            """
+rho = np.linspace(-0.2, 2.5, 400)
+mag = firas_magnitude(rho, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force)
+
+instants = (0, 3, cfg.num_points - 1)                   # now, 6 s ahead, the horizon's end
+maps = {}
+for j in instants:
+    cx, cy = obs_pos[0, j]
+    xs, ys = np.meshgrid(np.linspace(cx - 6, cx + 6, 121), np.linspace(cy - 6, cy + 6, 121))
+    grid = np.c_[xs.ravel(), ys.ravel()]
+    n_grid = len(grid)
+    force = repulsive_force(
+        grid, np.broadcast_to(obs_pos[0, j], grid.shape)[None], [obstacles[0].radius],
+        gain=cfg.repulsive_gain, influence_distance=cfg.influence_distance,
+        max_force=cfg.max_repulsive_force, robot_radius=cfg.robot_radius,
+        robot_cov=np.broadcast_to(rob_cov[j], (n_grid, 2, 2)),
+        obstacle_cov=np.broadcast_to(obs_cov[0, j], (n_grid, 2, 2))[None], k_sigma=cfg.k_sigma)
+    maps[j] = (xs, ys, np.linalg.norm(force, axis=1).reshape(xs.shape))
+
+fig, axes = plt.subplots(1, 4, figsize=(17, 4.2))
+axes[0].plot(rho, mag, lw=2)
+axes[0].axvline(cfg.influence_distance, color="0.5", ls="--",
+                label=f"ρ₀ = {cfg.influence_distance} m")
+axes[0].axhline(cfg.max_repulsive_force, color="C3", ls=":",
+                label=f"F_max = {cfg.max_repulsive_force} N")
+axes[0].set(xlabel="clearance ρ [m]", ylabel="|F_rep| [N]", title="FIRAS with saturation")
+axes[0].legend(fontsize=8)
+axes[0].grid(alpha=0.3)
+for ax, j in zip(axes[1:], instants):
+    xs, ys, field = maps[j]
+    im = ax.pcolormesh(xs, ys, field, vmin=0, vmax=cfg.max_repulsive_force, cmap="magma_r",
+                       shading="auto")
+    ax.add_patch(plt.Circle(obs_pos[0, j], obstacles[0].radius, color="gold", ec="C1"))
+    ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
+           title=f"|F_rep| of obstacle 0, t = {t_pred[j]:g} s")
+fig.colorbar(im, ax=axes[1:], label="|F_rep| on the robot's centre [N]", shrink=0.9)
+show(fig)
+"""
+        ),
+        md(
+            """
+            ## 4. One planning cycle: PFP and BTD-PFP (section V)
+
+            * **PFP** predicts the robot with attractive *and* repulsive forces as the input;
+              its path is the polyline through the predicted points.
+            * **BTD-PFP** predicts with the attractive force only (the start points `S_j`),
+              turns the repulsive forces at the predicted points into displacements through the
+              particle model (`Δ_j = ½ (F_j/m) T²`, `Δ_0 = 0`: the robot is where it is), and
+              deforms the Bézier trajectory on `S_j` through the targets `T_j = S_j + Δ_j` —
+              the Fig. 3 layout, with the `DeformationOperator` built once in the constructor.
+            """
+        ),
+        code(
+            """
+btd_planner = BTDPFPPlanner(cfg)
+plan = btd_planner.plan(0.0, robot, obstacles, goal)
+pfp_plan = PFPPlanner(cfg).plan(0.0, robot, obstacles, goal)
+print(btd_planner.operator)
+print("field of vectors Δ_j = T_j − S_j [m]:\\n", plan.displacements)
+
+cycle = [btd_planner.plan(0.0, robot, obstacles, goal).cycle_time for _ in range(300)]
+print(f"BTD-PFP cycle (prediction, fields, deformation): median {1e3 * np.median(cycle):.3f} ms "
+      "(the paper: 11 ms mean in Matlab)")
+
+fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(14, 4.6))
+plot_plan(plan, ax=ax0)
+plot_plan(pfp_plan, ax=ax1)
+show(fig)
+"""
+        ),
+        md(
+            """
+            BTD-PFP bends its smooth trajectory around the crossing obstacle's predicted
+            positions and comes back; the pure PFP prediction is pushed by the same forces but
+            its path is a polyline with corners at the predicted points.
+
+            ## 5. The simulation of section VI
+
+            `btd_qp.sim` is the paper's test: a 20 m × 20 m room, five obstacles bouncing off
+            the walls like pool balls, a robot that must reach goal 1 and then goal 2. Sensors
+            are multi-rate and lossy; every object is tracked by a Kalman filter; the planner
+            runs every control period (`dt = 0.1 s`) on the estimates, and the robot follows
+            the planned trajectory for one period. A run stops when the last goal is reached,
+            at the first collision, or at the time limit.
+            """
+        ),
+        code(
+            """
+from btd_qp.sim.loop import (SIMULATION_PFP_SETTINGS, SimulationConfig, make_planner, simulate,
+                            simulation_pfp_config)
+from btd_qp.sim.render import animate, snapshot_sheet
+from btd_qp.sim.world import default_scenario
+
+scenario = default_scenario()
+sim_pfp = simulation_pfp_config(scenario.robot_radius)     # shared by all three planners
+print("planner settings of the simulation (the paper's / library defaults in brackets):")
+for name in SIMULATION_PFP_SETTINGS:
+    print(f"  {name:>20} = {getattr(sim_pfp, name)!s:>5}   [{getattr(cfg, name)}]")
+sim_config = SimulationConfig(time_limit=40.0)
+t0 = time.perf_counter()
+run = simulate(scenario, make_planner("btd-pfp", sim_pfp), config=sim_config, seed=0)
+m = run.metrics()
+print(f"simulated {run.duration:.1f} s in {time.perf_counter() - t0:.2f} s wall time; "
+      f"end: {m.end_reason}; goals reached {m.goals_reached}/{m.n_goals} at [{m.goal_times}] s")
+print(f"minimum clearance to any obstacle {m.min_clearance:.2f} m, to the walls "
+      f"{m.min_wall_clearance:.2f} m; path {m.path_length:.1f} m; "
+      f"mean planner cycle {1e3 * m.cycle_time_mean:.2f} ms")
+"""
+        ),
+        code(
+            """
+sheet = snapshot_sheet(run, OUT / "snapshots.png", count=3, dpi=70)
+print("Fig. 4-style snapshots (left: the room; right: detail around the robot):", sheet.name)
+display(Image(filename=str(sheet)))
+"""
+        ),
+        code(
+            """
+t0 = time.perf_counter()
+gif = animate(run, OUT / "btd-pfp.gif", fps=8, stride=10, dpi=55)
+print(f"animation written in {time.perf_counter() - t0:.1f} s: {gif} "
+      f"({gif.stat().st_size / 1e6:.1f} MB, every 10th control period, 8 frames/s)")
+display(Image(filename=str(gif)))
+"""
+        ),
+        md(
+            """
+            ## 6. BTD-PFP against the baselines
+
+            The same scenario, the same sensor noise (seed), three planners sharing the same
+            gains: BTD-PFP (the paper), PFP without BTD, and Khatib's reactive potential field
+            (no prediction). Metrics of the executed path: success (every goal, no collision),
+            minimum clearance, path length, maximum curvature, RMS jerk, and the planner's
+            cycle time (wall clock on this machine).
+            """
+        ),
+        code(
+            """
+runs = {"btd-pfp": run}
+for name in ("pfp", "khatib"):
+    runs[name] = simulate(scenario, make_planner(name, sim_pfp), config=sim_config, seed=0)
+metrics = {name: r.metrics() for name, r in runs.items()}
+rows = ["| planner | success | goals | end | min clearance [m] | path [m] | "
+        "max curvature [1/m] | RMS jerk [m/s³] | cycle mean [ms] |",
+        "|---|:---:|---:|---|---:|---:|---:|---:|---:|"]
+for name, mt in metrics.items():
+    rows.append(f"| {name} | {'yes' if mt.success else 'no'} | {mt.goals_reached}/{mt.n_goals} "
+                f"| {mt.end_reason} | {mt.min_clearance:.2f} | {mt.path_length:.1f} "
+                f"| {mt.max_curvature:.2f} | {mt.rms_jerk:.3f} | {1e3 * mt.cycle_time_mean:.2f} |")
+display(Markdown("\\n".join(rows)))
+
+fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+ax = axes[0]
+ax.add_patch(plt.Rectangle((0, 0), scenario.width, scenario.height, fill=False, lw=2))
+for i, (name, r) in enumerate(runs.items()):
+    ax.plot(r.robot_path[:, 0], r.robot_path[:, 1], color=f"C{i}", lw=1.8, label=name)
+for g_i, g in enumerate(scenario.goals):
+    ax.plot(*g, "*", ms=16, color="purple")
+    ax.annotate(f"goal {g_i + 1}", g, xytext=(6, 6), textcoords="offset points")
+ax.plot(*scenario.robot_start, "ko", label="start")
+ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="Executed paths, same scenario")
+ax.legend(fontsize=8)
+ax.grid(alpha=0.3)
+ax = axes[1]
+for i, (name, r) in enumerate(runs.items()):
+    ax.plot(r.times, r.gaps, color=f"C{i}", lw=1.5, label=name)
+ax.axhline(0.0, color="k", lw=1)
+ax.set(xlabel="time t [s]", ylabel="gap to the nearest obstacle [m]",
+       title="Clearance over time (0 = contact)", ylim=(-0.2, 6))
+ax.legend(fontsize=8)
+ax.grid(alpha=0.3)
+show(fig)
+"""
+        ),
+    ]
+
+
+# ---------------------------------------------------------------------------------------
+# 05 — Solver comparison
+# ---------------------------------------------------------------------------------------
+def nb05() -> list[nbformat.NotebookNode]:
+    return [
+        md(
+            """
+            # 05 — Solver comparison: which method for which BTD problem
+
+            **What this notebook shows.** A small grid of the solver comparison
+            (`btd_qp.compare`, the library behind `btd-qp compare`): four problem families —
+            the paper's square problem, a problem with freedom where the cost decides, one with
+            linear inequalities, one with second-order cones — at three sizes, solved by the
+            closed form, the precomputed operator, cvxpy, qpsolvers and the compiled re-solve
+            path; time against size and accuracy against time; the effect of the solver
+            settings; and a reading of the results.
+
+            **Run time:** about 30 s on a laptop, under two minutes on CI's 2-core machine
+            (the grid is deliberately tiny; `btd-qp compare` runs the full one, up to
+            `k = 1024`). Timings are measured on the machine that runs the notebook and vary
+            from run to run; the accuracies are deterministic.
+            """
+        ),
+        code(
+            """
+import os
+
+# Small dense factorisations (the closed form at these sizes) are slowed down, not sped up,
+# by a multi-threaded BLAS on a busy machine: threads spin waiting for cores that other
+# processes hold. One BLAS thread makes the timings below stable. This must be set before
+# numpy is imported, i.e. in a fresh kernel.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+"""
+            + SETUP
+            + """
+from btd_qp.compare import (FAMILIES, comparison_methods, make_problem, markdown_summary,
+                            run_comparison, write_report)
+from btd_qp.compare.sweep import WARM_MEANING
+from btd_qp.solve import TOLERANCES
+"""
+        ),
+        md(
+            """
+            ## 1. The problem families
+
+            Each problem is a pure function of `(family, k, seed)`. The ground truth is the
+            closed form for the equality-only families and CLARABEL at tight settings for the
+            others. Bounds are placed between what the reference trajectory needs (so `ε = 0`
+            is feasible) and what the unconstrained solution needs (so they bind).
+            """
+        ),
+        code(
+            """
+rows = ["| family | description | unknowns | equalities | inequalities | cones |",
+        "|---|---|---:|---:|---:|---:|"]
+for name, family in FAMILIES.items():
+    program = make_problem(name, 12, seed=0).program()
+    n_cones = sum(c.count for c in program.cones)
+    rows.append(f"| {name} | {family.description} | {program.n_vars} | {program.A.shape[0]} "
+                f"| {program.G.shape[0]} | {n_cones} |")
+display(Markdown("Sizes at k = 12:\\n\\n" + "\\n".join(rows)))
+print("accuracy tolerance per solver class (relative to max(1, max|ε|)):", TOLERANCES)
+"""
+        ),
+        md(
+            """
+            ## 2. The grid
+
+            Eight methods, chosen to span the interfaces (skipped if not installed): the closed
+            form (`kkt`), the precomputed solution map (`operator`), cvxpy with an interior-point
+            and a first-order solver, qpsolvers with an interior-point, a first-order and a
+            proximal solver, and the compiled path that sets a solver up once and re-solves
+            with new data (`compiled:direct:clarabel`). Every combination is solved cold and
+            warm; the timing pass repeats each three times (medians).
+            """
+        ),
+        code(
+            """
+wanted = ["kkt", "operator", "cvxpy:CLARABEL", "cvxpy:OSQP", "qpsolvers:clarabel",
+          "qpsolvers:osqp", "qpsolvers:proxqp", "compiled:direct:clarabel"]
+installed = set(comparison_methods())
+methods = [m for m in wanted if m in installed]
+print("methods:", ", ".join(methods))
+print("not installed here:", ", ".join(sorted(set(wanted) - installed)) or "none")
+
+t0 = time.perf_counter()
+result = run_comparison(families=list(FAMILIES), sizes=[4, 12, 32], methods=methods,
+                        settings=["default"], repeats=3, executor="serial", timeout_s=30.0,
+                        progress=False)
+print(f"{len(result.rows)} measurements in {time.perf_counter() - t0:.1f} s")
+for note in result.notes:
+    print("note:", note)
+paths = write_report(result, OUT / "compare")
+print("written:", ", ".join(p.name for p in paths.values()))
+"""
+        ),
+        md(
+            """
+            ## 3. Time against size, accuracy against time
+
+            Left: median cold time (setup + solve) against the number of segments, one panel
+            per family; a missing point means the method cannot take the problem or its answer
+            was rejected. Right: every accepted answer's deviation from the ground truth
+            against its time (bigger markers: larger `k`; dashed: the tolerances of the solver
+            classes).
+            """
+        ),
+        code(
+            """
+display(Image(filename=str(paths["time_vs_k_default"])))
+"""
+        ),
+        code(
+            """
+display(Image(filename=str(paths["accuracy_vs_time_default"])))
+"""
+        ),
+        md(
+            """
+            The summary the comparison writes (`summary.md`): the headline table at the largest
+            size, then one table per family (cold times per `k`, the warm re-solve, iterations,
+            the worst deviation). `‡` marks an accepted answer outside its class's tolerance.
+            """
+        ),
+        code(
+            """
+text = markdown_summary(result)
+sections = text.split("\\n## ")
+keep = [s for s in sections[1:] if not s.startswith("What warm start means")]
+display(Markdown("## " + "\\n\\n## ".join(keep)))
+"""
+        ),
+        md(
+            """
+            ## 4. What the settings change
+
+            `settings="default"` leaves each solver at its own defaults; `"high"` is btd-qp's
+            tight preset (the one `btd_qp.deform` uses). On the linear family the first-order
+            and proximal solvers are the ones that need it:
+            """
+        ),
+        code(
+            """
+qp = [m for m in ("qpsolvers:osqp", "qpsolvers:proxqp", "qpsolvers:clarabel") if m in installed]
+settings_run = run_comparison(families=["linear"], sizes=[12], methods=qp,
+                              settings=["default", "high"], repeats=1, executor="serial",
+                              progress=False)
+rows = ["| method | settings | outcome | deviation [m/m] | tolerance | cold time [ms] | "
+        "iterations |", "|---|---|---|---:|---:|---:|---:|"]
+for r in sorted(settings_run.summary(), key=lambda r: (r["method"], r["settings"])):
+    if r["start"] != "cold":
+        continue
+    dev = "—" if r["deviation_rel"] is None else f"{r['deviation_rel']:.1e}"
+    total = "—" if not r["total_time_s"] else f"{1e3 * r['total_time_s']:.1f}"
+    rows.append(f"| {r['method']} | {r['settings']} | {r['outcome']} | {dev} | "
+                f"{r['tolerance_rel']:.0e} | {total} | {r['iterations'] or '—'} |")
+display(Markdown("\\n".join(rows)))
+"""
+        ),
+        md(
+            """
+            ## 5. A reading
+
+            The numbers below are computed from this run; the reading after them is what holds
+            across runs (accuracies are deterministic, timings are not).
+            """
+        ),
+        code(
+            """
+summary = result.summary()
+k_max = max(result.config["sizes"])
+accepted = ("ok", "inaccurate")
+lines = []
+for fam in FAMILIES:
+    cold = [r for r in summary if r["family"] == fam and r["k"] == k_max and r["start"] == "cold"
+            and r["outcome"] in accepted and r["total_time_s"]]
+    warm = [r for r in summary if r["family"] == fam and r["k"] == k_max and r["start"] == "warm"
+            and r["outcome"] in accepted and r["solve_time_s"]]
+    if not cold:
+        continue
+    fastest = min(cold, key=lambda r: r["total_time_s"])
+    best = min(cold, key=lambda r: r["deviation_rel"])
+    re_solve = min(warm, key=lambda r: r["solve_time_s"]) if warm else None
+    off = sorted({r["method"] for r in summary if r["family"] == fam and r["start"] == "cold"
+                  and r["outcome"] != "not applicable"
+                  and (r["outcome"] not in accepted or not r["within_tolerance"])})
+    line = (f"- **{fam}** (k = {k_max}): {len(cold)} methods answered; fastest cold "
+            f"`{fastest['method']}` ({1e3 * fastest['total_time_s']:.2f} ms); most accurate "
+            f"`{best['method']}` ({best['deviation_rel']:.0e})")
+    if re_solve:
+        line += (f"; fastest re-solve `{re_solve['method']}` "
+                 f"({1e3 * re_solve['solve_time_s']:.3f} ms)")
+    line += f"; outside tolerance or rejected at some k: {', '.join(off) or 'none'}."
+    lines.append(line)
+display(Markdown("\\n".join(lines)))
+"""
+        ),
+        md(
+            """
+            * **The paper's problem (`square`) and problems without inequalities (`freedom`)
+              belong to the closed form.** `kkt` and `operator` are exact to rounding; a QP
+              solver only adds overhead and (first-order ones) error. For a fixed layout the
+              precomputed operator is the fastest re-solve of all: one matrix product, the
+              paper's offline `D⁻¹`.
+            * **Inequalities need a QP solver, cones a conic one.** The closed form and the
+              operator are `n/a` on `linear` and `conic`; every QP solver takes `linear`; only
+              CLARABEL (through cvxpy or the compiled path) takes `conic`.
+            * **Solver defaults are not BTD's tolerances.** At their own defaults OSQP and
+              ProxQP (through qpsolvers) stop early: their answers miss by up to `1e-2`–`1e-1`
+              or are rejected by btd-qp's feasibility check, on the inequality family and even
+              on the square one (cvxpy passes OSQP tighter defaults, `eps = 1e-5` and polishing,
+              hence its better accuracy). Interior-point CLARABEL lands around `1e-6`, at the
+              edge of its class's tolerance, once inequalities or cones are present. The
+              `high` preset — what `btd_qp.deform` uses unless told otherwise — brings all of
+              them within tolerance (§4), at the cost of iterations.
+            * **Setup dominates at these sizes.** cvxpy spends most of its time canonicalising
+              the problem; qpsolvers and the compiled path, which reuse the solver's setup,
+              re-solve in a fraction of it. In a real-time loop (BTD-PFP replans every control
+              period with the same layout), build once and re-solve: the `operator` without
+              plugins, `CompiledDeformation` with them.
+            * Single runs on a shared machine are noisy; `btd-qp compare` (more sizes, seeds and
+              repeats, a serial timing pass) is the tool for numbers to quote.
+            """
+        ),
+    ]
+
+
 NOTEBOOKS: dict[str, Callable[[], list[nbformat.NotebookNode]]] = {
     "01_btd_basics": nb01,
     "02_kkt_vs_qp_solvers": nb02,
     "03_constraint_plugins": nb03,
+    "04_pfp_btd_simulation": nb04,
+    "05_solver_comparison": nb05,
 }
 
 
