@@ -814,7 +814,7 @@ def nb03() -> list[nbformat.NotebookNode]:
             (`plugin.violation(trajectory, problem)`, by dense sampling, independent of the
             convex formulation); and a new plugin written in a dozen lines.
 
-            **Run time:** about 10 s on a laptop (cvxpy's first compilation is most of it),
+            **Run time:** about 5–10 s on a laptop (cvxpy's first compilation is most of it),
             well under a minute on CI's 2-core machine.
             """
         ),
@@ -1174,8 +1174,8 @@ def nb04() -> list[nbformat.NotebookNode]:
             goals, with Fig. 4-style snapshots, an animation (a GIF written by this notebook
             into a temporary folder), and the metrics of BTD-PFP against the baselines.
 
-            **Run time:** about 30–40 s on a laptop (most of it drawing the animation), under
-            two minutes on CI's 2-core machine. Simulations are capped by a time limit.
+            **Run time:** about 20–30 s on a laptop (half of it drawing the animation), under
+            two minutes on CI's 2-core machine. Every simulation is capped by a time limit.
 
             The paper's potentials are in its reference [25], which is unavailable; btd-qp uses
             the PD-like attractive force and Khatib's FIRAS repulsion with radii and k-sigma
@@ -1345,7 +1345,7 @@ for j in instants:
         obstacle_cov=np.broadcast_to(obs_cov[0, j], (n_grid, 2, 2))[None], k_sigma=cfg.k_sigma)
     maps[j] = (xs, ys, np.linalg.norm(force, axis=1).reshape(xs.shape))
 
-fig, axes = plt.subplots(1, 4, figsize=(17, 4.2))
+fig, axes = plt.subplots(1, 4, figsize=(17, 4.2), layout="constrained")
 axes[0].plot(rho, mag, lw=2)
 axes[0].axvline(cfg.influence_distance, color="0.5", ls="--",
                 label=f"ρ₀ = {cfg.influence_distance} m")
@@ -1435,6 +1435,22 @@ print(f"minimum clearance to any obstacle {m.min_clearance:.2f} m, to the walls 
       f"mean planner cycle {1e3 * m.cycle_time_mean:.2f} ms")
 """
         ),
+        md(
+            """
+            The simulation gives all three planners the same settings, and they differ from
+            the paper's example (printed above, `btd_qp.sim.loop.SIMULATION_PFP_SETTINGS`): the
+            predicted points are 1 s apart instead of 2 s, because at 2 s the field is sampled
+            every 3–5 m of relative motion and an obstacle that crosses between two predicted
+            instants is never seen (when the settings were chosen: 27 % collisions over 40
+            random scenarios at 2 s, 2 % at 1 s); the attractive field is faster and saturated
+            (cruise speed 1.5 m/s, so the run takes about the paper's 25 s); the repulsion
+            saturates at 1.5 N. BTD itself is unchanged: quadratic segments, one target per
+            predicted point, the operator built once.
+
+            The snapshots below are the Fig. 4 layout: the room on the left, a detail around
+            the robot on the right, at the strongest avoidance manoeuvre and other instants.
+            """
+        ),
         code(
             """
 sheet = snapshot_sheet(run, OUT / "snapshots.png", count=3, dpi=70)
@@ -1500,6 +1516,55 @@ ax.grid(alpha=0.3)
 show(fig)
 """
         ),
+        md(
+            """
+            One scenario is one sample. A small Monte Carlo batch — random scenarios drawn
+            from seeds, every planner on the same scenario with the same sensor noise (paired
+            runs) — gives rates with 95 % Wilson intervals and means with Student-t intervals.
+            Eight scenarios keep this notebook fast, so the intervals are wide;
+            `btd-qp montecarlo` runs hundreds, in parallel.
+            """
+        ),
+        code(
+            """
+from btd_qp.sim.montecarlo import MonteCarloConfig, run_montecarlo
+
+batch = run_montecarlo(MonteCarloConfig(runs=8, base_seed=0, simulation=sim_config))
+display(Markdown(batch.summary_markdown()))
+
+summaries = batch.summaries()
+names = [s.planner for s in summaries]
+fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
+panels = (
+    ("success_rate", "success_ci", 100.0, "success rate [%]", "Success: all goals, no contact"),
+    ("min_clearance_mean", "min_clearance_ci", 1.0, "min clearance, mean [m]", "Clearance"),
+    ("rms_jerk_mean", "rms_jerk_ci", 1.0, "RMS jerk, mean [m/s³]", "Smoothness"),
+)
+for ax, (value, interval, scale, label, title) in zip(axes, panels):
+    y = np.array([getattr(s, value) for s in summaries]) * scale
+    lo, hi = (np.array([getattr(s, interval)[i] for s in summaries]) * scale for i in (0, 1))
+    ax.bar(names, y, color=["C0", "C1", "C2"][: len(names)], alpha=0.8)
+    ax.errorbar(names, y, yerr=[y - lo, hi - y], fmt="none", ecolor="k", capsize=5)
+    ax.set(ylabel=label, xlabel="planner", title=f"{title} (bars: 95 % CI)")
+    ax.grid(axis="y", alpha=0.3)
+fig.suptitle(f"Monte Carlo: {batch.config.runs} random scenarios per planner, "
+             f"{batch.elapsed:.1f} s", fontsize=11, y=1.04)
+show(fig)
+"""
+        ),
+        md(
+            """
+            **Reading.** In the fixed scenario all three planners reach both goals; they differ
+            in how. BTD-PFP keeps the largest clearance and the lowest maximum curvature, and
+            its jerk is a third of PFP's (PFP's polyline plans have a corner at every predicted
+            point) and close to the reactive Khatib field's, at a planner cycle well under a
+            millisecond (the paper reports 11 ms per cycle in Matlab, "appropriate for
+            real-time performance"). Over random scenarios a batch this small supports no firm
+            ranking: read the intervals, not the means.
+
+            **Next:** notebook 05 compares the solvers behind the deformation step.
+            """
+        ),
     ]
 
 
@@ -1520,7 +1585,7 @@ def nb05() -> list[nbformat.NotebookNode]:
             path; time against size and accuracy against time; the effect of the solver
             settings; and a reading of the results.
 
-            **Run time:** about 30 s on a laptop, under two minutes on CI's 2-core machine
+            **Run time:** about 25–30 s on a laptop, under two minutes on CI's 2-core machine
             (the grid is deliberately tiny; `btd-qp compare` runs the full one, up to
             `k = 1024`). Timings are measured on the machine that runs the notebook and vary
             from run to run; the accuracies are deterministic.
