@@ -66,20 +66,22 @@ FloatArray = NDArray[np.float64]
 PLANNER_NAMES = ("btd-pfp", "pfp", "khatib")
 
 #: PFPConfig values the simulation uses instead of the library's defaults (see
-#: docs/simulation.md, "Planner settings"): a prediction spacing of 1 s instead of the
-#: paper's 2 s, because with 2 s the field is sampled every 3–5 m of relative motion and an
-#: obstacle crossing between two predicted instants is never seen (27 % collisions over 40
-#: scenarios, against 2 % with 1 s); a faster, saturated attractive field (cruise speed
-#: ``max_attractive_force / damping_gain`` = 1.5 m/s) so the Fig. 4 run takes about the
-#: paper's 25 s; and a repulsion saturated at 1.5 N (the avoidance acceleration, m = 1 kg).
+#: docs/simulation.md, "Planner settings", for the measurements behind them): a prediction
+#: spacing of 0.5 s instead of the paper's 2 s, because the field is only evaluated at the
+#: predicted instants and with 2 s they lie 3–5 m of relative motion apart, so an obstacle
+#: crossing between two of them is never seen; a 3 N saturation of the repulsion, the
+#: avoidance acceleration (m = 1 kg), since the displacement of a target is ½ (F/m) T²; and a
+#: faster, saturated attractive field (cruise speed ``max_attractive_force / damping_gain``
+#: = 1.5 m/s) so the Fig. 4 run takes about the paper's 25 s. The horizon (8 s) barely
+#: matters: the executed motion depends on the first targets only.
 SIMULATION_PFP_SETTINGS: dict[str, float] = {
-    "period": 1.0,
-    "horizon": 10.0,
+    "period": 0.5,
+    "horizon": 8.0,
     "attractive_gain": 0.5,
     "damping_gain": 1.2,
     "max_attractive_force": 1.8,
     "repulsive_gain": 0.5,
-    "max_repulsive_force": 1.5,
+    "max_repulsive_force": 3.0,
 }
 
 
