@@ -1437,15 +1437,16 @@ print(f"minimum clearance to any obstacle {m.min_clearance:.2f} m, to the walls 
         ),
         md(
             """
-            The simulation gives all three planners the same settings, and they differ from
-            the paper's example (printed above, `btd_qp.sim.loop.SIMULATION_PFP_SETTINGS`): the
-            predicted points are 1 s apart instead of 2 s, because at 2 s the field is sampled
-            every 3–5 m of relative motion and an obstacle that crosses between two predicted
-            instants is never seen (when the settings were chosen: 27 % collisions over 40
-            random scenarios at 2 s, 2 % at 1 s); the attractive field is faster and saturated
-            (cruise speed 1.5 m/s, so the run takes about the paper's 25 s); the repulsion
-            saturates at 1.5 N. BTD itself is unchanged: quadratic segments, one target per
-            predicted point, the operator built once.
+            The simulation gives all three planners the same settings, which differ from the
+            paper's example (printed above, `btd_qp.sim.loop.SIMULATION_PFP_SETTINGS`; the
+            measurements behind them are in `docs/simulation.md`, "Planner settings"). The
+            predicted points are much closer together than the paper's 2 s, because the field
+            is evaluated only at the predicted instants: 2 s apart they lie 3–5 m of relative
+            motion apart, and an obstacle crossing between two of them is never seen. The
+            repulsion's saturation is the avoidance acceleration (`m = 1 kg`), since a target
+            moves by `½ (F/m) T²`; the attractive field is faster and saturated so that the
+            run takes about the paper's 25 s. BTD itself is the paper's: quadratic segments,
+            one target per predicted point, the operator built once.
 
             The snapshots below are the Fig. 4 layout: the room on the left, a detail around
             the robot on the right, at the strongest avoidance manoeuvre and other instants.
@@ -1492,6 +1493,13 @@ for name, mt in metrics.items():
                 f"| {mt.end_reason} | {mt.min_clearance:.2f} | {mt.path_length:.1f} "
                 f"| {mt.max_curvature:.2f} | {mt.rms_jerk:.3f} | {1e3 * mt.cycle_time_mean:.2f} |")
 display(Markdown("\\n".join(rows)))
+ranking = {
+    "largest minimum clearance": max(metrics, key=lambda n: metrics[n].min_clearance),
+    "lowest maximum curvature": min(metrics, key=lambda n: metrics[n].max_curvature),
+    "lowest RMS jerk": min(metrics, key=lambda n: metrics[n].rms_jerk),
+    "shortest path": min(metrics, key=lambda n: metrics[n].path_length),
+}
+print("in this run: " + "; ".join(f"{what}: {who}" for what, who in ranking.items()))
 
 fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
 ax = axes[0]
@@ -1554,13 +1562,17 @@ show(fig)
         ),
         md(
             """
-            **Reading.** In the fixed scenario all three planners reach both goals; they differ
-            in how. BTD-PFP keeps the largest clearance and the lowest maximum curvature, and
-            its jerk is a third of PFP's (PFP's polyline plans have a corner at every predicted
-            point) and close to the reactive Khatib field's, at a planner cycle well under a
-            millisecond (the paper reports 11 ms per cycle in Matlab, "appropriate for
-            real-time performance"). Over random scenarios a batch this small supports no firm
-            ranking: read the intervals, not the means.
+            **Reading.** The three planners share gains and sensors, so the differences come
+            from how each turns the field into motion. PFP integrates the repulsion into its
+            prediction and follows the polyline through the predicted points, whose corners
+            show up as jerk; BTD-PFP follows a C1 Bézier trajectory through the same kind of
+            points, so its jerk is consistently lower than PFP's (the paired comparison above
+            counts the runs). Khatib's field reacts only to the present and is smooth too, but
+            without prediction it tends to pass closer to the obstacles. The planner cycle of
+            BTD-PFP stays well under a millisecond (the paper: 11 ms per cycle in Matlab,
+            "appropriate for real-time performance"). The rankings printed above are for this
+            run; a batch of eight scenarios supports no firm ranking: read the intervals, not
+            the means, and use `btd-qp montecarlo` for a real sample.
 
             **Next:** notebook 05 compares the solvers behind the deformation step.
             """
