@@ -1789,18 +1789,19 @@ display(Markdown("\\n".join(lines)))
               operator are `n/a` on `linear` and `conic`; every QP solver takes `linear`; only
               CLARABEL (through cvxpy or the compiled path) takes `conic`.
             * **Solver defaults are not BTD's tolerances.** At their own defaults OSQP and
-              ProxQP (through qpsolvers) stop early: their answers miss by up to `1e-2`–`1e-1`
-              or are rejected by btd-qp's feasibility check, on the inequality family and even
-              on the square one (cvxpy passes OSQP tighter defaults, `eps = 1e-5` and polishing,
-              hence its better accuracy). Interior-point CLARABEL lands around `1e-6`, at the
-              edge of its class's tolerance, once inequalities or cones are present. The
-              `high` preset — what `btd_qp.deform` uses unless told otherwise — brings all of
-              them within tolerance (§4), at the cost of iterations.
-            * **Setup dominates at these sizes.** cvxpy spends most of its time canonicalising
-              the problem; qpsolvers and the compiled path, which reuse the solver's setup,
-              re-solve in a fraction of it. In a real-time loop (BTD-PFP replans every control
-              period with the same layout), build once and re-solve: the `operator` without
-              plugins, `CompiledDeformation` with them.
+              ProxQP (through qpsolvers) stop early: their answers miss by orders of magnitude
+              more than the tolerance, or are rejected by btd-qp's feasibility check, on the
+              inequality family and even on the square one (cvxpy passes OSQP tighter
+              defaults, `eps = 1e-5` with polishing, hence its better accuracy). Interior-point
+              CLARABEL lands near the edge of its class's tolerance once inequalities or cones
+              are present. The `high` preset — what `btd_qp.deform` uses unless told otherwise
+              — brings them within tolerance (§4), at the cost of iterations.
+            * **Setup dominates at these sizes.** A cold cvxpy solve is mostly building and
+              canonicalising the problem: a warm re-solve of the same cvxpy problem is several
+              times faster. qpsolvers has little setup but rebuilds the solver's matrices on
+              every call. In a real-time loop (BTD-PFP replans every control period with the
+              same layout) build once and re-solve: the `operator` without plugins,
+              `CompiledDeformation` (`compiled:*`) with them.
             * Single runs on a shared machine are noisy; `btd-qp compare` (more sizes, seeds and
               repeats, a serial timing pass) is the tool for numbers to quote.
             """
