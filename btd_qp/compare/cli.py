@@ -109,6 +109,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help="skip a method at larger sizes once a cold solve took longer [s] (default 1)",
     )
+    r.add_argument(
+        "--blas-threads",
+        type=int,
+        default=1,
+        help="BLAS threads of this process during the run (default 1, as the "
+        "solvers are single-threaded; 0: leave BLAS alone)",
+    )
     o = parser.add_argument_group("output")
     o.add_argument(
         "--out", default="compare-results", help="output folder (default: ./compare-results)"
@@ -183,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
             scheduler=args.scheduler,
             timeout_s=args.timeout if args.timeout > 0 else None,
             skip_above_s=args.skip_above,
+            blas_threads_timing=args.blas_threads if args.blas_threads > 0 else None,
             progress=not args.no_progress,
         )
     except BTDError as exc:

@@ -11,8 +11,10 @@ Files written by :func:`write_report` into the output folder:
     Machine, command, grid, ground truths, warm-start meanings, and tables.
 ``results.json``
     Configuration, machine, notes, problems and the summary rows.
-``time_vs_k_<settings>.png``, ``accuracy_vs_time_<settings>.png``
-    Log-log plots.
+``time_vs_k_<settings>.png``, ``time_vs_k_warm_<settings>.png``,
+``accuracy_vs_time_<settings>.png``
+    Log-log plots: cold setup + solve and warm re-solve against ``k``; deviation against
+    time.
 """
 
 from __future__ import annotations
@@ -407,7 +409,19 @@ def _finish(
     path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)
+    _shrink_png(path)
     return path
+
+
+def _shrink_png(path: Path) -> None:
+    """Re-save a plot with a 256-colour palette (a third of the size, same look)."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - pillow is a dependency, but optional here
+        return
+    with Image.open(path) as img:
+        small = img.convert("RGB").quantize(colors=256)
+    small.save(path, optimize=True)
 
 
 def _families_in(result: ComparisonResult, summary: Sequence[dict[str, Any]]) -> list[str]:
@@ -595,6 +609,9 @@ def write_report(
     if plots and result.rows:
         for s in result.config["settings"]:
             paths[f"time_vs_k_{s}"] = plot_time_vs_k(result, out / f"time_vs_k_{s}.png", s)
+            paths[f"time_vs_k_warm_{s}"] = plot_time_vs_k(
+                result, out / f"time_vs_k_warm_{s}.png", s, start="warm"
+            )
             paths[f"accuracy_vs_time_{s}"] = plot_accuracy_vs_time(
                 result, out / f"accuracy_vs_time_{s}.png", s
             )

@@ -2,19 +2,23 @@
 
 Three passes over a grid of problems (``family × k × seed``), methods and settings:
 
-1. **Problems** (parallel on the executor): generate every problem and its ground truth —
+1. **Problems** (parallel, on the executor): generate every problem and its ground truth —
    the closed form (``"kkt"``) for equality-only families, otherwise CLARABEL through
    cvxpy at ``settings="high"``, the most accurate interior-point solution.
-2. **Accuracy** (parallel on the executor, sizes in increasing order): each
-   ``(problem, method, settings)`` is solved once, cold then warm, in a forked child process
-   with a time limit. Deviation from the ground truth, largest constraint violation, status
-   and iterations are recorded. A method that times out, or whose cold solve takes longer
-   than ``skip_above_s``, is skipped at the larger sizes of that family, with the reason.
-3. **Timing** (serial, in the calling process, nothing else running): every combination
-   that finished in pass 2 is solved ``repeats`` times; setup and solve times are recorded
-   for each repeat and summarised by the median. Timing runs never share the machine with
-   each other or with pass 2, so measurements do not disturb each other.
 
+Then, size by size in increasing order:
+
+2. **Accuracy** (parallel, on the executor): each ``(problem, method, settings)`` is solved
+   once, cold then warm, in a forked child process killed at the time limit. Deviation from
+   the ground truth, largest constraint violation, status and iterations are recorded; a
+   crash, an exception or a time-out is a recorded outcome, never the end of the sweep.
+3. **Timing** (serial, in the calling process, while the workers are idle): every
+   combination that finished in pass 2 is solved ``repeats`` times after one untimed
+   warm-up; setup and solve times of each repeat are recorded, medians reported. Nothing
+   else of the sweep runs meanwhile, so the measurements do not disturb each other.
+
+A method whose cold time, extrapolated to the next size, exceeds ``skip_above_s`` — or
+that timed out — is skipped at the larger sizes of that family, with the reason recorded.
 What "cold" and "warm" mean depends on the method (see :data:`WARM_MEANING`).
 """
 
@@ -32,6 +36,7 @@ import signal
 import sys
 import time
 import warnings
+from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -63,6 +68,7 @@ __all__ = [
     "Attempt",
     "ComparisonResult",
     "MethodSpec",
+    "blas_threads",
     "comparison_methods",
     "parse_method_spec",
     "resolve_methods",
@@ -757,9 +763,15 @@ def _problem_task(item: _ProblemItem) -> dict[str, Any]:
 def _time_combo(
     spec: ProblemSpec, method: MethodSpec, settings: str, repeats: int, slow_s: float
 ) -> tuple[list[list[Attempt]], str]:
-    """Timing pass of one combination, in this process; returns the attempts per repeat."""
+    """Timing pass of one combination, in this process; returns the attempts per repeat.
+
+    Solves slower than ``slow_s`` stop after two runs that agree within a factor 2 (the
+    first run of a large size can pay one-off costs, e.g. page faults of a first big
+    allocation, which the median of the remaining runs must be able to outvote).
+    """
     out: list[list[Attempt]] = []
     note = ""
+    colds: list[float] = []
     for r in range(repeats):
         gc.collect()
         gc.disable()
@@ -772,9 +784,11 @@ def _time_combo(
         for a in attempts:
             a.x = None
         out.append(attempts)
-        slowest = max(a.setup_time_s + a.solve_time_s for a in attempts)
-        if slowest > slow_s and r + 1 < repeats:
-            note = f"repeats reduced to {r + 1}: a solve took {slowest:.2g} s (> {slow_s:g} s)"
+        colds.append(sum(a.setup_time_s + a.solve_time_s for a in attempts if a.start == "cold"))
+        if r + 1 >= repeats or len(colds) < 2 or min(colds[-2:]) <= slow_s:
+            continue
+        if max(colds[-2:]) <= 2.0 * min(colds[-2:]):
+            note = f"repeats reduced to {r + 1}: a cold solve takes over {slow_s:g} s"
             break
     return out, note
 
@@ -865,6 +879,139 @@ def _as_executor(executor: Any, workers: int | None, scheduler: Any) -> tuple[An
     return make_executor(executor, workers=workers, scheduler=scheduler), True
 
 
+#: Kinds of method that take no solver settings: measured under the first settings only.
+_SETTINGS_FREE = ("kkt", "operator")
+
+
+def _copy_settings_free(
+    checks: dict[tuple, list[dict[str, Any]]],
+    timings: dict[tuple, tuple[list[list[Attempt]], str]],
+    specs: Sequence[MethodSpec],
+    sets: Sequence[str],
+    k: int,
+    *bars: Any,
+) -> None:
+    """Give the settings-free methods' measurements under ``sets[0]`` to the other settings."""
+    names = {m.name for m in specs if m.kind in _SETTINGS_FREE}
+    for key in [key for key in checks if key[1] == k and key[3] in names and key[4] == sets[0]]:
+        for s in sets[1:]:
+            other = (*key[:4], s)
+            checks[other] = checks[key]
+            attempts, note = timings.get(key, ([], ""))
+            why = f"takes no solver settings: measured once, under settings={sets[0]!r}"
+            timings[other] = (attempts, f"{note}; {why}" if note else why)
+            for bar in bars:
+                bar.update(1)
+
+
+_BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# (set, get) entry points of the OpenBLAS builds numpy and scipy ship, and of a system one.
+_OPENBLAS_SYMBOLS = (
+    ("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+    ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+    ("openblas_set_num_threads64_", "openblas_get_num_threads64_"),
+    ("openblas_set_num_threads", "openblas_get_num_threads"),
+)
+
+
+@contextlib.contextmanager
+def blas_threads(n: int | None) -> Iterator[int]:
+    """Limit the OpenBLAS libraries loaded in this process to ``n`` threads, then restore.
+
+    Multi-threaded BLAS on a loaded machine makes small dense solves (the closed form, the
+    operator's precomputation) slow and erratic, while the QP solvers are single-threaded;
+    the timing pass therefore runs with one BLAS thread by default. Finds the libraries in
+    ``/proc/self/maps`` (Linux); elsewhere, or with ``n=None``, does nothing.
+
+    Yields
+    ------
+    int
+        Number of BLAS libraries limited.
+    """
+    import ctypes
+
+    changed: list[tuple[Any, int]] = []
+    if n is not None:
+        try:
+            with open("/proc/self/maps", encoding="utf-8") as fh:
+                paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and "/" in ln}
+        except OSError:
+            paths = set()
+        for path in sorted(paths):
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:
+                continue
+            for set_name, get_name in _OPENBLAS_SYMBOLS:
+                if hasattr(lib, set_name) and hasattr(lib, get_name):
+                    setter = getattr(lib, set_name)
+                    changed.append((setter, int(getattr(lib, get_name)())))
+                    setter(int(n))
+                    break
+    try:
+        yield len(changed)
+    finally:
+        for setter, old in changed:
+            setter(old)
+
+
+def _single_threaded_workers(executor: Any) -> dict[str, str | None]:
+    """One BLAS thread in local worker processes (set before they spawn; restored after).
+
+    Two workers with multi-threaded BLAS each would oversubscribe the cores and slow the
+    accuracy pass down; the timing pass, in this process, is not affected.
+    """
+    if getattr(executor, "kind", "") != "process":
+        return {}
+    saved = {v: os.environ.get(v) for v in _BLAS_ENV}
+    for v in _BLAS_ENV:
+        os.environ.setdefault(v, "1")
+    return saved
+
+
+def _restore_env(saved: dict[str, str | None]) -> None:
+    for v, value in saved.items():
+        if value is None:
+            os.environ.pop(v, None)
+        else:
+            os.environ[v] = value
+
+
+def _skip_reason(
+    outcome: str,
+    history: dict[int, float],
+    k: int,
+    larger: Sequence[int],
+    timeout_s: float | None,
+    limit_s: float,
+) -> str:
+    """Why a method is skipped at the larger sizes of a family ("" if it is not).
+
+    ``history`` maps the sizes measured so far to the cold time (setup + solve) [s]. The
+    time at the next size is extrapolated with the growth exponent of the last two sizes,
+    at least 1 (the cost grows at least linearly in k; banded at best, DESIGN §1, fact 6).
+    """
+    if not larger:
+        return ""
+    if outcome == "timeout":
+        return f"timed out at k={k} (limit {timeout_s:g} s)"
+    if k not in history:
+        return ""
+    took = history[k]
+    exponent = 1.0
+    smaller = [j for j in history if j < k and history[j] > 0]
+    if smaller and took > 0:
+        j = max(smaller)
+        exponent = max(1.0, float(np.log(took / history[j]) / np.log(k / j)))
+    expected = took * (larger[0] / k) ** exponent
+    if expected > limit_s:
+        return (
+            f"cold solve took {took:.2g} s at k={k}; about {expected:.2g} s expected at "
+            f"k={larger[0]} (growth k^{exponent:.1f}; limit {limit_s:g} s)"
+        )
+    return ""
+
+
 def _sizes(sizes: Iterable[int] | None) -> list[int]:
     if sizes is None:
         return list(DEFAULT_SIZES)
@@ -887,6 +1034,7 @@ def run_comparison(
     scheduler: Any = None,
     timeout_s: float | None = 30.0,
     skip_above_s: float = 1.0,
+    blas_threads_timing: int | None = 1,
     progress: bool = True,
 ) -> ComparisonResult:
     """Compare methods on a grid of BTD problems (the library call behind ``btd-qp compare``).
@@ -909,7 +1057,8 @@ def run_comparison(
         One problem per seed for every family and size.
     executor : {"process", "dask", "serial"} or Executor, optional
         Where the problem and accuracy passes run (default: local process pool, or Dask when
-        ``scheduler`` is given). The timing pass always runs serially in this process.
+        ``scheduler`` is given; see :mod:`btd_qp.sim.executors`). The timing pass always
+        runs serially in this process.
     workers : int, optional
         Processes of the local pool.
     scheduler : str, optional
@@ -919,9 +1068,13 @@ def run_comparison(
         [s]; the solve runs in a forked child that is killed at the limit. ``None``: no limit
         (and no child process).
     skip_above_s : float
-        A method whose cold solve (setup + solve) took longer than this on a family at some
-        size is skipped at the larger sizes of that family, with the reason recorded [s].
-        Timing repeats of solves slower than this are reduced to one.
+        Budget of one cold solve (setup + solve) [s]: a method whose time, extrapolated
+        from the sizes measured so far, would exceed it at the next size is skipped at the
+        larger sizes of that family, with the reason recorded. Timing repeats of solves
+        slower than this are reduced to one.
+    blas_threads_timing : int or None
+        BLAS threads in this process during the run (see :func:`blas_threads`); ``None``
+        leaves BLAS alone. Local worker processes always get one BLAS thread.
     progress : bool
         Show tqdm progress bars on stderr.
 
@@ -976,6 +1129,7 @@ def run_comparison(
         "seeds": list(seeds),
         "timeout_s": timeout_s,
         "skip_above_s": skip_above_s,
+        "blas_threads_timing": blas_threads_timing,
         "executor": ex.describe(),
         "warm_meaning": WARM_MEANING,
         "reference": {
@@ -983,78 +1137,99 @@ def run_comparison(
             for f in fams
         },
     }
+    checks: dict[tuple, list[dict[str, Any]]] = {}
+    timings: dict[tuple, tuple[list[list[Attempt]], str]] = {}
+    problems: list[dict[str, Any]] = []
+    saved_env = _single_threaded_workers(ex)
+    limit = contextlib.ExitStack()
+    limit.enter_context(blas_threads(blas_threads_timing))
     try:
-        # ---- pass 1: problems and ground truths
+        # ---- pass 1 (parallel): problems and ground truths
         items = [_ProblemItem(f, k, s) for f in usable for k in ks for s in seeds]
         bar = tqdm(total=len(items), desc="problems", file=sys.stderr, disable=not progress)
-        probs = ex.map(_problem_task, items, progress=lambda: bar.update(1))
-        bar.close()
-        problems: list[dict[str, Any]] = []
-        for p in probs:
+        for p in ex.map(_problem_task, items, progress=lambda: bar.update(1)):
             it = p["item"]
             if p["error"]:
                 notes.append(f"{it.family}/k={it.k}/seed={it.seed}: {p['error']}")
-                continue
-            problems.append(p)
+            else:
+                problems.append(p)
+        bar.close()
 
-        # ---- pass 2: accuracy, parallel, sizes in increasing order
-        checks: dict[tuple, list[dict[str, Any]]] = {}
+        # ---- per size, in increasing order: pass 2 (parallel), then pass 3 (serial)
         skip: dict[tuple, str] = {}
-        total = len(problems) * len(specs) * len(sets)
-        bar = tqdm(total=total, desc="accuracy (parallel)", file=sys.stderr, disable=not progress)
-        for k in ks:
+        history: dict[tuple, dict[int, float]] = defaultdict(dict)
+        warmed: set[tuple] = set()
+        n_combos = len(problems) * len(specs) * len(sets)
+        bar2 = tqdm(
+            total=n_combos,
+            desc="accuracy (parallel)",
+            file=sys.stderr,
+            disable=not progress,
+            position=0,
+        )
+        bar3 = tqdm(
+            total=n_combos,
+            desc="timing (serial)",
+            file=sys.stderr,
+            disable=not progress or not repeats,
+            position=1,
+        )
+        for i, k in enumerate(ks):
             wave: list[tuple[tuple, _CheckItem]] = []
             for p in (q for q in problems if q["item"].k == k):
                 spec = p["spec"]
                 for m in specs:
                     for s in sets:
                         key = (spec.family, k, spec.seed, m.name, s)
+                        if m.kind in _SETTINGS_FREE and s != sets[0]:
+                            continue  # measured once, copied below
                         why = skip.get((spec.family, m.name, s))
                         if why:
                             checks[key] = [{"outcome": "skipped", "status": f"skipped: {why}"}]
-                            bar.update(1)
+                            bar2.update(1)
+                            bar3.update(1)
                             continue
                         wave.append((key, _CheckItem(spec, m, s, p["reference"], timeout_s)))
-            results = ex.map(_check_task, [w[1] for w in wave], progress=lambda: bar.update(1))
-            for (key, _), res in zip(wave, results, strict=True):
+            results = ex.map(_check_task, [w[1] for w in wave], progress=lambda: bar2.update(1))
+            for (key, item), res in zip(wave, results, strict=True):
                 checks[key] = res
-                fam, _, _, name, s = key
-                cold = next((r for r in res if r.get("start") == "cold"), res[0])
-                if cold["outcome"] == "timeout":
-                    skip[(fam, name, s)] = f"timed out at k={k} (limit {timeout_s:g} s)"
-                elif "screen_solve_time_s" in cold:
+                finished = res[0]["outcome"] in ("ok", "inaccurate", "rejected", "failed")
+                took = None
+                if finished and repeats:
+                    fam, s = key[0], key[4]
+                    if (fam, item.method.name, s) not in warmed:
+                        # one untimed run per family, method and settings: imports, caches
+                        warmed.add((fam, item.method.name, s))
+                        with contextlib.suppress(Exception):
+                            _run(item.spec, item.method, s)
+                    timings[key] = _time_combo(item.spec, item.method, s, repeats, skip_above_s)
+                    colds = [
+                        a.setup_time_s + a.solve_time_s
+                        for rep in timings[key][0]
+                        for a in rep
+                        if a.start == "cold"
+                    ]
+                    took = float(np.median(colds)) if colds else None
+                elif finished:
+                    cold = next(r for r in res if r.get("start") == "cold")
                     took = cold["screen_setup_time_s"] + cold["screen_solve_time_s"]
-                    if took > skip_above_s:
-                        skip[(fam, name, s)] = (
-                            f"took {took:.2g} s at k={k} (> {skip_above_s:g} s limit)"
-                        )
-        bar.close()
+                bar3.update(1)
+                combo = (key[0], key[3], key[4])
+                if took is not None:  # worst seed
+                    history[combo][k] = max(history[combo].get(k, 0.0), took)
+                reason = _skip_reason(
+                    res[0]["outcome"], history[combo], k, ks[i + 1 :], timeout_s, skip_above_s
+                )
+                if reason:
+                    skip[combo] = reason
+            _copy_settings_free(checks, timings, specs, sets, k, bar2, bar3)
+        bar2.close()
+        bar3.close()
     finally:
+        limit.close()
+        _restore_env(saved_env)
         if owned:
             ex.close()
-
-    # ---- pass 3: timing, serial, in this process
-    timed = [
-        (key, p, m)
-        for p in problems
-        for m in specs
-        for s in sets
-        if (key := (p["spec"].family, p["item"].k, p["spec"].seed, m.name, s)) in checks
-        and checks[key][0]["outcome"] in ("ok", "inaccurate", "rejected", "failed")
-    ]
-    timings: dict[tuple, tuple[list[list[Attempt]], str]] = {}
-    if repeats:
-        bar = tqdm(total=len(timed), desc="timing (serial)", file=sys.stderr, disable=not progress)
-        warmed: set[tuple] = set()
-        for key, p, m in timed:
-            if (key[0], m.name, key[4]) not in warmed:
-                # one untimed run per family, method and settings: imports, first-call caches
-                warmed.add((key[0], m.name, key[4]))
-                with contextlib.suppress(Exception):
-                    _run(p["spec"], m, key[4])
-            timings[key] = _time_combo(p["spec"], m, key[4], repeats, skip_above_s)
-            bar.update(1)
-        bar.close()
 
     rows = _assemble_rows(problems, specs, sets, checks, timings)
     problem_rows = [
