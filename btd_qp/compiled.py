@@ -56,7 +56,7 @@ from .exceptions import (
 from .plugin import AffineMap, Constraint, FormulationContext
 from .problem import DeformationLayout, DeformationProblem, gram_matrix
 from .qp import effective_weights
-from .solve import FEASIBILITY_TOL, DeformationResult, find_conflicting
+from .solve import FEASIBILITY_TOL, DeformationResult, find_conflicting, layout_with_plugins
 from .trajectory import PiecewiseBezier
 
 __all__ = ["CompiledDeformation"]
@@ -795,19 +795,7 @@ class CompiledDeformation:
             )
         if target_times is None:
             raise InvalidInputError("target_times is required with a reference trajectory")
-        opts = dict(options)
-        soft_weight = opts.pop("soft_weight", None)
-        base = opts.pop("target_weights", None)
-        if soft_weight is not None:
-            if base is not None:
-                raise InvalidInputError("give soft_weight or target_weights, not both")
-            base = soft_weight
-        tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
-        base_arr = None if base is None else np.broadcast_to(np.asarray(base, float), tt.shape)
-        weights = effective_weights(tt.shape[0], cons, base_arr)
-        return DeformationLayout(
-            source.breakpoints, tt, source.degree, target_weights=weights, **opts
-        )
+        return layout_with_plugins(source, target_times, cons, dict(options))
 
     def _prepare_btd_maps(self) -> None:
         """Sparse maps ``b = B_T T + B_Q Q``, ``q = C_T T + C_Q Q`` and the fixed P0, A0."""
@@ -1116,15 +1104,7 @@ class CompiledDeformation:
         """BTD residuals per family in their own units, as :meth:`DeformationProblem.residuals`."""
         lay = self.layout
         res = ((st.A0 @ x - b).reshape(lay.n_rows, self._dim)) / lay.row_scale[:, None]
-        out: dict[str, float] = {}
-        for blk in lay.blocks:
-            block = res[blk.start : blk.stop]
-            if blk.kind == "joints":
-                out["C0"] = float(np.abs(block[0::2]).max(initial=0.0))
-                out["C1"] = float(np.abs(block[1::2]).max(initial=0.0))
-            else:
-                out[blk.kind] = float(np.abs(block).max(initial=0.0))
-        return out
+        return lay.residuals_by_family(res)
 
     def _violations(
         self,

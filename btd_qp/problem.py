@@ -436,6 +436,29 @@ class DeformationLayout:
                 offending=names,
             )
 
+    def residuals_by_family(self, residual: NDArray[np.float64]) -> dict[str, float]:
+        """Largest absolute residual of each constraint family.
+
+        Parameters
+        ----------
+        residual : ndarray, shape (rows, d)
+            ``A ε − rhs`` in unscaled units.
+
+        Returns
+        -------
+        dict
+            ``{"target": …, "start velocity": …, "end velocity": …, "C0": …, "C1": …}``.
+        """
+        out: dict[str, float] = {}
+        for b in self.blocks:
+            block = residual[b.start : b.stop]
+            if b.kind == "joints":
+                out["C0"] = float(np.abs(block[0::2]).max(initial=0.0))
+                out["C1"] = float(np.abs(block[1::2]).max(initial=0.0))
+            else:
+                out[b.kind] = float(np.abs(block).max(initial=0.0))
+        return out
+
     # ------------------------------------------------------------------ scaling
     @cached_property
     def cost_scale(self) -> float:
@@ -574,17 +597,7 @@ class DeformationProblem:
             constraint's own units (m, m/s).
         """
         eps = np.asarray(displacements, dtype=np.float64).reshape(-1, self.dim)
-        lay = self.layout
-        res = lay.A @ eps - self.equality_rhs()
-        out: dict[str, float] = {}
-        for b in lay.blocks:
-            block = res[b.start : b.stop]
-            if b.kind == "joints":
-                out["C0"] = float(np.abs(block[0::2]).max(initial=0.0))
-                out["C1"] = float(np.abs(block[1::2]).max(initial=0.0))
-            else:
-                out[b.kind] = float(np.abs(block).max(initial=0.0))
-        return out
+        return self.layout.residuals_by_family(self.layout.A @ eps - self.equality_rhs())
 
     def deformed(self, displacements: ArrayLike) -> PiecewiseBezier:
         """The deformed trajectory ``S_ε(α)`` (eq. 3) for displacements (k, n+1, d)."""

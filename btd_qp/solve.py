@@ -229,13 +229,16 @@ def solve_program(
     )
 
 
-def _problem_with_plugins(
+def layout_with_plugins(
     trajectory: PiecewiseBezier,
     target_times: ArrayLike,
-    targets: ArrayLike,
-    constraints: list[Constraint],
+    constraints: Sequence[Constraint],
     options: dict[str, Any],
-) -> DeformationProblem:
+) -> DeformationLayout:
+    """The layout of ``trajectory``'s breakpoints and degree, with the plugins' target weights.
+
+    ``options`` are the layout options of :func:`deform` (``soft_weight`` included).
+    """
     if not isinstance(trajectory, PiecewiseBezier):
         raise InvalidInputError(
             f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
@@ -250,10 +253,20 @@ def _problem_with_plugins(
     tt = np.atleast_1d(np.asarray(target_times, dtype=np.float64))
     base_arr = None if base is None else np.broadcast_to(np.asarray(base, float), tt.shape)
     weights = effective_weights(tt.shape[0], constraints, base_arr)
-    layout = DeformationLayout(
+    return DeformationLayout(
         trajectory.breakpoints, tt, trajectory.degree, target_weights=weights, **opts
     )
-    return DeformationProblem(trajectory, tt, targets, layout=layout)
+
+
+def _problem_with_plugins(
+    trajectory: PiecewiseBezier,
+    target_times: ArrayLike,
+    targets: ArrayLike,
+    constraints: list[Constraint],
+    options: dict[str, Any],
+) -> DeformationProblem:
+    layout = layout_with_plugins(trajectory, target_times, constraints, options)
+    return DeformationProblem(trajectory, layout.target_times, targets, layout=layout)
 
 
 def deform(
