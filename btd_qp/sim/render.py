@@ -169,7 +169,9 @@ def draw_state(
             artists += ax.plot(
                 pred[:, 0], pred[:, 1], ".-", color=OBSTACLE_EDGE, lw=0.7, ms=3, alpha=0.8, zorder=3
             )
-            for j in range(pred.shape[0]):
+            # About eight circles per obstacle, whatever the number of predicted instants.
+            every = max(1, pred.shape[0] // 8)
+            for j in range(0, pred.shape[0], every):
                 rad = r + k_sigma * _sigma(plan.predicted_obstacle_cov[i, j])
                 artists.append(
                     ax.add_patch(
@@ -180,7 +182,7 @@ def draw_state(
                             ec=OBSTACLE_EDGE,
                             lw=0.6,
                             ls="--",
-                            alpha=max(0.15, 0.7 - 0.08 * j),
+                            alpha=max(0.15, 0.7 - 0.08 * j / every),
                             zorder=3,
                         )
                     )
@@ -214,7 +216,7 @@ def draw_state(
             )
         tp = plan.trajectory_points
         artists += ax.plot(tp[:, 0], tp[:, 1], "-", color=PLAN, lw=1.6, zorder=8)
-        for j in range(1, sp.shape[0]):
+        for j in range(1, sp.shape[0], max(1, sp.shape[0] // 8)):
             rad = k_sigma * _sigma(plan.predicted_robot_cov[j])
             artists.append(
                 ax.add_patch(
@@ -401,11 +403,11 @@ def animate(
     if frames[-1] != len(run.times) - 1:
         frames.append(len(run.times) - 1)
     s = run.scenario
-    fig = Figure(figsize=(7.2, 7.8))
+    fig = Figure(figsize=(7.2, 7.5))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     fig.legend(handles=_legend_handles(run), loc="lower center", ncol=3, fontsize=7, frameon=False)
-    fig.subplots_adjust(left=0.09, right=0.97, top=0.93, bottom=0.2)
+    fig.subplots_adjust(left=0.09, right=0.97, top=0.94, bottom=0.17)
 
     def update(k: int) -> list[object]:
         ax.clear()
