@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
+from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -106,7 +107,7 @@ def draw_state(
     *,
     k_sigma: float = 2.0,
     show_prediction: bool = True,
-) -> list[object]:
+) -> list[Artist]:
     """Draw the world at instant ``k`` of ``run`` on ``ax``.
 
     Parameters
@@ -131,7 +132,7 @@ def draw_state(
     s = run.scenario
     if not 0 <= k < len(run.times):
         raise ConfigurationError(f"instant {k} is outside the run (0 … {len(run.times) - 1})")
-    artists: list[object] = []
+    artists: list[Artist] = []
     _room(ax, run)
     # Goals
     for j, g in enumerate(s.goals):
@@ -409,7 +410,7 @@ def animate(
     fig.legend(handles=_legend_handles(run), loc="lower center", ncol=3, fontsize=7, frameon=False)
     fig.subplots_adjust(left=0.09, right=0.97, top=0.94, bottom=0.17)
 
-    def update(k: int) -> list[object]:
+    def update(k: int) -> list[Artist]:
         ax.clear()
         artists = draw_state(ax, run, k, k_sigma=k_sigma)
         ax.set_xlim(-0.5, s.width + 0.5)

@@ -155,6 +155,8 @@ def _readonly(values: ArrayLike, shape: tuple[int, ...], name: str) -> FloatArra
 class Scenario:
     """One concrete, validated initial condition of the world.
 
+    Array fields accept any array_like and are stored as read-only float64 arrays.
+
     Parameters
     ----------
     robot_start : array_like, shape (2,)
@@ -418,17 +420,15 @@ def default_scenario() -> Scenario:
     Scenario
     """
     return Scenario(
-        robot_start=[3.0, 3.0],
-        goals=[[17.0, 7.0], [6.0, 16.0]],
-        obstacle_positions=[[11.4, 4.2], [6.3, 14.3], [5.8, 6.2], [13.2, 7.0], [9.9, 6.5]],
-        obstacle_velocities=[
-            [-0.47, 0.86],
-            [0.82, 0.39],
-            [-0.44, 0.47],
-            [0.95, -0.13],
-            [-0.58, 0.48],
-        ],
-        obstacle_radii=[0.7, 1.0, 0.6, 0.7, 0.7],
+        robot_start=np.array([3.0, 3.0]),
+        goals=np.array([[17.0, 7.0], [6.0, 16.0]]),
+        obstacle_positions=np.array(
+            [[11.4, 4.2], [6.3, 14.3], [5.8, 6.2], [13.2, 7.0], [9.9, 6.5]]
+        ),
+        obstacle_velocities=np.array(
+            [[-0.47, 0.86], [0.82, 0.39], [-0.44, 0.47], [0.95, -0.13], [-0.58, 0.48]]
+        ),
+        obstacle_radii=np.array([0.7, 1.0, 0.6, 0.7, 0.7]),
         robot_radius=0.4,
         width=20.0,
         height=20.0,
