@@ -1439,7 +1439,7 @@ print(f"minimum clearance to any obstacle {m.min_clearance:.2f} m, to the walls 
             """
             The simulation gives all three planners the same settings, which differ from the
             paper's example (printed above, `btd_qp.sim.loop.SIMULATION_PFP_SETTINGS`; the
-            measurements behind them are in `docs/simulation.md`, "Planner settings"). The
+            measurements behind them are in `docs/simulation.md`, §4). The
             predicted points are much closer together than the paper's 2 s, because the field
             is evaluated only at the predicted instants: 2 s apart they lie 3–5 m of relative
             motion apart, and an obstacle crossing between two of them is never seen. The
@@ -1604,17 +1604,7 @@ def nb05() -> list[nbformat.NotebookNode]:
             """
         ),
         code(
-            """
-import os
-
-# Small dense factorisations (the closed form at these sizes) are slowed down, not sped up,
-# by a multi-threaded BLAS on a busy machine: threads spin waiting for cores that other
-# processes hold. One BLAS thread makes the timings below stable. This must be set before
-# numpy is imported, i.e. in a fresh kernel.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-"""
-            + SETUP
+            SETUP
             + """
 from btd_qp.compare import (FAMILIES, comparison_methods, make_problem, markdown_summary,
                             run_comparison, write_report)
@@ -1654,7 +1644,9 @@ print("accuracy tolerance per solver class (relative to max(1, max|ε|)):", TOLE
             and a first-order solver, qpsolvers with an interior-point, a first-order and a
             proximal solver, and the compiled path that sets a solver up once and re-solves
             with new data (`compiled:direct:clarabel`). Every combination is solved cold and
-            warm; the timing pass repeats each three times (medians).
+            warm; the timing pass repeats each three times (medians) with one BLAS thread
+            (small dense factorisations only get slower with more threads on a busy machine).
+            `docs/solver-comparison.md` describes the measurement in full.
             """
         ),
         code(
@@ -1696,6 +1688,17 @@ display(Image(filename=str(paths["time_vs_k_default"])))
         code(
             """
 display(Image(filename=str(paths["accuracy_vs_time_default"])))
+"""
+        ),
+        md(
+            """
+            What a real-time loop pays per replanning cycle is the warm re-solve: the same
+            layout, new data.
+            """
+        ),
+        code(
+            """
+display(Image(filename=str(paths["time_vs_k_warm_default"])))
 """
         ),
         md(
