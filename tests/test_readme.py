@@ -18,13 +18,13 @@ def test_readme_python_blocks_run_in_order() -> None:
     import numpy as np
 
     namespace: dict[str, object] = {}
-    exec(compile(blocks[0], "README.md", "exec"), namespace)  # noqa: S102
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
     # the quick start's deformation passes through its targets
     res = namespace["res"]
     np.testing.assert_allclose(
         res.trajectory(namespace["target_times"]), namespace["targets"], atol=1e-9
     )
     for block in blocks[1:]:
-        exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102
+        exec(compile(block, "README.md", "exec"), namespace)
     # the plugin example: the true curvature respects the bound
     assert namespace["CurvatureBound"](0.5).violation(namespace["res"].trajectory) <= 1e-9
