@@ -309,3 +309,19 @@ def test_cli_json_on_stdout(tmp_path, capsys):
 def test_cli_rejects_unknown_family(tmp_path, capsys):
     assert main(["compare", "--families", "bogus", "--out", str(tmp_path)]) == 2
     assert "valid families" in capsys.readouterr().err
+
+
+def test_written_results_read_back_and_replot(tiny, tmp_path):
+    result, paths = tiny
+    back = report.read_result(paths["measurements"].parent)
+    assert len(back.rows) == len(result.rows)
+    assert back.config["command"] == "pytest"
+    a = {(r["family"], r["method"], r["settings"], r["start"]): r for r in result.summary()}
+    b = {(r["family"], r["method"], r["settings"], r["start"]): r for r in back.summary()}
+    assert a.keys() == b.keys()
+    for key, r in a.items():
+        assert b[key]["outcome"] == r["outcome"]
+        if r["solve_time_s"] is not None:
+            assert b[key]["solve_time_s"] == pytest.approx(r["solve_time_s"])
+    again = report.write_report(back, tmp_path, plots=False)
+    assert again["summary_md"].read_text(encoding="utf-8").startswith("# BTD solver comparison")

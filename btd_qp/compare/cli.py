@@ -128,6 +128,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument("--no-plots", action="store_true", help="do not draw the PNG plots")
     o.add_argument("--no-progress", action="store_true", help="no progress bars")
     o.add_argument(
+        "--replot",
+        action="store_true",
+        help="rewrite the summary and plots in --out from its measurements.csv and "
+        "results.json, without running anything",
+    )
+    o.add_argument(
         "--list",
         action="store_true",
         help="list the families and the methods available here, and exit",
@@ -164,7 +170,7 @@ def _command(args: argparse.Namespace, sizes: list[int], repeats: int) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``btd-qp compare``; returns the exit status (0 ok, 2 bad input)."""
-    from .report import markdown_summary, result_json, write_report
+    from .report import markdown_summary, read_result, result_json, write_report
     from .sweep import run_comparison
 
     if args.list:
@@ -174,6 +180,18 @@ def run(args: argparse.Namespace) -> int:
         print("methods:")
         for m in comparison_methods():
             print(f"  {m}")
+        return 0
+    if args.replot:
+        try:
+            old = read_result(args.out)
+        except (OSError, ValueError, KeyError) as exc:
+            print(
+                f"btd-qp compare: error: cannot read a comparison in {args.out}: {exc}",
+                file=sys.stderr,
+            )
+            return 2
+        paths = write_report(old, args.out, plots=not args.no_plots)
+        print(f"rewrote {', '.join(str(p) for p in paths.values())}")
         return 0
     sizes = args.sizes or (list(QUICK_SIZES) if args.quick else list(DEFAULT_SIZES))
     repeats = args.repeats if args.repeats is not None else (1 if args.quick else _DEFAULT_REPEATS)

@@ -40,6 +40,7 @@ __all__ = [
     "markdown_summary",
     "plot_accuracy_vs_time",
     "plot_time_vs_k",
+    "read_result",
     "summarise",
     "write_csv",
     "write_report",
@@ -88,6 +89,8 @@ _KEY = ("family", "k", "seed", "method", "settings", "start")
 
 #: Columns of ``summary.csv``: the key, medians of the times, repeats, accuracy.
 SUMMARY_COLUMNS: tuple[str, ...] = tuple("repeats" if c == "repeat" else c for c in COLUMNS)
+
+FAMILY_ORDER = {name: i for i, name in enumerate(FAMILIES)}
 
 # Outcomes whose point was accepted (the solver's answer passes the feasibility check).
 _ACCEPTED = ("ok", "inaccurate")
@@ -298,19 +301,28 @@ def markdown_summary(result: ComparisonResult, command: str | None = None) -> st
                 )
                 lines.append(f"| {m} | " + " | ".join(cells) + f" | {warm} | {its_txt} | {dev} |")
             lines.append("")
-    # reasons
-    reasons: dict[str, set[str]] = defaultdict(set)
-    for r in summary:
-        if r["outcome"] not in _ACCEPTED and r["outcome"] != "not applicable":
-            reasons[r["method"]].add(
-                f"{r['family']} k={r['k']} ({r['settings']}): {str(r['status'])[:160]}"
-            )
+    # reasons: cold start only; a skip once per family and settings (its first size)
+    reasons: dict[str, list[tuple[tuple, str]]] = defaultdict(list)
+    first_skip: set[tuple] = set()
+    for r in sorted(summary, key=lambda r: (r["family"], r["settings"], r["k"])):
+        if r["start"] != "cold" or r["outcome"] in (*_ACCEPTED, "not applicable"):
+            continue
+        if r["outcome"] == "skipped":
+            combo = (r["method"], r["family"], r["settings"])
+            if combo in first_skip:
+                continue
+            first_skip.add(combo)
+            text = f"from k={r['k']}: {str(r['status'])[:200]}"
+        else:
+            text = f"k={r['k']}: **{r['outcome']}** (status: {str(r['status'])[:160]})"
+        order = (FAMILY_ORDER.get(r["family"], 9), r["settings"], r["k"])
+        reasons[r["method"]].append((order, f"{r['family']} ({r['settings']}) {text}"))
     if reasons or result.notes:
         lines += ["## Failures, skips and notes", ""]
         for n in result.notes:
             lines.append(f"- {n}")
         for m in methods:
-            for why in sorted(reasons.get(m, ())):
+            for _, why in sorted(reasons.get(m, ())):
                 lines.append(f"- `{m}` — {why}")
         lines.append("")
     lines += ["## What warm start means", ""]
@@ -574,6 +586,7 @@ def result_json(result: ComparisonResult) -> dict[str, Any]:
     """The JSON document of ``results.json`` (NaN and infinity become ``null``)."""
     return _jsonable(
         {
+            "command": result.config.get("command"),
             "config": result.config,
             "machine": result.machine,
             "elapsed_s": result.elapsed_s,
@@ -581,6 +594,53 @@ def result_json(result: ComparisonResult) -> dict[str, Any]:
             "problems": result.problems,
             "summary": [{c: r.get(c) for c in SUMMARY_COLUMNS} for r in result.summary()],
         }
+    )
+
+
+_INT_COLUMNS = (
+    "k",
+    "seed",
+    "degree",
+    "n_targets",
+    "n_vars",
+    "n_eq",
+    "n_ineq",
+    "n_cones",
+    "repeat",
+    "iterations",
+)
+_FLOAT_SUFFIXES = ("_s", "_m", "_rel")
+
+
+def _parse_cell(column: str, text: str) -> Any:
+    if text == "":
+        return None
+    if column in _INT_COLUMNS:
+        return int(float(text))
+    if text in ("true", "false"):
+        return text == "true"
+    if column.endswith(_FLOAT_SUFFIXES):
+        return float(text)
+    return text
+
+
+def read_result(folder: str | Path) -> ComparisonResult:
+    """Load a comparison written by :func:`write_report` (``measurements.csv`` +
+    ``results.json``), e.g. to redraw the plots or rewrite the summary without re-running.
+    """
+    from .sweep import ComparisonResult
+
+    folder = Path(folder)
+    doc = json.loads((folder / "results.json").read_text(encoding="utf-8"))
+    with (folder / "measurements.csv").open(newline="", encoding="utf-8") as fh:
+        rows = [{c: _parse_cell(c, v) for c, v in r.items()} for r in csv.DictReader(fh)]
+    return ComparisonResult(
+        rows=rows,
+        problems=doc["problems"],
+        notes=doc["notes"],
+        config=doc["config"],
+        machine=doc["machine"],
+        elapsed_s=float(doc["elapsed_s"]),
     )
 
 
@@ -596,6 +656,9 @@ def write_report(
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if command:
+        result.config["command"] = command
+    command = result.config.get("command")
     paths = {
         "measurements": write_csv(result.rows, out / "measurements.csv"),
         "summary_csv": write_csv(result.summary(), out / "summary.csv", SUMMARY_COLUMNS),
