@@ -446,7 +446,11 @@ def _with_bounds(
     plugins: list[PluginSpec] = []
     info: dict[str, Any] = {}
     for name, maker in makers.items():
-        value, v_ref, v_free = binding_bound(problem, lambda v, m=maker: m(v).build(), x_free)
+
+        def make(v: float, maker: Callable[[float], PluginSpec] = maker) -> Constraint:
+            return maker(v).build()
+
+        value, v_ref, v_free = binding_bound(problem, make, x_free)
         plugins.append(maker(value))
         info[name] = {"value": value, "reference_needs": v_ref, "free_solution_needs": v_free}
     return ProblemSpec(
