@@ -54,7 +54,7 @@ class DeformationOperator:
     True
     """
 
-    __slots__ = ("_apply_cache", "_k_q", "_k_t", "g_q", "g_v", "kkt", "layout")
+    __slots__ = ("_apply_cache", "_g_q", "_k_q", "g_v", "kkt", "layout")
 
     def __init__(
         self,
@@ -102,18 +102,25 @@ class DeformationOperator:
             )
         self.layout = layout
         self.kkt = KKTSystem(layout)
-        g_v, g_q = self.kkt.solution_maps()
-        j = layout.J.toarray()
-        # New control points P = Q + ε = K_T T + K_Q Q, with v = T − J Q.
-        k_t = g_v
-        k_q = np.eye(N) + g_q - g_v @ j
-        for arr in (g_v, g_q, k_t, k_q):
-            arr.setflags(write=False)
+        g_v = self.kkt.target_map()
+        g_v.setflags(write=False)
         self.g_v: NDArray[np.float64] = g_v
-        self.g_q: NDArray[np.float64] = g_q
-        self._k_t = k_t
-        self._k_q = k_q
+        # G_Q (N × N) is only needed by deform(); built on first use (apply() never pays it)
+        self._g_q: NDArray[np.float64] | None = None
+        self._k_q: NDArray[np.float64] | None = None
         self._apply_cache: dict[int, NDArray[np.float64]] = {}
+
+    @property
+    def g_q(self) -> NDArray[np.float64]:
+        """``G_Q``, shape (N, N): response to the reference control points (via ``H``)."""
+        if self._g_q is None:
+            g_q = self.kkt.reference_map()
+            # New control points P = Q + ε = G_v T + K_Q Q, with v = T − J Q (J sparse).
+            k_q = np.eye(self.layout.n_control) + g_q - np.asarray((self.layout.J.T @ self.g_v.T).T)
+            for arr in (g_q, k_q):
+                arr.setflags(write=False)
+            self._g_q, self._k_q = g_q, k_q
+        return self._g_q
 
     # ------------------------------------------------------------------ properties
     @property
@@ -226,5 +233,8 @@ class DeformationOperator:
             )
         tg = as_float_array(targets, "targets", shape=(lay.m, trajectory.dim))
         q = trajectory.control_points.reshape(-1, trajectory.dim)
-        new = self._k_t @ tg + self._k_q @ q
+        if self._k_q is None:
+            self.g_q  # noqa: B018 - builds G_Q and K_Q
+        assert self._k_q is not None
+        new = self.g_v @ tg + self._k_q @ q
         return new.reshape(trajectory.control_points.shape)

@@ -58,7 +58,12 @@ def high_accuracy_cvxpy(solver: str) -> dict[str, Any]:
         "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
         "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
         "ECOS": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
-        "PIQP": {"eps_abs": 1e-10, "eps_rel": 1e-10},
+        "PIQP": {
+            "eps_abs": 1e-10,
+            "eps_rel": 1e-10,
+            "eps_duality_gap_abs": 1e-10,
+            "eps_duality_gap_rel": 1e-10,
+        },
         "PROXQP": {"eps_abs": 1e-10, "eps_rel": 0.0},
     }.get(solver, {})
 

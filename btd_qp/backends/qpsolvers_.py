@@ -29,7 +29,12 @@ def high_accuracy_qpsolvers(solver: str) -> dict[str, Any]:
         "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, _osqp_polish_key(): True},
         "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
         "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-        "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
+        "piqp": {
+            "eps_abs": 1e-10,
+            "eps_rel": 1e-10,
+            "eps_duality_gap_abs": 1e-10,
+            "eps_duality_gap_rel": 1e-10,
+        },
         "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
         "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
     }.get(solver, {})
