@@ -36,7 +36,7 @@ EndVelocity = Literal["both", "start", "end", "none"]
 # instant" (their rows would make D numerically singular).
 _SAME_INSTANT = 1e-9
 # Dense rank checks of A are cheap up to this many unknowns per coordinate.
-_DENSE_RANK_LIMIT = 600
+_DENSE_RANK_LIMIT = 160  # larger layouts: the banded LU reports zero or tiny pivots
 
 
 def block_diagonal(blocks: NDArray[np.float64]) -> sp.csr_matrix:

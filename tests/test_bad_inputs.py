@@ -125,3 +125,10 @@ def test_bad_options() -> None:
         deform(traj, [traj.t0], traj([traj.t0]), target_weights=-1.0)
     with pytest.raises(InvalidInputError, match="PiecewiseBezier"):
         deform(np.zeros((3, 3, 2)), [0.0], np.zeros((1, 2)))
+
+
+def test_dependency_in_a_large_layout_is_caught_by_the_banded_lu() -> None:
+    """Above the dense rank-check size the banded factorisation must still refuse D."""
+    traj = PiecewiseBezier.line([0.0, 0.0], [1.0, 0.0], 0.0, 1.0, k=200, degree=1)
+    with pytest.raises(SingularLayoutError, match="singular"):
+        deform(traj, np.zeros(0), np.zeros((0, 2)))
