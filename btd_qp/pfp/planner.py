@@ -262,6 +262,46 @@ class _HorizonPlanner:
     ) -> Plan:  # pragma: no cover - overridden
         raise NotImplementedError
 
+    def _make_plan(
+        self,
+        start: float,
+        t: float,
+        trajectory: PiecewiseBezier,
+        *,
+        times: FloatArray,
+        robot_points: FloatArray,
+        robot_cov: FloatArray,
+        targets: FloatArray,
+        obs_pos: FloatArray,
+        obs_cov: FloatArray,
+        f_rep: FloatArray,
+        goal: FloatArray,
+        displacements: FloatArray,
+        f_att: FloatArray,
+        radii: FloatArray,
+    ) -> Plan:
+        """The cycle's :class:`Plan`, its arrays made read-only (``goal`` is copied first)."""
+        cfg = self.config
+        return Plan(
+            trajectory=trajectory,
+            predicted_times=_frozen(times),
+            predicted_robot=_frozen(robot_points),
+            predicted_robot_cov=_frozen(robot_cov),
+            targets=_frozen(targets),
+            predicted_obstacles=_frozen(obs_pos),
+            predicted_obstacle_cov=_frozen(obs_cov),
+            repulsive_forces=_frozen(f_rep),
+            cycle_time=time.perf_counter() - start,
+            planner=self.name,
+            t_now=t,
+            goal=_frozen(goal.copy()),
+            displacements=_frozen(displacements),
+            attractive_forces=_frozen(f_att),
+            robot_radius=cfg.robot_radius,
+            obstacle_radii=_frozen(radii),
+            k_sigma=cfg.k_sigma,
+        )
+
     def _predict_obstacles(self, X: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
         pred = self.predictor
         return pred._positions(X), pred._covariances(P, obstacle=True)
@@ -434,24 +474,21 @@ class BTDPFPPlanner(_HorizonPlanner):
                 **self.deform_options,
             )
             trajectory = result.trajectory
-        return Plan(
-            trajectory=trajectory,
-            predicted_times=_frozen(self._rel_times + t),
-            predicted_robot=_frozen(np.ascontiguousarray(S)),
-            predicted_robot_cov=_frozen(rob_cov),
-            targets=_frozen(targets),
-            predicted_obstacles=_frozen(obs_pos),
-            predicted_obstacle_cov=_frozen(obs_cov),
-            repulsive_forces=_frozen(f_rep),
-            cycle_time=time.perf_counter() - start,
-            planner=self.name,
-            t_now=t,
-            goal=_frozen(goal.copy()),
-            displacements=_frozen(delta),
-            attractive_forces=_frozen(f_att),
-            robot_radius=cfg.robot_radius,
-            obstacle_radii=_frozen(radii),
-            k_sigma=cfg.k_sigma,
+        return self._make_plan(
+            start,
+            t,
+            trajectory,
+            times=self._rel_times + t,
+            robot_points=np.ascontiguousarray(S),
+            robot_cov=rob_cov,
+            targets=targets,
+            obs_pos=obs_pos,
+            obs_cov=obs_cov,
+            f_rep=f_rep,
+            goal=goal,
+            displacements=delta,
+            f_att=f_att,
+            radii=radii,
         )
 
 
@@ -496,22 +533,19 @@ class PFPPlanner(_HorizonPlanner):
         S = np.ascontiguousarray(states[:, :2])
         times = self._rel_times + t
         trajectory = PiecewiseBezier.through_points(S, times, degree=1)
-        return Plan(
-            trajectory=trajectory,
-            predicted_times=_frozen(times),
-            predicted_robot=_frozen(S),
-            predicted_robot_cov=_frozen(rob_cov),
-            targets=_frozen(S.copy()),
-            predicted_obstacles=_frozen(obs_pos),
-            predicted_obstacle_cov=_frozen(obs_cov),
-            repulsive_forces=_frozen(f_rep),
-            cycle_time=time.perf_counter() - start,
-            planner=self.name,
-            t_now=t,
-            goal=_frozen(goal.copy()),
-            displacements=_frozen(np.zeros_like(S)),
-            attractive_forces=_frozen(f_att),
-            robot_radius=cfg.robot_radius,
-            obstacle_radii=_frozen(radii),
-            k_sigma=cfg.k_sigma,
+        return self._make_plan(
+            start,
+            t,
+            trajectory,
+            times=times,
+            robot_points=S,
+            robot_cov=rob_cov,
+            targets=S.copy(),
+            obs_pos=obs_pos,
+            obs_cov=obs_cov,
+            f_rep=f_rep,
+            goal=goal,
+            displacements=np.zeros_like(S),
+            f_att=f_att,
+            radii=radii,
         )
