@@ -61,33 +61,33 @@ def _agree(res, ref, tol) -> None:
     assert abs(res.cost - ref.cost) <= tol * max(1.0, ref.cost)
 
 
-@pytest.mark.parametrize("engine", CONIC_ENGINES)
-def test_conic_set_matches_deform_for_new_targets(engine) -> None:
+def _solve_new_targets(engine: str, plugins) -> list:
+    """Compile once, solve three target sets, each agreeing with ``deform``; the results."""
     traj = gentle_reference()
     times, _ = inner_targets(traj)
-    plugins = _conic_plugins()
     comp = CompiledDeformation(traj, times, plugins, solver=engine)
+    results = []
     for targets in _target_sets(traj, times):
         res = comp.solve(traj, targets)
         ref = deform(traj, times, targets, CONIC, constraints=plugins)
         _agree(res, ref, _tol(engine))
+        results.append(res)
+    assert comp.compilations == 1
+    return results
+
+
+@pytest.mark.parametrize("engine", CONIC_ENGINES)
+def test_conic_set_matches_deform_for_new_targets(engine) -> None:
+    results = _solve_new_targets(engine, _conic_plugins())
+    for res in results:
         assert res.status == "optimal"
         assert res.max_residual < 1e-7
-    assert comp.compilations == 1
-    assert res.method.startswith("compiled:")
+    assert results[-1].method.startswith("compiled:")
 
 
 @pytest.mark.parametrize("engine", LINEAR_ENGINES)
 def test_linear_set_matches_deform_for_new_targets(engine) -> None:
-    traj = gentle_reference()
-    times, _ = inner_targets(traj)
-    plugins = _linear_plugins()
-    comp = CompiledDeformation(traj, times, plugins, solver=engine)
-    for targets in _target_sets(traj, times):
-        res = comp.solve(traj, targets)
-        ref = deform(traj, times, targets, CONIC, constraints=plugins)
-        _agree(res, ref, _tol(engine))
-    assert comp.compilations == 1
+    _solve_new_targets(engine, _linear_plugins())
 
 
 @pytest.mark.parametrize("engine", ["CLARABEL", "direct:clarabel", "direct:osqp"])
