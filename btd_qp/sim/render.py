@@ -266,6 +266,20 @@ def _title(run: SimulationRun, k: int) -> str:
     return f"t = {t:.1f} s   heading to goal {gi + 1}   clearance {gap:.2f} m"
 
 
+def _require_recorded(run: SimulationRun) -> None:
+    if not run.plans:
+        raise ConfigurationError("the run was not recorded (simulate(..., record=True))")
+
+
+def _draw_whole_room(ax: Axes, run: SimulationRun, k: int, k_sigma: float) -> list[Artist]:
+    """:func:`draw_state` at instant ``k``, the view fitted to the whole room (0.5 m margin)."""
+    s = run.scenario
+    artists = draw_state(ax, run, k, k_sigma=k_sigma)
+    ax.set_xlim(-0.5, s.width + 0.5)
+    ax.set_ylim(-0.5, s.height + 0.5)
+    return artists
+
+
 def snapshot_sheet(
     run: SimulationRun,
     path: str | Path,
@@ -300,19 +314,15 @@ def snapshot_sheet(
     Path
         The written file.
     """
-    if not run.plans:
-        raise ConfigurationError("the run was not recorded (simulate(..., record=True))")
+    _require_recorded(run)
     ks = list(instants) if instants is not None else choose_instants(run, count)
     rows = len(ks)
     fig = Figure(figsize=(12, 5.6 * rows + 1.2))
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, 2, squeeze=False, gridspec_kw={"width_ratios": [1, 1]})
-    s = run.scenario
     for row, k in enumerate(ks):
         overview, detail = axes[row]
-        draw_state(overview, run, k, k_sigma=k_sigma)
-        overview.set_xlim(-0.5, s.width + 0.5)
-        overview.set_ylim(-0.5, s.height + 0.5)
+        _draw_whole_room(overview, run, k, k_sigma)
         overview.set_title(_title(run, k), fontsize=10)
         draw_state(detail, run, k, k_sigma=k_sigma)
         cx, cy = run.robot_path[k]
@@ -396,14 +406,12 @@ def animate(
         writer = FFMpegWriter(fps=fps)
     else:
         raise ConfigurationError(f"animation path must end in .gif or .mp4, got {out.name!r}")
-    if not run.plans:
-        raise ConfigurationError("the run was not recorded (simulate(..., record=True))")
+    _require_recorded(run)
     if stride < 1:
         raise ConfigurationError(f"stride must be >= 1, got {stride!r}")
     frames = list(range(0, len(run.times), stride))
     if frames[-1] != len(run.times) - 1:
         frames.append(len(run.times) - 1)
-    s = run.scenario
     fig = Figure(figsize=(7.2, 7.5))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
@@ -412,9 +420,7 @@ def animate(
 
     def update(k: int) -> list[Artist]:
         ax.clear()
-        artists = draw_state(ax, run, k, k_sigma=k_sigma)
-        ax.set_xlim(-0.5, s.width + 0.5)
-        ax.set_ylim(-0.5, s.height + 0.5)
+        artists = _draw_whole_room(ax, run, k, k_sigma)
         ax.set_title(f"{run.planner_name}   " + _title(run, k), fontsize=9)
         return artists
 
