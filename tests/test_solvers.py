@@ -172,3 +172,18 @@ def test_infeasibility_is_classified_on_every_backend(method: str) -> None:
     with pytest.raises(InfeasibleError) as info:
         deform(traj, tt, targets, method=method, constraints=[corridor])
     assert info.value.method == method
+
+
+@pytest.mark.parametrize("method", ["cvxpy:HIGHS", "qpsolvers:highs"])
+def test_highs_prints_nothing_on_stdout(method: str) -> None:
+    """``--json`` output must stay parseable: HiGHS' banner is silenced (fresh process)."""
+    _skip_missing(method)
+    import subprocess
+    import sys
+
+    code = (
+        "from btd_qp.examples import fig2_example; from btd_qp import deform; "
+        f"ex = fig2_example(); deform(ex.trajectory, ex.target_times, ex.targets, method={method!r})"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout == ""

@@ -64,3 +64,31 @@ class BackendSolution:
     setup_time: float = 0.0
     solve_time: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
+
+
+_HIGHS_QUIET = False
+
+
+def silence_highs_banner() -> None:
+    """HiGHS prints a licence banner on stdout when its first instance is created; create
+    that instance with stdout closed, so ``--json`` output and notebooks stay clean."""
+    global _HIGHS_QUIET
+    if _HIGHS_QUIET:
+        return
+    _HIGHS_QUIET = True
+    try:
+        import highspy
+    except ImportError:
+        return
+    import os
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..exceptions import SolverNotInstalledError, UnknownMethodError, UnsupportedConstraintError
 from ..qp import ConvexProgram
-from .base import BackendSolution
+from .base import BackendSolution, silence_highs_banner
 from .qpsolvers_ import _osqp_polish_key
 
 __all__ = ["cvxpy_conic_solvers", "cvxpy_solve", "cvxpy_solvers", "high_accuracy_cvxpy"]
@@ -91,6 +91,8 @@ def cvxpy_solve(
             f"cvxpy:{solver} is a QP solver and cannot take the second-order cones of "
             f"{', '.join(names)}; use one of {sorted(soc)}"
         )
+    if solver == "HIGHS":
+        silence_highs_banner()
     t0 = time.perf_counter()
     x = cp.Variable(program.n_vars)
     objective = 0.5 * cp.quad_form(x, cp.psd_wrap(program.P)) + program.q @ x

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..exceptions import SolverNotInstalledError
 from ..qp import ConvexProgram, require_linear
-from .base import BackendSolution
+from .base import BackendSolution, silence_highs_banner
 
 __all__ = ["high_accuracy_qpsolvers", "qpsolvers_solve", "qpsolvers_solvers"]
 
@@ -77,6 +77,8 @@ def qpsolvers_solve(
             f"pip install 'qpsolvers[{solver}]' (or pip install 'btd-qp[solvers]')"
         )
     require_linear(program, f"qpsolvers:{solver}")
+    if solver == "highs":
+        silence_highs_banner()
     t0 = time.perf_counter()
     sparse = solver in qpsolvers.sparse_solvers
     conv = (lambda m: m.tocsc()) if sparse else (lambda m: m.toarray())
