@@ -183,7 +183,8 @@ def test_highs_prints_nothing_on_stdout(method: str) -> None:
 
     code = (
         "from btd_qp.examples import fig2_example; from btd_qp import deform; "
-        f"ex = fig2_example(); deform(ex.trajectory, ex.target_times, ex.targets, method={method!r})"
+        "ex = fig2_example(); "
+        f"deform(ex.trajectory, ex.target_times, ex.targets, method={method!r})"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout == ""
