@@ -192,18 +192,6 @@ class DeformationLayout:
         """Mask of soft (penalised) targets, shape (m,)."""
         return np.isfinite(self.target_weights) & (self.target_weights > 0)
 
-    def key(self) -> tuple:
-        """Hashable identity of the layout (two equal keys give the same ``D``)."""
-        return (
-            self.degree,
-            self.continuity,
-            self.fix_end_velocity,
-            self.pin_start,
-            self.breakpoints.tobytes(),
-            self.target_times.tobytes(),
-            self.target_weights.tobytes(),
-        )
-
     # ------------------------------------------------------------------ construction
     def _locate_targets(self) -> None:
         bp, tt = self.breakpoints, self.target_times
