@@ -87,7 +87,9 @@ def test_conic_set_matches_deform_for_new_targets(engine) -> None:
 
 @pytest.mark.parametrize("engine", LINEAR_ENGINES)
 def test_linear_set_matches_deform_for_new_targets(engine) -> None:
-    _solve_new_targets(engine, _linear_plugins())
+    results = _solve_new_targets(engine, _linear_plugins())  # asserts agreement per solve
+    assert len(results) == 3
+    assert all(res.method.startswith("compiled:") for res in results)
 
 
 @pytest.mark.parametrize("engine", ["CLARABEL", "direct:clarabel", "direct:osqp"])
