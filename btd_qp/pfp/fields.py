@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._validation import as_float_array
+from .._validation import as_float_array, positive
 from ..exceptions import InvalidInputError
 
 __all__ = [
@@ -50,17 +50,6 @@ __all__ = [
 
 # Clearances below this are treated as this (only to keep 1/ρ³ finite before saturation).
 _RHO_FLOOR = 1e-12
-
-
-def _nonneg(value: float, name: str, *, allow_zero: bool = True) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be a number, got {value!r}") from exc
-    if not np.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
-        kind = ">= 0" if allow_zero else "> 0"
-        raise InvalidInputError(f"{name} must be finite and {kind}, got {value!r}")
-    return v
 
 
 # ---------------------------------------------------------------------- attractive
@@ -120,8 +109,10 @@ def attractive_force(
             f"and {v.shape}"
         )
     g = as_float_array(goal, "goal", shape=(2,))
-    fmax = None if max_force is None else _nonneg(max_force, "max_force", allow_zero=False)
-    return _attractive(p, v, g, _nonneg(k_p, "k_p"), _nonneg(k_v, "k_v"), fmax)
+    fmax = None if max_force is None else positive(max_force, "max_force")
+    return _attractive(
+        p, v, g, positive(k_p, "k_p", allow_zero=True), positive(k_v, "k_v", allow_zero=True), fmax
+    )
 
 
 # ---------------------------------------------------------------------- uncertainty
@@ -153,7 +144,7 @@ def uncertainty_radius(cov: ArrayLike, k_sigma: float) -> NDArray[np.float64]:
         raise InvalidInputError(f"cov must have shape (..., 2, 2), got {P.shape}")
     if (P[..., 0, 0] < 0).any() or (P[..., 1, 1] < 0).any():
         raise InvalidInputError("cov has a negative variance on its diagonal")
-    return _uncertainty_radius(P, _nonneg(k_sigma, "k_sigma"))
+    return _uncertainty_radius(P, positive(k_sigma, "k_sigma", allow_zero=True))
 
 
 # ---------------------------------------------------------------------- repulsive
@@ -186,9 +177,9 @@ def firas_magnitude(
         raise InvalidInputError("rho contains NaN")
     return _firas(
         r,
-        _nonneg(gain, "gain"),
-        _nonneg(influence_distance, "influence_distance", allow_zero=False),
-        _nonneg(max_force, "max_force", allow_zero=False),
+        positive(gain, "gain", allow_zero=True),
+        positive(influence_distance, "influence_distance"),
+        positive(max_force, "max_force"),
     )
 
 
@@ -258,7 +249,7 @@ def _check_geometry(
     radii = as_float_array(obstacle_radii, "obstacle_radii", shape=(n,))
     if (radii < 0).any():
         raise InvalidInputError("obstacle_radii must be >= 0")
-    rr = _nonneg(robot_radius, "robot_radius")
+    rr = positive(robot_radius, "robot_radius", allow_zero=True)
     rc = None if robot_cov is None else as_float_array(robot_cov, "robot_cov", shape=(m, 2, 2))
     oc = (
         None
@@ -307,7 +298,7 @@ def clearance(
     rp, op, radii, rr, rc, oc = _check_geometry(
         robot_positions, obstacle_positions, obstacle_radii, robot_radius, robot_cov, obstacle_cov
     )
-    reach = _reach(rr, rc, radii, oc, _nonneg(k_sigma, "k_sigma"), op.shape[:2])
+    reach = _reach(rr, rc, radii, oc, positive(k_sigma, "k_sigma", allow_zero=True), op.shape[:2])
     return np.hypot(rp[..., 0] - op[..., 0], rp[..., 1] - op[..., 1]) - reach
 
 
@@ -354,14 +345,14 @@ def repulsive_force(
     rp, op, radii, rr, rc, oc = _check_geometry(
         robot_positions, obstacle_positions, obstacle_radii, robot_radius, robot_cov, obstacle_cov
     )
-    reach = _reach(rr, rc, radii, oc, _nonneg(k_sigma, "k_sigma"), op.shape[:2])
+    reach = _reach(rr, rc, radii, oc, positive(k_sigma, "k_sigma", allow_zero=True), op.shape[:2])
     return _repulsion(
         rp,
         op,
         reach,
-        _nonneg(gain, "gain"),
-        _nonneg(influence_distance, "influence_distance", allow_zero=False),
-        _nonneg(max_force, "max_force", allow_zero=False),
+        positive(gain, "gain", allow_zero=True),
+        positive(influence_distance, "influence_distance"),
+        positive(max_force, "max_force"),
     )
 
 
@@ -406,8 +397,8 @@ def displacement_matrix(
     if int(num_points) != num_points or num_points < 2:
         raise InvalidInputError(f"num_points must be an integer >= 2, got {num_points!r}")
     m = int(num_points)
-    T = _nonneg(period, "period", allow_zero=False)
-    mass_ = _nonneg(mass, "mass", allow_zero=False)
+    T = positive(period, "period")
+    mass_ = positive(mass, "mass")
     if model == "period":
         W = np.diag(np.full(m, 0.5 * T * T / mass_))
         W[0, 0] = 0.0
