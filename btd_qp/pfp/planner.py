@@ -22,6 +22,7 @@ the predicted points.
 from __future__ import annotations
 
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -131,7 +132,7 @@ class Planner(Protocol):
         ...
 
 
-class _HorizonPlanner:
+class _HorizonPlanner(ABC):
     """Shared input handling and obstacle prediction of the two planners."""
 
     name = "abstract"
@@ -250,6 +251,7 @@ class _HorizonPlanner:
             raise InvalidInputError("obstacle_covariances has a negative position variance")
         return self._plan(start, t, rob, X, P, radii, g)
 
+    @abstractmethod
     def _plan(
         self,
         start: float,
@@ -259,8 +261,8 @@ class _HorizonPlanner:
         P: FloatArray,
         radii: FloatArray,
         goal: FloatArray,
-    ) -> Plan:  # pragma: no cover - overridden
-        raise NotImplementedError
+    ) -> Plan:
+        """One planning cycle from validated, stacked inputs (each planner's own method)."""
 
     def _make_plan(
         self,
