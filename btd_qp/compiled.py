@@ -1,6 +1,6 @@
 """The real-time path: compile a BTD problem with its plugins once, re-solve it many times.
 
-For a fixed layout (degree, breakpoints, target times, options; DESIGN §1, fact 4) and a fixed
+For a fixed layout (degree, breakpoints, target times, options; docs/design.md, fact 4) and a fixed
 set of plugins, the convex program of :func:`btd_qp.qp.build_program` always has the same
 *structure*; only numbers change with the reference trajectory and the targets:
 

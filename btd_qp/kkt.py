@@ -3,7 +3,7 @@
 ``D = [[2M, Aᵀ], [A, 0]]``, ``X = [ε; λ]``, ``b = [q; v; 0; H]`` (``q = 0`` without soft
 targets). ``D`` is nonsingular exactly when ``A`` has full row rank, ``M`` being positive
 definite. Internally the system is scaled so that results do not depend on the time unit
-(DESIGN §1, fact 5) and, for large ``k``, reordered segment by segment into a banded matrix
+(docs/design.md, fact 5) and, for large ``k``, reordered segment by segment into a banded matrix
 whose LU factorisation costs O(k) (fact 6).
 """
 

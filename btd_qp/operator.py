@@ -1,7 +1,7 @@
 """The precomputed solution map of a fixed layout — the paper's offline ``D⁻¹``.
 
 For a fixed degree, breakpoints, target times and options, the KKT matrix ``D`` is fixed
-(DESIGN §1, fact 4), so the deformation is a linear map of the data:
+(docs/design.md, fact 4), so the deformation is a linear map of the data:
 ``ε = G_v v + G_Q Q`` with ``v = T − α(t_j)`` the field of vectors and ``Q`` the reference
 control points (through the ``H`` terms). Once ``G_v, G_Q`` are known a deformation is one
 small matrix product, and many deformations batch into one product.

@@ -7,7 +7,7 @@ coordinates share the same matrices, so right-hand sides carry ``d`` columns.
 Two objects:
 
 * :class:`DeformationLayout` — everything the KKT matrix ``D`` depends on: degree,
-  breakpoints, target times, options (DESIGN §1, fact 4). It does not know control points
+  breakpoints, target times, options (docs/design.md, fact 4). It does not know control points
   or target positions, so it can be reused (the paper's offline ``D⁻¹``).
 * :class:`DeformationProblem` — a layout plus a reference trajectory and targets.
 """
@@ -93,11 +93,11 @@ class DeformationLayout:
         ``(n/h_l)(ε_n − ε_{n−1})^(l) − (n/h_{l+1})(ε_1 − ε_0)^(l+1) = H₁``.
         ``"parametric"`` is the paper's literal eq. (7) with its ``H₁`` (no ``1/h``
         factors): C1 in the intrinsic parameter, identical when all durations are equal
-        (DESIGN §1, fact 2).
+        (docs/design.md, fact 2).
     fix_end_velocity : bool or {"both", "start", "end", "none"}
         Preserve the start and/or end velocity (eq. 8). ``True`` means ``"both"``.
     pin_start : bool
-        Keep the start position (``ε_0^(1) = 0``, DESIGN §1, fact 7). Do not combine with a
+        Keep the start position (``ε_0^(1) = 0``, docs/design.md, fact 7). Do not combine with a
         hard target at ``τ_0``: that target already pins it.
     target_weights : float or array_like, shape (m,), optional
         ``inf`` (default): hard target, ``S_ε(α(t_j)) = T_j`` (eq. 9). A finite positive

@@ -1,4 +1,4 @@
-"""Fix the robot's start pose: position and heading (DESIGN §1, fact 7)."""
+"""Fix the robot's start pose: position and heading (docs/design.md, fact 7)."""
 
 from __future__ import annotations
 

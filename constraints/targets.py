@@ -1,7 +1,7 @@
 """Relaxations of the target constraints (eq. 9): soft targets and tolerance balls.
 
 Both give the deformation the freedom that inequality constraints need: with ``n = 2`` and one
-hard target per segment the BTD constraints alone fix ``ε`` (DESIGN §1, fact 1), so any
+hard target per segment the BTD constraints alone fix ``ε`` (docs/design.md, fact 1), so any
 further inequality is either already satisfied or infeasible.
 """
 

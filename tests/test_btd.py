@@ -170,7 +170,7 @@ def test_parametric_equals_time_continuity_for_equal_durations(rng: np.random.Ge
 def test_parametric_leaves_velocity_jumps_with_unequal_durations(
     fig3_trajectory: PiecewiseBezier,
 ) -> None:
-    """DESIGN §1 fact 2: the literal H₁ deforms even a zero field and breaks C1 in time."""
+    """docs/design.md, fact 2: the literal H₁ deforms even a zero field and breaks C1 in time."""
     traj = fig3_trajectory
     times = traj.fig3_target_times()
     lit = deform(traj, times, traj(times), continuity="parametric").trajectory

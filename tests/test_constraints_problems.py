@@ -3,7 +3,7 @@
 The measurements here use only the core curve (``PiecewiseBezier`` evaluation and its
 derivatives), never the plugins' own ``violation`` code, so the plugin tests compare the
 plugins against something they did not compute. The tests in this file check that the
-problems really leave the freedom inequality constraints need (DESIGN §1, fact 1).
+problems really leave the freedom inequality constraints need (docs/design.md, fact 1).
 """
 
 from __future__ import annotations

@@ -69,7 +69,7 @@ def test_deformed_trajectory_keeps_start_position_and_velocity(fig3_plan):
     traj = fig3_plan.trajectory
     np.testing.assert_allclose(traj(T_NOW), ROBOT.position, atol=1e-12)
     np.testing.assert_allclose(traj.derivative()(T_NOW), ROBOT.velocity, atol=1e-10)
-    np.testing.assert_array_equal(fig3_plan.displacements[0], 0.0)  # DESIGN §1 fact 7
+    np.testing.assert_array_equal(fig3_plan.displacements[0], 0.0)  # docs/design.md, fact 7
     # end velocity of the reference (eq. 8), and C1 in time at every joint
     np.testing.assert_allclose(traj.derivative()(T_NOW + 14.0), ROBOT.velocity, atol=1e-10)
     np.testing.assert_allclose(traj.joint_jumps(0), 0.0, atol=1e-10)
@@ -309,7 +309,7 @@ def test_deform_path_without_constraints_matches_the_operator(fig3_plan):
 
 
 def test_constraint_plugins_are_applied():
-    cfg = dataclasses.replace(FIG3, degree=3)  # freedom beyond the targets (DESIGN §1 fact 1)
+    cfg = dataclasses.replace(FIG3, degree=3)  # freedom beyond the targets (docs/design.md, fact 1)
     free = BTDPFPPlanner(cfg).plan(0.0, ROBOT, [OBSTACLE], GOAL)
     assert free.trajectory.control_points[..., 1].max() > 1e-3  # overshoots towards +y
     capped = BTDPFPPlanner(cfg, constraints=[CeilingY(0.0)], method=_a_qp_method()).plan(

@@ -47,3 +47,21 @@ def test_console_script_and_entry_points_are_declared() -> None:
 def test_package_is_typed() -> None:
     assert (ROOT / "btd_qp" / "py.typed").exists()
     assert (ROOT / "constraints" / "py.typed").exists()
+
+
+def test_notebooks_and_their_percent_scripts_agree() -> None:
+    """Every notebook is paired with a Jupytext percent script holding the same cells."""
+    jupytext = __import__("pytest").importorskip("jupytext")
+    notebooks = sorted((ROOT / "notebooks").glob("[0-9]*.ipynb"))
+    scripts = sorted((ROOT / "notebooks").glob("[0-9]*.py"))
+    assert notebooks, "no notebooks found"
+    assert [p.stem for p in notebooks] == [p.stem for p in scripts], "unpaired notebook"
+    for nb_path, py_path in zip(notebooks, scripts, strict=True):
+        stored = jupytext.read(nb_path)
+        script = jupytext.read(py_path)
+        got = [(c.cell_type, c.source.strip()) for c in stored.cells]
+        want = [(c.cell_type, c.source.strip()) for c in script.cells]
+        assert got == want, f"{nb_path.name} differs from {py_path.name}: run jupytext --sync"
+        assert all(not c.get("outputs") for c in stored.cells if c.cell_type == "code"), (
+            f"{nb_path.name} is stored with outputs"
+        )

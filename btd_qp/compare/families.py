@@ -6,7 +6,7 @@ Four families, from the paper's own problem to problems only a conic solver can 
     The paper's BTD (section V): degree ``n = 2``, ``k`` segments built by
     :meth:`~btd_qp.PiecewiseBezier.through_points` on ``k`` predicted points, one hard target
     per segment at :meth:`~btd_qp.PiecewiseBezier.fig3_target_times`. ``A`` is square
-    (DESIGN §1, fact 1): the constraints alone fix ``ε``.
+    (docs/design.md, fact 1): the constraints alone fix ``ε``.
 ``freedom``
     Degree ``n = 3``, a target in every second segment, all targets soft
     (``soft_weight``), start position pinned: the cost decides the answer.
@@ -103,7 +103,7 @@ class ProblemSpec:
     soft_weight : float or None
         Weight of every target [1/s] (``None``: hard targets).
     pin_start : bool
-        Whether the start position is pinned (DESIGN §1, fact 7).
+        Whether the start position is pinned (docs/design.md, fact 7).
     plugins : tuple of PluginSpec
     info : dict
         Bounds chosen and how (for the report).
@@ -309,7 +309,7 @@ def _square(k: int, seed: int) -> ProblemSpec:
     traj = PiecewiseBezier.through_points(points, times)
     tt = traj.fig3_target_times()
     push = _lateral_pushes(rng, k, 0.8)
-    push[0] = 0.0  # the robot's current position stays (DESIGN §1, fact 7)
+    push[0] = 0.0  # the robot's current position stays (docs/design.md, fact 7)
     return ProblemSpec(
         "square",
         k,

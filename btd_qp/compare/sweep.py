@@ -991,7 +991,7 @@ def _skip_reason(
 
     ``history`` maps the sizes measured so far to the cold time (setup + solve) [s]. The
     time at the next size is extrapolated with the growth exponent of the last two sizes,
-    at least 1 (the cost grows at least linearly in k; banded at best, DESIGN §1, fact 6).
+    at least 1 (the cost grows at least linearly in k; banded at best, docs/design.md, fact 6).
     """
     if not larger:
         return ""

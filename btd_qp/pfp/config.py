@@ -97,7 +97,7 @@ class PFPConfig:
         Degree ``n`` ≥ 2 of the Bézier segments of BTD (paper: 2).
     continuity : {"time", "parametric"}
         Joint continuity passed to :class:`btd_qp.DeformationOperator`: ``"time"`` (C1 in
-        time, default) or ``"parametric"`` (the paper's literal H₁, DESIGN §1 fact 2).
+        time, default) or ``"parametric"`` (the paper's literal H₁, docs/design.md, fact 2).
 
     Raises
     ------
@@ -177,7 +177,7 @@ class PFPConfig:
         if self.continuity not in ("time", "parametric"):
             raise ConfigurationError(
                 f"continuity must be 'time' (C1 in time, the default) or 'parametric' (the "
-                f"paper's literal H₁, DESIGN §1 fact 2), got {self.continuity!r}"
+                f"paper's literal H₁, docs/design.md, fact 2), got {self.continuity!r}"
             )
 
         if self.max_attractive_force is None:

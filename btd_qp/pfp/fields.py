@@ -377,7 +377,7 @@ def displacement_matrix(
       later points), so the deviation lags the obstacle by a period and keeps growing after
       it; it is offered for comparison.
 
-    Row 0 is zero in both: the current position is pinned (DESIGN §1 fact 7).
+    Row 0 is zero in both: the current position is pinned (docs/design.md, fact 7).
 
     Parameters
     ----------
