@@ -40,7 +40,7 @@ from btd_qp import PiecewiseBezier, deform  # noqa: E402
 from btd_qp.compiled import CompiledDeformation  # noqa: E402
 from btd_qp.examples import fig3_example  # noqa: E402
 from btd_qp.plugin import Constraint  # noqa: E402
-from constraints import CurvatureBound, SoftTargets, VelocityBound, curvature_samples  # noqa: E402
+from btd_qp.constraints import CurvatureBound, SoftTargets, VelocityBound, curvature_samples  # noqa: E402
 
 CLOCKS: dict[str, Callable[[], float]] = {
     "wall": time.perf_counter,

@@ -688,7 +688,7 @@ class CompiledDeformation:
     >>> import numpy as np
     >>> from btd_qp import PiecewiseBezier
     >>> from btd_qp.compiled import CompiledDeformation
-    >>> from constraints import CurvatureBound, SoftTargets, VelocityBound
+    >>> from btd_qp.constraints import CurvatureBound, SoftTargets, VelocityBound
     >>> traj = PiecewiseBezier.line([0.0, 0.0], [8.0, 0.0], 0.0, 8.0, k=4, degree=3)
     >>> times = np.array([2.0, 6.0])
     >>> comp = CompiledDeformation(traj, times, [CurvatureBound(0.5), VelocityBound(2.0),

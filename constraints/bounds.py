@@ -98,7 +98,7 @@ class VelocityBound(_DerivativeBound):
 
     Examples
     --------
-    >>> import constraints
+    >>> import btd_qp.constraints as constraints
     >>> constraints.VelocityBound(2.0).kind, constraints.VelocityBound(2.0, norm="inf").kind
     ('conic', 'linear')
     """

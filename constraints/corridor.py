@@ -46,7 +46,7 @@ class Corridor(Constraint):
     Examples
     --------
     >>> import numpy as np
-    >>> from constraints import Corridor
+    >>> from btd_qp.constraints import Corridor
     >>> band = Corridor([[0.0, 1.0], [0.0, -1.0]], [1.0, 1.0])   # |y| ≤ 1
     >>> square = Corridor.from_vertices([[0, 0], [2, 0], [2, 2], [0, 2]])
     >>> square.normals.shape

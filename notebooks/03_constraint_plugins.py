@@ -56,7 +56,7 @@ from btd_qp.examples import fig3_example
 from btd_qp.exceptions import BTDError, InfeasibleError, UnsupportedConstraintError
 from btd_qp.plotting import plot_deformation
 from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows, discover_constraints
-from constraints import (AccelerationBound, CurvatureBound, LengthBound, SoftTargets,
+from btd_qp.constraints import (AccelerationBound, CurvatureBound, LengthBound, SoftTargets,
                          TargetTolerance, VelocityBound, curvature_samples)
 
 print("plugins registered under the entry-point group 'btd_qp.constraints':")

@@ -17,7 +17,7 @@ from btd_qp.exceptions import (
     UnsupportedConstraintError,
 )
 from btd_qp.plugin import Constraint, ConstraintTerms, LeastSquares, LinearRows
-from constraints import (
+from btd_qp.constraints import (
     CircleClearance,
     Corridor,
     CurvatureBound,

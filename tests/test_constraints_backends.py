@@ -7,7 +7,7 @@ import pytest
 
 from btd_qp import available_methods, deform
 from btd_qp.exceptions import UnsupportedConstraintError
-from constraints import (
+from btd_qp.constraints import (
     AccelerationBound,
     CircleClearance,
     Corridor,

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from btd_qp import deform
 from btd_qp.exceptions import InvalidInputError
-from constraints import AccelerationBound, SoftTargets, VelocityBound
+from btd_qp.constraints import AccelerationBound, SoftTargets, VelocityBound
 
 from .conftest import random_curve
 from .test_constraints_problems import (

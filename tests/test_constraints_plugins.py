@@ -13,7 +13,7 @@ import pytest
 from btd_qp import deform
 from btd_qp.exceptions import InfeasibleError
 from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows, discover_constraints
-from constraints import (
+from btd_qp.constraints import (
     CircleClearance,
     Corridor,
     CurvatureBound,
@@ -68,7 +68,7 @@ def test_builtins_are_discovered_under_their_public_names() -> None:
     for name, cls in BUILTIN.items():
         assert name in found, f"entry point {name!r} missing"
         assert found[name].__name__ == cls
-        assert found[name].__module__.startswith("constraints")
+        assert found[name].__module__.startswith("btd_qp.constraints")
 
 
 def test_third_party_plugin_is_discovered_and_works_end_to_end(installed_plugin_pkg) -> None:

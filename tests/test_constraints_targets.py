@@ -12,7 +12,7 @@ from btd_qp.bernstein import bernstein_gram
 from btd_qp.exceptions import ConfigurationError, InvalidInputError, UnsupportedConstraintError
 from btd_qp.problem import DeformationProblem
 from btd_qp.qp import build_program
-from constraints import PinStartPose, SoftTargets, TargetTolerance
+from btd_qp.constraints import PinStartPose, SoftTargets, TargetTolerance
 
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets
 

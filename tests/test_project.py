@@ -36,11 +36,11 @@ def test_console_script_and_entry_points_are_declared() -> None:
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
     assert meta["project"]["scripts"]["btd-qp"] == "btd_qp.cli:main"
     eps = meta["project"]["entry-points"]["btd_qp.constraints"]
-    import constraints
+    import btd_qp.constraints as constraints
 
     for name, target in eps.items():
         module, attr = target.split(":")
-        assert module == "constraints"
+        assert module == "btd_qp.constraints"
         assert hasattr(constraints, attr), f"entry point {name} -> {target} does not resolve"
 
 

@@ -164,7 +164,7 @@ def test_missing_solver_says_how_to_install(method: str) -> None:
 def test_infeasibility_is_classified_on_every_backend(method: str) -> None:
     """Hard targets outside a corridor: the solver's own status must surface as infeasible."""
     _skip_missing(method)
-    import constraints
+    import btd_qp.constraints as constraints
 
     traj, tt, targets, _ = _freedom_problem()
     # the corridor y <= min(target y) - 1 excludes every hard target

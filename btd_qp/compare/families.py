@@ -77,7 +77,7 @@ class PluginSpec:
 
     def build(self) -> Constraint:
         """Instantiate the plugin."""
-        module = importlib.import_module("constraints")
+        module = importlib.import_module("btd_qp.constraints")
         return getattr(module, self.name)(**self.kwargs)
 
 
@@ -243,7 +243,7 @@ def family_available(name: str) -> tuple[bool, str]:
     if not family.plugins:
         return True, ""
     try:
-        module = importlib.import_module("constraints")
+        module = importlib.import_module("btd_qp.constraints")
     except ImportError as exc:
         return False, f"family {name!r} skipped: cannot import constraints ({exc})"
     missing = [p for p in family.plugins if not hasattr(module, p)]
