@@ -554,7 +554,7 @@ def _run(
                 world_v = (np.asarray(traj(t_next)) - np.asarray(traj(t))) / dt
                 command = _world_to_body(theta, world_v)
             else:
-                command = np.array(tracker.command([x[0], x[1], theta], traj, t))
+                command = np.array(tracker.command([x[0], x[1], theta], traj, t, dt))
             action = _scale_into(command, lo, hi).reshape(2, 1)
             if animate and k % frame_every == 0:
                 ts = np.linspace(t, float(traj.tf), 40)

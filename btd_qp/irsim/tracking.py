@@ -112,12 +112,44 @@ class UnicycleTracker:
         self.max_turn_rate = float(max_turn_rate)
         self.gains = gains if gains is not None else TrackerGains()
 
-    def command(self, pose: ArrayLike, reference: PiecewiseBezier, t: float) -> tuple[float, float]:
+    def command(
+        self, pose: ArrayLike, reference: PiecewiseBezier, t: float, dt: float | None = None
+    ) -> tuple[float, float]:
         """Command ``(v, ω)`` [m/s, rad/s] for a robot at ``pose = (x, y, θ)`` to track
-        ``reference`` at ``t``."""
+        ``reference`` at ``t``.
+
+        Parameters
+        ----------
+        pose : array_like, shape (3,)
+            ``(x, y, θ)`` [m, m, rad].
+        reference : PiecewiseBezier
+            Planned trajectory [m].
+        t : float
+            Current time [s].
+        dt : float, optional
+            Hold time of the command [s]. When given, the feed-forward is the reference's
+            motion over the hold, ``[t, t + dt]`` (a zero-order-hold sample of the law): its
+            speed is the chord's ``‖r(t + dt) − r(t)‖/dt``, its heading the chord's, its turn
+            rate the change of the reference heading over the hold divided by ``dt``. A
+            receding-horizon plan starts with the robot's current velocity, so the
+            instantaneous feed-forward at ``t`` would keep a robot at rest at rest forever;
+            the sampled one carries the plan's acceleration over the step.
+        """
         q = as_float_array(pose, "pose", shape=(3,))
-        xr, yr, thr, vr, wr = reference_state(reference, t)
         x, y, th = q
+        if dt is None:
+            xr, yr, thr, vr, wr = reference_state(reference, t)
+        else:
+            t1 = min(t + float(dt), float(reference.tf))
+            p0 = np.asarray(reference(t), dtype=np.float64)
+            p1 = np.asarray(reference(t1), dtype=np.float64)
+            chord = p1 - p0
+            xr, yr = p0
+            vr = float(np.hypot(*chord)) / float(dt)
+            thr = math.atan2(chord[1], chord[0]) if vr > 1e-6 else math.nan
+            h0 = reference_state(reference, t)[2]
+            h1 = reference_state(reference, t1)[2]
+            wr = 0.0 if math.isnan(h0) or math.isnan(h1) else _wrap(h1 - h0) / float(dt)
         if math.isnan(thr):
             thr = th
         c, s = math.cos(th), math.sin(th)

@@ -1,0 +1,40 @@
+# A corridor with oncoming traffic: a differential-drive robot drives the length of a 24 m
+# long, 4 m wide corridor (closed behind the robot, open at the far end) against four non-reactive walkers coming the other way in
+# different lanes (IR-SIM 'dash'), one of them head-on. The walkers ignore the robot: RVO's
+# reciprocity assumption does not hold here.
+world:
+  height: 4
+  width: 24
+  step_time: 0.1
+  sample_time: 0.1
+  collision_mode: unobstructed_obstacles
+
+robot:
+  - kinematics: {name: diff}
+    shape: {name: circle, radius: 0.3}
+    state: [1.0, 2.0, 0]
+    goal: [23.0, 2.0, 0]
+    goal_threshold: 0.3
+    vel_max: [1.2, 2.0]
+    vel_min: [-1.2, -2.0]
+    color: royalblue
+
+obstacle:
+  - number: 4
+    kinematics: {name: omni}
+    shape: {name: circle, radius: 0.35}
+    behavior: {name: dash}
+    distribution: {name: manual}
+    state: [[9.0, 2.0, 0], [14.0, 1.1, 0], [19.0, 2.9, 0], [24.0, 1.6, 0]]
+    goal: [[0.6, 2.0, 0], [0.6, 1.1, 0], [0.6, 2.9, 0], [0.6, 1.6, 0]]
+    vel_max: [[0.7, 0.7], [0.7, 0.7], [0.6, 0.6], [0.7, 0.7]]
+    vel_min: [[-0.7, -0.7], [-0.7, -0.7], [-0.6, -0.6], [-0.7, -0.7]]
+    color: darkorange
+
+  - shape: {name: linestring, vertices: [[24, 0], [0, 0], [0, 4], [24, 4]]}   # closed behind the robot
+    state: [0, 0, 0]
+    color: black
+
+custom:
+  time_limit: 60
+  description: a corridor with oncoming traffic (differential-drive robot, non-reactive dash walkers)
