@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("btd_qp.sim.cli", "run one section-VI simulation: metrics, animation, snapshots"),
     "montecarlo": ("btd_qp.sim.montecarlo_cli", "many seeded scenarios for every planner"),
     "compare": ("btd_qp.compare.cli", "compare every installed solver on BTD problem families"),
+    "irsim": ("btd_qp.irsim.cli", "run the planners in an IR-SIM world, judged by IR-SIM"),
 }
 
 

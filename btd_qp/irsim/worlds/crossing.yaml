@@ -18,6 +18,7 @@ robot:
     vel_max: [1.2, 1.2]
     vel_min: [-1.2, -1.2]
     color: royalblue
+    plot: {show_trajectory: true, show_goal: true}
 
 obstacle:
   - number: 5

@@ -1,0 +1,198 @@
+"""``btd-qp irsim``: the project's planners, and IR-SIM's own RVO and SFM, in an IR-SIM world.
+
+Examples
+--------
+``btd-qp irsim crossing`` runs every planner 20 times (seeds from base seed 0) in the bundled
+``crossing`` world, prints the summary table, and writes ``irsim_crossing_runs.csv``,
+``irsim_crossing_summary.md`` and a GIF of run 0 of each planner into ``--out``.
+``btd-qp irsim my_world.yaml --planner btd-pfp,rvo --runs 50 --jitter 0.5 --json`` prints one
+JSON object (``runs``: one record per run; ``summary``: per planner, with Wilson intervals)
+and nothing else on stdout. ``btd-qp irsim --list`` lists the bundled worlds.
+
+A world the adapter cannot run gets one ``error:`` line naming the file and the entry, and
+exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from ..exceptions import BTDError
+from ..sim.cli import add_execution_arguments
+from ..sim.executors import make_executor
+from ..sim.metrics import json_safe
+from .adapter import IRSIM_PLANNERS
+
+__all__ = ["add_arguments", "parse_planners", "run"]
+
+
+def parse_planners(values: list[str] | None) -> tuple[str, ...]:
+    """``--planner`` values (repeated and/or comma-separated, ``all``) as a tuple of names.
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        On an unknown name.
+    """
+    if not values:
+        return IRSIM_PLANNERS
+    names: list[str] = []
+    for value in values:
+        for name in value.split(","):
+            name = name.strip()
+            if name == "all":
+                names.extend(IRSIM_PLANNERS)
+            elif name:
+                names.append(name)
+    unknown = [n for n in names if n not in IRSIM_PLANNERS]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown planner(s) {', '.join(unknown)}; choose from {', '.join(IRSIM_PLANNERS)}"
+            " or all"
+        )
+    return tuple(dict.fromkeys(names))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``btd-qp irsim``."""
+    parser.add_argument(
+        "world",
+        nargs="?",
+        help="IR-SIM world file (YAML) or the name of a bundled world (see --list)",
+    )
+    parser.add_argument(
+        "--planner",
+        action="append",
+        metavar="NAME",
+        help=f"planner(s): {', '.join(IRSIM_PLANNERS)} or all; repeat or comma-separate "
+        "(default: all)",
+    )
+    parser.add_argument("--runs", type=int, default=20, help="seeds per planner (default 20)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed of the batch (default 0)")
+    parser.add_argument(
+        "--jitter",
+        type=float,
+        default=0.0,
+        metavar="R",
+        help="move every movable obstacle's start by up to R metres, per seed (default 0)",
+    )
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="S",
+        help="simulated seconds per run (default: the file's custom.time_limit, else 60)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("btd-qp-output"),
+        help="directory for the CSV, the summary and the GIFs (default: ./btd-qp-output)",
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object (runs and summary) only"
+    )
+    parser.add_argument(
+        "--no-animation", action="store_true", help="do not render the GIFs of run 0"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--list", action="store_true", help="list the bundled worlds and exit")
+    add_execution_arguments(parser)
+
+
+def _list_worlds() -> int:
+    from .world import bundled_worlds, load_world
+
+    for name, path in bundled_worlds().items():
+        w = load_world(path)
+        print(f"{name:10s} {w.robot_kinematics:5s} {w.description}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute ``btd-qp irsim``; returns the exit code."""
+    from tqdm import tqdm
+
+    from .batch import IRSimBatchConfig, run_batch
+
+    try:
+        if args.list:
+            return _list_worlds()
+        if not args.world:
+            print(
+                "error: a world file or a bundled world's name is required (see --list)",
+                file=sys.stderr,
+            )
+            return 2
+        try:
+            planners = parse_planners(args.planner)
+        except argparse.ArgumentTypeError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        config = IRSimBatchConfig(
+            world=args.world,
+            planners=planners,
+            runs=args.runs,
+            base_seed=args.seed,
+            jitter=args.jitter,
+            time_limit=args.time_limit,
+            animate=not args.no_animation,
+        )
+        executor = make_executor(args.executor, args.workers, args.scheduler)
+        bar = tqdm(
+            total=config.runs * len(config.planners),
+            desc=f"irsim ({executor.describe()})",
+            unit="run",
+            file=sys.stderr,
+            disable=args.no_progress,
+        )
+        try:
+            with executor:
+                result = run_batch(config, executor, progress=bar.update)
+        finally:
+            bar.close()
+    except BTDError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    name = Path(result.world_path).stem
+    out: Path = args.out
+    files = [str(result.write_csv(out / f"irsim_{name}_runs.csv"))]
+    command = "btd-qp irsim " + " ".join(shlex.quote(a) for a in _reconstruct(args, planners))
+    markdown = result.summary_markdown(command)
+    md_path = out / f"irsim_{name}_summary.md"
+    md_path.write_text(markdown)
+    files.append(str(md_path))
+    for planner, gif in result.animations.items():
+        path = out / f"irsim_{name}_{planner}.gif"
+        path.write_bytes(gif)
+        files.append(str(path))
+
+    if args.json:
+        payload = {"command": "irsim", **result.to_json_dict(), "files": files}
+        print(json.dumps(json_safe(payload), allow_nan=False))
+    else:
+        print(markdown)
+        for f in files:
+            print(f"wrote {f}")
+    return 0
+
+
+def _reconstruct(args: argparse.Namespace, planners: tuple[str, ...]) -> list[str]:
+    parts = [str(args.world), "--planner", ",".join(planners), "--runs", str(args.runs)]
+    parts += ["--seed", str(args.seed)]
+    if args.jitter:
+        parts += ["--jitter", f"{args.jitter:g}"]
+    if args.time_limit is not None:
+        parts += ["--time-limit", f"{args.time_limit:g}"]
+    if args.scheduler:
+        parts += ["--scheduler", args.scheduler]
+    elif args.executor:
+        parts += ["--executor", args.executor]
+    if args.workers:
+        parts += ["--workers", str(args.workers)]
+    return parts
