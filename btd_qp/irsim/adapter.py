@@ -253,13 +253,22 @@ def planner_config(robot: Any, **overrides: Any) -> PFPConfig:
     :func:`btd_qp.sim.simulation_pfp_config` (docs/simulation.md §4) with robot 0's radius
     and the cruise speed ``max_attractive_force / damping_gain`` capped at
     :data:`CRUISE_FRACTION` of the robot's speed limit (``vel_max``; for an ``omni`` robot
-    the smaller component bound, reachable in every direction).
+    the smaller component bound, reachable in every direction). The cap raises the damping
+    gain and keeps the forces: lowering the attractive saturation instead would weaken the
+    pull against the same repulsion and create local minima in narrow passages.
+
+    Parameters
+    ----------
+    robot : IR-SIM object
+        Robot 0 (its ``radius``, ``kinematics``, ``vel_max`` and ``vel_min`` are read).
+    **overrides
+        Any PFPConfig field, applied last.
     """
     base = simulation_pfp_config(float(robot.radius))
     cruise = min(
         base.max_attractive_force / base.damping_gain, CRUISE_FRACTION * speed_limit(robot)
     )
-    settings: dict[str, Any] = {"max_attractive_force": base.damping_gain * cruise}
+    settings: dict[str, Any] = {"damping_gain": base.max_attractive_force / cruise}
     settings.update(overrides)
     return simulation_pfp_config(float(robot.radius), **settings)
 
