@@ -23,6 +23,7 @@ from .backends import available_methods, conic_methods
 from .bernstein import bernstein_basis, bernstein_gram, de_casteljau, derivative_matrix
 from .kkt import KKTSystem, kkt_blocks
 from .operator import DeformationOperator
+from .options import LayoutOptions
 from .plugin import Constraint, ConstraintTerms, FormulationContext
 from .problem import DeformationLayout, DeformationProblem
 from .solve import CrossCheckReport, DeformationResult, cross_check, deform
@@ -40,6 +41,7 @@ __all__ = [
     "DeformationResult",
     "FormulationContext",
     "KKTSystem",
+    "LayoutOptions",
     "PiecewiseBezier",
     "__version__",
     "available_methods",

@@ -9,13 +9,16 @@ small matrix product, and many deformations batch into one product.
 
 from __future__ import annotations
 
+from typing import Unpack
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array
 from .exceptions import ConfigurationError, InvalidInputError
 from .kkt import KKTSystem
-from .problem import Continuity, DeformationLayout, EndVelocity
+from .options import LayoutKeywords, LayoutOptions
+from .problem import DeformationLayout
 from .trajectory import PiecewiseBezier
 
 __all__ = ["DeformationOperator"]
@@ -35,10 +38,11 @@ class DeformationOperator:
         Instants of the target points [s].
     degree : int
         Degree ``n`` of the segments.
-    continuity, fix_end_velocity, pin_start, target_weights
-        As in :class:`~btd_qp.problem.DeformationLayout`.
-    soft_weight : float, optional
-        Shorthand for ``target_weights=soft_weight`` (every target soft).
+    options : LayoutOptions, optional, keyword-only
+        The layout options (:class:`~btd_qp.options.LayoutOptions`).
+    **keywords
+        The same options as keywords (``continuity``, ``fix_end_velocity``, ``pin_start``,
+        ``target_weights``, ``soft_weight``, …), not together with ``options``.
 
     Examples
     --------
@@ -62,28 +66,11 @@ class DeformationOperator:
         target_times: ArrayLike,
         degree: int = 2,
         *,
-        continuity: Continuity = "time",
-        fix_end_velocity: bool | EndVelocity = True,
-        pin_start: bool = False,
-        target_weights: float | ArrayLike | None = None,
-        soft_weight: float | None = None,
+        options: LayoutOptions | None = None,
+        **keywords: Unpack[LayoutKeywords],
     ) -> None:
-        if soft_weight is not None:
-            if target_weights is not None:
-                raise InvalidInputError("give soft_weight or target_weights, not both")
-            if not np.isfinite(soft_weight) or soft_weight <= 0:
-                raise InvalidInputError(f"soft_weight must be finite and > 0, got {soft_weight!r}")
-            target_weights = soft_weight
-        layout = DeformationLayout(
-            breakpoints,
-            target_times,
-            degree,
-            continuity=continuity,
-            fix_end_velocity=fix_end_velocity,
-            pin_start=pin_start,
-            target_weights=target_weights,
-        )
-        self._init_from_layout(layout)
+        opts = LayoutOptions.resolve(options, keywords, where="operator")
+        self._init_from_layout(DeformationLayout(breakpoints, target_times, degree, options=opts))
 
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
@@ -142,8 +129,7 @@ class DeformationOperator:
         lay = self.layout
         return (
             f"DeformationOperator(k={lay.k}, degree={lay.degree}, m={lay.m}, "
-            f"continuity={lay.continuity!r}, fix_end_velocity={lay.fix_end_velocity!r}, "
-            f"pin_start={lay.pin_start})"
+            f"options={lay.options!r})"
         )
 
     def _kron(self, d: int) -> NDArray[np.float64]:

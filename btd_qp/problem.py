@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Literal
+from typing import Any, Unpack
 
 import numpy as np
 import scipy.sparse as sp
@@ -24,13 +24,18 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array, strictly_increasing
 from .bernstein import bernstein_basis, bernstein_gram
-from .exceptions import InvalidInputError, SingularLayoutError
+from .exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
+from .options import Continuity, EndVelocity, LayoutKeywords, LayoutOptions
 from .trajectory import PiecewiseBezier
 
-__all__ = ["DeformationLayout", "DeformationProblem", "EndVelocity", "gram_matrix"]
-
-Continuity = Literal["time", "parametric"]
-EndVelocity = Literal["both", "start", "end", "none"]
+__all__ = [
+    "Continuity",
+    "DeformationLayout",
+    "DeformationProblem",
+    "EndVelocity",
+    "LayoutOptions",
+    "gram_matrix",
+]
 
 # Two hard targets closer than this fraction of their segment's duration are "the same
 # instant" (their rows would make D numerically singular).
@@ -55,18 +60,6 @@ def gram_matrix(degree: int, durations: NDArray[np.float64]) -> sp.csr_matrix:
     return block_diagonal(durations[:, None, None] * unit[None])
 
 
-def _normalise_end_velocity(value: bool | str) -> EndVelocity:
-    if value is True:
-        return "both"
-    if value is False or value is None:
-        return "none"
-    if value in ("both", "start", "end", "none"):
-        return value  # type: ignore[return-value]
-    raise InvalidInputError(
-        f"fix_end_velocity must be True, False, 'both', 'start', 'end' or 'none', got {value!r}"
-    )
-
-
 @dataclass(frozen=True)
 class _RowBlock:
     """Rows of ``A`` of one kind (for labels, the paper's block structure and diagnostics)."""
@@ -88,27 +81,26 @@ class DeformationLayout:
         joint belongs to the later segment. Any number per segment, including none.
     degree : int
         Degree ``n ≥ 1`` of every segment (the paper: 2).
-    continuity : {"time", "parametric"}
-        ``"time"`` (default) imposes C1 in time at joints:
-        ``(n/h_l)(ε_n − ε_{n−1})^(l) − (n/h_{l+1})(ε_1 − ε_0)^(l+1) = H₁``.
-        ``"parametric"`` is the paper's literal eq. (7) with its ``H₁`` (no ``1/h``
-        factors): C1 in the intrinsic parameter, identical when all durations are equal
-        (docs/design.md, fact 2).
-    fix_end_velocity : bool or {"both", "start", "end", "none"}
-        Preserve the start and/or end velocity (eq. 8). ``True`` means ``"both"``.
-    pin_start : bool
-        Keep the start position (``ε_0^(1) = 0``, docs/design.md, fact 7). Do not combine with a
-        hard target at ``τ_0``: that target already pins it.
-    target_weights : float or array_like, shape (m,), optional
-        ``inf`` (default): hard target, ``S_ε(α(t_j)) = T_j`` (eq. 9). A finite positive
-        ``w``: soft target, adding ``w ||S_ε(α(t_j)) − T_j||²`` [1/s] to the cost (eq. 4).
-        ``0``: released — the target enters only through constraint plugins
-        (e.g. a tolerance ball).
+    options : LayoutOptions, optional, keyword-only
+        The layout options (:class:`~btd_qp.options.LayoutOptions`): ``continuity``,
+        ``fix_end_velocity``, ``pin_start``, ``pin_end``, ``hold_start``, ``target_weights``
+        / ``soft_weight``, ``smoothness``, ``extra_cost``.
+    **keywords
+        The same options as keywords (not together with ``options``). In short:
+        ``continuity="time"`` (default) imposes C1 in time at joints,
+        ``(n/h_l)(ε_n − ε_{n−1})^(l) − (n/h_{l+1})(ε_1 − ε_0)^(l+1) = H₁``; ``"parametric"`` is
+        the paper's literal eq. (7) (docs/design.md, fact 2). ``fix_end_velocity`` preserves
+        the start and/or end velocity (eq. 8). ``pin_start`` keeps the start position
+        (docs/design.md, fact 7); do not combine it with a hard target at ``τ_0``, which
+        already pins it. ``target_weights``: ``inf`` hard (eq. 9), finite ``w > 0`` soft
+        (``w ||S_ε(α(t_j)) − T_j||²`` [1/s] added to the cost, eq. 4), ``0`` released.
 
     Raises
     ------
     InvalidInputError
         Malformed arrays, targets outside the horizon, negative weights.
+    ConfigurationError
+        Unknown or contradictory options.
     SingularLayoutError
         Hard constraints that are linearly dependent (``D`` singular), naming them.
     """
@@ -119,47 +111,62 @@ class DeformationLayout:
         target_times: ArrayLike,
         degree: int = 2,
         *,
-        continuity: Continuity = "time",
-        fix_end_velocity: bool | EndVelocity = True,
-        pin_start: bool = False,
-        target_weights: float | ArrayLike | None = None,
+        options: LayoutOptions | None = None,
+        **keywords: Unpack[LayoutKeywords],
     ) -> None:
+        opts = LayoutOptions.resolve(options, keywords)
+        if (
+            opts.pin_end
+            or opts.hold_start is not None
+            or opts.smoothness
+            or (opts.extra_cost is not None)
+        ):
+            raise ConfigurationError(  # lands in the next commit
+                "pin_end, hold_start, smoothness and extra_cost are not implemented yet"
+            )
         bp = as_float_array(breakpoints, "breakpoints", ndim=1)
         if bp.shape[0] < 2:
             raise InvalidInputError(f"breakpoints needs at least 2 entries, got {bp.shape[0]}")
         strictly_increasing(bp, "breakpoints")
-        if not isinstance(degree, (int, np.integer)) or degree < 1:
+        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
             raise InvalidInputError(f"degree must be an integer >= 1, got {degree!r}")
-        if continuity not in ("time", "parametric"):
-            raise InvalidInputError(
-                f"continuity must be 'time' or 'parametric', got {continuity!r}"
-            )
         tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
+        self.options: LayoutOptions = opts
         self.breakpoints: NDArray[np.float64] = bp
         self.degree: int = int(degree)
-        self.continuity: Continuity = continuity
-        self.fix_end_velocity: EndVelocity = _normalise_end_velocity(fix_end_velocity)
-        self.pin_start: bool = bool(pin_start)
+        self.continuity: Continuity = opts.continuity
+        self.fix_end_velocity: EndVelocity = opts.fix_end_velocity  # type: ignore[assignment]
+        self.pin_start: bool = bool(opts.pin_start)
         self.target_times: NDArray[np.float64] = tt
         self.durations: NDArray[np.float64] = np.diff(bp)
         for arr in (self.breakpoints, self.target_times, self.durations):
             arr.setflags(write=False)
 
-        if target_weights is None:
+        if opts.target_weights is None:
             w = np.full(tt.shape, np.inf)
         else:
-            w = np.broadcast_to(np.asarray(target_weights, dtype=np.float64), tt.shape).copy()
-            if np.isnan(w).any() or (w < 0).any():
+            given = np.asarray(opts.target_weights, dtype=np.float64)
+            if given.ndim == 1 and given.shape != tt.shape:
                 raise InvalidInputError(
-                    "target_weights must be >= 0 (inf: hard, 0: released), got "
-                    f"{np.asarray(target_weights)!r}"
+                    f"target_weights has {given.shape[0]} entries but there are {tt.shape[0]} "
+                    "targets"
                 )
+            w = np.broadcast_to(given, tt.shape).copy()
         self.target_weights: NDArray[np.float64] = w
         self.target_weights.setflags(write=False)
 
         self._locate_targets()
         self._build_rows()
         self._check_singular()
+
+    def with_options(self, **changes: Any) -> DeformationLayout:
+        """The same breakpoints, target times and degree with some options changed."""
+        return DeformationLayout(
+            self.breakpoints,
+            self.target_times,
+            self.degree,
+            options=self.options.replace(**changes),
+        )
 
     # ------------------------------------------------------------------ sizes
     @property
