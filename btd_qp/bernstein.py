@@ -18,6 +18,7 @@ __all__ = [
     "de_casteljau",
     "derivative_matrix",
     "elevation_matrix",
+    "hodograph_gram",
 ]
 
 
@@ -79,6 +80,46 @@ def bernstein_gram(n: int, h: float = 1.0) -> NDArray[np.float64]:
         Symmetric positive definite.
     """
     return h * _unit_gram(n)
+
+
+@lru_cache(maxsize=128)
+def _unit_hodograph_gram(n: int, order: int) -> NDArray[np.float64]:
+    if order > n:
+        g = np.zeros((n + 1, n + 1))
+    else:
+        d = derivative_matrix(n, 1.0, order)
+        g = d.T @ _unit_gram(n - order) @ d
+        g = 0.5 * (g + g.T)
+    g.setflags(write=False)
+    return g
+
+
+def hodograph_gram(n: int, order: int, h: float = 1.0) -> NDArray[np.float64]:
+    """Gram matrix of the ``order``-th time derivative: ``∫_τ^{τ+h} ||α^(r)(t)||² dt = Qᵀ S Q``.
+
+    ``S = D_rᵀ M_{n−r} D_r`` with ``D_r`` the map to the hodograph's control points
+    (:func:`derivative_matrix`, in time) and ``M_{n−r}`` the Gram matrix of degree ``n − r``
+    (:func:`bernstein_gram`); hence ``S(h) = h^(1−2r) S(1)``. ``order = 0`` gives the Gram
+    matrix itself.
+
+    Parameters
+    ----------
+    n : int
+        Degree of the curve.
+    order : int
+        Derivative order ``r ≥ 0``; for ``r > n`` the derivative vanishes and ``S = 0``.
+    h : float
+        Segment duration [s].
+
+    Returns
+    -------
+    ndarray, shape (n+1, n+1)
+        Symmetric positive semidefinite (null space: the polynomials of degree ``< r``), in
+        s^(1−2r).
+    """
+    if order < 0:
+        raise ValueError(f"derivative order must be non-negative, got {order}")
+    return h ** (1 - 2 * order) * _unit_hodograph_gram(n, order)
 
 
 def derivative_matrix(n: int, h: float = 1.0, order: int = 1) -> NDArray[np.float64]:

@@ -54,8 +54,7 @@ from .exceptions import (
     UnsupportedConstraintError,
 )
 from .plugin import AffineMap, Constraint, FormulationContext
-from .problem import DeformationLayout, DeformationProblem, gram_matrix
-from .qp import effective_weights
+from .problem import DeformationLayout, DeformationProblem, block_diagonal
 from .solve import FEASIBILITY_TOL, DeformationResult, find_conflicting, layout_with_plugins
 from .trajectory import PiecewiseBezier
 
@@ -775,19 +774,7 @@ class CompiledDeformation:
                     tt, source.target_times
                 ):
                     raise InvalidInputError("target_times do not match the layout's target times")
-            base = None if np.isinf(source.target_weights).all() else source.target_weights
-            weights = effective_weights(source.m, cons, base)
-            if weights is None or np.array_equal(weights, source.target_weights):
-                return source
-            return DeformationLayout(
-                source.breakpoints,
-                source.target_times,
-                source.degree,
-                continuity=source.continuity,
-                fix_end_velocity=source.fix_end_velocity,
-                pin_start=source.pin_start,
-                target_weights=weights,
-            )
+            return source.with_plugins(cons)
         if not isinstance(source, PiecewiseBezier):
             raise InvalidInputError(
                 "layout_or_reference must be a DeformationLayout or a PiecewiseBezier, got "
@@ -829,7 +816,7 @@ class CompiledDeformation:
         self._J = J
         self._J_soft = sp.csr_matrix(J[lay.soft_index])
         self._w_soft = lay.target_weights[lay.soft_index]
-        self._gram = gram_matrix(lay.degree, lay.durations)
+        self._gram = block_diagonal(lay.cost_blocks)  # with the layout's smoothness terms
 
     def _btd_data(
         self, Q: NDArray[np.float64], T: NDArray[np.float64]

@@ -186,6 +186,18 @@ class KKTSystem:
             top[:, lay.soft_index] = 2.0 * js.T * lay.target_weights[lay.soft_index]
         return self.solve_scaled(top, bottom)[:N]
 
+    def start_map(self) -> NDArray[np.float64]:
+        """``G_s`` of ``ε = G_v v + G_s s + G_Q Q``, shape (N, r+1): response to the change
+        ``s`` of the held start state (``hold_start = r``; shape (N, 0) without it)."""
+        lay = self.layout
+        N = lay.n_control
+        sb = lay.block("start state")
+        count = 0 if sb is None else sb.stop - sb.start
+        bottom = np.zeros((lay.n_rows, count))
+        if sb is not None:
+            bottom[sb.start + np.arange(count), np.arange(count)] = 1.0
+        return self.solve_scaled(np.zeros((N, count)), bottom)[:N]
+
     def reference_map(self) -> NDArray[np.float64]:
         """``G_Q`` of ``ε = G_v v + G_Q Q``, shape (N, N): response to the reference's control
         points through ``H = −C Q`` (zero on a curve that satisfies the continuity rows)."""
@@ -210,7 +222,8 @@ def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
     -------
     dict
         ``"D"`` (q×q), ``"b"`` (q×d), and the blocks ``"D11"`` (= 2M, plus the soft-target
-        penalty), ``"D21"`` (targets, eq. 9), ``"D31"`` (end velocities, eq. 8, and the pin),
+        penalty and the layout's smoothness/extra costs), ``"D21"`` (targets, eq. 9), ``"D31"``
+        (end velocities, eq. 8, the pins and the held start state),
         ``"D41"`` (joints, eqs. 6–7, rows interleaved C0/C1), ``"v"``, ``"H"``. With ``n = 2``
         and one hard target per segment, ``q = 6k`` per coordinate.
     """
@@ -223,7 +236,9 @@ def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
     out: dict[str, NDArray[np.float64]] = {"D": D, "b": b, "D11": D11}
     names = {"target": "D21", "joints": "D41"}
     end_rows = [
-        blk for blk in lay.blocks if blk.kind in ("start velocity", "end velocity", "pin start")
+        blk
+        for blk in lay.blocks
+        if blk.kind in ("start velocity", "end velocity", "pin start", "pin end", "start state")
     ]
     for blk in lay.blocks:
         if blk.kind in names:

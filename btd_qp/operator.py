@@ -58,7 +58,7 @@ class DeformationOperator:
     True
     """
 
-    __slots__ = ("_apply_cache", "_g_q", "_k_q", "g_v", "kkt", "layout")
+    __slots__ = ("_g_q", "_k_q", "g_s", "g_v", "kkt", "layout")
 
     def __init__(
         self,
@@ -95,7 +95,9 @@ class DeformationOperator:
         # G_Q (N × N) is only needed by deform(); built on first use (apply() never pays it)
         self._g_q: NDArray[np.float64] | None = None
         self._k_q: NDArray[np.float64] | None = None
-        self._apply_cache: dict[int, NDArray[np.float64]] = {}
+        g_s = self.kkt.start_map()
+        g_s.setflags(write=False)
+        self.g_s: NDArray[np.float64] = g_s
 
     @property
     def g_q(self) -> NDArray[np.float64]:
@@ -132,17 +134,59 @@ class DeformationOperator:
             f"options={lay.options!r})"
         )
 
-    def _kron(self, d: int) -> NDArray[np.float64]:
-        """``(G_v ⊗ I_d)ᵀ``, shape (m·d, N·d): one GEMM per batch, no transposes."""
-        mat = self._apply_cache.get(d)
-        if mat is None:
-            mat = np.ascontiguousarray(np.kron(self.g_v, np.eye(d)).T)
-            mat.setflags(write=False)
-            self._apply_cache[d] = mat
-        return mat
-
     # ------------------------------------------------------------------ application
-    def apply(self, vectors: ArrayLike, *, check: bool = True) -> NDArray[np.float64]:
+    def _vectors(self, vectors: ArrayLike, check: bool) -> NDArray[np.float64]:
+        m = self.layout.m
+        if not check:
+            return np.asarray(vectors, dtype=np.float64)
+        try:
+            v = np.asarray(vectors, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(
+                f"vectors must be a numeric array of shape (..., m, d) with m = {m}, got "
+                f"{type(vectors).__name__} that is not one (ragged or not numbers)"
+            ) from exc
+        if v.ndim < 2 or v.shape[-2] != m or v.shape[-1] < 1:
+            raise InvalidInputError(
+                f"vectors must have shape (..., m, d) with m = {m} and d >= 1, got {v.shape}"
+            )
+        if not np.isfinite(v).all():
+            raise InvalidInputError("vectors contain NaN or infinity")
+        return v
+
+    def _start_change(
+        self, start_change: ArrayLike | None, lead: tuple[int, ...], d: int, check: bool
+    ) -> NDArray[np.float64] | None:
+        r1 = self.g_s.shape[1]
+        if start_change is None:
+            return None
+        if self.layout.hold_start is None:
+            raise ConfigurationError(
+                "start_change needs the layout option hold_start (e.g. hold_start=2)"
+            )
+        s = np.asarray(start_change, dtype=np.float64)
+        if check:
+            s = as_float_array(start_change, "start_change", ndim=range(2, 2 + len(lead) + 1))
+            if s.shape[-2:] != (r1, d):
+                raise InvalidInputError(
+                    f"start_change must have shape (..., r+1, d) = (..., {r1}, {d}), got {s.shape}"
+                )
+            try:
+                np.broadcast_shapes(s.shape[:-2], lead)
+            except ValueError as exc:
+                raise InvalidInputError(
+                    f"start_change's leading shape {s.shape[:-2]} does not broadcast to the "
+                    f"vectors' {lead}"
+                ) from exc
+        return s
+
+    def apply(
+        self,
+        vectors: ArrayLike,
+        *,
+        start_change: ArrayLike | None = None,
+        check: bool = True,
+    ) -> NDArray[np.float64]:
         """Control-point displacements for a field of vectors (eqs. 9–12 solved).
 
         Exact for a reference that already satisfies the continuity constraints (as every
@@ -153,6 +197,10 @@ class DeformationOperator:
         ----------
         vectors : array_like, shape (..., m, d)
             Displacements ``v_j = T_j − α(t_j)`` [m], batched over leading axes.
+        start_change : array_like, shape (..., r+1, d), optional, keyword-only
+            With ``hold_start = r``: the change of the start state (position [m], velocity
+            [m/s], acceleration [m/s²], …) — the wanted values minus the reference's own at
+            ``τ_0``. Default: no change. Leading axes broadcast against the vectors'.
         check : bool, keyword-only
             Validate shape and finiteness (default). Disable only in trusted hot loops.
 
@@ -160,21 +208,29 @@ class DeformationOperator:
         -------
         ndarray, shape (..., k, n+1, d)
         """
-        v = np.asarray(vectors, dtype=np.float64)
-        m = self.layout.m
-        if check:
-            if v.ndim < 2 or v.shape[-2] != m:
-                raise InvalidInputError(
-                    f"vectors must have shape (..., m, d) with m = {m}, got {v.shape}"
-                )
-            if not np.isfinite(v).all():
-                raise InvalidInputError("vectors contain NaN or infinity")
+        v = self._vectors(vectors, check)
+        lay = self.layout
+        m, N = lay.m, lay.n_control
         d = v.shape[-1]
         lead = v.shape[:-2]
-        out = v.reshape(-1, m * d) @ self._kron(d)
-        return out.reshape((*lead, self.layout.k, self.layout.degree + 1, d))
+        s = self._start_change(start_change, lead, d, check)
+        # one product of the per-coordinate map with all coordinates at once:
+        # ε[b] = G_v v[b] for every batch entry b (no Kronecker matrix, nothing cached)
+        if not lead:
+            eps = self.g_v @ v
+        else:
+            eps = np.matmul(self.g_v, v.reshape(-1, m, d)).reshape((*lead, N, d))
+        if s is not None:
+            eps = eps + np.matmul(self.g_s, s)
+        return eps.reshape((*lead, lay.k, lay.degree + 1, d))
 
-    def deform(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> PiecewiseBezier:
+    def deform(
+        self,
+        trajectory: PiecewiseBezier,
+        targets: ArrayLike,
+        *,
+        start_state: ArrayLike | None = None,
+    ) -> PiecewiseBezier:
         """Deformed trajectory through ``targets`` (general case, discontinuous originals too).
 
         Parameters
@@ -184,19 +240,29 @@ class DeformationOperator:
             use :meth:`PiecewiseBezier.shifted` to align) and degree.
         targets : array_like, shape (m, d)
             Target points [m].
+        start_state : array_like, shape (r+1, d), optional, keyword-only
+            With ``hold_start = r``: the deformed curve's derivatives of orders ``0 … r`` at
+            ``τ_0`` (position [m], velocity [m/s], acceleration [m/s²], …). Default: the
+            reference's own.
 
         Returns
         -------
         PiecewiseBezier
         """
         return PiecewiseBezier(
-            self.deform_control_points(trajectory, targets), trajectory.breakpoints, copy=False
+            self.deform_control_points(trajectory, targets, start_state=start_state),
+            trajectory.breakpoints,
+            copy=False,
         )
 
     def deform_control_points(
-        self, trajectory: PiecewiseBezier, targets: ArrayLike
+        self,
+        trajectory: PiecewiseBezier,
+        targets: ArrayLike,
+        *,
+        start_state: ArrayLike | None = None,
     ) -> NDArray[np.float64]:
-        """New control points ``Q + ε = K_T T + K_Q Q``, shape (k, n+1, d)."""
+        """New control points ``Q + ε = G_v T + K_Q Q + G_s s``, shape (k, n+1, d)."""
         lay = self.layout
         if not isinstance(trajectory, PiecewiseBezier):
             raise InvalidInputError(
@@ -223,4 +289,6 @@ class DeformationOperator:
             self.g_q  # noqa: B018 - builds G_Q and K_Q
         assert self._k_q is not None
         new = self.g_v @ tg + self._k_q @ q
+        if start_state is not None:
+            new += self.g_s @ lay.start_change(trajectory, start_state)
         return new.reshape(trajectory.control_points.shape)

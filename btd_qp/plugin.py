@@ -27,6 +27,7 @@ By the convex-hull property of Bézier curves, bounds on control points bound th
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
@@ -233,6 +234,16 @@ class Constraint(ABC):
 
         Plugins that relax the targets (soft targets, tolerance balls) return weights; the
         default ``None`` keeps them as they are.
+        """
+        return None
+
+    def layout_options(self) -> Mapping[str, Any] | None:
+        """Layout options this plugin asks for (:class:`~btd_qp.options.LayoutOptions`).
+
+        Plugins whose term belongs in the closed form itself (a quadratic cost such as
+        ``smoothness``, added to ``M`` so that ``kkt``, the operator and every backend see it)
+        return them here; ``smoothness`` and ``extra_cost`` add up over plugins. The default
+        ``None`` asks for nothing.
         """
         return None
 

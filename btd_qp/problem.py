@@ -14,6 +14,7 @@ Two objects:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Unpack
@@ -23,7 +24,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array, strictly_increasing
-from .bernstein import bernstein_basis, bernstein_gram
+from .bernstein import bernstein_basis, bernstein_gram, derivative_matrix, hodograph_gram
 from .exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
 from .options import Continuity, EndVelocity, LayoutKeywords, LayoutOptions
 from .trajectory import PiecewiseBezier
@@ -35,6 +36,7 @@ __all__ = [
     "EndVelocity",
     "LayoutOptions",
     "gram_matrix",
+    "options_with_plugins",
 ]
 
 # Two hard targets closer than this fraction of their segment's duration are "the same
@@ -42,6 +44,9 @@ __all__ = [
 _SAME_INSTANT = 1e-9
 # Dense rank checks of A are cheap up to this many unknowns per coordinate.
 _DENSE_RANK_LIMIT = 160  # larger layouts: the banded LU reports zero or tiny pivots
+
+
+_DERIVATIVE_NAMES = {0: "position", 1: "velocity", 2: "acceleration", 3: "jerk"}
 
 
 def block_diagonal(blocks: NDArray[np.float64]) -> sp.csr_matrix:
@@ -67,6 +72,37 @@ class _RowBlock:
     kind: str  # "target", "start velocity", "end velocity", "pin start", "C0", "C1"
     start: int
     stop: int
+
+
+def options_with_plugins(
+    options: LayoutOptions, m: int, constraints: Sequence[Any]
+) -> LayoutOptions:
+    """``options`` with what constraint plugins ask of the layout.
+
+    Target weights: the element-wise minimum of ``options.target_weights`` and every plugin's
+    ``target_weights(m)`` (a released target stays released). Layout options: each plugin's
+    ``layout_options()`` (e.g. the cost of :class:`~btd_qp.constraints.SmoothnessCost`),
+    folded in by :meth:`LayoutOptions.with_plugin_options`.
+    """
+    from .qp import effective_weights
+
+    base = None
+    if options.target_weights is not None:
+        given = np.asarray(options.target_weights, dtype=np.float64)
+        if given.ndim == 1 and given.shape[0] != m:
+            raise InvalidInputError(
+                f"target_weights has {given.shape[0]} entries but there are {m} targets"
+            )
+        base = np.broadcast_to(given, (m,))
+    weights = effective_weights(m, constraints, base)
+    if weights is not None and (base is None or not np.array_equal(weights, base)):
+        options = options.replace(target_weights=weights)
+    for plugin in constraints:
+        hook = getattr(plugin, "layout_options", None)
+        updates = hook() if callable(hook) else None
+        if updates:
+            options = options.with_plugin_options(updates, getattr(plugin, "name", repr(plugin)))
+    return options
 
 
 class DeformationLayout:
@@ -115,15 +151,6 @@ class DeformationLayout:
         **keywords: Unpack[LayoutKeywords],
     ) -> None:
         opts = LayoutOptions.resolve(options, keywords)
-        if (
-            opts.pin_end
-            or opts.hold_start is not None
-            or opts.smoothness
-            or (opts.extra_cost is not None)
-        ):
-            raise ConfigurationError(  # lands in the next commit
-                "pin_end, hold_start, smoothness and extra_cost are not implemented yet"
-            )
         bp = as_float_array(breakpoints, "breakpoints", ndim=1)
         if bp.shape[0] < 2:
             raise InvalidInputError(f"breakpoints needs at least 2 entries, got {bp.shape[0]}")
@@ -137,6 +164,20 @@ class DeformationLayout:
         self.continuity: Continuity = opts.continuity
         self.fix_end_velocity: EndVelocity = opts.fix_end_velocity  # type: ignore[assignment]
         self.pin_start: bool = bool(opts.pin_start)
+        self.pin_end: bool = bool(opts.pin_end)
+        self.hold_start: int | None = opts.hold_start
+        if self.hold_start is not None and self.hold_start > self.degree:
+            raise ConfigurationError(
+                f"hold_start={self.hold_start} exceeds the degree {self.degree}: derivatives of "
+                "higher order than the degree are identically zero and cannot be held"
+            )
+        for order, _ in opts.smoothness:
+            if order > self.degree:
+                raise ConfigurationError(
+                    f"smoothness of order {order} on segments of degree {self.degree}: that "
+                    "derivative is identically zero, so the term would do nothing; use an order "
+                    f"<= {self.degree} or a higher degree"
+                )
         self.target_times: NDArray[np.float64] = tt
         self.durations: NDArray[np.float64] = np.diff(bp)
         for arr in (self.breakpoints, self.target_times, self.durations):
@@ -155,9 +196,26 @@ class DeformationLayout:
         self.target_weights: NDArray[np.float64] = w
         self.target_weights.setflags(write=False)
 
+        k = bp.shape[0] - 1
+        if opts.extra_cost is not None and opts.extra_cost.shape != (k, degree + 1, degree + 1):
+            raise InvalidInputError(
+                f"extra_cost must have shape (k, n+1, n+1) = ({k}, {degree + 1}, {degree + 1}), "
+                f"got {opts.extra_cost.shape}"
+            )
         self._locate_targets()
         self._build_rows()
         self._check_singular()
+
+    def with_plugins(self, constraints: Sequence[Any]) -> DeformationLayout:
+        """This layout with the plugins' target weights and layout options folded in.
+
+        Returns ``self`` when the plugins change nothing (see
+        :func:`options_with_plugins`).
+        """
+        opts = options_with_plugins(self.options, self.m, constraints)
+        if opts == self.options:
+            return self
+        return DeformationLayout(self.breakpoints, self.target_times, self.degree, options=opts)
 
     def with_options(self, **changes: Any) -> DeformationLayout:
         """The same breakpoints, target times and degree with some options changed."""
@@ -199,6 +257,16 @@ class DeformationLayout:
         """Mask of soft (penalised) targets, shape (m,)."""
         return np.isfinite(self.target_weights) & (self.target_weights > 0)
 
+    @property
+    def holds_start_position(self) -> bool:
+        """Whether an end condition keeps the start position (``pin_start`` or ``hold_start``)."""
+        return self.pin_start or self.hold_start is not None
+
+    @property
+    def holds_start_velocity(self) -> bool:
+        """Whether an end condition fixes the start velocity (eq. 8 or ``hold_start ≥ 1``)."""
+        return self.fix_end_velocity in ("both", "start") or (self.hold_start or 0) >= 1
+
     # ------------------------------------------------------------------ construction
     def _locate_targets(self) -> None:
         bp, tt = self.breakpoints, self.target_times
@@ -239,8 +307,8 @@ class DeformationLayout:
         jh = self.J[hard_idx].tocoo()
         add("target", jh.row, jh.col, jh.data, hard_idx.size)
 
-        # eq. (8): preserved end velocities
-        if self.fix_end_velocity in ("both", "start"):
+        # eq. (8): preserved end velocities (the start one is part of a held start state)
+        if self.fix_end_velocity in ("both", "start") and (self.hold_start or 0) < 1:
             add("start velocity", np.array([0, 0]), np.array([1, 0]), np.array([1.0, -1.0]), 1)
         if self.fix_end_velocity in ("both", "end"):
             last = (k - 1) * (n + 1)
@@ -253,6 +321,15 @@ class DeformationLayout:
             )
         if self.pin_start:
             add("pin start", np.array([0]), np.array([0]), np.array([1.0]), 1)
+        if self.pin_end:
+            add("pin end", np.array([0]), np.array([N - 1]), np.array([1.0]), 1)
+        if self.hold_start is not None:
+            # derivative j of segment 0 at u = 0, in time: row 0 of D_j (first j+1 points)
+            r_max = self.hold_start
+            rows_ss = [derivative_matrix(n, float(h[0]), j)[0] for j in range(r_max + 1)]
+            dense = np.array(rows_ss)  # (r+1, n+1)
+            rr, cc = np.nonzero(dense)
+            add("start state", rr, cc, dense[rr, cc], r_max + 1)
 
         # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector.
         if k > 1:
@@ -286,8 +363,17 @@ class DeformationLayout:
             if b.kind == "joints":
                 self.structural[b.start : b.stop] = True
 
-        # eq. (11): Gram blocks, plus the soft-target penalty J_sᵀ W J_s.
-        gram = gram_matrix(n, h)
+        # eq. (11): Gram blocks with the smoothness and extra costs, plus the soft-target
+        # penalty J_sᵀ W J_s.
+        blocks_m = h[:, None, None] * bernstein_gram(n, 1.0)[None]
+        for order, weight in self.options.smoothness:
+            unit = hodograph_gram(n, order, 1.0)
+            blocks_m = blocks_m + (weight * h ** (1 - 2 * order))[:, None, None] * unit[None]
+        if self.options.extra_cost is not None:
+            blocks_m = blocks_m + self.options.extra_cost
+        blocks_m.setflags(write=False)
+        self.cost_blocks: NDArray[np.float64] = blocks_m
+        gram = block_diagonal(blocks_m)
         soft = np.flatnonzero(self.soft)
         self.soft_index: NDArray[np.intp] = soft
         if soft.size:
@@ -324,6 +410,42 @@ class DeformationLayout:
         u = np.clip((ts - bp[seg]) / self.durations[seg], 0, 1)
         return self._evaluation_matrix(seg, u)
 
+    def block(self, kind: str) -> _RowBlock | None:
+        """The rows of ``A`` of one kind (``"target"``, ``"start state"``, …), if present."""
+        return next((b for b in self.blocks if b.kind == kind), None)
+
+    def start_change(
+        self, reference: PiecewiseBezier, start_state: ArrayLike | None
+    ) -> NDArray[np.float64]:
+        """``start_state`` minus ``reference``'s derivatives ``0 … r`` at ``τ_0``, shape (r+1, d).
+
+        Zeros when ``start_state`` is ``None`` (hold the reference's own start state); shape
+        (0, d) without ``hold_start``.
+
+        Raises
+        ------
+        ConfigurationError
+            ``start_state`` given but the layout has no ``hold_start``.
+        InvalidInputError
+            ``start_state`` of the wrong shape or not finite.
+        """
+        d = reference.dim
+        if self.hold_start is None:
+            if start_state is not None:
+                raise ConfigurationError(
+                    "start_state needs the layout option hold_start (the highest derivative "
+                    "order to hold at the start, e.g. hold_start=2)"
+                )
+            return np.zeros((0, d))
+        r1 = self.hold_start + 1
+        if start_state is None:
+            return np.zeros((r1, d))
+        given = as_float_array(start_state, "start_state", shape=(r1, d))
+        sb = self.block("start state")
+        assert sb is not None
+        own = self.A[sb.start : sb.stop] @ reference.control_points.reshape(-1, d)
+        return given - own
+
     # ------------------------------------------------------------------ diagnostics
     def row_label(self, i: int) -> str:
         """Human-readable name of row ``i`` of ``A``."""
@@ -342,6 +464,10 @@ class DeformationLayout:
                         f"C{order} at joint {joint} (t = {self.breakpoints[joint + 1]:g} s, "
                         f"segments {joint}/{joint + 1})"
                     )
+                if b.kind == "start state":
+                    order = i - b.start
+                    what = _DERIVATIVE_NAMES.get(order, f"derivative {order}")
+                    return f"start {what} (hold_start, t = {self.breakpoints[0]:g} s)"
                 return b.kind
         raise IndexError(i)
 
@@ -369,37 +495,49 @@ class DeformationLayout:
                     "Merge them, move one, or make them soft (target_weights).",
                     offending=names,
                 )
-        if (
-            self.pin_start
-            and hard.size
-            and np.any(np.abs(tt - self.breakpoints[0]) <= (_SAME_INSTANT * self.durations[0]))
+        bp0, bpk = self.breakpoints[0], self.breakpoints[-1]
+        for held, where, h_end, what in (
+            (self.pin_start, bp0, self.durations[0], "pin_start=True"),
+            (self.hold_start is not None, bp0, self.durations[0], f"hold_start={self.hold_start}"),
+            (self.pin_end, bpk, self.durations[-1], "pin_end=True"),
         ):
-            j = int(hard[np.argmin(np.abs(tt - self.breakpoints[0]))])
-            names = ["pin start", f"target {j} at t = {self.target_times[j]:g} s"]
-            raise SingularLayoutError(
-                f"pin_start=True and target {j} at t = {self.target_times[j]:g} s both fix the "
-                "start position; drop one (a target at the start with zero displacement is a pin).",
-                offending=names,
-            )
+            if not held or not hard.size:
+                continue
+            near = np.abs(tt - where)
+            if near.min() <= _SAME_INSTANT * h_end:
+                j = int(hard[np.argmin(near)])
+                end = "start" if where == bp0 else "end"
+                names = [what.split("=")[0], f"target {j} at t = {self.target_times[j]:g} s"]
+                raise SingularLayoutError(
+                    f"{what} and target {j} at t = {self.target_times[j]:g} s both fix the {end} "
+                    f"position; drop one (a target at the {end} with zero displacement is a pin).",
+                    offending=names,
+                )
         # 2. more local conditions in a segment than it has control points
         local = np.bincount(seg, minlength=self.k)
-        if self.fix_end_velocity in ("both", "start"):
-            local[0] += 1
-        if self.fix_end_velocity in ("both", "end"):
-            local[-1] += 1
-        if self.pin_start:
-            local[0] += 1
+        end_rows = {b.kind: b.stop - b.start for b in self.blocks}
+        local[0] += sum(end_rows.get(kind, 0) for kind in ("start velocity", "pin start"))
+        local[0] += end_rows.get("start state", 0)
+        local[-1] += sum(end_rows.get(kind, 0) for kind in ("end velocity", "pin end"))
         over = np.flatnonzero(local > n + 1)
         if over.size:
             s = int(over[0])
             js = [int(j) for j in hard[seg == s]]
             names = [f"target {j} at t = {self.target_times[j]:g} s" for j in js]
+            ends = []
+            if s == 0:
+                ends += [b for b in ("start velocity", "pin start") if b in end_rows]
+                if "start state" in end_rows:
+                    ends.append(f"hold_start={self.hold_start} ({end_rows['start state']} rows)")
+            if s == self.k - 1:
+                ends += [b for b in ("end velocity", "pin end") if b in end_rows]
             raise SingularLayoutError(
                 f"segment {s} [{self.breakpoints[s]:g}, {self.breakpoints[s + 1]:g}] s carries "
-                f"{int(local[s])} conditions (targets {js} plus end conditions) but has only "
-                f"n+1 = {n + 1} control points; use a higher degree, more segments, or soft "
-                "targets.",
-                offending=names,
+                f"{int(local[s])} conditions (targets {js}"
+                + (f" plus {', '.join(ends)}" if ends else "")
+                + f") but has only n+1 = {n + 1} control points; use a higher degree, more "
+                "segments, or soft targets.",
+                offending=names + ends,
             )
         # 3. exact rank check (small layouts) — catches subtler dependencies
         if self.A.shape[0] > self.n_control:
@@ -477,15 +615,25 @@ class DeformationProblem:
     target_times : array_like, shape (m,) [s]
     targets : array_like, shape (m, d)
         Target points ``T_j`` [m].
+    layout : DeformationLayout, optional, keyword-only
+        The layout; otherwise built from the trajectory and ``options``.
+    start_state : array_like, shape (r+1, d), optional, keyword-only
+        With the layout option ``hold_start = r``: the values the deformed curve's derivatives
+        of orders ``0 … r`` take at ``τ_0`` (position [m], velocity [m/s], acceleration
+        [m/s²], …). Default: the reference's own (no change).
     **options
         Passed to :class:`DeformationLayout` (``continuity``, ``fix_end_velocity``,
-        ``pin_start``, ``target_weights``); or give ``layout=`` directly.
+        ``pin_start``, ``pin_end``, ``hold_start``, ``target_weights``, ``smoothness``, …);
+        or give ``layout=`` directly.
 
     Attributes
     ----------
     layout : DeformationLayout
     vectors : ndarray, shape (m, d)
         The field of vectors ``v_j = T_j − α(t_j)`` (the paper's ``v``).
+    start_change : ndarray, shape (r+1, d)
+        ``start_state`` minus the reference's derivatives at ``τ_0`` (zeros by default; shape
+        (0, d) without ``hold_start``).
     """
 
     def __init__(
@@ -495,7 +643,8 @@ class DeformationProblem:
         targets: ArrayLike,
         *,
         layout: DeformationLayout | None = None,
-        **options: object,
+        start_state: ArrayLike | None = None,
+        **options: Any,
     ) -> None:
         if not isinstance(trajectory, PiecewiseBezier):
             raise InvalidInputError(
@@ -506,7 +655,7 @@ class DeformationProblem:
                 trajectory.breakpoints,
                 target_times,
                 trajectory.degree,
-                **options,  # type: ignore[arg-type]
+                options=LayoutOptions.from_keywords(options),
             )
         elif options:
             raise InvalidInputError("give either layout= or layout options, not both")
@@ -531,6 +680,7 @@ class DeformationProblem:
         self.target_times = layout.target_times
         self.targets = tg
         self.vectors: NDArray[np.float64] = tg - trajectory(layout.target_times) if layout.m else tg
+        self.start_change: NDArray[np.float64] = layout.start_change(trajectory, start_state)
 
     @property
     def dim(self) -> int:
@@ -557,6 +707,9 @@ class DeformationProblem:
         if lay.structural.any():
             # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0.
             rhs[lay.structural] = -(lay.A[lay.structural] @ self.control_points)
+        sb = lay.block("start state")
+        if sb is not None:
+            rhs[sb.start : sb.stop] = self.start_change
         return rhs
 
     def cost_linear(self) -> NDArray[np.float64]:
@@ -569,14 +722,15 @@ class DeformationProblem:
         return 2.0 * (js.T @ (w * self.vectors[lay.soft_index]))
 
     def cost(self, displacements: ArrayLike) -> float:
-        """BTD cost (eqs. 4/11) of displacements (k, n+1, d), soft-target penalties included.
+        """BTD cost (eqs. 4/11) of displacements (k, n+1, d), all the layout's terms included.
 
-        ``Σ_c ε_cᵀ M ε_c + Σ_soft w_j ||S_ε(α(t_j)) − T_j||²`` [m²·s].
+        ``Σ_c ε_cᵀ M ε_c + Σ_soft w_j ||S_ε(α(t_j)) − T_j||²`` [m²·s], where ``M`` also holds
+        the layout's ``smoothness`` and ``extra_cost`` terms.
         """
-        eps = np.asarray(displacements, dtype=np.float64).reshape(-1, self.dim)
         lay = self.layout
-        gram = gram_matrix(lay.degree, lay.durations)
-        value = float(np.sum(eps * (gram @ eps)))
+        eps3 = np.asarray(displacements, dtype=np.float64).reshape(lay.k, lay.degree + 1, -1)
+        eps = eps3.reshape(-1, self.dim)
+        value = float(np.einsum("lid,lij,ljd->", eps3, lay.cost_blocks, eps3))
         if lay.soft_index.size:
             res = lay.J[lay.soft_index] @ eps - self.vectors[lay.soft_index]
             value += float(np.sum(lay.target_weights[lay.soft_index] * np.sum(res**2, axis=1)))

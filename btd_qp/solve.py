@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._validation import as_float_array
 from .backends import BackendSolution, available_methods, parse_method, settings_for, solver_class
 from .backends.cvxpy_ import cvxpy_solve
 from .backends.kkt_ import kkt_solve
@@ -20,9 +21,10 @@ from .exceptions import (
     InvalidInputError,
     SolverFailedError,
 )
+from .options import LayoutOptions
 from .plugin import Constraint
-from .problem import DeformationLayout, DeformationProblem
-from .qp import ConvexProgram, build_program, effective_weights
+from .problem import DeformationLayout, DeformationProblem, options_with_plugins
+from .qp import ConvexProgram, build_program
 from .trajectory import PiecewiseBezier
 
 __all__ = [
@@ -243,19 +245,10 @@ def layout_with_plugins(
         raise InvalidInputError(
             f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
         )
-    opts = dict(options)
-    soft_weight = opts.pop("soft_weight", None)
-    base = opts.pop("target_weights", None)
-    if soft_weight is not None:
-        if base is not None:
-            raise InvalidInputError("give soft_weight or target_weights, not both")
-        base = soft_weight
-    tt = np.atleast_1d(np.asarray(target_times, dtype=np.float64))
-    base_arr = None if base is None else np.broadcast_to(np.asarray(base, float), tt.shape)
-    weights = effective_weights(tt.shape[0], constraints, base_arr)
-    return DeformationLayout(
-        trajectory.breakpoints, tt, trajectory.degree, target_weights=weights, **opts
-    )
+    base = LayoutOptions.from_keywords(options, where="deform")
+    tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
+    opts = options_with_plugins(base, tt.shape[0], constraints)
+    return DeformationLayout(trajectory.breakpoints, tt, trajectory.degree, options=opts)
 
 
 def _problem_with_plugins(
@@ -265,8 +258,12 @@ def _problem_with_plugins(
     constraints: list[Constraint],
     options: dict[str, Any],
 ) -> DeformationProblem:
-    layout = layout_with_plugins(trajectory, target_times, constraints, options)
-    return DeformationProblem(trajectory, layout.target_times, targets, layout=layout)
+    opts = dict(options)
+    start_state = opts.pop("start_state", None)
+    layout = layout_with_plugins(trajectory, target_times, constraints, opts)
+    return DeformationProblem(
+        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
+    )
 
 
 def deform(
@@ -304,8 +301,10 @@ def deform(
         Largest accepted constraint violation, relative to ``max(1, |b|, |h|)``; defaults
         per solver class (:data:`FEASIBILITY_TOL`).
     **options
-        Layout options: ``continuity``, ``fix_end_velocity``, ``pin_start``,
-        ``target_weights``, ``soft_weight``.
+        Layout options (:class:`~btd_qp.options.LayoutOptions`): ``continuity``,
+        ``fix_end_velocity``, ``pin_start``, ``pin_end``, ``hold_start``, ``target_weights``,
+        ``soft_weight``, ``smoothness``, ``extra_cost``; and ``start_state`` (shape (r+1, d),
+        the values held with ``hold_start = r``, default the reference's own).
 
     Returns
     -------

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array, strictly_increasing
-from .bernstein import bernstein_basis, derivative_matrix, elevation_matrix
+from .bernstein import bernstein_basis, derivative_matrix, elevation_matrix, hodograph_gram
 from .exceptions import InvalidInputError
 
 __all__ = ["PiecewiseBezier"]
@@ -240,6 +240,19 @@ class PiecewiseBezier:
         vel = np.einsum("qi,lid->lqd", basis, hod.control_points)  # (k, q, d)
         speed = np.linalg.norm(vel, axis=2)
         return float(np.sum(0.5 * self._durations[:, None] * w[None, :] * speed))
+
+    def derivative_energy(self, order: int = 0) -> float:
+        """``∫ ||α^(r)(t)||² dt`` over the horizon, exact (segment by segment) [m²·s^(1−2r)].
+
+        From the Gram matrix of the ``r``-th hodograph (:func:`~btd_qp.bernstein.hodograph_gram`);
+        derivatives that jump at the joints are integrated per segment.
+        """
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
+            raise InvalidInputError(f"order must be a non-negative integer, got {order!r}")
+        unit = hodograph_gram(self.degree, int(order), 1.0)
+        scale = self._durations ** (1 - 2 * int(order))
+        cp = self._control_points
+        return float(np.einsum("l,lid,ij,ljd->", scale, cp, unit, cp))
 
     def curvature(self, t: ArrayLike) -> NDArray[np.float64]:
         """Signed curvature ``κ = (x'y'' − y'x'') / ||α'||³`` of a 2D trajectory [1/m].

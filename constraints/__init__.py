@@ -24,6 +24,7 @@ CircleClearance   ``||α(t) − c_j|| ≥ r_j + margin``        linear
 SoftTargets       targets penalised, not imposed           linear (kkt works)
 TargetTolerance   ``||S(t_j) − T_j|| ≤ r``                 conic (norm="inf")
 PinStartPose      start position and heading kept          linear
+SmoothnessCost    cost ``w ∫ ||Δ^(r)||² dt`` on the change  linear (kkt works)
 ================  =======================================  ======================
 
 Writing a plugin, in ten lines::
@@ -59,6 +60,7 @@ from .corridor import Corridor
 from .curvature import CurvatureBound, curvature_samples
 from .length import LengthBound, control_polygon_length
 from .pose import PinStartPose
+from .smoothness import SmoothnessCost
 from .targets import SoftTargets, TargetTolerance
 
 __all__ = [
@@ -70,6 +72,7 @@ __all__ = [
     "CurvatureBound",
     "LengthBound",
     "PinStartPose",
+    "SmoothnessCost",
     "SoftTargets",
     "TargetTolerance",
     "VelocityBound",

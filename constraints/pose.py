@@ -89,7 +89,7 @@ class PinStartPose(Constraint):
         lay = ctx.layout
         eqs: list[LinearRows] = []
         ineqs: list[LinearRows] = []
-        if not lay.pin_start and not _hard_target_at_start(lay):
+        if not lay.holds_start_position and not _hard_target_at_start(lay):
             start = ctx.control_points().select(0, 0)  # (d,)
             eqs.append(
                 LinearRows(
@@ -98,7 +98,7 @@ class PinStartPose(Constraint):
                     name="start position",
                 )
             )
-        if lay.fix_end_velocity not in ("both", "start"):
+        if not lay.holds_start_velocity:
             w = self._start_velocity(ctx.reference)
             speed = float(np.linalg.norm(w))
             if speed <= 1e-12 * max(1.0, float(np.abs(ctx.reference.control_points).max())):
