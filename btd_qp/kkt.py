@@ -10,15 +10,54 @@ whose LU factorisation costs O(k) (fact 6).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from .exceptions import SingularLayoutError
+from .exceptions import SingularLayoutError, SolverFailedError
 from .problem import DeformationLayout, DeformationProblem
 
-__all__ = ["KKTSystem", "kkt_blocks"]
+__all__ = ["ACCURACY_TOL", "Accuracy", "KKTSystem", "kkt_blocks"]
+
+# Largest accepted relative residual of a closed-form answer (and of the operator's maps):
+# the constraint rows' residual relative to the problem's scale (the larger of the scaled
+# right-hand side and |RA||ε|), and the stationarity rows' residual relative to
+# |2cM||ε| + |RA|ᵀ|μ| + |cq|. Well-posed layouts reach ~1e-15; numerically singular ones
+# (targets nanoseconds apart, many targets crowded in one segment) 1e-8 and worse.
+ACCURACY_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Accuracy:
+    """Relative residuals of a solution of the scaled KKT system.
+
+    Attributes
+    ----------
+    primal : float
+        Largest residual of the constraint rows ``RAε = R rhs`` relative to the problem's scale
+        ``max(|R rhs|, |RA||ε|)`` (targets, continuity, end conditions).
+    dual : float
+        Largest residual of the stationarity rows ``2cMε + (RA)ᵀμ = cq`` relative to
+        ``max(|2cM||ε| + |RA|ᵀ|μ| + |cq|)``.
+    rows : ndarray of int
+        Rows of ``A`` whose residual exceeds the tolerance (worst first).
+    columns : ndarray of int
+        Right-hand-side columns whose residual exceeds the tolerance (worst first).
+    """
+
+    primal: float
+    dual: float
+    rows: NDArray[np.intp]
+    columns: NDArray[np.intp]
+
+    @property
+    def worst(self) -> float:
+        """``max(primal, dual)``."""
+        return max(self.primal, self.dual)
+
 
 # Below this size of D (k ≈ 25 quadratic segments) the explicit inverse beats the banded LU;
 # measured by the solver comparison: dense costs 24 ms at k = 100, banded 0.25 ms at k = 128.
@@ -143,7 +182,10 @@ class KKTSystem:
         ndarray, shape (N + rows, p)
             ``[ε; μ]`` with scaled multipliers ``μ``.
         """
-        rhs = np.concatenate([self._c * top, self._r[:, None] * bottom])
+        return self._solve_rhs(self.scaled_rhs(top, bottom))
+
+    def _solve_rhs(self, rhs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Solve the scaled system for an already scaled right-hand side (N + rows, p)."""
         if self._dense_inv is not None:
             return self._dense_inv @ rhs
         b = self._banded
@@ -153,24 +195,158 @@ class KKTSystem:
             raise RuntimeError(f"dgbtrs failed with info={info}")
         return x[b.inv]
 
-    def solve(self, problem: DeformationProblem) -> tuple[NDArray, NDArray]:
+    @cached_property
+    def matrix(self) -> sp.csr_matrix:
+        """The scaled ``D = [[2cM, (RA)ᵀ], [RA, 0]]`` (sparse), for residuals."""
+        return sp.csr_matrix((self._vals, (self._rows, self._cols)), shape=(self.size,) * 2)
+
+    def scaled_rhs(self, top: NDArray[np.float64], bottom: NDArray[np.float64]) -> NDArray:
+        """``[c·top; R·bottom]``, shape (N + rows, p)."""
+        return np.concatenate([self._c * top, self._r[:, None] * bottom])
+
+    def accuracy(
+        self,
+        x: NDArray[np.float64],
+        rhs: NDArray[np.float64],
+        *,
+        columns: str = "max",
+        data_scale: float | None = None,
+    ) -> Accuracy:
+        """Relative residuals of ``x`` (scaled solution) for the scaled right-hand side ``rhs``.
+
+        Parameters
+        ----------
+        x, rhs : ndarray, shape (N + rows, p)
+        columns : {"max", "sum"}
+            How columns combine: ``"max"`` for ``p`` coordinates of one problem, ``"sum"`` for
+            a solution map (the worst case over inputs with ``max |input| = 1``).
+        data_scale : float, optional
+            With ``columns="max"``: the problem's scale in metres, against which the
+            constraint rows are measured (default: ``max |R rhs|``). Never the answer's own
+            size, which a numerically singular layout inflates.
+
+        Returns
+        -------
+        Accuracy
+        """
+        D = self.matrix
+        N = self.layout.n_control
+        tiny = np.finfo(float).tiny
+        res = np.abs(D @ x - rhs)
+        size = np.abs(D) @ np.abs(x) + np.abs(rhs)
+        if columns == "sum":
+            # A solution map: column j answers a unit input (scaled magnitude max|rhs_j|).
+            # The worst case over inputs with max |input| = 1 is the row sum of the
+            # column-normalised residuals. Constraint rows are measured against the input
+            # alone (conservative: one input may have a large response, another a small one).
+            w = 1.0 / np.maximum(np.abs(rhs).max(axis=0, initial=0.0), tiny)
+            res, size = res * w, size * w
+            prow = res[N:].sum(axis=1)
+            primal = float(prow.max(initial=0.0))
+            pcol = res[N:].max(axis=0, initial=0.0)
+            dscale = max(1.0, float(size[:N].sum(axis=1).max(initial=0.0)))
+            dual = float(res[:N].sum(axis=1).max(initial=0.0)) / dscale
+            dcol = res[:N].max(axis=0, initial=0.0) / np.maximum(
+                size[:N].max(axis=0, initial=0.0), 1.0
+            )
+        else:
+            given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
+            pscale = max(given, tiny)
+            prow = res[N:].max(axis=1, initial=0.0) / pscale
+            primal = float(prow.max(initial=0.0))
+            pcol = res[N:].max(axis=0, initial=0.0) / pscale
+            dscale = max(float(size[:N].max(initial=0.0)), tiny)
+            dual = float(res[:N].max(initial=0.0)) / dscale
+            dcol = res[:N].max(axis=0, initial=0.0) / dscale
+        bad_rows = np.flatnonzero(prow > ACCURACY_TOL)
+        bad_rows = bad_rows[np.argsort(-prow[bad_rows], kind="stable")]
+        col_err = np.maximum(pcol, dcol)
+        bad_cols = np.flatnonzero(col_err > ACCURACY_TOL)
+        bad_cols = bad_cols[np.argsort(-col_err[bad_cols], kind="stable")]
+        return Accuracy(primal, dual, bad_rows, bad_cols)
+
+    def solve_checked(
+        self,
+        top: NDArray[np.float64],
+        bottom: NDArray[np.float64],
+        *,
+        columns: str = "max",
+        data_scale: float | None = None,
+    ) -> tuple[NDArray[np.float64], Accuracy]:
+        """:meth:`solve_scaled` with one step of iterative refinement when the residual is
+        above :data:`ACCURACY_TOL`, and the resulting :class:`Accuracy` (see :meth:`accuracy`)."""
+        rhs = self.scaled_rhs(top, bottom)
+        x = self._solve_rhs(rhs)
+        acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
+        if acc.worst > ACCURACY_TOL and np.isfinite(x).all():
+            x = x + self._solve_rhs(rhs - self.matrix @ x)
+            acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
+        if not np.isfinite(x).all():
+            acc = Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
+        return x, acc
+
+    def data_scale(self, problem: DeformationProblem) -> float:
+        """The problem's scale [m]: the largest of the scaled right-hand side, the field of
+        vectors (soft targets included) and the terms ``|RC||Q|`` that make up ``H``."""
+        lay = self.layout
+        scale = float(np.abs(self._r[:, None] * problem.equality_rhs()).max(initial=0.0))
+        scale = max(scale, float(np.abs(problem.vectors).max(initial=0.0)))
+        if lay.structural.any():
+            rc = abs(lay.A[lay.structural]).multiply(self._r[lay.structural][:, None])
+            terms = rc @ np.abs(problem.control_points)
+            scale = max(scale, float(np.abs(terms).max(initial=0.0)))
+        return scale
+
+    def solve(self, problem: DeformationProblem, *, check: bool = True) -> tuple[NDArray, NDArray]:
         """Displacements and the paper's multipliers of one problem.
+
+        Parameters
+        ----------
+        problem : DeformationProblem
+        check : bool, keyword-only
+            Check the answer's relative residuals against :data:`ACCURACY_TOL` (default).
 
         Returns
         -------
         eps : ndarray, shape (k, n+1, d)
         lam : ndarray, shape (rows, d)
             Multipliers ``λ`` of ``D X = b`` in the paper's convention.
+
+        Raises
+        ------
+        SolverFailedError
+            The answer misses the constraints or stationarity by more than
+            :data:`ACCURACY_TOL` relative to the problem's scale (a numerically singular
+            layout); the message names the worst rows.
         """
         lay = self.layout
-        x = self.solve_scaled(problem.cost_linear(), problem.equality_rhs())
+        top, bottom = problem.cost_linear(), problem.equality_rhs()
+        if check:
+            x, acc = self.solve_checked(top, bottom, data_scale=self.data_scale(problem))
+            if acc.worst > ACCURACY_TOL:
+                names = [lay.row_label(int(i)) for i in acc.rows[:4]]
+                close = lay.closest_targets()
+                raise SolverFailedError(
+                    "the closed form lost accuracy: relative residual "
+                    f"{acc.primal:.2g} in the constraints, {acc.dual:.2g} in stationarity "
+                    f"(tolerance {ACCURACY_TOL:g})"
+                    + (f", worst at {'; '.join(names)}" if names else "")
+                    + (f"; nearly coincident: {' and '.join(close)}" if close else "")
+                    + ". The layout is numerically singular — check for nearly coincident "
+                    "targets or too many targets in one segment (or make them soft).",
+                    method="kkt",
+                    status="constraint violation",
+                    details={"primal": acc.primal, "dual": acc.dual, "rows": names},
+                )
+        else:
+            x = self.solve_scaled(top, bottom)
         N = lay.n_control
         eps = x[:N].reshape(lay.k, lay.degree + 1, problem.dim)
         lam = self._r[:, None] * x[N:] / self._c
         return eps, lam
 
-    def target_map(self) -> NDArray[np.float64]:
-        """``G_v`` of ``ε = G_v v + G_Q Q``, shape (N, m): response to the field of vectors.
+    def target_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unscaled right-hand sides ``(top (N, m), bottom (rows, m))`` of unit field vectors.
 
         Hard targets hit their row of ``A``; soft targets enter ``q = 2 J_sᵀ W v``.
         """
@@ -178,37 +354,55 @@ class KKTSystem:
         N, m = lay.n_control, lay.m
         top = np.zeros((N, m))
         bottom = np.zeros((lay.n_rows, m))
-        tb = next((b for b in lay.blocks if b.kind == "target"), None)
+        tb = lay.block("target")
         if tb is not None:
             bottom[tb.start + np.arange(lay.hard_index.size), lay.hard_index] = 1.0
         if lay.soft_index.size:
             js = lay.J[lay.soft_index].toarray()
             top[:, lay.soft_index] = 2.0 * js.T * lay.target_weights[lay.soft_index]
-        return self.solve_scaled(top, bottom)[:N]
+        return top, bottom
 
-    def start_map(self) -> NDArray[np.float64]:
-        """``G_s`` of ``ε = G_v v + G_s s + G_Q Q``, shape (N, r+1): response to the change
-        ``s`` of the held start state (``hold_start = r``; shape (N, 0) without it)."""
+    def start_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unscaled right-hand sides of unit changes of the held start state, (N, r+1) and
+        (rows, r+1) (no columns without ``hold_start``)."""
         lay = self.layout
-        N = lay.n_control
         sb = lay.block("start state")
         count = 0 if sb is None else sb.stop - sb.start
         bottom = np.zeros((lay.n_rows, count))
         if sb is not None:
             bottom[sb.start + np.arange(count), np.arange(count)] = 1.0
-        return self.solve_scaled(np.zeros((N, count)), bottom)[:N]
+        return np.zeros((lay.n_control, count)), bottom
+
+    def structural_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unscaled right-hand sides of unit values on the joint rows (``H``), one column per
+        joint row."""
+        lay = self.layout
+        struct = np.flatnonzero(lay.structural)
+        bottom = np.zeros((lay.n_rows, struct.size))
+        bottom[struct, np.arange(struct.size)] = 1.0
+        return np.zeros((lay.n_control, struct.size)), bottom
+
+    def target_map(self) -> NDArray[np.float64]:
+        """``G_v`` of ``ε = G_v v + G_Q Q``, shape (N, m): response to the field of vectors."""
+        return self.solve_scaled(*self.target_rhs())[: self.layout.n_control]
+
+    def start_map(self) -> NDArray[np.float64]:
+        """``G_s`` of ``ε = G_v v + G_s s + G_Q Q``, shape (N, r+1): response to the change
+        ``s`` of the held start state (``hold_start = r``; shape (N, 0) without it)."""
+        return self.solve_scaled(*self.start_rhs())[: self.layout.n_control]
+
+    def reference_from_structural(self, response: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``G_Q = −(response of the joint rows) · C``, shape (N, N), from the (N, joints)
+        response to :meth:`structural_rhs`."""
+        lay = self.layout
+        struct = np.flatnonzero(lay.structural)
+        return -np.asarray((lay.A[struct].T @ response.T).T)
 
     def reference_map(self) -> NDArray[np.float64]:
         """``G_Q`` of ``ε = G_v v + G_Q Q``, shape (N, N): response to the reference's control
         points through ``H = −C Q`` (zero on a curve that satisfies the continuity rows)."""
-        lay = self.layout
-        N = lay.n_control
-        struct = np.flatnonzero(lay.structural)
-        # solve for the structural rows' unit vectors only, then apply −C: fewer columns
-        bottom = np.zeros((lay.n_rows, struct.size))
-        bottom[struct, np.arange(struct.size)] = 1.0
-        response = self.solve_scaled(np.zeros((N, struct.size)), bottom)[:N]
-        return -np.asarray((lay.A[struct].T @ response.T).T)
+        response = self.solve_scaled(*self.structural_rhs())[: self.layout.n_control]
+        return self.reference_from_structural(response)
 
     def solution_maps(self) -> tuple[NDArray, NDArray]:
         """``(G_v, G_Q)``: :meth:`target_map` and :meth:`reference_map`."""

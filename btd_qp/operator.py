@@ -15,8 +15,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array
-from .exceptions import ConfigurationError, InvalidInputError
-from .kkt import KKTSystem
+from .exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
+from .kkt import ACCURACY_TOL, Accuracy, KKTSystem
 from .options import LayoutKeywords, LayoutOptions
 from .problem import DeformationLayout
 from .trajectory import PiecewiseBezier
@@ -58,7 +58,7 @@ class DeformationOperator:
     True
     """
 
-    __slots__ = ("_g_q", "_k_q", "g_s", "g_v", "kkt", "layout")
+    __slots__ = ("_g_q", "_k_q", "accuracy", "g_s", "g_v", "kkt", "layout")
 
     def __init__(
         self,
@@ -89,23 +89,67 @@ class DeformationOperator:
             )
         self.layout = layout
         self.kkt = KKTSystem(layout)
-        g_v = self.kkt.target_map()
-        g_v.setflags(write=False)
+        top_v, bottom_v = self.kkt.target_rhs()
+        top_s, bottom_s = self.kkt.start_rhs()
+        x, acc = self.kkt.solve_checked(
+            np.concatenate([top_v, top_s], axis=1),
+            np.concatenate([bottom_v, bottom_s], axis=1),
+            columns="sum",
+        )
+        if acc.worst > ACCURACY_TOL:
+            self._refuse(acc, "the field of vectors")
+        g_v = np.ascontiguousarray(x[:N, :m])
+        g_s = np.ascontiguousarray(x[:N, m:])
+        for arr in (g_v, g_s):
+            arr.setflags(write=False)
         self.g_v: NDArray[np.float64] = g_v
+        self.g_s: NDArray[np.float64] = g_s
+        self.accuracy: float = acc.worst
         # G_Q (N × N) is only needed by deform(); built on first use (apply() never pays it)
         self._g_q: NDArray[np.float64] | None = None
         self._k_q: NDArray[np.float64] | None = None
-        g_s = self.kkt.start_map()
-        g_s.setflags(write=False)
-        self.g_s: NDArray[np.float64] = g_s
+
+    def _refuse(self, acc: Accuracy, what: str) -> None:
+        lay = self.layout
+        labels = []
+        for j in acc.columns[:6]:
+            j = int(j)
+            if what == "the field of vectors" and j < lay.m:
+                labels.append(
+                    f"target {j} at t = {lay.target_times[j]:.12g} s "
+                    f"(segment {int(lay.target_segments[j])})"
+                )
+        rows = [lay.row_label(int(i)) for i in acc.rows[:4]]
+        close = lay.closest_targets()
+        raise SingularLayoutError(
+            f"this layout is numerically singular: the precomputed response to {what} misses "
+            f"its constraints by {acc.primal:.2g} (stationarity {acc.dual:.2g}) relative to the "
+            f"problem's scale, above the tolerance {ACCURACY_TOL:g}"
+            + (f"; inaccurate for {', '.join(labels)}" if labels else "")
+            + (f"; worst rows: {'; '.join(rows)}" if rows else "")
+            + (f"; nearly coincident: {' and '.join(close)}" if close else "")
+            + ". Targets nearly at the same instant or too many targets in one segment cause "
+            "this: merge or move them, make them soft, or raise the degree.",
+            offending=labels or rows,
+        )
 
     @property
     def g_q(self) -> NDArray[np.float64]:
-        """``G_Q``, shape (N, N): response to the reference control points (via ``H``)."""
+        """``G_Q``, shape (N, N): response to the reference control points (via ``H``).
+
+        Raises
+        ------
+        SingularLayoutError
+            The response cannot be computed to :data:`~btd_qp.kkt.ACCURACY_TOL`.
+        """
         if self._g_q is None:
-            g_q = self.kkt.reference_map()
+            lay = self.layout
+            x, acc = self.kkt.solve_checked(*self.kkt.structural_rhs(), columns="sum")
+            if acc.worst > ACCURACY_TOL:
+                self._refuse(acc, "the reference's control points (joint rows)")
+            g_q = self.kkt.reference_from_structural(x[: lay.n_control])
             # New control points P = Q + ε = G_v T + K_Q Q, with v = T − J Q (J sparse).
-            k_q = np.eye(self.layout.n_control) + g_q - np.asarray((self.layout.J.T @ self.g_v.T).T)
+            k_q = np.eye(lay.n_control) + g_q - np.asarray((lay.J.T @ self.g_v.T).T)
             for arr in (g_q, k_q):
                 arr.setflags(write=False)
             self._g_q, self._k_q = g_q, k_q

@@ -454,7 +454,7 @@ class DeformationLayout:
                 if b.kind == "target":
                     j = int(self.hard_index[i - b.start])
                     return (
-                        f"target {j} at t = {self.target_times[j]:g} s "
+                        f"target {j} at t = {self.target_times[j]:.12g} s "
                         f"(segment {int(self.target_segments[j])})"
                     )
                 if b.kind == "joints":
@@ -470,6 +470,22 @@ class DeformationLayout:
                     return f"start {what} (hold_start, t = {self.breakpoints[0]:g} s)"
                 return b.kind
         raise IndexError(i)
+
+    def closest_targets(self) -> list[str]:
+        """Names of the two hard targets closest in time relative to their segment's
+        duration, when closer than 1e-3 of it (the usual cause of a numerically singular
+        layout); empty otherwise."""
+        hard = self.hard_index
+        if hard.size < 2:
+            return []
+        tt = self.target_times[hard]
+        order = np.argsort(tt, kind="stable")
+        gaps = np.diff(tt[order]) / self.durations[self.target_segments[hard][order][1:]]
+        i = int(np.argmin(gaps))
+        if gaps[i] > 1e-3:
+            return []
+        pair = (int(hard[order[i]]), int(hard[order[i + 1]]))
+        return [f"target {j} at t = {self.target_times[j]:.12g} s" for j in pair]
 
     def _check_singular(self) -> None:
         """Raise :class:`SingularLayoutError` when the hard constraints are dependent."""

@@ -355,17 +355,7 @@ def _plain_kkt(problem: DeformationProblem, t0: float) -> DeformationResult:
     t1 = time.perf_counter()
     eps, lam = system.solve(problem)
     t2 = time.perf_counter()
-    residuals = problem.residuals(eps)
-    scale = max(1.0, float(np.abs(problem.equality_rhs()).max(initial=0.0)))
-    worst = max(residuals.values(), default=0.0)
-    if not np.isfinite(eps).all() or worst > FEASIBILITY_TOL["closed-form"] * scale:
-        raise SolverFailedError(  # only on a numerically singular layout the checks missed
-            f"the closed form lost accuracy (largest residual {worst:.3g}); the layout is "
-            "numerically singular — check for nearly coincident targets",
-            method="kkt",
-            status="constraint violation",
-            details=residuals,
-        )
+    residuals = problem.residuals(eps)  # KKTSystem.solve checked them, relative to the scale
     factorisation = "dense LU" if system._dense_inv is not None else "banded LU"
     return DeformationResult(
         trajectory=problem.deformed(eps),
