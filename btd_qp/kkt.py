@@ -235,11 +235,14 @@ class KKTSystem:
         res = np.abs(D @ x - rhs)
         size = np.abs(D) @ np.abs(x) + np.abs(rhs)
         if columns == "sum":
-            # A solution map: column j answers a unit input (scaled magnitude max|rhs_j|).
+            # A solution map: column j answers a unit input.
             # The worst case over inputs with max |input| = 1 is the row sum of the
             # column-normalised residuals. Constraint rows are measured against the input
             # alone (conservative: one input may have a large response, another a small one).
-            w = 1.0 / np.maximum(np.abs(rhs).max(axis=0, initial=0.0), tiny)
+            # Inputs on constraint rows are sized in their scaled units (metres); inputs that
+            # enter only the cost (a soft target's vector) are unit vectors of 1 m.
+            size_in = np.abs(rhs[N:]).max(axis=0, initial=0.0)
+            w = 1.0 / np.where(size_in > 0, size_in, 1.0)
             res, size = res * w, size * w
             prow = res[N:].sum(axis=1)
             primal = float(prow.max(initial=0.0))

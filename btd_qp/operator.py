@@ -72,6 +72,25 @@ class DeformationOperator:
         opts = LayoutOptions.resolve(options, keywords, where="operator")
         self._init_from_layout(DeformationLayout(breakpoints, target_times, degree, options=opts))
 
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, object]:
+        # Only the layout and the maps apply() needs: the factorisation is rebuilt (O(k)),
+        # G_Q and K_Q (N × N) again on first use, so pickles stay small.
+        return {"layout": self.layout, "g_v": self.g_v, "g_s": self.g_s, "accuracy": self.accuracy}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        layout = state["layout"]
+        assert isinstance(layout, DeformationLayout)
+        self.layout = layout
+        self.kkt = KKTSystem(layout)
+        for name in ("g_v", "g_s"):
+            arr = np.array(state[name], dtype=np.float64)
+            arr.setflags(write=False)
+            setattr(self, name, arr)
+        self.accuracy = float(state["accuracy"])  # type: ignore[arg-type]
+        self._g_q = None
+        self._k_q = None
+
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
         """Operator of an existing :class:`~btd_qp.problem.DeformationLayout`."""
@@ -184,12 +203,19 @@ class DeformationOperator:
         if not check:
             return np.asarray(vectors, dtype=np.float64)
         try:
-            v = np.asarray(vectors, dtype=np.float64)
+            raw = np.asarray(vectors)
         except (TypeError, ValueError) as exc:
             raise InvalidInputError(
-                f"vectors must be a numeric array of shape (..., m, d) with m = {m}, got "
-                f"{type(vectors).__name__} that is not one (ragged or not numbers)"
+                f"vectors must be a numeric array of shape (..., m, d) with m = {m}; got a "
+                f"{type(vectors).__name__} that is not one (ragged?)"
             ) from exc
+        if raw.dtype.kind not in "iuf":
+            why = "complex values are not displacements" if raw.dtype.kind == "c" else "not numbers"
+            raise InvalidInputError(
+                f"vectors must be real numbers of shape (..., m, d) with m = {m}, got dtype "
+                f"{raw.dtype} ({why})"
+            )
+        v = raw.astype(np.float64, copy=False)
         if v.ndim < 2 or v.shape[-2] != m or v.shape[-1] < 1:
             raise InvalidInputError(
                 f"vectors must have shape (..., m, d) with m = {m} and d >= 1, got {v.shape}"

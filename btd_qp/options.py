@@ -295,7 +295,7 @@ class LayoutOptions:
 
     def replace(self, **changes: Any) -> LayoutOptions:
         """A copy with some options changed (validated again)."""
-        current = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        current = self._fields()
         if "soft_weight" in changes and changes["soft_weight"] is not None:
             current["target_weights"] = None
         unknown = set(changes) - set(current)
@@ -345,6 +345,13 @@ class LayoutOptions:
                 changes[key] = theirs
         return self.replace(**changes) if changes else self
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # rebuilt through the constructor: validated, read-only arrays after unpickling
+        return (_rebuild_options, (self._fields(),))
+
+    def _fields(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
     # ------------------------------------------------------------------ comparison
     def _key(self) -> tuple[Any, ...]:
         def freeze(a: NDArray[np.float64] | None) -> Any:
@@ -378,6 +385,10 @@ class LayoutOptions:
                 continue
             parts.append(f"{f.name}={value!r}")
         return f"LayoutOptions({', '.join(parts)})"
+
+
+def _rebuild_options(fields: dict[str, Any]) -> LayoutOptions:
+    return LayoutOptions(**fields)
 
 
 def _same(a: object, b: object) -> bool:

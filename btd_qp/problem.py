@@ -206,6 +206,10 @@ class DeformationLayout:
         self._build_rows()
         self._check_singular()
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # rebuilt (and re-checked) from its definition: read-only arrays after unpickling
+        return (_rebuild_layout, (self.breakpoints, self.target_times, self.degree, self.options))
+
     def with_plugins(self, constraints: Sequence[Any]) -> DeformationLayout:
         """This layout with the plugins' target weights and layout options folded in.
 
@@ -619,6 +623,12 @@ class DeformationLayout:
         """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``)."""
         a = abs(self.A).max(axis=1).toarray().ravel()
         return 1.0 / np.where(a > 0, a, 1.0)
+
+
+def _rebuild_layout(
+    breakpoints: NDArray, target_times: NDArray, degree: int, options: LayoutOptions
+) -> DeformationLayout:
+    return DeformationLayout(breakpoints, target_times, degree, options=options)
 
 
 class DeformationProblem:

@@ -79,6 +79,10 @@ class PiecewiseBezier:
         durations.setflags(write=False)
         self._durations = durations
 
+    def __reduce__(self) -> tuple[type[PiecewiseBezier], tuple[NDArray, NDArray]]:
+        # rebuilt through the constructor: validated and read-only again after unpickling
+        return (PiecewiseBezier, (self._control_points, self._breakpoints))
+
     # ------------------------------------------------------------------ properties
     @property
     def control_points(self) -> NDArray[np.float64]:
