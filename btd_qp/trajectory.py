@@ -6,6 +6,7 @@ parameter ``u = (t − τ_l)/h_l`` (paper, eq. 2).
 
 from __future__ import annotations
 
+import warnings
 from typing import overload
 
 import numpy as np
@@ -19,6 +20,52 @@ __all__ = ["PiecewiseBezier"]
 
 # Relative slack when deciding whether a time lies inside the horizon (rounding of t0 + sum h).
 _TIME_SLACK = 1e-12
+
+
+_X16, _W16 = np.polynomial.legendre.leggauss(16)
+_X8, _W8 = np.polynomial.legendre.leggauss(8)
+_MAX_LEVELS = 60  # bisections of one segment; 2^-60 of a segment is below any time resolution
+
+
+def _adaptive_length(
+    hod: NDArray[np.float64], durations: NDArray[np.float64], rtol: float
+) -> float:
+    """``Σ_l h_l ∫_0^1 ||hodograph_l(u)|| du`` by vectorised adaptive bisection (see
+    :meth:`PiecewiseBezier.arc_length`)."""
+    deg = hod.shape[1] - 1
+    seg = np.arange(hod.shape[0])
+    lo = np.zeros(seg.size)
+    hi = np.ones(seg.size)
+    total_time = float(durations.sum())
+    accepted = 0.0
+    x = np.concatenate([_X16, _X8])
+    for _ in range(_MAX_LEVELS):
+        half = 0.5 * (hi - lo)
+        u = (lo + hi)[:, None] * 0.5 + half[:, None] * x[None, :]  # (I, 24)
+        basis = bernstein_basis(deg, u.ravel()).reshape(*u.shape, deg + 1)
+        vel = np.einsum("iqj,ijd->iqd", basis, hod[seg])
+        speed = np.sqrt(np.einsum("iqd,iqd->iq", vel, vel))
+        scale = half * durations[seg]  # dt = h du, du = half dx
+        q16 = scale * (speed[:, :16] @ _W16)
+        q8 = scale * (speed[:, 16:] @ _W8)
+        err = np.abs(q16 - q8)
+        estimate = accepted + float(q16.sum())
+        share = rtol * estimate * (2.0 * scale / total_time)  # tolerance ∝ the piece's time
+        ok = err <= share
+        accepted += float(q16[ok].sum())
+        if ok.all():
+            return accepted
+        seg, lo, hi = seg[~ok], lo[~ok], hi[~ok]
+        mid = 0.5 * (lo + hi)
+        seg = np.concatenate([seg, seg])
+        lo, hi = np.concatenate([lo, mid]), np.concatenate([mid, hi])
+    warnings.warn(
+        f"arc_length did not reach rtol={rtol:g} after {_MAX_LEVELS} bisections "
+        f"({seg.size} pieces left); the value may be off by up to {err[~ok].sum():.3g} m",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+    return accepted + float(q16[~ok].sum())
 
 
 class PiecewiseBezier:
@@ -226,24 +273,45 @@ class PiecewiseBezier:
         times = np.linspace(self.t0, self.tf, int(num))
         return times, self(times)
 
-    def arc_length(self, nodes: int = 24) -> float:
-        """Arc length ``∫ ||α'(t)|| dt`` [m], Gauss–Legendre quadrature per segment.
+    def arc_length(self, rtol: float = 1e-10, *, nodes: int | None = None) -> float:
+        """Arc length ``∫ ||α'(t)|| dt`` [m] by adaptive Gauss–Legendre quadrature.
+
+        The speed is the square root of a polynomial, smooth except where it nearly vanishes
+        (a near-cusp), so every segment is bisected until a 16-node rule and an 8-node rule
+        agree on each piece within its share of the tolerance.
 
         Parameters
         ----------
-        nodes : int
-            Quadrature nodes per segment (the speed is the square root of a polynomial, so
-            the rule is not exact; 24 nodes give ~1e-12 relative error on smooth segments).
+        rtol : float
+            Relative tolerance of the result (default ``1e-10``): the sum of the per-piece
+            error estimates ``|Q16 − Q8|`` (pessimistic, since the 16-node value is kept) is
+            at most ``rtol`` times the length. At least ``1e-15``.
+        nodes : int, optional, keyword-only
+            A fixed Gauss–Legendre rule with this many nodes per segment instead (no error
+            control; the behaviour of earlier versions).
+
+        Raises
+        ------
+        InvalidInputError
+            ``rtol`` not a finite number in ``[1e-15, 1)`` or ``nodes < 1``.
         """
-        x, w = np.polynomial.legendre.leggauss(int(nodes))
-        u = 0.5 * (x + 1.0)
-        hod = self.derivative(1)
         if self.degree == 0:
             return 0.0
-        basis = bernstein_basis(hod.degree, u)  # (q, n)
-        vel = np.einsum("qi,lid->lqd", basis, hod.control_points)  # (k, q, d)
-        speed = np.linalg.norm(vel, axis=2)
-        return float(np.sum(0.5 * self._durations[:, None] * w[None, :] * speed))
+        hod = self.derivative(1).control_points  # (k, n, d)
+        if nodes is not None:
+            if int(nodes) < 1:
+                raise InvalidInputError(f"nodes must be >= 1, got {nodes!r}")
+            x, w = np.polynomial.legendre.leggauss(int(nodes))
+            basis = bernstein_basis(hod.shape[1] - 1, 0.5 * (x + 1.0))
+            speed = np.linalg.norm(np.einsum("qi,lid->lqd", basis, hod), axis=2)
+            return float(np.sum(0.5 * self._durations[:, None] * w[None, :] * speed))
+        try:
+            tol = float(rtol)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"rtol must be a number, got {rtol!r}") from exc
+        if not (1e-15 <= tol < 1.0):
+            raise InvalidInputError(f"rtol must lie in [1e-15, 1), got {rtol!r}")
+        return _adaptive_length(hod, self._durations, tol)
 
     def derivative_energy(self, order: int = 0) -> float:
         """``∫ ||α^(r)(t)||² dt`` over the horizon, exact (segment by segment) [m²·s^(1−2r)].

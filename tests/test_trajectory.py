@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -108,3 +110,51 @@ def test_arrays_are_read_only() -> None:
     traj = PiecewiseBezier.line([0.0], [1.0], 0.0, 1.0, k=2)
     with pytest.raises(ValueError):
         traj.control_points[0, 0, 0] = 5.0
+
+
+def _near_cusp_curve(delta: float, k: int = 3, degree: int = 4) -> PiecewiseBezier:
+    """α(t) = (t² + δ t, t³ − δ² t) on [−1, 1], cut into k Bézier segments: speed ≈ δ at 0."""
+    from btd_qp.bernstein import bernstein_basis
+
+    times = np.linspace(-1.0, 1.0, k + 1) + 0.123 / k  # the cusp inside a segment
+    times[0], times[-1] = -1.0, 1.0
+    u = np.linspace(0.0, 1.0, degree + 1)
+    basis = bernstein_basis(degree, u)
+    segs = []
+    for lo, hi in itertools.pairwise(times):
+        t = lo + u * (hi - lo)
+        segs.append(np.linalg.solve(basis, np.c_[t**2 + delta * t, t**3 - delta**2 * t]))
+    return PiecewiseBezier(np.array(segs), times)
+
+
+@pytest.mark.filterwarnings("ignore:The occurrence of roundoff error")  # QUADPACK at 1e-13
+@pytest.mark.parametrize("delta", [1e-2, 1e-4, 1e-6, 0.0])
+def test_arc_length_is_adaptive_near_cusps(delta) -> None:
+    """Against scipy's adaptive QUADPACK (told where the near-cusp is) to 1e-10 relative.
+
+    The speed sqrt((2t + δ)² + (3t² − δ²)²) is smallest, ≈ δ²/4, at t = −δ/2.
+    """
+    from scipy.integrate import quad
+
+    traj = _near_cusp_curve(delta)
+    vel = traj.derivative(1)
+
+    def speed(t: float) -> float:
+        return float(np.linalg.norm(vel(t)))
+
+    bp = traj.breakpoints
+    ref = 0.0
+    for lo, hi in itertools.pairwise(bp):
+        pts = [-delta / 2] if lo < -delta / 2 < hi else None
+        ref += quad(speed, lo, hi, points=pts, epsabs=0.0, epsrel=1e-13, limit=500)[0]
+    assert traj.arc_length() == pytest.approx(ref, rel=1e-10, abs=0.0)
+    assert traj.arc_length(rtol=1e-6) == pytest.approx(ref, rel=1e-6, abs=0.0)
+    if delta == 1e-4:  # the fixed rule of earlier versions is off by far more
+        assert abs(traj.arc_length(nodes=24) - ref) > 1e-7 * ref
+
+
+def test_arc_length_validates_its_tolerance() -> None:
+    traj = PiecewiseBezier.line([0.0, 0.0], [1.0, 0.0], 0.0, 1.0, k=1)
+    for bad in (0.0, -1.0, 1.5, np.nan, "tight"):
+        with pytest.raises(InvalidInputError, match="rtol"):
+            traj.arc_length(bad)  # type: ignore[arg-type]
