@@ -114,14 +114,14 @@ def test_tracking_a_curved_reference_from_the_right_start_converges_as_the_rate_
 
 
 def _lyapunov(run, ref, gains):
-    """Kanayama et al.'s V = e_x² + e_y² + 2 (1 − cos e_θ)/k_y along a run."""
+    """V = k_y (e_x² + e_y²)/2 + e_θ²/2 along a run (De Luca, Oriolo & Vendittelli 2001)."""
     states = reference_states(ref, run.times)
     th = run.poses[:, 2]
     dx, dy = states[:, 0] - run.poses[:, 0], states[:, 1] - run.poses[:, 1]
     ex = np.cos(th) * dx + np.sin(th) * dy
     ey = -np.sin(th) * dx + np.cos(th) * dy
     eth = np.array([wrap_angle(a) for a in states[:, 2] - th])
-    return ex**2 + ey**2 + 2 * (1 - np.cos(eth)) / gains.k_y
+    return gains.k_y * (ex**2 + ey**2) / 2 + eth**2 / 2
 
 
 def test_convergence_from_an_offset_start_within_the_limits():
@@ -135,8 +135,8 @@ def test_convergence_from_an_offset_start_within_the_limits():
 
 
 def test_lyapunov_function_decreases_without_saturation():
-    # V' = −2 k_x e_x² − 2 v_r k_θ sin²(e_θ)/k_y <= 0 (Kanayama et al. 1990) when nothing
-    # saturates; sampled with the zero-order hold it may rise by a discretisation error only
+    # V' = −k_x k_y e_x² − k_θ e_θ² <= 0 when nothing saturates; sampled with the
+    # zero-order hold it may rise by a discretisation error only
     ref = _s_curve()
     gains = TrackerGains()
     q0 = _start_pose(ref, 0.0) + np.array([-0.2, 0.4, 0.5])
@@ -220,3 +220,12 @@ def test_bad_inputs_raise():
         reference_states(ref3, [0.5])
     with pytest.raises(InvalidInputError):
         track(ref, UnicycleTracker(), Unicycle([0, 0, 0]), 2.0, 1.0)
+
+
+def test_a_robot_facing_away_from_a_departing_reference_turns_round():
+    # r(t) = (3 t²/16, 0) leaves from rest along +x (1.5 m/s at the end); the robot faces −x
+    ref = PiecewiseBezier(np.array([[[0.0, 0.0], [0.0, 0.0], [3.0, 0.0]]]), [0.0, 4.0])
+    run = track(ref, UnicycleTracker(), Unicycle([0.0, 0.0, math.pi - 0.1]), 0.0, 4.0, dt=0.01)
+    assert abs(wrap_angle(run.poses[-1, 2])) < 0.05
+    assert run.position_errors[-1] < 0.05
+    assert run.commands[-1, 0] > 0  # driving forwards again

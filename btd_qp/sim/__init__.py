@@ -6,6 +6,8 @@
   Kalman filter per object;
 * :mod:`~btd_qp.sim.baselines` — :class:`KhatibPlanner`, the reactive field without
   prediction;
+* :mod:`~btd_qp.sim.robot` — the robots that execute the plans: the holonomic particle and a
+  unicycle (differential drive) with :class:`UnicycleTracker`, usable on their own;
 * :mod:`~btd_qp.sim.loop` — :func:`simulate`, the control loop;
 * :mod:`~btd_qp.sim.metrics` — collision, clearance, smoothness, confidence intervals;
 * :mod:`~btd_qp.sim.render` — snapshot sheet (PNG) and animation (GIF/MP4); import it
@@ -46,12 +48,22 @@ from .montecarlo import (
     run_montecarlo,
     run_seed,
 )
+from .robot import (
+    ROBOT_KINDS,
+    TrackerGains,
+    Unicycle,
+    UnicycleLimits,
+    UnicycleModel,
+    UnicycleTracker,
+    track,
+)
 from .sensing import Measurements, SensorConfig, SensorSuite, StateEstimator
 from .world import ObstacleField, Scenario, ScenarioConfig, default_scenario, random_scenario
 
 __all__ = [
     "EXECUTOR_KINDS",
     "PLANNER_NAMES",
+    "ROBOT_KINDS",
     "SIMULATION_PFP_SETTINGS",
     "DaskExecutor",
     "Executor",
@@ -72,6 +84,11 @@ __all__ = [
     "SimulationConfig",
     "SimulationRun",
     "StateEstimator",
+    "TrackerGains",
+    "Unicycle",
+    "UnicycleLimits",
+    "UnicycleModel",
+    "UnicycleTracker",
     "compute_metrics",
     "default_scenario",
     "make_executor",
@@ -81,5 +98,6 @@ __all__ = [
     "run_seed",
     "simulate",
     "simulation_pfp_config",
+    "track",
     "wall_estimates",
 ]

@@ -44,7 +44,13 @@ from numpy.typing import NDArray
 
 from ..exceptions import ConfigurationError
 from ..pfp import ObjectEstimate, PFPConfig, Planner
-from .metrics import RunMetrics, compute_metrics, min_gap_linear, wall_gap
+from .metrics import (
+    RunMetrics,
+    _segments_first_contact,
+    _segments_min_distance,
+    compute_metrics,
+)
+from .robot import ROBOT_KINDS, PeriodMotion, UnicycleModel, _derivatives, make_drive
 from .sensing import SensorConfig, SensorSuite, StateEstimator
 from .world import Scenario
 
@@ -262,6 +268,17 @@ class SimulationRun:
         Filtered obstacle states (recorded runs only, else empty).
     plans : list of PlanRecord
         One per cycle (recorded runs only, else empty).
+    robot : str
+        The robot driven: ``"omni"`` or ``"unicycle"``.
+    robot_headings : ndarray (K+1,)
+        True heading at each instant [rad] (NaN for the omnidirectional robot).
+    tracking_errors : ndarray (K,)
+        Position tracking error at the end of each period [m] (see :mod:`btd_qp.sim.robot`).
+    plan_switch_states : ndarray (K, 4, 2)
+        Per cycle, the executed plan's velocity and acceleration at the start of its period
+        and (left limits) at its end [m/s, m/s²].
+    plan_peak_accelerations : ndarray (K,)
+        Largest acceleration of each executed plan piece (start, middle, end) [m/s²].
     """
 
     scenario: Scenario
@@ -286,6 +303,16 @@ class SimulationRun:
     obstacle_estimates: FloatArray
     obstacle_covariances: FloatArray
     plans: list[PlanRecord]
+    robot: str = "omni"
+    robot_headings: FloatArray = field(default_factory=lambda: np.zeros(0))
+    tracking_errors: FloatArray = field(default_factory=lambda: np.zeros(0))
+    plan_switch_states: FloatArray = field(default_factory=lambda: np.zeros((0, 4, 2)))
+    plan_peak_accelerations: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def n_goals(self) -> int:
+        """Number of goals of the scenario."""
+        return int(self.scenario.goals.shape[0])
 
     @property
     def control_period(self) -> float:
@@ -307,18 +334,60 @@ class SimulationRun:
         return int(sum(1 for g in self.goal_times if g <= t + 1e-12))
 
 
-def _first_contact(p: FloatArray, v: FloatArray, reach: float, duration: float) -> float | None:
-    """Earliest ``s`` in ``[0, duration]`` with ``|p + s v| <= reach``, or ``None``."""
-    c = float(p @ p) - reach * reach
-    if c <= 0:
-        return 0.0
-    a = float(v @ v)
-    b = float(p @ v)
-    disc = b * b - a * c
-    if a == 0.0 or b >= 0 or disc < 0:
-        return None
-    s = (-b - math.sqrt(disc)) / a
-    return s if s <= duration else None
+def _period_contacts(
+    motion: PeriodMotion,
+    pieces: list[list[tuple[float, FloatArray, FloatArray]]],
+    reach: FloatArray,
+) -> tuple[float, tuple[float, int] | None]:
+    """Closest approach and first contact of the robot with every obstacle over one period.
+
+    Both motions are piecewise linear in time (the robot's between ``motion.times``, each
+    obstacle's between its wall reflections), so their difference is too: the distance is
+    minimised and the first contact (distance = ``reach``, centre distance at touching) solved
+    in closed form on every linear piece of the difference.
+
+    Returns
+    -------
+    (float, (float, int) or None)
+        Minimum over the period and the obstacles of centre distance − ``reach`` [m], and
+        the earliest contact as (offset in the period [s], obstacle index).
+    """
+    tau = motion.times
+    pos = motion.positions
+    n = len(pieces)
+    single = [i for i in range(n) if len(pieces[i]) == 1]
+    gap = math.inf
+    hit: tuple[float, int] | None = None
+    if single:
+        q = np.array([pieces[i][0][1] for i in single])  # (n1, 2)
+        w = np.array([pieces[i][0][2] for i in single])
+        rel = pos[None, :, :] - q[:, None, :] - w[:, None, :] * tau[None, :, None]
+        r = reach[single]
+        gap = float((_segments_min_distance(rel[:, :-1], rel[:, 1:]) - r[:, None]).min())
+        s = _segments_first_contact(rel[:, :-1], rel[:, 1:], r[:, None])
+        if not np.isnan(s).all():
+            when = tau[None, :-1] + s * np.diff(tau)[None, :]
+            flat = int(np.nanargmin(when))
+            hit = (float(when.flat[flat]), single[flat // when.shape[1]])
+    for i in range(n):
+        if len(pieces[i]) == 1:
+            continue
+        # a wall reflection within the period: merge the two sets of breakpoints
+        starts = np.cumsum([0.0] + [d for d, _, _ in pieces[i][:-1]])
+        times = np.union1d(tau, np.append(starts, tau[-1]))
+        k = np.clip(np.searchsorted(starts, times, side="right") - 1, 0, len(starts) - 1)
+        q = np.array([p for _, p, _ in pieces[i]])[k]
+        w = np.array([v for _, _, v in pieces[i]])[k]
+        obstacle = q + w * (times - starts[k])[:, None]
+        rel = np.column_stack([np.interp(times, tau, pos[:, a]) for a in (0, 1)]) - obstacle
+        gap = min(gap, float((_segments_min_distance(rel[:-1], rel[1:]) - reach[i]).min()))
+        s = _segments_first_contact(rel[:-1], rel[1:], reach[i])
+        if not np.isnan(s).all():
+            when = times[:-1] + s * np.diff(times)
+            j = int(np.nanargmin(when))
+            if hit is None or when[j] < hit[0]:
+                hit = (float(when[j]), i)
+    return gap, hit
 
 
 def make_planner(name: str, config: Any = None, **options: Any) -> Planner:
@@ -403,6 +472,7 @@ def simulate(
     seed: int = 0,
     record: bool = True,
     progress: Callable[[float], None] | None = None,
+    robot: str | UnicycleModel = "omni",
 ) -> SimulationRun:
     """Run the section-VI simulation of ``planner`` in ``scenario``.
 
@@ -422,6 +492,12 @@ def simulate(
         metrics need (Monte Carlo).
     progress : callable, optional
         Called with the simulated time after each period.
+    robot : {"omni", "unicycle"} or UnicycleModel
+        The robot that executes the plans (:mod:`btd_qp.sim.robot`): the holonomic particle
+        (limited to ``config.max_speed``) or a differential-drive robot tracking the plans
+        with :class:`~btd_qp.sim.robot.UnicycleTracker` (``"unicycle"``: the default
+        :class:`~btd_qp.sim.robot.UnicycleModel`, facing the first goal at the start).
+        Collisions, clearance and the path are those of this robot's true motion.
 
     Returns
     -------
@@ -430,7 +506,7 @@ def simulate(
     Raises
     ------
     ConfigurationError
-        If ``scenario`` or ``config`` is not of the expected type.
+        If ``scenario`` or ``config`` is not of the expected type, or ``robot`` is unknown.
     """
     cfg = config if config is not None else SimulationConfig()
     if not isinstance(scenario, Scenario):
@@ -439,6 +515,10 @@ def simulate(
         raise ConfigurationError(f"config must be a SimulationConfig, got {type(cfg).__name__}")
     if not callable(getattr(planner, "plan", None)):
         raise ConfigurationError(f"planner {planner!r} has no plan() method")
+    if not isinstance(robot, UnicycleModel) and robot not in ROBOT_KINDS:
+        raise ConfigurationError(
+            f"unknown robot {robot!r}; choose one of {', '.join(ROBOT_KINDS)} or a UnicycleModel"
+        )
 
     dt = cfg.control_period
     n_steps = math.ceil(cfg.time_limit / dt - 1e-9)
@@ -452,23 +532,29 @@ def simulate(
     rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1,)))
     obstacles = scenario.obstacle_field()
     sensors = SensorSuite(cfg.sensors, n, rng)
-    robot = scenario.robot_start.copy()
-    first = sensors.measure(0, robot, obstacles.positions)
+    drive = make_drive(robot, scenario.robot_start, max_speed=cfg.max_speed, toward=goals[0])
+    position = drive.position
+    first = sensors.measure(0, position, obstacles.positions)
     prior = sensors.velocity_prior(obstacles.velocities)
-    estimator = StateEstimator(dt, cfg.sensors, robot, first, prior)
-    velocity = np.zeros(2)  # commanded velocity of the previous period [m/s]
+    estimator = StateEstimator(dt, cfg.sensors, position, first, prior)
+    velocity = np.zeros(2)  # robot velocity at the end of the previous period [m/s]
+    reach = radii + rr
 
     def gaps_now() -> float:
         if n == 0:
             return math.inf
-        d = obstacles.positions - robot
-        return float((np.hypot(d[:, 0], d[:, 1]) - radii - rr).min())
+        d = obstacles.positions - position
+        return float((np.hypot(d[:, 0], d[:, 1]) - reach).min())
 
     times = [0.0]
-    path = [robot.copy()]
+    path = [position.copy()]
+    headings = [drive.heading]
     obs_path = [obstacles.positions.copy()]
     gaps = [gaps_now()]
     cycles: list[float] = []
+    errors: list[float] = []
+    switch: list[FloatArray] = []
+    peaks: list[float] = []
     rx, rP, ox, oP = [], [], [], []
     plans: list[PlanRecord] = []
 
@@ -481,6 +567,15 @@ def simulate(
             ox.append(xs)
             oP.append(Ps)
 
+    def wall_gaps(points: FloatArray) -> FloatArray:
+        return (
+            np.minimum(
+                np.minimum(points[:, 0], W - points[:, 0]),
+                np.minimum(points[:, 1], H - points[:, 1]),
+            )
+            - rr
+        )
+
     record_estimates()
     goal_times: list[float] = []
     goal_index = 0
@@ -488,7 +583,7 @@ def simulate(
     collision_time = math.nan
     collision_with = ""
     min_clear = gaps[0]
-    min_wall = wall_gap(robot, rr, W, H)
+    min_wall = float(wall_gaps(position[None])[0])
     end_reason = "time limit"
 
     for k in range(n_steps):
@@ -505,50 +600,47 @@ def simulate(
         plan = planner.plan(t, robot_est, obs_est, goal)
         cycles.append(time.perf_counter() - start)
         traj = plan.trajectory
-        t_next = min(t + dt, float(traj.tf))
-        step = np.asarray(traj(t_next), dtype=np.float64) - np.asarray(traj(t), dtype=np.float64)
-        command = step / dt
-        speed = float(np.hypot(*command))
-        if speed > cfg.max_speed:
-            command *= cfg.max_speed / speed
         if record:
             plans.append(_record_plan(plan, t, goal_index, cfg.trajectory_samples, n))
+        # the executed plan piece: velocity and acceleration at both ends, peak acceleration
+        t_next = min(t + dt, float(traj.tf))
+        _, d1, d2 = _derivatives(traj, np.array([t, 0.5 * (t + t_next), t_next]))
+        switch.append(np.array([d1[0], d2[0], d1[2], d2[2]]))
+        peaks.append(float(np.hypot(d2[:, 0], d2[:, 1]).max()))
 
-        # Obstacles move; the robot moves straight at `command`; check the whole period.
+        # Obstacles move; the robot drives; check the whole period in continuous time.
         pieces = obstacles.step(dt)
-        first_hit: tuple[float, int] | None = None
-        for i, obstacle_pieces in enumerate(pieces):
-            offset = 0.0
-            reach = float(radii[i]) + rr
-            for duration, q, w in obstacle_pieces:
-                rel = robot + command * offset - q
-                rel_v = command - w
-                min_clear = min(min_clear, min_gap_linear(rel, rel_v, duration) - reach)
-                s = _first_contact(rel, rel_v, reach, duration)
-                if s is not None and (first_hit is None or offset + s < first_hit[0]):
-                    first_hit = (offset + s, i)
-                offset += duration
-        robot = robot + command * dt
-        wall = wall_gap(robot, rr, W, H)
-        min_wall = min(min_wall, wall)
+        motion = drive.advance(traj, t, dt)
+        position = motion.positions[-1].copy()
+        errors.append(motion.tracking_error)
+        if n:
+            period_gap, first_hit = _period_contacts(motion, pieces, reach)
+            min_clear = min(min_clear, period_gap)
+        else:
+            first_hit = None
+        walls = wall_gaps(motion.positions)
+        min_wall = min(min_wall, float(walls.min()))
         t_new = (k + 1) * dt
 
         times.append(t_new)
-        path.append(robot.copy())
+        path.append(position.copy())
+        headings.append(drive.heading)
         obs_path.append(obstacles.positions.copy())
         gaps.append(gaps_now())
 
-        if first_hit is not None:
+        wall_hit = np.flatnonzero(walls < 0)
+        wall_time = t + float(motion.times[wall_hit[0]]) if wall_hit.size else math.inf
+        if first_hit is not None and t + first_hit[0] <= wall_time:
             collided, collision_time = True, t + first_hit[0]
             collision_with = f"obstacle {first_hit[1]}"
-        elif wall < 0:
-            collided, collision_time, collision_with = True, t_new, "wall"
+        elif wall_hit.size:
+            collided, collision_time, collision_with = True, wall_time, "wall"
         if collided:
             end_reason = "collision"
             record_estimates()
             break
 
-        if np.hypot(*(robot - goal)) <= cfg.goal_tolerance:
+        if np.hypot(*(position - goal)) <= cfg.goal_tolerance:
             goal_times.append(t_new)
             goal_index += 1
             if goal_index == goals.shape[0]:
@@ -556,9 +648,9 @@ def simulate(
                 record_estimates()
                 break
 
-        measurements = sensors.measure(k + 1, robot, obstacles.positions)
-        estimator.step((command - velocity) / dt, measurements)
-        velocity = command
+        measurements = sensors.measure(k + 1, position, obstacles.positions)
+        estimator.step((motion.velocity - velocity) / dt, measurements)
+        velocity = motion.velocity
         record_estimates()
         if progress is not None:
             progress(t_new)
@@ -589,4 +681,9 @@ def simulate(
         obstacle_estimates=stack(ox, (n, 4)),
         obstacle_covariances=stack(oP, (n, 4, 4)),
         plans=plans,
+        robot=drive.kind,
+        robot_headings=np.array(headings),
+        tracking_errors=np.array(errors),
+        plan_switch_states=stack(switch, (4, 2)),
+        plan_peak_accelerations=np.array(peaks),
     )

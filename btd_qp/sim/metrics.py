@@ -17,7 +17,23 @@ Conventions
     unbounded, and without the threshold the maximum is always the stop-and-turn at a goal
     (measured: 20–67 1/m at 0.1–0.3 m/s), the same for every planner, not the avoidance
     manoeuvres the comparison is about;
-  - jerk = third finite difference of position / ``dt³`` [m/s³]; RMS over the run.
+  - jerk = third finite difference of position / ``dt³`` [m/s³]; RMS over the run;
+  - lateral acceleration at an interior sample = ``|v × a| / |v|`` with the central
+    differences ``v = (p_{k+1} − p_{k−1}) / 2dt`` and ``a = (p_{k+1} − 2 p_k + p_{k−1}) / dt²``
+    [m/s²]; peak over the run.
+* The *executed plan* is the concatenation of every plan over the control period it was
+  executed (cycle ``k``'s trajectory on ``[t_k, t_{k+1}]``). At a switch ``t_{k+1}`` its
+  velocity and acceleration jump from cycle ``k``'s values (left limit) to cycle ``k+1``'s
+  (right limit); the largest jumps measure how continuous replanning is. For degree-1 plans
+  (PFP's polyline, Khatib's roll-out) the acceleration is zero inside the pieces and the
+  velocity jump is the informative one.
+* The tracking error is the distance, at the end of every control period, between the true
+  robot and the plan's displacement from the period's start (the motion the robot was told to
+  make): zero for the omnidirectional robot unless its speed limit clipped the command.
+
+:func:`compute_metrics` reads a finished run through the :class:`ExecutedRun` protocol (the
+attributes of :class:`btd_qp.sim.loop.SimulationRun`), so this module does not import the
+loop and any simulator that records the same quantities can use it.
 """
 
 from __future__ import annotations
@@ -25,7 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,18 +49,18 @@ from numpy.typing import ArrayLike, NDArray
 from .._validation import as_float_array
 from ..exceptions import InvalidInputError
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .loop import SimulationRun
-
 __all__ = [
+    "ExecutedRun",
     "RunMetrics",
     "bootstrap_interval",
     "compute_metrics",
     "disc_gaps",
     "json_safe",
     "max_curvature",
+    "max_switch_jump",
     "min_gap_linear",
     "path_length",
+    "peak_lateral_acceleration",
     "rms_jerk",
     "t_interval",
     "wall_gap",
@@ -124,6 +140,37 @@ def min_gap_linear(rel_position: ArrayLike, rel_velocity: ArrayLike, duration: f
     return float(np.hypot(q[0], q[1]))
 
 
+def _segments_min_distance(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``min_{0<=s<=1} ‖a + s (b − a)‖`` for stacked segments ``a, b`` (..., 2) (no checks)."""
+    d = b - a
+    dd = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+    ad = a[..., 0] * d[..., 0] + a[..., 1] * d[..., 1]
+    s = np.clip(np.divide(-ad, dd, out=np.zeros_like(dd), where=dd > 0), 0.0, 1.0)
+    qx = a[..., 0] + s * d[..., 0]
+    qy = a[..., 1] + s * d[..., 1]
+    return np.hypot(qx, qy)
+
+
+def _segments_first_contact(a: FloatArray, b: FloatArray, reach: ArrayLike) -> FloatArray:
+    """Smallest ``s`` in ``[0, 1]`` with ``‖a + s (b − a)‖ <= reach`` per segment, NaN where
+    there is none (``a, b`` (..., 2), ``reach`` broadcastable to ``a.shape[:-1]``; no checks).
+
+    The root of the quadratic ``‖a + s d‖² = reach²`` on the approaching side, in closed form.
+    """
+    d = b - a
+    dd = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+    ad = a[..., 0] * d[..., 0] + a[..., 1] * d[..., 1]
+    r = np.asarray(reach, dtype=np.float64)
+    c = a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1] - r * r
+    disc = ad * ad - dd * c
+    ok = (dd > 0) & (ad < 0) & (disc >= 0)
+    root = np.divide(
+        -ad - np.sqrt(np.where(ok, disc, 0.0)), dd, out=np.full_like(dd, np.nan), where=ok
+    )
+    s = np.where(ok & (root <= 1.0), root, np.nan)
+    return np.where(c <= 0, 0.0, s)
+
+
 # --------------------------------------------------------------------------- path shape
 
 
@@ -194,6 +241,66 @@ def rms_jerk(points: ArrayLike, dt: float) -> float:
     return float(np.sqrt((jerk**2).sum(axis=1).mean()))
 
 
+def peak_lateral_acceleration(points: ArrayLike, dt: float) -> float:
+    """Largest lateral (centripetal) acceleration of a path sampled every ``dt`` seconds.
+
+    At every interior sample, ``|v × a| / |v|`` with the central differences
+    ``v = (p_{k+1} − p_{k−1}) / 2dt`` and ``a = (p_{k+1} − 2 p_k + p_{k−1}) / dt²``: the
+    component of the acceleration normal to the direction of motion, ``v²/R`` on a circle of
+    radius ``R`` in the limit (exactly ``2R (1 − cos φ) / dt²`` for samples ``φ`` apart on it).
+    Samples at rest (``v = 0``) have no direction of motion and are skipped.
+
+    Parameters
+    ----------
+    points : array_like, shape (m, 2)
+        Positions [m].
+    dt : float
+        Sampling period [s].
+
+    Returns
+    -------
+    float
+        [m/s²]; 0 with fewer than three samples.
+    """
+    pts = _as_path(points)
+    if pts.shape[0] < 3:
+        return 0.0
+    v = (pts[2:] - pts[:-2]) / (2.0 * dt)
+    a = (pts[2:] - 2.0 * pts[1:-1] + pts[:-2]) / (dt * dt)
+    speed = np.hypot(v[:, 0], v[:, 1])
+    moving = speed > 0
+    if not moving.any():
+        return 0.0
+    cross = np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0])
+    return float((cross[moving] / speed[moving]).max())
+
+
+def max_switch_jump(before: ArrayLike, after: ArrayLike) -> float:
+    """Largest jump of a vector quantity at the switches between consecutive plans.
+
+    Parameters
+    ----------
+    before : array_like, shape (K, d)
+        ``before[k]``: the quantity of plan ``k`` at the end of its period (left limit at the
+        switch ``t_{k+1}``).
+    after : array_like, shape (K, d)
+        ``after[k]``: the quantity of plan ``k`` at the start of its period (``after[k+1]``
+        is the right limit at ``t_{k+1}``).
+
+    Returns
+    -------
+    float
+        ``max_k ‖after[k+1] − before[k]‖``; 0 with fewer than two plans.
+    """
+    b = as_float_array(before, "before", ndim=2)
+    a = as_float_array(after, "after", ndim=2)
+    if a.shape != b.shape:
+        raise InvalidInputError(f"before and after must have one shape, got {b.shape}, {a.shape}")
+    if a.shape[0] < 2:
+        return 0.0
+    return float(np.linalg.norm(a[1:] - b[:-1], axis=1).max())
+
+
 # --------------------------------------------------------------------------- per-run metrics
 
 
@@ -259,6 +366,20 @@ class RunMetrics:
         Planner cycle time, mean and 99th percentile [s] (wall clock; not reproducible).
     n_cycles : int
         Number of planner cycles.
+    robot : str
+        The robot that was driven (``"omni"`` or ``"unicycle"``).
+    peak_lateral_acceleration : float
+        Largest lateral acceleration of the executed path [m/s²]
+        (:func:`peak_lateral_acceleration`).
+    peak_acceleration : float
+        Largest acceleration of the executed plan [m/s²] (at the start, middle and end of
+        every executed period).
+    max_velocity_jump : float
+        Largest velocity jump of the executed plan at a switch between cycles [m/s].
+    max_acceleration_jump : float
+        Largest acceleration jump of the executed plan at a switch between cycles [m/s²].
+    tracking_error_rms, tracking_error_max : float
+        RMS and maximum of the position tracking error [m] (NaN without a period).
     """
 
     planner: str
@@ -281,6 +402,13 @@ class RunMetrics:
     cycle_time_mean: float
     cycle_time_p99: float
     n_cycles: int
+    robot: str = "omni"
+    peak_lateral_acceleration: float = math.nan
+    peak_acceleration: float = math.nan
+    max_velocity_jump: float = math.nan
+    max_acceleration_jump: float = math.nan
+    tracking_error_rms: float = math.nan
+    tracking_error_max: float = math.nan
 
     #: Fields that measure wall-clock time and so differ between otherwise identical runs.
     TIMING_FIELDS = ("cycle_time_mean", "cycle_time_p99")
@@ -309,15 +437,76 @@ class RunMetrics:
         return [float(x) for x in self.goal_times.split(";") if x]
 
 
-def compute_metrics(
-    run: SimulationRun, *, run_index: int = 0, min_speed: float = 0.5
-) -> RunMetrics:
+class ExecutedRun(Protocol):
+    """What :func:`compute_metrics` reads from a finished run (a
+    :class:`btd_qp.sim.loop.SimulationRun` has all of it).
+
+    Attributes
+    ----------
+    planner_name : str
+    seed : int or None
+    robot : str
+        ``"omni"`` or ``"unicycle"``.
+    control_period : float
+        Sampling period of ``robot_path`` [s].
+    duration : float
+        Simulated time [s].
+    n_goals : int
+        Goals in the scenario.
+    robot_path : ndarray (K+1, 2)
+        True robot positions [m].
+    cycle_times : ndarray (K,)
+        Wall time of each planner cycle [s].
+    goal_times : list of float
+    goals_reached : int
+    collided : bool
+    collision_time : float
+    collision_with : str
+    end_reason : str
+    min_clearance, min_wall_clearance : float
+    tracking_errors : ndarray (K,)
+        Position tracking error at the end of each period [m].
+    plan_switch_states : ndarray (K, 4, 2)
+        Per cycle: the executed plan's velocity and acceleration at the start of its period
+        and (left limits) at its end.
+    plan_peak_accelerations : ndarray (K,)
+        Largest acceleration of each executed plan piece [m/s²].
+    """
+
+    planner_name: str
+    seed: int | None
+    robot: str
+    goal_times: list[float]
+    goals_reached: int
+    collided: bool
+    collision_time: float
+    collision_with: str
+    end_reason: str
+    min_clearance: float
+    min_wall_clearance: float
+    robot_path: FloatArray
+    cycle_times: FloatArray
+    tracking_errors: FloatArray
+    plan_switch_states: FloatArray
+    plan_peak_accelerations: FloatArray
+
+    @property
+    def control_period(self) -> float: ...
+
+    @property
+    def duration(self) -> float: ...
+
+    @property
+    def n_goals(self) -> int: ...
+
+
+def compute_metrics(run: ExecutedRun, *, run_index: int = 0, min_speed: float = 0.5) -> RunMetrics:
     """Compute the :class:`RunMetrics` of a finished simulation.
 
     Parameters
     ----------
-    run : SimulationRun
-        Output of :func:`btd_qp.sim.loop.simulate`.
+    run : ExecutedRun
+        Output of :func:`btd_qp.sim.loop.simulate` (or anything with the same attributes).
     run_index : int
         Index within a Monte Carlo batch.
     min_speed : float
@@ -326,13 +515,16 @@ def compute_metrics(
     dt = run.control_period
     path = run.robot_path
     cycles = np.asarray(run.cycle_times, dtype=np.float64)
+    errors = np.asarray(run.tracking_errors, dtype=np.float64)
+    switch = np.asarray(run.plan_switch_states, dtype=np.float64).reshape(-1, 4, 2)
+    peaks = np.asarray(run.plan_peak_accelerations, dtype=np.float64)
     return RunMetrics(
         planner=run.planner_name,
         seed=run.seed,
         run_index=int(run_index),
-        success=bool(run.goals_reached == run.scenario.goals.shape[0] and not run.collided),
+        success=bool(run.goals_reached == run.n_goals and not run.collided),
         goals_reached=int(run.goals_reached),
-        n_goals=int(run.scenario.goals.shape[0]),
+        n_goals=int(run.n_goals),
         goal_times=";".join(f"{t:.6g}" for t in run.goal_times),
         collided=bool(run.collided),
         collision_time=float(run.collision_time) if run.collided else math.nan,
@@ -347,6 +539,13 @@ def compute_metrics(
         cycle_time_mean=float(cycles.mean()) if cycles.size else math.nan,
         cycle_time_p99=float(np.percentile(cycles, 99)) if cycles.size else math.nan,
         n_cycles=int(cycles.size),
+        robot=str(run.robot),
+        peak_lateral_acceleration=peak_lateral_acceleration(path, dt),
+        peak_acceleration=float(peaks.max()) if peaks.size else math.nan,
+        max_velocity_jump=max_switch_jump(switch[:, 2], switch[:, 0]) if switch.size else 0.0,
+        max_acceleration_jump=max_switch_jump(switch[:, 3], switch[:, 1]) if switch.size else 0.0,
+        tracking_error_rms=float(np.sqrt(np.mean(errors**2))) if errors.size else math.nan,
+        tracking_error_max=float(errors.max()) if errors.size else math.nan,
     )
 
 

@@ -19,29 +19,47 @@ This module gives
   differentially flat with the position as flat output; e.g. De Luca, Oriolo & Vendittelli,
   "Control of wheeled mobile robots: an experimental overview", in *RAMSETE*, LNCIS 270,
   Springer 2001, §3);
-* :class:`UnicycleTracker` — the tracking law of Kanayama, Kimura, Miyazaki & Noguchi, "A
-  stable tracking control method for an autonomous mobile robot", Proc. IEEE ICRA 1990,
-  pp. 384–389: with the error expressed in the robot's frame, ``e_x, e_y = R(θ)ᵀ (r − p)``,
-  ``e_θ = θ_r − θ``::
+* :class:`UnicycleTracker` — a tracking law of the Kanayama type (Kanayama, Kimura,
+  Miyazaki & Noguchi, "A stable tracking control method for an autonomous mobile robot",
+  Proc. IEEE ICRA 1990, pp. 384–389): with the error expressed in the robot's frame,
+  ``(e_x, e_y) = R(θ)ᵀ (r − p)``, ``e_θ = θ_r − θ`` wrapped to ``(−π, π]``::
 
       v = v_r cos e_θ + k_x e_x
-      ω = ω_r + v_r (k_y e_y + k_θ sin e_θ)
+      ω = ω_r + k_y v_r (sin e_θ / e_θ) e_y + k_θ e_θ
 
-  i.e. the flatness feed-forward ``(v_r, ω_r)`` plus feedback. For constant ``v_r > 0`` and
-  positive gains the error converges to zero (Kanayama et al. prove it with the Lyapunov
-  function ``V = e_x² + e_y² + 2 (1 − cos e_θ)/k_y``); ``k_y = k_θ²/4`` makes the linearised
-  lateral error critically damped;
+  i.e. the flatness feed-forward ``(v_r, ω_r)`` plus feedback. This is the nonlinear
+  controller of De Luca, Oriolo & Vendittelli (2001, §4.2.2): along the closed loop the
+  Lyapunov function ``V = k_y (e_x² + e_y²)/2 + e_θ²/2`` has ``V̇ = −k_x k_y e_x² − k_θ e_θ²``
+  for any positive gains, so the error converges from any heading error below π (Barbalat's
+  lemma with a persistently moving reference). It differs from Kanayama et al.'s law
+  ``ω = ω_r + v_r (k_y e_y + k_θ sin e_θ)`` in the heading term, which here does not vanish
+  with ``v_r`` and grows with ``e_θ`` rather than ``sin e_θ``: a robot facing away from a
+  reference that leaves from rest (every departure towards the next goal) turns round,
+  where Kanayama's law has an equilibrium at ``e_θ = π`` and drives backwards with a
+  destabilising lateral feedback (seen in the simulation before the change: the robot
+  reversed and weaved after goal 1);
 * :func:`track` — the closed loop (controller at a fixed rate, command held in between,
-  exact integration) on a given reference, for use outside btd-qp's simulation.
+  exact integration) on a given reference, for use outside btd-qp's simulation;
+* :class:`OmniDrive`, :class:`UnicycleDrive` and :func:`make_drive` — how the simulation
+  (:func:`btd_qp.sim.simulate`) executes one control period of a plan with either robot.
 
-Nothing here depends on the simulation: a reference is anything with ``control_points``,
-``breakpoints`` and ``degree`` of a :class:`~btd_qp.PiecewiseBezier`.
+Executing a plan (the simulation)
+---------------------------------
+Every plan starts where the robot's *estimate* is, and a real robot's tracker runs on that
+estimate dead-reckoned with its odometry. Both robots therefore follow the plan's
+*displacement* from the planning instant: the reference of period ``[t_k, t_k + dt]`` is
+``r̃(t) = r(t) − r(t_k) + p(t_k)`` with ``p`` the true position, so an estimation error never
+teleports the true robot. The omnidirectional robot moves straight by ``r(t_k + dt) − r(t_k)``
+(scaled down to its speed limit); the unicycle runs :class:`UnicycleTracker` ``substeps``
+times per period on ``r̃`` with its true heading, each command held and integrated exactly.
+The tracking error of a period is ``‖p(t_k + dt) − r̃(t_k + dt)‖``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -53,11 +71,16 @@ from ..trajectory import PiecewiseBezier
 
 __all__ = [
     "ROBOT_KINDS",
+    "OmniDrive",
+    "PeriodMotion",
     "TrackerGains",
     "TrackingRun",
     "Unicycle",
+    "UnicycleDrive",
     "UnicycleLimits",
+    "UnicycleModel",
     "UnicycleTracker",
+    "make_drive",
     "reference_states",
     "track",
     "unicycle_step",
@@ -356,7 +379,7 @@ def _reference_states(reference: PiecewiseBezier, t: FloatArray, min_speed: floa
 
 @dataclass(frozen=True)
 class TrackerGains:
-    """Feedback gains of :class:`UnicycleTracker` (Kanayama et al. 1990).
+    """Feedback gains of :class:`UnicycleTracker`.
 
     Parameters
     ----------
@@ -365,20 +388,21 @@ class TrackerGains:
     k_y : float
         Cross-track gain [1/m²] (multiplied by ``v_r``).
     k_theta : float
-        Heading gain [1/m] (multiplied by ``v_r``).
+        Heading gain [1/s].
 
     Notes
     -----
     Linearised about zero error at constant ``v_r``, the cross-track error obeys
-    ``ë_y + v_r k_θ ė_y + v_r² k_y e_y = 0``: natural frequency ``v_r √k_y``, damping
-    ``k_θ / (2 √k_y)``. The defaults (``k_θ = 8``, ``k_y = k_θ²/4 = 16``: critically damped,
-    4 v_r rad/s; ``k_x = 5``/s) keep the loop well inside the rate of a 100 Hz controller and
-    rarely saturate a 3 rad/s turn-rate limit for the decimetre errors of the simulation.
+    ``ë_y + k_θ ė_y + k_y v_r² e_y = 0``: natural frequency ``v_r √k_y``, damping
+    ``k_θ / (2 v_r √k_y)``. The defaults (4, 4, 4) give 2 rad/s critically damped at
+    ``v_r`` = 1 m/s and 3 rad/s with damping 0.67 at the planners' 1.5 m/s cruise speed: well
+    inside the rate of a 100 Hz controller, and a heading error of π saturates a 3 rad/s
+    turn-rate limit (the robot turns round at full rate).
     """
 
-    k_x: float = 5.0
-    k_y: float = 16.0
-    k_theta: float = 8.0
+    k_x: float = 4.0
+    k_y: float = 4.0
+    k_theta: float = 4.0
 
     def __post_init__(self) -> None:
         for name in ("k_x", "k_y", "k_theta"):
@@ -386,7 +410,8 @@ class TrackerGains:
 
 
 class UnicycleTracker:
-    """Trajectory-tracking controller of a unicycle: flatness feed-forward + Kanayama feedback.
+    """Trajectory-tracking controller of a unicycle: flatness feed-forward plus the nonlinear
+    Kanayama-type feedback of De Luca, Oriolo & Vendittelli (2001) (module docstring).
 
     Parameters
     ----------
@@ -463,8 +488,9 @@ class UnicycleTracker:
         ex = c * dx + s * dy
         ey = -s * dx + c * dy
         eth = wrap_angle(thr - th)
+        sinc = math.sin(eth) / eth if abs(eth) > 1e-8 else 1.0
         v = vr * math.cos(eth) + g.k_x * ex
-        w = wr + vr * (g.k_y * ey + g.k_theta * math.sin(eth))
+        w = wr + g.k_y * vr * sinc * ey + g.k_theta * eth
         v = min(max(v, -self.max_speed), self.max_speed)
         w = min(max(w, -self.max_turn_rate), self.max_turn_rate)
         return v, w
@@ -557,3 +583,210 @@ def track(
         poses[j + 1] = robot.pose
     errors = np.hypot(poses[:, 0] - states[:, 0], poses[:, 1] - states[:, 1])
     return TrackingRun(times, poses, commands, states[:, :2].copy(), errors)
+
+
+# --------------------------------------------------------------------------- the simulation
+
+
+@dataclass(frozen=True)
+class UnicycleModel:
+    """How the simulation drives a unicycle.
+
+    Parameters
+    ----------
+    limits : UnicycleLimits
+        The robot's speed, turn-rate and acceleration limits (the tracker's command limits too).
+    gains : TrackerGains
+        Feedback gains of the tracker.
+    substeps : int
+        Tracker updates per control period (10: 100 Hz at the default 0.1 s period, a usual
+        rate for a wheel-level controller; the planner and the filters keep the 10 Hz).
+    initial_heading : float or None
+        Heading at ``t = 0`` [rad]; ``None``: facing the first goal.
+    """
+
+    limits: UnicycleLimits = field(default_factory=UnicycleLimits)
+    gains: TrackerGains = field(default_factory=TrackerGains)
+    substeps: int = 10
+    initial_heading: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.limits, UnicycleLimits):
+            raise ConfigurationError("limits must be a UnicycleLimits")
+        if not isinstance(self.gains, TrackerGains):
+            raise ConfigurationError("gains must be TrackerGains")
+        if isinstance(self.substeps, bool) or not (
+            isinstance(self.substeps, (int, np.integer)) and self.substeps >= 1
+        ):
+            raise ConfigurationError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        if self.initial_heading is not None:
+            _finite(self.initial_heading, "initial_heading")
+
+
+class PeriodMotion(NamedTuple):
+    """What a robot did during one control period.
+
+    Attributes
+    ----------
+    times : ndarray, shape (s+1,)
+        Offsets from the period's start [s], ``0 … dt``.
+    positions : ndarray, shape (s+1, 2)
+        True positions at those offsets [m]; the motion is a straight line in between
+        (a unicycle's arc is within its sagitta ``|v ω| h² / 8`` of the chord: 75 µm at
+        2 m/s, 3 rad/s and a 10 ms step).
+    velocity : ndarray, shape (2,)
+        World-frame velocity at the end of the period [m/s].
+    tracking_error : float
+        ``‖p(t + dt) − r̃(t + dt)‖`` [m].
+    """
+
+    times: FloatArray
+    positions: FloatArray
+    velocity: FloatArray
+    tracking_error: float
+
+
+class OmniDrive:
+    """The holonomic (particle) robot: moves straight by the plan's displacement of a period.
+
+    Parameters
+    ----------
+    position : array_like, shape (2,)
+        Start [m].
+    max_speed : float
+        The period's constant velocity is scaled down to this speed [m/s].
+    """
+
+    kind = "omni"
+
+    def __init__(self, position: ArrayLike, max_speed: float) -> None:
+        self.position = as_float_array(position, "position", shape=(2,)).copy()
+        self.max_speed = _finite(max_speed, "max_speed", positive=True)
+        self.velocity = np.zeros(2)
+
+    @property
+    def heading(self) -> float:
+        """NaN: a particle has no heading."""
+        return math.nan
+
+    def advance(self, trajectory: PiecewiseBezier, t: float, dt: float) -> PeriodMotion:
+        """Follow ``trajectory`` from ``t`` for ``dt`` seconds (trusted inputs)."""
+        t_next = min(t + dt, trajectory.tf)
+        ends = trajectory(np.array([t, t_next]))
+        step = ends[1] - ends[0]
+        command = step / dt
+        speed = math.hypot(command[0], command[1])
+        if speed > self.max_speed:
+            command *= self.max_speed / speed
+        start = self.position
+        self.position = start + command * dt
+        self.velocity = command
+        error = self.position - (start + step)
+        return PeriodMotion(
+            np.array([0.0, dt]),
+            np.array([start, self.position]),
+            command,
+            math.hypot(error[0], error[1]),
+        )
+
+
+class UnicycleDrive:
+    """The differential-drive robot: :class:`UnicycleTracker` on the plan's displacement.
+
+    Parameters
+    ----------
+    position : array_like, shape (2,)
+        Start [m].
+    heading : float
+        Start heading [rad].
+    model : UnicycleModel, optional
+        Limits, gains, tracker rate.
+    """
+
+    kind = "unicycle"
+
+    def __init__(
+        self, position: ArrayLike, heading: float, model: UnicycleModel | None = None
+    ) -> None:
+        self.model = model if model is not None else UnicycleModel()
+        p = as_float_array(position, "position", shape=(2,))
+        self.robot = Unicycle([p[0], p[1], _finite(heading, "heading")], self.model.limits)
+        self.tracker = UnicycleTracker.for_robot(self.model.limits, self.model.gains)
+
+    @property
+    def position(self) -> FloatArray:
+        """True position [m], shape (2,)."""
+        return self.robot.pose[:2].copy()
+
+    @property
+    def heading(self) -> float:
+        """True heading [rad]."""
+        return float(self.robot.pose[2])
+
+    @property
+    def velocity(self) -> FloatArray:
+        """World-frame velocity [m/s], shape (2,)."""
+        return self.robot.velocity
+
+    def advance(self, trajectory: PiecewiseBezier, t: float, dt: float) -> PeriodMotion:
+        """Track ``trajectory``'s displacement from ``t`` for ``dt`` seconds (trusted inputs)."""
+        n = self.model.substeps
+        h = dt / n
+        offsets = h * np.arange(n + 1)
+        offsets[-1] = dt
+        times = np.minimum(t + offsets, trajectory.tf)
+        states = _reference_states(trajectory, times, self.tracker.min_speed)
+        pose = self.robot.pose
+        states[:, :2] += pose[:2] - states[0, :2]
+        positions = np.empty((n + 1, 2))
+        positions[0] = pose[:2]
+        command = self.tracker.command_from_state
+        for j in range(n):
+            v, w = command(pose, states[j])
+            self.robot._apply(v, w, h)
+            positions[j + 1] = pose[:2]
+        err = positions[n] - states[n, :2]
+        return PeriodMotion(offsets, positions, self.robot.velocity, math.hypot(err[0], err[1]))
+
+
+def make_drive(
+    robot: str | UnicycleModel,
+    start: ArrayLike,
+    *,
+    max_speed: float,
+    toward: ArrayLike | None = None,
+) -> OmniDrive | UnicycleDrive:
+    """The drive the simulation moves: ``"omni"``, ``"unicycle"`` or a :class:`UnicycleModel`.
+
+    Parameters
+    ----------
+    robot : {"omni", "unicycle"} or UnicycleModel
+        The robot (``"unicycle"``: the default :class:`UnicycleModel`).
+    start : array_like, shape (2,)
+        Start position [m].
+    max_speed : float
+        The omnidirectional robot's speed limit [m/s] (the unicycle has its own limits).
+    toward : array_like, shape (2,), optional
+        The unicycle faces this point at the start (unless its model sets a heading).
+
+    Raises
+    ------
+    ConfigurationError
+        An unknown robot.
+    """
+    if isinstance(robot, UnicycleModel):
+        model = robot
+    elif robot == "unicycle":
+        model = UnicycleModel()
+    elif robot == "omni":
+        return OmniDrive(start, max_speed)
+    else:
+        raise ConfigurationError(
+            f"unknown robot {robot!r}; choose one of {', '.join(ROBOT_KINDS)} or a UnicycleModel"
+        )
+    p = as_float_array(start, "start", shape=(2,))
+    heading = model.initial_heading
+    if heading is None:
+        d = (as_float_array(toward, "toward", shape=(2,)) - p) if toward is not None else None
+        heading = math.atan2(d[1], d[0]) if d is not None and d.any() else 0.0
+    return UnicycleDrive(p, heading, model)
