@@ -13,12 +13,14 @@ from btd_qp.pfp import PFPConfig
 from btd_qp.sim.baselines import KhatibPlanner
 from btd_qp.sim.loop import (
     SimulationConfig,
+    _period_contacts,
     make_planner,
     simulate,
     simulation_pfp_config,
     wall_estimates,
 )
-from btd_qp.sim.world import Scenario, default_scenario
+from btd_qp.sim.robot import PeriodMotion, UnicycleLimits, UnicycleModel
+from btd_qp.sim.world import ObstacleField, Scenario, default_scenario
 
 
 class _Plan:
@@ -232,3 +234,145 @@ def test_khatib_rejects_bad_settings():
         KhatibPlanner(PFPConfig(), step=0.0)
     with pytest.raises(ConfigurationError):
         KhatibPlanner(PFPConfig(), step=100.0)
+
+
+# --------------------------------------------------------------------------- the robots
+
+FREE_UNICYCLE = UnicycleModel(
+    limits=UnicycleLimits(max_acceleration=None, max_angular_acceleration=None)
+)
+
+
+class AlternatingAccelerationPlanner:
+    """Test double: quadratic plans with start velocity ``u`` and acceleration ±``a``."""
+
+    name = "alternating"
+
+    def __init__(self, u=(1.0, 0.0), a=(1.0, 0.0), horizon=4.0):
+        self.u, self.a, self.h = np.asarray(u), np.asarray(a), horizon
+        self.k = 0
+
+    def plan(self, t_now, robot, obstacles, goal):
+        a = self.a if self.k % 2 == 0 else -self.a
+        self.k += 1
+        p0, h = np.asarray(robot.x[:2]), self.h
+        cp = [[p0, p0 + self.u * h / 2, p0 + self.u * h + 0.5 * a * h * h]]
+        return _Plan(PiecewiseBezier(cp, [t_now, t_now + h]), n=len(obstacles))
+
+
+def test_unicycle_head_on_collision_at_the_analytic_time():
+    # facing the goal (+x), no acceleration limit: the same straight motion as the particle
+    scenario = _room([[10.0, 5.0]])
+    run = simulate(
+        scenario, ConstantVelocityPlanner([1.0, 0.0]), config=NO_WALLS, robot=FREE_UNICYCLE
+    )
+    assert run.robot == "unicycle" and run.collision_with == "obstacle 0"
+    assert run.collision_time == pytest.approx(6.5, abs=1e-9)
+    np.testing.assert_allclose(run.robot_headings, 0.0, atol=1e-12)
+    assert run.tracking_errors.max() < 1e-12
+
+
+def test_collisions_are_judged_on_the_robot_that_was_driven():
+    # 5 cm below the top wall, a plan along the wall: the particle slides along it; a unicycle
+    # facing the wall must turn first and its arc touches the wall
+    scenario = _room(start=(2.0, 19.45), goals=((18.0, 19.0),))
+    omni = simulate(scenario, ConstantVelocityPlanner([1.0, 0.0]), config=NO_WALLS)
+    facing_up = UnicycleModel(initial_heading=math.pi / 2)
+    uni = simulate(scenario, ConstantVelocityPlanner([1.0, 0.0]), config=NO_WALLS, robot=facing_up)
+    assert not omni.collided and omni.min_wall_clearance == pytest.approx(0.05)
+    assert uni.collided and uni.collision_with == "wall"
+    assert uni.robot_path[-1, 1] > 19.5 and uni.min_wall_clearance < 0
+    assert uni.tracking_errors.max() > 0.01
+
+
+def test_omni_tracking_error_is_the_part_of_the_displacement_the_speed_limit_cut():
+    cfg = SimulationConfig(max_speed=0.7, time_limit=3.0, wall_radius=None)
+    clipped = simulate(_room(), ConstantVelocityPlanner([3.0, 0.0]), config=cfg)
+    np.testing.assert_allclose(clipped.tracking_errors, (3.0 - 0.7) * 0.1, rtol=1e-12)
+    free = simulate(_room(), ConstantVelocityPlanner([0.5, 0.0]), config=cfg)
+    assert free.tracking_errors.max() < 1e-13
+    m = clipped.metrics()
+    assert m.tracking_error_rms == pytest.approx(0.23) and m.tracking_error_max == pytest.approx(
+        0.23
+    )
+
+
+def test_velocity_and_acceleration_jumps_between_cycles_are_the_analytic_ones():
+    # plan k: velocity u at its start, acceleration ±a; at each switch the velocity drops
+    # by |a| dt and the acceleration flips: jumps |a| dt = 0.15 m/s and 2 |a| = 3 m/s²
+    cfg = SimulationConfig(time_limit=2.0, wall_radius=None)
+    planner = AlternatingAccelerationPlanner(u=(0.6, 0.8), a=(0.0, 1.5))
+    run = simulate(_room(goals=((18.0, 18.0),)), planner, config=cfg)
+    m = run.metrics()
+    assert m.max_velocity_jump == pytest.approx(0.15, rel=1e-12)
+    assert m.max_acceleration_jump == pytest.approx(3.0, rel=1e-12)
+    assert m.peak_acceleration == pytest.approx(1.5, rel=1e-12)
+    np.testing.assert_allclose(run.plan_switch_states[:, 0], np.tile([0.6, 0.8], (20, 1)))
+
+
+def test_continuous_plans_have_no_jumps():
+    # one straight line at constant speed, replanned every period: nothing jumps
+    run = simulate(
+        _room(), ConstantVelocityPlanner([1.0, 0.0]), config=NO_WALLS.replace(time_limit=2.0)
+    )
+    m = run.metrics()
+    assert m.max_velocity_jump < 1e-12 and m.max_acceleration_jump < 1e-12
+    assert m.peak_lateral_acceleration < 1e-9
+
+
+def test_period_contacts_against_dense_sampling():
+    # random piecewise-linear robot motions against obstacles that reflect off the walls
+    rng = np.random.default_rng(5)
+    dt = 0.5
+    for _ in range(40):
+        field = ObstacleField(
+            rng.uniform(1.5, 4.5, size=(3, 2)),
+            rng.normal(size=(3, 2)) * 4,
+            [1.0, 0.8, 1.2],
+            width=6.0,
+            height=6.0,
+        )
+        start_positions = field.positions.copy()
+        pieces = field.step(dt)
+        tau = np.sort(np.concatenate([[0.0, dt], rng.uniform(0, dt, 3)]))
+        pos = rng.uniform(0.5, 5.5, size=(5, 2))
+        reach = field.radii + 0.4
+        gap, hit = _period_contacts(PeriodMotion(tau, pos, np.zeros(2), 0.0), pieces, reach)
+        # dense: obstacles by re-stepping a copy in small steps, the robot interpolated
+        s = np.linspace(0.0, dt, 4001)
+        copy = ObstacleField(start_positions, pieces_velocities(pieces), field.radii, 6.0, 6.0)
+        obs = [copy.positions.copy()]
+        for _ in s[1:]:
+            copy.step(s[1] - s[0])
+            obs.append(copy.positions.copy())
+        obs = np.array(obs)
+        robot = np.column_stack([np.interp(s, tau, pos[:, 0]), np.interp(s, tau, pos[:, 1])])
+        d = np.hypot(*(robot[:, None, :] - obs).transpose(2, 0, 1)) - reach
+        assert gap <= d.min() + 1e-9
+        assert gap == pytest.approx(d.min(), abs=5e-3)
+        touching = np.argwhere(d <= 0)
+        if touching.size:
+            assert hit is not None
+            assert hit[0] <= s[touching[0, 0]] + 1e-9
+            assert hit[0] == pytest.approx(s[touching[0, 0]], abs=2 * (s[1] - s[0]))
+            assert hit[1] == touching[0, 1] or d[touching[0, 0], hit[1]] <= 1e-3
+        else:
+            assert hit is None or d.min() < 1e-3
+
+
+def pieces_velocities(pieces):
+    """Each obstacle's velocity at the start of the period (its first piece)."""
+    return np.array([p[0][2] for p in pieces])
+
+
+def test_unknown_robot():
+    with pytest.raises(ConfigurationError, match="unknown robot"):
+        simulate(_room(), ConstantVelocityPlanner([1.0, 0.0]), robot="tank")
+
+
+def test_default_scenario_unicycle_btd_pfp_reaches_both_goals_tracking_closely():
+    run = simulate(default_scenario(), make_planner("btd-pfp"), seed=0, robot="unicycle")
+    m = run.metrics()
+    assert m.success and m.robot == "unicycle"
+    assert m.tracking_error_rms < 0.05
+    assert np.isfinite(run.robot_headings).all()

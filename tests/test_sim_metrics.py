@@ -9,11 +9,15 @@ import pytest
 
 from btd_qp.exceptions import InvalidInputError
 from btd_qp.sim.metrics import (
+    _segments_first_contact,
+    _segments_min_distance,
     bootstrap_interval,
     disc_gaps,
     max_curvature,
+    max_switch_jump,
     min_gap_linear,
     path_length,
+    peak_lateral_acceleration,
     rms_jerk,
     t_interval,
     wall_gap,
@@ -118,3 +122,57 @@ def test_bootstrap_interval_is_reproducible_and_contains_the_median():
     a = bootstrap_interval(x, "median", seed=3)
     assert a == bootstrap_interval(x, "median", seed=3)
     assert a[0] < np.median(x) < a[1]
+
+
+@pytest.mark.parametrize(("radius", "speed"), [(0.5, 0.4), (2.0, 1.5), (10.0, 2.0)])
+def test_peak_lateral_acceleration_of_a_circle(radius, speed):
+    dt = 0.1
+    phi = speed * dt / radius
+    a = np.arange(60) * phi
+    pts = radius * np.column_stack([np.cos(a), np.sin(a)])
+    # samples φ apart on the circle: |v × a| / |v| = 2R (1 − cos φ) / dt², → v²/R
+    exact = 2 * radius * (1 - math.cos(phi)) / dt**2
+    assert peak_lateral_acceleration(pts, dt) == pytest.approx(exact, rel=1e-12)
+    assert exact == pytest.approx(speed**2 / radius, rel=phi**2)
+
+
+def test_peak_lateral_acceleration_of_straight_accelerating_and_resting_paths():
+    t = np.arange(30) * 0.1
+    line = np.column_stack([0.5 * t**2, 2 * 0.5 * t**2])  # along (1, 2), accelerating
+    assert peak_lateral_acceleration(line, 0.1) < 1e-12
+    assert peak_lateral_acceleration(np.zeros((10, 2)), 0.1) == 0.0
+    # a parabola y = x²/2 at unit x-speed: lateral acceleration 1/(1 + x²)^(3/2)... at x = 0: 1
+    x = np.linspace(-1, 1, 201)
+    dt = x[1] - x[0]
+    para = np.column_stack([x, x**2 / 2])
+    assert peak_lateral_acceleration(para, dt) == pytest.approx(1.0, rel=1e-12)
+
+
+def test_max_switch_jump():
+    before = np.array([[1.0, 0.0], [0.0, 2.0], [5.0, 5.0]])
+    after = np.array([[9.0, 9.0], [1.0, 0.0], [3.0, 2.0]])
+    # jumps: ‖after[1] − before[0]‖ = 0, ‖after[2] − before[1]‖ = 3
+    assert max_switch_jump(before, after) == pytest.approx(3.0)
+    assert max_switch_jump(before[:1], after[:1]) == 0.0
+    with pytest.raises(InvalidInputError):
+        max_switch_jump(before, after[:2])
+
+
+def test_segment_distance_and_first_contact_against_dense_sampling():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(300, 2)) * 2
+    b = a + rng.normal(size=(300, 2)) * 3
+    reach = rng.uniform(0.2, 2.0, 300)
+    dist = _segments_min_distance(a, b)
+    first = _segments_first_contact(a, b, reach)
+    s = np.linspace(0, 1, 20001)
+    for i in range(300):
+        pts = a[i] + s[:, None] * (b[i] - a[i])
+        d = np.hypot(pts[:, 0], pts[:, 1])
+        assert dist[i] == pytest.approx(min_gap_linear(a[i], b[i] - a[i], 1.0), abs=1e-12)
+        assert dist[i] <= d.min() + 1e-12
+        inside = np.flatnonzero(d <= reach[i])
+        if inside.size:
+            assert first[i] == pytest.approx(s[inside[0]], abs=1e-4)
+        else:
+            assert np.isnan(first[i]) or dist[i] > reach[i] - 1e-6
