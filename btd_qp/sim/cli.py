@@ -25,6 +25,7 @@ from ..exceptions import BTDError
 from .executors import EXECUTOR_KINDS, SerialExecutor, make_executor
 from .loop import PLANNER_NAMES, SimulationConfig, make_planner, simulate, simulation_pfp_config
 from .metrics import json_safe
+from .robot import ROBOT_KINDS
 from .world import Scenario, default_scenario, random_scenario
 
 __all__ = ["SimulateTask", "add_arguments", "add_execution_arguments", "run", "run_one"]
@@ -74,6 +75,17 @@ def _planner_list(values: list[str] | None, default: tuple[str, ...]) -> tuple[s
     return tuple(dict.fromkeys(names))
 
 
+def add_robot_argument(parser: argparse.ArgumentParser) -> None:
+    """``--robot omni|unicycle``, shared with ``btd-qp montecarlo``."""
+    parser.add_argument(
+        "--robot",
+        choices=ROBOT_KINDS,
+        default="omni",
+        help="the robot that executes the plans: the holonomic particle (omni, default) or a "
+        "differential-drive robot tracking them (unicycle)",
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``btd-qp simulate``."""
     parser.add_argument(
@@ -113,6 +125,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json", action="store_true", help="print the metrics as one JSON object (only that)"
     )
+    add_robot_argument(parser)
     add_execution_arguments(parser)
 
 
@@ -126,6 +139,7 @@ class SimulateTask:
     time_limit: float
     animation: str | None  # "gif", "mp4" or None
     snapshots: bool = True
+    robot: str = "omni"
 
 
 def run_one(task: SimulateTask) -> dict[str, Any]:
@@ -140,9 +154,9 @@ def run_one(task: SimulateTask) -> dict[str, Any]:
 
     config = SimulationConfig(time_limit=task.time_limit)
     planner = make_planner(task.planner, simulation_pfp_config(task.scenario.robot_radius))
-    run = simulate(task.scenario, planner, config=config, seed=task.seed)
+    run = simulate(task.scenario, planner, config=config, seed=task.seed, robot=task.robot)
     files: dict[str, bytes] = {}
-    stem = f"{task.planner}_seed{task.seed}"
+    stem = f"{task.planner}_seed{task.seed}" + ("" if task.robot == "omni" else f"_{task.robot}")
     with tempfile.TemporaryDirectory() as tmp:
         if task.snapshots:
             p = snapshot_sheet(run, Path(tmp) / f"{stem}_snapshots.png")
@@ -174,6 +188,11 @@ def _format_metrics(m: dict[str, Any]) -> str:
             f"path length        {f('path_length', fmt='{:.2f}')} m in {m['duration']:.1f} s",
             f"max curvature      {f('max_curvature')} 1/m",
             f"RMS jerk           {f('rms_jerk')} m/s³",
+            f"lateral accel.     peak {f('peak_lateral_acceleration')} m/s²",
+            f"plan switches      largest jump: velocity {f('max_velocity_jump')} m/s, "
+            f"acceleration {f('max_acceleration_jump')} m/s² (peak {f('peak_acceleration')} m/s²)",
+            f"tracking error     RMS {f('tracking_error_rms', fmt='{:.4f}')} m, max "
+            f"{f('tracking_error_max', fmt='{:.4f}')} m  ({m.get('robot', 'omni')} robot)",
             f"planner cycle      mean {f('cycle_time_mean', 1e3)} ms, p99 "
             f"{f('cycle_time_p99', 1e3)} ms over {m['n_cycles']} cycles",
         ]
@@ -197,7 +216,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
         SimulationConfig(time_limit=args.time_limit)  # validate before starting workers
-        tasks = [SimulateTask(p, scenario, args.seed, args.time_limit, animation) for p in planners]
+        robot = args.robot
+        tasks = [
+            SimulateTask(p, scenario, args.seed, args.time_limit, animation, robot=robot)
+            for p in planners
+        ]
         explicit = args.executor is not None or args.scheduler is not None
         executor = (
             make_executor(args.executor, args.workers, args.scheduler)
@@ -222,7 +245,12 @@ def run(args: argparse.Namespace) -> int:
         runs.append({**result["metrics"], "files": paths})
 
     if args.json:
-        payload = {"command": "simulate", "scenario": scenario.to_dict(), "runs": runs}
+        payload = {
+            "command": "simulate",
+            "robot": robot,
+            "scenario": scenario.to_dict(),
+            "runs": runs,
+        }
         print(json.dumps(json_safe(payload), allow_nan=False))
     else:
         for r in runs:

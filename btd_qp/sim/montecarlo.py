@@ -32,6 +32,7 @@ from ..pfp import PFPConfig
 from .executors import Executor, SerialExecutor
 from .loop import PLANNER_NAMES, SimulationConfig, make_planner, simulate, simulation_pfp_config
 from .metrics import RunMetrics, bootstrap_interval, t_interval, wilson_interval
+from .robot import ROBOT_KINDS
 from .world import ScenarioConfig, random_scenario
 
 __all__ = [
@@ -73,6 +74,8 @@ class MonteCarloConfig:
     pfp : PFPConfig or None
         Planner gains shared by all planners; ``None``:
         :func:`~btd_qp.sim.loop.simulation_pfp_config` for the scenario's robot radius.
+    robot : {"omni", "unicycle"}
+        The robot that executes the plans (:mod:`btd_qp.sim.robot`).
     """
 
     runs: int = 200
@@ -81,8 +84,13 @@ class MonteCarloConfig:
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     pfp: PFPConfig | None = None
+    robot: str = "omni"
 
     def __post_init__(self) -> None:
+        if self.robot not in ROBOT_KINDS:
+            raise ConfigurationError(
+                f"unknown robot {self.robot!r}; choose one of {', '.join(ROBOT_KINDS)}"
+            )
         if isinstance(self.runs, bool) or not isinstance(self.runs, (int, np.integer)):
             raise ConfigurationError(f"runs must be an integer, got {self.runs!r}")
         if self.runs < 1:
@@ -120,13 +128,16 @@ class RunTask:
     scenario: ScenarioConfig
     simulation: SimulationConfig
     pfp: PFPConfig
+    robot: str = "omni"
 
 
 def run_task(task: RunTask) -> RunMetrics:
     """Run one task and return its metrics (the function the executors map)."""
     scenario = random_scenario(task.seed, task.scenario)
     planner = make_planner(task.planner, task.pfp)
-    run = simulate(scenario, planner, config=task.simulation, seed=task.seed, record=False)
+    run = simulate(
+        scenario, planner, config=task.simulation, seed=task.seed, record=False, robot=task.robot
+    )
     return run.metrics(run_index=task.index)
 
 
@@ -154,6 +165,13 @@ class PlannerSummary:
     cycle_time_mean: float
     cycle_time_ci: tuple[float, float]
     cycle_time_p99: float
+    peak_lateral_acceleration_mean: float = math.nan
+    peak_lateral_acceleration_ci: tuple[float, float] = (math.nan, math.nan)
+    max_acceleration_jump_median: float = math.nan
+    max_velocity_jump_median: float = math.nan
+    tracking_error_rms_mean: float = math.nan
+    tracking_error_rms_ci: tuple[float, float] = (math.nan, math.nan)
+    tracking_error_max: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (tuples as lists)."""
@@ -173,6 +191,9 @@ def _summarise(planner: str, records: Sequence[RunMetrics]) -> PlannerSummary:
     cycle = [r.cycle_time_mean for r in records]
     p99 = [r.cycle_time_p99 for r in records]
     done = [r.duration for r in records if r.success]
+    lateral = [r.peak_lateral_acceleration for r in records]
+    tracking = [r.tracking_error_rms for r in records]
+    tracking_max = np.asarray([r.tracking_error_max for r in records], dtype=np.float64)
     finite = np.asarray(clearance, dtype=np.float64)
     finite = finite[np.isfinite(finite)]
     return PlannerSummary(
@@ -196,6 +217,15 @@ def _summarise(planner: str, records: Sequence[RunMetrics]) -> PlannerSummary:
         cycle_time_mean=float(np.mean(cycle)),
         cycle_time_ci=t_interval(cycle),
         cycle_time_p99=float(np.mean(p99)),
+        peak_lateral_acceleration_mean=float(np.nanmean(lateral)),
+        peak_lateral_acceleration_ci=t_interval(lateral),
+        max_acceleration_jump_median=float(np.median([r.max_acceleration_jump for r in records])),
+        max_velocity_jump_median=float(np.median([r.max_velocity_jump for r in records])),
+        tracking_error_rms_mean=float(np.nanmean(tracking)),
+        tracking_error_rms_ci=t_interval(tracking),
+        tracking_error_max=float(np.nanmax(tracking_max))
+        if np.isfinite(tracking_max).any()
+        else math.nan,
     )
 
 
@@ -292,7 +322,8 @@ class MonteCarloResult:
         cfg = self.config
         lines = [
             f"Monte Carlo: {cfg.runs} random scenarios × {len(cfg.planners)} planners "
-            f"(base seed {cfg.base_seed}, time limit {cfg.simulation.time_limit:g} s), "
+            f"(base seed {cfg.base_seed}, time limit {cfg.simulation.time_limit:g} s, "
+            f"{cfg.robot} robot), "
             f"{self.executor}, {self.elapsed:.1f} s wall, {self.throughput:.2f} runs/s.",
             "",
         ]
@@ -320,6 +351,25 @@ class MonteCarloResult:
                 f"| {num(s.rms_jerk_mean)} {ci(s.rms_jerk_ci)} "
                 f"| {num(s.cycle_time_mean, '{:.3f}', 1e3)} {ci(s.cycle_time_ci, 1e3, '{:.3f}')} "
                 f"| {num(s.cycle_time_p99, '{:.3f}', 1e3)} |"
+            )
+        lines += [
+            "",
+            f"Executed motion ({cfg.robot} robot): peak lateral acceleration, the largest jumps "
+            "of the executed plan at a replanning switch, position tracking error:",
+            "",
+            "| planner | peak lateral accel. m/s², mean [CI] | velocity jump m/s, median "
+            "| acceleration jump m/s², median | tracking RMS m, mean [CI] | tracking max m |",
+            "|---|---|---|---|---|---|",
+        ]
+        for s in self.summaries():
+            lines.append(
+                f"| {s.planner} | {num(s.peak_lateral_acceleration_mean)} "
+                f"{ci(s.peak_lateral_acceleration_ci)} "
+                f"| {num(s.max_velocity_jump_median, '{:.3f}')} "
+                f"| {num(s.max_acceleration_jump_median, '{:.3f}')} "
+                f"| {num(s.tracking_error_rms_mean, '{:.4f}')} "
+                f"{ci(s.tracking_error_rms_ci, fmt='{:.4f}')} "
+                f"| {num(s.tracking_error_max, '{:.4f}')} |"
             )
         paired = self.paired()
         if paired:
@@ -351,6 +401,7 @@ class MonteCarloResult:
             "base_seed": self.config.base_seed,
             "planners": list(self.config.planners),
             "time_limit": self.config.simulation.time_limit,
+            "robot": self.config.robot,
             "executor": self.executor,
             "elapsed_s": self.elapsed,
             "throughput_runs_per_s": self.throughput,
@@ -363,7 +414,15 @@ def make_tasks(config: MonteCarloConfig) -> list[RunTask]:
     """The tasks of a batch, ordered by run index then planner."""
     pfp = config.pfp_config()
     return [
-        RunTask(i, run_seed(config.base_seed, i), p, config.scenario, config.simulation, pfp)
+        RunTask(
+            i,
+            run_seed(config.base_seed, i),
+            p,
+            config.scenario,
+            config.simulation,
+            pfp,
+            config.robot,
+        )
         for i in range(config.runs)
         for p in config.planners
     ]

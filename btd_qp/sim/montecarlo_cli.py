@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from ..exceptions import BTDError
-from .cli import _planner_list, add_execution_arguments
+from .cli import _planner_list, add_execution_arguments, add_robot_argument
 from .executors import make_executor
 from .loop import PLANNER_NAMES, SimulationConfig
 from .metrics import json_safe
@@ -56,6 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--json", action="store_true", help="print the summary as one JSON object (only that)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_robot_argument(parser)
     add_execution_arguments(parser)
 
 
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
             base_seed=args.seed,
             planners=planners,
             simulation=SimulationConfig(time_limit=args.time_limit),
+            robot=args.robot,
         )
         executor = make_executor(args.executor, args.workers, args.scheduler)
     except BTDError as exc:
@@ -125,6 +127,8 @@ def _reconstruct(args: argparse.Namespace) -> list[str]:
         parts += ["--planner", ",".join(_planner_list(args.planner, PLANNER_NAMES))]
     if args.time_limit != 60.0:
         parts += ["--time-limit", f"{args.time_limit:g}"]
+    if args.robot != "omni":
+        parts += ["--robot", args.robot]
     if args.scheduler:
         parts += ["--scheduler", args.scheduler]
     elif args.executor:
