@@ -9,11 +9,14 @@ import pytest
 
 from btd_qp import PiecewiseBezier
 from btd_qp.exceptions import ConfigurationError
-from btd_qp.pfp import PFPConfig
+from btd_qp.pfp import ObjectEstimate, PFPConfig
 from btd_qp.sim.baselines import KhatibPlanner
 from btd_qp.sim.loop import (
     SimulationConfig,
     _period_contacts,
+    _plan_cycle,
+    _trusted_estimate,
+    _wall_states,
     make_planner,
     simulate,
     simulation_pfp_config,
@@ -376,3 +379,30 @@ def test_default_scenario_unicycle_btd_pfp_reaches_both_goals_tracking_closely()
     assert m.success and m.robot == "unicycle"
     assert m.tracking_error_rms < 0.05
     assert np.isfinite(run.robot_headings).all()
+
+
+def test_trusted_estimates_and_the_stacked_planner_call_equal_the_validated_path():
+    rng = np.random.default_rng(4)
+    rx = np.array([3.0, 3.0, 0.5, 0.2])
+    rP = np.diag([0.01, 0.01, 0.001, 0.001])
+    xs = np.column_stack([rng.uniform(4, 16, (5, 2)), rng.normal(size=(5, 2))])
+    Ps = np.stack([np.diag(rng.uniform(0.001, 0.05, 4)) for _ in range(5)])
+    radii = rng.uniform(0.5, 1.0, 5)
+    walls = wall_estimates(rx[:2], 20.0, 20.0, 1000.0)
+    obstacles = [ObjectEstimate(xs[i], Ps[i], radii[i]) for i in range(5)] + walls
+    states = np.vstack([xs, _wall_states(rx[:2], 20.0, 20.0, 1000.0)])
+    covs = np.concatenate([Ps, np.zeros((4, 4, 4))])
+    all_radii = np.append(radii, [1000.0] * 4)
+    for est, (x, P, r) in zip(obstacles, zip(states, covs, all_radii, strict=True), strict=True):
+        fast = _trusted_estimate(x, P, r)
+        np.testing.assert_array_equal(fast.x, est.x)
+        np.testing.assert_array_equal(fast.P, est.P)
+        assert fast.radius == est.radius and not fast.x.flags.writeable
+    goal = np.array([17.0, 7.0])
+    for name in ("btd-pfp", "pfp", "khatib"):
+        a = make_planner(name).plan(2.0, ObjectEstimate(rx, rP, 0.4), obstacles, goal)
+        b = _plan_cycle(make_planner(name), 2.0, (rx, rP, 0.4), states, covs, all_radii, goal)
+        np.testing.assert_allclose(
+            b.trajectory.control_points, a.trajectory.control_points, rtol=1e-12, atol=1e-12
+        )
+        np.testing.assert_allclose(b.targets, a.targets, rtol=1e-12, atol=1e-12)

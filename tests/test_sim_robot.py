@@ -15,6 +15,7 @@ from btd_qp.sim.robot import (
     Unicycle,
     UnicycleLimits,
     UnicycleTracker,
+    _derivatives,
     reference_states,
     track,
     unicycle_step,
@@ -229,3 +230,13 @@ def test_a_robot_facing_away_from_a_departing_reference_turns_round():
     assert abs(wrap_angle(run.poses[-1, 2])) < 0.05
     assert run.position_errors[-1] < 0.05
     assert run.commands[-1, 0] > 0  # driving forwards again
+
+
+@pytest.mark.parametrize("degree", range(8))
+def test_fast_derivatives_equal_the_hodographs(degree):
+    rng = np.random.default_rng(degree)
+    traj = PiecewiseBezier(rng.normal(size=(4, degree + 1, 2)), [0.0, 0.3, 1.0, 1.2, 2.0])
+    t = np.concatenate([rng.uniform(0, 2, 50), traj.breakpoints])
+    pos, d1, d2 = _derivatives(traj, t)
+    for got, want in ((pos, traj(t)), (d1, traj.derivative(1)(t)), (d2, traj.derivative(2)(t))):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())

@@ -7,8 +7,9 @@ import itertools
 import numpy as np
 import pytest
 
-from btd_qp.exceptions import ConfigurationError
+from btd_qp.exceptions import ConfigurationError, InvalidInputError
 from btd_qp.sim.sensing import SensorConfig, SensorSuite, StateEstimator
+from btd_qp.sim.world import ObstacleField
 
 
 def _suite(seed=0, **kw):
@@ -92,3 +93,34 @@ def test_bad_sensor_configs():
     for kw in [{"dropout": 1.0}, {"robot_noise": 0.0}, {"obstacle_every": 0}, {"robot_every": 1.5}]:
         with pytest.raises(ConfigurationError):
             SensorConfig(**kw)
+
+
+def test_vectorized_estimator_equals_one_filter_per_object():
+    # obstacles bouncing in a 6 m box (so the manoeuvre detector fires), dropouts, a moving
+    # robot with a known input: the stacked filters give the per-object filters' estimates
+    dt = 0.1
+    cfg = SensorConfig(dropout=0.3)
+    start = [[1.0, 1.0], [3.0, 4.0], [5.0, 2.0]]
+    velocity = [[2.0, 1.0], [-1.5, 2.5], [1.0, -3.0]]
+    field = ObstacleField(start, velocity, [0.5, 0.5, 0.5], width=6.0, height=6.0)
+    suite = SensorSuite(cfg, 3, np.random.default_rng(11))
+    robot = np.array([1.0, 5.0])
+    first = suite.measure(0, robot, field.positions)
+    prior = suite.velocity_prior(field.velocities)
+    ref = StateEstimator(dt, cfg, robot, first, prior)
+    fast = StateEstimator(dt, cfg, robot, first, prior, vectorized=True)
+    rng = np.random.default_rng(2)
+    for k in range(1, 301):
+        field.step(dt)
+        u = rng.normal(size=2)
+        robot = robot + 0.05 * rng.normal(size=2)
+        m = suite.measure(k, robot, field.positions)
+        ref.step(u, m)
+        fast.step(u, m)
+        pairs = zip(ref.robot_state() + ref.obstacle_states(),
+                    fast.robot_state() + fast.obstacle_states(), strict=True)  # fmt: skip
+        for a, b in pairs:
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
+    assert ref.maneuvers == fast.maneuvers > 0
+    with pytest.raises(InvalidInputError):
+        fast.step([np.nan, 0.0], m)

@@ -176,3 +176,27 @@ def test_scenario_without_obstacles_is_valid():
     )
     assert s.n_obstacles == 0
     assert s.obstacle_field().step(1.0) == []
+
+
+def test_vectorised_step_equals_the_event_loop_for_every_obstacle():
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        n = 6
+        r = rng.uniform(0.2, 0.8, n)
+        pos = rng.uniform(r[:, None], 8.0 - r[:, None], size=(n, 2))
+        vel = rng.normal(size=(n, 2)) * 3
+        vel[0] = 0.0  # at rest
+        vel[1, 1] = 0.0  # along one axis only
+        fast = ObstacleField(pos, vel, r, width=8.0, height=8.0)
+        ref = ObstacleField(pos, vel, r, width=8.0, height=8.0)
+        for dt in [*rng.uniform(0, 1.0, 30).tolist(), 0.0]:
+            a, b = fast.step(dt), ref._step_each(dt)
+            np.testing.assert_array_equal(fast.positions, ref.positions)
+            np.testing.assert_array_equal(fast.velocities, ref.velocities)
+            assert fast.bounces == ref.bounces
+            for pa, pb in zip(a, b, strict=True):
+                assert len(pa) == len(pb)
+                for (da, qa, wa), (db, qb, wb) in zip(pa, pb, strict=True):
+                    assert da == db
+                    np.testing.assert_array_equal(qa, qb)
+                    np.testing.assert_array_equal(wa, wb)

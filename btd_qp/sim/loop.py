@@ -421,6 +421,19 @@ def make_planner(name: str, config: Any = None, **options: Any) -> Planner:
     raise ConfigurationError(f"unknown planner {name!r}; choose one of {PLANNER_NAMES}")
 
 
+def _wall_states(position: FloatArray, width: float, height: float, radius: float) -> FloatArray:
+    """States (4, 4) of the wall discs of :func:`wall_estimates` (left, right, bottom, top)."""
+    x, y = float(position[0]), float(position[1])
+    return np.array(
+        [
+            [-radius, y, 0.0, 0.0],
+            [width + radius, y, 0.0, 0.0],
+            [x, -radius, 0.0, 0.0],
+            [x, height + radius, 0.0, 0.0],
+        ]
+    )
+
+
 def wall_estimates(
     position: FloatArray, width: float, height: float, radius: float
 ) -> list[ObjectEstimate]:
@@ -440,10 +453,46 @@ def wall_estimates(
     list of ObjectEstimate
         Left, right, bottom, top; zero velocity and zero covariance (walls are known).
     """
-    x, y = float(position[0]), float(position[1])
-    centres = [(-radius, y), (width + radius, y), (x, -radius), (x, height + radius)]
     zero = np.zeros((4, 4))
-    return [ObjectEstimate(np.array([cx, cy, 0.0, 0.0]), zero, radius) for cx, cy in centres]
+    states = _wall_states(position, width, height, radius)
+    return [ObjectEstimate(state, zero, radius) for state in states]
+
+
+def _trusted_estimate(x: FloatArray, P: FloatArray, radius: float) -> ObjectEstimate:
+    """An :class:`~btd_qp.pfp.ObjectEstimate` of the loop's own filter output, built without
+    the boundary checks (finiteness, symmetry, an eigen-decomposition of ``P``: 10–20 % of a
+    simulation): the filters keep ``P`` symmetric positive semi-definite by construction
+    (Joseph form, symmetrised). Equal, field by field, to ``ObjectEstimate(x, P, radius)``."""
+    est = object.__new__(ObjectEstimate)
+    x = np.array(x, dtype=np.float64)
+    P = np.array(P, dtype=np.float64)
+    x.setflags(write=False)
+    P.setflags(write=False)
+    object.__setattr__(est, "x", x)
+    object.__setattr__(est, "P", P)
+    object.__setattr__(est, "radius", float(radius))
+    return est
+
+
+def _plan_cycle(
+    planner: Planner,
+    t: float,
+    robot: tuple[FloatArray, FloatArray, float],
+    states: FloatArray,
+    covariances: FloatArray,
+    radii: FloatArray,
+    goal: FloatArray,
+) -> Any:
+    """One planner call on the loop's estimates: the stacked-array entry point where the
+    planner has one (``plan_arrays``), else ``plan`` with trusted estimates."""
+    robot_est = _trusted_estimate(*robot)
+    plan_arrays = getattr(planner, "plan_arrays", None)
+    if plan_arrays is not None:
+        return plan_arrays(t, robot_est, states, covariances, radii, goal)
+    obstacles = [
+        _trusted_estimate(states[i], covariances[i], radii[i]) for i in range(states.shape[0])
+    ]
+    return planner.plan(t, robot_est, obstacles, goal)
 
 
 def _record_plan(plan: Any, t: float, goal_index: int, samples: int, n: int) -> PlanRecord:
@@ -536,9 +585,11 @@ def simulate(
     position = drive.position
     first = sensors.measure(0, position, obstacles.positions)
     prior = sensors.velocity_prior(obstacles.velocities)
-    estimator = StateEstimator(dt, cfg.sensors, position, first, prior)
+    estimator = StateEstimator(dt, cfg.sensors, position, first, prior, vectorized=True)
     velocity = np.zeros(2)  # robot velocity at the end of the previous period [m/s]
     reach = radii + rr
+    wall_cov = np.zeros((4, 4, 4))
+    all_radii = radii.copy() if cfg.wall_radius is None else np.append(radii, [cfg.wall_radius] * 4)
 
     def gaps_now() -> float:
         if n == 0:
@@ -591,13 +642,12 @@ def simulate(
         goal = goals[goal_index]
         x, P = estimator.robot_state()
         xs, Ps = estimator.obstacle_states()
-        robot_est = ObjectEstimate(x, P, rr)
-        obs_est = [ObjectEstimate(xs[i], Ps[i], float(radii[i])) for i in range(n)]
         if cfg.wall_radius is not None:
-            obs_est += wall_estimates(x[:2], W, H, cfg.wall_radius)
+            xs = np.vstack([xs, _wall_states(x[:2], W, H, cfg.wall_radius)])
+            Ps = np.concatenate([Ps, wall_cov])
 
         start = time.perf_counter()
-        plan = planner.plan(t, robot_est, obs_est, goal)
+        plan = _plan_cycle(planner, t, (x, P, rr), xs, Ps, all_radii, goal)
         cycles.append(time.perf_counter() - start)
         traj = plan.trajectory
         if record:

@@ -65,7 +65,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_float_array
-from ..bernstein import bernstein_basis
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..trajectory import PiecewiseBezier
 
@@ -307,23 +306,36 @@ class Unicycle:
 
 def _derivatives(reference: PiecewiseBezier, times: FloatArray) -> tuple[FloatArray, ...]:
     """Position, first and second time derivative of ``reference`` at ``times`` (m,), each
-    (m, d), from the hodographs of only the segments the times fall in."""
-    seg, u = reference.locate(times)
-    cp = reference.control_points[seg]  # (m, n+1, d)
+    (m, d); ``times`` must lie in the horizon (not checked: the inner loops).
+
+    De Casteljau's algorithm stopped three points short: with ``c_0, c_1, c_2`` the points
+    after ``n − 2`` steps of segment ``l`` at ``u``, the position is their quadratic
+    combination, ``r' = n (e_1 − e_0) / h_l`` with ``e_j = (1 − u) c_j + u c_{j+1}``, and
+    ``r'' = n (n − 1) (c_2 − 2 c_1 + c_0) / h_l²`` (Farin, *Curves and Surfaces for CAGD*,
+    §5.3 and §5.4).
+    """
+    bp = reference.breakpoints
+    seg = bp.searchsorted(times, side="right")
+    seg -= 1
+    np.minimum(np.maximum(seg, 0, out=seg), len(bp) - 2, out=seg)
     h = reference.durations[seg][:, None]
-    n = reference.degree
-    pos = np.einsum("mi,mid->md", bernstein_basis(n, u), cp)
-    if n >= 1:
-        d1cp = n * np.diff(cp, axis=1)
-        d1 = np.einsum("mi,mid->md", bernstein_basis(n - 1, u), d1cp) / h
-    else:
-        d1 = np.zeros_like(pos)
-    if n >= 2:
-        d2cp = (n - 1) * np.diff(d1cp, axis=1)
-        d2 = np.einsum("mi,mid->md", bernstein_basis(n - 2, u), d2cp) / (h * h)
-    else:
-        d2 = np.zeros_like(pos)
-    return pos, d1, d2
+    u = (times - bp[seg])[:, None] / h
+    np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)
+    b = reference.control_points[seg]  # (m, n+1, d)
+    n = b.shape[1] - 1
+    if n == 0:
+        return b[:, 0].copy(), np.zeros_like(b[:, 0]), np.zeros_like(b[:, 0])
+    w = 1.0 - u
+    uu, ww = u[:, :, None], w[:, :, None]
+    for _ in range(n - 2):
+        b = ww * b[:, :-1] + uu * b[:, 1:]
+    if n == 1:
+        c0, c1 = b[:, 0], b[:, 1]
+        return w * c0 + u * c1, (c1 - c0) / h, np.zeros_like(c0)
+    c0, c1, c2 = b[:, 0], b[:, 1], b[:, 2]
+    e0 = w * c0 + u * c1
+    e1 = w * c1 + u * c2
+    return w * e0 + u * e1, n * (e1 - e0) / h, (n * (n - 1)) * (c2 - 2.0 * c1 + c0) / (h * h)
 
 
 def reference_states(
@@ -357,6 +369,7 @@ def reference_states(
     if not isinstance(reference, PiecewiseBezier) or reference.dim != 2:
         raise InvalidInputError("reference must be a planar PiecewiseBezier (dim == 2)")
     t = np.atleast_1d(as_float_array(times, "times", ndim=(0, 1)))
+    reference.locate(t)  # raises on times outside the horizon
     return _reference_states(reference, t, float(min_speed))
 
 

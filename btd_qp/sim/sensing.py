@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..exceptions import ConfigurationError
+from ..exceptions import ConfigurationError, InvalidInputError
 from ..pfp import MultiRateKalmanFilter, particle_model, white_noise_acceleration
 
 __all__ = ["Measurements", "SensorConfig", "SensorSuite", "StateEstimator"]
@@ -212,13 +212,10 @@ class SensorSuite:
         if robot_due and not lost[0]:
             robot = np.asarray(robot_position, dtype=np.float64) + cfg.robot_noise * noise[0]
         obstacles = np.asarray(obstacle_positions, dtype=np.float64).reshape(n, 2)
-        seen: list[FloatArray | None] = []
-        for i in range(n):
-            if obstacle_due[i] and not lost[1 + i]:
-                seen.append(obstacles[i] + cfg.obstacle_noise * noise[1 + i])
-            else:
-                seen.append(None)
-        return Measurements(robot=robot, obstacles=tuple(seen))
+        noisy = obstacles + cfg.obstacle_noise * noise[1:]
+        arrived = obstacle_due & ~lost[1:]
+        seen = tuple(noisy[i] if arrived[i] else None for i in range(n))
+        return Measurements(robot=robot, obstacles=seen)
 
     def velocity_prior(self, obstacle_velocities: ArrayLike) -> FloatArray:
         """Prior obstacle velocities at ``t = 0``: truth + noise of ``initial_velocity_std``.
@@ -253,6 +250,20 @@ class StateEstimator:
     velocity_prior : array_like, shape (n, 2), optional
         The obstacles' velocity priors [m/s] (:meth:`SensorSuite.velocity_prior`); zero
         when not given.
+    vectorized : bool
+        Step all objects' filters at once on stacked arrays (the simulation's hot path)
+        instead of one :class:`~btd_qp.pfp.MultiRateKalmanFilter` per object. The two give
+        the same estimates to rounding (tested to 1e-12 relative); only the per-object
+        variant exposes the filter objects as :attr:`robot` and :attr:`obstacles`.
+
+    Attributes
+    ----------
+    robot : MultiRateKalmanFilter or None
+        The robot's filter (``None`` when ``vectorized``).
+    obstacles : list of MultiRateKalmanFilter
+        The obstacles' filters (empty when ``vectorized``).
+    maneuvers : int
+        Number of rebounds the manoeuvre detector flagged so far.
     """
 
     def __init__(
@@ -262,23 +273,21 @@ class StateEstimator:
         robot_start: ArrayLike,
         first: Measurements,
         velocity_prior: ArrayLike | None = None,
+        *,
+        vectorized: bool = False,
     ) -> None:
         if not (np.isfinite(dt) and dt > 0):
             raise ConfigurationError(f"control period dt must be positive, got {dt!r}")
         A, B, C = particle_model(dt)
         self.dt = float(dt)
         self.config = config
+        self.vectorized = bool(vectorized)
         r_robot = config.robot_noise**2 * np.eye(2)
         r_obs = config.obstacle_noise**2 * np.eye(2)
         q_robot = white_noise_acceleration(dt, config.robot_accel_density)
         q_obs = white_noise_acceleration(dt, config.obstacle_accel_density)
         x0 = np.concatenate([np.asarray(robot_start, dtype=np.float64), np.zeros(2)])
         P0 = np.diag([config.robot_noise**2] * 2 + [1e-4] * 2)
-        self.robot = MultiRateKalmanFilter(A, B, C, q_robot, r_robot, x0, P0)
-        if first.robot is not None:
-            self.robot.update(first.robot)
-        self.obstacles: list[MultiRateKalmanFilter] = []
-        #: Number of rebounds the manoeuvre detector flagged so far.
         self.maneuvers = 0
         v0 = config.initial_velocity_std**2
         n = len(first.obstacles)
@@ -290,9 +299,26 @@ class StateEstimator:
         for i, z in enumerate(first.obstacles):
             if z is None:
                 raise ConfigurationError(f"obstacle {i} has no measurement at t = 0")
-            x = np.concatenate([z, vel[i]])
-            P = np.diag([config.obstacle_noise**2] * 2 + [v0, v0])
-            self.obstacles.append(MultiRateKalmanFilter(A, B, C, q_obs, r_obs, x, P))
+        xs = [np.concatenate([z, vel[i]]) for i, z in enumerate(first.obstacles)]  # type: ignore[list-item]
+        P_obs = np.diag([config.obstacle_noise**2] * 2 + [v0, v0])
+        self.robot: MultiRateKalmanFilter | None = None
+        self.obstacles: list[MultiRateKalmanFilter] = []
+        if self.vectorized:
+            # object 0 is the robot, 1 … n the obstacles; C = [I 0] (position measured)
+            self._A, self._B = np.array(A), np.array(B)
+            self._Q = np.stack([q_robot] + [q_obs] * n)
+            self._R = np.stack([r_robot] + [r_obs] * n)
+            self._x = np.vstack([x0[None]] + [x[None] for x in xs])
+            self._P = np.stack([P0] + [P_obs] * n)
+            self._boost = np.diag([0.0, 0.0, 1.0, 1.0]) * config.maneuver_velocity_std**2
+            if first.robot is not None:
+                self._update(np.array([0]), np.asarray(first.robot, dtype=np.float64)[None])
+            return
+        self.robot = MultiRateKalmanFilter(A, B, C, q_robot, r_robot, x0, P0)
+        if first.robot is not None:
+            self.robot.update(first.robot)
+        for x in xs:
+            self.obstacles.append(MultiRateKalmanFilter(A, B, C, q_obs, r_obs, x, P_obs))
 
     def step(self, robot_input: ArrayLike | None, measurements: Measurements) -> None:
         """Advance every filter one period and fuse what arrived.
@@ -305,6 +331,10 @@ class StateEstimator:
         measurements : Measurements
             Measurements taken at the end of the period.
         """
+        if self.vectorized:
+            self._step_stacked(robot_input, measurements)
+            return
+        assert self.robot is not None
         self.robot.step(robot_input, measurements.robot)
         threshold = self.config.maneuver_threshold
         boost = np.diag([0.0, 0.0, 1.0, 1.0]) * self.config.maneuver_velocity_std**2
@@ -318,12 +348,68 @@ class StateEstimator:
                     self.maneuvers += 1
             kf.update(z)
 
+    def _step_stacked(self, robot_input: ArrayLike | None, measurements: Measurements) -> None:
+        """:meth:`step` of all filters at once (eq. 15 on stacked states)."""
+        A = self._A
+        x = self._x @ A.T
+        if robot_input is not None:
+            u = np.asarray(robot_input, dtype=np.float64)
+            if u.shape != (2,) or not np.isfinite(u).all():
+                raise InvalidInputError(f"robot_input must be 2 finite numbers, got {u!r}")
+            x[0] += self._B @ u
+        P = A @ self._P @ A.T + self._Q
+        self._x = x
+        self._P = 0.5 * (P + P.transpose(0, 2, 1))
+        seen = [i + 1 for i, z in enumerate(measurements.obstacles) if z is not None]
+        if measurements.robot is not None:
+            seen.insert(0, 0)
+        if not seen:
+            return
+        idx = np.array(seen)
+        z = np.array(
+            [measurements.robot if i == 0 else measurements.obstacles[i - 1] for i in seen],
+            dtype=np.float64,
+        )
+        if z.shape != (idx.size, 2) or not np.isfinite(z).all():
+            raise InvalidInputError("measurements must be finite positions of shape (2,)")
+        threshold = self.config.maneuver_threshold
+        if threshold is not None:
+            obs = idx > 0
+            if obs.any():
+                y = z[obs] - self._x[idx[obs], :2]
+                S = self._P[idx[obs], :2, :2] + self._R[idx[obs]]
+                nis = np.einsum("ki,ki->k", y, np.linalg.solve(S, y[..., None])[..., 0])
+                jumped = idx[obs][nis > threshold]
+                if jumped.size:
+                    self._P[jumped] = self._P[jumped] + self._boost
+                    self.maneuvers += int(jumped.size)
+        self._update(idx, z)
+
+    def _update(self, idx: NDArray[np.intp], z: FloatArray) -> None:
+        """Kalman correction (Joseph form) of the objects ``idx`` with positions ``z``."""
+        P = self._P[idx]
+        R = self._R[idx]
+        PCt = P[:, :, :2]
+        S = P[:, :2, :2] + R
+        K = np.linalg.solve(S, PCt.transpose(0, 2, 1)).transpose(0, 2, 1)  # P Cᵀ S⁻¹
+        y = z - self._x[idx, :2]
+        self._x[idx] = self._x[idx] + np.einsum("kij,kj->ki", K, y)
+        IKC = np.broadcast_to(np.eye(4), P.shape).copy()
+        IKC[:, :, :2] -= K
+        P = IKC @ P @ IKC.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
+        self._P[idx] = 0.5 * (P + P.transpose(0, 2, 1))
+
     def robot_state(self) -> tuple[FloatArray, FloatArray]:
         """Robot estimate: state (4,) [m, m, m/s, m/s] and covariance (4, 4)."""
+        if self.vectorized:
+            return self._x[0].copy(), self._P[0].copy()
+        assert self.robot is not None
         return self.robot.x.copy(), self.robot.P.copy()
 
     def obstacle_states(self) -> tuple[FloatArray, FloatArray]:
         """Obstacle estimates: states (n, 4) and covariances (n, 4, 4)."""
+        if self.vectorized:
+            return self._x[1:].copy(), self._P[1:].copy()
         n = len(self.obstacles)
         xs = np.array([kf.x for kf in self.obstacles]).reshape(n, 4)
         Ps = np.array([kf.P for kf in self.obstacles]).reshape(n, 4, 4)

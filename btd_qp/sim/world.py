@@ -360,9 +360,34 @@ class ObstacleField:
         """
         if not (np.isfinite(dt) and dt >= 0):
             raise ConfigurationError(f"dt must be finite and non-negative, got {dt!r}")
-        pieces: list[list[tuple[float, FloatArray, FloatArray]]] = []
-        for i in range(self.n):
-            pieces.append(self._advance_one(i, float(dt)))
+        dt = float(dt)
+        p, v = self.positions, self.velocities
+        # Obstacles that reach no wall within the step fly straight (vectorised, the same
+        # arithmetic as _advance_one's first pass); the others go through the event loop.
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            t_hit = np.where(
+                v > 1e-15,
+                np.maximum((self._hi - p) / v, 0.0),
+                np.where(v < -1e-15, np.maximum((self._lo - p) / v, 0.0), np.inf),
+            ).min(axis=1, initial=np.inf)
+        straight = t_hit >= dt
+        pieces: list[list[tuple[float, FloatArray, FloatArray]]] = [[] for _ in range(self.n)]
+        if dt > 0:
+            for i in np.flatnonzero(straight):
+                pieces[i] = [(dt, p[i].copy(), v[i].copy())]
+        moved = np.clip(p + v * dt, self._lo, self._hi)
+        p[straight] = moved[straight]
+        if dt == 0:
+            for i in np.flatnonzero(straight):
+                pieces[i] = [(0.0, p[i].copy(), v[i].copy())]
+        for i in np.flatnonzero(~straight):
+            pieces[i] = self._advance_one(int(i), dt)
+        self.time += dt
+        return pieces
+
+    def _step_each(self, dt: float) -> list[list[tuple[float, FloatArray, FloatArray]]]:
+        """:meth:`step` one obstacle at a time through the event loop (the reference)."""
+        pieces = [self._advance_one(i, float(dt)) for i in range(self.n)]
         self.time += float(dt)
         return pieces
 
