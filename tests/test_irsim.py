@@ -12,17 +12,17 @@ import pytest
 
 pytest.importorskip("irsim")
 
-from btd_qp.cli import main  # noqa: E402
-from btd_qp.exceptions import ConfigurationError  # noqa: E402
-from btd_qp.irsim import (  # noqa: E402
+from btd_qp.cli import main
+from btd_qp.exceptions import ConfigurationError
+from btd_qp.irsim import (
     IRSIM_PLANNERS,
     StaticShapes,
     bundled_worlds,
     load_world,
     run_world,
 )
-from btd_qp.irsim.adapter import IRSimMetrics  # noqa: E402
-from btd_qp.sim.sensing import SensorConfig  # noqa: E402
+from btd_qp.irsim.adapter import IRSimMetrics
+from btd_qp.sim.sensing import SensorConfig
 
 
 def _world(tmp_path: Path, text: str, name: str = "tiny") -> Path:
@@ -54,9 +54,9 @@ def _tiny(tmp_path: Path, kinematics: str) -> Path:
             behavior: {{name: dash}}
             vel_max: [0.4, 0.4]
           - shape: {{name: circle, radius: 0.3}}
-            state: [3.0, 1.2, 0]
+            state: [3.0, 0.8, 0]
           - shape: {{name: rectangle, length: 0.6, width: 0.6}}
-            state: [2.2, 3.1, 0]
+            state: [2.5, 3.4, 0]
           - shape: {{name: linestring, vertices: [[0, 0], [7, 0]]}}
             state: [0, 0, 0]
         custom: {{time_limit: 20}}
@@ -148,8 +148,9 @@ def test_obstacle_estimates_match_irsim_states_within_the_sensor_noise(tmp_path:
     P = run.obstacle_covariances[:, :, :2, :2]
     # normalised estimation error squared: chi-square with 2 degrees of freedom when the
     # filter is consistent (mean 2); averaged over 3 obstacles x 61 instants
-    nees = np.einsum("ki,kij,kj->k", err.reshape(-1, 2), np.linalg.inv(P.reshape(-1, 2, 2)),
-                     err.reshape(-1, 2))
+    nees = np.einsum(
+        "ki,kij,kj->k", err.reshape(-1, 2), np.linalg.inv(P.reshape(-1, 2, 2)), err.reshape(-1, 2)
+    )
     assert 0.5 < nees.mean() < 4.0
     # the filter sees noisy measurements, not the truth, and does better than one of them
     rms = float(np.sqrt((err**2).sum(axis=-1).mean()))
@@ -182,15 +183,16 @@ def test_a_staged_collision_is_reported_by_irsim(tmp_path: Path) -> None:
             goal: [0.0, 3.0, 0]
             behavior: {name: dash}
             vel_max: [1.5, 1.5]
+            vel_min: [-1.5, -1.5]
             name: rammer
         """,
     )
     m = run_world(path, "btd-pfp", seed=0).metrics
     assert m.collided and not m.success and m.end_reason == "collision"
     assert m.collision_with == "rammer"
-    # contact when the 6 m gap minus both radii (5.2 m) is closed at 1.5 m/s, up to the
-    # robot's crawl (0.01 m/s) and one step of IR-SIM's discrete check
-    assert 5.2 / 1.51 - 0.1 <= m.collision_time <= 5.2 / 1.5 + 0.1 + 1e-9
+    # contact when the 6 m gap minus both radii (5.2 m) is closed at 1.5 m/s, give or take
+    # the robot's crawl (0.01 m/s), at the first step of IR-SIM's discrete check after it
+    assert 5.2 / 1.51 - 1e-9 <= m.collision_time <= 5.2 / 1.49 + 0.1 + 1e-9
     assert m.min_clearance == 0.0
 
 
@@ -234,9 +236,21 @@ def test_cli_json_has_runs_and_a_summary(tmp_path: Path, capsys: pytest.CaptureF
     path = _tiny(tmp_path, "omni")
     code = main(
         [
-            "irsim", str(path), "--planner", "btd-pfp,rvo", "--runs", "2", "--seed", "4",
-            "--json", "--no-animation", "--no-progress", "--executor", "serial",
-            "--out", str(tmp_path / "out"),
+            "irsim",
+            str(path),
+            "--planner",
+            "btd-pfp,rvo",
+            "--runs",
+            "2",
+            "--seed",
+            "4",
+            "--json",
+            "--no-animation",
+            "--no-progress",
+            "--executor",
+            "serial",
+            "--out",
+            str(tmp_path / "out"),
         ]
     )
     captured = capsys.readouterr()
@@ -246,8 +260,15 @@ def test_cli_json_has_runs_and_a_summary(tmp_path: Path, capsys: pytest.CaptureF
     assert len(payload["runs"]) == 4
     for record in payload["runs"]:
         assert {"planner", "seed", "success", "collided", "time", "metrics"} <= set(record)
-        assert {"min_clearance", "path_length", "max_curvature", "rms_jerk",
-                "cycle_time_median", "cycle_time_p99", "step_time"} <= set(record["metrics"])
+        assert {
+            "min_clearance",
+            "path_length",
+            "max_curvature",
+            "rms_jerk",
+            "cycle_time_median",
+            "cycle_time_p99",
+            "step_time",
+        } <= set(record["metrics"])
     seeds = {r["planner"]: [] for r in payload["runs"]}
     for r in payload["runs"]:
         seeds[r["planner"]].append(r["seed"])
@@ -265,8 +286,21 @@ def test_cli_json_has_runs_and_a_summary(tmp_path: Path, capsys: pytest.CaptureF
 def test_cli_writes_a_gif_unless_told_not_to(tmp_path: Path) -> None:
     path = _tiny(tmp_path, "omni")
     out = tmp_path / "out"
-    args = ["irsim", str(path), "--planner", "sfm", "--runs", "1", "--no-progress",
-            "--executor", "serial", "--time-limit", "1", "--out", str(out)]
+    args = [
+        "irsim",
+        str(path),
+        "--planner",
+        "sfm",
+        "--runs",
+        "1",
+        "--no-progress",
+        "--executor",
+        "serial",
+        "--time-limit",
+        "1",
+        "--out",
+        str(out),
+    ]
     assert main(args) == 0
     gif = out / "irsim_tiny_omni_sfm.gif"
     assert gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")

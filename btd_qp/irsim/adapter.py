@@ -9,8 +9,9 @@ One step of :func:`run_world` (period ``dt`` = the world's ``step_time``):
    goal; it returns a :class:`~btd_qp.pfp.Plan`;
 2. the command: an ``omni`` robot gets the plan's velocity over the step,
    ``(r(t + dt) − r(t))/dt``, rotated into its body frame; a ``diff`` robot gets the
-   ``(v, ω)`` of a trajectory-tracking controller (:mod:`btd_qp.irsim.tracking`) from its
-   estimated position and its heading; either is scaled into the robot's velocity window
+   ``(v, ω)`` of the project's unicycle tracking controller
+   (:class:`btd_qp.sim.robot.UnicycleTracker`) from its estimated position and its heading
+   (:func:`_track`); either is scaled into the robot's velocity window
    (``vel_min``/``vel_max`` and IR-SIM's acceleration window);
 3. IR-SIM steps the world (its own kinematics and obstacle behaviours: ``dash``, ``wander``,
    ``rvo``, ``sfm``, …) and then **judges**: robot 0's ``collision`` flag is a collision,
@@ -48,13 +49,14 @@ from ..exceptions import ConfigurationError
 from ..pfp import ObjectEstimate, PFPConfig
 from ..sim.loop import make_planner, simulation_pfp_config
 from ..sim.metrics import max_curvature, path_length, rms_jerk
+from ..sim.robot import TrackerGains, UnicycleTracker, reference_states
 from ..sim.sensing import SensorConfig, SensorSuite, StateEstimator
 from .shapes import StaticShapes
-from .tracking import UnicycleTracker
 from .world import IRSimWorld, load_world
 
 __all__ = [
     "BASELINE_NAMES",
+    "IRSIM_PFP_SETTINGS",
     "IRSIM_PLANNERS",
     "PROJECT_PLANNERS",
     "IRSimMetrics",
@@ -71,6 +73,14 @@ PROJECT_PLANNERS = ("btd-pfp", "pfp", "khatib")
 BASELINE_NAMES = ("rvo", "sfm")
 #: Every planner name ``btd-qp irsim --planner`` accepts, in report order.
 IRSIM_PLANNERS = PROJECT_PLANNERS + BASELINE_NAMES
+
+#: PFPConfig values the adapter uses on top of :func:`btd_qp.sim.simulation_pfp_config`
+#: (docs/irsim.md, "Planner settings"): uncertainty circles of one standard deviation
+#: instead of two. The obstacle filters' velocity uncertainty does not fall below about
+#: 0.13 m/s (their white-noise-acceleration model, docs/simulation.md §2), so the 2σ circles
+#: of the prediction grow by about 0.26 m per second of horizon; in IR-SIM rooms a few metres
+#: across they closed passages and kept the robot off goals next to a parked obstacle.
+IRSIM_PFP_SETTINGS: dict[str, float] = {"k_sigma": 1.0}
 
 #: The planners' cruise speed ``max_attractive_force / damping_gain`` is capped at this
 #: fraction of the robot's speed limit, so that a dodge still has speed to spare.
@@ -250,9 +260,9 @@ def speed_limit(robot: Any) -> float:
 def planner_config(robot: Any, **overrides: Any) -> PFPConfig:
     """The :class:`~btd_qp.pfp.PFPConfig` the adapter gives the project's planners.
 
-    :func:`btd_qp.sim.simulation_pfp_config` (docs/simulation.md §4) with robot 0's radius
-    and the cruise speed ``max_attractive_force / damping_gain`` capped at
-    :data:`CRUISE_FRACTION` of the robot's speed limit (``vel_max``; for an ``omni`` robot
+    :func:`btd_qp.sim.simulation_pfp_config` (docs/simulation.md §4) with robot 0's radius,
+    :data:`IRSIM_PFP_SETTINGS`, and the cruise speed ``max_attractive_force / damping_gain``
+    capped at :data:`CRUISE_FRACTION` of the robot's speed limit (``vel_max``; for an ``omni`` robot
     the smaller component bound, reachable in every direction). The cap raises the damping
     gain and keeps the forces: lowering the attractive saturation instead would weaken the
     pull against the same repulsion and create local minima in narrow passages.
@@ -268,7 +278,10 @@ def planner_config(robot: Any, **overrides: Any) -> PFPConfig:
     cruise = min(
         base.max_attractive_force / base.damping_gain, CRUISE_FRACTION * speed_limit(robot)
     )
-    settings: dict[str, Any] = {"damping_gain": base.max_attractive_force / cruise}
+    settings: dict[str, Any] = {
+        **IRSIM_PFP_SETTINGS,
+        "damping_gain": base.max_attractive_force / cruise,
+    }
     settings.update(overrides)
     return simulation_pfp_config(float(robot.radius), **settings)
 
@@ -290,6 +303,31 @@ def _scale_into(command: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArr
 def _world_to_body(theta: float, v: FloatArray) -> FloatArray:
     c, s = math.cos(theta), math.sin(theta)
     return np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1]])
+
+
+def _track(
+    tracker: UnicycleTracker,
+    position: FloatArray,
+    theta: float,
+    trajectory: Any,
+    t: float,
+    dt: float,
+) -> tuple[float, float]:
+    """The ``(v, ω)`` a differential-drive robot holds over ``[t, t + dt]`` to follow the plan.
+
+    :class:`btd_qp.sim.robot.UnicycleTracker` (flatness feed-forward plus Kanayama-type
+    feedback) on the plan's displacement, as :class:`btd_qp.sim.robot.UnicycleDrive` does,
+    but sampled once per IR-SIM step, the only rate at which IR-SIM takes a command: the
+    reference is read at the middle of the hold (the held command then moves the robot as
+    the plan does to second order in ``dt``, where the plan's velocity at ``t`` — the
+    robot's own estimated velocity — would keep a robot at rest at rest) and shifted to
+    the robot's estimated position (the plan starts there), so the feedback acts on the
+    heading.
+    """
+    t_mid = min(t + 0.5 * dt, float(trajectory.tf))
+    state = reference_states(trajectory, [t_mid], min_speed=tracker.min_speed)[0]
+    state[:2] = position
+    return tracker.command_from_state(np.array([position[0], position[1], theta]), state)
 
 
 def _jitter(env: Any, robot: Any, radius: float, rng: np.random.Generator) -> None:
@@ -498,7 +536,7 @@ def _run(
         planner = make_planner(planner_name, cfg, **options)
         if kind == "diff":
             vmax = np.asarray(robot.vel_max, dtype=np.float64).ravel()
-            tracker = UnicycleTracker(float(vmax[0]), float(vmax[1]))
+            tracker = UnicycleTracker(float(vmax[0]), float(vmax[1]), TrackerGains())
 
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
     suite = SensorSuite(sensor_cfg, n, rng)
@@ -563,7 +601,7 @@ def _run(
                 world_v = (np.asarray(traj(t_next)) - np.asarray(traj(t))) / dt
                 command = _world_to_body(theta, world_v)
             else:
-                command = np.array(tracker.command([x[0], x[1], theta], traj, t, dt))
+                command = np.array(_track(tracker, x[:2], theta, traj, t, dt))
             action = _scale_into(command, lo, hi).reshape(2, 1)
             if animate and k % frame_every == 0:
                 ts = np.linspace(t, float(traj.tf), 40)

@@ -1,7 +1,10 @@
-# A corridor with oncoming traffic: a differential-drive robot drives the length of a 24 m
-# long, 4 m wide corridor (closed behind the robot, open at the far end) against four non-reactive walkers coming the other way in
-# different lanes (IR-SIM 'dash'), one of them head-on. The walkers ignore the robot: RVO's
-# reciprocity assumption does not hold here.
+# A corridor with oncoming traffic: an omnidirectional robot drives the length of a 24 m long,
+# 4 m wide corridor (closed behind the robot, open at the far end) against four non-reactive
+# walkers coming the other way in lanes on either side of the middle (IR-SIM 'dash'), each
+# within the sum of the radii of the robot's straight route, so every one must be dodged; they
+# leave through the wall behind the robot (IR-SIM lets obstacles pass through obstacles in
+# collision_mode unobstructed_obstacles). The walkers ignore the robot: RVO's reciprocity
+# assumption does not hold here.
 world:
   height: 4
   width: 24
@@ -10,13 +13,13 @@ world:
   collision_mode: unobstructed_obstacles
 
 robot:
-  - kinematics: {name: diff}
+  - kinematics: {name: omni}
     shape: {name: circle, radius: 0.3}
     state: [1.0, 2.0, 0]
     goal: [23.0, 2.0, 0]
     goal_threshold: 0.3
-    vel_max: [1.2, 2.0]
-    vel_min: [-1.2, -2.0]
+    vel_max: [1.2, 1.2]
+    vel_min: [-1.2, -1.2]
     color: royalblue
     plot: {show_trajectory: true, show_goal: true}
 
@@ -26,8 +29,8 @@ obstacle:
     shape: {name: circle, radius: 0.35}
     behavior: {name: dash}
     distribution: {name: manual}
-    state: [[9.0, 2.0, 0], [14.0, 1.1, 0], [19.0, 2.9, 0], [24.0, 1.6, 0]]
-    goal: [[0.6, 2.0, 0], [0.6, 1.1, 0], [0.6, 2.9, 0], [0.6, 1.6, 0]]
+    state: [[9.0, 1.5, 0], [14.0, 2.6, 0], [19.0, 1.3, 0], [24.0, 2.8, 0]]
+    goal: [[-1.0, 1.5, 0], [-1.0, 2.6, 0], [-1.0, 1.3, 0], [-1.0, 2.8, 0]]
     vel_max: [[0.7, 0.7], [0.7, 0.7], [0.6, 0.6], [0.7, 0.7]]
     vel_min: [[-0.7, -0.7], [-0.7, -0.7], [-0.6, -0.6], [-0.7, -0.7]]
     color: darkorange
@@ -38,4 +41,4 @@ obstacle:
 
 custom:
   time_limit: 60
-  description: a corridor with oncoming traffic (differential-drive robot, non-reactive dash walkers)
+  description: a corridor with oncoming traffic (omnidirectional robot, non-reactive dash walkers)
