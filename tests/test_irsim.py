@@ -388,3 +388,29 @@ def test_metrics_record_layout() -> None:
     names = IRSimMetrics.field_names()
     assert set(IRSimMetrics.RECORD_FIELDS) <= set(names)
     assert set(IRSIM_PLANNERS) == {"btd-pfp", "pfp", "khatib", "rvo", "sfm"}
+
+
+@pytest.mark.slow
+def test_a_batch_gives_the_same_records_on_a_process_pool(tmp_path: Path) -> None:
+    from btd_qp.irsim.batch import IRSimBatchConfig, run_batch
+    from btd_qp.sim.executors import ProcessExecutor, SerialExecutor
+
+    config = IRSimBatchConfig(
+        world=str(_tiny(tmp_path, "diff")),
+        planners=("btd-pfp", "rvo"),
+        runs=2,
+        jitter=0.3,
+        time_limit=4.0,
+    )
+    serial = run_batch(config, SerialExecutor())
+    with ProcessExecutor(2) as pool:
+        parallel = run_batch(config, pool)
+    assert [r.deterministic_dict() for r in serial.records] == [
+        r.deterministic_dict() for r in parallel.records
+    ]
+    assert [(r.planner, r.run_index) for r in serial.records] == [
+        ("btd-pfp", 0),
+        ("rvo", 0),
+        ("btd-pfp", 1),
+        ("rvo", 1),
+    ]
