@@ -29,7 +29,6 @@ import contextlib
 import io
 import math
 import sys
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -227,6 +226,8 @@ def _check_entry(path: Path, entry: Any, where: str, *, robot0: bool) -> None:
     if not isinstance(shape, dict):
         raise _fail(path, where, f"shape must be a mapping with a name, got {shape!r}")
     shape_name = str(shape.get("name", "circle")).lower()
+    if shape_name == "circle" and "radius" in shape:
+        _positive(path, f"{where}.shape.radius", shape["radius"], 0.2)
     kin = _name_of(entry, "kinematics")
     if robot0:
         if kin not in ROBOT_KINEMATICS:
@@ -350,10 +351,6 @@ def load_world(world: str | Path) -> IRSimWorld:
     )
 
 
-def _objects(env: Any) -> Iterator[tuple[int, Any]]:
-    yield from enumerate(env.objects)
-
-
 def _check_objects(path: Path, env: Any) -> None:
     """Check the objects IR-SIM built (after ``number``/``distribution`` expansion)."""
     robots = env.robot_list
@@ -362,7 +359,7 @@ def _check_objects(path: Path, env: Any) -> None:
     robot = robots[0]
     if robot.kinematics not in ROBOT_KINEMATICS:
         raise _fail(path, robot.name, f"kinematics {robot.kinematics!r} is not supported")
-    for _, obj in _objects(env):
+    for obj in env.objects:
         if obj is robot:
             continue
         if obj.shape == "circle":
