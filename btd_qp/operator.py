@@ -9,6 +9,7 @@ small matrix product, and many deformations batch into one product.
 
 from __future__ import annotations
 
+import math
 from typing import Unpack
 
 import numpy as np
@@ -25,6 +26,20 @@ __all__ = ["DeformationOperator"]
 
 # A dense solution map above this many entries would need gigabytes: use deform(method="kkt").
 _MAX_MAP_ENTRIES = 50_000_000
+# Batches are processed in chunks of this many deformations (input and output stay in cache).
+_CHUNK = 1024
+# Largest (G_v ⊗ I_d)ᵀ built for a batch; above it the per-coordinate product is used.
+_KRON_BYTES = 256 * 1024
+
+
+def _finite_result(result: NDArray[np.float64]) -> None:
+    """Raise when finite but huge vectors made the displacements overflow."""
+    with np.errstate(all="ignore"):
+        ok = bool(np.isfinite(result).all())
+    if not ok:
+        raise InvalidInputError(
+            "vectors are so large (~1e308) that the displacements overflow float64"
+        )
 
 
 class DeformationOperator:
@@ -58,7 +73,7 @@ class DeformationOperator:
     True
     """
 
-    __slots__ = ("_g_q", "_k_q", "accuracy", "g_s", "g_v", "kkt", "layout")
+    __slots__ = ("_g_aug", "_g_q", "_k_q", "_shape", "accuracy", "g_s", "g_v", "kkt", "layout")
 
     def __init__(
         self,
@@ -90,6 +105,14 @@ class DeformationOperator:
         self.accuracy = float(state["accuracy"])  # type: ignore[arg-type]
         self._g_q = None
         self._k_q = None
+        self._derived()
+
+    def _derived(self) -> None:
+        """``G_v`` with a row of ones (the finiteness check of apply) and the output shape."""
+        g_aug = np.vstack([self.g_v, np.ones((1, self.layout.m))])
+        g_aug.setflags(write=False)
+        self._g_aug: NDArray[np.float64] = g_aug
+        self._shape: tuple[int, int] = (self.layout.k, self.layout.degree + 1)
 
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
@@ -124,6 +147,7 @@ class DeformationOperator:
         self.g_v: NDArray[np.float64] = g_v
         self.g_s: NDArray[np.float64] = g_s
         self.accuracy: float = acc.worst
+        self._derived()
         # G_Q (N × N) is only needed by deform(); built on first use (apply() never pays it)
         self._g_q: NDArray[np.float64] | None = None
         self._k_q: NDArray[np.float64] | None = None
@@ -198,7 +222,7 @@ class DeformationOperator:
         )
 
     # ------------------------------------------------------------------ application
-    def _vectors(self, vectors: ArrayLike, check: bool) -> NDArray[np.float64]:
+    def _vectors(self, vectors: ArrayLike, check: bool, finite: bool = True) -> NDArray[np.float64]:
         m = self.layout.m
         if not check:
             return np.asarray(vectors, dtype=np.float64)
@@ -220,7 +244,7 @@ class DeformationOperator:
             raise InvalidInputError(
                 f"vectors must have shape (..., m, d) with m = {m} and d >= 1, got {v.shape}"
             )
-        if not np.isfinite(v).all():
+        if finite and not np.isfinite(v).all():
             raise InvalidInputError("vectors contain NaN or infinity")
         return v
 
@@ -256,6 +280,7 @@ class DeformationOperator:
         *,
         start_change: ArrayLike | None = None,
         check: bool = True,
+        out: NDArray[np.float64] | None = None,
     ) -> NDArray[np.float64]:
         """Control-point displacements for a field of vectors (eqs. 9–12 solved).
 
@@ -273,26 +298,98 @@ class DeformationOperator:
             ``τ_0``. Default: no change. Leading axes broadcast against the vectors'.
         check : bool, keyword-only
             Validate shape and finiteness (default). Disable only in trusted hot loops.
+        out : ndarray, shape (..., k, n+1, d), optional, keyword-only
+            C-contiguous float64 array to write the result into (no allocation per call;
+            batches are processed in cache-sized chunks).
 
         Returns
         -------
         ndarray, shape (..., k, n+1, d)
+            ``out`` when given.
+
+        Notes
+        -----
+        One deformation is one product with ``G_v`` extended by a row of ones, whose extra
+        output (the column sums of ``v``) is the finiteness check: NaN or infinity anywhere in
+        ``v`` makes it non-finite (an overflowing sum is re-checked exactly). A batch uses
+        ``(G_v ⊗ I_d)ᵀ`` when that matrix is small (below 256 kB; built per call, never stored
+        in pickles), otherwise the per-coordinate map for all coordinates at once.
         """
-        v = self._vectors(vectors, check)
+        v = vectors
+        if (
+            out is None
+            and start_change is None
+            and type(v) is np.ndarray
+            and v.dtype == np.float64
+            and v.ndim == 2
+            and v.shape[0] == self.layout.m
+            and v.shape[1] > 0
+        ):
+            with np.errstate(over="ignore"):  # overflow is reported below, as an error
+                res = self._g_aug @ v  # (N+1, d): ε and the column sums of v
+            if check and not math.isfinite(sum(res[-1].tolist())):
+                self._vectors(v, True)  # raises unless a huge sum merely overflowed
+                _finite_result(res[:-1])
+            return res[:-1].reshape(self._shape[0], self._shape[1], v.shape[1])
+        return self._apply_general(vectors, start_change, check, out)
+
+    def _apply_general(
+        self,
+        vectors: ArrayLike,
+        start_change: ArrayLike | None,
+        check: bool,
+        out: NDArray[np.float64] | None,
+    ) -> NDArray[np.float64]:
+        v = self._vectors(vectors, check, finite=False)  # finiteness: per chunk, below
         lay = self.layout
         m, N = lay.m, lay.n_control
         d = v.shape[-1]
         lead = v.shape[:-2]
-        s = self._start_change(start_change, lead, d, check)
-        # one product of the per-coordinate map with all coordinates at once:
-        # ε[b] = G_v v[b] for every batch entry b (no Kronecker matrix, nothing cached)
-        if not lead:
-            eps = self.g_v @ v
+        shape = (*lead, lay.k, lay.degree + 1, d)
+        if out is not None:
+            if (
+                not isinstance(out, np.ndarray)
+                or out.shape != shape
+                or out.dtype != np.float64
+                or not out.flags.c_contiguous
+                or not out.flags.writeable
+            ):
+                raise InvalidInputError(
+                    f"out must be a writable C-contiguous float64 array of shape {shape}"
+                )
         else:
-            eps = np.matmul(self.g_v, v.reshape(-1, m, d)).reshape((*lead, N, d))
+            out = np.empty(shape)
+        s = self._start_change(start_change, lead, d, check)
+        batch = int(np.prod(lead, dtype=np.int64))
+        flat_v = np.ascontiguousarray(v).reshape(batch, m * d)
+        flat_out = out.reshape(batch, N * d)
+        kron = self._kron(d)
+        for lo in range(0, batch, _CHUNK):
+            hi = min(lo + _CHUNK, batch)
+            suspect = check and not math.isfinite(float(flat_v[lo:hi].sum()))
+            if suspect:
+                self._vectors(flat_v[lo:hi].reshape(hi - lo, m, d), True)  # exact: raises
+            if kron is not None:
+                np.matmul(flat_v[lo:hi], kron, out=flat_out[lo:hi])
+            else:
+                np.matmul(
+                    self.g_v,
+                    flat_v[lo:hi].reshape(hi - lo, m, d),
+                    out=flat_out[lo:hi].reshape(hi - lo, N, d),
+                )
+            if suspect:
+                _finite_result(flat_out[lo:hi])
         if s is not None:
-            eps = eps + np.matmul(self.g_s, s)
-        return eps.reshape((*lead, lay.k, lay.degree + 1, d))
+            eps = out.reshape((*lead, N, d))
+            eps += np.matmul(self.g_s, s)
+        return out
+
+    def _kron(self, d: int) -> NDArray[np.float64] | None:
+        """``(G_v ⊗ I_d)ᵀ`` (m·d × N·d) if below 256 kB, else None; built per call."""
+        lay = self.layout
+        if lay.m * lay.n_control * d * d * 8 > _KRON_BYTES:
+            return None
+        return np.kron(self.g_v, np.eye(d)).T.copy()
 
     def deform(
         self,

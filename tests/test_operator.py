@@ -91,3 +91,55 @@ def test_huge_dense_map_is_refused() -> None:
     bp = np.arange(k + 1, dtype=float)
     with pytest.raises(ConfigurationError, match="method='kkt'"):
         DeformationOperator(bp, np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)])
+
+
+@pytest.mark.parametrize("kron", [True, False])
+def test_every_apply_path_equals_the_plain_product(rng, monkeypatch, kron) -> None:
+    """Single fast path, chunked Kronecker batches, the per-coordinate batch path and out=
+    all equal ``G_v @ v`` (to 1e-12 relative)."""
+    import btd_qp.operator as operator_module
+
+    if not kron:
+        monkeypatch.setattr(operator_module, "_KRON_BYTES", 0)
+    traj = random_curve(rng, 6, 3)
+    times = np.linspace(traj.t0, traj.tf, 5)[1:-1]
+    op = DeformationOperator(traj.breakpoints, times, 3, hold_start=1)
+    batch = rng.normal(size=(2, 1300, 3, 3))  # crosses a chunk boundary
+    change = rng.normal(size=(2, 1, 2, 3))
+    plain = np.einsum("nm,abmd->abnd", op.g_v, batch) + np.einsum("nr,abrd->abnd", op.g_s, change)
+    plain = plain.reshape(2, 1300, 6, 4, 3)
+    scale = np.abs(plain).max()
+    got = op.apply(batch, start_change=change)
+    np.testing.assert_allclose(got, plain, rtol=0, atol=1e-12 * scale)
+    out = np.full_like(plain, np.nan)
+    assert op.apply(batch, start_change=change, out=out) is out
+    np.testing.assert_allclose(out, plain, rtol=0, atol=1e-12 * scale)
+    single = op.apply(batch[1, 7])
+    np.testing.assert_allclose(
+        single, (op.g_v @ batch[1, 7]).reshape(6, 4, 3), rtol=0, atol=1e-12 * np.abs(single).max()
+    )
+    with pytest.raises(InvalidInputError, match="out must be"):
+        op.apply(batch, out=np.empty((2, 1300, 6, 4, 2)))
+
+
+def test_non_finite_vectors_are_found_on_every_path(rng) -> None:
+    traj = random_curve(rng, 4, 3)
+    op = DeformationOperator(traj.breakpoints, [1.0, 2.0], 3)
+    for bad in (np.nan, np.inf, -np.inf):
+        v = rng.normal(size=(3000, 2, 2))
+        v[2500, 1, 0] = bad
+        with pytest.raises(InvalidInputError, match="NaN or infinity"):
+            op.apply(v)
+        with pytest.raises(InvalidInputError, match="NaN or infinity"):
+            op.apply(v[2500])
+    # finite but huge: the column sums overflow, the displacements need not
+    gain = float(np.abs(op.g_v).sum(axis=1).max())
+    assert gain > 1.1
+    fine = np.full((2, 2), 1e308 / gain / 2)
+    np.testing.assert_allclose(op.apply(fine), op.apply(fine / 1e300) * 1e300, rtol=1e-12)
+    np.testing.assert_allclose(op.apply(np.stack([fine] * 3))[2], op.apply(fine), rtol=1e-12)
+    huge = np.full((2, 2), 1.7e308)  # ... and here they do: an error, not inf
+    with pytest.raises(InvalidInputError, match="overflow"):
+        op.apply(huge)
+    with pytest.raises(InvalidInputError, match="overflow"):
+        op.apply(np.stack([huge] * 3))
