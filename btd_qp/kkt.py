@@ -100,6 +100,9 @@ class KKTSystem:
     Parameters
     ----------
     layout : DeformationLayout
+    shortcut : bool, keyword-only
+        Use the square-layout shortcut when ``A`` is square (default); ``False`` factorises
+        the whole ``D`` (the straightforward path, for checks).
 
     Notes
     -----
@@ -108,35 +111,38 @@ class KKTSystem:
     has the same ``ε``, and the paper's multipliers are ``λ = R μ / c``.
     """
 
-    def __init__(self, layout: DeformationLayout) -> None:
+    def __init__(self, layout: DeformationLayout, *, shortcut: bool = True) -> None:
         self.layout = layout
         c = layout.cost_scale
         r = layout.row_scale
         self._c = c
         self._r = r
         self.size = layout.n_control + layout.n_rows
-        # entries of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]] as coordinate triplets
-        m_coo = layout.cost_matrix.tocoo()
-        a_coo = layout.A.tocoo()
-        a_val = r[a_coo.row] * a_coo.data
         N = layout.n_control
-        self._rows = np.concatenate([m_coo.row, N + a_coo.row, a_coo.col])
-        self._cols = np.concatenate([m_coo.col, a_coo.col, N + a_coo.row])
-        self._vals = np.concatenate([2.0 * c * m_coo.data, a_val, a_val])
+        # the blocks of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]], kept sparse
+        self._m2: sp.csr_matrix = sp.csr_matrix((2.0 * c) * layout.cost_matrix)
+        self._ra: sp.csr_matrix = sp.csr_matrix(sp.diags(r) @ layout.A)
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
+        self._square: _Banded | None = None
         try:
             if self.size <= _DENSE_LIMIT:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
                 # D⁻¹ offline: a solve is then one GEMV/GEMM, which stays fast even when the
                 # BLAS thread pool is contended (LAPACK getrs is not, for tiny systems).
+                rows, cols, vals = self._triplets()
                 dense = np.zeros((self.size, self.size))
-                dense[self._rows, self._cols] = self._vals
+                dense[rows, cols] = vals
                 lu = sla.lu_factor(dense, check_finite=False)
                 piv = np.abs(np.diag(lu[0]))
                 if piv.min() <= 1e-13 * piv.max():
                     raise np.linalg.LinAlgError("singular")
                 self._dense_inv = sla.lu_solve(lu, np.eye(self.size), check_finite=False)
+            elif shortcut and layout.n_rows == N:
+                # A is square (fact 1): the constraints alone fix ε = (RA)⁻¹ R·rhs, and the
+                # multipliers follow from (RA)ᵀ μ = c q − 2cM ε. One banded LU of A, half the
+                # size of D's (detected, not assumed).
+                self._square = self._make_square_banded()
             else:
                 self._banded = self._make_banded()
         except (np.linalg.LinAlgError, ValueError) as exc:
@@ -146,18 +152,61 @@ class KKTSystem:
                 "targets per segment.",
             ) from exc
 
+    @property
+    def method(self) -> str:
+        """``"dense inverse"``, ``"banded LU of A"`` (square layouts) or ``"banded LU of D"``."""
+        if self._dense_inv is not None:
+            return "dense inverse"
+        return "banded LU of A" if self._square is not None else "banded LU of D"
+
+    def _triplets(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+        """Entries of the scaled ``D`` as coordinate triplets (no duplicates)."""
+        N = self.layout.n_control
+        m_coo = self._m2.tocoo()
+        a_coo = self._ra.tocoo()
+        rows = np.concatenate([m_coo.row, N + a_coo.row, a_coo.col])
+        cols = np.concatenate([m_coo.col, a_coo.col, N + a_coo.row])
+        vals = np.concatenate([m_coo.data, a_coo.data, a_coo.data])
+        return rows, cols, vals
+
+    def _make_square_banded(self) -> _Banded:
+        """Banded LU of ``RA`` with its rows in segment order (columns stay in order)."""
+        ra = self._ra
+        n1 = self.layout.degree + 1
+        first = np.minimum.reduceat(ra.indices, ra.indptr[:-1]) // n1
+        last = np.maximum.reduceat(ra.indices, ra.indptr[:-1]) // n1
+        key = first * 2 + (first != last)  # local rows of segment l, then its joint rows
+        perm = np.argsort(key, kind="stable")
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(perm.size)
+        coo = ra.tocoo()
+        i, j = inv[coo.row], coo.col
+        lower = int(max((i - j).max(), 0))
+        upper = int(max((j - i).max(), 0))
+        width = 2 * lower + upper + 1
+        ab_t = np.zeros((ra.shape[0], width))
+        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = coo.data
+        lu, piv, info = sla.lapack.dgbtrf(ab_t.T, lower, upper, overwrite_ab=True)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"zero pivot at position {info}")
+        diag = np.abs(lu[lower + upper])
+        if diag.min() <= 1e-13 * diag.max():
+            raise np.linalg.LinAlgError("numerically zero pivot")
+        return _Banded(perm, inv, lower, upper, lu, piv)
+
     def _make_banded(self) -> _Banded:
         perm = _segment_order(self.layout)
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
-        i, j = inv[self._rows], inv[self._cols]
+        rows, cols, vals = self._triplets()
+        i, j = inv[rows], inv[cols]
         lower = int(max((i - j).max(), 0))
         upper = int(max((j - i).max(), 0))
         # gbtrf storage, Fortran order: `lower` extra rows on top for the fill-in of partial
         # pivoting. Filled through its C-ordered transpose, one contiguous row per column.
         width = 2 * lower + upper + 1
         ab_t = np.zeros((self.size, width))
-        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = self._vals  # no duplicates
+        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = vals  # no duplicates
         ab = ab_t.T
         lu, piv, info = sla.lapack.dgbtrf(ab, lower, upper, overwrite_ab=True)
         if info != 0:
@@ -188,6 +237,21 @@ class KKTSystem:
         """Solve the scaled system for an already scaled right-hand side (N + rows, p)."""
         if self._dense_inv is not None:
             return self._dense_inv @ rhs
+        if self._square is not None:
+            sq = self._square
+            N = self.layout.n_control
+            eps, info = sla.lapack.dgbtrs(sq.lu, sq.lower, sq.upper, rhs[N:][sq.perm], sq.piv)
+            if info != 0:  # pragma: no cover - LAPACK argument error
+                raise RuntimeError(f"dgbtrs failed with info={info}")
+            y, info = sla.lapack.dgbtrs(
+                sq.lu, sq.lower, sq.upper, rhs[:N] - self._m2 @ eps, sq.piv, trans=1
+            )
+            if info != 0:  # pragma: no cover
+                raise RuntimeError(f"dgbtrs failed with info={info}")
+            out = np.empty_like(rhs)
+            out[:N] = eps
+            out[N:][sq.perm] = y
+            return out
         b = self._banded
         assert b is not None
         x, info = sla.lapack.dgbtrs(b.lu, b.lower, b.upper, rhs[b.perm], b.piv)
@@ -196,9 +260,16 @@ class KKTSystem:
         return x[b.inv]
 
     @cached_property
+    def _transposes(self) -> tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
+        """``(RA)ᵀ``, ``|2cM|``, ``|RA|ᵀ`` for the residuals of :meth:`accuracy`."""
+        ra_t = sp.csr_matrix(self._ra.T)
+        return ra_t, abs(self._m2), abs(ra_t)
+
+    @cached_property
     def matrix(self) -> sp.csr_matrix:
         """The scaled ``D = [[2cM, (RA)ᵀ], [RA, 0]]`` (sparse), for residuals."""
-        return sp.csr_matrix((self._vals, (self._rows, self._cols)), shape=(self.size,) * 2)
+        rows, cols, vals = self._triplets()
+        return sp.csr_matrix((vals, (rows, cols)), shape=(self.size,) * 2)
 
     def scaled_rhs(self, top: NDArray[np.float64], bottom: NDArray[np.float64]) -> NDArray:
         """``[c·top; R·bottom]``, shape (N + rows, p)."""
@@ -229,11 +300,17 @@ class KKTSystem:
         -------
         Accuracy
         """
-        D = self.matrix
         N = self.layout.n_control
         tiny = np.finfo(float).tiny
-        res = np.abs(D @ x - rhs)
-        size = np.abs(D) @ np.abs(x) + np.abs(rhs)
+        eps, mu = x[:N], x[N:]
+        ra_t, abs_m2, abs_ra_t = self._transposes
+        res = np.empty_like(x)
+        res[:N] = np.abs(self._m2 @ eps + ra_t @ mu - rhs[:N])
+        res[N:] = np.abs(self._ra @ eps - rhs[N:])
+        # sizes of the stationarity rows' terms (the constraint rows are measured against
+        # the data, below); the bottom block is unused
+        size = np.zeros_like(x)
+        size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
         if columns == "sum":
             # A solution map: column j answers a unit input.
             # The worst case over inputs with max |input| = 1 is the row sum of the
@@ -288,16 +365,19 @@ class KKTSystem:
             acc = Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
         return x, acc
 
-    def data_scale(self, problem: DeformationProblem) -> float:
-        """The problem's scale [m]: the largest of the scaled right-hand side, the field of
-        vectors (soft targets included) and the terms ``|RC||Q|`` that make up ``H``."""
+    def data_scale(
+        self, problem: DeformationProblem, rhs: NDArray[np.float64] | None = None
+    ) -> float:
+        """The problem's scale [m]: the largest of the scaled right-hand side (``rhs``, the
+        problem's :meth:`~DeformationProblem.equality_rhs` unless given), the field of vectors
+        (soft targets included) and, where the joint rows form ``H = −C Q``, the reference's
+        control points."""
         lay = self.layout
-        scale = float(np.abs(self._r[:, None] * problem.equality_rhs()).max(initial=0.0))
+        bottom = problem.equality_rhs() if rhs is None else rhs
+        scale = float(np.abs(self._r[:, None] * bottom).max(initial=0.0))
         scale = max(scale, float(np.abs(problem.vectors).max(initial=0.0)))
         if lay.structural.any():
-            rc = abs(lay.A[lay.structural]).multiply(self._r[lay.structural][:, None])
-            terms = rc @ np.abs(problem.control_points)
-            scale = max(scale, float(np.abs(terms).max(initial=0.0)))
+            scale = max(scale, float(np.abs(problem.trajectory.control_points).max()))
         return scale
 
     def solve(self, problem: DeformationProblem, *, check: bool = True) -> tuple[NDArray, NDArray]:
@@ -325,7 +405,7 @@ class KKTSystem:
         lay = self.layout
         top, bottom = problem.cost_linear(), problem.equality_rhs()
         if check:
-            x, acc = self.solve_checked(top, bottom, data_scale=self.data_scale(problem))
+            x, acc = self.solve_checked(top, bottom, data_scale=self.data_scale(problem, bottom))
             if acc.worst > ACCURACY_TOL:
                 names = [lay.row_label(int(i)) for i in acc.rows[:4]]
                 close = lay.closest_targets()

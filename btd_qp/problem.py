@@ -52,11 +52,13 @@ _DERIVATIVE_NAMES = {0: "position", 1: "velocity", 2: "acceleration", 3: "jerk"}
 def block_diagonal(blocks: NDArray[np.float64]) -> sp.csr_matrix:
     """Sparse block-diagonal matrix from a stack of equal blocks, shape (k, a, b) -> (ka, kb)."""
     k, a, b = blocks.shape
-    base_r = np.arange(k)[:, None, None] * a + np.arange(a)[None, :, None]
+    # CSR directly: row i of block l holds columns l·b … l·b+b−1 (no COO conversion)
     base_c = np.arange(k)[:, None, None] * b + np.arange(b)[None, None, :]
-    rows = np.broadcast_to(base_r, blocks.shape).ravel()
-    cols = np.broadcast_to(base_c, blocks.shape).ravel()
-    return sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(k * a, k * b))
+    indices = np.broadcast_to(base_c, blocks.shape).ravel()
+    indptr = np.arange(k * a + 1) * b
+    return sp.csr_matrix(
+        (np.ascontiguousarray(blocks).ravel(), indices, indptr), shape=(k * a, k * b)
+    )
 
 
 def gram_matrix(degree: int, durations: NDArray[np.float64]) -> sp.csr_matrix:
@@ -621,8 +623,17 @@ class DeformationLayout:
     @cached_property
     def row_scale(self) -> NDArray[np.float64]:
         """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``)."""
-        a = abs(self.A).max(axis=1).toarray().ravel()
+        A = self.A
+        a = np.zeros(A.shape[0])
+        filled = np.flatnonzero(np.diff(A.indptr))
+        if filled.size:
+            a[filled] = np.maximum.reduceat(np.abs(A.data), A.indptr[filled])
         return 1.0 / np.where(a > 0, a, 1.0)
+
+    @cached_property
+    def structural_rows(self) -> sp.csr_matrix:
+        """The joint rows ``C`` of ``A`` (``H = −C Q``), shape (2(k−1), N)."""
+        return sp.csr_matrix(self.A[self.structural])
 
 
 def _rebuild_layout(
@@ -732,7 +743,7 @@ class DeformationProblem:
             rhs[tb.start : tb.stop] = self.vectors[lay.hard_index]
         if lay.structural.any():
             # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0.
-            rhs[lay.structural] = -(lay.A[lay.structural] @ self.control_points)
+            rhs[lay.structural] = -(lay.structural_rows @ self.control_points)
         sb = lay.block("start state")
         if sb is not None:
             rhs[sb.start : sb.stop] = self.start_change

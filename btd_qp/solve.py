@@ -357,11 +357,12 @@ def _plain_kkt(problem: DeformationProblem, t0: float) -> DeformationResult:
     t2 = time.perf_counter()
     residuals = problem.residuals(eps)  # KKTSystem.solve checked them, relative to the scale
     factorisation = "dense LU" if system._dense_inv is not None else "banded LU"
+    cost = problem.cost(eps)
     return DeformationResult(
         trajectory=problem.deformed(eps),
         displacements=eps,
-        cost=problem.cost(eps),
-        objective=problem.cost(eps),
+        cost=cost,
+        objective=cost,
         multipliers=lam,
         residuals=residuals,
         plugin_violations={},

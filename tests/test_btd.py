@@ -237,3 +237,39 @@ def test_gram_matrix_used_by_the_cost(rng: np.random.Generator) -> None:
         np.trace(eps[s].T @ bernstein_gram(4, h) @ eps[s]) for s, h in enumerate(traj.durations)
     )
     assert prob.cost(eps) == pytest.approx(manual, rel=1e-12)
+
+
+@pytest.mark.parametrize("options", [{}, {"smoothness": {1: 0.5}}, {"soft_weight": 3.0}])
+def test_square_layout_shortcut_equals_the_full_kkt_solve(options) -> None:
+    """A square A (fact 1) is detected and solved as A ε = rhs, (RA)ᵀμ = cq − 2cMε; the
+    answer, multipliers included, equals the banded LU of the whole D to 1e-12 relative."""
+    from btd_qp.kkt import KKTSystem
+
+    k = 300
+    rng = np.random.default_rng(6)
+    traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 0.0], 0.0, float(k), k=k)
+    times = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
+    prob = DeformationProblem(traj, times, traj(times) + rng.normal(size=(k, 2)), **options)
+    fast = KKTSystem(prob.layout)
+    square = "soft_weight" not in options  # soft targets leave A with fewer rows than ε
+    assert fast.method == ("banded LU of A" if square else "banded LU of D")
+    eps, lam = fast.solve(prob)
+    full = KKTSystem(prob.layout, shortcut=False)
+    assert full.method == "banded LU of D"
+    eps_full, lam_full = full.solve(prob)
+    np.testing.assert_allclose(eps, eps_full, rtol=0, atol=1e-12 * np.abs(eps_full).max())
+    np.testing.assert_allclose(lam, lam_full, rtol=0, atol=1e-12 * np.abs(lam_full).max())
+
+
+def test_direct_sparse_assembly_equals_the_straightforward_one(rng) -> None:
+    """The CSR block-diagonal Gram and the row scales built without conversions."""
+    from btd_qp.problem import block_diagonal
+
+    blocks = rng.normal(size=(7, 4, 4))
+    np.testing.assert_array_equal(block_diagonal(blocks).toarray(), sla.block_diag(*blocks))
+    traj = random_curve(rng, 6, 3)
+    prob = DeformationProblem(traj, [0.5, 2.0, 3.0], traj([0.5, 2.0, 3.0]), hold_start=2)
+    a = prob.layout.A.toarray()
+    np.testing.assert_array_equal(prob.layout.row_scale, 1.0 / np.abs(a).max(axis=1))
+    struct = prob.layout.structural_rows.toarray()
+    np.testing.assert_array_equal(struct, a[prob.layout.structural])
