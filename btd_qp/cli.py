@@ -12,6 +12,9 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from ._argtypes import EXIT_INTERRUPTED, CommandParser, command_error
+from .exceptions import BTDError
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("btd_qp.demo", "deform the paper's Fig. 2/3 examples, cross-check solvers, simulate"),
@@ -23,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser with every sub-command registered."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="btd-qp",
         description="Bézier Trajectory Deformation as convex optimisation (Hilario et al., 2011).",
     )
@@ -50,7 +53,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "_missing", None):
         print(args._missing, file=sys.stderr)
         return 2
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"btd-qp {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (BTDError, OSError) as exc:  # a bad input or a full disk: one line, no traceback
+        return command_error(args.command, f"{type(exc).__name__}: {exc}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from btd_qp.cli import main
 
 
@@ -76,9 +78,12 @@ def test_montecarlo_json_and_files(tmp_path, capsys):
     assert "btd-qp montecarlo --runs 2" in summary
 
 
-def test_montecarlo_zero_runs_is_a_configuration_error(tmp_path, capsys):
-    assert main(["montecarlo", "--runs", "0", "--out", str(tmp_path)]) == 2
-    assert "runs must be >= 1" in capsys.readouterr().err
+def test_montecarlo_zero_runs_is_refused_on_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["montecarlo", "--runs", "0", "--out", str(tmp_path)])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--runs: expected an integer >= 1, got 0" in err
 
 
 def test_montecarlo_progress_bar_goes_to_stderr(tmp_path, capsys):

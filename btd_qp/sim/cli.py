@@ -21,13 +21,32 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .._argtypes import (
+    EXIT_INTERRUPTED,
+    command_error,
+    dask_address,
+    float_range,
+    non_negative_int,
+    positive_int,
+    writable_dir,
+)
 from ..exceptions import BTDError
 from .executors import EXECUTOR_KINDS, SerialExecutor, make_executor
 from .loop import PLANNER_NAMES, SimulationConfig, make_planner, simulate, simulation_pfp_config
 from .metrics import json_safe
 from .world import Scenario, default_scenario, random_scenario
 
-__all__ = ["SimulateTask", "add_arguments", "add_execution_arguments", "run", "run_one"]
+__all__ = [
+    "TIME_LIMIT",
+    "SimulateTask",
+    "add_arguments",
+    "add_execution_arguments",
+    "run",
+    "run_one",
+]
+
+#: ``--time-limit``: simulated seconds, positive, at most one simulated day.
+TIME_LIMIT = float_range(0.0, 86400.0, lo_open=True, unit=" s")
 
 
 def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,7 +54,7 @@ def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("execution")
     group.add_argument(
         "--workers",
-        type=int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="processes of the local pool (default: number of CPUs)",
@@ -48,6 +67,7 @@ def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--scheduler",
+        type=dask_address,
         default=None,
         metavar="ADDRESS",
         help="Dask scheduler address, e.g. tcp://10.0.0.5:8786 (implies --executor dask)",
@@ -84,7 +104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: btd-pfp)",
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the sensor noise (and of a random scenario)"
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="seed of the sensor noise (and of a random scenario), >= 0",
     )
     parser.add_argument(
         "--scenario",
@@ -93,12 +116,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the Fig. 4-like default scenario or a random one drawn from --seed",
     )
     parser.add_argument(
-        "--time-limit", type=float, default=60.0, metavar="S", help="simulated seconds at most"
+        "--time-limit",
+        type=TIME_LIMIT,
+        default=60.0,
+        metavar="S",
+        help="simulated seconds at most (default 60)",
     )
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path("btd-qp-output"),
+        type=writable_dir,
+        default="btd-qp-output",
         help="directory for the animation and the snapshot sheet (default: ./btd-qp-output)",
     )
     parser.add_argument(
@@ -187,12 +214,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         planners = _planner_list(args.planner, ("btd-pfp",))
     except argparse.ArgumentTypeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return command_error("simulate", exc)
     fmt = args.format
     if fmt == "mp4" and not ffmpeg_available():
-        print("error: --format mp4 needs ffmpeg on the PATH; use gif", file=sys.stderr)
-        return 2
+        return command_error("simulate", "--format mp4 needs ffmpeg on the PATH; use gif")
     animation = None if args.no_animation else ("gif" if fmt == "auto" else fmt)
     try:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
@@ -207,8 +232,10 @@ def run(args: argparse.Namespace) -> int:
         with executor:
             results = executor.map(run_one, tasks)
     except BTDError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return command_error("simulate", exc)
+    except KeyboardInterrupt:
+        print("btd-qp simulate: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

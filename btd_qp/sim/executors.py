@@ -11,15 +11,19 @@ the package works without it.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import signal
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, TypeVar
 
-from ..exceptions import ConfigurationError
+from ..exceptions import BTDError, ConfigurationError
 
 __all__ = [
     "EXECUTOR_KINDS",
@@ -27,6 +31,8 @@ __all__ = [
     "Executor",
     "ProcessExecutor",
     "SerialExecutor",
+    "TaskFailure",
+    "WorkerLostError",
     "make_executor",
 ]
 
@@ -37,6 +43,37 @@ R = TypeVar("R")
 EXECUTOR_KINDS = ("process", "dask", "serial")
 
 
+class WorkerLostError(BTDError, RuntimeError):
+    """The process running a task died (killed, out of memory, a crash in C code)."""
+
+
+@dataclass(frozen=True)
+class TaskFailure:
+    """A task that gave no result, as yielded by :meth:`Executor.imap_unordered`.
+
+    Attributes
+    ----------
+    reason : str
+        One line: the exception (``"ValueError: ..."``) or how the worker died.
+    lost_worker : bool
+        The worker process died (on the retry too, when there was one).
+    error : BaseException or None
+        The task's own exception, when it raised one.
+    """
+
+    reason: str
+    lost_worker: bool = False
+    error: BaseException | None = None
+
+    def exception(self) -> BaseException:
+        """The exception :meth:`Executor.map` raises for this failure."""
+        return self.error if self.error is not None else WorkerLostError(self.reason)
+
+
+def _failure(exc: BaseException) -> TaskFailure:
+    return TaskFailure(f"{type(exc).__name__}: {exc}", False, exc)
+
+
 class Executor(ABC):
     """Runs a function over items and returns the results in item order.
 
@@ -45,6 +82,8 @@ class Executor(ABC):
 
     #: Short name (``"serial"``, ``"process"``, ``"dask"``).
     kind: str = ""
+    #: Tasks run a second time because their worker process died (so far).
+    retried: int = 0
 
     @property
     @abstractmethod
@@ -52,6 +91,29 @@ class Executor(ABC):
         """Number of tasks that can run at once."""
 
     @abstractmethod
+    def imap_unordered(
+        self, fn: Callable[[T], R], items: Iterable[T]
+    ) -> Iterator[tuple[int, R | TaskFailure]]:
+        """Yield ``(position, fn(item))`` as tasks finish (completion order).
+
+        ``items`` is consumed lazily: only a few tasks per worker are submitted ahead, so
+        a huge (or endless) iterable costs no memory before it runs. A task that raises
+        yields a :class:`TaskFailure` instead of its result, and the others go on. A task
+        whose worker process died is run once more on a fresh worker; if that dies too it
+        yields a :class:`TaskFailure` with ``lost_worker=True``.
+
+        On ``KeyboardInterrupt`` (or when the caller closes the generator) the tasks not
+        yet finished are cancelled and the workers running them are stopped before the
+        exception propagates.
+
+        Parameters
+        ----------
+        fn : callable
+            A picklable (module-level) function of one argument.
+        items : iterable
+            Its arguments (picklable).
+        """
+
     def map(
         self,
         fn: Callable[[T], R],
@@ -68,7 +130,24 @@ class Executor(ABC):
             Its arguments (picklable).
         progress : callable, optional
             Called with no argument each time one item finishes.
+
+        Raises
+        ------
+        Exception
+            The first exception a task raised (the other tasks are cancelled).
+        WorkerLostError
+            A task's worker process died twice.
         """
+        items = list(items)
+        out: list[Any] = [None] * len(items)
+        with contextlib.closing(self.imap_unordered(fn, items)) as results:
+            for i, value in results:
+                if isinstance(value, TaskFailure):
+                    raise value.exception()
+                out[i] = value
+                if progress is not None:
+                    progress()
+        return out
 
     def close(self) -> None:  # noqa: B027 - optional hook, a no-op unless overridden
         """Release the executor's resources (idempotent)."""
@@ -98,30 +177,52 @@ class SerialExecutor(Executor):
     def workers(self) -> int:
         return 1
 
-    def map(
-        self,
-        fn: Callable[[T], R],
-        items: Sequence[T],
-        progress: Callable[[], None] | None = None,
-    ) -> list[R]:
-        out: list[R] = []
-        for item in items:
-            out.append(fn(item))
-            if progress is not None:
-                progress()
-        return out
+    def imap_unordered(
+        self, fn: Callable[[T], R], items: Iterable[T]
+    ) -> Iterator[tuple[int, R | TaskFailure]]:
+        for i, item in enumerate(items):
+            try:
+                value: R | TaskFailure = fn(item)
+            except Exception as exc:
+                value = _failure(exc)
+            yield i, value
 
 
-def _collect(futures: Sequence[Future[Any]], progress: Callable[[], None] | None) -> list[Any]:
-    for fut in as_completed(futures):
-        fut.result()  # re-raise a worker's exception as soon as it is known
-        if progress is not None:
-            progress()
-    return [f.result() for f in futures]
+def _ignore_sigint() -> None:
+    """Pool worker initialiser: Ctrl-C reaches the whole process group; only the parent
+    handles it (and stops the workers), so no worker prints a traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _describe_death(pool: ProcessPoolExecutor) -> str:
+    codes = []
+    for proc in list(getattr(pool, "_processes", {}).values()):
+        code = proc.exitcode
+        if code is not None and code != 0:
+            codes.append(f"signal {-code}" if code < 0 else f"exit code {code}")
+    how = f" ({', '.join(sorted(set(codes)))})" if codes else ""
+    return f"the worker process died{how}"
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel what is queued, kill the worker processes and reap them (no orphans)."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.kill()
+    with contextlib.suppress(Exception):
+        pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.join(timeout=5.0)
 
 
 class ProcessExecutor(Executor):
     """A local pool of worker processes (:class:`concurrent.futures.ProcessPoolExecutor`).
+
+    Workers ignore Ctrl-C (SIGINT): the calling process handles it and stops them. A pool
+    whose worker died is replaced by a fresh one; the tasks it lost are run again, one at a
+    time, on a separate one-worker pool, so a task that kills its worker fails alone.
 
     Parameters
     ----------
@@ -134,10 +235,12 @@ class ProcessExecutor(Executor):
     """
 
     kind = "process"
+    #: Tasks submitted ahead per worker (bounds memory for huge batches).
+    AHEAD = 2
 
     def __init__(self, workers: int | None = None, start_method: str = "spawn") -> None:
         n = (os.cpu_count() or 1) if workers is None else workers
-        if not isinstance(n, int) or n < 1:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ConfigurationError(f"workers must be a positive integer, got {workers!r}")
         if start_method not in multiprocessing.get_all_start_methods():
             raise ConfigurationError(
@@ -155,21 +258,91 @@ class ProcessExecutor(Executor):
     def describe(self) -> str:
         return f"local process pool ({self._workers} worker{'s' if self._workers != 1 else ''})"
 
-    def map(
-        self,
-        fn: Callable[[T], R],
-        items: Sequence[T],
-        progress: Callable[[], None] | None = None,
-    ) -> list[R]:
-        if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self._workers, mp_context=self._context)
-        futures = [self._pool.submit(fn, item) for item in items]
+    def _new_pool(self, workers: int) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            max_workers=workers, mp_context=self._context, initializer=_ignore_sigint
+        )
+
+    def _retry(
+        self, fn: Callable[[T], R], item: T, first: str, retry_pool: list[ProcessPoolExecutor]
+    ) -> R | TaskFailure:
+        """Run a task whose worker died once more, alone on a one-worker pool."""
+        self.retried += 1
+        if not retry_pool:
+            retry_pool.append(self._new_pool(1))
+        pool = retry_pool[0]
+        fut = pool.submit(fn, item)
         try:
-            return _collect(futures, progress)
+            return fut.result()
+        except BrokenProcessPool:
+            why = _describe_death(pool)
+            _stop_pool(pool)
+            retry_pool.clear()
+            return TaskFailure(f"{first}; on the retry, {why}", lost_worker=True)
+        except Exception as exc:
+            return _failure(exc)
+
+    def imap_unordered(
+        self, fn: Callable[[T], R], items: Iterable[T]
+    ) -> Iterator[tuple[int, R | TaskFailure]]:
+        source = enumerate(items)
+        pending: dict[Future[Any], tuple[int, T]] = {}
+        lost: list[tuple[int, T, str]] = []
+        retry_pool: list[ProcessPoolExecutor] = []
+        exhausted = False
+        try:
+            if self._pool is None:
+                self._pool = self._new_pool(self._workers)
+            while True:
+                while not exhausted and len(pending) < self.AHEAD * self._workers:
+                    try:
+                        i, item = next(source)
+                    except StopIteration:
+                        exhausted = True
+                        break
+                    pending[self._pool.submit(fn, item)] = (i, item)
+                if not pending:
+                    break
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                broken = False
+                for fut in done:
+                    i, item = pending.pop(fut)
+                    exc = fut.exception()
+                    if isinstance(exc, BrokenProcessPool):
+                        broken = True
+                        lost.append((i, item, ""))
+                    elif exc is not None:
+                        yield i, _failure(exc)
+                    else:
+                        yield i, fut.result()
+                if broken:
+                    # every task of a broken pool ends: keep the results it delivered
+                    why = _describe_death(self._pool)
+                    wait(pending)
+                    for fut, (i, item) in pending.items():
+                        exc = fut.exception()
+                        if isinstance(exc, BrokenProcessPool):
+                            lost.append((i, item, ""))
+                        elif exc is not None:
+                            yield i, _failure(exc)
+                        else:
+                            yield i, fut.result()
+                    pending.clear()
+                    lost = [(i, item, w or why) for i, item, w in lost]
+                    _stop_pool(self._pool)
+                    self._pool = self._new_pool(self._workers)
+            for i, item, why in lost:
+                yield i, self._retry(fn, item, why, retry_pool)
         except BaseException:
-            for f in futures:
-                f.cancel()
+            for fut in pending:
+                fut.cancel()
+            if self._pool is not None:
+                _stop_pool(self._pool)
+                self._pool = None
             raise
+        finally:
+            for pool in retry_pool:
+                _stop_pool(pool)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -196,10 +369,15 @@ class DaskExecutor(Executor):
     Notes
     -----
     Workers must have btd-qp importable (the same version); every item carries its own seed,
-    so which worker runs it does not change its result.
+    so which worker runs it does not change its result. Dask itself re-runs the tasks of a
+    worker that dies (up to its ``allowed-failures``); a task that keeps killing workers
+    yields a :class:`TaskFailure` with ``lost_worker=True``. On Ctrl-C the unfinished tasks
+    are cancelled on the cluster.
     """
 
     kind = "dask"
+    #: Tasks submitted ahead per worker thread (bounds memory for huge batches).
+    AHEAD = 4
 
     def __init__(self, address: Any, timeout: float = 30.0) -> None:
         try:
@@ -219,7 +397,7 @@ class DaskExecutor(Executor):
                 )
             try:
                 self._client = Client(address, timeout=timeout)
-            except (OSError, TimeoutError) as exc:
+            except Exception as exc:  # OSError, TimeoutError, ValueError of a bad address
                 raise ConfigurationError(
                     f"cannot reach the Dask scheduler at {address!r}: {exc}"
                 ) from exc
@@ -238,25 +416,46 @@ class DaskExecutor(Executor):
     def describe(self) -> str:
         return f"Dask cluster at {self._client.scheduler.address} ({self.workers} threads)"
 
-    def map(
-        self,
-        fn: Callable[[T], R],
-        items: Sequence[T],
-        progress: Callable[[], None] | None = None,
-    ) -> list[R]:
+    def imap_unordered(
+        self, fn: Callable[[T], R], items: Iterable[T]
+    ) -> Iterator[tuple[int, R | TaskFailure]]:
+        from dask.distributed import KilledWorker
         from dask.distributed import as_completed as dask_as_completed
 
-        futures = self._client.map(fn, list(items), pure=False)
+        source = enumerate(items)
+        ahead = self.AHEAD * self.workers
+        position: dict[str, int] = {}
+        running = dask_as_completed()
         try:
-            for fut in dask_as_completed(futures):
+            for i, item in source:
+                fut = self._client.submit(fn, item, pure=False)
+                position[fut.key] = i
+                running.add(fut)
+                if len(position) >= ahead:
+                    break
+            for fut in running:
+                i = position.pop(fut.key)
                 if fut.status == "error":
-                    fut.result()  # raises the task's exception
-                if progress is not None:
-                    progress()
-            return list(self._client.gather(futures))
+                    exc = fut.exception()
+                    lost = isinstance(exc, KilledWorker)
+                    yield (
+                        i,
+                        TaskFailure(f"{type(exc).__name__}: {exc}", lost, None if lost else exc),
+                    )
+                else:
+                    yield i, fut.result()
+                fut.release()
+                for j, item in source:  # top up by one
+                    nxt = self._client.submit(fn, item, pure=False)
+                    position[nxt.key] = j
+                    running.add(nxt)
+                    break
         finally:
-            for f in futures:
-                f.release()
+            left = list(running.futures) if hasattr(running, "futures") else []
+            if left:
+                with contextlib.suppress(Exception):
+                    self._client.cancel(left)
+            running.clear()
 
     def close(self) -> None:
         if self._owns and self._client is not None:

@@ -13,14 +13,26 @@ The summary gives, per planner, rates with 95 % Wilson score intervals and means
 Student-t intervals; the maximum curvature, a heavy-tailed quantity, is summarised by its
 median with a percentile-bootstrap interval. Paired differences between BTD-PFP and each
 other planner use the runs both completed.
+
+Nothing finished is lost: with ``out``, :func:`run_montecarlo` appends every finished
+simulation to ``montecarlo_runs.csv`` as it arrives (flushed), records a simulation whose
+worker process died twice, or that raised, in ``montecarlo_failed.csv`` and goes on, and
+on Ctrl-C raises :class:`MonteCarloInterrupted` carrying the partial result. ``resume=True``
+continues a batch from its CSV; since every task is a pure function of its run index, the
+resumed batch's results are those of an uninterrupted one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import dataclasses
+import hashlib
+import json
 import math
+import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,21 +41,33 @@ import numpy as np
 
 from ..exceptions import ConfigurationError
 from ..pfp import PFPConfig
-from .executors import Executor, SerialExecutor
+from .executors import Executor, SerialExecutor, TaskFailure
 from .loop import PLANNER_NAMES, SimulationConfig, make_planner, simulate, simulation_pfp_config
 from .metrics import RunMetrics, bootstrap_interval, t_interval, wilson_interval
 from .world import ScenarioConfig, random_scenario
 
 __all__ = [
+    "BATCH_JSON",
+    "FAILED_CSV",
+    "RUNS_CSV",
+    "FailedRun",
     "MonteCarloConfig",
+    "MonteCarloInterrupted",
     "MonteCarloResult",
     "PlannerSummary",
     "RunTask",
+    "iter_tasks",
     "make_tasks",
+    "read_records",
     "run_montecarlo",
     "run_seed",
     "run_task",
 ]
+
+#: File names of a batch written into ``out`` by :func:`run_montecarlo`.
+RUNS_CSV = "montecarlo_runs.csv"
+FAILED_CSV = "montecarlo_failed.csv"
+BATCH_JSON = "montecarlo_batch.json"
 
 
 def run_seed(base_seed: int, index: int) -> int:
@@ -162,6 +186,12 @@ class PlannerSummary:
 
 def _summarise(planner: str, records: Sequence[RunMetrics]) -> PlannerSummary:
     n = len(records)
+    if n == 0:  # an interrupted batch, or every run of this planner failed
+        nan, nans = math.nan, (math.nan, math.nan)
+        values = {
+            f.name: (nans if "ci" in f.name else nan) for f in dataclasses.fields(PlannerSummary)
+        }
+        return PlannerSummary(**{**values, "planner": planner, "runs": 0})
     succ = sum(r.success for r in records)
     coll = sum(r.collided for r in records)
     timeouts = sum(r.end_reason == "time limit" for r in records)
@@ -199,6 +229,31 @@ def _summarise(planner: str, records: Sequence[RunMetrics]) -> PlannerSummary:
     )
 
 
+@dataclass(frozen=True)
+class FailedRun:
+    """A simulation of a batch that gave no metrics.
+
+    Attributes
+    ----------
+    run_index : int
+    planner : str
+    seed : int
+    reason : str
+        One line: the exception the run raised, or how its worker process died (it is
+        run a second time on a fresh worker before it is recorded as failed).
+    """
+
+    run_index: int
+    planner: str
+    seed: int
+    reason: str
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        """CSV columns of ``montecarlo_failed.csv``."""
+        return [f.name for f in dataclasses.fields(cls)]
+
+
 @dataclass
 class MonteCarloResult:
     """Records of a batch and their summaries.
@@ -208,22 +263,42 @@ class MonteCarloResult:
     config : MonteCarloConfig
         What was run.
     records : list of RunMetrics
-        One per (run, planner), ordered by run index then by ``config.planners``.
+        One per finished (run, planner), ordered by run index then by ``config.planners``.
     elapsed : float
-        Wall time of the whole batch [s].
+        Wall time of this session of the batch [s] (a resumed batch: since the resume).
     executor : str
         Description of the executor that ran it.
+    failed : list of FailedRun
+        Simulations that gave no metrics (not in ``records``, not in the statistics).
+    interrupted : bool
+        The batch was stopped (Ctrl-C) before every simulation ran.
+    resumed : int
+        Records read back from a previous session's CSV (``resume=True``).
     """
 
     config: MonteCarloConfig
     records: list[RunMetrics]
     elapsed: float
     executor: str
+    failed: list[FailedRun] = field(default_factory=list)
+    interrupted: bool = False
+    resumed: int = 0
+
+    @property
+    def expected(self) -> int:
+        """Simulations of the whole batch (runs × planners)."""
+        return self.config.runs * len(self.config.planners)
+
+    @property
+    def complete(self) -> bool:
+        """Every simulation of the batch has its metrics."""
+        return len(self.records) == self.expected
 
     @property
     def throughput(self) -> float:
-        """Simulations per second of wall time [1/s]."""
-        return len(self.records) / self.elapsed if self.elapsed > 0 else math.inf
+        """Simulations finished per second of wall time in this session [1/s]."""
+        n = len(self.records) - self.resumed
+        return n / self.elapsed if self.elapsed > 0 else math.inf
 
     def by_planner(self, planner: str) -> list[RunMetrics]:
         """The records of one planner, by run index."""
@@ -243,7 +318,7 @@ class MonteCarloResult:
         """
         if reference not in self.config.planners:
             return []
-        ref = {r.run_index: r for r in self.by_planner(reference)}
+        ref = {r.run_index: r for r in self.by_planner(reference) if r.success}
         out: list[dict[str, Any]] = []
         for other in self.config.planners:
             if other == reference:
@@ -251,7 +326,7 @@ class MonteCarloResult:
             pairs = [
                 (ref[r.run_index], r)
                 for r in self.by_planner(other)
-                if r.success and ref[r.run_index].success
+                if r.success and r.run_index in ref
             ]
             row: dict[str, Any] = {"reference": reference, "other": other, "pairs": len(pairs)}
             for metric in ("max_curvature", "rms_jerk"):
@@ -270,11 +345,7 @@ class MonteCarloResult:
         """Write one row per record (all :class:`RunMetrics` fields); returns the path."""
         out = Path(path)
         out.parent.mkdir(parents=True, exist_ok=True)
-        with out.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=RunMetrics.field_names())
-            writer.writeheader()
-            for r in self.records:
-                writer.writerow(r.to_dict())
+        _write_rows(out, RunMetrics.field_names(), (r.to_dict() for r in self.records))
         return out
 
     def summary_markdown(self, command: str | None = None) -> str:
@@ -296,6 +367,25 @@ class MonteCarloResult:
             f"{self.executor}, {self.elapsed:.1f} s wall, {self.throughput:.2f} runs/s.",
             "",
         ]
+        if not self.complete:
+            state = "INTERRUPTED" if self.interrupted else "INCOMPLETE"
+            lines += [
+                f"**{state}**: {len(self.records)} of {self.expected} simulations have "
+                f"metrics, {len(self.failed)} failed; the statistics below cover the "
+                "finished ones only (continue with `--resume`).",
+                "",
+            ]
+        if self.resumed:
+            lines += [f"Resumed: {self.resumed} simulations read from a previous session.", ""]
+        if self.failed:
+            lines += ["Failed simulations (no metrics):", ""]
+            lines += [
+                f"- run {f.run_index} ({f.planner}, seed {f.seed}): {f.reason}"
+                for f in self.failed[:20]
+            ]
+            if len(self.failed) > 20:
+                lines.append(f"- … and {len(self.failed) - 20} more ({FAILED_CSV})")
+            lines.append("")
         if command:
             lines += [f"Command: `{command}`", ""]
         lines += [
@@ -348,6 +438,11 @@ class MonteCarloResult:
         """Summary, paired comparison and throughput as plain data (no per-run records)."""
         return {
             "runs": self.config.runs,
+            "simulations": self.expected,
+            "finished": len(self.records),
+            "failed": [dataclasses.asdict(f) for f in self.failed],
+            "interrupted": self.interrupted,
+            "resumed": self.resumed,
             "base_seed": self.config.base_seed,
             "planners": list(self.config.planners),
             "time_limit": self.config.simulation.time_limit,
@@ -359,20 +454,162 @@ class MonteCarloResult:
         }
 
 
+class MonteCarloInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a batch; ``result`` holds what finished (``interrupted=True``).
+
+    A :class:`KeyboardInterrupt`, so a script that does not catch it still stops.
+    """
+
+    def __init__(self, result: MonteCarloResult) -> None:
+        super().__init__(
+            f"interrupted: {len(result.records)} of {result.expected} simulations finished"
+        )
+        self.result = result
+
+
+def iter_tasks(config: MonteCarloConfig, skip: Iterable[tuple[int, str]] = ()) -> Iterator[RunTask]:
+    """The tasks of a batch, lazily, ordered by run index then planner.
+
+    Parameters
+    ----------
+    config : MonteCarloConfig
+    skip : iterable of (run index, planner)
+        Tasks already done (a resumed batch).
+    """
+    pfp = config.pfp_config()
+    done = set(skip)
+    for i in range(config.runs):
+        seed = run_seed(config.base_seed, i)
+        for p in config.planners:
+            if (i, p) not in done:
+                yield RunTask(i, seed, p, config.scenario, config.simulation, pfp)
+
+
 def make_tasks(config: MonteCarloConfig) -> list[RunTask]:
     """The tasks of a batch, ordered by run index then planner."""
-    pfp = config.pfp_config()
-    return [
-        RunTask(i, run_seed(config.base_seed, i), p, config.scenario, config.simulation, pfp)
-        for i in range(config.runs)
-        for p in config.planners
-    ]
+    return list(iter_tasks(config))
 
 
+# --------------------------------------------------------------------------- files
+def _write_rows(path: Path, columns: list[str], rows: Iterable[dict[str, Any]]) -> None:
+    """Write a CSV atomically (a temporary file renamed over ``path``)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(row)
+    os.replace(tmp, path)
+
+
+def _parse_field(kind: str, text: str) -> Any:
+    kinds = {k.strip() for k in kind.split("|")}
+    if text == "" and "None" in kinds:
+        return None
+    if "bool" in kinds:
+        if text not in ("True", "False"):
+            raise ValueError(f"not a boolean: {text!r}")
+        return text == "True"
+    if "int" in kinds:
+        return int(text)
+    if "float" in kinds:
+        return float(text)
+    return text
+
+
+def read_records(path: str | Path) -> tuple[list[RunMetrics], int]:
+    """Read the :class:`RunMetrics` rows of a batch CSV back.
+
+    Returns
+    -------
+    records : list of RunMetrics
+        Every complete row, values exactly as written (floats round-trip through ``repr``).
+    unreadable : int
+        Rows that could not be read (e.g. the last line of a batch killed mid-write).
+    """
+    kinds = {f.name: str(f.type) for f in dataclasses.fields(RunMetrics)}
+    records: list[RunMetrics] = []
+    bad = 0
+    with Path(path).open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        if reader.fieldnames != RunMetrics.field_names():
+            raise ConfigurationError(
+                f"{path} is not a Monte Carlo CSV of this version (columns "
+                f"{reader.fieldnames} instead of {RunMetrics.field_names()})"
+            )
+        for row in reader:
+            try:
+                if None in row or any(v is None for v in row.values()):
+                    raise ValueError("short or long row")
+                records.append(RunMetrics(**{k: _parse_field(kinds[k], v) for k, v in row.items()}))
+            except (TypeError, ValueError):
+                bad += 1
+    return records, bad
+
+
+def _fingerprint(config: MonteCarloConfig) -> str:
+    """Hash of everything that determines a run's result but the number of runs."""
+    text = repr(dataclasses.replace(config, runs=1, pfp=config.pfp_config()))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _batch_header(config: MonteCarloConfig) -> dict[str, Any]:
+    return {
+        "runs": config.runs,
+        "base_seed": int(config.base_seed),
+        "planners": list(config.planners),
+        "time_limit": config.simulation.time_limit,
+        "fingerprint": _fingerprint(config),
+    }
+
+
+def _load_batch(config: MonteCarloConfig, out: Path) -> list[RunMetrics]:
+    """The finished records of the batch in ``out``, checked against ``config``."""
+    header_path, runs_path = out / BATCH_JSON, out / RUNS_CSV
+    if not header_path.is_file() or not runs_path.is_file():
+        raise ConfigurationError(
+            f"nothing to resume in {out}: no {BATCH_JSON} and {RUNS_CSV} from an earlier batch"
+        )
+    try:
+        old = json.loads(header_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigurationError(f"cannot read {header_path}: {exc}") from exc
+    new = _batch_header(config)
+    differ = [k for k in ("base_seed", "planners", "time_limit") if old.get(k) != new[k]]
+    if differ or old.get("fingerprint") != new["fingerprint"]:
+        what = ", ".join(f"{k} {old.get(k)!r} (now {new[k]!r})" for k in differ)
+        raise ConfigurationError(
+            f"the batch in {out} was run with other settings "
+            f"({what or 'scenario, simulation or planner settings'}); "
+            "resume it with the same options, or choose another --out"
+        )
+    records, _ = read_records(runs_path)
+    beyond = [r for r in records if r.run_index >= config.runs]
+    if beyond:
+        raise ConfigurationError(
+            f"the batch in {out} already has run {max(r.run_index for r in beyond)}; "
+            f"--runs {config.runs} is smaller than the batch"
+        )
+    unique: dict[tuple[int, str], RunMetrics] = {}
+    for r in records:
+        if r.planner in config.planners and r.seed == run_seed(config.base_seed, r.run_index):
+            unique[(r.run_index, r.planner)] = r
+    return list(unique.values())
+
+
+def _ordered(config: MonteCarloConfig, records: Iterable[RunMetrics]) -> list[RunMetrics]:
+    order = {p: j for j, p in enumerate(config.planners)}
+    return sorted(records, key=lambda r: (r.run_index, order[r.planner]))
+
+
+# --------------------------------------------------------------------------- the batch
 def run_montecarlo(
     config: MonteCarloConfig,
     executor: Executor | None = None,
     progress: Callable[[], None] | None = None,
+    *,
+    out: str | Path | None = None,
+    resume: bool = False,
 ) -> MonteCarloResult:
     """Run a batch.
 
@@ -384,18 +621,100 @@ def run_montecarlo(
         Where to run (default :class:`~btd_qp.sim.executors.SerialExecutor`); not closed.
     progress : callable, optional
         Called once per finished simulation (e.g. ``tqdm.update``).
+    out : str or Path, optional
+        Folder of the batch files: :data:`RUNS_CSV` (one row per finished simulation,
+        appended and flushed as each arrives, rewritten in run order at the end),
+        :data:`FAILED_CSV` (simulations without metrics) and :data:`BATCH_JSON` (what the
+        batch is, for ``resume``). ``None``: nothing is written.
+    resume : bool
+        Continue the batch in ``out``: its finished simulations are read back, the others
+        (failed ones included) are run. The configuration must be the batch's (``runs``
+        may be larger, which extends it).
 
     Returns
     -------
     MonteCarloResult
+        Its ``failed`` lists the simulations that raised or whose worker died twice.
+
+    Raises
+    ------
+    ConfigurationError
+        Bad arguments, nothing to resume, or a batch with other settings in ``out``.
+    MonteCarloInterrupted
+        On Ctrl-C (a ``KeyboardInterrupt``), after stopping the workers; the files in
+        ``out`` hold every simulation that finished, and ``.result`` the partial result.
     """
     if not isinstance(config, MonteCarloConfig):
         raise ConfigurationError(f"config must be a MonteCarloConfig, got {type(config).__name__}")
+    if resume and out is None:
+        raise ConfigurationError("resume=True needs the batch's folder (out)")
     ex = executor if executor is not None else SerialExecutor()
-    tasks = make_tasks(config)
+    folder = Path(out) if out is not None else None
+    previous: list[RunMetrics] = []
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        if resume:
+            previous = _load_batch(config, folder)
+        _write_rows(folder / RUNS_CSV, RunMetrics.field_names(), (r.to_dict() for r in previous))
+        _write_rows(folder / FAILED_CSV, FailedRun.field_names(), ())
+        (folder / BATCH_JSON).write_text(json.dumps(_batch_header(config), indent=1) + "\n")
+    records = list(previous)
+    failed: list[FailedRun] = []
+    in_flight: dict[int, RunTask] = {}
+
+    def feed() -> Iterator[RunTask]:
+        for pos, task in enumerate(iter_tasks(config, {(r.run_index, r.planner) for r in records})):
+            in_flight[pos] = task
+            yield task
+
     start = time.perf_counter()
-    records = ex.map(run_task, tasks, progress)
+    interrupted = False
+    with contextlib.ExitStack() as files:
+        runs_w = failed_w = None
+        if folder is not None:
+            runs_fh = files.enter_context((folder / RUNS_CSV).open("a", newline=""))
+            failed_fh = files.enter_context((folder / FAILED_CSV).open("a", newline=""))
+            runs_w = csv.DictWriter(runs_fh, fieldnames=RunMetrics.field_names())
+            failed_w = csv.DictWriter(failed_fh, fieldnames=FailedRun.field_names())
+        try:
+            with contextlib.closing(ex.imap_unordered(run_task, feed())) as results:
+                for pos, value in results:
+                    task = in_flight.pop(pos)
+                    if isinstance(value, TaskFailure):
+                        fail = FailedRun(task.index, task.planner, task.seed, value.reason)
+                        failed.append(fail)
+                        if failed_w is not None:
+                            failed_w.writerow(dataclasses.asdict(fail))
+                            failed_fh.flush()
+                    else:
+                        records.append(value)
+                        if runs_w is not None:
+                            runs_w.writerow(value.to_dict())
+                            runs_fh.flush()
+                    if progress is not None:
+                        progress()
+        except KeyboardInterrupt:
+            interrupted = True
     elapsed = time.perf_counter() - start
-    return MonteCarloResult(
-        config=config, records=list(records), elapsed=elapsed, executor=ex.describe()
+    result = MonteCarloResult(
+        config=config,
+        records=_ordered(config, records),
+        elapsed=elapsed,
+        executor=ex.describe(),
+        failed=sorted(failed, key=lambda f: (f.run_index, config.planners.index(f.planner))),
+        interrupted=interrupted,
+        resumed=len(previous),
     )
+    if folder is not None and not interrupted:  # the finished batch in run order
+        result.write_csv(folder / RUNS_CSV)
+        if result.failed:
+            _write_rows(
+                folder / FAILED_CSV,
+                FailedRun.field_names(),
+                (dataclasses.asdict(f) for f in result.failed),
+            )
+        else:
+            (folder / FAILED_CSV).unlink(missing_ok=True)
+    if interrupted:
+        raise MonteCarloInterrupted(result) from None
+    return result

@@ -20,22 +20,36 @@ import shlex
 import sys
 from pathlib import Path
 
+from .._argtypes import (
+    EXIT_INTERRUPTED,
+    command_error,
+    non_negative_int,
+    positive_int,
+    writable_dir,
+)
 from ..exceptions import BTDError
-from .cli import _planner_list, add_execution_arguments
+from .cli import TIME_LIMIT, _planner_list, add_execution_arguments
 from .executors import make_executor
 from .loop import PLANNER_NAMES, SimulationConfig
 from .metrics import json_safe
-from .montecarlo import MonteCarloConfig, run_montecarlo
+from .montecarlo import FAILED_CSV, MonteCarloConfig, MonteCarloInterrupted, run_montecarlo
 
 __all__ = ["add_arguments", "run"]
+
+SUMMARY_MD = "montecarlo_summary.md"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``btd-qp montecarlo``."""
     parser.add_argument(
-        "--runs", type=int, default=200, help="number of random scenarios (default 200)"
+        "--runs",
+        type=positive_int,
+        default=200,
+        help="number of random scenarios (default 200)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="base seed of the batch (default 0)")
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=0, help="base seed of the batch (default 0)"
+    )
     parser.add_argument(
         "--planner",
         action="append",
@@ -44,13 +58,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: all)",
     )
     parser.add_argument(
-        "--time-limit", type=float, default=60.0, metavar="S", help="simulated seconds per run"
+        "--time-limit",
+        type=TIME_LIMIT,
+        default=60.0,
+        metavar="S",
+        help="simulated seconds per run (default 60)",
     )
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path("btd-qp-output"),
+        type=writable_dir,
+        default="btd-qp-output",
         help="directory for the CSV and the summary (default: ./btd-qp-output)",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the batch in --out from its CSV (same options; a larger --runs "
+        "extends it); failed simulations are run again",
     )
     parser.add_argument(
         "--json", action="store_true", help="print the summary as one JSON object (only that)"
@@ -60,15 +84,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Execute ``btd-qp montecarlo``; returns the exit code."""
+    """Execute ``btd-qp montecarlo``; returns the exit code.
+
+    0: every simulation has its metrics; 1: some failed (listed in ``montecarlo_failed.csv``
+    and the summary); 2: bad options; 130: interrupted (the partial summary is written).
+    """
     from tqdm import tqdm
 
     try:
         planners = _planner_list(args.planner, PLANNER_NAMES)
-    except argparse.ArgumentTypeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
         config = MonteCarloConfig(
             runs=args.runs,
             base_seed=args.seed,
@@ -76,10 +100,13 @@ def run(args: argparse.Namespace) -> int:
             simulation=SimulationConfig(time_limit=args.time_limit),
         )
         executor = make_executor(args.executor, args.workers, args.scheduler)
-    except BTDError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except (BTDError, argparse.ArgumentTypeError) as exc:
+        return command_error("montecarlo", exc)
 
+    out: Path = args.out
+    command = "btd-qp montecarlo " + " ".join(
+        shlex.quote(a) for a in (getattr(args, "_argv", None) or _reconstruct(args))
+    )
     total = config.runs * len(config.planners)
     bar = tqdm(
         total=total,
@@ -88,34 +115,53 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         disable=args.no_progress,
     )
+    interrupted = False
     try:
         with executor:
-            result = run_montecarlo(config, executor, progress=bar.update)
+            result = run_montecarlo(
+                config, executor, progress=bar.update, out=out, resume=args.resume
+            )
+    except MonteCarloInterrupted as stop:
+        result, interrupted = stop.result, True
     except BTDError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return command_error("montecarlo", exc)
     finally:
         bar.close()
 
-    command = "btd-qp montecarlo " + " ".join(
-        shlex.quote(a) for a in (getattr(args, "_argv", None) or _reconstruct(args))
-    )
-    out: Path = args.out
-    csv_path = result.write_csv(out / "montecarlo_runs.csv")
-    md_path = out / "montecarlo_summary.md"
+    if executor.retried:
+        print(
+            f"btd-qp montecarlo: warning: a worker process died; {executor.retried} "
+            "simulation(s) were run again on a fresh worker",
+            file=sys.stderr,
+        )
+    csv_path = out / "montecarlo_runs.csv"
+    md_path = out / SUMMARY_MD
     markdown = result.summary_markdown(command)
     md_path.write_text(markdown)
+    if interrupted:
+        print(
+            f"btd-qp montecarlo: interrupted: {len(result.records)} of {result.expected} "
+            f"simulations finished, in {csv_path} (partial summary {md_path}); "
+            "continue with --resume",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
 
+    files = [str(csv_path), str(md_path)] + ([str(out / FAILED_CSV)] if result.failed else [])
     if args.json:
-        payload = {
-            "command": "montecarlo",
-            **result.to_json_dict(),
-            "files": [str(csv_path), str(md_path)],
-        }
+        payload = {"command": "montecarlo", **result.to_json_dict(), "files": files}
         print(json.dumps(json_safe(payload), allow_nan=False))
     else:
         print(markdown)
-        print(f"wrote {csv_path}\nwrote {md_path}")
+        print("\n".join(f"wrote {f}" for f in files))
+    if result.failed:
+        print(
+            f"btd-qp montecarlo: warning: {len(result.failed)} of {result.expected} "
+            f"simulations failed (first: {result.failed[0].reason}); listed in "
+            f"{out / FAILED_CSV}; run them again with --resume",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
