@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._argtypes import CommandParser, writable_dir
 from .examples import Example, fig2_example, fig3_example
 from .operator import DeformationOperator
 from .solve import cross_check, deform
@@ -25,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the demo's options."""
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path("btd-qp-output"),
+        type=writable_dir,
+        default="btd-qp-output",
         help="output folder (default: ./btd-qp-output)",
     )
     parser.add_argument(
@@ -127,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:  # pragma: no cover - the simulation ships with the package
         print(f"  simulation unavailable: {exc}", file=sys.stderr)
         return 1
-    sim_parser = argparse.ArgumentParser(prog="btd-qp simulate")
+    sim_parser = CommandParser(prog="btd-qp simulate")
     sim_cli.add_arguments(sim_parser)
     sim_argv = ["--out", str(out / "simulation")]
     if args.no_animation:

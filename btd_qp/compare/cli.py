@@ -19,22 +19,24 @@ import shlex
 import sys
 from typing import Any
 
+from .._argtypes import (
+    command_error,
+    dask_address,
+    float_range,
+    int_list,
+    int_range,
+    positive_int,
+    writable_dir,
+)
 from ..exceptions import BTDError
 from .families import FAMILIES
-from .sweep import DEFAULT_SIZES, QUICK_SIZES, SETTINGS, comparison_methods
+from .sweep import DEFAULT_SIZES, MAX_SIZE, QUICK_SIZES, SETTINGS, comparison_methods
 
 __all__ = ["add_arguments", "run"]
 
 _DEFAULT_REPEATS = 3
-
-
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(t) for t in text.split(",") if t.strip()]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated integers, got {text!r}"
-        ) from exc
+#: ``--quick`` repeats: enough for a spread (min–max) next to each median.
+_QUICK_REPEATS = 3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--sizes",
-        type=_ints,
+        type=int_list(4, MAX_SIZE),
         default=None,
         help="comma-separated numbers of segments k (default: "
         f"{','.join(map(str, DEFAULT_SIZES))}; --quick: "
@@ -72,19 +74,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--repeats",
-        type=int,
+        type=int_range(0, 1000),
         default=None,
-        help=f"timing repeats, medians reported (default {_DEFAULT_REPEATS}; "
-        "--quick: 1; 0: accuracy pass only)",
+        help=f"timing repeats, medians and min–max reported (default {_DEFAULT_REPEATS}; "
+        f"--quick: {_QUICK_REPEATS}; 0: accuracy pass only)",
     )
     g.add_argument(
         "--seeds",
-        type=_ints,
+        type=int_list(0),
         default=[0],
         help="comma-separated seeds, one problem per seed (default: 0)",
     )
     g.add_argument(
-        "--quick", action="store_true", help="a tiny grid for a smoke run (k = 4, 8; one repeat)"
+        "--quick",
+        action="store_true",
+        help=f"a tiny grid for a smoke run (k = 4, 8; {_QUICK_REPEATS} repeats)",
     )
     r = parser.add_argument_group("execution")
     r.add_argument(
@@ -94,31 +98,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="where the accuracy pass runs (default: process, or dask with --scheduler)",
     )
     r.add_argument(
-        "--workers", type=int, default=None, help="processes of the local pool (default: all cores)"
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes of the local pool (default: all cores)",
     )
-    r.add_argument("--scheduler", default=None, help="Dask scheduler address")
+    r.add_argument("--scheduler", type=dask_address, default=None, help="Dask scheduler address")
     r.add_argument(
         "--timeout",
-        type=float,
+        type=float_range(0.0, 86400.0, unit=" s"),
         default=30.0,
-        help="time limit of one method on one problem [s] (default 30; 0: none)",
+        help="time limit of one method on one problem, in every pass [s] (default 30; "
+        "0: none, and nothing runs in a separate process)",
     )
     r.add_argument(
         "--skip-above",
-        type=float,
+        type=float_range(0.0, 86400.0, lo_open=True, unit=" s"),
         default=1.0,
         help="skip a method at larger sizes once a cold solve took longer [s] (default 1)",
     )
     r.add_argument(
         "--blas-threads",
-        type=int,
+        type=int_range(0, 1024),
         default=1,
         help="BLAS threads of this process during the run (default 1, as the "
         "solvers are single-threaded; 0: leave BLAS alone)",
     )
     o = parser.add_argument_group("output")
     o.add_argument(
-        "--out", default="compare-results", help="output folder (default: ./compare-results)"
+        "--out",
+        type=writable_dir,
+        default="compare-results",
+        help="output folder (default: ./compare-results)",
     )
     o.add_argument(
         "--json",
@@ -157,7 +168,7 @@ def _command(args: argparse.Namespace, sizes: list[int], repeats: int) -> str:
         "--seeds",
         ",".join(map(str, args.seeds)),
         "--out",
-        args.out,
+        str(args.out),
     ]
     if args.executor:
         parts += ["--executor", args.executor]
@@ -185,16 +196,14 @@ def run(args: argparse.Namespace) -> int:
         try:
             old = read_result(args.out)
         except (OSError, ValueError, KeyError) as exc:
-            print(
-                f"btd-qp compare: error: cannot read a comparison in {args.out}: {exc}",
-                file=sys.stderr,
-            )
-            return 2
+            return command_error("compare", f"cannot read a comparison in {args.out}: {exc}")
         paths = write_report(old, args.out, plots=not args.no_plots)
         print(f"rewrote {', '.join(str(p) for p in paths.values())}")
         return 0
     sizes = args.sizes or (list(QUICK_SIZES) if args.quick else list(DEFAULT_SIZES))
-    repeats = args.repeats if args.repeats is not None else (1 if args.quick else _DEFAULT_REPEATS)
+    repeats = args.repeats
+    if repeats is None:
+        repeats = _QUICK_REPEATS if args.quick else _DEFAULT_REPEATS
     try:
         result = run_comparison(
             families=None if args.families == "all" else args.families,
@@ -212,8 +221,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
     except BTDError as exc:
-        print(f"btd-qp compare: error: {exc}", file=sys.stderr)
-        return 2
+        return command_error("compare", exc)
     command = _command(args, sizes, repeats)
     paths = write_report(result, args.out, plots=not args.no_plots, command=command)
     if args.json:

@@ -28,6 +28,7 @@ import contextlib
 import fnmatch
 import gc
 import importlib
+import math
 import os
 import pickle
 import platform
@@ -62,6 +63,7 @@ from .families import FAMILIES, ProblemSpec, family_available, make_problem, res
 
 __all__ = [
     "DEFAULT_SIZES",
+    "MAX_SIZE",
     "QUICK_SIZES",
     "SETTINGS",
     "WARM_MEANING",
@@ -80,6 +82,10 @@ __all__ = [
 DEFAULT_SIZES: tuple[int, ...] = (4, 16, 64, 256, 1024)
 #: Sizes of ``--quick``.
 QUICK_SIZES: tuple[int, ...] = (4, 8)
+#: Largest ``k`` the comparison accepts: a problem and its ground truth take about
+#: 32 kB per segment (1 GB at k = 32768, measured), so larger sizes would not fit the
+#: memory of several workers of an ordinary machine.
+MAX_SIZE = 100_000
 #: The named solver settings (:func:`btd_qp.backends.settings_for`).
 SETTINGS: tuple[str, ...] = ("default", "high")
 #: Ground truth of the families with inequalities.
@@ -1017,9 +1023,15 @@ def _skip_reason(
 def _sizes(sizes: Iterable[int] | None) -> list[int]:
     if sizes is None:
         return list(DEFAULT_SIZES)
-    out = sorted({int(k) for k in sizes})
-    if not out or out[0] < 4:
-        raise InvalidInputError(f"sizes must be integers >= 4, got {list(sizes)!r}")
+    given = list(sizes)
+    if any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) for k in given):
+        raise InvalidInputError(f"sizes must be integers, got {given!r}")
+    out = sorted({int(k) for k in given})
+    if not out or out[0] < 4 or out[-1] > MAX_SIZE:
+        raise InvalidInputError(
+            f"sizes must be integers between 4 and {MAX_SIZE} (about 32 kB of memory per "
+            f"segment and problem), got {given!r}"
+        )
     return out
 
 
@@ -1107,8 +1119,25 @@ def run_comparison(
             )
     if not isinstance(repeats, int) or repeats < 0:
         raise InvalidInputError(f"repeats must be an integer >= 0, got {repeats!r}")
-    if timeout_s is not None and timeout_s <= 0:
-        raise InvalidInputError(f"timeout_s must be > 0 or None, got {timeout_s!r}")
+    if timeout_s is not None and not (math.isfinite(timeout_s) and timeout_s > 0):
+        raise InvalidInputError(f"timeout_s must be finite and > 0, or None, got {timeout_s!r}")
+    if not (isinstance(skip_above_s, (int, float)) and math.isfinite(skip_above_s)) or (
+        skip_above_s <= 0
+    ):
+        raise InvalidInputError(f"skip_above_s must be finite and > 0, got {skip_above_s!r}")
+    if blas_threads_timing is not None and (
+        isinstance(blas_threads_timing, bool)
+        or not isinstance(blas_threads_timing, int)
+        or blas_threads_timing < 1
+    ):
+        raise InvalidInputError(
+            f"blas_threads_timing must be a positive integer or None, got {blas_threads_timing!r}"
+        )
+    seeds = list(seeds)
+    if not seeds or any(
+        isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0 for s in seeds
+    ):
+        raise InvalidInputError(f"seeds must be non-negative integers (at least one), got {seeds}")
     notes: list[str] = []
     usable = []
     for f in fams:

@@ -57,6 +57,7 @@ __all__ = [
     "PlannerSummary",
     "RunTask",
     "iter_tasks",
+    "load_batch",
     "make_tasks",
     "read_records",
     "run_montecarlo",
@@ -563,8 +564,15 @@ def _batch_header(config: MonteCarloConfig) -> dict[str, Any]:
     }
 
 
-def _load_batch(config: MonteCarloConfig, out: Path) -> list[RunMetrics]:
-    """The finished records of the batch in ``out``, checked against ``config``."""
+def load_batch(config: MonteCarloConfig, out: str | Path) -> list[RunMetrics]:
+    """The finished records of the batch in ``out``, checked against ``config``.
+
+    Raises
+    ------
+    ConfigurationError
+        No batch in ``out``, or one run with other settings (or more runs).
+    """
+    out = Path(out)
     header_path, runs_path = out / BATCH_JSON, out / RUNS_CSV
     if not header_path.is_file() or not runs_path.is_file():
         raise ConfigurationError(
@@ -654,7 +662,7 @@ def run_montecarlo(
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
         if resume:
-            previous = _load_batch(config, folder)
+            previous = load_batch(config, folder)
         _write_rows(folder / RUNS_CSV, RunMetrics.field_names(), (r.to_dict() for r in previous))
         _write_rows(folder / FAILED_CSV, FailedRun.field_names(), ())
         (folder / BATCH_JSON).write_text(json.dumps(_batch_header(config), indent=1) + "\n")

@@ -32,7 +32,13 @@ from .cli import TIME_LIMIT, _planner_list, add_execution_arguments
 from .executors import make_executor
 from .loop import PLANNER_NAMES, SimulationConfig
 from .metrics import json_safe
-from .montecarlo import FAILED_CSV, MonteCarloConfig, MonteCarloInterrupted, run_montecarlo
+from .montecarlo import (
+    FAILED_CSV,
+    MonteCarloConfig,
+    MonteCarloInterrupted,
+    load_batch,
+    run_montecarlo,
+)
 
 __all__ = ["add_arguments", "run"]
 
@@ -99,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
             planners=planners,
             simulation=SimulationConfig(time_limit=args.time_limit),
         )
+        if args.resume:
+            load_batch(config, args.out)  # refuse before starting anything
         executor = make_executor(args.executor, args.workers, args.scheduler)
     except (BTDError, argparse.ArgumentTypeError) as exc:
         return command_error("montecarlo", exc)
