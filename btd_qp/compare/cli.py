@@ -20,6 +20,7 @@ import sys
 from typing import Any
 
 from .._argtypes import (
+    EXIT_INTERRUPTED,
     command_error,
     dask_address,
     float_range,
@@ -48,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "'compiled:<SOLVER>' (see --list); glob patterns such as 'cvxpy:*' and variants with "
         "options such as 'cvxpy:OSQP(max_iter=1)' are accepted.\n"
         "The accuracy pass runs in parallel (process pool or Dask); the timing pass runs "
-        "serially in this process."
+        "serially, each combination in a child process with a time limit. Results are "
+        "written to --out after every size; Ctrl-C writes what was measured and exits 130."
     )
     g = parser.add_argument_group("grid")
     g.add_argument(
@@ -182,7 +184,7 @@ def _command(args: argparse.Namespace, sizes: list[int], repeats: int) -> str:
 def run(args: argparse.Namespace) -> int:
     """Run ``btd-qp compare``; returns the exit status (0 ok, 2 bad input)."""
     from .report import markdown_summary, read_result, result_json, write_report
-    from .sweep import run_comparison
+    from .sweep import ComparisonInterrupted, run_comparison
 
     if args.list:
         print("families:")
@@ -204,6 +206,11 @@ def run(args: argparse.Namespace) -> int:
     repeats = args.repeats
     if repeats is None:
         repeats = _QUICK_REPEATS if args.quick else _DEFAULT_REPEATS
+    command = _command(args, sizes, repeats)
+
+    def checkpoint(partial: Any) -> None:  # measurements so far, in case the sweep dies
+        write_report(partial, args.out, plots=False, command=command)
+
     try:
         result = run_comparison(
             families=None if args.families == "all" else args.families,
@@ -219,10 +226,19 @@ def run(args: argparse.Namespace) -> int:
             skip_above_s=args.skip_above,
             blas_threads_timing=args.blas_threads if args.blas_threads > 0 else None,
             progress=not args.no_progress,
+            checkpoint=checkpoint,
         )
+    except ComparisonInterrupted as stop:
+        paths = write_report(stop.result, args.out, plots=False, command=command)
+        n = sum(1 for r in stop.result.summary() if r.get("start") == "cold")
+        print(
+            f"btd-qp compare: interrupted: {n} measured combinations written to "
+            f"{paths['measurements']} and {paths['summary_md']}",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     except BTDError as exc:
         return command_error("compare", exc)
-    command = _command(args, sizes, repeats)
     paths = write_report(result, args.out, plots=not args.no_plots, command=command)
     if args.json:
         doc: dict[str, Any] = result_json(result)

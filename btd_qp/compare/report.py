@@ -87,8 +87,23 @@ COLUMNS: tuple[str, ...] = (
 _TIME_COLUMNS = ("setup_time_s", "solve_time_s", "total_time_s", "assembly_time_s", "solver_time_s")
 _KEY = ("family", "k", "seed", "method", "settings", "start")
 
-#: Columns of ``summary.csv``: the key, medians of the times, repeats, accuracy.
-SUMMARY_COLUMNS: tuple[str, ...] = tuple("repeats" if c == "repeat" else c for c in COLUMNS)
+#: Time columns whose spread over the timing repeats is summarised (min and max).
+_SPREAD_COLUMNS = ("total_time_s", "solve_time_s")
+
+
+def _summary_columns() -> tuple[str, ...]:
+    out: list[str] = []
+    for c in COLUMNS:
+        out.append("repeats" if c == "repeat" else c)
+        if c in _SPREAD_COLUMNS:
+            stem = c[: -len("_s")]
+            out += [f"{stem}_min_s", f"{stem}_max_s"]
+    return tuple(out)
+
+
+#: Columns of ``summary.csv``: the key, medians (and min, max) of the times over the
+#: timing repeats, their number, accuracy.
+SUMMARY_COLUMNS: tuple[str, ...] = _summary_columns()
 
 FAMILY_ORDER = {name: i for i, name in enumerate(FAMILIES)}
 
@@ -106,7 +121,8 @@ def _isnan(v: Any) -> bool:
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Median of every time column over the timing repeats of each key.
+    """Median of every time column over the timing repeats of each key (and the min and
+    max of the total and solve times: the repeats' spread).
 
     Parameters
     ----------
@@ -129,6 +145,11 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         timed = [r for r in rs if r.get("repeat") is not None]
         for c in _TIME_COLUMNS:
             first[c] = _median(r.get(c) for r in timed)
+        for c in _SPREAD_COLUMNS:
+            vals = [float(r[c]) for r in timed if r.get(c) is not None and not _isnan(r[c])]
+            stem = c[: -len("_s")]
+            first[f"{stem}_min_s"] = min(vals) if vals else None
+            first[f"{stem}_max_s"] = max(vals) if vals else None
         first["repeats"] = len(timed)
         out.append(first)
     return out
@@ -182,20 +203,59 @@ _SHORT = {
 }
 
 
-def _cell(entries: list[dict[str, Any]], column: str = "total_time_s") -> str:
-    """Median over seeds of a time, or the outcome when no point was accepted."""
+def _range(entries: list[dict[str, Any]], column: str) -> tuple[float, float] | None:
+    """Spread of a cell: medians over seeds of the repeats' min and max (``None`` without
+    at least two repeats)."""
+    stem = column[: -len("_s")]
+    accepted = [e for e in entries if e["outcome"] in _ACCEPTED and (e.get("repeats") or 0) >= 2]
+    lo = _median(e.get(f"{stem}_min_s") for e in accepted)
+    hi = _median(e.get(f"{stem}_max_s") for e in accepted)
+    return None if lo is None or hi is None else (lo, hi)
+
+
+def _cell(
+    entries: list[dict[str, Any]],
+    column: str = "total_time_s",
+    best: tuple[float, float] | None = None,
+) -> str:
+    """Median over seeds of a time with the repeats' spread, or the outcome when no point
+    was accepted.
+
+    ``±p%``: half the min–max range of the repeats relative to the median; ``≈``: the
+    range overlaps ``best`` (the fastest method's range), so the difference from the
+    fastest is within the noise of the repeats.
+    """
     if not entries:
         return ""
     accepted = [e for e in entries if e["outcome"] in _ACCEPTED]
     times = [e.get(column) for e in accepted if e.get(column) is not None]
     if not accepted:
         return _SHORT.get(entries[0]["outcome"], entries[0]["outcome"])
-    text = _ms(_median(times))
+    median = _median(times)
+    text = _ms(median)
+    spread = _range(entries, column) if column in _SPREAD_COLUMNS else None
+    if spread is not None and median:
+        text += f" ±{50 * (spread[1] - spread[0]) / median:.0f}%"
+        if best is not None and spread != best and spread[0] <= best[1]:
+            text = "≈" + text
     if any(e["outcome"] == "inaccurate" for e in accepted):
         text += "‡"
     if len(accepted) < len(entries):
         text += "†"
     return text
+
+
+def _fastest_range(
+    groups: Iterable[list[dict[str, Any]]], column: str = "total_time_s"
+) -> tuple[float, float] | None:
+    """The spread of the fastest (lowest median) accepted cell among ``groups``."""
+    best: tuple[float, tuple[float, float] | None] | None = None
+    for entries in groups:
+        accepted = [e for e in entries if e["outcome"] in _ACCEPTED]
+        median = _median(e.get(column) for e in accepted)
+        if median is not None and (best is None or median < best[0]):
+            best = (median, _range(entries, column))
+    return None if best is None else best[1]
 
 
 def _index(summary: Sequence[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
@@ -243,14 +303,24 @@ def markdown_summary(result: ComparisonResult, command: str | None = None) -> st
         f"Grid: families {', '.join(cfg['families'])}; k = {', '.join(map(str, ks))}; "
         f"seeds {', '.join(map(str, cfg['seeds']))}; settings {', '.join(cfg['settings'])}; "
         f"{cfg['repeats']} timing repeat(s), medians reported. Accuracy pass on "
-        f"{cfg['executor']}, per-problem time limit {cfg['timeout_s']} s; timing pass serial "
-        "in the main process.",
+        f"{cfg['executor']}, per-problem time limit {cfg['timeout_s']} s; timing pass "
+        "serial, one child process per combination.",
         "",
         "Ground truth: "
         + "; ".join(f"{f}: {ref}" for f, ref in cfg["reference"].items())
         + ". Deviation = max |ε − ε_ref| relative to max(1, max|ε_ref|) [m/m].",
         "",
-        "Cells: median cold-start time, setup + solve, in **ms**; `‡` answer accepted but "
+        "Cells: median cold-start time, setup + solve, in **ms**, with `±p%` = half the "
+        "min–max range of the timing repeats relative to the median; `≈` marks a method "
+        "whose range overlaps that of the fastest method in the same column: that "
+        "difference is within the repeats' noise, not a finding"
+        + (
+            " (with one repeat there is no spread: no difference in these tables is "
+            "established; use --repeats 3 or more)"
+            if cfg["repeats"] < 2
+            else ""
+        )
+        + "; `‡` answer accepted but "
         "outside the solver class's tolerance (btd_qp.solve.TOLERANCES), `†` failed on some "
         "seeds; otherwise the outcome: `failed` (solver reports failure), `rejected` (claims "
         "success, violates the constraints), `timeout`, `error`, `n/a` (cannot take the "
@@ -262,9 +332,18 @@ def markdown_summary(result: ComparisonResult, command: str | None = None) -> st
     lines += [f"## Time to an answer at k = {kmax} [ms], cold start", ""]
     head = "| method | class |" + "".join(f" {f} ({s}) |" for s in cfg["settings"] for f in fams)
     lines += [head, "|---|---|" + "---:|" * (len(fams) * len(cfg["settings"]))]
+    best = {
+        (f, s): _fastest_range(idx.get((f, kmax, m, s, "cold"), []) for m in methods)
+        for s in cfg["settings"]
+        for f in fams
+    }
     for m in methods:
         klass = next(r["solver_class"] for r in summary if r["method"] == m)
-        cells = [_cell(idx.get((f, kmax, m, s, "cold"), [])) for s in cfg["settings"] for f in fams]
+        cells = [
+            _cell(idx.get((f, kmax, m, s, "cold"), []), best=best[(f, s)])
+            for s in cfg["settings"]
+            for f in fams
+        ]
         lines.append(f"| {m} | {klass} | " + " | ".join(cells) + " |")
     lines.append("")
     for f in fams:
@@ -288,9 +367,15 @@ def markdown_summary(result: ComparisonResult, command: str | None = None) -> st
                 + f" warm solve k={kmax} | iterations k={kmax} | worst deviation |",
                 "|---|" + "---:|" * (len(ks) + 3),
             ]
+            best_k = {
+                k: _fastest_range(idx.get((f, k, m, s, "cold"), []) for m in methods) for k in ks
+            }
+            best_warm = _fastest_range(
+                (idx.get((f, kmax, m, s, "warm"), []) for m in methods), "solve_time_s"
+            )
             for m in methods:
-                cells = [_cell(idx.get((f, k, m, s, "cold"), [])) for k in ks]
-                warm = _cell(idx.get((f, kmax, m, s, "warm"), []), "solve_time_s")
+                cells = [_cell(idx.get((f, k, m, s, "cold"), []), best=best_k[k]) for k in ks]
+                warm = _cell(idx.get((f, kmax, m, s, "warm"), []), "solve_time_s", best_warm)
                 its = [e.get("iterations") for e in idx.get((f, kmax, m, s, "cold"), [])]
                 its_txt = ", ".join(str(i) for i in its if i is not None) or "—"
                 dev = _worst(

@@ -12,10 +12,16 @@ Then, size by size in increasing order:
    once, cold then warm, in a forked child process killed at the time limit. Deviation from
    the ground truth, largest constraint violation, status and iterations are recorded; a
    crash, an exception or a time-out is a recorded outcome, never the end of the sweep.
-3. **Timing** (serial, in the calling process, while the workers are idle): every
-   combination that finished in pass 2 is solved ``repeats`` times after one untimed
-   warm-up; setup and solve times of each repeat are recorded, medians reported. Nothing
-   else of the sweep runs meanwhile, so the measurements do not disturb each other.
+3. **Timing** (serial, while the workers are idle): every combination that finished in
+   pass 2 is solved ``repeats`` times after one untimed warm-up, in a forked child killed
+   at its time limit (the times are measured inside the child, so the fork costs nothing
+   to them); setup and solve times of each repeat are recorded, medians and min–max
+   reported. Nothing else of the sweep runs meanwhile, so the measurements do not disturb
+   each other, and a solver that hangs or crashes there is a recorded outcome.
+
+Every problem of pass 1 is also generated in a child with a limit; the results so far can
+be written after every size (``checkpoint``), and Ctrl-C ends the sweep with
+:class:`ComparisonInterrupted`, which carries them.
 
 A method whose cold time, extrapolated to the next size, exceeds ``skip_above_s`` — or
 that timed out — is skipped at the larger sizes of that family, with the reason recorded.
@@ -68,6 +74,7 @@ __all__ = [
     "SETTINGS",
     "WARM_MEANING",
     "Attempt",
+    "ComparisonInterrupted",
     "ComparisonResult",
     "MethodSpec",
     "blas_threads",
@@ -567,6 +574,10 @@ def run_isolated(
 ) -> tuple[str, Any]:
     """Run ``fn(*args)`` in a forked child process with a time limit.
 
+    The child ignores Ctrl-C and dies with this process (Linux, ``PR_SET_PDEATHSIG``); if
+    this process is interrupted while waiting, the child is killed and reaped before the
+    ``KeyboardInterrupt`` propagates, so no child outlives the sweep.
+
     Parameters
     ----------
     fn : callable
@@ -587,13 +598,18 @@ def run_isolated(
             return "ok", fn(*args)
         except Exception as exc:
             return "error", f"{type(exc).__name__}: {exc}"
+    from ..sim.executors import die_with_parent
+
     read_fd, write_fd = os.pipe()
     sys.stdout.flush()
     sys.stderr.flush()
+    parent = os.getpid()
     pid = os.fork()
     if pid == 0:  # child: never return into the caller's stack
         os.close(read_fd)
         try:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            die_with_parent(parent)
             try:
                 payload = pickle.dumps(("ok", fn(*args)))
             except BaseException as exc:
@@ -605,12 +621,11 @@ def run_isolated(
     os.close(write_fd)
     chunks: list[bytes] = []
     deadline = time.monotonic() + timeout_s
+    reaped = False
     try:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
                 return "timeout", f"timed out after {timeout_s:g} s"
             ready, _, _ = select.select([read_fd], [], [], left)
             if ready:
@@ -618,13 +633,22 @@ def run_isolated(
                 if not data:
                     break
                 chunks.append(data)
+        _, code = os.waitpid(pid, 0)
+        reaped = True
     finally:
         os.close(read_fd)
-    _, code = os.waitpid(pid, 0)
+        if not reaped:  # timed out, or interrupted while waiting: no orphan
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
     if not chunks:
         sig = os.WTERMSIG(code) if os.WIFSIGNALED(code) else None
         return "crashed", f"the solver process died ({'signal ' + str(sig) if sig else code})"
-    return pickle.loads(b"".join(chunks))
+    try:
+        return pickle.loads(b"".join(chunks))
+    except Exception as exc:  # a child killed in the middle of writing its answer
+        return "crashed", f"the solver process sent an unreadable answer ({exc})"
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -730,6 +754,16 @@ class _ProblemItem:
     family: str
     k: int
     seed: int
+    timeout_s: float | None = None
+
+
+def _problem_task_isolated(item: _ProblemItem) -> dict[str, Any]:
+    """Executor task of pass 1, in a forked child with a time limit (a problem too large
+    for the memory kills the child, not the worker)."""
+    kind, value = run_isolated(_problem_task, (item,), item.timeout_s)
+    if kind == "ok":
+        return value
+    return {"item": item, "error": f"problem generation {kind}: {value}"}
 
 
 def _problem_task(item: _ProblemItem) -> dict[str, Any]:
@@ -799,6 +833,59 @@ def _time_combo(
             note = f"repeats reduced to {r + 1}: a cold solve takes over {slow_s:g} s"
             break
     return out, note
+
+
+@dataclass(frozen=True)
+class _TimingItem:
+    spec: ProblemSpec
+    warm_spec: ProblemSpec | None  # a small problem of the family, solved once untimed
+    method: MethodSpec
+    settings: str
+    repeats: int
+    slow_s: float
+
+
+def _timing_task(item: _TimingItem) -> tuple[list[list[Attempt]], str]:
+    """Timing pass of one combination (in a forked child: times are measured in there)."""
+    if item.warm_spec is not None:  # imports, caches, first-call costs
+        with contextlib.suppress(Exception):
+            _run(item.warm_spec, item.method, item.settings)
+    return _time_combo(item.spec, item.method, item.settings, item.repeats, item.slow_s)
+
+
+#: Modules a method kind needs: imported in the parent before the timing children fork,
+#: so that no child pays for an import.
+_SOLVER_MODULES = {
+    "clarabel": "clarabel",
+    "osqp": "osqp",
+    "scs": "scs",
+    "ecos": "ecos",
+    "piqp": "piqp",
+    "proxqp": "proxsuite",
+    "daqp": "daqp",
+    "quadprog": "quadprog",
+    "highs": "highspy",
+}
+
+
+def _preload(method: MethodSpec) -> None:
+    names = {"cvxpy": ["cvxpy"], "compiled": ["cvxpy"], "qpsolvers": ["qpsolvers"]}
+    wanted = list(names.get(method.kind, []))
+    wanted += [m for key, m in _SOLVER_MODULES.items() if key in method.solver.lower()]
+    for name in wanted:
+        with contextlib.suppress(Exception):
+            importlib.import_module(name)
+
+
+class ComparisonInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped :func:`run_comparison`; ``result`` holds what was measured.
+
+    A :class:`KeyboardInterrupt`, so a script that does not catch it still stops.
+    """
+
+    def __init__(self, result: ComparisonResult) -> None:
+        super().__init__("comparison interrupted")
+        self.result = result
 
 
 # --------------------------------------------------------------------------- the sweep
@@ -1050,6 +1137,8 @@ def run_comparison(
     skip_above_s: float = 1.0,
     blas_threads_timing: int | None = 1,
     progress: bool = True,
+    checkpoint: Callable[[ComparisonResult], None] | None = None,
+    checkpoint_every_s: float = 10.0,
 ) -> ComparisonResult:
     """Compare methods on a grid of BTD problems (the library call behind ``btd-qp compare``).
 
@@ -1078,9 +1167,12 @@ def run_comparison(
     scheduler : str, optional
         Dask scheduler address.
     timeout_s : float or None
-        Time limit of one method on one problem (cold + warm solve) in the accuracy pass
-        [s]; the solve runs in a forked child that is killed at the limit. ``None``: no limit
-        (and no child process).
+        Time limit of one method on one problem (cold + warm solve) [s], in every pass:
+        each problem's generation and ground truth (limit ``4 timeout_s``), each accuracy
+        check and each combination's timing repeats (limit ``(repeats + 1) timeout_s``)
+        run in a forked child that is killed at the limit, the times being measured inside
+        the child. A time-out or a crash (a segfault in a solver) is a recorded outcome.
+        ``None``: no limit, and everything runs in the worker or this process.
     skip_above_s : float
         Budget of one cold solve (setup + solve) [s]: a method whose time, extrapolated
         from the sizes measured so far, would exceed it at the next size is skipped at the
@@ -1091,6 +1183,12 @@ def run_comparison(
         leaves BLAS alone. Local worker processes always get one BLAS thread.
     progress : bool
         Show tqdm progress bars on stderr.
+    checkpoint : callable, optional
+        Called with the result so far after every size and at most every
+        ``checkpoint_every_s`` seconds during the timing pass (e.g. to write it out, so that
+        a killed sweep leaves its measurements).
+    checkpoint_every_s : float
+        See ``checkpoint``.
 
     Returns
     -------
@@ -1098,6 +1196,9 @@ def run_comparison(
 
     Raises
     ------
+    ComparisonInterrupted
+        On Ctrl-C, after killing the children and the workers; ``.result`` holds what was
+        measured so far.
     InvalidInputError
         Unknown family, bad sizes or repeats.
     UnknownMethodError
@@ -1106,6 +1207,8 @@ def run_comparison(
         Bad executor options.
     """
     from tqdm import tqdm
+
+    from ..sim.executors import TaskFailure
 
     started = time.perf_counter()
     fams = resolve_families(families)
@@ -1171,14 +1274,41 @@ def run_comparison(
     checks: dict[tuple, list[dict[str, Any]]] = {}
     timings: dict[tuple, tuple[list[list[Attempt]], str]] = {}
     problems: list[dict[str, Any]] = []
+
+    machine = machine_info()
+
+    def result_so_far() -> ComparisonResult:
+        return _result(problems, specs, sets, checks, timings, notes, config, machine, started)
+
+    last_checkpoint = time.monotonic()
+
+    def save(force: bool = False) -> None:
+        nonlocal last_checkpoint
+        if checkpoint is not None and (
+            force or time.monotonic() - last_checkpoint >= checkpoint_every_s
+        ):
+            checkpoint(result_so_far())
+            last_checkpoint = time.monotonic()
+
     saved_env = _single_threaded_workers(ex)
     limit = contextlib.ExitStack()
     limit.enter_context(blas_threads(blas_threads_timing))
+    bars: list[Any] = []
     try:
-        # ---- pass 1 (parallel): problems and ground truths
-        items = [_ProblemItem(f, k, s) for f in usable for k in ks for s in seeds]
+        # ---- pass 1 (parallel): problems and ground truths, each in a child with a limit
+        pass1_limit = None if timeout_s is None else 4.0 * timeout_s
+        items = [_ProblemItem(f, k, s, pass1_limit) for f in usable for k in ks for s in seeds]
         bar = tqdm(total=len(items), desc="problems", file=sys.stderr, disable=not progress)
-        for p in ex.map(_problem_task, items, progress=lambda: bar.update(1)):
+        bars.append(bar)
+        made: dict[int, dict[str, Any]] = {}
+        with contextlib.closing(ex.imap_unordered(_problem_task_isolated, items)) as results:
+            for pos, p in results:
+                if isinstance(p, TaskFailure):
+                    p = {"item": items[pos], "error": f"problem generation failed: {p.reason}"}
+                made[pos] = p
+                bar.update(1)
+        for pos in sorted(made):
+            p = made[pos]
             it = p["item"]
             if p["error"]:
                 notes.append(f"{it.family}/k={it.k}/seed={it.seed}: {p['error']}")
@@ -1190,6 +1320,9 @@ def run_comparison(
         skip: dict[tuple, str] = {}
         history: dict[tuple, dict[int, float]] = defaultdict(dict)
         warmed: set[tuple] = set()
+        smallest: dict[str, ProblemSpec] = {}
+        for p in sorted(problems, key=lambda q: q["item"].k):
+            smallest.setdefault(p["item"].family, p["spec"])
         n_combos = len(problems) * len(specs) * len(sets)
         bar2 = tqdm(
             total=n_combos,
@@ -1205,6 +1338,8 @@ def run_comparison(
             disable=not progress or not repeats,
             position=1,
         )
+        bars += [bar2, bar3]
+        timing_limit = None if timeout_s is None else (repeats + 1) * timeout_s
         for i, k in enumerate(ks):
             wave: list[tuple[tuple, _CheckItem]] = []
             for p in (q for q in problems if q["item"].k == k):
@@ -1221,19 +1356,44 @@ def run_comparison(
                             bar3.update(1)
                             continue
                         wave.append((key, _CheckItem(spec, m, s, p["reference"], timeout_s)))
-            results = ex.map(_check_task, [w[1] for w in wave], progress=lambda: bar2.update(1))
-            for (key, item), res in zip(wave, results, strict=True):
-                checks[key] = res
-                finished = res[0]["outcome"] in ("ok", "inaccurate", "rejected", "failed")
+            results_of: dict[int, list[dict[str, Any]]] = {}
+            with contextlib.closing(
+                ex.imap_unordered(_check_task, [w[1] for w in wave])
+            ) as results:
+                for pos, res in results:
+                    if isinstance(res, TaskFailure):
+                        res = [{"outcome": "error", "status": f"error: {res.reason}"}]
+                    results_of[pos] = res
+                    checks[wave[pos][0]] = res
+                    bar2.update(1)
+            save(force=True)
+            for pos, (key, item) in enumerate(wave):
+                res = results_of[pos]
+                outcome = res[0]["outcome"]
+                finished = outcome in ("ok", "inaccurate", "rejected", "failed")
                 took = None
+                quoted = timeout_s  # the limit named in a skip reason
                 if finished and repeats:
                     fam, s = key[0], key[4]
-                    if (fam, item.method.name, s) not in warmed:
-                        # one untimed run per family, method and settings: imports, caches
-                        warmed.add((fam, item.method.name, s))
-                        with contextlib.suppress(Exception):
-                            _run(item.spec, item.method, s)
-                    timings[key] = _time_combo(item.spec, item.method, s, repeats, skip_above_s)
+                    combo = (fam, item.method.name, s)
+                    first = timeout_s is not None or combo not in warmed
+                    warmed.add(combo)
+                    titem = _TimingItem(
+                        item.spec,
+                        smallest.get(fam) if first else None,
+                        item.method,
+                        s,
+                        repeats,
+                        skip_above_s,
+                    )
+                    _preload(item.method)
+                    kind, value = run_isolated(_timing_task, (titem,), timing_limit)
+                    if kind == "ok":
+                        timings[key] = value
+                    else:
+                        timings[key] = ([], f"timing pass {kind}: {value}")
+                        if kind == "timeout":
+                            outcome, quoted = "timeout", timing_limit
                     colds = [
                         a.setup_time_s + a.solve_time_s
                         for rep in timings[key][0]
@@ -1248,20 +1408,39 @@ def run_comparison(
                 combo = (key[0], key[3], key[4])
                 if took is not None:  # worst seed
                     history[combo][k] = max(history[combo].get(k, 0.0), took)
-                reason = _skip_reason(
-                    res[0]["outcome"], history[combo], k, ks[i + 1 :], timeout_s, skip_above_s
-                )
+                reason = _skip_reason(outcome, history[combo], k, ks[i + 1 :], quoted, skip_above_s)
                 if reason:
                     skip[combo] = reason
+                save()
             _copy_settings_free(checks, timings, specs, sets, k, bar2, bar3)
-        bar2.close()
-        bar3.close()
+            save(force=True)
+    except KeyboardInterrupt:
+        for b in bars:
+            b.close()
+        notes.append("INTERRUPTED (Ctrl-C): the grid is incomplete; rows missing were not run")
+        raise ComparisonInterrupted(result_so_far()) from None
     finally:
+        for b in bars:
+            b.close()
         limit.close()
         _restore_env(saved_env)
         if owned:
             ex.close()
+    return result_so_far()
 
+
+def _result(
+    problems: list[dict[str, Any]],
+    specs: list[MethodSpec],
+    sets: list[str],
+    checks: dict[tuple, list[dict[str, Any]]],
+    timings: dict[tuple, tuple[list[list[Attempt]], str]],
+    notes: list[str],
+    config: dict[str, Any],
+    machine: dict[str, Any],
+    started: float,
+) -> ComparisonResult:
+    """The :class:`ComparisonResult` of what has been measured."""
     rows = _assemble_rows(problems, specs, sets, checks, timings)
     problem_rows = [
         {
@@ -1283,9 +1462,9 @@ def run_comparison(
     return ComparisonResult(
         rows=rows,
         problems=problem_rows,
-        notes=notes,
-        config=config,
-        machine=machine_info(),
+        notes=list(notes),
+        config=dict(config),
+        machine=machine,
         elapsed_s=time.perf_counter() - started,
     )
 

@@ -15,6 +15,7 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import sys
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -33,6 +34,7 @@ __all__ = [
     "SerialExecutor",
     "TaskFailure",
     "WorkerLostError",
+    "die_with_parent",
     "make_executor",
 ]
 
@@ -188,10 +190,36 @@ class SerialExecutor(Executor):
             yield i, value
 
 
-def _ignore_sigint() -> None:
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """Ask the kernel to kill this process when its parent dies (Linux; elsewhere a no-op).
+
+    ``parent_pid``: the parent's pid, known before the child started; if the parent is
+    already gone when the request takes effect, this process exits at once.
+
+    Called first thing in worker processes and in the forked children of
+    :func:`btd_qp.compare.sweep.run_isolated`, so that nothing outlives a killed or
+    crashed parent.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - exotic libc
+        return
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)  # the parent died before the request took effect
+
+
+def _ignore_sigint(parent_pid: int | None = None) -> None:
     """Pool worker initialiser: Ctrl-C reaches the whole process group; only the parent
-    handles it (and stops the workers), so no worker prints a traceback."""
+    handles it (and stops the workers), so no worker prints a traceback. The worker also
+    dies with the parent (:func:`die_with_parent`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent_pid)
 
 
 def _describe_death(pool: ProcessPoolExecutor) -> str:
@@ -260,7 +288,10 @@ class ProcessExecutor(Executor):
 
     def _new_pool(self, workers: int) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(
-            max_workers=workers, mp_context=self._context, initializer=_ignore_sigint
+            max_workers=workers,
+            mp_context=self._context,
+            initializer=_ignore_sigint,
+            initargs=(os.getpid(),),
         )
 
     def _retry(
