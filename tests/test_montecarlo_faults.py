@@ -252,3 +252,33 @@ def test_library_interrupt_carries_the_partial_result(tmp_path, monkeypatch):
     assert len(read_records(tmp_path / RUNS_CSV)[0]) == 2
     assert "INTERRUPTED" in res.summary_markdown()
     assert isinstance(info.value, KeyboardInterrupt)
+
+
+def test_ctrl_c_on_a_dask_cluster_cancels_the_rest(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    from btd_qp.sim.executors import DaskExecutor
+
+    ticks = []
+
+    def interrupt_after_two():
+        ticks.append(1)
+        if len(ticks) == 2:
+            raise KeyboardInterrupt
+
+    cfg = MonteCarloConfig(
+        runs=20, base_seed=1, planners=("pfp",), simulation=SimulationConfig(time_limit=1.0)
+    )
+    with (
+        distributed.LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+        ) as cluster,
+        DaskExecutor(cluster.scheduler_address) as ex,
+    ):
+        with pytest.raises(MonteCarloInterrupted) as info:
+            run_montecarlo(cfg, ex, progress=interrupt_after_two, out=tmp_path)
+        deadline = time.monotonic() + 10.0
+        while ex.client.processing() and any(ex.client.processing().values()):
+            assert time.monotonic() < deadline, "tasks still running on the cluster"
+            time.sleep(0.05)
+    res = info.value.result
+    assert len(res.records) == 2 and len(read_records(tmp_path / RUNS_CSV)[0]) == 2

@@ -4,7 +4,7 @@ Examples
 --------
 ::
 
-    btd-qp compare --quick                          # tiny grid, smoke run (~1 min)
+    btd-qp compare --quick                          # tiny grid, smoke run (minutes)
     btd-qp compare --out results/compare            # the default grid (see docs)
     btd-qp compare --families square,linear --sizes 16,256 --methods 'kkt,cvxpy:*'
     btd-qp compare --methods 'qpsolvers:osqp,qpsolvers:osqp(eps_abs=1e-6)' --settings high
