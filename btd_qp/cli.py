@@ -38,9 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="btd-qp",
         description="Bézier Trajectory Deformation as convex optimisation (Hilario et al., 2011).",
     )
-    parser.add_argument(
-        "--version", action="version", version=f"%(prog)s {package_version()}"
-    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
