@@ -28,3 +28,11 @@ def test_readme_python_blocks_run_in_order() -> None:
         exec(compile(block, "README.md", "exec"), namespace)
     # the plugin example: the true curvature respects the bound
     assert namespace["CurvatureBound"](0.5).violation(namespace["res"].trajectory) <= 1e-9
+    # the CompiledDeformation example: compiled once, re-solved to the same optimum as a
+    # fresh solve (interior-point tolerance), and the answer respects its plugins
+    fast, out, afresh = namespace["fast"], namespace["out"], namespace["afresh"]
+    assert fast.compilations == 1
+    assert out.status == "optimal"
+    np.testing.assert_allclose(out.displacements, afresh.displacements, rtol=0, atol=1e-6)
+    for plugin in namespace["plugins"]:
+        assert plugin.violation(out.trajectory) <= 1e-6
