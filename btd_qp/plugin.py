@@ -212,12 +212,12 @@ class FormulationContext:
 class Constraint(ABC):
     """Base class of constraint plugins.
 
-    Class attributes
-    ----------------
+    Attributes
+    ----------
     kind : {"linear", "conic"}
-        ``"linear"``: only linear rows and least-squares costs (any QP solver, including
-        qpsolvers backends). ``"conic"``: may return second-order cones (cvxpy solvers with
-        SOC support). A backend that cannot take the kind refuses it with
+        A class attribute. ``"linear"``: only linear rows and least-squares costs (any QP
+        solver, including qpsolvers backends). ``"conic"``: may return second-order cones
+        (cvxpy solvers with SOC support). A backend that cannot take the kind refuses it with
         :class:`~btd_qp.exceptions.UnsupportedConstraintError`.
     """
 

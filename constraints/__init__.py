@@ -12,19 +12,19 @@ constraints=[CurvatureBound(0.5), VelocityBound(2.0)])``, or discover them (and 
 ones) through the entry-point group ``btd_qp.constraints``:
 ``btd_qp.plugin.discover_constraints()["curvature"]``.
 
-================  =======================================  ======================
-plugin            condition (whole horizon)                kind
-================  =======================================  ======================
-CurvatureBound    ``κ(t) ≤ κ_max`` (2D/3D)                 conic (linear=True)
-LengthBound       arc length ``≤ L``                       conic (linear=True)
-VelocityBound     ``||α'(t)|| ≤ v_max``                    conic (norm="inf")
-AccelerationBound ``||α''(t)|| ≤ a_max``                   conic (norm="inf")
-Corridor          ``N α(t) ≤ o``                           linear
-CircleClearance   ``||α(t) − c_j|| ≥ r_j + margin``        linear
-SoftTargets       targets penalised, not imposed           linear (kkt works)
-TargetTolerance   ``||S(t_j) − T_j|| ≤ r``                 conic (norm="inf")
-PinStartPose      start position and heading kept          linear
-================  =======================================  ======================
+=================  =======================================  ======================
+plugin             condition (whole horizon)                kind
+=================  =======================================  ======================
+CurvatureBound     ``κ(t) ≤ κ_max`` (2D/3D)                 conic (linear=True)
+LengthBound        arc length ``≤ L``                       conic (linear=True)
+VelocityBound      ``||α'(t)|| ≤ v_max``                    conic (norm="inf")
+AccelerationBound  ``||α''(t)|| ≤ a_max``                   conic (norm="inf")
+Corridor           ``N α(t) ≤ o``                           linear
+CircleClearance    ``||α(t) − c_j|| ≥ r_j + margin``        linear
+SoftTargets        targets penalised, not imposed           linear (kkt works)
+TargetTolerance    ``||S(t_j) − T_j|| ≤ r``                 conic (norm="inf")
+PinStartPose       start position and heading kept          linear
+=================  =======================================  ======================
 
 Writing a plugin, in ten lines::
 

@@ -11,10 +11,9 @@ Files written by :func:`write_report` into the output folder:
     Machine, command, grid, ground truths, warm-start meanings, and tables.
 ``results.json``
     Configuration, machine, notes, problems and the summary rows.
-``time_vs_k_<settings>.png``, ``time_vs_k_warm_<settings>.png``,
-``accuracy_vs_time_<settings>.png``
-    Log-log plots: cold setup + solve and warm re-solve against ``k``; deviation against
-    time.
+``time_vs_k_*.png``, ``time_vs_k_warm_*.png``, ``accuracy_vs_time_*.png``
+    Log-log plots, one of each per settings preset (``*`` is ``default`` or ``high``): cold
+    setup + solve and warm re-solve against ``k``; deviation against time.
 """
 
 from __future__ import annotations
