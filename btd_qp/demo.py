@@ -71,14 +71,32 @@ def _plot(examples: list[Example], path: Path) -> None:
 
     from .plotting import plot_deformation
 
-    fig, axes = plt.subplots(1, len(examples), figsize=(6.5 * len(examples), 4.6))
-    for ax, ex in zip(np.atleast_1d(axes), examples, strict=True):
-        res = deform(ex.trajectory, ex.target_times, ex.targets)
+    results = [deform(ex.trajectory, ex.target_times, ex.targets) for ex in examples]
+    # Equal-aspect panels as wide as their data: widths in proportion to each extent's
+    # width/height ratio, so that neither panel is padded with empty space.
+    ratios = []
+    for ex, res in zip(examples, results, strict=True):
+        pts = np.concatenate([ex.trajectory.sample(200)[1], res.trajectory.sample(200)[1]])
+        span = np.ptp(pts, axis=0) + 1.0
+        ratios.append(float(np.clip(span[0] / span[1], 1.2, 2.4)))
+    fig, axes = plt.subplots(
+        1,
+        len(examples),
+        figsize=(4.0 * sum(ratios) + 1.0, 4.6),
+        gridspec_kw={"width_ratios": ratios},
+        layout="constrained",
+    )
+    for ax, ex, res in zip(np.atleast_1d(axes), examples, results, strict=True):
         plot_deformation(
-            ex.trajectory, res.trajectory, ex.target_times, ex.targets, ax=ax, title=ex.description
+            ex.trajectory,
+            res.trajectory,
+            ex.target_times,
+            ex.targets,
+            ax=ax,
+            title=ex.description,
+            obstacles=ex.obstacles,
         )
     fig.suptitle("Bézier Trajectory Deformation (closed form, continuity in time)")
-    fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,12 +22,16 @@ class Example:
     target_times : ndarray, shape (m,) [s]
     targets : ndarray, shape (m, 2) [m]
     description : str
+    obstacles : tuple of (ndarray (2,), float)
+        The obstacles whose repulsion made the field, as ``(centre [m], radius [m])``; drawn
+        by :func:`btd_qp.plotting.plot_deformation` (``obstacles=example.obstacles``).
     """
 
     trajectory: PiecewiseBezier
     target_times: NDArray[np.float64]
     targets: NDArray[np.float64]
     description: str
+    obstacles: tuple[tuple[NDArray[np.float64], float], ...] = field(default=())
 
     @property
     def vectors(self) -> NDArray[np.float64]:
@@ -38,9 +42,10 @@ class Example:
 def fig3_example(speed: float = 0.5) -> Example:
     """Section V / Fig. 3: 8 predicted points on a straight line, ``T = 2 s``, ``T_h = 14 s``.
 
-    The field is the repulsion of an obstacle just off the line around ``t = 8 s``: vectors
-    push the trajectory sideways, largest near the obstacle, zero at the current instant
-    (the start stays where the robot is).
+    The field is the repulsion of an obstacle (a disc of radius 0.4 m centred 0.6 m below
+    the line, where the robot is at ``t = 8 s``): vectors push the trajectory away from it,
+    largest near the obstacle, zero at the current instant (the start stays where the robot
+    is). The obstacle is in :attr:`Example.obstacles`.
     """
     times = np.arange(8) * 2.0
     points = np.c_[speed * times, np.zeros(8)]
@@ -51,7 +56,13 @@ def fig3_example(speed: float = 0.5) -> Example:
     dist = np.linalg.norm(rel, axis=1)
     push = 1.2 * np.exp(-((dist / 2.0) ** 2))[:, None] * rel / dist[:, None]
     push[0] = 0.0
-    return Example(traj, tt, traj(tt) + push, "Fig. 3: straight prediction, obstacle near t = 8 s")
+    return Example(
+        traj,
+        tt,
+        traj(tt) + push,
+        "Fig. 3: straight prediction, obstacle near t = 8 s",
+        obstacles=((obstacle, 0.4),),
+    )
 
 
 def fig2_example() -> Example:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,6 +25,7 @@ def plot_deformation(
     ax: Axes | None = None,
     title: str | None = None,
     show_control_points: bool = True,
+    obstacles: Sequence[tuple[ArrayLike, float]] = (),
 ) -> Axes:
     """Original and deformed 2D trajectories with the field of vectors (paper, Figs. 2–3).
 
@@ -38,12 +40,16 @@ def plot_deformation(
     title : str, optional
     show_control_points : bool
         Draw the deformed control polygon.
+    obstacles : sequence of (array_like (2,), float)
+        Obstacles to draw as discs, ``(centre [m], radius [m])`` (e.g. ``example.obstacles``
+        of :func:`btd_qp.examples.fig3_example`).
 
     Returns
     -------
     matplotlib Axes
     """
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
 
     if ax is None:
         _, ax = plt.subplots(figsize=(7, 4))
@@ -51,6 +57,18 @@ def plot_deformation(
     tg = np.asarray(targets, dtype=float)
     _, p0 = original.sample(400)
     _, p1 = deformed.sample(400)
+    for i, (centre, radius) in enumerate(obstacles):
+        ax.add_patch(
+            Circle(
+                tuple(np.asarray(centre, dtype=float)),
+                float(radius),
+                fc="#f2c200",
+                ec="#9a7b00",
+                lw=1.0,
+                zorder=1,
+                label="obstacle" if i == 0 else None,
+            )
+        )
     ax.plot(p0[:, 0], p0[:, 1], "-", color="0.45", lw=1.5, label="original trajectory")
     ax.plot(p1[:, 0], p1[:, 1], "--", color="C0", lw=2, label="deformed trajectory")
     start = original(tt)
@@ -63,7 +81,8 @@ def plot_deformation(
         scale_units="xy",
         scale=1,
         color="C3",
-        width=0.004,
+        units="inches",  # the same arrow width on panels of any size
+        width=0.022,
         label="field of vectors",
     )
     ax.plot(tg[:, 0], tg[:, 1], "o", color="C3", ms=4, label="targets $T_j$")
@@ -86,6 +105,6 @@ def plot_deformation(
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, loc="best")
     return ax
