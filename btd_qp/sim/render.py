@@ -2,30 +2,41 @@
 
 Like the paper's Fig. 4, each snapshot shows the room, the obstacles (yellow) with the
 uncertainty circles of their predicted positions, the robot (blue) with its uncertainty,
-the path executed so far, the PFP prediction of the robot (the start points ``S_j``), the
-targets ``T_j`` and the planned — for BTD-PFP deformed — Bézier trajectory, and the goals.
-The sheet pairs every overview with a detail view around the robot (Fig. 4's right column).
+the path executed so far, the planner's prediction of the robot (for BTD-PFP the start
+points ``S_j``), the targets ``T_j`` and the planned — for BTD-PFP deformed — Bézier
+trajectory, and the goals. The sheet pairs every overview with a detail view around the
+robot (Fig. 4's right column); its rows are evenly spaced over the whole run by default, or
+at given times, so that the sheets of several planners can be laid side by side. Legends
+list only what was drawn.
+
+Drawing is done by one scene per axes whose artists are created once and then updated. The
+animation draws the static part (room, grid, labels, legend) once and blits the moving part
+onto it frame by frame; the GIF frames share one palette, computed once from a sample of
+frames. ``tests/test_sim_render.py`` checks the blitted frames against a full redraw.
 
 Only matplotlib's object API is used (``Figure`` + Agg canvas, no ``pyplot``), so rendering
-works in worker processes and without a display. The animation is written with
-:class:`matplotlib.animation.PillowWriter` (GIF, always available) or, for ``.mp4``, with
-``FFMpegWriter`` when an ``ffmpeg`` executable exists (:func:`ffmpeg_available`).
+works in worker processes and without a display. MP4 is written by an ``ffmpeg`` executable:
+the one bundled with ``imageio-ffmpeg`` when that is installed (the ``video`` extra), else one
+on the ``PATH`` (:func:`ffmpeg_available`).
 """
 
 from __future__ import annotations
 
 import shutil
-from collections.abc import Sequence
+import subprocess
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
 from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
+from matplotlib.text import Annotation
+from numpy.typing import NDArray
+from PIL import Image
 
 from ..exceptions import ConfigurationError
 from .loop import SimulationRun
@@ -35,7 +46,9 @@ __all__ = [
     "choose_instants",
     "draw_state",
     "ffmpeg_available",
+    "instants_at",
     "snapshot_sheet",
+    "snapshot_times",
 ]
 
 ROBOT = "#1f5fbf"
@@ -46,22 +59,40 @@ PREDICTION = "#2ca02c"
 PATH = "#1f5fbf"
 GOAL = "#7b2cbf"
 
+#: Uncertainty circles drawn per predicted path (about this many, whatever the horizon).
+_CIRCLES_PER_PATH = 8
+
+
+def _ffmpeg_executable() -> str | None:
+    """The ``ffmpeg`` of ``imageio-ffmpeg`` if installed, else one on the ``PATH``, else None."""
+    try:
+        import imageio_ffmpeg
+
+        return str(imageio_ffmpeg.get_ffmpeg_exe())
+    except (ImportError, RuntimeError):
+        return shutil.which("ffmpeg")
+
 
 def ffmpeg_available() -> bool:
-    """Whether matplotlib can write MP4 here (an ``ffmpeg`` executable is on the path)."""
-    return shutil.which("ffmpeg") is not None and FFMpegWriter.isAvailable()
+    """Whether MP4 can be written here (``imageio-ffmpeg`` or an ``ffmpeg`` on the path)."""
+    return _ffmpeg_executable() is not None
 
 
 def _sigma(cov: np.ndarray) -> float:
     """Square root of the largest eigenvalue of a 2×2 covariance [m]."""
-    return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1], 0.0)))
+    a, b, d = float(cov[0, 0]), 0.5 * float(cov[0, 1] + cov[1, 0]), float(cov[1, 1])
+    top = 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)  # closed-form largest eigenvalue
+    return float(np.sqrt(max(top, 0.0)))
 
 
+# ---------------------------------------------------------------------- which instants
 def choose_instants(run: SimulationRun, count: int = 4) -> list[int]:
     """Pick ``count`` planner cycles worth showing.
 
     The cycle whose targets moved farthest from the prediction (the strongest avoidance
     manoeuvre), the first cycle after each goal, and evenly spaced others fill the sheet.
+    (The snapshot sheet's default is :func:`snapshot_times` instead: evenly spaced over the
+    whole run, comparable between planners.)
 
     Returns
     -------
@@ -89,6 +120,302 @@ def choose_instants(run: SimulationRun, count: int = 4) -> list[int]:
     while len(unique) > count:  # drop the evenly spaced ones first
         unique.remove(unique[-1] if unique[-1] != chosen[0] else unique[-2])
     return unique
+
+
+def snapshot_times(duration: float, count: int = 4) -> NDArray[np.float64]:
+    """``count`` instants evenly spaced over ``(0, duration]``, the last one at the end [s].
+
+    Give the sheets of several planners the same times (e.g. from the longest run's
+    duration) to compare them row by row.
+
+    Parameters
+    ----------
+    duration : float
+        Length of the run(s) [s], > 0.
+    count : int
+        Number of instants, >= 1.
+
+    Returns
+    -------
+    ndarray, shape (count,)
+        ``duration · (1, 2, …, count) / count`` [s].
+    """
+    if not (isinstance(count, (int, np.integer)) and count >= 1):
+        raise ConfigurationError(f"count must be an integer >= 1, got {count!r}")
+    if not (np.isfinite(duration) and duration > 0):
+        raise ConfigurationError(f"duration must be finite and > 0 [s], got {duration!r}")
+    return float(duration) * np.arange(1, count + 1) / count
+
+
+def instants_at(run: SimulationRun, times: Sequence[float]) -> list[int]:
+    """Instant indices of ``run`` at the given times [s] (the last instant at or before each).
+
+    Times after the end of the run map to its last instant.
+    """
+    t = np.asarray(times, dtype=float)
+    if t.ndim != 1 or not np.isfinite(t).all() or (t < 0).any():
+        raise ConfigurationError("snapshot times must be a 1-D sequence of finite times >= 0 [s]")
+    dt = run.control_period
+    k = np.searchsorted(run.times, t + 1e-6 * dt, side="right") - 1
+    return [int(i) for i in np.clip(k, 0, len(run.times) - 1)]
+
+
+# ---------------------------------------------------------------------- the scene
+def _labels(planner_name: str) -> dict[str, str]:
+    """Legend labels; the prediction, targets and plan are named after the planner."""
+    labels = {
+        "robot": "robot",
+        "obstacle": "obstacle",
+        "uncertainty": "k·σ uncertainty",
+        "predicted obstacle": "predicted obstacle",
+        "prediction": "predicted robot",
+        "targets": "target points",
+        "plan": "planned trajectory",
+        "path": "executed path",
+        "goal": "goal",
+        "detail": "detail view (right)",
+    }
+    if planner_name == "btd-pfp":
+        labels |= {
+            "prediction": "PFP prediction (BTD start points)",
+            "targets": "BTD target points",
+            "plan": "deformed Bézier trajectory (BTD)",
+        }
+    elif planner_name == "pfp":
+        labels |= {"prediction": "PFP prediction", "plan": "PFP trajectory (polyline)"}
+    elif planner_name == "khatib":
+        labels |= {"prediction": "reactive roll-out points", "plan": "reactive roll-out"}
+    return labels
+
+
+def _legend_handles(run: SimulationRun, drawn: set[str]) -> list[Line2D]:
+    """Legend entries of the kinds in ``drawn``, in a fixed order."""
+    labels = _labels(run.planner_name)
+    styles: dict[str, dict[str, object]] = {
+        "robot": {"marker": "o", "color": ROBOT, "ls": "none", "ms": 8},
+        "obstacle": {
+            "marker": "o",
+            "color": OBSTACLE,
+            "mec": OBSTACLE_EDGE,
+            "ls": "none",
+            "ms": 10,
+        },
+        "uncertainty": {"color": OBSTACLE_EDGE, "ls": "--", "lw": 0.8},
+        "predicted obstacle": {"color": OBSTACLE_EDGE, "marker": ".", "lw": 0.7},
+        "prediction": {"color": PREDICTION, "marker": "o", "mfc": "white", "ls": ":"},
+        "targets": {"color": PLAN, "marker": "x", "ls": "none"},
+        "plan": {"color": PLAN, "lw": 1.6},
+        "path": {"color": PATH, "lw": 1.2, "alpha": 0.6},
+        "goal": {"marker": "*", "color": GOAL, "mec": "black", "ls": "none", "ms": 12},
+        "detail": {"color": "0.4", "ls": "-.", "lw": 0.8},
+    }
+    return [
+        Line2D([], [], label=labels[key], **styles[key])  # type: ignore[arg-type]
+        for key in styles
+        if key in drawn
+    ]
+
+
+class _Scene:
+    """The world of one run drawn on one axes: artists made once, updated per instant.
+
+    ``update(k)`` sets every artist to instant ``k`` (hiding what is absent there) and adds
+    the kinds drawn to :attr:`drawn`; :meth:`artists` lists the moving artists in drawing
+    order (z-order, then creation), which is what a full redraw of the axes would use.
+    """
+
+    def __init__(
+        self,
+        ax: Axes,
+        run: SimulationRun,
+        *,
+        k_sigma: float = 2.0,
+        show_prediction: bool = True,
+        animated: bool = False,
+    ) -> None:
+        self.ax, self.run, self.k_sigma = ax, run, float(k_sigma)
+        self.show_prediction = bool(show_prediction)
+        self.animated = bool(animated)
+        self.drawn: set[str] = set()
+        self._artists: list[Artist] = []
+        s = run.scenario
+        _room(ax, run)
+        self.goal_markers: list[Line2D] = []
+        self.goal_labels: list[Annotation] = []
+        for j, g in enumerate(s.goals):
+            (marker,) = ax.plot(
+                *g, marker="*", ms=16, color=GOAL, mec="black", mew=0.6, zorder=6, ls="none"
+            )
+            label = ax.annotate(
+                f"goal {j + 1}",
+                tuple(g),
+                xytext=(6, 6),
+                textcoords="offset points",
+                fontsize=8,
+                color=GOAL,
+                zorder=6,
+            )
+            self.goal_markers.append(self._own(marker))
+            self.goal_labels.append(self._own(label))
+        n = s.n_obstacles
+        self.discs: list[Circle] = []
+        self.obstacle_paths: list[Line2D] = []
+        self.obstacle_circles: list[list[Circle]] = []
+        for i in range(n):
+            r = float(s.obstacle_radii[i])
+            self.discs.append(
+                self._patch(Circle((0, 0), r, fc=OBSTACLE, ec=OBSTACLE_EDGE, lw=1, zorder=4))
+            )
+            (line,) = ax.plot(
+                [], [], ".-", color=OBSTACLE_EDGE, lw=0.7, ms=3, alpha=0.8, zorder=3
+            )
+            self.obstacle_paths.append(self._own(line))
+            self.obstacle_circles.append([])
+        (self.path,) = ax.plot([], [], "-", color=PATH, lw=1.2, alpha=0.6, zorder=5)
+        self._own(self.path)
+        self.robot = self._patch(
+            Circle((0, 0), s.robot_radius, fc=ROBOT, ec="black", lw=0.6, zorder=7)
+        )
+        self.robot_sigma = self._patch(
+            Circle((0, 0), s.robot_radius, fill=False, ec=ROBOT, lw=0.7, ls="--", zorder=7)
+        )
+        (self.prediction,) = ax.plot(
+            [], [], "o:", color=PREDICTION, ms=4, mfc="white", lw=1.0, zorder=8
+        )
+        (self.targets,) = ax.plot([], [], "x", color=PLAN, ms=5, zorder=8)
+        (self.plan,) = ax.plot([], [], "-", color=PLAN, lw=1.6, zorder=8)
+        for a in (self.prediction, self.targets, self.plan):
+            self._own(a)
+        self.prediction_circles: list[Circle] = []
+
+    # -------------------------------------------------------------- bookkeeping
+    def _own(self, artist: Artist) -> Artist:
+        artist.set_animated(self.animated)
+        self._artists.append(artist)
+        return artist
+
+    def _patch(self, patch: Circle) -> Circle:
+        self.ax.add_patch(patch)
+        self._own(patch)
+        return patch
+
+    def _circles(self, pool: list[Circle], count: int, **style: object) -> list[Circle]:
+        """The first ``count`` circles of ``pool``, growing it as needed."""
+        while len(pool) < count:
+            pool.append(self._patch(Circle((0, 0), 1.0, fill=False, **style)))  # type: ignore[arg-type]
+        for c in pool[count:]:
+            c.set_visible(False)
+        return pool[:count]
+
+    def artists(self) -> list[Artist]:
+        """The moving artists in drawing order (z-order, then creation order)."""
+        return sorted(self._artists, key=lambda a: a.get_zorder())
+
+    # -------------------------------------------------------------- one instant
+    def update(self, k: int) -> list[Artist]:
+        """Set every artist to instant ``k``; returns the visible ones."""
+        run, s, ks = self.run, self.run.scenario, self.k_sigma
+        if not 0 <= k < len(run.times):
+            raise ConfigurationError(f"instant {k} is outside the run (0 … {len(run.times) - 1})")
+        t = run.times[k]
+        reached = sum(1 for tg in run.goal_times if tg <= t + 1e-9)
+        for j, (marker, label) in enumerate(zip(self.goal_markers, self.goal_labels, strict=True)):
+            marker.set_alpha(0.45 if j < reached else 1.0)
+            marker.set_visible(True)
+            label.set_visible(True)
+        if s.goals.shape[0]:
+            self.drawn.add("goal")
+        plan = run.plans[k] if (k < len(run.plans) and self.show_prediction) else None
+        has_obstacle_cov = run.obstacle_covariances.shape[0] > k
+        for i in range(s.n_obstacles):
+            c = run.obstacle_paths[k, i]
+            r = float(s.obstacle_radii[i])
+            self.discs[i].set_center(c)
+            self.discs[i].set_visible(True)
+            self.drawn.add("obstacle")
+            path_line = self.obstacle_paths[i]
+            if plan is not None:
+                pred = plan.predicted_obstacles[i]
+                cov = plan.predicted_obstacle_cov[i]
+                moving = pred.shape[0] > 1 and float(np.ptp(pred, axis=0).max()) > 1e-9
+                if moving:  # a planner that predicts: its path and circles along it
+                    path_line.set_data(pred[:, 0], pred[:, 1])
+                    path_line.set_visible(True)
+                    self.drawn.add("predicted obstacle")
+                    every = max(1, pred.shape[0] // _CIRCLES_PER_PATH)
+                    js = range(0, pred.shape[0], every)
+                else:  # obstacles taken as static (Khatib): one circle where they are
+                    path_line.set_visible(False)
+                    js = range(0, min(1, pred.shape[0]))
+                    every = 1
+                circles = self._circles(
+                    self.obstacle_circles[i], len(js), ec=OBSTACLE_EDGE, lw=0.6, ls="--", zorder=3
+                )
+                for circle, j in zip(circles, js, strict=True):
+                    circle.set_center(pred[j])
+                    circle.set_radius(r + ks * _sigma(cov[j]))
+                    circle.set_alpha(max(0.15, 0.7 - 0.08 * j / every))
+                    circle.set_visible(True)
+                if circles:
+                    self.drawn.add("uncertainty")
+            else:
+                path_line.set_visible(False)
+                count = 1 if has_obstacle_cov else 0
+                circles = self._circles(
+                    self.obstacle_circles[i], count, ec=OBSTACLE_EDGE, lw=0.6, ls="--", zorder=3
+                )
+                for circle in circles:
+                    circle.set_center(c)
+                    circle.set_radius(r + ks * _sigma(run.obstacle_covariances[k, i, :2, :2]))
+                    circle.set_alpha(None)
+                    circle.set_visible(True)
+                    self.drawn.add("uncertainty")
+        path = run.robot_path[: k + 1]
+        self.path.set_data(path[:, 0], path[:, 1])
+        self.path.set_visible(True)
+        if k > 0:
+            self.drawn.add("path")
+        p = run.robot_path[k]
+        self.robot.set_center(p)
+        self.robot.set_visible(True)
+        self.drawn.add("robot")
+        if run.robot_covariances.shape[0] > k:
+            self.robot_sigma.set_center(p)
+            self.robot_sigma.set_radius(
+                s.robot_radius + ks * _sigma(run.robot_covariances[k, :2, :2])
+            )
+            self.robot_sigma.set_visible(True)
+            self.drawn.add("uncertainty")
+        else:
+            self.robot_sigma.set_visible(False)
+        if plan is not None:
+            sp = plan.predicted_robot
+            self.prediction.set_data(sp[:, 0], sp[:, 1])
+            self.prediction.set_visible(True)
+            self.drawn.add("prediction")
+            moved = np.hypot(*(plan.targets - sp).T) > 1e-6
+            self.targets.set_data(plan.targets[moved, 0], plan.targets[moved, 1])
+            self.targets.set_visible(bool(moved.any()))
+            if moved.any():
+                self.drawn.add("targets")
+            tp = plan.trajectory_points
+            self.plan.set_data(tp[:, 0], tp[:, 1])
+            self.plan.set_visible(True)
+            self.drawn.add("plan")
+            js = range(1, sp.shape[0], max(1, sp.shape[0] // _CIRCLES_PER_PATH))
+            circles = self._circles(
+                self.prediction_circles, len(js), ec=PREDICTION, lw=0.5, ls=":", alpha=0.5,
+                zorder=2,
+            )  # fmt: skip
+            for circle, j in zip(circles, js, strict=True):
+                circle.set_center(sp[j])
+                circle.set_radius(ks * _sigma(plan.predicted_robot_cov[j]))
+                circle.set_visible(True)
+        else:
+            for a in (self.prediction, self.targets, self.plan):
+                a.set_visible(False)
+            self._circles(self.prediction_circles, 0)
+        return [a for a in self.artists() if a.get_visible()]
 
 
 def _room(ax: Axes, run: SimulationRun) -> None:
@@ -127,143 +454,22 @@ def draw_state(
     Returns
     -------
     list
-        The artists added (for animations).
+        The artists drawn (visible).
     """
-    s = run.scenario
     if not 0 <= k < len(run.times):
         raise ConfigurationError(f"instant {k} is outside the run (0 … {len(run.times) - 1})")
-    artists: list[Artist] = []
-    _room(ax, run)
-    # Goals
-    for j, g in enumerate(s.goals):
-        reached = j < len([t for t in run.goal_times if t <= run.times[k] + 1e-9])
-        artists += ax.plot(
-            *g,
-            marker="*",
-            ms=16,
-            color=GOAL,
-            mec="black",
-            mew=0.6,
-            alpha=0.45 if reached else 1.0,
-            zorder=6,
-            ls="none",
-        )
-        artists.append(
-            ax.annotate(
-                f"goal {j + 1}",
-                g,
-                xytext=(6, 6),
-                textcoords="offset points",
-                fontsize=8,
-                color=GOAL,
-                zorder=6,
-            )
-        )
-    plan = run.plans[k] if k < len(run.plans) else None
-    # Obstacles: disc, predicted centres and uncertainty circles
-    for i in range(s.n_obstacles):
-        c = run.obstacle_paths[k, i]
-        r = float(s.obstacle_radii[i])
-        artists.append(ax.add_patch(Circle(c, r, fc=OBSTACLE, ec=OBSTACLE_EDGE, lw=1, zorder=4)))
-        if plan is not None and show_prediction:
-            pred = plan.predicted_obstacles[i]
-            artists += ax.plot(
-                pred[:, 0], pred[:, 1], ".-", color=OBSTACLE_EDGE, lw=0.7, ms=3, alpha=0.8, zorder=3
-            )
-            # About eight circles per obstacle, whatever the number of predicted instants.
-            every = max(1, pred.shape[0] // 8)
-            for j in range(0, pred.shape[0], every):
-                rad = r + k_sigma * _sigma(plan.predicted_obstacle_cov[i, j])
-                artists.append(
-                    ax.add_patch(
-                        Circle(
-                            pred[j],
-                            rad,
-                            fill=False,
-                            ec=OBSTACLE_EDGE,
-                            lw=0.6,
-                            ls="--",
-                            alpha=max(0.15, 0.7 - 0.08 * j / every),
-                            zorder=3,
-                        )
-                    )
-                )
-        elif run.obstacle_covariances.shape[0] > k:
-            rad = r + k_sigma * _sigma(run.obstacle_covariances[k, i, :2, :2])
-            artists.append(
-                ax.add_patch(
-                    Circle(c, rad, fill=False, ec=OBSTACLE_EDGE, lw=0.6, ls="--", zorder=3)
-                )
-            )
-    # Executed path and robot
-    path = run.robot_path[: k + 1]
-    artists += ax.plot(path[:, 0], path[:, 1], "-", color=PATH, lw=1.2, alpha=0.6, zorder=5)
-    p = run.robot_path[k]
-    artists.append(ax.add_patch(Circle(p, s.robot_radius, fc=ROBOT, ec="black", lw=0.6, zorder=7)))
-    if run.robot_covariances.shape[0] > k:
-        rad = s.robot_radius + k_sigma * _sigma(run.robot_covariances[k, :2, :2])
-        artists.append(
-            ax.add_patch(Circle(p, rad, fill=False, ec=ROBOT, lw=0.7, ls="--", zorder=7))
-        )
-    if plan is not None and show_prediction:
-        sp = plan.predicted_robot
-        artists += ax.plot(
-            sp[:, 0], sp[:, 1], "o:", color=PREDICTION, ms=4, mfc="white", lw=1.0, zorder=8
-        )
-        moved = np.hypot(*(plan.targets - sp).T) > 1e-6
-        if moved.any():
-            artists += ax.plot(
-                plan.targets[moved, 0], plan.targets[moved, 1], "x", color=PLAN, ms=5, zorder=8
-            )
-        tp = plan.trajectory_points
-        artists += ax.plot(tp[:, 0], tp[:, 1], "-", color=PLAN, lw=1.6, zorder=8)
-        for j in range(1, sp.shape[0], max(1, sp.shape[0] // 8)):
-            rad = k_sigma * _sigma(plan.predicted_robot_cov[j])
-            artists.append(
-                ax.add_patch(
-                    Circle(
-                        sp[j], rad, fill=False, ec=PREDICTION, lw=0.5, ls=":", alpha=0.5, zorder=2
-                    )
-                )
-            )
-    return artists
-
-
-def _legend_handles(run: SimulationRun) -> list[Line2D]:
-    deformed = run.planner_name == "btd-pfp"
-    return [
-        Line2D([], [], marker="o", color=ROBOT, ls="none", ms=8, label="robot"),
-        Line2D(
-            [],
-            [],
-            marker="o",
-            color=OBSTACLE,
-            mec=OBSTACLE_EDGE,
-            ls="none",
-            ms=10,
-            label="obstacle",
-        ),
-        Line2D([], [], color=OBSTACLE_EDGE, ls="--", lw=0.8, label="k·σ uncertainty"),
-        Line2D([], [], color=OBSTACLE_EDGE, marker=".", lw=0.7, label="predicted obstacle"),
-        Line2D([], [], color=PREDICTION, marker="o", mfc="white", ls=":", label="PFP prediction"),
-        Line2D([], [], color=PLAN, marker="x", ls="none", label="BTD target points"),
-        Line2D(
-            [],
-            [],
-            color=PLAN,
-            lw=1.6,
-            label="deformed Bézier trajectory (BTD)" if deformed else "planned trajectory",
-        ),
-        Line2D([], [], color=PATH, lw=1.2, alpha=0.6, label="executed path"),
-        Line2D([], [], marker="*", color=GOAL, mec="black", ls="none", ms=12, label="goal"),
-    ]
+    return _Scene(ax, run, k_sigma=k_sigma, show_prediction=show_prediction).update(k)
 
 
 def _title(run: SimulationRun, k: int) -> str:
     t = run.times[k]
-    gi = min(run.goal_index_at(k), run.scenario.goals.shape[0] - 1)
-    gap = run.gaps[k]
-    return f"t = {t:.1f} s   heading to goal {gi + 1}   clearance {gap:.2f} m"
+    gi = run.goal_index_at(k)
+    heading = (
+        "all goals reached"
+        if gi >= run.scenario.goals.shape[0]
+        else f"heading to goal {gi + 1}"
+    )
+    return f"t = {t:.1f} s   {heading}   clearance {run.gaps[k]:.2f} m"
 
 
 def _require_recorded(run: SimulationRun) -> None:
@@ -271,20 +477,19 @@ def _require_recorded(run: SimulationRun) -> None:
         raise ConfigurationError("the run was not recorded (simulate(..., record=True))")
 
 
-def _draw_whole_room(ax: Axes, run: SimulationRun, k: int, k_sigma: float) -> list[Artist]:
-    """:func:`draw_state` at instant ``k``, the view fitted to the whole room (0.5 m margin)."""
+def _room_limits(ax: Axes, run: SimulationRun, margin: float = 0.5) -> None:
     s = run.scenario
-    artists = draw_state(ax, run, k, k_sigma=k_sigma)
-    ax.set_xlim(-0.5, s.width + 0.5)
-    ax.set_ylim(-0.5, s.height + 0.5)
-    return artists
+    ax.set_xlim(-margin, s.width + margin)
+    ax.set_ylim(-margin, s.height + margin)
 
 
+# ---------------------------------------------------------------------- the sheet
 def snapshot_sheet(
     run: SimulationRun,
     path: str | Path,
     instants: Sequence[int] | None = None,
     *,
+    times: Sequence[float] | None = None,
     count: int = 4,
     detail_half_width: float = 4.0,
     k_sigma: float = 2.0,
@@ -299,9 +504,14 @@ def snapshot_sheet(
     path : str or Path
         Output PNG.
     instants : sequence of int, optional
-        Cycle indices; default :func:`choose_instants` (``count`` of them).
+        Instant indices to show (overrides ``times``).
+    times : sequence of float, optional
+        Times to show [s] (:func:`instants_at`; times after the end of the run show its
+        end). Pass the same times to the sheets of several planners to compare them row by
+        row. Default: :func:`snapshot_times` ``(run.duration, count)`` — evenly spaced over
+        the whole run, the last row at its end.
     count : int
-        Number of rows when ``instants`` is not given.
+        Number of rows when neither ``instants`` nor ``times`` is given.
     detail_half_width : float
         Half the side of the detail view around the robot [m].
     k_sigma : float
@@ -315,21 +525,45 @@ def snapshot_sheet(
         The written file.
     """
     _require_recorded(run)
-    ks = list(instants) if instants is not None else choose_instants(run, count)
+    if instants is not None:
+        ks = [int(k) for k in instants]
+    else:
+        ks = instants_at(run, snapshot_times(run.duration, count) if times is None else times)
+    if not ks:
+        raise ConfigurationError("no instants to draw")
+    s = run.scenario
+    # Layout in inches: panels exactly as large as their equal-aspect content.
+    panel = 5.0  # width of each panel [in]
+    room_h = panel * (s.height + 1.0) / (s.width + 1.0)
+    row_h = max(room_h, panel)
+    left, gap, right = 0.7, 0.85, 0.2
+    title_h, xlabel_h, top, bottom = 0.35, 0.55, 0.55, 0.8
     rows = len(ks)
-    fig = Figure(figsize=(12, 5.6 * rows + 1.2))
+    fig_w = left + 2 * panel + gap + right
+    fig_h = top + rows * (title_h + row_h + xlabel_h) + bottom
+    fig = Figure(figsize=(fig_w, fig_h))
     FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, 2, squeeze=False, gridspec_kw={"width_ratios": [1, 1]})
+    drawn: set[str] = set()
     for row, k in enumerate(ks):
-        overview, detail = axes[row]
-        _draw_whole_room(overview, run, k, k_sigma)
-        overview.set_title(_title(run, k), fontsize=10)
-        draw_state(detail, run, k, k_sigma=k_sigma)
+        y_top = fig_h - top - row * (title_h + row_h + xlabel_h) - title_h
+        ov = fig.add_axes(
+            (left / fig_w, (y_top - room_h) / fig_h, panel / fig_w, room_h / fig_h)
+        )
+        de = fig.add_axes(
+            ((left + panel + gap) / fig_w, (y_top - panel) / fig_h, panel / fig_w, panel / fig_h)
+        )
+        overview = _Scene(ov, run, k_sigma=k_sigma)
+        overview.update(k)
+        _room_limits(ov, run)
+        ended = " (end of run)" if k == len(run.times) - 1 and k > 0 else ""
+        ov.set_title(_title(run, k) + ended, fontsize=10)
+        detail = _Scene(de, run, k_sigma=k_sigma)
+        detail.update(k)
         cx, cy = run.robot_path[k]
-        detail.set_xlim(cx - detail_half_width, cx + detail_half_width)
-        detail.set_ylim(cy - detail_half_width, cy + detail_half_width)
-        detail.set_title(f"detail around the robot, t = {run.times[k]:.1f} s", fontsize=10)
-        overview.add_patch(
+        de.set_xlim(cx - detail_half_width, cx + detail_half_width)
+        de.set_ylim(cy - detail_half_width, cy + detail_half_width)
+        de.set_title(f"detail around the robot, t = {run.times[k]:.1f} s", fontsize=10)
+        ov.add_patch(
             Rectangle(
                 (cx - detail_half_width, cy - detail_half_width),
                 2 * detail_half_width,
@@ -341,6 +575,7 @@ def snapshot_sheet(
                 zorder=9,
             )
         )
+        drawn |= overview.drawn | detail.drawn | {"detail"}
     m = run.metrics()
     outcome = (
         f"reached {m.goals_reached}/{m.n_goals} goals"
@@ -350,13 +585,149 @@ def snapshot_sheet(
     fig.suptitle(
         f"{run.planner_name}: {outcome}; min clearance {m.min_clearance:.2f} m",
         fontsize=13,
+        y=1 - 0.18 / fig_h,
+        va="top",
     )
-    fig.legend(handles=_legend_handles(run), loc="lower center", ncol=5, fontsize=9, frameon=False)
-    fig.tight_layout(rect=(0, 0.9 / (5.6 * rows + 1.2) + 0.01, 1, 1 - 0.5 / (5.6 * rows + 1.2)))
+    fig.legend(
+        handles=_legend_handles(run, drawn),
+        loc="lower center",
+        bbox_to_anchor=(0.5, 0.05 / fig_h),
+        ncol=5,
+        fontsize=9,
+        frameon=False,
+    )
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)
     return out
+
+
+# ---------------------------------------------------------------------- the animation
+def _animation_frames(run: SimulationRun, stride: int) -> list[int]:
+    frames = list(range(0, len(run.times), stride))
+    if frames[-1] != len(run.times) - 1:
+        frames.append(len(run.times) - 1)
+    return frames
+
+
+def _animation_figure(
+    run: SimulationRun, k_sigma: float, dpi: int, *, animated: bool
+) -> tuple[Figure, Axes, _Scene]:
+    """The animation's figure (sized in whole, even pixels), axes and scene."""
+    s = run.scenario
+    axes_w = 5.6  # [in]
+    axes_h = axes_w * (s.height + 1.0) / (s.width + 1.0)
+    left, right, top, bottom = 0.75, 0.2, 0.4, 1.25
+    # whole even pixel sizes (video encoders need even dimensions)
+    px_w = 2 * round((left + axes_w + right) * dpi / 2)
+    px_h = 2 * round((bottom + axes_h + top) * dpi / 2)
+    fig_w, fig_h = px_w / dpi, px_h / dpi
+    fig = Figure(figsize=(fig_w, fig_h), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((left / fig_w, bottom / fig_h, axes_w / fig_w, axes_h / fig_h))
+    scene = _Scene(ax, run, k_sigma=k_sigma, animated=animated)
+    _room_limits(ax, run)
+    ax.set_title(" ", fontsize=9)
+    ax.title.set_animated(animated)
+    return fig, ax, scene
+
+
+def _add_animation_legend(fig: Figure, run: SimulationRun, drawn: set[str]) -> None:
+    fig.legend(
+        handles=_legend_handles(run, drawn),
+        loc="lower center",
+        ncol=3,
+        fontsize=7,
+        frameon=False,
+        bbox_to_anchor=(0.5, 0.0),
+    )
+
+
+def _rgb(fig: Figure) -> NDArray[np.uint8]:
+    canvas = fig.canvas
+    assert isinstance(canvas, FigureCanvasAgg)
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def _frame_title(run: SimulationRun, k: int) -> str:
+    return f"{run.planner_name}   " + _title(run, k)
+
+
+def _blitted_frames(
+    run: SimulationRun, frames: Sequence[int], k_sigma: float, dpi: int
+) -> Iterator[NDArray[np.uint8]]:
+    """RGB frames (H, W, 3): the static part drawn once, the moving artists blitted on it."""
+    fig, ax, scene = _animation_figure(run, k_sigma, dpi, animated=True)
+    for k in frames:  # cheap (no drawing): learn what will be drawn, for the legend
+        scene.update(k)
+    _add_animation_legend(fig, run, scene.drawn)
+    canvas = fig.canvas
+    assert isinstance(canvas, FigureCanvasAgg)
+    canvas.draw()  # everything but the animated artists
+    background = canvas.copy_from_bbox(fig.bbox)
+    for k in frames:
+        canvas.restore_region(background)
+        scene.update(k)
+        ax.title.set_text(_frame_title(run, k))
+        for artist in scene.artists():
+            if artist.get_visible():
+                ax.draw_artist(artist)
+        ax.draw_artist(ax.title)
+        yield _rgb(fig)
+
+
+def _redrawn_frame(run: SimulationRun, k: int, k_sigma: float, dpi: int, drawn: set[str]) -> NDArray:
+    """Frame ``k`` drawn the straightforward way: a fresh figure, one full draw (reference)."""
+    fig, ax, scene = _animation_figure(run, k_sigma, dpi, animated=False)
+    scene.update(k)
+    ax.set_title(_frame_title(run, k), fontsize=9)
+    _add_animation_legend(fig, run, drawn)
+    fig.canvas.draw()
+    return _rgb(fig)
+
+
+def _shared_palette(frames: Sequence[NDArray[np.uint8]], samples: int = 6) -> Image.Image:
+    """One 256-colour palette for all GIF frames, from a few frames spread over the run."""
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(samples, len(frames))).astype(int))
+    montage = Image.fromarray(np.concatenate([frames[i] for i in pick], axis=0))
+    return montage.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+
+
+def _write_gif(frames: Sequence[NDArray[np.uint8]], path: Path, fps: int) -> None:
+    palette = _shared_palette(frames)
+    images = [
+        Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames
+    ]
+    images[0].save(
+        path,
+        save_all=True,
+        append_images=images[1:],
+        duration=max(20, round(1000 / fps)),
+        loop=0,
+        optimize=False,
+    )
+
+
+def _write_mp4(frames: Iterator[NDArray[np.uint8]], path: Path, fps: int, exe: str) -> None:
+    first = next(frames)
+    h, w = first.shape[:2]
+    cmd = [
+        exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+        "-s", f"{w}x{h}", "-r", str(fps), "-i", "-",
+        "-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "23", str(path),
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdin is not None
+    try:
+        proc.stdin.write(first.tobytes())
+        for frame in frames:
+            proc.stdin.write(frame.tobytes())
+    finally:
+        proc.stdin.close()
+        err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+        code = proc.wait()
+    if code != 0:
+        raise ConfigurationError(f"ffmpeg failed to write {path.name}: {err.strip()[:500]}")
 
 
 def animate(
@@ -367,6 +738,7 @@ def animate(
     stride: int = 2,
     k_sigma: float = 2.0,
     dpi: int = 80,
+    progress: bool | None = None,
 ) -> Path:
     """Write an animation of the whole run.
 
@@ -375,16 +747,19 @@ def animate(
     run : SimulationRun
         A recorded run.
     path : str or Path
-        Output file; ``.gif`` (PillowWriter) or ``.mp4`` (needs ffmpeg).
+        Output file; ``.gif`` (Pillow, one shared palette) or ``.mp4`` (H.264 through
+        ffmpeg: :func:`ffmpeg_available`).
     fps : int
         Frames per second of the file.
     stride : int
         Draw every ``stride``-th instant (``stride · dt · fps`` is the speed-up over real
-        time; the defaults give 2× with ``dt = 0.1 s``).
+        time; the defaults give 2× with ``dt = 0.1 s``); the last instant is always drawn.
     k_sigma : float
         Standard deviations of the uncertainty circles.
     dpi : int
-        Resolution.
+        Resolution (the default gives 528 × 600 pixels for the default room).
+    progress : bool, optional
+        Show a progress bar (tqdm, on stderr); default: only when stderr is a terminal.
 
     Returns
     -------
@@ -394,37 +769,39 @@ def animate(
     Raises
     ------
     ConfigurationError
-        Unknown suffix, or ``.mp4`` without ffmpeg.
+        Unknown suffix, ``.mp4`` without ffmpeg, an unrecorded run, ``stride < 1``.
     """
+    from tqdm.auto import tqdm
+
     out = Path(path)
     suffix = out.suffix.lower()
-    if suffix == ".gif":
-        writer: PillowWriter | FFMpegWriter = PillowWriter(fps=fps)
-    elif suffix == ".mp4":
-        if not ffmpeg_available():
-            raise ConfigurationError("writing .mp4 needs ffmpeg on the PATH; use a .gif path")
-        writer = FFMpegWriter(fps=fps)
-    else:
+    exe = None
+    if suffix == ".mp4":
+        exe = _ffmpeg_executable()
+        if exe is None:
+            raise ConfigurationError(
+                "writing .mp4 needs ffmpeg: pip install imageio-ffmpeg (or put ffmpeg on the "
+                "PATH), or use a .gif path"
+            )
+    elif suffix != ".gif":
         raise ConfigurationError(f"animation path must end in .gif or .mp4, got {out.name!r}")
     _require_recorded(run)
-    if stride < 1:
-        raise ConfigurationError(f"stride must be >= 1, got {stride!r}")
-    frames = list(range(0, len(run.times), stride))
-    if frames[-1] != len(run.times) - 1:
-        frames.append(len(run.times) - 1)
-    fig = Figure(figsize=(7.2, 7.5))
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    fig.legend(handles=_legend_handles(run), loc="lower center", ncol=3, fontsize=7, frameon=False)
-    fig.subplots_adjust(left=0.09, right=0.97, top=0.94, bottom=0.17)
-
-    def update(k: int) -> list[Artist]:
-        ax.clear()
-        artists = _draw_whole_room(ax, run, k, k_sigma)
-        ax.set_title(f"{run.planner_name}   " + _title(run, k), fontsize=9)
-        return artists
-
-    anim = FuncAnimation(fig, update, frames=frames, blit=False)
+    if not (isinstance(stride, (int, np.integer)) and stride >= 1):
+        raise ConfigurationError(f"stride must be an integer >= 1, got {stride!r}")
+    if not (isinstance(fps, (int, np.integer)) and fps >= 1):
+        raise ConfigurationError(f"fps must be an integer >= 1, got {fps!r}")
+    frames = _animation_frames(run, stride)
+    bar = tqdm(
+        _blitted_frames(run, frames, k_sigma, dpi),
+        total=len(frames),
+        desc=f"rendering {out.name}",
+        unit="frame",
+        disable=None if progress is None else not progress,
+        leave=False,
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(out), writer=writer, dpi=dpi)
+    if exe is not None:
+        _write_mp4(iter(bar), out, fps, exe)
+    else:
+        _write_gif(list(bar), out, fps)
     return out
