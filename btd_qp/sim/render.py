@@ -31,6 +31,8 @@ import numpy as np
 from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import EllipseCollection
+from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
@@ -78,11 +80,17 @@ def ffmpeg_available() -> bool:
     return _ffmpeg_executable() is not None
 
 
+def _sigmas(cov: np.ndarray) -> NDArray[np.float64]:
+    """Square roots of the largest eigenvalues of 2×2 covariances (..., 2, 2) [m]."""
+    a, d = cov[..., 0, 0], cov[..., 1, 1]
+    b = 0.5 * (cov[..., 0, 1] + cov[..., 1, 0])
+    top = 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)  # closed-form largest eigenvalue
+    return np.sqrt(np.maximum(top, 0.0))
+
+
 def _sigma(cov: np.ndarray) -> float:
     """Square root of the largest eigenvalue of a 2×2 covariance [m]."""
-    a, b, d = float(cov[0, 0]), 0.5 * float(cov[0, 1] + cov[1, 0]), float(cov[1, 1])
-    top = 0.5 * (a + d) + np.hypot(0.5 * (a - d), b)  # closed-form largest eigenvalue
-    return float(np.sqrt(max(top, 0.0)))
+    return float(_sigmas(np.asarray(cov)))
 
 
 # ---------------------------------------------------------------------- which instants
@@ -260,17 +268,15 @@ class _Scene:
         n = s.n_obstacles
         self.discs: list[Circle] = []
         self.obstacle_paths: list[Line2D] = []
-        self.obstacle_circles: list[list[Circle]] = []
         for i in range(n):
             r = float(s.obstacle_radii[i])
             self.discs.append(
                 self._patch(Circle((0, 0), r, fc=OBSTACLE, ec=OBSTACLE_EDGE, lw=1, zorder=4))
             )
-            (line,) = ax.plot(
-                [], [], ".-", color=OBSTACLE_EDGE, lw=0.7, ms=3, alpha=0.8, zorder=3
-            )
+            (line,) = ax.plot([], [], ".-", color=OBSTACLE_EDGE, lw=0.7, ms=3, alpha=0.8, zorder=3)
             self.obstacle_paths.append(self._own(line))
-            self.obstacle_circles.append([])
+        # every uncertainty circle of the obstacles in one collection (one draw call)
+        self.obstacle_circles = self._collection(OBSTACLE_EDGE, 0.6, "--", 3)
         (self.path,) = ax.plot([], [], "-", color=PATH, lw=1.2, alpha=0.6, zorder=5)
         self._own(self.path)
         self.robot = self._patch(
@@ -286,7 +292,7 @@ class _Scene:
         (self.plan,) = ax.plot([], [], "-", color=PLAN, lw=1.6, zorder=8)
         for a in (self.prediction, self.targets, self.plan):
             self._own(a)
-        self.prediction_circles: list[Circle] = []
+        self.prediction_circles = self._collection(PREDICTION, 0.5, ":", 2)
 
     # -------------------------------------------------------------- bookkeeping
     def _own(self, artist: Artist) -> Artist:
@@ -299,13 +305,43 @@ class _Scene:
         self._own(patch)
         return patch
 
-    def _circles(self, pool: list[Circle], count: int, **style: object) -> list[Circle]:
-        """The first ``count`` circles of ``pool``, growing it as needed."""
-        while len(pool) < count:
-            pool.append(self._patch(Circle((0, 0), 1.0, fill=False, **style)))  # type: ignore[arg-type]
-        for c in pool[count:]:
-            c.set_visible(False)
-        return pool[:count]
+    def _collection(self, colour: str, lw: float, ls: str, zorder: float) -> EllipseCollection:
+        """An empty collection of circles in data units (radii set per instant)."""
+        coll = EllipseCollection(
+            [],
+            [],
+            [],
+            units="xy",
+            offsets=np.zeros((0, 2)),
+            offset_transform=self.ax.transData,
+            facecolors="none",
+            edgecolors=colour,
+            linewidths=lw,
+            linestyles=ls,
+            zorder=zorder,
+        )
+        self.ax.add_collection(coll, autolim=False)
+        self._own(coll)
+        return coll
+
+    @staticmethod
+    def _set_circles(
+        coll: EllipseCollection,
+        centres: NDArray[np.float64],
+        radii: NDArray[np.float64],
+        colour: str,
+        alphas: NDArray[np.float64] | float | None,
+    ) -> None:
+        n = len(radii)
+        coll.set_offsets(np.asarray(centres, dtype=float).reshape(n, 2))
+        coll.set_widths(2.0 * np.asarray(radii, dtype=float))
+        coll.set_heights(2.0 * np.asarray(radii, dtype=float))
+        coll.set_angles(np.zeros(n))
+        rgba = np.tile(to_rgba(colour), (n, 1))
+        if alphas is not None:
+            rgba[:, 3] = alphas
+        coll.set_edgecolor(rgba)
+        coll.set_visible(n > 0)
 
     def artists(self) -> list[Artist]:
         """The moving artists in drawing order (z-order, then creation order)."""
@@ -327,6 +363,9 @@ class _Scene:
             self.drawn.add("goal")
         plan = run.plans[k] if (k < len(run.plans) and self.show_prediction) else None
         has_obstacle_cov = run.obstacle_covariances.shape[0] > k
+        centres: list[NDArray[np.float64]] = []
+        radii: list[NDArray[np.float64]] = []
+        alphas: list[NDArray[np.float64]] = []
         for i in range(s.n_obstacles):
             c = run.obstacle_paths[k, i]
             r = float(s.obstacle_radii[i])
@@ -343,33 +382,31 @@ class _Scene:
                     path_line.set_visible(True)
                     self.drawn.add("predicted obstacle")
                     every = max(1, pred.shape[0] // _CIRCLES_PER_PATH)
-                    js = range(0, pred.shape[0], every)
+                    js = np.arange(0, pred.shape[0], every)
                 else:  # obstacles taken as static (Khatib): one circle where they are
                     path_line.set_visible(False)
-                    js = range(0, min(1, pred.shape[0]))
                     every = 1
-                circles = self._circles(
-                    self.obstacle_circles[i], len(js), ec=OBSTACLE_EDGE, lw=0.6, ls="--", zorder=3
-                )
-                for circle, j in zip(circles, js, strict=True):
-                    circle.set_center(pred[j])
-                    circle.set_radius(r + ks * _sigma(cov[j]))
-                    circle.set_alpha(max(0.15, 0.7 - 0.08 * j / every))
-                    circle.set_visible(True)
-                if circles:
-                    self.drawn.add("uncertainty")
+                    js = np.arange(min(1, pred.shape[0]))
+                centres.append(pred[js])
+                radii.append(r + ks * _sigmas(cov[js]))
+                alphas.append(np.maximum(0.15, 0.7 - 0.08 * js / every))
             else:
                 path_line.set_visible(False)
-                count = 1 if has_obstacle_cov else 0
-                circles = self._circles(
-                    self.obstacle_circles[i], count, ec=OBSTACLE_EDGE, lw=0.6, ls="--", zorder=3
-                )
-                for circle in circles:
-                    circle.set_center(c)
-                    circle.set_radius(r + ks * _sigma(run.obstacle_covariances[k, i, :2, :2]))
-                    circle.set_alpha(None)
-                    circle.set_visible(True)
-                    self.drawn.add("uncertainty")
+                if has_obstacle_cov:
+                    centres.append(c[None])
+                    radii.append(r + ks * _sigmas(run.obstacle_covariances[k, i : i + 1, :2, :2]))
+                    alphas.append(np.ones(1))
+        if centres:
+            self._set_circles(
+                self.obstacle_circles,
+                np.concatenate(centres),
+                np.concatenate(radii),
+                OBSTACLE_EDGE,
+                np.concatenate(alphas),
+            )
+            self.drawn.add("uncertainty")
+        else:
+            self.obstacle_circles.set_visible(False)
         path = run.robot_path[: k + 1]
         self.path.set_data(path[:, 0], path[:, 1])
         self.path.set_visible(True)
@@ -402,19 +439,17 @@ class _Scene:
             self.plan.set_data(tp[:, 0], tp[:, 1])
             self.plan.set_visible(True)
             self.drawn.add("plan")
-            js = range(1, sp.shape[0], max(1, sp.shape[0] // _CIRCLES_PER_PATH))
-            circles = self._circles(
-                self.prediction_circles, len(js), ec=PREDICTION, lw=0.5, ls=":", alpha=0.5,
-                zorder=2,
-            )  # fmt: skip
-            for circle, j in zip(circles, js, strict=True):
-                circle.set_center(sp[j])
-                circle.set_radius(ks * _sigma(plan.predicted_robot_cov[j]))
-                circle.set_visible(True)
+            js = np.arange(1, sp.shape[0], max(1, sp.shape[0] // _CIRCLES_PER_PATH))
+            self._set_circles(
+                self.prediction_circles,
+                sp[js],
+                ks * _sigmas(plan.predicted_robot_cov[js]),
+                PREDICTION,
+                0.5,
+            )
         else:
-            for a in (self.prediction, self.targets, self.plan):
+            for a in (self.prediction, self.targets, self.plan, self.prediction_circles):
                 a.set_visible(False)
-            self._circles(self.prediction_circles, 0)
         return [a for a in self.artists() if a.get_visible()]
 
 
@@ -465,9 +500,7 @@ def _title(run: SimulationRun, k: int) -> str:
     t = run.times[k]
     gi = run.goal_index_at(k)
     heading = (
-        "all goals reached"
-        if gi >= run.scenario.goals.shape[0]
-        else f"heading to goal {gi + 1}"
+        "all goals reached" if gi >= run.scenario.goals.shape[0] else f"heading to goal {gi + 1}"
     )
     return f"t = {t:.1f} s   {heading}   clearance {run.gaps[k]:.2f} m"
 
@@ -531,6 +564,20 @@ def snapshot_sheet(
         ks = instants_at(run, snapshot_times(run.duration, count) if times is None else times)
     if not ks:
         raise ConfigurationError("no instants to draw")
+    for k in ks:
+        if not 0 <= k < len(run.times):
+            raise ConfigurationError(f"instant {k} is outside the run (0 … {len(run.times) - 1})")
+    fig = _sheet_figure(run, ks, detail_half_width, k_sigma)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    return out
+
+
+def _sheet_figure(
+    run: SimulationRun, ks: Sequence[int], detail_half_width: float, k_sigma: float
+) -> Figure:
+    """The snapshot sheet's figure (see :func:`snapshot_sheet`)."""
     s = run.scenario
     # Layout in inches: panels exactly as large as their equal-aspect content.
     panel = 5.0  # width of each panel [in]
@@ -546,9 +593,7 @@ def snapshot_sheet(
     drawn: set[str] = set()
     for row, k in enumerate(ks):
         y_top = fig_h - top - row * (title_h + row_h + xlabel_h) - title_h
-        ov = fig.add_axes(
-            (left / fig_w, (y_top - room_h) / fig_h, panel / fig_w, room_h / fig_h)
-        )
+        ov = fig.add_axes((left / fig_w, (y_top - room_h) / fig_h, panel / fig_w, room_h / fig_h))
         de = fig.add_axes(
             ((left + panel + gap) / fig_w, (y_top - panel) / fig_h, panel / fig_w, panel / fig_h)
         )
@@ -596,10 +641,7 @@ def snapshot_sheet(
         fontsize=9,
         frameon=False,
     )
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
-    return out
+    return fig
 
 
 # ---------------------------------------------------------------------- the animation
@@ -610,10 +652,10 @@ def _animation_frames(run: SimulationRun, stride: int) -> list[int]:
     return frames
 
 
-def _animation_figure(
-    run: SimulationRun, k_sigma: float, dpi: int, *, animated: bool
-) -> tuple[Figure, Axes, _Scene]:
-    """The animation's figure (sized in whole, even pixels), axes and scene."""
+def _animation_layout(
+    run: SimulationRun, dpi: int
+) -> tuple[tuple[float, float], tuple[float, float, float, float]]:
+    """Figure size [in] and axes rectangle (figure fractions) of the animation."""
     s = run.scenario
     axes_w = 5.6  # [in]
     axes_h = axes_w * (s.height + 1.0) / (s.width + 1.0)
@@ -622,9 +664,17 @@ def _animation_figure(
     px_w = 2 * round((left + axes_w + right) * dpi / 2)
     px_h = 2 * round((bottom + axes_h + top) * dpi / 2)
     fig_w, fig_h = px_w / dpi, px_h / dpi
-    fig = Figure(figsize=(fig_w, fig_h), dpi=dpi)
+    return (fig_w, fig_h), (left / fig_w, bottom / fig_h, axes_w / fig_w, axes_h / fig_h)
+
+
+def _animation_figure(
+    run: SimulationRun, k_sigma: float, dpi: int, *, animated: bool
+) -> tuple[Figure, Axes, _Scene]:
+    """The animation's figure (sized in whole, even pixels), axes and scene."""
+    figsize, rect = _animation_layout(run, dpi)
+    fig = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(fig)
-    ax = fig.add_axes((left / fig_w, bottom / fig_h, axes_w / fig_w, axes_h / fig_h))
+    ax = fig.add_axes(rect)
     scene = _Scene(ax, run, k_sigma=k_sigma, animated=animated)
     _room_limits(ax, run)
     ax.set_title(" ", fontsize=9)
@@ -676,35 +726,85 @@ def _blitted_frames(
         yield _rgb(fig)
 
 
-def _redrawn_frame(run: SimulationRun, k: int, k_sigma: float, dpi: int, drawn: set[str]) -> NDArray:
-    """Frame ``k`` drawn the straightforward way: a fresh figure, one full draw (reference)."""
-    fig, ax, scene = _animation_figure(run, k_sigma, dpi, animated=False)
-    scene.update(k)
-    ax.set_title(_frame_title(run, k), fontsize=9)
-    _add_animation_legend(fig, run, drawn)
-    fig.canvas.draw()
-    return _rgb(fig)
+def _packed(rgb: NDArray[np.uint8]) -> NDArray[np.uint32]:
+    """RGB (..., 3) as 24-bit integers ``0xRRGGBB``."""
+    return (
+        (rgb[..., 0].astype(np.uint32) << 16)
+        | (rgb[..., 1].astype(np.uint32) << 8)
+        | rgb[..., 2].astype(np.uint32)
+    )
 
 
-def _shared_palette(frames: Sequence[NDArray[np.uint8]], samples: int = 6) -> Image.Image:
-    """One 256-colour palette for all GIF frames, from a few frames spread over the run."""
+class _PaletteMapper:
+    """Maps RGB frames to indices of one palette: exact colours exactly, others to the nearest.
+
+    (Pillow's own palette conversion works at reduced precision and turns white into 252.)
+    A lookup table over the 2^24 colours is filled lazily, so that after the first frames
+    a frame costs one gather.
+    """
+
+    def __init__(self, palette: Image.Image) -> None:
+        table = np.array(palette.getpalette() or [], dtype=np.int64).reshape(-1, 3)[:256]
+        self.table = table
+        self.lut = np.full(1 << 24, -1, dtype=np.int16)
+
+    def __call__(self, frame: NDArray[np.uint8]) -> Image.Image:
+        packed = _packed(frame)
+        index = self.lut[packed]
+        missing = index < 0
+        if missing.any():
+            new = np.unique(packed[missing])
+            rgb = np.stack([(new >> 16) & 255, (new >> 8) & 255, new & 255], axis=1)
+            dist = ((rgb[:, None, :].astype(np.int64) - self.table[None]) ** 2).sum(axis=2)
+            self.lut[new] = dist.argmin(axis=1).astype(np.int16)
+            index = self.lut[packed]
+        image = Image.fromarray(index.astype(np.uint8), mode="P")
+        image.putpalette(bytes(self.table.astype(np.uint8).ravel()))
+        return image
+
+
+def _shared_palette(
+    frames: Sequence[NDArray[np.uint8]], samples: int = 6, exact: int = 96
+) -> Image.Image:
+    """One 256-colour palette for all GIF frames, from a few frames spread over the run.
+
+    The ``exact`` most frequent colours (the flat fills: background, obstacles, robot, text)
+    are kept exactly; median cut of the sample chooses the rest (anti-aliased edges).
+    """
     pick = np.unique(np.linspace(0, len(frames) - 1, min(samples, len(frames))).astype(int))
-    montage = Image.fromarray(np.concatenate([frames[i] for i in pick], axis=0))
-    return montage.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    montage = np.concatenate([frames[i] for i in pick], axis=0)
+    values, counts = np.unique(_packed(montage).ravel(), return_counts=True)
+    frequent = values[np.argsort(counts, kind="stable")[::-1][:exact]]
+    colours = [int(v) for v in frequent]
+    cut = Image.fromarray(montage).quantize(
+        colors=256 - len(colours), method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
+    )
+    rgb = cut.getpalette() or []
+    seen = set(colours)
+    for i in range(0, min(len(rgb), 3 * (256 - len(colours))), 3):
+        v = (rgb[i] << 16) | (rgb[i + 1] << 8) | rgb[i + 2]
+        if v not in seen:
+            seen.add(v)
+            colours.append(v)
+    colours = colours[:256]
+    colours += [colours[-1]] * (256 - len(colours))  # pad with a colour already present
+    table = bytes(b for v in colours for b in ((v >> 16) & 255, (v >> 8) & 255, v & 255))
+    palette = Image.new("P", (1, 1))
+    palette.putpalette(table)
+    return palette
 
 
 def _write_gif(frames: Sequence[NDArray[np.uint8]], path: Path, fps: int) -> None:
     palette = _shared_palette(frames)
-    images = [
-        Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames
-    ]
+    to_palette = _PaletteMapper(palette)
+    images = [to_palette(f) for f in frames]
     images[0].save(
         path,
         save_all=True,
         append_images=images[1:],
         duration=max(20, round(1000 / fps)),
         loop=0,
-        optimize=False,
+        optimize=False,  # keep the shared table whole in every frame
     )
 
 
