@@ -6,6 +6,7 @@ builds the reference on every run.
 
 from __future__ import annotations
 
+import pkgutil
 import re
 import subprocess
 import sys
@@ -44,3 +45,13 @@ def test_api_reference_builds_without_warnings_and_covers_the_public_api(tmp_pat
         public = [n for n in module.__all__ if not n.startswith("_") and n != "exceptions"]
         missing = [n for n in public if not any(a.endswith("." + n) for a in anchors)]
         assert not missing, f"{module.__name__}: not in the API reference: {missing}"
+    # every public module has its section (add new ones to docs/api/*.rst)
+    modindex = (out / "py-modindex.html").read_text()
+    documented = set(re.findall(r'<code class="xref">([\w.]+)</code>', modindex))
+    public = [
+        m.name
+        for m in pkgutil.walk_packages(btd_qp.__path__, "btd_qp.")
+        if not any(part.startswith("_") or part.endswith("_") for part in m.name.split("."))
+        and m.name.rsplit(".", 1)[-1] not in ("cli", "demo", "montecarlo_cli")
+    ]
+    assert not sorted(set(public) - documented), "modules missing from docs/api/*.rst"
