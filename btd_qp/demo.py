@@ -147,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     sim_parser = argparse.ArgumentParser(prog="btd-qp simulate")
     sim_cli.add_arguments(sim_parser)
-    sim_argv = ["--out", str(out / "simulation")]
+    sim_argv = ["--out", str(out)]  # the same folder and file names as `btd-qp simulate`
     if args.no_animation:
         sim_argv.append("--no-animation")
     code = int(sim_cli.run(sim_parser.parse_args(sim_argv)) or 0)

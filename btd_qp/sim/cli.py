@@ -14,6 +14,7 @@ process into ``--out`` whichever executor (local pool or a remote Dask cluster) 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -140,6 +141,44 @@ class SimulateTask:
     animation: str | None  # "gif", "mp4" or None
     snapshots: bool = True
     robot: str = "omni"
+    #: Times of the snapshot rows [s]; None: evenly spaced over this run. ``run`` gives every
+    #: planner the same times (from the longest run) so that the sheets compare row by row.
+    snapshot_times: tuple[float, ...] | None = None
+    #: Progress bars on stderr (simulation, rendering) when it is a terminal.
+    progress: bool = False
+
+
+def _simulate(task: SimulateTask, *, record: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    config = SimulationConfig(time_limit=task.time_limit)
+    planner = make_planner(task.planner, simulation_pfp_config(task.scenario.robot_radius))
+    with tqdm(
+        total=round(task.time_limit, 1),
+        desc=f"simulating {task.planner}",
+        unit="s",
+        bar_format="{desc}: {n:.1f}/{total:.1f} s simulated [{elapsed}]",
+        disable=None if task.progress else True,
+        leave=False,
+    ) as bar:
+
+        def advance(t: float) -> None:
+            bar.update(t - bar.n)
+
+        return simulate(
+            task.scenario,
+            planner,
+            config=config,
+            seed=task.seed,
+            robot=task.robot,
+            record=record,
+            progress=advance if task.progress else None,
+        )
+
+
+def run_duration(task: SimulateTask) -> float:
+    """Simulated duration of ``task``'s run [s] (not recorded, no pictures: for the sheets)."""
+    return float(_simulate(task, record=False).duration)
 
 
 def run_one(task: SimulateTask) -> dict[str, Any]:
@@ -152,17 +191,19 @@ def run_one(task: SimulateTask) -> dict[str, Any]:
     """
     from .render import animate, snapshot_sheet
 
-    config = SimulationConfig(time_limit=task.time_limit)
-    planner = make_planner(task.planner, simulation_pfp_config(task.scenario.robot_radius))
-    run = simulate(task.scenario, planner, config=config, seed=task.seed, robot=task.robot)
+    run = _simulate(task, record=True)
     files: dict[str, bytes] = {}
     stem = f"{task.planner}_seed{task.seed}" + ("" if task.robot == "omni" else f"_{task.robot}")
     with tempfile.TemporaryDirectory() as tmp:
         if task.snapshots:
-            p = snapshot_sheet(run, Path(tmp) / f"{stem}_snapshots.png")
+            p = snapshot_sheet(run, Path(tmp) / f"{stem}_snapshots.png", times=task.snapshot_times)
             files[p.name] = p.read_bytes()
         if task.animation:
-            p = animate(run, Path(tmp) / f"{stem}.{task.animation}")
+            p = animate(
+                run,
+                Path(tmp) / f"{stem}.{task.animation}",
+                progress=None if task.progress else False,
+            )
             files[p.name] = p.read_bytes()
     return {"metrics": run.metrics().to_json_dict(), "files": files}
 
@@ -199,6 +240,28 @@ def _format_metrics(m: dict[str, Any]) -> str:
     )
 
 
+def _run_tasks(executor: Any, tasks: list[SimulateTask]) -> list[dict[str, Any]]:
+    """Run the tasks; several planners' sheets share the snapshot times of the longest run.
+
+    In one process the bars follow the simulation and the rendering; with workers, one bar
+    counts the finished runs (all on stderr, shown only on a terminal).
+    """
+    from tqdm.auto import tqdm
+
+    from .render import snapshot_times
+
+    serial = isinstance(executor, SerialExecutor)
+    if len(tasks) > 1 and any(t.snapshots for t in tasks):
+        durations = executor.map(run_duration, tasks)  # cheap: not recorded, no pictures
+        times = tuple(float(t) for t in snapshot_times(max(durations)))
+        tasks = [dataclasses.replace(t, snapshot_times=times) for t in tasks]
+    tasks = [dataclasses.replace(t, progress=serial) for t in tasks]
+    with tqdm(
+        total=len(tasks), desc="simulate + render", unit="run", disable=True if serial else None
+    ) as bar:
+        return executor.map(run_one, tasks, progress=bar.update)
+
+
 def run(args: argparse.Namespace) -> int:
     """Execute ``btd-qp simulate``; returns the exit code."""
     from .render import ffmpeg_available
@@ -228,7 +291,7 @@ def run(args: argparse.Namespace) -> int:
             else SerialExecutor()
         )
         with executor:
-            results = executor.map(run_one, tasks)
+            results = _run_tasks(executor, tasks)
     except BTDError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
