@@ -42,7 +42,10 @@ import numpy as np
 from IPython.display import HTML, Image, Markdown, display
 
 np.set_printoptions(precision=4, suppress=True, linewidth=110)
-OUT = Path(tempfile.mkdtemp(prefix="btd-qp-notebook-"))  # every file this notebook writes
+# Every file this notebook writes goes into OUT, a temporary folder removed when the kernel
+# stops (or when this cell runs again): nothing is left behind.
+_OUT = tempfile.TemporaryDirectory(prefix="btd-qp-notebook-")
+OUT = Path(_OUT.name)
 
 
 def show(fig):
@@ -159,6 +162,7 @@ print({name: f"{value:.1e}" for name, value in res3.residuals.items()})
 
 fig, ax = plt.subplots(figsize=(11, 3.4))
 plot_deformation(ex3.trajectory, res3.trajectory, ex3.target_times, ex3.targets, ax=ax,
+                 obstacles=ex3.obstacles,
                  title="Fig. 3: eight concatenated quadratic Bézier curves deformed")
 show(fig)
 

@@ -42,7 +42,10 @@ import numpy as np
 from IPython.display import HTML, Image, Markdown, display
 
 np.set_printoptions(precision=4, suppress=True, linewidth=110)
-OUT = Path(tempfile.mkdtemp(prefix="btd-qp-notebook-"))  # every file this notebook writes
+# Every file this notebook writes goes into OUT, a temporary folder removed when the kernel
+# stops (or when this cell runs again): nothing is left behind.
+_OUT = tempfile.TemporaryDirectory(prefix="btd-qp-notebook-")
+OUT = Path(_OUT.name)
 
 
 def show(fig):
