@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from importlib import metadata
 
 from ._argtypes import EXIT_INTERRUPTED, CommandParser, command_error
 from .exceptions import BTDError
@@ -24,12 +25,23 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def package_version() -> str:
+    """The installed distribution's version (package metadata), else ``btd_qp.__version__``."""
+    try:
+        return metadata.version("btd-qp")
+    except metadata.PackageNotFoundError:  # a source checkout on sys.path, not installed
+        from . import __version__
+
+        return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser with every sub-command registered."""
     parser = CommandParser(
         prog="btd-qp",
         description="Bézier Trajectory Deformation as convex optimisation (Hilario et al., 2011).",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
