@@ -208,7 +208,8 @@ def _summarise(planner: str, records: Sequence[RunMetrics]) -> PlannerSummary:
     if n == 0:  # an interrupted batch, or every run of this planner failed
         nan, nans = math.nan, (math.nan, math.nan)
         values = {
-            f.name: (nans if "ci" in f.name else nan) for f in dataclasses.fields(PlannerSummary)
+            f.name: (nans if f.name.endswith("_ci") else nan)
+            for f in dataclasses.fields(PlannerSummary)
         }
         return PlannerSummary(**{**values, "planner": planner, "runs": 0})
     succ = sum(r.success for r in records)
