@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._argtypes import CommandParser, writable_dir
 from .examples import Example, fig2_example, fig3_example
 from .operator import DeformationOperator
 from .solve import cross_check, deform
@@ -25,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the demo's options."""
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path("btd-qp-output"),
+        type=writable_dir,
+        default="btd-qp-output",
         help="output folder (default: ./btd-qp-output)",
     )
     parser.add_argument(
@@ -71,14 +72,32 @@ def _plot(examples: list[Example], path: Path) -> None:
 
     from .plotting import plot_deformation
 
-    fig, axes = plt.subplots(1, len(examples), figsize=(6.5 * len(examples), 4.6))
-    for ax, ex in zip(np.atleast_1d(axes), examples, strict=True):
-        res = deform(ex.trajectory, ex.target_times, ex.targets)
+    results = [deform(ex.trajectory, ex.target_times, ex.targets) for ex in examples]
+    # Equal-aspect panels as wide as their data: widths in proportion to each extent's
+    # width/height ratio, so that neither panel is padded with empty space.
+    ratios = []
+    for ex, res in zip(examples, results, strict=True):
+        pts = np.concatenate([ex.trajectory.sample(200)[1], res.trajectory.sample(200)[1]])
+        span = np.ptp(pts, axis=0) + 1.0
+        ratios.append(float(np.clip(span[0] / span[1], 1.2, 2.4)))
+    fig, axes = plt.subplots(
+        1,
+        len(examples),
+        figsize=(4.0 * sum(ratios) + 1.0, 4.6),
+        gridspec_kw={"width_ratios": ratios},
+        layout="constrained",
+    )
+    for ax, ex, res in zip(np.atleast_1d(axes), examples, results, strict=True):
         plot_deformation(
-            ex.trajectory, res.trajectory, ex.target_times, ex.targets, ax=ax, title=ex.description
+            ex.trajectory,
+            res.trajectory,
+            ex.target_times,
+            ex.targets,
+            ax=ax,
+            title=ex.description,
+            obstacles=ex.obstacles,
         )
     fig.suptitle("Bézier Trajectory Deformation (closed form, continuity in time)")
-    fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
@@ -127,9 +146,9 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:  # pragma: no cover - the simulation ships with the package
         print(f"  simulation unavailable: {exc}", file=sys.stderr)
         return 1
-    sim_parser = argparse.ArgumentParser(prog="btd-qp simulate")
+    sim_parser = CommandParser(prog="btd-qp simulate")
     sim_cli.add_arguments(sim_parser)
-    sim_argv = ["--out", str(out / "simulation")]
+    sim_argv = ["--out", str(out)]  # the same folder and file names as `btd-qp simulate`
     if args.no_animation:
         sim_argv.append("--no-animation")
     code = int(sim_cli.run(sim_parser.parse_args(sim_argv)) or 0)
