@@ -365,8 +365,20 @@ def test_bad_worlds_give_one_clear_error(
     code = main(["irsim", str(path), "--runs", "1", "--no-progress", "--executor", "serial"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
-    assert len(err) == 1 and err[0].startswith("error: ")
+    assert len(err) == 1 and err[0].startswith("btd-qp irsim: error: ")
     assert str(path) in err[0] and expected in err[0]
+
+
+def test_bad_options_give_one_line(capsys: pytest.CaptureFixture) -> None:
+    for args in (["--runs", "0"], ["--jitter", "-1"], ["--seed", "x"]):
+        with pytest.raises(SystemExit) as stop:  # argparse: rejected before anything runs
+            main(["irsim", "crossing", *args, "--no-progress"])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "error" in err[0] and args[0] in err[0], (args, err)
+    assert main(["irsim", "crossing", "--planner", "astar", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "astar" in err[0]
 
 
 def test_a_missing_world_file_is_named(capsys: pytest.CaptureFixture, tmp_path: Path) -> None:

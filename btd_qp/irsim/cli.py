@@ -9,8 +9,8 @@ Examples
 JSON object (``runs``: one record per run; ``summary``: per planner, with Wilson intervals)
 and nothing else on stdout. ``btd-qp irsim --list`` lists the bundled worlds.
 
-A world the adapter cannot run gets one ``error:`` line naming the file and the entry, and
-exit code 2.
+A world the adapter cannot run gets one line, ``btd-qp irsim: error: <file>: <entry>:
+<what>``, and exit code 2.
 """
 
 from __future__ import annotations
@@ -21,8 +21,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from .._argtypes import command_error, float_range, non_negative_int, positive_int, writable_dir
 from ..exceptions import BTDError
-from ..sim.cli import add_execution_arguments
+from ..sim.cli import TIME_LIMIT, add_execution_arguments
 from ..sim.executors import make_executor
 from ..sim.metrics import json_safe
 from .adapter import IRSIM_PLANNERS
@@ -71,26 +72,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"planner(s): {', '.join(IRSIM_PLANNERS)} or all; repeat or comma-separate "
         "(default: all)",
     )
-    parser.add_argument("--runs", type=int, default=20, help="seeds per planner (default 20)")
-    parser.add_argument("--seed", type=int, default=0, help="base seed of the batch (default 0)")
+    parser.add_argument(
+        "--runs", type=positive_int, default=20, help="seeds per planner (default 20)"
+    )
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=0, help="base seed of the batch (default 0)"
+    )
     parser.add_argument(
         "--jitter",
-        type=float,
+        type=float_range(0.0, 100.0, unit=" m"),
         default=0.0,
         metavar="R",
         help="move every movable obstacle's start by up to R metres, per seed (default 0)",
     )
     parser.add_argument(
         "--time-limit",
-        type=float,
+        type=TIME_LIMIT,
         default=None,
         metavar="S",
         help="simulated seconds per run (default: the file's custom.time_limit, else 60)",
     )
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path("btd-qp-output"),
+        type=writable_dir,
+        default="btd-qp-output",
         help="directory for the CSV, the summary and the GIFs (default: ./btd-qp-output)",
     )
     parser.add_argument(
@@ -156,11 +161,10 @@ def run(args: argparse.Namespace) -> int:
         finally:
             bar.close()
     except BTDError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return command_error("irsim", exc)
 
     name = Path(result.world_path).stem
-    out: Path = args.out
+    out = Path(args.out)
     files = [str(result.write_csv(out / f"irsim_{name}_runs.csv"))]
     command = "btd-qp irsim " + " ".join(shlex.quote(a) for a in _reconstruct(args, planners))
     markdown = result.summary_markdown(command)
