@@ -23,7 +23,7 @@ from pathlib import Path
 
 from .._argtypes import command_error, float_range, non_negative_int, positive_int, writable_dir
 from ..exceptions import BTDError
-from ..sim.cli import TIME_LIMIT, add_execution_arguments
+from ..sim.cli import TIME_LIMIT, _planner_list, add_execution_arguments
 from ..sim.executors import make_executor
 from ..sim.metrics import json_safe
 from .adapter import IRSIM_PLANNERS
@@ -39,23 +39,7 @@ def parse_planners(values: list[str] | None) -> tuple[str, ...]:
     argparse.ArgumentTypeError
         On an unknown name.
     """
-    if not values:
-        return IRSIM_PLANNERS
-    names: list[str] = []
-    for value in values:
-        for name in value.split(","):
-            name = name.strip()
-            if name == "all":
-                names.extend(IRSIM_PLANNERS)
-            elif name:
-                names.append(name)
-    unknown = [n for n in names if n not in IRSIM_PLANNERS]
-    if unknown:
-        raise argparse.ArgumentTypeError(
-            f"unknown planner(s) {', '.join(unknown)}; choose from {', '.join(IRSIM_PLANNERS)}"
-            " or all"
-        )
-    return tuple(dict.fromkeys(names))
+    return _planner_list(values, IRSIM_PLANNERS, IRSIM_PLANNERS)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

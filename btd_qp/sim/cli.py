@@ -76,7 +76,9 @@ def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _planner_list(values: list[str] | None, default: tuple[str, ...]) -> tuple[str, ...]:
+def _planner_list(
+    values: list[str] | None, default: tuple[str, ...], known: tuple[str, ...] = PLANNER_NAMES
+) -> tuple[str, ...]:
     if not values:
         return default
     names: list[str] = []
@@ -84,14 +86,13 @@ def _planner_list(values: list[str] | None, default: tuple[str, ...]) -> tuple[s
         for name in v.split(","):
             name = name.strip()
             if name == "all":
-                names.extend(PLANNER_NAMES)
+                names.extend(known)
             elif name:
                 names.append(name)
-    unknown = [n for n in names if n not in PLANNER_NAMES]
+    unknown = [n for n in names if n not in known]
     if unknown:
         raise argparse.ArgumentTypeError(
-            f"unknown planner(s) {', '.join(unknown)}; choose from {', '.join(PLANNER_NAMES)}"
-            " or all"
+            f"unknown planner(s) {', '.join(unknown)}; choose from {', '.join(known)} or all"
         )
     return tuple(dict.fromkeys(names))
 
