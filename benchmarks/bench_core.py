@@ -5,10 +5,14 @@ Run: ``python benchmarks/bench_core.py`` (``--quick`` for a smoke run).
 Measured, all medians, in one process so ratios share a baseline:
 1. k = 8 (the paper's layout): one ``op.apply`` with the precomputed map, one
    ``op.deform``, a closed-form ``deform`` from scratch, and the same problem re-solved by the
-   compiled (DPP) cvxpy problem — the ratio is against ``op.apply``.
-2. Batched ``op.apply``: deformations per second.
+   compiled (DPP) cvxpy problem — the ratio is against ``op.apply``; and ``op.apply`` against
+   a bare ``G_v @ v`` of the same operator (issue 13: ≤ 1.5×).
+2. Batched ``op.apply`` into ``out=`` and into a fresh array: deformations per second, and
+   against a bare chunked GEMM with ``(G_v ⊗ I_d)ᵀ`` in the same run (issue 13: ≥ 20 M/s).
 3. The closed form at k = 10³, 10⁴, 10⁵: setup (layout + banded factorisation) and solve
-   (one right-hand side) per segment, and peak memory (tracemalloc), showing linear growth.
+   (one right-hand side) per segment, end-to-end ``deform`` per segment, its growth from
+   10³, and peak memory (tracemalloc) (issue 13: ≤ 1 µs/segment, ≤ 120 MB at 10⁵).
+The load average is printed: on a shared machine, compare ratios, not absolute times.
 """
 
 from __future__ import annotations
@@ -109,13 +113,42 @@ def bench_small(quick: bool) -> list[tuple[str, float]]:
     return rows
 
 
-def bench_batch(quick: bool) -> tuple[int, float]:
+def bench_single_ratio(quick: bool) -> tuple[float, float, float]:
+    """``op.apply(v)``, ``op.apply(v, check=False)`` and a bare ``G_v @ v`` [s], interleaved."""
+    ex = fig3_example()
+    op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
+    v = ex.vectors
+    g = op.g_v
+    reps = 50 if quick else 400
+    a, b, c = [], [], []
+    for _ in range(5):  # interleaved rounds: the load hits all three alike
+        a.append(median_time(lambda: op.apply(v), reps // 5, 50))
+        b.append(median_time(lambda: op.apply(v, check=False), reps // 5, 50))
+        c.append(median_time(lambda: g @ v, reps // 5, 50))
+    return float(np.median(a)), float(np.median(b)), float(np.median(c))
+
+
+def bench_batch(quick: bool) -> dict[str, float]:
+    """Deformations per second: apply(out=), apply() and a bare chunked GEMM."""
     ex = fig3_example()
     op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
     batch = 20_000 if quick else 200_000
     vs = np.random.default_rng(1).normal(size=(batch, 8, 2))
-    t = median_time(lambda: op.apply(vs), 3 if quick else 7)
-    return batch, batch / t
+    out = np.empty((batch, 8, 3, 2))
+    kron = np.kron(op.g_v, np.eye(2)).T.copy()
+    flat_v, flat_out = vs.reshape(batch, 16), out.reshape(batch, 48)
+
+    def bare() -> None:
+        for lo in range(0, batch, 1024):
+            np.matmul(flat_v[lo : lo + 1024], kron, out=flat_out[lo : lo + 1024])
+
+    reps = 3 if quick else 7
+    rates: dict[str, list[float]] = {"out": [], "fresh": [], "bare": []}
+    for _ in range(3):
+        rates["out"].append(batch / median_time(lambda: op.apply(vs, out=out), reps))
+        rates["fresh"].append(batch / median_time(lambda: op.apply(vs), reps))
+        rates["bare"].append(batch / median_time(bare, reps))
+    return {"batch": batch, **{k: float(np.median(v)) for k, v in rates.items()}}
 
 
 def bench_one_size(k: int, rng: np.random.Generator) -> dict[str, float]:
@@ -151,17 +184,27 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller sizes")
     parser.add_argument("--blas-threads", default="1", help="BLAS threads (default 1)")
     args = parser.parse_args()
-    print(f"Machine: {machine()}; BLAS threads: {os.environ['OPENBLAS_NUM_THREADS']}\n")
+    print(f"Machine: {machine()}; BLAS threads: {os.environ['OPENBLAS_NUM_THREADS']}")
+    print(f"Load average at start (1, 5, 15 min): {os.getloadavg()}\n")
     small = bench_small(args.quick)
     base = small[0][1]
     print("### k = 8, one deformation (median)\n")
     print("| method | median [µs] | × op.apply |\n|---|---:|---:|")
     for name, t in small:
         print(f"| {name} | {1e6 * t:,.2f} | {t / base:,.1f} |")
-    batch, rate = bench_batch(args.quick)
+    apply_t, nocheck_t, bare_t = bench_single_ratio(args.quick)
     print(
-        f"\n### Batched op.apply\n\n{batch:,} deformations in one call: "
-        f"**{rate / 1e6:,.1f} million deformations/s**\n"
+        f"\n### Single op.apply against a bare matmul (same run)\n\n"
+        f"op.apply {1e6 * apply_t:.2f} µs, check=False {1e6 * nocheck_t:.2f} µs, bare "
+        f"G_v @ v {1e6 * bare_t:.2f} µs: **{apply_t / bare_t:.2f}×** "
+        f"({nocheck_t / bare_t:.2f}× without checks)\n"
+    )
+    br = bench_batch(args.quick)
+    print(
+        f"### Batched op.apply\n\n{br['batch']:,} deformations in one call: "
+        f"**{br['out'] / 1e6:,.1f} M/s** with out=, {br['fresh'] / 1e6:,.1f} M/s into a fresh "
+        f"array; bare chunked GEMM {br['bare'] / 1e6:,.1f} M/s "
+        f"(apply(out=) / bare = {br['out'] / br['bare']:.2f})\n"
     )
     sizes = [1000, 10_000] if args.quick else [1000, 10_000, 100_000]
     print("### Closed form at large k (banded LU)\n")
@@ -169,12 +212,20 @@ def main() -> None:
         "| k | setup [ms] | solve [ms] | deform() total [ms] | total per segment [µs] "
         "| solve per segment [µs] | peak memory [MB] |\n|---:|---:|---:|---:|---:|---:|---:|"
     )
-    for r in bench_large(sizes):
+    large = bench_large(sizes)
+    for r in large:
         print(
             f"| {r['k']:,} | {1e3 * r['setup']:,.1f} | {1e3 * r['solve']:,.2f} | "
             f"{1e3 * r['total']:,.1f} | {1e6 * r['total'] / r['k']:.2f} | "
             f"{1e6 * r['solve'] / r['k']:.3f} | {r['peak_mb']:,.1f} |"
         )
+    first, last = large[0], large[-1]
+    growth = (last["total"] / last["k"]) / (first["total"] / first["k"])
+    print(
+        f"\nPer-segment time at k = {last['k']:,} over k = {first['k']:,}: {growth:.2f} "
+        "(1 = linear growth)."
+    )
+    print(f"Load average at end (1, 5, 15 min): {os.getloadavg()}")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ __all__ = ["DeformationOperator"]
 
 # A dense solution map above this many entries would need gigabytes: use deform(method="kkt").
 _MAX_MAP_ENTRIES = 50_000_000
+_F64 = np.dtype(np.float64)
 # Batches are processed in chunks of this many deformations (input and output stay in cache).
 _CHUNK = 1024
 # Largest (G_v ⊗ I_d)ᵀ built for a batch; above it the per-coordinate product is used.
@@ -73,7 +74,18 @@ class DeformationOperator:
     True
     """
 
-    __slots__ = ("_g_aug", "_g_q", "_k_q", "_shape", "accuracy", "g_s", "g_v", "kkt", "layout")
+    __slots__ = (
+        "_g_aug",
+        "_g_q",
+        "_k_q",
+        "_shape",
+        "_shapes",
+        "accuracy",
+        "g_s",
+        "g_v",
+        "kkt",
+        "layout",
+    )
 
     def __init__(
         self,
@@ -113,6 +125,7 @@ class DeformationOperator:
         g_aug.setflags(write=False)
         self._g_aug: NDArray[np.float64] = g_aug
         self._shape: tuple[int, int] = (self.layout.k, self.layout.degree + 1)
+        self._shapes: dict[tuple[int, ...], tuple[int, int, int]] = {}
 
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
@@ -316,21 +329,17 @@ class DeformationOperator:
         in pickles), otherwise the per-coordinate map for all coordinates at once.
         """
         v = vectors
-        if (
-            out is None
-            and start_change is None
-            and type(v) is np.ndarray
-            and v.dtype == np.float64
-            and v.ndim == 2
-            and v.shape[0] == self.layout.m
-            and v.shape[1] > 0
-        ):
-            with np.errstate(over="ignore"):  # overflow is reported below, as an error
+        if type(v) is np.ndarray and out is None and start_change is None:
+            shape = self._shapes.get(v.shape)  # (m, d) of float64 vectors seen before
+            if shape is not None and v.dtype is _F64:
                 res = self._g_aug @ v  # (N+1, d): ε and the column sums of v
-            if check and not math.isfinite(sum(res[-1].tolist())):
-                self._vectors(v, True)  # raises unless a huge sum merely overflowed
-                _finite_result(res[:-1])
-            return res[:-1].reshape(self._shape[0], self._shape[1], v.shape[1])
+                if check and not math.isfinite(sum(res[-1].tolist())):
+                    self._vectors(v, True)  # raises unless a huge sum merely overflowed
+                    _finite_result(res[:-1])
+                return res[:-1].reshape(shape)
+            if v.ndim == 2 and v.shape[0] == self.layout.m and v.shape[1] > 0:
+                self._shapes[v.shape] = (self._shape[0], self._shape[1], v.shape[1])
+                return self.apply(v, check=check)
         return self._apply_general(vectors, start_change, check, out)
 
     def _apply_general(
