@@ -19,6 +19,7 @@ from typing import Any, Literal, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._validation import as_float_array
 from .exceptions import ConfigurationError, InvalidInputError
 
 __all__ = ["Continuity", "EndVelocity", "LayoutKeywords", "LayoutOptions"]
@@ -65,17 +66,10 @@ def _flag(value: object, name: str) -> bool:
 def _weights(value: object) -> NDArray[np.float64] | None:
     if value is None:
         return None
-    try:
-        w = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(
-            f"target_weights must be a number or an array of numbers, got {value!r}"
-        ) from exc
-    if w.ndim > 1:
-        raise InvalidInputError(
-            f"target_weights must be a scalar or have shape (m,), got shape {w.shape}"
-        )
-    if np.iscomplexobj(np.asarray(value)) or np.isnan(w).any() or (w < 0).any():
+    if np.iscomplexobj(value):
+        raise InvalidInputError(f"target_weights must be real, got {value!r}")
+    w = as_float_array(value, "target_weights", ndim=(0, 1), finite=False).copy()
+    if np.isnan(w).any() or (w < 0).any():
         raise InvalidInputError(
             f"target_weights must be >= 0 (inf: hard, 0: released), got {value!r}"
         )
@@ -122,18 +116,11 @@ def _smoothness(value: object) -> tuple[tuple[int, float], ...]:
 def _extra_cost(value: object) -> NDArray[np.float64] | None:
     if value is None:
         return None
-    try:
-        blocks = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(
-            f"extra_cost must be a numeric array of shape (k, n+1, n+1), got {type(value).__name__}"
-        ) from exc
-    if blocks.ndim != 3 or blocks.shape[1] != blocks.shape[2] or blocks.shape[1] < 2:
+    blocks = as_float_array(value, "extra_cost", ndim=3).copy()
+    if blocks.shape[1] != blocks.shape[2] or blocks.shape[1] < 2:
         raise InvalidInputError(
             f"extra_cost must have shape (k, n+1, n+1) (one block per segment), got {blocks.shape}"
         )
-    if not np.isfinite(blocks).all():
-        raise InvalidInputError("extra_cost contains NaN or infinity")
     scale = max(float(np.abs(blocks).max(initial=0.0)), np.finfo(float).tiny)
     if np.abs(blocks - blocks.transpose(0, 2, 1)).max(initial=0.0) > _PSD_TOL * scale:
         raise InvalidInputError("extra_cost blocks must be symmetric")
