@@ -64,6 +64,13 @@ class Accuracy:
 _DENSE_LIMIT = 160
 
 
+def _scaled_copy(mat: sp.csr_matrix, scale: float | NDArray[np.float64]) -> sp.csr_matrix:
+    """``diag(scale) @ mat`` (or ``scale · mat``) as a new CSR matrix, without a sparse product."""
+    csr = sp.csr_matrix(mat)
+    data = csr.data * (scale if np.ndim(scale) == 0 else np.repeat(scale, np.diff(csr.indptr)))
+    return sp.csr_matrix((data, csr.indices.copy(), csr.indptr.copy()), shape=csr.shape)
+
+
 def _segment_order(layout: DeformationLayout) -> NDArray[np.intp]:
     """Permutation of ``[ε; λ]`` that makes ``D`` banded.
 
@@ -120,8 +127,8 @@ class KKTSystem:
         self.size = layout.n_control + layout.n_rows
         N = layout.n_control
         # the blocks of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]], kept sparse
-        self._m2: sp.csr_matrix = sp.csr_matrix((2.0 * c) * layout.cost_matrix)
-        self._ra: sp.csr_matrix = sp.csr_matrix(sp.diags(r) @ layout.A)
+        self._m2: sp.csr_matrix = _scaled_copy(layout.cost_matrix, 2.0 * c)
+        self._ra: sp.csr_matrix = _scaled_copy(layout.A, r)
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
         self._square: _Banded | None = None
@@ -260,10 +267,10 @@ class KKTSystem:
         return x[b.inv]
 
     @cached_property
-    def _transposes(self) -> tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
-        """``(RA)ᵀ``, ``|2cM|``, ``|RA|ᵀ`` for the residuals of :meth:`accuracy`."""
-        ra_t = sp.csr_matrix(self._ra.T)
-        return ra_t, abs(self._m2), abs(ra_t)
+    def _transposes(self) -> tuple[sp.spmatrix, sp.spmatrix, sp.spmatrix]:
+        """``(RA)ᵀ``, ``|2cM|``, ``|RA|ᵀ`` for the residuals of :meth:`accuracy` (transposes
+        are CSC views, not copies)."""
+        return self._ra.T, abs(self._m2), abs(self._ra).T
 
     @cached_property
     def matrix(self) -> sp.csr_matrix:
