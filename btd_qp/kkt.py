@@ -64,13 +64,6 @@ class Accuracy:
 _DENSE_LIMIT = 160
 
 
-def _scaled_copy(mat: sp.csr_matrix, scale: float | NDArray[np.float64]) -> sp.csr_matrix:
-    """``diag(scale) @ mat`` (or ``scale · mat``) as a new CSR matrix, without a sparse product."""
-    csr = sp.csr_matrix(mat)
-    data = csr.data * (scale if np.ndim(scale) == 0 else np.repeat(scale, np.diff(csr.indptr)))
-    return sp.csr_matrix((data, csr.indices.copy(), csr.indptr.copy()), shape=csr.shape)
-
-
 def _segment_order(layout: DeformationLayout) -> NDArray[np.intp]:
     """Permutation of ``[ε; λ]`` that makes ``D`` banded.
 
@@ -127,11 +120,14 @@ class KKTSystem:
         self.size = layout.n_control + layout.n_rows
         N = layout.n_control
         # the blocks of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]], kept sparse
-        self._m2: sp.csr_matrix = _scaled_copy(layout.cost_matrix, 2.0 * c)
-        self._ra: sp.csr_matrix = _scaled_copy(layout.A, r)
+        # the blocks of the scaled D are applied through the layout's own M and A (no copies)
+        self._M: sp.csr_matrix = sp.csr_matrix(layout.cost_matrix)
+        self._A: sp.csr_matrix = sp.csr_matrix(layout.A)
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
         self._square: _Banded | None = None
+        self._block_norms: tuple[float, float] = self._norms()  # here: its temporaries are
+        # freed before the factorisation's and the solve's
         try:
             if self.size <= _DENSE_LIMIT:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
@@ -169,8 +165,10 @@ class KKTSystem:
     def _triplets(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
         """Entries of the scaled ``D`` as coordinate triplets (no duplicates)."""
         N = self.layout.n_control
-        m_coo = self._m2.tocoo()
-        a_coo = self._ra.tocoo()
+        m_coo = self._M.tocoo()
+        m_coo.data = m_coo.data * (2.0 * self._c)  # tocoo() may share the data array
+        a_coo = self._A.tocoo()
+        a_coo.data = a_coo.data * self._r[a_coo.row]
         rows = np.concatenate([m_coo.row, N + a_coo.row, a_coo.col])
         cols = np.concatenate([m_coo.col, a_coo.col, N + a_coo.row])
         vals = np.concatenate([m_coo.data, a_coo.data, a_coo.data])
@@ -178,7 +176,7 @@ class KKTSystem:
 
     def _make_square_banded(self) -> _Banded:
         """Banded LU of ``RA`` with its rows in segment order (columns stay in order)."""
-        ra = self._ra
+        ra = self._A  # the row scaling does not change the order or the band
         n1 = self.layout.degree + 1
         first = np.minimum.reduceat(ra.indices, ra.indptr[:-1]) // n1
         last = np.maximum.reduceat(ra.indices, ra.indptr[:-1]) // n1
@@ -187,12 +185,20 @@ class KKTSystem:
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
         coo = ra.tocoo()
-        i, j = inv[coo.row], coo.col
-        lower = int(max((i - j).max(), 0))
-        upper = int(max((j - i).max(), 0))
+        data = coo.data * self._r[coo.row]  # a new array: tocoo() may share data
+        i = inv[coo.row]
+        j = coo.col.astype(i.dtype)
+        del coo
+        offset = i - j  # row minus column in the band, then the flat index (in place)
+        lower = int(max(offset.max(), 0))
+        upper = int(max(-offset.min(), 0))
         width = 2 * lower + upper + 1
+        offset += lower + upper
+        offset += j * width
+        del i, j
         ab_t = np.zeros((ra.shape[0], width))
-        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = coo.data
+        ab_t.reshape(-1)[offset] = data
+        del offset, data
         lu, piv, info = sla.lapack.dgbtrf(ab_t.T, lower, upper, overwrite_ab=True)
         if info != 0:
             raise np.linalg.LinAlgError(f"zero pivot at position {info}")
@@ -251,7 +257,7 @@ class KKTSystem:
             if info != 0:  # pragma: no cover - LAPACK argument error
                 raise RuntimeError(f"dgbtrs failed with info={info}")
             y, info = sla.lapack.dgbtrs(
-                sq.lu, sq.lower, sq.upper, rhs[:N] - self._m2 @ eps, sq.piv, trans=1
+                sq.lu, sq.lower, sq.upper, rhs[:N] - self._m2_dot(eps), sq.piv, trans=1
             )
             if info != 0:  # pragma: no cover
                 raise RuntimeError(f"dgbtrs failed with info={info}")
@@ -266,11 +272,32 @@ class KKTSystem:
             raise RuntimeError(f"dgbtrs failed with info={info}")
         return x[b.inv]
 
+    def _m2_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``2cM ε``."""
+        return (2.0 * self._c) * (self._M @ eps)
+
+    def _ra_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``RA ε``."""
+        return self._r[:, None] * (self._A @ eps)
+
+    def _ra_t_dot(self, mu: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(RA)ᵀ μ``."""
+        return self._A.T @ (self._r[:, None] * mu)
+
     @cached_property
-    def _transposes(self) -> tuple[sp.spmatrix, sp.spmatrix, sp.spmatrix]:
-        """``(RA)ᵀ``, ``|2cM|``, ``|RA|ᵀ`` for the residuals of :meth:`accuracy` (transposes
-        are CSC views, not copies)."""
-        return self._ra.T, abs(self._m2), abs(self._ra).T
+    def _abs_blocks(self) -> tuple[sp.csr_matrix, sp.spmatrix]:
+        """``|2cM|`` and ``|RA|ᵀ`` (for the componentwise scales of solution maps)."""
+        return (2.0 * self._c) * abs(self._M), (abs(self._A).multiply(self._r[:, None])).T
+
+    def _norms(self) -> tuple[float, float]:
+        """Largest absolute row sums of ``2cM`` and ``(RA)ᵀ`` (normwise scales)."""
+        M, A = self._M, self._A
+        m_rows = np.bincount(
+            np.repeat(np.arange(M.shape[0]), np.diff(M.indptr)), np.abs(M.data), M.shape[0]
+        )
+        weights = np.abs(A.data) * np.repeat(self._r, np.diff(A.indptr))
+        a_cols = np.bincount(A.indices, weights, A.shape[1])  # column sums of |RA|
+        return 2.0 * self._c * float(m_rows.max(initial=0.0)), float(a_cols.max(initial=0.0))
 
     @cached_property
     def matrix(self) -> sp.csr_matrix:
@@ -310,15 +337,15 @@ class KKTSystem:
         N = self.layout.n_control
         tiny = np.finfo(float).tiny
         eps, mu = x[:N], x[N:]
-        ra_t, abs_m2, abs_ra_t = self._transposes
-        res = np.empty_like(x)
-        res[:N] = np.abs(self._m2 @ eps + ra_t @ mu - rhs[:N])
-        res[N:] = np.abs(self._ra @ eps - rhs[N:])
-        # sizes of the stationarity rows' terms (the constraint rows are measured against
-        # the data, below); the bottom block is unused
-        size = np.zeros_like(x)
-        size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
+        res_top = np.abs(self._m2_dot(eps) + self._ra_t_dot(mu) - rhs[:N])
+        res_bot = np.abs(self._ra_dot(eps) - rhs[N:])
         if columns == "sum":
+            res = np.concatenate([res_top, res_bot])
+            # sizes of the stationarity rows' terms, componentwise (the constraint rows are
+            # measured against the inputs, below); the bottom block is unused
+            abs_m2, abs_ra_t = self._abs_blocks
+            size = np.zeros_like(x)
+            size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
             # A solution map: column j answers a unit input.
             # The worst case over inputs with max |input| = 1 is the row sum of the
             # column-normalised residuals. Constraint rows are measured against the input
@@ -339,12 +366,19 @@ class KKTSystem:
         else:
             given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
             pscale = max(given, tiny)
-            prow = res[N:].max(axis=1, initial=0.0) / pscale
+            prow = res_bot.max(axis=1, initial=0.0) / pscale
             primal = float(prow.max(initial=0.0))
-            pcol = res[N:].max(axis=0, initial=0.0) / pscale
-            dscale = max(float(size[:N].max(initial=0.0)), tiny)
-            dual = float(res[:N].max(initial=0.0)) / dscale
-            dcol = res[:N].max(axis=0, initial=0.0) / dscale
+            pcol = res_bot.max(axis=0, initial=0.0) / pscale
+            # stationarity rows, normwise: ‖2cM‖‖ε‖ + ‖(RA)ᵀ‖‖μ‖ + ‖cq‖ (max norms)
+            norm_m2, norm_ra_t = self._block_norms
+            dscale = max(
+                norm_m2 * float(np.abs(eps).max(initial=0.0))
+                + norm_ra_t * float(np.abs(mu).max(initial=0.0))
+                + float(np.abs(rhs[:N]).max(initial=0.0)),
+                tiny,
+            )
+            dcol = res_top.max(axis=0, initial=0.0) / dscale
+            dual = float(dcol.max(initial=0.0))
         bad_rows = np.flatnonzero(prow > ACCURACY_TOL)
         bad_rows = bad_rows[np.argsort(-prow[bad_rows], kind="stable")]
         col_err = np.maximum(pcol, dcol)

@@ -310,7 +310,7 @@ class DeformationLayout:
         self.J: sp.csr_matrix = self._evaluation_matrix(self.target_segments, self.target_u)
         hard_idx = np.flatnonzero(self.hard)
         self.hard_index: NDArray[np.intp] = hard_idx
-        jh = self.J[hard_idx].tocoo()
+        jh = (self.J if hard_idx.size == self.m else self.J[hard_idx]).tocoo()
         add("target", jh.row, jh.col, jh.data, hard_idx.size)
 
         # eq. (8): preserved end velocities (the start one is part of a held start state)
@@ -359,8 +359,16 @@ class DeformationLayout:
             blocks.append(_RowBlock("joints", r, r + 2 * (k - 1)))
             r += 2 * (k - 1)
 
+        index = np.int32 if max(r, N) < 2**31 else np.int64  # half the memory of int64
         self.A: sp.csr_matrix = sp.csr_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r, N)
+            (
+                np.concatenate(vals),
+                (
+                    np.concatenate(rows).astype(index, copy=False),
+                    np.concatenate(cols).astype(index, copy=False),
+                ),
+            ),
+            shape=(r, N),
         )
         self.blocks: tuple[_RowBlock, ...] = tuple(blocks)
         # Rows whose right-hand side depends on the control points (joints): H = −C Q.
@@ -392,9 +400,10 @@ class DeformationLayout:
         n = self.degree
         basis = bernstein_basis(n, u)  # (m, n+1)
         m = seg.shape[0]
-        rows = np.repeat(np.arange(m), n + 1)
+        # CSR directly: row j holds the n+1 control points of its segment, in order
         cols = (seg[:, None] * (n + 1) + np.arange(n + 1)[None, :]).ravel()
-        return sp.csr_matrix((basis.ravel(), (rows, cols)), shape=(m, self.n_control))
+        indptr = np.arange(m + 1) * (n + 1)
+        return sp.csr_matrix((basis.ravel(), cols, indptr), shape=(m, self.n_control))
 
     def evaluation_matrix(self, times: ArrayLike) -> sp.csr_matrix:
         """Sparse ``E`` with ``E @ ε[:, c]`` = displacement of the curve at ``times``.
