@@ -299,11 +299,17 @@ class KKTSystem:
         a_cols = np.bincount(A.indices, weights, A.shape[1])  # column sums of |RA|
         return 2.0 * self._c * float(m_rows.max(initial=0.0)), float(a_cols.max(initial=0.0))
 
-    @cached_property
+    @property
     def matrix(self) -> sp.csr_matrix:
-        """The scaled ``D = [[2cM, (RA)ᵀ], [RA, 0]]`` (sparse), for residuals."""
+        """The scaled ``D = [[2cM, (RA)ᵀ], [RA, 0]]``, assembled (sparse, a new matrix)."""
         rows, cols, vals = self._triplets()
         return sp.csr_matrix((vals, (rows, cols)), shape=(self.size,) * 2)
+
+    def apply_matrix(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``D x`` for the scaled ``D``, from its blocks (nothing assembled); x (N + rows, p)."""
+        N = self.layout.n_control
+        eps, mu = x[:N], x[N:]
+        return np.concatenate([self._m2_dot(eps) + self._ra_t_dot(mu), self._ra_dot(eps)])
 
     def scaled_rhs(self, top: NDArray[np.float64], bottom: NDArray[np.float64]) -> NDArray:
         """``[c·top; R·bottom]``, shape (N + rows, p)."""
@@ -400,7 +406,7 @@ class KKTSystem:
         x = self._solve_rhs(rhs)
         acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
         if acc.worst > ACCURACY_TOL and np.isfinite(x).all():
-            x = x + self._solve_rhs(rhs - self.matrix @ x)
+            x = x + self._solve_rhs(rhs - self.apply_matrix(x))
             acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
         if not np.isfinite(x).all():
             acc = Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))

@@ -273,3 +273,16 @@ def test_direct_sparse_assembly_equals_the_straightforward_one(rng) -> None:
     np.testing.assert_array_equal(prob.layout.row_scale, 1.0 / np.abs(a).max(axis=1))
     struct = prob.layout.structural_rows.toarray()
     np.testing.assert_array_equal(struct, a[prob.layout.structural])
+
+
+def test_kkt_matrix_from_its_blocks_equals_the_assembled_one(rng) -> None:
+    from btd_qp.kkt import KKTSystem
+
+    traj = random_curve(rng, 5, 4)
+    prob = DeformationProblem(traj, [0.5, 2.0], traj([0.5, 2.0]), smoothness={2: 1.0})
+    system = KKTSystem(prob.layout)
+    x = rng.normal(size=(system.size, 3))
+    want = system.matrix @ x
+    np.testing.assert_allclose(
+        system.apply_matrix(x), want, rtol=0, atol=1e-13 * np.abs(want).max()
+    )

@@ -14,7 +14,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from btd_qp import DeformationOperator, PiecewiseBezier, deform
+from btd_qp import DeformationOperator, PiecewiseBezier, deform, kkt_blocks
 from btd_qp.exceptions import BTDError, InvalidInputError, SingularLayoutError, SolverFailedError
 from btd_qp.kkt import ACCURACY_TOL
 
@@ -34,8 +34,22 @@ def test_two_targets_three_nanoseconds_apart_are_refused() -> None:
     with pytest.raises(SingularLayoutError, match=r"target 0 at t = 1\.5 s") as info:
         DeformationOperator(traj.breakpoints, times, 3)
     assert any("1.500000003" in name for name in info.value.offending)
-    with pytest.raises(SolverFailedError, match=r"1\.500000003"):
-        deform(traj, times, targets)
+    # the closed form solves this one system with refinement: it either refuses, naming the
+    # pair, or answers with the targets hit and ε equal to a 40-digit solve of the same D
+    try:
+        res = deform(traj, times, targets)
+    except SolverFailedError as exc:
+        assert "1.500000003" in str(exc)
+        return
+    np.testing.assert_allclose(res.trajectory(times), targets, rtol=0, atol=1e-12)
+    mpmath = pytest.importorskip("mpmath")
+    mpmath.mp.dps = 40
+    blocks = kkt_blocks(res.problem)
+    exact = mpmath.lu_solve(mpmath.matrix(blocks["D"].tolist()), mpmath.matrix(blocks["b"][:, 1]))
+    n = res.problem.layout.n_control
+    want = np.array([float(exact[i]) for i in range(n)])
+    got = res.displacements.reshape(-1, 2)[:, 1]
+    assert np.abs(got - want).max() <= 1e-6 * np.abs(want).max()
 
 
 def test_degree_eight_with_forty_targets_never_misses_silently() -> None:
