@@ -16,6 +16,7 @@ from btd_qp.sim.robot import (
     UnicycleLimits,
     UnicycleTracker,
     _derivatives,
+    _positions,
     reference_states,
     track,
     unicycle_step,
@@ -237,6 +238,7 @@ def test_fast_derivatives_equal_the_hodographs(degree):
     rng = np.random.default_rng(degree)
     traj = PiecewiseBezier(rng.normal(size=(4, degree + 1, 2)), [0.0, 0.3, 1.0, 1.2, 2.0])
     t = np.concatenate([rng.uniform(0, 2, 50), traj.breakpoints])
+    np.testing.assert_array_equal(_positions(traj, t), traj(t))  # the same formula
     pos, d1, d2 = _derivatives(traj, t)
     for got, want in ((pos, traj(t)), (d1, traj.derivative(1)(t)), (d2, traj.derivative(2)(t))):
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())

@@ -65,6 +65,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_float_array
+from ..bernstein import bernstein_basis
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..trajectory import PiecewiseBezier
 
@@ -336,6 +337,18 @@ def _derivatives(reference: PiecewiseBezier, times: FloatArray) -> tuple[FloatAr
     e0 = w * c0 + u * c1
     e1 = w * c1 + u * c2
     return w * e0 + u * e1, n * (e1 - e0) / h, (n * (n - 1)) * (c2 - 2.0 * c1 + c0) / (h * h)
+
+
+def _positions(reference: PiecewiseBezier, times: FloatArray) -> FloatArray:
+    """``reference(times)`` (m, d) without the horizon check (the inner loops)."""
+    bp = reference.breakpoints
+    seg = bp.searchsorted(times, side="right")
+    seg -= 1
+    np.minimum(np.maximum(seg, 0, out=seg), len(bp) - 2, out=seg)
+    u = (times - bp[seg]) / reference.durations[seg]
+    np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)
+    basis = bernstein_basis(reference.degree, u)
+    return np.einsum("mi,mid->md", basis, reference.control_points[seg])
 
 
 def reference_states(
@@ -685,7 +698,7 @@ class OmniDrive:
     def advance(self, trajectory: PiecewiseBezier, t: float, dt: float) -> PeriodMotion:
         """Follow ``trajectory`` from ``t`` for ``dt`` seconds (trusted inputs)."""
         t_next = min(t + dt, trajectory.tf)
-        ends = trajectory(np.array([t, t_next]))
+        ends = _positions(trajectory, np.array([t, t_next]))
         step = ends[1] - ends[0]
         command = step / dt
         speed = math.hypot(command[0], command[1])

@@ -234,6 +234,19 @@ class SensorSuite:
         return v + self.config.initial_velocity_std * self._rng.standard_normal(v.shape)
 
 
+def _inverse_2x2(S: FloatArray) -> FloatArray:
+    """Inverses of stacked 2 × 2 matrices (k, 2, 2) by the adjugate: exact up to rounding for
+    the innovation covariances here (``S ⪰ R``, condition number bounded by the filter's)."""
+    a, b, c, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 0], S[:, 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(S)
+    out[:, 0, 0] = d / det
+    out[:, 0, 1] = -b / det
+    out[:, 1, 0] = -c / det
+    out[:, 1, 1] = a / det
+    return out
+
+
 class StateEstimator:
     """One multi-rate Kalman filter per object, all running at the control period.
 
@@ -377,8 +390,8 @@ class StateEstimator:
             obs = idx > 0
             if obs.any():
                 y = z[obs] - self._x[idx[obs], :2]
-                S = self._P[idx[obs], :2, :2] + self._R[idx[obs]]
-                nis = np.einsum("ki,ki->k", y, np.linalg.solve(S, y[..., None])[..., 0])
+                Si = _inverse_2x2(self._P[idx[obs], :2, :2] + self._R[idx[obs]])
+                nis = np.einsum("ki,kij,kj->k", y, Si, y)
                 jumped = idx[obs][nis > threshold]
                 if jumped.size:
                     self._P[jumped] = self._P[jumped] + self._boost
@@ -389,9 +402,7 @@ class StateEstimator:
         """Kalman correction (Joseph form) of the objects ``idx`` with positions ``z``."""
         P = self._P[idx]
         R = self._R[idx]
-        PCt = P[:, :, :2]
-        S = P[:, :2, :2] + R
-        K = np.linalg.solve(S, PCt.transpose(0, 2, 1)).transpose(0, 2, 1)  # P Cᵀ S⁻¹
+        K = P[:, :, :2] @ _inverse_2x2(P[:, :2, :2] + R)  # P Cᵀ S⁻¹ (S symmetric)
         y = z - self._x[idx, :2]
         self._x[idx] = self._x[idx] + np.einsum("kij,kj->ki", K, y)
         IKC = np.broadcast_to(np.eye(4), P.shape).copy()
