@@ -406,3 +406,19 @@ def test_trusted_estimates_and_the_stacked_planner_call_equal_the_validated_path
             b.trajectory.control_points, a.trajectory.control_points, rtol=1e-12, atol=1e-12
         )
         np.testing.assert_allclose(b.targets, a.targets, rtol=1e-12, atol=1e-12)
+
+
+def test_khatib_lean_force_equals_the_validated_force():
+    planner = KhatibPlanner(simulation_pfp_config())
+    rng = np.random.default_rng(9)
+    goal = np.array([17.0, 7.0])
+    for _ in range(50):
+        p, v = rng.uniform(0, 20, 2), rng.normal(size=2)
+        obs = rng.uniform(0, 20, (rng.integers(0, 6), 2))
+        reach = rng.uniform(0.5, 2.0, obs.shape[0])
+        for a, b in zip(
+            planner._force(p, v, goal, obs, reach),
+            planner.force(p, v, goal, obs, reach),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(a, b)

@@ -34,6 +34,7 @@ from ..pfp import (
     firas_magnitude,
     uncertainty_radius,
 )
+from ..pfp.fields import _attractive, _firas
 from ..trajectory import PiecewiseBezier
 
 __all__ = ["KhatibPlanner"]
@@ -139,6 +140,25 @@ class KhatibPlanner:
         unit = np.where(dist[:, None] > 0, d / np.where(dist > 0, dist, 1.0)[:, None], [1.0, 0.0])
         return f_att, (mag[:, None] * unit).sum(axis=0)
 
+    def _force(
+        self, p: FloatArray, v: FloatArray, goal: FloatArray, obs: FloatArray, reach: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`force` on validated arrays (the roll-out's inner loop): the same arithmetic,
+        without converting and checking the inputs and gains at every step."""
+        cfg = self.config
+        f_att = _attractive(
+            p, v, goal, cfg.attractive_gain, cfg.damping_gain, cfg.max_attractive_force
+        )
+        if obs.shape[0] == 0:
+            return f_att, np.zeros(2)
+        d = p - obs
+        dist = np.hypot(d[:, 0], d[:, 1])
+        mag = _firas(
+            dist - reach, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force
+        )
+        unit = np.where(dist[:, None] > 0, d / np.where(dist > 0, dist, 1.0)[:, None], [1.0, 0.0])
+        return f_att, (mag[:, None] * unit).sum(axis=0)
+
     def plan(
         self,
         t_now: float,
@@ -194,7 +214,7 @@ class KhatibPlanner:
         f_att_path = np.empty((grid.size, 2))
         f_rep_path = np.empty((grid.size, 2))
         for j in range(grid.size):
-            f_att_path[j], f_rep_path[j] = self.force(
+            f_att_path[j], f_rep_path[j] = self._force(
                 states[j, :2], states[j, 2:], g, obs_pos, reach
             )
             if j + 1 == grid.size:
