@@ -206,6 +206,10 @@ class DeformationLayout:
         self._build_rows()
         self._check_singular()
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # rebuilt (and re-checked) from its definition: read-only arrays after unpickling
+        return (_rebuild_layout, (self.breakpoints, self.target_times, self.degree, self.options))
+
     def with_plugins(self, constraints: Sequence[Any]) -> DeformationLayout:
         """This layout with the plugins' target weights and layout options folded in.
 
@@ -454,7 +458,7 @@ class DeformationLayout:
                 if b.kind == "target":
                     j = int(self.hard_index[i - b.start])
                     return (
-                        f"target {j} at t = {self.target_times[j]:g} s "
+                        f"target {j} at t = {self.target_times[j]:.12g} s "
                         f"(segment {int(self.target_segments[j])})"
                     )
                 if b.kind == "joints":
@@ -470,6 +474,22 @@ class DeformationLayout:
                     return f"start {what} (hold_start, t = {self.breakpoints[0]:g} s)"
                 return b.kind
         raise IndexError(i)
+
+    def closest_targets(self) -> list[str]:
+        """Names of the two hard targets closest in time relative to their segment's
+        duration, when closer than 1e-3 of it (the usual cause of a numerically singular
+        layout); empty otherwise."""
+        hard = self.hard_index
+        if hard.size < 2:
+            return []
+        tt = self.target_times[hard]
+        order = np.argsort(tt, kind="stable")
+        gaps = np.diff(tt[order]) / self.durations[self.target_segments[hard][order][1:]]
+        i = int(np.argmin(gaps))
+        if gaps[i] > 1e-3:
+            return []
+        pair = (int(hard[order[i]]), int(hard[order[i + 1]]))
+        return [f"target {j} at t = {self.target_times[j]:.12g} s" for j in pair]
 
     def _check_singular(self) -> None:
         """Raise :class:`SingularLayoutError` when the hard constraints are dependent."""
@@ -603,6 +623,12 @@ class DeformationLayout:
         """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``)."""
         a = abs(self.A).max(axis=1).toarray().ravel()
         return 1.0 / np.where(a > 0, a, 1.0)
+
+
+def _rebuild_layout(
+    breakpoints: NDArray, target_times: NDArray, degree: int, options: LayoutOptions
+) -> DeformationLayout:
+    return DeformationLayout(breakpoints, target_times, degree, options=options)
 
 
 class DeformationProblem:
