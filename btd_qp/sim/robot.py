@@ -30,8 +30,9 @@ This module gives
   i.e. the flatness feed-forward ``(v_r, ω_r)`` plus feedback. This is the nonlinear
   controller of De Luca, Oriolo & Vendittelli (2001, §4.2.2): along the closed loop the
   Lyapunov function ``V = k_y (e_x² + e_y²)/2 + e_θ²/2`` has ``V̇ = −k_x k_y e_x² − k_θ e_θ²``
-  for any positive gains, so the error converges from any heading error below π (Barbalat's
-  lemma with a persistently moving reference). It differs from Kanayama et al.'s law
+  for any positive gains while nothing saturates; if ``V(0) < π²/2``, ``|e_θ|`` stays below π
+  and ``e_x, e_θ → 0`` (and ``e_y → 0`` for a reference that keeps moving, by Barbalat's
+  lemma). It differs from Kanayama et al.'s law
   ``ω = ω_r + v_r (k_y e_y + k_θ sin e_θ)`` in the heading term, which here does not vanish
   with ``v_r`` and grows with ``e_θ`` rather than ``sin e_θ``: a robot facing away from a
   reference that leaves from rest (every departure towards the next goal) turns round,
