@@ -11,6 +11,10 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from importlib import metadata
+
+from ._argtypes import EXIT_INTERRUPTED, CommandParser, command_error
+from .exceptions import BTDError
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -18,15 +22,27 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("btd_qp.sim.cli", "run one section-VI simulation: metrics, animation, snapshots"),
     "montecarlo": ("btd_qp.sim.montecarlo_cli", "many seeded scenarios for every planner"),
     "compare": ("btd_qp.compare.cli", "compare every installed solver on BTD problem families"),
+    "irsim": ("btd_qp.irsim.cli", "run the planners in an IR-SIM world, judged by IR-SIM"),
 }
+
+
+def package_version() -> str:
+    """The installed distribution's version (package metadata), else ``btd_qp.__version__``."""
+    try:
+        return metadata.version("btd-qp")
+    except metadata.PackageNotFoundError:  # a source checkout on sys.path, not installed
+        from . import __version__
+
+        return __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser with every sub-command registered."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="btd-qp",
         description="Bézier Trajectory Deformation as convex optimisation (Hilario et al., 2011).",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -50,7 +66,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "_missing", None):
         print(args._missing, file=sys.stderr)
         return 2
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"btd-qp {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (BTDError, OSError) as exc:  # a bad input or a full disk: one line, no traceback
+        return command_error(args.command, f"{type(exc).__name__}: {exc}")
 
 
 if __name__ == "__main__":  # pragma: no cover
