@@ -224,10 +224,12 @@ def test_bad_inputs_raise():
         track(ref, UnicycleTracker(), Unicycle([0, 0, 0]), 2.0, 1.0)
 
 
-def test_a_robot_facing_away_from_a_departing_reference_turns_round():
-    # r(t) = (3 t²/16, 0) leaves from rest along +x (1.5 m/s at the end); the robot faces −x
+@pytest.mark.parametrize("heading", [math.pi - 0.1, math.pi, -math.pi + 0.05, math.pi + 0.1])
+def test_a_robot_facing_away_from_a_departing_reference_turns_round(heading):
+    # r(t) = (3 t²/16, 0) leaves from rest along +x (1.5 m/s at the end); the robot faces
+    # −x, on either side of the ±π discontinuity of the heading error
     ref = PiecewiseBezier(np.array([[[0.0, 0.0], [0.0, 0.0], [3.0, 0.0]]]), [0.0, 4.0])
-    run = track(ref, UnicycleTracker(), Unicycle([0.0, 0.0, math.pi - 0.1]), 0.0, 4.0, dt=0.01)
+    run = track(ref, UnicycleTracker(), Unicycle([0.0, 0.0, heading]), 0.0, 4.0, dt=0.01)
     assert abs(wrap_angle(run.poses[-1, 2])) < 0.05
     assert run.position_errors[-1] < 0.05
     assert run.commands[-1, 0] > 0  # driving forwards again

@@ -35,8 +35,9 @@ This module gives
   lemma). It differs from Kanayama et al.'s law
   ``ω = ω_r + v_r (k_y e_y + k_θ sin e_θ)`` in the heading term, which here does not vanish
   with ``v_r`` and grows with ``e_θ`` rather than ``sin e_θ``: a robot facing away from a
-  reference that leaves from rest (every departure towards the next goal) turns round,
-  where Kanayama's law has an equilibrium at ``e_θ = π`` and drives backwards with a
+  reference that leaves from rest (every departure towards the next goal) turns round (the
+  discontinuity of the wrapped error at ``±π`` repels: ``ω = k_θ e_θ`` turns away from it
+  on both sides), where Kanayama's law has an equilibrium at ``e_θ = π`` and drives backwards with a
   destabilising lateral feedback (seen in the simulation before the change: the robot
   reversed and weaved after goal 1);
 * :func:`track` — the closed loop (controller at a fixed rate, command held in between,
