@@ -69,3 +69,28 @@ def test_unknown_robot_is_an_argument_error(tmp_path, capsys):
     except SystemExit as exc:
         assert exc.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_summary_of_the_new_metrics_over_constructed_records():
+    from btd_qp.sim.metrics import RunMetrics
+    from btd_qp.sim.montecarlo import _summarise
+
+    def record(i, lateral, jump, rms, worst):
+        return RunMetrics(
+            planner="btd-pfp", seed=i, run_index=i, success=True, goals_reached=2, n_goals=2,
+            goal_times="1;2", collided=False, collision_time=float("nan"), collision_with="",
+            end_reason="goals", duration=2.0, min_clearance=1.0, min_wall_clearance=1.0,
+            path_length=3.0, max_curvature=0.1, rms_jerk=1.0, cycle_time_mean=1e-3,
+            cycle_time_p99=2e-3, n_cycles=20, robot="unicycle",
+            peak_lateral_acceleration=lateral, peak_acceleration=3.0, max_velocity_jump=jump,
+            max_acceleration_jump=2 * jump, tracking_error_rms=rms, tracking_error_max=worst,
+        )  # fmt: skip
+
+    records = [record(0, 1.0, 0.1, 0.01, 0.05), record(1, 2.0, 0.3, 0.03, 0.2),
+               record(2, 3.0, 0.2, 0.02, 0.1)]  # fmt: skip
+    s = _summarise("btd-pfp", records)
+    assert s.peak_lateral_acceleration_mean == 2.0
+    lo, hi = s.peak_lateral_acceleration_ci
+    assert lo < 2.0 < hi
+    assert s.max_velocity_jump_median == 0.2 and s.max_acceleration_jump_median == 0.4
+    assert abs(s.tracking_error_rms_mean - 0.02) < 1e-15 and s.tracking_error_max == 0.2
