@@ -234,6 +234,9 @@ class SensorSuite:
         return v + self.config.initial_velocity_std * self._rng.standard_normal(v.shape)
 
 
+_EYE4 = np.eye(4)
+
+
 def _inverse_2x2(S: FloatArray) -> FloatArray:
     """Inverses of stacked 2 × 2 matrices (k, 2, 2) by the adjugate: exact up to rounding for
     the innovation covariances here (``S ⪰ R``, condition number bounded by the filter's)."""
@@ -391,7 +394,7 @@ class StateEstimator:
             if obs.any():
                 y = z[obs] - self._x[idx[obs], :2]
                 Si = _inverse_2x2(self._P[idx[obs], :2, :2] + self._R[idx[obs]])
-                nis = np.einsum("ki,kij,kj->k", y, Si, y)
+                nis = (y[:, None, :] @ Si @ y[:, :, None])[:, 0, 0]
                 jumped = idx[obs][nis > threshold]
                 if jumped.size:
                     self._P[jumped] = self._P[jumped] + self._boost
@@ -404,10 +407,12 @@ class StateEstimator:
         R = self._R[idx]
         K = P[:, :, :2] @ _inverse_2x2(P[:, :2, :2] + R)  # P Cᵀ S⁻¹ (S symmetric)
         y = z - self._x[idx, :2]
-        self._x[idx] = self._x[idx] + np.einsum("kij,kj->ki", K, y)
-        IKC = np.broadcast_to(np.eye(4), P.shape).copy()
-        IKC[:, :, :2] -= K
-        P = IKC @ P @ IKC.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
+        self._x[idx] = self._x[idx] + (K @ y[:, :, None])[:, :, 0]
+        IKC = np.zeros(P.shape)
+        IKC[:, :, :2] = -K
+        IKC += _EYE4
+        Kt = K.transpose(0, 2, 1)
+        P = IKC @ P @ IKC.transpose(0, 2, 1) + K @ R @ Kt
         self._P[idx] = 0.5 * (P + P.transpose(0, 2, 1))
 
     def robot_state(self) -> tuple[FloatArray, FloatArray]:
