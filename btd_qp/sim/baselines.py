@@ -30,8 +30,6 @@ from ..pfp import (
     ObjectEstimate,
     PFPConfig,
     Plan,
-    attractive_force,
-    firas_magnitude,
     uncertainty_radius,
 )
 from ..pfp.fields import _attractive, _firas
@@ -115,36 +113,22 @@ class KhatibPlanner:
         (ndarray (2,), ndarray (2,))
             Attractive and repulsive force [N].
         """
-        cfg = self.config
-        p = np.asarray(position, dtype=np.float64)
-        f_att = attractive_force(
-            p,
-            velocity,
-            goal,
-            cfg.attractive_gain,
-            cfg.damping_gain,
-            cfg.max_attractive_force,
-        )
-        obs = np.asarray(obstacle_positions, dtype=np.float64).reshape(-1, 2)
-        if obs.shape[0] == 0:
-            return f_att, np.zeros(2)
-        d = p - obs
-        dist = np.hypot(d[:, 0], d[:, 1])
-        mag = firas_magnitude(
-            dist - np.asarray(obstacle_reach, dtype=np.float64),
-            cfg.repulsive_gain,
-            cfg.influence_distance,
-            cfg.max_repulsive_force,
-        )
-        # Coincident centres have no direction; push along +x (finite, measure-zero case).
-        unit = np.where(dist[:, None] > 0, d / np.where(dist > 0, dist, 1.0)[:, None], [1.0, 0.0])
-        return f_att, (mag[:, None] * unit).sum(axis=0)
+        p = as_float_array(position, "position", shape=(2,))
+        v = as_float_array(velocity, "velocity", shape=(2,))
+        g = as_float_array(goal, "goal", shape=(2,))
+        obs = as_float_array(obstacle_positions, "obstacle_positions").reshape(-1, 2)
+        reach = as_float_array(obstacle_reach, "obstacle_reach", ndim=(0, 1))
+        if reach.ndim == 1 and reach.shape[0] != obs.shape[0]:
+            raise InvalidInputError(
+                f"obstacle_reach must have one entry per obstacle ({obs.shape[0]}), "
+                f"got {reach.shape[0]}"
+            )
+        return self._force(p, v, g, obs, np.broadcast_to(reach, obs.shape[:1]))
 
     def _force(
         self, p: FloatArray, v: FloatArray, goal: FloatArray, obs: FloatArray, reach: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """:meth:`force` on validated arrays (the roll-out's inner loop): the same arithmetic,
-        without converting and checking the inputs and gains at every step."""
+        """:meth:`force` on checked float arrays (the roll-out's inner loop calls it directly)."""
         cfg = self.config
         f_att = _attractive(
             p, v, goal, cfg.attractive_gain, cfg.damping_gain, cfg.max_attractive_force
