@@ -340,7 +340,10 @@ def test_period_contacts_against_dense_sampling():
         tau = np.sort(np.concatenate([[0.0, dt], rng.uniform(0, dt, 3)]))
         pos = rng.uniform(0.5, 5.5, size=(5, 2))
         reach = field.radii + 0.4
-        gap, hit = _period_contacts(PeriodMotion(tau, pos, np.zeros(2), 0.0), pieces, reach)
+        motion = PeriodMotion(tau, pos, np.zeros(2), 0.0)
+        gap, hit = _period_contacts(motion, pieces, reach)
+        v0 = pieces_velocities(pieces)
+        assert _period_contacts(motion, pieces, reach, start_positions, v0) == (gap, hit)
         # dense: obstacles by re-stepping a copy in small steps, the robot interpolated
         s = np.linspace(0.0, dt, 4001)
         copy = ObstacleField(start_positions, pieces_velocities(pieces), field.radii, 6.0, 6.0)

@@ -338,6 +338,8 @@ def _period_contacts(
     motion: PeriodMotion,
     pieces: list[list[tuple[float, FloatArray, FloatArray]]],
     reach: FloatArray,
+    starts: FloatArray | None = None,
+    velocities: FloatArray | None = None,
 ) -> tuple[float, tuple[float, int] | None]:
     """Closest approach and first contact of the robot with every obstacle over one period.
 
@@ -345,6 +347,10 @@ def _period_contacts(
     obstacle's between its wall reflections), so their difference is too: the distance is
     minimised and the first contact (distance = ``reach``, centre distance at touching) solved
     in closed form on every linear piece of the difference.
+
+    ``starts`` and ``velocities`` (n, 2), when given, are the obstacles' positions and
+    velocities at the start of the period (the one piece of those that reach no wall).
+    The contact time is solved only where the closest approach is within ``reach``.
 
     Returns
     -------
@@ -359,13 +365,16 @@ def _period_contacts(
     gap = math.inf
     hit: tuple[float, int] | None = None
     if single:
-        q = np.array([pieces[i][0][1] for i in single])  # (n1, 2)
-        w = np.array([pieces[i][0][2] for i in single])
+        if starts is None or velocities is None:
+            q = np.array([pieces[i][0][1] for i in single])  # (n1, 2)
+            w = np.array([pieces[i][0][2] for i in single])
+        else:
+            q, w = starts[single], velocities[single]
         rel = pos[None, :, :] - q[:, None, :] - w[:, None, :] * tau[None, :, None]
         r = reach[single]
         gap = float((_segments_min_distance(rel[:, :-1], rel[:, 1:]) - r[:, None]).min())
-        s = _segments_first_contact(rel[:, :-1], rel[:, 1:], r[:, None])
-        if not np.isnan(s).all():
+        s = _segments_first_contact(rel[:, :-1], rel[:, 1:], r[:, None]) if gap <= 0 else None
+        if s is not None and not np.isnan(s).all():
             when = tau[None, :-1] + s * np.diff(tau)[None, :]
             flat = int(np.nanargmin(when))
             hit = (float(when.flat[flat]), single[flat // when.shape[1]])
@@ -373,14 +382,19 @@ def _period_contacts(
         if len(pieces[i]) == 1:
             continue
         # a wall reflection within the period: merge the two sets of breakpoints
-        starts = np.cumsum([0.0] + [d for d, _, _ in pieces[i][:-1]])
-        times = np.union1d(tau, np.append(starts, tau[-1]))
-        k = np.clip(np.searchsorted(starts, times, side="right") - 1, 0, len(starts) - 1)
+        piece_starts = np.cumsum([0.0] + [d for d, _, _ in pieces[i][:-1]])
+        times = np.union1d(tau, np.append(piece_starts, tau[-1]))
+        k = np.clip(
+            np.searchsorted(piece_starts, times, side="right") - 1, 0, len(piece_starts) - 1
+        )
         q = np.array([p for _, p, _ in pieces[i]])[k]
         w = np.array([v for _, _, v in pieces[i]])[k]
-        obstacle = q + w * (times - starts[k])[:, None]
+        obstacle = q + w * (times - piece_starts[k])[:, None]
         rel = np.column_stack([np.interp(times, tau, pos[:, a]) for a in (0, 1)]) - obstacle
-        gap = min(gap, float((_segments_min_distance(rel[:-1], rel[1:]) - reach[i]).min()))
+        gap_i = float((_segments_min_distance(rel[:-1], rel[1:]) - reach[i]).min())
+        gap = min(gap, gap_i)
+        if gap_i > 0:
+            continue
         s = _segments_first_contact(rel[:-1], rel[1:], reach[i])
         if not np.isnan(s).all():
             when = times[:-1] + s * np.diff(times)
@@ -659,12 +673,13 @@ def simulate(
         peaks.append(float(np.hypot(d2[:, 0], d2[:, 1]).max()))
 
         # Obstacles move; the robot drives; check the whole period in continuous time.
+        starts, velocities = obstacles.positions.copy(), obstacles.velocities.copy()
         pieces = obstacles.step(dt)
         motion = drive.advance(traj, t, dt)
         position = motion.positions[-1].copy()
         errors.append(motion.tracking_error)
         if n:
-            period_gap, first_hit = _period_contacts(motion, pieces, reach)
+            period_gap, first_hit = _period_contacts(motion, pieces, reach, starts, velocities)
             min_clear = min(min_clear, period_gap)
         else:
             first_hit = None

@@ -145,7 +145,8 @@ def _segments_min_distance(a: FloatArray, b: FloatArray) -> FloatArray:
     d = b - a
     dd = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
     ad = a[..., 0] * d[..., 0] + a[..., 1] * d[..., 1]
-    s = np.clip(np.divide(-ad, dd, out=np.zeros_like(dd), where=dd > 0), 0.0, 1.0)
+    s = np.divide(-ad, dd, out=np.zeros_like(dd), where=dd > 0)
+    np.minimum(np.maximum(s, 0.0, out=s), 1.0, out=s)
     qx = a[..., 0] + s * d[..., 0]
     qy = a[..., 1] + s * d[..., 1]
     return np.hypot(qx, qy)
