@@ -30,12 +30,14 @@ This module gives
   i.e. the flatness feed-forward ``(v_r, ω_r)`` plus feedback. This is the nonlinear
   controller of De Luca, Oriolo & Vendittelli (2001, §4.2.2): along the closed loop the
   Lyapunov function ``V = k_y (e_x² + e_y²)/2 + e_θ²/2`` has ``V̇ = −k_x k_y e_x² − k_θ e_θ²``
-  for any positive gains, so the error converges from any heading error below π (Barbalat's
-  lemma with a persistently moving reference). It differs from Kanayama et al.'s law
+  for any positive gains while nothing saturates; if ``V(0) < π²/2``, ``|e_θ|`` stays below π
+  and ``e_x, e_θ → 0`` (and ``e_y → 0`` for a reference that keeps moving, by Barbalat's
+  lemma). It differs from Kanayama et al.'s law
   ``ω = ω_r + v_r (k_y e_y + k_θ sin e_θ)`` in the heading term, which here does not vanish
   with ``v_r`` and grows with ``e_θ`` rather than ``sin e_θ``: a robot facing away from a
-  reference that leaves from rest (every departure towards the next goal) turns round,
-  where Kanayama's law has an equilibrium at ``e_θ = π`` and drives backwards with a
+  reference that leaves from rest (every departure towards the next goal) turns round (the
+  discontinuity of the wrapped error at ``±π`` repels: ``ω = k_θ e_θ`` turns away from it
+  on both sides), where Kanayama's law has an equilibrium at ``e_θ = π`` and drives backwards with a
   destabilising lateral feedback (seen in the simulation before the change: the robot
   reversed and weaved after goal 1);
 * :func:`track` — the closed loop (controller at a fixed rate, command held in between,
@@ -65,6 +67,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_float_array
+from ..bernstein import bernstein_basis
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..trajectory import PiecewiseBezier
 
@@ -336,6 +339,18 @@ def _derivatives(reference: PiecewiseBezier, times: FloatArray) -> tuple[FloatAr
     e0 = w * c0 + u * c1
     e1 = w * c1 + u * c2
     return w * e0 + u * e1, n * (e1 - e0) / h, (n * (n - 1)) * (c2 - 2.0 * c1 + c0) / (h * h)
+
+
+def _positions(reference: PiecewiseBezier, times: FloatArray) -> FloatArray:
+    """``reference(times)`` (m, d) without the horizon check (the inner loops)."""
+    bp = reference.breakpoints
+    seg = bp.searchsorted(times, side="right")
+    seg -= 1
+    np.minimum(np.maximum(seg, 0, out=seg), len(bp) - 2, out=seg)
+    u = (times - bp[seg]) / reference.durations[seg]
+    np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)
+    basis = bernstein_basis(reference.degree, u)
+    return np.einsum("mi,mid->md", basis, reference.control_points[seg])
 
 
 def reference_states(
@@ -685,7 +700,7 @@ class OmniDrive:
     def advance(self, trajectory: PiecewiseBezier, t: float, dt: float) -> PeriodMotion:
         """Follow ``trajectory`` from ``t`` for ``dt`` seconds (trusted inputs)."""
         t_next = min(t + dt, trajectory.tf)
-        ends = trajectory(np.array([t, t_next]))
+        ends = _positions(trajectory, np.array([t, t_next]))
         step = ends[1] - ends[0]
         command = step / dt
         speed = math.hypot(command[0], command[1])
