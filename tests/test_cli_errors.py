@@ -55,6 +55,7 @@ BAD = [
     ("simulate --planner astar", "unknown planner"),
     ("simulate --executor mpi", "invalid choice"),
     ("simulate --format avi", "invalid choice"),
+    ("simulate --robot tank", "invalid choice"),
     # montecarlo
     ("montecarlo --runs 1e12", "--runs: expected an integer"),
     ("montecarlo --runs 0", "--runs: expected an integer >= 1"),
@@ -70,6 +71,7 @@ BAD = [
     ("montecarlo --planner pfp,rrt --runs 1", "unknown planner"),
     ("montecarlo --resume --out OK", "nothing to resume"),
     ("montecarlo --executor dask", "needs a scheduler"),
+    ("montecarlo --robot tank", "invalid choice"),
     ("montecarlo --executor serial --scheduler tcp://127.0.0.1:8786", "--executor dask"),
     # compare
     ("compare --seeds -1", "--seeds: expected an integer >= 0"),
