@@ -282,3 +282,30 @@ def test_ctrl_c_on_a_dask_cluster_cancels_the_rest(tmp_path):
             time.sleep(0.05)
     res = info.value.result
     assert len(res.records) == 2 and len(read_records(tmp_path / RUNS_CSV)[0]) == 2
+
+
+@linux
+@pytest.mark.slow
+def test_resume_after_a_real_ctrl_c_gives_the_uninterrupted_results(tmp_path, capsys):
+    cfg = MonteCarloConfig(
+        runs=5, base_seed=3, planners=("pfp",), simulation=SimulationConfig(time_limit=1.5)
+    )
+    argv = ["--runs", "5", "--seed", "3", "--planner", "pfp", "--time-limit", "1.5"]
+    out = tmp_path / "mc"
+    proc = _start(out, *argv, "--executor", "serial")
+    _wait_for_rows(proc, out, 1)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    done = len(_rows(out))
+    code = main(
+        ["montecarlo", *argv, "--executor", "serial", "--no-progress", "--resume"]
+        + [
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0, capsys.readouterr().err
+    uninterrupted = run_montecarlo(cfg, SerialExecutor())
+    _same(read_records(out / RUNS_CSV)[0], uninterrupted.records)
+    assert f"Resumed: {done} simulations" in (out / "montecarlo_summary.md").read_text()
