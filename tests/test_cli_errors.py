@@ -161,3 +161,18 @@ def test_a_huge_batch_starts_without_building_every_task(tmp_path, capsys, monke
     code = main([*argv, "--planner", "pfp", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 130 and "0 of 1000000000000 simulations finished" in err
+
+
+def test_compare_list_needs_no_writable_folder_and_a_closed_pipe_is_quiet(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    readonly = "/proc" if Path("/proc").is_dir() else str(tmp_path)
+    proc = subprocess.run(
+        f"{sys.executable} -m btd_qp.cli compare --list | head -1",
+        shell=True,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=readonly,
+        timeout=60,
+    )
+    assert proc.stdout == "families:\n" and proc.stderr == ""

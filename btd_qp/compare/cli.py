@@ -130,7 +130,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     o.add_argument(
         "--out",
         type=writable_dir,
-        default="compare-results",
+        default=None,
         help="output folder (default: ./compare-results)",
     )
     o.add_argument(
@@ -194,6 +194,11 @@ def run(args: argparse.Namespace) -> int:
         for m in comparison_methods():
             print(f"  {m}")
         return 0
+    if args.out is None:  # checked here, not by argparse, so that --list needs no folder
+        try:
+            args.out = writable_dir("compare-results")
+        except argparse.ArgumentTypeError as exc:
+            return command_error("compare", f"argument --out: {exc}")
     if args.replot:
         try:
             old = read_result(args.out)
