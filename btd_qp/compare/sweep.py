@@ -974,6 +974,10 @@ def _as_executor(executor: Any, workers: int | None, scheduler: Any) -> tuple[An
     return make_executor(executor, workers=workers, scheduler=scheduler), True
 
 
+#: Least time limit of a problem's generation and ground truth [s]: it is not what is
+#: measured, so a short ``timeout_s`` (meant for the methods) must not cut it.
+_PASS1_FLOOR_S = 60.0
+
 #: Kinds of method that take no solver settings: measured under the first settings only.
 _SETTINGS_FREE = ("kkt", "operator")
 
@@ -1168,7 +1172,7 @@ def run_comparison(
         Dask scheduler address.
     timeout_s : float or None
         Time limit of one method on one problem (cold + warm solve) [s], in every pass:
-        each problem's generation and ground truth (limit ``4 timeout_s``), each accuracy
+        each problem's generation and ground truth (limit ``max(4 timeout_s, 60 s)``), each accuracy
         check and each combination's timing repeats (limit ``(repeats + 1) timeout_s``)
         run in a forked child that is killed at the limit, the times being measured inside
         the child. A time-out or a crash (a segfault in a solver) is a recorded outcome.
@@ -1296,7 +1300,7 @@ def run_comparison(
     bars: list[Any] = []
     try:
         # ---- pass 1 (parallel): problems and ground truths, each in a child with a limit
-        pass1_limit = None if timeout_s is None else 4.0 * timeout_s
+        pass1_limit = None if timeout_s is None else max(4.0 * timeout_s, _PASS1_FLOOR_S)
         items = [_ProblemItem(f, k, s, pass1_limit) for f in usable for k in ks for s in seeds]
         bar = tqdm(total=len(items), desc="problems", file=sys.stderr, disable=not progress)
         bars.append(bar)
