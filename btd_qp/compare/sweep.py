@@ -14,10 +14,11 @@ Then, size by size in increasing order:
    crash, an exception or a time-out is a recorded outcome, never the end of the sweep.
 3. **Timing** (serial, while the workers are idle): every combination that finished in
    pass 2 is solved ``repeats`` times after one untimed warm-up, in a forked child killed
-   at its time limit (the times are measured inside the child, so the fork costs nothing
-   to them); setup and solve times of each repeat are recorded, medians and min–max
-   reported. Nothing else of the sweep runs meanwhile, so the measurements do not disturb
-   each other, and a solver that hangs or crashes there is a recorded outcome.
+   at its time limit (the times are measured inside the child after its warm-up, so the
+   fork and its copy-on-write page faults do not enter them); setup and solve times of
+   each repeat are recorded, medians and min–max reported. Nothing else of the sweep runs
+   meanwhile, so the measurements do not disturb each other, and a solver that hangs or
+   crashes there is a recorded outcome.
 
 Every problem of pass 1 is also generated in a child with a limit; the results so far can
 be written after every size (``checkpoint``), and Ctrl-C ends the sweep with
