@@ -222,19 +222,29 @@ def _ignore_sigint(parent_pid: int | None = None) -> None:
     die_with_parent(parent_pid)
 
 
-def _describe_death(pool: ProcessPoolExecutor) -> str:
+def _processes(pool: ProcessPoolExecutor) -> dict[int, Any]:
+    """The pool's worker processes (a private attribute; empty if it ever goes away)."""
+    return dict(getattr(pool, "_processes", None) or {})
+
+
+def _describe_death(procs: dict[int, Any]) -> str:
+    """How the workers of a broken pool ended (the one that died, not the ones the pool
+    terminated afterwards, when that can be told)."""
     codes = []
-    for proc in list(getattr(pool, "_processes", {}).values()):
+    for proc in procs.values():
+        with contextlib.suppress(Exception):
+            proc.join(timeout=1.0)
         code = proc.exitcode
         if code is not None and code != 0:
-            codes.append(f"signal {-code}" if code < 0 else f"exit code {code}")
-    how = f" ({', '.join(sorted(set(codes)))})" if codes else ""
-    return f"the worker process died{how}"
+            codes.append(code)
+    killed = [c for c in codes if c != -signal.SIGTERM] or codes
+    how = ", ".join(sorted({f"signal {-c}" if c < 0 else f"exit code {c}" for c in killed}))
+    return f"the worker process died ({how})" if how else "the worker process died"
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Cancel what is queued, kill the worker processes and reap them (no orphans)."""
-    procs = list(getattr(pool, "_processes", {}).values())
+    procs = list(_processes(pool).values())
     for proc in procs:
         with contextlib.suppress(Exception):
             proc.kill()
@@ -303,10 +313,11 @@ class ProcessExecutor(Executor):
             retry_pool.append(self._new_pool(1))
         pool = retry_pool[0]
         fut = pool.submit(fn, item)
+        procs = _processes(pool)
         try:
             return fut.result()
         except BrokenProcessPool:
-            why = _describe_death(pool)
+            why = _describe_death(procs)
             _stop_pool(pool)
             retry_pool.clear()
             return TaskFailure(f"{first}; on the retry, {why}", lost_worker=True)
@@ -321,6 +332,7 @@ class ProcessExecutor(Executor):
         lost: list[tuple[int, T, str]] = []
         retry_pool: list[ProcessPoolExecutor] = []
         exhausted = False
+        procs: dict[int, Any] = {}
         try:
             if self._pool is None:
                 self._pool = self._new_pool(self._workers)
@@ -332,6 +344,7 @@ class ProcessExecutor(Executor):
                         exhausted = True
                         break
                     pending[self._pool.submit(fn, item)] = (i, item)
+                procs.update(_processes(self._pool))
                 if not pending:
                     break
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -348,7 +361,7 @@ class ProcessExecutor(Executor):
                         yield i, fut.result()
                 if broken:
                     # every task of a broken pool ends: keep the results it delivered
-                    why = _describe_death(self._pool)
+                    why = _describe_death(procs)
                     wait(pending)
                     for fut, (i, item) in pending.items():
                         exc = fut.exception()
@@ -362,6 +375,7 @@ class ProcessExecutor(Executor):
                     lost = [(i, item, w or why) for i, item, w in lost]
                     _stop_pool(self._pool)
                     self._pool = self._new_pool(self._workers)
+                    procs = {}
             for i, item, why in lost:
                 yield i, self._retry(fn, item, why, retry_pool)
         except BaseException:

@@ -107,8 +107,7 @@ def run(args: argparse.Namespace) -> int:
             simulation=SimulationConfig(time_limit=args.time_limit),
             robot=args.robot,
         )
-        if args.resume:
-            load_batch(config, args.out)  # refuse before starting anything
+        done = len(load_batch(config, args.out)) if args.resume else 0  # refuse before starting
         executor = make_executor(args.executor, args.workers, args.scheduler)
     except (BTDError, argparse.ArgumentTypeError) as exc:
         return command_error("montecarlo", exc)
@@ -120,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
     total = config.runs * len(config.planners)
     bar = tqdm(
         total=total,
+        initial=done,
         desc=f"montecarlo ({executor.describe()})",
         unit="run",
         file=sys.stderr,
