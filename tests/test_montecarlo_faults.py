@@ -298,13 +298,8 @@ def test_resume_after_a_real_ctrl_c_gives_the_uninterrupted_results(tmp_path, ca
     proc.communicate(timeout=30)
     assert proc.returncode == 130
     done = len(_rows(out))
-    code = main(
-        ["montecarlo", *argv, "--executor", "serial", "--no-progress", "--resume"]
-        + [
-            "--out",
-            str(out),
-        ]
-    )
+    resume = ["--executor", "serial", "--no-progress", "--resume", "--out", str(out)]
+    code = main(["montecarlo", *argv, *resume])
     assert code == 0, capsys.readouterr().err
     uninterrupted = run_montecarlo(cfg, SerialExecutor())
     _same(read_records(out / RUNS_CSV)[0], uninterrupted.records)
