@@ -91,9 +91,9 @@ BAD = [
     ("compare --out FILE", "is a file"),
     ("compare --out UNDER_FILE", "is a file"),
     ("compare --out UNWRITABLE", "not writable"),
-    ("compare --families nope --out OK", "unknown"),
-    ("compare --methods cvxpy:FOO --out OK --families square", "unknown or unavailable"),
-    ("compare --settings extreme --out OK --families square", "unknown settings"),
+    ("compare --families nope --out OK", "nope"),
+    ("compare --methods cvxpy:FOO --out OK --families square", "FOO"),
+    ("compare --settings extreme --out OK --families square", "extreme"),
     ("compare --replot --out OK", "cannot read a comparison"),
     # top level
     ("frobnicate", "invalid choice"),
