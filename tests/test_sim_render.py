@@ -230,7 +230,7 @@ def test_blitted_frames_match_a_full_redraw(run):
     )  # which kinds the run draws, for the legend of the reference
     for k in frames:
         scene_drawn.update(k)
-    blitted = list(render._blitted_frames(run, frames, 2.0, 80))
+    blitted = [f[..., :3] for f in render._blitted_frames(run, frames, 2.0, 80)]
     assert len(blitted) == len(frames)
     for idx in (0, 3, len(frames) // 2, len(frames) - 1):
         reference = _full_redraw(run, frames[idx], scene_drawn.drawn)
@@ -277,7 +277,7 @@ def _gif_colour_tables(data: bytes) -> list[bytes]:
 def test_gif_frames_share_one_palette_and_keep_the_picture(run, tmp_path):
     path = animate(run, tmp_path / "run.gif", stride=15, dpi=40)
     frames = render._animation_frames(run, 15)
-    rgb = list(render._blitted_frames(run, frames, 2.0, 40))
+    rgb = [f[..., :3] for f in render._blitted_frames(run, frames, 2.0, 40)]
     tables = _gif_colour_tables(path.read_bytes())
     assert len(tables) == 1 + len(frames)
     assert len(tables[1]) == 768 and len(set(tables[1:])) == 1  # one palette for every frame
@@ -303,7 +303,7 @@ def test_mp4_has_every_frame(run, tmp_path):
     assert len(decoded) == n_frames
     w, h = meta["size"]
     first = decoded[0].reshape(h, w, 3)
-    reference = next(render._blitted_frames(run, [0], 2.0, 40))
+    reference = next(render._blitted_frames(run, [0], 2.0, 40))[..., :3]
     assert first.shape == reference.shape
     # lossy H.264 in yuv420p: close on average
     assert np.abs(first.astype(int) - reference.astype(int)).mean() < 6

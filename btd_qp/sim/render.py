@@ -693,10 +693,11 @@ def _add_animation_legend(fig: Figure, run: SimulationRun, drawn: set[str]) -> N
     )
 
 
-def _rgb(fig: Figure) -> NDArray[np.uint8]:
+def _rgba(fig: Figure) -> NDArray[np.uint8]:
+    """A copy of the canvas, (H, W, 4) uint8 (opaque: alpha is 255)."""
     canvas = fig.canvas
     assert isinstance(canvas, FigureCanvasAgg)
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    return np.array(canvas.buffer_rgba(), dtype=np.uint8, copy=True)
 
 
 def _frame_title(run: SimulationRun, k: int) -> str:
@@ -706,7 +707,7 @@ def _frame_title(run: SimulationRun, k: int) -> str:
 def _blitted_frames(
     run: SimulationRun, frames: Sequence[int], k_sigma: float, dpi: int
 ) -> Iterator[NDArray[np.uint8]]:
-    """RGB frames (H, W, 3): the static part drawn once, the moving artists blitted on it."""
+    """RGBA frames (H, W, 4): the static part drawn once, the moving artists blitted on it."""
     fig, ax, scene = _animation_figure(run, k_sigma, dpi, animated=True)
     for k in frames:  # cheap (no drawing): learn what will be drawn, for the legend
         scene.update(k)
@@ -723,16 +724,24 @@ def _blitted_frames(
             if artist.get_visible():
                 ax.draw_artist(artist)
         ax.draw_artist(ax.title)
-        yield _rgb(fig)
+        yield _rgba(fig)
 
 
-def _packed(rgb: NDArray[np.uint8]) -> NDArray[np.uint32]:
-    """RGB (..., 3) as 24-bit integers ``0xRRGGBB``."""
-    return (
-        (rgb[..., 0].astype(np.uint32) << 16)
-        | (rgb[..., 1].astype(np.uint32) << 8)
-        | rgb[..., 2].astype(np.uint32)
-    )
+def _packed(rgba: NDArray[np.uint8]) -> NDArray[np.uint32]:
+    """RGBA (H, W, 4) pixels as 24-bit integers of their R, G, B bytes (alpha dropped)."""
+    words = np.ascontiguousarray(rgba).view(np.uint32)[..., 0]
+    return words & np.uint32(0x00FFFFFF) if _LITTLE else words >> np.uint32(8)
+
+
+def _unpacked(values: NDArray[np.uint32]) -> NDArray[np.int64]:
+    """Inverse of :func:`_packed`: (n,) integers to (n, 3) R, G, B."""
+    v = values.astype(np.int64)
+    if _LITTLE:  # bytes R, G, B, A in memory: R is the low byte
+        return np.stack([v & 255, (v >> 8) & 255, (v >> 16) & 255], axis=1)
+    return np.stack([(v >> 16) & 255, (v >> 8) & 255, v & 255], axis=1)
+
+
+_LITTLE = np.little_endian
 
 
 class _PaletteMapper:
@@ -754,8 +763,8 @@ class _PaletteMapper:
         missing = index < 0
         if missing.any():
             new = np.unique(packed[missing])
-            rgb = np.stack([(new >> 16) & 255, (new >> 8) & 255, new & 255], axis=1)
-            dist = ((rgb[:, None, :].astype(np.int64) - self.table[None]) ** 2).sum(axis=2)
+            rgb = _unpacked(new)
+            dist = ((rgb[:, None, :] - self.table[None]) ** 2).sum(axis=2)
             self.lut[new] = dist.argmin(axis=1).astype(np.int16)
             index = self.lut[packed]
         image = Image.fromarray(index.astype(np.uint8), mode="P")
@@ -774,9 +783,9 @@ def _shared_palette(
     pick = np.unique(np.linspace(0, len(frames) - 1, min(samples, len(frames))).astype(int))
     montage = np.concatenate([frames[i] for i in pick], axis=0)
     values, counts = np.unique(_packed(montage).ravel(), return_counts=True)
-    frequent = values[np.argsort(counts, kind="stable")[::-1][:exact]]
-    colours = [int(v) for v in frequent]
-    cut = Image.fromarray(montage).quantize(
+    frequent = _unpacked(values[np.argsort(counts, kind="stable")[::-1][:exact]])
+    colours = [(int(r) << 16) | (int(g) << 8) | int(b) for r, g, b in frequent]
+    cut = Image.fromarray(np.ascontiguousarray(montage[..., :3])).quantize(
         colors=256 - len(colours), method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
     )
     rgb = cut.getpalette() or []
@@ -812,7 +821,7 @@ def _write_mp4(frames: Iterator[NDArray[np.uint8]], path: Path, fps: int, exe: s
     first = next(frames)
     h, w = first.shape[:2]
     cmd = [
-        exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+        exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgba",
         "-s", f"{w}x{h}", "-r", str(fps), "-i", "-",
         "-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "23", str(path),
     ]  # fmt: skip
