@@ -121,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--format",
         choices=("auto", "gif", "mp4"),
         default="auto",
-        help="animation format; auto = gif (mp4 only if asked and ffmpeg exists)",
+        help="animation format; auto = gif (mp4 needs imageio-ffmpeg or an ffmpeg on the PATH)",
     )
     parser.add_argument(
         "--json", action="store_true", help="print the metrics as one JSON object (only that)"
@@ -273,7 +273,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     fmt = args.format
     if fmt == "mp4" and not ffmpeg_available():
-        print("error: --format mp4 needs ffmpeg on the PATH; use gif", file=sys.stderr)
+        print(
+            "error: --format mp4 needs ffmpeg: pip install imageio-ffmpeg (or put ffmpeg on "
+            "the PATH), or use gif",
+            file=sys.stderr,
+        )
         return 2
     animation = None if args.no_animation else ("gif" if fmt == "auto" else fmt)
     try:
