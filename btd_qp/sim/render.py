@@ -866,7 +866,7 @@ def animate(
     k_sigma : float
         Standard deviations of the uncertainty circles.
     dpi : int
-        Resolution (the default gives 528 × 600 pixels for the default room).
+        Resolution (the default gives 524 × 580 pixels for the default room).
     progress : bool, optional
         Show a progress bar (tqdm, on stderr); default: only when stderr is a terminal.
 
