@@ -13,12 +13,16 @@ import sys
 from collections.abc import Sequence
 from importlib import metadata
 
+from ._argtypes import EXIT_INTERRUPTED, CommandParser, command_error
+from .exceptions import BTDError
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("btd_qp.demo", "deform the paper's Fig. 2/3 examples, cross-check solvers, simulate"),
     "simulate": ("btd_qp.sim.cli", "run one section-VI simulation: metrics, animation, snapshots"),
     "montecarlo": ("btd_qp.sim.montecarlo_cli", "many seeded scenarios for every planner"),
     "compare": ("btd_qp.compare.cli", "compare every installed solver on BTD problem families"),
+    "irsim": ("btd_qp.irsim.cli", "run the planners in an IR-SIM world, judged by IR-SIM"),
 }
 
 
@@ -34,7 +38,7 @@ def package_version() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser with every sub-command registered."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="btd-qp",
         description="Bézier Trajectory Deformation as convex optimisation (Hilario et al., 2011).",
     )
@@ -62,7 +66,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "_missing", None):
         print(args._missing, file=sys.stderr)
         return 2
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"btd-qp {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (BTDError, OSError) as exc:  # a bad input or a full disk: one line, no traceback
+        return command_error(args.command, f"{type(exc).__name__}: {exc}")
 
 
 if __name__ == "__main__":  # pragma: no cover
