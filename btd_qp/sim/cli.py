@@ -299,16 +299,11 @@ def run(args: argparse.Namespace) -> int:
         return command_error("simulate", exc)
     fmt = args.format
     if fmt == "mp4" and not ffmpeg_available():
-<<<<<<< HEAD
-        print(
-            "error: --format mp4 needs ffmpeg: pip install imageio-ffmpeg (or put ffmpeg on "
-            "the PATH), or use gif",
-            file=sys.stderr,
+        return command_error(
+            "simulate",
+            "--format mp4 needs ffmpeg: pip install imageio-ffmpeg (or put ffmpeg on the PATH), "
+            "or use gif",
         )
-        return 2
-=======
-        return command_error("simulate", "--format mp4 needs ffmpeg on the PATH; use gif")
->>>>>>> main
     animation = None if args.no_animation else ("gif" if fmt == "auto" else fmt)
     try:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
