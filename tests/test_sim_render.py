@@ -335,3 +335,12 @@ def test_unrecorded_runs_cannot_be_drawn(tmp_path):
     )
     with pytest.raises(ConfigurationError, match="not recorded"):
         snapshot_sheet(bare, tmp_path / "x.png")
+
+
+def test_a_failing_ffmpeg_is_reported_as_a_configuration_error(run, tmp_path):
+    fake = tmp_path / "ffmpeg"
+    fake.write_text("#!/bin/sh\necho 'Unknown encoder libx264' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    frames = render._blitted_frames(run, [0, 1, 2], 2.0, 30)
+    with pytest.raises(ConfigurationError, match="Unknown encoder"):
+        render._write_mp4(frames, tmp_path / "x.mp4", 10, str(fake))

@@ -22,6 +22,7 @@ on the ``PATH`` (:func:`ffmpeg_available`).
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import subprocess
 from collections.abc import Iterator, Sequence
@@ -827,16 +828,22 @@ def _write_mp4(frames: Iterator[NDArray[np.uint8]], path: Path, fps: int, exe: s
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
     assert proc.stdin is not None
+    broken = False
     try:
         proc.stdin.write(first.tobytes())
         for frame in frames:
             proc.stdin.write(frame.tobytes())
+    except BrokenPipeError:  # ffmpeg stopped early: its message says why
+        broken = True
     finally:
-        proc.stdin.close()
+        with contextlib.suppress(BrokenPipeError):
+            proc.stdin.close()
         err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
         code = proc.wait()
-    if code != 0:
-        raise ConfigurationError(f"ffmpeg failed to write {path.name}: {err.strip()[:500]}")
+    if code != 0 or broken:
+        raise ConfigurationError(
+            f"ffmpeg ({exe}) failed to write {path.name}: {err.strip()[:500] or f'exit {code}'}"
+        )
 
 
 def animate(
