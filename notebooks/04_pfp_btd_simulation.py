@@ -306,7 +306,8 @@ print(f"minimum clearance to any obstacle {m.min_clearance:.2f} m, to the walls 
 # one target per predicted point, the operator built once.
 #
 # The snapshots below are the Fig. 4 layout: the room on the left, a detail around
-# the robot on the right, at the strongest avoidance manoeuvre and other instants.
+# the robot on the right, at three instants evenly spaced over the whole run, the last
+# at its end (pass `times=[...]` to give several planners' sheets the same rows).
 
 # %%
 sheet = snapshot_sheet(run, OUT / "snapshots.png", count=3, dpi=70)
