@@ -60,6 +60,10 @@ class PFPConfig:
         saturation the attractive prediction is linear and its stability is checked here: a
         spectral radius of the closed loop above 1 is rejected (exactly 1, e.g. ``k_p = 0``,
         is allowed: no attraction, constant-velocity prediction when also ``k_v = 0``).
+    max_speed : float or None
+        Speed limit ``v_max`` [m/s] of Khatib's velocity-limited attraction
+        ``F_att = −k_v (v − ν v_d)``, ``v_d = (k_p/k_v)(g − p)``, ``ν = min(1, v_max/|v_d|)``
+        (Khatib 1986); ``None``: the plain PD form. Needs ``damping_gain > 0``.
     repulsive_gain : float
         FIRAS gain ``η`` [N·m³].
     influence_distance : float
@@ -98,6 +102,41 @@ class PFPConfig:
     continuity : {"time", "parametric"}
         Joint continuity passed to :class:`btd_qp.DeformationOperator`: ``"time"`` (C1 in
         time, default) or ``"parametric"`` (the paper's literal H₁, docs/design.md, fact 2).
+    field_evaluation : {"points", "continuous"}
+        Where BTD-PFP evaluates the repulsive field. ``"points"`` (default, the paper): at the
+        predicted points ``S_j`` against the obstacles predicted for the same instants, one
+        hard target per instant. ``"continuous"``: along the whole trajectory on a grid of
+        step :attr:`field_step`, each node taking the smallest clearance of its window in
+        continuous time (:func:`~btd_qp.pfp.fields.window_clearance`), one soft target per
+        node (weight :attr:`target_weight`). *Beyond the paper* (docs/pfp.md §4).
+    field_step : float or None
+        Grid step [s] of the continuous field; ``None``: the largest step ≤ 0.25 s that
+        divides the period. Must divide the period.
+    field_iterations : int
+        ``≥ 1``. With more than one, the field is evaluated again along the deformed
+        trajectory and its displacements are added (a fixed-point / gradient step on the
+        repulsive potential), so that a path pushed into another obstacle's field (or a
+        wall's) is pushed again. Continuous mode only.
+    target_weight : float or None
+        Weight ``w`` [1/s] of the soft targets of the continuous mode (``w‖S(τ_i) − T_i‖²``
+        in the cost); ``None``: 10. Ignored in ``"points"`` mode (hard targets).
+    displacement_time : float or None
+        Time ``T_d`` [s] in the displacement ``½ (F/m) T_d²`` of a force; ``None``: the period
+        (the paper). Lets the continuous mode keep its displacements whatever the period.
+    start_state : {"estimate", "previous"}
+        ``"estimate"`` (default): the trajectory starts at the estimated position with the
+        start velocity of :attr:`start_velocity`. ``"previous"``: a C² start — position,
+        velocity and acceleration at ``t_now`` are those of the previous plan at ``t_now``
+        (so the executed path is C² across cycles and cannot hook), unless there is no
+        previous plan, time went backwards, or the previous plan's position is farther than
+        :attr:`max_start_offset` from the estimate (then as ``"estimate"``, zero acceleration).
+    smoothness_order, smoothness_weight : int, float
+        ``w_s ∫‖Δ^(r)(t)‖² dt`` added to the cost (``btd_qp.SmoothnessCost``), ``r ≥ 1``;
+        weight ``0`` (default) disables it.
+    pin_end : bool
+        Keep the reference's end position (continuous mode).
+    max_start_offset : float
+        [m], see :attr:`start_state`.
 
     Raises
     ------
@@ -118,6 +157,7 @@ class PFPConfig:
     attractive_gain: float = 0.05
     damping_gain: float = 0.4
     max_attractive_force: float | None = None
+    max_speed: float | None = None
     repulsive_gain: float = 0.25
     influence_distance: float = 2.0
     max_repulsive_force: float = 0.5
@@ -129,6 +169,16 @@ class PFPConfig:
     start_velocity: Literal["estimate", "polyline"] = "estimate"
     degree: int = 2
     continuity: Literal["time", "parametric"] = "time"
+    field_evaluation: Literal["points", "continuous"] = "points"
+    field_step: float | None = None
+    field_iterations: int = 1
+    target_weight: float | None = None
+    displacement_time: float | None = None
+    start_state: Literal["estimate", "previous"] = "estimate"
+    smoothness_order: int = 3
+    smoothness_weight: float = 0.0
+    pin_end: bool = False
+    max_start_offset: float = 1.0
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
@@ -140,6 +190,13 @@ class PFPConfig:
         self._positive("damping_gain", allow_zero=True)
         if self.max_attractive_force is not None:
             self._positive("max_attractive_force")
+        if self.max_speed is not None:
+            self._positive("max_speed")
+            if self.damping_gain == 0.0:
+                raise ConfigurationError(
+                    "max_speed needs damping_gain > 0 (the velocity-limited attraction tracks "
+                    "the desired velocity with the damping gain)"
+                )
         self._positive("repulsive_gain", allow_zero=True)
         self._positive("influence_distance")
         self._positive("max_repulsive_force")
@@ -180,7 +237,9 @@ class PFPConfig:
                 f"paper's literal H₁, docs/design.md, fact 2), got {self.continuity!r}"
             )
 
-        if self.max_attractive_force is None:
+        self._continuous_options()
+
+        if self.max_attractive_force is None and self.max_speed is None:
             rho = self.attractive_spectral_radius()
             if rho > 1.0 + 1e-12:
                 raise ConfigurationError(
@@ -188,6 +247,35 @@ class PFPConfig:
                     f"attractive_gain={self.attractive_gain}, damping_gain={self.damping_gain}, "
                     f"robot_mass={self.robot_mass}, period={self.period}. Reduce the gains "
                     f"(k_p T²/m and k_v T/m must be small enough) or increase robot_mass"
+                )
+
+    def _continuous_options(self) -> None:
+        if self.field_evaluation not in ("points", "continuous"):
+            raise ConfigurationError(
+                f"field_evaluation must be 'points' (the paper) or 'continuous', got "
+                f"{self.field_evaluation!r}"
+            )
+        if self.start_state not in ("estimate", "previous"):
+            raise ConfigurationError(
+                f"start_state must be 'estimate' or 'previous' (C² start), got {self.start_state!r}"
+            )
+        for name, low in (("field_iterations", 1), ("smoothness_order", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise ConfigurationError(f"{name} must be an integer >= {low}, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        for name in ("field_step", "target_weight", "displacement_time"):
+            if getattr(self, name) is not None:
+                self._positive(name)
+        self._positive("smoothness_weight", allow_zero=True)
+        self._positive("max_start_offset")
+        object.__setattr__(self, "pin_end", bool(self.pin_end))
+        if self.field_step is not None:
+            ratio = self.period / self.field_step
+            sub = round(ratio)
+            if sub < 1 or abs(ratio - sub) > _MULTIPLE_RTOL * max(1.0, ratio):
+                raise ConfigurationError(
+                    f"field_step ({self.field_step!r} s) must divide period ({self.period!r} s)"
                 )
 
     def _positive(self, name: str, *, allow_zero: bool = False) -> None:
@@ -231,6 +319,28 @@ class PFPConfig:
     def relative_times(self) -> NDArray[np.float64]:
         """Predicted instants relative to ``t_now``, ``j T`` for ``j = 0 … m−1``, shape (m,) [s]."""
         return np.arange(self.num_points) * self.period
+
+    @property
+    def field_substeps(self) -> int:
+        """Grid nodes of the continuous field per period."""
+        if self.field_step is None:
+            return max(1, math.ceil(self.period / 0.25 - 1e-9))
+        return round(self.period / self.field_step)
+
+    def field_times(self) -> NDArray[np.float64]:
+        """Grid of the continuous field relative to ``t_now``, shape (steps·sub + 1,) [s]."""
+        sub = self.field_substeps
+        return np.arange(self.steps * sub + 1) * (self.period / sub)
+
+    @property
+    def effective_target_weight(self) -> float:
+        """:attr:`target_weight`, or its default 10 [1/s]."""
+        return 10.0 if self.target_weight is None else float(self.target_weight)
+
+    @property
+    def effective_displacement_time(self) -> float:
+        """:attr:`displacement_time`, or the period [s]."""
+        return self.period if self.displacement_time is None else float(self.displacement_time)
 
     def model(self) -> ParticleModel:
         """The particle model ``(A, B, C)`` of eq. (13) for :attr:`period`."""

@@ -41,7 +41,9 @@ from ..exceptions import InvalidInputError
 __all__ = [
     "attractive_force",
     "clearance",
+    "continuous_repulsion",
     "displacement_matrix",
+    "window_clearance",
     "firas_magnitude",
     "repulsive_force",
     "targets_from_forces",
@@ -60,8 +62,17 @@ def _attractive(
     k_p: float,
     k_v: float,
     max_force: float | None,
+    max_speed: float | None = None,
 ) -> NDArray[np.float64]:
-    force = -k_p * (positions - goal) - k_v * velocities
+    if max_speed is None or k_v == 0.0:
+        force = -k_p * (positions - goal) - k_v * velocities
+    else:
+        # Khatib (1986), velocity-limited attraction: track the desired velocity
+        # v_d = (k_p/k_v)(g − p), scaled down to max_speed, with gain k_v
+        v_d = (k_p / k_v) * (goal - positions)
+        speed = np.sqrt(np.sum(v_d * v_d, axis=-1, keepdims=True))
+        nu = np.minimum(1.0, max_speed / np.maximum(speed, 1e-300))
+        force = -k_v * (velocities - nu * v_d)
     if max_force is not None:
         norm = np.sqrt(np.sum(force * force, axis=-1, keepdims=True))
         force = force * np.minimum(1.0, max_force / np.maximum(norm, 1e-300))
@@ -75,11 +86,17 @@ def attractive_force(
     k_p: float,
     k_v: float,
     max_force: float | None = None,
+    max_speed: float | None = None,
 ) -> NDArray[np.float64]:
     """PD-like attractive force ``F_att = −k_p (p − g) − k_v v``, optionally saturated.
 
     It is the gradient force ``−∇U_att`` of the quadratic well ``U_att = ½ k_p |p − g|²`` plus
     velocity damping; it has "the structure of a PD controller" (paper, section IV).
+
+    With ``max_speed`` it is Khatib's velocity-limited form (Khatib 1986, §IV):
+    ``F = −k_v (v − ν v_d)`` with the desired velocity ``v_d = (k_p/k_v)(g − p)`` and
+    ``ν = min(1, v_max/|v_d|)``; identical to the PD form while ``|v_d| ≤ v_max``, and the
+    particle cruises at ``v_max`` far from the goal instead of accelerating without bound.
 
     Parameters
     ----------
@@ -95,6 +112,8 @@ def attractive_force(
         Velocity gain [N·s/m], ≥ 0.
     max_force : float, optional
         Norm saturation [N]; the direction is kept.
+    max_speed : float, optional
+        Speed limit ``v_max`` [m/s] of the velocity-limited form (needs ``k_v > 0``).
 
     Returns
     -------
@@ -110,9 +129,11 @@ def attractive_force(
         )
     g = as_float_array(goal, "goal", shape=(2,))
     fmax = None if max_force is None else positive(max_force, "max_force")
-    return _attractive(
-        p, v, g, positive(k_p, "k_p", allow_zero=True), positive(k_v, "k_v", allow_zero=True), fmax
-    )
+    vmax = None if max_speed is None else positive(max_speed, "max_speed")
+    kv = positive(k_v, "k_v", allow_zero=True)
+    if vmax is not None and kv == 0.0:
+        raise InvalidInputError("max_speed needs a damping gain k_v > 0")
+    return _attractive(p, v, g, positive(k_p, "k_p", allow_zero=True), kv, fmax, vmax)
 
 
 # ---------------------------------------------------------------------- uncertainty
@@ -350,6 +371,139 @@ def repulsive_force(
         rp,
         op,
         reach,
+        positive(gain, "gain", allow_zero=True),
+        positive(influence_distance, "influence_distance"),
+        positive(max_force, "max_force"),
+    )
+
+
+# ---------------------------------------------------------------------- continuous time
+def _window_clearance(
+    robot: NDArray[np.float64], obs: NDArray[np.float64], reach: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Smallest clearance around every grid node, in continuous time; see :func:`window_clearance`.
+
+    ``robot (N+1, 2)``, ``obs (n, N+1, 2)``, ``reach (n, N+1)`` → clearances ``(n, N+1)`` and
+    the relative positions ``(n, N+1, 2)`` (robot − obstacle) where they are attained.
+    """
+    d = robot[None] - obs  # (n, N+1, 2)
+    a = d[:, :-1]
+    b = d[:, 1:] - a
+    bb = np.einsum("nid,nid->ni", b, b)
+    ab = np.einsum("nid,nid->ni", a, b)
+    s = np.where(bb > 0.0, -ab / np.where(bb > 0.0, bb, 1.0), 0.0)
+    R = np.maximum(reach[:, :-1], reach[:, 1:])  # conservative on each interval
+    q1 = a + np.clip(s, 0.0, 0.5)[..., None] * b  # closest point on the first half
+    q2 = a + np.clip(s, 0.5, 1.0)[..., None] * b  # ... on the second half
+    r1 = np.hypot(q1[..., 0], q1[..., 1]) - R
+    r2 = np.hypot(q2[..., 0], q2[..., 1]) - R
+    n, N1 = reach.shape
+    rho = np.empty((n, N1))
+    rel = np.empty((n, N1, 2))
+    rho[:, 0], rel[:, 0] = r1[:, 0], q1[:, 0]
+    rho[:, -1], rel[:, -1] = r2[:, -1], q2[:, -1]
+    left_wins = r2[:, :-1] <= r1[:, 1:]  # node i: second half of interval i−1 vs first of i
+    rho[:, 1:-1] = np.where(left_wins, r2[:, :-1], r1[:, 1:])
+    rel[:, 1:-1] = np.where(left_wins[..., None], q2[:, :-1], q1[:, 1:])
+    return rho, rel
+
+
+def window_clearance(
+    robot_positions: ArrayLike, obstacle_positions: ArrayLike, reach: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Continuous-time clearance around every node of a time grid.
+
+    Between two grid nodes ``τ_i, τ_{i+1}`` both the robot and the obstacle are taken to
+    move in a straight line at constant velocity (exact for the constant-velocity obstacle
+    prediction between rebounds; for the robot the chord of its trajectory, which deviates
+    from it by at most ``max‖p''‖ h²/8``), so the relative position is ``a + s b``,
+    ``s ∈ [0, 1]``, and its smallest norm on any sub-interval is a clipped quadratic
+    minimisation in closed form. Node ``i`` owns the window ``[τ_i − h/2, τ_i + h/2]`` (the
+    second half of interval ``i − 1`` and the first half of interval ``i``), so every instant
+    of the horizon belongs to exactly one node and nothing between two nodes is missed. The
+    reach (sum of radii and uncertainty radii) of an interval is the larger of its two ends.
+
+    Parameters
+    ----------
+    robot_positions : array_like, shape (N+1, 2)
+        Robot positions at the grid nodes [m].
+    obstacle_positions : array_like, shape (n, N+1, 2)
+        Obstacle positions at the same nodes [m].
+    reach : array_like, shape (n, N+1)
+        Robot radius + obstacle radius + both uncertainty radii at the nodes [m].
+
+    Returns
+    -------
+    clearance : ndarray, shape (n, N+1)
+        Smallest clearance ``|p_r − p_o| − reach`` in each node's window [m].
+    relative : ndarray, shape (n, N+1, 2)
+        ``p_r − p_o`` where it is attained [m] (its direction is the repulsion's).
+    """
+    rp = as_float_array(robot_positions, "robot_positions", shape=(None, 2))
+    if rp.shape[0] < 2:
+        raise InvalidInputError("the grid needs at least 2 nodes")
+    op = as_float_array(obstacle_positions, "obstacle_positions", shape=(None, rp.shape[0], 2))
+    rc = as_float_array(reach, "reach", shape=op.shape[:2])
+    return _window_clearance(rp, op, rc)
+
+
+def _continuous_repulsion(
+    robot: NDArray[np.float64],
+    obs: NDArray[np.float64],
+    reach: NDArray[np.float64],
+    gain: float,
+    rho0: float,
+    fmax: float,
+) -> NDArray[np.float64]:
+    """FIRAS force at every node from the window clearances, ``(N+1, 2)``."""
+    if obs.shape[0] == 0:
+        return np.zeros((robot.shape[0], 2))
+    rho, rel = _window_clearance(robot, obs, reach)
+    mag = _firas(rho, gain, rho0, fmax)
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    pos = dist > 0.0
+    scale = mag / np.where(pos, dist, 1.0)
+    fx = np.where(pos, scale * rel[..., 0], mag)  # coincident centres: push along +x
+    fy = scale * rel[..., 1]
+    return np.stack([fx.sum(axis=0), fy.sum(axis=0)], axis=-1)
+
+
+def continuous_repulsion(
+    robot_positions: ArrayLike,
+    obstacle_positions: ArrayLike,
+    reach: ArrayLike,
+    *,
+    gain: float,
+    influence_distance: float,
+    max_force: float,
+) -> NDArray[np.float64]:
+    """FIRAS repulsion of every grid node, from the continuous-time window clearance.
+
+    For each node, the force of each obstacle is :func:`firas_magnitude` of the smallest
+    clearance in the node's window (:func:`window_clearance`), directed from the obstacle to
+    the robot at the instant of that smallest clearance; forces of all obstacles add up.
+
+    Parameters
+    ----------
+    robot_positions, obstacle_positions, reach
+        As in :func:`window_clearance`.
+    gain, influence_distance, max_force
+        FIRAS ``η`` [N·m³], ``ρ₀`` [m] and the saturation per obstacle [N].
+
+    Returns
+    -------
+    ndarray, shape (N+1, 2)
+        Force [N] at every node.
+    """
+    rp = as_float_array(robot_positions, "robot_positions", shape=(None, 2))
+    if rp.shape[0] < 2:
+        raise InvalidInputError("the grid needs at least 2 nodes")
+    op = as_float_array(obstacle_positions, "obstacle_positions", shape=(None, rp.shape[0], 2))
+    rc = as_float_array(reach, "reach", shape=op.shape[:2])
+    return _continuous_repulsion(
+        rp,
+        op,
+        rc,
         positive(gain, "gain", allow_zero=True),
         positive(influence_distance, "influence_distance"),
         positive(max_force, "max_force"),

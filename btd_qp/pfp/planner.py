@@ -35,8 +35,14 @@ from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
 from .config import PFPConfig
-from .fields import _reach, _repulsion, _uncertainty_radius, displacement_matrix
-from .prediction import HorizonPredictor, ObjectEstimate
+from .fields import (
+    _continuous_repulsion,
+    _reach,
+    _repulsion,
+    _uncertainty_radius,
+    displacement_matrix,
+)
+from .prediction import HorizonPredictor, ObjectEstimate, Room
 
 __all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
 
@@ -137,15 +143,31 @@ class _HorizonPlanner(ABC):
 
     name = "abstract"
 
-    def __init__(self, config: PFPConfig | None = None) -> None:
+    def __init__(self, config: PFPConfig | None = None, *, room: Room | None = None) -> None:
         if config is None:
             config = PFPConfig()
         if not isinstance(config, PFPConfig):
             raise ConfigurationError(f"config must be a PFPConfig, got {type(config).__name__}")
         self.config = config
-        self.predictor = HorizonPredictor(config)
+        self.predictor = HorizonPredictor(config, room)
         self._rel_times = config.relative_times()
         self._m = config.num_points
+
+    @property
+    def room(self) -> Room | None:
+        """The walls ``(x_min, y_min, x_max, y_max)`` [m] the obstacle predictions rebound off."""
+        return self.predictor.room
+
+    def set_room(self, room: Room | None) -> None:
+        """Give the planner the room's walls (``None``: straight predictions through them).
+
+        Obstacles are then predicted with specular rebounds off the walls, like the world
+        moves them (docs/pfp.md §2).
+        """
+        self.predictor = HorizonPredictor(self.config, room)
+
+    def reset(self) -> None:
+        """Forget the state kept between cycles (the previous plan); a no-op here."""
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
@@ -304,9 +326,10 @@ class _HorizonPlanner(ABC):
             k_sigma=cfg.k_sigma,
         )
 
-    def _predict_obstacles(self, X: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
-        pred = self.predictor
-        return pred._positions(X), pred._covariances(P, obstacle=True)
+    def _predict_obstacles(
+        self, X: FloatArray, P: FloatArray, radii: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        return self.predictor._obstacles(X, P, radii)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(config={self.config!r})"
@@ -318,13 +341,17 @@ class BTDPFPPlanner(_HorizonPlanner):
     Parameters
     ----------
     config : PFPConfig, optional
-        Planner parameters (defaults: the paper's ``T = 2 s``, ``T_h = 14 s``).
+        Planner parameters (defaults: the paper's ``T = 2 s``, ``T_h = 14 s``, field at the
+        predicted points). ``field_evaluation="continuous"`` evaluates the field along the
+        whole trajectory in continuous time (docs/pfp.md §4).
     constraints : sequence, optional
-        Constraint plugins passed to :func:`btd_qp.deform`; when given (or when ``method``
-        is not ``"kkt"``) each cycle solves the deformation with ``deform`` on absolute
-        times, otherwise with the precomputed operator.
+        Constraint plugins; when given (or when ``method`` is not ``"kkt"``) each cycle
+        solves the deformation with :func:`btd_qp.deform` on absolute times, otherwise with
+        the precomputed operator.
     method : str
         Solution method of :func:`btd_qp.deform` (``"kkt"``, ``"cvxpy:CLARABEL"``, …).
+    room : (x_min, y_min, x_max, y_max), optional, keyword-only
+        Walls the obstacle predictions rebound off (see :meth:`set_room`).
     **deform_options
         Extra keyword arguments for :func:`btd_qp.deform` (ignored on the operator path).
 
@@ -333,13 +360,15 @@ class BTDPFPPlanner(_HorizonPlanner):
     name : str
         ``"btd-pfp"``.
     operator : DeformationOperator
-        The precomputed solution map of the Fig. 3 layout, on times relative to ``t_now``.
+        The precomputed solution map of the layout, on times relative to ``t_now``.
 
     Notes
     -----
     The layout (breakpoints and target times relative to ``t_now``) is the same every cycle,
     so the operator is built once; the solution map does not depend on a time offset, so the
-    deformed trajectory is built on relative times and shifted by ``t_now``.
+    deformed trajectory is built on relative times and shifted by ``t_now``. With
+    ``start_state="previous"`` the planner keeps the previous plan between cycles (call
+    :meth:`reset` before reusing it on a new run; a ``t_now`` that goes backwards also resets).
     """
 
     name = "btd-pfp"
@@ -349,9 +378,11 @@ class BTDPFPPlanner(_HorizonPlanner):
         config: PFPConfig | None = None,
         constraints: Sequence[Any] = (),
         method: str = "kkt",
+        *,
+        room: Room | None = None,
         **deform_options: Any,
     ) -> None:
-        super().__init__(config)
+        super().__init__(config, room=room)
         cfg = self.config
         if not isinstance(method, str):
             raise ConfigurationError(f"method must be a string, got {method!r}")
@@ -359,26 +390,78 @@ class BTDPFPPlanner(_HorizonPlanner):
         self.method = method
         self.deform_options = dict(deform_options)
         self._use_operator = not self.constraints and method == "kkt"
+        self._continuous = cfg.field_evaluation == "continuous"
         self._W = displacement_matrix(self._m, cfg.period, cfg.robot_mass, cfg.displacement)
         # The layout of section V on relative times: built from a dummy straight line.
         dummy = np.column_stack([self._rel_times, np.zeros(self._m)])
         layout = PiecewiseBezier.through_points(dummy, self._rel_times, degree=cfg.degree)
-        self._target_times_rel = layout.fig3_target_times()
-        if not np.allclose(self._target_times_rel, self._rel_times):
+        if not np.allclose(layout.fig3_target_times(), self._rel_times):
             raise ConfigurationError(  # pragma: no cover - guaranteed by through_points
                 "the Fig. 3 target times do not match the predicted instants"
             )
         self._breakpoints_rel = np.array(layout.breakpoints)
         self._h0 = float(layout.durations[0])
         self._ref_map = self._linear_reference_map()
-        self.operator = DeformationOperator(
-            self._breakpoints_rel,
-            self._target_times_rel,
-            degree=cfg.degree,
-            continuity=cfg.continuity,
-            fix_end_velocity=True,
-            pin_start=False,
-        )
+        self._previous: PiecewiseBezier | None = None
+        self._previous_t = -np.inf
+        if self._continuous:
+            self._grid = cfg.field_times()
+            self._sub = cfg.field_substeps
+            self._target_times_rel = self._grid[1:]
+            t_d = cfg.effective_displacement_time
+            self._gain = 0.5 * t_d * t_d / cfg.robot_mass  # displacement per newton [m/N]
+            # a force acting from now on displaces node i by ½ (F/m) min(τ_i, T_d)²: the near
+            # future cannot be moved further than a constant acceleration moves it
+            reach_t = np.minimum(self._grid, t_d)
+            self._node_gain = (0.5 * reach_t * reach_t / cfg.robot_mass)[:, None]  # (N+1, 1)
+            self.operator = DeformationOperator(
+                self._breakpoints_rel,
+                self._target_times_rel,
+                degree=cfg.degree,
+                continuity=cfg.continuity,
+                target_weights=cfg.effective_target_weight,
+                **self._continuous_layout_options(),
+            )
+            E = self.operator.layout.evaluation_matrix(self._grid)
+            self._E = np.ascontiguousarray(E.toarray())  # (N+1, k·(n+1))
+            # the Fig. 3 curve on S_j at the grid, directly from the points: (N+1, m)
+            self._E_points = (
+                None if self._ref_map is None else np.ascontiguousarray(self._E @ self._ref_map)
+            )
+        else:
+            self._target_times_rel = self._rel_times
+            self.operator = DeformationOperator(
+                self._breakpoints_rel,
+                self._target_times_rel,
+                degree=cfg.degree,
+                continuity=cfg.continuity,
+                fix_end_velocity=True,
+                pin_start=False,
+            )
+
+    def _continuous_layout_options(self) -> dict[str, Any]:
+        """Start/end conditions and smoothness cost of the continuous-mode layout.
+
+        The start is the reference's: position and velocity (``pin_start`` and eq. 8), plus
+        the acceleration with ``start_state="previous"`` (``hold_start=2``: the reference's
+        first control points carry the previous plan's state, docs/pfp.md §5).
+        """
+        cfg = self.config
+        options: dict[str, Any] = {"fix_end_velocity": True}
+        if cfg.start_state == "previous":
+            options["hold_start"] = 2
+        else:
+            options["pin_start"] = True
+        if cfg.pin_end:
+            options["pin_end"] = True
+        if cfg.smoothness_weight > 0:
+            options["smoothness"] = ((cfg.smoothness_order, cfg.smoothness_weight),)
+        return options
+
+    def reset(self) -> None:
+        """Forget the previous plan (the C² start begins afresh at the next cycle)."""
+        self._previous = None
+        self._previous_t = -np.inf
 
     def reference_trajectory(
         self, start_points: ArrayLike, start_velocity: ArrayLike | None = None
@@ -423,17 +506,47 @@ class BTDPFPPlanner(_HorizonPlanner):
             return None  # pragma: no cover - through_points is linear in the points
         return ref_map
 
-    def _reference(self, S: FloatArray, v0: FloatArray | None) -> PiecewiseBezier:
+    def _reference(
+        self,
+        S: FloatArray,
+        v0: FloatArray | None,
+        p0: FloatArray | None = None,
+        a0: FloatArray | None = None,
+    ) -> PiecewiseBezier:
         cfg = self.config
+        n = cfg.degree
         if self._ref_map is None:  # pragma: no cover
             cp = np.array(
-                PiecewiseBezier.through_points(S, self._rel_times, degree=cfg.degree).control_points
+                PiecewiseBezier.through_points(S, self._rel_times, degree=n).control_points
             )
         else:
-            cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
-        if v0 is not None and cfg.start_velocity == "estimate":
-            cp[0, 1] = cp[0, 0] + v0 * (self._h0 / cfg.degree)
+            cp = (self._ref_map @ S).reshape(-1, n + 1, 2)
+        h = self._h0
+        if p0 is not None:
+            cp[0, 0] = p0
+        if v0 is not None and (cfg.start_velocity == "estimate" or p0 is not None):
+            cp[0, 1] = cp[0, 0] + v0 * (h / n)
+        if a0 is not None and n >= 2:
+            cp[0, 2] = 2.0 * cp[0, 1] - cp[0, 0] + a0 * (h * h / (n * (n - 1)))
         return PiecewiseBezier(cp, self._breakpoints_rel, copy=False)
+
+    def _start_state(
+        self, t: float, robot: ObjectEstimate
+    ) -> tuple[FloatArray | None, FloatArray, FloatArray | None]:
+        """Start position (``None``: the estimate's), velocity and acceleration of the plan."""
+        cfg = self.config
+        prev = self._previous
+        if (
+            cfg.start_state == "previous"
+            and prev is not None
+            and self._previous_t < t <= float(prev.tf)
+        ):
+            p0 = np.asarray(prev(t), dtype=np.float64)
+            if float(np.hypot(*(p0 - robot.x[:2]))) <= cfg.max_start_offset:
+                v0 = np.asarray(prev.derivative(1)(t), dtype=np.float64)
+                a0 = np.asarray(prev.derivative(2)(t), dtype=np.float64)
+                return p0, v0, a0
+        return None, robot.x[2:], None
 
     def _plan(
         self,
@@ -445,9 +558,11 @@ class BTDPFPPlanner(_HorizonPlanner):
         radii: FloatArray,
         goal: FloatArray,
     ) -> Plan:
+        if self._continuous:
+            return self._plan_continuous(start, t, robot, X, P, radii, goal)
         cfg = self.config
         pred = self.predictor
-        obs_pos, obs_cov = self._predict_obstacles(X, P)
+        obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
         states, f_att = pred._robot_attractive(robot.x, goal)
         rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
         S = states[:, :2]
@@ -457,25 +572,12 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
         delta = self._W @ f_rep
         targets = S + delta
-        reference = self._reference(S, states[0, 2:])
-        if self._use_operator:
-            # the map does not depend on a time offset: deform on relative times, then shift
-            cp = self.operator.deform_control_points(reference, targets)
-            trajectory = PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
-        else:
-            from ..solve import deform  # the general path (constraint plugins, QP backends)
-
-            result = deform(
-                reference.shifted(t),
-                self._target_times_rel + t,
-                targets,
-                method=self.method,
-                constraints=self.constraints,
-                continuity=cfg.continuity,
-                fix_end_velocity=True,
-                **self.deform_options,
-            )
-            trajectory = result.trajectory
+        p0, v0, a0 = self._start_state(t, robot)
+        if p0 is not None:
+            targets[0] = p0
+        reference = self._reference(S, v0, p0, a0)
+        trajectory = self._deform(t, reference, targets)
+        self._remember(t, trajectory)
         return self._make_plan(
             start,
             t,
@@ -489,6 +591,109 @@ class BTDPFPPlanner(_HorizonPlanner):
             f_rep=f_rep,
             goal=goal,
             displacements=delta,
+            f_att=f_att,
+            radii=radii,
+        )
+
+    def _remember(self, t: float, trajectory: PiecewiseBezier) -> None:
+        if self.config.start_state == "previous":
+            self._previous = trajectory
+            self._previous_t = t
+
+    def _deform(self, t: float, reference: PiecewiseBezier, targets: FloatArray) -> PiecewiseBezier:
+        """The deformed trajectory on absolute times (operator or the general path)."""
+        cfg = self.config
+        if self._use_operator:
+            # the map does not depend on a time offset: deform on relative times, then shift
+            cp = self.operator.deform_control_points(reference, targets)
+            return PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
+        from ..solve import deform  # the general path (constraint plugins, QP backends)
+
+        lay = self.operator.layout
+        options: dict[str, Any] = {"pin_start": lay.pin_start}
+        if self._continuous:
+            options["target_weights"] = lay.target_weights
+        options.update(self.deform_options)
+        result = deform(
+            reference.shifted(t),
+            self._target_times_rel + t,
+            targets,
+            method=self.method,
+            constraints=self.constraints,
+            continuity=cfg.continuity,
+            fix_end_velocity=True,
+            **options,
+        )
+        return result.trajectory
+
+    def _plan_continuous(
+        self,
+        start: float,
+        t: float,
+        robot: ObjectEstimate,
+        X: FloatArray,
+        P: FloatArray,
+        radii: FloatArray,
+        goal: FloatArray,
+    ) -> Plan:
+        """The cycle with the field evaluated along the whole trajectory (continuous time)."""
+        cfg = self.config
+        pred = self.predictor
+        grid, sub = self._grid, self._sub
+        obs_grid, obs_cov_grid = pred.track(X, P, radii, grid)
+        rob_cov_grid = pred.track(robot.x[None], robot.P[None], np.zeros(1), grid, obstacle=False)[
+            1
+        ][0]
+        reach = (
+            cfg.robot_radius
+            + radii[:, None]
+            + _uncertainty_radius(rob_cov_grid, cfg.k_sigma)[None]
+            + _uncertainty_radius(obs_cov_grid, cfg.k_sigma)
+        )
+        states, f_att = pred._robot_attractive(robot.x, goal)
+        S = states[:, :2]
+        p0, v0, a0 = self._start_state(t, robot)
+        reference = self._reference(S, v0, p0, a0)
+        # the targets follow the prediction in continuous time (the Fig. 3 curve on S_j);
+        # the reference differs from it only by its start state, which BTD keeps
+        base_grid = self._E_points @ S
+        points = self._E @ reference.control_points.reshape(-1, 2)
+        delta = np.zeros_like(points)
+        trajectory = reference
+        for _ in range(cfg.field_iterations):
+            force = _continuous_repulsion(
+                points,
+                obs_grid,
+                reach,
+                cfg.repulsive_gain,
+                cfg.influence_distance,
+                cfg.max_repulsive_force,
+            )
+            delta += self._node_gain * force  # zero at the start, which is kept
+            targets = base_grid[1:] + delta[1:]
+            if self._use_operator:
+                cp = self.operator.deform_control_points(reference, targets)
+                points = self._E @ cp.reshape(-1, 2)
+                trajectory = PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
+            else:
+                trajectory = self._deform(t, reference, targets)
+                points = self._E @ trajectory.control_points.reshape(-1, 2)
+        self._remember(t, trajectory)
+        at = slice(None, None, sub)
+        disp = np.ascontiguousarray(delta[at])
+        return self._make_plan(
+            start,
+            t,
+            trajectory,
+            times=self._rel_times + t,
+            robot_points=np.ascontiguousarray(S),
+            robot_cov=np.ascontiguousarray(rob_cov_grid[at]),
+            targets=S + disp,
+            obs_pos=np.ascontiguousarray(obs_grid[:, at]),
+            obs_cov=np.ascontiguousarray(obs_cov_grid[:, at]),
+            f_rep=np.ascontiguousarray(force[at]),
+            goal=goal,
+            displacements=disp,
             f_att=f_att,
             radii=radii,
         )
@@ -527,7 +732,7 @@ class PFPPlanner(_HorizonPlanner):
     ) -> Plan:
         cfg = self.config
         pred = self.predictor
-        obs_pos, obs_cov = self._predict_obstacles(X, P)
+        obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
         rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
         sigma = _uncertainty_radius(rob_cov, cfg.k_sigma)
         reach = _reach(cfg.robot_radius, None, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])

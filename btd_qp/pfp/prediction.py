@@ -31,7 +31,10 @@ from ..exceptions import InvalidInputError
 from .config import PFPConfig
 from .fields import _attractive, _reach, _repulsion, _uncertainty_radius
 
-__all__ = ["HorizonPredictor", "ObjectEstimate", "prediction_times"]
+__all__ = ["HorizonPredictor", "ObjectEstimate", "Room", "fold_into_room", "prediction_times"]
+
+#: An axis-aligned rectangular room ``(x_min, y_min, x_max, y_max)`` [m].
+Room = tuple[float, float, float, float]
 
 
 def _read_only(a: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -107,6 +110,89 @@ def prediction_times(t_now: float, config: PFPConfig) -> NDArray[np.float64]:
     return t + config.relative_times()
 
 
+def check_room(room: object) -> Room | None:
+    """Validate a room ``(x_min, y_min, x_max, y_max)`` [m] (or ``None``: no walls)."""
+    if room is None:
+        return None
+    r = as_float_array(room, "room", shape=(4,))
+    if not (r[2] > r[0] and r[3] > r[1]):
+        raise InvalidInputError(
+            f"room must be (x_min, y_min, x_max, y_max) with x_max > x_min and y_max > y_min, "
+            f"got {tuple(float(v) for v in r)}"
+        )
+    return (float(r[0]), float(r[1]), float(r[2]), float(r[3]))
+
+
+def _fold(
+    p: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Fold free straight-line coordinates into ``[lo, hi]`` (specular reflections).
+
+    The reflected motion of a point bouncing between two walls is the triangle wave of its
+    free motion. Returns the folded coordinates and the parity of the number of reflections
+    (1 where the velocity component is reversed). ``hi <= lo`` leaves ``p`` unchanged.
+    """
+    width = hi - lo
+    ok = width > 0
+    w = np.where(ok, width, 1.0)
+    y = np.mod(p - lo, 2.0 * w)
+    back = y > w
+    folded = lo + np.where(back, 2.0 * w - y, y)
+    return np.where(ok, folded, p), (back & ok).astype(np.float64)
+
+
+def fold_into_room(
+    positions: ArrayLike, radii: ArrayLike, room: Room
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Constant-velocity predictions reflected off the walls of ``room`` (pool-table rebounds).
+
+    A disc of radius ``r`` moving in a straight line inside the room reflects specularly off
+    its walls when its centre reaches ``x_min + r``, ``x_max − r`` (same in ``y``); the
+    reflected path is the free path folded into ``[x_min + r, x_max − r]`` (a triangle wave).
+    Objects whose centre starts outside that box (e.g. the walls themselves, given to the
+    planners as large static discs) are left unchanged.
+
+    Parameters
+    ----------
+    positions : array_like, shape (n, m, 2)
+        Free (straight-line) predicted centres [m]; ``positions[:, 0]`` is the current one.
+    radii : array_like, shape (n,)
+        Radii [m].
+    room : (x_min, y_min, x_max, y_max)
+        The walls [m].
+
+    Returns
+    -------
+    folded : ndarray, shape (n, m, 2)
+        Predicted centres with the rebounds [m].
+    flips : ndarray, shape (n, m, 2)
+        1.0 where the velocity component has been reversed an odd number of times, else 0.
+    """
+    P = as_float_array(positions, "positions", shape=(None, None, 2))
+    r = as_float_array(radii, "radii", shape=(P.shape[0],))
+    box = check_room(room)
+    assert box is not None
+    return _fold_room(P, r, box)
+
+
+def _fold_room(
+    P: NDArray[np.float64], r: NDArray[np.float64], room: Room
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    lo = np.stack([room[0] + r, room[1] + r], axis=-1)[:, None, :]  # (n, 1, 2)
+    hi = np.stack([room[2] - r, room[3] - r], axis=-1)[:, None, :]
+    tol = 1e-9
+    inside = ((P[:, :1] >= lo - tol) & (P[:, :1] <= hi + tol)).all(axis=-1, keepdims=True)
+    folded, flips = _fold(P, lo, hi)
+    return np.where(inside, folded, P), np.where(inside, flips, 0.0)
+
+
+def _reflect_covariances(cov: NDArray[np.float64], flips: NDArray[np.float64]) -> None:
+    """Mirror 2×2 position covariances (in place) where exactly one axis was reflected."""
+    sign = 1.0 - 2.0 * np.mod(flips[..., 0] + flips[..., 1], 2.0)
+    cov[..., 0, 1] *= sign
+    cov[..., 1, 0] *= sign
+
+
 class HorizonPredictor:
     """Precomputed PFP prediction of one configuration (paper section IV, eq. 15, ``Δ = 0``).
 
@@ -122,10 +208,11 @@ class HorizonPredictor:
     array sizes.
     """
 
-    def __init__(self, config: PFPConfig) -> None:
+    def __init__(self, config: PFPConfig, room: Room | None = None) -> None:
         if not isinstance(config, PFPConfig):
             raise InvalidInputError(f"config must be a PFPConfig, got {type(config).__name__}")
         self.config = config
+        self.room: Room | None = check_room(room)
         m = config.num_points
         A, B, C = config.model()
         self._A, self._B = np.array(A), np.array(B)
@@ -148,6 +235,7 @@ class HorizonPredictor:
             cl[j] = Acl @ cl[j - 1]
         self._closed_loop_flat = cl.reshape(m * 4, 4)
         self._m = m
+        self._grid_cache: dict[bytes, tuple[NDArray[np.float64], ...]] = {}
 
     @staticmethod
     def _noise_sum(
@@ -168,8 +256,102 @@ class HorizonPredictor:
 
     # ------------------------------------------------------------------ fast kernels
     def _positions(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``(n, 4) → (n, m, 2)`` positions ``C A^j x``."""
+        """``(n, 4) → (n, m, 2)`` positions ``C A^j x`` (straight lines, no walls)."""
         return (X @ self._G_flat.T).reshape(X.shape[0], self._m, 2)
+
+    def _obstacles(
+        self, X: NDArray[np.float64], P: NDArray[np.float64], radii: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Obstacle positions and covariances at the instants, with rebounds off the room."""
+        pos = self._positions(X)
+        cov = self._covariances(P, obstacle=True)
+        if self.room is not None and X.shape[0]:
+            pos, flips = _fold_room(pos, radii, self.room)
+            _reflect_covariances(cov, flips)
+        return pos, cov
+
+    def _grid(self, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        """Per-time constants of the continuous-time prediction at relative ``times``."""
+        key = times.tobytes()
+        hit = self._grid_cache.get(key)
+        if hit is None:
+            cfg = self.config
+            rel = cfg.relative_times()
+            hit = (
+                times,
+                self._noise_at(times, cfg.robot_process_noise, self._Qpos_robot, rel),
+                self._noise_at(times, cfg.obstacle_process_noise, self._Qpos_obstacle, rel),
+            )
+            self._grid_cache = {key: hit}
+        return hit
+
+    @staticmethod
+    def _noise_at(
+        times: NDArray[np.float64],
+        noise: object,
+        at_instants: NDArray[np.float64],
+        rel: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """Accumulated position process noise at any ``times`` ``(N,) → (N, 2, 2)``.
+
+        A scalar spectral density ``q`` gives the exact continuous-time value ``q t³/3 I``
+        (the position block of :func:`~btd_qp.pfp.model.white_noise_acceleration`; equal to
+        the discrete sums at the instants). A matrix ``Q`` is only defined per period: the
+        sums at the instants are interpolated linearly in time.
+        """
+        if np.ndim(noise) == 0:
+            q = float(noise)  # type: ignore[arg-type]
+            return (q * times**3 / 3.0)[:, None, None] * np.eye(2)
+        out = np.empty((times.size, 2, 2))
+        for a in range(2):
+            for b in range(2):
+                out[:, a, b] = np.interp(times, rel, at_instants[:, a, b])
+        return out
+
+    def track(
+        self,
+        X: NDArray[np.float64],
+        P: NDArray[np.float64],
+        radii: NDArray[np.float64],
+        times: NDArray[np.float64],
+        *,
+        obstacle: bool = True,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Constant-velocity prediction at any relative ``times`` (continuous time).
+
+        Positions ``p + t v`` (folded into the room when it is known) and position
+        covariances ``C Φ(t) P Φ(t)ᵀ Cᵀ + Q_pos(t)`` with ``Φ(t)`` the particle model over
+        ``t`` (eq. 13 with period ``t``); see :meth:`_noise_at` for ``Q_pos(t)``. At the
+        predicted instants this equals :meth:`obstacles`.
+
+        Parameters
+        ----------
+        X : ndarray, shape (n, 4)
+            States [m, m, m/s, m/s].
+        P : ndarray, shape (n, 4, 4)
+            Covariances.
+        radii : ndarray, shape (n,)
+            Radii [m] (for the rebounds).
+        times : ndarray, shape (N,)
+            Times relative to ``t_now`` [s], ``≥ 0``.
+        obstacle : bool
+            Obstacle (default) or robot process noise.
+
+        Returns
+        -------
+        positions : ndarray, shape (n, N, 2)
+        covariances : ndarray, shape (n, N, 2, 2)
+        """
+        ts, q_robot, q_obstacle = self._grid(times)
+        pos = X[:, None, :2] + ts[None, :, None] * X[:, None, 2:]
+        Ppp, Ppv, Pvv = P[:, None, :2, :2], P[:, None, :2, 2:], P[:, None, 2:, 2:]
+        tt = ts[None, :, None, None]
+        cov = Ppp + tt * (Ppv + np.swapaxes(Ppv, -1, -2)) + tt * tt * Pvv
+        cov = cov + (q_obstacle if obstacle else q_robot)[None]
+        if obstacle and self.room is not None and X.shape[0]:
+            pos, flips = _fold_room(pos, radii, self.room)
+            _reflect_covariances(cov, flips)
+        return pos, cov
 
     def _covariances(self, P: NDArray[np.float64], obstacle: bool) -> NDArray[np.float64]:
         """``(n, 4, 4) → (n, m, 2, 2)`` position covariances ``C P_j Cᵀ``."""
@@ -183,7 +365,7 @@ class HorizonPredictor:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """States ``(m, 4)`` and attractive forces ``(m, 2)`` of the robot."""
         cfg = self.config
-        if cfg.max_attractive_force is None:
+        if cfg.max_attractive_force is None and cfg.max_speed is None:
             e0 = x0.copy()
             e0[:2] -= goal
             states = (self._closed_loop_flat @ e0).reshape(self._m, 4)
@@ -203,6 +385,7 @@ class HorizonPredictor:
                 cfg.attractive_gain,
                 cfg.damping_gain,
                 cfg.max_attractive_force,
+                cfg.max_speed,
             )
             if j + 1 < self._m:
                 states[j + 1] = self._A @ states[j] + self._B @ (forces[j] / cfg.robot_mass)
@@ -237,6 +420,7 @@ class HorizonPredictor:
                 cfg.attractive_gain,
                 cfg.damping_gain,
                 cfg.max_attractive_force,
+                cfg.max_speed,
             )
             f_rep[j] = _repulsion(
                 p,
@@ -253,9 +437,13 @@ class HorizonPredictor:
 
     # ------------------------------------------------------------------ public API
     def obstacles(
-        self, states: ArrayLike, covariances: ArrayLike
+        self, states: ArrayLike, covariances: ArrayLike, radii: ArrayLike | None = None
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Predict obstacles with no input (constant velocity, eq. 15 with ``u = 0``).
+
+        With a :attr:`room` the straight lines are reflected off its walls (see
+        :func:`fold_into_room`; the position covariance is mirrored with the motion, its
+        uncertainty radius is unchanged).
 
         Parameters
         ----------
@@ -263,6 +451,8 @@ class HorizonPredictor:
             Current estimates ``[x, y, vx, vy]`` [m, m, m/s, m/s].
         covariances : array_like, shape (n, 4, 4)
             Current error covariances.
+        radii : array_like, shape (n,), optional
+            Radii [m]; required with a room (a disc rebounds when its rim meets a wall).
 
         Returns
         -------
@@ -273,7 +463,12 @@ class HorizonPredictor:
         """
         X = as_float_array(states, "states", shape=(None, 4))
         P = as_float_array(covariances, "covariances", shape=(X.shape[0], 4, 4))
-        return self._positions(X), self._covariances(P, obstacle=True)
+        if self.room is None:
+            return self._positions(X), self._covariances(P, obstacle=True)
+        if radii is None:
+            raise InvalidInputError("radii are needed to predict rebounds off the room's walls")
+        r = as_float_array(radii, "radii", shape=(X.shape[0],))
+        return self._obstacles(X, P, r)
 
     def robot(
         self, state: ArrayLike, covariance: ArrayLike, goal: ArrayLike

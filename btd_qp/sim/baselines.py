@@ -123,6 +123,7 @@ class KhatibPlanner:
             cfg.attractive_gain,
             cfg.damping_gain,
             cfg.max_attractive_force,
+            cfg.max_speed,
         )
         obs = np.asarray(obstacle_positions, dtype=np.float64).reshape(-1, 2)
         if obs.shape[0] == 0:

@@ -49,7 +49,9 @@ from .sensing import SensorConfig, SensorSuite, StateEstimator
 from .world import Scenario
 
 __all__ = [
+    "PFP_PRESETS",
     "PLANNER_NAMES",
+    "PRESET_NAMES",
     "SIMULATION_PFP_SETTINGS",
     "PlanRecord",
     "SimulationConfig",
@@ -65,44 +67,73 @@ FloatArray = NDArray[np.float64]
 #: Planners :func:`make_planner` can build, in the order the Monte Carlo reports them.
 PLANNER_NAMES = ("btd-pfp", "pfp", "khatib")
 
-#: PFPConfig values the simulation uses instead of the library's defaults (see
-#: docs/simulation.md, "Planner settings", for the measurements behind them): a prediction
-#: spacing of 0.5 s instead of the paper's 2 s, because the field is only evaluated at the
-#: predicted instants and with 2 s they lie 3–5 m of relative motion apart, so an obstacle
-#: crossing between two of them is never seen; a 3 N saturation of the repulsion, the
-#: avoidance acceleration (m = 1 kg), since the displacement of a target is ½ (F/m) T²; and a
-#: faster, saturated attractive field (cruise speed ``max_attractive_force / damping_gain``
-#: = 1.5 m/s) so the Fig. 4 run takes about the paper's 25 s. The horizon (8 s) barely
-#: matters: the executed motion depends on the first targets only.
-SIMULATION_PFP_SETTINGS: dict[str, float] = {
+#: PFPConfig values of the ``"simulation"`` preset, over the library defaults (see
+#: docs/simulation.md §4 for the measurements behind them): a faster, saturated attractive
+#: field (cruise speed ``max_attractive_force / damping_gain`` = 1.5 m/s, so the Fig. 4 run
+#: takes about the paper's 25 s), a 3 N cap on the repulsion of one obstacle (the avoidance
+#: acceleration, m = 1 kg), the field evaluated along the whole trajectory in continuous time
+#: with soft targets, and a C² start; prediction spacing 0.5 s over 8 s.
+SIMULATION_PFP_SETTINGS: dict[str, Any] = {
     "period": 0.5,
     "horizon": 8.0,
     "attractive_gain": 0.5,
     "damping_gain": 1.2,
     "max_attractive_force": 1.8,
+    "max_speed": 1.5,
     "repulsive_gain": 0.5,
     "max_repulsive_force": 3.0,
+    "field_evaluation": "continuous",
+    "field_step": 0.25,
+    "field_iterations": 2,
+    "displacement_time": 1.0,
+    "target_weight": 10.0,
+    "degree": 5,
+    "start_state": "previous",
 }
 
+#: The presets of ``btd-qp simulate|montecarlo --settings``: ``"paper"`` keeps the paper's
+#: prediction layout (``T = 2 s``, ``T_h = 14 s``, the Fig. 3 breakpoints, eight predicted
+#: points) with the simulation's gains; ``"simulation"`` is :data:`SIMULATION_PFP_SETTINGS`.
+PFP_PRESETS: dict[str, dict[str, Any]] = {
+    "simulation": SIMULATION_PFP_SETTINGS,
+    "paper": {**SIMULATION_PFP_SETTINGS, "period": 2.0, "horizon": 14.0, "field_step": 0.25},
+}
 
-def simulation_pfp_config(robot_radius: float = 0.4, **overrides: Any) -> PFPConfig:
+#: Names of :data:`PFP_PRESETS`, default first.
+PRESET_NAMES = ("simulation", "paper")
+
+
+def simulation_pfp_config(
+    robot_radius: float = 0.4, settings: str = "simulation", **overrides: Any
+) -> PFPConfig:
     """The :class:`~btd_qp.pfp.PFPConfig` the simulation gives all three planners.
 
     Parameters
     ----------
     robot_radius : float
         The scenario's robot radius [m] (the planners grow the obstacles by it).
+    settings : {"simulation", "paper"}
+        The preset (:data:`PFP_PRESETS`).
     **overrides
         Any other PFPConfig field, applied last.
 
     Returns
     -------
     PFPConfig
-        :data:`SIMULATION_PFP_SETTINGS` over the library defaults, with ``robot_radius``.
+        The preset over the library defaults, with ``robot_radius``.
+
+    Raises
+    ------
+    ConfigurationError
+        On an unknown preset.
     """
-    settings: dict[str, Any] = {**SIMULATION_PFP_SETTINGS, "robot_radius": robot_radius}
-    settings.update(overrides)
-    return PFPConfig(**settings)
+    if settings not in PFP_PRESETS:
+        raise ConfigurationError(
+            f"unknown settings {settings!r}; choose one of {', '.join(PRESET_NAMES)}"
+        )
+    values: dict[str, Any] = {**PFP_PRESETS[settings], "robot_radius": robot_radius}
+    values.update(overrides)
+    return PFPConfig(**values)
 
 
 @dataclass(frozen=True)
@@ -447,6 +478,13 @@ def simulate(
     radii = scenario.obstacle_radii
     W, H = scenario.width, scenario.height
     goals = scenario.goals
+
+    set_room = getattr(planner, "set_room", None)
+    if callable(set_room):  # obstacle predictions rebound off the walls (pool table)
+        set_room((0.0, 0.0, float(W), float(H)))
+    reset = getattr(planner, "reset", None)
+    if callable(reset):  # planners that keep the previous plan (C² start) start afresh
+        reset()
 
     # spawn key 1: a stream distinct from random_scenario(seed), which uses the bare seed
     rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1,)))
