@@ -18,17 +18,19 @@ from .config import PFPConfig
 from .fields import (
     attractive_force,
     clearance,
+    continuous_repulsion,
     displacement_matrix,
     firas_magnitude,
     repulsive_force,
     targets_from_forces,
     uncertainty_radius,
+    window_clearance,
 )
 from .kalman import MultiRateKalmanFilter
 from .model import ParticleModel, particle_model, white_noise_acceleration
 from .planner import BTDPFPPlanner, PFPPlanner, Plan, Planner
 from .plotting import plot_plan
-from .prediction import HorizonPredictor, ObjectEstimate, prediction_times
+from .prediction import HorizonPredictor, ObjectEstimate, Room, fold_into_room, prediction_times
 
 __all__ = [
     "BTDPFPPlanner",
@@ -41,9 +43,12 @@ __all__ = [
     "Plan",
     "Planner",
     "attractive_force",
+    "Room",
     "clearance",
+    "continuous_repulsion",
     "displacement_matrix",
     "firas_magnitude",
+    "fold_into_room",
     "particle_model",
     "plot_plan",
     "prediction_times",
@@ -51,4 +56,5 @@ __all__ = [
     "targets_from_forces",
     "uncertainty_radius",
     "white_noise_acceleration",
+    "window_clearance",
 ]

@@ -124,19 +124,22 @@ class PFPConfig:
         Time ``T_d`` [s] in the displacement ``½ (F/m) T_d²`` of a force; ``None``: the period
         (the paper). Lets the continuous mode keep its displacements whatever the period.
     start_state : {"estimate", "previous"}
-        ``"estimate"`` (default): the trajectory starts at the estimated position with the
-        start velocity of :attr:`start_velocity`. ``"previous"``: a C² start — position,
-        velocity and acceleration at ``t_now`` are those of the previous plan at ``t_now``
-        (so the executed path is C² across cycles and cannot hook), unless there is no
-        previous plan, time went backwards, or the previous plan's position is farther than
-        :attr:`max_start_offset` from the estimate (then as ``"estimate"``, zero acceleration).
+        ``"estimate"`` (default): the trajectory starts with the estimated position and the
+        start velocity of :attr:`start_velocity`. ``"previous"``: a C² start — the velocity
+        and acceleration at ``t_now`` are those of the previous plan at ``t_now`` (the
+        position is the estimate's), so the executed motion, which follows the plan's
+        displacements, has continuous velocity and acceleration across cycles and cannot
+        hook. Without a previous plan, when time went backwards, or when the previous plan's
+        velocity differs from the estimate by more than :attr:`start_velocity_tolerance`
+        (e.g. after the robot was held back by a speed limit), the estimated velocity and the
+        attractive acceleration are used. Continuous mode only.
     smoothness_order, smoothness_weight : int, float
         ``w_s ∫‖Δ^(r)(t)‖² dt`` added to the cost (``btd_qp.SmoothnessCost``), ``r ≥ 1``;
         weight ``0`` (default) disables it.
     pin_end : bool
         Keep the reference's end position (continuous mode).
-    max_start_offset : float
-        [m], see :attr:`start_state`.
+    start_velocity_tolerance : float
+        [m/s], see :attr:`start_state`.
 
     Raises
     ------
@@ -178,7 +181,7 @@ class PFPConfig:
     smoothness_order: int = 3
     smoothness_weight: float = 0.0
     pin_end: bool = False
-    max_start_offset: float = 1.0
+    start_velocity_tolerance: float = 0.5
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
@@ -268,7 +271,7 @@ class PFPConfig:
             if getattr(self, name) is not None:
                 self._positive(name)
         self._positive("smoothness_weight", allow_zero=True)
-        self._positive("max_start_offset")
+        self._positive("start_velocity_tolerance")
         object.__setattr__(self, "pin_end", bool(self.pin_end))
         if self.field_step is not None:
             ratio = self.period / self.field_step

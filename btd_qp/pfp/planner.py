@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_float_array
+from ..bernstein import bernstein_basis, derivative_matrix
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
@@ -404,6 +405,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         self._ref_map = self._linear_reference_map()
         self._previous: PiecewiseBezier | None = None
         self._previous_t = -np.inf
+        self._derivative_rows: dict[int, tuple[FloatArray, FloatArray, float]] = {}
         if self._continuous:
             self._grid = cfg.field_times()
             self._sub = cfg.field_substeps
@@ -424,10 +426,10 @@ class BTDPFPPlanner(_HorizonPlanner):
             )
             E = self.operator.layout.evaluation_matrix(self._grid)
             self._E = np.ascontiguousarray(E.toarray())  # (N+1, k·(n+1))
+            if self._ref_map is None:  # pragma: no cover - through_points is linear
+                raise ConfigurationError("the continuous mode needs a linear reference map")
             # the Fig. 3 curve on S_j at the grid, directly from the points: (N+1, m)
-            self._E_points = (
-                None if self._ref_map is None else np.ascontiguousarray(self._E @ self._ref_map)
-            )
+            self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -447,11 +449,10 @@ class BTDPFPPlanner(_HorizonPlanner):
         first control points carry the previous plan's state, docs/pfp.md §5).
         """
         cfg = self.config
-        options: dict[str, Any] = {"fix_end_velocity": True}
-        if cfg.start_state == "previous":
-            options["hold_start"] = 2
-        else:
-            options["pin_start"] = True
+        options: dict[str, Any] = {
+            "fix_end_velocity": "end",
+            "hold_start": 2 if cfg.start_state == "previous" else 1,
+        }
         if cfg.pin_end:
             options["pin_end"] = True
         if cfg.smoothness_weight > 0:
@@ -506,47 +507,60 @@ class BTDPFPPlanner(_HorizonPlanner):
             return None  # pragma: no cover - through_points is linear in the points
         return ref_map
 
-    def _reference(
-        self,
-        S: FloatArray,
-        v0: FloatArray | None,
-        p0: FloatArray | None = None,
-        a0: FloatArray | None = None,
-    ) -> PiecewiseBezier:
+    def _reference(self, S: FloatArray, v0: FloatArray | None) -> PiecewiseBezier:
         cfg = self.config
-        n = cfg.degree
         if self._ref_map is None:  # pragma: no cover
             cp = np.array(
-                PiecewiseBezier.through_points(S, self._rel_times, degree=n).control_points
+                PiecewiseBezier.through_points(S, self._rel_times, degree=cfg.degree).control_points
             )
         else:
-            cp = (self._ref_map @ S).reshape(-1, n + 1, 2)
-        h = self._h0
-        if p0 is not None:
-            cp[0, 0] = p0
-        if v0 is not None and (cfg.start_velocity == "estimate" or p0 is not None):
-            cp[0, 1] = cp[0, 0] + v0 * (h / n)
-        if a0 is not None and n >= 2:
-            cp[0, 2] = 2.0 * cp[0, 1] - cp[0, 0] + a0 * (h * h / (n * (n - 1)))
+            cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
+        if v0 is not None and cfg.start_velocity == "estimate":
+            cp[0, 1] = cp[0, 0] + v0 * (self._h0 / cfg.degree)
         return PiecewiseBezier(cp, self._breakpoints_rel, copy=False)
 
     def _start_state(
         self, t: float, robot: ObjectEstimate
     ) -> tuple[FloatArray | None, FloatArray, FloatArray | None]:
-        """Start position (``None``: the estimate's), velocity and acceleration of the plan."""
+        """Start position (``None``: the estimate's), velocity and acceleration of the plan.
+
+        With ``start_state="previous"`` and a usable previous plan: the estimate's position
+        and the previous plan's velocity and acceleration at ``t``; otherwise the estimate
+        (``None`` acceleration: the caller's default).
+        """
         cfg = self.config
         prev = self._previous
-        if (
-            cfg.start_state == "previous"
-            and prev is not None
-            and self._previous_t < t <= float(prev.tf)
-        ):
-            p0 = np.asarray(prev(t), dtype=np.float64)
-            if float(np.hypot(*(p0 - robot.x[:2]))) <= cfg.max_start_offset:
-                v0 = np.asarray(prev.derivative(1)(t), dtype=np.float64)
-                a0 = np.asarray(prev.derivative(2)(t), dtype=np.float64)
-                return p0, v0, a0
+        if cfg.start_state == "previous" and prev is not None:
+            state = self._previous_state(t)
+            if state is not None:
+                v0, a0 = state
+                if float(np.hypot(*(v0 - robot.x[2:]))) <= cfg.start_velocity_tolerance:
+                    return None, v0, a0
         return None, robot.x[2:], None
+
+    def _previous_state(self, t: float) -> tuple[FloatArray, FloatArray] | None:
+        """Velocity and acceleration of the previous plan at ``t`` (``None`` if out of range)."""
+        prev = self._previous
+        assert prev is not None
+        bp = self._breakpoints_rel
+        tau = t - self._previous_t
+        if not (0.0 < tau <= bp[-1]):
+            return None
+        seg = min(int(np.searchsorted(bp, tau, side="right")) - 1, bp.size - 2)
+        cache = self._derivative_rows
+        rows = cache.get(seg)
+        if rows is None:
+            n = self.config.degree
+            h = float(bp[seg + 1] - bp[seg])
+            rows = (derivative_matrix(n, h, 1), derivative_matrix(n, h, 2), h)
+            cache[seg] = rows
+        d1, d2, h = rows
+        u = (tau - bp[seg]) / h
+        cp = prev.control_points[seg]  # (n+1, 2)
+        n = self.config.degree
+        v = bernstein_basis(n - 1, u) @ (d1 @ cp)
+        a = bernstein_basis(n - 2, u) @ (d2 @ cp)
+        return np.asarray(v).reshape(2), np.asarray(a).reshape(2)
 
     def _plan(
         self,
@@ -572,12 +586,8 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
         delta = self._W @ f_rep
         targets = S + delta
-        p0, v0, a0 = self._start_state(t, robot)
-        if p0 is not None:
-            targets[0] = p0
-        reference = self._reference(S, v0, p0, a0)
+        reference = self._reference(S, states[0, 2:])
         trajectory = self._deform(t, reference, targets)
-        self._remember(t, trajectory)
         return self._make_plan(
             start,
             t,
@@ -636,7 +646,14 @@ class BTDPFPPlanner(_HorizonPlanner):
         radii: FloatArray,
         goal: FloatArray,
     ) -> Plan:
-        """The cycle with the field evaluated along the whole trajectory (continuous time)."""
+        """The cycle with the field evaluated along the whole trajectory (continuous time).
+
+        The reference is the Fig. 3 curve on the predicted points ``S_j``; the targets are
+        that curve at the grid nodes moved by the field's displacements; the start state
+        (position, velocity and, for the C² start, acceleration) is an input of the operator
+        (``hold_start``), so the reference itself is never edited and the smoothness cost
+        acts on the deformation alone.
+        """
         cfg = self.config
         pred = self.predictor
         grid, sub = self._grid, self._sub
@@ -652,14 +669,13 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
         states, f_att = pred._robot_attractive(robot.x, goal)
         S = states[:, :2]
-        p0, v0, a0 = self._start_state(t, robot)
-        reference = self._reference(S, v0, p0, a0)
-        # the targets follow the prediction in continuous time (the Fig. 3 curve on S_j);
-        # the reference differs from it only by its start state, which BTD keeps
+        base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
+        change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
         base_grid = self._E_points @ S
-        points = self._E @ reference.control_points.reshape(-1, 2)
+        op = self.operator
+        eps = op.apply(np.zeros((op.m, 2)), start_change=change, check=False)
+        points = base_grid + self._E @ eps.reshape(-1, 2)
         delta = np.zeros_like(points)
-        trajectory = reference
         for _ in range(cfg.field_iterations):
             force = _continuous_repulsion(
                 points,
@@ -669,15 +685,15 @@ class BTDPFPPlanner(_HorizonPlanner):
                 cfg.influence_distance,
                 cfg.max_repulsive_force,
             )
-            delta += self._node_gain * force  # zero at the start, which is kept
-            targets = base_grid[1:] + delta[1:]
+            delta += self._node_gain * force  # zero at the start, which is held
             if self._use_operator:
-                cp = self.operator.deform_control_points(reference, targets)
-                points = self._E @ cp.reshape(-1, 2)
-                trajectory = PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
+                eps = op.apply(delta[1:], start_change=change, check=False)
+                points = base_grid + self._E @ eps.reshape(-1, 2)
             else:
-                trajectory = self._deform(t, reference, targets)
-                points = self._E @ trajectory.control_points.reshape(-1, 2)
+                traj = self._deform_general(t, base_cp, base_grid[1:] + delta[1:], change)
+                eps = traj.control_points - base_cp
+                points = self._E @ traj.control_points.reshape(-1, 2)
+        trajectory = PiecewiseBezier(base_cp + eps, self._breakpoints_rel + t, copy=False)
         self._remember(t, trajectory)
         at = slice(None, None, sub)
         disp = np.ascontiguousarray(delta[at])
@@ -697,6 +713,27 @@ class BTDPFPPlanner(_HorizonPlanner):
             f_att=f_att,
             radii=radii,
         )
+
+    def _start_change(
+        self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
+    ) -> FloatArray:
+        """Wanted start state minus the reference's, shape (r+1, 2) (``hold_start = r``)."""
+        cfg = self.config
+        n, h = cfg.degree, self._h0
+        q0, q1, q2 = base_cp[0, 0], base_cp[0, 1], base_cp[0, 2]
+        own = [q0, (n / h) * (q1 - q0), (n * (n - 1) / (h * h)) * (q2 - 2.0 * q1 + q0)]
+        p0, v0, a0 = self._start_state(t, robot)
+        wanted = [robot.x[:2] if p0 is None else p0, v0]
+        if cfg.start_state == "previous":
+            wanted.append(a_att if a0 is None else a0)
+        r1 = len(wanted)
+        return np.array(wanted) - np.array(own[:r1])
+
+    def _deform_general(
+        self, t: float, base_cp: FloatArray, targets: FloatArray, change: FloatArray
+    ) -> PiecewiseBezier:
+        """Continuous mode through :func:`btd_qp.deform` (constraint plugins, QP backends)."""
+        raise NotImplementedError  # replaced by the compiled path below
 
 
 class PFPPlanner(_HorizonPlanner):

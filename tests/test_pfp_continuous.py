@@ -1,0 +1,228 @@
+"""Continuous-time field, rebound-aware prediction and the velocity-limited attraction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from btd_qp import PiecewiseBezier
+from btd_qp.exceptions import ConfigurationError, InvalidInputError
+from btd_qp.pfp import (
+    HorizonPredictor,
+    PFPConfig,
+    attractive_force,
+    continuous_repulsion,
+    firas_magnitude,
+    fold_into_room,
+    window_clearance,
+)
+from btd_qp.sim.world import ObstacleField
+
+# ---------------------------------------------------------------------- window clearance
+
+
+def _brute_windows(robot_fn, obs_fn, reach_fn, grid, samples=4001):
+    """Smallest clearance over each node's window [τ_i − h/2, τ_i + h/2] ∩ horizon, densely."""
+    h = grid[1] - grid[0]
+    out = []
+    for tau in grid:
+        ts = np.linspace(max(grid[0], tau - h / 2), min(grid[-1], tau + h / 2), samples)
+        d = robot_fn(ts)[None] - obs_fn(ts)
+        out.append((np.hypot(d[..., 0], d[..., 1]) - reach_fn(ts)).min(axis=1))
+    return np.array(out).T  # (n, N+1)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_window_clearance_equals_dense_evaluation_of_the_piecewise_linear_motion(seed):
+    rng = np.random.default_rng(seed)
+    grid = np.linspace(0.0, 4.0, 17)
+    rp = np.cumsum(rng.normal(scale=0.4, size=(grid.size, 2)), axis=0)
+    op = rng.normal(scale=1.5, size=(3, grid.size, 2)) + rp[None, :1]
+    reach = np.full((3, grid.size), 0.7)  # constant reach: the piecewise-linear model is exact
+
+    def lin(values):
+        return lambda ts: np.stack(
+            [np.interp(ts, grid, values[..., i]) for i in range(2)], axis=-1
+        )
+
+    rho, rel = window_clearance(rp, op, reach)
+    robot_fn = lin(rp)
+    brute = _brute_windows(
+        robot_fn,
+        lambda ts: np.stack([lin(o)(ts) for o in op]),
+        lambda ts: np.full((3, ts.size), 0.7),
+        grid,
+    )
+    # dense sampling overestimates a minimum by at most the sampling error
+    assert np.all(rho <= brute + 1e-12)
+    np.testing.assert_allclose(rho, brute, atol=2e-3)
+    np.testing.assert_allclose(np.hypot(rel[..., 0], rel[..., 1]) - 0.7, rho, atol=1e-12)
+
+
+def test_window_clearance_of_a_curved_path_is_within_the_chord_bound():
+    # robot on a Bézier curve, obstacle moving straight with a growing reach
+    traj = PiecewiseBezier(
+        np.array([[[0.0, 0.0], [2.0, 1.5], [4.0, -1.0], [6.0, 0.5]]]), np.array([0.0, 4.0])
+    )
+    grid = np.linspace(0.0, 4.0, 17)
+    h = grid[1] - grid[0]
+    p0, v = np.array([3.0, 3.0]), np.array([0.1, -0.8])
+
+    def obs_fn(ts):
+        return (p0 + ts[:, None] * v)[None]
+
+    def reach_fn(ts):
+        return (0.8 + 0.05 * ts)[None]
+
+    rho, _ = window_clearance(traj(grid), obs_fn(grid), reach_fn(grid))
+    brute = _brute_windows(traj, obs_fn, reach_fn, grid)
+    acc = np.abs(traj.derivative(2).control_points).max() * np.sqrt(2)
+    chord = acc * h * h / 8.0  # chord vs curve
+    reach_step = 0.05 * h  # the interval's larger reach
+    # optimistic by at most the chord error, conservative by at most chord + reach step
+    assert np.all(rho <= brute + chord + 1e-9)
+    assert np.all(rho >= brute - chord - reach_step - 1e-9)
+    assert chord < 0.1
+
+
+def test_continuous_field_sees_an_obstacle_crossing_between_two_nodes():
+    # the robot moves along x; an obstacle crosses its path exactly between two nodes, where
+    # the nodes themselves are far from it
+    grid = np.array([0.0, 2.0, 4.0])
+    rp = np.column_stack([grid, np.zeros(3)])
+    op = np.array([[[1.0, -6.0], [1.0, 0.0], [1.0, 6.0]]]) + np.array([[[0.0, 0.0]]])
+    op[0, :, 0] = [-1.0, 1.0, 3.0]  # moving with the robot's x, crossing y at t = 2 …
+    op[0, :, 1] = [-8.0, 0.0, 8.0]
+    op[0, 1] = [3.0, 0.0]  # … but at t = 2 it is 1 m ahead, so node 1 sees it only via windows
+    reach = np.full((1, 3), 0.5)
+    rho, rel = window_clearance(rp, op, reach)
+    point_rho = np.hypot(*(rp - op[0]).T) - 0.5
+    assert np.all(rho <= point_rho + 1e-12)
+    F = continuous_repulsion(rp, op, reach, gain=0.5, influence_distance=2.0, max_force=3.0)
+    expected = firas_magnitude(rho[0], 0.5, 2.0, 3.0)
+    np.testing.assert_allclose(np.hypot(F[:, 0], F[:, 1]), expected, rtol=1e-12)
+
+
+def test_continuous_repulsion_without_obstacles_and_bad_inputs():
+    rp = np.zeros((4, 2))
+    F = continuous_repulsion(
+        rp, np.zeros((0, 4, 2)), np.zeros((0, 4)), gain=1, influence_distance=1, max_force=1
+    )
+    assert F.shape == (4, 2) and not F.any()
+    with pytest.raises(InvalidInputError):
+        window_clearance(np.zeros((1, 2)), np.zeros((1, 1, 2)), np.zeros((1, 1)))
+    with pytest.raises(InvalidInputError):
+        window_clearance(np.zeros((3, 2)), np.zeros((1, 4, 2)), np.zeros((1, 4)))
+
+
+# ---------------------------------------------------------------------- rebounds
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_folded_prediction_equals_the_simulated_pool_table(seed):
+    rng = np.random.default_rng(seed)
+    n = 4
+    radii = rng.uniform(0.3, 1.0, n)
+    pos = rng.uniform(1.0, 19.0, (n, 2))
+    pos = np.clip(pos, radii[:, None] + 0.01, 20.0 - radii[:, None] - 0.01)
+    vel = rng.normal(scale=1.5, size=(n, 2))
+    times = np.linspace(0.0, 14.0, 29)
+    free = pos[:, None] + times[None, :, None] * vel[:, None]
+    folded, flips = fold_into_room(free, radii, (0.0, 0.0, 20.0, 20.0))
+    world = ObstacleField(pos, vel, radii, 20.0, 20.0)
+    expected = [world.positions.copy()]
+    for dt in np.diff(times):
+        world.step(float(dt))
+        expected.append(world.positions.copy())
+    np.testing.assert_allclose(folded, np.stack(expected, axis=1), atol=1e-9)
+    # the parity of the reflections is the sign of the simulated velocity
+    np.testing.assert_array_equal(flips[:, -1] == 1.0, np.sign(world.velocities) != np.sign(vel))
+
+
+def test_objects_outside_the_room_are_not_folded():
+    free = np.array([[[-1000.0, 5.0], [-1000.0, 5.0]]])  # a wall given as a large disc
+    folded, flips = fold_into_room(free, np.array([1000.0]), (0.0, 0.0, 20.0, 20.0))
+    np.testing.assert_array_equal(folded, free)
+    assert not flips.any()
+    with pytest.raises(InvalidInputError):
+        fold_into_room(free, np.array([1.0]), (0.0, 0.0, -1.0, 20.0))
+
+
+def test_predictor_with_room_rebounds_and_keeps_the_uncertainty_radius():
+    cfg = PFPConfig()
+    X = np.array([[18.0, 10.0, 1.0, 0.3]])
+    P = np.diag([0.01, 0.02, 0.003, 0.001])[None]
+    free_pos, free_cov = HorizonPredictor(cfg).obstacles(X, P)
+    pred = HorizonPredictor(cfg, room=(0.0, 0.0, 20.0, 20.0))
+    pos, cov = pred.obstacles(X, P, radii=[0.5])
+    assert pos[0, :, 0].max() <= 19.5 + 1e-12 and free_pos[0, :, 0].max() > 19.5
+    np.testing.assert_allclose(pos[0, :, 1], free_pos[0, :, 1])  # y is not reflected
+    np.testing.assert_allclose(np.linalg.eigvalsh(cov), np.linalg.eigvalsh(free_cov), atol=1e-12)
+    with pytest.raises(InvalidInputError):
+        pred.obstacles(X, P)  # radii needed with walls
+
+
+@pytest.mark.parametrize("room", [None, (0.0, 0.0, 20.0, 20.0)])
+@pytest.mark.parametrize("noise", [1e-3, np.diag([1e-3, 2e-3, 3e-3, 4e-3])])
+def test_continuous_track_equals_the_discrete_prediction_at_the_instants(room, noise):
+    cfg = PFPConfig(obstacle_process_noise=noise)
+    pred = HorizonPredictor(cfg, room=room)
+    rng = np.random.default_rng(3)
+    X = np.column_stack([rng.uniform(2, 18, (5, 2)), rng.normal(size=(5, 2))])
+    A = rng.normal(size=(5, 4, 4)) * 0.05
+    P = A @ np.swapaxes(A, 1, 2)
+    radii = rng.uniform(0.3, 1.0, 5)
+    pos_i, cov_i = pred._obstacles(X, P, radii)
+    pos_t, cov_t = pred.track(X, P, radii, cfg.relative_times())
+    np.testing.assert_allclose(pos_t, pos_i, atol=1e-12)
+    np.testing.assert_allclose(cov_t, cov_i, rtol=1e-10, atol=1e-14)
+
+
+# ---------------------------------------------------------------------- attraction
+
+
+def test_velocity_limited_attraction_is_the_pd_force_below_the_limit():
+    p, v, g = np.array([1.0, 2.0]), np.array([0.3, -0.1]), np.array([2.0, 2.5])
+    pd = attractive_force(p, v, g, 0.5, 1.2)
+    limited = attractive_force(p, v, g, 0.5, 1.2, max_speed=10.0)
+    np.testing.assert_allclose(limited, pd, rtol=1e-14)
+    with pytest.raises(InvalidInputError):
+        attractive_force(p, v, g, 0.5, 0.0, max_speed=1.0)
+
+
+def test_velocity_limited_prediction_cruises_at_the_limit():
+    cfg = PFPConfig(
+        period=0.5,
+        horizon=30.0,
+        attractive_gain=0.5,
+        damping_gain=1.2,
+        max_speed=1.5,
+        max_attractive_force=1.8,
+    )
+    states, _, _ = HorizonPredictor(cfg).robot([0.0, 0.0, 0.0, 0.0], np.zeros((4, 4)), [100.0, 0])
+    speed = np.hypot(states[:, 2], states[:, 3])
+    np.testing.assert_allclose(speed[-10:], 1.5, rtol=1e-6)
+    assert speed.max() <= 1.5 + 1e-9
+    with pytest.raises(ConfigurationError, match="max_speed"):
+        PFPConfig(max_speed=1.0, damping_gain=0.0)
+
+
+def test_config_validates_the_continuous_options():
+    cfg = PFPConfig(field_evaluation="continuous", period=2.0, field_step=0.5)
+    assert cfg.field_substeps == 4
+    np.testing.assert_allclose(cfg.field_times(), np.arange(29) * 0.5)
+    assert PFPConfig(period=0.5).field_substeps == 2  # default step <= 0.25 s
+    for bad in (
+        {"field_evaluation": "dense"},
+        {"start_state": "last"},
+        {"field_step": 0.3},
+        {"field_iterations": 0},
+        {"smoothness_weight": -1.0},
+        {"target_weight": 0.0},
+    ):
+        with pytest.raises(ConfigurationError):
+            PFPConfig(**bad)
