@@ -44,9 +44,7 @@ def test_window_clearance_equals_dense_evaluation_of_the_piecewise_linear_motion
     reach = np.full((3, grid.size), 0.7)  # constant reach: the piecewise-linear model is exact
 
     def lin(values):
-        return lambda ts: np.stack(
-            [np.interp(ts, grid, values[..., i]) for i in range(2)], axis=-1
-        )
+        return lambda ts: np.stack([np.interp(ts, grid, values[..., i]) for i in range(2)], axis=-1)
 
     rho, rel = window_clearance(rp, op, reach)
     robot_fn = lin(rp)
@@ -226,3 +224,91 @@ def test_config_validates_the_continuous_options():
     ):
         with pytest.raises(ConfigurationError):
             PFPConfig(**bad)
+
+
+# ---------------------------------------------------------------------- the planner
+
+from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate  # noqa: E402
+from btd_qp.pfp import planner as planner_module  # noqa: E402
+
+CONT = PFPConfig(
+    attractive_gain=0.0,
+    damping_gain=0.0,
+    field_evaluation="continuous",
+    field_step=0.25,
+    degree=5,
+    smoothness_weight=0.3,
+    displacement_time=1.0,
+    max_repulsive_force=3.0,
+    repulsive_gain=0.5,
+    start_state="previous",
+    field_iterations=3,
+)
+ROBOT = ObjectEstimate(x=[0.0, 0.0, 1.0, 0.0], P=np.diag([1e-3, 1e-3, 1e-4, 1e-4]), radius=0.3)
+GOAL = np.array([14.0, 0.0])
+
+
+def test_continuous_plan_keeps_the_start_state_and_follows_the_field():
+    obstacle = ObjectEstimate(x=[7.0, 0.9, 0.0, 0.0], P=np.eye(4) * 1e-4, radius=0.4)
+    plan = BTDPFPPlanner(CONT).plan(0.0, ROBOT, [obstacle], GOAL)
+    traj = plan.trajectory
+    np.testing.assert_allclose(traj(0.0), ROBOT.position, atol=1e-10)
+    np.testing.assert_allclose(traj.derivative(1)(0.0), ROBOT.velocity, atol=1e-9)
+    np.testing.assert_allclose(traj.derivative(2)(0.0), 0.0, atol=1e-8)  # no attraction
+    np.testing.assert_allclose(traj.joint_jumps(1), 0.0, atol=1e-8)
+    _, pts = traj.sample(4000)
+    assert np.hypot(*(pts - obstacle.position).T).min() > 0.7 + 0.2  # pushed clear of it
+    assert plan.targets.shape == plan.displacements.shape == (8, 2)
+
+
+def test_c2_start_joins_consecutive_plans_in_velocity_and_acceleration():
+    planner = BTDPFPPlanner(CONT)
+    obstacle = ObjectEstimate(x=[5.0, 0.6, 0.0, 0.0], P=np.eye(4) * 1e-4, radius=0.4)
+    x = ROBOT.x.copy()
+    prev = None
+    for k in range(12):
+        t = 0.1 * k
+        plan = planner.plan(t, ObjectEstimate(x, ROBOT.P, 0.3), [obstacle], GOAL)
+        tr = plan.trajectory
+        if prev is not None:
+            for r in (1, 2):
+                a, b = prev.derivative(r)(t), tr.derivative(r)(t)
+                np.testing.assert_allclose(b, a, atol=1e-9 * max(1.0, np.abs(a).max()))
+        prev = tr
+        # the next estimate: the plan's state plus a small estimation error
+        x = np.r_[tr(t + 0.1) + 0.01, tr.derivative(1)(t + 0.1) + 0.005]
+    planner.reset()
+    first = planner.plan(5.0, ROBOT, [obstacle], GOAL)
+    np.testing.assert_allclose(first.trajectory.derivative(1)(5.0), ROBOT.velocity, atol=1e-9)
+
+
+def test_continuous_mode_builds_the_operator_once(monkeypatch):
+    count = {"n": 0}
+    real = planner_module.DeformationOperator
+
+    def counting(*args, **kwargs):
+        count["n"] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(planner_module, "DeformationOperator", counting)
+    planner = BTDPFPPlanner(CONT)
+    for t in (0.0, 0.1, 0.2):
+        planner.plan(t, ROBOT, [], GOAL)
+    assert count["n"] == 1
+
+
+def test_continuous_field_avoids_an_obstacle_the_points_miss():
+    # paper spacing T = 2 s: an obstacle crosses the robot's line at t = 3 s, between two
+    # predicted instants, and is more than ρ₀ away from the robot at every predicted instant
+    base = {"attractive_gain": 0.0, "damping_gain": 0.0, "repulsive_gain": 0.5}
+    crossing = ObjectEstimate(x=[3.0, -9.0, 0.0, 3.0], P=np.eye(4) * 1e-6, radius=0.4)
+    points = BTDPFPPlanner(PFPConfig(**base, max_repulsive_force=3.0)).plan(
+        0.0, ROBOT, [crossing], GOAL
+    )
+    assert not np.abs(points.repulsive_forces).any()  # blind between the instants
+    cont = BTDPFPPlanner(CONT).plan(0.0, ROBOT, [crossing], GOAL)
+    ts = np.linspace(0.0, 14.0, 5601)
+    obs = crossing.position + ts[:, None] * crossing.velocity
+    gap_points = np.hypot(*(points.trajectory(ts) - obs).T).min() - 0.7
+    gap_cont = np.hypot(*(cont.trajectory(ts) - obs).T).min() - 0.7
+    assert gap_points < 0.0 < gap_cont

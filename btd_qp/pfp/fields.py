@@ -43,11 +43,11 @@ __all__ = [
     "clearance",
     "continuous_repulsion",
     "displacement_matrix",
-    "window_clearance",
     "firas_magnitude",
     "repulsive_force",
     "targets_from_forces",
     "uncertainty_radius",
+    "window_clearance",
 ]
 
 # Clearances below this are treated as this (only to keep 1/ρ³ finite before saturation).

@@ -424,6 +424,20 @@ class BTDPFPPlanner(_HorizonPlanner):
                 target_weights=cfg.effective_target_weight,
                 **self._continuous_layout_options(),
             )
+            self.fallbacks = 0
+            self.compiled: Any = None
+            if not self._use_operator:
+                from ..compiled import CompiledDeformation
+
+                solver = method[len("compiled:") :] if method.startswith("compiled:") else method
+                if solver == "kkt":
+                    solver = "direct:clarabel"
+                self.compiled = CompiledDeformation(
+                    self.operator.layout,
+                    constraints=self.constraints,
+                    solver=solver,
+                    **self.deform_options,
+                )
             E = self.operator.layout.evaluation_matrix(self._grid)
             self._E = np.ascontiguousarray(E.toarray())  # (N+1, k·(n+1))
             if self._ref_map is None:  # pragma: no cover - through_points is linear
@@ -686,13 +700,12 @@ class BTDPFPPlanner(_HorizonPlanner):
                 cfg.max_repulsive_force,
             )
             delta += self._node_gain * force  # zero at the start, which is held
-            if self._use_operator:
-                eps = op.apply(delta[1:], start_change=change, check=False)
-                points = base_grid + self._E @ eps.reshape(-1, 2)
-            else:
-                traj = self._deform_general(t, base_cp, base_grid[1:] + delta[1:], change)
-                eps = traj.control_points - base_cp
-                points = self._E @ traj.control_points.reshape(-1, 2)
+            eps = op.apply(delta[1:], start_change=change, check=False)
+            if not self._use_operator:
+                new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
+                if new_cp is not None:
+                    eps = new_cp - base_cp
+            points = base_grid + self._E @ eps.reshape(-1, 2)
         trajectory = PiecewiseBezier(base_cp + eps, self._breakpoints_rel + t, copy=False)
         self._remember(t, trajectory)
         at = slice(None, None, sub)
@@ -730,10 +743,39 @@ class BTDPFPPlanner(_HorizonPlanner):
         return np.array(wanted) - np.array(own[:r1])
 
     def _deform_general(
-        self, t: float, base_cp: FloatArray, targets: FloatArray, change: FloatArray
-    ) -> PiecewiseBezier:
-        """Continuous mode through :func:`btd_qp.deform` (constraint plugins, QP backends)."""
-        raise NotImplementedError  # replaced by the compiled path below
+        self, base_cp: FloatArray, targets: FloatArray, change: FloatArray
+    ) -> FloatArray | None:
+        """Continuous mode with constraint plugins: the compiled re-solve, or ``None``.
+
+        :class:`~btd_qp.compiled.CompiledDeformation` holds the reference's own start state,
+        so the wanted start state is written into the reference's first ``r + 1`` control
+        points (``hold_start = r``): an exact start, with the smoothness cost measured from
+        that reference. Returns the new control points (relative times), or ``None`` when
+        the solver reports the constrained problem infeasible or fails (the caller then uses
+        the unconstrained operator solution and counts it in :attr:`fallbacks`).
+        """
+        from ..exceptions import InfeasibleError, SolverFailedError
+
+        cfg = self.config
+        n, h = cfg.degree, self._h0
+        cp = base_cp.copy()
+        r1 = change.shape[0]
+        q0 = cp[0, 0] + change[0]
+        q1 = cp[0, 1] + change[0] + change[1] * (h / n)
+        cp[0, 0], cp[0, 1] = q0, q1
+        if r1 > 2:
+            own_a = (n * (n - 1) / (h * h)) * (base_cp[0, 2] - 2 * base_cp[0, 1] + base_cp[0, 0])
+            a = own_a + change[2]
+            cp[0, 2] = 2.0 * q1 - q0 + a * (h * h / (n * (n - 1)))
+        reference = PiecewiseBezier(cp, self._breakpoints_rel, copy=False)
+        try:
+            result = self.compiled.solve(reference, targets, diagnose=False)
+        except (InfeasibleError, SolverFailedError, ConfigurationError):
+            # infeasible limits, or a plugin that cannot be formed for this reference (e.g.
+            # a curvature bound on a reference at rest): keep the unconstrained solution
+            self.fallbacks += 1
+            return None
+        return np.array(result.trajectory.control_points)
 
 
 class PFPPlanner(_HorizonPlanner):
