@@ -96,7 +96,7 @@ def test_continuous_field_sees_an_obstacle_crossing_between_two_nodes():
     op[0, :, 1] = [-8.0, 0.0, 8.0]
     op[0, 1] = [3.0, 0.0]  # … but at t = 2 it is 1 m ahead, so node 1 sees it only via windows
     reach = np.full((1, 3), 0.5)
-    rho, rel = window_clearance(rp, op, reach)
+    rho, _ = window_clearance(rp, op, reach)
     point_rho = np.hypot(*(rp - op[0]).T) - 0.5
     assert np.all(rho <= point_rho + 1e-12)
     F = continuous_repulsion(rp, op, reach, gain=0.5, influence_distance=2.0, max_force=3.0)

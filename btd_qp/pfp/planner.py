@@ -8,7 +8,8 @@ One planning cycle, from the Kalman estimates at ``t_now``:
 2. evaluate the repulsive FIRAS field at every ``S_j`` against the obstacles predicted for
    the same instant, with radii grown by the uncertainties (:mod:`btd_qp.pfp.fields`);
 3. turn the forces into displacements through the particle model, ``Δ = W F`` with
-   ``Δ_0 = 0`` (the current position is pinned, docs/design.md, fact 7), targets ``T_j = S_j + Δ_j``;
+   ``Δ_0 = 0`` (the current position is pinned, docs/design.md, fact 7), targets
+   ``T_j = S_j + Δ_j``;
 4. build the Bézier trajectory on the predicted points (the Fig. 3 layout:
    :meth:`btd_qp.PiecewiseBezier.through_points`) and deform it through the targets with
    the precomputed :class:`btd_qp.DeformationOperator` (built once, in the constructor), or
@@ -167,7 +168,7 @@ class _HorizonPlanner(ABC):
         """
         self.predictor = HorizonPredictor(self.config, room)
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 - a no-op by default, not abstract
         """Forget the state kept between cycles (the previous plan); a no-op here."""
 
     # ------------------------------------------------------------------ inputs

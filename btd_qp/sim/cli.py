@@ -23,11 +23,36 @@ from typing import Any
 
 from ..exceptions import BTDError
 from .executors import EXECUTOR_KINDS, SerialExecutor, make_executor
-from .loop import PLANNER_NAMES, SimulationConfig, make_planner, simulate, simulation_pfp_config
+from .loop import (
+    PLANNER_NAMES,
+    PRESET_NAMES,
+    SimulationConfig,
+    make_planner,
+    simulate,
+    simulation_pfp_config,
+)
 from .metrics import json_safe
 from .world import Scenario, default_scenario, random_scenario
 
-__all__ = ["SimulateTask", "add_arguments", "add_execution_arguments", "run", "run_one"]
+__all__ = [
+    "SimulateTask",
+    "add_arguments",
+    "add_execution_arguments",
+    "add_settings_argument",
+    "run",
+    "run_one",
+]
+
+
+def add_settings_argument(parser: argparse.ArgumentParser) -> None:
+    """``--settings paper|simulation``: the planners' preset (shared with ``montecarlo``)."""
+    parser.add_argument(
+        "--settings",
+        choices=PRESET_NAMES,
+        default="simulation",
+        help="planner preset: 'paper' (the paper's T = 2 s, T_h = 14 s and Fig. 3 layout) or "
+        "'simulation' (the tuned values, default); see docs/simulation.md §4",
+    )
 
 
 def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,6 +138,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json", action="store_true", help="print the metrics as one JSON object (only that)"
     )
+    add_settings_argument(parser)
     add_execution_arguments(parser)
 
 
@@ -126,6 +152,7 @@ class SimulateTask:
     time_limit: float
     animation: str | None  # "gif", "mp4" or None
     snapshots: bool = True
+    settings: str = "simulation"
 
 
 def run_one(task: SimulateTask) -> dict[str, Any]:
@@ -139,7 +166,8 @@ def run_one(task: SimulateTask) -> dict[str, Any]:
     from .render import animate, snapshot_sheet
 
     config = SimulationConfig(time_limit=task.time_limit)
-    planner = make_planner(task.planner, simulation_pfp_config(task.scenario.robot_radius))
+    pfp = simulation_pfp_config(task.scenario.robot_radius, task.settings)
+    planner = make_planner(task.planner, pfp)
     run = simulate(task.scenario, planner, config=config, seed=task.seed)
     files: dict[str, bytes] = {}
     stem = f"{task.planner}_seed{task.seed}"
@@ -197,7 +225,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
         SimulationConfig(time_limit=args.time_limit)  # validate before starting workers
-        tasks = [SimulateTask(p, scenario, args.seed, args.time_limit, animation) for p in planners]
+        settings = getattr(args, "settings", "simulation")
+        tasks = [
+            SimulateTask(p, scenario, args.seed, args.time_limit, animation, settings=settings)
+            for p in planners
+        ]
         explicit = args.executor is not None or args.scheduler is not None
         executor = (
             make_executor(args.executor, args.workers, args.scheduler)
@@ -222,7 +254,12 @@ def run(args: argparse.Namespace) -> int:
         runs.append({**result["metrics"], "files": paths})
 
     if args.json:
-        payload = {"command": "simulate", "scenario": scenario.to_dict(), "runs": runs}
+        payload = {
+            "command": "simulate",
+            "settings": settings,
+            "scenario": scenario.to_dict(),
+            "runs": runs,
+        }
         print(json.dumps(json_safe(payload), allow_nan=False))
     else:
         for r in runs:

@@ -21,11 +21,12 @@ import sys
 from pathlib import Path
 
 from ..exceptions import BTDError
-from .cli import _planner_list, add_execution_arguments
+from .cli import _planner_list, add_execution_arguments, add_settings_argument
 from .executors import make_executor
-from .loop import PLANNER_NAMES, SimulationConfig
+from .loop import PLANNER_NAMES, SimulationConfig, simulation_pfp_config
 from .metrics import json_safe
 from .montecarlo import MonteCarloConfig, run_montecarlo
+from .world import ScenarioConfig
 
 __all__ = ["add_arguments", "run"]
 
@@ -56,6 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--json", action="store_true", help="print the summary as one JSON object (only that)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_settings_argument(parser)
     add_execution_arguments(parser)
 
 
@@ -69,11 +71,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
+        settings = getattr(args, "settings", "simulation")
+        scenario = ScenarioConfig()
         config = MonteCarloConfig(
             runs=args.runs,
             base_seed=args.seed,
             planners=planners,
+            scenario=scenario,
             simulation=SimulationConfig(time_limit=args.time_limit),
+            pfp=simulation_pfp_config(scenario.robot_radius, settings),
         )
         executor = make_executor(args.executor, args.workers, args.scheduler)
     except BTDError as exc:
@@ -109,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         payload = {
             "command": "montecarlo",
+            "settings": settings,
             **result.to_json_dict(),
             "files": [str(csv_path), str(md_path)],
         }
@@ -121,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _reconstruct(args: argparse.Namespace) -> list[str]:
     parts = ["--runs", str(args.runs), "--seed", str(args.seed)]
+    if getattr(args, "settings", "simulation") != "simulation":
+        parts += ["--settings", args.settings]
     if args.planner:
         parts += ["--planner", ",".join(_planner_list(args.planner, PLANNER_NAMES))]
     if args.time_limit != 60.0:
