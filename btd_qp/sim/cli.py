@@ -32,6 +32,7 @@ from .loop import (
     simulation_pfp_config,
 )
 from .metrics import json_safe
+from .robot import ROBOT_KINDS
 from .world import Scenario, default_scenario, random_scenario
 
 __all__ = [
@@ -99,6 +100,17 @@ def _planner_list(values: list[str] | None, default: tuple[str, ...]) -> tuple[s
     return tuple(dict.fromkeys(names))
 
 
+def add_robot_argument(parser: argparse.ArgumentParser) -> None:
+    """``--robot omni|unicycle``, shared with ``btd-qp montecarlo``."""
+    parser.add_argument(
+        "--robot",
+        choices=ROBOT_KINDS,
+        default="omni",
+        help="the robot that executes the plans: the holonomic particle (omni, default) or a "
+        "differential-drive robot tracking them (unicycle)",
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``btd-qp simulate``."""
     parser.add_argument(
@@ -139,6 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--json", action="store_true", help="print the metrics as one JSON object (only that)"
     )
     add_settings_argument(parser)
+    add_robot_argument(parser)
     add_execution_arguments(parser)
 
 
@@ -152,6 +165,7 @@ class SimulateTask:
     time_limit: float
     animation: str | None  # "gif", "mp4" or None
     snapshots: bool = True
+    robot: str = "omni"
     settings: str = "simulation"
 
 
@@ -168,9 +182,9 @@ def run_one(task: SimulateTask) -> dict[str, Any]:
     config = SimulationConfig(time_limit=task.time_limit)
     pfp = simulation_pfp_config(task.scenario.robot_radius, task.settings)
     planner = make_planner(task.planner, pfp)
-    run = simulate(task.scenario, planner, config=config, seed=task.seed)
+    run = simulate(task.scenario, planner, config=config, seed=task.seed, robot=task.robot)
     files: dict[str, bytes] = {}
-    stem = f"{task.planner}_seed{task.seed}"
+    stem = f"{task.planner}_seed{task.seed}" + ("" if task.robot == "omni" else f"_{task.robot}")
     with tempfile.TemporaryDirectory() as tmp:
         if task.snapshots:
             p = snapshot_sheet(run, Path(tmp) / f"{stem}_snapshots.png")
@@ -202,6 +216,11 @@ def _format_metrics(m: dict[str, Any]) -> str:
             f"path length        {f('path_length', fmt='{:.2f}')} m in {m['duration']:.1f} s",
             f"max curvature      {f('max_curvature')} 1/m",
             f"RMS jerk           {f('rms_jerk')} m/s³",
+            f"lateral accel.     peak {f('peak_lateral_acceleration')} m/s²",
+            f"plan switches      largest jump: velocity {f('max_velocity_jump')} m/s, "
+            f"acceleration {f('max_acceleration_jump')} m/s² (peak {f('peak_acceleration')} m/s²)",
+            f"tracking error     RMS {f('tracking_error_rms', fmt='{:.4f}')} m, max "
+            f"{f('tracking_error_max', fmt='{:.4f}')} m  ({m.get('robot', 'omni')} robot)",
             f"planner cycle      mean {f('cycle_time_mean', 1e3)} ms, p99 "
             f"{f('cycle_time_p99', 1e3)} ms over {m['n_cycles']} cycles",
         ]
@@ -225,9 +244,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
         SimulationConfig(time_limit=args.time_limit)  # validate before starting workers
+        robot = args.robot
         settings = getattr(args, "settings", "simulation")
         tasks = [
-            SimulateTask(p, scenario, args.seed, args.time_limit, animation, settings=settings)
+            SimulateTask(
+                p, scenario, args.seed, args.time_limit, animation, robot=robot, settings=settings
+            )
             for p in planners
         ]
         explicit = args.executor is not None or args.scheduler is not None
@@ -256,6 +278,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         payload = {
             "command": "simulate",
+            "robot": robot,
             "settings": settings,
             "scenario": scenario.to_dict(),
             "runs": runs,

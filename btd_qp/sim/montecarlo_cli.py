@@ -21,7 +21,12 @@ import sys
 from pathlib import Path
 
 from ..exceptions import BTDError
-from .cli import _planner_list, add_execution_arguments, add_settings_argument
+from .cli import (
+    _planner_list,
+    add_execution_arguments,
+    add_robot_argument,
+    add_settings_argument,
+)
 from .executors import make_executor
 from .loop import PLANNER_NAMES, SimulationConfig, simulation_pfp_config
 from .metrics import json_safe
@@ -58,6 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_settings_argument(parser)
+    add_robot_argument(parser)
     add_execution_arguments(parser)
 
 
@@ -80,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             scenario=scenario,
             simulation=SimulationConfig(time_limit=args.time_limit),
             pfp=simulation_pfp_config(scenario.robot_radius, settings),
+            robot=args.robot,
         )
         executor = make_executor(args.executor, args.workers, args.scheduler)
     except BTDError as exc:
@@ -134,6 +141,8 @@ def _reconstruct(args: argparse.Namespace) -> list[str]:
         parts += ["--planner", ",".join(_planner_list(args.planner, PLANNER_NAMES))]
     if args.time_limit != 60.0:
         parts += ["--time-limit", f"{args.time_limit:g}"]
+    if args.robot != "omni":
+        parts += ["--robot", args.robot]
     if args.scheduler:
         parts += ["--scheduler", args.scheduler]
     elif args.executor:
