@@ -10,6 +10,12 @@ Usage::
     python benchmarks/bench_pfp.py                       # 5, 50, 500 obstacles
     python benchmarks/bench_pfp.py --obstacles 5 --repeats 5000
     python benchmarks/bench_pfp.py --clock cpu             # CPU time: ignores other jobs
+    python benchmarks/bench_pfp.py --settings paper --limits --obstacles 5 --no-breakdown
+
+``--settings paper|simulation`` uses the simulation's presets (continuous field, C² start;
+consecutive cycles advance ``t_now`` by 0.1 s so the C² start is exercised); ``--limits``
+adds BTD-PFP with ``CurvatureBound``, ``AccelerationBound`` and ``VelocityBound`` in the loop
+(one compiled re-solve per cycle) and prints its compilations and fallbacks.
 """
 
 from __future__ import annotations
@@ -81,6 +87,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-gc", action="store_true", help="disable the garbage collector")
     parser.add_argument("--no-breakdown", action="store_true")
     parser.add_argument(
+        "--settings",
+        choices=("library", "paper", "simulation"),
+        default="library",
+        help="PFPConfig(): the library defaults (field at the points); or a simulation preset",
+    )
+    parser.add_argument(
+        "--limits", action="store_true", help="also BTD-PFP with curvature/acceleration/velocity"
+    )
+    parser.add_argument(
+        "--solver", default="direct:clarabel", help="compiled solver of --limits"
+    )
+    parser.add_argument(
         "--clock",
         choices=sorted(CLOCKS),
         default="wall",
@@ -92,8 +110,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_gc:
         gc.disable()
 
-    cfg = PFPConfig()
-    planners = {"btd-pfp": BTDPFPPlanner(cfg), "pfp": PFPPlanner(cfg)}
+    if args.settings == "library":
+        cfg = PFPConfig()
+    else:
+        from btd_qp.sim.loop import simulation_pfp_config
+
+        cfg = simulation_pfp_config(0.3, args.settings)
+    planners: dict[str, object] = {"btd-pfp": BTDPFPPlanner(cfg), "pfp": PFPPlanner(cfg)}
+    if args.limits:
+        from btd_qp.constraints import AccelerationBound, CurvatureBound, VelocityBound
+
+        limits = [CurvatureBound(0.5), AccelerationBound(3.0), VelocityBound(2.5)]
+        planners["btd-pfp+limits"] = BTDPFPPlanner(cfg, constraints=limits, method=args.solver)
     print(
         f"PFP planning cycle, T = {cfg.period:g} s, T_h = {cfg.horizon:g} s "
         f"({cfg.num_points} points); {args.repeats} cycles after {args.warmup} warm-up; "
@@ -109,13 +137,22 @@ def main(argv: list[str] | None = None) -> int:
         P = np.array([o.P for o in obstacles]).reshape(n, 4, 4)
         radii = np.array([o.radius for o in obstacles])
         repeats = args.repeats if n <= 50 else max(args.repeats // 4, 50)
+        clock = iter(np.arange(10**7) * 0.1)  # advancing t_now: the C² start is exercised
         for name, planner in planners.items():
+            # the curvature bound needs a reference that keeps moving: a goal beyond the horizon
+            g_case = goal if name != "btd-pfp+limits" else np.array([100.0, 0.0])
             t_plan = measure(
-                lambda p=planner, r=robot, o=obstacles, g=goal: p.plan(0.0, r, o, g),
-                repeats,
-                args.warmup,
+                lambda p=planner, r=robot, o=obstacles, g=g_case: p.plan(next(clock), r, o, g),
+                repeats if name != "btd-pfp+limits" else max(repeats // 10, 20),
+                args.warmup if name != "btd-pfp+limits" else 5,
             )
             print(row(f"{name} / {n} / plan()", t_plan))
+            if name == "btd-pfp+limits":
+                print(
+                    f"<!-- {name}: compilations {planner.compiled.compilations}, fallbacks "
+                    f"{planner.fallbacks} -->"
+                )
+                continue
             t_arr = measure(
                 lambda p=planner, r=robot, x=X, c=P, rad=radii, g=goal: p.plan_arrays(
                     0.0, r, x, c, rad, g
@@ -125,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(row(f"{name} / {n} / plan_arrays()", t_arr))
 
-    if not args.no_breakdown:
+    if not args.no_breakdown and args.settings == "library":
         n = args.obstacles[0]
         robot, obstacles, goal = scenario(n, args.seed)
         planner = planners["btd-pfp"]

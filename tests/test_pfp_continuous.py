@@ -312,3 +312,44 @@ def test_continuous_field_avoids_an_obstacle_the_points_miss():
     gap_points = np.hypot(*(points.trajectory(ts) - obs).T).min() - 0.7
     gap_cont = np.hypot(*(cont.trajectory(ts) - obs).T).min() - 0.7
     assert gap_points < 0.0 < gap_cont
+
+
+def test_limits_in_the_loop_compile_once_and_hold_along_the_plan():
+    from btd_qp.constraints import AccelerationBound, CurvatureBound, VelocityBound
+    from btd_qp.constraints.curvature import curvature_samples
+
+    cfg = PFPConfig(
+        attractive_gain=0.5,
+        damping_gain=1.2,
+        max_speed=1.5,
+        max_attractive_force=1.8,
+        field_evaluation="continuous",
+        degree=5,
+        smoothness_weight=0.3,
+        displacement_time=1.0,
+        max_repulsive_force=3.0,
+        repulsive_gain=0.5,
+        start_state="previous",
+    )
+    limits = [CurvatureBound(0.5), AccelerationBound(2.0), VelocityBound(2.0)]
+    planner = BTDPFPPlanner(cfg, constraints=limits, method="direct:clarabel")
+    obstacle = ObjectEstimate(x=[8.0, 1.2, 0.0, -0.2], P=np.eye(4) * 1e-4, radius=0.5)
+    x = np.array([0.0, 0.0, 1.5, 0.0])
+    prev = None
+    for k in range(6):
+        t = 0.1 * k
+        plan = planner.plan(t, ObjectEstimate(x, ROBOT.P, 0.3), [obstacle], [100.0, 0.0])
+        tr = plan.trajectory
+        if prev is not None:  # the C² start holds on the constrained path too
+            for r in (1, 2):
+                np.testing.assert_allclose(tr.derivative(r)(t), prev.derivative(r)(t), atol=1e-7)
+        prev = tr
+        x = np.r_[tr(t + 0.1), tr.derivative(1)(t + 0.1)]
+        # the bounds hold on the whole plan (dense sampling), up to the solver tolerance
+        _, v = tr.derivative(1).sample(2001)
+        _, a = tr.derivative(2).sample(2001)
+        assert np.hypot(*v.T).max() <= 2.0 * (1 + 1e-6)
+        assert np.hypot(*a.T).max() <= 2.0 * (1 + 1e-6)
+        assert curvature_samples(tr).max() <= 0.5 * (1 + 1e-5)
+    assert planner.compiled.compilations == 1  # compiled once, re-solved every cycle
+    assert planner.fallbacks == 0

@@ -702,11 +702,11 @@ class BTDPFPPlanner(_HorizonPlanner):
             )
             delta += self._node_gain * force  # zero at the start, which is held
             eps = op.apply(delta[1:], start_change=change, check=False)
-            if not self._use_operator:
-                new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
-                if new_cp is not None:
-                    eps = new_cp - base_cp
             points = base_grid + self._E @ eps.reshape(-1, 2)
+        if not self._use_operator:  # limits: one compiled re-solve with the final targets
+            new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
+            if new_cp is not None:
+                eps = new_cp - base_cp
         trajectory = PiecewiseBezier(base_cp + eps, self._breakpoints_rel + t, copy=False)
         self._remember(t, trajectory)
         at = slice(None, None, sub)

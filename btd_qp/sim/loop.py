@@ -74,13 +74,14 @@ FloatArray = NDArray[np.float64]
 PLANNER_NAMES = ("btd-pfp", "pfp", "khatib")
 
 #: PFPConfig values of the ``"simulation"`` preset, over the library defaults (see
-#: docs/simulation.md §4 for the measurements behind them): a faster, saturated attractive
-#: field (cruise speed ``max_attractive_force / damping_gain`` = 1.5 m/s, so the Fig. 4 run
-#: takes about the paper's 25 s), a 3 N cap on the repulsion of one obstacle (the avoidance
-#: acceleration, m = 1 kg), the field evaluated along the whole trajectory in continuous time
-#: with soft targets, and a C² start; prediction spacing 0.5 s over 8 s.
+#: docs/simulation.md §4 for the measurements behind them): a faster attractive field with
+#: Khatib's speed limit (cruise at 1.5 m/s, so the Fig. 4 run takes about the paper's 25 s), a
+#: 3 N cap on the repulsion of one obstacle (the avoidance acceleration, m = 1 kg), the field
+#: evaluated along the whole trajectory in continuous time (0.25 s grid, three iterations,
+#: soft targets), degree-5 segments with a jerk cost and a C² start from the previous plan;
+#: the paper's prediction spacing of 2 s over an 8 s horizon.
 SIMULATION_PFP_SETTINGS: dict[str, Any] = {
-    "period": 0.5,
+    "period": 2.0,
     "horizon": 8.0,
     "attractive_gain": 0.5,
     "damping_gain": 1.2,
@@ -90,10 +91,12 @@ SIMULATION_PFP_SETTINGS: dict[str, Any] = {
     "max_repulsive_force": 3.0,
     "field_evaluation": "continuous",
     "field_step": 0.25,
-    "field_iterations": 2,
+    "field_iterations": 3,
     "displacement_time": 1.0,
     "target_weight": 10.0,
     "degree": 5,
+    "smoothness_order": 3,
+    "smoothness_weight": 0.3,
     "start_state": "previous",
 }
 
@@ -102,7 +105,7 @@ SIMULATION_PFP_SETTINGS: dict[str, Any] = {
 #: points) with the simulation's gains; ``"simulation"`` is :data:`SIMULATION_PFP_SETTINGS`.
 PFP_PRESETS: dict[str, dict[str, Any]] = {
     "simulation": SIMULATION_PFP_SETTINGS,
-    "paper": {**SIMULATION_PFP_SETTINGS, "period": 2.0, "horizon": 14.0, "field_step": 0.25},
+    "paper": {**SIMULATION_PFP_SETTINGS, "period": 2.0, "horizon": 14.0},
 }
 
 #: Names of :data:`PFP_PRESETS`, default first.
