@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.limits:
         from btd_qp.constraints import AccelerationBound, CurvatureBound, VelocityBound
 
-        limits = [CurvatureBound(0.5), AccelerationBound(3.0), VelocityBound(2.5)]
+        limits = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
         planners["btd-pfp+limits"] = BTDPFPPlanner(cfg, constraints=limits, method=args.solver)
     print(
         f"PFP planning cycle, T = {cfg.period:g} s, T_h = {cfg.horizon:g} s "
@@ -139,10 +139,14 @@ def main(argv: list[str] | None = None) -> int:
         repeats = args.repeats if n <= 50 else max(args.repeats // 4, 50)
         clock = iter(np.arange(10**7) * 0.1)  # advancing t_now: the C² start is exercised
         for name, planner in planners.items():
-            # the curvature bound needs a reference that keeps moving: a goal beyond the horizon
-            g_case = goal if name != "btd-pfp+limits" else np.array([100.0, 0.0])
+            # the curvature surrogate bounds the whole acceleration by κ·(speed floor)², so it
+            # needs a robot at cruise speed and a goal beyond the horizon
+            g_case, r_case = goal, robot
+            if name == "btd-pfp+limits":
+                g_case = np.array([100.0, 0.0])
+                r_case = ObjectEstimate(x=[0.0, 0.0, 1.5, 0.0], P=robot.P, radius=robot.radius)
             t_plan = measure(
-                lambda p=planner, r=robot, o=obstacles, g=g_case: p.plan(next(clock), r, o, g),
+                lambda p=planner, r=r_case, o=obstacles, g=g_case: p.plan(next(clock), r, o, g),
                 repeats if name != "btd-pfp+limits" else max(repeats // 10, 20),
                 args.warmup if name != "btd-pfp+limits" else 5,
             )

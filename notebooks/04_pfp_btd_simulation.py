@@ -23,7 +23,7 @@
 # goals, with Fig. 4-style snapshots, an animation (a GIF written by this notebook
 # into a temporary folder), and the metrics of BTD-PFP against the baselines.
 #
-# **Run time:** about 20–30 s on a laptop (half of it drawing the animation), under
+# **Run time:** about 30–40 s on a laptop (a third of it drawing the animation), under
 # two minutes on CI's 2-core machine. Every simulation is capped by a time limit.
 #
 # The paper's potentials are in its reference [25], which is unavailable; btd-qp uses
@@ -260,6 +260,47 @@ show(fig)
 # positions and comes back; the pure PFP prediction is pushed by the same forces but
 # its path is a polyline with corners at the predicted points.
 #
+# ### The field in continuous time
+#
+# At `T = 2 s` the field at the predicted points is blind between them: an obstacle
+# crossing the robot's line at `t = 3 s` is more than `ρ₀` away at every predicted
+# instant. The continuous mode (`field_evaluation="continuous"`, docs/pfp.md §4b)
+# evaluates the field on a 0.25 s grid along the whole trajectory, each node taking
+# the smallest clearance of its window in continuous time, and turns the forces into
+# soft targets through the same precomputed operator (degree 5, a jerk cost, the start
+# state held).
+
+# %%
+import dataclasses
+
+crossing = ObjectEstimate(x=[3.0, -9.0, 0.0, 3.0], P=np.eye(4) * 1e-6, radius=0.4)
+straight = ObjectEstimate(x=[0.0, 0.0, 1.0, 0.0], P=1e-3 * np.eye(4), radius=cfg.robot_radius)
+line_cfg = dataclasses.replace(cfg, attractive_gain=0.0, damping_gain=0.0, repulsive_gain=0.5,
+                               max_repulsive_force=3.0)
+cont_cfg = dataclasses.replace(line_cfg, field_evaluation="continuous", degree=5,
+                               smoothness_weight=0.3, displacement_time=1.0,
+                               field_iterations=3)
+ts = np.linspace(0.0, 14.0, 2801)
+obs_track = crossing.position + ts[:, None] * crossing.velocity
+fig, axes = plt.subplots(1, 2, figsize=(14, 4.2), sharey=True)
+for ax, (label, c) in zip(axes, (("field at the points (paper)", line_cfg),
+                                 ("field in continuous time", cont_cfg))):
+    p = BTDPFPPlanner(c).plan(0.0, straight, [crossing], [14.0, 0.0])
+    gap = np.hypot(*(p.trajectory(ts) - obs_track).T) - crossing.radius - c.robot_radius
+    path = p.trajectory(ts)
+    ax.plot(path[:, 0], path[:, 1], color="C3", lw=2, label="planned trajectory")
+    ax.plot(*p.predicted_robot.T, "o", color="C2", mfc="none", label="predicted points S_j")
+    k = int(np.argmin(gap))
+    ax.add_patch(plt.Circle(obs_track[k], crossing.radius, color="gold", ec="C1",
+                            label=f"obstacle at t = {ts[k]:.1f} s"))
+    ax.plot(obs_track[::100, 0], obs_track[::100, 1], ".", color="C1", ms=4)
+    ax.set(title=f"{label}: closest gap {gap.min():+.2f} m", xlabel="x [m]", aspect="equal",
+           xlim=(-1, 15), ylim=(-4, 4))
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3)
+axes[0].set_ylabel("y [m]")
+show(fig)
+#
 # ## 5. The simulation of section VI
 #
 # `btd_qp.sim` is the paper's test: a 20 m × 20 m room, five obstacles bouncing off
@@ -279,7 +320,7 @@ scenario = default_scenario()
 sim_pfp = simulation_pfp_config(scenario.robot_radius)     # shared by all three planners
 print("planner settings of the simulation (the paper's / library defaults in brackets):")
 for name in SIMULATION_PFP_SETTINGS:
-    print(f"  {name:>20} = {getattr(sim_pfp, name)!s:>5}   [{getattr(cfg, name)}]")
+    print(f"  {name:>24} = {getattr(sim_pfp, name)!s:>10}   [{getattr(cfg, name)}]")
 sim_config = SimulationConfig(time_limit=40.0)
 t0 = time.perf_counter()
 run = simulate(scenario, make_planner("btd-pfp", sim_pfp), config=sim_config, seed=0)
@@ -291,16 +332,63 @@ print(f"minimum clearance to any obstacle {m.min_clearance:.2f} m, to the walls 
       f"mean planner cycle {1e3 * m.cycle_time_mean:.2f} ms")
 
 # %% [markdown]
-# The simulation gives all three planners the same settings, which differ from the
-# paper's example (printed above, `btd_qp.sim.loop.SIMULATION_PFP_SETTINGS`; the
-# measurements behind them are in `docs/simulation.md`, §4). The
-# predicted points are much closer together than the paper's 2 s, because the field
-# is evaluated only at the predicted instants: 2 s apart they lie 3–5 m of relative
-# motion apart, and an obstacle crossing between two of them is never seen. The
-# repulsion's saturation is the avoidance acceleration (`m = 1 kg`), since a target
-# moves by `½ (F/m) T²`; the attractive field is faster and saturated so that the
-# run takes about the paper's 25 s. BTD itself is the paper's: quadratic segments,
-# one target per predicted point, the operator built once.
+# The simulation gives all three planners the same settings (printed above,
+# `btd_qp.sim.loop.SIMULATION_PFP_SETTINGS`; the measurements behind them are in
+# `docs/simulation.md`, §4). The prediction keeps the paper's 2 s spacing; the field is
+# evaluated in continuous time; the planner starts every cycle from the previous
+# plan's velocity and acceleration (the C² start), so the executed motion is C²
+# across cycles. `--settings paper` is the same with the paper's 14 s horizon.
+#
+# ### Before and after, at the paper's `T = 2 s`, `T_h = 14 s`
+#
+# *Before*: BTD-PFP as in the paper — the field at the predicted points, one hard
+# target per point, quadratic segments, each cycle starting from the estimated
+# velocity (and, as the simulation needed before, the same run with `T = 0.5 s`).
+# *After*: the `paper` preset. Left: the executed paths; right: how much the
+# direction of motion turns between two control periods. The old `T = 0.5 s` run has a
+# hook at t ≈ 10 s — an 88° turn between two control periods at 0.06 m/s, where the
+# commanded velocity jumped between cycles; the old `T = 2 s` run, blind between its
+# predicted points, loops. After: no hook at 10 s, and the executed acceleration is
+# continuous across cycles (the largest jump printed below is round-off). The one large
+# turn left, at t ≈ 13 s, is the stop-and-turn at goal 1: the robot is at 0.1 m/s
+# there, and any lateral acceleration turns a slow robot's heading quickly (the
+# curvature metric ignores speeds below 0.5 m/s for this reason, docs/simulation.md §5).
+
+# %%
+OLD = dict(attractive_gain=0.5, damping_gain=1.2, max_attractive_force=1.8, repulsive_gain=0.5,
+           max_repulsive_force=3.0, robot_radius=scenario.robot_radius)
+variants = {
+    "before, T = 0.5 s (old simulation)": PFPConfig(period=0.5, horizon=8.0, **OLD),
+    "before, T = 2 s (paper, field at the points)": PFPConfig(period=2.0, horizon=14.0, **OLD),
+    "after, paper preset": simulation_pfp_config(scenario.robot_radius, "paper"),
+}
+compare = {}
+for label, c in variants.items():
+    compare[label] = simulate(scenario, make_planner("btd-pfp", c), config=sim_config, seed=0,
+                              record=False)
+fig, axes = plt.subplots(1, 2, figsize=(15, 6))
+for i, (label, r) in enumerate(compare.items()):
+    mt = r.metrics()
+    axes[0].plot(*r.robot_path.T, color=f"C{i}", lw=1.6,
+                 label=f"{label}: {mt.end_reason}, RMS jerk {mt.rms_jerk:.2f} m/s³")
+    v = np.diff(r.robot_path, axis=0) / r.control_period
+    heading = np.unwrap(np.arctan2(v[:, 1], v[:, 0]))
+    turn = np.degrees(np.abs(np.diff(heading)))
+    axes[1].plot(r.times[1:-1], turn, color=f"C{i}", lw=1.2, label=label)
+for g in scenario.goals:
+    axes[0].plot(*g, "*", ms=16, color="purple")
+axes[0].add_patch(plt.Rectangle((0, 0), scenario.width, scenario.height, fill=False, lw=2))
+axes[0].set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="Executed paths (seed 0)")
+axes[0].legend(fontsize=8, loc="upper left")
+axes[1].set(xlabel="time t [s]", ylabel="turn between control periods [°]", yscale="log",
+            ylim=(0.01, 200), title="Turning of the executed motion (the hook: the spike)")
+axes[1].legend(fontsize=8)
+axes[1].grid(alpha=0.3)
+show(fig)
+for label, r in compare.items():
+    mt = r.metrics()
+    print(f"{label:>46}: goals at [{mt.goal_times}] s, max curvature {mt.max_curvature:.2f} 1/m, "
+          f"largest acceleration jump between cycles {mt.max_acceleration_jump:.2e} m/s²")
 #
 # The snapshots below are the Fig. 4 layout: the room on the left, a detail around
 # the robot on the right, at the strongest avoidance manoeuvre and other instants.
@@ -405,13 +493,15 @@ show(fig)
 # **Reading.** The three planners share gains and sensors, so the differences come
 # from how each turns the field into motion. PFP integrates the repulsion into its
 # prediction and follows the polyline through the predicted points, whose corners
-# show up as jerk; BTD-PFP follows a C1 Bézier trajectory through the same kind of
-# points, so its jerk is consistently lower than PFP's (the paired comparison above
-# counts the runs). Khatib's field reacts only to the present and is smooth too, but
-# without prediction it tends to pass closer to the obstacles. The planner cycle of
-# BTD-PFP stays well under a millisecond (the paper: 11 ms per cycle in Matlab,
-# "appropriate for real-time performance"). The rankings printed above are for this
-# run; a batch of eight scenarios supports no firm ranking: read the intervals, not
-# the means, and use `btd-qp montecarlo` for a real sample.
+# show up as jerk; BTD-PFP follows a degree-5 Bézier trajectory shaped by a jerk cost
+# and started from the previous plan's velocity and acceleration, so its executed
+# motion is C² across cycles and its jerk is lower than PFP's (the paired comparison
+# above counts the runs). Khatib's field reacts only to the present and is smooth too,
+# but without prediction it passes much closer to the obstacles and collides far more
+# often. The BTD-PFP cycle stays around a millisecond (the paper: 11 ms per cycle in
+# Matlab, "appropriate for real-time performance"). The rankings printed above are
+# for this run; a batch of eight scenarios supports no firm ranking: read the
+# intervals, not the means, and use `btd-qp montecarlo` for a real sample
+# (`docs/simulation.md` §8 has 200-run tables at both presets).
 #
 # **Next:** notebook 05 compares the solvers behind the deformation step.
