@@ -95,9 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--limits", action="store_true", help="also BTD-PFP with curvature/acceleration/velocity"
     )
-    parser.add_argument(
-        "--solver", default="direct:clarabel", help="compiled solver of --limits"
-    )
+    parser.add_argument("--solver", default="direct:clarabel", help="compiled solver of --limits")
     parser.add_argument(
         "--clock",
         choices=sorted(CLOCKS),
@@ -146,7 +144,9 @@ def main(argv: list[str] | None = None) -> int:
                 g_case = np.array([100.0, 0.0])
                 r_case = ObjectEstimate(x=[0.0, 0.0, 1.5, 0.0], P=robot.P, radius=robot.radius)
             t_plan = measure(
-                lambda p=planner, r=r_case, o=obstacles, g=g_case: p.plan(next(clock), r, o, g),
+                lambda p=planner, r=r_case, o=obstacles, g=g_case, c=clock: p.plan(
+                    next(c), r, o, g
+                ),
                 repeats if name != "btd-pfp+limits" else max(repeats // 10, 20),
                 args.warmup if name != "btd-pfp+limits" else 5,
             )
