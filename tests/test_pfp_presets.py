@@ -57,6 +57,7 @@ def test_montecarlo_settings_flag_keeps_the_json_keys(tmp_path, capsys, settings
     assert default["settings"] == "simulation" and set(default) == set(payload)
 
 
+@pytest.mark.slow  # renders a snapshot sheet (~20 s on the loaded 2-core machine)
 def test_simulate_settings_flag(tmp_path, capsys):
     args = ["simulate", "--no-animation", "--json", "--time-limit", "1", "--out", str(tmp_path)]
     assert main([*args, "--settings", "paper"]) == 0
