@@ -14,6 +14,7 @@ process into ``--out`` whichever executor (local pool or a remote Dask cluster) 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -21,6 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .._argtypes import (
+    EXIT_INTERRUPTED,
+    command_error,
+    dask_address,
+    float_range,
+    non_negative_int,
+    positive_int,
+    writable_dir,
+)
 from ..exceptions import BTDError
 from .executors import EXECUTOR_KINDS, SerialExecutor, make_executor
 from .loop import (
@@ -36,6 +46,7 @@ from .robot import ROBOT_KINDS
 from .world import Scenario, default_scenario, random_scenario
 
 __all__ = [
+    "TIME_LIMIT",
     "SimulateTask",
     "add_arguments",
     "add_execution_arguments",
@@ -43,6 +54,9 @@ __all__ = [
     "run",
     "run_one",
 ]
+
+#: ``--time-limit``: simulated seconds, positive, at most one simulated day.
+TIME_LIMIT = float_range(0.0, 86400.0, lo_open=True, unit=" s")
 
 
 def add_settings_argument(parser: argparse.ArgumentParser) -> None:
@@ -61,7 +75,7 @@ def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("execution")
     group.add_argument(
         "--workers",
-        type=int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="processes of the local pool (default: number of CPUs)",
@@ -74,6 +88,7 @@ def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--scheduler",
+        type=dask_address,
         default=None,
         metavar="ADDRESS",
         help="Dask scheduler address, e.g. tcp://10.0.0.5:8786 (implies --executor dask)",
@@ -121,7 +136,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: btd-pfp)",
     )
     parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the sensor noise (and of a random scenario)"
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="seed of the sensor noise (and of a random scenario), >= 0",
     )
     parser.add_argument(
         "--scenario",
@@ -130,12 +148,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the Fig. 4-like default scenario or a random one drawn from --seed",
     )
     parser.add_argument(
-        "--time-limit", type=float, default=60.0, metavar="S", help="simulated seconds at most"
+        "--time-limit",
+        type=TIME_LIMIT,
+        default=60.0,
+        metavar="S",
+        help="simulated seconds at most (default 60)",
     )
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path("btd-qp-output"),
+        type=writable_dir,
+        default="btd-qp-output",
         help="directory for the animation and the snapshot sheet (default: ./btd-qp-output)",
     )
     parser.add_argument(
@@ -167,6 +189,45 @@ class SimulateTask:
     snapshots: bool = True
     robot: str = "omni"
     settings: str = "simulation"
+    #: Times of the snapshot rows [s]; None: evenly spaced over this run. ``run`` gives every
+    #: planner the same times (from the longest run) so that the sheets compare row by row.
+    snapshot_times: tuple[float, ...] | None = None
+    #: Progress bars on stderr (simulation, rendering) when it is a terminal.
+    progress: bool = False
+
+
+def _simulate(task: SimulateTask, *, record: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    config = SimulationConfig(time_limit=task.time_limit)
+    pfp = simulation_pfp_config(task.scenario.robot_radius, task.settings)
+    planner = make_planner(task.planner, pfp)
+    with tqdm(
+        total=round(task.time_limit, 1),
+        desc=f"simulating {task.planner}",
+        unit="s",
+        bar_format="{desc}: {n:.1f}/{total:.1f} s simulated [{elapsed}]",
+        disable=None if task.progress else True,
+        leave=False,
+    ) as bar:
+
+        def advance(t: float) -> None:
+            bar.update(t - bar.n)
+
+        return simulate(
+            task.scenario,
+            planner,
+            config=config,
+            seed=task.seed,
+            robot=task.robot,
+            record=record,
+            progress=advance if task.progress else None,
+        )
+
+
+def run_duration(task: SimulateTask) -> float:
+    """Simulated duration of ``task``'s run [s] (not recorded, no pictures: for the sheets)."""
+    return float(_simulate(task, record=False).duration)
 
 
 def run_one(task: SimulateTask) -> dict[str, Any]:
@@ -179,18 +240,19 @@ def run_one(task: SimulateTask) -> dict[str, Any]:
     """
     from .render import animate, snapshot_sheet
 
-    config = SimulationConfig(time_limit=task.time_limit)
-    pfp = simulation_pfp_config(task.scenario.robot_radius, task.settings)
-    planner = make_planner(task.planner, pfp)
-    run = simulate(task.scenario, planner, config=config, seed=task.seed, robot=task.robot)
+    run = _simulate(task, record=True)
     files: dict[str, bytes] = {}
     stem = f"{task.planner}_seed{task.seed}" + ("" if task.robot == "omni" else f"_{task.robot}")
     with tempfile.TemporaryDirectory() as tmp:
         if task.snapshots:
-            p = snapshot_sheet(run, Path(tmp) / f"{stem}_snapshots.png")
+            p = snapshot_sheet(run, Path(tmp) / f"{stem}_snapshots.png", times=task.snapshot_times)
             files[p.name] = p.read_bytes()
         if task.animation:
-            p = animate(run, Path(tmp) / f"{stem}.{task.animation}")
+            p = animate(
+                run,
+                Path(tmp) / f"{stem}.{task.animation}",
+                progress=None if task.progress else False,
+            )
             files[p.name] = p.read_bytes()
     return {"metrics": run.metrics().to_json_dict(), "files": files}
 
@@ -227,6 +289,28 @@ def _format_metrics(m: dict[str, Any]) -> str:
     )
 
 
+def _run_tasks(executor: Any, tasks: list[SimulateTask]) -> list[dict[str, Any]]:
+    """Run the tasks; several planners' sheets share the snapshot times of the longest run.
+
+    In one process the bars follow the simulation and the rendering; with workers, one bar
+    counts the finished runs (all on stderr, shown only on a terminal).
+    """
+    from tqdm.auto import tqdm
+
+    from .render import snapshot_times
+
+    serial = isinstance(executor, SerialExecutor)
+    if len(tasks) > 1 and any(t.snapshots for t in tasks):
+        durations = executor.map(run_duration, tasks)  # cheap: not recorded, no pictures
+        times = tuple(float(t) for t in snapshot_times(max(durations)))
+        tasks = [dataclasses.replace(t, snapshot_times=times) for t in tasks]
+    tasks = [dataclasses.replace(t, progress=serial) for t in tasks]
+    with tqdm(
+        total=len(tasks), desc="simulate + render", unit="run", disable=True if serial else None
+    ) as bar:
+        return executor.map(run_one, tasks, progress=bar.update)
+
+
 def run(args: argparse.Namespace) -> int:
     """Execute ``btd-qp simulate``; returns the exit code."""
     from .render import ffmpeg_available
@@ -234,12 +318,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         planners = _planner_list(args.planner, ("btd-pfp",))
     except argparse.ArgumentTypeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return command_error("simulate", exc)
     fmt = args.format
     if fmt == "mp4" and not ffmpeg_available():
-        print("error: --format mp4 needs ffmpeg on the PATH; use gif", file=sys.stderr)
-        return 2
+        return command_error("simulate", "--format mp4 needs ffmpeg on the PATH; use gif")
     animation = None if args.no_animation else ("gif" if fmt == "auto" else fmt)
     try:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
@@ -259,10 +341,12 @@ def run(args: argparse.Namespace) -> int:
             else SerialExecutor()
         )
         with executor:
-            results = executor.map(run_one, tasks)
+            results = _run_tasks(executor, tasks)
     except BTDError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return command_error("simulate", exc)
+    except KeyboardInterrupt:
+        print("btd-qp simulate: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
