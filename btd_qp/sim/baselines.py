@@ -131,7 +131,13 @@ class KhatibPlanner:
         """:meth:`force` on checked float arrays (the roll-out's inner loop calls it directly)."""
         cfg = self.config
         f_att = _attractive(
-            p, v, goal, cfg.attractive_gain, cfg.damping_gain, cfg.max_attractive_force
+            p,
+            v,
+            goal,
+            cfg.attractive_gain,
+            cfg.damping_gain,
+            cfg.max_attractive_force,
+            cfg.max_speed,
         )
         if obs.shape[0] == 0:
             return f_att, np.zeros(2)
