@@ -25,7 +25,7 @@ from .kkt import KKTSystem, kkt_blocks
 from .operator import DeformationOperator
 from .plugin import Constraint, ConstraintTerms, FormulationContext
 from .problem import DeformationLayout, DeformationProblem
-from .solve import CrossCheckReport, DeformationResult, cross_check, deform
+from .solve import CrossCheckReport, CrossCheckRow, DeformationResult, cross_check, deform
 from .trajectory import PiecewiseBezier
 
 __version__ = "0.1.0"
@@ -34,6 +34,7 @@ __all__ = [
     "Constraint",
     "ConstraintTerms",
     "CrossCheckReport",
+    "CrossCheckRow",
     "DeformationLayout",
     "DeformationOperator",
     "DeformationProblem",

@@ -17,6 +17,8 @@ __all__ = [
     "SingularLayoutError",
     "SolverFailedError",
     "SolverNotInstalledError",
+    "SolverTimeoutError",
+    "SolverUnavailableError",
     "UnknownMethodError",
     "UnsupportedConstraintError",
 ]
@@ -54,6 +56,10 @@ class UnknownMethodError(BTDError, ValueError):
 
 class SolverNotInstalledError(BTDError, ImportError):
     """The requested solver is known but its Python package is not installed."""
+
+
+class SolverUnavailableError(SolverNotInstalledError):
+    """The solver's package is installed but cannot be used here (e.g. no licence)."""
 
 
 class SolverFailedError(BTDError, RuntimeError):
@@ -94,6 +100,10 @@ class InfeasibleError(SolverFailedError):
     ) -> None:
         super().__init__(message, method=method, status=status)
         self.conflicting = list(conflicting or [])
+
+
+class SolverTimeoutError(SolverFailedError):
+    """The solver did not finish within the time limit (``status`` is ``"time_limit"``)."""
 
 
 class UnsupportedConstraintError(BTDError, ValueError):

@@ -22,18 +22,23 @@ Writing a plugin (the whole interface)::
             return float(self.y_min - trajectory.sample(2000)[1][:, 1].min())
 
 By the convex-hull property of Bézier curves, bounds on control points bound the whole curve.
+
+Helpers a plugin may use (public, stable): :func:`as_float_array` and :func:`positive` (the
+input checks of the core, raising :class:`~btd_qp.exceptions.InvalidInputError`) and
+:func:`block_diagonal` (per-segment matrices into one sparse block-diagonal matrix).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from ._validation import as_float_array, positive
 from .bernstein import derivative_matrix
 from .problem import block_diagonal
 
@@ -49,7 +54,10 @@ __all__ = [
     "LeastSquares",
     "LinearRows",
     "SecondOrderCones",
+    "as_float_array",
+    "block_diagonal",
     "discover_constraints",
+    "positive",
 ]
 
 
@@ -212,16 +220,26 @@ class FormulationContext:
 class Constraint(ABC):
     """Base class of constraint plugins.
 
-    Class attributes
-    ----------------
+    Attributes
+    ----------
     kind : {"linear", "conic"}
-        ``"linear"``: only linear rows and least-squares costs (any QP solver, including
-        qpsolvers backends). ``"conic"``: may return second-order cones (cvxpy solvers with
-        SOC support). A backend that cannot take the kind refuses it with
-        :class:`~btd_qp.exceptions.UnsupportedConstraintError`.
+        ``"linear"`` (default): only linear rows and least-squares costs (any QP solver,
+        including qpsolvers backends). ``"conic"``: may return second-order cones (solvers
+        with SOC support). A backend that cannot take the kind refuses it with
+        :class:`~btd_qp.exceptions.UnsupportedConstraintError`. Override with a class
+        attribute (``kind = "conic"``) or a property when it depends on the options.
+    uses_targets : bool
+        Whether :meth:`terms` reads the targets (``ctx.targets``, ``ctx.target_residual``).
+        :class:`~btd_qp.compiled.CompiledDeformation` re-evaluates a plugin that declares
+        ``False`` only when the reference trajectory changes. Default ``True`` (safe).
     """
 
-    kind: ClassVar[Literal["linear", "conic"]] = "linear"
+    uses_targets: bool = True
+
+    @property
+    def kind(self) -> Literal["linear", "conic"]:
+        """``"linear"`` or ``"conic"`` (see the class docstring)."""
+        return "linear"
 
     @property
     def name(self) -> str:

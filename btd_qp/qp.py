@@ -7,105 +7,367 @@ Standard form on ``x = ε.ravel()`` (C order):
 
 with ``P = 2c (M_tot ⊗ I_d)`` and the layout's equality rows scaled as in
 :class:`~btd_qp.kkt.KKTSystem` (cost × ``c = 1/mean(h)``, rows × ``1/max|A_i|``), so that
-every solver sees a problem whose conditioning does not depend on the time unit.
+every solver sees a problem whose conditioning does not depend on the time unit
+(docs/design.md, fact 5). This is the only place where the scaling is written out.
+
+The program is kept as *blocks* — the BTD rows, then each plugin's equalities,
+inequalities, cones and cost terms — so that the compiled path can rebuild it cheaply with
+new numbers on fixed sparsity patterns, and the answer check can scale every block by its
+own magnitude. The stacked matrices ``P, A, G`` are built on demand.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from .exceptions import InvalidInputError, UnsupportedConstraintError
+from .exceptions import InvalidInputError
 from .plugin import Constraint, ConstraintTerms, FormulationContext, SecondOrderCones
-from .problem import DeformationProblem
+from .problem import DeformationLayout, DeformationProblem
 
-__all__ = ["ConvexProgram", "build_program"]
+__all__ = ["Block", "ConvexProgram", "btd_part", "build_program", "plugin_blocks"]
+
+BlockKind = Literal["eq", "ineq", "soc", "cost"]
 
 
-@dataclass
-class ConvexProgram:
-    """A BTD problem in standard conic-QP form (see module docstring).
+@dataclass(frozen=True, eq=False)
+class Block:
+    """One block of a :class:`ConvexProgram`.
 
     Attributes
     ----------
-    groups : list of (kind, name, start, stop)
-        Row ranges of ``A`` (``kind="eq"``), ``G`` (``"ineq"``) and cone indices (``"soc"``)
-        belonging to each source (``"btd"`` or a plugin name), for diagnostics.
-    n_btd_rows : int
-        Rows of ``A`` that come from the BTD layout itself (the first ones).
+    kind : {"eq", "ineq", "soc", "cost"}
+        ``M x = v``, ``M x ≤ v`` (``mats = (M,)``, ``vecs = (v,)``); cones
+        ``||F x + g|| ≤ c x + e`` (``mats = (F, c)``, ``vecs = (g, e)``, ``dim = q``); or the
+        cost term ``||F' x − g'||²`` of the scaled objective (``mats = (F',)``,
+        ``vecs = (g',)``, ``F' = √(c w) F``).
+    source : str
+        ``"btd"`` or the plugin's name.
     """
 
-    problem: DeformationProblem
-    P: sp.csc_matrix
-    q: NDArray[np.float64]
-    r: float
-    A: sp.csr_matrix
-    b: NDArray[np.float64]
-    G: sp.csr_matrix
-    h: NDArray[np.float64]
-    cones: list[SecondOrderCones] = field(default_factory=list)
-    groups: list[tuple[str, str, int, int]] = field(default_factory=list)
-    n_btd_rows: int = 0
-    plugin_names: list[str] = field(default_factory=list)
+    kind: BlockKind
+    source: str
+    mats: tuple[sp.csr_matrix, ...]
+    vecs: tuple[NDArray[np.float64], ...]
+    dim: int = 0
+    name: str = ""
+
+    @property
+    def rows(self) -> int:
+        """Rows (``eq``/``ineq``/``cost``) or number of cones (``soc``)."""
+        return int(self.vecs[1].shape[0]) if self.kind == "soc" else int(self.vecs[0].shape[0])
+
+    @cached_property
+    def row_norms(self) -> NDArray[np.float64]:
+        """``‖row‖₁`` per row, or per cone ``‖F_i‖₁ + ‖c_i‖₁`` (the check's scale)."""
+        norms = np.asarray(abs(self.mats[0]).sum(axis=1)).ravel()
+        if self.kind != "soc":
+            return norms
+        per_cone = norms.reshape(self.rows, self.dim).sum(axis=1)
+        return per_cone + np.asarray(abs(self.mats[1]).sum(axis=1)).ravel()
+
+    def signature(self) -> tuple:
+        """Kind and shapes (what must not change between compiled re-solves)."""
+        return (
+            self.kind,
+            self.dim,
+            tuple(m.shape for m in self.mats),
+            tuple(v.shape for v in self.vecs),
+        )
+
+
+class ConvexProgram:
+    """A BTD problem in standard conic-QP form (see module docstring).
+
+    Parameters
+    ----------
+    problem : DeformationProblem
+    P0 : sparse, shape (n, n)
+        The scaled BTD cost ``2c (M ⊗ I_d)`` (with the soft-target penalty).
+    q0 : ndarray, shape (n,)
+    r0 : float
+    blocks : list of Block
+        ``blocks[0]`` is the BTD equality block, then the plugins' blocks.
+    plugin_names : list of str
+    """
+
+    def __init__(
+        self,
+        problem: DeformationProblem,
+        P0: sp.csc_matrix,
+        q0: NDArray[np.float64],
+        r0: float,
+        blocks: list[Block],
+        plugin_names: Sequence[str] = (),
+    ) -> None:
+        self.problem = problem
+        self.P0 = P0
+        self.q0 = q0
+        self.r0 = float(r0)
+        self.blocks = blocks
+        self.plugin_names = list(plugin_names)
+
+    def _of(self, *kinds: str) -> list[Block]:
+        return [b for b in self.blocks if b.kind in kinds]
 
     @property
     def n_vars(self) -> int:
         """Number of scalar unknowns."""
-        return self.P.shape[0]
+        return int(self.P0.shape[0])
+
+    @property
+    def n_btd_rows(self) -> int:
+        """Rows of ``A`` that come from the BTD layout itself (the first ones)."""
+        return self.blocks[0].rows
+
+    @cached_property
+    def P(self) -> sp.csc_matrix:
+        """``P0 + Σ 2 F'ᵀF'`` over the cost blocks."""
+        P = self.P0
+        for b in self._of("cost"):
+            P = P + 2.0 * (b.mats[0].T @ b.mats[0])
+        return sp.csc_matrix(P)
+
+    @cached_property
+    def q(self) -> NDArray[np.float64]:
+        """Linear cost ``q0 − Σ 2 F'ᵀ g'``."""
+        q = self.q0.copy()
+        for b in self._of("cost"):
+            q -= 2.0 * (b.mats[0].T @ b.vecs[0])
+        return q
+
+    @cached_property
+    def r(self) -> float:
+        """Constant of the objective."""
+        return self.r0 + sum(float(b.vecs[0] @ b.vecs[0]) for b in self._of("cost"))
+
+    @cached_property
+    def A(self) -> sp.csr_matrix:
+        """Every equality row, BTD first."""
+        return sp.vstack([b.mats[0] for b in self._of("eq")], format="csr")
+
+    @cached_property
+    def b(self) -> NDArray[np.float64]:
+        """Right-hand side of ``A x = b``."""
+        return np.concatenate([b.vecs[0] for b in self._of("eq")])
+
+    @cached_property
+    def G(self) -> sp.csr_matrix:
+        """Every inequality row (``(0, n)`` without any)."""
+        ineq = self._of("ineq")
+        if not ineq:
+            return sp.csr_matrix((0, self.n_vars))
+        return sp.vstack([b.mats[0] for b in ineq], format="csr")
+
+    @cached_property
+    def h(self) -> NDArray[np.float64]:
+        """Right-hand side of ``G x ≤ h``."""
+        ineq = self._of("ineq")
+        return np.concatenate([b.vecs[0] for b in ineq]) if ineq else np.zeros(0)
+
+    @cached_property
+    def cones(self) -> list[SecondOrderCones]:
+        """The cone batches, in block order."""
+        return [
+            SecondOrderCones(b.mats[0], b.vecs[0], b.mats[1], b.vecs[1], b.dim, b.name)
+            for b in self._of("soc")
+        ]
+
+    @cached_property
+    def groups(self) -> list[tuple[str, str, int, int]]:
+        """``(kind, source, start, stop)``: rows of ``A``, ``G`` or cone batch indices."""
+        out: list[tuple[str, str, int, int]] = []
+        at = {"eq": 0, "ineq": 0, "soc": 0}
+        for b in self.blocks:
+            if b.kind == "cost":
+                continue
+            size = 1 if b.kind == "soc" else b.rows
+            out.append((b.kind, b.source, at[b.kind], at[b.kind] + size))
+            at[b.kind] += size
+        return out
 
     @property
     def is_linear(self) -> bool:
         """True when there are no cones (any QP solver applies)."""
-        return not self.cones
+        return not self._of("soc")
 
     @property
     def has_inequalities(self) -> bool:
-        """True when ``G`` has rows or cones are present."""
-        return self.G.shape[0] > 0 or bool(self.cones)
+        """True when there are inequality rows or cones."""
+        return bool(self._of("ineq", "soc"))
+
+    def sources(self, *kinds: str) -> list[str]:
+        """Sorted names of the sources with blocks of ``kinds``."""
+        return sorted({b.source for b in self._of(*kinds)})
 
     def objective(self, x: NDArray[np.float64]) -> float:
         """Value of the scaled objective at ``x``."""
-        return float(0.5 * x @ (self.P @ x) + self.q @ x + self.r)
+        value = 0.5 * float(x @ (self.P0 @ x)) + float(self.q0 @ x) + self.r0
+        for b in self._of("cost"):
+            res = b.mats[0] @ x - b.vecs[0]
+            value += float(res @ res)
+        return value
+
+    def block_residuals(self, x: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """Per constraint block: signed residual per row (``eq``: ``Mx − v``; ``ineq``:
+        ``max(Mx − v, 0)``; ``soc``: ``max(‖Fx + g‖ − (cx + e), 0)`` per cone)."""
+        out = []
+        for b in self.blocks:
+            if b.kind == "cost":
+                out.append(np.zeros(0))
+            elif b.kind == "eq":
+                out.append(b.mats[0] @ x - b.vecs[0])
+            elif b.kind == "ineq":
+                out.append(np.maximum(b.mats[0] @ x - b.vecs[0], 0.0))
+            else:
+                lhs = np.linalg.norm((b.mats[0] @ x + b.vecs[0]).reshape(b.rows, b.dim), axis=1)
+                out.append(np.maximum(lhs - (b.mats[1] @ x + b.vecs[1]), 0.0))
+        return out
 
     def violations(self, x: NDArray[np.float64]) -> dict[str, float]:
-        """Largest violation of each constraint group at ``x`` (scaled units, ≥ 0)."""
+        """Largest violation of each source's constraints at ``x`` (scaled units, ≥ 0)."""
         out: dict[str, float] = {}
-        eq = self.A @ x - self.b
-        ineq = self.G @ x - self.h if self.G.shape[0] else np.zeros(0)
-        for kind, name, start, stop in self.groups:
-            if kind == "eq":
-                val = float(np.abs(eq[start:stop]).max(initial=0.0))
-            elif kind == "ineq":
-                val = float(np.maximum(ineq[start:stop], 0).max(initial=0.0))
-            else:
-                cone = self.cones[start]
-                lhs = np.linalg.norm((cone.F @ x + cone.g).reshape(cone.count, cone.dim), axis=1)
-                val = float(np.maximum(lhs - (cone.c @ x + cone.e), 0).max(initial=0.0))
-            out[name] = max(out.get(name, 0.0), val)
+        for b, res in zip(self.blocks, self.block_residuals(x), strict=True):
+            if b.kind == "cost":
+                continue
+            out[b.source] = max(out.get(b.source, 0.0), float(np.abs(res).max(initial=0.0)))
         return out
 
     def max_violation(self, x: NDArray[np.float64]) -> float:
         """Largest violation over all constraints at ``x``."""
-        v = self.violations(x)
-        return max(v.values(), default=0.0)
+        return max(self.violations(x).values(), default=0.0)
+
+    def with_blocks(
+        self, q0: NDArray[np.float64], r0: float, b0: NDArray[np.float64], plugins: list[Block]
+    ) -> ConvexProgram:
+        """The same layout with new BTD data and plugin blocks (for the compiled path)."""
+        btd = self.blocks[0]
+        head = Block("eq", "btd", btd.mats, (b0,), name="btd")
+        return ConvexProgram(self.problem, self.P0, q0, r0, [head, *plugins], self.plugin_names)
 
 
-def _check_terms(plugin: Constraint, terms: ConstraintTerms, n: int) -> None:
+def btd_part(
+    problem: DeformationProblem,
+) -> tuple[sp.csc_matrix, NDArray[np.float64], float, Block]:
+    """``(P0, q0, r0, BTD equality block)`` of ``problem``, scaled (module docstring)."""
+    lay = problem.layout
+    d = problem.dim
+    c = lay.cost_scale
+    eye_d = sp.identity(d, format="csr")
+    P0 = sp.csc_matrix((2.0 * c) * sp.kron(lay.cost_matrix, eye_d, format="csc"))
+    q0 = -c * problem.cost_linear().ravel()
+    r0 = 0.0
+    if lay.soft_index.size:
+        w = lay.target_weights[lay.soft_index]
+        r0 = c * float(np.sum(w * np.sum(problem.vectors[lay.soft_index] ** 2, axis=1)))
+    A0 = scaled_btd_rows(lay, d)
+    b0 = (lay.row_scale[:, None] * problem.equality_rhs()).ravel()
+    return P0, q0, r0, Block("eq", "btd", (A0,), (b0,), name="btd")
+
+
+def scaled_btd_rows(layout: DeformationLayout, dim: int) -> sp.csr_matrix:
+    """``(R A) ⊗ I_d``: the layout's equality rows, each scaled by ``1/max|A_i|``."""
+    return sp.kron(
+        sp.diags(layout.row_scale) @ layout.A, sp.identity(dim, format="csr"), format="csr"
+    )
+
+
+def _finite_vector(value: object, rows: int, plugin: str, what: str) -> NDArray[np.float64]:
+    try:
+        vec = np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"plugin {plugin} returned a non-numeric {what}") from exc
+    if vec.shape != (rows,):
+        raise InvalidInputError(
+            f"plugin {plugin} returned {what} of shape {vec.shape}; expected ({rows},)"
+        )
+    if not np.isfinite(vec).all():
+        raise InvalidInputError(f"plugin {plugin} returned NaN or infinity in {what}")
+    return vec
+
+
+def _finite_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_matrix:
+    if np.iscomplexobj(value) or (sp.issparse(value) and np.iscomplexobj(value.data)):
+        raise InvalidInputError(f"plugin {plugin} returned a complex {what}")
+    try:
+        mat = sp.csr_matrix(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"plugin {plugin} returned a non-numeric {what}") from exc
+    if mat.ndim != 2 or mat.shape[1] != n:
+        raise InvalidInputError(
+            f"plugin {plugin} returned {what} of shape {mat.shape}; expected (r, {n})"
+        )
+    if not np.isfinite(mat.data).all():
+        raise InvalidInputError(f"plugin {plugin} returned NaN or infinity in {what}")
+    return mat
+
+
+def plugin_blocks(
+    plugin: Constraint, terms: ConstraintTerms | None, n: int, cost_scale: float
+) -> list[Block]:
+    """Validate one plugin's terms and normalise them into blocks.
+
+    Every matrix must have ``n`` columns and finite entries, every right-hand side the
+    matching length, every cost weight be finite and ``≥ 0`` (so that the objective stays
+    convex: ``w ||F x − g||²`` is positive semidefinite exactly when ``w ≥ 0``).
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the plugin and what is wrong.
+    """
+    name = plugin.name
+    if terms is None:
+        return []
+    if not isinstance(terms, ConstraintTerms):
+        raise InvalidInputError(
+            f"plugin {name}.terms() must return ConstraintTerms or None, got {type(terms).__name__}"
+        )
     if plugin.kind == "linear" and terms.cones:
         raise InvalidInputError(
-            f"plugin {plugin.name} declares kind='linear' but returned second-order cones; "
+            f"plugin {name} declares kind='linear' but returned second-order cones; "
             "declare kind='conic'"
         )
-    for rows in (*terms.equalities, *terms.inequalities):
-        if rows.matrix.shape[1] != n or rows.matrix.shape[0] != np.shape(rows.rhs)[0]:
+    out: list[Block] = []
+    for kind, items in (("eq", terms.equalities), ("ineq", terms.inequalities)):
+        for rows in items:
+            label = f"rows {rows.name!r}" if rows.name else "rows"
+            mat = _finite_matrix(rows.matrix, n, name, label)
+            rhs = _finite_vector(rows.rhs, mat.shape[0], name, f"the right-hand side of {label}")
+            out.append(Block(kind, name, (mat,), (rhs,), name=rows.name))  # type: ignore[arg-type]
+    for cone in terms.cones:
+        label = f"cones {cone.name!r}" if cone.name else "cones"
+        q = int(cone.dim)
+        F = _finite_matrix(cone.F, n, name, f"F of {label}")
+        c = _finite_matrix(cone.c, n, name, f"c of {label}")
+        count = c.shape[0]
+        if q < 1 or F.shape[0] != count * q:
             raise InvalidInputError(
-                f"plugin {plugin.name} returned rows {rows.name!r} of shape "
-                f"{rows.matrix.shape} with rhs {np.shape(rows.rhs)}; expected (r, {n}) and (r,)"
+                f"plugin {name} returned {label} with F of {F.shape[0]} rows for {count} cones "
+                f"of dimension {q}; expected {count} × {q}"
             )
+        g = _finite_vector(cone.g, F.shape[0], name, f"g of {label}")
+        e = _finite_vector(cone.e, count, name, f"e of {label}")
+        out.append(Block("soc", name, (F, c), (g, e), dim=q, name=cone.name))
+    for cost in terms.costs:
+        label = f"cost {cost.name!r}" if cost.name else "cost"
+        w = float(cost.weight)
+        if not np.isfinite(w) or w < 0:
+            raise InvalidInputError(
+                f"plugin {name} returned {label} with weight {w:g}; a weight must be finite "
+                "and ≥ 0 (a negative weight makes the problem non-convex)"
+            )
+        F = _finite_matrix(cost.F, n, name, f"F of {label}")
+        g = _finite_vector(cost.g, F.shape[0], name, f"g of {label}")
+        s = float(np.sqrt(cost_scale * w))
+        out.append(Block("cost", name, (s * F,), (s * g,), name=cost.name))
+    return out
 
 
 def effective_weights(
@@ -118,12 +380,30 @@ def effective_weights(
         if w is None:
             continue
         w = np.broadcast_to(np.asarray(w, dtype=np.float64), (problem_m,))
+        if not (np.isnan(w).sum() == 0 and (w >= 0).all()):
+            raise InvalidInputError(
+                f"plugin {c.name} returned target weights that are not all ≥ 0 (inf: hard)"
+            )
         weights = w.copy() if weights is None else np.minimum(weights, w)
     return weights
 
 
+def check_constraints(constraints: Sequence[object]) -> list[Constraint]:
+    """The plugins as a list, each checked to be a :class:`Constraint`."""
+    out = list(constraints)
+    for c in out:
+        if not isinstance(c, Constraint):
+            raise InvalidInputError(
+                "constraints must be instances of btd_qp.plugin.Constraint (e.g. "
+                f"btd_qp.constraints.CurvatureBound(0.5)), got {type(c).__name__}"
+            )
+    return out
+
+
 def build_program(
-    problem: DeformationProblem, constraints: Sequence[Constraint] = ()
+    problem: DeformationProblem,
+    constraints: Sequence[Constraint] = (),
+    context: FormulationContext | None = None,
 ) -> ConvexProgram:
     """Assemble ``problem`` and the plugins' terms into a :class:`ConvexProgram`.
 
@@ -132,82 +412,14 @@ def build_program(
     problem : DeformationProblem
         Its layout must already carry the plugins' target weights (``deform`` does this).
     constraints : sequence of Constraint
+    context : FormulationContext, optional
+        The context handed to the plugins (default: a new one for ``problem``).
     """
-    lay = problem.layout
-    d = problem.dim
-    n = problem.n_vars
-    c = lay.cost_scale
-    eye_d = sp.identity(d, format="csr")
-    P = (2.0 * c) * sp.kron(lay.cost_matrix, eye_d, format="csc")
-    q = -c * problem.cost_linear().ravel()
-    r = 0.0
-    if lay.soft_index.size:
-        w = lay.target_weights[lay.soft_index]
-        r = c * float(np.sum(w * np.sum(problem.vectors[lay.soft_index] ** 2, axis=1)))
-    rs = lay.row_scale
-    A_blocks = [sp.kron(sp.diags(rs) @ lay.A, eye_d, format="csr")]
-    b_blocks = [(rs[:, None] * problem.equality_rhs()).ravel()]
-    groups: list[tuple[str, str, int, int]] = [("eq", "btd", 0, A_blocks[0].shape[0])]
-    n_eq = A_blocks[0].shape[0]
-    G_blocks: list[sp.spmatrix] = []
-    h_blocks: list[NDArray] = []
-    n_ineq = 0
-    cones: list[SecondOrderCones] = []
-    ctx = FormulationContext(problem)
-    names: list[str] = []
-    for plugin in constraints:
-        if not isinstance(plugin, Constraint):
-            raise InvalidInputError(
-                f"constraints must be btd_qp.plugin.Constraint instances, got "
-                f"{type(plugin).__name__}"
-            )
-        names.append(plugin.name)
-        terms = plugin.terms(ctx)
-        if terms is None:
-            continue
-        _check_terms(plugin, terms, n)
-        for rows in terms.equalities:
-            A_blocks.append(sp.csr_matrix(rows.matrix))
-            b_blocks.append(np.asarray(rows.rhs, dtype=np.float64))
-            groups.append(("eq", plugin.name, n_eq, n_eq + rows.matrix.shape[0]))
-            n_eq += rows.matrix.shape[0]
-        for rows in terms.inequalities:
-            G_blocks.append(sp.csr_matrix(rows.matrix))
-            h_blocks.append(np.asarray(rows.rhs, dtype=np.float64))
-            groups.append(("ineq", plugin.name, n_ineq, n_ineq + rows.matrix.shape[0]))
-            n_ineq += rows.matrix.shape[0]
-        for cone in terms.cones:
-            groups.append(("soc", plugin.name, len(cones), len(cones) + 1))
-            cones.append(cone)
-        for cost in terms.costs:
-            F = sp.csr_matrix(cost.F)
-            P = P + (2.0 * c * cost.weight) * (F.T @ F)
-            q = q - (2.0 * c * cost.weight) * (F.T @ cost.g)
-            r += c * cost.weight * float(cost.g @ cost.g)
-    G = sp.vstack(G_blocks, format="csr") if G_blocks else sp.csr_matrix((0, n))
-    h = np.concatenate(h_blocks) if h_blocks else np.zeros(0)
-    return ConvexProgram(
-        problem=problem,
-        P=sp.csc_matrix(P),
-        q=np.asarray(q, dtype=np.float64),
-        r=r,
-        A=sp.vstack(A_blocks, format="csr"),
-        b=np.concatenate(b_blocks),
-        G=G,
-        h=h,
-        cones=cones,
-        groups=groups,
-        n_btd_rows=A_blocks[0].shape[0],
-        plugin_names=names,
-    )
-
-
-def require_linear(program: ConvexProgram, method: str) -> None:
-    """Raise :class:`UnsupportedConstraintError` if ``program`` has cones."""
-    if program.cones:
-        conic = sorted({name for kind, name, *_ in program.groups if kind == "soc"})
-        raise UnsupportedConstraintError(
-            f"{method} is a QP solver and cannot take second-order cones, which the conic "
-            f"plugin(s) {', '.join(conic)} add. Use a cvxpy conic solver, e.g. "
-            "method='cvxpy:CLARABEL' (or 'cvxpy:SCS', 'cvxpy:ECOS')."
-        )
+    cons = check_constraints(constraints)
+    P0, q0, r0, head = btd_part(problem)
+    ctx = context if context is not None else FormulationContext(problem)
+    blocks = [head]
+    c = problem.layout.cost_scale
+    for plugin in cons:
+        blocks += plugin_blocks(plugin, plugin.terms(ctx), problem.n_vars, c)
+    return ConvexProgram(problem, P0, q0, r0, blocks, [p.name for p in cons])

@@ -1,231 +1,167 @@
-"""``deform()``: one BTD problem, any method; ``cross_check()``: all methods vs the closed form."""
+"""``deform()``: one BTD problem, any method; ``cross_check()``: all methods vs the closed form.
+
+Both run the one pipeline of :mod:`btd_qp.backends`: assemble the program
+(:func:`btd_qp.qp.build_program`), refuse what the method cannot take, set up a handle,
+solve once, and check the answer (:func:`btd_qp.answer.accept`).
+"""
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .backends import BackendSolution, available_methods, parse_method, settings_for, solver_class
-from .backends.cvxpy_ import cvxpy_solve
-from .backends.kkt_ import kkt_solve
-from .backends.qpsolvers_ import qpsolvers_solve
-from .exceptions import (
-    BTDError,
-    InfeasibleError,
-    InvalidInputError,
-    SolverFailedError,
+from .answer import FEASIBILITY_TOL, OPTIMALITY_TOL, TOLERANCES, DeformationResult, accept
+from .backends import (
+    Handle,
+    Method,
+    Status,
+    available_methods,
+    check_supports,
+    conic_methods,
+    parse_method,
+    settings_for,
 )
+from .backends.kkt_ import KKTHandle
+from .exceptions import BTDError, InvalidInputError
 from .plugin import Constraint
 from .problem import DeformationLayout, DeformationProblem
-from .qp import ConvexProgram, build_program, effective_weights
+from .qp import (
+    ConvexProgram,
+    btd_part,
+    build_program,
+    check_constraints,
+    effective_weights,
+    plugin_blocks,
+)
 from .trajectory import PiecewiseBezier
 
 __all__ = [
+    "DEFAULT_TIME_LIMIT",
+    "FEASIBILITY_TOL",
+    "OPTIMALITY_TOL",
     "TOLERANCES",
     "CrossCheckReport",
+    "CrossCheckRow",
     "DeformationResult",
     "cross_check",
     "deform",
+    "find_conflicting",
     "solve_program",
 ]
 
-# Agreement with the closed form, in metres relative to max(1, max|ε|), with settings="high".
-TOLERANCES: dict[str, float] = {
-    "closed-form": 1e-9,
-    "interior-point/direct": 1e-6,
-    "interior-point (SOCP reformulation)": 1e-5,
-    "first-order": 1e-4,
-}
-# Largest constraint violation accepted from a solver, relative to max(1, |b|, |h|).
-FEASIBILITY_TOL: dict[str, float] = {
-    "closed-form": 1e-8,
-    "interior-point/direct": 1e-6,
-    "interior-point (SOCP reformulation)": 1e-5,
-    "first-order": 1e-4,
-}
-
-_INFEASIBLE_WORDS = ("infeasible", "primal_infeasible", "dual_infeasible", "unbounded")
+#: Default time limit of one solve [s]: far above any BTD solve that is going well
+#: (milliseconds), short enough that a stuck solver does not hang a program.
+DEFAULT_TIME_LIMIT = 60.0
 
 
-@dataclass
-class DeformationResult:
-    """Outcome of one deformation.
-
-    Attributes
-    ----------
-    trajectory : PiecewiseBezier
-        The deformed trajectory ``S_ε(α)`` (eq. 3).
-    displacements : ndarray, shape (k, n+1, d)
-        Control-point displacements ``ε`` [m].
-    cost : float
-        BTD cost (eq. 4/11) ``∫ ||S_ε − α||² dt`` plus soft-target penalties [m²·s].
-    objective : float
-        Full objective including plugin cost terms [m²·s].
-    multipliers : ndarray, shape (rows, d) or None
-        The paper's ``λ`` of the BTD equality rows (``D X = b`` convention), where the
-        solver reports duals.
-    residuals : dict
-        Largest violation of each BTD constraint family (targets, C0, C1, end velocities)
-        in its own units (m, m/s).
-    plugin_violations : dict
-        Largest violation of each plugin's convex constraints (scaled units, ≥ 0).
-    status : str
-        Solver status.
-    method : str
-    setup_time, solve_time : float
-        Seconds to build the solver's problem and to solve it.
-    iterations : int or None
-    problem : DeformationProblem
-    """
-
-    trajectory: PiecewiseBezier
-    displacements: NDArray[np.float64]
-    cost: float
-    objective: float
-    multipliers: NDArray[np.float64] | None
-    residuals: dict[str, float]
-    plugin_violations: dict[str, float]
-    status: str
-    method: str
-    setup_time: float
-    solve_time: float
-    iterations: int | None
-    problem: DeformationProblem
-    info: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def max_residual(self) -> float:
-        """Largest BTD constraint residual."""
-        return max(self.residuals.values(), default=0.0)
+def _check_time_limit(time_limit: float | None) -> float | None:
+    if time_limit is None:
+        return None
+    try:
+        value = float(time_limit)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(
+            f"time_limit must be a number of seconds, got {time_limit!r}"
+        ) from exc
+    if not np.isfinite(value) or value <= 0:
+        raise InvalidInputError(f"time_limit must be finite and > 0 s, got {value:g}")
+    return value
 
 
-def _as_constraints(constraints: Sequence[Constraint] | Constraint | None) -> list[Constraint]:
-    if constraints is None:
-        return []
-    if isinstance(constraints, Constraint):
-        return [constraints]
-    out = list(constraints)
-    for c in out:
-        if not isinstance(c, Constraint):
-            raise InvalidInputError(
-                "constraints must be instances of btd_qp.plugin.Constraint (e.g. "
-                f"constraints.CurvatureBound(0.5)), got {type(c).__name__}"
-            )
-    return out
-
-
-def _dispatch(
-    program: ConvexProgram,
-    method: str,
+def handle_options(
+    method: Method,
     settings: str,
-    solver_options: dict[str, Any] | None,
-    warm_start: bool = False,
-) -> BackendSolution:
-    family, solver = parse_method(method)
-    opts = {**settings_for(method, settings), **(solver_options or {})}
-    if family == "kkt":
-        return kkt_solve(program)
-    if family == "cvxpy":
-        return cvxpy_solve(program, solver, warm_start=warm_start, **opts)
-    return qpsolvers_solve(program, solver, **opts)
+    options: dict[str, Any] | None,
+    time_limit: float | None,
+) -> dict[str, Any]:
+    """The options a handle is set up with: preset, then the solver's time limit, then the
+    caller's own options (which win)."""
+    opts = dict(settings_for(method, settings))
+    if time_limit is not None and method.family != "kkt":
+        opts.update(method.backend.time_limit_options(method.solver, time_limit) or {})
+    opts.update(options or {})
+    return opts
+
+
+def setup_handle(
+    program: ConvexProgram,
+    method: Method,
+    options: dict[str, Any],
+    *,
+    reusable: bool = False,
+    patterns: Any = None,
+) -> Handle:
+    """Refuse what ``method`` cannot take (naming the plugins), then set up its handle."""
+    check_supports(method, program.sources("soc"), program.sources("ineq", "soc"))
+    return method.backend.setup(
+        program, method.solver, options, reusable=reusable, patterns=patterns
+    )
+
+
+def closed_form(program: ConvexProgram) -> Callable[[], NDArray[np.float64]]:
+    """The exact answer of an equality-only program (computed when called)."""
+
+    def exact() -> NDArray[np.float64]:
+        sol = KKTHandle(program).solve()
+        if sol.x is None:  # pragma: no cover - the layout was checked non-singular
+            raise InvalidInputError("the closed form of this program is singular")
+        return sol.x
+
+    return exact
 
 
 def solve_program(
     program: ConvexProgram,
-    method: str = "kkt",
+    method: str | Method = "kkt",
     *,
     settings: str = "high",
     solver_options: dict[str, Any] | None = None,
     feasibility_tol: float | None = None,
+    optimality_tol: float | None = None,
     constraints: Sequence[Constraint] = (),
     diagnose: bool = True,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
 ) -> DeformationResult:
-    """Solve an assembled program and check the answer before returning it.
+    """Solve an assembled program once and check the answer before returning it.
 
     Raises
     ------
+    UnsupportedConstraintError
+        ``method`` cannot take the program's cones or inequalities.
     InfeasibleError
-        The solver reports infeasibility; ``conflicting`` names the plugins whose removal
-        makes the problem feasible (when ``diagnose``).
+        The solver reports infeasibility; ``conflicting`` names a smallest set of plugins
+        that cannot hold together (when ``diagnose``).
+    SolverTimeoutError
+        No answer within ``time_limit`` seconds.
     SolverFailedError
-        The solver failed, or reported success with a point violating the constraints.
+        The solver failed, or its point violates the constraints or is not optimal.
     """
-    sol = _dispatch(program, method, settings, solver_options)
-    problem = program.problem
-    lay = problem.layout
-    klass = solver_class(method)
-    if not sol.success or sol.x is None:
-        status = sol.status.lower()
-        if any(w in status for w in _INFEASIBLE_WORDS) or (
-            program.has_inequalities and sol.x is None and "error" not in status
-        ):
-            conflicting = (
-                find_conflicting(program.problem, list(constraints), method)
-                if diagnose and constraints
-                else []
-            )
-            msg = f"{method} reports the problem infeasible (status: {sol.status})"
-            if conflicting:
-                msg += f"; conflicting plugin(s): {', '.join(conflicting)}"
-            raise InfeasibleError(msg, method=method, status=sol.status, conflicting=conflicting)
-        raise SolverFailedError(
-            f"{method} failed (status: {sol.status}). Try another method from "
-            f"{available_methods()} or settings='high'.",
-            method=method,
-            status=sol.status,
-            details=sol.info,
-        )
-    x = sol.x
-    tol = feasibility_tol if feasibility_tol is not None else FEASIBILITY_TOL[klass]
-    scale = max(
-        1.0,
-        float(np.abs(program.b).max(initial=0.0)),
-        float(np.abs(program.h).max(initial=0.0)),
-    )
-    violations = program.violations(x)
-    worst = max(violations.values(), default=0.0)
-    if not np.isfinite(x).all() or worst > tol * scale:
-        bad = max(violations, key=lambda name: violations[name]) if violations else "?"
-        advice = (
-            "The system is ill-conditioned: very heavy soft targets (weights ≫ 1e6) behave "
-            "like hard ones — make them hard."
-            if klass == "closed-form"
-            else "Tighten the solver's tolerances (settings='high') or use another method."
-        )
-        raise SolverFailedError(
-            f"{method} reported '{sol.status}' but its point violates the constraints "
-            f"(largest violation {worst:.3g} in {bad!r}, tolerance {tol * scale:.3g}); the "
-            f"answer is rejected. {advice}",
-            method=method,
-            status="constraint violation",
-            details=violations,
-        )
-    eps = x.reshape(lay.k, lay.degree + 1, problem.dim)
-    lam = None
-    if sol.eq_duals is not None and sol.eq_duals.size >= program.n_btd_rows:
-        nu = sol.eq_duals[: program.n_btd_rows].reshape(lay.n_rows, problem.dim)
-        lam = lay.row_scale[:, None] * nu / lay.cost_scale
-    plugin_viol = {k: v for k, v in violations.items() if k != "btd"}
-    return DeformationResult(
-        trajectory=problem.deformed(eps),
-        displacements=eps,
-        cost=problem.cost(eps),
-        objective=program.objective(x) / lay.cost_scale,
-        multipliers=lam,
-        residuals=problem.residuals(eps),
-        plugin_violations=plugin_viol,
-        status=sol.status,
-        method=method,
-        setup_time=sol.setup_time,
-        solve_time=sol.solve_time,
-        iterations=sol.iterations,
-        problem=problem,
-        info=sol.info,
+    spec = method if isinstance(method, Method) else parse_method(method)
+    limit = _check_time_limit(time_limit)
+    t0 = time.perf_counter()
+    handle = setup_handle(program, spec, handle_options(spec, settings, solver_options, limit))
+    setup = time.perf_counter() - t0
+    sol = handle.solve(warm=False, time_limit=limit)
+    sol.setup_time += setup
+    cons = list(constraints)
+
+    def diagnosis() -> list[str]:
+        return find_conflicting(program.problem, cons, spec.name, time_limit=limit)
+
+    return accept(
+        program,
+        sol,
+        spec.name,
+        spec.solver_class,
+        feasibility_tol=feasibility_tol,
+        optimality_tol=optimality_tol,
+        closed_form=None if spec.family == "kkt" else closed_form(program),
+        diagnose=diagnosis if diagnose and cons else None,
     )
 
 
@@ -250,7 +186,7 @@ def layout_with_plugins(
         if base is not None:
             raise InvalidInputError("give soft_weight or target_weights, not both")
         base = soft_weight
-    tt = np.atleast_1d(np.asarray(target_times, dtype=np.float64))
+    tt = np.atleast_1d(_real(target_times, "target_times"))
     base_arr = None if base is None else np.broadcast_to(np.asarray(base, float), tt.shape)
     weights = effective_weights(tt.shape[0], constraints, base_arr)
     return DeformationLayout(
@@ -258,15 +194,39 @@ def layout_with_plugins(
     )
 
 
-def _problem_with_plugins(
+def _real(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``value`` as a float array; complex input is refused (it would lose its imaginary
+    part)."""
+    if np.iscomplexobj(value):
+        raise InvalidInputError(f"{name} must be real numbers, got complex values")
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(
+            f"{name} must be a numeric array, got {type(value).__name__}"
+        ) from exc
+
+
+def make_problem(
     trajectory: PiecewiseBezier,
     target_times: ArrayLike,
     targets: ArrayLike,
-    constraints: list[Constraint],
+    constraints: Sequence[Constraint],
     options: dict[str, Any],
 ) -> DeformationProblem:
+    """The :class:`DeformationProblem` of :func:`deform`'s arguments (plugins' weights in)."""
     layout = layout_with_plugins(trajectory, target_times, constraints, options)
-    return DeformationProblem(trajectory, layout.target_times, targets, layout=layout)
+    return DeformationProblem(
+        trajectory, layout.target_times, _real(targets, "targets"), layout=layout
+    )
+
+
+def _as_constraints(constraints: Sequence[Constraint] | Constraint | None) -> list[Constraint]:
+    if constraints is None:
+        return []
+    if isinstance(constraints, Constraint):
+        return [constraints]
+    return check_constraints(constraints)
 
 
 def deform(
@@ -279,6 +239,9 @@ def deform(
     settings: str = "high",
     solver_options: dict[str, Any] | None = None,
     feasibility_tol: float | None = None,
+    optimality_tol: float | None = None,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
+    diagnose: bool = True,
     **options: Any,
 ) -> DeformationResult:
     """Deform ``trajectory`` through ``targets`` with minimal change of shape (BTD).
@@ -292,17 +255,23 @@ def deform(
     targets : array_like, shape (m, d)
         Target points ``T_j`` [m]; the field of vectors is ``T_j − α(t_j)``.
     method : str
-        ``"kkt"`` (closed form, default), ``"cvxpy:<SOLVER>"`` or ``"qpsolvers:<solver>"``;
-        :func:`btd_qp.available_methods` lists them.
+        ``"kkt"`` (closed form, default), ``"cvxpy:<SOLVER>"``, ``"qpsolvers:<solver>"``,
+        ``"direct:clarabel"`` or ``"direct:osqp"``; :func:`btd_qp.available_methods` lists
+        them.
     constraints : sequence of Constraint
-        Constraint plugins (see the ``constraints`` package).
+        Constraint plugins (see :mod:`btd_qp.constraints`).
     settings : {"high", "default"}
         Solver tolerances: tight preset (default) or the solver's own defaults.
     solver_options : dict, optional
         Passed to the solver, overriding the preset.
-    feasibility_tol : float, optional
-        Largest accepted constraint violation, relative to ``max(1, |b|, |h|)``; defaults
-        per solver class (:data:`FEASIBILITY_TOL`).
+    feasibility_tol, optimality_tol : float, optional
+        Largest accepted relative violation of a constraint row, and relative distance from
+        optimality; default per solver class (docs/guarantees.md).
+    time_limit : float or None
+        Seconds the solver may take (default :data:`DEFAULT_TIME_LIMIT`); passed to solvers
+        that have a limit, enforced from outside for the others. ``None``: no limit.
+    diagnose : bool
+        On infeasibility, name the conflicting plugins (a few extra solves).
     **options
         Layout options: ``continuity``, ``fix_end_velocity``, ``pin_start``,
         ``target_weights``, ``soft_weight``.
@@ -314,7 +283,7 @@ def deform(
     Raises
     ------
     InvalidInputError, SingularLayoutError, UnknownMethodError, SolverNotInstalledError,
-    UnsupportedConstraintError, InfeasibleError, SolverFailedError
+    UnsupportedConstraintError, InfeasibleError, SolverTimeoutError, SolverFailedError
 
     Examples
     --------
@@ -329,103 +298,124 @@ def deform(
     True
     """
     cons = _as_constraints(constraints)
-    parse_method(method)
+    spec = parse_method(method)
+    limit = _check_time_limit(time_limit)
     t0 = time.perf_counter()
-    problem = _problem_with_plugins(trajectory, target_times, targets, cons, options)
-    if method == "kkt" and not cons:
-        return _plain_kkt(problem, t0)
+    problem = make_problem(trajectory, target_times, targets, cons, options)
     program = build_program(problem, cons)
     t1 = time.perf_counter()
     result = solve_program(
         program,
-        method,
+        spec,
         settings=settings,
         solver_options=solver_options,
         feasibility_tol=feasibility_tol,
+        optimality_tol=optimality_tol,
         constraints=cons,
+        diagnose=diagnose,
+        time_limit=limit,
     )
     result.setup_time += t1 - t0
     return result
 
 
-def _plain_kkt(problem: DeformationProblem, t0: float) -> DeformationResult:
-    """Closed form without plugins: no conic program is assembled (the fast path)."""
-    from .kkt import KKTSystem
-
-    system = KKTSystem(problem.layout)
-    t1 = time.perf_counter()
-    eps, lam = system.solve(problem)
-    t2 = time.perf_counter()
-    residuals = problem.residuals(eps)
-    scale = max(1.0, float(np.abs(problem.equality_rhs()).max(initial=0.0)))
-    worst = max(residuals.values(), default=0.0)
-    if not np.isfinite(eps).all() or worst > FEASIBILITY_TOL["closed-form"] * scale:
-        raise SolverFailedError(  # only on a numerically singular layout the checks missed
-            f"the closed form lost accuracy (largest residual {worst:.3g}); the layout is "
-            "numerically singular — check for nearly coincident targets",
-            method="kkt",
-            status="constraint violation",
-            details=residuals,
-        )
-    factorisation = "dense LU" if system._dense_inv is not None else "banded LU"
-    return DeformationResult(
-        trajectory=problem.deformed(eps),
-        displacements=eps,
-        cost=problem.cost(eps),
-        objective=problem.cost(eps),
-        multipliers=lam,
-        residuals=residuals,
-        plugin_violations={},
-        status="optimal",
-        method="kkt",
-        setup_time=t1 - t0,
-        solve_time=t2 - t1,
-        iterations=None,
-        problem=problem,
-        info={"factorisation": factorisation},
-    )
+def _diagnosis_method(method: str) -> Method:
+    """A method that can take every plugin: ``method`` itself if it takes cones."""
+    spec = parse_method(method)
+    if spec.takes_cones:
+        return spec
+    conic = conic_methods()
+    preferred = [m for m in ("direct:clarabel", "cvxpy:CLARABEL") if m in conic]
+    return parse_method((preferred or conic)[0])
 
 
 def find_conflicting(
-    problem: DeformationProblem, constraints: list[Constraint], method: str
+    problem: DeformationProblem,
+    constraints: list[Constraint],
+    method: str,
+    *,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
 ) -> list[str]:
-    """Names of plugins whose removal (one at a time) makes the problem feasible.
+    """A smallest set of plugins that cannot hold together (an irreducible conflict).
 
-    If no single removal helps, a deletion filter returns an irreducible conflicting set.
+    Removing any one of the named plugins removes this conflict. Found by QuickXplain
+    (recursive bisection: ``O(c log(n/c))`` feasibility solves for ``c`` culprits among ``n``
+    plugins); each plugin's terms are computed once. Returns ``[]`` when the problem turns
+    out feasible or no solver that takes the plugins is installed.
     """
+    if not constraints:
+        return []
+    try:
+        spec = _diagnosis_method(method)
+    except (BTDError, IndexError):
+        return []
+    P0, q0, r0, head = btd_part(problem)
+    from .plugin import FormulationContext
 
-    def feasible(subset: list[Constraint]) -> bool:
+    ctx = FormulationContext(problem)
+    c = problem.layout.cost_scale
+    blocks = [plugin_blocks(p, p.terms(ctx), problem.n_vars, c) for p in constraints]
+    opts = handle_options(spec, "high", None, time_limit)
+
+    def feasible(subset: list[int]) -> bool:
+        program = ConvexProgram(
+            problem, P0, q0, r0, [head, *(b for i in subset for b in blocks[i])]
+        )
         try:
-            program = build_program(problem, subset)
-            m = method
-            if program.has_inequalities and m == "kkt":
-                m = "cvxpy:CLARABEL"
-            if program.cones and not m.startswith("cvxpy:"):
-                m = "cvxpy:CLARABEL"
-            solve_program(program, m, constraints=subset, diagnose=False)
-            return True
-        except InfeasibleError:
-            return False
+            sol = setup_handle(program, spec, opts).solve(time_limit=time_limit)
         except BTDError:
             return False
+        return sol.status != Status.INFEASIBLE and sol.success
 
-    single = [
-        c.name
-        for i, c in enumerate(constraints)
-        if feasible(constraints[:i] + constraints[i + 1 :])
-    ]
-    if single:
-        return single
-    # deletion filter: drop members while the rest stays infeasible
-    core = list(constraints)
-    i = 0
-    while i < len(core):
-        trial = core[:i] + core[i + 1 :]
-        if not feasible(trial):
-            core = trial
-        else:
-            i += 1
-    return [c.name for c in core] if not feasible(core) else []
+    every = list(range(len(constraints)))
+    if feasible(every):
+        return []
+
+    def explain(background: list[int], delta: bool, candidates: list[int]) -> list[int]:
+        if delta and not feasible(background):
+            return []
+        if len(candidates) == 1:
+            return candidates
+        half = len(candidates) // 2
+        first, second = candidates[:half], candidates[half:]
+        from_second = explain(background + first, bool(first), second)
+        from_first = explain(background + from_second, bool(from_second), first)
+        return from_first + from_second
+
+    core = explain([], False, every)
+    return [constraints[i].name for i in sorted(core)]
+
+
+@dataclass
+class CrossCheckRow:
+    """One method's outcome in a :class:`CrossCheckReport`.
+
+    Attributes
+    ----------
+    method, solver_class : str
+    status : str
+        The result's status, or the error's status / class when it failed.
+    deviation : float or None
+        ``max|ε − ε_ref|`` relative to ``max(1, max|ε_ref|)``.
+    tolerance : float
+        :data:`TOLERANCES` of the class.
+    agrees : bool
+    setup_time, solve_time : float
+    iterations : int or None
+    error : str or None
+        The message of the error raised, if any.
+    """
+
+    method: str
+    solver_class: str
+    status: str
+    deviation: float | None
+    tolerance: float
+    agrees: bool
+    setup_time: float = 0.0
+    solve_time: float = 0.0
+    iterations: int | None = None
+    error: str | None = None
 
 
 @dataclass
@@ -437,13 +427,11 @@ class CrossCheckReport:
     reference : str
         Method whose ε is the ground truth (``"kkt"`` for equality problems, otherwise the
         most accurate interior-point solver).
-    rows : list of dict
-        One per method: ``method, class, status, deviation, tolerance, agrees, setup_time,
-        solve_time, iterations, error``.
+    rows : list of CrossCheckRow
     """
 
     reference: str
-    rows: list[dict[str, Any]]
+    rows: list[CrossCheckRow]
 
     def table(self) -> str:
         """Markdown table of the rows."""
@@ -454,18 +442,18 @@ class CrossCheckReport:
         sep = "|---|---|---|---:|---:|:---:|---:|---:|"
         lines = [head, sep]
         for r in self.rows:
-            dev = "—" if r["deviation"] is None else f"{r['deviation']:.2e}"
+            dev = "—" if r.deviation is None else f"{r.deviation:.2e}"
             lines.append(
-                f"| {r['method']} | {r['class']} | {r['status']} | {dev} | {r['tolerance']:.0e} "
-                f"| {'yes' if r['agrees'] else 'NO'} | {1e3 * r['setup_time']:.3f} | "
-                f"{1e3 * r['solve_time']:.3f} |"
+                f"| {r.method} | {r.solver_class} | {r.status} | {dev} | {r.tolerance:.0e} "
+                f"| {'yes' if r.agrees else 'NO'} | {1e3 * r.setup_time:.3f} | "
+                f"{1e3 * r.solve_time:.3f} |"
             )
         return "\n".join(lines)
 
     @property
     def all_agree(self) -> bool:
         """True when every method that ran agrees within its tolerance."""
-        return all(r["agrees"] for r in self.rows if r["error"] is None)
+        return all(r.agrees for r in self.rows if r.error is None)
 
 
 def cross_check(
@@ -476,6 +464,7 @@ def cross_check(
     constraints: Sequence[Constraint] | None = (),
     *,
     settings: str = "high",
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
     **options: Any,
 ) -> CrossCheckReport:
     """Solve one problem with every installed method and compare with the closed form.
@@ -491,44 +480,44 @@ def cross_check(
     CrossCheckReport
     """
     cons = _as_constraints(constraints)
-    problem = _problem_with_plugins(trajectory, target_times, targets, cons, options)
+    specs = [parse_method(m) for m in (methods if methods is not None else available_methods())]
+    problem = make_problem(trajectory, target_times, targets, cons, options)
     program = build_program(problem, cons)
-    methods = list(methods) if methods is not None else available_methods()
     reference = "kkt" if not program.has_inequalities else "cvxpy:CLARABEL"
-    ref = solve_program(program, reference, settings="high", constraints=cons)
+    ref = solve_program(program, reference, constraints=cons, time_limit=time_limit)
     scale = max(1.0, float(np.abs(ref.displacements).max()))
-    rows: list[dict[str, Any]] = []
-    for method in methods:
-        klass = solver_class(method)
-        row: dict[str, Any] = {
-            "method": method,
-            "class": klass,
-            "tolerance": TOLERANCES[klass],
-            "deviation": None,
-            "agrees": False,
-            "setup_time": 0.0,
-            "solve_time": 0.0,
-            "iterations": None,
-            "error": None,
-            "status": "",
-        }
+    rows: list[CrossCheckRow] = []
+    for spec in specs:
+        klass = spec.solver_class
         try:
             res = solve_program(
-                program, method, settings=settings, constraints=cons, diagnose=False
+                program, spec, settings=settings, diagnose=False, time_limit=time_limit
             )
         except BTDError as exc:
-            row["status"] = getattr(exc, "status", "") or type(exc).__name__
-            row["error"] = str(exc)
-            rows.append(row)
+            rows.append(
+                CrossCheckRow(
+                    spec.name,
+                    klass,
+                    getattr(exc, "status", "") or type(exc).__name__,
+                    None,
+                    TOLERANCES[klass],
+                    False,
+                    error=str(exc),
+                )
+            )
             continue
         dev = float(np.abs(res.displacements - ref.displacements).max()) / scale
-        row.update(
-            status=res.status,
-            deviation=dev,
-            agrees=dev <= TOLERANCES[klass],
-            setup_time=res.setup_time,
-            solve_time=res.solve_time,
-            iterations=res.iterations,
+        rows.append(
+            CrossCheckRow(
+                spec.name,
+                klass,
+                str(res.status),
+                dev,
+                TOLERANCES[klass],
+                dev <= TOLERANCES[klass],
+                res.setup_time,
+                res.solve_time,
+                res.iterations,
+            )
         )
-        rows.append(row)
     return CrossCheckReport(reference=reference, rows=rows)

@@ -20,11 +20,16 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from btd_qp._validation import as_float_array, positive
 from btd_qp.bernstein import bernstein_basis
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import AffineMap, LinearRows, SecondOrderCones
-from btd_qp.problem import block_diagonal
+from btd_qp.plugin import (
+    AffineMap,
+    LinearRows,
+    SecondOrderCones,
+    as_float_array,
+    block_diagonal,
+    positive,
+)
 from btd_qp.trajectory import PiecewiseBezier
 
 __all__ = [

@@ -17,8 +17,7 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 import numpy as np
 
-from btd_qp._validation import positive
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
 from ._common import SAFETY, check_int, check_norm, norm_ball, segment_values
 
@@ -34,7 +33,7 @@ class _DerivativeBound(Constraint):
 
     order: ClassVar[int] = 1
     quantity: ClassVar[str] = "derivative"
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(self, bound: float, norm: int | str = 2, *, samples: int = 257) -> None:
         self.bound = positive(bound, self._bound_name())
@@ -46,7 +45,7 @@ class _DerivativeBound(Constraint):
         return "v_max" if cls.order == 1 else "a_max"
 
     @property
-    def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
+    def kind(self) -> Literal["linear", "conic"]:
         """``"conic"`` for the Euclidean norm (one SOC per control point), else ``"linear"``."""
         return "conic" if self.norm == 2 else "linear"
 

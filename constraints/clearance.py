@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -80,7 +80,7 @@ class CircleClearance(Constraint):
     """
 
     kind = "linear"
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(
         self,

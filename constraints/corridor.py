@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from btd_qp._validation import as_float_array
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    LinearRows,
+    as_float_array,
+)
 
 from ._common import check_int, segment_values
 
@@ -54,7 +59,7 @@ class Corridor(Constraint):
     """
 
     kind = "linear"
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(self, normals: ArrayLike, offsets: ArrayLike, *, samples: int = 129) -> None:
         nrm = as_float_array(normals, "normals", ndim=2)

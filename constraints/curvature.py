@@ -7,15 +7,14 @@ the speed along a fixed direction, and a ceiling on the acceleration.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from btd_qp._validation import positive
 from btd_qp.bernstein import derivative_matrix
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, positive
 
 from ._common import (
     SAFETY,
@@ -162,7 +161,7 @@ class CurvatureBound(Constraint):
     would be. The reference itself need not satisfy it.
     """
 
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(
         self,
@@ -187,7 +186,7 @@ class CurvatureBound(Constraint):
         self._maps = BlockMapCache()
 
     @property
-    def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
+    def kind(self) -> Literal["linear", "conic"]:
         """``"linear"`` with ``linear=True`` (polygon), else ``"conic"``."""
         return "linear" if self.linear else "conic"
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from btd_qp._validation import positive
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
 from ._common import SAFETY, BlockMapCache, check_int, norm_ball
 
@@ -71,7 +70,7 @@ class LengthBound(Constraint):
     are tightened by a relative ``1e-6`` for solver tolerances.
     """
 
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(
         self, max_length: float, *, linear: bool = False, sides: int = 8, nodes: int = 64
@@ -83,7 +82,7 @@ class LengthBound(Constraint):
         self._maps = BlockMapCache()
 
     @property
-    def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
+    def kind(self) -> Literal["linear", "conic"]:
         """``"linear"`` with ``linear=True`` (polygon), else ``"conic"``."""
         return "linear" if self.linear else "conic"
 

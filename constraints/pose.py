@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
 
-from btd_qp._validation import positive
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, positive
 
 from ._common import weighted_rows
 
@@ -69,7 +68,7 @@ class PinStartPose(Constraint):
     """
 
     kind = "linear"
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(self, *, forward: bool = True, min_speed_fraction: float = 0.1) -> None:
         self.forward = bool(forward)

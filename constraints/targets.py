@@ -7,14 +7,13 @@ further inequality is either already satisfied or infeasible.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from btd_qp._validation import as_float_array, positive
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, as_float_array, positive
 
 from ._common import SAFETY, check_indices, check_norm, norm_ball, resolve_indices
 
@@ -55,7 +54,7 @@ class SoftTargets(Constraint):
     """
 
     kind = "linear"
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(self, weight: float | ArrayLike, *, indices: ArrayLike | None = None) -> None:
         w = as_float_array(weight, "weight", ndim=(0, 1))
@@ -111,7 +110,7 @@ class TargetTolerance(Constraint):
     meet it).
     """
 
-    uses_targets: ClassVar[bool] = True
+    uses_targets = True
 
     def __init__(
         self, radius: float, norm: int | str = 2, *, indices: ArrayLike | None = None
@@ -121,7 +120,7 @@ class TargetTolerance(Constraint):
         self.indices = check_indices(indices)
 
     @property
-    def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
+    def kind(self) -> Literal["linear", "conic"]:
         """``"conic"`` for the Euclidean ball, ``"linear"`` for the box."""
         return "conic" if self.norm == 2 else "linear"
 

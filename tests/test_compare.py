@@ -13,7 +13,6 @@ import time
 import numpy as np
 import pytest
 
-from btd_qp.backends.cvxpy_ import cvxpy_solve
 from btd_qp.cli import main
 from btd_qp.compare import COLUMNS, families, report, sweep
 from btd_qp.compare.families import FAMILIES, make_problem
@@ -24,7 +23,7 @@ from btd_qp.compare.sweep import (
     run_comparison,
 )
 from btd_qp.exceptions import InvalidInputError, UnknownMethodError
-from btd_qp.solve import TOLERANCES
+from btd_qp.solve import TOLERANCES, solve_program
 
 FAMS = [f for f in FAMILIES if families.family_available(f)[0]]
 METHODS = [
@@ -267,13 +266,13 @@ def test_tasks_pickle_for_the_process_pool_and_dask():
     assert sweep._check_task(back)[0]["outcome"] in ("ok", "inaccurate")
 
 
-def test_cvxpy_model_is_the_backend_model():
+def test_the_sweep_times_the_library_handle():
+    """No model of its own: the comparison's cold solve is deform's solve, to the bit."""
     spec = make_problem("linear" if "linear" in FAMS else "freedom", 6, 0)
-    program = spec.program()
-    prob, x = sweep._cvxpy_model(program)
-    prob.solve(solver="CLARABEL")
-    ref = cvxpy_solve(program, "CLARABEL")
-    np.testing.assert_allclose(x.value, ref.x, atol=1e-7)
+    method = resolve_methods("cvxpy:CLARABEL")[0]
+    cold, _ = sweep._run(spec, method, "high")
+    ref = solve_program(spec.program(), "cvxpy:CLARABEL", diagnose=False)
+    np.testing.assert_array_equal(cold.x, ref.displacements.ravel())
 
 
 def test_cli_json_on_stdout(tmp_path, capsys):

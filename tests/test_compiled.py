@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from btd_qp import DeformationLayout, PiecewiseBezier, deform
+from btd_qp import DeformationLayout, PiecewiseBezier, available_methods, deform
 from btd_qp.compiled import CompiledDeformation
 from btd_qp.exceptions import (
     ConfigurationError,
@@ -331,12 +331,15 @@ def test_inputs_are_validated() -> None:
     ("solver", "error"),
     [
         ("direct:gurobi", UnknownMethodError),
-        ("qpsolvers:osqp", UnknownMethodError),
-        ("NOT_A_SOLVER", SolverNotInstalledError),
+        ("qpsolvers:not_a_solver", UnknownMethodError),
+        ("NOT_A_SOLVER", UnknownMethodError),  # a typo, not a missing package
+        ("cvxpy:MOSEK", SolverNotInstalledError),
         ("", UnknownMethodError),
     ],
 )
 def test_unknown_solvers_are_refused(solver, error) -> None:
+    if solver in available_methods():
+        pytest.skip(f"{solver} happens to be installed")
     traj = gentle_reference()
     times, _ = inner_targets(traj)
     with pytest.raises(error):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from btd_qp import PiecewiseBezier, available_methods, cross_check, deform
-from btd_qp.backends import BackendSolution, solver_class
+from btd_qp.backends import Solution, Status, solver_class
 from btd_qp.exceptions import (
     InfeasibleError,
     SolverFailedError,
@@ -100,7 +100,7 @@ def test_cross_check_reports_every_installed_method() -> None:
     traj, tt, targets, _ = _freedom_problem()
     report = cross_check(traj, tt, targets)
     assert report.reference == "kkt"
-    assert {r["method"] for r in report.rows} == INSTALLED
+    assert {r.method for r in report.rows} == INSTALLED
     assert report.all_agree
     assert "| kkt |" in report.table()
 
@@ -108,10 +108,11 @@ def test_cross_check_reports_every_installed_method() -> None:
 def test_success_with_a_violating_point_is_rejected(monkeypatch) -> None:
     traj, tt, targets, _ = _freedom_problem()
 
-    def liar(program, solver, **kwargs):
-        return BackendSolution(x=np.zeros(program.n_vars), status="optimal", success=True)
+    def liar(self, warm=False, time_limit=None):
+        n = self._problem.P.shape[0]
+        return Solution(x=np.zeros(n), status=Status.OPTIMAL, solver_status="optimal")
 
-    monkeypatch.setattr("btd_qp.solve.qpsolvers_solve", liar)
+    monkeypatch.setattr("btd_qp.backends.qpsolvers_.QpsolversHandle.solve", liar)
     with pytest.raises(SolverFailedError, match="violates the constraints") as info:
         deform(traj, tt, targets, method="qpsolvers:osqp")
     assert info.value.status == "constraint violation"

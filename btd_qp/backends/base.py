@@ -1,19 +1,58 @@
-"""What every backend returns, and the solver classes that set tolerances."""
+"""The backend protocol: what every solver family provides, and what it returns.
+
+A backend family (``"kkt"``, ``"cvxpy"``, ``"qpsolvers"``, ``"direct"``) turns a
+:class:`~btd_qp.qp.ConvexProgram` into a :class:`Handle`::
+
+    handle = backend.setup(program, solver, options, reusable=False)
+    sol = handle.solve(warm=False, time_limit=30.0)      # -> Solution
+    handle.update(next_program)                           # same structure, new numbers
+    sol = handle.solve(warm=True)
+
+:func:`btd_qp.deform` sets up and solves once; :class:`~btd_qp.compiled.CompiledDeformation`
+keeps the handle and updates its data; the comparison sweep times the same handles. Every
+answer is then checked in one place (:mod:`btd_qp.answer`).
+
+Dual convention (all backends convert to it): with the program of :mod:`btd_qp.qp`,
+
+    P x + q + Aᵀν + Gᵀμ − Σ_i (F_iᵀ u_i + c_iᵀ w_i) = 0,   μ ≥ 0,   ‖u_i‖ ≤ w_i,
+
+i.e. ``ν`` for ``A x = b``, ``μ`` for ``G x ≤ h`` and ``(w_i, u_i)`` in the second-order cone
+for each cone ``‖F_i x + g_i‖ ≤ c_i x + e_i``.
+"""
 
 from __future__ import annotations
 
+import enum
+import os
+import sys
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["FIRST_ORDER", "BackendSolution", "solver_class"]
+from ..exceptions import SolverTimeoutError
+
+if TYPE_CHECKING:
+    from ..qp import ConvexProgram
+
+__all__ = [
+    "FIRST_ORDER",
+    "Backend",
+    "Handle",
+    "Solution",
+    "Status",
+    "call_with_limit",
+    "run_solver",
+    "silence_highs_banner",
+    "solver_class",
+]
 
 # First-order (ADMM / splitting) solvers reach moderate accuracy; the rest are interior-point
 # or active-set/direct methods. Tolerances of agreement with the closed form differ per class.
 FIRST_ORDER = frozenset({"osqp", "scs", "cosmo", "pdlp", "qpalm", "mpax", "pdcs"})
-
 
 # qpsolvers hands a QP to ECOS as an epigraph SOCP through a Cholesky factor of P; its
 # accuracy on ε then stalls near 1e-6 relative even at tight settings (measured), so it has a
@@ -35,35 +74,190 @@ def solver_class(method: str) -> str:
     return "first-order" if solver in FIRST_ORDER else "interior-point/direct"
 
 
+class Status(enum.StrEnum):
+    """Outcome of a solve, as classified from the solver's own status.
+
+    A :class:`enum.StrEnum`: ``Status.OPTIMAL == "optimal"``.
+    """
+
+    OPTIMAL = "optimal"
+    #: The solver claims a solution at reduced accuracy (the answer check decides).
+    INACCURATE = "optimal_inaccurate"
+    INFEASIBLE = "infeasible"
+    #: The solver stopped at its time limit.
+    TIME_LIMIT = "time_limit"
+    #: Iteration limit, numerical trouble, or no point returned.
+    FAILED = "failed"
+    #: The solver raised.
+    ERROR = "error"
+
+    @property
+    def claims_solution(self) -> bool:
+        """Whether the solver says it found a solution."""
+        return self in (Status.OPTIMAL, Status.INACCURATE)
+
+
 @dataclass
-class BackendSolution:
-    """Raw answer of a backend on a :class:`~btd_qp.qp.ConvexProgram`.
+class Solution:
+    """Raw answer of a backend on a :class:`~btd_qp.qp.ConvexProgram`, before checking.
 
     Attributes
     ----------
     x : ndarray, shape (n_vars,) or None
         The point found (``None`` when the solver returned none).
-    status : str
+    status : Status
+        Classified outcome.
+    solver_status : str
         The solver's own status string.
-    success : bool
-        Whether the solver itself claims an optimal solution.
-    eq_duals : ndarray, shape (n_eq,) or None
-        Multipliers ``ν`` of ``A x = b`` with ``P x + q + Aᵀν + … = 0``.
+    eq_duals, ineq_duals : ndarray or None
+        ``ν`` (shape (n_eq,)) and ``μ`` (shape (n_ineq,)) in the convention of the module
+        docstring; ``None`` when the backend gives none.
+    cone_duals : list of (w, u) or None
+        Per cone batch: ``w`` shape (p,), ``u`` shape (p·q,).
     iterations : int or None
     setup_time, solve_time : float
-        Seconds spent building the solver's problem and solving it.
+        Seconds spent building (or updating) the solver's problem and solving it.
+    solver_time : float or None
+        The solver's own report of its solve time.
     info : dict
         Anything else the solver reports.
     """
 
     x: NDArray[np.float64] | None
-    status: str
-    success: bool
+    status: Status
+    solver_status: str = ""
     eq_duals: NDArray[np.float64] | None = None
+    ineq_duals: NDArray[np.float64] | None = None
+    cone_duals: list[tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
     iterations: int | None = None
     setup_time: float = 0.0
     solve_time: float = 0.0
+    solver_time: float | None = None
     info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        """The solver claims a solution and returned a finite point."""
+        return (
+            self.status.claims_solution and self.x is not None and bool(np.isfinite(self.x).all())
+        )
+
+
+class Handle(Protocol):
+    """A solver problem set up for one program structure."""
+
+    method: str
+
+    def update(self, program: ConvexProgram) -> None:
+        """Replace the numbers by those of ``program`` (same structure)."""
+
+    def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
+        """Solve; ``warm`` starts from the previous answer where the solver can."""
+
+
+class Backend:
+    """A family of solvers (subclasses are registered in :mod:`btd_qp.backends`).
+
+    Attributes
+    ----------
+    family : str
+        The prefix of the method strings (``"cvxpy"`` in ``"cvxpy:CLARABEL"``).
+    """
+
+    family: ClassVar[str] = ""
+
+    def solvers(self) -> list[str]:
+        """Installed and usable solvers of this family (names as in the method strings)."""
+        raise NotImplementedError
+
+    def known(self) -> list[str]:
+        """Every solver name this family knows, installed or not."""
+        return self.solvers()
+
+    def canonical(self, solver: str) -> str:
+        """The spelling of ``solver`` used in method strings (case of the family)."""
+        return solver
+
+    def takes_cones(self, solver: str) -> bool:
+        """Whether ``solver`` accepts second-order cones."""
+        return False
+
+    def install_hint(self, solver: str) -> str:
+        """How to install ``solver``."""
+        return f"pip install {solver.lower()}"
+
+    def high_accuracy(self, solver: str) -> dict[str, Any]:
+        """Solver options of the ``settings="high"`` preset."""
+        return {}
+
+    def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
+        """Solver options imposing a time limit, or ``None`` if the solver has none."""
+        return None
+
+    def setup(
+        self,
+        program: ConvexProgram,
+        solver: str,
+        options: dict[str, Any],
+        *,
+        reusable: bool = False,
+        patterns: Any = None,
+    ) -> Handle:
+        """Build the solver problem for ``program``.
+
+        ``reusable=True`` prepares for :meth:`Handle.update` (parameters, fixed sparsity
+        patterns); ``patterns`` imposes wider patterns after a pattern grew.
+        """
+        raise NotImplementedError
+
+
+T = TypeVar("T")
+
+
+def call_with_limit(fn: Callable[[], T], time_limit: float | None, what: str) -> T:
+    """Run ``fn()`` in a worker thread, waiting at most ``time_limit`` seconds.
+
+    For solvers without a time limit of their own, and so that Ctrl-C reaches the caller
+    while a solver that does not check for signals runs: the caller is released at once
+    (``KeyboardInterrupt`` propagates; the abandoned solve finishes in the background, in a
+    daemon thread). Raises :class:`~btd_qp.exceptions.SolverTimeoutError` after
+    ``time_limit`` (``None``: no limit, still interruptible).
+    """
+    box: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # handed to the caller's thread
+            box["error"] = exc
+
+    worker = threading.Thread(target=run, name=f"btd-qp {what}", daemon=True)
+    worker.start()
+    worker.join(time_limit)
+    if worker.is_alive():
+        raise SolverTimeoutError(
+            f"{what} did not finish within the time limit of {time_limit:g} s; it was "
+            "abandoned (raise time_limit, or use a faster method)",
+            method=what,
+            status=str(Status.TIME_LIMIT),
+        )
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+def run_solver(fn: Callable[[], T], handle: Any, time_limit: float | None) -> T:
+    """Run a handle's solver call under ``time_limit``.
+
+    A solver with a time limit of its own (``handle.native_limit``) got it as an option; it
+    runs in a worker thread only while ``handle.interruptible`` (so that Ctrl-C returns at
+    once), directly otherwise (the compiled real-time path, where a thread costs more than a
+    small solve). A solver without one always runs in a worker thread that the caller stops
+    waiting for at ``time_limit``.
+    """
+    if handle.native_limit:
+        return call_with_limit(fn, None, handle.method) if handle.interruptible else fn()
+    return call_with_limit(fn, time_limit, handle.method)
 
 
 _HIGHS_QUIET = False
@@ -80,9 +274,6 @@ def silence_highs_banner() -> None:
         import highspy
     except ImportError:
         return
-    import os
-    import sys
-
     sys.stdout.flush()
     saved = os.dup(1)
     try:

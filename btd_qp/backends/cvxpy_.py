@@ -1,131 +1,343 @@
-"""Backend for every installed cvxpy solver: ``method="cvxpy:<SOLVER>"``."""
+"""Backend for every installed cvxpy solver: ``method="cvxpy:<SOLVER>"``.
+
+One model builder for both uses: with ``reusable=False`` (``deform``) the data enter as
+constants; with ``reusable=True`` (``CompiledDeformation``) every number that may change is a
+``cp.Parameter`` (matrices through their fixed sparsity patterns), so the problem is DPP and
+re-solving skips cvxpy's compilation.
+"""
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
-from ..exceptions import SolverNotInstalledError, UnknownMethodError, UnsupportedConstraintError
+from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
-from .base import BackendSolution, silence_highs_banner
-from .qpsolvers_ import _osqp_polish_key
+from ._patterns import Pattern, block_patterns, block_values
+from .base import Backend, Solution, Status, run_solver, silence_highs_banner
 
-__all__ = ["cvxpy_conic_solvers", "cvxpy_solve", "cvxpy_solvers", "high_accuracy_cvxpy"]
+__all__ = ["CvxpyBackend", "osqp_polish_key"]
 
 # cvxpy solvers that are mixed-integer or LP-only wrappers, not useful for BTD.
 _EXCLUDED = {"ECOS_BB", "GLPK", "GLPK_MI", "CBC", "SCIPY", "GLOP", "PDLP", "SCIP", "SDPA"}
+# Solvers that need a licence: probed once with a tiny problem before being listed.
+LICENSED = {"MOSEK", "GUROBI", "CPLEX", "XPRESS", "COPT", "KNITRO", "NAG"}
+# Option that sets each solver's time limit [s] (solvers absent here have none).
+_TIME_LIMIT_OPTION = {
+    "CLARABEL": "time_limit",
+    "OSQP": "time_limit",
+    "SCS": "time_limit_secs",
+    "HIGHS": "time_limit",
+    "MOSEK": "mosek_params",
+}
 
 
-def _defines() -> tuple[set[str], set[str]]:
+def osqp_polish_key() -> str:
+    """osqp >= 1.0 renamed ``polish`` to ``polishing``."""
+    try:
+        from importlib.metadata import version
+
+        major = int(version("osqp").split(".")[0])
+    except Exception:  # pragma: no cover - metadata unavailable
+        return "polish"
+    return "polishing" if major >= 1 else "polish"
+
+
+@functools.cache
+def _licence_works(solver: str) -> bool:
+    """Solve a one-variable QP with ``solver`` (cached): False when it cannot run here."""
+    import cvxpy as cp
+
+    x = cp.Variable(1)
+    try:
+        cp.Problem(cp.Minimize(cp.sum_squares(x - 1.0)), [x >= 0]).solve(solver=solver)
+    except Exception:  # any failure: licence missing or expired, broken install
+        return False
+    return x.value is not None
+
+
+@functools.cache
+def _defines() -> tuple[frozenset[str], frozenset[str], frozenset[str]]:
+    """(QP solvers, SOC solvers, installed but unusable) among the installed ones."""
     import cvxpy as cp
     from cvxpy.reductions.solvers.defines import QP_SOLVERS, SOLVER_MAP_CONIC
 
-    installed = set(cp.installed_solvers())
-    qp = {s for s in QP_SOLVERS if s in installed} - _EXCLUDED
+    installed = set(cp.installed_solvers()) - _EXCLUDED
+    qp = {s for s in QP_SOLVERS if s in installed}
     soc = {
         name
         for name, solver in SOLVER_MAP_CONIC.items()
-        if name in installed
-        and name not in _EXCLUDED
-        and any(c.__name__ == "SOC" for c in solver.SUPPORTED_CONSTRAINTS)
+        if name in installed and any(c.__name__ == "SOC" for c in solver.SUPPORTED_CONSTRAINTS)
     }
-    return qp, soc
+    unusable = {s for s in (qp | soc) & LICENSED if not _licence_works(s)}
+    return frozenset(qp - unusable), frozenset(soc - unusable), frozenset(unusable)
 
 
-def cvxpy_solvers() -> list[str]:
-    """Installed cvxpy solvers that can take a BTD problem (QP or SOC), sorted."""
-    try:
-        qp, soc = _defines()
-    except ImportError:
-        return []
-    return sorted(qp | soc)
+class CvxpyBackend(Backend):
+    """Every installed cvxpy solver that takes a QP or an SOCP."""
+
+    family = "cvxpy"
+
+    def solvers(self) -> list[str]:
+        try:
+            qp, soc, _ = _defines()
+        except ImportError:
+            return []
+        return sorted(qp | soc)
+
+    def known(self) -> list[str]:
+        try:
+            import cvxpy.settings
+        except ImportError:  # pragma: no cover - cvxpy is a core dependency
+            return []
+        return sorted(set(cvxpy.settings.SOLVERS) - _EXCLUDED)
+
+    def canonical(self, solver: str) -> str:
+        return solver.upper()
+
+    def unusable(self, solver: str) -> str | None:
+        """Why an installed ``solver`` cannot be used here, or ``None``."""
+        try:
+            if solver in _defines()[2]:
+                return f"cvxpy:{solver} is installed but does not run here (no valid licence?)"
+        except ImportError:  # pragma: no cover
+            return None
+        return None
+
+    def takes_cones(self, solver: str) -> bool:
+        try:
+            return solver in _defines()[1]
+        except ImportError:  # pragma: no cover
+            return False
+
+    def install_hint(self, solver: str) -> str:
+        return f"pip install {solver.lower()} (or pip install 'btd-qp[solvers]')"
+
+    def high_accuracy(self, solver: str) -> dict[str, Any]:
+        return {
+            "OSQP": {
+                "eps_abs": 1e-9,
+                "eps_rel": 1e-9,
+                "max_iter": 200_000,
+                osqp_polish_key(): True,
+            },
+            "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
+            "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+            "ECOS": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
+            "PIQP": {
+                "eps_abs": 1e-10,
+                "eps_rel": 1e-10,
+                "eps_duality_gap_abs": 1e-10,
+                "eps_duality_gap_rel": 1e-10,
+            },
+            "PROXQP": {"eps_abs": 1e-10, "eps_rel": 0.0},
+        }.get(solver, {})
+
+    def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
+        key = _TIME_LIMIT_OPTION.get(solver)
+        if key is None:
+            return None
+        if solver == "MOSEK":
+            return {"mosek_params": {"MSK_DPAR_OPTIMIZER_MAX_TIME": seconds}}
+        return {key: seconds}
+
+    def setup(
+        self,
+        program: ConvexProgram,
+        solver: str,
+        options: dict[str, Any],
+        *,
+        reusable: bool = False,
+        patterns: Any = None,
+    ) -> CvxpyHandle:
+        if solver == "HIGHS":
+            silence_highs_banner()
+        return CvxpyHandle(program, solver, options, reusable, patterns)
 
 
-def cvxpy_conic_solvers() -> list[str]:
-    """Installed cvxpy solvers that support second-order cones."""
-    try:
-        return sorted(_defines()[1])
-    except ImportError:
-        return []
+class CvxpyHandle:
+    """A cvxpy problem built once (constants, or DPP parameters when reusable)."""
 
-
-def high_accuracy_cvxpy(solver: str) -> dict[str, Any]:
-    """Tight tolerances for ``solver`` (the ``settings="high"`` preset)."""
-    return {
-        "OSQP": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, _osqp_polish_key(): True},
-        "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
-        "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-        "ECOS": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
-        "PIQP": {
-            "eps_abs": 1e-10,
-            "eps_rel": 1e-10,
-            "eps_duality_gap_abs": 1e-10,
-            "eps_duality_gap_rel": 1e-10,
-        },
-        "PROXQP": {"eps_abs": 1e-10, "eps_rel": 0.0},
-    }.get(solver, {})
-
-
-def cvxpy_solve(
-    program: ConvexProgram, solver: str, warm_start: bool = False, **options: Any
-) -> BackendSolution:
-    """Solve ``program`` with cvxpy and ``solver`` (options go to the solver)."""
-    try:
+    def __init__(
+        self,
+        program: ConvexProgram,
+        solver: str,
+        options: dict[str, Any],
+        reusable: bool,
+        patterns: Any,
+    ) -> None:
         import cvxpy as cp
-    except ImportError as exc:  # pragma: no cover - cvxpy is a core dependency
-        raise SolverNotInstalledError("cvxpy is not installed: pip install cvxpy") from exc
-    solver = solver.upper()
-    qp, soc = _defines()
-    if solver not in qp | soc:
-        if solver in cp.installed_solvers():
-            raise UnknownMethodError(f"cvxpy solver {solver} cannot solve a QP/SOCP")
-        raise SolverNotInstalledError(
-            f"cvxpy solver {solver} is not installed. Installed: {sorted(qp | soc)}. "
-            f"Install it, e.g. pip install {solver.lower()} (or pip install 'btd-qp[solvers]')"
+
+        self.method = f"cvxpy:{solver}"
+        self.solver = solver
+        self.options = dict(options)
+        self.native_limit = solver in _TIME_LIMIT_OPTION
+        self.reusable = reusable
+        t0 = time.perf_counter()
+        blocks = program.blocks
+        self.patterns: list[tuple[Pattern, ...]] | None = (
+            (patterns or block_patterns(blocks)) if reusable else None
         )
-    if program.cones and solver not in soc:
-        names = sorted({name for kind, name, *_ in program.groups if kind == "soc"})
-        raise UnsupportedConstraintError(
-            f"cvxpy:{solver} is a QP solver and cannot take the second-order cones of "
-            f"{', '.join(names)}; use one of {sorted(soc)}"
+        x = cp.Variable(program.n_vars)
+        self.x = x
+        self.q = cp.Parameter(program.n_vars) if reusable else None
+        self._mat_params: list[list[Any]] = []
+        self._vec_params: list[list[Any]] = []
+        q_term = self.q if reusable else program.q0
+        objective = 0.5 * cp.quad_form(x, cp.psd_wrap(program.P0)) + q_term @ x
+        self.eq: list[Any] = []
+        self.ineq: list[Any] = []
+        self.soc: list[Any] = []
+        for i, b in enumerate(blocks):
+            times = [self._times(i, j, m, x) for j, m in enumerate(b.mats)]
+            vecs = [self._vector(i, v) for v in b.vecs]
+            if b.kind == "eq":
+                self.eq.append(times[0] == vecs[0])
+            elif b.kind == "ineq":
+                self.ineq.append(times[0] <= vecs[0])
+            elif b.kind == "soc":
+                lhs = cp.reshape(times[0] + vecs[0], (b.rows, b.dim), order="C")
+                self.soc.append(cp.SOC(times[1] + vecs[1], lhs, axis=1))
+            else:
+                objective = objective + cp.sum_squares(times[0] - vecs[0])
+        self.problem = cp.Problem(cp.Minimize(objective), [*self.eq, *self.ineq, *self.soc])
+        if reusable and not self.problem.is_dpp():  # pragma: no cover - built DPP above
+            raise ConfigurationError("internal error: the reusable cvxpy problem is not DPP")
+        self._setup_time = time.perf_counter() - t0
+        self._pending_setup = self._setup_time
+        self._blocks: list[Any] = [None] * len(blocks)
+        self.interruptible = True
+        if reusable:
+            self.update(program)
+
+    # -- model building: constants, or parameters on fixed patterns
+    def _ensure(self, store: list[list[Any]], i: int) -> list[Any]:
+        while len(store) <= i:
+            store.append([])
+        return store[i]
+
+    def _times(self, i: int, j: int, matrix: sp.csr_matrix, x: Any) -> Any:
+        """``M x``: a constant product, or ``R (p ∘ (C x))`` with ``p`` the pattern values."""
+        import cvxpy as cp
+
+        if not self.reusable:
+            return matrix @ x
+        pattern = self.patterns[i][j]  # type: ignore[index]
+        params = self._ensure(self._mat_params, i)
+        if pattern.nnz == 0:
+            params.append(None)
+            return cp.Constant(np.zeros(pattern.shape[0]))
+        nnz = pattern.nnz
+        gather = sp.csr_matrix(
+            (np.ones(nnz), (np.arange(nnz), pattern.cols)), shape=(nnz, pattern.shape[1])
         )
-    if solver == "HIGHS":
-        silence_highs_banner()
-    t0 = time.perf_counter()
-    x = cp.Variable(program.n_vars)
-    objective = 0.5 * cp.quad_form(x, cp.psd_wrap(program.P)) + program.q @ x
-    eq = program.A @ x == program.b
-    cons: list[Any] = [eq]
-    if program.G.shape[0]:
-        cons.append(program.G @ x <= program.h)
-    for cone in program.cones:
-        lhs = cp.reshape(cone.F @ x + cone.g, (cone.count, cone.dim), order="C")
-        cons.append(cp.SOC(cone.c @ x + cone.e, lhs, axis=1))
-    prob = cp.Problem(cp.Minimize(objective), cons)
-    t1 = time.perf_counter()
-    try:
-        prob.solve(solver=solver, warm_start=warm_start, **options)
-    except cp.error.SolverError as exc:
+        scatter = sp.csr_matrix(
+            (np.ones(nnz), (pattern.rows, np.arange(nnz))), shape=(pattern.shape[0], nnz)
+        )
+        par = cp.Parameter(nnz)
+        params.append(par)
+        return scatter @ cp.multiply(par, gather @ x)
+
+    def _vector(self, i: int, value: np.ndarray) -> Any:
+        import cvxpy as cp
+
+        if not self.reusable:
+            return value
+        par = cp.Parameter(value.shape[0])
+        self._ensure(self._vec_params, i).append(par)
+        return par
+
+    def update(self, program: ConvexProgram) -> None:
+        """Set every parameter from ``program`` (raises ``PatternGrew``)."""
+        if not self.reusable:
+            raise ConfigurationError("this cvxpy handle was not set up as reusable")
+        t0 = time.perf_counter()
+        assert self.q is not None and self.patterns is not None
+        self.q.value = program.q0
+        self._r = program.r0
+        changed = [
+            i
+            for i, (old, new) in enumerate(zip(self._blocks, program.blocks, strict=True))
+            if old is not new or i == 0
+        ]
+        values = block_values(
+            [program.blocks[i] for i in changed], [self.patterns[i] for i in changed]
+        )
+        for i, vals in zip(changed, values, strict=True):
+            for par, val in zip(self._mat_params[i], vals, strict=True):
+                if par is not None:
+                    par.value = val
+            for par, val in zip(self._vec_params[i], program.blocks[i].vecs, strict=True):
+                par.value = val
+        self._blocks = program.blocks
+        self._setup_time = time.perf_counter() - t0 + self._pending_setup
+        self._pending_setup = 0.0
+
+    def prepare(self) -> None:
+        """Canonicalise now (cached by the problem for the solves), so that a timed setup
+        includes it."""
+        self.problem.get_problem_data(self.solver)
+
+    def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
+        import cvxpy as cp
+
+        opts = dict(self.options)
+        if time_limit is not None and self.native_limit:
+            opts.update(CvxpyBackend().time_limit_options(self.solver, time_limit) or {})
+
+        def run() -> None:
+            self.problem.solve(solver=self.solver, warm_start=warm, **opts)
+
+        t1 = time.perf_counter()
+        try:
+            run_solver(run, self, time_limit)
+        except cp.error.SolverError as exc:
+            return Solution(
+                None,
+                Status.ERROR,
+                f"solver error: {exc}",
+                setup_time=self._setup_time,
+                solve_time=time.perf_counter() - t1,
+            )
         t2 = time.perf_counter()
-        return BackendSolution(
-            None, f"solver error: {exc}", False, setup_time=t1 - t0, solve_time=t2 - t1
+        raw = str(self.problem.status)
+        status = {
+            cp.OPTIMAL: Status.OPTIMAL,
+            cp.OPTIMAL_INACCURATE: Status.INACCURATE,
+            cp.INFEASIBLE: Status.INFEASIBLE,
+            cp.INFEASIBLE_INACCURATE: Status.INFEASIBLE,
+            cp.UNBOUNDED: Status.INFEASIBLE,
+            cp.UNBOUNDED_INACCURATE: Status.INFEASIBLE,
+            cp.USER_LIMIT: Status.TIME_LIMIT,
+        }.get(raw, Status.FAILED)
+        xv = self.x.value
+        stats = self.problem.solver_stats
+
+        def duals(cons: list[Any]) -> np.ndarray | None:
+            vals = [c.dual_value for c in cons]
+            if any(v is None for v in vals):
+                return None
+            return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in vals])
+
+        cone_duals = None
+        if self.soc and all(c.dual_value is not None for c in self.soc):
+            cone_duals = [
+                (np.asarray(w, float).ravel(), np.asarray(u, float).ravel())
+                for w, u in (c.dual_value for c in self.soc)
+            ]
+        return Solution(
+            x=None if xv is None else np.asarray(xv, dtype=np.float64).ravel(),
+            status=status,
+            solver_status=raw,
+            eq_duals=duals(self.eq),
+            ineq_duals=duals(self.ineq) if self.ineq else np.zeros(0),
+            cone_duals=cone_duals if self.soc else [],
+            iterations=getattr(stats, "num_iters", None),
+            setup_time=self._setup_time,
+            solve_time=t2 - t1,
+            solver_time=getattr(stats, "solve_time", None),
         )
-    t2 = time.perf_counter()
-    stats = prob.solver_stats
-    status = str(prob.status)
-    ok = status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x.value is not None
-    return BackendSolution(
-        x=None if x.value is None else np.asarray(x.value, dtype=np.float64).ravel(),
-        status=status,
-        success=ok,
-        eq_duals=None if eq.dual_value is None else np.asarray(eq.dual_value).ravel(),
-        iterations=getattr(stats, "num_iters", None),
-        setup_time=t1 - t0,
-        solve_time=t2 - t1,
-        info={
-            "solver_time": getattr(stats, "solve_time", None),
-            "inaccurate": status == cp.OPTIMAL_INACCURATE,
-        },
-    )

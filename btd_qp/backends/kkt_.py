@@ -1,80 +1,125 @@
-"""The closed-form backend: the paper's KKT system ``D X = b``."""
+"""The closed-form backend ``"kkt"``: the paper's KKT system ``D X = b`` (eqs. 10–12)."""
 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..exceptions import UnsupportedConstraintError
+from ..exceptions import InvalidInputError
 from ..kkt import KKTSystem
 from ..qp import ConvexProgram
-from .base import BackendSolution
+from .base import Backend, Solution, Status
 
-__all__ = ["kkt_solve"]
+__all__ = ["KKTBackend", "KKTHandle"]
 
 
-def kkt_solve(program: ConvexProgram, kkt: KKTSystem | None = None) -> BackendSolution:
-    """Solve an equality-constrained program exactly.
+class KKTHandle:
+    """Factorise once, solve per right-hand side.
 
-    Without plugin terms this is the layout's banded/dense KKT system (:class:`KKTSystem`);
-    plugins that add only equalities or least-squares costs are handled by a sparse LU of the
-    program's own KKT matrix. Inequalities and cones are refused.
+    Without plugin terms this is the layout's banded/dense :class:`~btd_qp.kkt.KKTSystem`,
+    whose own accuracy check guards the answer; plugins that add only equalities or
+    least-squares costs are handled by a sparse LU of the program's KKT matrix
+    ``[[P, Aᵀ], [A, 0]]``. Inequalities and cones are refused before this is built
+    (:func:`btd_qp.backends.check_supports`).
     """
-    if program.has_inequalities:
-        names = sorted({name for kind, name, *_ in program.groups if kind in ("ineq", "soc")})
-        raise UnsupportedConstraintError(
-            "the closed form ('kkt') solves equality-constrained BTD only; the plugin(s) "
-            f"{', '.join(names)} add inequality or cone constraints. Use a QP/conic solver, "
-            "e.g. method='cvxpy:CLARABEL' or 'qpsolvers:clarabel'."
-        )
-    problem = program.problem
-    t0 = time.perf_counter()
-    plain = program.A.shape[0] == program.n_btd_rows and len(program.plugin_names) == 0
-    if plain or (program.A.shape[0] == program.n_btd_rows and _same_cost(program)):
-        system = kkt if kkt is not None else KKTSystem(problem.layout)
+
+    method = "kkt"
+
+    def __init__(self, program: ConvexProgram) -> None:
+        self.program = program
+        self._system: KKTSystem | None = None
+        self._lu: Any = None
+        self._lu_key: tuple[int, ...] = ()
+
+    def update(self, program: ConvexProgram) -> None:
+        """New numbers (the layout must stay the same)."""
+        if program.problem.layout is not self.program.problem.layout:
+            raise InvalidInputError("the kkt handle was set up for another layout")
+        self.program = program
+
+    def _plain(self) -> bool:
+        return all(b.source == "btd" for b in self.program.blocks)
+
+    def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
+        """Solve exactly (``warm`` and ``time_limit`` do not apply: a factorisation is
+        bounded and fast)."""
+        program = self.program
+        t0 = time.perf_counter()
+        if self._plain():
+            if self._system is None:
+                self._system = KKTSystem(program.problem.layout)
+            t1 = time.perf_counter()
+            eps, lam = self._system.solve(program.problem)
+            t2 = time.perf_counter()
+            lay = program.problem.layout
+            # back to the scaled program's multipliers: ν = c λ / r, per coordinate, C order
+            nu = (lay.cost_scale * lam / lay.row_scale[:, None]).ravel()
+            return Solution(
+                x=eps.ravel(),
+                status=Status.OPTIMAL,
+                solver_status="solved",
+                eq_duals=nu,
+                setup_time=t1 - t0,
+                solve_time=t2 - t1,
+                info={
+                    "factorisation": "dense LU"
+                    if self._system._dense_inv is not None
+                    else "banded LU",
+                    "checked_by": "KKTSystem",
+                },
+            )
+        key = tuple(id(m) for b in program.blocks[1:] for m in b.mats)
+        if self._lu is None or key != self._lu_key:
+            kkt = sp.bmat([[program.P, program.A.T], [program.A, None]], format="csc")
+            try:
+                self._lu = spla.splu(kkt)
+            except RuntimeError as exc:  # exactly singular
+                return Solution(
+                    None,
+                    Status.FAILED,
+                    f"singular KKT matrix ({exc})",
+                    setup_time=time.perf_counter() - t0,
+                )
+            self._lu_key = key
         t1 = time.perf_counter()
-        eps, lam = system.solve(problem)
+        n = program.n_vars
+        sol = self._lu.solve(np.concatenate([-program.q, program.b]))
         t2 = time.perf_counter()
-        # back to the scaled program's multipliers: ν = c λ / r, per coordinate, C order
-        lay = problem.layout
-        nu = (lay.cost_scale * lam / lay.row_scale[:, None]).ravel()
-        return BackendSolution(
-            x=eps.ravel(),
-            status="optimal",
-            success=True,
-            eq_duals=nu,
-            iterations=None,
+        finite = bool(np.isfinite(sol).all())
+        return Solution(
+            x=sol[:n],
+            status=Status.OPTIMAL if finite else Status.FAILED,
+            solver_status="solved" if finite else "non-finite solution",
+            eq_duals=sol[n:],
             setup_time=t1 - t0,
             solve_time=t2 - t1,
-            info={"factorisation": "dense LU" if system._dense_inv is not None else "banded LU"},
+            info={"factorisation": "sparse LU"},
         )
-    n, me = program.n_vars, program.A.shape[0]
-    kkt_mat = sp.bmat([[program.P, program.A.T], [program.A, None]], format="csc")
-    t1 = time.perf_counter()
-    try:
-        lu = spla.splu(kkt_mat)
-    except RuntimeError as exc:  # exactly singular
-        return BackendSolution(None, f"singular KKT matrix ({exc})", False, setup_time=t1 - t0)
-    sol = lu.solve(np.concatenate([-program.q, program.b]))
-    t2 = time.perf_counter()
-    return BackendSolution(
-        x=sol[:n],
-        status="optimal",
-        success=bool(np.isfinite(sol).all()),
-        eq_duals=sol[n : n + me],
-        setup_time=t1 - t0,
-        solve_time=t2 - t1,
-        info={"factorisation": "sparse LU"},
-    )
 
 
-def _same_cost(program: ConvexProgram) -> bool:
-    """True when plugins added no cost term (the layout's own P is unchanged)."""
-    lay = program.problem.layout
-    d = program.problem.dim
-    ref = (2.0 * lay.cost_scale) * sp.kron(lay.cost_matrix, sp.identity(d), format="csc")
-    diff = program.P - ref
-    return diff.nnz == 0 or float(abs(diff).max()) == 0.0
+class KKTBackend(Backend):
+    """The closed form: always available, equality-constrained programs only."""
+
+    family = "kkt"
+
+    def solvers(self) -> list[str]:
+        return [""]
+
+    def setup(
+        self,
+        program: ConvexProgram,
+        solver: str,
+        options: dict[str, Any],
+        *,
+        reusable: bool = False,
+        patterns: Any = None,
+    ) -> KKTHandle:
+        if options:
+            raise InvalidInputError(
+                f"the closed form takes no solver options, got {sorted(options)}"
+            )
+        return KKTHandle(program)

@@ -1,4 +1,4 @@
-"""Backend for every installed qpsolvers backend: ``method="qpsolvers:<solver>"``."""
+"""Backend for every installed qpsolvers backend: ``method="qpsolvers:<solver>"`` (QPs only)."""
 
 from __future__ import annotations
 
@@ -7,40 +7,23 @@ from typing import Any
 
 import numpy as np
 
-from ..exceptions import SolverNotInstalledError
-from ..qp import ConvexProgram, require_linear
-from .base import BackendSolution, silence_highs_banner
+from ..qp import ConvexProgram
+from .base import Backend, Solution, Status, run_solver, silence_highs_banner
+from .cvxpy_ import osqp_polish_key
 
-__all__ = ["high_accuracy_qpsolvers", "qpsolvers_solve", "qpsolvers_solvers"]
+__all__ = ["QpsolversBackend"]
 
-
-def qpsolvers_solvers() -> list[str]:
-    """Installed qpsolvers backends, sorted."""
-    try:
-        import qpsolvers
-    except ImportError:
-        return []
-    return sorted(qpsolvers.available_solvers)
-
-
-def high_accuracy_qpsolvers(solver: str) -> dict[str, Any]:
-    """Tight tolerances for ``solver`` (the ``settings="high"`` preset)."""
-    return {
-        "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, _osqp_polish_key(): True},
-        "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
-        "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-        "piqp": {
-            "eps_abs": 1e-10,
-            "eps_rel": 1e-10,
-            "eps_duality_gap_abs": 1e-10,
-            "eps_duality_gap_rel": 1e-10,
-        },
-        "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
-        "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
-    }.get(solver, {})
+# Option that sets each backend's time limit [s] (backends absent here have none).
+_TIME_LIMIT_OPTION = {
+    "clarabel": "time_limit",
+    "osqp": "time_limit",
+    "scs": "time_limit_secs",
+    "highs": "time_limit",
+    "gurobi": "TimeLimit",
+}
 
 
-def _status(extras: dict[str, Any]) -> str:
+def _raw_status(extras: dict[str, Any]) -> str:
     """The backend's own status from qpsolvers' ``extras`` (their layouts differ)."""
     for key in ("status", "infostring"):
         if key in extras:
@@ -52,74 +35,173 @@ def _status(extras: dict[str, Any]) -> str:
     return ""
 
 
-def _osqp_polish_key() -> str:
-    """osqp >= 1.0 renamed ``polish`` to ``polishing``."""
-    try:
-        from importlib.metadata import version
+def classify(raw: str, found: bool, no_point: bool, has_inequalities: bool) -> Status:
+    """:class:`Status` from a solver's own status words (the solvers' vocabularies differ)."""
+    low = raw.lower()
+    if found:
+        return Status.INACCURATE if "inaccurate" in low or "almost" in low else Status.OPTIMAL
+    if "infeasible" in low or "unbounded" in low:
+        return Status.INFEASIBLE
+    if ("time" in low and "limit" in low) or "maxtime" in low:
+        return Status.TIME_LIMIT
+    if "error" in low:
+        return Status.ERROR
+    # no point on a problem with inequalities (e.g. quadprog's "inconsistent constraints")
+    return Status.INFEASIBLE if has_inequalities and no_point else Status.FAILED
 
-        major = int(version("osqp").split(".")[0])
-    except Exception:  # pragma: no cover - metadata unavailable
-        return "polish"
-    return "polishing" if major >= 1 else "polish"
+
+class QpsolversBackend(Backend):
+    """Every installed qpsolvers backend."""
+
+    family = "qpsolvers"
+
+    def solvers(self) -> list[str]:
+        try:
+            import qpsolvers
+        except ImportError:
+            return []
+        return sorted(qpsolvers.available_solvers)
+
+    def known(self) -> list[str]:
+        try:
+            import qpsolvers.solvers as mod
+        except ImportError:
+            return []
+        suffix = "_solve_problem"
+        return sorted(n[: -len(suffix)] for n in dir(mod) if n.endswith(suffix))
+
+    def canonical(self, solver: str) -> str:
+        return solver.lower()
+
+    def install_hint(self, solver: str) -> str:
+        return f"pip install 'qpsolvers[{solver}]' (or pip install 'btd-qp[solvers]')"
+
+    def high_accuracy(self, solver: str) -> dict[str, Any]:
+        return {
+            "osqp": {
+                "eps_abs": 1e-9,
+                "eps_rel": 1e-9,
+                "max_iter": 200_000,
+                osqp_polish_key(): True,
+            },
+            "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
+            "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+            "piqp": {
+                "eps_abs": 1e-10,
+                "eps_rel": 1e-10,
+                "eps_duality_gap_abs": 1e-10,
+                "eps_duality_gap_rel": 1e-10,
+            },
+            "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
+            "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
+        }.get(solver, {})
+
+    def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
+        key = _TIME_LIMIT_OPTION.get(solver)
+        return None if key is None else {key: seconds}
+
+    def setup(
+        self,
+        program: ConvexProgram,
+        solver: str,
+        options: dict[str, Any],
+        *,
+        reusable: bool = False,
+        patterns: Any = None,
+    ) -> QpsolversHandle:
+        if solver == "highs":
+            silence_highs_banner()
+        return QpsolversHandle(program, solver, options)
 
 
-def qpsolvers_solve(
-    program: ConvexProgram, solver: str, initvals: np.ndarray | None = None, **options: Any
-) -> BackendSolution:
-    """Solve ``program`` (no cones) with qpsolvers' ``solver``; options go to the solver."""
-    import qpsolvers
+class QpsolversHandle:
+    """A ``qpsolvers.Problem``; an update replaces it (qpsolvers rebuilds per solve anyway)."""
 
-    solver = solver.lower()
-    if solver not in qpsolvers.available_solvers:
-        raise SolverNotInstalledError(
-            f"qpsolvers backend {solver!r} is not installed. Installed: "
-            f"{sorted(qpsolvers.available_solvers)}. Install it, e.g. "
-            f"pip install 'qpsolvers[{solver}]' (or pip install 'btd-qp[solvers]')"
+    def __init__(self, program: ConvexProgram, solver: str, options: dict[str, Any]) -> None:
+        import qpsolvers
+
+        self.method = f"qpsolvers:{solver}"
+        self.solver = solver
+        self.options = dict(options)
+        self.native_limit = solver in _TIME_LIMIT_OPTION
+        self.interruptible = True
+        self._sparse = solver in qpsolvers.sparse_solvers
+        self._last_x: np.ndarray | None = None
+        self.update(program)
+
+    def update(self, program: ConvexProgram) -> None:
+        import qpsolvers
+
+        t0 = time.perf_counter()
+        conv = (lambda m: m.tocsc()) if self._sparse else (lambda m: m.toarray())
+        has_g = program.G.shape[0] > 0
+        self._problem = qpsolvers.Problem(
+            conv(program.P),
+            program.q,
+            conv(program.G) if has_g else None,
+            program.h if has_g else None,
+            conv(program.A),
+            program.b,
         )
-    require_linear(program, f"qpsolvers:{solver}")
-    if solver == "highs":
-        silence_highs_banner()
-    t0 = time.perf_counter()
-    sparse = solver in qpsolvers.sparse_solvers
-    conv = (lambda m: m.tocsc()) if sparse else (lambda m: m.toarray())
-    has_g = program.G.shape[0] > 0
-    problem = qpsolvers.Problem(
-        conv(program.P),
-        program.q,
-        conv(program.G) if has_g else None,
-        program.h if has_g else None,
-        conv(program.A),
-        program.b,
-    )
-    t1 = time.perf_counter()
-    try:
-        sol = qpsolvers.solve_problem(problem, solver=solver, initvals=initvals, **options)
-    except Exception as exc:  # a backend crash is a failed solve, not a crash of the caller
+        self._has_ineq = program.has_inequalities
+        self._n_ineq = program.G.shape[0]
+        self._setup_time = time.perf_counter() - t0
+
+    def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
+        import qpsolvers
+
+        opts = dict(self.options)
+        if time_limit is not None and self.native_limit:
+            opts[_TIME_LIMIT_OPTION[self.solver]] = time_limit
+        initvals = self._last_x if warm else None
+        t1 = time.perf_counter()
+        try:
+            sol = run_solver(
+                lambda: qpsolvers.solve_problem(
+                    self._problem, solver=self.solver, initvals=initvals, **opts
+                ),
+                self,
+                time_limit,
+            )
+        except Exception as exc:  # a backend crash is a failed solve, not a crash of the caller
+            if getattr(exc, "status", None) == Status.TIME_LIMIT:
+                raise
+            return Solution(
+                None,
+                Status.ERROR,
+                f"solver error: {type(exc).__name__}: {exc}",
+                setup_time=self._setup_time,
+                solve_time=time.perf_counter() - t1,
+            )
         t2 = time.perf_counter()
-        return BackendSolution(
-            None,
-            f"solver error: {type(exc).__name__}: {exc}",
-            False,
-            setup_time=t1 - t0,
-            solve_time=t2 - t1,
-        )
-    t2 = time.perf_counter()
-    x = None if sol.x is None else np.asarray(sol.x, dtype=np.float64).ravel()
-    found = bool(sol.found) and x is not None and bool(np.isfinite(x).all())
-    extras = getattr(sol, "extras", {}) or {}
-    iters = None
-    for key in ("iter", "iters", "num_iters", "iterations"):
+        x = None if sol.x is None else np.asarray(sol.x, dtype=np.float64).ravel()
+        found = bool(sol.found) and x is not None and bool(np.isfinite(x).all())
+        extras = getattr(sol, "extras", {}) or {}
+        raw = _raw_status(extras) or ("found" if found else "not found")
+        iters = None
         info = extras.get("info")
-        if info is not None and hasattr(info, key):
-            iters = getattr(info, key)
-            break
-    return BackendSolution(
-        x=x,
-        status="optimal" if found else (_status(extras) or "not found"),
-        success=found,
-        eq_duals=None if sol.y is None else np.asarray(sol.y, dtype=np.float64).ravel(),
-        iterations=None if iters is None else int(iters),
-        setup_time=t1 - t0,
-        solve_time=t2 - t1,
-        info={"sparse": sparse},
-    )
+        for key in ("iter", "iters", "num_iters", "iterations"):
+            if info is not None and hasattr(info, key):
+                iters = getattr(info, key)
+                break
+        if found:
+            self._last_x = x
+
+        def vec(v: Any, size: int) -> np.ndarray | None:
+            if v is None:
+                return None if size else np.zeros(0)
+            arr = np.asarray(v, dtype=np.float64).ravel()
+            return arr if arr.shape == (size,) and np.isfinite(arr).all() else None
+
+        return Solution(
+            x=x,
+            status=classify(raw, found, x is None, self._has_ineq),
+            solver_status=raw,
+            eq_duals=vec(sol.y, self._problem.A.shape[0]),
+            ineq_duals=vec(sol.z, self._n_ineq),
+            cone_duals=[],
+            iterations=None if iters is None else int(iters),
+            setup_time=self._setup_time,
+            solve_time=t2 - t1,
+            info={"sparse": self._sparse},
+        )

@@ -346,10 +346,10 @@ def _freedom(k: int, seed: int, family: str = "freedom") -> ProblemSpec:
 
 def _free_solution(spec: ProblemSpec) -> tuple[DeformationProblem, NDArray[np.float64]]:
     """The problem without plugins and its closed-form solution ``x = ε.ravel()``."""
-    from ..backends.kkt_ import kkt_solve
+    from ..backends.kkt_ import KKTHandle
 
     problem = spec.problem([])
-    sol = kkt_solve(build_program(problem, []))
+    sol = KKTHandle(build_program(problem, [])).solve()
     if sol.x is None:  # pragma: no cover - the families' layouts are regular
         raise ConfigurationError(f"{spec.label}: the unconstrained problem has no solution")
     return problem, sol.x

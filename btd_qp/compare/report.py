@@ -24,19 +24,18 @@ import json
 import math
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from .families import FAMILIES
 
-if TYPE_CHECKING:
-    from .sweep import ComparisonResult
-
 __all__ = [
     "COLUMNS",
     "SUMMARY_COLUMNS",
+    "ComparisonResult",
     "markdown_summary",
     "plot_accuracy_vs_time",
     "plot_time_vs_k",
@@ -45,6 +44,40 @@ __all__ = [
     "write_csv",
     "write_report",
 ]
+
+
+@dataclass
+class ComparisonResult:
+    """Everything a comparison measured.
+
+    Attributes
+    ----------
+    rows : list of dict
+        Every measurement: one row per problem, method, settings, start (cold/warm) and
+        timing repeat (see :data:`btd_qp.compare.report.COLUMNS`).
+    problems : list of dict
+        One per problem: family, k, seed, sizes, ground truth method, bounds chosen.
+    notes : list of str
+        Families skipped, problems that could not be generated, other remarks.
+    config : dict
+        The grid and options of the run.
+    machine : dict
+        Where it ran.
+    elapsed_s : float
+        Wall-clock duration of the run [s].
+    """
+
+    rows: list[dict[str, Any]]
+    problems: list[dict[str, Any]]
+    notes: list[str]
+    config: dict[str, Any]
+    machine: dict[str, Any]
+    elapsed_s: float = 0.0
+
+    def summary(self) -> list[dict[str, Any]]:
+        """Medians over the repeats (see :func:`summarise`)."""
+        return summarise(self.rows)
+
 
 #: Columns of ``measurements.csv``, in order.
 COLUMNS: tuple[str, ...] = (
@@ -628,8 +661,6 @@ def read_result(folder: str | Path) -> ComparisonResult:
     """Load a comparison written by :func:`write_report` (``measurements.csv`` +
     ``results.json``), e.g. to redraw the plots or rewrite the summary without re-running.
     """
-    from .sweep import ComparisonResult
-
     folder = Path(folder)
     doc = json.loads((folder / "results.json").read_text(encoding="utf-8"))
     with (folder / "measurements.csv").open(newline="", encoding="utf-8") as fh:

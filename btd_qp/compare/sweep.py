@@ -44,9 +44,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..backends import available_methods, conic_methods, settings_for, solver_class
-from ..backends.cvxpy_ import cvxpy_solvers
-from ..backends.qpsolvers_ import qpsolvers_solve
+from ..answer import relative_violations
+from ..backends import Solution, available_methods, parse_method
 from ..exceptions import (
     BTDError,
     InvalidInputError,
@@ -57,8 +56,9 @@ from ..exceptions import (
 from ..kkt import KKTSystem
 from ..operator import DeformationOperator
 from ..qp import ConvexProgram, build_program
-from ..solve import FEASIBILITY_TOL, TOLERANCES, solve_program
+from ..solve import FEASIBILITY_TOL, TOLERANCES, handle_options, setup_handle, solve_program
 from .families import FAMILIES, ProblemSpec, family_available, make_problem, resolve_families
+from .report import ComparisonResult
 
 __all__ = [
     "DEFAULT_SIZES",
@@ -90,13 +90,14 @@ WARM_MEANING: dict[str, str] = {
     "kkt": "re-solve with the KKT factorisation of the cold run (no new assembly or "
     "factorisation); setup 0",
     "operator": "second op.deform() with the already built operator; setup 0",
-    "cvxpy": "second prob.solve(warm_start=True) of the same cvxpy Problem: no "
-    "re-canonicalisation; solvers that accept a starting point (OSQP, SCS, PROXQP, …) start "
-    "from the cold solution, the others start from scratch",
-    "qpsolvers": "second solve of the same program with initvals = the cold solution "
-    "(used by the backends that accept one, ignored by the others); qpsolvers rebuilds "
-    "the solver's matrices, which is the warm setup time",
-    "compiled": "second CompiledDeformation.solve(): the DPP program is only re-parametrised",
+    "cvxpy": "second solve of the same handle (prob.solve(warm_start=True) of the same cvxpy "
+    "Problem): no re-canonicalisation; solvers that accept a starting point (OSQP, SCS, "
+    "PROXQP, …) start from the cold solution, the others start from scratch",
+    "qpsolvers": "second solve of the same handle with initvals = the cold solution "
+    "(used by the backends that accept one, ignored by the others); setup 0",
+    "direct": "second solve of the same handle (Clarabel / OSQP object kept; OSQP starts "
+    "from the cold solution); setup 0",
+    "compiled": "second CompiledDeformation.solve(): the handle's data are only updated",
 }
 
 
@@ -110,8 +111,10 @@ class MethodSpec:
     name : str
         As written in the output, e.g. ``"cvxpy:OSQP"`` or ``"cvxpy:OSQP(max_iter=1)"``.
     base : str
-        ``"kkt"``, ``"operator"``, ``"cvxpy:<SOLVER>"``, ``"qpsolvers:<solver>"`` or
-        ``"compiled:<SOLVER>"``.
+        A method string of :func:`btd_qp.available_methods` (``"kkt"``,
+        ``"cvxpy:<SOLVER>"``, ``"qpsolvers:<solver>"``, ``"direct:<solver>"``), or one of the
+        comparison's two ways of calling: ``"operator"`` (the precomputed operator) and
+        ``"compiled:<method>"`` (:class:`~btd_qp.compiled.CompiledDeformation`).
     options : dict
         Solver options added on top of the settings preset.
     """
@@ -122,7 +125,8 @@ class MethodSpec:
 
     @property
     def kind(self) -> str:
-        """``"kkt"``, ``"operator"``, ``"cvxpy"``, ``"qpsolvers"`` or ``"compiled"``."""
+        """``"kkt"``, ``"operator"``, ``"cvxpy"``, ``"qpsolvers"``, ``"direct"`` or
+        ``"compiled"``."""
         return self.base.split(":", 1)[0]
 
     @property
@@ -133,12 +137,9 @@ class MethodSpec:
     @property
     def solver_class(self) -> str:
         """Tolerance class (:func:`btd_qp.backends.solver_class`)."""
-        if self.kind in ("kkt", "operator"):
+        if self.kind == "operator":
             return "closed-form"
-        if self.kind == "compiled":
-            engine, _, name = self.solver.partition(":")
-            return solver_class(f"qpsolvers:{name}" if engine == "direct" else f"cvxpy:{engine}")
-        return solver_class(self.base)
+        return parse_method(self.solver if self.kind == "compiled" else self.base).solver_class
 
 
 def _compiled_available() -> tuple[bool, str]:
@@ -153,8 +154,8 @@ def _compiled_available() -> tuple[bool, str]:
 
 #: Compiled (re-solve) variants in the default method set; ``'compiled:*'`` selects all.
 DEFAULT_COMPILED: tuple[str, ...] = (
-    "compiled:CLARABEL",
-    "compiled:OSQP",
+    "compiled:cvxpy:CLARABEL",
+    "compiled:cvxpy:OSQP",
     "compiled:direct:clarabel",
     "compiled:direct:osqp",
 )
@@ -171,8 +172,7 @@ def comparison_methods(*, default_only: bool = False) -> list[str]:
     """
     out = ["kkt", "operator", *available_methods()[1:]]
     if _compiled_available()[0]:
-        compiled = [f"compiled:{s}" for s in cvxpy_solvers()]
-        compiled += ["compiled:direct:clarabel", "compiled:direct:osqp"]
+        compiled = [f"compiled:{m}" for m in available_methods()]
         if default_only:
             compiled = [c for c in compiled if c in DEFAULT_COMPILED]
         out += compiled
@@ -210,12 +210,31 @@ def parse_method_spec(text: str) -> MethodSpec:
         base, _, rest = text.partition("(")
         options = _parse_options(rest[:-1], text)
     valid = comparison_methods()
-    lowered = {m.lower(): m for m in valid}
-    if base.lower() not in lowered:
+    try:
+        name = _canonical(base)
+    except UnknownMethodError:
+        name = ""
+    if name not in valid:
         raise UnknownMethodError(
             f"unknown or unavailable method {base!r}; valid methods here: {', '.join(valid)}"
         )
-    return MethodSpec(text if options else lowered[base.lower()], lowered[base.lower()], options)
+    return MethodSpec(text if options else name, name, options)
+
+
+def _canonical(base: str) -> str:
+    """The comparison's name of ``base``: a method string in the library's one grammar
+    (:func:`btd_qp.backends.parse_method`), ``"operator"``, or ``"compiled:<method>"``.
+
+    Raises :class:`UnknownMethodError` / :class:`SolverNotInstalledError` as
+    :func:`~btd_qp.backends.parse_method` does, with its install hints.
+    """
+    base = base.strip()
+    if base.lower() == "operator":
+        return "operator"
+    prefix, sep, rest = base.partition(":")
+    if sep and prefix.lower() == "compiled":
+        return f"compiled:{parse_method(rest).name}"
+    return parse_method(base).name
 
 
 def _split_top_level(text: str) -> list[str]:
@@ -328,6 +347,8 @@ def _assemble(spec: ProblemSpec) -> tuple[ConvexProgram, float]:
 
 
 def _run_kkt(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    # not the generic handle: the closed form needs no QP assembly, which the kkt handle's
+    # program would add to its setup time
     if spec.plugins:
         raise NotApplicableError("the closed form takes equality-constrained BTD only")
     # the closed form needs no QP assembly: layout + problem, factorise D, solve (eqs. 9-12)
@@ -385,93 +406,36 @@ def _run_operator(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[
     ]
 
 
-def _cvxpy_model(program: ConvexProgram) -> tuple[Any, Any]:
-    """The cvxpy model of ``program`` — the same one ``btd_qp.backends.cvxpy_`` builds —
-    kept so that it can be re-solved warm."""
-    import cvxpy as cp
-
-    x = cp.Variable(program.n_vars)
-    objective = 0.5 * cp.quad_form(x, cp.psd_wrap(program.P)) + program.q @ x
-    cons: list[Any] = [program.A @ x == program.b]
-    if program.G.shape[0]:
-        cons.append(program.G @ x <= program.h)
-    for cone in program.cones:
-        lhs = cp.reshape(cone.F @ x + cone.g, (cone.count, cone.dim), order="C")
-        cons.append(cp.SOC(cone.c @ x + cone.e, lhs, axis=1))
-    return cp.Problem(cp.Minimize(objective), cons), x
+def _attempt(start: str, sol: Solution, setup: float, assembly: float) -> Attempt:
+    return Attempt(
+        start,
+        setup,
+        sol.solve_time,
+        assembly,
+        sol.solver_time,
+        sol.iterations,
+        sol.solver_status,
+        sol.success,
+        sol.x,
+    )
 
 
-def _run_cvxpy(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
-    import cvxpy as cp
-
-    solver = method.solver.upper()
-    family = FAMILIES[spec.family]
-    if family.conic and f"cvxpy:{solver}" not in conic_methods():
-        raise NotApplicableError(f"cvxpy:{solver} is a QP solver; this family has cones")
-    opts = {**settings_for(method.base, settings), **method.options}
+def _run_handle(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
+    """Any library method through its backend handle: set up once, solve cold then warm."""
+    m = parse_method(method.base)
+    if FAMILIES[spec.family].conic and not m.takes_cones:
+        raise NotApplicableError(f"{m} is a QP solver; this family has cones")
+    opts = handle_options(m, settings, method.options, None)
     t0 = time.perf_counter()
     program, assembly = _assemble(spec)
-    prob, x = _cvxpy_model(program)
-    prob.get_problem_data(solver)  # canonicalisation, cached by the Problem for the solves
-    t1 = time.perf_counter()
-    out: list[Attempt] = []
-    for start, setup, warm in (("cold", t1 - t0, False), ("warm", 0.0, True)):
-        ts = time.perf_counter()
-        try:
-            prob.solve(solver=solver, warm_start=warm, **opts)
-            status = str(prob.status)
-        except cp.error.SolverError as exc:
-            status = f"solver error: {exc}"
-        te = time.perf_counter()
-        stats = prob.solver_stats
-        ok = status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and x.value is not None
-        out.append(
-            Attempt(
-                start,
-                setup,
-                te - ts,
-                assembly if start == "cold" else 0.0,
-                getattr(stats, "solve_time", None) if stats is not None else None,
-                getattr(stats, "num_iters", None) if stats is not None else None,
-                status,
-                ok,
-                None if x.value is None else np.asarray(x.value, dtype=np.float64).ravel(),
-            )
-        )
-    return out
-
-
-def _run_qpsolvers(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
-    if FAMILIES[spec.family].conic:
-        raise NotApplicableError(f"{method.base} is a QP solver; this family has cones")
-    opts = {**settings_for(method.base, settings), **method.options}
-    program, assembly = _assemble(spec)
-    cold = qpsolvers_solve(program, method.solver, **opts)
-    warm = qpsolvers_solve(program, method.solver, initvals=cold.x, **opts)
-    return [
-        Attempt(
-            "cold",
-            assembly + cold.setup_time,
-            cold.solve_time,
-            assembly,
-            None,
-            cold.iterations,
-            cold.status,
-            cold.success,
-            cold.x,
-        ),
-        Attempt(
-            "warm",
-            warm.setup_time,
-            warm.solve_time,
-            0.0,
-            None,
-            warm.iterations,
-            warm.status,
-            warm.success,
-            warm.x,
-        ),
-    ]
+    handle = setup_handle(program, m, opts)
+    prepare = getattr(handle, "prepare", None)
+    if prepare is not None:  # cvxpy: canonicalise now, so that setup includes it
+        prepare()
+    setup = time.perf_counter() - t0
+    cold = handle.solve(warm=False)
+    warm = handle.solve(warm=True)
+    return [_attempt("cold", cold, setup, assembly), _attempt("warm", warm, 0.0, 0.0)]
 
 
 def _run_compiled(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[Attempt]:
@@ -483,7 +447,7 @@ def _run_compiled(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[
         traj,
         spec.target_times,
         spec.constraints(),
-        method.solver,
+        method.solver,  # the method string after "compiled:"
         settings=settings,
         solver_options=dict(method.options) or None,
         **spec.layout_options(),
@@ -522,8 +486,9 @@ def _run_compiled(spec: ProblemSpec, method: MethodSpec, settings: str) -> list[
 RUNNERS: dict[str, Callable[[ProblemSpec, MethodSpec, str], list[Attempt]]] = {
     "kkt": _run_kkt,
     "operator": _run_operator,
-    "cvxpy": _run_cvxpy,
-    "qpsolvers": _run_qpsolvers,
+    "cvxpy": _run_handle,
+    "qpsolvers": _run_handle,
+    "direct": _run_handle,
     "compiled": _run_compiled,
 }
 
@@ -659,7 +624,7 @@ def _evaluate(
         return rec
     finite = bool(np.isfinite(x).all())
     dev = float(np.abs(x - reference).max()) if finite else np.inf
-    viol = program.max_violation(x) / _scale(program) if finite else np.inf
+    viol = relative_violations(program, x)[0] if finite else np.inf
     rec.update(
         deviation_m=dev,
         deviation_rel=dev / max(1.0, float(np.abs(reference).max())),
@@ -796,41 +761,6 @@ def _time_combo(
 
 
 # --------------------------------------------------------------------------- the sweep
-@dataclass
-class ComparisonResult:
-    """Everything a comparison measured.
-
-    Attributes
-    ----------
-    rows : list of dict
-        Every measurement: one row per problem, method, settings, start (cold/warm) and
-        timing repeat (see :data:`btd_qp.compare.report.COLUMNS`).
-    problems : list of dict
-        One per problem: family, k, seed, sizes, ground truth method, bounds chosen.
-    notes : list of str
-        Families skipped, problems that could not be generated, other remarks.
-    config : dict
-        The grid and options of the run.
-    machine : dict
-        Where it ran.
-    elapsed_s : float
-        Wall-clock duration of the run [s].
-    """
-
-    rows: list[dict[str, Any]]
-    problems: list[dict[str, Any]]
-    notes: list[str]
-    config: dict[str, Any]
-    machine: dict[str, Any]
-    elapsed_s: float = 0.0
-
-    def summary(self) -> list[dict[str, Any]]:
-        """Medians over the repeats (see :func:`btd_qp.compare.report.summarise`)."""
-        from .report import summarise
-
-        return summarise(self.rows)
-
-
 def machine_info() -> dict[str, Any]:
     """CPU, cores, Python and solver versions of this machine."""
     cpu = platform.processor() or platform.machine()
