@@ -8,6 +8,14 @@ import scipy.sparse as sp
 
 from btd_qp import DeformationLayout, PiecewiseBezier, available_methods, deform
 from btd_qp.compiled import CompiledDeformation
+from btd_qp.constraints import (
+    CircleClearance,
+    Corridor,
+    CurvatureBound,
+    SoftTargets,
+    TargetTolerance,
+    VelocityBound,
+)
 from btd_qp.exceptions import (
     ConfigurationError,
     InfeasibleError,
@@ -17,14 +25,6 @@ from btd_qp.exceptions import (
     UnsupportedConstraintError,
 )
 from btd_qp.plugin import Constraint, ConstraintTerms, LeastSquares, LinearRows
-from btd_qp.constraints import (
-    CircleClearance,
-    Corridor,
-    CurvatureBound,
-    SoftTargets,
-    TargetTolerance,
-    VelocityBound,
-)
 
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets
 

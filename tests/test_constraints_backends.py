@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from btd_qp import available_methods, deform
-from btd_qp.exceptions import UnsupportedConstraintError
 from btd_qp.constraints import (
     AccelerationBound,
     CircleClearance,
@@ -17,6 +16,7 @@ from btd_qp.constraints import (
     TargetTolerance,
     VelocityBound,
 )
+from btd_qp.exceptions import UnsupportedConstraintError
 
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets
 

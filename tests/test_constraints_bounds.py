@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from btd_qp import deform
-from btd_qp.exceptions import InvalidInputError
 from btd_qp.constraints import AccelerationBound, SoftTargets, VelocityBound
+from btd_qp.exceptions import InvalidInputError
 
 from .conftest import random_curve
 from .test_constraints_problems import (

@@ -8,9 +8,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from btd_qp import PiecewiseBezier, deform
-from btd_qp.exceptions import ConfigurationError, InfeasibleError, InvalidInputError
 from btd_qp.constraints import CurvatureBound, SoftTargets, TargetTolerance
 from btd_qp.constraints._common import blossom_restriction
+from btd_qp.exceptions import ConfigurationError, InfeasibleError, InvalidInputError
 
 from .conftest import random_curve
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets, max_curvature

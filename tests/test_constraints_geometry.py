@@ -8,9 +8,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from btd_qp import PiecewiseBezier, deform
-from btd_qp.exceptions import InfeasibleError, InvalidInputError
 from btd_qp.constraints import CircleClearance, Corridor, LengthBound, SoftTargets, TargetTolerance
 from btd_qp.constraints.length import control_polygon_length
+from btd_qp.exceptions import InfeasibleError, InvalidInputError
 
 from .conftest import random_curve
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets, polyline_length

@@ -11,8 +11,6 @@ import numpy as np
 import pytest
 
 from btd_qp import deform
-from btd_qp.exceptions import InfeasibleError
-from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows, discover_constraints
 from btd_qp.constraints import (
     CircleClearance,
     Corridor,
@@ -21,6 +19,8 @@ from btd_qp.constraints import (
     TargetTolerance,
     VelocityBound,
 )
+from btd_qp.exceptions import InfeasibleError
+from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows, discover_constraints
 
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets
 

@@ -9,10 +9,10 @@ import pytest
 
 from btd_qp import PiecewiseBezier, deform
 from btd_qp.bernstein import bernstein_gram
+from btd_qp.constraints import PinStartPose, SoftTargets, TargetTolerance
 from btd_qp.exceptions import ConfigurationError, InvalidInputError, UnsupportedConstraintError
 from btd_qp.problem import DeformationProblem
 from btd_qp.qp import build_program
-from btd_qp.constraints import PinStartPose, SoftTargets, TargetTolerance
 
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets
 
