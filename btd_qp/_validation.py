@@ -33,6 +33,10 @@ def as_float_array(
     finite : bool
         Reject NaN and infinity.
     """
+    if np.iscomplexobj(value):
+        raise InvalidInputError(
+            f"{name} must be real numbers, got complex values (the imaginary part would be lost)"
+        )
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -66,8 +70,8 @@ def strictly_increasing(times: NDArray[np.float64], name: str) -> None:
     if (diffs <= 0).any():
         i = int(np.argmax(diffs <= 0))
         raise InvalidInputError(
-            f"{name} must be strictly increasing; {name}[{i}] = {times[i]!r} and "
-            f"{name}[{i + 1}] = {times[i + 1]!r}"
+            f"{name} must be strictly increasing; {name}[{i}] = {float(times[i]):g} and "
+            f"{name}[{i + 1}] = {float(times[i + 1]):g}"
         )
 
 
@@ -79,5 +83,5 @@ def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
         raise InvalidInputError(f"{name} must be a number, got {value!r}") from exc
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         kind = "non-negative" if allow_zero else "positive"
-        raise InvalidInputError(f"{name} must be finite and {kind}, got {value!r}")
+        raise InvalidInputError(f"{name} must be finite and {kind}, got {v:g}")
     return v
