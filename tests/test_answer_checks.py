@@ -96,14 +96,15 @@ def _fast_soft_problem(weight: float):
 
 @pytest.mark.parametrize("weight", [1e4, 1e8])
 def test_an_interior_point_answer_far_from_the_closed_form_is_not_optimal(weight: float) -> None:
-    """No inequalities: the closed form is the reference of optimality."""
+    """No inequalities: the closed form is the reference of optimality (CLARABEL's 4e-4
+    relative error was "optimal")."""
     traj, tt, targets = _fast_soft_problem(weight)
     _answer_is_right_or_refused("cvxpy:CLARABEL", traj, tt, targets, soft_weight=weight)
 
 
 def test_the_optimality_refusal_names_the_exact_method() -> None:
     traj, tt, targets = _fast_soft_problem(1e4)
-    with pytest.raises(SolverFailedError, match="not optimal.*method='kkt'") as info:
+    with pytest.raises(SolverFailedError, match=r"not optimal.*method='kkt'") as info:
         deform(traj, tt, targets, "cvxpy:CLARABEL", soft_weight=1e4)
     assert info.value.status == "not optimal"
 
@@ -149,7 +150,8 @@ class Rows(Constraint):
 @pytest.mark.parametrize("method", ["kkt", "cvxpy:CLARABEL", "qpsolvers:daqp"])
 def test_plugin_terms_are_validated_at_assembly(plugin, match, method) -> None:
     """NaN rows gave DAQP "optimal"; weight −1 gave kkt a saddle point labelled optimal."""
-    _skip_missing(method) if method != "kkt" else None
+    if method != "kkt":
+        _skip_missing(method)
     traj, tt, targets = _scaled_problem(1.0)
     if plugin.kind_of == "cost":
         n = traj.k * (traj.degree + 1) * traj.dim
@@ -188,7 +190,7 @@ def test_infeasibility_diagnosis_scales_with_the_number_of_plugins(monkeypatch) 
     targets = np.array([[3.0, 0.0]])
     innocent = [Floor(-100.0 - i, i % 3, f"floor{i}") for i in range(199)]
     culprits = [Corridor([[0.0, 1.0]], [-1.0]), TargetTolerance(0.1)]  # y ≤ −1, |T − S| ≤ 0.1
-    plugins = innocent[:120] + [culprits[0]] + innocent[120:] + [culprits[1]]
+    plugins = [*innocent[:120], culprits[0], *innocent[120:], culprits[1]]
     calls = {"n": 0}
     original = solve.setup_handle
 
