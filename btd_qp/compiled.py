@@ -278,19 +278,6 @@ class CompiledDeformation:
             r = lay.cost_scale * float(np.sum(self._w_soft * np.sum(v**2, axis=1)))
         return b, q, r
 
-    def _btd_data(
-        self, Q: NDArray[np.float64], T: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-        """``b`` (rows·d,), ``q`` (N·d,) and the constant ``r`` of the scaled program."""
-        b = (self._BT @ T + self._BQ @ Q).ravel()
-        q = (self._CT @ T + self._CQ @ Q).ravel()
-        lay = self.layout
-        r = 0.0
-        if lay.soft_index.size:
-            v = T[lay.soft_index] - self._J_soft @ Q
-            r = lay.cost_scale * float(np.sum(self._w_soft * np.sum(v**2, axis=1)))
-        return b, q, r
-
     def _evaluate_plugins(self, problem: DeformationProblem, reference_changed: bool) -> None:
         """(Re-)evaluate the plugins' terms where they can have changed."""
         ctx = None

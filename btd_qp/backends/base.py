@@ -187,12 +187,16 @@ class Backend:
         return f"pip install {solver.lower()}"
 
     def high_accuracy(self, solver: str) -> dict[str, Any]:
-        """Solver options of the ``settings="high"`` preset."""
-        return {}
+        """Solver options of the ``settings="high"`` preset (one table for every family:
+        the options are the solver's own, whichever interface passes them)."""
+        return dict(HIGH_ACCURACY.get(solver.lower(), {}))
 
     def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
         """Solver options imposing a time limit, or ``None`` if the solver has none."""
         return None
+
+    #: The handle class: ``handle(program, solver, options, reusable=, patterns=)``.
+    handle: ClassVar[Callable[..., Handle]]
 
     def setup(
         self,
@@ -208,8 +212,34 @@ class Backend:
         ``reusable=True`` prepares for :meth:`Handle.update` (parameters, fixed sparsity
         patterns); ``patterns`` imposes wider patterns after a pattern grew.
         """
-        raise NotImplementedError
+        return type(self).handle(program, solver, options, reusable=reusable, patterns=patterns)
 
+
+def osqp_polish_key() -> str:
+    """osqp >= 1.0 renamed ``polish`` to ``polishing``."""
+    try:
+        from importlib.metadata import version
+
+        major = int(version("osqp").split(".")[0])
+    except Exception:  # pragma: no cover - metadata unavailable
+        return "polish"
+    return "polishing" if major >= 1 else "polish"
+
+
+#: Tight tolerances of the ``settings="high"`` preset, per solver (lower-case name).
+HIGH_ACCURACY: dict[str, dict[str, Any]] = {
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 200_000, osqp_polish_key(): True},
+    "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+    "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
+    "piqp": {
+        "eps_abs": 1e-10,
+        "eps_rel": 1e-10,
+        "eps_duality_gap_abs": 1e-10,
+        "eps_duality_gap_rel": 1e-10,
+    },
+    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
+}
 
 T = TypeVar("T")
 

@@ -20,7 +20,7 @@ from ..qp import ConvexProgram
 from ._patterns import Pattern, block_patterns, block_values
 from .base import Backend, Solution, Status, run_solver, silence_highs_banner
 
-__all__ = ["CvxpyBackend", "osqp_polish_key"]
+__all__ = ["CvxpyBackend", "CvxpyHandle"]
 
 # cvxpy solvers that are mixed-integer or LP-only wrappers, not useful for BTD.
 _EXCLUDED = {"ECOS_BB", "GLPK", "GLPK_MI", "CBC", "SCIPY", "GLOP", "PDLP", "SCIP", "SDPA"}
@@ -34,17 +34,6 @@ _TIME_LIMIT_OPTION = {
     "HIGHS": "time_limit",
     "MOSEK": "mosek_params",
 }
-
-
-def osqp_polish_key() -> str:
-    """osqp >= 1.0 renamed ``polish`` to ``polishing``."""
-    try:
-        from importlib.metadata import version
-
-        major = int(version("osqp").split(".")[0])
-    except Exception:  # pragma: no cover - metadata unavailable
-        return "polish"
-    return "polishing" if major >= 1 else "polish"
 
 
 @functools.cache
@@ -117,26 +106,6 @@ class CvxpyBackend(Backend):
     def install_hint(self, solver: str) -> str:
         return f"pip install {solver.lower()} (or pip install 'btd-qp[solvers]')"
 
-    def high_accuracy(self, solver: str) -> dict[str, Any]:
-        return {
-            "OSQP": {
-                "eps_abs": 1e-9,
-                "eps_rel": 1e-9,
-                "max_iter": 200_000,
-                osqp_polish_key(): True,
-            },
-            "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
-            "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-            "ECOS": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
-            "PIQP": {
-                "eps_abs": 1e-10,
-                "eps_rel": 1e-10,
-                "eps_duality_gap_abs": 1e-10,
-                "eps_duality_gap_rel": 1e-10,
-            },
-            "PROXQP": {"eps_abs": 1e-10, "eps_rel": 0.0},
-        }.get(solver, {})
-
     def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
         key = _TIME_LIMIT_OPTION.get(solver)
         if key is None:
@@ -144,19 +113,6 @@ class CvxpyBackend(Backend):
         if solver == "MOSEK":
             return {"mosek_params": {"MSK_DPAR_OPTIMIZER_MAX_TIME": seconds}}
         return {key: seconds}
-
-    def setup(
-        self,
-        program: ConvexProgram,
-        solver: str,
-        options: dict[str, Any],
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> CvxpyHandle:
-        if solver == "HIGHS":
-            silence_highs_banner()
-        return CvxpyHandle(program, solver, options, reusable, patterns)
 
 
 class CvxpyHandle:
@@ -167,11 +123,14 @@ class CvxpyHandle:
         program: ConvexProgram,
         solver: str,
         options: dict[str, Any],
-        reusable: bool,
-        patterns: Any,
+        *,
+        reusable: bool = False,
+        patterns: Any = None,
     ) -> None:
         import cvxpy as cp
 
+        if solver == "HIGHS":
+            silence_highs_banner()
         self.method = f"cvxpy:{solver}"
         self.solver = solver
         self.options = dict(options)
@@ -341,3 +300,6 @@ class CvxpyHandle:
             solve_time=t2 - t1,
             solver_time=getattr(stats, "solve_time", None),
         )
+
+
+CvxpyBackend.handle = CvxpyHandle

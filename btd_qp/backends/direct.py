@@ -18,8 +18,7 @@ from numpy.typing import NDArray
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
 from ._patterns import Pattern, block_patterns, block_values
-from .base import Backend, Solution, Status, run_solver
-from .cvxpy_ import osqp_polish_key
+from .base import Backend, Solution, Status, osqp_polish_key, run_solver
 
 __all__ = ["DirectBackend"]
 
@@ -60,7 +59,13 @@ class DirectHandle:
     """Clarabel or OSQP set up once on a program's structure; data updated per call."""
 
     def __init__(
-        self, program: ConvexProgram, solver: str, options: dict[str, Any], patterns: Any
+        self,
+        program: ConvexProgram,
+        solver: str,
+        options: dict[str, Any],
+        *,
+        reusable: bool = False,
+        patterns: Any = None,
     ) -> None:
         self.method = f"direct:{solver}"
         self.solver = solver
@@ -303,21 +308,8 @@ class DirectBackend(Backend):
     def takes_cones(self, solver: str) -> bool:
         return solver == "clarabel"
 
-    def high_accuracy(self, solver: str) -> dict[str, Any]:
-        from .qpsolvers_ import QpsolversBackend
-
-        return QpsolversBackend().high_accuracy(solver)
-
     def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
         return {"time_limit": seconds}
 
-    def setup(
-        self,
-        program: ConvexProgram,
-        solver: str,
-        options: dict[str, Any],
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> DirectHandle:
-        return DirectHandle(program, solver, options, patterns)
+
+DirectBackend.handle = DirectHandle

@@ -29,7 +29,19 @@ class KKTHandle:
 
     method = "kkt"
 
-    def __init__(self, program: ConvexProgram) -> None:
+    def __init__(
+        self,
+        program: ConvexProgram,
+        solver: str = "",
+        options: dict[str, Any] | None = None,
+        *,
+        reusable: bool = False,
+        patterns: Any = None,
+    ) -> None:
+        if options:
+            raise InvalidInputError(
+                f"the closed form takes no solver options, got {sorted(options)}"
+            )
         self.program = program
         self._system: KKTSystem | None = None
         self._lu: Any = None
@@ -109,17 +121,5 @@ class KKTBackend(Backend):
     def solvers(self) -> list[str]:
         return [""]
 
-    def setup(
-        self,
-        program: ConvexProgram,
-        solver: str,
-        options: dict[str, Any],
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> KKTHandle:
-        if options:
-            raise InvalidInputError(
-                f"the closed form takes no solver options, got {sorted(options)}"
-            )
-        return KKTHandle(program)
+
+KKTBackend.handle = KKTHandle

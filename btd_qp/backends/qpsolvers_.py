@@ -9,7 +9,6 @@ import numpy as np
 
 from ..qp import ConvexProgram
 from .base import Backend, Solution, Status, run_solver, silence_highs_banner
-from .cvxpy_ import osqp_polish_key
 
 __all__ = ["QpsolversBackend"]
 
@@ -76,31 +75,15 @@ class QpsolversBackend(Backend):
     def install_hint(self, solver: str) -> str:
         return f"pip install 'qpsolvers[{solver}]' (or pip install 'btd-qp[solvers]')"
 
-    def high_accuracy(self, solver: str) -> dict[str, Any]:
-        return {
-            "osqp": {
-                "eps_abs": 1e-9,
-                "eps_rel": 1e-9,
-                "max_iter": 200_000,
-                osqp_polish_key(): True,
-            },
-            "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000},
-            "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
-            "piqp": {
-                "eps_abs": 1e-10,
-                "eps_rel": 1e-10,
-                "eps_duality_gap_abs": 1e-10,
-                "eps_duality_gap_rel": 1e-10,
-            },
-            "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
-            "ecos": {"abstol": 1e-10, "reltol": 1e-10, "feastol": 1e-10, "max_iters": 500},
-        }.get(solver, {})
-
     def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
         key = _TIME_LIMIT_OPTION.get(solver)
         return None if key is None else {key: seconds}
 
-    def setup(
+
+class QpsolversHandle:
+    """A ``qpsolvers.Problem``; an update replaces it (qpsolvers rebuilds per solve anyway)."""
+
+    def __init__(
         self,
         program: ConvexProgram,
         solver: str,
@@ -108,18 +91,11 @@ class QpsolversBackend(Backend):
         *,
         reusable: bool = False,
         patterns: Any = None,
-    ) -> QpsolversHandle:
-        if solver == "highs":
-            silence_highs_banner()
-        return QpsolversHandle(program, solver, options)
-
-
-class QpsolversHandle:
-    """A ``qpsolvers.Problem``; an update replaces it (qpsolvers rebuilds per solve anyway)."""
-
-    def __init__(self, program: ConvexProgram, solver: str, options: dict[str, Any]) -> None:
+    ) -> None:
         import qpsolvers
 
+        if solver == "highs":
+            silence_highs_banner()
         self.method = f"qpsolvers:{solver}"
         self.solver = solver
         self.options = dict(options)
@@ -205,3 +181,6 @@ class QpsolversHandle:
             solve_time=t2 - t1,
             info={"sparse": self._sparse},
         )
+
+
+QpsolversBackend.handle = QpsolversHandle
