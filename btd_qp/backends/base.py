@@ -42,6 +42,8 @@ __all__ = [
     "FIRST_ORDER",
     "Backend",
     "Handle",
+    "HandleBase",
+    "SetupRequest",
     "Solution",
     "Status",
     "call_with_limit",
@@ -155,6 +157,42 @@ class Handle(Protocol):
         """Solve; ``warm`` starts from the previous answer where the solver can."""
 
 
+@dataclass(frozen=True)
+class SetupRequest:
+    """What a handle is built from besides the program (see :meth:`Backend.setup`)."""
+
+    solver: str
+    options: dict[str, Any]
+    reusable: bool = False
+    patterns: Any = None
+
+
+class HandleBase:
+    """Common state of the handles: method name, options, time-limit policy.
+
+    Attributes
+    ----------
+    native_limit : bool
+        The solver stops at a time limit of its own (passed in the options).
+    interruptible : bool
+        Run the solver in a worker thread so that Ctrl-C returns at once (see
+        :func:`run_solver`); the compiled path turns it off where ``native_limit``.
+    """
+
+    family: ClassVar[str] = ""
+    #: Solvers of the family with a time limit of their own.
+    time_limited: ClassVar[frozenset[str]] = frozenset()
+
+    def __init__(self, request: SetupRequest) -> None:
+        self.solver = request.solver
+        self.method = f"{self.family}:{request.solver}" if request.solver else self.family
+        self.options = dict(request.options)
+        self.native_limit = request.solver in self.time_limited
+        self.interruptible = True
+        if request.solver.lower() == "highs":
+            silence_highs_banner()
+
+
 class Backend:
     """A family of solvers (subclasses are registered in :mod:`btd_qp.backends`).
 
@@ -195,7 +233,7 @@ class Backend:
         """Solver options imposing a time limit, or ``None`` if the solver has none."""
         return None
 
-    #: The handle class: ``handle(program, solver, options, reusable=, patterns=)``.
+    #: The handle class: ``handle(program, SetupRequest)``.
     handle: ClassVar[Callable[..., Handle]]
 
     def setup(
@@ -212,7 +250,7 @@ class Backend:
         ``reusable=True`` prepares for :meth:`Handle.update` (parameters, fixed sparsity
         patterns); ``patterns`` imposes wider patterns after a pattern grew.
         """
-        return type(self).handle(program, solver, options, reusable=reusable, patterns=patterns)
+        return type(self).handle(program, SetupRequest(solver, options, reusable, patterns))
 
 
 def osqp_polish_key() -> str:

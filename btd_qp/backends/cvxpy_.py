@@ -18,7 +18,7 @@ import scipy.sparse as sp
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
 from ._patterns import Pattern, block_patterns, block_values
-from .base import Backend, Solution, Status, run_solver, silence_highs_banner
+from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
 
 __all__ = ["CvxpyBackend", "CvxpyHandle"]
 
@@ -115,27 +115,18 @@ class CvxpyBackend(Backend):
         return {key: seconds}
 
 
-class CvxpyHandle:
+class CvxpyHandle(HandleBase):
     """A cvxpy problem built once (constants, or DPP parameters when reusable)."""
 
-    def __init__(
-        self,
-        program: ConvexProgram,
-        solver: str,
-        options: dict[str, Any],
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> None:
+    family = "cvxpy"
+    time_limited = frozenset(_TIME_LIMIT_OPTION)
+
+    def __init__(self, program: ConvexProgram, request: SetupRequest) -> None:
         import cvxpy as cp
 
-        if solver == "HIGHS":
-            silence_highs_banner()
-        self.method = f"cvxpy:{solver}"
-        self.solver = solver
-        self.options = dict(options)
-        self.native_limit = solver in _TIME_LIMIT_OPTION
-        self.reusable = reusable
+        super().__init__(request)
+        reusable = self.reusable = request.reusable
+        patterns = request.patterns
         t0 = time.perf_counter()
         blocks = program.blocks
         self.patterns: list[tuple[Pattern, ...]] | None = (
@@ -169,7 +160,6 @@ class CvxpyHandle:
         self._setup_time = time.perf_counter() - t0
         self._pending_setup = self._setup_time
         self._blocks: list[Any] = [None] * len(blocks)
-        self.interruptible = True
         if reusable:
             self.update(program)
 

@@ -18,7 +18,15 @@ from numpy.typing import NDArray
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
 from ._patterns import Pattern, block_patterns, block_values
-from .base import Backend, Solution, Status, osqp_polish_key, run_solver
+from .base import (
+    Backend,
+    HandleBase,
+    SetupRequest,
+    Solution,
+    Status,
+    osqp_polish_key,
+    run_solver,
+)
 
 __all__ = ["DirectBackend"]
 
@@ -55,26 +63,17 @@ def _stack(
     return mat, positions
 
 
-class DirectHandle:
+class DirectHandle(HandleBase):
     """Clarabel or OSQP set up once on a program's structure; data updated per call."""
 
-    def __init__(
-        self,
-        program: ConvexProgram,
-        solver: str,
-        options: dict[str, Any],
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> None:
-        self.method = f"direct:{solver}"
-        self.solver = solver
-        self.options = dict(options)
-        self.native_limit = True  # both have a time limit of their own
-        self.interruptible = True
+    family = "direct"
+    time_limited = frozenset(_SOLVERS)  # both have a time limit of their own
+
+    def __init__(self, program: ConvexProgram, request: SetupRequest) -> None:
+        super().__init__(request)
         t0 = time.perf_counter()
         blocks = program.blocks
-        self.patterns: list[tuple[Pattern, ...]] = patterns or block_patterns(blocks)
+        self.patterns: list[tuple[Pattern, ...]] = request.patterns or block_patterns(blocks)
         n = program.n_vars
         order = (
             [i for i, b in enumerate(blocks) if b.kind == "eq"]

@@ -12,7 +12,7 @@ import scipy.sparse.linalg as spla
 from ..exceptions import InvalidInputError
 from ..kkt import KKTSystem
 from ..qp import ConvexProgram
-from .base import Backend, Solution, Status
+from .base import Backend, SetupRequest, Solution, Status
 
 __all__ = ["KKTBackend", "KKTHandle"]
 
@@ -29,18 +29,13 @@ class KKTHandle:
 
     method = "kkt"
 
-    def __init__(
-        self,
-        program: ConvexProgram,
-        solver: str = "",
-        options: dict[str, Any] | None = None,
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> None:
-        if options:
+    native_limit = False  # bounded and fast: nothing to stop
+    interruptible = False
+
+    def __init__(self, program: ConvexProgram, request: SetupRequest | None = None) -> None:
+        if request is not None and request.options:
             raise InvalidInputError(
-                f"the closed form takes no solver options, got {sorted(options)}"
+                f"the closed form takes no solver options, got {sorted(request.options)}"
             )
         self.program = program
         self._system: KKTSystem | None = None

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..qp import ConvexProgram
-from .base import Backend, Solution, Status, run_solver, silence_highs_banner
+from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
 
 __all__ = ["QpsolversBackend"]
 
@@ -80,28 +80,17 @@ class QpsolversBackend(Backend):
         return None if key is None else {key: seconds}
 
 
-class QpsolversHandle:
+class QpsolversHandle(HandleBase):
     """A ``qpsolvers.Problem``; an update replaces it (qpsolvers rebuilds per solve anyway)."""
 
-    def __init__(
-        self,
-        program: ConvexProgram,
-        solver: str,
-        options: dict[str, Any],
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> None:
+    family = "qpsolvers"
+    time_limited = frozenset(_TIME_LIMIT_OPTION)
+
+    def __init__(self, program: ConvexProgram, request: SetupRequest) -> None:
         import qpsolvers
 
-        if solver == "highs":
-            silence_highs_banner()
-        self.method = f"qpsolvers:{solver}"
-        self.solver = solver
-        self.options = dict(options)
-        self.native_limit = solver in _TIME_LIMIT_OPTION
-        self.interruptible = True
-        self._sparse = solver in qpsolvers.sparse_solvers
+        super().__init__(request)
+        self._sparse = self.solver in qpsolvers.sparse_solvers
         self._last_x: np.ndarray | None = None
         self.update(program)
 
