@@ -19,6 +19,7 @@ The tolerances are in :data:`FEASIBILITY_TOL`, :data:`OPTIMALITY_TOL` (docs/guar
 from __future__ import annotations
 
 import weakref
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -131,6 +132,221 @@ def _fmt(value: float) -> str:
     return f"{float(value):.3g}"
 
 
+class _Plan:
+    """Everything the check needs that depends only on the program's matrices: every
+    constraint row stacked once (``R``: equality and inequality rows, then per cone batch
+    the rows of ``F`` and of ``c``), its transposes, row norms and index arrays. Cached per
+    structure, so that a compiled re-solve pays a few vectorised operations per check."""
+
+    def __init__(self, program: ConvexProgram) -> None:
+        mats: list[sp.csr_matrix] = []
+        lin: list[tuple[int, str, int, int]] = []  # (block, source, start, stop) in R
+        self.cones: list[tuple[int, str, int, int, int]] = []  # (block, source, start, p, q)
+        r = 0
+        for i, b in enumerate(program.blocks):
+            if b.kind == "cost" or b.rows == 0:
+                continue
+            mats += list(b.mats)
+            if b.kind == "soc":
+                self.cones.append((i, b.source, r, b.rows, b.dim))
+                r += b.rows * (b.dim + 1)
+            else:
+                lin.append((i, b.source, r, r + b.rows))
+                r += b.rows
+        R = sp.vstack(mats, format="csr") if mats else sp.csr_matrix((0, program.n_vars))
+        absR = abs(R)
+        self.R = R
+        self.RT = R.T.tocsr()
+        self.absRT = absR.T.tocsr()
+        norms = np.asarray(absR.sum(axis=1)).ravel()
+        self.n_rows = R.shape[0]
+        # linear rows (equalities and inequalities), vectorised
+        self.lin_blocks = [i for i, *_ in lin]
+        self.lin_idx = (
+            np.concatenate([np.arange(a, b) for _, _, a, b in lin]) if lin else np.zeros(0, int)
+        )
+        kinds = [program.blocks[i].kind for i in self.lin_blocks]
+        sizes = [b - a for _, _, a, b in lin]
+        self.ineq_mask = np.repeat([k == "ineq" for k in kinds], sizes).astype(bool)
+        self.eq_idx = self.lin_idx[~self.ineq_mask]
+        self.ineq_idx = self.lin_idx[self.ineq_mask]
+        self.lin_norms = norms[self.lin_idx]
+        self.lin_starts = np.cumsum([0, *sizes[:-1]]).astype(np.intp)
+        self.lin_sources = [src for _, src, _, _ in lin]
+        # the BTD rows grouped by constraint family (for the messages)
+        lay = program.problem.layout
+        d = program.problem.dim
+        fam_rows: dict[str, list[int]] = {}
+        for blk in lay.blocks:
+            rows = np.arange(blk.start, blk.stop)
+            parts = (
+                {"C0": rows[0::2], "C1": rows[1::2]} if blk.kind == "joints" else {blk.kind: rows}
+            )
+            for name, rr in parts.items():
+                idx = (rr[:, None] * d + np.arange(d)[None, :]).ravel()
+                if idx.size:
+                    fam_rows.setdefault(f"btd: {name}", []).extend(idx.tolist())
+        self.btd_names = list(fam_rows)
+        self.btd_order = np.array([i for rr in fam_rows.values() for i in rr], dtype=np.intp)
+        self.btd_starts = np.cumsum([0, *[len(rr) for rr in fam_rows.values()][:-1]]).astype(
+            np.intp
+        )
+        self.cone_norms = [
+            norms[start : start + p * q].reshape(p, q).sum(axis=1)
+            + norms[start + p * q : start + p * (q + 1)]
+            for _, _, start, p, q in self.cones
+        ]
+        self.P = program.P
+        self.p_norm = float(np.asarray(abs(self.P).sum(axis=1)).max(initial=0.0))
+
+
+_PLANS: OrderedDict[tuple[int, ...], tuple[tuple[Any, ...], _Plan]] = OrderedDict()
+
+
+def _plan(program: ConvexProgram) -> _Plan:
+    mats = (program.P0, *(m for b in program.blocks for m in b.mats))
+    key = tuple(id(m) for m in mats)
+    hit = _PLANS.get(key)
+    if hit is not None:
+        _PLANS.move_to_end(key)
+        return hit[1]
+    plan = _Plan(program)
+    _PLANS[key] = (mats, plan)  # the matrices are kept alive: their ids stay valid
+    if len(_PLANS) > 16:
+        _PLANS.popitem(last=False)
+    return plan
+
+
+class _Evaluation:
+    """The point ``x`` evaluated once: every constraint row, residuals, scales, ``P x``."""
+
+    def __init__(self, program: ConvexProgram, x: NDArray[np.float64]) -> None:
+        plan = _plan(program)
+        self.plan = plan
+        self.program = program
+        self.values = plan.R @ x
+        self.px = plan.P @ x
+        self.xmax = float(np.abs(x).max(initial=0.0))
+        problem = program.problem
+        self.coords = max(
+            float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
+            float(np.abs(problem.targets).max(initial=0.0)),
+        )
+        blocks = program.blocks
+        rhs = (
+            np.concatenate([blocks[i].vecs[0] for i in plan.lin_blocks])
+            if plan.lin_blocks
+            else np.zeros(0)
+        )
+        self.lin_rhs = rhs
+        signed = self.values[plan.lin_idx] - rhs
+        self.lin_signed = signed
+        self.lin_res = np.where(plan.ineq_mask, np.maximum(signed, 0.0), signed)
+        self.lin_scale = np.maximum(np.abs(rhs), plan.lin_norms * self.xmax)
+        self.cone_parts = []
+        for (i, _, start, p, q), norms in zip(plan.cones, plan.cone_norms, strict=True):
+            b = blocks[i]
+            X = (self.values[start : start + p * q] + b.vecs[0]).reshape(p, q)
+            t = self.values[start + p * q : start + p * (q + 1)] + b.vecs[1]
+            res = np.maximum(np.linalg.norm(X, axis=1) - t, 0.0)
+            rhs_c = np.maximum(np.linalg.norm(b.vecs[0].reshape(p, q), axis=1), np.abs(b.vecs[1]))
+            self.cone_parts.append((X, t, res, np.maximum(rhs_c, norms * self.xmax), norms))
+
+    def _rel(self, res: NDArray, scale: NDArray, norms: NDArray) -> NDArray[np.float64]:
+        viol = np.abs(res)
+        viol[viol <= _RESOLUTION * norms * self.coords] = 0.0
+        return np.divide(viol, scale, out=np.zeros_like(viol), where=viol > 0)
+
+    def relative(self) -> tuple[float, str, dict[str, float]]:
+        plan = self.plan
+        out: dict[str, float] = {}
+        rel = self._rel(self.lin_res, self.lin_scale, plan.lin_norms)
+        if rel.size:
+            per_block = np.maximum.reduceat(rel, plan.lin_starts)
+            for source, value in zip(plan.lin_sources, per_block, strict=True):
+                if source != "btd":
+                    out[source] = max(out.get(source, 0.0), float(value))
+            if plan.btd_order.size:
+                btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
+                out.update(zip(plan.btd_names, btd.tolist(), strict=True))
+        for (_, source, *_), (_, _, res, scale, norms) in zip(
+            plan.cones, self.cone_parts, strict=True
+        ):
+            value = float(self._rel(res, scale, norms).max(initial=0.0))
+            out[source] = max(out.get(source, 0.0), value)
+        if not out:
+            return 0.0, "", out
+        worst = max(out, key=lambda k: out[k])
+        return out[worst], worst, out
+
+    def violations(self) -> dict[str, float]:
+        """Largest absolute violation per plugin (scaled units)."""
+        plan = self.plan
+        out: dict[str, float] = {}
+        if self.lin_res.size:
+            per_block = np.maximum.reduceat(np.abs(self.lin_res), plan.lin_starts)
+            for source, value in zip(plan.lin_sources, per_block, strict=True):
+                if source != "btd":
+                    out[source] = max(out.get(source, 0.0), float(value))
+        for (_, source, *_), (_, _, res, _, _) in zip(plan.cones, self.cone_parts, strict=True):
+            out[source] = max(out.get(source, 0.0), float(res.max(initial=0.0)))
+        return out
+
+    def kkt_error(self, sol: Solution) -> float | None:
+        """Relative KKT error: stationarity, dual feasibility, complementarity (``None``
+        without duals in the expected shapes)."""
+        plan = self.plan
+        program = self.program
+        nu, mu, cones = sol.eq_duals, sol.ineq_duals, sol.cone_duals
+        if nu is None or mu is None or cones is None:
+            return None
+        if nu.shape != plan.eq_idx.shape or mu.shape != plan.ineq_idx.shape:
+            return None
+        if len(cones) != len(plan.cones):
+            return None
+        y = np.zeros(plan.n_rows)
+        y[plan.eq_idx] = nu
+        y[plan.ineq_idx] = mu
+        for (_, _, start, p, q), (w, u) in zip(plan.cones, cones, strict=True):
+            if w.shape != (p,) or u.shape != (p * q,):
+                return None
+            y[start : start + p * q] = -u
+            y[start + p * q : start + p * (q + 1)] = -w
+        grad = self.px + program.q + plan.RT @ y
+        scale = max(
+            float(np.abs(self.px).max(initial=0.0)),
+            float(np.abs(program.q).max(initial=0.0)),
+            float((plan.absRT @ np.abs(y)).max(initial=0.0)),
+            1e-8 * plan.p_norm * self.coords,  # "do nothing" answers: every term near zero
+        )
+        if scale == 0.0:
+            return 0.0
+        worst = float(np.abs(grad).max(initial=0.0)) / scale
+        # a multiplier counts by its share of the gradient the coordinates would give (noise
+        # on inactive rows is harmless), a slack by its row's own scale
+        dual_scale = max(scale, plan.p_norm * max(self.coords, self.xmax))
+        if mu.size:
+            m = plan.ineq_mask
+            share = mu * plan.lin_norms[m] / dual_scale
+            worst = max(worst, float(max(0.0, -share.min())))
+            slack = np.maximum(-self.lin_signed[m], 0.0)
+            row_scale = self.lin_scale[m]
+            comp = np.divide(
+                np.abs(share) * slack, row_scale, out=np.zeros_like(slack), where=row_scale > 0
+            )
+            worst = max(worst, float(comp.max(initial=0.0)))
+        for (w, u), (X, t, _, row_scale, norms) in zip(cones, self.cone_parts, strict=True):
+            umat = u.reshape(X.shape)
+            share = norms / dual_scale
+            dual_viol = np.maximum(np.linalg.norm(umat, axis=1) - w, 0.0) * share
+            worst = max(worst, float(dual_viol.max(initial=0.0)))
+            gap = np.abs(w * t + np.sum(umat * X, axis=1)) * share
+            cscale = np.maximum(np.maximum(np.abs(t), np.linalg.norm(X, axis=1)), row_scale)
+            rel = np.divide(gap, cscale, out=np.zeros_like(gap), where=cscale > 0)
+            worst = max(worst, float(rel.max(initial=0.0)))
+        return worst
+
+
 def relative_violations(
     program: ConvexProgram, x: NDArray[np.float64]
 ) -> tuple[float, str, dict[str, float]]:
@@ -148,112 +364,13 @@ def relative_violations(
     per_source : dict
         Worst relative violation per source.
     """
-    problem = program.problem
-    xmax = float(np.abs(x).max(initial=0.0))
-    coords = max(
-        float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
-        float(np.abs(problem.targets).max(initial=0.0)),
-    )
-    out: dict[str, float] = {}
-    for b, res in zip(program.blocks, program.block_residuals(x), strict=True):
-        if b.kind == "cost" or not res.size:
-            continue
-        norms = b.row_norms
-        if b.kind == "soc":
-            rhs = np.maximum(
-                np.linalg.norm(b.vecs[0].reshape(b.rows, b.dim), axis=1), np.abs(b.vecs[1])
-            )
-        else:
-            rhs = np.abs(b.vecs[0])
-        scale = np.maximum(rhs, norms * xmax)
-        viol = np.abs(res)
-        viol = np.where(viol <= _RESOLUTION * norms * coords, 0.0, viol)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rel = np.where(viol > 0, viol / np.where(scale > 0, scale, 1.0), 0.0)
-        if b.source == "btd":
-            _btd_families(program, rel, out)
-        else:
-            out[b.source] = max(out.get(b.source, 0.0), float(rel.max(initial=0.0)))
-    if not out:
-        return 0.0, "", out
-    source = max(out, key=lambda k: out[k])
-    return out[source], source, out
-
-
-def _btd_families(program: ConvexProgram, rel: NDArray[np.float64], out: dict[str, float]) -> None:
-    lay = program.problem.layout
-    per_row = rel.reshape(lay.n_rows, program.problem.dim).max(axis=1)
-    for blk in lay.blocks:
-        part = per_row[blk.start : blk.stop]
-        if blk.kind == "joints":
-            out["btd: C0"] = float(part[0::2].max(initial=0.0))
-            out["btd: C1"] = float(part[1::2].max(initial=0.0))
-        else:
-            out[f"btd: {blk.kind}"] = float(part.max(initial=0.0))
+    return _Evaluation(program, x).relative()
 
 
 def stationarity(program: ConvexProgram, x: NDArray[np.float64], sol: Solution) -> float | None:
     """Relative KKT error of ``(x, duals)``: the worst of stationarity, dual feasibility and
     complementarity (``None`` when the backend gave no duals)."""
-    if sol.eq_duals is None or sol.ineq_duals is None or sol.cone_duals is None:
-        return None
-    nu, mu = sol.eq_duals, sol.ineq_duals
-    if nu.shape != (program.A.shape[0],) or mu.shape != (program.G.shape[0],):
-        return None
-    px = program.P @ x
-    terms = [px, program.q, program.A.T @ nu]
-    if mu.size:
-        terms.append(program.G.T @ mu)
-    cones = program.cones
-    if len(sol.cone_duals) != len(cones):
-        return None
-    for cone, (w, u) in zip(cones, sol.cone_duals, strict=True):
-        terms.append(-(cone.F.T @ u) - (cone.c.T @ w))
-    grad = np.sum(terms, axis=0)
-    # the gradient's scale, at least that of a displacement of 1e-8 of the coordinates (an
-    # answer "do nothing" has every term near zero)
-    problem = program.problem
-    coords = max(
-        float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
-        float(np.abs(problem.targets).max(initial=0.0)),
-    )
-    p_norm = float(np.asarray(abs(program.P).sum(axis=1)).max(initial=0.0))
-    scale = max(max(float(np.abs(t).max(initial=0.0)) for t in terms), 1e-8 * p_norm * coords)
-    if scale == 0.0:
-        return 0.0
-    worst = float(np.abs(grad).max(initial=0.0)) / scale
-    # dual feasibility and complementarity: a multiplier counts by its share of the
-    # stationarity terms (μ_i ‖G_i‖₁ / scale), a slack by its row's own scale
-    xmax = float(np.abs(x).max(initial=0.0))
-    # multipliers are judged against the gradient the coordinates themselves would give:
-    # near-zero multipliers of inactive rows are solver noise, not a wrong active set
-    dual_scale = max(scale, p_norm * max(coords, xmax))
-    if mu.size:
-        g_norms = np.asarray(abs(program.G).sum(axis=1)).ravel()
-        share = mu * g_norms / dual_scale
-        worst = max(worst, float(max(0.0, -share.min())))
-        slack = np.maximum(program.h - program.G @ x, 0.0)
-        row_scale = np.maximum(np.abs(program.h), g_norms * xmax)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            comp = np.where(row_scale > 0, np.abs(share) * slack / row_scale, 0.0)
-        worst = max(worst, float(comp.max(initial=0.0)))
-    for cone, (w, u) in zip(cones, sol.cone_duals, strict=True):
-        umat = u.reshape(cone.count, cone.dim)
-        norms = (
-            np.asarray(abs(cone.F).sum(axis=1)).ravel().reshape(cone.count, cone.dim).sum(axis=1)
-            + np.asarray(abs(cone.c).sum(axis=1)).ravel()
-        )
-        unorm = np.linalg.norm(umat, axis=1)
-        share = norms / dual_scale
-        worst = max(worst, float((np.maximum(unorm - w, 0.0) * share).max(initial=0.0)))
-        t = cone.c @ x + cone.e
-        X = (cone.F @ x + cone.g).reshape(cone.count, cone.dim)
-        gap = np.abs(w * t + np.sum(umat * X, axis=1))
-        cscale = np.maximum(np.maximum(np.abs(t), np.linalg.norm(X, axis=1)), norms * xmax)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rel = np.where(cscale > 0, gap * share / cscale, 0.0)
-        worst = max(worst, float(rel.max(initial=0.0)))
-    return worst
+    return _Evaluation(program, x).kkt_error(sol)
 
 
 _SOFT: weakref.WeakKeyDictionary[DeformationLayout, sp.csr_matrix] = weakref.WeakKeyDictionary()
@@ -339,9 +456,14 @@ def accept(
     checked_by_kkt = sol.info.get("checked_by") == "KKTSystem"
     feas_tol = FEASIBILITY_TOL[solver_class] if feasibility_tol is None else feasibility_tol
     opt_tol = OPTIMALITY_TOL[solver_class] if optimality_tol is None else optimality_tol
-    info: dict[str, Any] = {**sol.info, "solver_status": sol.solver_status}
+    info: dict[str, Any] = {
+        **sol.info,
+        "solver_status": sol.solver_status,
+        "solver_time": sol.solver_time,
+    }
+    evaluation = _Evaluation(program, x)
     if not checked_by_kkt:
-        worst, where, per_source = relative_violations(program, x)
+        worst, where, per_source = evaluation.relative()
         info["feasibility"] = worst
         if worst > feas_tol:
             raise SolverFailedError(
@@ -369,7 +491,7 @@ def accept(
                     details={"relative_error": error},
                 )
         elif program.has_inequalities:
-            error_kkt = stationarity(program, x, sol)
+            error_kkt = evaluation.kkt_error(sol)
             if error_kkt is not None:
                 info["optimality"] = error_kkt
                 if error_kkt > opt_tol:
@@ -389,15 +511,15 @@ def accept(
     n_btd = program.n_btd_rows
     if sol.eq_duals is not None and sol.eq_duals.size >= n_btd:
         lam = lay.row_scale[:, None] * sol.eq_duals[:n_btd].reshape(lay.n_rows, d) / c
-    head = program.blocks[0]
-    btd_res = (head.mats[0] @ x - head.vecs[0]).reshape(lay.n_rows, d) / lay.row_scale[:, None]
+    n_btd = program.n_btd_rows
+    btd_res = evaluation.lin_res[:n_btd].reshape(lay.n_rows, d) / lay.row_scale[:, None]
     residuals = lay.residuals_by_family(btd_res)
     if lay.soft_index.size:
         miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
         residuals["soft_target"] = float(np.linalg.norm(miss, axis=1).max())
-    cost = (0.5 * float(x @ (program.P0 @ x)) + float(program.q0 @ x) + program.r0) / c
-    violations = program.violations(x)
-    violations.pop("btd", None)
+    p0x = evaluation.px if evaluation.plan.P is program.P0 else program.P0 @ x
+    cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
+    violations = evaluation.violations()
     return DeformationResult(
         trajectory=PiecewiseBezier(
             problem.trajectory.control_points + eps, lay.breakpoints, copy=False

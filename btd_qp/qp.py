@@ -129,8 +129,11 @@ class ConvexProgram:
     @cached_property
     def P(self) -> sp.csc_matrix:
         """``P0 + Σ 2 F'ᵀF'`` over the cost blocks."""
+        costs = self._of("cost")
+        if not costs:
+            return self.P0
         P = self.P0
-        for b in self._of("cost"):
+        for b in costs:
             P = P + 2.0 * (b.mats[0].T @ b.mats[0])
         return sp.csc_matrix(P)
 
