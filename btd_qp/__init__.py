@@ -23,6 +23,7 @@ from .backends import available_methods, conic_methods
 from .bernstein import bernstein_basis, bernstein_gram, de_casteljau, derivative_matrix
 from .kkt import KKTSystem, kkt_blocks
 from .operator import DeformationOperator
+from .options import LayoutOptions
 from .plugin import Constraint, ConstraintTerms, FormulationContext
 from .problem import DeformationLayout, DeformationProblem
 from .solve import CrossCheckReport, CrossCheckRow, DeformationResult, cross_check, deform
@@ -41,6 +42,7 @@ __all__ = [
     "DeformationResult",
     "FormulationContext",
     "KKTSystem",
+    "LayoutOptions",
     "PiecewiseBezier",
     "__version__",
     "available_methods",

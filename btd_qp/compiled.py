@@ -46,7 +46,6 @@ from .qp import (
     Block,
     ConvexProgram,
     check_constraints,
-    effective_weights,
     plugin_blocks,
     scaled_btd_rows,
 )
@@ -208,19 +207,7 @@ class CompiledDeformation:
                     tt, source.target_times
                 ):
                     raise InvalidInputError("target_times do not match the layout's target times")
-            base = None if np.isinf(source.target_weights).all() else source.target_weights
-            weights = effective_weights(source.m, cons, base)
-            if weights is None or np.array_equal(weights, source.target_weights):
-                return source
-            return DeformationLayout(
-                source.breakpoints,
-                source.target_times,
-                source.degree,
-                continuity=source.continuity,
-                fix_end_velocity=source.fix_end_velocity,
-                pin_start=source.pin_start,
-                target_weights=weights,
-            )
+            return source.with_plugins(cons)
         if not isinstance(source, PiecewiseBezier):
             raise InvalidInputError(
                 "layout_or_reference must be a DeformationLayout or a PiecewiseBezier, got "

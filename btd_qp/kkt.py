@@ -10,15 +10,54 @@ whose LU factorisation costs O(k) (fact 6).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from .exceptions import SingularLayoutError
+from .exceptions import SingularLayoutError, SolverFailedError
 from .problem import DeformationLayout, DeformationProblem
 
-__all__ = ["KKTSystem", "kkt_blocks"]
+__all__ = ["ACCURACY_TOL", "Accuracy", "KKTSystem", "kkt_blocks"]
+
+# Largest accepted relative residual of a closed-form answer (and of the operator's maps):
+# the constraint rows' residual relative to the problem's scale (the larger of the scaled
+# right-hand side and |RA||ε|), and the stationarity rows' residual relative to
+# |2cM||ε| + |RA|ᵀ|μ| + |cq|. Well-posed layouts reach ~1e-15; numerically singular ones
+# (targets nanoseconds apart, many targets crowded in one segment) 1e-8 and worse.
+ACCURACY_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Accuracy:
+    """Relative residuals of a solution of the scaled KKT system.
+
+    Attributes
+    ----------
+    primal : float
+        Largest residual of the constraint rows ``RAε = R rhs`` relative to the problem's scale
+        ``max(|R rhs|, |RA||ε|)`` (targets, continuity, end conditions).
+    dual : float
+        Largest residual of the stationarity rows ``2cMε + (RA)ᵀμ = cq`` relative to
+        ``max(|2cM||ε| + |RA|ᵀ|μ| + |cq|)``.
+    rows : ndarray of int
+        Rows of ``A`` whose residual exceeds the tolerance (worst first).
+    columns : ndarray of int
+        Right-hand-side columns whose residual exceeds the tolerance (worst first).
+    """
+
+    primal: float
+    dual: float
+    rows: NDArray[np.intp]
+    columns: NDArray[np.intp]
+
+    @property
+    def worst(self) -> float:
+        """``max(primal, dual)``."""
+        return max(self.primal, self.dual)
+
 
 # Below this size of D (k ≈ 25 quadratic segments) the explicit inverse beats the banded LU;
 # measured by the solver comparison: dense costs 24 ms at k = 100, banded 0.25 ms at k = 128.
@@ -61,6 +100,9 @@ class KKTSystem:
     Parameters
     ----------
     layout : DeformationLayout
+    shortcut : bool, keyword-only
+        Use the square-layout shortcut when ``A`` is square (default); ``False`` factorises
+        the whole ``D`` (the straightforward path, for checks).
 
     Notes
     -----
@@ -69,35 +111,38 @@ class KKTSystem:
     has the same ``ε``, and the paper's multipliers are ``λ = R μ / c``.
     """
 
-    def __init__(self, layout: DeformationLayout) -> None:
+    def __init__(self, layout: DeformationLayout, *, shortcut: bool = True) -> None:
         self.layout = layout
         c = layout.cost_scale
         r = layout.row_scale
         self._c = c
         self._r = r
         self.size = layout.n_control + layout.n_rows
-        # entries of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]] as coordinate triplets
-        m_coo = layout.cost_matrix.tocoo()
-        a_coo = layout.A.tocoo()
-        a_val = r[a_coo.row] * a_coo.data
         N = layout.n_control
-        self._rows = np.concatenate([m_coo.row, N + a_coo.row, a_coo.col])
-        self._cols = np.concatenate([m_coo.col, a_coo.col, N + a_coo.row])
-        self._vals = np.concatenate([2.0 * c * m_coo.data, a_val, a_val])
+        # the blocks of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]], kept sparse
+        self._m2: sp.csr_matrix = sp.csr_matrix((2.0 * c) * layout.cost_matrix)
+        self._ra: sp.csr_matrix = sp.csr_matrix(sp.diags(r) @ layout.A)
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
+        self._square: _Banded | None = None
         try:
             if self.size <= _DENSE_LIMIT:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
                 # D⁻¹ offline: a solve is then one GEMV/GEMM, which stays fast even when the
                 # BLAS thread pool is contended (LAPACK getrs is not, for tiny systems).
+                rows, cols, vals = self._triplets()
                 dense = np.zeros((self.size, self.size))
-                dense[self._rows, self._cols] = self._vals
+                dense[rows, cols] = vals
                 lu = sla.lu_factor(dense, check_finite=False)
                 piv = np.abs(np.diag(lu[0]))
                 if piv.min() <= 1e-13 * piv.max():
                     raise np.linalg.LinAlgError("singular")
                 self._dense_inv = sla.lu_solve(lu, np.eye(self.size), check_finite=False)
+            elif shortcut and layout.n_rows == N:
+                # A is square (fact 1): the constraints alone fix ε = (RA)⁻¹ R·rhs, and the
+                # multipliers follow from (RA)ᵀ μ = c q − 2cM ε. One banded LU of A, half the
+                # size of D's (detected, not assumed).
+                self._square = self._make_square_banded()
             else:
                 self._banded = self._make_banded()
         except (np.linalg.LinAlgError, ValueError) as exc:
@@ -107,18 +152,61 @@ class KKTSystem:
                 "targets per segment.",
             ) from exc
 
+    @property
+    def method(self) -> str:
+        """``"dense inverse"``, ``"banded LU of A"`` (square layouts) or ``"banded LU of D"``."""
+        if self._dense_inv is not None:
+            return "dense inverse"
+        return "banded LU of A" if self._square is not None else "banded LU of D"
+
+    def _triplets(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+        """Entries of the scaled ``D`` as coordinate triplets (no duplicates)."""
+        N = self.layout.n_control
+        m_coo = self._m2.tocoo()
+        a_coo = self._ra.tocoo()
+        rows = np.concatenate([m_coo.row, N + a_coo.row, a_coo.col])
+        cols = np.concatenate([m_coo.col, a_coo.col, N + a_coo.row])
+        vals = np.concatenate([m_coo.data, a_coo.data, a_coo.data])
+        return rows, cols, vals
+
+    def _make_square_banded(self) -> _Banded:
+        """Banded LU of ``RA`` with its rows in segment order (columns stay in order)."""
+        ra = self._ra
+        n1 = self.layout.degree + 1
+        first = np.minimum.reduceat(ra.indices, ra.indptr[:-1]) // n1
+        last = np.maximum.reduceat(ra.indices, ra.indptr[:-1]) // n1
+        key = first * 2 + (first != last)  # local rows of segment l, then its joint rows
+        perm = np.argsort(key, kind="stable")
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(perm.size)
+        coo = ra.tocoo()
+        i, j = inv[coo.row], coo.col
+        lower = int(max((i - j).max(), 0))
+        upper = int(max((j - i).max(), 0))
+        width = 2 * lower + upper + 1
+        ab_t = np.zeros((ra.shape[0], width))
+        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = coo.data
+        lu, piv, info = sla.lapack.dgbtrf(ab_t.T, lower, upper, overwrite_ab=True)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"zero pivot at position {info}")
+        diag = np.abs(lu[lower + upper])
+        if diag.min() <= 1e-13 * diag.max():
+            raise np.linalg.LinAlgError("numerically zero pivot")
+        return _Banded(perm, inv, lower, upper, lu, piv)
+
     def _make_banded(self) -> _Banded:
         perm = _segment_order(self.layout)
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
-        i, j = inv[self._rows], inv[self._cols]
+        rows, cols, vals = self._triplets()
+        i, j = inv[rows], inv[cols]
         lower = int(max((i - j).max(), 0))
         upper = int(max((j - i).max(), 0))
         # gbtrf storage, Fortran order: `lower` extra rows on top for the fill-in of partial
         # pivoting. Filled through its C-ordered transpose, one contiguous row per column.
         width = 2 * lower + upper + 1
         ab_t = np.zeros((self.size, width))
-        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = self._vals  # no duplicates
+        ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = vals  # no duplicates
         ab = ab_t.T
         lu, piv, info = sla.lapack.dgbtrf(ab, lower, upper, overwrite_ab=True)
         if info != 0:
@@ -143,9 +231,27 @@ class KKTSystem:
         ndarray, shape (N + rows, p)
             ``[ε; μ]`` with scaled multipliers ``μ``.
         """
-        rhs = np.concatenate([self._c * top, self._r[:, None] * bottom])
+        return self._solve_rhs(self.scaled_rhs(top, bottom))
+
+    def _solve_rhs(self, rhs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Solve the scaled system for an already scaled right-hand side (N + rows, p)."""
         if self._dense_inv is not None:
             return self._dense_inv @ rhs
+        if self._square is not None:
+            sq = self._square
+            N = self.layout.n_control
+            eps, info = sla.lapack.dgbtrs(sq.lu, sq.lower, sq.upper, rhs[N:][sq.perm], sq.piv)
+            if info != 0:  # pragma: no cover - LAPACK argument error
+                raise RuntimeError(f"dgbtrs failed with info={info}")
+            y, info = sla.lapack.dgbtrs(
+                sq.lu, sq.lower, sq.upper, rhs[:N] - self._m2 @ eps, sq.piv, trans=1
+            )
+            if info != 0:  # pragma: no cover
+                raise RuntimeError(f"dgbtrs failed with info={info}")
+            out = np.empty_like(rhs)
+            out[:N] = eps
+            out[N:][sq.perm] = y
+            return out
         b = self._banded
         assert b is not None
         x, info = sla.lapack.dgbtrs(b.lu, b.lower, b.upper, rhs[b.perm], b.piv)
@@ -153,24 +259,177 @@ class KKTSystem:
             raise RuntimeError(f"dgbtrs failed with info={info}")
         return x[b.inv]
 
-    def solve(self, problem: DeformationProblem) -> tuple[NDArray, NDArray]:
+    @cached_property
+    def _transposes(self) -> tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
+        """``(RA)ᵀ``, ``|2cM|``, ``|RA|ᵀ`` for the residuals of :meth:`accuracy`."""
+        ra_t = sp.csr_matrix(self._ra.T)
+        return ra_t, abs(self._m2), abs(ra_t)
+
+    @cached_property
+    def matrix(self) -> sp.csr_matrix:
+        """The scaled ``D = [[2cM, (RA)ᵀ], [RA, 0]]`` (sparse), for residuals."""
+        rows, cols, vals = self._triplets()
+        return sp.csr_matrix((vals, (rows, cols)), shape=(self.size,) * 2)
+
+    def scaled_rhs(self, top: NDArray[np.float64], bottom: NDArray[np.float64]) -> NDArray:
+        """``[c·top; R·bottom]``, shape (N + rows, p)."""
+        return np.concatenate([self._c * top, self._r[:, None] * bottom])
+
+    def accuracy(
+        self,
+        x: NDArray[np.float64],
+        rhs: NDArray[np.float64],
+        *,
+        columns: str = "max",
+        data_scale: float | None = None,
+    ) -> Accuracy:
+        """Relative residuals of ``x`` (scaled solution) for the scaled right-hand side ``rhs``.
+
+        Parameters
+        ----------
+        x, rhs : ndarray, shape (N + rows, p)
+        columns : {"max", "sum"}
+            How columns combine: ``"max"`` for ``p`` coordinates of one problem, ``"sum"`` for
+            a solution map (the worst case over inputs with ``max |input| = 1``).
+        data_scale : float, optional
+            With ``columns="max"``: the problem's scale in metres, against which the
+            constraint rows are measured (default: ``max |R rhs|``). Never the answer's own
+            size, which a numerically singular layout inflates.
+
+        Returns
+        -------
+        Accuracy
+        """
+        N = self.layout.n_control
+        tiny = np.finfo(float).tiny
+        eps, mu = x[:N], x[N:]
+        ra_t, abs_m2, abs_ra_t = self._transposes
+        res = np.empty_like(x)
+        res[:N] = np.abs(self._m2 @ eps + ra_t @ mu - rhs[:N])
+        res[N:] = np.abs(self._ra @ eps - rhs[N:])
+        # sizes of the stationarity rows' terms (the constraint rows are measured against
+        # the data, below); the bottom block is unused
+        size = np.zeros_like(x)
+        size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
+        if columns == "sum":
+            # A solution map: column j answers a unit input.
+            # The worst case over inputs with max |input| = 1 is the row sum of the
+            # column-normalised residuals. Constraint rows are measured against the input
+            # alone (conservative: one input may have a large response, another a small one).
+            # Inputs on constraint rows are sized in their scaled units (metres); inputs that
+            # enter only the cost (a soft target's vector) are unit vectors of 1 m.
+            size_in = np.abs(rhs[N:]).max(axis=0, initial=0.0)
+            w = 1.0 / np.where(size_in > 0, size_in, 1.0)
+            res, size = res * w, size * w
+            prow = res[N:].sum(axis=1)
+            primal = float(prow.max(initial=0.0))
+            pcol = res[N:].max(axis=0, initial=0.0)
+            dscale = max(1.0, float(size[:N].sum(axis=1).max(initial=0.0)))
+            dual = float(res[:N].sum(axis=1).max(initial=0.0)) / dscale
+            dcol = res[:N].max(axis=0, initial=0.0) / np.maximum(
+                size[:N].max(axis=0, initial=0.0), 1.0
+            )
+        else:
+            given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
+            pscale = max(given, tiny)
+            prow = res[N:].max(axis=1, initial=0.0) / pscale
+            primal = float(prow.max(initial=0.0))
+            pcol = res[N:].max(axis=0, initial=0.0) / pscale
+            dscale = max(float(size[:N].max(initial=0.0)), tiny)
+            dual = float(res[:N].max(initial=0.0)) / dscale
+            dcol = res[:N].max(axis=0, initial=0.0) / dscale
+        bad_rows = np.flatnonzero(prow > ACCURACY_TOL)
+        bad_rows = bad_rows[np.argsort(-prow[bad_rows], kind="stable")]
+        col_err = np.maximum(pcol, dcol)
+        bad_cols = np.flatnonzero(col_err > ACCURACY_TOL)
+        bad_cols = bad_cols[np.argsort(-col_err[bad_cols], kind="stable")]
+        return Accuracy(primal, dual, bad_rows, bad_cols)
+
+    def solve_checked(
+        self,
+        top: NDArray[np.float64],
+        bottom: NDArray[np.float64],
+        *,
+        columns: str = "max",
+        data_scale: float | None = None,
+    ) -> tuple[NDArray[np.float64], Accuracy]:
+        """:meth:`solve_scaled` with one step of iterative refinement when the residual is
+        above :data:`ACCURACY_TOL`, and the resulting :class:`Accuracy` (see :meth:`accuracy`)."""
+        rhs = self.scaled_rhs(top, bottom)
+        x = self._solve_rhs(rhs)
+        acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
+        if acc.worst > ACCURACY_TOL and np.isfinite(x).all():
+            x = x + self._solve_rhs(rhs - self.matrix @ x)
+            acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
+        if not np.isfinite(x).all():
+            acc = Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
+        return x, acc
+
+    def data_scale(
+        self, problem: DeformationProblem, rhs: NDArray[np.float64] | None = None
+    ) -> float:
+        """The problem's scale [m]: the largest of the scaled right-hand side (``rhs``, the
+        problem's :meth:`~DeformationProblem.equality_rhs` unless given), the field of vectors
+        (soft targets included) and, where the joint rows form ``H = −C Q``, the reference's
+        control points."""
+        lay = self.layout
+        bottom = problem.equality_rhs() if rhs is None else rhs
+        scale = float(np.abs(self._r[:, None] * bottom).max(initial=0.0))
+        scale = max(scale, float(np.abs(problem.vectors).max(initial=0.0)))
+        if lay.structural.any():
+            scale = max(scale, float(np.abs(problem.trajectory.control_points).max()))
+        return scale
+
+    def solve(self, problem: DeformationProblem, *, check: bool = True) -> tuple[NDArray, NDArray]:
         """Displacements and the paper's multipliers of one problem.
+
+        Parameters
+        ----------
+        problem : DeformationProblem
+        check : bool, keyword-only
+            Check the answer's relative residuals against :data:`ACCURACY_TOL` (default).
 
         Returns
         -------
         eps : ndarray, shape (k, n+1, d)
         lam : ndarray, shape (rows, d)
             Multipliers ``λ`` of ``D X = b`` in the paper's convention.
+
+        Raises
+        ------
+        SolverFailedError
+            The answer misses the constraints or stationarity by more than
+            :data:`ACCURACY_TOL` relative to the problem's scale (a numerically singular
+            layout); the message names the worst rows.
         """
         lay = self.layout
-        x = self.solve_scaled(problem.cost_linear(), problem.equality_rhs())
+        top, bottom = problem.cost_linear(), problem.equality_rhs()
+        if check:
+            x, acc = self.solve_checked(top, bottom, data_scale=self.data_scale(problem, bottom))
+            if acc.worst > ACCURACY_TOL:
+                names = [lay.row_label(int(i)) for i in acc.rows[:4]]
+                close = lay.closest_targets()
+                raise SolverFailedError(
+                    "the closed form lost accuracy: relative residual "
+                    f"{acc.primal:.2g} in the constraints, {acc.dual:.2g} in stationarity "
+                    f"(tolerance {ACCURACY_TOL:g})"
+                    + (f", worst at {'; '.join(names)}" if names else "")
+                    + (f"; nearly coincident: {' and '.join(close)}" if close else "")
+                    + ". The layout is numerically singular — check for nearly coincident "
+                    "targets or too many targets in one segment (or make them soft).",
+                    method="kkt",
+                    status="constraint violation",
+                    details={"primal": acc.primal, "dual": acc.dual, "rows": names},
+                )
+        else:
+            x = self.solve_scaled(top, bottom)
         N = lay.n_control
         eps = x[:N].reshape(lay.k, lay.degree + 1, problem.dim)
         lam = self._r[:, None] * x[N:] / self._c
         return eps, lam
 
-    def target_map(self) -> NDArray[np.float64]:
-        """``G_v`` of ``ε = G_v v + G_Q Q``, shape (N, m): response to the field of vectors.
+    def target_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unscaled right-hand sides ``(top (N, m), bottom (rows, m))`` of unit field vectors.
 
         Hard targets hit their row of ``A``; soft targets enter ``q = 2 J_sᵀ W v``.
         """
@@ -178,25 +437,55 @@ class KKTSystem:
         N, m = lay.n_control, lay.m
         top = np.zeros((N, m))
         bottom = np.zeros((lay.n_rows, m))
-        tb = next((b for b in lay.blocks if b.kind == "target"), None)
+        tb = lay.block("target")
         if tb is not None:
             bottom[tb.start + np.arange(lay.hard_index.size), lay.hard_index] = 1.0
         if lay.soft_index.size:
             js = lay.J[lay.soft_index].toarray()
             top[:, lay.soft_index] = 2.0 * js.T * lay.target_weights[lay.soft_index]
-        return self.solve_scaled(top, bottom)[:N]
+        return top, bottom
+
+    def start_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unscaled right-hand sides of unit changes of the held start state, (N, r+1) and
+        (rows, r+1) (no columns without ``hold_start``)."""
+        lay = self.layout
+        sb = lay.block("start state")
+        count = 0 if sb is None else sb.stop - sb.start
+        bottom = np.zeros((lay.n_rows, count))
+        if sb is not None:
+            bottom[sb.start + np.arange(count), np.arange(count)] = 1.0
+        return np.zeros((lay.n_control, count)), bottom
+
+    def structural_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unscaled right-hand sides of unit values on the joint rows (``H``), one column per
+        joint row."""
+        lay = self.layout
+        struct = np.flatnonzero(lay.structural)
+        bottom = np.zeros((lay.n_rows, struct.size))
+        bottom[struct, np.arange(struct.size)] = 1.0
+        return np.zeros((lay.n_control, struct.size)), bottom
+
+    def target_map(self) -> NDArray[np.float64]:
+        """``G_v`` of ``ε = G_v v + G_Q Q``, shape (N, m): response to the field of vectors."""
+        return self.solve_scaled(*self.target_rhs())[: self.layout.n_control]
+
+    def start_map(self) -> NDArray[np.float64]:
+        """``G_s`` of ``ε = G_v v + G_s s + G_Q Q``, shape (N, r+1): response to the change
+        ``s`` of the held start state (``hold_start = r``; shape (N, 0) without it)."""
+        return self.solve_scaled(*self.start_rhs())[: self.layout.n_control]
+
+    def reference_from_structural(self, response: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``G_Q = −(response of the joint rows) · C``, shape (N, N), from the (N, joints)
+        response to :meth:`structural_rhs`."""
+        lay = self.layout
+        struct = np.flatnonzero(lay.structural)
+        return -np.asarray((lay.A[struct].T @ response.T).T)
 
     def reference_map(self) -> NDArray[np.float64]:
         """``G_Q`` of ``ε = G_v v + G_Q Q``, shape (N, N): response to the reference's control
         points through ``H = −C Q`` (zero on a curve that satisfies the continuity rows)."""
-        lay = self.layout
-        N = lay.n_control
-        struct = np.flatnonzero(lay.structural)
-        # solve for the structural rows' unit vectors only, then apply −C: fewer columns
-        bottom = np.zeros((lay.n_rows, struct.size))
-        bottom[struct, np.arange(struct.size)] = 1.0
-        response = self.solve_scaled(np.zeros((N, struct.size)), bottom)[:N]
-        return -np.asarray((lay.A[struct].T @ response.T).T)
+        response = self.solve_scaled(*self.structural_rhs())[: self.layout.n_control]
+        return self.reference_from_structural(response)
 
     def solution_maps(self) -> tuple[NDArray, NDArray]:
         """``(G_v, G_Q)``: :meth:`target_map` and :meth:`reference_map`."""
@@ -210,7 +499,8 @@ def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
     -------
     dict
         ``"D"`` (q×q), ``"b"`` (q×d), and the blocks ``"D11"`` (= 2M, plus the soft-target
-        penalty), ``"D21"`` (targets, eq. 9), ``"D31"`` (end velocities, eq. 8, and the pin),
+        penalty and the layout's smoothness/extra costs), ``"D21"`` (targets, eq. 9), ``"D31"``
+        (end velocities, eq. 8, the pins and the held start state),
         ``"D41"`` (joints, eqs. 6–7, rows interleaved C0/C1), ``"v"``, ``"H"``. With ``n = 2``
         and one hard target per segment, ``q = 6k`` per coordinate.
     """
@@ -223,7 +513,9 @@ def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
     out: dict[str, NDArray[np.float64]] = {"D": D, "b": b, "D11": D11}
     names = {"target": "D21", "joints": "D41"}
     end_rows = [
-        blk for blk in lay.blocks if blk.kind in ("start velocity", "end velocity", "pin start")
+        blk
+        for blk in lay.blocks
+        if blk.kind in ("start velocity", "end velocity", "pin start", "pin end", "start state")
     ]
     for blk in lay.blocks:
         if blk.kind in names:

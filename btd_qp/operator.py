@@ -9,19 +9,37 @@ small matrix product, and many deformations batch into one product.
 
 from __future__ import annotations
 
+import math
+from typing import Unpack
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array
-from .exceptions import ConfigurationError, InvalidInputError
-from .kkt import KKTSystem
-from .problem import Continuity, DeformationLayout, EndVelocity
+from .exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
+from .kkt import ACCURACY_TOL, Accuracy, KKTSystem
+from .options import LayoutKeywords, LayoutOptions
+from .problem import DeformationLayout
 from .trajectory import PiecewiseBezier
 
 __all__ = ["DeformationOperator"]
 
 # A dense solution map above this many entries would need gigabytes: use deform(method="kkt").
 _MAX_MAP_ENTRIES = 50_000_000
+# Batches are processed in chunks of this many deformations (input and output stay in cache).
+_CHUNK = 1024
+# Largest (G_v ⊗ I_d)ᵀ built for a batch; above it the per-coordinate product is used.
+_KRON_BYTES = 256 * 1024
+
+
+def _finite_result(result: NDArray[np.float64]) -> None:
+    """Raise when finite but huge vectors made the displacements overflow."""
+    with np.errstate(all="ignore"):
+        ok = bool(np.isfinite(result).all())
+    if not ok:
+        raise InvalidInputError(
+            "vectors are so large (~1e308) that the displacements overflow float64"
+        )
 
 
 class DeformationOperator:
@@ -35,10 +53,11 @@ class DeformationOperator:
         Instants of the target points [s].
     degree : int
         Degree ``n`` of the segments.
-    continuity, fix_end_velocity, pin_start, target_weights
-        As in :class:`~btd_qp.problem.DeformationLayout`.
-    soft_weight : float, optional
-        Shorthand for ``target_weights=soft_weight`` (every target soft).
+    options : LayoutOptions, optional, keyword-only
+        The layout options (:class:`~btd_qp.options.LayoutOptions`).
+    **keywords
+        The same options as keywords (``continuity``, ``fix_end_velocity``, ``pin_start``,
+        ``target_weights``, ``soft_weight``, …), not together with ``options``.
 
     Examples
     --------
@@ -54,7 +73,7 @@ class DeformationOperator:
     True
     """
 
-    __slots__ = ("_apply_cache", "_g_q", "_k_q", "g_v", "kkt", "layout")
+    __slots__ = ("_g_aug", "_g_q", "_k_q", "_shape", "accuracy", "g_s", "g_v", "kkt", "layout")
 
     def __init__(
         self,
@@ -62,28 +81,38 @@ class DeformationOperator:
         target_times: ArrayLike,
         degree: int = 2,
         *,
-        continuity: Continuity = "time",
-        fix_end_velocity: bool | EndVelocity = True,
-        pin_start: bool = False,
-        target_weights: float | ArrayLike | None = None,
-        soft_weight: float | None = None,
+        options: LayoutOptions | None = None,
+        **keywords: Unpack[LayoutKeywords],
     ) -> None:
-        if soft_weight is not None:
-            if target_weights is not None:
-                raise InvalidInputError("give soft_weight or target_weights, not both")
-            if not np.isfinite(soft_weight) or soft_weight <= 0:
-                raise InvalidInputError(f"soft_weight must be finite and > 0, got {soft_weight!r}")
-            target_weights = soft_weight
-        layout = DeformationLayout(
-            breakpoints,
-            target_times,
-            degree,
-            continuity=continuity,
-            fix_end_velocity=fix_end_velocity,
-            pin_start=pin_start,
-            target_weights=target_weights,
-        )
-        self._init_from_layout(layout)
+        opts = LayoutOptions.resolve(options, keywords, where="operator")
+        self._init_from_layout(DeformationLayout(breakpoints, target_times, degree, options=opts))
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, object]:
+        # Only the layout and the maps apply() needs: the factorisation is rebuilt (O(k)),
+        # G_Q and K_Q (N × N) again on first use, so pickles stay small.
+        return {"layout": self.layout, "g_v": self.g_v, "g_s": self.g_s, "accuracy": self.accuracy}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        layout = state["layout"]
+        assert isinstance(layout, DeformationLayout)
+        self.layout = layout
+        self.kkt = KKTSystem(layout)
+        for name in ("g_v", "g_s"):
+            arr = np.array(state[name], dtype=np.float64)
+            arr.setflags(write=False)
+            setattr(self, name, arr)
+        self.accuracy = float(state["accuracy"])  # type: ignore[arg-type]
+        self._g_q = None
+        self._k_q = None
+        self._derived()
+
+    def _derived(self) -> None:
+        """``G_v`` with a row of ones (the finiteness check of apply) and the output shape."""
+        g_aug = np.vstack([self.g_v, np.ones((1, self.layout.m))])
+        g_aug.setflags(write=False)
+        self._g_aug: NDArray[np.float64] = g_aug
+        self._shape: tuple[int, int] = (self.layout.k, self.layout.degree + 1)
 
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
@@ -102,21 +131,68 @@ class DeformationOperator:
             )
         self.layout = layout
         self.kkt = KKTSystem(layout)
-        g_v = self.kkt.target_map()
-        g_v.setflags(write=False)
+        top_v, bottom_v = self.kkt.target_rhs()
+        top_s, bottom_s = self.kkt.start_rhs()
+        x, acc = self.kkt.solve_checked(
+            np.concatenate([top_v, top_s], axis=1),
+            np.concatenate([bottom_v, bottom_s], axis=1),
+            columns="sum",
+        )
+        if acc.worst > ACCURACY_TOL:
+            self._refuse(acc, "the field of vectors")
+        g_v = np.ascontiguousarray(x[:N, :m])
+        g_s = np.ascontiguousarray(x[:N, m:])
+        for arr in (g_v, g_s):
+            arr.setflags(write=False)
         self.g_v: NDArray[np.float64] = g_v
+        self.g_s: NDArray[np.float64] = g_s
+        self.accuracy: float = acc.worst
+        self._derived()
         # G_Q (N × N) is only needed by deform(); built on first use (apply() never pays it)
         self._g_q: NDArray[np.float64] | None = None
         self._k_q: NDArray[np.float64] | None = None
-        self._apply_cache: dict[int, NDArray[np.float64]] = {}
+
+    def _refuse(self, acc: Accuracy, what: str) -> None:
+        lay = self.layout
+        labels = []
+        for j in acc.columns[:6]:
+            j = int(j)
+            if what == "the field of vectors" and j < lay.m:
+                labels.append(
+                    f"target {j} at t = {lay.target_times[j]:.12g} s "
+                    f"(segment {int(lay.target_segments[j])})"
+                )
+        rows = [lay.row_label(int(i)) for i in acc.rows[:4]]
+        close = lay.closest_targets()
+        raise SingularLayoutError(
+            f"this layout is numerically singular: the precomputed response to {what} misses "
+            f"its constraints by {acc.primal:.2g} (stationarity {acc.dual:.2g}) relative to the "
+            f"problem's scale, above the tolerance {ACCURACY_TOL:g}"
+            + (f"; inaccurate for {', '.join(labels)}" if labels else "")
+            + (f"; worst rows: {'; '.join(rows)}" if rows else "")
+            + (f"; nearly coincident: {' and '.join(close)}" if close else "")
+            + ". Targets nearly at the same instant or too many targets in one segment cause "
+            "this: merge or move them, make them soft, or raise the degree.",
+            offending=labels or rows,
+        )
 
     @property
     def g_q(self) -> NDArray[np.float64]:
-        """``G_Q``, shape (N, N): response to the reference control points (via ``H``)."""
+        """``G_Q``, shape (N, N): response to the reference control points (via ``H``).
+
+        Raises
+        ------
+        SingularLayoutError
+            The response cannot be computed to :data:`~btd_qp.kkt.ACCURACY_TOL`.
+        """
         if self._g_q is None:
-            g_q = self.kkt.reference_map()
+            lay = self.layout
+            x, acc = self.kkt.solve_checked(*self.kkt.structural_rhs(), columns="sum")
+            if acc.worst > ACCURACY_TOL:
+                self._refuse(acc, "the reference's control points (joint rows)")
+            g_q = self.kkt.reference_from_structural(x[: lay.n_control])
             # New control points P = Q + ε = G_v T + K_Q Q, with v = T − J Q (J sparse).
-            k_q = np.eye(self.layout.n_control) + g_q - np.asarray((self.layout.J.T @ self.g_v.T).T)
+            k_q = np.eye(lay.n_control) + g_q - np.asarray((lay.J.T @ self.g_v.T).T)
             for arr in (g_q, k_q):
                 arr.setflags(write=False)
             self._g_q, self._k_q = g_q, k_q
@@ -142,21 +218,70 @@ class DeformationOperator:
         lay = self.layout
         return (
             f"DeformationOperator(k={lay.k}, degree={lay.degree}, m={lay.m}, "
-            f"continuity={lay.continuity!r}, fix_end_velocity={lay.fix_end_velocity!r}, "
-            f"pin_start={lay.pin_start})"
+            f"options={lay.options!r})"
         )
 
-    def _kron(self, d: int) -> NDArray[np.float64]:
-        """``(G_v ⊗ I_d)ᵀ``, shape (m·d, N·d): one GEMM per batch, no transposes."""
-        mat = self._apply_cache.get(d)
-        if mat is None:
-            mat = np.ascontiguousarray(np.kron(self.g_v, np.eye(d)).T)
-            mat.setflags(write=False)
-            self._apply_cache[d] = mat
-        return mat
-
     # ------------------------------------------------------------------ application
-    def apply(self, vectors: ArrayLike, *, check: bool = True) -> NDArray[np.float64]:
+    def _vectors(self, vectors: ArrayLike, check: bool, finite: bool = True) -> NDArray[np.float64]:
+        m = self.layout.m
+        if not check:
+            return np.asarray(vectors, dtype=np.float64)
+        try:
+            raw = np.asarray(vectors)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(
+                f"vectors must be a numeric array of shape (..., m, d) with m = {m}; got a "
+                f"{type(vectors).__name__} that is not one (ragged?)"
+            ) from exc
+        if raw.dtype.kind not in "iuf":
+            why = "complex values are not displacements" if raw.dtype.kind == "c" else "not numbers"
+            raise InvalidInputError(
+                f"vectors must be real numbers of shape (..., m, d) with m = {m}, got dtype "
+                f"{raw.dtype} ({why})"
+            )
+        v = raw.astype(np.float64, copy=False)
+        if v.ndim < 2 or v.shape[-2] != m or v.shape[-1] < 1:
+            raise InvalidInputError(
+                f"vectors must have shape (..., m, d) with m = {m} and d >= 1, got {v.shape}"
+            )
+        if finite and not np.isfinite(v).all():
+            raise InvalidInputError("vectors contain NaN or infinity")
+        return v
+
+    def _start_change(
+        self, start_change: ArrayLike | None, lead: tuple[int, ...], d: int, check: bool
+    ) -> NDArray[np.float64] | None:
+        r1 = self.g_s.shape[1]
+        if start_change is None:
+            return None
+        if self.layout.hold_start is None:
+            raise ConfigurationError(
+                "start_change needs the layout option hold_start (e.g. hold_start=2)"
+            )
+        s = np.asarray(start_change, dtype=np.float64)
+        if check:
+            s = as_float_array(start_change, "start_change", ndim=range(2, 2 + len(lead) + 1))
+            if s.shape[-2:] != (r1, d):
+                raise InvalidInputError(
+                    f"start_change must have shape (..., r+1, d) = (..., {r1}, {d}), got {s.shape}"
+                )
+            try:
+                np.broadcast_shapes(s.shape[:-2], lead)
+            except ValueError as exc:
+                raise InvalidInputError(
+                    f"start_change's leading shape {s.shape[:-2]} does not broadcast to the "
+                    f"vectors' {lead}"
+                ) from exc
+        return s
+
+    def apply(
+        self,
+        vectors: ArrayLike,
+        *,
+        start_change: ArrayLike | None = None,
+        check: bool = True,
+        out: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
         """Control-point displacements for a field of vectors (eqs. 9–12 solved).
 
         Exact for a reference that already satisfies the continuity constraints (as every
@@ -167,28 +292,112 @@ class DeformationOperator:
         ----------
         vectors : array_like, shape (..., m, d)
             Displacements ``v_j = T_j − α(t_j)`` [m], batched over leading axes.
+        start_change : array_like, shape (..., r+1, d), optional, keyword-only
+            With ``hold_start = r``: the change of the start state (position [m], velocity
+            [m/s], acceleration [m/s²], …) — the wanted values minus the reference's own at
+            ``τ_0``. Default: no change. Leading axes broadcast against the vectors'.
         check : bool, keyword-only
             Validate shape and finiteness (default). Disable only in trusted hot loops.
+        out : ndarray, shape (..., k, n+1, d), optional, keyword-only
+            C-contiguous float64 array to write the result into (no allocation per call;
+            batches are processed in cache-sized chunks).
 
         Returns
         -------
         ndarray, shape (..., k, n+1, d)
+            ``out`` when given.
+
+        Notes
+        -----
+        One deformation is one product with ``G_v`` extended by a row of ones, whose extra
+        output (the column sums of ``v``) is the finiteness check: NaN or infinity anywhere in
+        ``v`` makes it non-finite (an overflowing sum is re-checked exactly). A batch uses
+        ``(G_v ⊗ I_d)ᵀ`` when that matrix is small (below 256 kB; built per call, never stored
+        in pickles), otherwise the per-coordinate map for all coordinates at once.
         """
-        v = np.asarray(vectors, dtype=np.float64)
-        m = self.layout.m
-        if check:
-            if v.ndim < 2 or v.shape[-2] != m:
-                raise InvalidInputError(
-                    f"vectors must have shape (..., m, d) with m = {m}, got {v.shape}"
-                )
-            if not np.isfinite(v).all():
-                raise InvalidInputError("vectors contain NaN or infinity")
+        v = vectors
+        if (
+            out is None
+            and start_change is None
+            and type(v) is np.ndarray
+            and v.dtype == np.float64
+            and v.ndim == 2
+            and v.shape[0] == self.layout.m
+            and v.shape[1] > 0
+        ):
+            with np.errstate(over="ignore"):  # overflow is reported below, as an error
+                res = self._g_aug @ v  # (N+1, d): ε and the column sums of v
+            if check and not math.isfinite(sum(res[-1].tolist())):
+                self._vectors(v, True)  # raises unless a huge sum merely overflowed
+                _finite_result(res[:-1])
+            return res[:-1].reshape(self._shape[0], self._shape[1], v.shape[1])
+        return self._apply_general(vectors, start_change, check, out)
+
+    def _apply_general(
+        self,
+        vectors: ArrayLike,
+        start_change: ArrayLike | None,
+        check: bool,
+        out: NDArray[np.float64] | None,
+    ) -> NDArray[np.float64]:
+        v = self._vectors(vectors, check, finite=False)  # finiteness: per chunk, below
+        lay = self.layout
+        m, N = lay.m, lay.n_control
         d = v.shape[-1]
         lead = v.shape[:-2]
-        out = v.reshape(-1, m * d) @ self._kron(d)
-        return out.reshape((*lead, self.layout.k, self.layout.degree + 1, d))
+        shape = (*lead, lay.k, lay.degree + 1, d)
+        if out is not None:
+            if (
+                not isinstance(out, np.ndarray)
+                or out.shape != shape
+                or out.dtype != np.float64
+                or not out.flags.c_contiguous
+                or not out.flags.writeable
+            ):
+                raise InvalidInputError(
+                    f"out must be a writable C-contiguous float64 array of shape {shape}"
+                )
+        else:
+            out = np.empty(shape)
+        s = self._start_change(start_change, lead, d, check)
+        batch = int(np.prod(lead, dtype=np.int64))
+        flat_v = np.ascontiguousarray(v).reshape(batch, m * d)
+        flat_out = out.reshape(batch, N * d)
+        kron = self._kron(d)
+        for lo in range(0, batch, _CHUNK):
+            hi = min(lo + _CHUNK, batch)
+            suspect = check and not math.isfinite(float(flat_v[lo:hi].sum()))
+            if suspect:
+                self._vectors(flat_v[lo:hi].reshape(hi - lo, m, d), True)  # exact: raises
+            if kron is not None:
+                np.matmul(flat_v[lo:hi], kron, out=flat_out[lo:hi])
+            else:
+                np.matmul(
+                    self.g_v,
+                    flat_v[lo:hi].reshape(hi - lo, m, d),
+                    out=flat_out[lo:hi].reshape(hi - lo, N, d),
+                )
+            if suspect:
+                _finite_result(flat_out[lo:hi])
+        if s is not None:
+            eps = out.reshape((*lead, N, d))
+            eps += np.matmul(self.g_s, s)
+        return out
 
-    def deform(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> PiecewiseBezier:
+    def _kron(self, d: int) -> NDArray[np.float64] | None:
+        """``(G_v ⊗ I_d)ᵀ`` (m·d × N·d) if below 256 kB, else None; built per call."""
+        lay = self.layout
+        if lay.m * lay.n_control * d * d * 8 > _KRON_BYTES:
+            return None
+        return np.kron(self.g_v, np.eye(d)).T.copy()
+
+    def deform(
+        self,
+        trajectory: PiecewiseBezier,
+        targets: ArrayLike,
+        *,
+        start_state: ArrayLike | None = None,
+    ) -> PiecewiseBezier:
         """Deformed trajectory through ``targets`` (general case, discontinuous originals too).
 
         Parameters
@@ -198,19 +407,29 @@ class DeformationOperator:
             use :meth:`PiecewiseBezier.shifted` to align) and degree.
         targets : array_like, shape (m, d)
             Target points [m].
+        start_state : array_like, shape (r+1, d), optional, keyword-only
+            With ``hold_start = r``: the deformed curve's derivatives of orders ``0 … r`` at
+            ``τ_0`` (position [m], velocity [m/s], acceleration [m/s²], …). Default: the
+            reference's own.
 
         Returns
         -------
         PiecewiseBezier
         """
         return PiecewiseBezier(
-            self.deform_control_points(trajectory, targets), trajectory.breakpoints, copy=False
+            self.deform_control_points(trajectory, targets, start_state=start_state),
+            trajectory.breakpoints,
+            copy=False,
         )
 
     def deform_control_points(
-        self, trajectory: PiecewiseBezier, targets: ArrayLike
+        self,
+        trajectory: PiecewiseBezier,
+        targets: ArrayLike,
+        *,
+        start_state: ArrayLike | None = None,
     ) -> NDArray[np.float64]:
-        """New control points ``Q + ε = K_T T + K_Q Q``, shape (k, n+1, d)."""
+        """New control points ``Q + ε = G_v T + K_Q Q + G_s s``, shape (k, n+1, d)."""
         lay = self.layout
         if not isinstance(trajectory, PiecewiseBezier):
             raise InvalidInputError(
@@ -237,4 +456,6 @@ class DeformationOperator:
             self.g_q  # noqa: B018 - builds G_Q and K_Q
         assert self._k_q is not None
         new = self.g_v @ tg + self._k_q @ q
+        if start_state is not None:
+            new += self.g_s @ lay.start_change(trajectory, start_state)
         return new.reshape(trajectory.control_points.shape)

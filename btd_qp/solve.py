@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._validation import as_float_array
 from .answer import FEASIBILITY_TOL, OPTIMALITY_TOL, TOLERANCES, DeformationResult, accept
 from .backends import (
     Handle,
@@ -28,14 +29,14 @@ from .backends import (
 )
 from .backends.kkt_ import KKTHandle
 from .exceptions import BTDError, InvalidInputError
+from .options import LayoutOptions
 from .plugin import Constraint
-from .problem import DeformationLayout, DeformationProblem
+from .problem import DeformationLayout, DeformationProblem, options_with_plugins
 from .qp import (
     ConvexProgram,
     btd_part,
     build_program,
     check_constraints,
-    effective_weights,
     plugin_blocks,
 )
 from .trajectory import PiecewiseBezier
@@ -179,32 +180,10 @@ def layout_with_plugins(
         raise InvalidInputError(
             f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
         )
-    opts = dict(options)
-    soft_weight = opts.pop("soft_weight", None)
-    base = opts.pop("target_weights", None)
-    if soft_weight is not None:
-        if base is not None:
-            raise InvalidInputError("give soft_weight or target_weights, not both")
-        base = soft_weight
-    tt = np.atleast_1d(_real(target_times, "target_times"))
-    base_arr = None if base is None else np.broadcast_to(np.asarray(base, float), tt.shape)
-    weights = effective_weights(tt.shape[0], constraints, base_arr)
-    return DeformationLayout(
-        trajectory.breakpoints, tt, trajectory.degree, target_weights=weights, **opts
-    )
-
-
-def _real(value: ArrayLike, name: str) -> NDArray[np.float64]:
-    """``value`` as a float array; complex input is refused (it would lose its imaginary
-    part)."""
-    if np.iscomplexobj(value):
-        raise InvalidInputError(f"{name} must be real numbers, got complex values")
-    try:
-        return np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(
-            f"{name} must be a numeric array, got {type(value).__name__}"
-        ) from exc
+    base = LayoutOptions.from_keywords(options, where="deform")
+    tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
+    opts = options_with_plugins(base, tt.shape[0], constraints)
+    return DeformationLayout(trajectory.breakpoints, tt, trajectory.degree, options=opts)
 
 
 def make_problem(
@@ -214,10 +193,13 @@ def make_problem(
     constraints: Sequence[Constraint],
     options: dict[str, Any],
 ) -> DeformationProblem:
-    """The :class:`DeformationProblem` of :func:`deform`'s arguments (plugins' weights in)."""
-    layout = layout_with_plugins(trajectory, target_times, constraints, options)
+    """The :class:`DeformationProblem` of :func:`deform`'s arguments (plugins' options in);
+    ``options`` may carry ``start_state``."""
+    opts = dict(options)
+    start_state = opts.pop("start_state", None)
+    layout = layout_with_plugins(trajectory, target_times, constraints, opts)
     return DeformationProblem(
-        trajectory, layout.target_times, _real(targets, "targets"), layout=layout
+        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
     )
 
 
@@ -273,8 +255,10 @@ def deform(
     diagnose : bool
         On infeasibility, name the conflicting plugins (a few extra solves).
     **options
-        Layout options: ``continuity``, ``fix_end_velocity``, ``pin_start``,
-        ``target_weights``, ``soft_weight``.
+        Layout options (:class:`~btd_qp.options.LayoutOptions`): ``continuity``,
+        ``fix_end_velocity``, ``pin_start``, ``pin_end``, ``hold_start``, ``target_weights``,
+        ``soft_weight``, ``smoothness``, ``extra_cost``; and ``start_state`` (shape (r+1, d),
+        the values held with ``hold_start = r``, default the reference's own).
 
     Returns
     -------
