@@ -76,6 +76,24 @@ class _RowBlock:
     stop: int
 
 
+def effective_weights(
+    problem_m: int, constraints: Sequence[Any], base: NDArray[np.float64] | None
+) -> NDArray[np.float64] | None:
+    """Target weights after the plugins that relax targets (element-wise minimum)."""
+    weights = None if base is None else np.array(base, dtype=np.float64)
+    for c in constraints:
+        w = c.target_weights(problem_m)
+        if w is None:
+            continue
+        w = np.broadcast_to(np.asarray(w, dtype=np.float64), (problem_m,))
+        if not (np.isnan(w).sum() == 0 and (w >= 0).all()):
+            raise InvalidInputError(
+                f"plugin {c.name} returned target weights that are not all ≥ 0 (inf: hard)"
+            )
+        weights = w.copy() if weights is None else np.minimum(weights, w)
+    return weights
+
+
 def options_with_plugins(
     options: LayoutOptions, m: int, constraints: Sequence[Any]
 ) -> LayoutOptions:
@@ -86,8 +104,6 @@ def options_with_plugins(
     ``layout_options()`` (e.g. the cost of :class:`~btd_qp.constraints.SmoothnessCost`),
     folded in by :meth:`LayoutOptions.with_plugin_options`.
     """
-    from .qp import effective_weights
-
     base = None
     if options.target_weights is not None:
         given = np.asarray(options.target_weights, dtype=np.float64)

@@ -29,9 +29,16 @@ from numpy.typing import NDArray
 
 from .exceptions import InvalidInputError
 from .plugin import Constraint, ConstraintTerms, FormulationContext, SecondOrderCones
-from .problem import DeformationLayout, DeformationProblem
+from .problem import DeformationLayout, DeformationProblem, effective_weights
 
-__all__ = ["Block", "ConvexProgram", "btd_part", "build_program", "plugin_blocks"]
+__all__ = [
+    "Block",
+    "ConvexProgram",
+    "btd_part",
+    "build_program",
+    "effective_weights",
+    "plugin_blocks",
+]
 
 BlockKind = Literal["eq", "ineq", "soc", "cost"]
 
@@ -371,24 +378,6 @@ def plugin_blocks(
         s = float(np.sqrt(cost_scale * w))
         out.append(Block("cost", name, (s * F,), (s * g,), name=cost.name))
     return out
-
-
-def effective_weights(
-    problem_m: int, constraints: Sequence[Constraint], base: NDArray[np.float64] | None
-) -> NDArray[np.float64] | None:
-    """Target weights after the plugins that relax targets (element-wise minimum)."""
-    weights = None if base is None else np.array(base, dtype=np.float64)
-    for c in constraints:
-        w = c.target_weights(problem_m)
-        if w is None:
-            continue
-        w = np.broadcast_to(np.asarray(w, dtype=np.float64), (problem_m,))
-        if not (np.isnan(w).sum() == 0 and (w >= 0).all()):
-            raise InvalidInputError(
-                f"plugin {c.name} returned target weights that are not all ≥ 0 (inf: hard)"
-            )
-        weights = w.copy() if weights is None else np.minimum(weights, w)
-    return weights
 
 
 def check_constraints(constraints: Sequence[object]) -> list[Constraint]:

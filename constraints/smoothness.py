@@ -15,9 +15,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from btd_qp._validation import positive
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
 if TYPE_CHECKING:
     from btd_qp.problem import DeformationProblem
