@@ -40,6 +40,7 @@ from .backends import check_supports, parse_method
 from .backends._patterns import PatternGrew, block_patterns
 from .backends.kkt_ import KKTHandle
 from .exceptions import ConfigurationError, InvalidInputError
+from .options import LayoutOptions
 from .plugin import AffineMap, Constraint, FormulationContext
 from .problem import DeformationLayout, DeformationProblem
 from .qp import (
@@ -131,9 +132,12 @@ class CompiledDeformation:
         As in :func:`btd_qp.deform`.
     time_limit : float or None, keyword-only
         Seconds each solve may take, as in :func:`btd_qp.deform`.
+    options : LayoutOptions, optional, keyword-only
+        The layout options as one validated object (only with a reference trajectory).
     **layout_options
-        ``continuity``, ``fix_end_velocity``, ``pin_start``, ``target_weights``,
-        ``soft_weight`` (only with a reference trajectory).
+        The same as keywords: ``continuity``, ``fix_end_velocity``, ``pin_start``,
+        ``target_weights``, ``soft_weight``, … (:class:`~btd_qp.options.LayoutOptions`; a
+        misspelt one is a :class:`~btd_qp.exceptions.ConfigurationError`).
 
     Examples
     --------
@@ -165,6 +169,7 @@ class CompiledDeformation:
         feasibility_tol: float | None = None,
         optimality_tol: float | None = None,
         time_limit: float | None = DEFAULT_TIME_LIMIT,
+        options: LayoutOptions | None = None,
         **layout_options: Any,
     ) -> None:
         self.constraints: tuple[Constraint, ...] = tuple(check_constraints(constraints))
@@ -177,7 +182,7 @@ class CompiledDeformation:
         self._time_limit = _check_time_limit(time_limit)
         self._options = handle_options(self.spec, settings, solver_options, self._time_limit)
         self._tols = (feasibility_tol, optimality_tol)
-        self.layout = self._make_layout(layout_or_reference, target_times, layout_options)
+        self.layout = self._make_layout(layout_or_reference, target_times, layout_options, options)
         self._prepare_btd_maps()
         self.compilations = 0
         self._dim: int | None = None
@@ -195,11 +200,15 @@ class CompiledDeformation:
 
     # ------------------------------------------------------------------ construction
     def _make_layout(
-        self, source: Any, target_times: ArrayLike | None, options: dict[str, Any]
+        self,
+        source: Any,
+        target_times: ArrayLike | None,
+        options: dict[str, Any],
+        layout_options: LayoutOptions | None,
     ) -> DeformationLayout:
         cons = list(self.constraints)
         if isinstance(source, DeformationLayout):
-            if options:
+            if options or layout_options is not None:
                 raise InvalidInputError("give either a layout or layout options, not both")
             if target_times is not None:
                 tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
@@ -215,7 +224,7 @@ class CompiledDeformation:
             )
         if target_times is None:
             raise InvalidInputError("target_times is required with a reference trajectory")
-        return layout_with_plugins(source, target_times, cons, dict(options))
+        return layout_with_plugins(source, target_times, cons, dict(options), layout_options)
 
     def _prepare_btd_maps(self) -> None:
         """Sparse maps ``b = B_T T + B_Q Q``, ``q = C_T T + C_Q Q`` and the fixed P0, A0."""

@@ -171,16 +171,19 @@ def layout_with_plugins(
     target_times: ArrayLike,
     constraints: Sequence[Constraint],
     options: dict[str, Any],
+    layout_options: LayoutOptions | None = None,
 ) -> DeformationLayout:
-    """The layout of ``trajectory``'s breakpoints and degree, with the plugins' target weights.
+    """The layout of ``trajectory``'s breakpoints and degree, with the plugins' options.
 
-    ``options`` are the layout options of :func:`deform` (``soft_weight`` included).
+    ``options`` are the layout keywords of :func:`deform` (``soft_weight`` included), or
+    ``layout_options`` a :class:`~btd_qp.options.LayoutOptions` (not both); a misspelt
+    keyword is a :class:`~btd_qp.exceptions.ConfigurationError` naming the valid ones.
     """
     if not isinstance(trajectory, PiecewiseBezier):
         raise InvalidInputError(
             f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
         )
-    base = LayoutOptions.from_keywords(options, where="deform")
+    base = LayoutOptions.resolve(layout_options, options, where="deform")
     tt = np.atleast_1d(as_float_array(target_times, "target_times", ndim=(0, 1)))
     opts = options_with_plugins(base, tt.shape[0], constraints)
     return DeformationLayout(trajectory.breakpoints, tt, trajectory.degree, options=opts)
@@ -192,12 +195,13 @@ def make_problem(
     targets: ArrayLike,
     constraints: Sequence[Constraint],
     options: dict[str, Any],
+    layout_options: LayoutOptions | None = None,
 ) -> DeformationProblem:
     """The :class:`DeformationProblem` of :func:`deform`'s arguments (plugins' options in);
     ``options`` may carry ``start_state``."""
     opts = dict(options)
     start_state = opts.pop("start_state", None)
-    layout = layout_with_plugins(trajectory, target_times, constraints, opts)
+    layout = layout_with_plugins(trajectory, target_times, constraints, opts, layout_options)
     return DeformationProblem(
         trajectory, layout.target_times, targets, layout=layout, start_state=start_state
     )
@@ -224,7 +228,8 @@ def deform(
     optimality_tol: float | None = None,
     time_limit: float | None = DEFAULT_TIME_LIMIT,
     diagnose: bool = True,
-    **options: Any,
+    options: LayoutOptions | None = None,
+    **layout_keywords: Any,
 ) -> DeformationResult:
     """Deform ``trajectory`` through ``targets`` with minimal change of shape (BTD).
 
@@ -254,7 +259,9 @@ def deform(
         that have a limit, enforced from outside for the others. ``None``: no limit.
     diagnose : bool
         On infeasibility, name the conflicting plugins (a few extra solves).
-    **options
+    options : LayoutOptions, optional
+        The layout options as one validated object (or give them as keywords, not both).
+    **layout_keywords
         Layout options (:class:`~btd_qp.options.LayoutOptions`): ``continuity``,
         ``fix_end_velocity``, ``pin_start``, ``pin_end``, ``hold_start``, ``target_weights``,
         ``soft_weight``, ``smoothness``, ``extra_cost``; and ``start_state`` (shape (r+1, d),
@@ -285,7 +292,7 @@ def deform(
     spec = parse_method(method)
     limit = _check_time_limit(time_limit)
     t0 = time.perf_counter()
-    problem = make_problem(trajectory, target_times, targets, cons, options)
+    problem = make_problem(trajectory, target_times, targets, cons, layout_keywords, options)
     program = build_program(problem, cons)
     t1 = time.perf_counter()
     result = solve_program(
@@ -449,7 +456,8 @@ def cross_check(
     *,
     settings: str = "high",
     time_limit: float | None = DEFAULT_TIME_LIMIT,
-    **options: Any,
+    options: LayoutOptions | None = None,
+    **layout_keywords: Any,
 ) -> CrossCheckReport:
     """Solve one problem with every installed method and compare with the closed form.
 
@@ -465,7 +473,7 @@ def cross_check(
     """
     cons = _as_constraints(constraints)
     specs = [parse_method(m) for m in (methods if methods is not None else available_methods())]
-    problem = make_problem(trajectory, target_times, targets, cons, options)
+    problem = make_problem(trajectory, target_times, targets, cons, layout_keywords, options)
     program = build_program(problem, cons)
     reference = "kkt" if not program.has_inequalities else "cvxpy:CLARABEL"
     ref = solve_program(program, reference, constraints=cons, time_limit=time_limit)

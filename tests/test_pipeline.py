@@ -251,3 +251,26 @@ def test_compiled_highs_prints_nothing_on_stdout(method: str) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout == ""
+
+
+def test_layout_options_are_accepted_and_misspellings_refused_at_the_boundary() -> None:
+    from btd_qp.exceptions import ConfigurationError
+    from btd_qp.options import LayoutOptions
+
+    traj, times, targets = _problem()
+    by_keywords = deform(traj, times, targets, soft_weight=5.0, fix_end_velocity="start")
+    opts = LayoutOptions(soft_weight=5.0, fix_end_velocity="start")
+    by_object = deform(traj, times, targets, options=opts)
+    np.testing.assert_array_equal(by_object.displacements, by_keywords.displacements)
+    comp = CompiledDeformation(traj, times, [], "direct:clarabel", options=opts)
+    res = comp.solve(traj, targets)
+    assert np.abs(res.displacements - by_keywords.displacements).max() < 1e-6
+    for call in (
+        lambda: deform(traj, times, targets, soft_wieght=5.0),
+        lambda: CompiledDeformation(traj, times, [], "direct:clarabel", soft_wieght=5.0),
+        lambda: cross_check(traj, times, targets, soft_wieght=5.0),
+    ):
+        with pytest.raises(ConfigurationError, match="soft_weight"):
+            call()
+    with pytest.raises(ConfigurationError, match="not both"):
+        deform(traj, times, targets, options=opts, pin_start=True)
