@@ -83,17 +83,17 @@ print(f"cross-check of {len(report.rows)} methods took {time.perf_counter() - t0
 display(Markdown(report.table()))
 
 # %%
-rows = [r for r in report.rows if r["error"] is None]
-names = [r["method"] for r in rows]
+rows = [r for r in report.rows if r.error is None]
+names = [r.method for r in rows]
 floor = 1e-17      # a deviation of exactly 0 (the reference itself) is drawn at this floor
-dev = np.array([max(r["deviation"], floor) for r in rows])
-tol = np.array([r["tolerance"] for r in rows])
-setup_ms = np.array([1e3 * r["setup_time"] for r in rows])
-solve_ms = np.array([1e3 * r["solve_time"] for r in rows])
+dev = np.array([max(r.deviation, floor) for r in rows])
+tol = np.array([r.tolerance for r in rows])
+setup_ms = np.array([1e3 * r.setup_time for r in rows])
+solve_ms = np.array([1e3 * r.solve_time for r in rows])
 y = np.arange(len(rows))
 
 fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 6), sharey=True)
-ax0.barh(y, dev, color=["C2" if r["agrees"] else "C3" for r in rows])
+ax0.barh(y, dev, color=["C2" if r.agrees else "C3" for r in rows])
 ax0.plot(tol, y, "k|", ms=14, mew=2, label="tolerance of the solver's class")
 ax0.set_xscale("log")
 ax0.set_xlim(floor / 2, 1e-2)

@@ -311,9 +311,9 @@ print("max deviation − d_max [m]: "
       f"after {dev.violation(kept.trajectory, kept.problem):.3f}")
 
 report = cross_check(quad, tt, targets, constraints=[soft, dev])
-ok = [r for r in report.rows if r["error"] is None]
+ok = [r for r in report.rows if r.error is None]
 print(f"cross-check against {report.reference}: {len(ok)} solvers ran, all agree: "
-      f"{report.all_agree}; largest deviation {max(r['deviation'] for r in ok):.1e} "
+      f"{report.all_agree}; largest deviation {max(r.deviation for r in ok):.1e} "
       "(the closed form 'kkt' cannot take inequalities and says so)")
 
 fig, ax = plt.subplots(figsize=(11, 3.6))
