@@ -75,12 +75,22 @@ def strictly_increasing(times: NDArray[np.float64], name: str) -> None:
         )
 
 
+def show(value: object) -> str:
+    """A value for an error message: numbers as ``100`` or ``0.5`` (not ``np.float64(100.0)``),
+    anything else as its ``repr``."""
+    if isinstance(value, (bool, np.bool_)):
+        return repr(bool(value))
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return f"{value:g}" if isinstance(value, (float, np.floating)) else str(int(value))
+    return repr(value)
+
+
 def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
     """Return ``value`` as float after checking it is finite and positive."""
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be a number, got {value!r}") from exc
+        raise InvalidInputError(f"{name} must be a number, got {show(value)}") from exc
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         kind = "non-negative" if allow_zero else "positive"
         raise InvalidInputError(f"{name} must be finite and {kind}, got {v:g}")

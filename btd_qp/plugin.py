@@ -25,7 +25,8 @@ By the convex-hull property of Bézier curves, bounds on control points bound th
 
 Helpers a plugin may use (public, stable): :func:`as_float_array` and :func:`positive` (the
 input checks of the core, raising :class:`~btd_qp.exceptions.InvalidInputError`) and
-:func:`block_diagonal` (per-segment matrices into one sparse block-diagonal matrix).
+:func:`block_diagonal` (per-segment matrices into one sparse block-diagonal matrix), and
+:func:`show` (a value for an error message: ``100``, not ``np.float64(100.0)``).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_float_array, positive
+from ._validation import as_float_array, positive, show
 from .bernstein import derivative_matrix
 from .problem import block_diagonal
 
@@ -59,6 +60,7 @@ __all__ = [
     "block_diagonal",
     "discover_constraints",
     "positive",
+    "show",
 ]
 
 

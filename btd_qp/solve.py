@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_float_array
+from ._validation import as_float_array, show
 from .answer import FEASIBILITY_TOL, OPTIMALITY_TOL, TOLERANCES, DeformationResult, accept
 from .backends import (
     Handle,
@@ -67,7 +67,7 @@ def _check_time_limit(time_limit: float | None) -> float | None:
         value = float(time_limit)
     except (TypeError, ValueError) as exc:
         raise InvalidInputError(
-            f"time_limit must be a number of seconds, got {time_limit!r}"
+            f"time_limit must be a number of seconds, got {show(time_limit)}"
         ) from exc
     if not np.isfinite(value) or value <= 0:
         raise InvalidInputError(f"time_limit must be finite and > 0 s, got {value:g}")

@@ -29,6 +29,7 @@ from btd_qp.plugin import (
     as_float_array,
     block_diagonal,
     positive,
+    show,
 )
 from btd_qp.trajectory import PiecewiseBezier
 
@@ -67,7 +68,7 @@ def check_norm(norm: object) -> Literal[2, "inf"]:
 def check_int(value: object, name: str, minimum: int) -> int:
     """Validate an integer parameter ``≥ minimum`` (booleans are refused)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {show(value)}")
     return int(value)
 
 

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, show
 
 from ._common import as_points, as_radii, check_int, segment_values, weighted_rows
 
@@ -95,9 +95,9 @@ class CircleClearance(Constraint):
         try:
             mg = float(margin)
         except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"margin must be a number, got {margin!r}") from exc
+            raise InvalidInputError(f"margin must be a number, got {show(margin)}") from exc
         if not np.isfinite(mg) or mg < 0:
-            raise InvalidInputError(f"margin must be finite and >= 0, got {margin!r}")
+            raise InvalidInputError(f"margin must be finite and >= 0, got {show(margin)}")
         self.margin = mg
         self.samples = check_int(samples, "samples", 2)
         for arr in (self.centers, self.radii):

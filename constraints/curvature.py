@@ -14,7 +14,14 @@ from numpy.typing import NDArray
 
 from btd_qp.bernstein import derivative_matrix
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, positive
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    LinearRows,
+    positive,
+    show,
+)
 
 from ._common import (
     SAFETY,
@@ -176,7 +183,7 @@ class CurvatureBound(Constraint):
         self.kappa_max = positive(kappa_max, "kappa_max")
         rho = positive(speed_fraction, "speed_fraction")
         if rho > 1.0:
-            raise InvalidInputError(f"speed_fraction must be in (0, 1], got {speed_fraction!r}")
+            raise InvalidInputError(f"speed_fraction must be in (0, 1], got {show(speed_fraction)}")
         self.speed_fraction = rho
         self.subdivisions = check_int(subdivisions, "subdivisions", 1)
         self.linear = bool(linear)

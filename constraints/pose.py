@@ -9,7 +9,14 @@ import scipy.linalg as sla
 from numpy.typing import NDArray
 
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, positive
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    LinearRows,
+    positive,
+    show,
+)
 
 from ._common import weighted_rows
 
@@ -75,7 +82,7 @@ class PinStartPose(Constraint):
         f = positive(min_speed_fraction, "min_speed_fraction")
         if f > 1.0:
             raise InvalidInputError(
-                f"min_speed_fraction must be in (0, 1], got {min_speed_fraction!r}"
+                f"min_speed_fraction must be in (0, 1], got {show(min_speed_fraction)}"
             )
         self.min_speed_fraction = f
 

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive, show
 
 if TYPE_CHECKING:
     from btd_qp.problem import DeformationProblem
@@ -55,7 +55,7 @@ class SmoothnessCost(Constraint):
 
     def __init__(self, order: int = 2, weight: float = 1.0) -> None:
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1:
-            raise InvalidInputError(f"order must be an integer >= 1, got {order!r}")
+            raise InvalidInputError(f"order must be an integer >= 1, got {show(order)}")
         self.order = int(order)
         self.weight = positive(weight, "weight")
 

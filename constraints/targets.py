@@ -13,7 +13,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, as_float_array, positive
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    as_float_array,
+    positive,
+    show,
+)
 
 from ._common import SAFETY, check_indices, check_norm, norm_ball, resolve_indices
 
@@ -59,7 +66,7 @@ class SoftTargets(Constraint):
     def __init__(self, weight: float | ArrayLike, *, indices: ArrayLike | None = None) -> None:
         w = as_float_array(weight, "weight", ndim=(0, 1))
         if w.size == 0 or (w <= 0).any():
-            raise InvalidInputError(f"weight must be finite and > 0, got {weight!r}")
+            raise InvalidInputError(f"weight must be finite and > 0, got {show(weight)}")
         self.weight: NDArray[np.float64] = w.copy()
         self.indices = check_indices(indices)
         if self.indices is not None and w.ndim == 1 and w.shape[0] != self.indices.size:
