@@ -38,9 +38,10 @@ import numpy as np  # noqa: E402
 
 from btd_qp import PiecewiseBezier, deform  # noqa: E402
 from btd_qp.compiled import CompiledDeformation  # noqa: E402
-from btd_qp.examples import fig3_example  # noqa: E402
-from btd_qp.plugin import Constraint  # noqa: E402
 from btd_qp.constraints import CurvatureBound, SoftTargets, VelocityBound, curvature_samples  # noqa: E402
+from btd_qp.examples import fig3_example  # noqa: E402
+from btd_qp.exceptions import BTDError  # noqa: E402
+from btd_qp.plugin import Constraint  # noqa: E402
 
 CLOCKS: dict[str, Callable[[], float]] = {
     "wall": time.perf_counter,
@@ -104,18 +105,35 @@ def run(args: argparse.Namespace) -> str:
     traj, tt, targets, conic, linear, info = problem(args.seed, 64)
     n_t = len(targets)
 
+    refused: dict[str, int] = {}
+
     def afresh(method: str, plugins: Sequence[Constraint]) -> Callable[[int], object]:
-        return lambda i: deform(traj, tt, targets[i % n_t], method, constraints=plugins)
+        def run(i: int) -> object:
+            try:
+                return deform(traj, tt, targets[i % n_t], method, constraints=plugins)
+            except BTDError:  # an answer the check refused: timed all the same, and counted
+                refused[method] = refused.get(method, 0) + 1
+                return None
+
+        return run
+
+    solver_times: list[float] = []
 
     def compiled(
         comp: CompiledDeformation, references: Sequence[PiecewiseBezier] | None
     ) -> Callable[[int], object]:
-        if references is None:
-            return lambda i: comp.solve(traj, targets[i % n_t])
-        # a new reference every call, as in a receding-horizon loop (earlier results)
-        return lambda i: comp.solve(references[i % len(references)], targets[i % n_t])
+        def run(i: int) -> object:
+            # a new reference every call, as in a receding-horizon loop (earlier results)
+            ref = traj if references is None else references[i % len(references)]
+            res = comp.solve(ref, targets[i % n_t])
+            solver_times.append(float(res.info.get("solver_time") or np.nan))
+            return res
+
+        return run
 
     rows: list[tuple[str, str, float, float, float, float | None]] = []
+    # the Python time around the solver: median call minus the solver's own time, per path
+    overheads: list[tuple[str, float, float]] = []
 
     def deviation(comp: CompiledDeformation, method: str, plugins: Sequence[Constraint]) -> float:
         worst = 0.0
@@ -141,7 +159,8 @@ def run(args: argparse.Namespace) -> str:
         base_med = min(fresh.values())
         fresh_method = min(fresh, key=fresh.get)
         for m, med in fresh.items():
-            rows.append((label, f"afresh: deform({m!r})", med, base_med / med, 0.0, None))
+            note = f" ({refused[m]} answers refused by the check)" if refused.get(m) else ""
+            rows.append((label, f"afresh: deform({m!r}){note}", med, base_med / med, 0.0, None))
         pool = [
             deform(traj, tt, t, "cvxpy:CLARABEL", constraints=plugins).trajectory
             for t in targets[-8:]
@@ -152,8 +171,13 @@ def run(args: argparse.Namespace) -> str:
             compile_time = clock() - t0
             dev = deviation(comp, fresh_method, plugins)
             for moving in (False, True):
+                solver_times.clear()
                 times = timed(compiled(comp, pool if moving else None), reps, clock)
                 med = float(np.median(times))
+                own = np.asarray(solver_times[2:])  # the timed calls (after two warm-ups)
+                if not moving and args.clock == "wall" and np.isfinite(own).all():
+                    gap = float(np.median(times - own))
+                    overheads.append((f"{label}, {comp.method}", gap, float(np.median(own))))
                 what = "new reference + targets" if moving else "new targets"
                 rows.append(
                     (
@@ -188,6 +212,16 @@ def run(args: argparse.Namespace) -> str:
             f"{'—' if path.startswith('afresh') else f'{dev:.1e}'} | "
             f"{'—' if comp_t is None else f'{1e3 * comp_t:.1f}'} |"
         )
+    lines += [
+        "",
+        "Python overhead of a re-solve with new targets (median of call − the solver's own "
+        "reported time; wall clock for both, so only with --clock wall):",
+        "",
+        "| path | overhead [ms] | solver's own [ms] | overhead / solver |",
+        "|---|---:|---:|---:|",
+    ]
+    for path, gap, own_med in overheads:
+        lines.append(f"| {path} | {1e3 * gap:.3f} | {1e3 * own_med:.3f} | {gap / own_med:.0%} |")
     best = min(r[2] for r in rows if not r[1].startswith("afresh"))
     lines += ["", f"Fastest re-solve: {1e3 * best:.3f} ms (goal ≤ 1 ms, ≥ 10× afresh)."]
     return "\n".join(lines)
