@@ -451,8 +451,6 @@ def accept(
         raise _fail(program, sol, method, diagnose)
     x = sol.x
     assert x is not None
-    problem = program.problem
-    lay = problem.layout
     checked_by_kkt = sol.info.get("checked_by") == "KKTSystem"
     feas_tol = FEASIBILITY_TOL[solver_class] if feasibility_tol is None else feasibility_tol
     opt_tol = OPTIMALITY_TOL[solver_class] if optimality_tol is None else optimality_tol
@@ -461,49 +459,64 @@ def accept(
         "solver_status": sol.solver_status,
         "solver_time": sol.solver_time,
     }
+    if checked_by_kkt:  # the plain closed form: KKTSystem checked its own accuracy
+        return _result(program, sol, x, method, info, None)
     evaluation = _Evaluation(program, x)
-    if not checked_by_kkt:
-        worst, where, per_source = evaluation.relative()
-        info["feasibility"] = worst
-        if worst > feas_tol:
+    worst, where, per_source = evaluation.relative()
+    info["feasibility"] = worst
+    if worst > feas_tol:
+        raise SolverFailedError(
+            f"{method} reported '{sol.solver_status}' but its point violates the "
+            f"constraints (largest relative violation {_fmt(worst)} in {where!r}, "
+            f"tolerance {_fmt(feas_tol)}); the answer is rejected. Tighten the solver's "
+            "tolerances (settings='high') or use another method.",
+            method=method,
+            status="constraint violation",
+            details=per_source,
+        )
+    if not program.has_inequalities and closed_form is not None:
+        exact = closed_form()
+        size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
+        error = float(np.abs(x - exact).max(initial=0.0)) / size
+        info["optimality"] = error
+        if error > opt_tol:
             raise SolverFailedError(
-                f"{method} reported '{sol.solver_status}' but its point violates the "
-                f"constraints (largest relative violation {_fmt(worst)} in {where!r}, "
-                f"tolerance {_fmt(feas_tol)}); the answer is rejected. Tighten the solver's "
-                "tolerances (settings='high') or use another method.",
+                f"{method} reported '{sol.solver_status}' but its point is not optimal: "
+                f"it differs from the closed form by {_fmt(error)} (relative; tolerance "
+                f"{_fmt(opt_tol)}). This problem has no inequalities: method='kkt' "
+                "solves it exactly.",
                 method=method,
-                status="constraint violation",
-                details=per_source,
+                status="not optimal",
+                details={"relative_error": error},
             )
-        if not program.has_inequalities and closed_form is not None:
-            exact = closed_form()
-            size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
-            error = float(np.abs(x - exact).max(initial=0.0)) / size
-            info["optimality"] = error
-            if error > opt_tol:
+    elif program.has_inequalities:
+        error_kkt = evaluation.kkt_error(sol)
+        if error_kkt is not None:
+            info["optimality"] = error_kkt
+            if error_kkt > opt_tol:
                 raise SolverFailedError(
-                    f"{method} reported '{sol.solver_status}' but its point is not optimal: "
-                    f"it differs from the closed form by {_fmt(error)} (relative; tolerance "
-                    f"{_fmt(opt_tol)}). This problem has no inequalities: method='kkt' "
-                    "solves it exactly.",
+                    f"{method} reported '{sol.solver_status}' but its point is not "
+                    f"optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "
+                    f"complementarity; tolerance {_fmt(opt_tol)}). Tighten the solver's "
+                    "tolerances (settings='high') or use another method.",
                     method=method,
                     status="not optimal",
-                    details={"relative_error": error},
+                    details={"kkt_residual": error_kkt},
                 )
-        elif program.has_inequalities:
-            error_kkt = evaluation.kkt_error(sol)
-            if error_kkt is not None:
-                info["optimality"] = error_kkt
-                if error_kkt > opt_tol:
-                    raise SolverFailedError(
-                        f"{method} reported '{sol.solver_status}' but its point is not "
-                        f"optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "
-                        f"complementarity; tolerance {_fmt(opt_tol)}). Tighten the solver's "
-                        "tolerances (settings='high') or use another method.",
-                        method=method,
-                        status="not optimal",
-                        details={"kkt_residual": error_kkt},
-                    )
+    return _result(program, sol, x, method, info, evaluation)
+
+
+def _result(
+    program: ConvexProgram,
+    sol: Solution,
+    x: NDArray[np.float64],
+    method: str,
+    info: dict[str, Any],
+    evaluation: _Evaluation | None,
+) -> DeformationResult:
+    """The unscaled result (``evaluation`` None: the plain closed form, no plugin rows)."""
+    problem = program.problem
+    lay = problem.layout
     d = problem.dim
     eps = x.reshape(lay.k, lay.degree + 1, d)
     c = lay.cost_scale
@@ -511,22 +524,30 @@ def accept(
     n_btd = program.n_btd_rows
     if sol.eq_duals is not None and sol.eq_duals.size >= n_btd:
         lam = lay.row_scale[:, None] * sol.eq_duals[:n_btd].reshape(lay.n_rows, d) / c
-    n_btd = program.n_btd_rows
-    btd_res = evaluation.lin_res[:n_btd].reshape(lay.n_rows, d) / lay.row_scale[:, None]
-    residuals = lay.residuals_by_family(btd_res)
+    if evaluation is None:
+        residuals = problem.residuals(eps)
+    else:
+        btd_res = evaluation.lin_res[:n_btd].reshape(lay.n_rows, d) / lay.row_scale[:, None]
+        residuals = lay.residuals_by_family(btd_res)
     if lay.soft_index.size:
         miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
         residuals["soft_target"] = float(np.linalg.norm(miss, axis=1).max())
-    p0x = evaluation.px if evaluation.plan.P is program.P0 else program.P0 @ x
-    cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
-    violations = evaluation.violations()
+    if evaluation is None:
+        cost = problem.cost(eps)
+        objective = cost
+        violations: dict[str, float] = {}
+    else:
+        p0x = evaluation.px if evaluation.plan.P is program.P0 else program.P0 @ x
+        cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
+        objective = program.objective(x) / c
+        violations = evaluation.violations()
     return DeformationResult(
         trajectory=PiecewiseBezier(
             problem.trajectory.control_points + eps, lay.breakpoints, copy=False
         ),
         displacements=eps,
         cost=cost,
-        objective=program.objective(x) / c,
+        objective=objective,
         multipliers=lam,
         residuals=residuals,
         plugin_violations=violations,

@@ -429,6 +429,7 @@ class CompiledDeformation:
         def exact() -> NDArray[np.float64]:
             if self._exact is None:
                 self._exact = KKTHandle(program)
+                self._exact.sparse = True
             else:
                 self._exact.update(program)
             x = self._exact.solve().x

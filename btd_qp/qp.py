@@ -102,36 +102,66 @@ class ConvexProgram:
     blocks : list of Block
         ``blocks[0]`` is the BTD equality block, then the plugins' blocks.
     plugin_names : list of str
+
+    ``ConvexProgram(problem)`` alone is the plain BTD program, assembled only when a matrix
+    is asked for (the closed form solves it without: docs/design.md, fact 4).
     """
 
     def __init__(
         self,
         problem: DeformationProblem,
-        P0: sp.csc_matrix,
-        q0: NDArray[np.float64],
-        r0: float,
-        blocks: list[Block],
+        P0: sp.csc_matrix | None = None,
+        q0: NDArray[np.float64] | None = None,
+        r0: float = 0.0,
+        blocks: list[Block] | None = None,
         plugin_names: Sequence[str] = (),
     ) -> None:
         self.problem = problem
-        self.P0 = P0
-        self.q0 = q0
-        self.r0 = float(r0)
-        self.blocks = blocks
         self.plugin_names = list(plugin_names)
+        #: True for the plain BTD program (no plugin blocks).
+        self.plain = blocks is None or len(blocks) == 1
+        if P0 is not None and q0 is not None and blocks is not None:
+            self.__dict__.update(P0=P0, q0=q0, r0=float(r0), blocks=blocks)
+
+    @cached_property
+    def _parts(self) -> tuple[sp.csc_matrix, NDArray[np.float64], float, list[Block]]:
+        P0, q0, r0, head = btd_part(self.problem)
+        return P0, q0, r0, [head]
+
+    @cached_property
+    def P0(self) -> sp.csc_matrix:
+        """The scaled BTD cost matrix."""
+        return self._parts[0]
+
+    @cached_property
+    def q0(self) -> NDArray[np.float64]:
+        """The scaled BTD linear cost."""
+        return self._parts[1]
+
+    @cached_property
+    def r0(self) -> float:
+        """The scaled BTD constant cost."""
+        return self._parts[2]
+
+    @cached_property
+    def blocks(self) -> list[Block]:
+        """The BTD equality block, then the plugins' blocks."""
+        return self._parts[3]
 
     def _of(self, *kinds: str) -> list[Block]:
+        if self.plain and "eq" not in kinds:
+            return []
         return [b for b in self.blocks if b.kind in kinds]
 
     @property
     def n_vars(self) -> int:
         """Number of scalar unknowns."""
-        return int(self.P0.shape[0])
+        return int(self.problem.n_vars)
 
     @property
     def n_btd_rows(self) -> int:
         """Rows of ``A`` that come from the BTD layout itself (the first ones)."""
-        return self.blocks[0].rows
+        return self.problem.layout.n_rows * self.problem.dim
 
     @cached_property
     def P(self) -> sp.csc_matrix:
@@ -408,6 +438,8 @@ def build_program(
         The context handed to the plugins (default: a new one for ``problem``).
     """
     cons = check_constraints(constraints)
+    if not cons:
+        return ConvexProgram(problem)  # assembled only if a backend asks for the matrices
     P0, q0, r0, head = btd_part(problem)
     ctx = context if context is not None else FormulationContext(problem)
     blocks = [head]

@@ -108,7 +108,9 @@ def closed_form(program: ConvexProgram) -> Callable[[], NDArray[np.float64]]:
     """The exact answer of an equality-only program (computed when called)."""
 
     def exact() -> NDArray[np.float64]:
-        sol = KKTHandle(program).solve()
+        handle = KKTHandle(program)
+        handle.sparse = True
+        sol = handle.solve()
         if sol.x is None:  # pragma: no cover - the layout was checked non-singular
             raise InvalidInputError("the closed form of this program is singular")
         return sol.x

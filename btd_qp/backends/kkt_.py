@@ -31,6 +31,9 @@ class KKTHandle:
 
     native_limit = False  # bounded and fast: nothing to stop
     interruptible = False
+    #: Always the sparse LU of the program's KKT matrix (the optimality reference of the
+    #: answer check: a factorisation of the small program, not of the layout's whole D).
+    sparse = False
 
     def __init__(self, program: ConvexProgram, request: SetupRequest | None = None) -> None:
         if request is not None and request.options:
@@ -49,14 +52,14 @@ class KKTHandle:
         self.program = program
 
     def _plain(self) -> bool:
-        return all(b.source == "btd" for b in self.program.blocks)
+        return self.program.plain
 
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve exactly (``warm`` and ``time_limit`` do not apply: a factorisation is
         bounded and fast)."""
         program = self.program
         t0 = time.perf_counter()
-        if self._plain():
+        if self._plain() and not self.sparse:
             if self._system is None:
                 self._system = KKTSystem(program.problem.layout)
             t1 = time.perf_counter()
