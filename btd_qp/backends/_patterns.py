@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from ..qp import Block
 
-__all__ = ["Pattern", "PatternGrew", "block_patterns", "block_values"]
+__all__ = ["Pattern", "PatternGrew", "block_patterns", "block_values", "changed_matrices"]
 
 
 class PatternGrew(Exception):
@@ -84,6 +84,16 @@ def block_patterns(
             p if p.values(m) is not None else p.union(m) for p, m in zip(pats, b.mats, strict=True)
         )
         for pats, b in zip(previous, blocks, strict=True)
+    ]
+
+
+def changed_matrices(old: Sequence[object], new: Sequence[Block]) -> list[int]:
+    """Indices of the blocks whose matrices are other objects than before (a block's
+    vectors change every call; its matrices only when the plugin was re-evaluated)."""
+    return [
+        i
+        for i, b in enumerate(new)
+        if old[i] is None or any(m is not n for m, n in zip(old[i].mats, b.mats, strict=True))  # type: ignore[attr-defined]
     ]
 
 

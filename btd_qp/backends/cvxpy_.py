@@ -17,7 +17,7 @@ import scipy.sparse as sp
 
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
-from ._patterns import Pattern, block_patterns, block_values
+from ._patterns import Pattern, block_patterns, block_values, changed_matrices
 from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
 
 __all__ = ["CvxpyBackend", "CvxpyHandle"]
@@ -208,11 +208,7 @@ class CvxpyHandle(HandleBase):
         assert self.q is not None and self.patterns is not None
         self.q.value = program.q0
         self._r = program.r0
-        changed = [
-            i
-            for i, (old, new) in enumerate(zip(self._blocks, program.blocks, strict=True))
-            if old is not new or i == 0
-        ]
+        changed = changed_matrices(self._blocks, program.blocks)
         values = block_values(
             [program.blocks[i] for i in changed], [self.patterns[i] for i in changed]
         )
@@ -220,8 +216,10 @@ class CvxpyHandle(HandleBase):
             for par, val in zip(self._mat_params[i], vals, strict=True):
                 if par is not None:
                     par.value = val
-            for par, val in zip(self._vec_params[i], program.blocks[i].vecs, strict=True):
-                par.value = val
+        for i, block in enumerate(program.blocks):
+            if block is not self._blocks[i]:
+                for par, val in zip(self._vec_params[i], block.vecs, strict=True):
+                    par.value = val
         self._blocks = program.blocks
         self._setup_time = time.perf_counter() - t0 + self._pending_setup
         self._pending_setup = 0.0

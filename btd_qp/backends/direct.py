@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
-from ._patterns import Pattern, block_patterns, block_values
+from ._patterns import Pattern, block_patterns, block_values, changed_matrices
 from .base import (
     Backend,
     HandleBase,
@@ -146,7 +146,7 @@ class DirectHandle(HandleBase):
         """Write ``program``'s numbers into the solver (raises ``PatternGrew``)."""
         t0 = time.perf_counter()
         blocks = program.blocks
-        changed = [i for i, b in enumerate(blocks) if b is not self._blocks[i]]
+        changed = changed_matrices(self._blocks, blocks)
         changed_set = set(changed)
         if changed:
             values = dict(
