@@ -7,14 +7,20 @@ further inequality is either already satisfied or infeasible.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from btd_qp._validation import as_float_array, positive
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    as_float_array,
+    positive,
+    show,
+)
 
 from ._common import SAFETY, check_indices, check_norm, norm_ball, resolve_indices
 
@@ -55,12 +61,12 @@ class SoftTargets(Constraint):
     """
 
     kind = "linear"
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(self, weight: float | ArrayLike, *, indices: ArrayLike | None = None) -> None:
         w = as_float_array(weight, "weight", ndim=(0, 1))
         if w.size == 0 or (w <= 0).any():
-            raise InvalidInputError(f"weight must be finite and > 0, got {weight!r}")
+            raise InvalidInputError(f"weight must be finite and > 0, got {show(weight)}")
         self.weight: NDArray[np.float64] = w.copy()
         self.indices = check_indices(indices)
         if self.indices is not None and w.ndim == 1 and w.shape[0] != self.indices.size:
@@ -111,7 +117,7 @@ class TargetTolerance(Constraint):
     meet it).
     """
 
-    uses_targets: ClassVar[bool] = True
+    uses_targets = True
 
     def __init__(
         self, radius: float, norm: int | str = 2, *, indices: ArrayLike | None = None
@@ -121,7 +127,7 @@ class TargetTolerance(Constraint):
         self.indices = check_indices(indices)
 
     @property
-    def kind(self) -> Literal["linear", "conic"]:  # type: ignore[override]
+    def kind(self) -> Literal["linear", "conic"]:
         """``"conic"`` for the Euclidean ball, ``"linear"`` for the box."""
         return "conic" if self.norm == 2 else "linear"
 
