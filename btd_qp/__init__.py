@@ -26,7 +26,7 @@ from .operator import DeformationOperator
 from .options import LayoutOptions
 from .plugin import Constraint, ConstraintTerms, FormulationContext
 from .problem import DeformationLayout, DeformationProblem
-from .solve import CrossCheckReport, DeformationResult, cross_check, deform
+from .solve import CrossCheckReport, CrossCheckRow, DeformationResult, cross_check, deform
 from .trajectory import PiecewiseBezier
 
 __version__ = "0.1.0"
@@ -35,6 +35,7 @@ __all__ = [
     "Constraint",
     "ConstraintTerms",
     "CrossCheckReport",
+    "CrossCheckRow",
     "DeformationLayout",
     "DeformationOperator",
     "DeformationProblem",

@@ -340,7 +340,10 @@ def test_period_contacts_against_dense_sampling():
         tau = np.sort(np.concatenate([[0.0, dt], rng.uniform(0, dt, 3)]))
         pos = rng.uniform(0.5, 5.5, size=(5, 2))
         reach = field.radii + 0.4
-        gap, hit = _period_contacts(PeriodMotion(tau, pos, np.zeros(2), 0.0), pieces, reach)
+        motion = PeriodMotion(tau, pos, np.zeros(2), 0.0)
+        gap, hit = _period_contacts(motion, pieces, reach)
+        v0 = pieces_velocities(pieces)
+        assert _period_contacts(motion, pieces, reach, start_positions, v0) == (gap, hit)
         # dense: obstacles by re-stepping a copy in small steps, the robot interpolated
         s = np.linspace(0.0, dt, 4001)
         copy = ObstacleField(start_positions, pieces_velocities(pieces), field.radii, 6.0, 6.0)
@@ -406,3 +409,19 @@ def test_trusted_estimates_and_the_stacked_planner_call_equal_the_validated_path
             b.trajectory.control_points, a.trajectory.control_points, rtol=1e-12, atol=1e-12
         )
         np.testing.assert_allclose(b.targets, a.targets, rtol=1e-12, atol=1e-12)
+
+
+def test_khatib_lean_force_equals_the_validated_force():
+    planner = KhatibPlanner(simulation_pfp_config())
+    rng = np.random.default_rng(9)
+    goal = np.array([17.0, 7.0])
+    for _ in range(50):
+        p, v = rng.uniform(0, 20, 2), rng.normal(size=2)
+        obs = rng.uniform(0, 20, (rng.integers(0, 6), 2))
+        reach = rng.uniform(0.5, 2.0, obs.shape[0])
+        for a, b in zip(
+            planner._force(p, v, goal, obs, reach),
+            planner.force(p, v, goal, obs, reach),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(a, b)

@@ -612,6 +612,7 @@ def _batch_header(config: MonteCarloConfig) -> dict[str, Any]:
         "base_seed": int(config.base_seed),
         "planners": list(config.planners),
         "time_limit": config.simulation.time_limit,
+        "robot": config.robot,
         "fingerprint": _fingerprint(config),
     }
 
@@ -635,7 +636,7 @@ def load_batch(config: MonteCarloConfig, out: str | Path) -> list[RunMetrics]:
     except (OSError, ValueError) as exc:
         raise ConfigurationError(f"cannot read {header_path}: {exc}") from exc
     new = _batch_header(config)
-    differ = [k for k in ("base_seed", "planners", "time_limit") if old.get(k) != new[k]]
+    differ = [k for k in ("base_seed", "planners", "time_limit", "robot") if old.get(k) != new[k]]
     if differ or old.get("fingerprint") != new["fingerprint"]:
         what = ", ".join(f"{k} {old.get(k)!r} (now {new[k]!r})" for k in differ)
         raise ConfigurationError(

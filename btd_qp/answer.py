@@ -1,0 +1,561 @@
+"""The one place where a backend's answer is checked, unscaled and turned into a result.
+
+Every path — :func:`btd_qp.deform`, :class:`~btd_qp.compiled.CompiledDeformation`,
+:func:`btd_qp.cross_check`, the comparison — hands its :class:`~btd_qp.backends.Solution` to
+:func:`accept`, which
+
+1. classifies a failure (time limit, infeasible — naming the conflicting plugins — or failed);
+2. checks feasibility **row by row, relative to each row's own scale**
+   ``max(|rhs_i|, ‖row_i‖₁ ‖x‖∞)`` (never an absolute floor), with a floor only at the
+   floating-point resolution of the coordinates;
+3. checks optimality: against the closed form when there are no inequalities, otherwise
+   stationarity, dual feasibility and complementarity where the backend gives duals;
+4. unscales: displacements, the paper's multipliers ``λ``, the BTD cost, residuals per
+   constraint family (hard targets, soft-target misses, C0, C1, end conditions).
+
+The tolerances are in :data:`FEASIBILITY_TOL`, :data:`OPTIMALITY_TOL` (docs/guarantees.md).
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from .backends.base import Solution, Status
+from .exceptions import InfeasibleError, SolverFailedError, SolverTimeoutError
+from .problem import DeformationLayout, DeformationProblem
+from .qp import ConvexProgram
+from .trajectory import PiecewiseBezier
+
+__all__ = [
+    "FEASIBILITY_TOL",
+    "OPTIMALITY_TOL",
+    "TOLERANCES",
+    "DeformationResult",
+    "accept",
+    "relative_violations",
+]
+
+# Agreement with the closed form, in metres relative to max(1, max|ε|), with settings="high"
+# (what the cross-check and the comparison report).
+TOLERANCES: dict[str, float] = {
+    "closed-form": 1e-9,
+    "interior-point/direct": 1e-6,
+    "interior-point (SOCP reformulation)": 1e-5,
+    "first-order": 1e-4,
+}
+# Largest accepted violation of a constraint row, relative to that row's own scale.
+FEASIBILITY_TOL: dict[str, float] = {
+    "closed-form": 1e-8,
+    "interior-point/direct": 1e-6,
+    "interior-point (SOCP reformulation)": 1e-5,
+    "first-order": 1e-4,
+}
+# Largest accepted relative error of optimality: distance to the closed form (relative to
+# max|ε*|), or the relative stationarity / complementarity residual.
+OPTIMALITY_TOL: dict[str, float] = {
+    "closed-form": 1e-8,
+    "interior-point/direct": 1e-6,
+    "interior-point (SOCP reformulation)": 1e-5,
+    "first-order": 1e-4,
+}
+# Below this multiple of the machine epsilon times the coordinates' magnitude, a violation
+# is beneath the resolution of the deformed control points themselves.
+_RESOLUTION = 1e3 * np.finfo(float).eps
+
+
+@dataclass
+class DeformationResult:
+    """Outcome of one deformation.
+
+    Attributes
+    ----------
+    trajectory : PiecewiseBezier
+        The deformed trajectory ``S_ε(α)`` (eq. 3).
+    displacements : ndarray, shape (k, n+1, d)
+        Control-point displacements ``ε`` [m].
+    cost : float
+        BTD cost (eq. 4/11) ``∫ ||S_ε − α||² dt`` plus soft-target penalties [m²·s].
+    objective : float
+        Full objective including plugin cost terms [m²·s].
+    multipliers : ndarray, shape (rows, d) or None
+        The paper's ``λ`` of the BTD equality rows (``D X = b`` convention), where the
+        solver reports duals.
+    residuals : dict
+        Largest violation of each BTD constraint family (``"target"`` — the hard targets —,
+        ``"C0"``, ``"C1"``, end velocities) in its own units (m, m/s); and
+        ``"soft_target"``, the largest miss ``|S_ε(t_j) − T_j|`` of a soft target [m], which
+        is a trade-off of the cost, not a violation (not counted by :attr:`max_residual`).
+    plugin_violations : dict
+        Largest violation of each plugin's convex constraints (scaled units, ≥ 0).
+    status : Status
+        ``"optimal"`` or ``"optimal_inaccurate"`` (a :class:`~btd_qp.backends.Status`).
+    method : str
+    setup_time, solve_time : float
+        Seconds to build (or update) the solver's problem and to solve it.
+    iterations : int or None
+    problem : DeformationProblem
+    info : dict
+        ``"solver_status"`` (the solver's own words), ``"feasibility"`` and
+        ``"optimality"`` (the relative errors found by the check), and backend details.
+    """
+
+    trajectory: PiecewiseBezier
+    displacements: NDArray[np.float64]
+    cost: float
+    objective: float
+    multipliers: NDArray[np.float64] | None
+    residuals: dict[str, float]
+    plugin_violations: dict[str, float]
+    status: Status
+    method: str
+    setup_time: float
+    solve_time: float
+    iterations: int | None
+    problem: DeformationProblem
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def max_residual(self) -> float:
+        """Largest BTD constraint residual (soft-target misses excluded)."""
+        return max((v for k, v in self.residuals.items() if k != "soft_target"), default=0.0)
+
+
+def _fmt(value: float) -> str:
+    return f"{float(value):.3g}"
+
+
+class _Plan:
+    """Everything the check needs that depends only on the program's matrices: every
+    constraint row stacked once (``R``: equality and inequality rows, then per cone batch
+    the rows of ``F`` and of ``c``), its transposes, row norms and index arrays. Cached per
+    structure, so that a compiled re-solve pays a few vectorised operations per check."""
+
+    def __init__(self, program: ConvexProgram) -> None:
+        mats: list[sp.csr_matrix] = []
+        lin: list[tuple[int, str, int, int]] = []  # (block, source, start, stop) in R
+        self.cones: list[tuple[int, str, int, int, int]] = []  # (block, source, start, p, q)
+        r = 0
+        for i, b in enumerate(program.blocks):
+            if b.kind == "cost" or b.rows == 0:
+                continue
+            mats += list(b.mats)
+            if b.kind == "soc":
+                self.cones.append((i, b.source, r, b.rows, b.dim))
+                r += b.rows * (b.dim + 1)
+            else:
+                lin.append((i, b.source, r, r + b.rows))
+                r += b.rows
+        R = sp.vstack(mats, format="csr") if mats else sp.csr_matrix((0, program.n_vars))
+        absR = abs(R)
+        self.R = R
+        self.RT = R.T.tocsr()
+        self.absRT = absR.T.tocsr()
+        norms = np.asarray(absR.sum(axis=1)).ravel()
+        self.n_rows = R.shape[0]
+        # linear rows (equalities and inequalities), vectorised
+        self.lin_blocks = [i for i, *_ in lin]
+        self.lin_idx = (
+            np.concatenate([np.arange(a, b) for _, _, a, b in lin]) if lin else np.zeros(0, int)
+        )
+        kinds = [program.blocks[i].kind for i in self.lin_blocks]
+        sizes = [b - a for _, _, a, b in lin]
+        self.ineq_mask = np.repeat([k == "ineq" for k in kinds], sizes).astype(bool)
+        self.eq_idx = self.lin_idx[~self.ineq_mask]
+        self.ineq_idx = self.lin_idx[self.ineq_mask]
+        self.lin_norms = norms[self.lin_idx]
+        self.lin_starts = np.cumsum([0, *sizes[:-1]]).astype(np.intp)
+        self.lin_sources = [src for _, src, _, _ in lin]
+        # the BTD rows grouped by constraint family (for the messages)
+        lay = program.problem.layout
+        d = program.problem.dim
+        fam_rows: dict[str, list[int]] = {}
+        for blk in lay.blocks:
+            rows = np.arange(blk.start, blk.stop)
+            parts = (
+                {"C0": rows[0::2], "C1": rows[1::2]} if blk.kind == "joints" else {blk.kind: rows}
+            )
+            for name, rr in parts.items():
+                idx = (rr[:, None] * d + np.arange(d)[None, :]).ravel()
+                if idx.size:
+                    fam_rows.setdefault(f"btd: {name}", []).extend(idx.tolist())
+        self.btd_names = list(fam_rows)
+        self.btd_order = np.array([i for rr in fam_rows.values() for i in rr], dtype=np.intp)
+        self.btd_starts = np.cumsum([0, *[len(rr) for rr in fam_rows.values()][:-1]]).astype(
+            np.intp
+        )
+        self.cone_norms = [
+            norms[start : start + p * q].reshape(p, q).sum(axis=1)
+            + norms[start + p * q : start + p * (q + 1)]
+            for _, _, start, p, q in self.cones
+        ]
+        self.P = program.P
+        self.p_norm = float(np.asarray(abs(self.P).sum(axis=1)).max(initial=0.0))
+
+
+_PLANS: OrderedDict[tuple[int, ...], tuple[tuple[Any, ...], _Plan]] = OrderedDict()
+
+
+def _plan(program: ConvexProgram) -> _Plan:
+    mats = (program.P0, *(m for b in program.blocks for m in b.mats))
+    key = tuple(id(m) for m in mats)
+    hit = _PLANS.get(key)
+    if hit is not None:
+        _PLANS.move_to_end(key)
+        return hit[1]
+    plan = _Plan(program)
+    _PLANS[key] = (mats, plan)  # the matrices are kept alive: their ids stay valid
+    if len(_PLANS) > 16:
+        _PLANS.popitem(last=False)
+    return plan
+
+
+class _Evaluation:
+    """The point ``x`` evaluated once: every constraint row, residuals, scales, ``P x``."""
+
+    def __init__(self, program: ConvexProgram, x: NDArray[np.float64]) -> None:
+        plan = _plan(program)
+        self.plan = plan
+        self.program = program
+        self.values = plan.R @ x
+        self.px = plan.P @ x
+        self.xmax = float(np.abs(x).max(initial=0.0))
+        problem = program.problem
+        self.coords = max(
+            float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
+            float(np.abs(problem.targets).max(initial=0.0)),
+        )
+        blocks = program.blocks
+        rhs = (
+            np.concatenate([blocks[i].vecs[0] for i in plan.lin_blocks])
+            if plan.lin_blocks
+            else np.zeros(0)
+        )
+        self.lin_rhs = rhs
+        signed = self.values[plan.lin_idx] - rhs
+        self.lin_signed = signed
+        self.lin_res = np.where(plan.ineq_mask, np.maximum(signed, 0.0), signed)
+        self.lin_scale = np.maximum(np.abs(rhs), plan.lin_norms * self.xmax)
+        self.cone_parts = []
+        for (i, _, start, p, q), norms in zip(plan.cones, plan.cone_norms, strict=True):
+            b = blocks[i]
+            X = (self.values[start : start + p * q] + b.vecs[0]).reshape(p, q)
+            t = self.values[start + p * q : start + p * (q + 1)] + b.vecs[1]
+            res = np.maximum(np.linalg.norm(X, axis=1) - t, 0.0)
+            rhs_c = np.maximum(np.linalg.norm(b.vecs[0].reshape(p, q), axis=1), np.abs(b.vecs[1]))
+            self.cone_parts.append((X, t, res, np.maximum(rhs_c, norms * self.xmax), norms))
+
+    def _rel(self, res: NDArray, scale: NDArray, norms: NDArray) -> NDArray[np.float64]:
+        viol = np.abs(res)
+        viol[viol <= _RESOLUTION * norms * self.coords] = 0.0
+        return np.divide(viol, scale, out=np.zeros_like(viol), where=viol > 0)
+
+    def relative(self) -> tuple[float, str, dict[str, float]]:
+        plan = self.plan
+        out: dict[str, float] = {}
+        rel = self._rel(self.lin_res, self.lin_scale, plan.lin_norms)
+        if rel.size:
+            per_block = np.maximum.reduceat(rel, plan.lin_starts)
+            for source, value in zip(plan.lin_sources, per_block, strict=True):
+                if source != "btd":
+                    out[source] = max(out.get(source, 0.0), float(value))
+            if plan.btd_order.size:
+                btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
+                out.update(zip(plan.btd_names, btd.tolist(), strict=True))
+        for (_, source, *_), (_, _, res, scale, norms) in zip(
+            plan.cones, self.cone_parts, strict=True
+        ):
+            value = float(self._rel(res, scale, norms).max(initial=0.0))
+            out[source] = max(out.get(source, 0.0), value)
+        if not out:
+            return 0.0, "", out
+        worst = max(out, key=lambda k: out[k])
+        return out[worst], worst, out
+
+    def violations(self) -> dict[str, float]:
+        """Largest absolute violation per plugin (scaled units)."""
+        plan = self.plan
+        out: dict[str, float] = {}
+        if self.lin_res.size:
+            per_block = np.maximum.reduceat(np.abs(self.lin_res), plan.lin_starts)
+            for source, value in zip(plan.lin_sources, per_block, strict=True):
+                if source != "btd":
+                    out[source] = max(out.get(source, 0.0), float(value))
+        for (_, source, *_), (_, _, res, _, _) in zip(plan.cones, self.cone_parts, strict=True):
+            out[source] = max(out.get(source, 0.0), float(res.max(initial=0.0)))
+        return out
+
+    def kkt_error(self, sol: Solution) -> float | None:
+        """Relative KKT error: stationarity, dual feasibility, complementarity (``None``
+        without duals in the expected shapes)."""
+        plan = self.plan
+        program = self.program
+        nu, mu, cones = sol.eq_duals, sol.ineq_duals, sol.cone_duals
+        if nu is None or mu is None or cones is None:
+            return None
+        if nu.shape != plan.eq_idx.shape or mu.shape != plan.ineq_idx.shape:
+            return None
+        if len(cones) != len(plan.cones):
+            return None
+        y = np.zeros(plan.n_rows)
+        y[plan.eq_idx] = nu
+        y[plan.ineq_idx] = mu
+        for (_, _, start, p, q), (w, u) in zip(plan.cones, cones, strict=True):
+            if w.shape != (p,) or u.shape != (p * q,):
+                return None
+            y[start : start + p * q] = -u
+            y[start + p * q : start + p * (q + 1)] = -w
+        grad = self.px + program.q + plan.RT @ y
+        scale = max(
+            float(np.abs(self.px).max(initial=0.0)),
+            float(np.abs(program.q).max(initial=0.0)),
+            float((plan.absRT @ np.abs(y)).max(initial=0.0)),
+            1e-8 * plan.p_norm * self.coords,  # "do nothing" answers: every term near zero
+        )
+        if scale == 0.0:
+            return 0.0
+        worst = float(np.abs(grad).max(initial=0.0)) / scale
+        # a multiplier counts by its share of the gradient the coordinates would give (noise
+        # on inactive rows is harmless), a slack by its row's own scale
+        dual_scale = max(scale, plan.p_norm * max(self.coords, self.xmax))
+        if mu.size:
+            m = plan.ineq_mask
+            share = mu * plan.lin_norms[m] / dual_scale
+            worst = max(worst, float(max(0.0, -share.min())))
+            slack = np.maximum(-self.lin_signed[m], 0.0)
+            row_scale = self.lin_scale[m]
+            comp = np.divide(
+                np.abs(share) * slack, row_scale, out=np.zeros_like(slack), where=row_scale > 0
+            )
+            worst = max(worst, float(comp.max(initial=0.0)))
+        for (w, u), (X, t, _, row_scale, norms) in zip(cones, self.cone_parts, strict=True):
+            umat = u.reshape(X.shape)
+            share = norms / dual_scale
+            dual_viol = np.maximum(np.linalg.norm(umat, axis=1) - w, 0.0) * share
+            worst = max(worst, float(dual_viol.max(initial=0.0)))
+            gap = np.abs(w * t + np.sum(umat * X, axis=1)) * share
+            cscale = np.maximum(np.maximum(np.abs(t), np.linalg.norm(X, axis=1)), row_scale)
+            rel = np.divide(gap, cscale, out=np.zeros_like(gap), where=cscale > 0)
+            worst = max(worst, float(rel.max(initial=0.0)))
+        return worst
+
+
+def relative_violations(
+    program: ConvexProgram, x: NDArray[np.float64]
+) -> tuple[float, str, dict[str, float]]:
+    """Largest violation of every row relative to the row's own scale.
+
+    The scale of row ``i`` is ``max(|rhs_i|, ‖row_i‖₁ ‖x‖∞)`` — the magnitude of its data
+    and of the answer — and a violation below ``_RESOLUTION ‖row_i‖₁ max(|Q|, |T|)`` (the
+    floating-point resolution of the coordinates) counts as zero.
+
+    Returns
+    -------
+    worst : float
+    source : str
+        Where the worst violation is (``"btd: target"``, a plugin name).
+    per_source : dict
+        Worst relative violation per source.
+    """
+    return _Evaluation(program, x).relative()
+
+
+def stationarity(program: ConvexProgram, x: NDArray[np.float64], sol: Solution) -> float | None:
+    """Relative KKT error of ``(x, duals)``: the worst of stationarity, dual feasibility and
+    complementarity (``None`` when the backend gave no duals)."""
+    return _Evaluation(program, x).kkt_error(sol)
+
+
+_SOFT: weakref.WeakKeyDictionary[DeformationLayout, sp.csr_matrix] = weakref.WeakKeyDictionary()
+
+
+def _soft_rows(layout: DeformationLayout) -> sp.csr_matrix:
+    rows = _SOFT.get(layout)
+    if rows is None:
+        rows = sp.csr_matrix(layout.J[layout.soft_index])
+        _SOFT[layout] = rows
+    return rows
+
+
+def _fail(
+    program: ConvexProgram,
+    sol: Solution,
+    method: str,
+    diagnose: Callable[[], list[str]] | None,
+) -> SolverFailedError:
+    if sol.status == Status.TIME_LIMIT:
+        return SolverTimeoutError(
+            f"{method} stopped at its time limit (status: {sol.solver_status}); raise "
+            "time_limit or use a faster method",
+            method=method,
+            status=str(Status.TIME_LIMIT),
+        )
+    if sol.status == Status.INFEASIBLE:
+        conflicting = diagnose() if diagnose is not None else []
+        msg = f"{method} reports the problem infeasible (status: {sol.solver_status})"
+        if conflicting:
+            msg += f"; conflicting plugin(s): {', '.join(conflicting)}"
+        return InfeasibleError(
+            msg, method=method, status=str(Status.INFEASIBLE), conflicting=conflicting
+        )
+    return SolverFailedError(
+        f"{method} failed (status: {sol.solver_status or sol.status}). Try another method "
+        "(btd_qp.available_methods()) or settings='high'.",
+        method=method,
+        status=sol.solver_status or str(sol.status),
+        details=sol.info,
+    )
+
+
+def accept(
+    program: ConvexProgram,
+    sol: Solution,
+    method: str,
+    solver_class: str,
+    *,
+    feasibility_tol: float | None = None,
+    optimality_tol: float | None = None,
+    closed_form: Callable[[], NDArray[np.float64]] | None = None,
+    diagnose: Callable[[], list[str]] | None = None,
+) -> DeformationResult:
+    """Check ``sol`` against ``program`` and return the unscaled result.
+
+    Parameters
+    ----------
+    program : ConvexProgram
+    sol : Solution
+    method : str
+        Name used in messages and in the result.
+    solver_class : str
+        Key of the tolerance tables.
+    feasibility_tol, optimality_tol : float, optional
+        Override the class's tolerances.
+    closed_form : callable, optional
+        Returns the exact ``x`` of an equality-only program (the optimality reference);
+        ``None`` skips that comparison (the closed form itself).
+    diagnose : callable, optional
+        Returns the conflicting plugins' names when the solver reports infeasibility.
+
+    Raises
+    ------
+    SolverTimeoutError, InfeasibleError, SolverFailedError
+    """
+    if not sol.success:
+        raise _fail(program, sol, method, diagnose)
+    x = sol.x
+    assert x is not None
+    checked_by_kkt = sol.info.get("checked_by") == "KKTSystem"
+    feas_tol = FEASIBILITY_TOL[solver_class] if feasibility_tol is None else feasibility_tol
+    opt_tol = OPTIMALITY_TOL[solver_class] if optimality_tol is None else optimality_tol
+    info: dict[str, Any] = {
+        **sol.info,
+        "solver_status": sol.solver_status,
+        "solver_time": sol.solver_time,
+    }
+    if checked_by_kkt:  # the plain closed form: KKTSystem checked its own accuracy
+        return _result(program, sol, x, method, info, None)
+    evaluation = _Evaluation(program, x)
+    worst, where, per_source = evaluation.relative()
+    info["feasibility"] = worst
+    if worst > feas_tol:
+        raise SolverFailedError(
+            f"{method} reported '{sol.solver_status}' but its point violates the "
+            f"constraints (largest relative violation {_fmt(worst)} in {where!r}, "
+            f"tolerance {_fmt(feas_tol)}); the answer is rejected. Tighten the solver's "
+            "tolerances (settings='high') or use another method.",
+            method=method,
+            status="constraint violation",
+            details=per_source,
+        )
+    if not program.has_inequalities and closed_form is not None:
+        exact = closed_form()
+        size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
+        error = float(np.abs(x - exact).max(initial=0.0)) / size
+        info["optimality"] = error
+        if error > opt_tol:
+            raise SolverFailedError(
+                f"{method} reported '{sol.solver_status}' but its point is not optimal: "
+                f"it differs from the closed form by {_fmt(error)} (relative; tolerance "
+                f"{_fmt(opt_tol)}). This problem has no inequalities: method='kkt' "
+                "solves it exactly.",
+                method=method,
+                status="not optimal",
+                details={"relative_error": error},
+            )
+    elif program.has_inequalities:
+        error_kkt = evaluation.kkt_error(sol)
+        if error_kkt is not None:
+            info["optimality"] = error_kkt
+            if error_kkt > opt_tol:
+                raise SolverFailedError(
+                    f"{method} reported '{sol.solver_status}' but its point is not "
+                    f"optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "
+                    f"complementarity; tolerance {_fmt(opt_tol)}). Tighten the solver's "
+                    "tolerances (settings='high') or use another method.",
+                    method=method,
+                    status="not optimal",
+                    details={"kkt_residual": error_kkt},
+                )
+    return _result(program, sol, x, method, info, evaluation)
+
+
+def _result(
+    program: ConvexProgram,
+    sol: Solution,
+    x: NDArray[np.float64],
+    method: str,
+    info: dict[str, Any],
+    evaluation: _Evaluation | None,
+) -> DeformationResult:
+    """The unscaled result (``evaluation`` None: the plain closed form, no plugin rows)."""
+    problem = program.problem
+    lay = problem.layout
+    d = problem.dim
+    eps = x.reshape(lay.k, lay.degree + 1, d)
+    c = lay.cost_scale
+    lam = None
+    n_btd = program.n_btd_rows
+    if sol.eq_duals is not None and sol.eq_duals.size >= n_btd:
+        lam = lay.row_scale[:, None] * sol.eq_duals[:n_btd].reshape(lay.n_rows, d) / c
+    if evaluation is None:
+        residuals = problem.residuals(eps)
+    else:
+        btd_res = evaluation.lin_res[:n_btd].reshape(lay.n_rows, d) / lay.row_scale[:, None]
+        residuals = lay.residuals_by_family(btd_res)
+    if lay.soft_index.size:
+        miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
+        residuals["soft_target"] = float(np.linalg.norm(miss, axis=1).max())
+    if evaluation is None:
+        cost = problem.cost(eps)
+        objective = cost
+        violations: dict[str, float] = {}
+    else:
+        p0x = evaluation.px if evaluation.plan.P is program.P0 else program.P0 @ x
+        cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
+        objective = program.objective(x) / c
+        violations = evaluation.violations()
+    return DeformationResult(
+        trajectory=PiecewiseBezier(
+            problem.trajectory.control_points + eps, lay.breakpoints, copy=False
+        ),
+        displacements=eps,
+        cost=cost,
+        objective=objective,
+        multipliers=lam,
+        residuals=residuals,
+        plugin_violations=violations,
+        status=Status.INACCURATE if sol.status == Status.INACCURATE else Status.OPTIMAL,
+        method=method,
+        setup_time=sol.setup_time,
+        solve_time=sol.solve_time,
+        iterations=sol.iterations,
+        problem=problem,
+        info=info,
+    )
