@@ -260,12 +260,13 @@ def speed_limit(robot: Any) -> float:
 def planner_config(robot: Any, **overrides: Any) -> PFPConfig:
     """The :class:`~btd_qp.pfp.PFPConfig` the adapter gives the project's planners.
 
-    :func:`btd_qp.sim.simulation_pfp_config` (docs/simulation.md §4) with robot 0's radius,
-    :data:`IRSIM_PFP_SETTINGS`, and the cruise speed ``max_attractive_force / damping_gain``
-    capped at :data:`CRUISE_FRACTION` of the robot's speed limit (``vel_max``; for an ``omni`` robot
-    the smaller component bound, reachable in every direction). The cap raises the damping
-    gain and keeps the forces: lowering the attractive saturation instead would weaken the
-    pull against the same repulsion and create local minima in narrow passages.
+    :func:`btd_qp.sim.simulation_pfp_config` (the ``"simulation"`` preset,
+    docs/simulation.md §4) with robot 0's radius, :data:`IRSIM_PFP_SETTINGS`, and the speed
+    limit of the attraction (``max_speed``, Khatib's velocity-limited attraction) set to
+    :data:`CRUISE_FRACTION` of the robot's speed limit (``vel_max``; for an ``omni`` robot the
+    smaller component bound, reachable in every direction) when that is below the preset's.
+    The gains and force caps are kept: lowering the attractive saturation instead would
+    weaken the pull against the same repulsion and create local minima in narrow passages.
 
     Parameters
     ----------
@@ -275,13 +276,10 @@ def planner_config(robot: Any, **overrides: Any) -> PFPConfig:
         Any PFPConfig field, applied last.
     """
     base = simulation_pfp_config(float(robot.radius))
-    cruise = min(
-        base.max_attractive_force / base.damping_gain, CRUISE_FRACTION * speed_limit(robot)
-    )
-    settings: dict[str, Any] = {
-        **IRSIM_PFP_SETTINGS,
-        "damping_gain": base.max_attractive_force / cruise,
-    }
+    preset = base.max_speed if base.max_speed is not None else math.inf
+    top = base.max_attractive_force / base.damping_gain if base.max_attractive_force else math.inf
+    cruise = min(preset, top, CRUISE_FRACTION * speed_limit(robot))
+    settings: dict[str, Any] = {**IRSIM_PFP_SETTINGS, "max_speed": cruise}
     settings.update(overrides)
     return simulation_pfp_config(float(robot.radius), **settings)
 
