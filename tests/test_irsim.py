@@ -32,8 +32,10 @@ def _world(tmp_path: Path, text: str, name: str = "tiny") -> Path:
 
 
 def _tiny(tmp_path: Path, kinematics: str) -> Path:
-    vel = "[1.0, 1.0]" if kinematics == "omni" else "[1.0, 2.0]"
-    vmin = "[-1.0, -1.0]" if kinematics == "omni" else "[-1.0, -2.0]"
+    # the bundled worlds' speed limit (1.2 m/s); at 1.0 m/s (cruise 0.8 m/s) the planner
+    # stalls at the start of this small world (docs/irsim.md §11)
+    vel = "[1.2, 1.2]" if kinematics == "omni" else "[1.2, 2.0]"
+    vmin = "[-1.2, -1.2]" if kinematics == "omni" else "[-1.2, -2.0]"
     return _world(
         tmp_path,
         f"""
