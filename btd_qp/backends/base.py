@@ -26,6 +26,7 @@ import enum
 import os
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
@@ -50,6 +51,7 @@ __all__ = [
     "run_solver",
     "silence_highs_banner",
     "solver_class",
+    "solver_error",
 ]
 
 # First-order (ADMM / splitting) solvers reach moderate accuracy; the rest are interior-point
@@ -143,6 +145,17 @@ class Solution:
         return (
             self.status.claims_solution and self.x is not None and bool(np.isfinite(self.x).all())
         )
+
+
+def solver_error(exc: BaseException, setup_time: float, started: float) -> Solution:
+    """The :class:`Solution` of a solver that raised (a failed solve, not a crash)."""
+    return Solution(
+        None,
+        Status.ERROR,
+        f"solver error: {type(exc).__name__}: {exc}",
+        setup_time=setup_time,
+        solve_time=time.perf_counter() - started,
+    )
 
 
 class Handle(Protocol):

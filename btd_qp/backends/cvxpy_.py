@@ -18,7 +18,7 @@ import scipy.sparse as sp
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
 from ._patterns import Pattern, block_patterns, block_values, changed_matrices
-from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
+from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver, solver_error
 
 __all__ = ["CvxpyBackend", "CvxpyHandle"]
 
@@ -243,13 +243,7 @@ class CvxpyHandle(HandleBase):
         try:
             run_solver(run, self, time_limit)
         except cp.error.SolverError as exc:
-            return Solution(
-                None,
-                Status.ERROR,
-                f"solver error: {exc}",
-                setup_time=self._setup_time,
-                solve_time=time.perf_counter() - t1,
-            )
+            return solver_error(exc, self._setup_time, t1)
         t2 = time.perf_counter()
         raw = str(self.problem.status)
         status = {

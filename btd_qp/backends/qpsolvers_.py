@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..qp import ConvexProgram
-from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
+from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver, solver_error
 
 __all__ = ["QpsolversBackend"]
 
@@ -131,13 +131,7 @@ class QpsolversHandle(HandleBase):
         except Exception as exc:  # a backend crash is a failed solve, not a crash of the caller
             if getattr(exc, "status", None) == Status.TIME_LIMIT:
                 raise
-            return Solution(
-                None,
-                Status.ERROR,
-                f"solver error: {type(exc).__name__}: {exc}",
-                setup_time=self._setup_time,
-                solve_time=time.perf_counter() - t1,
-            )
+            return solver_error(exc, self._setup_time, t1)
         t2 = time.perf_counter()
         x = None if sol.x is None else np.asarray(sol.x, dtype=np.float64).ravel()
         found = bool(sol.found) and x is not None and bool(np.isfinite(x).all())
