@@ -17,7 +17,7 @@ import scipy.sparse as sp
 
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
-from ._patterns import Pattern, block_patterns, block_values, changed_matrices
+from ._patterns import Pattern, PatternGrew, block_patterns, block_values, changed_matrices
 from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver, solver_error
 
 __all__ = ["CvxpyBackend", "CvxpyHandle"]
@@ -173,10 +173,14 @@ class CvxpyHandle(HandleBase):
         """``M x``: a constant product, or ``R (p ∘ (C x))`` with ``p`` the pattern values."""
         import cvxpy as cp
 
-        if not self.reusable:
+        params = self._ensure(self._mat_params, i)
+        if not self.reusable or i == 0:
+            # the BTD rows (block 0) depend only on the layout: a constant even when reusable
+            if self.reusable:
+                params.append(None)
+                self._fixed = matrix
             return matrix @ x
         pattern = self.patterns[i][j]  # type: ignore[index]
-        params = self._ensure(self._mat_params, i)
         if pattern.nnz == 0:
             params.append(None)
             return cp.Constant(np.zeros(pattern.shape[0]))
@@ -209,6 +213,8 @@ class CvxpyHandle(HandleBase):
         self.q.value = program.q0
         self._r = program.r0
         changed = changed_matrices(self._blocks, program.blocks)
+        if program.blocks[0].mats[0] is not self._fixed:  # other BTD rows: another layout
+            raise PatternGrew("btd")
         values = block_values(
             [program.blocks[i] for i in changed], [self.patterns[i] for i in changed]
         )
