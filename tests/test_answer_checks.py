@@ -85,7 +85,7 @@ def test_a_far_away_corridor_row_does_not_loosen_the_target_check() -> None:
     assert error <= TOLERANCES["first-order"]
 
 
-def _fast_soft_problem(weight: float):
+def _fast_soft_problem():
     """Heavy soft targets on 1 ms segments (the audit's CLARABEL case)."""
     k = 8
     traj = PiecewiseBezier.line([0.0, 0.0], [1e-2, 0.0], 0.0, k * 1e-3, k=k, degree=3)
@@ -98,12 +98,12 @@ def _fast_soft_problem(weight: float):
 def test_an_interior_point_answer_far_from_the_closed_form_is_not_optimal(weight: float) -> None:
     """No inequalities: the closed form is the reference of optimality (CLARABEL's 4e-4
     relative error was "optimal")."""
-    traj, tt, targets = _fast_soft_problem(weight)
+    traj, tt, targets = _fast_soft_problem()
     _answer_is_right_or_refused("cvxpy:CLARABEL", traj, tt, targets, soft_weight=weight)
 
 
 def test_the_optimality_refusal_names_the_exact_method() -> None:
-    traj, tt, targets = _fast_soft_problem(1e4)
+    traj, tt, targets = _fast_soft_problem()
     with pytest.raises(SolverFailedError, match=r"not optimal.*method='kkt'") as info:
         deform(traj, tt, targets, "cvxpy:CLARABEL", soft_weight=1e4)
     assert info.value.status == "not optimal"
