@@ -95,3 +95,14 @@ def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
         kind = "non-negative" if allow_zero else "positive"
         raise InvalidInputError(f"{name} must be finite and {kind}, got {v:g}")
     return v
+
+
+def check_rtol(value: object, name: str = "rtol") -> float:
+    """A relative tolerance: a finite number in ``[1e-15, 1)``."""
+    try:
+        tol = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a number, got {show(value)}") from exc
+    if not (1e-15 <= tol < 1.0):
+        raise InvalidInputError(f"{name} must lie in [1e-15, 1), got {show(value)}")
+    return tol

@@ -12,7 +12,7 @@ from typing import overload
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_float_array, strictly_increasing
+from ._validation import as_float_array, check_rtol, strictly_increasing
 from .bernstein import bernstein_basis, derivative_matrix, elevation_matrix, hodograph_gram
 from .exceptions import InvalidInputError
 
@@ -305,13 +305,7 @@ class PiecewiseBezier:
             basis = bernstein_basis(hod.shape[1] - 1, 0.5 * (x + 1.0))
             speed = np.linalg.norm(np.einsum("qi,lid->lqd", basis, hod), axis=2)
             return float(np.sum(0.5 * self._durations[:, None] * w[None, :] * speed))
-        try:
-            tol = float(rtol)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"rtol must be a number, got {rtol!r}") from exc
-        if not (1e-15 <= tol < 1.0):
-            raise InvalidInputError(f"rtol must lie in [1e-15, 1), got {rtol!r}")
-        return _adaptive_length(hod, self._durations, tol)
+        return _adaptive_length(hod, self._durations, check_rtol(rtol))
 
     def derivative_energy(self, order: int = 0) -> float:
         """``∫ ||α^(r)(t)||² dt`` over the horizon, exact (segment by segment) [m²·s^(1−2r)].

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from btd_qp._validation import check_rtol
 from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
 from ._common import SAFETY, BlockMapCache, check_int, norm_ball
@@ -37,8 +38,14 @@ class LengthBound(Constraint):
         ``sides``-gon (``kind = "linear"``, more conservative by ``cos(π/sides)``).
     sides : int, keyword-only
         Sides of the inscribed polygon of the linear variant (default 8).
-    nodes : int, keyword-only
-        Gauss–Legendre nodes per segment used by :meth:`violation`.
+    rtol : float, keyword-only
+        Relative tolerance of the arc length that :meth:`violation` measures (adaptive
+        Gauss–Legendre, :meth:`~btd_qp.trajectory.PiecewiseBezier.arc_length`; default
+        ``1e-10``, at least ``1e-15``).
+    nodes : int, optional, keyword-only
+        A fixed Gauss–Legendre rule with this many nodes per segment for :meth:`violation`
+        instead (no error control: near a cusp of the path it can be off by far more than
+        ``rtol``; the behaviour of earlier versions, which used 64).
 
     Notes
     -----
@@ -73,12 +80,19 @@ class LengthBound(Constraint):
     uses_targets = False
 
     def __init__(
-        self, max_length: float, *, linear: bool = False, sides: int = 8, nodes: int = 64
+        self,
+        max_length: float,
+        *,
+        linear: bool = False,
+        sides: int = 8,
+        rtol: float = 1e-10,
+        nodes: int | None = None,
     ) -> None:
         self.max_length = positive(max_length, "max_length")
         self.linear = bool(linear)
         self.sides = check_int(sides, "sides", 4)
-        self.nodes = check_int(nodes, "nodes", 2)
+        self.rtol = check_rtol(rtol)
+        self.nodes = None if nodes is None else check_int(nodes, "nodes", 2)
         self._maps = BlockMapCache()
 
     @property
@@ -113,5 +127,9 @@ class LengthBound(Constraint):
     def violation(
         self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None
     ) -> float:
-        """Arc length (Gauss–Legendre, ``nodes`` per segment) minus ``max_length`` [m]."""
-        return float(trajectory.arc_length(nodes=self.nodes) - self.max_length)
+        """Arc length minus ``max_length`` [m].
+
+        The arc length is adaptive Gauss–Legendre to the relative tolerance ``rtol`` (or the
+        fixed ``nodes``-point rule when ``nodes`` was given).
+        """
+        return float(trajectory.arc_length(self.rtol, nodes=self.nodes) - self.max_length)

@@ -14,6 +14,7 @@ from btd_qp.exceptions import InfeasibleError, InvalidInputError
 
 from .conftest import random_curve
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets, polyline_length
+from .test_trajectory import near_cusp_curve, near_cusp_length
 
 
 def _swerve(*plugins, relax=None, method: str = CONIC):
@@ -52,6 +53,22 @@ def test_control_polygon_bounds_the_arc_length() -> None:
     for _ in range(10):
         traj = random_curve(rng, 5, int(rng.integers(1, 5)))
         assert polyline_length(traj) <= control_polygon_length(traj) + 1e-9
+
+
+@pytest.mark.filterwarnings("ignore:The occurrence of roundoff error")  # QUADPACK at 1e-13
+def test_length_violation_measures_to_its_tolerance_near_a_cusp() -> None:
+    """Against QUADPACK on a near-cusp path, where a fixed 64-node rule is off by more."""
+    traj = near_cusp_curve(1e-4)
+    ref = near_cusp_length(traj, 1e-4)
+    bound = 0.5 * ref
+    assert LengthBound(bound).violation(traj) == pytest.approx(ref - bound, rel=1e-10, abs=0)
+    loose = LengthBound(bound, rtol=1e-6).violation(traj)
+    assert loose == pytest.approx(ref - bound, rel=1e-6, abs=0)
+    fixed = LengthBound(bound, nodes=64).violation(traj)
+    assert abs(fixed - (ref - bound)) > 1e-6 * ref  # the old default, off by 2e-5
+    for bad in ({"rtol": 0.0}, {"rtol": np.nan}, {"nodes": 1}):
+        with pytest.raises(InvalidInputError):
+            LengthBound(bound, **bad)
 
 
 def test_length_budgets_sum_to_the_bound() -> None:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import re
 import sys
 import warnings
+from importlib.metadata import entry_points
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import btd_qp.constraints as builtin_plugins
 from btd_qp import deform
 from btd_qp.constraints import (
     CircleClearance,
@@ -25,6 +27,8 @@ from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows, discover_cons
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets
 
 PLUGIN_PKG = Path(__file__).parent / "plugin_pkg"
+PYPROJECT = Path(__file__).parents[1] / "pyproject.toml"
+GROUP = "btd_qp.constraints"
 BUILTIN = {
     "curvature": "CurvatureBound",
     "length": "LengthBound",
@@ -35,7 +39,21 @@ BUILTIN = {
     "soft_targets": "SoftTargets",
     "target_tolerance": "TargetTolerance",
     "pin_start_pose": "PinStartPose",
+    "smoothness": "SmoothnessCost",
 }
+
+
+def declared_entry_points(pyproject: Path) -> dict[str, str]:
+    """The ``btd_qp.constraints`` entry points a ``pyproject.toml`` declares: name → target."""
+    text = pyproject.read_text()
+    section = text.split(f'[project.entry-points."{GROUP}"]', 1)[1].split("\n[", 1)[0]
+    return dict(re.findall(r'^(\w+)\s*=\s*"([\w.]+:\w+)"', section, flags=re.M))
+
+
+def installed_builtins() -> set[str]:
+    """Built-in entry points in the installed metadata (older than pyproject.toml when the
+    editable install predates a new entry point; only ``pip install`` refreshes it)."""
+    return {ep.name for ep in entry_points(group=GROUP) if ep.value.startswith(GROUP + ":")}
 
 
 @pytest.fixture
@@ -45,9 +63,7 @@ def installed_plugin_pkg(tmp_path, monkeypatch):
     The dist-info carries the entry points declared in the package's own pyproject.toml,
     plus one broken entry point, so discovery runs through the real importlib.metadata.
     """
-    text = (PLUGIN_PKG / "pyproject.toml").read_text()
-    section = text.split('[project.entry-points."btd_qp.constraints"]', 1)[1].split("\n[", 1)[0]
-    entries = re.findall(r'^(\w+)\s*=\s*"([\w.]+:\w+)"', section, flags=re.M)
+    entries = list(declared_entry_points(PLUGIN_PKG / "pyproject.toml").items())
     assert entries, "the test package declares no entry points"
     dist = tmp_path / "btd_floor_plugin-0.1.0.dist-info"
     dist.mkdir()
@@ -63,12 +79,33 @@ def installed_plugin_pkg(tmp_path, monkeypatch):
     sys.modules.pop("btd_floor_plugin", None)
 
 
+def test_pyproject_registers_every_builtin_plugin() -> None:
+    """The declared entry points are exactly the list above, and cover every public plugin."""
+    declared = declared_entry_points(PYPROJECT)
+    assert declared == {name: f"{GROUP}:{cls}" for name, cls in BUILTIN.items()}
+    public = {
+        name
+        for name in builtin_plugins.__all__
+        if isinstance(obj := getattr(builtin_plugins, name), type)
+        and issubclass(obj, Constraint)
+        and obj is not Constraint
+    }
+    assert public == set(BUILTIN.values())
+
+
 def test_builtins_are_discovered_under_their_public_names() -> None:
+    installed = installed_builtins()
+    if not installed:
+        pytest.skip("btd-qp is not installed: no entry-point metadata to discover")
+    stale = set(BUILTIN) - installed
+    if stale:  # an install older than pyproject.toml: discovery can only find what it lists
+        warnings.warn(f"installed metadata predates entry points {sorted(stale)}", stacklevel=1)
+    assert installed <= set(BUILTIN), "installed metadata lists a built-in no longer declared"
     found = discover_constraints()
-    for name, cls in BUILTIN.items():
+    for name in installed:
         assert name in found, f"entry point {name!r} missing"
-        assert found[name].__name__ == cls
-        assert found[name].__module__.startswith("btd_qp.constraints")
+        assert found[name].__name__ == BUILTIN[name]
+        assert found[name].__module__.startswith(GROUP)
 
 
 def test_third_party_plugin_is_discovered_and_works_end_to_end(installed_plugin_pkg) -> None:
@@ -76,7 +113,7 @@ def test_third_party_plugin_is_discovered_and_works_end_to_end(installed_plugin_
         warnings.simplefilter("always")
         found = discover_constraints()
     assert "floor" in found and "acceleration_penalty" in found
-    assert set(BUILTIN) <= set(found)  # the built-ins are still there
+    assert installed_builtins() <= set(found)  # the built-ins are still there
     assert "broken" not in found
     assert any("broken" in str(w.message) for w in caught)  # a broken plugin is named
 

@@ -112,7 +112,7 @@ def test_arrays_are_read_only() -> None:
         traj.control_points[0, 0, 0] = 5.0
 
 
-def _near_cusp_curve(delta: float, k: int = 3, degree: int = 4) -> PiecewiseBezier:
+def near_cusp_curve(delta: float, k: int = 3, degree: int = 4) -> PiecewiseBezier:
     """α(t) = (t² + δ t, t³ − δ² t) on [−1, 1], cut into k Bézier segments: speed ≈ δ at 0."""
     from btd_qp.bernstein import bernstein_basis
 
@@ -127,6 +127,22 @@ def _near_cusp_curve(delta: float, k: int = 3, degree: int = 4) -> PiecewiseBezi
     return PiecewiseBezier(np.array(segs), times)
 
 
+def near_cusp_length(traj: PiecewiseBezier, delta: float) -> float:
+    """Arc length of :func:`near_cusp_curve` by scipy's QUADPACK, told where the near-cusp is."""
+    from scipy.integrate import quad
+
+    vel = traj.derivative(1)
+
+    def speed(t: float) -> float:
+        return float(np.linalg.norm(vel(t)))
+
+    ref = 0.0
+    for lo, hi in itertools.pairwise(traj.breakpoints):
+        pts = [-delta / 2] if lo < -delta / 2 < hi else None
+        ref += quad(speed, lo, hi, points=pts, epsabs=0.0, epsrel=1e-13, limit=500)[0]
+    return ref
+
+
 @pytest.mark.filterwarnings("ignore:The occurrence of roundoff error")  # QUADPACK at 1e-13
 @pytest.mark.parametrize("delta", [1e-2, 1e-4, 1e-6, 0.0])
 def test_arc_length_is_adaptive_near_cusps(delta) -> None:
@@ -134,19 +150,8 @@ def test_arc_length_is_adaptive_near_cusps(delta) -> None:
 
     The speed sqrt((2t + δ)² + (3t² − δ²)²) is smallest, ≈ δ²/4, at t = −δ/2.
     """
-    from scipy.integrate import quad
-
-    traj = _near_cusp_curve(delta)
-    vel = traj.derivative(1)
-
-    def speed(t: float) -> float:
-        return float(np.linalg.norm(vel(t)))
-
-    bp = traj.breakpoints
-    ref = 0.0
-    for lo, hi in itertools.pairwise(bp):
-        pts = [-delta / 2] if lo < -delta / 2 < hi else None
-        ref += quad(speed, lo, hi, points=pts, epsabs=0.0, epsrel=1e-13, limit=500)[0]
+    traj = near_cusp_curve(delta)
+    ref = near_cusp_length(traj, delta)
     assert traj.arc_length() == pytest.approx(ref, rel=1e-10, abs=0.0)
     assert traj.arc_length(rtol=1e-6) == pytest.approx(ref, rel=1e-6, abs=0.0)
     if delta == 1e-4:  # the fixed rule of earlier versions is off by far more
