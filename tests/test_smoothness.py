@@ -219,6 +219,28 @@ def test_singular_start_state_layouts_name_the_cause(fig3_trajectory) -> None:
         DeformationLayout(traj.breakpoints, mids, 2, smoothness={3: 1.0})
 
 
+def test_held_acceleration_on_the_paper_layout_needs_room(fig3_trajectory) -> None:
+    """docs/design.md, fact 9: degree 2 has no room for a held acceleration; degree 3 has."""
+    traj = fig3_trajectory
+    times = traj.fig3_target_times()[1:]  # no target at the start (hold_start pins it)
+    targets = traj(times) + np.array([0.0, 0.5])
+    # 3 held rows + 2(k−1) joint rows + (k−1) targets + 1 end velocity = 3k + 1 rows on 3k
+    with pytest.raises(SingularLayoutError, match="over-determined"):
+        deform(traj, times, targets, hold_start=2)
+    released = deform(traj, times, targets, hold_start=2, fix_end_velocity="start")
+    # segment 0 is fixed entirely by its three held rows: it does not move
+    np.testing.assert_allclose(released.displacements[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(released.trajectory(times), targets, atol=1e-9)
+    cubic = traj.elevate(3)
+    state = np.array([traj(traj.t0), [0.4, 0.1], [0.0, 0.3]])
+    res = deform(cubic, times, targets, hold_start=2, start_state=state)
+    np.testing.assert_allclose(res.trajectory(times), targets, atol=1e-9)
+    for j in range(3):
+        got = res.trajectory.derivative(j).control_points[0, 0]
+        np.testing.assert_allclose(got, state[j], atol=1e-9)
+    assert np.abs(res.displacements[0]).max() > 1e-3  # the cubic's segment 0 did move
+
+
 def test_start_state_is_validated(rng) -> None:
     traj = random_curve(rng, 4, 3)
     times = [1.0]
