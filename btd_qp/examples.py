@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
+from ._validation import as_float_array, strictly_increasing
+from .bernstein import bernstein_basis
+from .exceptions import InvalidInputError
 from .trajectory import PiecewiseBezier
 
-__all__ = ["Example", "fig2_example", "fig3_example"]
+__all__ = ["Example", "fig2_example", "fig3_example", "polynomial_path", "smoothness_example"]
 
 
 @dataclass(frozen=True)
@@ -83,4 +87,76 @@ def fig2_example() -> Example:
         tt,
         traj(tt) + magnitude[:, None] * normal,
         "Fig. 2: curved trajectory, 8 segments, start/end pose kept",
+    )
+
+
+def polynomial_path(waypoints: ArrayLike, times: ArrayLike, degree: int = 7) -> PiecewiseBezier:
+    """One polynomial through the waypoints, cut into Bézier segments at ``times`` (C∞).
+
+    The interpolating polynomial of degree ``p − 1`` through ``p`` waypoints, evaluated on
+    each interval ``[t_l, t_{l+1}]`` and written exactly as a Bézier segment of ``degree``
+    (interpolation at ``degree + 1`` equally spaced parameters), so every derivative is
+    continuous at the joints.
+
+    Parameters
+    ----------
+    waypoints : array_like, shape (p, d) [m]
+    times : array_like, shape (p,) [s]
+        Strictly increasing; they are also the breakpoints (``k = p − 1`` segments).
+    degree : int
+        Bézier degree, at least ``p − 1`` (default 7).
+
+    Returns
+    -------
+    PiecewiseBezier
+        ``k = p − 1`` segments of ``degree``, ``α(times[j]) = waypoints[j]``.
+
+    Raises
+    ------
+    InvalidInputError
+        Shapes that do not match, fewer than two waypoints, times not increasing, or a
+        degree below ``p − 1``.
+    """
+    pts = as_float_array(waypoints, "waypoints", ndim=2)
+    ts = as_float_array(times, "times", ndim=1)
+    if ts.shape[0] != pts.shape[0] or ts.shape[0] < 2:
+        raise InvalidInputError(
+            f"need p >= 2 waypoints and as many times, got {pts.shape[0]} and {ts.shape[0]}"
+        )
+    strictly_increasing(ts, "times")
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)):
+        raise InvalidInputError(f"degree must be an integer, got {degree!r}")
+    if degree < ts.shape[0] - 1:
+        raise InvalidInputError(
+            f"degree {degree} cannot hold the polynomial of degree {ts.shape[0] - 1} "
+            f"through {ts.shape[0]} waypoints"
+        )
+    scale = max(float(np.abs(ts).max()), 1.0)  # a well-conditioned fit in t / scale
+    coeffs = np.polynomial.polynomial.polyfit(ts / scale, pts, ts.shape[0] - 1)  # (p, d)
+    u = np.linspace(0.0, 1.0, int(degree) + 1)
+    basis = bernstein_basis(int(degree), u)  # (n+1, n+1), invertible
+    segs = []
+    for lo, hi in itertools.pairwise(ts):
+        values = np.polynomial.polynomial.polyval((lo + u * (hi - lo)) / scale, coeffs).T
+        segs.append(np.linalg.solve(basis, values))
+    return PiecewiseBezier(np.array(segs), ts)
+
+
+def smoothness_example() -> Example:
+    """Why BTD needs a smoothness cost with freedom: 4 degree-7 segments, two points moved.
+
+    One polynomial through the waypoints ``(0, 0), (1, 0.6), (2, 0.8), (3, 0.5), (4, 0)`` m
+    at ``t = 0 … 4`` s (:func:`polynomial_path`, peak acceleration about 0.55 m/s²); the
+    targets move the points at ``t = 1.5`` and ``2.5`` s by 0.5 m in ``y``. The
+    minimal-change deformation reaches them with an acceleration spike (about 180 m/s²);
+    :class:`~btd_qp.constraints.SmoothnessCost` removes it (docs/design.md, fact 8).
+    """
+    waypoints = np.array([[0.0, 0.0], [1.0, 0.6], [2.0, 0.8], [3.0, 0.5], [4.0, 0.0]])
+    path = polynomial_path(waypoints, np.arange(5.0), degree=7)
+    times = np.array([1.5, 2.5])
+    return Example(
+        path,
+        times,
+        path(times) + np.array([0.0, 0.5]),
+        "Issue 10: 4 segments of degree 7, two interior points moved 0.5 m",
     )

@@ -7,7 +7,6 @@ start state and the pinned end against the deformed curve's own control points.
 
 from __future__ import annotations
 
-import itertools
 import re
 from pathlib import Path
 
@@ -23,9 +22,10 @@ from btd_qp import (
     deform,
 )
 from btd_qp.backends import solver_class
-from btd_qp.bernstein import bernstein_basis, hodograph_gram
+from btd_qp.bernstein import hodograph_gram
 from btd_qp.compiled import CompiledDeformation
 from btd_qp.constraints import SmoothnessCost, SoftTargets, VelocityBound
+from btd_qp.examples import polynomial_path, smoothness_example
 from btd_qp.exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
 from btd_qp.qp import build_program
 from btd_qp.solve import TOLERANCES
@@ -306,16 +306,23 @@ def test_plugin_is_validated_and_registered() -> None:
 
 
 # ---------------------------------------------------------------- the issue's degree-7 example
-def polynomial_path(waypoints, times, degree: int = 7) -> PiecewiseBezier:
-    """One polynomial through the waypoints, cut into Bézier segments at ``times`` (C∞)."""
-    coeffs = np.polynomial.polynomial.polyfit(times, waypoints, len(times) - 1)  # (p+1, d)
-    u = np.linspace(0.0, 1.0, degree + 1)
-    basis = bernstein_basis(degree, u)  # (n+1, n+1), invertible
-    segs = []
-    for lo, hi in itertools.pairwise(times):
-        pts = np.polynomial.polynomial.polyval(lo + u * (hi - lo), coeffs).T  # (n+1, d)
-        segs.append(np.linalg.solve(basis, pts))
-    return PiecewiseBezier(np.array(segs), times)
+def test_polynomial_path_is_the_interpolating_polynomial(rng) -> None:
+    """Against numpy's own interpolant, derivatives included, and validated."""
+    times = np.sort(rng.uniform(0.0, 10.0, 5))
+    waypoints = rng.normal(size=(5, 3))
+    path = polynomial_path(waypoints, times, degree=6)
+    fit = [np.polynomial.Polynomial.fit(times, waypoints[:, c], 4) for c in range(3)]
+    t = np.linspace(times[0], times[-1], 301)
+    for order in (0, 1, 2):
+        want = np.stack([f.deriv(order)(t) if order else f(t) for f in fit], axis=1)
+        got = path.derivative(order)(t) if order else path(t)
+        np.testing.assert_allclose(got, want, atol=1e-8 * max(1.0, np.abs(want).max()))
+    with pytest.raises(InvalidInputError, match="degree 3 cannot hold"):
+        polynomial_path(waypoints, times, degree=3)
+    with pytest.raises(InvalidInputError, match="strictly increasing"):
+        polynomial_path(waypoints, times[::-1])
+    with pytest.raises(InvalidInputError, match="as many times"):
+        polynomial_path(waypoints, times[:4])
 
 
 def peak_acceleration(traj: PiecewiseBezier) -> float:
@@ -324,11 +331,13 @@ def peak_acceleration(traj: PiecewiseBezier) -> float:
 
 
 def test_degree_seven_example_stays_smooth_with_smoothness_cost() -> None:
+    ex = smoothness_example()
+    path, times, targets = ex.trajectory, ex.target_times, ex.targets
+    assert (path.k, path.degree) == (4, 7)
     waypoints = np.array([[0.0, 0.0], [1.0, 0.6], [2.0, 0.8], [3.0, 0.5], [4.0, 0.0]])
-    path = polynomial_path(waypoints, np.arange(5.0))
+    np.testing.assert_allclose(path(np.arange(5.0)), waypoints, atol=1e-12)
     assert np.abs(path.joint_jumps(3)).max() < 1e-9  # smooth across the joints
-    times = np.array([1.5, 2.5])  # two interior points, moved 0.5 m
-    targets = path(times) + np.array([0.0, 0.5])
+    np.testing.assert_allclose(np.linalg.norm(ex.vectors, axis=1), 0.5, rtol=1e-12)
     original = peak_acceleration(path)
     spiky = deform(path, times, targets).trajectory
     smooth = deform(path, times, targets, constraints=[SmoothnessCost(order=2, weight=1.0)])
