@@ -22,7 +22,9 @@
 # tolerance balls provide it; curvature, length, speed and acceleration bounds
 # binding, with before/after plots and the violations measured on the curves
 # (`plugin.violation(trajectory, problem)`, by dense sampling, independent of the
-# convex formulation); and a new plugin written in a dozen lines.
+# convex formulation); a new plugin written in a dozen lines; and a cost plugin,
+# `SmoothnessCost`, that removes the acceleration spike a moved point makes on a
+# degree-7 path.
 #
 # **Run time:** about 5–10 s on a laptop (cvxpy's first compilation is most of it),
 # well under a minute on CI's 2-core machine.
@@ -341,5 +343,77 @@ show(fig)
 # *shapes* depend only on the layout (as here) also works on the real-time path,
 # `btd_qp.compiled.CompiledDeformation`, which compiles the problem once and
 # re-solves it with new targets.
+
+# %% [markdown]
+# ## 7. A cost plugin: smoothness where there is freedom
+#
+# A plugin may also add a cost. The minimal-change cost of eq. (4), `∫ ||Δ||² dt` with
+# `Δ = S_ε(α) − α`, measures how far the curve moves, not how it bends: on the square
+# layout that does not matter, but with freedom the cheapest way to move two points is to
+# move little else — a spike. The example of issue 10 (`smoothness_example()`): one
+# polynomial through five waypoints, cut into 4 segments of degree 7, and two interior
+# points moved 0.5 m. `SmoothnessCost(order=2, weight=w)` adds `w ∫ ||Δ''||² dt`, exact
+# from the Gram matrix of the second hodograph; it joins the matrix `M` of the KKT
+# system, so the closed form still solves it (docs/design.md, fact 8). The weight has
+# units s⁴: changing the time unit by `a` needs `w → a⁴ w`.
+
+# %%
+from btd_qp.constraints import SmoothnessCost
+from btd_qp.examples import smoothness_example
+
+issue10 = smoothness_example()
+path, t_moved, moved = issue10.trajectory, issue10.target_times, issue10.targets
+minimal = deform(path, t_moved, moved)                     # closed form, minimal change
+smoothed = deform(path, t_moved, moved, constraints=[SmoothnessCost(order=2, weight=1.0)])
+pinned = deform(path, t_moved, moved, constraints=[SmoothnessCost(order=2, weight=1.0)],
+                pin_start=True, pin_end=True)            # and the end positions kept
+t_fine = np.linspace(path.t0, path.tf, 8001)
+
+
+def accel(traj):
+    """|S''(t)| on t_fine [m/s²]."""
+    return np.linalg.norm(traj.derivative(2)(t_fine), axis=1)
+
+
+peaks = {label: accel(traj).max() for label, traj in (
+    ("original", path), ("minimal change", minimal.trajectory),
+    ("SmoothnessCost(order=2, weight=1)", smoothed.trajectory),
+    ("the same, ends pinned", pinned.trajectory))}
+for label, peak in peaks.items():
+    print(f"peak acceleration, {label:>34}: {peak:8.3f} m/s²")
+print(f"both answers by method {minimal.method!r} / {smoothed.method!r}; largest target miss "
+      f"{np.abs(smoothed.trajectory(t_moved) - moved).max():.1e} m")
+print("peak [m/s²] against the weight:", ", ".join(
+    f"w = {w:g}: {accel(deform(path, t_moved, moved, smoothness={2: w}).trajectory).max():.2f}"
+    for w in (0.01, 0.1, 1.0, 10.0)))
+assert peaks["minimal change"] > 10 * peaks["original"]
+assert peaks["SmoothnessCost(order=2, weight=1)"] <= 2 * peaks["original"]
+assert np.abs(pinned.trajectory([path.t0, path.tf]) - path([path.t0, path.tf])).max() < 1e-9
+
+fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 3.8))
+for label, traj, style in (("original", path, ":"), ("minimal change", minimal.trajectory, "--"),
+                           ("SmoothnessCost(2, 1)", smoothed.trajectory, "-"),
+                           ("SmoothnessCost(2, 1), ends pinned", pinned.trajectory, "-.")):
+    p = traj(t_fine)
+    ax0.plot(p[:, 0], p[:, 1], style, lw=2, label=label)
+    ax1.semilogy(t_fine, accel(traj), style, lw=2, label=label)
+ax0.plot(moved[:, 0], moved[:, 1], "o", color="k", ms=6, label="moved points (+0.5 m)")
+ax0.set(xlabel="x [m]", ylabel="y [m]", title="4 segments of degree 7, two points moved")
+ax0.legend(fontsize=8)
+ax0.grid(alpha=0.3)
+for tj in t_moved:
+    ax1.axvline(tj, color="k", lw=0.8, alpha=0.4)
+ax1.set(xlabel="time t [s]", ylabel="|S''(t)| [m/s²] (log)", title="Acceleration magnitude")
+ax1.legend(fontsize=8)
+ax1.grid(alpha=0.3, which="both")
+show(fig)
+
+# %% [markdown]
+# The minimal-change answer hits both points exactly, with accelerations of a few
+# hundred times the original's; the smoothness cost spreads the same change over the
+# whole path. Left free, it lifts the ends too (a translation costs no acceleration, and
+# eq. 8 keeps only the end velocities); with `pin_start=True, pin_end=True` the ends stay
+# and the peak is still a few times the original's, not hundreds. The same term is the layout option `smoothness={2: w}` of `deform`,
+# `DeformationOperator` and `CompiledDeformation`.
 #
 # **Next:** notebook 04 puts BTD in the planning loop of section V–VI.

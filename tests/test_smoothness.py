@@ -347,3 +347,10 @@ def test_degree_seven_example_stays_smooth_with_smoothness_cost() -> None:
     # with SmoothnessCost(order=2, weight=1) 0.752 m/s²
     assert peak_acceleration(spiky) > 10 * original
     assert peak_acceleration(smooth.trajectory) <= 2 * original
+    # with both ends kept (measured: 177.8 m/s² without, 1.39 m/s² with the cost)
+    ends = [path.t0, path.tf]
+    pins = {"pin_start": True, "pin_end": True}
+    pinned = deform(path, times, targets, constraints=[SmoothnessCost(2, 1.0)], **pins)
+    np.testing.assert_allclose(pinned.trajectory(ends), path(ends), atol=1e-9)
+    assert peak_acceleration(deform(path, times, targets, **pins).trajectory) > 10 * original
+    assert peak_acceleration(pinned.trajectory) <= 3 * original
