@@ -15,6 +15,7 @@ from typing import Unpack
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._accel import HOT_CALLS, apply_kernel, installed, requested
 from ._validation import as_float_array
 from .exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
 from .kkt import ACCURACY_TOL, Accuracy, KKTSystem
@@ -75,9 +76,12 @@ class DeformationOperator:
     """
 
     __slots__ = (
+        "_calls",
         "_g_aug",
         "_g_q",
         "_k_q",
+        "_kernel",
+        "_mode",
         "_shape",
         "_shapes",
         "accuracy",
@@ -126,6 +130,13 @@ class DeformationOperator:
         self._g_aug: NDArray[np.float64] = g_aug
         self._shape: tuple[int, int] = (self.layout.k, self.layout.degree + 1)
         self._shapes: dict[tuple[int, ...], tuple[int, int, int]] = {}
+        # the compiled single apply (btd_qp._accel): None undecided, False numpy, else the kernel
+        # (the mode of BTD_QP_ACCELERATOR when the operator was made; "numba" decides on the
+        # first call, "auto" after HOT_CALLS calls)
+        self._mode = mode = requested()
+        use = mode == "numba" or (mode == "auto" and installed())
+        self._kernel: object = None if use else False
+        self._calls = 0
 
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
@@ -326,12 +337,23 @@ class DeformationOperator:
         output (the column sums of ``v``) is the finiteness check: NaN or infinity anywhere in
         ``v`` makes it non-finite (an overflowing sum is re-checked exactly). A batch uses
         ``(G_v ⊗ I_d)ᵀ`` when that matrix is small (below 256 kB; built per call, never stored
-        in pickles), otherwise the per-coordinate map for all coordinates at once.
+        in pickles), otherwise the per-coordinate map for all coordinates at once. With the
+        ``fast`` extra (numba) installed, a single C-contiguous float64 field is applied by a
+        compiled kernel once the operator is hot (:mod:`btd_qp._accel`; the same products,
+        equal to ~1e-16 relative; ``BTD_QP_ACCELERATOR=numpy`` turns it off).
         """
         v = vectors
         if type(v) is np.ndarray and out is None and start_change is None:
             shape = self._shapes.get(v.shape)  # (m, d) of float64 vectors seen before
             if shape is not None and v.dtype is _F64:
+                kernel = self._kernel
+                if kernel is None:
+                    kernel = self._hot()
+                if kernel and v.flags.c_contiguous:
+                    try:
+                        return kernel(self.g_v, v, shape[0], shape[1], check)  # type: ignore[operator]
+                    except ValueError:
+                        pass  # non-finite input or result: the numpy path raises the error
                 res = self._g_aug @ v  # (N+1, d): ε and the column sums of v
                 if check and not math.isfinite(sum(res[-1].tolist())):
                     self._vectors(v, True)  # raises unless a huge sum merely overflowed
@@ -341,6 +363,14 @@ class DeformationOperator:
                 self._shapes[v.shape] = (self._shape[0], self._shape[1], v.shape[1])
                 return self.apply(v, check=check)
         return self._apply_general(vectors, start_change, check, out)
+
+    def _hot(self) -> object:
+        """Count a single apply; decide on the compiled kernel once the operator is hot."""
+        self._calls += 1
+        if self._mode == "auto" and self._calls < HOT_CALLS:
+            return None
+        self._kernel = apply_kernel(self._mode) or False
+        return self._kernel
 
     def _apply_general(
         self,

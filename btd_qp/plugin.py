@@ -23,8 +23,9 @@ Writing a plugin (the whole interface)::
 
 By the convex-hull property of Bézier curves, bounds on control points bound the whole curve.
 
-Helpers a plugin may use (public, stable): :func:`as_float_array` and :func:`positive` (the
-input checks of the core, raising :class:`~btd_qp.exceptions.InvalidInputError`) and
+Helpers a plugin may use (public, stable): :func:`as_float_array`, :func:`positive` and
+:func:`check_rtol` (the input checks of the core, raising
+:class:`~btd_qp.exceptions.InvalidInputError`) and
 :func:`block_diagonal` (per-segment matrices into one sparse block-diagonal matrix), and
 :func:`show` (a value for an error message: ``100``, not ``np.float64(100.0)``).
 """
@@ -40,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_float_array, positive, show
+from ._validation import as_float_array, check_rtol, positive, show
 from .bernstein import derivative_matrix
 from .problem import block_diagonal
 
@@ -58,6 +59,7 @@ __all__ = [
     "SecondOrderCones",
     "as_float_array",
     "block_diagonal",
+    "check_rtol",
     "discover_constraints",
     "positive",
     "show",

@@ -7,8 +7,13 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from btd_qp._validation import check_rtol
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    check_rtol,
+    positive,
+)
 
 from ._common import SAFETY, BlockMapCache, check_int, norm_ball
 

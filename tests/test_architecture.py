@@ -13,7 +13,7 @@ PLUGINS = ROOT / "constraints"
 
 #: The solve layers, innermost first: a module may import only from its own layer or below.
 LAYERS: list[set[str]] = [
-    {"btd_qp.exceptions", "btd_qp._validation", "btd_qp.options"},
+    {"btd_qp.exceptions", "btd_qp._validation", "btd_qp.options", "btd_qp._accel"},
     {"btd_qp.bernstein", "btd_qp.trajectory"},
     {"btd_qp.problem", "btd_qp.kkt", "btd_qp.operator"},
     {"btd_qp.plugin", "btd_qp.qp"},
