@@ -139,7 +139,9 @@ class PFPConfig:
     pin_end : bool
         Keep the reference's end position (continuous mode).
     start_velocity_tolerance : float
-        [m/s], see :attr:`start_state`.
+        [m/s], see :attr:`start_state`. Above the speed-limit shortfall of a robot that the
+        loop held back (default 2 m/s: a 0.5 m/s tolerance reset the C² start in 2 of 14
+        simulations whose 2 m/s limit clipped an avoidance).
 
     Raises
     ------
@@ -181,7 +183,7 @@ class PFPConfig:
     smoothness_order: int = 3
     smoothness_weight: float = 0.0
     pin_end: bool = False
-    start_velocity_tolerance: float = 0.5
+    start_velocity_tolerance: float = 2.0
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
