@@ -15,6 +15,10 @@ One planning cycle, from the Kalman estimates at ``t_now``:
    the precomputed :class:`btd_qp.DeformationOperator` (built once, in the constructor), or
    with :func:`btd_qp.deform` when constraint plugins are configured.
 
+With ``field_evaluation="continuous"`` steps 2–4 are replaced by the field along the whole
+trajectory in continuous time, soft targets on a time grid, the start state as an operator
+input (the C² start) and optional limits through a compiled re-solve (docs/pfp.md §4b, §5).
+
 :class:`PFPPlanner` is the original PFP: the repulsive forces are inputs of the robot's
 prediction, and the path is the polyline (degree-1 :class:`~btd_qp.PiecewiseBezier`) through
 the predicted points.
@@ -347,11 +351,16 @@ class BTDPFPPlanner(_HorizonPlanner):
         predicted points). ``field_evaluation="continuous"`` evaluates the field along the
         whole trajectory in continuous time (docs/pfp.md §4).
     constraints : sequence, optional
-        Constraint plugins; when given (or when ``method`` is not ``"kkt"``) each cycle
-        solves the deformation with :func:`btd_qp.deform` on absolute times, otherwise with
-        the precomputed operator.
+        Constraint plugins (limits in the loop). Field at the points: each cycle solves the
+        deformation with :func:`btd_qp.deform` on absolute times. Continuous mode: a
+        :class:`~btd_qp.compiled.CompiledDeformation` built once here (``planner.compiled``)
+        is re-solved once per cycle; infeasible cycles keep the unconstrained solution and
+        are counted in ``planner.fallbacks``. Without constraints (and ``method="kkt"``) the
+        precomputed operator is used.
     method : str
-        Solution method of :func:`btd_qp.deform` (``"kkt"``, ``"cvxpy:CLARABEL"``, …).
+        Field at the points: the method of :func:`btd_qp.deform` (``"kkt"``,
+        ``"cvxpy:CLARABEL"``, …). Continuous mode with constraints: the compiled solver
+        (``"kkt"`` means ``"direct:clarabel"``; ``"direct:osqp"``, ``"CLARABEL"``, …).
     room : (x_min, y_min, x_max, y_max), optional, keyword-only
         Walls the obstacle predictions rebound off (see :meth:`set_room`).
     **deform_options
