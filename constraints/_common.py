@@ -20,11 +20,17 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from btd_qp._validation import as_float_array, positive
 from btd_qp.bernstein import bernstein_basis
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import AffineMap, LinearRows, SecondOrderCones
-from btd_qp.problem import block_diagonal
+from btd_qp.plugin import (
+    AffineMap,
+    LinearRows,
+    SecondOrderCones,
+    as_float_array,
+    block_diagonal,
+    positive,
+    show,
+)
 from btd_qp.trajectory import PiecewiseBezier
 
 __all__ = [
@@ -62,7 +68,7 @@ def check_norm(norm: object) -> Literal[2, "inf"]:
 def check_int(value: object, name: str, minimum: int) -> int:
     """Validate an integer parameter ``≥ minimum`` (booleans are refused)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        raise InvalidInputError(f"{name} must be an integer >= {minimum}, got {show(value)}")
     return int(value)
 
 

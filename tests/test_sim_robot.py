@@ -16,6 +16,7 @@ from btd_qp.sim.robot import (
     UnicycleLimits,
     UnicycleTracker,
     _derivatives,
+    _positions,
     reference_states,
     track,
     unicycle_step,
@@ -223,10 +224,12 @@ def test_bad_inputs_raise():
         track(ref, UnicycleTracker(), Unicycle([0, 0, 0]), 2.0, 1.0)
 
 
-def test_a_robot_facing_away_from_a_departing_reference_turns_round():
-    # r(t) = (3 t²/16, 0) leaves from rest along +x (1.5 m/s at the end); the robot faces −x
+@pytest.mark.parametrize("heading", [math.pi - 0.1, math.pi, -math.pi + 0.05, math.pi + 0.1])
+def test_a_robot_facing_away_from_a_departing_reference_turns_round(heading):
+    # r(t) = (3 t²/16, 0) leaves from rest along +x (1.5 m/s at the end); the robot faces
+    # −x, on either side of the ±π discontinuity of the heading error
     ref = PiecewiseBezier(np.array([[[0.0, 0.0], [0.0, 0.0], [3.0, 0.0]]]), [0.0, 4.0])
-    run = track(ref, UnicycleTracker(), Unicycle([0.0, 0.0, math.pi - 0.1]), 0.0, 4.0, dt=0.01)
+    run = track(ref, UnicycleTracker(), Unicycle([0.0, 0.0, heading]), 0.0, 4.0, dt=0.01)
     assert abs(wrap_angle(run.poses[-1, 2])) < 0.05
     assert run.position_errors[-1] < 0.05
     assert run.commands[-1, 0] > 0  # driving forwards again
@@ -237,6 +240,7 @@ def test_fast_derivatives_equal_the_hodographs(degree):
     rng = np.random.default_rng(degree)
     traj = PiecewiseBezier(rng.normal(size=(4, degree + 1, 2)), [0.0, 0.3, 1.0, 1.2, 2.0])
     t = np.concatenate([rng.uniform(0, 2, 50), traj.breakpoints])
+    np.testing.assert_array_equal(_positions(traj, t), traj(t))  # the same formula
     pos, d1, d2 = _derivatives(traj, t)
     for got, want in ((pos, traj(t)), (d1, traj.derivative(1)(t)), (d2, traj.derivative(2)(t))):
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())

@@ -167,7 +167,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--format",
         choices=("auto", "gif", "mp4"),
         default="auto",
-        help="animation format; auto = gif (mp4 only if asked and ffmpeg exists)",
+        help="animation format; auto = gif (mp4 needs imageio-ffmpeg or an ffmpeg on the PATH)",
     )
     parser.add_argument(
         "--json", action="store_true", help="print the metrics as one JSON object (only that)"
@@ -321,7 +321,11 @@ def run(args: argparse.Namespace) -> int:
         return command_error("simulate", exc)
     fmt = args.format
     if fmt == "mp4" and not ffmpeg_available():
-        return command_error("simulate", "--format mp4 needs ffmpeg on the PATH; use gif")
+        return command_error(
+            "simulate",
+            "--format mp4 needs ffmpeg: pip install imageio-ffmpeg (or put ffmpeg on the PATH), "
+            "or use gif",
+        )
     animation = None if args.no_animation else ("gif" if fmt == "auto" else fmt)
     try:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)

@@ -119,8 +119,7 @@ def run(args: argparse.Namespace) -> int:
             pfp=simulation_pfp_config(scenario.robot_radius, settings),
             robot=args.robot,
         )
-        if args.resume:
-            load_batch(config, args.out)  # refuse before starting anything
+        done = len(load_batch(config, args.out)) if args.resume else 0  # refuse before starting
         executor = make_executor(args.executor, args.workers, args.scheduler)
     except (BTDError, argparse.ArgumentTypeError) as exc:
         return command_error("montecarlo", exc)
@@ -132,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
     total = config.runs * len(config.planners)
     bar = tqdm(
         total=total,
+        initial=done,
         desc=f"montecarlo ({executor.describe()})",
         unit="run",
         file=sys.stderr,
