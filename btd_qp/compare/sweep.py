@@ -32,6 +32,7 @@ What "cold" and "warm" mean depends on the method (see :data:`WARM_MEANING`).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fnmatch
 import gc
 import importlib
@@ -741,6 +742,7 @@ class _CheckItem:
 
 def _check_task(item: _CheckItem) -> list[dict[str, Any]]:
     """Executor task of the accuracy pass (module level, so that it pickles)."""
+    _preload()
     kind, value = run_isolated(
         _check, (item.spec, item.method, item.settings, item.reference), item.timeout_s
     )
@@ -761,6 +763,7 @@ class _ProblemItem:
 def _problem_task_isolated(item: _ProblemItem) -> dict[str, Any]:
     """Executor task of pass 1, in a forked child with a time limit (a problem too large
     for the memory kills the child, not the worker)."""
+    _preload()
     kind, value = run_isolated(_problem_task, (item,), item.timeout_s)
     if kind == "ok":
         return value
@@ -854,28 +857,168 @@ def _timing_task(item: _TimingItem) -> tuple[list[list[Attempt]], str]:
     return _time_combo(item.spec, item.method, item.settings, item.repeats, item.slow_s)
 
 
-#: Modules a method kind needs: imported in the parent before the timing children fork,
-#: so that no child pays for an import.
-_SOLVER_MODULES = {
-    "clarabel": "clarabel",
-    "osqp": "osqp",
-    "scs": "scs",
-    "ecos": "ecos",
-    "piqp": "piqp",
-    "proxqp": "proxsuite",
-    "daqp": "daqp",
-    "quadprog": "quadprog",
-    "highs": "highspy",
-}
+#: Modules the solvers live in: imported (nothing run) in a process before it forks its
+#: children, so that no child pays for an import (cvxpy alone: about 2 s on a loaded core).
+_SOLVER_MODULES = (
+    "cvxpy",
+    "qpsolvers",
+    "clarabel",
+    "osqp",
+    "scs",
+    "ecos",
+    "piqp",
+    "proxsuite",
+    "daqp",
+    "quadprog",
+    "highspy",
+)
+_preloaded = False
 
 
-def _preload(method: MethodSpec) -> None:
-    names = {"cvxpy": ["cvxpy"], "compiled": ["cvxpy"], "qpsolvers": ["qpsolvers"]}
-    wanted = list(names.get(method.kind, []))
-    wanted += [m for key, m in _SOLVER_MODULES.items() if key in method.solver.lower()]
-    for name in wanted:
+def _preload() -> None:
+    """Import the solver modules in this process, once (missing ones are skipped)."""
+    global _preloaded
+    if _preloaded:
+        return
+    _preloaded = True
+    for name in _SOLVER_MODULES:
         with contextlib.suppress(Exception):
             importlib.import_module(name)
+
+
+def _read_exactly(fd: int, n: int, deadline: float | None) -> bytes | None:
+    """``n`` bytes from ``fd`` before ``deadline`` (monotonic); ``None`` at end of file.
+
+    Raises ``TimeoutError`` at the deadline.
+    """
+    chunks: list[bytes] = []
+    got = 0
+    while got < n:
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError
+            ready, _, _ = select.select([fd], [], [], left)
+            if not ready:
+                continue
+        data = os.read(fd, min(n - got, 1 << 20))
+        if not data:
+            return None
+        chunks.append(data)
+        got += len(data)
+    return b"".join(chunks)
+
+
+def _send(fh: Any, obj: Any) -> None:
+    data = pickle.dumps(obj)
+    fh.write(len(data).to_bytes(8, "little") + data)
+    fh.flush()
+
+
+class _TimingProcess:
+    """A forked child that runs the timing tasks one after another, with a limit each.
+
+    One process for the whole timing pass keeps what a process learns once (imports,
+    solvers' first-call caches) from one combination to the next, as a single process
+    would, while a solver that hangs or crashes takes down only this child: it is killed
+    (at the limit) or found dead, the outcome is recorded, and the next combination starts
+    a fresh child. The child ignores Ctrl-C and dies with its parent.
+    """
+
+    def __init__(self) -> None:
+        self._pid: int | None = None
+        self._to_child: Any = None
+        self._from_child = -1
+
+    def _start(self) -> None:
+        from ..sim.executors import die_with_parent
+
+        _preload()
+        down_r, down_w = os.pipe()  # parent -> child
+        up_r, up_w = os.pipe()  # child -> parent
+        sys.stdout.flush()
+        sys.stderr.flush()
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:  # child: serve tasks until the parent closes the pipe
+            os.close(down_w)
+            os.close(up_r)
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+                die_with_parent(parent)
+                warmed: set[tuple[str, str, str]] = set()
+                with os.fdopen(up_w, "wb") as out:
+                    while True:
+                        head = _read_exactly(down_r, 8, None)
+                        if head is None:
+                            break
+                        body = _read_exactly(down_r, int.from_bytes(head, "little"), None)
+                        if body is None:
+                            break
+                        try:
+                            item: _TimingItem = pickle.loads(body)
+                            combo = (item.spec.family, item.method.name, item.settings)
+                            if combo in warmed:  # this process has run it already
+                                item = dataclasses.replace(item, warm_spec=None)
+                            warmed.add(combo)
+                            reply: tuple[str, Any] = ("ok", _timing_task(item))
+                        except BaseException as exc:
+                            reply = ("error", f"{type(exc).__name__}: {exc}")
+                        _send(out, reply)
+            finally:
+                os._exit(0)
+        os.close(down_r)
+        os.close(up_w)
+        self._pid, self._to_child, self._from_child = pid, os.fdopen(down_w, "wb"), up_r
+
+    def run(self, item: _TimingItem, timeout_s: float) -> tuple[str, Any]:
+        """Run one timing task; ``(kind, value)`` as :func:`run_isolated` returns."""
+        if self._pid is None:
+            self._start()
+        deadline = time.monotonic() + timeout_s
+        done = False
+        try:
+            try:
+                _send(self._to_child, item)
+                head = _read_exactly(self._from_child, 8, deadline)
+                body = (
+                    None
+                    if head is None
+                    else _read_exactly(self._from_child, int.from_bytes(head, "little"), deadline)
+                )
+            except TimeoutError:
+                return "timeout", f"timed out after {timeout_s:g} s"
+            except BrokenPipeError:
+                body = None
+            if body is None:  # the child died
+                _, code = os.waitpid(self._pid, 0)
+                self._pid = None
+                sig = os.WTERMSIG(code) if os.WIFSIGNALED(code) else None
+                return "crashed", (
+                    f"the solver process died ({'signal ' + str(sig) if sig else code})"
+                )
+            done = True
+            return pickle.loads(body)
+        finally:
+            if not done:
+                self.close()
+
+    def close(self) -> None:
+        """Stop the child (killed if busy) and reap it; the next :meth:`run` starts anew."""
+        if self._to_child is not None:
+            with contextlib.suppress(OSError):
+                self._to_child.close()
+            self._to_child = None
+        if self._from_child >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self._from_child)
+            self._from_child = -1
+        if self._pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self._pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(self._pid, 0)
+            self._pid = None
 
 
 class ComparisonInterrupted(KeyboardInterrupt):
@@ -1298,6 +1441,8 @@ def run_comparison(
     saved_env = _single_threaded_workers(ex)
     limit = contextlib.ExitStack()
     limit.enter_context(blas_threads(blas_threads_timing))
+    timer = _TimingProcess()
+    limit.callback(timer.close)
     bars: list[Any] = []
     try:
         # ---- pass 1 (parallel): problems and ground truths, each in a child with a limit
@@ -1381,7 +1526,9 @@ def run_comparison(
                 if finished and repeats:
                     fam, s = key[0], key[4]
                     combo = (fam, item.method.name, s)
-                    first = timeout_s is not None or combo not in warmed
+                    # in this process: one warm-up per combination; in the timing child:
+                    # the child skips it when it has run the combination already
+                    first = timing_limit is not None or combo not in warmed
                     warmed.add(combo)
                     titem = _TimingItem(
                         item.spec,
@@ -1391,8 +1538,10 @@ def run_comparison(
                         repeats,
                         skip_above_s,
                     )
-                    _preload(item.method)
-                    kind, value = run_isolated(_timing_task, (titem,), timing_limit)
+                    if timing_limit is None:
+                        kind, value = "ok", _timing_task(titem)
+                    else:
+                        kind, value = timer.run(titem, timing_limit)
                     if kind == "ok":
                         timings[key] = value
                     else:
