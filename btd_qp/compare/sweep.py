@@ -13,12 +13,13 @@ Then, size by size in increasing order:
    the ground truth, largest constraint violation, status and iterations are recorded; a
    crash, an exception or a time-out is a recorded outcome, never the end of the sweep.
 3. **Timing** (serial, while the workers are idle): every combination that finished in
-   pass 2 is solved ``repeats`` times after one untimed warm-up, in a forked child killed
-   at its time limit (the times are measured inside the child after its warm-up, so the
-   fork and its copy-on-write page faults do not enter them); setup and solve times of
-   each repeat are recorded, medians and min–max reported. Nothing else of the sweep runs
-   meanwhile, so the measurements do not disturb each other, and a solver that hangs or
-   crashes there is a recorded outcome.
+   pass 2 is solved ``repeats`` times after one untimed warm-up, in a forked timing child
+   killed at the time limit (kept between combinations, replaced after a hang or a crash).
+   The times are measured inside the child after its warm-up, so the fork and its
+   copy-on-write page faults do not enter them; setup and solve times of each repeat are
+   recorded, medians and min–max reported. Nothing else of the sweep runs meanwhile, so
+   the measurements do not disturb each other, and a solver that hangs or crashes there
+   is a recorded outcome.
 
 Every problem of pass 1 is also generated in a child with a limit; the results so far can
 be written after every size (``checkpoint``), and Ctrl-C ends the sweep with
@@ -850,7 +851,7 @@ class _TimingItem:
 
 
 def _timing_task(item: _TimingItem) -> tuple[list[list[Attempt]], str]:
-    """Timing pass of one combination (in a forked child: times are measured in there)."""
+    """Timing pass of one combination (in the timing child: times are measured in there)."""
     if item.warm_spec is not None:  # imports, caches, first-call costs
         with contextlib.suppress(Exception):
             _run(item.warm_spec, item.method, item.settings)
@@ -1315,11 +1316,12 @@ def run_comparison(
     scheduler : str, optional
         Dask scheduler address.
     timeout_s : float or None
-        Time limit of one method on one problem (cold + warm solve) [s], in every pass:
-        each problem's generation and ground truth (limit ``max(4 timeout_s, 60 s)``), each accuracy
-        check and each combination's timing repeats (limit ``(repeats + 1) timeout_s``)
-        run in a forked child that is killed at the limit, the times being measured inside
-        the child. A time-out or a crash (a segfault in a solver) is a recorded outcome.
+        Time limit of one method on one problem (cold + warm solve) [s], in every pass,
+        each run in a forked child killed at its limit: each problem's generation and
+        ground truth (limit ``max(4 timeout_s, 60 s)``), each accuracy check (``timeout_s``)
+        and each combination's timing repeats (``(repeats + 1) timeout_s``, in one timing
+        child kept between combinations; the times are measured inside it). A time-out or
+        a crash (a segfault in a solver) is a recorded outcome.
         ``None``: no limit, and everything runs in the worker or this process.
     skip_above_s : float
         Budget of one cold solve (setup + solve) [s]: a method whose time, extrapolated
