@@ -236,3 +236,38 @@ def test_summary_gives_the_spread_and_marks_differences_within_noise():
     assert cells["slow"] == "5.10 ±2%"
     one = report.summarise(_fake_rows({"fast": [1e-3]}))
     assert report._cell(one) == "1.00"  # one repeat: no spread claimed
+
+
+def _pid_or_misbehave(item):
+    if item.repeats == 99:
+        os.kill(os.getpid(), signal.SIGKILL)
+    if item.repeats == 98:
+        time.sleep(60.0)
+    return os.getpid()
+
+
+@fork
+def test_the_timing_child_is_kept_and_replaced_after_a_crash_or_a_hang(monkeypatch):
+    from btd_qp.compare.families import make_problem
+
+    monkeypatch.setattr(sweep, "_timing_task", _pid_or_misbehave)
+    spec = make_problem("square", 4, 0)
+    kkt = sweep.MethodSpec("kkt", "kkt")
+
+    def item(repeats):
+        return sweep._TimingItem(spec, None, kkt, "default", repeats, 1.0)
+
+    timer = sweep._TimingProcess()
+    try:
+        first = timer.run(item(1), 10.0)
+        assert first[0] == "ok" and first[1] != os.getpid()
+        assert timer.run(item(1), 10.0) == first  # the same process, kept warm
+        kind, why = timer.run(item(99), 10.0)
+        assert kind == "crashed" and "signal 9" in why
+        fresh = timer.run(item(1), 10.0)
+        assert fresh[0] == "ok" and fresh[1] != first[1]
+        assert timer.run(item(98), 0.5)[0] == "timeout"
+        assert timer.run(item(1), 10.0)[1] not in (first[1], fresh[1])
+    finally:
+        timer.close()
+    assert not _children()
