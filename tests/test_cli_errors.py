@@ -56,6 +56,7 @@ BAD = [
     ("simulate --executor mpi", "invalid choice"),
     ("simulate --format avi", "invalid choice"),
     ("simulate --robot tank", "invalid choice"),
+    ("simulate --settings fast", "invalid choice"),
     # montecarlo
     ("montecarlo --runs 1e12", "--runs: expected an integer"),
     ("montecarlo --runs 0", "--runs: expected an integer >= 1"),
@@ -72,6 +73,7 @@ BAD = [
     ("montecarlo --resume --out OK", "nothing to resume"),
     ("montecarlo --executor dask", "needs a scheduler"),
     ("montecarlo --robot tank", "invalid choice"),
+    ("montecarlo --settings fast", "invalid choice"),
     ("montecarlo --executor serial --scheduler tcp://127.0.0.1:8786", "--executor dask"),
     # compare
     ("compare --seeds -1", "--seeds: expected an integer >= 0"),

@@ -7,6 +7,7 @@ the real command line, find the pool's worker processes in /proc and signal them
 from __future__ import annotations
 
 import csv
+import json
 import os
 import shutil
 import signal
@@ -146,6 +147,14 @@ def test_resume_refuses_other_settings_and_an_empty_folder(tmp_path, capsys):
     code = main([*argv, "--resume", "--out", str(tmp_path / "empty")])
     err = capsys.readouterr().err
     assert code == 2 and "nothing to resume" in err and len(err.splitlines()) == 1
+    same = [*argv, "--seed", "5", "--time-limit", "1.5", "--executor", "serial"]
+    code = main([*same, "--settings", "paper", "--resume", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "planner settings" in err and len(err.splitlines()) == 1
+    # the same options from the command line: accepted, nothing left to run
+    assert main([*same, "--resume", "--json", "--out", str(tmp_path)]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["resumed"] == payload["finished"] == 6
 
 
 # --------------------------------------------------------------------------- subprocesses
