@@ -61,6 +61,7 @@ def _misbehave_on_second_call(monkeypatch, how: dict[str, str]) -> None:
 @fork
 def test_timing_pass_has_a_limit_and_survives_a_segfault(monkeypatch):
     _misbehave_on_second_call(monkeypatch, {"osqp": "segfault", "piqp": "hang"})
+    monkeypatch.setattr(sweep, "_TIMING_FLOOR_S", 3.0)  # (10 s in use; kept short here)
     seen = []
     result = run_comparison(
         families=["square"],
@@ -82,7 +83,7 @@ def test_timing_pass_has_a_limit_and_survives_a_segfault(monkeypatch):
     assert by[("qpsolvers:piqp", 4)]["outcome"] == "ok"
     assert "timing pass timeout" in by[("qpsolvers:piqp", 4)]["note"]
     assert by[("qpsolvers:piqp", 8)]["outcome"] == "skipped"
-    assert "timed out at k=4 (limit 2 s)" in by[("qpsolvers:piqp", 8)]["status"]
+    assert "timed out at k=4 (limit 3 s)" in by[("qpsolvers:piqp", 8)]["status"]
     for k in (4, 8):  # the others were measured, in their children
         assert by[("qpsolvers:clarabel", k)]["solve_time_s"] > 0
         assert by[("kkt", k)]["solve_time_s"] > 0

@@ -1052,6 +1052,10 @@ def _as_executor(executor: Any, workers: int | None, scheduler: Any) -> tuple[An
 #: Least time limit of a problem's generation and ground truth [s]: it is not what is
 #: measured, so a short ``timeout_s`` (meant for the methods) must not cut it.
 _PASS1_FLOOR_S = 60.0
+#: Least time limit of one combination's timing repeats [s]: a fresh timing child first
+#: pays for its fork (copy-on-write faults, a first garbage collection over the inherited
+#: heap), which a short ``timeout_s`` must not mistake for a hang.
+_TIMING_FLOOR_S = 10.0
 
 #: Kinds of method that take no solver settings: measured under the first settings only.
 _SETTINGS_FREE = ("kkt", "operator")
@@ -1249,9 +1253,9 @@ def run_comparison(
         Time limit of one method on one problem (cold + warm solve) [s], in every pass,
         each run in a forked child killed at its limit: each problem's generation and
         ground truth (limit ``max(4 timeout_s, 60 s)``), each accuracy check (``timeout_s``)
-        and each combination's timing repeats (``(repeats + 1) timeout_s``, in one timing
-        child kept between combinations; the times are measured inside it). A time-out or
-        a crash (a segfault in a solver) is a recorded outcome.
+        and each combination's timing repeats (``max((repeats + 1) timeout_s, 10 s)``, in
+        one timing child kept between combinations; the times are measured inside it). A
+        time-out or a crash (a segfault in a solver) is a recorded outcome.
         ``None``: no limit, and everything runs in the worker or this process.
     skip_above_s : float
         Budget of one cold solve (setup + solve) [s]: a method whose time, extrapolated
@@ -1421,7 +1425,9 @@ def run_comparison(
             position=1,
         )
         bars += [bar2, bar3]
-        timing_limit = None if timeout_s is None else (repeats + 1) * timeout_s
+        timing_limit = (
+            None if timeout_s is None else max((repeats + 1) * timeout_s, _TIMING_FLOOR_S)
+        )
         for i, k in enumerate(ks):
             wave: list[tuple[tuple, _CheckItem]] = []
             for p in (q for q in problems if q["item"].k == k):
