@@ -723,8 +723,10 @@ def run_montecarlo(
     failed: list[FailedRun] = []
     in_flight: dict[int, RunTask] = {}
 
+    done = {(r.run_index, r.planner) for r in previous}
+
     def feed() -> Iterator[RunTask]:
-        for pos, task in enumerate(iter_tasks(config, {(r.run_index, r.planner) for r in records})):
+        for pos, task in enumerate(iter_tasks(config, done)):
             in_flight[pos] = task
             yield task
 
