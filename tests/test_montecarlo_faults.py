@@ -99,7 +99,8 @@ def test_items_are_consumed_lazily():
         results = ex.imap_unordered(abs, endless())
         firsts = [next(results) for _ in range(3)]
         results.close()
-    assert [v for _, v in firsts] == [0, 1, 2]
+    assert all(pos == v for pos, v in firsts)  # (completion order, each with its position)
+    assert len({v for _, v in firsts}) == 3
     assert len(drawn) <= 3 + ex.AHEAD  # only a few submitted ahead, never the whole stream
 
 
