@@ -542,8 +542,8 @@ def snapshot_sheet(
     times : sequence of float, optional
         Times to show [s] (:func:`instants_at`; times after the end of the run show its
         end). Pass the same times to the sheets of several planners to compare them row by
-        row. Default: :func:`snapshot_times` ``(run.duration, count)`` — evenly spaced over
-        the whole run, the last row at its end.
+        row. Default: ``snapshot_times(run.duration, count)`` (:func:`snapshot_times`) —
+        evenly spaced over the whole run, the last row at its end.
     count : int
         Number of rows when neither ``instants`` nor ``times`` is given.
     detail_half_width : float
