@@ -33,6 +33,10 @@ def as_float_array(
     finite : bool
         Reject NaN and infinity.
     """
+    if np.iscomplexobj(value):
+        raise InvalidInputError(
+            f"{name} must be real numbers, got complex values (the imaginary part would be lost)"
+        )
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -66,9 +70,19 @@ def strictly_increasing(times: NDArray[np.float64], name: str) -> None:
     if (diffs <= 0).any():
         i = int(np.argmax(diffs <= 0))
         raise InvalidInputError(
-            f"{name} must be strictly increasing; {name}[{i}] = {times[i]!r} and "
-            f"{name}[{i + 1}] = {times[i + 1]!r}"
+            f"{name} must be strictly increasing; {name}[{i}] = {float(times[i]):g} and "
+            f"{name}[{i + 1}] = {float(times[i + 1]):g}"
         )
+
+
+def show(value: object) -> str:
+    """A value for an error message: numbers as ``100`` or ``0.5`` (not ``np.float64(100.0)``),
+    anything else as its ``repr``."""
+    if isinstance(value, (bool, np.bool_)):
+        return repr(bool(value))
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return f"{value:g}" if isinstance(value, (float, np.floating)) else str(int(value))
+    return repr(value)
 
 
 def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
@@ -76,8 +90,8 @@ def positive(value: float, name: str, *, allow_zero: bool = False) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"{name} must be a number, got {value!r}") from exc
+        raise InvalidInputError(f"{name} must be a number, got {show(value)}") from exc
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         kind = "non-negative" if allow_zero else "positive"
-        raise InvalidInputError(f"{name} must be finite and {kind}, got {value!r}")
+        raise InvalidInputError(f"{name} must be finite and {kind}, got {v:g}")
     return v

@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
 
-from btd_qp._validation import positive
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    LinearRows,
+    positive,
+    show,
+)
 
 from ._common import weighted_rows
 
@@ -69,14 +75,14 @@ class PinStartPose(Constraint):
     """
 
     kind = "linear"
-    uses_targets: ClassVar[bool] = False
+    uses_targets = False
 
     def __init__(self, *, forward: bool = True, min_speed_fraction: float = 0.1) -> None:
         self.forward = bool(forward)
         f = positive(min_speed_fraction, "min_speed_fraction")
         if f > 1.0:
             raise InvalidInputError(
-                f"min_speed_fraction must be in (0, 1], got {min_speed_fraction!r}"
+                f"min_speed_fraction must be in (0, 1], got {show(min_speed_fraction)}"
             )
         self.min_speed_fraction = f
 

@@ -55,6 +55,7 @@ BAD = [
     ("simulate --planner astar", "unknown planner"),
     ("simulate --executor mpi", "invalid choice"),
     ("simulate --format avi", "invalid choice"),
+    ("simulate --robot tank", "invalid choice"),
     # montecarlo
     ("montecarlo --runs 1e12", "--runs: expected an integer"),
     ("montecarlo --runs 0", "--runs: expected an integer >= 1"),
@@ -70,6 +71,7 @@ BAD = [
     ("montecarlo --planner pfp,rrt --runs 1", "unknown planner"),
     ("montecarlo --resume --out OK", "nothing to resume"),
     ("montecarlo --executor dask", "needs a scheduler"),
+    ("montecarlo --robot tank", "invalid choice"),
     ("montecarlo --executor serial --scheduler tcp://127.0.0.1:8786", "--executor dask"),
     # compare
     ("compare --seeds -1", "--seeds: expected an integer >= 0"),
@@ -89,9 +91,9 @@ BAD = [
     ("compare --out FILE", "is a file"),
     ("compare --out UNDER_FILE", "is a file"),
     ("compare --out UNWRITABLE", "not writable"),
-    ("compare --families nope --out OK", "unknown"),
-    ("compare --methods cvxpy:FOO --out OK --families square", "unknown or unavailable"),
-    ("compare --settings extreme --out OK --families square", "unknown settings"),
+    ("compare --families nope --out OK", "nope"),
+    ("compare --methods cvxpy:FOO --out OK --families square", "FOO"),
+    ("compare --settings extreme --out OK --families square", "extreme"),
     ("compare --replot --out OK", "cannot read a comparison"),
     # top level
     ("frobnicate", "invalid choice"),
@@ -159,3 +161,18 @@ def test_a_huge_batch_starts_without_building_every_task(tmp_path, capsys, monke
     code = main([*argv, "--planner", "pfp", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 130 and "0 of 1000000000000 simulations finished" in err
+
+
+def test_compare_list_needs_no_writable_folder_and_a_closed_pipe_is_quiet(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    readonly = "/proc" if Path("/proc").is_dir() else str(tmp_path)
+    proc = subprocess.run(
+        f"{sys.executable} -m btd_qp.cli compare --list | head -1",
+        shell=True,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=readonly,
+        timeout=60,
+    )
+    assert proc.stdout == "families:\n" and proc.stderr == ""

@@ -33,7 +33,14 @@ from .._argtypes import (
 )
 from ..exceptions import BTDError
 from .executors import EXECUTOR_KINDS, SerialExecutor, make_executor
-from .loop import PLANNER_NAMES, SimulationConfig, make_planner, simulate, simulation_pfp_config
+from .loop import (
+    PLANNER_NAMES,
+    PRESET_NAMES,
+    SimulationConfig,
+    make_planner,
+    simulate,
+    simulation_pfp_config,
+)
 from .metrics import json_safe
 from .robot import ROBOT_KINDS
 from .world import Scenario, default_scenario, random_scenario
@@ -43,12 +50,24 @@ __all__ = [
     "SimulateTask",
     "add_arguments",
     "add_execution_arguments",
+    "add_settings_argument",
     "run",
     "run_one",
 ]
 
 #: ``--time-limit``: simulated seconds, positive, at most one simulated day.
 TIME_LIMIT = float_range(0.0, 86400.0, lo_open=True, unit=" s")
+
+
+def add_settings_argument(parser: argparse.ArgumentParser) -> None:
+    """``--settings paper|simulation``: the planners' preset (shared with ``montecarlo``)."""
+    parser.add_argument(
+        "--settings",
+        choices=PRESET_NAMES,
+        default="simulation",
+        help="planner preset: 'paper' (the paper's T = 2 s, T_h = 14 s and Fig. 3 layout) or "
+        "'simulation' (the tuned values, default); see docs/simulation.md §4",
+    )
 
 
 def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
@@ -153,6 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json", action="store_true", help="print the metrics as one JSON object (only that)"
     )
+    add_settings_argument(parser)
     add_robot_argument(parser)
     add_execution_arguments(parser)
 
@@ -168,6 +188,7 @@ class SimulateTask:
     animation: str | None  # "gif", "mp4" or None
     snapshots: bool = True
     robot: str = "omni"
+    settings: str = "simulation"
     #: Times of the snapshot rows [s]; None: evenly spaced over this run. ``run`` gives every
     #: planner the same times (from the longest run) so that the sheets compare row by row.
     snapshot_times: tuple[float, ...] | None = None
@@ -179,7 +200,8 @@ def _simulate(task: SimulateTask, *, record: bool) -> Any:
     from tqdm.auto import tqdm
 
     config = SimulationConfig(time_limit=task.time_limit)
-    planner = make_planner(task.planner, simulation_pfp_config(task.scenario.robot_radius))
+    pfp = simulation_pfp_config(task.scenario.robot_radius, task.settings)
+    planner = make_planner(task.planner, pfp)
     with tqdm(
         total=round(task.time_limit, 1),
         desc=f"simulating {task.planner}",
@@ -309,8 +331,11 @@ def run(args: argparse.Namespace) -> int:
         scenario = default_scenario() if args.scenario == "default" else random_scenario(args.seed)
         SimulationConfig(time_limit=args.time_limit)  # validate before starting workers
         robot = args.robot
+        settings = getattr(args, "settings", "simulation")
         tasks = [
-            SimulateTask(p, scenario, args.seed, args.time_limit, animation, robot=robot)
+            SimulateTask(
+                p, scenario, args.seed, args.time_limit, animation, robot=robot, settings=settings
+            )
             for p in planners
         ]
         explicit = args.executor is not None or args.scheduler is not None
@@ -342,6 +367,7 @@ def run(args: argparse.Namespace) -> int:
         payload = {
             "command": "simulate",
             "robot": robot,
+            "settings": settings,
             "scenario": scenario.to_dict(),
             "runs": runs,
         }

@@ -55,7 +55,9 @@ from .sensing import SensorConfig, SensorSuite, StateEstimator
 from .world import Scenario
 
 __all__ = [
+    "PFP_PRESETS",
     "PLANNER_NAMES",
+    "PRESET_NAMES",
     "SIMULATION_PFP_SETTINGS",
     "PlanRecord",
     "SimulationConfig",
@@ -71,44 +73,76 @@ FloatArray = NDArray[np.float64]
 #: Planners :func:`make_planner` can build, in the order the Monte Carlo reports them.
 PLANNER_NAMES = ("btd-pfp", "pfp", "khatib")
 
-#: PFPConfig values the simulation uses instead of the library's defaults (see
-#: docs/simulation.md, "Planner settings", for the measurements behind them): a prediction
-#: spacing of 0.5 s instead of the paper's 2 s, because the field is only evaluated at the
-#: predicted instants and with 2 s they lie 3–5 m of relative motion apart, so an obstacle
-#: crossing between two of them is never seen; a 3 N saturation of the repulsion, the
-#: avoidance acceleration (m = 1 kg), since the displacement of a target is ½ (F/m) T²; and a
-#: faster, saturated attractive field (cruise speed ``max_attractive_force / damping_gain``
-#: = 1.5 m/s) so the Fig. 4 run takes about the paper's 25 s. The horizon (8 s) barely
-#: matters: the executed motion depends on the first targets only.
-SIMULATION_PFP_SETTINGS: dict[str, float] = {
-    "period": 0.5,
+#: PFPConfig values of the ``"simulation"`` preset, over the library defaults (see
+#: docs/simulation.md §4 for the measurements behind them): a faster attractive field with
+#: Khatib's speed limit (cruise at 1.5 m/s, so the Fig. 4 run takes about the paper's 25 s), a
+#: 3 N cap on the repulsion of one obstacle (the avoidance acceleration, m = 1 kg), the field
+#: evaluated along the whole trajectory in continuous time (0.25 s grid, three iterations,
+#: soft targets), degree-5 segments with a jerk cost and a C² start from the previous plan;
+#: the paper's prediction spacing of 2 s over an 8 s horizon.
+SIMULATION_PFP_SETTINGS: dict[str, Any] = {
+    "period": 2.0,
     "horizon": 8.0,
     "attractive_gain": 0.5,
     "damping_gain": 1.2,
     "max_attractive_force": 1.8,
+    "max_speed": 1.5,
     "repulsive_gain": 0.5,
     "max_repulsive_force": 3.0,
+    "field_evaluation": "continuous",
+    "field_step": 0.25,
+    "field_iterations": 3,
+    "displacement_time": 1.0,
+    "target_weight": 10.0,
+    "degree": 5,
+    "smoothness_order": 3,
+    "smoothness_weight": 0.3,
+    "start_state": "previous",
 }
 
+#: The presets of ``btd-qp simulate|montecarlo --settings``: ``"paper"`` keeps the paper's
+#: prediction layout (``T = 2 s``, ``T_h = 14 s``, the Fig. 3 breakpoints, eight predicted
+#: points) with the simulation's gains; ``"simulation"`` is :data:`SIMULATION_PFP_SETTINGS`.
+PFP_PRESETS: dict[str, dict[str, Any]] = {
+    "simulation": SIMULATION_PFP_SETTINGS,
+    "paper": {**SIMULATION_PFP_SETTINGS, "period": 2.0, "horizon": 14.0},
+}
 
-def simulation_pfp_config(robot_radius: float = 0.4, **overrides: Any) -> PFPConfig:
+#: Names of :data:`PFP_PRESETS`, default first.
+PRESET_NAMES = ("simulation", "paper")
+
+
+def simulation_pfp_config(
+    robot_radius: float = 0.4, settings: str = "simulation", **overrides: Any
+) -> PFPConfig:
     """The :class:`~btd_qp.pfp.PFPConfig` the simulation gives all three planners.
 
     Parameters
     ----------
     robot_radius : float
         The scenario's robot radius [m] (the planners grow the obstacles by it).
+    settings : {"simulation", "paper"}
+        The preset (:data:`PFP_PRESETS`).
     **overrides
         Any other PFPConfig field, applied last.
 
     Returns
     -------
     PFPConfig
-        :data:`SIMULATION_PFP_SETTINGS` over the library defaults, with ``robot_radius``.
+        The preset over the library defaults, with ``robot_radius``.
+
+    Raises
+    ------
+    ConfigurationError
+        On an unknown preset.
     """
-    settings: dict[str, Any] = {**SIMULATION_PFP_SETTINGS, "robot_radius": robot_radius}
-    settings.update(overrides)
-    return PFPConfig(**settings)
+    if settings not in PFP_PRESETS:
+        raise ConfigurationError(
+            f"unknown settings {settings!r}; choose one of {', '.join(PRESET_NAMES)}"
+        )
+    values: dict[str, Any] = {**PFP_PRESETS[settings], "robot_radius": robot_radius}
+    values.update(overrides)
+    return PFPConfig(**values)
 
 
 @dataclass(frozen=True)
@@ -338,6 +372,8 @@ def _period_contacts(
     motion: PeriodMotion,
     pieces: list[list[tuple[float, FloatArray, FloatArray]]],
     reach: FloatArray,
+    starts: FloatArray | None = None,
+    velocities: FloatArray | None = None,
 ) -> tuple[float, tuple[float, int] | None]:
     """Closest approach and first contact of the robot with every obstacle over one period.
 
@@ -345,6 +381,10 @@ def _period_contacts(
     obstacle's between its wall reflections), so their difference is too: the distance is
     minimised and the first contact (distance = ``reach``, centre distance at touching) solved
     in closed form on every linear piece of the difference.
+
+    ``starts`` and ``velocities`` (n, 2), when given, are the obstacles' positions and
+    velocities at the start of the period (the one piece of those that reach no wall).
+    The contact time is solved only where the closest approach is within ``reach``.
 
     Returns
     -------
@@ -359,13 +399,16 @@ def _period_contacts(
     gap = math.inf
     hit: tuple[float, int] | None = None
     if single:
-        q = np.array([pieces[i][0][1] for i in single])  # (n1, 2)
-        w = np.array([pieces[i][0][2] for i in single])
+        if starts is None or velocities is None:
+            q = np.array([pieces[i][0][1] for i in single])  # (n1, 2)
+            w = np.array([pieces[i][0][2] for i in single])
+        else:
+            q, w = starts[single], velocities[single]
         rel = pos[None, :, :] - q[:, None, :] - w[:, None, :] * tau[None, :, None]
         r = reach[single]
         gap = float((_segments_min_distance(rel[:, :-1], rel[:, 1:]) - r[:, None]).min())
-        s = _segments_first_contact(rel[:, :-1], rel[:, 1:], r[:, None])
-        if not np.isnan(s).all():
+        s = _segments_first_contact(rel[:, :-1], rel[:, 1:], r[:, None]) if gap <= 0 else None
+        if s is not None and not np.isnan(s).all():
             when = tau[None, :-1] + s * np.diff(tau)[None, :]
             flat = int(np.nanargmin(when))
             hit = (float(when.flat[flat]), single[flat // when.shape[1]])
@@ -373,14 +416,19 @@ def _period_contacts(
         if len(pieces[i]) == 1:
             continue
         # a wall reflection within the period: merge the two sets of breakpoints
-        starts = np.cumsum([0.0] + [d for d, _, _ in pieces[i][:-1]])
-        times = np.union1d(tau, np.append(starts, tau[-1]))
-        k = np.clip(np.searchsorted(starts, times, side="right") - 1, 0, len(starts) - 1)
+        piece_starts = np.cumsum([0.0] + [d for d, _, _ in pieces[i][:-1]])
+        times = np.union1d(tau, np.append(piece_starts, tau[-1]))
+        k = np.clip(
+            np.searchsorted(piece_starts, times, side="right") - 1, 0, len(piece_starts) - 1
+        )
         q = np.array([p for _, p, _ in pieces[i]])[k]
         w = np.array([v for _, _, v in pieces[i]])[k]
-        obstacle = q + w * (times - starts[k])[:, None]
+        obstacle = q + w * (times - piece_starts[k])[:, None]
         rel = np.column_stack([np.interp(times, tau, pos[:, a]) for a in (0, 1)]) - obstacle
-        gap = min(gap, float((_segments_min_distance(rel[:-1], rel[1:]) - reach[i]).min()))
+        gap_i = float((_segments_min_distance(rel[:-1], rel[1:]) - reach[i]).min())
+        gap = min(gap, gap_i)
+        if gap_i > 0:
+            continue
         s = _segments_first_contact(rel[:-1], rel[1:], reach[i])
         if not np.isnan(s).all():
             when = times[:-1] + s * np.diff(times)
@@ -577,6 +625,13 @@ def simulate(
     W, H = scenario.width, scenario.height
     goals = scenario.goals
 
+    set_room = getattr(planner, "set_room", None)
+    if callable(set_room):  # obstacle predictions rebound off the walls (pool table)
+        set_room((0.0, 0.0, float(W), float(H)))
+    reset = getattr(planner, "reset", None)
+    if callable(reset):  # planners that keep the previous plan (C² start) start afresh
+        reset()
+
     # spawn key 1: a stream distinct from random_scenario(seed), which uses the bare seed
     rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(1,)))
     obstacles = scenario.obstacle_field()
@@ -659,12 +714,13 @@ def simulate(
         peaks.append(float(np.hypot(d2[:, 0], d2[:, 1]).max()))
 
         # Obstacles move; the robot drives; check the whole period in continuous time.
+        starts, velocities = obstacles.positions.copy(), obstacles.velocities.copy()
         pieces = obstacles.step(dt)
         motion = drive.advance(traj, t, dt)
         position = motion.positions[-1].copy()
         errors.append(motion.tracking_error)
         if n:
-            period_gap, first_hit = _period_contacts(motion, pieces, reach)
+            period_gap, first_hit = _period_contacts(motion, pieces, reach, starts, velocities)
             min_clear = min(min_clear, period_gap)
         else:
             first_hit = None

@@ -208,7 +208,8 @@ def _summarise(planner: str, records: Sequence[RunMetrics]) -> PlannerSummary:
     if n == 0:  # an interrupted batch, or every run of this planner failed
         nan, nans = math.nan, (math.nan, math.nan)
         values = {
-            f.name: (nans if "ci" in f.name else nan) for f in dataclasses.fields(PlannerSummary)
+            f.name: (nans if f.name.endswith("_ci") else nan)
+            for f in dataclasses.fields(PlannerSummary)
         }
         return PlannerSummary(**{**values, "planner": planner, "runs": 0})
     succ = sum(r.success for r in records)
@@ -611,6 +612,7 @@ def _batch_header(config: MonteCarloConfig) -> dict[str, Any]:
         "base_seed": int(config.base_seed),
         "planners": list(config.planners),
         "time_limit": config.simulation.time_limit,
+        "robot": config.robot,
         "fingerprint": _fingerprint(config),
     }
 
@@ -634,7 +636,7 @@ def load_batch(config: MonteCarloConfig, out: str | Path) -> list[RunMetrics]:
     except (OSError, ValueError) as exc:
         raise ConfigurationError(f"cannot read {header_path}: {exc}") from exc
     new = _batch_header(config)
-    differ = [k for k in ("base_seed", "planners", "time_limit") if old.get(k) != new[k]]
+    differ = [k for k in ("base_seed", "planners", "time_limit", "robot") if old.get(k) != new[k]]
     if differ or old.get("fingerprint") != new["fingerprint"]:
         what = ", ".join(f"{k} {old.get(k)!r} (now {new[k]!r})" for k in differ)
         raise ConfigurationError(

@@ -28,9 +28,15 @@ from .._argtypes import (
     writable_dir,
 )
 from ..exceptions import BTDError
-from .cli import TIME_LIMIT, _planner_list, add_execution_arguments, add_robot_argument
+from .cli import (
+    TIME_LIMIT,
+    _planner_list,
+    add_execution_arguments,
+    add_robot_argument,
+    add_settings_argument,
+)
 from .executors import make_executor
-from .loop import PLANNER_NAMES, SimulationConfig
+from .loop import PLANNER_NAMES, SimulationConfig, simulation_pfp_config
 from .metrics import json_safe
 from .montecarlo import (
     FAILED_CSV,
@@ -39,6 +45,7 @@ from .montecarlo import (
     load_batch,
     run_montecarlo,
 )
+from .world import ScenarioConfig
 
 __all__ = ["add_arguments", "run"]
 
@@ -86,6 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--json", action="store_true", help="print the summary as one JSON object (only that)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_settings_argument(parser)
     add_robot_argument(parser)
     add_execution_arguments(parser)
 
@@ -100,15 +108,18 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         planners = _planner_list(args.planner, PLANNER_NAMES)
+        settings = getattr(args, "settings", "simulation")
+        scenario = ScenarioConfig()
         config = MonteCarloConfig(
             runs=args.runs,
             base_seed=args.seed,
             planners=planners,
+            scenario=scenario,
             simulation=SimulationConfig(time_limit=args.time_limit),
+            pfp=simulation_pfp_config(scenario.robot_radius, settings),
             robot=args.robot,
         )
-        if args.resume:
-            load_batch(config, args.out)  # refuse before starting anything
+        done = len(load_batch(config, args.out)) if args.resume else 0  # refuse before starting
         executor = make_executor(args.executor, args.workers, args.scheduler)
     except (BTDError, argparse.ArgumentTypeError) as exc:
         return command_error("montecarlo", exc)
@@ -120,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
     total = config.runs * len(config.planners)
     bar = tqdm(
         total=total,
+        initial=done,
         desc=f"montecarlo ({executor.describe()})",
         unit="run",
         file=sys.stderr,
@@ -159,7 +171,12 @@ def run(args: argparse.Namespace) -> int:
 
     files = [str(csv_path), str(md_path)] + ([str(out / FAILED_CSV)] if result.failed else [])
     if args.json:
-        payload = {"command": "montecarlo", **result.to_json_dict(), "files": files}
+        payload = {
+            "command": "montecarlo",
+            "settings": settings,
+            **result.to_json_dict(),
+            "files": files,
+        }
         print(json.dumps(json_safe(payload), allow_nan=False))
     else:
         print(markdown)
@@ -177,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _reconstruct(args: argparse.Namespace) -> list[str]:
     parts = ["--runs", str(args.runs), "--seed", str(args.seed)]
+    if getattr(args, "settings", "simulation") != "simulation":
+        parts += ["--settings", args.settings]
     if args.planner:
         parts += ["--planner", ",".join(_planner_list(args.planner, PLANNER_NAMES))]
     if args.time_limit != 60.0:
