@@ -44,7 +44,10 @@ from btd_qp.irsim.batch import IRSimBatchConfig, run_batch
 
 matplotlib.use("Agg")
 np.set_printoptions(precision=3, suppress=True, linewidth=110)
-OUT = Path(tempfile.mkdtemp(prefix="btd-qp-notebook-"))
+# Every file this notebook writes goes into OUT, a temporary folder removed when the kernel
+# stops (or when this cell runs again): nothing is left behind.
+_OUT = tempfile.TemporaryDirectory(prefix="btd-qp-notebook-")
+OUT = Path(_OUT.name)
 T0 = time.perf_counter()
 
 

@@ -18,7 +18,7 @@ def _setup_cell(script: Path) -> str:
 
 
 def test_setup_cells_leave_no_temporary_folder(tmp_path: Path) -> None:
-    # All five setup cells in one interpreter (as five kernels would run them), each one's
+    # Every setup cell in one interpreter (as one kernel each would run them), each one's
     # folder kept alive until the interpreter exits, then checked to be gone.
     probe = ["kept, folders = [], []"]
     for script in SCRIPTS:
@@ -39,7 +39,7 @@ def test_setup_cells_leave_no_temporary_folder(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     folders = [Path(line) for line in proc.stdout.strip().splitlines()[-len(SCRIPTS) :]]
-    assert len(set(folders)) == len(SCRIPTS) == 5
+    assert len(SCRIPTS) >= 5 and len(set(folders)) == len(SCRIPTS)
     assert all(f.parent == tmp_path for f in folders)  # temporary folders, one per notebook
     assert not any(f.exists() for f in folders), "a notebook left its folder behind"
     assert list(tmp_path.iterdir()) == []
