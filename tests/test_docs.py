@@ -10,6 +10,7 @@ import pkgutil
 import re
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -42,7 +43,13 @@ def test_api_reference_builds_without_warnings_and_covers_the_public_api(tmp_pat
     index = (out / "genindex.html").read_text()
     anchors = set(re.findall(r'href="[^"]*#([\w.]+)"', index))
     for module in (btd_qp, btd_qp.constraints, btd_qp.pfp, btd_qp.sim):
-        public = [n for n in module.__all__ if not n.startswith("_") and n != "exceptions"]
+        public = [
+            n
+            for n in module.__all__
+            if not n.startswith("_")
+            and n != "exceptions"
+            and not isinstance(getattr(module, n), types.GenericAlias)  # aliases: see conf.py
+        ]
         missing = [n for n in public if not any(a.endswith("." + n) for a in anchors)]
         assert not missing, f"{module.__name__}: not in the API reference: {missing}"
     # every public module has its section (add new ones to docs/api/*.rst)

@@ -7,6 +7,8 @@ errors; ``tests/test_docs.py`` runs the same build into a temporary folder).
 from __future__ import annotations
 
 import sys
+import types
+import typing
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,3 +44,14 @@ exclude_patterns = ["_build"]
 html_theme = "alabaster"
 html_theme_options = {"description": "Bézier Trajectory Deformation as convex optimisation"}
 html_static_path: list[str] = []
+
+
+def _skip_type_aliases(app, what, name, obj, skip, options):
+    """Leave out aliases such as ``Room = tuple[float, ...]``: autodoc cannot format them."""
+    if isinstance(obj, types.GenericAlias | typing._GenericAlias):  # type: ignore[attr-defined]
+        return True
+    return None
+
+
+def setup(app):
+    app.connect("autodoc-skip-member", _skip_type_aliases)
