@@ -11,8 +11,8 @@ CPU time is not counted):
 * a baseline without the fast paths: every frame drawn from scratch on a cleared axes
   (``draw_state``, one full ``canvas.draw()`` per frame) and quantised to its own palette by
   Pillow. (The renderer before blitting was slower still — one patch per uncertainty circle,
-  ``FuncAnimation`` with ``PillowWriter``: 43.6 s of CPU against 3.8 s measured in one
-  process, see the README.)
+  ``FuncAnimation`` with ``PillowWriter``: 36.4 s against 2.7 s measured in one process,
+  see the README.)
 """
 
 from __future__ import annotations
