@@ -18,7 +18,7 @@ def _setup_cell(script: Path) -> str:
 
 
 def test_setup_cells_leave_no_temporary_folder(tmp_path: Path) -> None:
-    # Every setup cell in one interpreter (as separate kernels would run them), each one's
+    # Every setup cell in one interpreter (as one kernel each would run them), each one's
     # folder kept alive until the interpreter exits, then checked to be gone.
     probe = ["kept, folders = [], []"]
     for script in SCRIPTS:
