@@ -9,7 +9,11 @@ Measured, all medians, in one process so ratios share a baseline:
    a bare ``G_v @ v`` of the same operator (issue 13: ≤ 1.5×).
 2. Batched ``op.apply`` into ``out=`` and into a fresh array: deformations per second, and
    against a bare chunked GEMM with ``(G_v ⊗ I_d)ᵀ`` in the same run (issue 13: ≥ 20 M/s).
-3. The closed form at k = 10³, 10⁴, 10⁵: setup (layout + banded factorisation) and solve
+3. With numba installed (the ``fast`` extra): the compiled single apply against the numpy
+   path and a bare ``G_v @ v`` (interleaved), ``import btd_qp`` time and the first compiled
+   call (JIT compile with an empty cache, and a load from numba's cache) in fresh
+   interpreters.
+4. The closed form at k = 10³, 10⁴, 10⁵: setup (layout + banded factorisation) and solve
    (one right-hand side) per segment, end-to-end ``deform`` per segment, its growth from
    10³, and peak memory (tracemalloc) (issue 13: ≤ 1 µs/segment, ≤ 120 MB at 10⁵).
 The load average is printed: on a shared machine, compare ratios, not absolute times.
@@ -128,6 +132,56 @@ def bench_single_ratio(quick: bool) -> tuple[float, float, float]:
     return float(np.median(a)), float(np.median(b)), float(np.median(c))
 
 
+def bench_accelerator(quick: bool) -> dict[str, float] | None:
+    """The numba kernel (``fast`` extra) against the numpy path and a bare ``G_v @ v``,
+    interleaved in this process; import time and JIT warm-up in fresh interpreters."""
+    import subprocess
+    import tempfile
+
+    from btd_qp import _accel
+
+    if not _accel.installed():
+        return None
+    ex = fig3_example()
+    v = ex.vectors.copy()
+    ops = {}
+    for mode in ("numpy", "numba"):
+        os.environ[_accel.ENV] = mode
+        ops[mode] = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
+        ops[mode].apply(v)  # decides (and compiles) here
+    del os.environ[_accel.ENV]
+    g = ops["numpy"].g_v
+    reps = 50 if quick else 400
+    times: dict[str, list[float]] = {"numpy": [], "numba": [], "bare": []}
+    for _ in range(5):
+        times["numpy"].append(median_time(lambda: ops["numpy"].apply(v), reps // 5, 50))
+        times["numba"].append(median_time(lambda: ops["numba"].apply(v), reps // 5, 50))
+        times["bare"].append(median_time(lambda: g @ v, reps // 5, 50))
+    res = {k: float(np.median(t)) for k, t in times.items()}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root}
+
+    def wall(code: str, extra: dict[str, str] | None = None) -> float:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, env={**env, **(extra or {})})
+        return time.perf_counter() - t0
+
+    n = 3 if quick else 5
+    start = float(np.median([wall("pass") for _ in range(n)]))
+    res["import"] = float(np.median([wall("import btd_qp") for _ in range(n)])) - start
+    first = (
+        "import numpy as np; from btd_qp import DeformationOperator as D;"
+        "D([0.0, 1.0, 2.0, 3.0], [0.5, 1.5, 2.5]).apply(np.ones((3, 2)))"
+    )
+    # the first numba-mode call: numba import plus compilation (empty cache) or cache load
+    with tempfile.TemporaryDirectory() as cache:
+        run = {"BTD_QP_ACCELERATOR": "numba", "NUMBA_CACHE_DIR": cache}
+        res["compile"] = wall(first, run) - res["import"] - start
+        res["cached"] = float(np.median([wall(first, run) for _ in range(n)]))
+        res["cached"] -= res["import"] + start
+    return res
+
+
 def bench_batch(quick: bool) -> dict[str, float]:
     """Deformations per second: apply(out=), apply() and a bare chunked GEMM."""
     ex = fig3_example()
@@ -194,11 +248,27 @@ def main() -> None:
         print(f"| {name} | {1e6 * t:,.2f} | {t / base:,.1f} |")
     apply_t, nocheck_t, bare_t = bench_single_ratio(args.quick)
     print(
-        f"\n### Single op.apply against a bare matmul (same run)\n\n"
+        f"\n### Single op.apply against a bare matmul (same run; default accelerator mode, "
+        f"{os.environ.get('BTD_QP_ACCELERATOR', 'auto')})\n\n"
         f"op.apply {1e6 * apply_t:.2f} µs, check=False {1e6 * nocheck_t:.2f} µs, bare "
         f"G_v @ v {1e6 * bare_t:.2f} µs: **{apply_t / bare_t:.2f}×** "
         f"({nocheck_t / bare_t:.2f}× without checks)\n"
     )
+    acc = bench_accelerator(args.quick)
+    if acc is None:
+        print("### Compiled single apply (numba)\n\nnumba not installed (btd-qp[fast]).\n")
+    else:
+        print(
+            "### Compiled single apply (numba, the fast extra; same run, interleaved)\n\n"
+            f"op.apply numpy path {1e6 * acc['numpy']:.2f} µs, numba kernel "
+            f"{1e6 * acc['numba']:.2f} µs, bare G_v @ v {1e6 * acc['bare']:.2f} µs: "
+            f"**{acc['numba'] / acc['bare']:.2f}×** with numba, "
+            f"{acc['numpy'] / acc['bare']:.2f}× without. `import btd_qp` "
+            f"{1e3 * acc['import']:.0f} ms (numba not imported); first compiled call "
+            f"{acc['compile']:.2f} s with an empty cache, {acc['cached']:.2f} s from numba's "
+            "cache (numba's import included; auto mode pays it only after "
+            "btd_qp._accel.HOT_CALLS calls of one operator)\n"
+        )
     br = bench_batch(args.quick)
     print(
         f"### Batched op.apply\n\n{br['batch']:,} deformations in one call: "
