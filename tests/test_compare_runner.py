@@ -61,6 +61,7 @@ def _misbehave_on_second_call(monkeypatch, how: dict[str, str]) -> None:
 @fork
 def test_timing_pass_has_a_limit_and_survives_a_segfault(monkeypatch):
     _misbehave_on_second_call(monkeypatch, {"osqp": "segfault", "piqp": "hang"})
+    monkeypatch.setattr(sweep, "_TIMING_FLOOR_S", 3.0)  # (10 s in use; kept short here)
     seen = []
     result = run_comparison(
         families=["square"],
@@ -82,7 +83,7 @@ def test_timing_pass_has_a_limit_and_survives_a_segfault(monkeypatch):
     assert by[("qpsolvers:piqp", 4)]["outcome"] == "ok"
     assert "timing pass timeout" in by[("qpsolvers:piqp", 4)]["note"]
     assert by[("qpsolvers:piqp", 8)]["outcome"] == "skipped"
-    assert "timed out at k=4 (limit 2 s)" in by[("qpsolvers:piqp", 8)]["status"]
+    assert "timed out at k=4 (limit 3 s)" in by[("qpsolvers:piqp", 8)]["status"]
     for k in (4, 8):  # the others were measured, in their children
         assert by[("qpsolvers:clarabel", k)]["solve_time_s"] > 0
         assert by[("kkt", k)]["solve_time_s"] > 0
@@ -236,3 +237,38 @@ def test_summary_gives_the_spread_and_marks_differences_within_noise():
     assert cells["slow"] == "5.10 ±2%"
     one = report.summarise(_fake_rows({"fast": [1e-3]}))
     assert report._cell(one) == "1.00"  # one repeat: no spread claimed
+
+
+def _pid_or_misbehave(item):
+    if item.repeats == 99:
+        os.kill(os.getpid(), signal.SIGKILL)
+    if item.repeats == 98:
+        time.sleep(60.0)
+    return os.getpid()
+
+
+@fork
+def test_the_timing_child_is_kept_and_replaced_after_a_crash_or_a_hang(monkeypatch):
+    from btd_qp.compare.families import make_problem
+
+    monkeypatch.setattr(sweep, "_timing_task", _pid_or_misbehave)
+    spec = make_problem("square", 4, 0)
+    kkt = sweep.MethodSpec("kkt", "kkt")
+
+    def item(repeats):
+        return sweep._TimingItem(spec, None, kkt, "default", repeats, 1.0)
+
+    timer = sweep._TimingProcess()
+    try:
+        first = timer.run(item(1), 10.0)
+        assert first[0] == "ok" and first[1] != os.getpid()
+        assert timer.run(item(1), 10.0) == first  # the same process, kept warm
+        kind, why = timer.run(item(99), 10.0)
+        assert kind == "crashed" and "signal 9" in why
+        fresh = timer.run(item(1), 10.0)
+        assert fresh[0] == "ok" and fresh[1] != first[1]
+        assert timer.run(item(98), 0.5)[0] == "timeout"
+        assert timer.run(item(1), 10.0)[1] not in (first[1], fresh[1])
+    finally:
+        timer.close()
+    assert not _children()

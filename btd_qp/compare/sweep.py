@@ -13,12 +13,13 @@ Then, size by size in increasing order:
    the ground truth, largest constraint violation, status and iterations are recorded; a
    crash, an exception or a time-out is a recorded outcome, never the end of the sweep.
 3. **Timing** (serial, while the workers are idle): every combination that finished in
-   pass 2 is solved ``repeats`` times after one untimed warm-up, in a forked child killed
-   at its time limit (the times are measured inside the child after its warm-up, so the
-   fork and its copy-on-write page faults do not enter them); setup and solve times of
-   each repeat are recorded, medians and min–max reported. Nothing else of the sweep runs
-   meanwhile, so the measurements do not disturb each other, and a solver that hangs or
-   crashes there is a recorded outcome.
+   pass 2 is solved ``repeats`` times after one untimed warm-up, in a forked timing child
+   killed at the time limit (kept between combinations, replaced after a hang or a crash).
+   The times are measured inside the child after its warm-up, so the fork and its
+   copy-on-write page faults do not enter them; setup and solve times of each repeat are
+   recorded, medians and min–max reported. Nothing else of the sweep runs meanwhile, so
+   the measurements do not disturb each other, and a solver that hangs or crashes there
+   is a recorded outcome.
 
 Every problem of pass 1 is also generated in a child with a limit; the results so far can
 be written after every size (``checkpoint``), and Ctrl-C ends the sweep with
@@ -32,6 +33,7 @@ What "cold" and "warm" mean depends on the method (see :data:`WARM_MEANING`).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fnmatch
 import gc
 import importlib
@@ -706,6 +708,7 @@ class _CheckItem:
 
 def _check_task(item: _CheckItem) -> list[dict[str, Any]]:
     """Executor task of the accuracy pass (module level, so that it pickles)."""
+    _preload()
     kind, value = run_isolated(
         _check, (item.spec, item.method, item.settings, item.reference), item.timeout_s
     )
@@ -726,6 +729,7 @@ class _ProblemItem:
 def _problem_task_isolated(item: _ProblemItem) -> dict[str, Any]:
     """Executor task of pass 1, in a forked child with a time limit (a problem too large
     for the memory kills the child, not the worker)."""
+    _preload()
     kind, value = run_isolated(_problem_task, (item,), item.timeout_s)
     if kind == "ok":
         return value
@@ -812,35 +816,175 @@ class _TimingItem:
 
 
 def _timing_task(item: _TimingItem) -> tuple[list[list[Attempt]], str]:
-    """Timing pass of one combination (in a forked child: times are measured in there)."""
+    """Timing pass of one combination (in the timing child: times are measured in there)."""
     if item.warm_spec is not None:  # imports, caches, first-call costs
         with contextlib.suppress(Exception):
             _run(item.warm_spec, item.method, item.settings)
     return _time_combo(item.spec, item.method, item.settings, item.repeats, item.slow_s)
 
 
-#: Modules a method kind needs: imported in the parent before the timing children fork,
-#: so that no child pays for an import.
-_SOLVER_MODULES = {
-    "clarabel": "clarabel",
-    "osqp": "osqp",
-    "scs": "scs",
-    "ecos": "ecos",
-    "piqp": "piqp",
-    "proxqp": "proxsuite",
-    "daqp": "daqp",
-    "quadprog": "quadprog",
-    "highs": "highspy",
-}
+#: Modules the solvers live in: imported (nothing run) in a process before it forks its
+#: children, so that no child pays for an import (cvxpy alone: about 2 s on a loaded core).
+_SOLVER_MODULES = (
+    "cvxpy",
+    "qpsolvers",
+    "clarabel",
+    "osqp",
+    "scs",
+    "ecos",
+    "piqp",
+    "proxsuite",
+    "daqp",
+    "quadprog",
+    "highspy",
+)
+_preloaded = False
 
 
-def _preload(method: MethodSpec) -> None:
-    names = {"cvxpy": ["cvxpy"], "compiled": ["cvxpy"], "qpsolvers": ["qpsolvers"]}
-    wanted = list(names.get(method.kind, []))
-    wanted += [m for key, m in _SOLVER_MODULES.items() if key in method.solver.lower()]
-    for name in wanted:
+def _preload() -> None:
+    """Import the solver modules in this process, once (missing ones are skipped)."""
+    global _preloaded
+    if _preloaded:
+        return
+    _preloaded = True
+    for name in _SOLVER_MODULES:
         with contextlib.suppress(Exception):
             importlib.import_module(name)
+
+
+def _read_exactly(fd: int, n: int, deadline: float | None) -> bytes | None:
+    """``n`` bytes from ``fd`` before ``deadline`` (monotonic); ``None`` at end of file.
+
+    Raises ``TimeoutError`` at the deadline.
+    """
+    chunks: list[bytes] = []
+    got = 0
+    while got < n:
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError
+            ready, _, _ = select.select([fd], [], [], left)
+            if not ready:
+                continue
+        data = os.read(fd, min(n - got, 1 << 20))
+        if not data:
+            return None
+        chunks.append(data)
+        got += len(data)
+    return b"".join(chunks)
+
+
+def _send(fh: Any, obj: Any) -> None:
+    data = pickle.dumps(obj)
+    fh.write(len(data).to_bytes(8, "little") + data)
+    fh.flush()
+
+
+class _TimingProcess:
+    """A forked child that runs the timing tasks one after another, with a limit each.
+
+    One process for the whole timing pass keeps what a process learns once (imports,
+    solvers' first-call caches) from one combination to the next, as a single process
+    would, while a solver that hangs or crashes takes down only this child: it is killed
+    (at the limit) or found dead, the outcome is recorded, and the next combination starts
+    a fresh child. The child ignores Ctrl-C and dies with its parent.
+    """
+
+    def __init__(self) -> None:
+        self._pid: int | None = None
+        self._to_child: Any = None
+        self._from_child = -1
+
+    def _start(self) -> None:
+        from ..sim.executors import die_with_parent
+
+        _preload()
+        down_r, down_w = os.pipe()  # parent -> child
+        up_r, up_w = os.pipe()  # child -> parent
+        sys.stdout.flush()
+        sys.stderr.flush()
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:  # child: serve tasks until the parent closes the pipe
+            os.close(down_w)
+            os.close(up_r)
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+                die_with_parent(parent)
+                warmed: set[tuple[str, str, str]] = set()
+                with os.fdopen(up_w, "wb") as out:
+                    while True:
+                        head = _read_exactly(down_r, 8, None)
+                        if head is None:
+                            break
+                        body = _read_exactly(down_r, int.from_bytes(head, "little"), None)
+                        if body is None:
+                            break
+                        try:
+                            item: _TimingItem = pickle.loads(body)
+                            combo = (item.spec.family, item.method.name, item.settings)
+                            if combo in warmed:  # this process has run it already
+                                item = dataclasses.replace(item, warm_spec=None)
+                            warmed.add(combo)
+                            reply: tuple[str, Any] = ("ok", _timing_task(item))
+                        except BaseException as exc:
+                            reply = ("error", f"{type(exc).__name__}: {exc}")
+                        _send(out, reply)
+            finally:
+                os._exit(0)
+        os.close(down_r)
+        os.close(up_w)
+        self._pid, self._to_child, self._from_child = pid, os.fdopen(down_w, "wb"), up_r
+
+    def run(self, item: _TimingItem, timeout_s: float) -> tuple[str, Any]:
+        """Run one timing task; ``(kind, value)`` as :func:`run_isolated` returns."""
+        if self._pid is None:
+            self._start()
+        deadline = time.monotonic() + timeout_s
+        done = False
+        try:
+            try:
+                _send(self._to_child, item)
+                head = _read_exactly(self._from_child, 8, deadline)
+                body = (
+                    None
+                    if head is None
+                    else _read_exactly(self._from_child, int.from_bytes(head, "little"), deadline)
+                )
+            except TimeoutError:
+                return "timeout", f"timed out after {timeout_s:g} s"
+            except BrokenPipeError:
+                body = None
+            if body is None:  # the child died
+                _, code = os.waitpid(self._pid, 0)
+                self._pid = None
+                sig = os.WTERMSIG(code) if os.WIFSIGNALED(code) else None
+                return "crashed", (
+                    f"the solver process died ({'signal ' + str(sig) if sig else code})"
+                )
+            done = True
+            return pickle.loads(body)
+        finally:
+            if not done:
+                self.close()
+
+    def close(self) -> None:
+        """Stop the child (killed if busy) and reap it; the next :meth:`run` starts anew."""
+        if self._to_child is not None:
+            with contextlib.suppress(OSError):
+                self._to_child.close()
+            self._to_child = None
+        if self._from_child >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self._from_child)
+            self._from_child = -1
+        if self._pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self._pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(self._pid, 0)
+            self._pid = None
 
 
 class ComparisonInterrupted(KeyboardInterrupt):
@@ -908,6 +1052,10 @@ def _as_executor(executor: Any, workers: int | None, scheduler: Any) -> tuple[An
 #: Least time limit of a problem's generation and ground truth [s]: it is not what is
 #: measured, so a short ``timeout_s`` (meant for the methods) must not cut it.
 _PASS1_FLOOR_S = 60.0
+#: Least time limit of one combination's timing repeats [s]: a fresh timing child first
+#: pays for its fork (copy-on-write faults, a first garbage collection over the inherited
+#: heap), which a short ``timeout_s`` must not mistake for a hang.
+_TIMING_FLOOR_S = 10.0
 
 #: Kinds of method that take no solver settings: measured under the first settings only.
 _SETTINGS_FREE = ("kkt", "operator")
@@ -1102,11 +1250,12 @@ def run_comparison(
     scheduler : str, optional
         Dask scheduler address.
     timeout_s : float or None
-        Time limit of one method on one problem (cold + warm solve) [s], in every pass:
-        each problem's generation and ground truth (limit ``max(4 timeout_s, 60 s)``), each accuracy
-        check and each combination's timing repeats (limit ``(repeats + 1) timeout_s``)
-        run in a forked child that is killed at the limit, the times being measured inside
-        the child. A time-out or a crash (a segfault in a solver) is a recorded outcome.
+        Time limit of one method on one problem (cold + warm solve) [s], in every pass,
+        each run in a forked child killed at its limit: each problem's generation and
+        ground truth (limit ``max(4 timeout_s, 60 s)``), each accuracy check (``timeout_s``)
+        and each combination's timing repeats (``max((repeats + 1) timeout_s, 10 s)``, in
+        one timing child kept between combinations; the times are measured inside it). A
+        time-out or a crash (a segfault in a solver) is a recorded outcome.
         ``None``: no limit, and everything runs in the worker or this process.
     skip_above_s : float
         Budget of one cold solve (setup + solve) [s]: a method whose time, extrapolated
@@ -1228,6 +1377,8 @@ def run_comparison(
     saved_env = _single_threaded_workers(ex)
     limit = contextlib.ExitStack()
     limit.enter_context(blas_threads(blas_threads_timing))
+    timer = _TimingProcess()
+    limit.callback(timer.close)
     bars: list[Any] = []
     try:
         # ---- pass 1 (parallel): problems and ground truths, each in a child with a limit
@@ -1274,7 +1425,9 @@ def run_comparison(
             position=1,
         )
         bars += [bar2, bar3]
-        timing_limit = None if timeout_s is None else (repeats + 1) * timeout_s
+        timing_limit = (
+            None if timeout_s is None else max((repeats + 1) * timeout_s, _TIMING_FLOOR_S)
+        )
         for i, k in enumerate(ks):
             wave: list[tuple[tuple, _CheckItem]] = []
             for p in (q for q in problems if q["item"].k == k):
@@ -1311,7 +1464,9 @@ def run_comparison(
                 if finished and repeats:
                     fam, s = key[0], key[4]
                     combo = (fam, item.method.name, s)
-                    first = timeout_s is not None or combo not in warmed
+                    # in this process: one warm-up per combination; in the timing child:
+                    # the child skips it when it has run the combination already
+                    first = timing_limit is not None or combo not in warmed
                     warmed.add(combo)
                     titem = _TimingItem(
                         item.spec,
@@ -1321,8 +1476,10 @@ def run_comparison(
                         repeats,
                         skip_above_s,
                     )
-                    _preload(item.method)
-                    kind, value = run_isolated(_timing_task, (titem,), timing_limit)
+                    if timing_limit is None:
+                        kind, value = "ok", _timing_task(titem)
+                    else:
+                        kind, value = timer.run(titem, timing_limit)
                     if kind == "ok":
                         timings[key] = value
                     else:
