@@ -10,9 +10,12 @@ when an operator becomes hot, so ``import btd_qp`` and one-off deformations neve
 The environment variable ``BTD_QP_ACCELERATOR`` chooses:
 
 ``auto`` (default)
-    numba when installed, for an operator applied more than :data:`HOT_CALLS` times.
+    numba when installed, for an operator applied more than :data:`HOT_CALLS` times (that
+    call pays the one-off load, ~0.4 s from numba's cache, ~2 s compiling: a real-time loop
+    should choose ``numba`` or ``numpy`` instead).
 ``numba``
-    numba from the first call (an error if it is not installed).
+    numba from an operator's first call, so the load happens before a loop (an error if
+    numba is not installed).
 ``numpy``
     never compiled code.
 """
