@@ -9,15 +9,14 @@ when an operator becomes hot, so ``import btd_qp`` and one-off deformations neve
 
 The environment variable ``BTD_QP_ACCELERATOR`` chooses:
 
-``auto`` (default)
-    numba when installed, for an operator applied more than :data:`HOT_CALLS` times (that
-    call pays the one-off load, ~0.4 s from numba's cache, ~2 s compiling: a real-time loop
-    should choose ``numba`` or ``numpy`` instead).
+``numpy`` (default)
+    never compiled code: no one-off stall can land inside somebody's control loop.
 ``numba``
     numba from an operator's first call, so the load happens before a loop (an error if
-    numba is not installed).
-``numpy``
-    never compiled code.
+    numba is not installed). The choice for a real-time loop with the ``fast`` extra.
+``auto``
+    numba when installed, for an operator applied more than :data:`HOT_CALLS` times (that
+    call pays the one-off load, ~0.4 s from numba's cache, ~2 s compiling).
 """
 
 from __future__ import annotations
@@ -50,7 +49,7 @@ def requested() -> str:
     ConfigurationError
         Another value.
     """
-    value = os.environ.get(ENV, "auto").strip().lower() or "auto"
+    value = os.environ.get(ENV, "numpy").strip().lower() or "numpy"
     if value not in _MODES:
         raise ConfigurationError(f"{ENV} must be one of {', '.join(_MODES)}, got {value!r}")
     return value

@@ -129,3 +129,10 @@ def test_auto_mode_compiles_only_a_hot_operator(rng, monkeypatch) -> None:
     copy = pickle.loads(pickle.dumps(op))
     assert copy._kernel is None
     assert np.abs(copy.apply(v) - first).max() <= 1e-12 * np.abs(first).max()
+
+
+def test_default_mode_never_loads_compiled_code(rng, monkeypatch) -> None:
+    """Unset, the mode is numpy: no JIT stall can land inside a caller's control loop."""
+    monkeypatch.delenv(_accel.ENV, raising=False)
+    assert _accel.requested() == "numpy"
+    assert _accel.apply_kernel() is None
