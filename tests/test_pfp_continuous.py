@@ -353,3 +353,14 @@ def test_limits_in_the_loop_compile_once_and_hold_along_the_plan():
         assert curvature_samples(tr).max() <= 0.5 * (1 + 1e-5)
     assert planner.compiled.compilations == 1  # compiled once, re-solved every cycle
     assert planner.fallbacks == 0
+
+
+def test_continuous_cycle_uses_the_operator_maps_exactly():
+    # the planner applies G_v and G_s itself; the operator's own apply() must agree
+    planner = BTDPFPPlanner(CONT)
+    rng = np.random.default_rng(5)
+    op = planner.operator
+    v = rng.normal(size=(op.m, 2))
+    s = rng.normal(size=(3, 2))
+    direct = (planner._g_v @ v + planner._g_s @ s).reshape(op.k, op.degree + 1, 2)
+    np.testing.assert_allclose(direct, op.apply(v, start_change=s), rtol=1e-12, atol=1e-12)

@@ -454,6 +454,8 @@ class BTDPFPPlanner(_HorizonPlanner):
                 raise ConfigurationError("the continuous mode needs a linear reference map")
             # the Fig. 3 curve on S_j at the grid, directly from the points: (N+1, m)
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
+            self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
+            self._g_s = np.ascontiguousarray(self.operator.g_s)  # (N, r+1)
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -696,9 +698,11 @@ class BTDPFPPlanner(_HorizonPlanner):
         base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
         change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
         base_grid = self._E_points @ S
-        op = self.operator
-        eps = op.apply(np.zeros((op.m, 2)), start_change=change, check=False)
-        points = base_grid + self._E @ eps.reshape(-1, 2)
+        # ε = G_v Δ + G_s s (the operator's maps, applied directly: equal to op.apply)
+        g_v, g_s = self._g_v, self._g_s
+        eps_start = g_s @ change
+        eps = eps_start
+        points = base_grid + self._E @ eps
         delta = np.zeros_like(points)
         for _ in range(cfg.field_iterations):
             force = _continuous_repulsion(
@@ -710,13 +714,14 @@ class BTDPFPPlanner(_HorizonPlanner):
                 cfg.max_repulsive_force,
             )
             delta += self._node_gain * force  # zero at the start, which is held
-            eps = op.apply(delta[1:], start_change=change, check=False)
-            points = base_grid + self._E @ eps.reshape(-1, 2)
+            eps = g_v @ delta[1:] + eps_start
+            points = base_grid + self._E @ eps
         if not self._use_operator:  # limits: one compiled re-solve with the final targets
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
             if new_cp is not None:
-                eps = new_cp - base_cp
-        trajectory = PiecewiseBezier(base_cp + eps, self._breakpoints_rel + t, copy=False)
+                eps = (new_cp - base_cp).reshape(-1, 2)
+        cp = base_cp + eps.reshape(base_cp.shape)
+        trajectory = PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
         self._remember(t, trajectory)
         at = slice(None, None, sub)
         disp = np.ascontiguousarray(delta[at])
