@@ -30,7 +30,7 @@ from .kalman import MultiRateKalmanFilter
 from .model import ParticleModel, particle_model, white_noise_acceleration
 from .planner import BTDPFPPlanner, PFPPlanner, Plan, Planner
 from .plotting import plot_plan
-from .prediction import HorizonPredictor, ObjectEstimate, Room, fold_into_room, prediction_times
+from .prediction import HorizonPredictor, ObjectEstimate, fold_into_room, prediction_times
 
 __all__ = [
     "BTDPFPPlanner",
@@ -42,7 +42,6 @@ __all__ = [
     "ParticleModel",
     "Plan",
     "Planner",
-    "Room",
     "attractive_force",
     "clearance",
     "continuous_repulsion",

@@ -31,7 +31,7 @@ from ..exceptions import InvalidInputError
 from .config import PFPConfig
 from .fields import _attractive, _reach, _repulsion, _uncertainty_radius
 
-__all__ = ["HorizonPredictor", "ObjectEstimate", "Room", "fold_into_room", "prediction_times"]
+__all__ = ["HorizonPredictor", "ObjectEstimate", "fold_into_room", "prediction_times"]
 
 #: An axis-aligned rectangular room ``(x_min, y_min, x_max, y_max)`` [m].
 Room = tuple[float, float, float, float]
