@@ -223,7 +223,16 @@ def _repulsion(
     dx = robot_pos[..., 0] - obs_pos[..., 0]
     dy = robot_pos[..., 1] - obs_pos[..., 1]
     dist = np.hypot(dx, dy)
-    mag = _firas(dist - reach, gain, rho0, fmax)
+    return _summed_push(_firas(dist - reach, gain, rho0, fmax), dx, dy, dist)
+
+
+def _summed_push(
+    mag: NDArray[np.float64],
+    dx: NDArray[np.float64],
+    dy: NDArray[np.float64],
+    dist: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Forces of magnitude ``mag`` along ``(dx, dy)/dist`` summed over obstacles (axis 0)."""
     pos = dist > 0.0
     scale = mag / np.where(pos, dist, 1.0)
     fx = np.where(pos, scale * dx, mag)  # coincident centres: push along +x
@@ -459,13 +468,8 @@ def _continuous_repulsion(
     if obs.shape[0] == 0:
         return np.zeros((robot.shape[0], 2))
     rho, rel = _window_clearance(robot, obs, reach)
-    mag = _firas(rho, gain, rho0, fmax)
-    dist = np.hypot(rel[..., 0], rel[..., 1])
-    pos = dist > 0.0
-    scale = mag / np.where(pos, dist, 1.0)
-    fx = np.where(pos, scale * rel[..., 0], mag)  # coincident centres: push along +x
-    fy = scale * rel[..., 1]
-    return np.stack([fx.sum(axis=0), fy.sum(axis=0)], axis=-1)
+    dx, dy = rel[..., 0], rel[..., 1]
+    return _summed_push(_firas(rho, gain, rho0, fmax), dx, dy, np.hypot(dx, dy))
 
 
 def continuous_repulsion(
