@@ -141,7 +141,7 @@ def _random_case(rng: np.random.Generator, scale: float):
     return traj, times, targets, opts, state
 
 
-def _check_answer(new, traj, times, targets, opts, state, hard) -> None:
+def _check_answer(new, traj, times, targets, opts, state, hard, rtol=STATED_TOL) -> None:
     n, h = traj.degree, traj.durations
     scale = max(
         np.abs(traj.control_points).max(),
@@ -151,7 +151,7 @@ def _check_answer(new, traj, times, targets, opts, state, hard) -> None:
         own = np.array([traj.derivative(j)(traj.t0) for j in range(state.shape[0])])
         lever = h[0] ** np.arange(state.shape[0])[:, None]
         scale = max(scale, float(np.abs((state - own) * lever).max()))
-    tol = STATED_TOL * scale
+    tol = rtol * scale
     if hard.any():
         assert np.abs(new(times[hard]) - targets[hard]).max() <= tol
     if traj.k > 1:
@@ -246,3 +246,37 @@ def test_apply_refuses_bad_vectors_with_an_input_error(rng, bad) -> None:
     op = DeformationOperator(traj.breakpoints, [1.0, 2.0], 3)
     with pytest.raises(InvalidInputError):
         op.apply(bad)
+
+
+def _qp_methods() -> list[str]:
+    from btd_qp import available_methods
+
+    return [m for m in available_methods() if m not in ("kkt", "operator")]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scale", [1e-8, 1.0, 1e8])
+def test_every_qp_backend_holds_its_constraints_or_is_refused(scale) -> None:
+    """The property above on every installed QP backend, at its class's stated tolerance."""
+    from btd_qp.answer import FEASIBILITY_TOL
+    from btd_qp.backends.base import solver_class
+
+    rng = np.random.default_rng(int(np.log10(scale)) + 200)
+    cases = []
+    while len(cases) < 3:
+        case = _random_case(rng, scale)
+        if case[4] is None:  # start_state is a closed-form/operator input only
+            cases.append(case)
+    answered = 0
+    for method in _qp_methods():
+        tol = FEASIBILITY_TOL[solver_class(method)]
+        for traj, times, targets, opts, _ in cases:
+            hard = np.full(times.shape, "soft_weight" not in opts)
+            try:
+                # HiGHS can run for minutes on these problems: the time limit refuses it
+                res = deform(traj, times, targets, method=method, time_limit=0.5, **opts)
+            except BTDError:
+                continue
+            answered += 1
+            _check_answer(res.trajectory, traj, times, targets, opts, None, hard, rtol=tol)
+    assert answered >= 10  # not vacuous: at every scale many backends answer
