@@ -27,6 +27,7 @@ import os
 import sys
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
@@ -206,7 +207,7 @@ class HandleBase:
             silence_highs_banner()
 
 
-class Backend:
+class Backend(ABC):
     """A family of solvers (subclasses are registered in :mod:`btd_qp.backends`).
 
     Attributes
@@ -217,9 +218,9 @@ class Backend:
 
     family: ClassVar[str] = ""
 
+    @abstractmethod
     def solvers(self) -> list[str]:
         """Installed and usable solvers of this family (names as in the method strings)."""
-        raise NotImplementedError
 
     def known(self) -> list[str]:
         """Every solver name this family knows, installed or not."""
