@@ -1011,21 +1011,7 @@ def machine_info() -> dict[str, Any]:
     except OSError:
         pass
     versions: dict[str, str] = {}
-    for pkg in (
-        "numpy",
-        "scipy",
-        "cvxpy",
-        "qpsolvers",
-        "clarabel",
-        "osqp",
-        "scs",
-        "ecos",
-        "piqp",
-        "proxsuite",
-        "daqp",
-        "quadprog",
-        "highspy",
-    ):
+    for pkg in ("numpy", "scipy", *_SOLVER_MODULES):
         try:
             from importlib.metadata import version
 

@@ -28,7 +28,7 @@ import numpy as np
 from ..exceptions import ConfigurationError
 from ..sim.executors import Executor, SerialExecutor
 from ..sim.metrics import t_interval, wilson_interval
-from ..sim.montecarlo import run_seed
+from ..sim.montecarlo import check_batch, run_seed
 from .adapter import IRSIM_PLANNERS, IRSimMetrics, run_world
 from .world import load_world
 
@@ -74,25 +74,9 @@ class IRSimBatchConfig:
     animate: bool = False
 
     def __post_init__(self) -> None:
-        if isinstance(self.runs, bool) or not isinstance(self.runs, (int, np.integer)):
-            raise ConfigurationError(f"runs must be an integer, got {self.runs!r}")
-        if self.runs < 1:
-            raise ConfigurationError(f"runs must be >= 1, got {self.runs}")
-        if not isinstance(self.base_seed, (int, np.integer)) or self.base_seed < 0:
-            raise ConfigurationError(
-                f"the seed must be a non-negative integer, got {self.base_seed!r}"
-            )
-        planners = tuple(self.planners)
-        if not planners:
-            raise ConfigurationError("at least one planner is needed")
-        unknown = [p for p in planners if p not in IRSIM_PLANNERS]
-        if unknown:
-            raise ConfigurationError(
-                f"unknown planner(s) {', '.join(unknown)}; choose from {', '.join(IRSIM_PLANNERS)}"
-            )
-        if len(set(planners)) != len(planners):
-            raise ConfigurationError(f"planners are repeated: {planners}")
-        object.__setattr__(self, "planners", planners)
+        object.__setattr__(
+            self, "planners", check_batch(self.runs, self.base_seed, self.planners, IRSIM_PLANNERS)
+        )
         j = self.jitter
         if not (isinstance(j, (int, float)) and math.isfinite(j) and j >= 0):
             raise ConfigurationError(f"jitter must be a finite number >= 0 [m], got {j!r}")

@@ -57,6 +57,7 @@ __all__ = [
     "MonteCarloResult",
     "PlannerSummary",
     "RunTask",
+    "check_batch",
     "iter_tasks",
     "load_batch",
     "make_tasks",
@@ -78,6 +79,40 @@ def run_seed(base_seed: int, index: int) -> int:
         raise ConfigurationError(f"run index must be >= 0, got {index}")
     ss = np.random.SeedSequence(int(base_seed), spawn_key=(int(index),))
     return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def check_batch(
+    runs: object, base_seed: object, planners: Sequence[str], known: Sequence[str]
+) -> tuple[str, ...]:
+    """Check a batch's size, seed and planner names; return the planners as a tuple.
+
+    Shared by every batch of the project (:class:`MonteCarloConfig`, the IR-SIM batches).
+
+    Raises
+    ------
+    ConfigurationError
+        ``runs`` not an integer ≥ 1, ``base_seed`` not an integer ≥ 0, no planner, an
+        unknown or a repeated planner.
+    """
+    if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)):
+        raise ConfigurationError(f"runs must be an integer, got {runs!r}")
+    if runs < 1:
+        raise ConfigurationError(f"runs must be >= 1, got {runs}")
+    if isinstance(base_seed, bool) or not isinstance(base_seed, (int, np.integer)) or base_seed < 0:
+        raise ConfigurationError(
+            f"base_seed (the seed) must be a non-negative integer, got {base_seed!r}"
+        )
+    names = tuple(planners)
+    if not names:
+        raise ConfigurationError("at least one planner is needed")
+    unknown = [p for p in names if p not in known]
+    if unknown:
+        raise ConfigurationError(
+            f"unknown planner(s) {', '.join(map(repr, unknown))}; choose among {', '.join(known)}"
+        )
+    if len(set(names)) != len(names):
+        raise ConfigurationError(f"planners are repeated: {names}")
+    return names
 
 
 @dataclass(frozen=True)
@@ -116,25 +151,9 @@ class MonteCarloConfig:
             raise ConfigurationError(
                 f"unknown robot {self.robot!r}; choose one of {', '.join(ROBOT_KINDS)}"
             )
-        if isinstance(self.runs, bool) or not isinstance(self.runs, (int, np.integer)):
-            raise ConfigurationError(f"runs must be an integer, got {self.runs!r}")
-        if self.runs < 1:
-            raise ConfigurationError(f"runs must be >= 1, got {self.runs}")
-        if not isinstance(self.base_seed, (int, np.integer)) or self.base_seed < 0:
-            raise ConfigurationError(
-                f"base_seed must be a non-negative integer, got {self.base_seed!r}"
-            )
-        planners = tuple(self.planners)
-        if not planners:
-            raise ConfigurationError("at least one planner is needed")
-        for name in planners:
-            if name not in PLANNER_NAMES:
-                raise ConfigurationError(
-                    f"unknown planner {name!r}; choose among {', '.join(PLANNER_NAMES)}"
-                )
-        if len(set(planners)) != len(planners):
-            raise ConfigurationError(f"planners are repeated: {planners}")
-        object.__setattr__(self, "planners", planners)
+        object.__setattr__(
+            self, "planners", check_batch(self.runs, self.base_seed, self.planners, PLANNER_NAMES)
+        )
 
     def pfp_config(self) -> PFPConfig:
         """The planners' configuration (see ``pfp``)."""
