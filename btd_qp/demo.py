@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._argtypes import CommandParser, writable_dir
+from ._argtypes import CommandParser
+from ._cli_groups import add_output_arguments
 from .examples import Example, fig2_example, fig3_example
 from .operator import DeformationOperator
 from .solve import cross_check, deform
@@ -24,17 +25,13 @@ from .solve import cross_check, deform
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the demo's options."""
-    parser.add_argument(
-        "--out",
-        type=writable_dir,
-        default="btd-qp-output",
-        help="output folder (default: ./btd-qp-output)",
+    add_output_arguments(
+        parser,
+        "the plot, the animation and the snapshot sheet",
+        animation="the simulation's GIF/MP4 animation",
     )
     parser.add_argument(
         "--no-simulation", action="store_true", help="skip the section-VI simulation"
-    )
-    parser.add_argument(
-        "--no-animation", action="store_true", help="simulate without writing the GIF/MP4 animation"
     )
 
 

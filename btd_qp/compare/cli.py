@@ -22,13 +22,12 @@ from typing import Any
 from .._argtypes import (
     EXIT_INTERRUPTED,
     command_error,
-    dask_address,
     float_range,
     int_list,
     int_range,
-    positive_int,
     writable_dir,
 )
+from .._cli_groups import add_execution_arguments, execution_argv
 from ..exceptions import BTDError
 from .families import FAMILIES
 from .sweep import DEFAULT_SIZES, MAX_SIZE, QUICK_SIZES, SETTINGS, comparison_methods
@@ -92,20 +91,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help=f"a tiny grid for a smoke run (k = 4, 8; {_QUICK_REPEATS} repeats)",
     )
-    r = parser.add_argument_group("execution")
-    r.add_argument(
-        "--executor",
-        choices=("process", "dask", "serial"),
-        default=None,
-        help="where the accuracy pass runs (default: process, or dask with --scheduler)",
-    )
-    r.add_argument(
-        "--workers",
-        type=positive_int,
-        default=None,
-        help="processes of the local pool (default: all cores)",
-    )
-    r.add_argument("--scheduler", type=dask_address, default=None, help="Dask scheduler address")
+    add_execution_arguments(parser, "the accuracy pass")
+    r = parser.add_argument_group("timing")
     r.add_argument(
         "--timeout",
         type=float_range(0.0, 86400.0, unit=" s"),
@@ -172,13 +159,7 @@ def _command(args: argparse.Namespace, sizes: list[int], repeats: int) -> str:
         "--out",
         str(args.out),
     ]
-    if args.executor:
-        parts += ["--executor", args.executor]
-    if args.workers:
-        parts += ["--workers", str(args.workers)]
-    if args.scheduler:
-        parts += ["--scheduler", args.scheduler]
-    return shlex.join(parts)
+    return shlex.join(parts + execution_argv(args))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -78,28 +78,12 @@ class ComparisonResult:
         return summarise(self.rows)
 
 
-#: Columns of ``measurements.csv``, in order.
-COLUMNS: tuple[str, ...] = (
-    "family",
-    "k",
-    "seed",
-    "degree",
-    "n_targets",
-    "n_vars",
-    "n_eq",
-    "n_ineq",
-    "n_cones",
-    "method",
-    "method_kind",
-    "solver_class",
-    "settings",
-    "start",
-    "repeat",
-    "setup_time_s",
-    "solve_time_s",
-    "total_time_s",
-    "assembly_time_s",
-    "solver_time_s",
+#: The integer columns that say which problem (after its family) and how large its program is.
+_PROBLEM_COLUMNS = ("k", "seed", "degree", "n_targets", "n_vars", "n_eq", "n_ineq", "n_cones")
+_TIME_COLUMNS = ("setup_time_s", "solve_time_s", "total_time_s", "assembly_time_s", "solver_time_s")
+#: What the accuracy pass finds of one (problem, method, settings, start), in every repeat's
+#: row; ``success`` is read from ``outcome``.
+ACCURACY_COLUMNS: tuple[str, ...] = (
     "iterations",
     "outcome",
     "success",
@@ -112,11 +96,17 @@ COLUMNS: tuple[str, ...] = (
     "max_violation_rel",
     "feasibility_tol_rel",
     "feasible",
+)
+#: Columns of ``measurements.csv``, in order.
+COLUMNS: tuple[str, ...] = (
+    "family",
+    *_PROBLEM_COLUMNS,
+    *("method", "method_kind", "solver_class", "settings", "start", "repeat"),
+    *_TIME_COLUMNS,
+    *ACCURACY_COLUMNS,
     "reference_method",
     "note",
 )
-
-_TIME_COLUMNS = ("setup_time_s", "solve_time_s", "total_time_s", "assembly_time_s", "solver_time_s")
 _KEY = ("family", "k", "seed", "method", "settings", "start")
 
 #: Time columns whose spread over the timing repeats is summarised (min and max).
@@ -714,18 +704,7 @@ def result_json(result: ComparisonResult) -> dict[str, Any]:
     )
 
 
-_INT_COLUMNS = (
-    "k",
-    "seed",
-    "degree",
-    "n_targets",
-    "n_vars",
-    "n_eq",
-    "n_ineq",
-    "n_cones",
-    "repeat",
-    "iterations",
-)
+_INT_COLUMNS = (*_PROBLEM_COLUMNS, "repeat", "iterations")
 _FLOAT_SUFFIXES = ("_s", "_m", "_rel")
 
 

@@ -68,7 +68,7 @@ from ..operator import DeformationOperator
 from ..qp import ConvexProgram, build_program
 from ..solve import FEASIBILITY_TOL, TOLERANCES, handle_options, setup_handle, solve_program
 from .families import FAMILIES, ProblemSpec, family_available, make_problem, resolve_families
-from .report import ComparisonResult
+from .report import ACCURACY_COLUMNS, ComparisonResult
 
 __all__ = [
     "DEFAULT_SIZES",
@@ -1348,7 +1348,14 @@ def run_comparison(
     machine = machine_info()
 
     def result_so_far() -> ComparisonResult:
-        return _result(problems, specs, sets, checks, timings, notes, config, machine, started)
+        return ComparisonResult(
+            rows=_assemble_rows(problems, specs, sets, checks, timings),
+            problems=[_problem_row(p) for p in problems],
+            notes=list(notes),
+            config=dict(config),
+            machine=machine,
+            elapsed_s=time.perf_counter() - started,
+        )
 
     last_checkpoint = time.monotonic()
 
@@ -1507,44 +1514,27 @@ def run_comparison(
     return result_so_far()
 
 
-def _result(
-    problems: list[dict[str, Any]],
-    specs: list[MethodSpec],
-    sets: list[str],
-    checks: dict[tuple, list[dict[str, Any]]],
-    timings: dict[tuple, tuple[list[list[Attempt]], str]],
-    notes: list[str],
-    config: dict[str, Any],
-    machine: dict[str, Any],
-    started: float,
-) -> ComparisonResult:
-    """The :class:`ComparisonResult` of what has been measured."""
-    rows = _assemble_rows(problems, specs, sets, checks, timings)
-    problem_rows = [
-        {
-            "family": p["spec"].family,
-            "k": p["spec"].k,
-            "seed": p["spec"].seed,
-            "degree": p["spec"].degree,
-            "n_targets": p["spec"].m,
-            "n_vars": p["n_vars"],
-            "n_eq": p["n_eq"],
-            "n_ineq": p["n_ineq"],
-            "n_cones": p["n_cones"],
-            "active_constraints": p["active_constraints"],
-            "reference_method": p["reference_method"],
-            "bounds": p["spec"].info,
-        }
-        for p in problems
-    ]
-    return ComparisonResult(
-        rows=rows,
-        problems=problem_rows,
-        notes=list(notes),
-        config=dict(config),
-        machine=machine,
-        elapsed_s=time.perf_counter() - started,
-    )
+def _problem_columns(p: dict[str, Any]) -> dict[str, Any]:
+    """Which problem and how large its program is: the first columns of every row."""
+    spec: ProblemSpec = p["spec"]
+    return {
+        "family": spec.family,
+        "k": spec.k,
+        "seed": spec.seed,
+        "degree": spec.degree,
+        "n_targets": spec.m,
+        **{c: p[c] for c in ("n_vars", "n_eq", "n_ineq", "n_cones")},
+    }
+
+
+def _problem_row(p: dict[str, Any]) -> dict[str, Any]:
+    """One problem of ``results.json``: its columns, what binds, the reference, the bounds."""
+    return {
+        **_problem_columns(p),
+        "active_constraints": p["active_constraints"],
+        "reference_method": p["reference_method"],
+        "bounds": p["spec"].info,
+    }
 
 
 def _assemble_rows(
@@ -1557,18 +1547,7 @@ def _assemble_rows(
     rows: list[dict[str, Any]] = []
     for p in problems:
         spec: ProblemSpec = p["spec"]
-        base = {
-            "family": spec.family,
-            "k": spec.k,
-            "seed": spec.seed,
-            "degree": spec.degree,
-            "n_targets": spec.m,
-            "n_vars": p["n_vars"],
-            "n_eq": p["n_eq"],
-            "n_ineq": p["n_ineq"],
-            "n_cones": p["n_cones"],
-            "reference_method": p["reference_method"],
-        }
+        base = {**_problem_columns(p), "reference_method": p["reference_method"]}
         for m in specs:
             for s in sets:
                 key = (spec.family, spec.k, spec.seed, m.name, s)
@@ -1587,7 +1566,7 @@ def _assemble_rows(
                     records = [{**records[0], "start": st} for st in ("cold", "warm")]
                 for check in records:
                     start = check["start"]
-                    acc = {c: check.get(c) for c in _ACCURACY_FIELDS}
+                    acc = {c: check.get(c) for c in ACCURACY_COLUMNS}
                     acc["success"] = check["outcome"] in ("ok", "inaccurate")
                     if not attempts:
                         rows.append({**head, "start": start, "repeat": None, **acc, "note": note})
@@ -1609,18 +1588,3 @@ def _assemble_rows(
                             }
                         )
     return rows
-
-
-_ACCURACY_FIELDS = (
-    "outcome",
-    "status",
-    "converged",
-    "iterations",
-    "deviation_m",
-    "deviation_rel",
-    "tolerance_rel",
-    "within_tolerance",
-    "max_violation_rel",
-    "feasibility_tol_rel",
-    "feasible",
-)

@@ -21,10 +21,15 @@ import shlex
 import sys
 from pathlib import Path
 
-from .._argtypes import command_error, float_range, non_negative_int, positive_int, writable_dir
+from .._argtypes import command_error, float_range, non_negative_int, positive_int
+from .._cli_groups import (
+    add_execution_arguments,
+    add_output_arguments,
+    execution_argv,
+    executor_from,
+)
 from ..exceptions import BTDError
-from ..sim.cli import TIME_LIMIT, _planner_list, add_execution_arguments
-from ..sim.executors import make_executor
+from ..sim.cli import _planner_list, add_run_arguments
 from ..sim.metrics import json_safe
 from .adapter import IRSIM_PLANNERS
 
@@ -49,12 +54,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="?",
         help="IR-SIM world file (YAML) or the name of a bundled world (see --list)",
     )
-    parser.add_argument(
-        "--planner",
-        action="append",
-        metavar="NAME",
-        help=f"planner(s): {', '.join(IRSIM_PLANNERS)} or all; repeat or comma-separate "
-        "(default: all)",
+    add_run_arguments(
+        parser,
+        IRSIM_PLANNERS,
+        default="all",
+        time_limit=None,
+        time_limit_help="simulated seconds per run "
+        "(default: the file's custom.time_limit, else 60)",
     )
     parser.add_argument(
         "--runs", type=positive_int, default=20, help="seeds per planner (default 20)"
@@ -69,26 +75,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="R",
         help="move every movable obstacle's start by up to R metres, per seed (default 0)",
     )
-    parser.add_argument(
-        "--time-limit",
-        type=TIME_LIMIT,
-        default=None,
-        metavar="S",
-        help="simulated seconds per run (default: the file's custom.time_limit, else 60)",
+    add_output_arguments(
+        parser,
+        "the CSV, the summary and the GIFs",
+        json="the runs and the summary",
+        animation="the GIFs of run 0",
+        progress=True,
     )
-    parser.add_argument(
-        "--out",
-        type=writable_dir,
-        default="btd-qp-output",
-        help="directory for the CSV, the summary and the GIFs (default: ./btd-qp-output)",
-    )
-    parser.add_argument(
-        "--json", action="store_true", help="print one JSON object (runs and summary) only"
-    )
-    parser.add_argument(
-        "--no-animation", action="store_true", help="do not render the GIFs of run 0"
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--list", action="store_true", help="list the bundled worlds and exit")
     add_execution_arguments(parser)
 
@@ -131,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             time_limit=args.time_limit,
             animate=not args.no_animation,
         )
-        executor = make_executor(args.executor, args.workers, args.scheduler)
+        executor = executor_from(args)
         bar = tqdm(
             total=config.runs * len(config.planners),
             desc=f"irsim ({executor.describe()})",
@@ -177,10 +170,4 @@ def _reconstruct(args: argparse.Namespace, planners: tuple[str, ...]) -> list[st
         parts += ["--jitter", f"{args.jitter:g}"]
     if args.time_limit is not None:
         parts += ["--time-limit", f"{args.time_limit:g}"]
-    if args.scheduler:
-        parts += ["--scheduler", args.scheduler]
-    elif args.executor:
-        parts += ["--executor", args.executor]
-    if args.workers:
-        parts += ["--workers", str(args.workers)]
-    return parts
+    return parts + execution_argv(args)

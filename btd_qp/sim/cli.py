@@ -22,17 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .._argtypes import (
-    EXIT_INTERRUPTED,
-    command_error,
-    dask_address,
-    float_range,
-    non_negative_int,
-    positive_int,
-    writable_dir,
-)
+from .._argtypes import EXIT_INTERRUPTED, command_error, float_range, non_negative_int
+from .._cli_groups import add_execution_arguments, add_output_arguments, executor_from
 from ..exceptions import BTDError
-from .executors import EXECUTOR_KINDS, SerialExecutor, make_executor
+from .executors import SerialExecutor
 from .loop import (
     PLANNER_NAMES,
     PRESET_NAMES,
@@ -50,49 +43,14 @@ __all__ = [
     "SimulateTask",
     "add_arguments",
     "add_execution_arguments",
-    "add_settings_argument",
+    "add_run_arguments",
+    "add_setup_arguments",
     "run",
     "run_one",
 ]
 
 #: ``--time-limit``: simulated seconds, positive, at most one simulated day.
 TIME_LIMIT = float_range(0.0, 86400.0, lo_open=True, unit=" s")
-
-
-def add_settings_argument(parser: argparse.ArgumentParser) -> None:
-    """``--settings paper|simulation``: the planners' preset (shared with ``montecarlo``)."""
-    parser.add_argument(
-        "--settings",
-        choices=PRESET_NAMES,
-        default="simulation",
-        help="planner preset: 'paper' (the paper's T = 2 s, T_h = 14 s and Fig. 3 layout) or "
-        "'simulation' (the tuned values, default); see docs/simulation.md §4",
-    )
-
-
-def add_execution_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options shared with ``btd-qp montecarlo``: ``--workers``, ``--executor``, ``--scheduler``."""
-    group = parser.add_argument_group("execution")
-    group.add_argument(
-        "--workers",
-        type=positive_int,
-        default=None,
-        metavar="N",
-        help="processes of the local pool (default: number of CPUs)",
-    )
-    group.add_argument(
-        "--executor",
-        choices=EXECUTOR_KINDS,
-        default=None,
-        help="where runs execute (default: dask with --scheduler, else process)",
-    )
-    group.add_argument(
-        "--scheduler",
-        type=dask_address,
-        default=None,
-        metavar="ADDRESS",
-        help="Dask scheduler address, e.g. tcp://10.0.0.5:8786 (implies --executor dask)",
-    )
 
 
 def _planner_list(
@@ -116,9 +74,56 @@ def _planner_list(
     return tuple(dict.fromkeys(names))
 
 
-def add_robot_argument(parser: argparse.ArgumentParser) -> None:
-    """``--robot omni|unicycle``, shared with ``btd-qp montecarlo``."""
+def add_run_arguments(
+    parser: argparse.ArgumentParser,
+    planners: tuple[str, ...],
+    *,
+    default: str,
+    time_limit: float | None,
+    time_limit_help: str,
+) -> None:
+    """``--planner NAME`` and ``--time-limit S``, shared by ``simulate``, ``montecarlo``, ``irsim``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser.
+    planners : tuple of str
+        The names ``--planner`` accepts (repeated and/or comma-separated, or ``all``; read them
+        with :func:`_planner_list`).
+    default : str
+        The planners run without ``--planner``, for the help.
+    time_limit : float or None
+        Default of ``--time-limit`` [s] (None: the command decides).
+    time_limit_help : str
+        Help of ``--time-limit``.
+    """
     parser.add_argument(
+        "--planner",
+        action="append",
+        metavar="NAME",
+        help=f"planner(s): {', '.join(planners)} or all; repeat or comma-separate "
+        f"(default: {default})",
+    )
+    parser.add_argument(
+        "--time-limit", type=TIME_LIMIT, default=time_limit, metavar="S", help=time_limit_help
+    )
+
+
+def add_setup_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--settings paper|simulation`` and ``--robot omni|unicycle`` (shared with ``montecarlo``).
+
+    The planners' preset and the robot that executes the plans.
+    """
+    group = parser.add_argument_group("planners and robot")
+    group.add_argument(
+        "--settings",
+        choices=PRESET_NAMES,
+        default="simulation",
+        help="planner preset: 'paper' (the paper's T = 2 s, T_h = 14 s and Fig. 3 layout) or "
+        "'simulation' (the tuned values, default); see docs/simulation.md §4",
+    )
+    group.add_argument(
         "--robot",
         choices=ROBOT_KINDS,
         default="omni",
@@ -129,12 +134,12 @@ def add_robot_argument(parser: argparse.ArgumentParser) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options of ``btd-qp simulate``."""
-    parser.add_argument(
-        "--planner",
-        action="append",
-        metavar="NAME",
-        help=f"planner(s): {', '.join(PLANNER_NAMES)} or all; repeat or comma-separate "
-        "(default: btd-pfp)",
+    add_run_arguments(
+        parser,
+        PLANNER_NAMES,
+        default="btd-pfp",
+        time_limit=60.0,
+        time_limit_help="simulated seconds at most (default 60)",
     )
     parser.add_argument(
         "--seed",
@@ -148,33 +153,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="default",
         help="the Fig. 4-like default scenario or a random one drawn from --seed",
     )
-    parser.add_argument(
-        "--time-limit",
-        type=TIME_LIMIT,
-        default=60.0,
-        metavar="S",
-        help="simulated seconds at most (default 60)",
+    output = add_output_arguments(
+        parser,
+        "the animation and the snapshot sheet",
+        json="the metrics",
+        animation="the animation (much faster)",
     )
-    parser.add_argument(
-        "--out",
-        type=writable_dir,
-        default="btd-qp-output",
-        help="directory for the animation and the snapshot sheet (default: ./btd-qp-output)",
-    )
-    parser.add_argument(
-        "--no-animation", action="store_true", help="skip the animation (much faster)"
-    )
-    parser.add_argument(
+    output.add_argument(
         "--format",
         choices=("auto", "gif", "mp4"),
         default="auto",
         help="animation format; auto = gif (mp4 needs imageio-ffmpeg or an ffmpeg on the PATH)",
     )
-    parser.add_argument(
-        "--json", action="store_true", help="print the metrics as one JSON object (only that)"
-    )
-    add_settings_argument(parser)
-    add_robot_argument(parser)
+    add_setup_arguments(parser)
     add_execution_arguments(parser)
 
 
@@ -340,11 +331,7 @@ def run(args: argparse.Namespace) -> int:
             for p in planners
         ]
         explicit = args.executor is not None or args.scheduler is not None
-        executor = (
-            make_executor(args.executor, args.workers, args.scheduler)
-            if explicit or len(tasks) > 1
-            else SerialExecutor()
-        )
+        executor = executor_from(args) if explicit or len(tasks) > 1 else SerialExecutor()
         with executor:
             results = _run_tasks(executor, tasks)
     except BTDError as exc:

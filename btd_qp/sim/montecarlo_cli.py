@@ -20,22 +20,15 @@ import shlex
 import sys
 from pathlib import Path
 
-from .._argtypes import (
-    EXIT_INTERRUPTED,
-    command_error,
-    non_negative_int,
-    positive_int,
-    writable_dir,
+from .._argtypes import EXIT_INTERRUPTED, command_error, non_negative_int, positive_int
+from .._cli_groups import (
+    add_execution_arguments,
+    add_output_arguments,
+    execution_argv,
+    executor_from,
 )
 from ..exceptions import BTDError
-from .cli import (
-    TIME_LIMIT,
-    _planner_list,
-    add_execution_arguments,
-    add_robot_argument,
-    add_settings_argument,
-)
-from .executors import make_executor
+from .cli import _planner_list, add_run_arguments, add_setup_arguments
 from .loop import PLANNER_NAMES, SimulationConfig, simulation_pfp_config
 from .metrics import json_safe
 from .montecarlo import (
@@ -63,38 +56,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=non_negative_int, default=0, help="base seed of the batch (default 0)"
     )
-    parser.add_argument(
-        "--planner",
-        action="append",
-        metavar="NAME",
-        help=f"planner(s): {', '.join(PLANNER_NAMES)} or all; repeat or comma-separate "
-        "(default: all)",
+    add_run_arguments(
+        parser,
+        PLANNER_NAMES,
+        default="all",
+        time_limit=60.0,
+        time_limit_help="simulated seconds per run (default 60)",
     )
-    parser.add_argument(
-        "--time-limit",
-        type=TIME_LIMIT,
-        default=60.0,
-        metavar="S",
-        help="simulated seconds per run (default 60)",
+    output = add_output_arguments(
+        parser, "the CSV and the summary", json="the summary", progress=True
     )
-    parser.add_argument(
-        "--out",
-        type=writable_dir,
-        default="btd-qp-output",
-        help="directory for the CSV and the summary (default: ./btd-qp-output)",
-    )
-    parser.add_argument(
+    output.add_argument(
         "--resume",
         action="store_true",
         help="continue the batch in --out from its CSV (same options; a larger --runs "
         "extends it); failed simulations are run again",
     )
-    parser.add_argument(
-        "--json", action="store_true", help="print the summary as one JSON object (only that)"
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    add_settings_argument(parser)
-    add_robot_argument(parser)
+    add_setup_arguments(parser)
     add_execution_arguments(parser)
 
 
@@ -120,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
             robot=args.robot,
         )
         done = len(load_batch(config, args.out)) if args.resume else 0  # refuse before starting
-        executor = make_executor(args.executor, args.workers, args.scheduler)
+        executor = executor_from(args)
     except (BTDError, argparse.ArgumentTypeError) as exc:
         return command_error("montecarlo", exc)
 
@@ -202,10 +180,4 @@ def _reconstruct(args: argparse.Namespace) -> list[str]:
         parts += ["--time-limit", f"{args.time_limit:g}"]
     if args.robot != "omni":
         parts += ["--robot", args.robot]
-    if args.scheduler:
-        parts += ["--scheduler", args.scheduler]
-    elif args.executor:
-        parts += ["--executor", args.executor]
-    if args.workers:
-        parts += ["--workers", str(args.workers)]
-    return parts
+    return parts + execution_argv(args)
