@@ -18,6 +18,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._validation import positive
 from ..exceptions import ConfigurationError, InvalidInputError
 from .kalman import MultiRateKalmanFilter, check_covariance
 from .model import ParticleModel, particle_model, white_noise_acceleration
@@ -288,12 +289,9 @@ class PFPConfig:
         if isinstance(value, bool):
             raise ConfigurationError(f"{name} must be a number, got {value!r}")
         try:
-            v = float(value)
-        except (TypeError, ValueError) as exc:
-            raise ConfigurationError(f"{name} must be a number, got {value!r}") from exc
-        if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
-            kind = ">= 0" if allow_zero else "> 0"
-            raise ConfigurationError(f"{name} must be finite and {kind}, got {value!r}")
+            v = positive(value, name, allow_zero=allow_zero)
+        except InvalidInputError as exc:
+            raise ConfigurationError(str(exc)) from exc
         object.__setattr__(self, name, v)
 
     def _noise(self, name: str, size: int) -> None:
