@@ -75,6 +75,12 @@ def strictly_increasing(times: NDArray[np.float64], name: str) -> None:
         )
 
 
+def read_only(array: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``array`` itself, marked read-only (for the arrays a frozen result hands out)."""
+    array.setflags(write=False)
+    return array
+
+
 def show(value: object) -> str:
     """A value for an error message: numbers as ``100`` or ``0.5`` (not ``np.float64(100.0)``),
     anything else as its ``repr``."""

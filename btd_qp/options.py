@@ -19,7 +19,7 @@ from typing import Any, Literal, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_float_array
+from ._validation import as_float_array, positive, read_only
 from .exceptions import ConfigurationError, InvalidInputError
 
 __all__ = ["Continuity", "EndVelocity", "LayoutKeywords", "LayoutOptions"]
@@ -73,8 +73,7 @@ def _weights(value: object) -> NDArray[np.float64] | None:
         raise InvalidInputError(
             f"target_weights must be >= 0 (inf: hard, 0: released), got {value!r}"
         )
-    w.setflags(write=False)
-    return w
+    return read_only(w)
 
 
 def _smoothness(value: object) -> tuple[tuple[int, float], ...]:
@@ -131,8 +130,7 @@ def _extra_cost(value: object) -> NDArray[np.float64] | None:
             f"extra_cost block of segment {int(bad[0])} is not positive semidefinite "
             f"(smallest eigenvalue {low[bad[0]]:.3g}); a non-convex cost has no minimum"
         )
-    blocks.setflags(write=False)
-    return blocks
+    return read_only(blocks)
 
 
 @dataclass(frozen=True, eq=False)
@@ -226,17 +224,7 @@ class LayoutOptions:
         if self.soft_weight is not None:
             if weights is not None:
                 raise ConfigurationError("give soft_weight or target_weights, not both")
-            try:
-                sw = float(self.soft_weight)
-            except (TypeError, ValueError) as exc:
-                raise InvalidInputError(
-                    f"soft_weight must be a number, got {self.soft_weight!r}"
-                ) from exc
-            if not np.isfinite(sw) or sw <= 0:
-                raise InvalidInputError(
-                    f"soft_weight must be finite and > 0, got {self.soft_weight!r}"
-                )
-            weights = _weights(sw)
+            weights = _weights(positive(self.soft_weight, "soft_weight"))
             set_(self, "soft_weight", None)  # folded into target_weights
         set_(self, "target_weights", weights)
         set_(self, "smoothness", _smoothness(self.smoothness))

@@ -17,6 +17,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .._validation import read_only
 from ..exceptions import InvalidInputError
 
 __all__ = ["STATE_DIM", "ParticleModel", "particle_model", "white_noise_acceleration"]
@@ -53,11 +54,6 @@ def _check_period(T: float) -> float:
     return period
 
 
-def _read_only(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    a.setflags(write=False)
-    return a
-
-
 def particle_model(T: float) -> ParticleModel:
     """Return the matrices ``(A, B, C)`` of the particle model, eq. (13).
 
@@ -87,7 +83,7 @@ def particle_model(T: float) -> ParticleModel:
     A = np.block([[eye, period * eye], [np.zeros((2, 2)), eye]])
     B = np.vstack([0.5 * period**2 * eye, period * eye])
     C = np.hstack([eye, np.zeros((2, 2))])
-    return ParticleModel(_read_only(A), _read_only(B), _read_only(C))
+    return ParticleModel(read_only(A), read_only(B), read_only(C))
 
 
 def white_noise_acceleration(T: float, density: float) -> NDArray[np.float64]:
@@ -124,4 +120,4 @@ def white_noise_acceleration(T: float, density: float) -> NDArray[np.float64]:
             [period**2 / 2.0 * eye, period * eye],
         ]
     )
-    return _read_only(Q)
+    return read_only(Q)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._validation import as_float_array
+from .._validation import as_float_array, read_only
 from ..exceptions import InvalidInputError
 from .config import PFPConfig
 from .fields import _attractive, _reach, _repulsion, _uncertainty_radius
@@ -35,11 +35,6 @@ __all__ = ["HorizonPredictor", "ObjectEstimate", "fold_into_room", "prediction_t
 
 #: An axis-aligned rectangular room ``(x_min, y_min, x_max, y_max)`` [m].
 Room = tuple[float, float, float, float]
-
-
-def _read_only(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,8 +82,8 @@ class ObjectEstimate:
             raise InvalidInputError(
                 f"ObjectEstimate.radius must be finite and >= 0 [m], got {self.radius!r}"
             )
-        object.__setattr__(self, "x", _read_only(x))
-        object.__setattr__(self, "P", _read_only(P))
+        object.__setattr__(self, "x", read_only(x))
+        object.__setattr__(self, "P", read_only(P))
         object.__setattr__(self, "radius", r)
 
     @property
