@@ -88,6 +88,7 @@ class ProblemSpec:
     Attributes
     ----------
     family : str
+        Name of its :class:`Family` (a key of :data:`FAMILIES`).
     k : int
         Number of segments.
     seed : int
@@ -105,6 +106,7 @@ class ProblemSpec:
     pin_start : bool
         Whether the start position is pinned (docs/design.md, fact 7).
     plugins : tuple of PluginSpec
+        The constraint plugins of the problem, by name.
     info : dict
         Bounds chosen and how (for the report).
     """
@@ -178,6 +180,7 @@ class Family:
     Attributes
     ----------
     name : str
+        Its key in :data:`FAMILIES`, as ``--families`` takes it.
     description : str
         One line for the report.
     plugins : tuple of str

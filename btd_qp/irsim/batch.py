@@ -45,7 +45,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class IRSimBatchConfig:
-    """What to run.
+    """One IR-SIM batch: a world, the planners to run in it, and how many seeds of each.
 
     Parameters
     ----------
