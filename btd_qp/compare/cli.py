@@ -27,7 +27,7 @@ from .._argtypes import (
     int_range,
     writable_dir,
 )
-from .._cli_groups import add_execution_arguments, execution_argv
+from .._cli_groups import add_execution_arguments, execution_argv, executor_from
 from ..exceptions import BTDError
 from .families import FAMILIES
 from .sweep import DEFAULT_SIZES, MAX_SIZE, QUICK_SIZES, SETTINGS, comparison_methods
@@ -198,22 +198,21 @@ def run(args: argparse.Namespace) -> int:
         write_report(partial, args.out, plots=False, command=command)
 
     try:
-        result = run_comparison(
-            families=None if args.families == "all" else args.families,
-            sizes=sizes,
-            methods=None if args.methods == "all" else args.methods,
-            settings=args.settings,
-            repeats=repeats,
-            seeds=args.seeds,
-            executor=args.executor,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            timeout_s=args.timeout if args.timeout > 0 else None,
-            skip_above_s=args.skip_above,
-            blas_threads_timing=args.blas_threads if args.blas_threads > 0 else None,
-            progress=not args.no_progress,
-            checkpoint=checkpoint,
-        )
+        with executor_from(args) as executor:
+            result = run_comparison(
+                families=None if args.families == "all" else args.families,
+                sizes=sizes,
+                methods=None if args.methods == "all" else args.methods,
+                settings=args.settings,
+                repeats=repeats,
+                seeds=args.seeds,
+                executor=executor,
+                timeout_s=args.timeout if args.timeout > 0 else None,
+                skip_above_s=args.skip_above,
+                blas_threads_timing=args.blas_threads if args.blas_threads > 0 else None,
+                progress=not args.no_progress,
+                checkpoint=checkpoint,
+            )
     except ComparisonInterrupted as stop:
         paths = write_report(stop.result, args.out, plots=False, command=command)
         n = sum(1 for r in stop.result.summary() if r.get("start") == "cold")
