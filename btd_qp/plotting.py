@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .exceptions import InvalidInputError
 from .trajectory import PiecewiseBezier
 
 if TYPE_CHECKING:
@@ -47,7 +48,17 @@ def plot_deformation(
     Returns
     -------
     matplotlib Axes
+
+    Raises
+    ------
+    InvalidInputError
+        A trajectory that is not 2D.
     """
+    for name, traj in (("original", original), ("deformed", deformed)):
+        if traj.dim != 2:
+            raise InvalidInputError(
+                f"plot_deformation draws 2D trajectories; {name} has d = {traj.dim}"
+            )
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
@@ -69,8 +80,8 @@ def plot_deformation(
                 label="obstacle" if i == 0 else None,
             )
         )
-    ax.plot(p0[:, 0], p0[:, 1], "-", color="0.45", lw=1.5, label="original trajectory")
-    ax.plot(p1[:, 0], p1[:, 1], "--", color="C0", lw=2, label="deformed trajectory")
+    ax.plot(*p0.T, "-", color="0.45", lw=1.5, label="original trajectory")
+    ax.plot(*p1.T, "--", color="C0", lw=2, label="deformed trajectory")
     start = original(tt)
     ax.quiver(
         start[:, 0],
@@ -85,14 +96,13 @@ def plot_deformation(
         width=0.022,
         label="field of vectors",
     )
-    ax.plot(tg[:, 0], tg[:, 1], "o", color="C3", ms=4, label="targets $T_j$")
+    ax.plot(*tg.T, "o", color="C3", ms=4, label="targets $T_j$")
     joints = deformed(deformed.breakpoints)
-    ax.plot(joints[:, 0], joints[:, 1], "|", color="C0", ms=10, mew=1.5, label="joints")
+    ax.plot(*joints.T, "|", color="C0", ms=10, mew=1.5, label="joints")
     if show_control_points:
         cp = deformed.control_points.reshape(-1, 2)
         ax.plot(
-            cp[:, 0],
-            cp[:, 1],
+            *cp.T,
             ":",
             color="C0",
             alpha=0.35,

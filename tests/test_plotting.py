@@ -10,11 +10,13 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np
+import pytest
 from matplotlib.patches import Circle
 from PIL import Image
 
-from btd_qp import deform
+from btd_qp import PiecewiseBezier, deform
 from btd_qp.examples import fig2_example, fig3_example
+from btd_qp.exceptions import InvalidInputError
 from btd_qp.plotting import plot_deformation
 
 
@@ -71,3 +73,9 @@ def test_demo_plot_shows_the_obstacle(tmp_path: Path) -> None:
         & (pixels[..., 2] < 40)
     )
     assert yellow.sum() > 2000  # a filled disc, not a legend swatch
+
+
+def test_plot_deformation_refuses_a_3d_trajectory() -> None:
+    line = PiecewiseBezier.line([0.0, 0.0, 0.0], [4.0, 1.0, 2.0], 0.0, 4.0, k=2)
+    with pytest.raises(InvalidInputError, match="d = 3"):
+        plot_deformation(line, line, [2.0], [[2.0, 1.0, 1.0]])

@@ -71,7 +71,7 @@ def plot_plan(
     for i in range(n_obs):
         path = plan.predicted_obstacles[i]
         r = float(plan.obstacle_radii[i])
-        ax.plot(path[:, 0], path[:, 1], ":", color="tab:orange", lw=1.0, zorder=1)
+        ax.plot(*path.T, ":", color="tab:orange", lw=1.0, zorder=1)
         ax.add_patch(
             Circle(path[0], r, facecolor="gold", edgecolor="tab:orange", alpha=0.9, zorder=2)
         )
@@ -89,7 +89,7 @@ def plot_plan(
                     zorder=2,
                 )
             )
-        ax.plot(path[:, 0], path[:, 1], ".", color="tab:orange", ms=4, zorder=3)
+        ax.plot(*path.T, ".", color="tab:orange", ms=4, zorder=3)
 
     # robot now, with its uncertainty at the end of the horizon
     rob_sigma = _uncertainty_radius(plan.predicted_robot_cov, ks)
@@ -113,7 +113,7 @@ def plot_plan(
         )
 
     # predicted line, field of vectors, targets, planned trajectory
-    ax.plot(S[:, 0], S[:, 1], "-o", color="0.35", ms=4, lw=1.2, label="predicted $S_j$", zorder=5)
+    ax.plot(*S.T, "-o", color="0.35", ms=4, lw=1.2, label="predicted $S_j$", zorder=5)
     d = plan.targets - S
     if np.abs(d).max(initial=0.0) > 0.0:
         ax.quiver(
@@ -130,8 +130,7 @@ def plot_plan(
             zorder=6,
         )
         ax.plot(
-            plan.targets[:, 0],
-            plan.targets[:, 1],
+            *plan.targets.T,
             "x",
             color="tab:red",
             ms=6,
@@ -140,8 +139,7 @@ def plot_plan(
         )
     _, pts = plan.trajectory.sample(300)
     ax.plot(
-        pts[:, 0],
-        pts[:, 1],
+        *pts.T,
         "--",
         color="tab:green",
         lw=2.0,
