@@ -8,7 +8,8 @@ and described alike in ``demo``, ``simulate``, ``montecarlo``, ``irsim`` and ``c
 from __future__ import annotations
 
 import argparse
-from typing import TYPE_CHECKING
+import json
+from typing import TYPE_CHECKING, Any
 
 from ._argtypes import dask_address, positive_int, writable_dir
 
@@ -21,6 +22,7 @@ __all__ = [
     "add_output_arguments",
     "execution_argv",
     "executor_from",
+    "print_json",
 ]
 
 #: Where the commands write their files unless ``--out`` says otherwise.
@@ -31,7 +33,7 @@ def add_output_arguments(
     parser: argparse.ArgumentParser,
     contents: str,
     *,
-    json: str | None = None,
+    json_of: str | None = None,
     animation: str | None = None,
     progress: bool = False,
 ) -> argparse._ArgumentGroup:
@@ -44,8 +46,9 @@ def add_output_arguments(
         The command's parser.
     contents : str
         What ``--out`` receives, for the help ("the CSV and the summary").
-    json : str, optional
-        What ``--json`` prints ("the metrics"); None: the command has no ``--json``.
+    json_of : str, optional
+        What ``--json`` prints (:func:`print_json`), e.g. "the metrics"; None: the command
+        has no ``--json``.
     animation : str, optional
         What ``--no-animation`` skips ("the animation (much faster)"); None: no such option.
     progress : bool
@@ -63,15 +66,22 @@ def add_output_arguments(
         default=OUTPUT_DIR,
         help=f"directory for {contents} (default: ./{OUTPUT_DIR})",
     )
-    if json is not None:
+    if json_of is not None:
         group.add_argument(
-            "--json", action="store_true", help=f"print {json} as one JSON object (only that)"
+            "--json", action="store_true", help=f"print {json_of} as one JSON object (only that)"
         )
     if animation is not None:
         group.add_argument("--no-animation", action="store_true", help=f"skip {animation}")
     if progress:
         group.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     return group
+
+
+def print_json(payload: dict[str, Any]) -> None:
+    """Print the ``--json`` document: one strict JSON object on stdout (NaN, inf → ``null``)."""
+    from .sim.metrics import json_safe
+
+    print(json.dumps(json_safe(payload), allow_nan=False))
 
 
 def add_execution_arguments(parser: argparse.ArgumentParser, what: str = "the simulations") -> None:

@@ -16,7 +16,6 @@ A world the adapter cannot run gets one line, ``btd-qp irsim: error: <file>: <en
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -27,10 +26,10 @@ from .._cli_groups import (
     add_output_arguments,
     execution_argv,
     executor_from,
+    print_json,
 )
 from ..exceptions import BTDError
 from ..sim.cli import _planner_list, add_run_arguments
-from ..sim.metrics import json_safe
 from .adapter import IRSIM_PLANNERS
 
 __all__ = ["add_arguments", "parse_planners", "run"]
@@ -78,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_output_arguments(
         parser,
         "the CSV, the summary and the GIFs",
-        json="the runs and the summary",
+        json_of="the runs and the summary",
         animation="the GIFs of run 0",
         progress=True,
     )
@@ -155,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.json:
         payload = {"command": "irsim", **result.to_json_dict(), "files": files}
-        print(json.dumps(json_safe(payload), allow_nan=False))
+        print_json(payload)
     else:
         print(markdown)
         for f in files:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -23,7 +22,12 @@ from pathlib import Path
 from typing import Any
 
 from .._argtypes import EXIT_INTERRUPTED, command_error, float_range, non_negative_int
-from .._cli_groups import add_execution_arguments, add_output_arguments, executor_from
+from .._cli_groups import (
+    add_execution_arguments,
+    add_output_arguments,
+    executor_from,
+    print_json,
+)
 from ..exceptions import BTDError
 from .executors import SerialExecutor
 from .loop import (
@@ -34,7 +38,6 @@ from .loop import (
     simulate,
     simulation_pfp_config,
 )
-from .metrics import json_safe
 from .robot import ROBOT_KINDS
 from .world import Scenario, default_scenario, random_scenario
 
@@ -156,7 +159,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     output = add_output_arguments(
         parser,
         "the animation and the snapshot sheet",
-        json="the metrics",
+        json_of="the metrics",
         animation="the animation (much faster)",
     )
     output.add_argument(
@@ -359,7 +362,7 @@ def run(args: argparse.Namespace) -> int:
             "scenario": scenario.to_dict(),
             "runs": runs,
         }
-        print(json.dumps(json_safe(payload), allow_nan=False))
+        print_json(payload)
     else:
         for r in runs:
             print(_format_metrics(r))

@@ -15,7 +15,6 @@ results, seed per run from the base seed and the run index).
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -26,11 +25,11 @@ from .._cli_groups import (
     add_output_arguments,
     execution_argv,
     executor_from,
+    print_json,
 )
 from ..exceptions import BTDError
 from .cli import _planner_list, add_run_arguments, add_setup_arguments
 from .loop import PLANNER_NAMES, SimulationConfig, simulation_pfp_config
-from .metrics import json_safe
 from .montecarlo import (
     FAILED_CSV,
     MonteCarloConfig,
@@ -64,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         time_limit_help="simulated seconds per run (default 60)",
     )
     output = add_output_arguments(
-        parser, "the CSV and the summary", json="the summary", progress=True
+        parser, "the CSV and the summary", json_of="the summary", progress=True
     )
     output.add_argument(
         "--resume",
@@ -155,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
             **result.to_json_dict(),
             "files": files,
         }
-        print(json.dumps(json_safe(payload), allow_nan=False))
+        print_json(payload)
     else:
         print(markdown)
         print("\n".join(f"wrote {f}" for f in files))
