@@ -36,7 +36,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_float_array
-from .._validation import read_only as _frozen
 from ..bernstein import bernstein_basis, derivative_matrix
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
@@ -54,6 +53,11 @@ from .prediction import HorizonPredictor, ObjectEstimate, Room
 __all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
 
 FloatArray = NDArray[np.float64]
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    a.setflags(write=False)
+    return a
 
 
 @dataclass(frozen=True, eq=False)
