@@ -72,6 +72,14 @@ def check_int(value: object, name: str, minimum: int) -> int:
     return int(value)
 
 
+def check_fraction(value: object, name: str) -> float:
+    """Validate a fraction in ``(0, 1]``."""
+    f = positive(value, name)
+    if f > 1.0:
+        raise InvalidInputError(f"{name} must be in (0, 1], got {show(value)}")
+    return f
+
+
 def check_indices(indices: ArrayLike | None, name: str = "indices") -> NDArray[np.intp] | None:
     """Validate an optional list of target indices (non-negative, unique integers)."""
     if indices is None:

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from btd_qp.exceptions import InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, show
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, positive
 
 from ._common import as_points, as_radii, check_int, segment_values, weighted_rows
 
@@ -92,13 +92,7 @@ class CircleClearance(Constraint):
     ) -> None:
         self.centers = as_points(centers, "centers")
         self.radii = as_radii(radii, "radii", self.centers.shape[0])
-        try:
-            mg = float(margin)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(f"margin must be a number, got {show(margin)}") from exc
-        if not np.isfinite(mg) or mg < 0:
-            raise InvalidInputError(f"margin must be finite and >= 0, got {show(margin)}")
-        self.margin = mg
+        self.margin = positive(margin, "margin", allow_zero=True)
         self.samples = check_int(samples, "samples", 2)
         for arr in (self.centers, self.radii):
             arr.setflags(write=False)

@@ -14,19 +14,13 @@ from numpy.typing import NDArray
 
 from btd_qp.bernstein import derivative_matrix
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import (
-    Constraint,
-    ConstraintTerms,
-    FormulationContext,
-    LinearRows,
-    positive,
-    show,
-)
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, positive
 
 from ._common import (
     SAFETY,
     BlockMapCache,
     blossom_restriction,
+    check_fraction,
     check_int,
     norm_ball,
     segment_values,
@@ -181,10 +175,7 @@ class CurvatureBound(Constraint):
         samples: int = 257,
     ) -> None:
         self.kappa_max = positive(kappa_max, "kappa_max")
-        rho = positive(speed_fraction, "speed_fraction")
-        if rho > 1.0:
-            raise InvalidInputError(f"speed_fraction must be in (0, 1], got {show(speed_fraction)}")
-        self.speed_fraction = rho
+        self.speed_fraction = check_fraction(speed_fraction, "speed_fraction")
         self.subdivisions = check_int(subdivisions, "subdivisions", 1)
         self.linear = bool(linear)
         self.sides = check_int(sides, "sides", 4)

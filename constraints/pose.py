@@ -9,16 +9,9 @@ import scipy.linalg as sla
 from numpy.typing import NDArray
 
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import (
-    Constraint,
-    ConstraintTerms,
-    FormulationContext,
-    LinearRows,
-    positive,
-    show,
-)
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
 
-from ._common import weighted_rows
+from ._common import check_fraction, weighted_rows
 
 if TYPE_CHECKING:
     from btd_qp.problem import DeformationLayout, DeformationProblem
@@ -79,12 +72,7 @@ class PinStartPose(Constraint):
 
     def __init__(self, *, forward: bool = True, min_speed_fraction: float = 0.1) -> None:
         self.forward = bool(forward)
-        f = positive(min_speed_fraction, "min_speed_fraction")
-        if f > 1.0:
-            raise InvalidInputError(
-                f"min_speed_fraction must be in (0, 1], got {show(min_speed_fraction)}"
-            )
-        self.min_speed_fraction = f
+        self.min_speed_fraction = check_fraction(min_speed_fraction, "min_speed_fraction")
 
     @staticmethod
     def _start_velocity(reference: PiecewiseBezier) -> NDArray[np.float64]:
