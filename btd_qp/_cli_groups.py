@@ -1,4 +1,4 @@
-"""Option groups that several ``btd-qp`` commands share: where the output goes, where runs run.
+"""Option groups that several ``btd-qp`` commands share: where the output goes, where runs execute.
 
 Each command registers its own options and calls these for the common ones, so that
 ``--out``, ``--json``, ``--workers``, ``--executor`` and ``--scheduler`` are spelt, checked
@@ -77,13 +77,6 @@ def add_output_arguments(
     return group
 
 
-def print_json(payload: dict[str, Any]) -> None:
-    """Print the ``--json`` document: one strict JSON object on stdout (NaN, inf → ``null``)."""
-    from .sim.metrics import json_safe
-
-    print(json.dumps(json_safe(payload), allow_nan=False))
-
-
 def add_execution_arguments(parser: argparse.ArgumentParser, what: str = "the simulations") -> None:
     """Add the "execution" group: ``--workers``, ``--executor``, ``--scheduler``.
 
@@ -142,3 +135,10 @@ def execution_argv(args: argparse.Namespace) -> list[str]:
     if args.workers:
         parts += ["--workers", str(args.workers)]
     return parts
+
+
+def print_json(payload: dict[str, Any]) -> None:
+    """Print the ``--json`` document: one strict JSON object on stdout (NaN, inf → ``null``)."""
+    from .sim.metrics import json_safe
+
+    print(json.dumps(json_safe(payload), allow_nan=False))
