@@ -29,13 +29,18 @@ from typing import Any
 
 from .exceptions import ConfigurationError
 
-__all__ = ["ENV", "HOT_CALLS", "apply_kernel", "requested"]
+__all__ = ["AUTO_SIZE", "ENV", "HOT_CALLS", "apply_kernel", "band_kernels", "requested"]
 
 ENV = "BTD_QP_ACCELERATOR"
 # Calls of one operator's single apply() after which auto mode loads the compiled kernel:
 # the one-off cost (numba import and cache load, ~1-3 s) is then small against the loop.
 HOT_CALLS = 256
+# Size of a banded KKT system (unknowns and multipliers per coordinate) from which auto mode
+# solves it with the compiled kernels: k ≈ 5,000 quadratic segments, where one closed form
+# takes ~20 ms with LAPACK and the one-off load of numba is no longer most of the time.
+AUTO_SIZE = 30_000
 _MODES = ("auto", "numba", "numpy")
+_band: Any = None
 _kernel: Callable[..., Any] | None = None
 _failed = False
 _installed: bool | None = None
@@ -63,6 +68,32 @@ def installed() -> bool:
     return _installed
 
 
+def _load(mode: str, warm_up: Callable[[Any], None]) -> Any:
+    """:mod:`btd_qp._numba_kernels` after ``warm_up(module)`` has compiled (or loaded from
+    numba's on-disk cache) the signatures used, or ``None`` when that fails: reported once
+    as a warning (an error in ``"numba"`` mode)."""
+    global _failed
+    try:
+        from . import _numba_kernels
+
+        warm_up(_numba_kernels)
+    except Exception as exc:  # numba missing or broken: the numpy path stays
+        _failed = True
+        if mode == "numba":
+            raise ConfigurationError(
+                f"{ENV}=numba but numba cannot be used ({exc}); pip install 'btd-qp[fast]' "
+                f"or unset {ENV}"
+            ) from exc
+        warnings.warn(f"numba is installed but unusable, numpy is used: {exc}", stacklevel=4)
+        return None
+    return _numba_kernels
+
+
+def _usable(mode: str) -> bool:
+    """Whether ``mode`` asks for compiled code that may be loaded."""
+    return mode == "numba" or (mode == "auto" and not _failed and installed())
+
+
 def apply_kernel(mode: str | None = None) -> Callable[..., Any] | None:
     """The compiled single-apply kernel, or ``None`` for the numpy path.
 
@@ -79,32 +110,53 @@ def apply_kernel(mode: str | None = None) -> Callable[..., Any] | None:
     ConfigurationError
         ``"numba"`` mode but numba is missing or fails.
     """
-    global _kernel, _failed
+    global _kernel
     mode = requested() if mode is None else mode
-    if mode == "numpy":
-        return None
-    if _kernel is not None:
-        return _kernel
-    if mode == "auto" and (_failed or not installed()):
-        return None
-    try:
-        import numpy as np
+    if _kernel is None and _usable(mode):
 
-        from ._numba_kernels import apply_single
+        def warm_up(nb: Any) -> None:
+            import numpy as np
 
-        # compile (or load from numba's cache) the signature of the hot path now: a
-        # read-only G_v (as DeformationOperator stores it) and a writable C-contiguous field
-        g = np.zeros((3, 2))
-        g.setflags(write=False)
-        apply_single(g, np.zeros((2, 2)), 1, 3, True)
-    except Exception as exc:  # numba missing or broken: the numpy path stays
-        _failed = True
-        if mode == "numba":
-            raise ConfigurationError(
-                f"{ENV}=numba but numba cannot be used ({exc}); pip install 'btd-qp[fast]' "
-                f"or unset {ENV}"
-            ) from exc
-        warnings.warn(f"numba is installed but unusable, numpy is used: {exc}", stacklevel=3)
+            # a read-only G_v (as DeformationOperator stores it), a C-contiguous field
+            g = np.zeros((3, 2))
+            g.setflags(write=False)
+            nb.apply_single(g, np.zeros((2, 2)), 1, 3, True)
+
+        module = _load(mode, warm_up)
+        _kernel = None if module is None else module.apply_single
+    return _kernel if mode != "numpy" else None
+
+
+def band_kernels(size: int, mode: str | None = None) -> Any:
+    """The compiled banded LU, solve and residual kernels (:mod:`btd_qp._numba_kernels`) for
+    a closed form of ``size`` unknowns and multipliers, or ``None`` for LAPACK and numpy.
+
+    ``"numba"`` mode: always; ``"auto"``: when numba is installed and ``size >= AUTO_SIZE``.
+
+    Raises
+    ------
+    ConfigurationError
+        ``"numba"`` mode but numba is missing or fails.
+    """
+    global _band
+    mode = requested() if mode is None else mode
+    if mode == "numpy" or (mode == "auto" and size < AUTO_SIZE):
         return None
-    _kernel = apply_single
-    return _kernel
+    if _band is None and _usable(mode):
+
+        def warm_up(nb: Any) -> None:
+            import numpy as np
+
+            ab = np.array([[0.0, 2.0, 1.0], [0.0, 1.0, 0.0]])  # [[2, 0], [1, 1]], kl = 1
+            piv, _ = nb.band_factor(ab, 1, 0)
+            for trans in (False, True):
+                nb.band_solve(ab, 1, 0, piv, np.ones((2, 1)), trans)
+            for dtype in (np.int32, np.int64):  # the index types scipy's CSR may have
+                ind, ptr = np.zeros(1, dtype), np.array([0, 1], dtype)
+                one, col = np.ones(1), np.ones((2, 1))
+                nb.kkt_residuals(one, ind, ptr, 1.0, one, ind, ptr, one, col, col)
+                lu = np.ones((1, 1))
+                nb.square_solve(lu, 0, 0, piv[:1], np.zeros(1, np.intp), one, ind, ptr, 1.0, col)
+
+        _band = _load(mode, warm_up)
+    return _band

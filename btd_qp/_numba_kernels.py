@@ -40,3 +40,225 @@ def apply_single(
                 if not np.isfinite(flat[i, c]):
                     raise ValueError("overflowing displacements")
     return out
+
+
+# ---------------------------------------------------------------- banded LU (closed form)
+# Band storage as LAPACK's gbtrf/gbtrs, transposed to C order: ``ab_t[c, kv + i - c]`` holds
+# entry (i, c) of the matrix, ``kv = kl + ku``; rows ``0 … kl−1`` of each column take the
+# fill-in of partial pivoting. The algorithms are LAPACK's unblocked dgbtf2 and dgbtrs, one
+# column at a time, without the per-column BLAS calls that dominate them for tiny bands.
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def band_factor(ab_t: np.ndarray, kl: int, ku: int) -> tuple:  # pragma: no cover - compiled
+    """LU factorisation with partial pivoting of a band matrix, in place (LAPACK dgbtf2).
+
+    Returns ``(piv, info)``: the pivot rows (int32, 0-based as scipy's ``dgbtrf`` wrapper
+    returns them) and the 1-based position of the first exactly zero pivot (0 when none).
+    """
+    n = ab_t.shape[0]
+    kv = kl + ku
+    piv = np.empty(n, np.int32)
+    info = 0
+    ju = 0
+    for j in range(n):
+        km = min(kl, n - 1 - j)
+        jp = 0
+        best = abs(ab_t[j, kv])
+        for i in range(1, km + 1):
+            a = abs(ab_t[j, kv + i])
+            if a > best:
+                best = a
+                jp = i
+        piv[j] = j + jp
+        if ab_t[j, kv + jp] != 0.0:
+            ju = max(ju, min(j + ku + jp, n - 1))
+            if jp != 0:
+                for c in range(j, ju + 1):
+                    r1 = kv + j - c
+                    tmp = ab_t[c, r1]
+                    ab_t[c, r1] = ab_t[c, r1 + jp]
+                    ab_t[c, r1 + jp] = tmp
+            if km > 0:
+                inv = 1.0 / ab_t[j, kv]
+                for i in range(1, km + 1):
+                    ab_t[j, kv + i] *= inv
+                for c in range(j + 1, ju + 1):
+                    f = ab_t[c, kv + j - c]
+                    if f != 0.0:
+                        base = kv + j - c
+                        for i in range(1, km + 1):
+                            ab_t[c, base + i] -= ab_t[j, kv + i] * f
+        elif info == 0:
+            info = j + 1
+    return piv, info
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def _swap_rows(b: np.ndarray, i: int, j: int) -> None:  # pragma: no cover - compiled
+    if i != j:
+        for c in range(b.shape[1]):
+            tmp = b[i, c]
+            b[i, c] = b[j, c]
+            b[j, c] = tmp
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def band_solve(
+    lu_t: np.ndarray, kl: int, ku: int, piv: np.ndarray, b: np.ndarray, trans: bool
+) -> None:  # pragma: no cover - compiled
+    """Solve ``A x = b`` (or ``Aᵀ x = b``) in place with :func:`band_factor`'s factors (or
+    LAPACK dgbtrf's, transposed); ``b`` (n, p) C-contiguous (LAPACK dgbtrs)."""
+    n = lu_t.shape[0]
+    p = b.shape[1]
+    kv = kl + ku
+    if not trans:
+        for j in range(n - 1):
+            km = min(kl, n - 1 - j)
+            _swap_rows(b, piv[j], j)
+            for i in range(1, km + 1):
+                f = lu_t[j, kv + i]
+                for c in range(p):
+                    b[j + i, c] -= f * b[j, c]
+        for col in range(n - 1, -1, -1):
+            d = lu_t[col, kv]
+            for c in range(p):
+                b[col, c] /= d
+            for i in range(max(0, col - kv), col):
+                f = lu_t[col, kv + i - col]
+                for c in range(p):
+                    b[i, c] -= f * b[col, c]
+    else:
+        for col in range(n):
+            for c in range(p):
+                acc = b[col, c]
+                for i in range(max(0, col - kv), col):
+                    acc -= lu_t[col, kv + i - col] * b[i, c]
+                b[col, c] = acc / lu_t[col, kv]
+        for j in range(n - 2, -1, -1):
+            km = min(kl, n - 1 - j)
+            for c in range(p):
+                acc = b[j, c]
+                for i in range(1, km + 1):
+                    acc -= lu_t[j, kv + i] * b[j + i, c]
+                b[j, c] = acc
+            _swap_rows(b, piv[j], j)
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def kkt_residuals(
+    m_data: np.ndarray,
+    m_ind: np.ndarray,
+    m_ptr: np.ndarray,
+    c2: float,
+    a_data: np.ndarray,
+    a_ind: np.ndarray,
+    a_ptr: np.ndarray,
+    r: np.ndarray,
+    x: np.ndarray,
+    rhs: np.ndarray,
+) -> tuple:  # pragma: no cover - compiled
+    """The residuals of the scaled KKT system from its blocks ``M`` and ``A`` (CSR) and the
+    scales ``c2 = 2c``, ``r``, reduced as :meth:`btd_qp.kkt.KKTSystem.accuracy` reduces them.
+
+    With ``ε = x[:N]``, ``μ = x[N:]``: the constraint rows ``|rᵢ (Aε)ᵢ − rhs[N+i]|`` and the
+    stationarity rows ``|c2 (Mε)_j + (Aᵀ(rμ))_j − rhs[j]|``, products summed in the same
+    order as scipy's. Returns ``(prow, pcol, tcol, max|ε|, max|μ|, max|rhs[:N]|, finite)``: the
+    constraint rows' largest residual per row (rows,) and per column (p,), the stationarity
+    rows' largest per column (p,), and whether ``x`` is finite.
+    """
+    rows = a_ptr.shape[0] - 1
+    n = m_ptr.shape[0] - 1
+    p = x.shape[1]
+    top = np.zeros((n, p))
+    prow = np.zeros(rows)
+    pcol = np.zeros(p)
+    tcol = np.zeros(p)
+    acc = np.zeros(p)
+    max_mu = 0.0
+    finite = True
+    for i in range(rows):
+        for c in range(p):
+            acc[c] = 0.0
+        ri = r[i]
+        for q in range(a_ptr[i], a_ptr[i + 1]):
+            j = a_ind[q]
+            a = a_data[q]
+            for c in range(p):
+                acc[c] += a * x[j, c]
+                top[j, c] += a * (ri * x[n + i, c])
+        worst = 0.0
+        for c in range(p):
+            res = abs(ri * acc[c] - rhs[n + i, c])
+            if res > worst:
+                worst = res
+            if res > pcol[c]:
+                pcol[c] = res
+            mu = abs(x[n + i, c])
+            if mu > max_mu:
+                max_mu = mu
+            elif not mu <= max_mu:  # NaN
+                finite = False
+        prow[i] = worst
+    max_eps = 0.0
+    max_rhs = 0.0
+    for j in range(n):
+        for c in range(p):
+            acc[c] = 0.0
+        for q in range(m_ptr[j], m_ptr[j + 1]):
+            mj = m_data[q]
+            col = m_ind[q]
+            for c in range(p):
+                acc[c] += mj * x[col, c]
+        for c in range(p):
+            res = abs(c2 * acc[c] + top[j, c] - rhs[j, c])
+            if res > tcol[c]:
+                tcol[c] = res
+            e = abs(x[j, c])
+            if e > max_eps:
+                max_eps = e
+            elif not e <= max_eps:  # NaN
+                finite = False
+            t = abs(rhs[j, c])
+            if t > max_rhs:
+                max_rhs = t
+    finite = finite and max_eps < np.inf and max_mu < np.inf
+    return prow, pcol, tcol, max_eps, max_mu, max_rhs, finite
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def square_solve(
+    lu_t: np.ndarray,
+    kl: int,
+    ku: int,
+    piv: np.ndarray,
+    perm: np.ndarray,
+    m_data: np.ndarray,
+    m_ind: np.ndarray,
+    m_ptr: np.ndarray,
+    c2: float,
+    rhs: np.ndarray,
+) -> np.ndarray:  # pragma: no cover - compiled
+    """``[ε; μ]`` of the scaled KKT system when ``RA`` is square (docs/design.md, fact 1),
+    from the LU of ``P·RA`` (``P`` the row order ``perm``): ``ε`` from ``RA ε = rhs[N:]``,
+    ``μ`` from ``(RA)ᵀ μ = rhs[:N] − c2·M ε`` — what ``KKTSystem`` does with LAPACK."""
+    n = lu_t.shape[0]
+    p = rhs.shape[1]
+    out = np.empty((2 * n, p))
+    eps = out[:n]
+    for i in range(n):
+        for c in range(p):
+            eps[i, c] = rhs[n + perm[i], c]
+    band_solve(lu_t, kl, ku, piv, eps, False)
+    t = np.empty((n, p))
+    for j in range(n):
+        for c in range(p):
+            acc = 0.0
+            for q in range(m_ptr[j], m_ptr[j + 1]):
+                acc += m_data[q] * eps[m_ind[q], c]
+            t[j, c] = rhs[j, c] - c2 * acc
+    band_solve(lu_t, kl, ku, piv, t, True)
+    for i in range(n):
+        for c in range(p):
+            out[n + perm[i], c] = t[i, c]
+    return out

@@ -17,6 +17,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from ._accel import band_kernels
 from .exceptions import SingularLayoutError, SolverFailedError
 from .problem import DeformationLayout, DeformationProblem
 
@@ -128,6 +129,8 @@ class KKTSystem:
         self._square: _Banded | None = None
         self._block_norms: tuple[float, float] = self._norms()  # here: its temporaries are
         # freed before the factorisation's and the solve's
+        # compiled banded LU, solve and residuals (btd_qp._accel), or None: LAPACK and numpy
+        self._nb = None if self.size <= _DENSE_LIMIT else band_kernels(self.size)
         try:
             if self.size <= _DENSE_LIMIT:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
@@ -199,13 +202,46 @@ class KKTSystem:
         ab_t = np.zeros((ra.shape[0], width))
         ab_t.reshape(-1)[offset] = data
         del offset, data
-        lu, piv, info = sla.lapack.dgbtrf(ab_t.T, lower, upper, overwrite_ab=True)
+        return self._factor(ab_t, lower, upper, perm, inv)
+
+    def _factor(
+        self,
+        ab_t: NDArray[np.float64],
+        lower: int,
+        upper: int,
+        perm: NDArray[np.intp],
+        inv: NDArray[np.intp],
+    ) -> _Banded:
+        """Banded LU with partial pivoting of the band ``ab_t`` (gbtrf storage, transposed:
+        one C-ordered row per column), in place: LAPACK dgbtrf, or the same algorithm compiled
+        (:func:`btd_qp._numba_kernels.band_factor`)."""
+        if self._nb is not None:
+            piv, info = self._nb.band_factor(ab_t, lower, upper)
+            lu = ab_t.T
+        else:
+            lu, piv, info = sla.lapack.dgbtrf(ab_t.T, lower, upper, overwrite_ab=True)
         if info != 0:
             raise np.linalg.LinAlgError(f"zero pivot at position {info}")
         diag = np.abs(lu[lower + upper])
         if diag.min() <= 1e-13 * diag.max():
             raise np.linalg.LinAlgError("numerically zero pivot")
         return _Banded(perm, inv, lower, upper, lu, piv)
+
+    def _band_solve(
+        self, b: _Banded, rhs: NDArray[np.float64], trans: bool = False
+    ) -> NDArray[np.float64]:
+        """``x`` of ``(PA) x = rhs`` (``trans``: ``(PA)ᵀ x = rhs``) for the factors ``b``;
+        ``rhs`` (size, p), C-contiguous, is overwritten (LAPACK dgbtrs or the compiled
+        :func:`btd_qp._numba_kernels.band_solve`)."""
+        if self._nb is not None:
+            self._nb.band_solve(b.lu.T, b.lower, b.upper, b.piv, rhs, trans)
+            return rhs
+        x, info = sla.lapack.dgbtrs(
+            b.lu, b.lower, b.upper, rhs, b.piv, trans=int(trans), overwrite_b=True
+        )
+        if info != 0:  # pragma: no cover - LAPACK argument error
+            raise RuntimeError(f"dgbtrs failed with info={info}")
+        return x
 
     def _make_banded(self) -> _Banded:
         perm = _segment_order(self.layout)
@@ -220,14 +256,7 @@ class KKTSystem:
         width = 2 * lower + upper + 1
         ab_t = np.zeros((self.size, width))
         ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = vals  # no duplicates
-        ab = ab_t.T
-        lu, piv, info = sla.lapack.dgbtrf(ab, lower, upper, overwrite_ab=True)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"zero pivot at position {info}")
-        diag = np.abs(lu[lower + upper])
-        if diag.min() <= 1e-13 * diag.max():
-            raise np.linalg.LinAlgError("numerically zero pivot")
-        return _Banded(perm, inv, lower, upper, lu, piv)
+        return self._factor(ab_t, lower, upper, perm, inv)
 
     def solve_scaled(self, top: NDArray[np.float64], bottom: NDArray[np.float64]) -> NDArray:
         """Solve the scaled system for right-hand sides given in *unscaled* units.
@@ -253,23 +282,21 @@ class KKTSystem:
         if self._square is not None:
             sq = self._square
             N = self.layout.n_control
-            eps, info = sla.lapack.dgbtrs(sq.lu, sq.lower, sq.upper, rhs[N:][sq.perm], sq.piv)
-            if info != 0:  # pragma: no cover - LAPACK argument error
-                raise RuntimeError(f"dgbtrs failed with info={info}")
-            y, info = sla.lapack.dgbtrs(
-                sq.lu, sq.lower, sq.upper, rhs[:N] - self._m2_dot(eps), sq.piv, trans=1
-            )
-            if info != 0:  # pragma: no cover
-                raise RuntimeError(f"dgbtrs failed with info={info}")
+            if self._nb is not None:
+                M = self._M
+                return self._nb.square_solve(
+                    sq.lu.T, sq.lower, sq.upper, sq.piv, sq.perm, M.data, M.indices, M.indptr,
+                    2.0 * self._c, np.ascontiguousarray(rhs),
+                )  # fmt: skip
+            eps = self._band_solve(sq, rhs[N:][sq.perm])
+            y = self._band_solve(sq, rhs[:N] - self._m2_dot(eps), trans=True)
             out = np.empty_like(rhs)
             out[:N] = eps
             out[N:][sq.perm] = y
             return out
         b = self._banded
         assert b is not None
-        x, info = sla.lapack.dgbtrs(b.lu, b.lower, b.upper, rhs[b.perm], b.piv)
-        if info != 0:  # pragma: no cover - LAPACK argument error
-            raise RuntimeError(f"dgbtrs failed with info={info}")
+        x = self._band_solve(b, rhs[b.perm])
         return x[b.inv]
 
     def _m2_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -342,6 +369,8 @@ class KKTSystem:
         """
         N = self.layout.n_control
         tiny = np.finfo(float).tiny
+        if columns != "sum" and self._nb is not None:
+            return self._accuracy_compiled(x, rhs, data_scale)
         eps, mu = x[:N], x[N:]
         res_top = np.abs(self._m2_dot(eps) + self._ra_t_dot(mu) - rhs[:N])
         res_bot = np.abs(self._ra_dot(eps) - rhs[N:])
@@ -385,12 +414,40 @@ class KKTSystem:
             )
             dcol = res_top.max(axis=0, initial=0.0) / dscale
             dual = float(dcol.max(initial=0.0))
-        bad_rows = np.flatnonzero(prow > ACCURACY_TOL)
-        bad_rows = bad_rows[np.argsort(-prow[bad_rows], kind="stable")]
-        col_err = np.maximum(pcol, dcol)
-        bad_cols = np.flatnonzero(col_err > ACCURACY_TOL)
-        bad_cols = bad_cols[np.argsort(-col_err[bad_cols], kind="stable")]
-        return Accuracy(primal, dual, bad_rows, bad_cols)
+        return _accuracy(primal, dual, prow, pcol, dcol)
+
+    def _accuracy_compiled(
+        self, x: NDArray[np.float64], rhs: NDArray[np.float64], data_scale: float | None
+    ) -> Accuracy:
+        """:meth:`accuracy` with ``columns="max"``, the residuals from the blocks in one
+        compiled pass (:func:`btd_qp._numba_kernels.kkt_residuals`); the same reductions."""
+        M, A = self._M, self._A
+        prow, pcol, tcol, max_eps, max_mu, max_top, finite = self._nb.kkt_residuals(
+            M.data,
+            M.indices,
+            M.indptr,
+            2.0 * self._c,
+            A.data,
+            A.indices,
+            A.indptr,
+            self._r,
+            np.ascontiguousarray(x),
+            np.ascontiguousarray(rhs),
+        )
+        if not finite:
+            return Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
+        N = self.layout.n_control
+        tiny = np.finfo(float).tiny
+        given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
+        pscale = max(given, tiny)
+        prow /= pscale
+        pcol /= pscale
+        norm_m2, norm_ra_t = self._block_norms
+        dscale = max(norm_m2 * max_eps + norm_ra_t * max_mu + max_top, tiny)
+        dcol = tcol / dscale
+        return _accuracy(
+            float(prow.max(initial=0.0)), float(dcol.max(initial=0.0)), prow, pcol, dcol
+        )
 
     def solve_checked(
         self,
@@ -405,11 +462,13 @@ class KKTSystem:
         rhs = self.scaled_rhs(top, bottom)
         x = self._solve_rhs(rhs)
         acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
-        if acc.worst > ACCURACY_TOL and np.isfinite(x).all():
-            x = x + self._solve_rhs(rhs - self.apply_matrix(x))
-            acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
-        if not np.isfinite(x).all():
-            acc = Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
+        # a non-finite x makes a residual NaN or inf (never <=): checked only then
+        if not (acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL):
+            if np.isfinite(x).all():
+                x = x + self._solve_rhs(rhs - self.apply_matrix(x))
+                acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
+            if not np.isfinite(x).all():
+                acc = Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
         return x, acc
 
     def data_scale(
@@ -537,6 +596,23 @@ class KKTSystem:
     def solution_maps(self) -> tuple[NDArray, NDArray]:
         """``(G_v, G_Q)``: :meth:`target_map` and :meth:`reference_map`."""
         return self.target_map(), self.reference_map()
+
+
+def _accuracy(
+    primal: float,
+    dual: float,
+    prow: NDArray[np.float64],
+    pcol: NDArray[np.float64],
+    dcol: NDArray[np.float64],
+) -> Accuracy:
+    """The :class:`Accuracy` of the relative residuals per constraint row (``prow``) and per
+    column (``pcol``, ``dcol``): the rows and columns above the tolerance, worst first."""
+    bad_rows = np.flatnonzero(prow > ACCURACY_TOL)
+    bad_rows = bad_rows[np.argsort(-prow[bad_rows], kind="stable")]
+    col_err = np.maximum(pcol, dcol)
+    bad_cols = np.flatnonzero(col_err > ACCURACY_TOL)
+    bad_cols = bad_cols[np.argsort(-col_err[bad_cols], kind="stable")]
+    return Accuracy(primal, dual, bad_rows, bad_cols)
 
 
 def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
