@@ -1,22 +1,24 @@
 """Optional compiled acceleration (the ``fast`` extra: numba), chosen at run time.
 
-The numpy path is the reference and always available. A compiled kernel is used only where
-it was measured faster (``benchmarks/bench_core.py``): a single :meth:`DeformationOperator.apply
-<btd_qp.operator.DeformationOperator.apply>` on a C-contiguous float64 field, where it removes
-the numpy call overhead (batches stay on BLAS, which was faster than every compiled variant
-tried). numba is imported, and the kernel compiled or loaded from numba's on-disk cache, only
-when an operator becomes hot, so ``import btd_qp`` and one-off deformations never pay for it.
+The numpy/LAPACK path is the reference and always available. Compiled kernels are used only
+where they were measured faster (``benchmarks/bench_core.py``): the closed form's banded LU,
+its two solves and its residual check at large ``k``, where LAPACK's per-column BLAS calls
+cost more than the arithmetic of a band five to twenty wide. (A compiled single
+:meth:`DeformationOperator.apply <btd_qp.operator.DeformationOperator.apply>` was not faster
+than the numpy path: numba's dispatch costs more than the product; batches stay on BLAS.)
+numba is imported, and the kernels compiled or loaded from numba's on-disk cache, only when a
+large closed form is solved, so ``import btd_qp`` and small problems never pay for it.
 
 The environment variable ``BTD_QP_ACCELERATOR`` chooses:
 
 ``numpy`` (default)
-    never compiled code: no one-off stall can land inside somebody's control loop.
+    never compiled code: no one-off stall (numba's import and cache load, ~0.5–1 s; ~5–10 s
+    compiling into an empty cache) can land inside somebody's program.
 ``numba``
-    numba from an operator's first call, so the load happens before a loop (an error if
-    numba is not installed). The choice for a real-time loop with the ``fast`` extra.
+    the compiled kernels for every banded closed form (an error if numba is not installed).
 ``auto``
-    numba when installed, for an operator applied more than :data:`HOT_CALLS` times (that
-    call pays the one-off load, ~0.4 s from numba's cache, ~2 s compiling).
+    numba when installed, for closed forms of at least :data:`AUTO_SIZE` unknowns and
+    multipliers per coordinate.
 """
 
 from __future__ import annotations
@@ -29,19 +31,15 @@ from typing import Any
 
 from .exceptions import ConfigurationError
 
-__all__ = ["AUTO_SIZE", "ENV", "HOT_CALLS", "apply_kernel", "band_kernels", "requested"]
+__all__ = ["AUTO_SIZE", "ENV", "band_kernels", "installed", "requested"]
 
 ENV = "BTD_QP_ACCELERATOR"
-# Calls of one operator's single apply() after which auto mode loads the compiled kernel:
-# the one-off cost (numba import and cache load, ~1-3 s) is then small against the loop.
-HOT_CALLS = 256
 # Size of a banded KKT system (unknowns and multipliers per coordinate) from which auto mode
 # solves it with the compiled kernels: k ≈ 5,000 quadratic segments, where one closed form
 # takes ~20 ms with LAPACK and the one-off load of numba is no longer most of the time.
 AUTO_SIZE = 30_000
 _MODES = ("auto", "numba", "numpy")
 _band: Any = None
-_kernel: Callable[..., Any] | None = None
 _failed = False
 _installed: bool | None = None
 
@@ -92,39 +90,6 @@ def _load(mode: str, warm_up: Callable[[Any], None]) -> Any:
 def _usable(mode: str) -> bool:
     """Whether ``mode`` asks for compiled code that may be loaded."""
     return mode == "numba" or (mode == "auto" and not _failed and installed())
-
-
-def apply_kernel(mode: str | None = None) -> Callable[..., Any] | None:
-    """The compiled single-apply kernel, or ``None`` for the numpy path.
-
-    Imports numba on first use. A failure to import or compile is reported once as a warning
-    and the numpy path kept (in ``"numba"`` mode it raises).
-
-    Parameters
-    ----------
-    mode : {"auto", "numba", "numpy"}, optional
-        Default: :func:`requested`.
-
-    Raises
-    ------
-    ConfigurationError
-        ``"numba"`` mode but numba is missing or fails.
-    """
-    global _kernel
-    mode = requested() if mode is None else mode
-    if _kernel is None and _usable(mode):
-
-        def warm_up(nb: Any) -> None:
-            import numpy as np
-
-            # a read-only G_v (as DeformationOperator stores it), a C-contiguous field
-            g = np.zeros((3, 2))
-            g.setflags(write=False)
-            nb.apply_single(g, np.zeros((2, 2)), 1, 3, True)
-
-        module = _load(mode, warm_up)
-        _kernel = None if module is None else module.apply_single
-    return _kernel if mode != "numpy" else None
 
 
 def band_kernels(size: int, mode: str | None = None) -> Any:

@@ -17,7 +17,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ._accel import band_kernels
+from ._accel import band_kernels, requested
 from .exceptions import SingularLayoutError, SolverFailedError
 from .problem import DeformationLayout, DeformationProblem
 
@@ -130,7 +130,8 @@ class KKTSystem:
         self._block_norms: tuple[float, float] = self._norms()  # here: its temporaries are
         # freed before the factorisation's and the solve's
         # compiled banded LU, solve and residuals (btd_qp._accel), or None: LAPACK and numpy
-        self._nb = None if self.size <= _DENSE_LIMIT else band_kernels(self.size)
+        mode = requested()  # a bad BTD_QP_ACCELERATOR is refused for every layout
+        self._nb = None if self.size <= _DENSE_LIMIT else band_kernels(self.size, mode)
         try:
             if self.size <= _DENSE_LIMIT:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes

@@ -15,7 +15,6 @@ from typing import Unpack
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._accel import HOT_CALLS, apply_kernel, installed, requested
 from ._validation import as_float_array
 from .exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
 from .kkt import ACCURACY_TOL, Accuracy, KKTSystem
@@ -28,6 +27,8 @@ __all__ = ["DeformationOperator"]
 # A dense solution map above this many entries would need gigabytes: use deform(method="kkt").
 _MAX_MAP_ENTRIES = 50_000_000
 _F64 = np.dtype(np.float64)
+_isfinite = math.isfinite
+_NDARRAY = np.ndarray
 # Batches are processed in chunks of this many deformations (input and output stay in cache).
 _CHUNK = 1024
 # Largest (G_v ⊗ I_d)ᵀ built for a batch; above it the per-coordinate product is used.
@@ -76,12 +77,10 @@ class DeformationOperator:
     """
 
     __slots__ = (
-        "_calls",
+        "_dot",
         "_g_aug",
         "_g_q",
         "_k_q",
-        "_kernel",
-        "_mode",
         "_shape",
         "_shapes",
         "accuracy",
@@ -128,15 +127,10 @@ class DeformationOperator:
         g_aug = np.vstack([self.g_v, np.ones((1, self.layout.m))])
         g_aug.setflags(write=False)
         self._g_aug: NDArray[np.float64] = g_aug
+        # the bound method: ndarray.dot is ~2x faster than the matmul ufunc at this size
+        self._dot = g_aug.dot
         self._shape: tuple[int, int] = (self.layout.k, self.layout.degree + 1)
-        self._shapes: dict[tuple[int, ...], tuple[int, int, int]] = {}
-        # the compiled single apply (btd_qp._accel): None undecided, False numpy, else the kernel
-        # (the mode of BTD_QP_ACCELERATOR when the operator was made; "numba" decides on the
-        # first call, "auto" after HOT_CALLS calls)
-        self._mode = mode = requested()
-        use = mode == "numba" or (mode == "auto" and installed())
-        self._kernel: object = None if use else False
-        self._calls = 0
+        self._shapes: dict[tuple[int, ...], tuple[tuple[int, int, int], bool]] = {}
 
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
@@ -337,40 +331,37 @@ class DeformationOperator:
         output (the column sums of ``v``) is the finiteness check: NaN or infinity anywhere in
         ``v`` makes it non-finite (an overflowing sum is re-checked exactly). A batch uses
         ``(G_v ⊗ I_d)ᵀ`` when that matrix is small (below 256 kB; built per call, never stored
-        in pickles), otherwise the per-coordinate map for all coordinates at once. With the
-        ``fast`` extra (numba) installed, a single C-contiguous float64 field is applied by a
-        compiled kernel once the operator is hot (:mod:`btd_qp._accel`; the same products,
-        equal to ~1e-16 relative; ``BTD_QP_ACCELERATOR=numpy`` turns it off).
+        in pickles), otherwise the per-coordinate map for all coordinates at once. A single
+        float64 field of a shape seen before takes a short path: one ``ndarray.dot``, the
+        check on its extra row, one reshape (about 1.3–1.5× a bare ``G_v @ v``,
+        ``benchmarks/bench_core.py``; a compiled kernel was not faster: numba's dispatch costs
+        more than the product).
         """
-        v = vectors
-        if type(v) is np.ndarray and out is None and start_change is None:
-            shape = self._shapes.get(v.shape)  # (m, d) of float64 vectors seen before
-            if shape is not None and v.dtype is _F64:
-                kernel = self._kernel
-                if kernel is None:
-                    kernel = self._hot()
-                if kernel and v.flags.c_contiguous:
-                    try:
-                        return kernel(self.g_v, v, shape[0], shape[1], check)  # type: ignore[operator]
-                    except ValueError:
-                        pass  # non-finite input or result: the numpy path raises the error
-                res = self._g_aug @ v  # (N+1, d): ε and the column sums of v
-                if check and not math.isfinite(sum(res[-1].tolist())):
-                    self._vectors(v, True)  # raises unless a huge sum merely overflowed
-                    _finite_result(res[:-1])
+        if start_change is None and out is None:
+            try:  # (k, n+1, d) and d == 2 for an (m, d) array shape seen before
+                shape, planar = self._shapes[vectors.shape]  # type: ignore[union-attr]
+            except (KeyError, AttributeError):
+                return self._apply_first(vectors, check)
+            if type(vectors) is _NDARRAY and vectors.dtype is _F64:
+                res = self._dot(vectors)  # (N+1, d): ε and the column sums of v
+                # NaN/inf anywhere in v makes its column's sum, hence the total, non-finite
+                if check:
+                    item = res.item
+                    if not _isfinite(item(-1) + item(-2) if planar else sum(res[-1].tolist())):
+                        self._vectors(vectors, True)  # raises unless a huge sum overflowed
+                        _finite_result(res[:-1])
                 return res[:-1].reshape(shape)
-            if v.ndim == 2 and v.shape[0] == self.layout.m and v.shape[1] > 0:
-                self._shapes[v.shape] = (self._shape[0], self._shape[1], v.shape[1])
-                return self.apply(v, check=check)
         return self._apply_general(vectors, start_change, check, out)
 
-    def _hot(self) -> object:
-        """Count a single apply; decide on the compiled kernel once the operator is hot."""
-        self._calls += 1
-        if self._mode == "auto" and self._calls < HOT_CALLS:
-            return None
-        self._kernel = apply_kernel(self._mode) or False
-        return self._kernel
+    def _apply_first(self, vectors: ArrayLike, check: bool) -> NDArray[np.float64]:
+        """A single field of a new shape: remembered for the short path of :meth:`apply`."""
+        v = vectors
+        if type(v) is _NDARRAY and v.dtype is _F64 and v.ndim == 2:
+            if v.shape[0] == self.layout.m and v.shape[1] > 0:
+                d = v.shape[1]
+                self._shapes[v.shape] = ((self._shape[0], self._shape[1], d), d == 2)
+                return self.apply(v, check=check)
+        return self._apply_general(v, None, check, None)
 
     def _apply_general(
         self,
