@@ -1,21 +1,27 @@
-"""Benchmarks of the core (issue: speed of BTD). Prints a markdown report.
+"""Benchmarks of the core (issue 13: speed of BTD). Prints a markdown report.
 
-Run: ``python benchmarks/bench_core.py`` (``--quick`` for a smoke run).
+Run: ``python benchmarks/bench_core.py`` (the full report), ``--goals`` for issue 13's three
+figures alone in well under 90 s, ``--quick`` for a smoke run.
 
-Measured, all medians, in one process so ratios share a baseline:
+Measured, all medians, in one process so that ratios share a baseline:
+
 1. k = 8 (the paper's layout): one ``op.apply`` with the precomputed map, one
    ``op.deform``, a closed-form ``deform`` from scratch, and the same problem re-solved by the
-   compiled (DPP) cvxpy problem — the ratio is against ``op.apply``; and ``op.apply`` against
-   a bare ``G_v @ v`` of the same operator (issue 13: ≤ 1.5×).
-2. Batched ``op.apply`` into ``out=`` and into a fresh array: deformations per second, and
-   against a bare chunked GEMM with ``(G_v ⊗ I_d)ᵀ`` in the same run (issue 13: ≥ 20 M/s).
-3. With numba installed (the ``fast`` extra): the compiled single apply against the numpy
-   path and a bare ``G_v @ v`` (interleaved), ``import btd_qp`` time and the first compiled
-   call (JIT compile with an empty cache, and a load from numba's cache) in fresh
-   interpreters.
+   compiled (DPP) cvxpy problem — the ratio is against ``op.apply``.
+2. Single ``op.apply`` against a bare ``G_v @ v`` of the same operator (issue 13: ≤ 1.5×):
+   blocks of calls of each, interleaved round by round, the median of the per-round ratios
+   (the load hits all alike); ``G_v.dot(v)`` is shown too.
+3. Batched ``op.apply`` into ``out=`` and into a fresh array: deformations per second, and a
+   bare chunked GEMM with ``(G_v ⊗ I_d)ᵀ`` in the same run (issue 13: ≥ 20 M/s), with one
+   BLAS thread and (in a fresh interpreter) two.
 4. The closed form at k = 10³, 10⁴, 10⁵: setup (layout + banded factorisation) and solve
    (one right-hand side) per segment, end-to-end ``deform`` per segment, its growth from
-   10³, and peak memory (tracemalloc) (issue 13: ≤ 1 µs/segment, ≤ 120 MB at 10⁵).
+   10³, and peak memory (tracemalloc) (issue 13: ≤ 1 µs/segment, ≤ 120 MB at 10⁵), with
+   LAPACK/numpy and, when numba is installed, with the compiled kernels
+   (``BTD_QP_ACCELERATOR=numba``).
+5. ``import btd_qp`` time, and the compiled kernels' one-off load (numba's import plus
+   compiling into an empty cache, or loading numba's on-disk cache) in fresh interpreters.
+
 The load average is printed: on a shared machine, compare ratios, not absolute times.
 """
 
@@ -24,7 +30,7 @@ from __future__ import annotations
 import os
 import sys
 
-# The matrices here are tiny (k = 8: 16×48): a multi-threaded BLAS only adds synchronisation,
+# The matrices here are tiny (k = 8: 24×8): a multi-threaded BLAS only adds synchronisation,
 # and on a contended 2-core machine it costs milliseconds per call. One thread is the right
 # setting for real-time BTD; pass --blas-threads N to measure another. Must precede numpy.
 _threads = "1"
@@ -34,7 +40,10 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = _threads
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 import tracemalloc  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -46,10 +55,13 @@ from btd_qp import (  # noqa: E402
     DeformationProblem,
     KKTSystem,
     PiecewiseBezier,
+    _accel,
     deform,
 )
 from btd_qp.examples import fig3_example  # noqa: E402
 from btd_qp.problem import DeformationLayout  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def median_time(fn: Callable[[], object], repeats: int, inner: int = 1) -> float:
@@ -64,14 +76,35 @@ def median_time(fn: Callable[[], object], repeats: int, inner: int = 1) -> float
     return float(np.median(samples))
 
 
+def interleaved(
+    fns: dict[str, Callable[[], object]], rounds: int, inner: int
+) -> dict[str, tuple[float, float]]:
+    """Per function: the median time of one call [s] and the median over rounds of its ratio
+    to the first function's time in the same round (blocks of ``inner`` calls each)."""
+    for fn in fns.values():
+        fn()
+    times = {name: np.empty(rounds) for name in fns}
+    for r in range(rounds):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                fn()
+            times[name][r] = (time.perf_counter() - t0) / inner
+    base = times[next(iter(fns))]
+    return {name: (float(np.median(t)), float(np.median(t / base))) for name, t in times.items()}
+
+
 def machine() -> str:
     """One-line description of the machine."""
-    import os
-
     return (
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"Python {platform.python_version()}, numpy {np.__version__}"
     )
+
+
+def load() -> str:
+    """The load averages (1, 5, 15 min)."""
+    return ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def bench_small(quick: bool) -> list[tuple[str, float]]:
@@ -117,69 +150,22 @@ def bench_small(quick: bool) -> list[tuple[str, float]]:
     return rows
 
 
-def bench_single_ratio(quick: bool) -> tuple[float, float, float]:
-    """``op.apply(v)``, ``op.apply(v, check=False)`` and a bare ``G_v @ v`` [s], interleaved."""
+def bench_single(quick: bool) -> dict[str, tuple[float, float]]:
+    """``op.apply(v)`` (checked and not) against a bare ``G_v @ v``, interleaved."""
     ex = fig3_example()
     op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
-    v = ex.vectors
-    g = op.g_v
-    reps = 50 if quick else 400
-    a, b, c = [], [], []
-    for _ in range(5):  # interleaved rounds: the load hits all three alike
-        a.append(median_time(lambda: op.apply(v), reps // 5, 50))
-        b.append(median_time(lambda: op.apply(v, check=False), reps // 5, 50))
-        c.append(median_time(lambda: g @ v, reps // 5, 50))
-    return float(np.median(a)), float(np.median(b)), float(np.median(c))
-
-
-def bench_accelerator(quick: bool) -> dict[str, float] | None:
-    """The numba kernel (``fast`` extra) against the numpy path and a bare ``G_v @ v``,
-    interleaved in this process; import time and JIT warm-up in fresh interpreters."""
-    import subprocess
-    import tempfile
-
-    from btd_qp import _accel
-
-    if not _accel.installed():
-        return None
-    ex = fig3_example()
     v = ex.vectors.copy()
-    ops = {}
-    for mode in ("numpy", "numba"):
-        os.environ[_accel.ENV] = mode
-        ops[mode] = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
-        ops[mode].apply(v)  # decides (and compiles) here
-    del os.environ[_accel.ENV]
-    g = ops["numpy"].g_v
-    reps = 50 if quick else 400
-    times: dict[str, list[float]] = {"numpy": [], "numba": [], "bare": []}
-    for _ in range(5):
-        times["numpy"].append(median_time(lambda: ops["numpy"].apply(v), reps // 5, 50))
-        times["numba"].append(median_time(lambda: ops["numba"].apply(v), reps // 5, 50))
-        times["bare"].append(median_time(lambda: g @ v, reps // 5, 50))
-    res = {k: float(np.median(t)) for k, t in times.items()}
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = {**os.environ, "PYTHONPATH": root}
-
-    def wall(code: str, extra: dict[str, str] | None = None) -> float:
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", code], check=True, env={**env, **(extra or {})})
-        return time.perf_counter() - t0
-
-    n = 3 if quick else 5
-    start = float(np.median([wall("pass") for _ in range(n)]))
-    res["import"] = float(np.median([wall("import btd_qp") for _ in range(n)])) - start
-    first = (
-        "import numpy as np; from btd_qp import DeformationOperator as D;"
-        "D([0.0, 1.0, 2.0, 3.0], [0.5, 1.5, 2.5]).apply(np.ones((3, 2)))"
+    g = op.g_v
+    return interleaved(
+        {
+            "bare G_v @ v": lambda: g @ v,
+            "op.apply(v)": lambda: op.apply(v),
+            "op.apply(v, check=False)": lambda: op.apply(v, check=False),
+            "bare G_v.dot(v)": lambda: g.dot(v),
+        },
+        rounds=60 if quick else 400,
+        inner=200,
     )
-    # the first numba-mode call: numba import plus compilation (empty cache) or cache load
-    with tempfile.TemporaryDirectory() as cache:
-        run = {"BTD_QP_ACCELERATOR": "numba", "NUMBA_CACHE_DIR": cache}
-        res["compile"] = wall(first, run) - res["import"] - start
-        res["cached"] = float(np.median([wall(first, run) for _ in range(n)]))
-        res["cached"] -= res["import"] + start
-    return res
 
 
 def bench_batch(quick: bool) -> dict[str, float]:
@@ -196,21 +182,33 @@ def bench_batch(quick: bool) -> dict[str, float]:
         for lo in range(0, batch, 1024):
             np.matmul(flat_v[lo : lo + 1024], kron, out=flat_out[lo : lo + 1024])
 
-    reps = 3 if quick else 7
+    reps = 3 if quick else 5
     rates: dict[str, list[float]] = {"out": [], "fresh": [], "bare": []}
-    for _ in range(3):
+    for _ in range(3):  # interleaved rounds
         rates["out"].append(batch / median_time(lambda: op.apply(vs, out=out), reps))
         rates["fresh"].append(batch / median_time(lambda: op.apply(vs), reps))
         rates["bare"].append(batch / median_time(bare, reps))
     return {"batch": batch, **{k: float(np.median(v)) for k, v in rates.items()}}
 
 
-def bench_one_size(k: int, rng: np.random.Generator) -> dict[str, float]:
+def bench_batch_threads(threads: int, quick: bool) -> dict[str, float]:
+    """:func:`bench_batch` in a fresh interpreter with ``threads`` BLAS threads."""
+    args = [sys.executable, __file__, "--batch-json", "--blas-threads", str(threads)]
+    proc = subprocess.run(
+        args + (["--quick"] if quick else []),
+        check=True,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": ROOT},
+    )
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def bench_one_size(k: int, rng: np.random.Generator, reps: int) -> dict[str, float]:
     """Setup, solve and total time of the closed form at ``k`` segments, and peak memory."""
     traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 0.0], 0.0, float(k), k=k)
     tt = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
     targets = traj(tt) + rng.normal(size=(k, 2))
-    reps = 3 if k >= 10**5 else 7
 
     def setup() -> KKTSystem:
         return KKTSystem(DeformationLayout(traj.breakpoints, tt))
@@ -227,75 +225,159 @@ def bench_one_size(k: int, rng: np.random.Generator) -> dict[str, float]:
     return {"k": k, "setup": t_setup, "solve": t_solve, "total": t_total, "peak_mb": peak / 2**20}
 
 
-def bench_large(sizes: list[int]) -> list[dict[str, float]]:
-    """:func:`bench_one_size` for every size."""
+def bench_large(sizes: list[int], mode: str, reps: int) -> list[dict[str, float]]:
+    """:func:`bench_one_size` for every size with ``BTD_QP_ACCELERATOR=mode``."""
     rng = np.random.default_rng(2)
-    return [bench_one_size(k, rng) for k in sizes]
+    old = os.environ.get(_accel.ENV)
+    os.environ[_accel.ENV] = mode
+    try:
+        return [bench_one_size(k, rng, reps if k < 10**5 else max(reps // 2, 3)) for k in sizes]
+    finally:
+        if old is None:
+            del os.environ[_accel.ENV]
+        else:
+            os.environ[_accel.ENV] = old
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller sizes")
-    parser.add_argument("--blas-threads", default="1", help="BLAS threads (default 1)")
-    args = parser.parse_args()
+def bench_loading(quick: bool) -> dict[str, float]:
+    """``import btd_qp`` and the one-off load of the compiled kernels [s], fresh interpreters
+    (the interpreter's own start subtracted)."""
+    env = {**os.environ, "PYTHONPATH": ROOT}
+
+    def wall(code: str, extra: dict[str, str] | None = None) -> float:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, env={**env, **(extra or {})})
+        return time.perf_counter() - t0
+
+    n = 3 if quick else 5
+    start = float(np.median([wall("pass") for _ in range(n)]))
+    res = {"import": float(np.median([wall("import btd_qp") for _ in range(n)])) - start}
+    if not _accel.installed():
+        return res
+    first = "import btd_qp._accel as a; assert a.band_kernels(10**9, 'numba') is not None"
+    base = res["import"] + start
+    with tempfile.TemporaryDirectory() as cache:
+        run = {"NUMBA_CACHE_DIR": cache}
+        res["compile"] = wall(first, run) - base
+        res["cached"] = float(np.median([wall(first, run) for _ in range(n)])) - base
+    return res
+
+
+def closed_form_table(rows: list[dict[str, float]]) -> str:
+    lines = [
+        "| k | setup [ms] | solve [ms] | deform() total [ms] | total per segment [µs] "
+        "| solve per segment [µs] | peak memory [MB] |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['k']:,} | {1e3 * r['setup']:,.1f} | {1e3 * r['solve']:,.2f} | "
+            f"{1e3 * r['total']:,.1f} | {1e6 * r['total'] / r['k']:.2f} | "
+            f"{1e6 * r['solve'] / r['k']:.3f} | {r['peak_mb']:,.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def growth(rows: list[dict[str, float]]) -> float:
+    """Per-segment time at the largest size over the smallest's (1 = linear growth)."""
+    first, last = rows[0], rows[-1]
+    return (last["total"] / last["k"]) / (first["total"] / first["k"])
+
+
+def report_goals(quick: bool) -> None:
+    """Issue 13's three figures of the core, and the compiled kernels' one-off costs."""
+    print(f"Machine: {machine()}; load average at start: {load()}\n")
+    sizes = [1000, 10_000] if quick else [1000, 10_000, 100_000]
+    modes = ["numpy", "numba"] if _accel.installed() else ["numpy"]
+    print("Goal 1 — deform(method='kkt') end to end (≤ 1 µs/segment at k = 1e5, peak ≤ 120 MB):")
+    for mode in modes:
+        rows = bench_large(sizes, mode, 3 if quick else 5)
+        per = ", ".join(f"k={r['k']:,}: {1e6 * r['total'] / r['k']:.2f}" for r in rows)
+        print(
+            f"  BTD_QP_ACCELERATOR={mode}: µs/segment {per}; growth {growth(rows):.2f} "
+            f"(1 = linear); peak {rows[-1]['peak_mb']:.0f} MB at k = {rows[-1]['k']:,}"
+        )
+    single = bench_single(quick)
+    bare, ratio = single["bare G_v @ v"][0], single["op.apply(v)"][1]
+    print(
+        "Goal 2 — single op.apply ≤ 1.5× a bare G_v @ v (k = 8, same run, interleaved): "
+        f"**{ratio:.2f}×** (op.apply {1e6 * single['op.apply(v)'][0]:.2f} µs, bare "
+        f"{1e6 * bare:.2f} µs; check=False {single['op.apply(v, check=False)'][1]:.2f}×; "
+        f"G_v.dot(v) {single['bare G_v.dot(v)'][1]:.2f}×)"
+    )
+    for threads in (1, 2):
+        br = bench_batch_threads(threads, quick)
+        print(
+            f"Goal 3 — batched op.apply ≥ 20 M/s, BLAS threads {threads}: "
+            f"**{br['out'] / 1e6:.1f} M/s** with out=, {br['fresh'] / 1e6:.1f} M/s fresh; "
+            f"bare chunked GEMM {br['bare'] / 1e6:.1f} M/s ({br['batch']:,} deformations)"
+        )
+    lo = bench_loading(True)
+    text = f"import btd_qp {1e3 * lo['import']:.0f} ms"
+    if "compile" in lo:
+        text += (
+            f"; compiled kernels' first load {lo['compile']:.1f} s into an empty numba cache, "
+            f"{lo['cached']:.2f} s from the cache (numba's import included)"
+        )
+    print(f"Loading — {text}")
+    print(f"Load average at end: {load()}")
+
+
+def report_full(quick: bool) -> None:
     print(f"Machine: {machine()}; BLAS threads: {os.environ['OPENBLAS_NUM_THREADS']}")
-    print(f"Load average at start (1, 5, 15 min): {os.getloadavg()}\n")
-    small = bench_small(args.quick)
+    print(f"Load average at start (1, 5, 15 min): {load()}\n")
+    small = bench_small(quick)
     base = small[0][1]
     print("### k = 8, one deformation (median)\n")
     print("| method | median [µs] | × op.apply |\n|---|---:|---:|")
     for name, t in small:
         print(f"| {name} | {1e6 * t:,.2f} | {t / base:,.1f} |")
-    apply_t, nocheck_t, bare_t = bench_single_ratio(args.quick)
-    print(
-        f"\n### Single op.apply against a bare matmul (same run; default accelerator mode, "
-        f"{os.environ.get('BTD_QP_ACCELERATOR', 'auto')})\n\n"
-        f"op.apply {1e6 * apply_t:.2f} µs, check=False {1e6 * nocheck_t:.2f} µs, bare "
-        f"G_v @ v {1e6 * bare_t:.2f} µs: **{apply_t / bare_t:.2f}×** "
-        f"({nocheck_t / bare_t:.2f}× without checks)\n"
-    )
-    acc = bench_accelerator(args.quick)
-    if acc is None:
-        print("### Compiled single apply (numba)\n\nnumba not installed (btd-qp[fast]).\n")
+    print("\n### Single op.apply against a bare matmul (same run, interleaved)\n")
+    print("| call | median [µs] | × bare G_v @ v (median of rounds) |\n|---|---:|---:|")
+    for name, (t, ratio) in bench_single(quick).items():
+        print(f"| {name} | {1e6 * t:.2f} | {ratio:.2f} |")
+    print("\n### Batched op.apply\n")
+    for threads in (1, 2):
+        br = bench_batch_threads(threads, quick)
+        print(
+            f"BLAS threads {threads}: {br['batch']:,} deformations in one call: "
+            f"**{br['out'] / 1e6:,.1f} M/s** with out=, {br['fresh'] / 1e6:,.1f} M/s into a "
+            f"fresh array; bare chunked GEMM {br['bare'] / 1e6:,.1f} M/s "
+            f"(apply(out=) / bare = {br['out'] / br['bare']:.2f})\n"
+        )
+    sizes = [1000, 10_000] if quick else [1000, 10_000, 100_000]
+    for mode in ["numpy", "numba"] if _accel.installed() else ["numpy"]:
+        print(f"### Closed form at large k, BTD_QP_ACCELERATOR={mode}\n")
+        rows = bench_large(sizes, mode, 3 if quick else 7)
+        print(closed_form_table(rows))
+        print(
+            f"\nPer-segment time at k = {rows[-1]['k']:,} over k = {rows[0]['k']:,}: "
+            f"{growth(rows):.2f} (1 = linear growth).\n"
+        )
+    lo = bench_loading(quick)
+    print(f"### Loading\n\n`import btd_qp` {1e3 * lo['import']:.0f} ms (numba not imported)")
+    if "compile" in lo:
+        print(
+            f"; the compiled kernels' first load: {lo['compile']:.1f} s compiling into an "
+            f"empty numba cache, {lo['cached']:.2f} s from the cache (numba's import "
+            "included)."
+        )
+    print(f"\nLoad average at end (1, 5, 15 min): {load()}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller sizes")
+    parser.add_argument("--goals", action="store_true", help="issue 13's figures only")
+    parser.add_argument("--blas-threads", default="1", help="BLAS threads (default 1)")
+    parser.add_argument("--batch-json", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.batch_json:
+        print(json.dumps(bench_batch(args.quick)))
+    elif args.goals:
+        report_goals(args.quick)
     else:
-        print(
-            "### Compiled single apply (numba, the fast extra; same run, interleaved)\n\n"
-            f"op.apply numpy path {1e6 * acc['numpy']:.2f} µs, numba kernel "
-            f"{1e6 * acc['numba']:.2f} µs, bare G_v @ v {1e6 * acc['bare']:.2f} µs: "
-            f"**{acc['numba'] / acc['bare']:.2f}×** with numba, "
-            f"{acc['numpy'] / acc['bare']:.2f}× without. `import btd_qp` "
-            f"{1e3 * acc['import']:.0f} ms (numba not imported); first compiled call "
-            f"{acc['compile']:.2f} s with an empty cache, {acc['cached']:.2f} s from numba's "
-            "cache (numba's import included; auto mode pays it only after "
-            "btd_qp._accel.HOT_CALLS calls of one operator)\n"
-        )
-    br = bench_batch(args.quick)
-    print(
-        f"### Batched op.apply\n\n{br['batch']:,} deformations in one call: "
-        f"**{br['out'] / 1e6:,.1f} M/s** with out=, {br['fresh'] / 1e6:,.1f} M/s into a fresh "
-        f"array; bare chunked GEMM {br['bare'] / 1e6:,.1f} M/s "
-        f"(apply(out=) / bare = {br['out'] / br['bare']:.2f})\n"
-    )
-    sizes = [1000, 10_000] if args.quick else [1000, 10_000, 100_000]
-    print("### Closed form at large k (banded LU)\n")
-    print(
-        "| k | setup [ms] | solve [ms] | deform() total [ms] | total per segment [µs] "
-        "| solve per segment [µs] | peak memory [MB] |\n|---:|---:|---:|---:|---:|---:|---:|"
-    )
-    large = bench_large(sizes)
-    for r in large:
-        print(
-            f"| {r['k']:,} | {1e3 * r['setup']:,.1f} | {1e3 * r['solve']:,.2f} | "
-            f"{1e3 * r['total']:,.1f} | {1e6 * r['total'] / r['k']:.2f} | "
-            f"{1e6 * r['solve'] / r['k']:.3f} | {r['peak_mb']:,.1f} |"
-        )
-    first, last = large[0], large[-1]
-    growth = (last["total"] / last["k"]) / (first["total"] / first["k"])
-    print(
-        f"\nPer-segment time at k = {last['k']:,} over k = {first['k']:,}: {growth:.2f} "
-        "(1 = linear growth)."
-    )
-    print(f"Load average at end (1, 5, 15 min): {os.getloadavg()}")
+        report_full(args.quick)
 
 
 if __name__ == "__main__":

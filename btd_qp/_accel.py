@@ -122,6 +122,8 @@ def band_kernels(size: int, mode: str | None = None) -> Any:
                 nb.kkt_residuals(one, ind, ptr, 1.0, one, ind, ptr, one, col, col)
                 lu = np.ones((1, 1))
                 nb.square_solve(lu, 0, 0, piv[:1], np.zeros(1, np.intp), one, ind, ptr, 1.0, col)
+                nb.square_band(one, ind, ptr, one, 1)
+                nb.block_norms(one, ptr, one, ind, ptr, one, 1)
 
         _band = _load(mode, warm_up)
     return _band

@@ -230,3 +230,80 @@ def square_solve(
         for c in range(p):
             out[n + perm[i], c] = t[i, c]
     return out
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def square_band(
+    a_data: np.ndarray, a_ind: np.ndarray, a_ptr: np.ndarray, r: np.ndarray, n1: int
+) -> tuple:  # pragma: no cover - compiled
+    """The band of ``RA`` (square, CSR) with its rows in segment order, in the storage of
+    :func:`band_factor`, as ``KKTSystem._make_square_banded`` builds it with numpy.
+
+    Row ``i`` gets the key ``2 l + (1 if it also touches segment l+1)``, ``l`` its first
+    column's segment; rows are ordered by key, ties in their order (a stable counting sort).
+    Returns ``(ab_t, perm, inv, lower, upper)``.
+    """
+    n = a_ptr.shape[0] - 1
+    key = np.empty(n, np.int64)
+    top = 0
+    for i in range(n):
+        lo = a_ind[a_ptr[i]]
+        hi = lo
+        for q in range(a_ptr[i], a_ptr[i + 1]):
+            j = a_ind[q]
+            lo = min(lo, j)
+            hi = max(hi, j)
+        key[i] = 2 * (lo // n1) + (1 if lo // n1 != hi // n1 else 0)
+        top = max(top, key[i])
+    start = np.zeros(top + 2, np.int64)
+    for i in range(n):
+        start[key[i] + 1] += 1
+    for s in range(top + 1):
+        start[s + 1] += start[s]
+    perm = np.empty(n, np.int64)
+    inv = np.empty(n, np.int64)
+    for i in range(n):
+        pos = start[key[i]]
+        start[key[i]] = pos + 1
+        perm[pos] = i
+        inv[i] = pos
+    lower = 0
+    upper = 0
+    for i in range(n):
+        for q in range(a_ptr[i], a_ptr[i + 1]):
+            off = inv[i] - a_ind[q]
+            lower = max(lower, off)
+            upper = max(upper, -off)
+    width = 2 * lower + upper + 1
+    ab_t = np.zeros((n, width))
+    for i in range(n):
+        ri = r[i]
+        for q in range(a_ptr[i], a_ptr[i + 1]):
+            j = a_ind[q]
+            ab_t[j, lower + upper + inv[i] - j] = a_data[q] * ri
+    return ab_t, perm, inv, lower, upper
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def block_norms(
+    m_data: np.ndarray,
+    m_ptr: np.ndarray,
+    a_data: np.ndarray,
+    a_ind: np.ndarray,
+    a_ptr: np.ndarray,
+    r: np.ndarray,
+    n: int,
+) -> tuple:  # pragma: no cover - compiled
+    """Largest absolute row sum of ``M`` and largest absolute column sum of ``RA`` (CSR)."""
+    m_max = 0.0
+    for i in range(m_ptr.shape[0] - 1):
+        acc = 0.0
+        for q in range(m_ptr[i], m_ptr[i + 1]):
+            acc += abs(m_data[q])
+        m_max = max(m_max, acc)
+    cols = np.zeros(n)
+    for i in range(a_ptr.shape[0] - 1):
+        ri = r[i]
+        for q in range(a_ptr[i], a_ptr[i + 1]):
+            cols[a_ind[q]] += abs(a_data[q]) * ri
+    return m_max, cols.max() if n else 0.0

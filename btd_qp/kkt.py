@@ -127,11 +127,11 @@ class KKTSystem:
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
         self._square: _Banded | None = None
-        self._block_norms: tuple[float, float] = self._norms()  # here: its temporaries are
-        # freed before the factorisation's and the solve's
         # compiled banded LU, solve and residuals (btd_qp._accel), or None: LAPACK and numpy
         mode = requested()  # a bad BTD_QP_ACCELERATOR is refused for every layout
         self._nb = None if self.size <= _DENSE_LIMIT else band_kernels(self.size, mode)
+        self._block_norms: tuple[float, float] = self._norms()  # here: its temporaries are
+        # freed before the factorisation's and the solve's
         try:
             if self.size <= _DENSE_LIMIT:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
@@ -182,6 +182,11 @@ class KKTSystem:
         """Banded LU of ``RA`` with its rows in segment order (columns stay in order)."""
         ra = self._A  # the row scaling does not change the order or the band
         n1 = self.layout.degree + 1
+        if self._nb is not None:
+            ab_t, perm, inv, lower, upper = self._nb.square_band(
+                ra.data, ra.indices, ra.indptr, self._r, n1
+            )
+            return self._factor(ab_t, lower, upper, perm, inv)
         first = np.minimum.reduceat(ra.indices, ra.indptr[:-1]) // n1
         last = np.maximum.reduceat(ra.indices, ra.indptr[:-1]) // n1
         key = first * 2 + (first != last)  # local rows of segment l, then its joint rows
@@ -320,6 +325,11 @@ class KKTSystem:
     def _norms(self) -> tuple[float, float]:
         """Largest absolute row sums of ``2cM`` and ``(RA)ᵀ`` (normwise scales)."""
         M, A = self._M, self._A
+        if self._nb is not None:
+            m_max, a_max = self._nb.block_norms(
+                M.data, M.indptr, A.data, A.indices, A.indptr, self._r, A.shape[1]
+            )
+            return 2.0 * self._c * m_max, a_max
         m_rows = np.bincount(
             np.repeat(np.arange(M.shape[0]), np.diff(M.indptr)), np.abs(M.data), M.shape[0]
         )

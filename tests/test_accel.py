@@ -120,6 +120,9 @@ def test_compiled_closed_form_equals_lapack_and_a_dense_solve(
     # the factors themselves (same algorithm as LAPACK's dgbtf2, same pivots)
     fb, sb = fast._square or fast._banded, slow._square or slow._banded
     np.testing.assert_array_equal(fb.piv, sb.piv)
+    np.testing.assert_array_equal(fb.perm, sb.perm)
+    assert (fb.lower, fb.upper) == (sb.lower, sb.upper)
+    np.testing.assert_allclose(fast._block_norms, slow._block_norms, rtol=1e-12)
     assert np.abs(fb.lu - sb.lu).max() <= 1e-12 * np.abs(sb.lu).max()
     eps_f, lam_f = fast.solve(problem)
     eps_s, lam_s = slow.solve(problem)
