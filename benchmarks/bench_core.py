@@ -306,21 +306,31 @@ def report_goals(quick: bool) -> None:
         f"G_v.dot(v) {single['bare G_v.dot(v)'][1]:.2f}×)"
     )
     for threads in (1, 2):
-        br = bench_batch_threads(threads, quick)
-        print(
-            f"Goal 3 — batched op.apply ≥ 20 M/s, BLAS threads {threads}: "
-            f"**{br['out'] / 1e6:.1f} M/s** with out=, {br['fresh'] / 1e6:.1f} M/s fresh; "
-            f"bare chunked GEMM {br['bare'] / 1e6:.1f} M/s ({br['batch']:,} deformations)"
-        )
-    lo = bench_loading(True)
-    text = f"import btd_qp {1e3 * lo['import']:.0f} ms"
+        print(f"Goal 3 — batched op.apply ≥ 20 M/s, {batch_text(threads, quick)}")
+    print(f"Loading — {loading_text(bench_loading(True))}")
+    print(f"Load average at end: {load()}")
+
+
+def batch_text(threads: int, quick: bool) -> str:
+    """One line on :func:`bench_batch` with ``threads`` BLAS threads."""
+    br = bench_batch_threads(threads, quick)
+    return (
+        f"BLAS threads {threads}: **{br['out'] / 1e6:,.1f} M/s** with out=, "
+        f"{br['fresh'] / 1e6:,.1f} M/s into a fresh array; bare chunked GEMM "
+        f"{br['bare'] / 1e6:,.1f} M/s (apply(out=) / bare = {br['out'] / br['bare']:.2f}; "
+        f"{br['batch']:,} deformations in one call)"
+    )
+
+
+def loading_text(lo: dict[str, float]) -> str:
+    """One line on :func:`bench_loading`."""
+    text = f"`import btd_qp` {1e3 * lo['import']:.0f} ms (numba not imported)"
     if "compile" in lo:
         text += (
-            f"; compiled kernels' first load {lo['compile']:.1f} s into an empty numba cache, "
-            f"{lo['cached']:.2f} s from the cache (numba's import included)"
+            f"; the compiled kernels' first load {lo['compile']:.1f} s compiling into an "
+            f"empty numba cache, {lo['cached']:.2f} s from the cache (numba's import included)"
         )
-    print(f"Loading — {text}")
-    print(f"Load average at end: {load()}")
+    return text
 
 
 def report_full(quick: bool) -> None:
@@ -338,13 +348,7 @@ def report_full(quick: bool) -> None:
         print(f"| {name} | {1e6 * t:.2f} | {ratio:.2f} |")
     print("\n### Batched op.apply\n")
     for threads in (1, 2):
-        br = bench_batch_threads(threads, quick)
-        print(
-            f"BLAS threads {threads}: {br['batch']:,} deformations in one call: "
-            f"**{br['out'] / 1e6:,.1f} M/s** with out=, {br['fresh'] / 1e6:,.1f} M/s into a "
-            f"fresh array; bare chunked GEMM {br['bare'] / 1e6:,.1f} M/s "
-            f"(apply(out=) / bare = {br['out'] / br['bare']:.2f})\n"
-        )
+        print(batch_text(threads, quick) + "\n")
     sizes = [1000, 10_000] if quick else [1000, 10_000, 100_000]
     for mode in ["numpy", "numba"] if _accel.installed() else ["numpy"]:
         print(f"### Closed form at large k, BTD_QP_ACCELERATOR={mode}\n")
@@ -354,14 +358,7 @@ def report_full(quick: bool) -> None:
             f"\nPer-segment time at k = {rows[-1]['k']:,} over k = {rows[0]['k']:,}: "
             f"{growth(rows):.2f} (1 = linear growth).\n"
         )
-    lo = bench_loading(quick)
-    print(f"### Loading\n\n`import btd_qp` {1e3 * lo['import']:.0f} ms (numba not imported)")
-    if "compile" in lo:
-        print(
-            f"; the compiled kernels' first load: {lo['compile']:.1f} s compiling into an "
-            f"empty numba cache, {lo['cached']:.2f} s from the cache (numba's import "
-            "included)."
-        )
+    print(f"### Loading\n\n{loading_text(bench_loading(quick))}")
     print(f"\nLoad average at end (1, 5, 15 min): {load()}")
 
 

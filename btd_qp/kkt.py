@@ -23,6 +23,8 @@ from .problem import DeformationLayout, DeformationProblem
 
 __all__ = ["ACCURACY_TOL", "Accuracy", "KKTSystem", "kkt_blocks"]
 
+_Array = NDArray[np.float64]
+
 # Largest accepted relative residual of a closed-form answer (and of the operator's maps):
 # the constraint rows' residual relative to the problem's scale (the larger of the scaled
 # right-hand side and |RA||ε|), and the stationarity rows' residual relative to
@@ -187,8 +189,12 @@ class KKTSystem:
                 ra.data, ra.indices, ra.indptr, self._r, n1
             )
             return self._factor(ab_t, lower, upper, perm, inv)
-        first = np.minimum.reduceat(ra.indices, ra.indptr[:-1]) // n1
-        last = np.maximum.reduceat(ra.indices, ra.indptr[:-1]) // n1
+        if ra.has_sorted_indices:  # (as the layout builds A) each row's first and last column
+            first = ra.indices[ra.indptr[:-1]] // n1
+            last = ra.indices[ra.indptr[1:] - 1] // n1
+        else:
+            first = np.minimum.reduceat(ra.indices, ra.indptr[:-1]) // n1
+            last = np.maximum.reduceat(ra.indices, ra.indptr[:-1]) // n1
         key = first * 2 + (first != last)  # local rows of segment l, then its joint rows
         perm = np.argsort(key, kind="stable")
         inv = np.empty_like(perm)
@@ -354,12 +360,7 @@ class KKTSystem:
         return np.concatenate([self._c * top, self._r[:, None] * bottom])
 
     def accuracy(
-        self,
-        x: NDArray[np.float64],
-        rhs: NDArray[np.float64],
-        *,
-        columns: str = "max",
-        data_scale: float | None = None,
+        self, x: _Array, rhs: _Array, *, columns: str = "max", data_scale: float | None = None
     ) -> Accuracy:
         """Relative residuals of ``x`` (scaled solution) for the scaled right-hand side ``rhs``.
 
@@ -461,13 +462,8 @@ class KKTSystem:
         )
 
     def solve_checked(
-        self,
-        top: NDArray[np.float64],
-        bottom: NDArray[np.float64],
-        *,
-        columns: str = "max",
-        data_scale: float | None = None,
-    ) -> tuple[NDArray[np.float64], Accuracy]:
+        self, top: _Array, bottom: _Array, *, columns: str = "max", data_scale: float | None = None
+    ) -> tuple[_Array, Accuracy]:
         """:meth:`solve_scaled` with one step of iterative refinement when the residual is
         above :data:`ACCURACY_TOL`, and the resulting :class:`Accuracy` (see :meth:`accuracy`)."""
         rhs = self.scaled_rhs(top, bottom)

@@ -65,14 +65,13 @@ class DeformationOperator:
     Examples
     --------
     >>> import numpy as np
-    >>> from btd_qp import PiecewiseBezier, DeformationOperator
-    >>> traj = PiecewiseBezier.through_points(np.c_[np.arange(8) * 2.0, np.zeros(8)],
-    ...                                       np.arange(8) * 2.0)
-    >>> op = DeformationOperator(traj.breakpoints, traj.fig3_target_times())
-    >>> vectors = np.zeros((8, 2)); vectors[3] = [0.0, 1.0]
-    >>> eps = op.apply(vectors)                 # (8, 3, 2) control-point displacements
-    >>> deformed = traj.with_control_points(traj.control_points + eps)
-    >>> bool(np.allclose(deformed(6.0), [6.0, 1.0]))
+    >>> from btd_qp import DeformationOperator
+    >>> from btd_qp.examples import fig3_example
+    >>> ex = fig3_example()  # the paper's Fig. 3 layout: 8 segments, 8 targets
+    >>> op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
+    >>> eps = op.apply(ex.vectors)  # (8, 3, 2) control-point displacements
+    >>> moved = ex.trajectory.with_control_points(ex.trajectory.control_points + eps)
+    >>> bool(np.allclose(moved(ex.target_times), ex.targets))
     True
     """
 

@@ -143,3 +143,34 @@ def test_non_finite_vectors_are_found_on_every_path(rng) -> None:
         op.apply(huge)
     with pytest.raises(InvalidInputError, match="overflow"):
         op.apply(np.stack([huge] * 3))
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3, 4])
+def test_short_single_path_equals_the_general_one_in_every_dimension(rng, dim) -> None:
+    """The short path of a single field (one ``ndarray.dot``, the check from its extra row)
+    equals the batched path and the plain product, and refuses non-finite values and
+    non-float input exactly as the general path does, for every dimension."""
+    traj = random_curve(rng, 5, 3, dim=dim)
+    times = np.linspace(traj.t0, traj.tf, 7)[:-1]
+    op = DeformationOperator(traj.breakpoints, times, 3, pin_end=True)
+    v = rng.normal(size=(op.m, dim))
+    for _ in range(3):  # the first call takes the general path and remembers the shape
+        got = op.apply(v)
+        assert got.shape == (op.k, 4, dim)
+        want = op.apply(v[None])[0]
+        scale = np.abs(want).max()
+        assert np.abs(got - want).max() <= 1e-12 * scale
+        assert np.abs(got - (op.g_v @ v).reshape(got.shape)).max() <= 1e-12 * scale
+    for bad in (np.nan, np.inf, -np.inf):
+        for j in range(op.m):
+            w = v.copy()
+            w[j, dim - 1] = bad
+            with pytest.raises(InvalidInputError, match="NaN or infinity"):
+                op.apply(w)
+    for wrong in (v.astype(bool), v.astype(complex), v.astype(object)):
+        with pytest.raises(InvalidInputError, match="real numbers"):
+            op.apply(wrong)
+    ints = np.arange(op.m * dim).reshape(op.m, dim)
+    np.testing.assert_allclose(op.apply(ints), op.apply(ints.astype(float)), rtol=1e-15)
+    with pytest.raises(InvalidInputError, match="overflow"):
+        op.apply(np.full((op.m, dim), 1.7e308))
