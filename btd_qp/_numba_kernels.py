@@ -212,8 +212,7 @@ def square_solve(
     ``μ`` from ``(RA)ᵀ μ = rhs[:N] − c2·M ε`` — what ``KKTSystem`` does with LAPACK."""
     n = lu_t.shape[0]
     p = rhs.shape[1]
-    out = np.empty((2 * n, p))
-    eps = out[:n]
+    eps = np.empty((n, p))  # C-contiguous: band_solve is compiled for that layout only
     for i in range(n):
         for c in range(p):
             eps[i, c] = rhs[n + perm[i], c]
@@ -226,8 +225,10 @@ def square_solve(
                 acc += m_data[q] * eps[m_ind[q], c]
             t[j, c] = rhs[j, c] - c2 * acc
     band_solve(lu_t, kl, ku, piv, t, True)
+    out = np.empty((2 * n, p))
     for i in range(n):
         for c in range(p):
+            out[i, c] = eps[i, c]
             out[n + perm[i], c] = t[i, c]
     return out
 

@@ -636,7 +636,7 @@ def kkt_blocks(problem: DeformationProblem) -> dict[str, NDArray[np.float64]]:
     """
     lay = problem.layout
     A = lay.A.toarray()
-    rhs = problem.equality_rhs()
+    rhs = problem.equality_rhs().copy()  # the blocks returned are the caller's to change
     D11 = 2.0 * lay.cost_matrix.toarray()
     D = np.block([[D11, A.T], [A, np.zeros((A.shape[0], A.shape[0]))]])
     b = np.concatenate([problem.cost_linear(), rhs])

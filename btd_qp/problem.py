@@ -760,7 +760,15 @@ class DeformationProblem:
         return self.trajectory.control_points.reshape(-1, self.dim)
 
     def equality_rhs(self) -> NDArray[np.float64]:
-        """Right-hand side of ``A ε = rhs``, shape (rows, d) (the paper's ``[v; 0; H]``)."""
+        """Right-hand side of ``A ε = rhs``, shape (rows, d) (the paper's ``[v; 0; H]``);
+        computed once (the program, the closed form and the residuals use it), read-only."""
+        cached = self.__dict__.get("_equality_rhs")
+        if cached is None:
+            cached = self._equality_rhs = self._make_equality_rhs()
+            cached.setflags(write=False)
+        return cached
+
+    def _make_equality_rhs(self) -> NDArray[np.float64]:
         lay = self.layout
         rhs = np.zeros((lay.n_rows, self.dim))
         tb = next((b for b in lay.blocks if b.kind == "target"), None)
