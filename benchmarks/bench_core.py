@@ -13,7 +13,8 @@ Measured, all medians, in one process so that ratios share a baseline:
    (the load hits all alike); ``G_v.dot(v)`` is shown too.
 3. Batched ``op.apply`` into ``out=`` and into a fresh array: deformations per second, and a
    bare chunked GEMM with ``(G_v ⊗ I_d)ᵀ`` in the same run (issue 13: ≥ 20 M/s), with one
-   BLAS thread and (in a fresh interpreter) two.
+   BLAS thread and two (each in a fresh interpreter), for 20,000 deformations (inputs and
+   outputs, 10 MB, stay in the caches) and 200,000 (100 MB: memory traffic).
 4. The closed form at k = 10³, 10⁴, 10⁵: setup (layout + banded factorisation) and solve
    (one right-hand side) per segment, end-to-end ``deform`` per segment, its growth from
    10³, and peak memory (tracemalloc) (issue 13: ≤ 1 µs/segment, ≤ 120 MB at 10⁵), with
@@ -168,11 +169,10 @@ def bench_single(quick: bool) -> dict[str, tuple[float, float]]:
     )
 
 
-def bench_batch(quick: bool) -> dict[str, float]:
+def bench_batch(batch: int, quick: bool) -> dict[str, float]:
     """Deformations per second: apply(out=), apply() and a bare chunked GEMM."""
     ex = fig3_example()
     op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
-    batch = 20_000 if quick else 200_000
     vs = np.random.default_rng(1).normal(size=(batch, 8, 2))
     out = np.empty((batch, 8, 3, 2))
     kron = np.kron(op.g_v, np.eye(2)).T.copy()
@@ -191,9 +191,9 @@ def bench_batch(quick: bool) -> dict[str, float]:
     return {"batch": batch, **{k: float(np.median(v)) for k, v in rates.items()}}
 
 
-def bench_batch_threads(threads: int, quick: bool) -> dict[str, float]:
+def bench_batch_threads(threads: int, batch: int, quick: bool) -> dict[str, float]:
     """:func:`bench_batch` in a fresh interpreter with ``threads`` BLAS threads."""
-    args = [sys.executable, __file__, "--batch-json", "--blas-threads", str(threads)]
+    args = [sys.executable, __file__, "--batch-json", str(batch), "--blas-threads", str(threads)]
     proc = subprocess.run(
         args + (["--quick"] if quick else []),
         check=True,
@@ -305,15 +305,16 @@ def report_goals(quick: bool) -> None:
         f"{1e6 * bare:.2f} µs; check=False {single['op.apply(v, check=False)'][1]:.2f}×; "
         f"G_v.dot(v) {single['bare G_v.dot(v)'][1]:.2f}×)"
     )
-    for threads in (1, 2):
-        print(f"Goal 3 — batched op.apply ≥ 20 M/s, {batch_text(threads, quick)}")
+    for batch in [20_000] if quick else [20_000, 200_000]:
+        for threads in (1, 2):
+            print(f"Goal 3 — batched op.apply ≥ 20 M/s, {batch_text(threads, batch, quick)}")
     print(f"Loading — {loading_text(bench_loading(True))}")
     print(f"Load average at end: {load()}")
 
 
-def batch_text(threads: int, quick: bool) -> str:
+def batch_text(threads: int, batch: int, quick: bool) -> str:
     """One line on :func:`bench_batch` with ``threads`` BLAS threads."""
-    br = bench_batch_threads(threads, quick)
+    br = bench_batch_threads(threads, batch, quick)
     return (
         f"BLAS threads {threads}: **{br['out'] / 1e6:,.1f} M/s** with out=, "
         f"{br['fresh'] / 1e6:,.1f} M/s into a fresh array; bare chunked GEMM "
@@ -347,8 +348,9 @@ def report_full(quick: bool) -> None:
     for name, (t, ratio) in bench_single(quick).items():
         print(f"| {name} | {1e6 * t:.2f} | {ratio:.2f} |")
     print("\n### Batched op.apply\n")
-    for threads in (1, 2):
-        print(batch_text(threads, quick) + "\n")
+    for batch in [20_000] if quick else [20_000, 200_000]:
+        for threads in (1, 2):
+            print(batch_text(threads, batch, quick) + "\n")
     sizes = [1000, 10_000] if quick else [1000, 10_000, 100_000]
     for mode in ["numpy", "numba"] if _accel.installed() else ["numpy"]:
         print(f"### Closed form at large k, BTD_QP_ACCELERATOR={mode}\n")
@@ -367,10 +369,10 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller sizes")
     parser.add_argument("--goals", action="store_true", help="issue 13's figures only")
     parser.add_argument("--blas-threads", default="1", help="BLAS threads (default 1)")
-    parser.add_argument("--batch-json", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--batch-json", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.batch_json:
-        print(json.dumps(bench_batch(args.quick)))
+        print(json.dumps(bench_batch(args.batch_json, args.quick)))
     elif args.goals:
         report_goals(args.quick)
     else:
