@@ -3,7 +3,9 @@
 * ``"kkt"`` — the closed form (always available);
 * ``"cvxpy:<SOLVER>"`` — every installed cvxpy solver that takes QPs or SOCPs;
 * ``"qpsolvers:<solver>"`` — every installed qpsolvers backend (QPs only);
-* ``"direct:clarabel"``, ``"direct:osqp"`` — the solver driven directly (fastest re-solve).
+* ``"direct:clarabel"``, ``"direct:osqp"`` — the solver driven directly;
+* ``"reduced:daqp"`` — equalities eliminated once, a small dense QP solved by DAQP (cones by
+  SQP), warm-started: the fastest re-solve of small programs (the planner's limits).
 
 The same strings are accepted by :func:`btd_qp.deform`, :func:`btd_qp.cross_check`,
 :class:`~btd_qp.compiled.CompiledDeformation` and the comparison; :func:`available_methods`
@@ -28,6 +30,7 @@ from .cvxpy_ import CvxpyBackend
 from .direct import DirectBackend
 from .kkt_ import KKTBackend
 from .qpsolvers_ import QpsolversBackend
+from .reduced import ReducedBackend
 
 __all__ = [
     "BACKENDS",
@@ -47,7 +50,8 @@ __all__ = [
 
 #: The registry: family prefix → backend.
 BACKENDS: dict[str, Backend] = {
-    b.family: b for b in (KKTBackend(), CvxpyBackend(), QpsolversBackend(), DirectBackend())
+    b.family: b
+    for b in (KKTBackend(), CvxpyBackend(), QpsolversBackend(), DirectBackend(), ReducedBackend())
 }
 
 #: Preferred suggestions, best first (only installed ones are ever suggested).
@@ -62,7 +66,7 @@ class Method:
     Attributes
     ----------
     family : str
-        ``"kkt"``, ``"cvxpy"``, ``"qpsolvers"`` or ``"direct"``.
+        ``"kkt"``, ``"cvxpy"``, ``"qpsolvers"``, ``"direct"`` or ``"reduced"``.
     solver : str
         The solver's name in its family's spelling (empty for ``"kkt"``).
     """
@@ -85,7 +89,7 @@ class Method:
     @property
     def solver_class(self) -> str:
         """Tolerance class (:func:`solver_class`); direct engines share the solver's."""
-        if self.family == "direct":
+        if self.family in ("direct", "reduced"):
             return solver_class(f"qpsolvers:{self.solver}")
         return solver_class(self.name)
 
@@ -162,7 +166,7 @@ def _unknown(text: str) -> UnknownMethodError:
     hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
     return UnknownMethodError(
         f"unknown method {text!r}.{hint} Methods are 'kkt', 'cvxpy:<SOLVER>', "
-        f"'qpsolvers:<solver>', 'direct:clarabel' or 'direct:osqp'; installed: "
+        f"'qpsolvers:<solver>', 'direct:clarabel', 'direct:osqp' or 'reduced:daqp'; installed: "
         f"{', '.join(valid)}"
     )
 

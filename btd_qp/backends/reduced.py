@@ -1,0 +1,393 @@
+"""Backend ``"reduced:daqp"``: equalities eliminated once, a small dense QP solved by DAQP.
+
+The BTD program (``btd_qp.qp``) is a QP whose equality rows ``A x = b`` are exactly those the
+closed form solves. This backend eliminates them once per structure:
+
+* ``A = U Σ Vᵀ`` (dense SVD, numerical rank): a null-space basis ``N`` (``A N = 0``) and the
+  pseudo-inverse ``A⁺``; the reduced Hessian ``H = Nᵀ P N`` and its Cholesky factor are
+  computed when ``A`` or ``P`` change (never in a re-solve of the compiled path, where both
+  are fixed);
+* per solve, the equality-constrained optimum ``x_eq = A⁺b + N z₀`` with
+  ``H z₀ = −Nᵀ(P A⁺b + q)`` — the closed form — and, since ``Nᵀ(P x_eq + q) = 0``, the
+  inequalities are left as ``min ½ zᵀ H z`` s.t. ``G N z ≤ h − G x_eq`` on ``x = x_eq + N z``.
+  Without an active inequality the answer *is* the closed form (``z = 0``).
+
+That small dense QP is solved by DAQP (Arnström, Bemporad, Axehill, "A dual active-set solver
+for embedded quadratic programming using recursive LDLᵀ updates", IEEE TAC 67(8), 2022),
+warm-started with the active set of the previous solve.
+
+Second-order cones ``||F_i x + g_i|| ≤ c_i x + e_i`` are handled by sequential quadratic
+programming (SQP) on the same elimination: each iteration replaces every cone by its
+supporting half-plane at the current point, ``n̂_iᵀ(F_i x + g_i) ≤ c_i x + e_i`` with
+``n̂_i = (F_i x + g_i)/||·||`` (valid for every point of the cone, so the subproblem is a
+relaxation), and adds the cone's curvature ``μ_i F_iᵀ (I − n̂_i n̂_iᵀ) F_i / ||F_i x + g_i||``
+weighted by its multiplier to the Hessian (the exact Hessian of the Lagrangian: local
+quadratic convergence, Nocedal & Wright, *Numerical Optimization*, 2nd ed., §18.1). The
+iteration stops when every cone holds to a relative ``1e-11`` and the step is below
+``1e-10`` relative; the cone duals are ``w_i = μ_i``, ``u_i = −μ_i n̂_i``. The compiled path
+carries the half-planes and the active set from one solve to the next: a re-solve of a
+slightly changed problem starts at the previous optimum's supporting half-planes, where the
+first subproblem already has the previous solution's active set and multipliers.
+
+Every answer goes through :func:`btd_qp.answer.accept` like any other backend's. Dense
+linear algebra: meant for the small programs of a real-time loop (up to a few hundred
+unknowns); larger programs are refused with a pointer to ``"direct:clarabel"``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from ..exceptions import ConfigurationError
+from ..qp import ConvexProgram
+from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
+
+__all__ = ["ReducedBackend", "ReducedHandle"]
+
+#: Largest number of unknowns the dense elimination takes.
+MAX_VARS = 2000
+#: SQP stops when every cone holds to this relative violation and the step is below
+#: ``STEP_TOL`` relative to ``max(1, |z|)``.
+CONE_TOL = 1e-11
+STEP_TOL = 1e-10
+MAX_SQP = 60
+
+_ACTIVE = np.int32(1)
+
+
+def _stack(mats: list[sp.spmatrix], n: int) -> sp.csr_matrix:
+    if not mats:
+        return sp.csr_matrix((0, n))
+    return sp.csr_matrix(sp.vstack(mats, format="csr"))
+
+
+class _Cones:
+    """All cone batches of a program as dense arrays, cones flattened (dims may differ)."""
+
+    def __init__(self, blocks: list[Any], n: int) -> None:
+        self.dims = np.concatenate(
+            [np.full(b.rows, b.dim, dtype=np.intp) for b in blocks] or [np.zeros(0, np.intp)]
+        )
+        self.count = int(self.dims.size)
+        self.uniform = int(self.dims[0]) if self.count and (self.dims == self.dims[0]).all() else 0
+        self.starts = np.concatenate([[0], np.cumsum(self.dims)[:-1]]).astype(np.intp)
+        self.F = _stack([b.mats[0] for b in blocks], n)
+        self.C = _stack([b.mats[1] for b in blocks], n)
+        self.batches = [(b.rows, b.dim) for b in blocks]
+
+    def norms(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        if self.uniform:
+            return np.linalg.norm(X.reshape(self.count, self.uniform), axis=1)
+        return np.sqrt(np.add.reduceat(X * X, self.starts)) if self.count else np.zeros(0)
+
+    def per_row(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A per-cone value repeated on each of the cone's rows."""
+        return np.repeat(v, self.dims)
+
+    def dot(self, a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Per cone ``a_iᵀ b_i`` of row-stacked arrays (``b`` may have trailing columns)."""
+        prod = a[:, None] * b if b.ndim == 2 else a * b
+        if self.uniform:
+            return prod.reshape(self.count, self.uniform, *prod.shape[1:]).sum(axis=1)
+        return np.add.reduceat(prod, self.starts, axis=0)
+
+
+class ReducedHandle(HandleBase):
+    """Elimination of the equalities, then DAQP (with SQP for cones); warm-started."""
+
+    family = "reduced"
+    time_limited = frozenset({"daqp"})  # checked between DAQP calls, which are bounded
+
+    def __init__(self, program: ConvexProgram, request: SetupRequest) -> None:
+        super().__init__(request)
+        n = program.n_vars
+        if n > MAX_VARS:
+            raise ConfigurationError(
+                f"reduced:daqp works on dense matrices and takes at most {MAX_VARS} "
+                f"unknowns; this program has {n}. Use 'direct:clarabel'."
+            )
+        self.n = n
+        self._time_limit = self.options.pop("time_limit", None)
+        settings = {"primal_tol": 1e-12, "dual_tol": 1e-12, "iter_limit": 10_000}
+        self._settings = {**settings, **self.options}
+        self._kinds = [b.kind for b in program.blocks]
+        self._eq_mats: tuple[Any, ...] = ()
+        self._P_key: Any = None
+        self._mats: dict[str, tuple[tuple[Any, ...], Any]] = {}
+        self._sense: NDArray[np.int32] | None = None
+        self._dirs: NDArray[np.float64] | None = None
+        self._mu: NDArray[np.float64] | None = None
+        self.program = program
+        self._setup_time = 0.0
+        self.update(program)
+
+    # ------------------------------------------------------------------ data
+    def _cached(self, key: str, mats: tuple[Any, ...], make: Any) -> Any:
+        """``make()`` unless the matrices are the same objects (or equal) as last time."""
+        hit = self._mats.get(key)
+        if hit is not None and len(hit[0]) == len(mats):
+            if all(a is b for a, b in zip(hit[0], mats, strict=True)):
+                return hit[1]
+        value = make()
+        self._mats[key] = (mats, value)
+        return value
+
+    def _factor(self, program: ConvexProgram) -> None:
+        """Null space of ``A``, ``A⁺`` and the Cholesky factor of ``Nᵀ P N`` (when changed)."""
+        eq = [b for b in program.blocks if b.kind == "eq"]
+        mats = tuple(b.mats[0] for b in eq)
+        P = program.P
+        same_A = len(mats) == len(self._eq_mats) and all(
+            a is b for a, b in zip(mats, self._eq_mats, strict=True)
+        )
+        if not same_A:
+            A = _stack(list(mats), self.n).toarray()
+            if hasattr(self, "_A") and self._A.shape == A.shape and np.array_equal(A, self._A):
+                same_A = True
+            else:
+                self._A = A
+                if A.shape[0]:
+                    U, s, Vt = np.linalg.svd(A)
+                    tol = max(A.shape) * np.finfo(float).eps * (s[0] if s.size else 0.0)
+                    rank = int((s > tol).sum())
+                else:
+                    U, s, Vt, rank = np.zeros((0, 0)), np.zeros(0), np.eye(self.n), 0
+                self._N = np.ascontiguousarray(Vt[rank:].T)
+                self._pinv = (Vt[:rank].T / s[:rank]) @ U[:, :rank].T  # A⁺, shape (n, m)
+                self._mats.clear()
+            self._eq_mats = mats
+        if not same_A or P is not self._P_key:
+            Pd = np.asarray(P.toarray() if sp.issparse(P) else P)
+            if same_A and hasattr(self, "_P") and np.array_equal(Pd, self._P):
+                self._P_key = P
+                return
+            self._P, self._P_key = Pd, P
+            N = self._N
+            self._H = N.T @ Pd @ N
+            try:
+                self._chol = sla.cho_factor(self._H, lower=True) if N.shape[1] else None
+            except np.linalg.LinAlgError as exc:
+                raise ConfigurationError(
+                    "reduced:daqp needs a positive definite cost on the null space of the "
+                    f"equalities ({exc}); use 'direct:clarabel'"
+                ) from None
+
+    def update(self, program: ConvexProgram) -> None:
+        """New numbers on the same structure."""
+        t0 = time.perf_counter()
+        if [b.kind for b in program.blocks] != self._kinds:
+            raise ConfigurationError("reduced:daqp: the program's block structure changed")
+        self.program = program
+        self._factor(program)
+        ineq = [b for b in program.blocks if b.kind == "ineq"]
+        socs = [b for b in program.blocks if b.kind == "soc"]
+        N = self._N
+        imats = tuple(b.mats[0] for b in ineq)
+        self._G = self._cached("G", imats, lambda: _stack(list(imats), self.n))
+        self._GN = self._cached("GN", imats, lambda: self._G @ N)
+        smats = tuple(m for b in socs for m in b.mats)
+        self._cones = self._cached("cones", smats, lambda: _Cones(socs, self.n))
+        cones = self._cones
+        self._FN = self._cached("FN", smats, lambda: cones.F @ N)
+        self._CN = self._cached("CN", smats, lambda: cones.C @ N)
+        self._h = np.concatenate([b.vecs[0] for b in ineq]) if ineq else np.zeros(0)
+        self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
+        self._e = np.concatenate([b.vecs[1] for b in socs]) if socs else np.zeros(0)
+        self._setup_time = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ solving
+    def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
+        """Solve; ``warm`` starts from the previous active set and cone half-planes."""
+        limit = time_limit if time_limit is not None else self._time_limit
+        return run_solver(lambda: self._solve(warm, limit), self, limit)
+
+    def _solve(self, warm: bool, time_limit: float | None) -> Solution:
+        import daqp
+
+        t0 = time.perf_counter()
+        program = self.program
+        N, P = self._N, self._P
+        b, q = program.b, program.q
+        xp = self._pinv @ b
+        A = self._A
+        res = A @ xp - b
+        scale = max(float(np.abs(b).max(initial=0.0)), float(np.abs(A).max(initial=0.0)) * float(np.abs(xp).max(initial=0.0)))
+        if np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300):
+            return Solution(
+                None,
+                Status.INFEASIBLE,
+                "inconsistent equality constraints (A x = b has no solution)",
+                setup_time=self._setup_time,
+                solve_time=time.perf_counter() - t0,
+            )
+        p = N.shape[1]
+        if p:
+            z0 = -sla.cho_solve(self._chol, N.T @ (P @ xp + q))
+            xeq = xp + N @ z0
+        else:
+            xeq = xp
+        G, GN, cones = self._G, self._GN, self._cones
+        n_lin, n_c = GN.shape[0], cones.count
+        dG = self._h - G @ xeq
+        iterations = 0
+        outer = 0
+        z = np.zeros(p)
+        mu_lin = np.zeros(n_lin)
+        mu_c = np.zeros(n_c)
+        dirs = np.zeros(cones.F.shape[0])
+        raw = "solved"
+        status = Status.OPTIMAL
+        if p and (n_lin or n_c):
+            sense = np.zeros(n_lin + n_c, dtype=np.int32)
+            if warm and self._sense is not None and self._sense.size == sense.size:
+                sense[:] = self._sense
+            Xeq = cones.F @ xeq + self._g
+            teq = cones.C @ xeq + self._e
+            FN, CN = self._FN, self._CN
+            use_prev = warm and self._dirs is not None and self._dirs.size == dirs.size
+            H0 = self._H
+            f = np.zeros(p)
+            while True:
+                outer += 1
+                if n_c:
+                    X = Xeq + FN @ z
+                    nrm = cones.norms(X)
+                    if outer == 1 and use_prev:
+                        dirs = self._dirs.copy()  # the previous optimum's half-planes
+                        curv = None
+                    else:
+                        safe = np.where(nrm > 0, nrm, 1.0)
+                        unit = X / cones.per_row(safe)
+                        # a cone at its apex keeps its previous direction (any unit works)
+                        zero = cones.per_row(nrm <= 0)
+                        dirs = np.where(zero, dirs, unit) if outer > 1 else unit
+                        if zero.any() and outer == 1:
+                            dirs[zero] = 0.0
+                            dirs[cones.starts[nrm <= 0]] = 1.0
+                        curv = mu_c / safe if outer > 1 else None
+                    v = cones.dot(dirs, FN)  # (n_c, p): n̂_iᵀ F_i N
+                    cut = v - CN
+                    dcut = teq - cones.dot(dirs, Xeq)
+                    M = np.vstack([GN, cut]) if n_lin else cut
+                    d = np.concatenate([dG, dcut]) if n_lin else dcut
+                    if curv is not None and (curv > 0).any():
+                        act = curv > 0
+                        on = cones.per_row(act)
+                        FNa = FN[on]
+                        # Σ μ_i/||X_i|| · (F_i N)ᵀ(I − n̂_i n̂_iᵀ)(F_i N) over the active cones
+                        Hc = FNa.T @ (cones.per_row(curv)[on][:, None] * FNa)
+                        Hc -= v[act].T @ (curv[act][:, None] * v[act])
+                        H = H0 + Hc
+                        f = -Hc @ z
+                    else:
+                        H, f = H0, np.zeros(p)
+                else:
+                    M, d, H = GN, dG, H0
+                x_, _, flag, info = daqp.solve(
+                    H, f, M, d, np.full(d.size, -1e30), sense, **self._settings
+                )
+                iterations += int(info["iterations"])
+                if flag != 1:
+                    raw = f"daqp exit flag {flag}"
+                    status = Status.INFEASIBLE if flag == -1 else Status.FAILED
+                    break
+                lam = np.asarray(info["lam"], dtype=np.float64)
+                sense = np.where(lam != 0, _ACTIVE, np.int32(0)).astype(np.int32)
+                z_new = np.asarray(x_, dtype=np.float64)
+                step = float(np.abs(z_new - z).max(initial=0.0))
+                z = z_new
+                mu_lin = np.maximum(lam[:n_lin], 0.0)
+                if not n_c:
+                    break
+                mu_c = np.maximum(lam[n_lin:], 0.0)
+                X = Xeq + FN @ z
+                t = teq + CN @ z
+                nrm = cones.norms(X)
+                viol = np.maximum(nrm - t, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
+                if viol.max(initial=0.0) <= CONE_TOL and step <= STEP_TOL * max(
+                    1.0, float(np.abs(z).max(initial=0.0))
+                ):
+                    break
+                if outer >= MAX_SQP:
+                    raw = f"SQP did not converge in {MAX_SQP} iterations"
+                    status = Status.FAILED
+                    break
+                if time_limit is not None and time.perf_counter() - t0 > time_limit:
+                    raw = "time limit"
+                    status = Status.TIME_LIMIT
+                    break
+            if status == Status.OPTIMAL:
+                self._sense = sense
+                if n_c:
+                    self._dirs = dirs.copy()
+        x = xeq + N @ z if p else xeq
+        t2 = time.perf_counter()
+        if status != Status.OPTIMAL:
+            return Solution(
+                None, status, raw, iterations=iterations, setup_time=self._setup_time,
+                solve_time=t2 - t0,
+            )
+        # duals: μ for G, w = μ_c, u = −μ_c n̂ for the cones; ν from stationarity
+        grad = P @ x + q + G.T @ mu_lin
+        if n_c:
+            grad = grad + cones.F.T @ (cones.per_row(mu_c) * dirs) - cones.C.T @ mu_c
+        nu = -self._pinv.T @ grad
+        cone_duals = []
+        at = 0
+        for count, dim in cones.batches:
+            w = mu_c[at : at + count]
+            s0 = int(cones.starts[at]) if count else 0
+            u = -(np.repeat(w, dim) * dirs[s0 : s0 + count * dim])
+            cone_duals.append((w, u))
+            at += count
+        return Solution(
+            x=x,
+            status=Status.OPTIMAL,
+            solver_status=raw,
+            eq_duals=nu,
+            ineq_duals=mu_lin,
+            cone_duals=cone_duals,
+            iterations=iterations,
+            setup_time=self._setup_time,
+            solve_time=t2 - t0,
+            solver_time=t2 - t0,
+            info={"sqp_iterations": outer, "reduced_dim": p},
+        )
+
+
+class ReducedBackend(Backend):
+    """DAQP on the null space of the equalities (small dense programs, warm re-solves)."""
+
+    family = "reduced"
+
+    def solvers(self) -> list[str]:
+        import importlib.util
+
+        return ["daqp"] if importlib.util.find_spec("daqp") is not None else []
+
+    def known(self) -> list[str]:
+        return ["daqp"]
+
+    def canonical(self, solver: str) -> str:
+        return solver.lower()
+
+    def takes_cones(self, solver: str) -> bool:
+        return True
+
+    def install_hint(self, solver: str) -> str:
+        return "pip install daqp (or pip install 'btd-qp[solvers]')"
+
+    def high_accuracy(self, solver: str) -> dict[str, Any]:
+        return {}  # the tolerances are tight by default (1e-12)
+
+    def time_limit_options(self, solver: str, seconds: float) -> dict[str, Any] | None:
+        return {"time_limit": seconds}
+
+
+ReducedBackend.handle = ReducedHandle
