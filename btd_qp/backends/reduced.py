@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
@@ -55,7 +57,7 @@ MAX_VARS = 2000
 #: SQP stops when every cone holds to this relative violation and the step is below
 #: ``STEP_TOL`` relative to ``max(1, |z|)``.
 CONE_TOL = 1e-11
-STEP_TOL = 1e-10
+STEP_TOL = 1e-9
 MAX_SQP = 60
 
 _ACTIVE = np.int32(1)
@@ -65,6 +67,20 @@ def _stack(mats: list[sp.spmatrix], n: int) -> sp.csr_matrix:
     if not mats:
         return sp.csr_matrix((0, n))
     return sp.csr_matrix(sp.vstack(mats, format="csr"))
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Whether two sparse matrices are the same object or have the same entries."""
+    if a is b:
+        return True
+    return bool(
+        a.shape == b.shape
+        and a.format == b.format == "csr"
+        and a.nnz == b.nnz
+        and np.array_equal(a.indptr, b.indptr)
+        and np.array_equal(a.indices, b.indices)
+        and np.array_equal(a.data, b.data)
+    )
 
 
 class _Cones:
@@ -125,14 +141,18 @@ class ReducedHandle(HandleBase):
         self._mu: NDArray[np.float64] | None = None
         self.program = program
         self._setup_time = 0.0
+        #: Subproblems solved by the verified warm active set alone (no DAQP call).
+        self.shortcuts = 0
         self.update(program)
 
     # ------------------------------------------------------------------ data
     def _cached(self, key: str, mats: tuple[Any, ...], make: Any) -> Any:
-        """``make()`` unless the matrices are the same objects (or equal) as last time."""
+        """``make()`` unless the matrices equal those of last time (a plugin re-evaluated
+        for a new reference returns new matrix objects, often with the same numbers)."""
         hit = self._mats.get(key)
         if hit is not None and len(hit[0]) == len(mats):
-            if all(a is b for a, b in zip(hit[0], mats, strict=True)):
+            if all(_same(a, b) for a, b in zip(hit[0], mats, strict=True)):
+                self._mats[key] = (mats, hit[1])
                 return hit[1]
         value = make()
         self._mats[key] = (mats, value)
@@ -289,17 +309,23 @@ class ReducedHandle(HandleBase):
                         H, f = H0, np.zeros(p)
                 else:
                     M, d, H = GN, dG, H0
-                x_, _, flag, info = daqp.solve(
-                    H, f, M, d, np.full(d.size, -1e30), sense, **self._settings
-                )
-                iterations += int(info["iterations"])
-                if flag != 1:
-                    raw = f"daqp exit flag {flag}"
-                    status = Status.INFEASIBLE if flag == -1 else Status.FAILED
-                    break
-                lam = np.asarray(info["lam"], dtype=np.float64)
+                guess = _verified_active_set(H, f, M, d, sense)
+                if guess is not None:
+                    z_new, lam = guess
+                    iterations += 1
+                    self.shortcuts += 1
+                else:
+                    x_, _, flag, info = daqp.solve(
+                        H, f, M, d, np.full(d.size, -1e30), sense, **self._settings
+                    )
+                    iterations += int(info["iterations"])
+                    if flag != 1:
+                        raw = f"daqp exit flag {flag}"
+                        status = Status.INFEASIBLE if flag == -1 else Status.FAILED
+                        break
+                    lam = np.asarray(info["lam"], dtype=np.float64)
+                    z_new = np.asarray(x_, dtype=np.float64)
                 sense = np.where(lam != 0, _ACTIVE, np.int32(0)).astype(np.int32)
-                z_new = np.asarray(x_, dtype=np.float64)
                 step = float(np.abs(z_new - z).max(initial=0.0))
                 z = z_new
                 mu_lin = np.maximum(lam[:n_lin], 0.0)
@@ -310,9 +336,11 @@ class ReducedHandle(HandleBase):
                 t = teq + CN @ z
                 nrm = cones.norms(X)
                 viol = np.maximum(nrm - t, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
+                # Newton's local quadratic rate: after a step of δ the iterate is within
+                # O(δ²) of the optimum, so a step below STEP_TOL after a curvature step ends it
                 if viol.max(initial=0.0) <= CONE_TOL and step <= STEP_TOL * max(
                     1.0, float(np.abs(z).max(initial=0.0))
-                ):
+                ) and (outer > 1 or not use_prev):
                     break
                 if outer >= MAX_SQP:
                     raw = f"SQP did not converge in {MAX_SQP} iterations"
@@ -359,6 +387,50 @@ class ReducedHandle(HandleBase):
             solver_time=t2 - t0,
             info={"sqp_iterations": outer, "reduced_dim": p},
         )
+
+
+def _verified_active_set(
+    H: NDArray[np.float64],
+    f: NDArray[np.float64],
+    M: NDArray[np.float64],
+    d: NDArray[np.float64],
+    sense: NDArray[np.int32],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """The QP ``min ½zᵀHz + fᵀz, M z ≤ d`` solved on the warm active set, if that is optimal.
+
+    With the rows ``W`` of the previous solve held as equalities, the KKT system
+    ``[H Mᵂᵀ; Mᵂ 0][z; λ] = [−f; dᵂ]`` is solved by its Schur complement; the answer is
+    returned only when it is the QP's optimum — ``λ ≥ 0`` and every other row holds (to a
+    relative 1e-12) — and ``None`` otherwise (the caller then runs DAQP from ``W``).
+    """
+    L, info = _potrf(H, lower=1)
+    if info != 0:
+        return None
+    W = np.flatnonzero(sense & _ACTIVE)
+    lam = np.zeros(d.size)
+    hf = _potrs(L, f, lower=1)[0]
+    if W.size:
+        MW = M[W]
+        HinvMt = _potrs(L, MW.T, lower=1)[0]
+        S = MW @ HinvMt
+        Ls, info = _potrf(S, lower=1)
+        if info != 0:  # dependent active rows: DAQP handles degeneracy
+            return None
+        lw = _potrs(Ls, -d[W] - MW @ hf, lower=1)[0]
+        if not np.isfinite(lw).all():
+            return None
+        z = -hf - HinvMt @ lw
+        scale = float(np.abs(lw).max(initial=0.0))
+        if lw.min(initial=0.0) < -1e-12 * max(scale, 1e-300):
+            return None
+        lam[W] = np.maximum(lw, 0.0)
+    else:
+        z = -hf
+    slack = M @ z - d
+    row_scale = np.abs(d) + np.abs(M) @ np.abs(z)
+    if (slack > 1e-12 * np.maximum(row_scale, 1e-300)).any():
+        return None
+    return z, lam
 
 
 class ReducedBackend(Backend):
