@@ -136,7 +136,9 @@ class _Plan:
     """Everything the check needs that depends only on the program's matrices: every
     constraint row stacked once (``R``: equality and inequality rows, then per cone batch
     the rows of ``F`` and of ``c``), its transposes, row norms and index arrays. Cached per
-    structure, so that a compiled re-solve pays a few vectorised operations per check."""
+    structure, so that a compiled re-solve pays a few vectorised operations per check; a
+    program with the same sparsity patterns but new numbers (a plugin re-evaluated for a new
+    reference) reuses the index work and only refreshes the values (:meth:`refreshed`)."""
 
     def __init__(self, program: ConvexProgram) -> None:
         mats: list[sp.csr_matrix] = []
@@ -154,12 +156,19 @@ class _Plan:
                 lin.append((i, b.source, r, r + b.rows))
                 r += b.rows
         R = sp.vstack(mats, format="csr") if mats else sp.csr_matrix((0, program.n_vars))
-        absR = abs(R)
+        R = sp.csr_matrix(R)
         self.R = R
-        self.RT = R.T.tocsr()
-        self.absRT = absR.T.tocsr()
-        norms = np.asarray(absR.sum(axis=1)).ravel()
         self.n_rows = R.shape[0]
+        self.layout = weakref.ref(program.problem.layout)
+        # the structure: each matrix's pattern, the transpose as a permutation of R's values
+        self.patterns = [(m.shape, m.indptr.copy(), m.indices.copy()) for m in mats]
+        self.n_vars = program.n_vars
+        marks = sp.csr_matrix(
+            (np.arange(1.0, R.nnz + 1.0), R.indices, R.indptr), shape=R.shape
+        ).T.tocsr()
+        self._t_perm = marks.data.astype(np.intp) - 1
+        self._t_indices, self._t_indptr = marks.indices, marks.indptr
+        self._row_of = np.repeat(np.arange(self.n_rows), np.diff(R.indptr))
         # linear rows (equalities and inequalities), vectorised
         self.lin_blocks = [i for i, *_ in lin]
         self.lin_idx = (
@@ -170,7 +179,6 @@ class _Plan:
         self.ineq_mask = np.repeat([k == "ineq" for k in kinds], sizes).astype(bool)
         self.eq_idx = self.lin_idx[~self.ineq_mask]
         self.ineq_idx = self.lin_idx[self.ineq_mask]
-        self.lin_norms = norms[self.lin_idx]
         self.lin_starts = np.cumsum([0, *sizes[:-1]]).astype(np.intp)
         self.lin_sources = [src for _, src, _, _ in lin]
         # the BTD rows grouped by constraint family (for the messages)
@@ -191,16 +199,57 @@ class _Plan:
         self.btd_starts = np.cumsum([0, *[len(rr) for rr in fam_rows.values()][:-1]]).astype(
             np.intp
         )
+        self._set_values(R.data, program.P)
+
+    def _set_values(self, data: NDArray[np.float64], P: sp.spmatrix) -> None:
+        """The value-dependent parts: ``R``, ``Rᵀ``, ``|R|ᵀ``, row norms, ``P``."""
+        n, n_rows = self.n_vars, self.n_rows
+        self.R = sp.csr_matrix((data, self.R.indices, self.R.indptr), shape=(n_rows, n))
+        tdata = data[self._t_perm]
+        self.RT = sp.csr_matrix((tdata, self._t_indices, self._t_indptr), shape=(n, n_rows))
+        self.absRT = sp.csr_matrix(
+            (np.abs(tdata), self._t_indices, self._t_indptr), shape=(n, n_rows)
+        )
+        norms = np.bincount(self._row_of, weights=np.abs(data), minlength=n_rows)
+        self.lin_norms = norms[self.lin_idx]
         self.cone_norms = [
             norms[start : start + p * q].reshape(p, q).sum(axis=1)
             + norms[start + p * q : start + p * (q + 1)]
             for _, _, start, p, q in self.cones
         ]
-        self.P = program.P
-        self.p_norm = float(np.asarray(abs(self.P).sum(axis=1)).max(initial=0.0))
+        if P is not getattr(self, "P", None):
+            self.P = P
+            self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
+
+    def matches(self, program: ConvexProgram) -> bool:
+        """Whether ``program``'s constraint matrices have exactly this plan's patterns."""
+        mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
+        if len(mats) != len(self.patterns) or program.n_vars != self.n_vars:
+            return False
+        for m, (shape, ptr, ind) in zip(mats, self.patterns, strict=True):
+            if (
+                not sp.issparse(m)
+                or m.format != "csr"
+                or m.shape != shape
+                or not np.array_equal(m.indptr, ptr)
+                or not np.array_equal(m.indices, ind)
+            ):
+                return False
+        return True
+
+    def refreshed(self, program: ConvexProgram) -> _Plan:
+        """A plan for ``program`` (same patterns, :meth:`matches`) with its own values."""
+        new = object.__new__(_Plan)
+        new.__dict__.update(self.__dict__)
+        mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
+        data = np.concatenate([m.data for m in mats]) if mats else np.zeros(0)
+        new._set_values(data.astype(np.float64, copy=False), program.P)
+        return new
 
 
 _PLANS: OrderedDict[tuple[int, ...], tuple[tuple[Any, ...], _Plan]] = OrderedDict()
+# the last plan per structure (layout, block kinds and shapes): new numbers, same patterns
+_BY_STRUCTURE: OrderedDict[tuple[Any, ...], _Plan] = OrderedDict()
 
 
 def _plan(program: ConvexProgram) -> _Plan:
@@ -210,7 +259,17 @@ def _plan(program: ConvexProgram) -> _Plan:
     if hit is not None:
         _PLANS.move_to_end(key)
         return hit[1]
-    plan = _Plan(program)
+    # shapes and patterns are compared by matches(); the key only narrows the candidates
+    skey = (id(program.problem.layout), program.n_vars, tuple(b.kind for b in program.blocks))
+    last = _BY_STRUCTURE.get(skey)
+    if last is not None and last.layout() is program.problem.layout and last.matches(program):
+        plan = last.refreshed(program)
+    else:
+        plan = _Plan(program)
+    _BY_STRUCTURE[skey] = plan
+    _BY_STRUCTURE.move_to_end(skey)
+    if len(_BY_STRUCTURE) > 16:
+        _BY_STRUCTURE.popitem(last=False)
     _PLANS[key] = (mats, plan)  # the matrices are kept alive: their ids stay valid
     if len(_PLANS) > 16:
         _PLANS.popitem(last=False)

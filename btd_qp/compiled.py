@@ -72,7 +72,7 @@ class _CachedContext(FormulationContext):
     place (none of the built-ins does).
     """
 
-    def __init__(self, problem: DeformationProblem, cache: dict[Any, sp.csr_matrix]) -> None:
+    def __init__(self, problem: DeformationProblem, cache: dict[Any, Any]) -> None:
         super().__init__(problem)
         self._cache = cache
 
@@ -93,18 +93,23 @@ class _CachedContext(FormulationContext):
         return AffineMap(mat, self.reference.control_points.ravel().copy(), shape)
 
     def hodograph(self, order: int = 1) -> AffineMap:
-        mat = self._matrix(
-            ("hodograph", order), lambda: super(_CachedContext, self).hodograph(order).matrix
-        )
-        hod = self.reference.derivative(order).control_points
-        return AffineMap(mat, hod.ravel().copy(), hod.shape)
+        # the map is linear in the control points: the reference's own hodograph control
+        # points are the same matrix applied to them (no trajectory built per call)
+        key = ("hodograph", order)
+        hit = self._cache.get(key)
+        if hit is None:
+            full = super().hodograph(order)
+            hit = (full.matrix, full.shape)
+            self._cache[key] = hit
+        mat, shape = hit
+        return AffineMap(mat, mat @ self.reference.control_points.ravel(), shape)
 
     def points(self, times: ArrayLike) -> AffineMap:
         ts = np.atleast_1d(np.asarray(times, dtype=np.float64))
         mat = self._matrix(
             ("points", ts.tobytes()), lambda: super(_CachedContext, self).points(ts).matrix
         )
-        return AffineMap(mat, self.reference(ts).ravel().copy(), (ts.shape[0], self.dim))
+        return AffineMap(mat, mat @ self.reference.control_points.ravel(), (ts.shape[0], self.dim))
 
 
 class CompiledDeformation:
@@ -188,7 +193,7 @@ class CompiledDeformation:
         self._dim: int | None = None
         self._handle: Any = None
         self._exact: KKTHandle | None = None
-        self._ctx_cache: dict[Any, sp.csr_matrix] = {}
+        self._ctx_cache: dict[Any, Any] = {}
         self._ref_cp: NDArray[np.float64] | None = None
         self._plugin_blocks: list[list[Block]] = []
         self._signatures: list[list[tuple]] = []

@@ -360,7 +360,8 @@ class BTDPFPPlanner(_HorizonPlanner):
     method : str
         Field at the points: the method of :func:`btd_qp.deform` (``"kkt"``,
         ``"cvxpy:CLARABEL"``, …). Continuous mode with constraints: the compiled solver
-        (``"kkt"`` means ``"direct:clarabel"``; ``"direct:osqp"``, ``"CLARABEL"``, …).
+        (``"kkt"`` means ``"reduced:daqp"`` where DAQP is installed, else
+        ``"direct:clarabel"``; any method string of :func:`btd_qp.available_methods`).
     room : (x_min, y_min, x_max, y_max), optional, keyword-only
         Walls the obstacle predictions rebound off (see :meth:`set_room`).
     **deform_options
@@ -440,8 +441,11 @@ class BTDPFPPlanner(_HorizonPlanner):
                 from ..compiled import CompiledDeformation
 
                 solver = method[len("compiled:") :] if method.startswith("compiled:") else method
-                if solver == "kkt":
-                    solver = "direct:clarabel"
+                if solver == "kkt":  # the fastest re-solve installed (docs/pfp.md §5)
+                    from ..backends import BACKENDS
+
+                    fast = bool(BACKENDS["reduced"].solvers())
+                    solver = "reduced:daqp" if fast else "direct:clarabel"
                 self.compiled = CompiledDeformation(
                     self.operator.layout,
                     constraints=self.constraints,
