@@ -135,7 +135,7 @@ def _fmt(value: float) -> str:
 class _Plan:
     """Everything the check needs that depends only on the program's matrices: every
     constraint row stacked once (``R``: equality and inequality rows, then per cone batch
-    the rows of ``F`` and of ``c``), its transposes, row norms and index arrays. Cached per
+    the rows of ``F`` and of ``c``) as CSR arrays, row norms and index arrays. Cached per
     structure, so that a compiled re-solve pays a few vectorised operations per check; a
     program with the same sparsity patterns but new numbers (a plugin re-evaluated for a new
     reference) reuses the index work and only refreshes the values (:meth:`refreshed`)."""
@@ -155,20 +155,22 @@ class _Plan:
             else:
                 lin.append((i, b.source, r, r + b.rows))
                 r += b.rows
-        R = sp.vstack(mats, format="csr") if mats else sp.csr_matrix((0, program.n_vars))
-        R = sp.csr_matrix(R)
-        self.R = R
-        self.n_rows = R.shape[0]
+        mats = [m if sp.issparse(m) and m.format == "csr" else sp.csr_matrix(m) for m in mats]
+        self.n_rows = r
         self.layout = weakref.ref(program.problem.layout)
-        # the structure: each matrix's pattern, the transpose as a permutation of R's values
+        # the structure: each matrix's pattern, and R's row and column of every stored entry
+        # (R is the matrices stacked, its values their values concatenated)
         self.patterns = [(m.shape, m.indptr.copy(), m.indices.copy()) for m in mats]
         self.n_vars = program.n_vars
-        marks = sp.csr_matrix(
-            (np.arange(1.0, R.nnz + 1.0), R.indices, R.indptr), shape=R.shape
-        ).T.tocsr()
-        self._t_perm = marks.data.astype(np.intp) - 1
-        self._t_indices, self._t_indptr = marks.indices, marks.indptr
-        self._row_of = np.repeat(np.arange(self.n_rows), np.diff(R.indptr))
+        offsets = np.cumsum([0, *[m.shape[0] for m in mats]])
+        self._row_of = np.concatenate(
+            [o + np.repeat(np.arange(m.shape[0]), np.diff(m.indptr)) for o, m in zip(offsets, mats)]
+            or [np.zeros(0, np.intp)]
+        ).astype(np.intp)
+        self._cols = np.concatenate([m.indices for m in mats] or [np.zeros(0, np.intp)]).astype(
+            np.intp
+        )
+        data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
         # linear rows (equalities and inequalities), vectorised
         self.lin_blocks = [i for i, *_ in lin]
         self.lin_idx = (
@@ -199,18 +201,13 @@ class _Plan:
         self.btd_starts = np.cumsum([0, *[len(rr) for rr in fam_rows.values()][:-1]]).astype(
             np.intp
         )
-        self._set_values(R.data, program.P)
+        self._set_values(data, program.P)
 
     def _set_values(self, data: NDArray[np.float64], P: sp.spmatrix) -> None:
-        """The value-dependent parts: ``R``, ``Rᵀ``, ``|R|ᵀ``, row norms, ``P``."""
-        n, n_rows = self.n_vars, self.n_rows
-        self.R = sp.csr_matrix((data, self.R.indices, self.R.indptr), shape=(n_rows, n))
-        tdata = data[self._t_perm]
-        self.RT = sp.csr_matrix((tdata, self._t_indices, self._t_indptr), shape=(n, n_rows))
-        self.absRT = sp.csr_matrix(
-            (np.abs(tdata), self._t_indices, self._t_indptr), shape=(n, n_rows)
-        )
-        norms = np.bincount(self._row_of, weights=np.abs(data), minlength=n_rows)
+        """The value-dependent parts: ``R``'s values, row norms, ``P``."""
+        self._data = data
+        self._abs = np.abs(data)
+        norms = np.bincount(self._row_of, weights=self._abs, minlength=self.n_rows)
         self.lin_norms = norms[self.lin_idx]
         self.cone_norms = [
             norms[start : start + p * q].reshape(p, q).sum(axis=1)
@@ -220,6 +217,19 @@ class _Plan:
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
+
+    # R's products straight from its CSR arrays (no sparse objects per check)
+    def r_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``R x``."""
+        return np.bincount(self._row_of, self._data * x[self._cols], minlength=self.n_rows)
+
+    def rt_times(self, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``Rᵀ y``."""
+        return np.bincount(self._cols, self._data * y[self._row_of], minlength=self.n_vars)
+
+    def abs_rt_times(self, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``|R|ᵀ y``."""
+        return np.bincount(self._cols, self._abs * y[self._row_of], minlength=self.n_vars)
 
     def matches(self, program: ConvexProgram) -> bool:
         """Whether ``program``'s constraint matrices have exactly this plan's patterns."""
@@ -242,8 +252,8 @@ class _Plan:
         new = object.__new__(_Plan)
         new.__dict__.update(self.__dict__)
         mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
-        data = np.concatenate([m.data for m in mats]) if mats else np.zeros(0)
-        new._set_values(data.astype(np.float64, copy=False), program.P)
+        data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
+        new._set_values(data, program.P)
         return new
 
 
@@ -283,7 +293,7 @@ class _Evaluation:
         plan = _plan(program)
         self.plan = plan
         self.program = program
-        self.values = plan.R @ x
+        self.values = plan.r_times(x)
         self.px = plan.P @ x
         self.xmax = float(np.abs(x).max(initial=0.0))
         problem = program.problem
@@ -371,11 +381,11 @@ class _Evaluation:
                 return None
             y[start : start + p * q] = -u
             y[start + p * q : start + p * (q + 1)] = -w
-        grad = self.px + program.q + plan.RT @ y
+        grad = self.px + program.q + plan.rt_times(y)
         scale = max(
             float(np.abs(self.px).max(initial=0.0)),
             float(np.abs(program.q).max(initial=0.0)),
-            float((plan.absRT @ np.abs(y)).max(initial=0.0)),
+            float(plan.abs_rt_times(np.abs(y)).max(initial=0.0)),
             1e-8 * plan.p_norm * self.coords,  # "do nothing" answers: every term near zero
         )
         if scale == 0.0:
