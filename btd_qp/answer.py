@@ -163,10 +163,11 @@ class _Plan:
         self.patterns = [(m.shape, m.indptr.copy(), m.indices.copy()) for m in mats]
         self.n_vars = program.n_vars
         offsets = np.cumsum([0, *[m.shape[0] for m in mats]])
-        self._row_of = np.concatenate(
-            [o + np.repeat(np.arange(m.shape[0]), np.diff(m.indptr)) for o, m in zip(offsets, mats)]
-            or [np.zeros(0, np.intp)]
-        ).astype(np.intp)
+        rows = [
+            o + np.repeat(np.arange(m.shape[0]), np.diff(m.indptr))
+            for o, m in zip(offsets, mats, strict=False)
+        ]
+        self._row_of = np.concatenate(rows or [np.zeros(0, np.intp)]).astype(np.intp)
         self._cols = np.concatenate([m.indices for m in mats] or [np.zeros(0, np.intp)]).astype(
             np.intp
         )

@@ -29,7 +29,7 @@ from btd_qp.plugin import Constraint, ConstraintTerms, LeastSquares, LinearRows
 from .test_constraints_problems import CONIC, gentle_reference, inner_targets
 
 CONIC_ENGINES = ["CLARABEL", "direct:clarabel"]
-LINEAR_ENGINES = ["CLARABEL", "direct:clarabel", "direct:osqp", "cvxpy:OSQP"]
+LINEAR_ENGINES = ["CLARABEL", "direct:clarabel", "direct:osqp", "cvxpy:OSQP", "reduced:daqp"]
 
 
 def _conic_plugins():
@@ -92,7 +92,7 @@ def test_linear_set_matches_deform_for_new_targets(engine) -> None:
     assert all(res.method.startswith("compiled:") for res in results)
 
 
-@pytest.mark.parametrize("engine", ["CLARABEL", "direct:clarabel", "direct:osqp"])
+@pytest.mark.parametrize("engine", ["CLARABEL", "direct:clarabel", "direct:osqp", "reduced:daqp"])
 def test_new_reference_on_the_same_layout_needs_no_recompilation(engine) -> None:
     # a receding-horizon loop: each result becomes the next reference
     traj = gentle_reference()
@@ -287,7 +287,7 @@ def test_conic_plugins_are_refused_by_qp_engines(engine) -> None:
         CompiledDeformation(traj, times, [VelocityBound(3.0)], engine)
 
 
-@pytest.mark.parametrize("engine", ["CLARABEL", "direct:clarabel", "direct:osqp"])
+@pytest.mark.parametrize("engine", ["CLARABEL", "direct:clarabel", "direct:osqp", "reduced:daqp"])
 def test_infeasible_compiled_problem_names_the_conflict(engine) -> None:
     traj = gentle_reference()
     times, targets = inner_targets(traj)

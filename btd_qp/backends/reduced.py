@@ -41,10 +41,10 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.linalg.lapack import dpotrf as _potrf
-from scipy.linalg.lapack import dpotrs as _potrs
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 
 from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
@@ -237,7 +237,10 @@ class ReducedHandle(HandleBase):
         xp = self._pinv @ b
         A = self._A
         res = A @ xp - b
-        scale = max(float(np.abs(b).max(initial=0.0)), float(np.abs(A).max(initial=0.0)) * float(np.abs(xp).max(initial=0.0)))
+        scale = max(
+            float(np.abs(b).max(initial=0.0)),
+            float(np.abs(A).max(initial=0.0)) * float(np.abs(xp).max(initial=0.0)),
+        )
         if np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300):
             return Solution(
                 None,

@@ -1,0 +1,180 @@
+"""``"reduced:daqp"``: the equalities eliminated once, DAQP (and SQP for cones) on the rest.
+
+Cross-checks against independent methods: the closed form where no inequality binds, the
+exact active-set solver quadprog on the linear variants, Clarabel at tight tolerances on the
+conic plugins (whose answer it must match and whose objective it must not exceed).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from btd_qp import PiecewiseBezier, answer, available_methods, deform
+from btd_qp.compiled import CompiledDeformation
+from btd_qp.constraints import (
+    AccelerationBound,
+    CurvatureBound,
+    SoftTargets,
+    VelocityBound,
+)
+from btd_qp.exceptions import ConfigurationError
+from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate, PFPConfig
+from btd_qp.problem import DeformationProblem
+from btd_qp.qp import build_program
+from btd_qp.solve import layout_with_plugins
+
+from .test_constraints_problems import gentle_reference, inner_targets
+
+pytestmark = pytest.mark.skipif(
+    "reduced:daqp" not in available_methods(), reason="daqp is not installed"
+)
+
+METHOD = "reduced:daqp"
+# Clarabel driven to its floor: the reference of the conic cross-checks
+TIGHT = {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-14, "tol_ktratio": 1e-12}
+
+
+def _targets(traj, times, count=3, seed=5, scale=0.8):
+    rng = np.random.default_rng(seed)
+    base = traj(times)
+    return [base + rng.normal(scale=scale, size=base.shape) for _ in range(count)]
+
+
+def _rel(a, b) -> float:
+    return float(np.abs(a - b).max() / max(1.0, np.abs(b).max()))
+
+
+def test_without_plugins_it_is_the_closed_form_with_its_multipliers() -> None:
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    exact = deform(traj, times, targets, "kkt")
+    res = deform(traj, times, targets, METHOD)
+    assert _rel(res.displacements, exact.displacements) <= 1e-10
+    assert _rel(res.multipliers, exact.multipliers) <= 1e-8
+    assert res.info["optimality"] <= 1e-10  # checked against the closed form by accept()
+
+
+def test_inactive_bounds_give_the_closed_form() -> None:
+    # bounds far above the free solution's speed and acceleration: z = 0 is optimal
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    exact = deform(traj, times, targets, "kkt", constraints=[SoftTargets(5.0)])
+    loose = [VelocityBound(1e3), AccelerationBound(1e4), SoftTargets(5.0)]
+    res = deform(traj, times, targets, METHOD, constraints=loose)
+    assert _rel(res.displacements, exact.displacements) <= 1e-10
+
+
+def test_linear_plugins_match_the_exact_active_set_solver_quadprog() -> None:
+    if "qpsolvers:quadprog" not in available_methods():
+        pytest.skip("quadprog is not installed")
+    traj = gentle_reference()
+    times, _ = inner_targets(traj)
+    plugins = [CurvatureBound(1.0, linear=True), VelocityBound(3.0, norm="inf"), SoftTargets(5.0)]
+    for targets in _targets(traj, times):
+        ref = deform(traj, times, targets, "qpsolvers:quadprog", constraints=plugins)
+        res = deform(traj, times, targets, METHOD, constraints=plugins)
+        assert _rel(res.displacements, ref.displacements) <= 1e-8
+        assert res.objective <= ref.objective * (1 + 1e-10)
+
+
+def test_conic_plugins_match_tight_clarabel_and_reach_no_higher_objective() -> None:
+    traj = gentle_reference()
+    times, _ = inner_targets(traj)
+    plugins = [CurvatureBound(1.0), VelocityBound(3.0), SoftTargets(5.0)]
+    for targets in _targets(traj, times):
+        ref = deform(
+            traj, times, targets, "direct:clarabel", constraints=plugins, solver_options=TIGHT
+        )
+        res = deform(traj, times, targets, METHOD, constraints=plugins)
+        assert _rel(res.displacements, ref.displacements) <= 1e-6
+        # both feasible (accept() checked every row); the SQP answer is at least as good
+        assert res.objective <= ref.objective * (1 + 1e-12)
+        assert res.info["optimality"] <= 1e-9  # the KKT residual with the cone duals
+
+
+def test_warm_re_solves_equal_cold_solves_and_reuse_the_active_set() -> None:
+    # a receding-horizon loop: each result becomes the next reference
+    traj = gentle_reference()
+    times, _ = inner_targets(traj)
+    plugins = [CurvatureBound(1.0), VelocityBound(2.5), AccelerationBound(4.0), SoftTargets(5.0)]
+    comp = CompiledDeformation(traj, times, plugins, METHOD)
+    reference = traj
+    for targets in _targets(traj, times, count=5, seed=9, scale=0.4):
+        res = comp.solve(reference, targets)
+        cold = deform(reference, times, targets, METHOD, constraints=plugins)
+        assert _rel(res.displacements, cold.displacements) <= 1e-9
+        reference = res.trajectory
+    assert comp.compilations == 1
+    assert comp._handle.shortcuts > 0  # subproblems solved on the carried active set alone
+
+
+def test_too_large_programs_are_refused_with_a_pointer() -> None:
+    traj = PiecewiseBezier.line([0.0, 0.0], [600.0, 0.0], 0.0, 600.0, k=300, degree=3)
+    times = np.array([100.5, 300.5])
+    with pytest.raises(ConfigurationError, match="direct:clarabel"):
+        deform(traj, times, traj(times) + 0.1, METHOD, constraints=[VelocityBound(5.0)])
+
+
+def test_the_check_refreshes_its_plan_to_the_same_numbers_as_a_fresh_one() -> None:
+    # a plugin re-evaluated for a new reference: new matrices on the same patterns
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    plugins = [CurvatureBound(1.0), VelocityBound(3.0)]
+    lay = layout_with_plugins(traj, times, plugins, {}, None)
+    other = traj.with_control_points(traj.control_points * [1.0, 1.3])
+    progs = [
+        build_program(DeformationProblem(t, times, targets, layout=lay), plugins)
+        for t in (traj, other)
+    ]
+    answer._PLANS.clear()
+    answer._BY_STRUCTURE.clear()
+    answer._plan(progs[0])
+    refreshed = answer._plan(progs[1])
+    assert refreshed is not answer._plan(progs[0])
+    fresh = answer._Plan(progs[1])
+    x = np.random.default_rng(0).normal(size=progs[1].n_vars)
+    y = np.random.default_rng(1).normal(size=fresh.n_rows)
+    np.testing.assert_array_equal(refreshed.r_times(x), fresh.r_times(x))
+    np.testing.assert_array_equal(refreshed.rt_times(y), fresh.rt_times(y))
+    np.testing.assert_array_equal(refreshed.lin_norms, fresh.lin_norms)
+    for a, b in zip(refreshed.cone_norms, fresh.cone_norms, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # and both equal the stacked matrices themselves
+    mats = [m for b in progs[1].blocks if b.kind != "cost" for m in b.mats]
+    R = sp.vstack(mats, format="csr")
+    np.testing.assert_allclose(refreshed.r_times(x), R @ x, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(refreshed.rt_times(y), R.T @ y, rtol=1e-13, atol=1e-13)
+
+
+def test_the_planner_takes_it_by_default_for_limits_and_plans_as_with_clarabel() -> None:
+    cfg = PFPConfig(
+        attractive_gain=0.5,
+        damping_gain=1.2,
+        max_speed=1.5,
+        max_attractive_force=1.8,
+        field_evaluation="continuous",
+        degree=5,
+        smoothness_weight=0.3,
+        displacement_time=1.0,
+        max_repulsive_force=3.0,
+        repulsive_gain=0.5,
+        start_state="previous",
+    )
+    limits = [CurvatureBound(0.5), AccelerationBound(2.0), VelocityBound(2.0)]
+    fast = BTDPFPPlanner(cfg, constraints=limits)  # method "kkt": the fastest re-solve
+    clarabel = BTDPFPPlanner(cfg, constraints=limits, method="direct:clarabel")
+    assert fast.compiled.spec.name == METHOD
+    obstacle = ObjectEstimate(x=[8.0, 1.2, 0.0, -0.2], P=np.eye(4) * 1e-4, radius=0.5)
+    P = np.diag([1e-3, 1e-3, 1e-4, 1e-4])
+    x = np.array([0.0, 0.0, 1.5, 0.0])
+    for k in range(5):
+        t = 0.1 * k
+        robot = ObjectEstimate(x, P, 0.3)
+        a = fast.plan(t, robot, [obstacle], [100.0, 0.0]).trajectory
+        b = clarabel.plan(t, robot, [obstacle], [100.0, 0.0]).trajectory
+        assert _rel(a.control_points, b.control_points) <= 1e-5  # Clarabel's own accuracy
+        x = np.r_[a(t + 0.1), a.derivative(1)(t + 0.1)]
+    assert fast.compiled.compilations == 1
+    assert fast.fallbacks == clarabel.fallbacks == 0
