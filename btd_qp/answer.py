@@ -609,7 +609,13 @@ def _result(
     else:
         p0x = evaluation.px if evaluation.plan.P is program.P0 else program.P0 @ x
         cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
-        objective = program.objective(x) / c
+        # the plugins' cost terms on top (ConvexProgram.objective without a second P0 x)
+        extra = 0.0
+        for b in program.blocks:
+            if b.kind == "cost":
+                res = b.mats[0] @ x - b.vecs[0]
+                extra += float(res @ res)
+        objective = cost + extra / c
         violations = evaluation.violations()
     return DeformationResult(
         trajectory=PiecewiseBezier(

@@ -261,6 +261,7 @@ class CompiledDeformation:
             self._CT = sp.csr_matrix((N, m))
             self._CQ = sp.csr_matrix((N, N))
 
+        self._J = J
         self._J_soft = sp.csr_matrix(J[lay.soft_index])
         self._w_soft = lay.target_weights[lay.soft_index]
         self._A0: sp.csr_matrix | None = None
@@ -320,7 +321,7 @@ class CompiledDeformation:
                 f"this CompiledDeformation was compiled for d = {self._dim}, got a "
                 f"{trajectory.dim}-D trajectory"
             )
-        problem = DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
+        problem = self._problem(trajectory, targets)
         cp = trajectory.control_points
         changed = self._ref_cp is None or (
             cp is not self._ref_cp and not np.array_equal(cp, self._ref_cp)
@@ -341,6 +342,32 @@ class CompiledDeformation:
         if compile_now or self._handle is None:
             self._compile(program)
         return program
+
+    def _problem(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> DeformationProblem:
+        """``DeformationProblem(trajectory, times, targets, layout=self.layout)``, built from
+        the layout's precomputed maps: the vectors ``T − J Q`` by the same matrix ``J`` the
+        program's data use (no curve evaluation); the same checks of the inputs."""
+        lay = self.layout
+        if trajectory.degree != lay.degree or not np.array_equal(
+            trajectory.breakpoints, lay.breakpoints
+        ):
+            return DeformationProblem(trajectory, lay.target_times, targets, layout=lay)  # raises
+        tg = as_float_array(targets, "targets", ndim=2)
+        if tg.shape != (lay.m, trajectory.dim):
+            raise InvalidInputError(
+                f"targets must have shape (m, d) = ({lay.m}, {trajectory.dim}), got {tg.shape}"
+            )
+        problem = object.__new__(DeformationProblem)
+        Q = trajectory.control_points.reshape(-1, trajectory.dim)
+        problem.__dict__.update(
+            layout=lay,
+            trajectory=trajectory,
+            target_times=lay.target_times,
+            targets=tg,
+            vectors=tg - self._J @ Q if lay.m else tg,
+            start_change=lay.start_change(trajectory, None),
+        )
+        return problem
 
     def _compile(self, program: ConvexProgram, patterns: Any = None) -> None:
         self._handle = setup_handle(
