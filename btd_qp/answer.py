@@ -202,6 +202,28 @@ class _Plan:
         self.btd_starts = np.cumsum([0, *[len(rr) for rr in fam_rows.values()][:-1]]).astype(
             np.intp
         )
+        # the residual families' names as DeformationLayout.residuals_by_family spells them
+        self.btd_families = [name.removeprefix("btd: ") for name in self.btd_names]
+        self.all_families = [
+            name
+            for blk in lay.blocks
+            for name in (("C0", "C1") if blk.kind == "joints" else (blk.kind,))
+        ]
+        # every cone of every batch at once: rows of F (cone by cone) and of c in R
+        empty = np.zeros(0, np.intp)
+        self.cone_blocks = [i for i, *_ in self.cones]
+        self.cone_sources = [src for _, src, *_ in self.cones]
+        self.cone_F_idx = np.concatenate(
+            [np.arange(a, a + p * q) for _, _, a, p, q in self.cones] or [empty]
+        )
+        self.cone_t_idx = np.concatenate(
+            [np.arange(a + p * q, a + p * (q + 1)) for _, _, a, p, q in self.cones] or [empty]
+        )
+        dims = np.concatenate([np.full(p, q, np.intp) for *_, p, q in self.cones] or [empty])
+        self.cone_dims = dims
+        self.cone_row_starts = np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(np.intp)
+        counts = [p for *_, p, _ in self.cones]
+        self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
         self._set_values(data, program.P)
 
     def _set_values(self, data: NDArray[np.float64], P: sp.spmatrix) -> None:
@@ -210,11 +232,12 @@ class _Plan:
         self._abs = np.abs(data)
         norms = np.bincount(self._row_of, weights=self._abs, minlength=self.n_rows)
         self.lin_norms = norms[self.lin_idx]
-        self.cone_norms = [
-            norms[start : start + p * q].reshape(p, q).sum(axis=1)
-            + norms[start + p * q : start + p * (q + 1)]
-            for _, _, start, p, q in self.cones
-        ]
+        # per cone ‖F_i‖₁ + ‖c_i‖₁ (its rows' norms summed)
+        self.cone_norms = (
+            _segment_sum(norms[self.cone_F_idx], self.cone_row_starts) + norms[self.cone_t_idx]
+            if self.cone_t_idx.size
+            else np.zeros(0)
+        )
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
@@ -256,6 +279,11 @@ class _Plan:
         data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
         new._set_values(data, program.P)
         return new
+
+
+def _segment_sum(values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+    """Sums of consecutive non-empty segments starting at ``starts`` (every cone has ≥ 1 row)."""
+    return np.add.reduceat(values, starts) if starts.size else np.zeros(0)
 
 
 _PLANS: OrderedDict[tuple[int, ...], tuple[tuple[Any, ...], _Plan]] = OrderedDict()
@@ -313,14 +341,16 @@ class _Evaluation:
         self.lin_signed = signed
         self.lin_res = np.where(plan.ineq_mask, np.maximum(signed, 0.0), signed)
         self.lin_scale = np.maximum(np.abs(rhs), plan.lin_norms * self.xmax)
-        self.cone_parts = []
-        for (i, _, start, p, q), norms in zip(plan.cones, plan.cone_norms, strict=True):
-            b = blocks[i]
-            X = (self.values[start : start + p * q] + b.vecs[0]).reshape(p, q)
-            t = self.values[start + p * q : start + p * (q + 1)] + b.vecs[1]
-            res = np.maximum(np.linalg.norm(X, axis=1) - t, 0.0)
-            rhs_c = np.maximum(np.linalg.norm(b.vecs[0].reshape(p, q), axis=1), np.abs(b.vecs[1]))
-            self.cone_parts.append((X, t, res, np.maximum(rhs_c, norms * self.xmax), norms))
+        if plan.cone_t_idx.size:
+            g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
+            e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
+            starts = plan.cone_row_starts
+            self.cone_X = self.values[plan.cone_F_idx] + g  # every cone's rows, stacked
+            self.cone_t = self.values[plan.cone_t_idx] + e
+            self.cone_xnorm = np.sqrt(_segment_sum(self.cone_X * self.cone_X, starts))
+            self.cone_res = np.maximum(self.cone_xnorm - self.cone_t, 0.0)
+            rhs_c = np.maximum(np.sqrt(_segment_sum(g * g, starts)), np.abs(e))
+            self.cone_scale = np.maximum(rhs_c, plan.cone_norms * self.xmax)
 
     def _rel(self, res: NDArray, scale: NDArray, norms: NDArray) -> NDArray[np.float64]:
         viol = np.abs(res)
@@ -339,15 +369,33 @@ class _Evaluation:
             if plan.btd_order.size:
                 btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
                 out.update(zip(plan.btd_names, btd.tolist(), strict=True))
-        for (_, source, *_), (_, _, res, scale, norms) in zip(
-            plan.cones, self.cone_parts, strict=True
-        ):
-            value = float(self._rel(res, scale, norms).max(initial=0.0))
-            out[source] = max(out.get(source, 0.0), value)
+        if plan.cone_t_idx.size:
+            rel_c = self._rel(self.cone_res, self.cone_scale, plan.cone_norms)
+            per_batch = np.maximum.reduceat(rel_c, plan.cone_batch_starts)
+            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+                out[source] = max(out.get(source, 0.0), value)
         if not out:
             return 0.0, "", out
         worst = max(out, key=lambda k: out[k])
         return out[worst], worst, out
+
+    def btd_residuals(self) -> dict[str, float]:
+        """Largest residual of each BTD constraint family in its own units (m, m/s), as
+        :meth:`~btd_qp.problem.DeformationLayout.residuals_by_family` gives them."""
+        plan = self.plan
+        lay = self.program.problem.layout
+        if not plan.btd_order.size:
+            return lay.residuals_by_family(np.zeros((lay.n_rows, self.program.problem.dim)))
+        if not hasattr(plan, "btd_unscale"):
+            # scaled row r·d + c is unscaled by 1/row_scale[r]
+            plan.btd_unscale = (
+                1.0 / np.repeat(lay.row_scale, self.program.problem.dim)[plan.btd_order]
+            )
+        res = np.abs(self.lin_res[plan.btd_order]) * plan.btd_unscale
+        worst = np.maximum.reduceat(res, plan.btd_starts).tolist()
+        out = dict.fromkeys(plan.all_families, 0.0)  # empty families too, as the layout's
+        out.update(zip(plan.btd_families, worst, strict=True))
+        return out
 
     def violations(self) -> dict[str, float]:
         """Largest absolute violation per plugin (scaled units)."""
@@ -358,8 +406,10 @@ class _Evaluation:
             for source, value in zip(plan.lin_sources, per_block, strict=True):
                 if source != "btd":
                     out[source] = max(out.get(source, 0.0), float(value))
-        for (_, source, *_), (_, _, res, _, _) in zip(plan.cones, self.cone_parts, strict=True):
-            out[source] = max(out.get(source, 0.0), float(res.max(initial=0.0)))
+        if plan.cone_t_idx.size:
+            per_batch = np.maximum.reduceat(self.cone_res, plan.cone_batch_starts)
+            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+                out[source] = max(out.get(source, 0.0), value)
         return out
 
     def kkt_error(self, sol: Solution) -> float | None:
@@ -377,11 +427,14 @@ class _Evaluation:
         y = np.zeros(plan.n_rows)
         y[plan.eq_idx] = nu
         y[plan.ineq_idx] = mu
-        for (_, _, start, p, q), (w, u) in zip(plan.cones, cones, strict=True):
+        for (*_, p, q), (w, u) in zip(plan.cones, cones, strict=True):
             if w.shape != (p,) or u.shape != (p * q,):
                 return None
-            y[start : start + p * q] = -u
-            y[start + p * q : start + p * (q + 1)] = -w
+        if cones:
+            w_all = np.concatenate([w for w, _ in cones])
+            u_all = np.concatenate([u for _, u in cones])
+            y[plan.cone_F_idx] = -u_all
+            y[plan.cone_t_idx] = -w_all
         grad = self.px + program.q + plan.rt_times(y)
         scale = max(
             float(np.abs(self.px).max(initial=0.0)),
@@ -405,13 +458,15 @@ class _Evaluation:
                 np.abs(share) * slack, row_scale, out=np.zeros_like(slack), where=row_scale > 0
             )
             worst = max(worst, float(comp.max(initial=0.0)))
-        for (w, u), (X, t, _, row_scale, norms) in zip(cones, self.cone_parts, strict=True):
-            umat = u.reshape(X.shape)
-            share = norms / dual_scale
-            dual_viol = np.maximum(np.linalg.norm(umat, axis=1) - w, 0.0) * share
+        if cones and plan.cone_t_idx.size:
+            starts = plan.cone_row_starts
+            share = plan.cone_norms / dual_scale
+            unorm = np.sqrt(_segment_sum(u_all * u_all, starts))
+            dual_viol = np.maximum(unorm - w_all, 0.0) * share
             worst = max(worst, float(dual_viol.max(initial=0.0)))
-            gap = np.abs(w * t + np.sum(umat * X, axis=1)) * share
-            cscale = np.maximum(np.maximum(np.abs(t), np.linalg.norm(X, axis=1)), row_scale)
+            t = self.cone_t
+            gap = np.abs(w_all * t + _segment_sum(u_all * self.cone_X, starts)) * share
+            cscale = np.maximum(np.maximum(np.abs(t), self.cone_xnorm), self.cone_scale)
             rel = np.divide(gap, cscale, out=np.zeros_like(gap), where=cscale > 0)
             worst = max(worst, float(rel.max(initial=0.0)))
         return worst
@@ -597,8 +652,7 @@ def _result(
     if evaluation is None:
         residuals = problem.residuals(eps)
     else:
-        btd_res = evaluation.lin_res[:n_btd].reshape(lay.n_rows, d) / lay.row_scale[:, None]
-        residuals = lay.residuals_by_family(btd_res)
+        residuals = evaluation.btd_residuals()
     if lay.soft_index.size:
         miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
         residuals["soft_target"] = float(np.linalg.norm(miss, axis=1).max())
