@@ -631,6 +631,19 @@ def accept(
     return _result(program, sol, x, method, info, evaluation)
 
 
+def _deformed(reference: PiecewiseBezier, eps: NDArray[np.float64]) -> PiecewiseBezier:
+    """``S_ε = α + ε`` on ``α``'s breakpoints, without re-validating them: the reference was
+    validated when it was built and ``ε`` is finite (:attr:`Solution.success`). Equal to
+    ``PiecewiseBezier(α.control_points + ε, α.breakpoints)`` (tests/test_reduced.py)."""
+    cp = reference.control_points + eps
+    cp.setflags(write=False)
+    out = object.__new__(PiecewiseBezier)
+    out._control_points = cp
+    out._breakpoints = reference.breakpoints  # read-only arrays, shared
+    out._durations = reference.durations
+    return out
+
+
 def _result(
     program: ConvexProgram,
     sol: Solution,
@@ -672,9 +685,7 @@ def _result(
         objective = cost + extra / c
         violations = evaluation.violations()
     return DeformationResult(
-        trajectory=PiecewiseBezier(
-            problem.trajectory.control_points + eps, lay.breakpoints, copy=False
-        ),
+        trajectory=_deformed(problem.trajectory, eps),
         displacements=eps,
         cost=cost,
         objective=objective,

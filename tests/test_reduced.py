@@ -178,3 +178,29 @@ def test_the_planner_takes_it_by_default_for_limits_and_plans_as_with_clarabel()
         x = np.r_[a(t + 0.1), a.derivative(1)(t + 0.1)]
     assert fast.compiled.compilations == 1
     assert fast.fallbacks == clarabel.fallbacks == 0
+
+
+def test_the_result_trajectory_is_the_one_the_constructor_builds() -> None:
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    res = deform(traj, times, targets, METHOD, constraints=[VelocityBound(3.0)])
+    built = PiecewiseBezier(traj.control_points + res.displacements, traj.breakpoints)
+    np.testing.assert_array_equal(res.trajectory.control_points, built.control_points)
+    np.testing.assert_array_equal(res.trajectory.breakpoints, built.breakpoints)
+    np.testing.assert_array_equal(res.trajectory.durations, built.durations)
+    assert not res.trajectory.control_points.flags.writeable
+    ts = np.linspace(traj.t0, traj.tf, 101)
+    np.testing.assert_array_equal(res.trajectory(ts), built(ts))
+
+
+def test_the_compiled_problem_equals_the_public_constructor() -> None:
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    comp = CompiledDeformation(traj, times, [VelocityBound(3.0), SoftTargets(5.0)], METHOD)
+    fast = comp._problem(traj, targets)
+    full = DeformationProblem(traj, times, targets, layout=comp.layout)
+    assert set(vars(fast)) == set(vars(full))
+    np.testing.assert_allclose(fast.vectors, full.vectors, rtol=1e-14, atol=1e-14)
+    np.testing.assert_array_equal(fast.targets, full.targets)
+    np.testing.assert_array_equal(fast.start_change, full.start_change)
+    assert fast.layout is full.layout and fast.trajectory is full.trajectory
