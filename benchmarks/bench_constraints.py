@@ -2,6 +2,9 @@
 
 Run: ``python benchmarks/bench_constraints.py`` (``--quick`` for a smoke run, ``--clock cpu``
 to time the process's CPU only, which ignores other jobs on a shared machine).
+``--summary`` prints only the headline figures in under a minute: the BTD-PFP cycle with
+limits in the loop (``reduced:daqp`` against ``direct:clarabel`` and the planner without
+limits) and the compiled re-solve's Python overhead.
 
 The problem: the paper's k = 8 layout (Fig. 3 example) elevated to degree 3, soft targets
 (``SoftTargets(10)``), a curvature bound and a velocity bound chosen so that both bind. Each
@@ -36,12 +39,15 @@ from collections.abc import Callable, Sequence  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from btd_qp import PiecewiseBezier, deform  # noqa: E402
+from btd_qp import PiecewiseBezier, available_methods, deform  # noqa: E402
 from btd_qp.compiled import CompiledDeformation  # noqa: E402
 from btd_qp.constraints import CurvatureBound, SoftTargets, VelocityBound, curvature_samples  # noqa: E402
 from btd_qp.examples import fig3_example  # noqa: E402
 from btd_qp.exceptions import BTDError  # noqa: E402
 from btd_qp.plugin import Constraint  # noqa: E402
+
+#: The dense reduced engine, where DAQP is installed.
+FAST = [m for m in ("reduced:daqp",) if m in available_methods()]
 
 CLOCKS: dict[str, Callable[[], float]] = {
     "wall": time.perf_counter,
@@ -118,6 +124,7 @@ def run(args: argparse.Namespace) -> str:
         return run
 
     solver_times: list[float] = []
+    native_times: list[float] = []
 
     def compiled(
         comp: CompiledDeformation, references: Sequence[PiecewiseBezier] | None
@@ -127,13 +134,15 @@ def run(args: argparse.Namespace) -> str:
             ref = traj if references is None else references[i % len(references)]
             res = comp.solve(ref, targets[i % n_t])
             solver_times.append(float(res.info.get("solver_time") or np.nan))
+            native_times.append(res.solve_time)  # wall time of the solver call itself
             return res
 
         return run
 
     rows: list[tuple[str, str, float, float, float, float | None]] = []
-    # the Python time around the solver: median call minus the solver's own time, per path
-    overheads: list[tuple[str, float, float]] = []
+    # the Python time around the solver: median call minus the solver's time, per path;
+    # (path, overhead vs reported, reported, overhead vs native call, native call)
+    overheads: list[tuple[str, float, float, float, float]] = []
 
     def deviation(comp: CompiledDeformation, method: str, plugins: Sequence[Constraint]) -> float:
         worst = 0.0
@@ -144,12 +153,17 @@ def run(args: argparse.Namespace) -> str:
         return worst
 
     for label, plugins, fresh_methods, engines in (
-        ("conic (SOC)", conic, ["cvxpy:CLARABEL", "cvxpy:ECOS"], ["CLARABEL", "direct:clarabel"]),
+        (
+            "conic (SOC)",
+            conic,
+            ["cvxpy:CLARABEL", "cvxpy:ECOS"],
+            ["CLARABEL", "direct:clarabel", *FAST],
+        ),
         (
             "linear (polygon/box)",
             linear,
             ["cvxpy:CLARABEL", "qpsolvers:clarabel", "qpsolvers:osqp"],
-            ["OSQP", "direct:osqp", "direct:clarabel"],
+            ["OSQP", "direct:osqp", "direct:clarabel", *FAST],
         ),
     ):
         # the speed-up is against the fastest way of building and solving afresh
@@ -172,12 +186,21 @@ def run(args: argparse.Namespace) -> str:
             dev = deviation(comp, fresh_method, plugins)
             for moving in (False, True):
                 solver_times.clear()
+                native_times.clear()
                 times = timed(compiled(comp, pool if moving else None), reps, clock)
                 med = float(np.median(times))
                 own = np.asarray(solver_times[2:])  # the timed calls (after two warm-ups)
+                native = np.asarray(native_times[2:])
                 if not moving and args.clock == "wall" and np.isfinite(own).all():
-                    gap = float(np.median(times - own))
-                    overheads.append((f"{label}, {comp.method}", gap, float(np.median(own))))
+                    overheads.append(
+                        (
+                            f"{label}, {comp.method}",
+                            float(np.median(times - own)),
+                            float(np.median(own)),
+                            float(np.median(times - native)),
+                            float(np.median(native)),
+                        )
+                    )
                 what = "new reference + targets" if moving else "new targets"
                 rows.append(
                     (
@@ -214,16 +237,133 @@ def run(args: argparse.Namespace) -> str:
         )
     lines += [
         "",
-        "Python overhead of a re-solve with new targets (median of call − the solver's own "
-        "reported time; wall clock for both, so only with --clock wall):",
+        "Python overhead of a re-solve with new targets (median of call − the solver's time; "
+        "wall clock, so only with --clock wall). Two baselines: the time the solver reports "
+        "(Clarabel's `solve_time`, which exceeds the wall time of its own call by ~0.2 ms: it "
+        "counts work outside that call) and the wall time of the solver call itself, measured "
+        "by the handle around it:",
         "",
-        "| path | overhead [ms] | solver's own [ms] | overhead / solver |",
-        "|---|---:|---:|---:|",
+        "| path | overhead vs reported [ms] | reported [ms] | ratio | overhead vs call [ms] "
+        "| call [ms] | ratio |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for path, gap, own_med in overheads:
-        lines.append(f"| {path} | {1e3 * gap:.3f} | {1e3 * own_med:.3f} | {gap / own_med:.0%} |")
+    for path, gap, own_med, gap_n, native_med in overheads:
+        lines.append(
+            f"| {path} | {1e3 * gap:.3f} | {1e3 * own_med:.3f} | {gap / own_med:.0%} | "
+            f"{1e3 * gap_n:.3f} | {1e3 * native_med:.3f} | {gap_n / native_med:.0%} |"
+        )
     best = min(r[2] for r in rows if not r[1].startswith("afresh"))
     lines += ["", f"Fastest re-solve: {1e3 * best:.3f} ms (goal ≤ 1 ms, ≥ 10× afresh)."]
+    return "\n".join(lines)
+
+
+def summary(args: argparse.Namespace) -> str:
+    """The headline figures in under a minute (``--summary``): the planner cycle with limits
+    in the loop, and the compiled re-solve's Python overhead, each against a baseline
+    measured in the same process."""
+    from bench_pfp import scenario
+
+    from btd_qp.constraints import AccelerationBound
+    from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate
+    from btd_qp.sim.loop import simulation_pfp_config
+
+    cpu = time.process_time
+    wall = time.perf_counter
+    cycles = 40 if args.quick else 300
+    cfg = simulation_pfp_config(0.3, "paper")
+    robot, obstacles, _ = scenario(5, args.seed)
+    # cruise speed and a goal beyond the horizon: the curvature surrogate needs a moving robot
+    robot = ObjectEstimate(x=[0.0, 0.0, 1.5, 0.0], P=robot.P, radius=robot.radius)
+    goal = np.array([100.0, 0.0])
+    lines = [
+        "# bench_constraints --summary",
+        "",
+        f"- machine: {machine()}; BLAS threads: {_threads}; load (1, 5, 15 min): "
+        f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}",
+        f"- planner: BTD-PFP, paper preset (T = {cfg.period:g} s, T_h = {cfg.horizon:g} s, degree "
+        f"{cfg.degree}, continuous field, C² start), 5 obstacles, {cycles} cycles after 10 "
+        "warm-up, t_now advancing by 0.1 s; limits = CurvatureBound(1), AccelerationBound(3), "
+        "VelocityBound(2.5)",
+        "",
+        "| planner cycle | median CPU [ms] | median wall [ms] | in the compiled re-solve "
+        "[ms] | of which the solver [ms] | compilations | fallbacks |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    variants = [("no limits (operator)", None)]
+    variants += [(f"limits, {m}", m) for m in (*FAST, "direct:clarabel")]
+    for label, method in variants:
+        limits = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
+        planner = (
+            BTDPFPPlanner(cfg)
+            if method is None
+            else BTDPFPPlanner(cfg, constraints=limits, method=method)
+        )
+        inner: list[tuple[float, float]] = []
+        if method is not None:
+            comp = planner.compiled
+            solve = comp.solve
+
+            def timed_solve(
+                *a: object, _solve: Callable = solve, _inner: list = inner, **k: object
+            ) -> object:
+                t0 = wall()
+                res = _solve(*a, **k)
+                _inner.append((wall() - t0, res.solve_time))
+                return res
+
+            comp.solve = timed_solve
+        t_now = iter(np.arange(10**6) * 0.1)
+        for _ in range(10):
+            planner.plan(next(t_now), robot, obstacles, goal)
+        inner.clear()
+        c_times, w_times = np.empty(cycles), np.empty(cycles)
+        for i in range(cycles):
+            t = next(t_now)
+            c0, w0 = cpu(), wall()
+            planner.plan(t, robot, obstacles, goal)
+            c_times[i], w_times[i] = cpu() - c0, wall() - w0
+        if method is None:
+            extra = "— | — | — | —"
+        else:
+            arr = np.array(inner) if inner else np.full((1, 2), np.nan)
+            extra = (
+                f"{1e3 * np.median(arr[:, 0]):.3f} | {1e3 * np.median(arr[:, 1]):.3f} | "
+                f"{planner.compiled.compilations} | {planner.fallbacks}"
+            )
+        lines.append(
+            f"| {label} | {1e3 * np.median(c_times):.3f} | {1e3 * np.median(w_times):.3f} | "
+            f"{extra} |"
+        )
+
+    traj, tt, targets, conic, _, _ = problem(args.seed, 64)
+    lines += [
+        "",
+        f"Compiled re-solve, new targets every call (the conic problem of the full run: k = "
+        f"{traj.k}, degree {traj.degree}; {cycles} calls, wall clock). Overhead = call − the "
+        "solver's time: Clarabel's reported `solve_time`, and the wall time of the solver "
+        "call itself (measured by the handle around it):",
+        "",
+        "| engine | median call [ms] | reported [ms] | overhead / reported | solver call [ms] "
+        "| overhead / call |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for engine in ("direct:clarabel", *FAST):
+        comp = CompiledDeformation(traj, tt, conic, engine)
+        for t in targets[:5]:
+            comp.solve(traj, t)
+        call, own, native = np.empty(cycles), np.empty(cycles), np.empty(cycles)
+        for i in range(cycles):
+            t0 = wall()
+            res = comp.solve(traj, targets[i % len(targets)])
+            call[i] = wall() - t0
+            own[i] = res.info.get("solver_time") or np.nan
+            native[i] = res.solve_time
+        med, rep, nat = (float(np.median(v)) for v in (call, own, native))
+        lines.append(
+            f"| {engine} | {1e3 * med:.3f} | {1e3 * rep:.3f} | "
+            f"{float(np.median(call - own)) / rep:.0%} | {1e3 * nat:.3f} | "
+            f"{float(np.median(call - native)) / nat:.0%} |"
+        )
     return "\n".join(lines)
 
 
@@ -234,8 +374,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=2011, help="seed of the target noise")
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
     parser.add_argument("--blas-threads", default="1", help="BLAS threads (read before numpy)")
+    parser.add_argument(
+        "--summary", action="store_true", help="the headline figures only (under a minute)"
+    )
     args = parser.parse_args(argv)
-    print(run(args))
+    print(summary(args) if args.summary else run(args))
     return 0
 
 
