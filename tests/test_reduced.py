@@ -204,3 +204,19 @@ def test_the_compiled_problem_equals_the_public_constructor() -> None:
     np.testing.assert_array_equal(fast.targets, full.targets)
     np.testing.assert_array_equal(fast.start_change, full.start_change)
     assert fast.layout is full.layout and fast.trajectory is full.trajectory
+
+
+def test_an_infeasible_conic_program_is_reported_infeasible() -> None:
+    # hard targets 4 m apart under a speed limit: no curve exists. At 0.5 m/s already the
+    # first polyhedral relaxation is infeasible (DAQP says so); at 2 m/s every relaxation
+    # SQP builds is feasible, SQP stalls and the safeguard (Clarabel) certifies it
+    from btd_qp.exceptions import InfeasibleError
+
+    traj = gentle_reference()
+    times, targets = inner_targets(traj, lateral=2.0)
+    for v_max, verdict in ((0.5, "daqp exit flag -1"), (2.0, "PrimalInfeasible")):
+        comp = CompiledDeformation(traj, times, [VelocityBound(v_max)], METHOD)
+        with pytest.raises(InfeasibleError, match=verdict):
+            comp.solve(traj, targets, diagnose=False)
+        with pytest.raises(InfeasibleError):  # the same verdict as Clarabel's own
+            deform(traj, times, targets, "direct:clarabel", constraints=[VelocityBound(v_max)])

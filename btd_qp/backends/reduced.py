@@ -58,7 +58,10 @@ MAX_VARS = 2000
 #: ``STEP_TOL`` relative to ``max(1, |z|)``.
 CONE_TOL = 1e-11
 STEP_TOL = 1e-9
-MAX_SQP = 60
+#: SQP iterations before the solve is handed to Clarabel (an interior-point method with
+#: infeasibility certificates): SQP stalls where the cones cannot all hold although every
+#: relaxation is feasible, and an infeasible problem must be reported as such.
+MAX_SQP = 25
 
 _ACTIVE = np.int32(1)
 
@@ -221,6 +224,30 @@ class ReducedHandle(HandleBase):
         self._e = np.concatenate([b.vecs[1] for b in socs]) if socs else np.zeros(0)
         self._setup_time = time.perf_counter() - t0
 
+    def _safeguard(self, t0: float, iterations: int) -> Solution:
+        """The program solved by Clarabel instead (SQP did not converge): its answer or its
+        infeasibility certificate, marked in ``info["safeguard"]``."""
+        from .direct import DirectHandle
+
+        handle = DirectHandle(
+            self.program, SetupRequest("clarabel", self.high_accuracy_clarabel(), False, None)
+        )
+        handle.native_limit = True
+        handle.interruptible = False
+        sol = handle.solve()
+        sol.info["safeguard"] = f"direct:clarabel after {MAX_SQP} SQP iterations"
+        sol.iterations = iterations + (sol.iterations or 0)
+        sol.setup_time = self._setup_time
+        sol.solve_time = time.perf_counter() - t0
+        sol.solver_time = sol.solve_time
+        return sol
+
+    @staticmethod
+    def high_accuracy_clarabel() -> dict[str, Any]:
+        from .base import HIGH_ACCURACY
+
+        return dict(HIGH_ACCURACY["clarabel"])
+
     # ------------------------------------------------------------------ solving
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve; ``warm`` starts from the previous active set and cone half-planes."""
@@ -341,14 +368,14 @@ class ReducedHandle(HandleBase):
                 viol = np.maximum(nrm - t, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
                 # Newton's local quadratic rate: after a step of δ the iterate is within
                 # O(δ²) of the optimum, so a step below STEP_TOL after a curvature step ends it
-                if viol.max(initial=0.0) <= CONE_TOL and step <= STEP_TOL * max(
-                    1.0, float(np.abs(z).max(initial=0.0))
-                ) and (outer > 1 or not use_prev):
+                if (
+                    viol.max(initial=0.0) <= CONE_TOL
+                    and step <= STEP_TOL * max(1.0, float(np.abs(z).max(initial=0.0)))
+                    and (outer > 1 or not use_prev)
+                ):
                     break
                 if outer >= MAX_SQP:
-                    raw = f"SQP did not converge in {MAX_SQP} iterations"
-                    status = Status.FAILED
-                    break
+                    return self._safeguard(t0, iterations)
                 if time_limit is not None and time.perf_counter() - t0 > time_limit:
                     raw = "time limit"
                     status = Status.TIME_LIMIT
@@ -361,7 +388,11 @@ class ReducedHandle(HandleBase):
         t2 = time.perf_counter()
         if status != Status.OPTIMAL:
             return Solution(
-                None, status, raw, iterations=iterations, setup_time=self._setup_time,
+                None,
+                status,
+                raw,
+                iterations=iterations,
+                setup_time=self._setup_time,
                 solve_time=t2 - t0,
             )
         # duals: μ for G, w = μ_c, u = −μ_c n̂ for the cones; ν from stationarity
