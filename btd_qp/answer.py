@@ -69,6 +69,8 @@ OPTIMALITY_TOL: dict[str, float] = {
 # Below this multiple of the machine epsilon times the coordinates' magnitude, a violation
 # is beneath the resolution of the deformed control points themselves.
 _RESOLUTION = 1e3 * np.finfo(float).eps
+# Programs with at most this many unknowns keep P dense in the check's plan.
+_DENSE_P = 400
 
 
 @dataclass
@@ -241,6 +243,12 @@ class _Plan:
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
+            # a small P is multiplied faster dense (no sparse dispatch per check)
+            self._P_dense = P.toarray() if self.n_vars <= _DENSE_P else None
+
+    def p_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``P x``."""
+        return self._P_dense @ x if self._P_dense is not None else self.P @ x
 
     # R's products straight from its CSR arrays (no sparse objects per check)
     def r_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -323,7 +331,7 @@ class _Evaluation:
         self.plan = plan
         self.program = program
         self.values = plan.r_times(x)
-        self.px = plan.P @ x
+        self.px = plan.p_times(x)
         self.xmax = float(np.abs(x).max(initial=0.0))
         problem = program.problem
         self.coords = max(

@@ -195,6 +195,7 @@ class CompiledDeformation:
         self._exact: KKTHandle | None = None
         self._ctx_cache: dict[Any, Any] = {}
         self._ref_cp: NDArray[np.float64] | None = None
+        self._ref_parts: tuple[NDArray[np.float64], ...] | None = None
         self._plugin_blocks: list[list[Block]] = []
         self._signatures: list[list[tuple]] = []
         if isinstance(layout_or_reference, PiecewiseBezier):
@@ -268,15 +269,17 @@ class CompiledDeformation:
         self._P0: sp.csc_matrix | None = None
 
     def _btd_data(
-        self, Q: NDArray[np.float64], T: NDArray[np.float64]
+        self, T: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-        """``b`` (rows·d,), ``q`` (N·d,) and the constant ``r`` of the scaled program."""
-        b = (self._BT @ T + self._BQ @ Q).ravel()
-        q = (self._CT @ T + self._CQ @ Q).ravel()
+        """``b`` (rows·d,), ``q`` (N·d,) and the constant ``r`` of the scaled program, from
+        the targets and the reference's parts ``B_Q Q``, ``C_Q Q``, ``J_s Q``."""
+        bq, cq, jq, _ = self._ref_parts
+        b = (self._BT @ T + bq).ravel()
+        q = (self._CT @ T + cq).ravel()
         lay = self.layout
         r = 0.0
         if lay.soft_index.size:
-            v = T[lay.soft_index] - self._J_soft @ Q
+            v = T[lay.soft_index] - jq
             r = lay.cost_scale * float(np.sum(self._w_soft * np.sum(v**2, axis=1)))
         return b, q, r
 
@@ -321,14 +324,22 @@ class CompiledDeformation:
                 f"this CompiledDeformation was compiled for d = {self._dim}, got a "
                 f"{trajectory.dim}-D trajectory"
             )
-        problem = self._problem(trajectory, targets)
+        if trajectory.degree != lay.degree or not np.array_equal(
+            trajectory.breakpoints, lay.breakpoints
+        ):  # the constructor's message
+            DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
         cp = trajectory.control_points
         changed = self._ref_cp is None or (
             cp is not self._ref_cp and not np.array_equal(cp, self._ref_cp)
         )
+        if changed or self._ref_parts is None:
+            # the reference's share of the data, kept while the reference stays the same
+            Q = cp.reshape(-1, trajectory.dim)
+            self._ref_parts = (self._BQ @ Q, self._CQ @ Q, self._J_soft @ Q, self._J @ Q)
+        problem = self._problem(trajectory, targets)
         self._evaluate_plugins(problem, changed)
         self._ref_cp = cp
-        b, q, r = self._btd_data(cp.reshape(-1, self._dim), problem.targets)
+        b, q, r = self._btd_data(problem.targets)
         if self._A0 is None or self._A0.shape[1] != problem.n_vars:
             self._A0 = scaled_btd_rows(lay, self._dim)
             self._P0 = sp.csc_matrix(
@@ -346,25 +357,20 @@ class CompiledDeformation:
     def _problem(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> DeformationProblem:
         """``DeformationProblem(trajectory, times, targets, layout=self.layout)``, built from
         the layout's precomputed maps: the vectors ``T − J Q`` by the same matrix ``J`` the
-        program's data use (no curve evaluation); the same checks of the inputs."""
-        lay = self.layout
-        if trajectory.degree != lay.degree or not np.array_equal(
-            trajectory.breakpoints, lay.breakpoints
-        ):
-            return DeformationProblem(trajectory, lay.target_times, targets, layout=lay)  # raises
+        program's data use (no curve evaluation); the same checks of the targets."""
+        lay = self.layout  # degree and breakpoints checked by _program
         tg = as_float_array(targets, "targets", ndim=2)
         if tg.shape != (lay.m, trajectory.dim):
             raise InvalidInputError(
                 f"targets must have shape (m, d) = ({lay.m}, {trajectory.dim}), got {tg.shape}"
             )
         problem = object.__new__(DeformationProblem)
-        Q = trajectory.control_points.reshape(-1, trajectory.dim)
         problem.__dict__.update(
             layout=lay,
             trajectory=trajectory,
             target_times=lay.target_times,
             targets=tg,
-            vectors=tg - self._J @ Q if lay.m else tg,
+            vectors=tg - self._ref_parts[3] if lay.m else tg,
             start_change=lay.start_change(trajectory, None),
         )
         return problem
