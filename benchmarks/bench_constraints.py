@@ -52,6 +52,7 @@ FAST = [m for m in ("reduced:daqp",) if m in available_methods()]
 CLOCKS: dict[str, Callable[[], float]] = {
     "wall": time.perf_counter,
     "cpu": time.process_time,
+    "thread": lambda: time.clock_gettime(time.CLOCK_THREAD_CPUTIME_ID),
 }
 
 
@@ -257,6 +258,40 @@ def run(args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
+def _time_solver_calls(
+    comp: CompiledDeformation, out: list[float], clock: Callable[[], float]
+) -> None:
+    """Record the time of every call into the solver itself (Clarabel's ``solve``, or the
+    reduced engine's dense solve) in ``out``."""
+    handle = comp._handle
+    if hasattr(handle, "_solver") and handle._solver is not None:
+
+        class Timed:  # Clarabel's solver object with its solve() timed
+            def __init__(self, inner: object) -> None:
+                self.inner = inner
+
+            def solve(self) -> object:
+                t0 = clock()
+                res = self.inner.solve()
+                out.append(clock() - t0)
+                return res
+
+            def update(self, **data: object) -> object:
+                return self.inner.update(**data)
+
+        handle._solver = Timed(handle._solver)
+    else:
+        solve = handle._solve
+
+        def timed(*a: object, **k: object) -> object:
+            t0 = clock()
+            res = solve(*a, **k)
+            out.append(clock() - t0)
+            return res
+
+        handle._solve = timed
+
+
 def summary(args: argparse.Namespace) -> str:
     """The headline figures in under a minute (``--summary``): the planner cycle with limits
     in the loop, and the compiled re-solve's Python overhead, each against a baseline
@@ -339,30 +374,31 @@ def summary(args: argparse.Namespace) -> str:
     lines += [
         "",
         f"Compiled re-solve, new targets every call (the conic problem of the full run: k = "
-        f"{traj.k}, degree {traj.degree}; {cycles} calls, wall clock). Overhead = call − the "
-        "solver's time: Clarabel's reported `solve_time`, and the wall time of the solver "
-        "call itself (measured by the handle around it):",
+        f"{traj.k}, degree {traj.degree}; {cycles} calls). Overhead = the call − the solver "
+        "call itself, both timed here (CPU time of this thread, so other jobs do not count); "
+        "Clarabel's own `solve_time` is not used: in clarabel 0.11 it exceeds the wall time of "
+        "its own call (by 0.2 ms to several ms, growing over repeated solves).",
         "",
-        "| engine | median call [ms] | reported [ms] | overhead / reported | solver call [ms] "
-        "| overhead / call |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| engine | median call [ms] | solver call [ms] | overhead [ms] | overhead / solver |",
+        "|---|---:|---:|---:|---:|",
     ]
+    thread = CLOCKS["thread"]
     for engine in ("direct:clarabel", *FAST):
         comp = CompiledDeformation(traj, tt, conic, engine)
         for t in targets[:5]:
             comp.solve(traj, t)
-        call, own, native = np.empty(cycles), np.empty(cycles), np.empty(cycles)
+        inner: list[float] = []
+        _time_solver_calls(comp, inner, thread)
+        call = np.empty(cycles)
         for i in range(cycles):
-            t0 = wall()
-            res = comp.solve(traj, targets[i % len(targets)])
-            call[i] = wall() - t0
-            own[i] = res.info.get("solver_time") or np.nan
-            native[i] = res.solve_time
-        med, rep, nat = (float(np.median(v)) for v in (call, own, native))
+            t0 = thread()
+            comp.solve(traj, targets[i % len(targets)])
+            call[i] = thread() - t0
+        own = np.asarray(inner[-cycles:])
+        gap = float(np.median(call - own))
         lines.append(
-            f"| {engine} | {1e3 * med:.3f} | {1e3 * rep:.3f} | "
-            f"{float(np.median(call - own)) / rep:.0%} | {1e3 * nat:.3f} | "
-            f"{float(np.median(call - native)) / nat:.0%} |"
+            f"| {engine} | {1e3 * np.median(call):.3f} | {1e3 * np.median(own):.3f} | "
+            f"{1e3 * gap:.3f} | {gap / float(np.median(own)):.0%} |"
         )
     return "\n".join(lines)
 
