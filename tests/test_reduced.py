@@ -19,7 +19,7 @@ from btd_qp.constraints import (
     SoftTargets,
     VelocityBound,
 )
-from btd_qp.exceptions import ConfigurationError
+from btd_qp.exceptions import UnsupportedConstraintError
 from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate, PFPConfig
 from btd_qp.problem import DeformationProblem
 from btd_qp.qp import build_program
@@ -113,7 +113,7 @@ def test_warm_re_solves_equal_cold_solves_and_reuse_the_active_set() -> None:
 def test_too_large_programs_are_refused_with_a_pointer() -> None:
     traj = PiecewiseBezier.line([0.0, 0.0], [600.0, 0.0], 0.0, 600.0, k=300, degree=3)
     times = np.array([100.5, 300.5])
-    with pytest.raises(ConfigurationError, match="direct:clarabel"):
+    with pytest.raises(UnsupportedConstraintError, match="direct:clarabel"):
         deform(traj, times, traj(times) + 0.1, METHOD, constraints=[VelocityBound(5.0)])
 
 

@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 from scipy.linalg.lapack import dpotrf as _potrf
 from scipy.linalg.lapack import dpotrs as _potrs
 
-from ..exceptions import ConfigurationError
+from ..exceptions import ConfigurationError, UnsupportedConstraintError
 from ..qp import ConvexProgram
 from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
 
@@ -126,8 +126,8 @@ class ReducedHandle(HandleBase):
     def __init__(self, program: ConvexProgram, request: SetupRequest) -> None:
         super().__init__(request)
         n = program.n_vars
-        if n > MAX_VARS:
-            raise ConfigurationError(
+        if n > MAX_VARS:  # cannot take the program (the comparison shows "n/a")
+            raise UnsupportedConstraintError(
                 f"reduced:daqp works on dense matrices and takes at most {MAX_VARS} "
                 f"unknowns; this program has {n}. Use 'direct:clarabel'."
             )
