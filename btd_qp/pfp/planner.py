@@ -35,11 +35,13 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .. import _accel
 from .._validation import as_float_array
 from ..bernstein import bernstein_basis, derivative_matrix
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
+from . import _fast
 from .config import PFPConfig
 from .fields import (
     _continuous_repulsion,
@@ -58,6 +60,37 @@ FloatArray = NDArray[np.float64]
 def _frozen(a: FloatArray) -> FloatArray:
     a.setflags(write=False)
     return a
+
+
+def _writable(a: FloatArray) -> FloatArray:
+    """``a`` as a writable C-contiguous float64 array (one numba signature for every input)."""
+    if a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
+
+
+def _trusted_trajectory(cp: FloatArray, breakpoints: FloatArray) -> PiecewiseBezier:
+    """``PiecewiseBezier(cp, breakpoints, copy=False)`` without its checks, for the cycle's
+    own arrays (finite control points of the fixed layout, increasing breakpoints shifted by
+    a finite ``t_now``): the same object, attribute by attribute."""
+    traj = object.__new__(PiecewiseBezier)
+    durations = np.diff(breakpoints)
+    for a in (cp, breakpoints, durations):
+        a.setflags(write=False)
+    traj._control_points = cp
+    traj._breakpoints = breakpoints
+    traj._durations = durations
+    return traj
+
+
+def _or_none(value: float | None) -> float:
+    """An optional positive limit for the compiled kernels: ``None`` as ``-1``."""
+    return -1.0 if value is None else float(value)
+
+
+_ROOM_NONE = np.zeros(4)
+_NO_OBS = np.zeros((0, 1, 2))
+_NO_REACH = np.zeros((0, 1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,6 +191,11 @@ class _HorizonPlanner(ABC):
         self.predictor = HorizonPredictor(config, room)
         self._rel_times = config.relative_times()
         self._m = config.num_points
+        # compiled cycle (BTD_QP_ACCELERATOR, docs/pfp.md §8): "numba" loads it here
+        self._accel_mode = _accel.requested()
+        self._kernels = (
+            _fast.cycle_kernels(self._accel_mode) if self._accel_mode == "numba" else None
+        )
 
     @property
     def room(self) -> Room | None:
@@ -337,6 +375,30 @@ class _HorizonPlanner(ABC):
     ) -> tuple[FloatArray, FloatArray]:
         return self.predictor._obstacles(X, P, radii)
 
+    def _track_compiled(
+        self,
+        kernels: Any,
+        robot: ObjectEstimate,
+        X: FloatArray,
+        P: FloatArray,
+        radii: FloatArray,
+        times: FloatArray,
+        sub: int,
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Compiled ``predictor.track`` of the obstacles and the robot at ``times`` and the
+        reach ``r_r + r_o + k_σ√λ_max(P_r) + k_σ√λ_max(P_o)``; covariances every ``sub``-th
+        time (:func:`btd_qp.pfp._kernels.track_reach`)."""
+        cfg = self.config
+        pred = self.predictor
+        _, q_rob, q_obs = pred._grid(times)
+        room = pred.room
+        walls = _ROOM_NONE if room is None else np.array(room)
+        return kernels.track_reach(  # type: ignore[no-any-return]
+            _writable(X), _writable(P), _writable(radii), walls,
+            room is not None and X.shape[0] > 0, times, q_obs, _writable(robot.P), q_rob,
+            cfg.robot_radius, cfg.k_sigma, sub,
+        )  # fmt: skip
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(config={self.config!r})"
 
@@ -456,6 +518,10 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.ascontiguousarray(self.operator.g_s)  # (N, r+1)
+            # pre-folded for the compiled cycle: Δ[1:] → points on the grid
+            self._EGt = np.ascontiguousarray((self._E @ self._g_v).T)
+            self._g_vt = np.ascontiguousarray(self._g_v.T)
+            self._node_gain_flat = np.ascontiguousarray(self._node_gain[:, 0])
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -583,6 +649,8 @@ class BTDPFPPlanner(_HorizonPlanner):
         d1, d2, h = rows
         u = (tau - bp[seg]) / h
         cp = prev.control_points[seg]  # (n+1, 2)
+        if self._kernels is not None:
+            return self._kernels.bezier_state(cp, d1, d2, u)  # cp: a read-only view
         n = self.config.degree
         v = bernstein_basis(n - 1, u) @ (d1 @ cp)
         a = bernstein_basis(n - 2, u) @ (d2 @ cp)
@@ -680,6 +748,10 @@ class BTDPFPPlanner(_HorizonPlanner):
         (``hold_start``), so the reference itself is never edited and the smoothness cost
         acts on the deformation alone.
         """
+        kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
+        if kernels is not None:
+            return self._plan_continuous_compiled(kernels, start, t, robot, X, P, radii, goal)
+        self._kernels = None
         cfg = self.config
         pred = self.predictor
         grid, sub = self._grid, self._sub
@@ -721,7 +793,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             if new_cp is not None:
                 eps = (new_cp - base_cp).reshape(-1, 2)
         cp = base_cp + eps.reshape(base_cp.shape)
-        trajectory = PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
+        trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
         at = slice(None, None, sub)
         disp = np.ascontiguousarray(delta[at])
@@ -741,6 +813,76 @@ class BTDPFPPlanner(_HorizonPlanner):
             f_att=f_att,
             radii=radii,
         )
+
+    def _plan_continuous_compiled(
+        self,
+        kernels: Any,
+        start: float,
+        t: float,
+        robot: ObjectEstimate,
+        X: FloatArray,
+        P: FloatArray,
+        radii: FloatArray,
+        goal: FloatArray,
+    ) -> Plan:
+        """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`):
+        the same cycle, every stage tested equal to the numpy path to 1e-12 relative."""
+        self._kernels = kernels
+        cfg = self.config
+        grid, sub = self._grid, self._sub
+        obs_grid, reach, obs_cov, rob_cov = self._track_compiled(
+            kernels, robot, X, P, radii, grid, sub
+        )
+        states, f_att = self._robot_states(kernels, robot.x, goal)
+        S = states[:, :2]
+        base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
+        change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
+        base_grid = self._E_points @ S
+        eps_start = self._g_s @ change
+        eps, delta, force = kernels.field_iterations(
+            base_grid, self._E, self._g_vt, self._EGt, eps_start, self._node_gain_flat, obs_grid,
+            reach, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force,
+            cfg.field_iterations,
+        )  # fmt: skip
+        if not self._use_operator:  # limits: one compiled re-solve with the final targets
+            new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
+            if new_cp is not None:
+                eps = (new_cp - base_cp).reshape(-1, 2)
+        cp = base_cp + eps.reshape(base_cp.shape)
+        trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
+        self._remember(t, trajectory)
+        at = slice(None, None, sub)
+        disp = np.ascontiguousarray(delta[at])
+        return self._make_plan(
+            start,
+            t,
+            trajectory,
+            times=self._rel_times + t,
+            robot_points=np.ascontiguousarray(S),
+            robot_cov=rob_cov,
+            targets=S + disp,
+            obs_pos=np.ascontiguousarray(obs_grid[:, at]),
+            obs_cov=obs_cov,
+            f_rep=np.ascontiguousarray(force[at]),
+            goal=goal,
+            displacements=disp,
+            f_att=f_att,
+            radii=radii,
+        )
+
+    def _robot_states(
+        self, kernels: Any, x0: FloatArray, goal: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """The robot's predicted states and attractive forces (compiled loop when saturated)."""
+        cfg = self.config
+        if cfg.max_attractive_force is None and cfg.max_speed is None:
+            return self.predictor._robot_attractive(x0, goal)
+        states, f_att, _ = kernels.robot_prediction(
+            _writable(x0), goal, self.predictor._A, self.predictor._B, self._m, cfg.robot_mass,
+            cfg.attractive_gain, cfg.damping_gain, _or_none(cfg.max_attractive_force),
+            _or_none(cfg.max_speed), _NO_OBS, _NO_REACH, np.zeros(self._m), 0.0, 1.0, 1.0, False,
+        )  # fmt: skip
+        return states, f_att
 
     def _start_change(
         self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
@@ -826,14 +968,27 @@ class PFPPlanner(_HorizonPlanner):
     ) -> Plan:
         cfg = self.config
         pred = self.predictor
-        obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
-        rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
-        sigma = _uncertainty_radius(rob_cov, cfg.k_sigma)
-        reach = _reach(cfg.robot_radius, None, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
-        states, f_att, f_rep = pred._robot_with_repulsion(robot.x, goal, sigma, obs_pos, reach)
+        kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
+        if kernels is not None:  # the same cycle compiled (docs/pfp.md §8)
+            obs_pos, reach, obs_cov, rob_cov = self._track_compiled(
+                kernels, robot, X, P, radii, self._rel_times, 1
+            )
+            states, f_att, f_rep = kernels.robot_prediction(
+                _writable(robot.x), goal, pred._A, pred._B, self._m, cfg.robot_mass,
+                cfg.attractive_gain, cfg.damping_gain, _or_none(cfg.max_attractive_force),
+                _or_none(cfg.max_speed), obs_pos, reach, np.zeros(self._m), cfg.repulsive_gain,
+                cfg.influence_distance, cfg.max_repulsive_force, True,
+            )  # fmt: skip
+        else:
+            obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
+            rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
+            sigma = _uncertainty_radius(rob_cov, cfg.k_sigma)
+            reach = _reach(cfg.robot_radius, None, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
+            states, f_att, f_rep = pred._robot_with_repulsion(robot.x, goal, sigma, obs_pos, reach)
         S = np.ascontiguousarray(states[:, :2])
         times = self._rel_times + t
-        trajectory = PiecewiseBezier.through_points(S, times, degree=1)
+        # the polyline through the points (through_points(S, times, degree=1), unchecked)
+        trajectory = _trusted_trajectory(np.stack([S[:-1], S[1:]], axis=1), times)
         return self._make_plan(
             start,
             t,

@@ -1,0 +1,91 @@
+"""The planners' compiled fast path (numba), behind the switch of :mod:`btd_qp._accel`.
+
+``BTD_QP_ACCELERATOR`` chooses, as for the operator: ``numpy`` (default) never compiles;
+``numba`` loads the kernels of :mod:`btd_qp.pfp._kernels` when a planner is built (numba's
+import and its on-disk cache, or a one-off compilation, happen before the control loop);
+``auto`` loads them, when numba is installed, once this process has run
+:data:`~btd_qp._accel.HOT_CALLS` planning cycles. The numpy path is the reference; the
+kernels are tested equal to it to 1e-12 relative (``tests/test_pfp_fast.py``).
+"""
+
+from __future__ import annotations
+
+import warnings
+from types import ModuleType
+
+from .. import _accel
+from ..exceptions import ConfigurationError
+
+__all__ = ["cycle_kernels"]
+
+_module: ModuleType | None = None
+_failed = False
+_cycles = 0
+
+
+def _load(mode: str) -> ModuleType | None:
+    global _module, _failed
+    if _module is not None:
+        return _module
+    if _failed and mode != "numba":
+        return None
+    try:
+        from . import _kernels
+
+        _warm_up(_kernels)
+    except Exception as exc:  # numba missing or broken: the numpy path stays
+        _failed = True
+        if mode == "numba":
+            raise ConfigurationError(
+                f"{_accel.ENV}=numba but numba cannot be used ({exc}); pip install "
+                f"'btd-qp[fast]' or unset {_accel.ENV}"
+            ) from exc
+        warnings.warn(f"numba is installed but unusable, numpy is used: {exc}", stacklevel=3)
+        return None
+    _module = _kernels
+    return _module
+
+
+def _warm_up(k: ModuleType) -> None:
+    """Compile (or load from numba's cache) every kernel on the planners' argument types."""
+    import numpy as np
+
+    z2, z4 = np.zeros(2), np.zeros(4)
+    grid = np.array([0.0, 0.5, 1.0])
+    q = np.zeros((3, 2, 2))
+    pos, reach, _, _ = k.track_reach(
+        np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.array([-9.0, -9.0, 9.0, 9.0]),
+        True, grid, q, np.zeros((4, 4)), q, 0.3, 2.0, 2,
+    )  # fmt: skip
+    k.field_iterations(
+        np.zeros((3, 2)), np.zeros((3, 4)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((4, 2)),
+        np.zeros(3), pos, reach, 1.0, 2.0, 3.0, 1,
+    )  # fmt: skip
+    k.robot_prediction(
+        z4, z2, np.eye(4), np.zeros((4, 2)), 3, 1.0, 0.1, 0.2, 1.0, 1.0,
+        np.zeros((1, 3, 2)), np.zeros((1, 3)), np.zeros(3), 1.0, 2.0, 3.0, True,
+    )  # fmt: skip
+    cp = np.zeros((3, 2))
+    cp.setflags(write=False)  # the previous plan's control points are read-only
+    k.bezier_state(cp, np.zeros((2, 3)), np.zeros((1, 3)), 0.5)
+
+
+def cycle_kernels(mode: str) -> ModuleType | None:
+    """The kernels for this cycle, or ``None`` (numpy path); ``mode`` from ``_accel.requested``.
+
+    Raises
+    ------
+    ConfigurationError
+        ``"numba"`` mode but numba is missing or fails.
+    """
+    global _cycles
+    if mode == "numpy":
+        return None
+    if _module is not None:
+        return _module
+    if mode == "numba":
+        return _load(mode)
+    _cycles += 1  # auto: only once this process plans in a loop
+    if _cycles <= _accel.HOT_CALLS or _failed or not _accel.installed():
+        return None
+    return _load(mode)

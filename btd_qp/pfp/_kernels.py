@@ -1,0 +1,363 @@
+"""Compiled kernels (numba) of the planning cycle; imported only through :mod:`btd_qp.pfp._fast`.
+
+Each kernel computes what the numpy functions it replaces compute (the reference functions
+of :mod:`btd_qp.pfp.fields` and :mod:`btd_qp.pfp.prediction`, which stay the specification),
+the same formulas in loops, summed in another order: equal to about 1e-15 relative
+(``tests/test_pfp_fast.py`` checks 1e-12). No input checks: the callers pass the planner's
+own, already validated arrays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_JIT = {"cache": True, "nogil": True, "boundscheck": False}
+_RHO_FLOOR = 1e-12  # as fields._RHO_FLOOR
+
+
+@numba.njit(**_JIT)
+def _urad(
+    c00: float, c01: float, c10: float, c11: float, k_sigma: float
+) -> float:  # pragma: no cover
+    """``fields._uncertainty_radius`` of one 2 × 2 covariance."""
+    b = 0.5 * (c01 + c10)
+    lam = 0.5 * (c00 + c11) + math.hypot(0.5 * (c00 - c11), b)
+    return k_sigma * math.sqrt(max(lam, 0.0))
+
+
+@numba.njit(**_JIT)
+def _fold1(p: float, lo: float, hi: float) -> tuple[float, float]:  # pragma: no cover
+    """``prediction._fold`` of one coordinate: folded value and reflection parity."""
+    w = hi - lo
+    if not w > 0:
+        return p, 0.0
+    y = np.mod(p - lo, 2.0 * w)
+    if y > w:
+        return lo + (2.0 * w - y), 1.0
+    return lo + y, 0.0
+
+
+@numba.njit(**_JIT)
+def _firas(rho: float, gain: float, rho0: float, fmax: float) -> float:  # pragma: no cover
+    """``fields._firas`` of one clearance."""
+    r = max(rho, _RHO_FLOOR)
+    inv = 1.0 / r
+    mag = gain * (inv - 1.0 / rho0) * inv * inv
+    return min(max(mag, 0.0), fmax)
+
+
+@numba.njit(**_JIT)
+def track_reach(
+    X: np.ndarray,
+    P: np.ndarray,
+    radii: np.ndarray,
+    room: np.ndarray,
+    use_room: bool,
+    times: np.ndarray,
+    q_obs: np.ndarray,
+    robot_P: np.ndarray,
+    q_rob: np.ndarray,
+    robot_radius: float,
+    k_sigma: float,
+    sub: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """Obstacle positions on the grid, the reach, and the covariances at every ``sub``-th node.
+
+    ``HorizonPredictor.track`` (rebounds, mirrored covariances) for the obstacles and the
+    robot, and the planner's reach ``r_r + r_o + k_σ√λ_max(P_r) + k_σ√λ_max(P_o)``.
+
+    Returns ``positions (n, N, 2)``, ``reach (n, N)``, ``obstacle_cov (n, M, 2, 2)`` and
+    ``robot_cov (M, 2, 2)`` with ``M = ⌈N / sub⌉``.
+    """
+    n = X.shape[0]
+    N = times.shape[0]
+    M = (N + sub - 1) // sub
+    pos = np.empty((n, N, 2))
+    reach = np.empty((n, N))
+    obs_cov = np.empty((n, M, 2, 2))
+    rob_cov = np.empty((M, 2, 2))
+    rob_r = np.empty(N)
+    for j in range(N):
+        t = times[j]
+        c = np.empty((2, 2))
+        for a in range(2):
+            for b in range(2):
+                c[a, b] = (
+                    robot_P[a, b]
+                    + t * (robot_P[a, 2 + b] + robot_P[b, 2 + a])
+                    + t * t * robot_P[2 + a, 2 + b]
+                    + q_rob[j, a, b]
+                )
+        rob_r[j] = _urad(c[0, 0], c[0, 1], c[1, 0], c[1, 1], k_sigma)
+        if j % sub == 0:
+            rob_cov[j // sub] = c
+    for i in range(n):
+        lo0, lo1 = room[0] + radii[i], room[1] + radii[i]
+        hi0, hi1 = room[2] - radii[i], room[3] - radii[i]
+        x0, x1 = X[i, 0] + times[0] * X[i, 2], X[i, 1] + times[0] * X[i, 3]
+        tol = 1e-9
+        inside = (
+            use_room and x0 >= lo0 - tol and x0 <= hi0 + tol and x1 >= lo1 - tol and x1 <= hi1 + tol
+        )
+        base = robot_radius + radii[i]
+        for j in range(N):
+            t = times[j]
+            p0 = X[i, 0] + t * X[i, 2]
+            p1 = X[i, 1] + t * X[i, 3]
+            sign = 1.0
+            if inside:
+                p0, f0 = _fold1(p0, lo0, hi0)
+                p1, f1 = _fold1(p1, lo1, hi1)
+                sign = 1.0 - 2.0 * np.mod(f0 + f1, 2.0)
+            pos[i, j, 0] = p0
+            pos[i, j, 1] = p1
+            c00 = P[i, 0, 0] + t * (P[i, 0, 2] + P[i, 0, 2]) + t * t * P[i, 2, 2] + q_obs[j, 0, 0]
+            c01 = P[i, 0, 1] + t * (P[i, 0, 3] + P[i, 1, 2]) + t * t * P[i, 2, 3] + q_obs[j, 0, 1]
+            c10 = P[i, 1, 0] + t * (P[i, 1, 2] + P[i, 0, 3]) + t * t * P[i, 3, 2] + q_obs[j, 1, 0]
+            c11 = P[i, 1, 1] + t * (P[i, 1, 3] + P[i, 1, 3]) + t * t * P[i, 3, 3] + q_obs[j, 1, 1]
+            c01 *= sign
+            c10 *= sign
+            reach[i, j] = base + rob_r[j] + _urad(c00, c01, c10, c11, k_sigma)
+            if j % sub == 0:
+                obs_cov[i, j // sub, 0, 0] = c00
+                obs_cov[i, j // sub, 0, 1] = c01
+                obs_cov[i, j // sub, 1, 0] = c10
+                obs_cov[i, j // sub, 1, 1] = c11
+    return pos, reach, obs_cov, rob_cov
+
+
+@numba.njit(**_JIT)
+def continuous_repulsion(
+    robot: np.ndarray,
+    obs: np.ndarray,
+    reach: np.ndarray,
+    gain: float,
+    rho0: float,
+    fmax: float,
+    out: np.ndarray,
+) -> None:  # pragma: no cover
+    """``fields._continuous_repulsion`` into ``out (N, 2)`` (window clearance, FIRAS, sum).
+
+    Terms with a clearance ``≥ ρ₀`` are zero in FIRAS and skipped.
+    """
+    n, N = reach.shape
+    out[:, :] = 0.0
+    for i in range(n):
+        # the candidate of the node's left half-window (second half of interval j − 1)
+        left_r, left_d, left_x, left_y = 0.0, 0.0, 0.0, 0.0
+        for j in range(N - 1):
+            ax = robot[j, 0] - obs[i, j, 0]
+            ay = robot[j, 1] - obs[i, j, 1]
+            bx = robot[j + 1, 0] - obs[i, j + 1, 0] - ax
+            by = robot[j + 1, 1] - obs[i, j + 1, 1] - ay
+            bb = bx * bx + by * by
+            ab = ax * bx + ay * by
+            s = -ab / bb if bb > 0.0 else 0.0
+            R = max(reach[i, j], reach[i, j + 1])
+            s1 = min(max(s, 0.0), 0.5)
+            s2 = min(max(s, 0.5), 1.0)
+            q1x, q1y = ax + s1 * bx, ay + s1 * by
+            q2x, q2y = ax + s2 * bx, ay + s2 * by
+            d1 = math.sqrt(q1x * q1x + q1y * q1y)
+            d2 = math.sqrt(q2x * q2x + q2y * q2y)
+            r1 = d1 - R
+            if j == 0 or not left_r <= r1:
+                if r1 < rho0:
+                    _push(out, j, _firas(r1, gain, rho0, fmax), q1x, q1y, d1)
+            elif left_r < rho0:
+                _push(out, j, _firas(left_r, gain, rho0, fmax), left_x, left_y, left_d)
+            left_r, left_d, left_x, left_y = d2 - R, d2, q2x, q2y
+        if left_r < rho0:
+            _push(out, N - 1, _firas(left_r, gain, rho0, fmax), left_x, left_y, left_d)
+
+
+@numba.njit(**_JIT)
+def _push(
+    out: np.ndarray, j: int, mag: float, dx: float, dy: float, dist: float
+) -> None:  # pragma: no cover
+    """``fields._summed_push`` of one term: ``mag`` along ``(dx, dy)/dist`` (+x if ``dist = 0``)."""
+    if dist > 0.0:
+        scale = mag / dist
+        out[j, 0] += scale * dx
+        out[j, 1] += scale * dy
+    else:
+        out[j, 0] += mag
+
+
+@numba.njit(**_JIT)
+def field_iterations(
+    base_grid: np.ndarray,
+    E: np.ndarray,
+    g_vt: np.ndarray,
+    EGt: np.ndarray,
+    eps_start: np.ndarray,
+    node_gain: np.ndarray,
+    obs: np.ndarray,
+    reach: np.ndarray,
+    gain: float,
+    rho0: float,
+    fmax: float,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """The continuous cycle's field iterations (``BTDPFPPlanner._plan_continuous``).
+
+    ``points = base_grid + E ε``, ``ε = G_v Δ[1:] + ε_start``; each iteration adds
+    ``node_gain · F(points)`` to ``Δ``. ``EGt = (E G_v)ᵀ`` is the pre-folded map of ``Δ[1:]``
+    to the points and ``g_vt = G_vᵀ`` (both transposed: a node's column is contiguous; nodes
+    without displacement are skipped). Returns ``ε (K, 2)``, ``Δ (N, 2)`` and the last force.
+    """
+    N = base_grid.shape[0]
+    K = E.shape[1]
+    start = np.empty((N, 2))
+    for j in range(N):
+        for c in range(2):
+            acc = base_grid[j, c]
+            for q in range(K):
+                acc += E[j, q] * eps_start[q, c]
+            start[j, c] = acc
+    points = start.copy()
+    delta = np.zeros((N, 2))
+    force = np.zeros((N, 2))
+    for _ in range(iterations):
+        continuous_repulsion(points, obs, reach, gain, rho0, fmax, force)
+        for j in range(N):
+            delta[j, 0] += node_gain[j] * force[j, 0]
+            delta[j, 1] += node_gain[j] * force[j, 1]
+        points[:, :] = start
+        for q in range(1, N):
+            dx, dy = delta[q, 0], delta[q, 1]
+            if dx == 0.0 and dy == 0.0:
+                continue
+            for j in range(N):
+                points[j, 0] += EGt[q - 1, j] * dx
+                points[j, 1] += EGt[q - 1, j] * dy
+    eps = eps_start.copy()
+    for q in range(1, N):
+        dx, dy = delta[q, 0], delta[q, 1]
+        if dx == 0.0 and dy == 0.0:
+            continue
+        for r in range(K):
+            eps[r, 0] += g_vt[q - 1, r] * dx
+            eps[r, 1] += g_vt[q - 1, r] * dy
+    return eps, delta, force
+
+
+@numba.njit(**_JIT)
+def _attractive(
+    px: float,
+    py: float,
+    vx: float,
+    vy: float,
+    gx: float,
+    gy: float,
+    k_p: float,
+    k_v: float,
+    max_force: float,
+    max_speed: float,
+) -> tuple[float, float]:  # pragma: no cover
+    """``fields._attractive`` of one state; ``max_force``/``max_speed`` ≤ 0 mean none."""
+    if max_speed <= 0.0 or k_v == 0.0:
+        fx = -k_p * (px - gx) - k_v * vx
+        fy = -k_p * (py - gy) - k_v * vy
+    else:
+        dx = (k_p / k_v) * (gx - px)
+        dy = (k_p / k_v) * (gy - py)
+        speed = math.sqrt(dx * dx + dy * dy)
+        nu = min(1.0, max_speed / max(speed, 1e-300))
+        fx = -k_v * (vx - nu * dx)
+        fy = -k_v * (vy - nu * dy)
+    if max_force > 0.0:
+        norm = math.sqrt(fx * fx + fy * fy)
+        f = min(1.0, max_force / max(norm, 1e-300))
+        fx *= f
+        fy *= f
+    return fx, fy
+
+
+@numba.njit(**_JIT)
+def robot_prediction(
+    x0: np.ndarray,
+    goal: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+    m: int,
+    mass: float,
+    k_p: float,
+    k_v: float,
+    max_force: float,
+    max_speed: float,
+    obs_pos: np.ndarray,
+    obs_reach: np.ndarray,
+    robot_sigma: np.ndarray,
+    gain: float,
+    rho0: float,
+    fmax: float,
+    repulsion: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """The robot's prediction loop (``HorizonPredictor._robot_attractive`` with saturation,
+    and with ``repulsion`` the original PFP's ``_robot_with_repulsion``).
+
+    Returns states ``(m, 4)``, attractive forces ``(m, 2)``, repulsive forces ``(m, 2)``.
+    """
+    states = np.empty((m, 4))
+    f_att = np.empty((m, 2))
+    f_rep = np.zeros((m, 2))
+    states[0, :] = x0
+    n = obs_pos.shape[0]
+    for j in range(m):
+        px, py, vx, vy = states[j, 0], states[j, 1], states[j, 2], states[j, 3]
+        fx, fy = _attractive(px, py, vx, vy, goal[0], goal[1], k_p, k_v, max_force, max_speed)
+        f_att[j, 0], f_att[j, 1] = fx, fy
+        ax, ay = fx, fy
+        if repulsion:
+            rx, ry = 0.0, 0.0
+            for i in range(n):
+                dx = px - obs_pos[i, j, 0]
+                dy = py - obs_pos[i, j, 1]
+                dist = math.hypot(dx, dy)
+                mag = _firas(dist - (obs_reach[i, j] + robot_sigma[j]), gain, rho0, fmax)
+                if dist > 0.0:
+                    rx += mag / dist * dx
+                    ry += mag / dist * dy
+                else:
+                    rx += mag
+            f_rep[j, 0], f_rep[j, 1] = rx, ry
+            ax, ay = fx + rx, fy + ry
+        if j + 1 < m:
+            ux, uy = ax / mass, ay / mass
+            for r in range(4):
+                acc = B[r, 0] * ux + B[r, 1] * uy
+                for c in range(4):
+                    acc += A[r, c] * states[j, c]
+                states[j + 1, r] = acc
+    return states, f_att, f_rep
+
+
+@numba.njit(**_JIT)
+def _hodograph_at(cp: np.ndarray, D: np.ndarray, u: float) -> np.ndarray:  # pragma: no cover
+    """``bernstein_basis(deg, u) @ (D @ cp)`` with ``deg = D.shape[0] − 1``."""
+    out = np.zeros(2)
+    deg = D.shape[0] - 1
+    for i in range(deg + 1):
+        binom = 1.0  # C(deg, i)
+        for t in range(i):
+            binom = binom * (deg - t) / (t + 1)
+        w = binom * (1.0 - u) ** (deg - i) * u**i
+        for c in range(2):
+            acc = 0.0
+            for q in range(cp.shape[0]):
+                acc += D[i, q] * cp[q, c]
+            out[c] += w * acc
+    return out
+
+
+@numba.njit(**_JIT)
+def bezier_state(
+    cp: np.ndarray, d1: np.ndarray, d2: np.ndarray, u: float
+) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+    """Velocity and acceleration of one Bézier segment at ``u`` from its hodograph maps
+    (``BTDPFPPlanner._previous_state``): ``B_{n−1}(u) (D1 Q)`` and ``B_{n−2}(u) (D2 Q)``."""
+    return _hodograph_at(cp, d1, u), _hodograph_at(cp, d2, u)

@@ -1,0 +1,204 @@
+"""The planners' compiled cycle (numba, ``BTD_QP_ACCELERATOR=numba``) equals the numpy path.
+
+The numpy functions of :mod:`btd_qp.pfp.fields` and :mod:`btd_qp.pfp.prediction` are the
+specification: every kernel of :mod:`btd_qp.pfp._kernels` is compared with them, and whole
+planning cycles (rebounds off a small room, the C² start, both presets) with the numpy
+planner's, to 1e-12 relative.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from btd_qp import _accel
+from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate, PFPPlanner
+from btd_qp.pfp.fields import _attractive, _continuous_repulsion, _uncertainty_radius
+from btd_qp.sim.loop import simulation_pfp_config
+
+ROOT = Path(__file__).resolve().parents[1]
+ROOM = (-4.0, -5.0, 9.0, 6.0)  # small: the obstacles rebound within the horizon
+
+numba_only = pytest.mark.skipif(not _accel.installed(), reason="numba (btd-qp[fast]) missing")
+
+
+def _close(fast: np.ndarray, ref: np.ndarray, what: str) -> None:
+    """``fast`` equals ``ref`` to 1e-12 relative to the largest entry of ``ref``."""
+    fast, ref = np.asarray(fast), np.asarray(ref)
+    assert fast.shape == ref.shape, (what, fast.shape, ref.shape)
+    scale = max(float(np.abs(ref).max(initial=0.0)), 1e-300)
+    err = float(np.abs(fast - ref).max(initial=0.0))
+    assert err <= 1e-12 * scale, f"{what}: {err:.3g} > 1e-12 × {scale:.3g}"
+
+
+def _objects(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    X = np.column_stack([rng.uniform(-2.0, 7.0, n), rng.uniform(-3.0, 4.0, n)])
+    X = np.column_stack([X, rng.normal(0.0, 1.0, (n, 2))])
+    L = rng.normal(size=(n, 4, 4)) * 0.1
+    P = L @ L.transpose(0, 2, 1) + 1e-4 * np.eye(4)
+    return X, P, rng.uniform(0.2, 0.8, n)
+
+
+def _kernels():
+    from btd_qp.pfp import _fast
+
+    return _fast.cycle_kernels("numba")
+
+
+def test_numpy_mode_never_loads_numba() -> None:
+    code = (
+        "import sys, numpy as np\n"
+        "from btd_qp.sim.loop import simulation_pfp_config\n"
+        "from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate\n"
+        "p = BTDPFPPlanner(simulation_pfp_config(0.3))\n"
+        "r = ObjectEstimate([0, 0, 1, 0], np.eye(4) * 1e-3, 0.3)\n"
+        "for i in range(300):\n"
+        "    p.plan(0.1 * i, r, [ObjectEstimate([5, 0.5, -1, 0], np.eye(4) * 1e-3, 0.5)], [9, 0])\n"
+        "assert 'numba' not in sys.modules, 'the numpy mode loaded numba'\n"
+    )
+    env = {"PYTHONPATH": str(ROOT), "PATH": "", "BTD_QP_ACCELERATOR": "numpy"}
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
+@numba_only
+@pytest.mark.parametrize("settings", ["simulation", "paper"])
+def test_track_and_reach_kernel_equal_the_predictor(settings: str) -> None:
+    k = _kernels()
+    cfg = simulation_pfp_config(0.3, settings)
+    planner = BTDPFPPlanner(cfg, room=ROOM)
+    pred, grid, sub = planner.predictor, planner._grid, planner._sub
+    X, P, radii = _objects(np.random.default_rng(1), 7)
+    X[0, :2] = [30.0, 0.0]  # starts outside the room: not folded (a wall disc)
+    robot_P = P[1].copy()
+    _, q_rob, q_obs = pred._grid(grid)
+    pos, reach, obs_cov, rob_cov = k.track_reach(
+        X, P, radii, np.array(ROOM), True, grid, q_obs, robot_P, q_rob, 0.3, cfg.k_sigma, sub
+    )
+    ref_pos, ref_cov = pred.track(X, P, radii, grid)
+    ref_rob = pred.track(X[:1], robot_P[None], np.zeros(1), grid, obstacle=False)[1][0]
+    assert (ref_pos.min(axis=1) < X[:, None, :2].min(axis=1) - 0.5).any()  # rebounds happen
+    ref_reach = (
+        0.3
+        + radii[:, None]
+        + _uncertainty_radius(ref_rob, cfg.k_sigma)[None]
+        + _uncertainty_radius(ref_cov, cfg.k_sigma)
+    )
+    _close(pos, ref_pos, "positions")
+    _close(reach, ref_reach, "reach")
+    _close(obs_cov, ref_cov[:, ::sub], "obstacle covariances")
+    _close(rob_cov, ref_rob[::sub], "robot covariances")
+
+
+@numba_only
+def test_field_kernel_equals_continuous_repulsion() -> None:
+    k = _kernels()
+    rng = np.random.default_rng(2)
+    N, n = 41, 6
+    robot = np.cumsum(rng.normal(0.0, 0.3, (N, 2)), axis=0)
+    obs = robot[None] + rng.normal(0.0, 1.5, (n, N, 2))
+    obs[0, 5] = robot[5]  # coincident centres: pushed along +x
+    obs[1] = robot + 50.0  # far away: no force
+    reach = rng.uniform(0.3, 1.5, (n, N))
+    for gain, rho0, fmax in [(0.5, 2.0, 3.0), (0.25, 1.0, 0.5), (2.0, 5.0, 100.0)]:
+        out = np.empty((N, 2))
+        k.continuous_repulsion(robot, obs, reach, gain, rho0, fmax, out)
+        ref = _continuous_repulsion(robot, obs, reach, gain, rho0, fmax)
+        assert np.abs(ref).max() > 0
+        _close(out, ref, f"force {gain, rho0, fmax}")
+
+
+@numba_only
+def test_robot_prediction_kernel_equals_the_predictor() -> None:
+    k = _kernels()
+    cfg = simulation_pfp_config(0.3, "paper")  # saturated: force cap and speed limit
+    planner = PFPPlanner(cfg)
+    pred = planner.predictor
+    x0, goal = np.array([0.0, 1.0, 0.3, -0.2]), np.array([25.0, -3.0])
+    states, f_att, _ = k.robot_prediction(
+        x0, goal, pred._A, pred._B, cfg.num_points, cfg.robot_mass, cfg.attractive_gain,
+        cfg.damping_gain, cfg.max_attractive_force, cfg.max_speed,
+        np.zeros((0, 1, 2)), np.zeros((0, 1)), np.zeros(cfg.num_points), 0.0, 1.0, 1.0, False,
+    )  # fmt: skip
+    ref_states, ref_f = pred._robot_attractive(x0, goal)
+    _close(states, ref_states, "states")
+    _close(f_att, ref_f, "attractive forces")
+    # the original PFP: repulsion as an input
+    X, P, radii = _objects(np.random.default_rng(3), 5)
+    obs_pos, obs_cov = pred._obstacles(X, P, radii)
+    reach = 0.3 + radii[:, None] + _uncertainty_radius(obs_cov, cfg.k_sigma)
+    sigma = np.linspace(0.0, 0.4, cfg.num_points)
+    states, f_att, f_rep = k.robot_prediction(
+        x0, np.array([8.0, 0.0]), pred._A, pred._B, cfg.num_points, cfg.robot_mass,
+        cfg.attractive_gain, cfg.damping_gain, cfg.max_attractive_force, cfg.max_speed,
+        obs_pos, reach, sigma, cfg.repulsive_gain, cfg.influence_distance,
+        cfg.max_repulsive_force, True,
+    )  # fmt: skip
+    ref = pred._robot_with_repulsion(x0, np.array([8.0, 0.0]), sigma, obs_pos, reach)
+    assert np.abs(ref[2]).max() > 0
+    for got, want, what in zip(
+        (states, f_att, f_rep), ref, ("states", "f_att", "f_rep"), strict=True
+    ):
+        _close(got, want, what)
+    # unsaturated attraction (the PD form) through the kernel
+    fx, fy = k._attractive(1.0, 2.0, 0.5, -0.5, 4.0, 4.0, 0.3, 0.7, -1.0, -1.0)
+    _close(np.array([fx, fy]), _attractive(np.array([1.0, 2.0]), np.array([0.5, -0.5]),
+                                           np.array([4.0, 4.0]), 0.3, 0.7, None), "PD")  # fmt: skip
+
+
+def _cycles(planner, rng: np.random.Generator, cycles: int, n: int):
+    """Consecutive plans (``t_now`` advancing by 0.1 s: the C² start) with moving obstacles."""
+    X, P, radii = _objects(rng, n)
+    robot_P = 1e-3 * np.eye(4)
+    plans = []
+    for i in range(cycles):
+        t = 0.1 * i
+        robot = ObjectEstimate([0.1 * i, 0.02 * i, 1.0, 0.2], robot_P, 0.3)
+        obstacles = [ObjectEstimate(X[j] + [t * X[j, 2], t * X[j, 3], 0, 0], P[j], radii[j])
+                     for j in range(n)]  # fmt: skip
+        plans.append(planner.plan(t, robot, obstacles, [12.0, 1.0]))
+    return plans
+
+
+@numba_only
+@pytest.mark.parametrize("settings", ["simulation", "paper"])
+@pytest.mark.parametrize("n", [0, 5])
+def test_compiled_cycle_equals_the_numpy_cycle(monkeypatch, settings: str, n: int) -> None:
+    cfg = simulation_pfp_config(0.3, settings)
+    monkeypatch.setenv(_accel.ENV, "numpy")
+    slow = BTDPFPPlanner(cfg, room=ROOM)
+    monkeypatch.setenv(_accel.ENV, "numba")
+    fast = BTDPFPPlanner(cfg, room=ROOM)
+    assert fast._kernels is not None and slow._kernels is None
+    for a, b in zip(_cycles(slow, np.random.default_rng(4), 25, n),
+                    _cycles(fast, np.random.default_rng(4), 25, n), strict=True):  # fmt: skip
+        for name in ("predicted_robot", "predicted_robot_cov", "targets", "predicted_obstacles",
+                     "predicted_obstacle_cov", "repulsive_forces", "displacements",
+                     "attractive_forces", "predicted_times", "obstacle_radii"):  # fmt: skip
+            _close(getattr(b, name), getattr(a, name), name)
+        _close(b.trajectory.control_points, a.trajectory.control_points, "control points")
+        _close(b.trajectory.breakpoints, a.trajectory.breakpoints, "breakpoints")
+        _close(b.trajectory.durations, a.trajectory.durations, "durations")
+    assert np.abs(a.repulsive_forces).max() > 0 or n == 0
+
+
+@numba_only
+def test_compiled_pfp_cycle_equals_the_numpy_cycle(monkeypatch) -> None:
+    cfg = simulation_pfp_config(0.3, "simulation")
+    monkeypatch.setenv(_accel.ENV, "numpy")
+    slow = PFPPlanner(cfg, room=ROOM)
+    monkeypatch.setenv(_accel.ENV, "numba")
+    fast = PFPPlanner(cfg, room=ROOM)
+    for a, b in zip(_cycles(slow, np.random.default_rng(5), 10, 5),
+                    _cycles(fast, np.random.default_rng(5), 10, 5), strict=True):  # fmt: skip
+        names = ("predicted_robot", "predicted_robot_cov", "predicted_obstacles",
+                 "predicted_obstacle_cov", "repulsive_forces", "attractive_forces")  # fmt: skip
+        for name in names:
+            _close(getattr(b, name), getattr(a, name), name)
+        _close(b.trajectory.control_points, a.trajectory.control_points, "control points")
