@@ -16,7 +16,7 @@ from types import ModuleType
 from .. import _accel
 from ..exceptions import ConfigurationError
 
-__all__ = ["cycle_kernels"]
+__all__ = ["cycle_kernels", "loaded_kernels"]
 
 _module: ModuleType | None = None
 _failed = False
@@ -65,6 +65,10 @@ def _warm_up(k: ModuleType) -> None:
         z4, z2, np.eye(4), np.zeros((4, 2)), 3, 1.0, 0.1, 0.2, 1.0, 1.0,
         np.zeros((1, 3, 2)), np.zeros((1, 3)), np.zeros(3), 1.0, 2.0, 3.0, True,
     )  # fmt: skip
+    k.kalman_step(
+        np.zeros((2, 4)), np.stack([np.eye(4)] * 2), np.eye(4), np.zeros((4, 2)), z2, True,
+        np.zeros((2, 4, 4)), np.ones((2, 2, 2)), np.array([0, 1]), np.zeros((2, 2)), 9.0, 1.0,
+    )  # fmt: skip
     cp = np.zeros((3, 2))
     cp.setflags(write=False)  # the previous plan's control points are read-only
     k.bezier_state(cp, np.zeros((2, 3)), np.zeros((1, 3)), 0.5)
@@ -89,3 +93,11 @@ def cycle_kernels(mode: str) -> ModuleType | None:
     if _cycles <= _accel.HOT_CALLS or _failed or not _accel.installed():
         return None
     return _load(mode)
+
+
+def loaded_kernels(mode: str) -> ModuleType | None:
+    """The kernels for a simulation's own hot loops (the stacked Kalman step): loaded here in
+    ``"numba"`` mode; in ``"auto"`` mode only once the planners loaded them."""
+    if mode == "numba":
+        return _load(mode)
+    return _module if mode == "auto" else None

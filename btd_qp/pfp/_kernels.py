@@ -14,7 +14,7 @@ import math
 import numba
 import numpy as np
 
-_JIT = {"cache": True, "nogil": True, "boundscheck": False}
+_JIT = {"cache": True, "nogil": True, "boundscheck": False, "error_model": "numpy"}
 _RHO_FLOOR = 1e-12  # as fields._RHO_FLOOR
 
 
@@ -361,3 +361,102 @@ def bezier_state(
     """Velocity and acceleration of one Bézier segment at ``u`` from its hodograph maps
     (``BTDPFPPlanner._previous_state``): ``B_{n−1}(u) (D1 Q)`` and ``B_{n−2}(u) (D2 Q)``."""
     return _hodograph_at(cp, d1, u), _hodograph_at(cp, d2, u)
+
+
+@numba.njit(**_JIT)
+def kalman_step(
+    x: np.ndarray,
+    P: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+    u: np.ndarray,
+    has_input: bool,
+    Q: np.ndarray,
+    R: np.ndarray,
+    idx: np.ndarray,
+    z: np.ndarray,
+    threshold: float,
+    boost: float,
+) -> int:  # pragma: no cover
+    """One period of the stacked multi-rate Kalman filters, in place (eq. 15).
+
+    ``StateEstimator._step_stacked``: every object ``x (k, 4)``, ``P (k, 4, 4)`` predicted
+    (object 0 with the input ``u``), then the objects ``idx`` corrected with the positions
+    ``z (len(idx), 2)`` (Joseph form, symmetrised); an obstacle (``idx > 0``) whose
+    normalised innovation squared exceeds ``threshold`` (``≤ 0``: no detector) first gets
+    ``boost`` added to its velocity variances. Returns the number of such boosts.
+    """
+    k = x.shape[0]
+    xn = np.empty(4)
+    T = np.empty((4, 4))
+    Pn = np.empty((4, 4))
+    for o in range(k):
+        for r in range(4):
+            acc = 0.0
+            for c in range(4):
+                acc += x[o, c] * A[r, c]
+            xn[r] = acc
+        if o == 0 and has_input:
+            for r in range(4):
+                xn[r] += B[r, 0] * u[0] + B[r, 1] * u[1]
+        x[o, :] = xn
+        for r in range(4):  # T = A P
+            for c in range(4):
+                acc = 0.0
+                for q in range(4):
+                    acc += A[r, q] * P[o, q, c]
+                T[r, c] = acc
+        for r in range(4):  # A P Aᵀ + Q
+            for c in range(4):
+                acc = 0.0
+                for q in range(4):
+                    acc += T[r, q] * A[c, q]
+                Pn[r, c] = acc + Q[o, r, c]
+        for r in range(4):
+            for c in range(4):
+                P[o, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+    boosts = 0
+    K = np.empty((4, 2))
+    IKC = np.empty((4, 4))
+    for j in range(idx.shape[0]):
+        o = idx[j]
+        s00 = P[o, 0, 0] + R[o, 0, 0]
+        s01 = P[o, 0, 1] + R[o, 0, 1]
+        s10 = P[o, 1, 0] + R[o, 1, 0]
+        s11 = P[o, 1, 1] + R[o, 1, 1]
+        det = s00 * s11 - s01 * s10
+        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+        y0 = z[j, 0] - x[o, 0]
+        y1 = z[j, 1] - x[o, 1]
+        if threshold > 0.0 and o > 0:
+            nis = (y0 * i00 + y1 * i10) * y0 + (y0 * i01 + y1 * i11) * y1
+            if nis > threshold:
+                P[o, 2, 2] += boost
+                P[o, 3, 3] += boost
+                boosts += 1
+        for r in range(4):  # K = P Cᵀ S⁻¹
+            K[r, 0] = P[o, r, 0] * i00 + P[o, r, 1] * i10
+            K[r, 1] = P[o, r, 0] * i01 + P[o, r, 1] * i11
+        for r in range(4):
+            x[o, r] += K[r, 0] * y0 + K[r, 1] * y1
+        for r in range(4):  # I − K C, C = [I 0]
+            for c in range(4):
+                IKC[r, c] = (1.0 if r == c else 0.0) - (K[r, c] if c < 2 else 0.0)
+        for r in range(4):  # T = (I − KC) P
+            for c in range(4):
+                acc = 0.0
+                for q in range(4):
+                    acc += IKC[r, q] * P[o, q, c]
+                T[r, c] = acc
+        for r in range(4):  # T (I − KC)ᵀ + K R Kᵀ
+            for c in range(4):
+                acc = 0.0
+                for q in range(4):
+                    acc += T[r, q] * IKC[c, q]
+                kr = (K[r, 0] * R[o, 0, 0] + K[r, 1] * R[o, 1, 0]) * K[c, 0]
+                kr += (K[r, 0] * R[o, 0, 1] + K[r, 1] * R[o, 1, 1]) * K[c, 1]
+                Pn[r, c] = acc + kr
+        for r in range(4):
+            for c in range(4):
+                P[o, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+    return boosts

@@ -175,10 +175,31 @@ class RunTask:
     robot: str = "omni"
 
 
+#: Planners built in this process, by (name, configuration): a worker builds each once (the
+#: BTD-PFP constructor precomputes its operator, ~15 ms) and :func:`simulate` starts every
+#: run afresh (``reset()``, ``set_room()``), so a reused planner gives the same run.
+_PLANNERS: dict[tuple[str, PFPConfig], Any] = {}
+
+
+def _planner(name: str, config: PFPConfig) -> Any:
+    """``make_planner(name, config)``, built once per process and configuration."""
+    try:
+        key = (name, config)
+        hash(key)
+    except TypeError:  # pragma: no cover - a configuration holding arrays
+        return make_planner(name, config)
+    planner = _PLANNERS.get(key)
+    if planner is None:
+        if len(_PLANNERS) >= 16:
+            _PLANNERS.clear()
+        planner = _PLANNERS[key] = make_planner(name, config)
+    return planner
+
+
 def run_task(task: RunTask) -> RunMetrics:
     """Run one task and return its metrics (the function the executors map)."""
     scenario = random_scenario(task.seed, task.scenario)
-    planner = make_planner(task.planner, task.pfp)
+    planner = _planner(task.planner, task.pfp)
     run = simulate(
         scenario, planner, config=task.simulation, seed=task.seed, record=False, robot=task.robot
     )

@@ -47,8 +47,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .. import _accel
 from ..exceptions import ConfigurationError, InvalidInputError
-from ..pfp import MultiRateKalmanFilter, particle_model, white_noise_acceleration
+from ..pfp import MultiRateKalmanFilter, _fast, particle_model, white_noise_acceleration
 
 __all__ = ["Measurements", "SensorConfig", "SensorSuite", "StateEstimator"]
 
@@ -235,6 +236,7 @@ class SensorSuite:
 
 
 _EYE4 = np.eye(4)
+_NO_INPUT = np.zeros(2)
 
 
 def _inverse_2x2(S: FloatArray) -> FloatArray:
@@ -327,6 +329,7 @@ class StateEstimator:
             self._x = np.vstack([x0[None]] + [x[None] for x in xs])
             self._P = np.stack([P0] + [P_obs] * n)
             self._boost = np.diag([0.0, 0.0, 1.0, 1.0]) * config.maneuver_velocity_std**2
+            self._kernels = _fast.loaded_kernels(_accel.requested())  # compiled step
             if first.robot is not None:
                 self._update(np.array([0]), np.asarray(first.robot, dtype=np.float64)[None])
             return
@@ -366,6 +369,9 @@ class StateEstimator:
 
     def _step_stacked(self, robot_input: ArrayLike | None, measurements: Measurements) -> None:
         """:meth:`step` of all filters at once (eq. 15 on stacked states)."""
+        if self._kernels is not None:
+            self._step_compiled(robot_input, measurements)
+            return
         A = self._A
         x = self._x @ A.T
         if robot_input is not None:
@@ -400,6 +406,30 @@ class StateEstimator:
                     self._P[jumped] = self._P[jumped] + self._boost
                     self.maneuvers += int(jumped.size)
         self._update(idx, z)
+
+    def _step_compiled(self, robot_input: ArrayLike | None, measurements: Measurements) -> None:
+        """:meth:`_step_stacked` through the compiled kernel (``BTD_QP_ACCELERATOR``; tested
+        equal to 1e-12 relative): the same checks, one call for every object."""
+        u = _NO_INPUT
+        if robot_input is not None:
+            u = np.asarray(robot_input, dtype=np.float64)
+            if u.shape != (2,) or not np.isfinite(u).all():
+                raise InvalidInputError(f"robot_input must be 2 finite numbers, got {u!r}")
+        seen = [i + 1 for i, z in enumerate(measurements.obstacles) if z is not None]
+        if measurements.robot is not None:
+            seen.insert(0, 0)
+        idx = np.array(seen, dtype=np.int64)
+        z = np.array(
+            [measurements.robot if i == 0 else measurements.obstacles[i - 1] for i in seen],
+            dtype=np.float64,
+        ).reshape(-1, 2)
+        if z.shape != (idx.size, 2) or not np.isfinite(z).all():
+            raise InvalidInputError("measurements must be finite positions of shape (2,)")
+        threshold = self.config.maneuver_threshold
+        self.maneuvers += self._kernels.kalman_step(
+            self._x, self._P, self._A, self._B, u, robot_input is not None, self._Q, self._R,
+            idx, z, -1.0 if threshold is None else float(threshold), self._boost[2, 2],
+        )  # fmt: skip
 
     def _update(self, idx: NDArray[np.intp], z: FloatArray) -> None:
         """Kalman correction (Joseph form) of the objects ``idx`` with positions ``z``."""
