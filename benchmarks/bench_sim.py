@@ -14,8 +14,12 @@ an 11 ms mean BTD-PFP cycle over its 25 s run, in Matlab on a Pentium IV 2.4 GHz
 
 ``--montecarlo N`` also runs the first ``N`` tasks of a Monte Carlo batch (random scenarios,
 every planner, base seed 0) serially in this process and reports simulations per second per
-planner and overall: the single-core throughput, which two workers roughly double. The load
-average is printed with the figures (the machine is shared).
+planner and overall, by the wall clock and by this process's CPU time (which ignores the
+time other jobs hold the core): the single-core throughput, which two workers roughly
+double. ``--compare`` runs every task twice, interleaved, with ``BTD_QP_ACCELERATOR=numpy``
+and ``=numba`` (the compiled planning cycle and Kalman step), and prints both and their
+ratio, measured in the same run. The load average is printed with the figures (the machine
+is shared).
 """
 
 from __future__ import annotations
@@ -44,6 +48,8 @@ from btd_qp.sim import (  # noqa: E402
     simulate,
 )
 from btd_qp.sim.montecarlo import make_tasks, run_task  # noqa: E402
+
+ACCEL = "BTD_QP_ACCELERATOR"
 
 
 def machine() -> str:
@@ -100,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--montecarlo", type=int, default=0, metavar="N", help="also N Monte Carlo scenarios"
     )
+    parser.add_argument(
+        "--compare", action="store_true", help="Monte Carlo with numpy and numba, interleaved"
+    )
     args = parser.parse_args(argv)
     names = PLANNER_NAMES if args.planner == "all" else (args.planner,)
     repeats, limit = (1, 5.0) if args.quick else (args.repeats, args.time_limit)
@@ -122,33 +131,60 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['cycle_mean_ms']:.3f} | {r['cycle_p99_ms']:.3f} |"
         )
     if args.montecarlo:
-        montecarlo(args.montecarlo, names, args.robot)
+        modes = ("numpy", "numba") if args.compare else (os.environ.get(ACCEL, "numpy"),)
+        montecarlo(args.montecarlo, names, args.robot, modes)
     return 0
 
 
-def montecarlo(runs: int, planners: tuple[str, ...], robot: str) -> None:
-    """Serial throughput on the first ``runs`` scenarios of a Monte Carlo batch."""
+def montecarlo(runs: int, planners: tuple[str, ...], robot: str, modes: tuple[str, ...]) -> None:
+    """Serial throughput on the first ``runs`` scenarios of a Monte Carlo batch, per mode."""
     config = MonteCarloConfig(runs=runs, planners=planners, robot=robot)
-    per: dict[str, list[float]] = {p: [] for p in planners}
-    start = time.perf_counter()
-    for task in make_tasks(config):
+    tasks = make_tasks(config)
+    wall = {m: {p: [] for p in planners} for m in modes}
+    cpu = {m: {p: [] for p in planners} for m in modes}
+    warm = {}
+    for mode in modes:  # one-off costs outside the figures: planner build, numba load
+        os.environ[ACCEL] = mode
         t0 = time.perf_counter()
-        run_task(task)
-        per[task.planner].append(time.perf_counter() - t0)
-    wall = time.perf_counter() - start
+        run_task(tasks[0])
+        warm[mode] = time.perf_counter() - t0
+    for task in tasks:
+        for mode in modes:
+            os.environ[ACCEL] = mode
+            t0, c0 = time.perf_counter(), time.process_time()
+            run_task(task)
+            wall[mode][task.planner].append(time.perf_counter() - t0)
+            cpu[mode][task.planner].append(time.process_time() - c0)
     print(
         f"\n## Monte Carlo throughput, one process ({runs} random scenarios, base seed 0, "
-        f"{robot} robot; load average {load()})\n"
+        f"{robot} robot; modes interleaved task by task; load average {load()})\n"
     )
-    print("| planner | simulations | wall s | simulations/s | ms per simulation, median |")
-    print("|---|---|---|---|---|")
-    for name, times in per.items():
-        print(
-            f"| {name} | {len(times)} | {sum(times):.2f} | {len(times) / sum(times):.2f} "
-            f"| {1e3 * float(np.median(times)):.0f} |"
-        )
-    total = sum(len(t) for t in per.values())
-    print(f"| all | {total} | {wall:.2f} | {total / wall:.2f} | |")
+    print(
+        "| mode | planner | simulations | wall s | simulations/s (wall) | CPU s "
+        "| simulations/s (CPU) | ms CPU per simulation, median |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for mode in modes:
+        for name in planners:
+            w, c = sum(wall[mode][name]), sum(cpu[mode][name])
+            n = len(wall[mode][name])
+            print(
+                f"| {mode} | {name} | {n} | {w:.2f} | {n / w:.2f} | {c:.2f} | {n / c:.2f} "
+                f"| {1e3 * float(np.median(cpu[mode][name])):.0f} |"
+            )
+        n = len(tasks)
+        w = sum(sum(v) for v in wall[mode].values())
+        c = sum(sum(v) for v in cpu[mode].values())
+        print(f"| {mode} | all | {n} | {w:.2f} | {n / w:.2f} | {c:.2f} | {n / c:.2f} | |")
+    if len(modes) == 2:
+        a, b = modes
+        ca = sum(sum(v) for v in cpu[a].values())
+        cb = sum(sum(v) for v in cpu[b].values())
+        print(f"\nCPU time {b} / {a}: {cb / ca:.3f} ({ca / cb:.2f}× faster)")
+    print(
+        "First task (planner construction, numba load from its cache or compilation): "
+        + ", ".join(f"{m} {1e3 * t:.0f} ms" for m, t in warm.items())
+    )
 
 
 if __name__ == "__main__":

@@ -91,3 +91,38 @@ def test_reused_planners_give_the_runs_of_fresh_ones(monkeypatch) -> None:
         montecarlo._PLANNERS.clear()
         fresh.append(run_task(t).deterministic_dict())
     assert reused == fresh
+
+
+@numba_only
+def test_compiled_khatib_rollout_equals_the_numpy_rollout(monkeypatch) -> None:
+    from btd_qp.pfp import ObjectEstimate
+    from btd_qp.sim.baselines import KhatibPlanner
+    from btd_qp.sim.loop import simulation_pfp_config
+
+    cfg = simulation_pfp_config(0.4)
+    monkeypatch.setenv(_accel.ENV, "numpy")
+    slow = KhatibPlanner(cfg)
+    monkeypatch.setenv(_accel.ENV, "numba")
+    fast = KhatibPlanner(cfg)
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        robot = ObjectEstimate([*rng.uniform(0, 3, 2), *rng.normal(0, 1, 2)], np.eye(4) * 1e-3, 0.4)
+        obstacles = [
+            ObjectEstimate([*rng.uniform(0, 6, 2), 0.0, 0.0], np.eye(4) * 1e-3, 0.6)
+            for _ in range(6)
+        ]
+        obstacles[0] = ObjectEstimate([*robot.x[:2], 0.0, 0.0], np.eye(4) * 1e-3, 0.6)  # coincident
+        a = slow._rollout(robot.x, np.array([9.0, 9.0]), *_khatib_inputs(slow, obstacles))
+        b = fast.plan(0.0, robot, obstacles, [9.0, 9.0])
+        ref = slow.plan(0.0, robot, obstacles, [9.0, 9.0])
+        assert np.abs(a[2]).max() > 0
+        for name in ("predicted_robot", "repulsive_forces", "attractive_forces"):
+            want, got = getattr(ref, name), getattr(b, name)
+            assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
+        want, got = ref.trajectory.control_points, b.trajectory.control_points
+        assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
+
+
+def _khatib_inputs(planner, obstacles):
+    pos = np.array([o.position for o in obstacles])
+    return pos, np.array([o.radius for o in obstacles]) + planner.config.robot_radius

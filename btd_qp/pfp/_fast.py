@@ -69,6 +69,9 @@ def _warm_up(k: ModuleType) -> None:
         np.zeros((2, 4)), np.stack([np.eye(4)] * 2), np.eye(4), np.zeros((4, 2)), z2, True,
         np.zeros((2, 4, 4)), np.ones((2, 2, 2)), np.array([0, 1]), np.zeros((2, 2)), 9.0, 1.0,
     )  # fmt: skip
+    k.reactive_rollout(
+        z4, grid, z2, np.zeros((1, 2)), np.ones(1), 1.0, 0.1, 0.2, 1.0, 1.0, 1.0, 2.0, 3.0
+    )
     cp = np.zeros((3, 2))
     cp.setflags(write=False)  # the previous plan's control points are read-only
     k.bezier_state(cp, np.zeros((2, 3)), np.zeros((1, 3)), 0.5)

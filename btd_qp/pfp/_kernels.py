@@ -460,3 +460,56 @@ def kalman_step(
             for c in range(4):
                 P[o, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
     return boosts
+
+
+@numba.njit(**_JIT)
+def reactive_rollout(
+    x0: np.ndarray,
+    grid: np.ndarray,
+    goal: np.ndarray,
+    obs_pos: np.ndarray,
+    reach: np.ndarray,
+    mass: float,
+    k_p: float,
+    k_v: float,
+    max_force: float,
+    max_speed: float,
+    gain: float,
+    rho0: float,
+    fmax: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """The Khatib baseline's roll-out (``KhatibPlanner.plan``): the particle driven by the
+    field at its own position, obstacles static, each force held over a step of ``grid``.
+
+    Returns states ``(N, 4)``, attractive and repulsive forces ``(N, 2)``.
+    """
+    N = grid.shape[0]
+    states = np.empty((N, 4))
+    f_att = np.empty((N, 2))
+    f_rep = np.zeros((N, 2))
+    states[0, :] = x0
+    for j in range(N):
+        px, py, vx, vy = states[j, 0], states[j, 1], states[j, 2], states[j, 3]
+        fx, fy = _attractive(px, py, vx, vy, goal[0], goal[1], k_p, k_v, max_force, max_speed)
+        f_att[j, 0], f_att[j, 1] = fx, fy
+        rx, ry = 0.0, 0.0
+        for i in range(obs_pos.shape[0]):
+            dx = px - obs_pos[i, 0]
+            dy = py - obs_pos[i, 1]
+            dist = math.hypot(dx, dy)
+            mag = _firas(dist - reach[i], gain, rho0, fmax)
+            if dist > 0.0:
+                rx += mag * (dx / dist)
+                ry += mag * (dy / dist)
+            else:
+                rx += mag
+        f_rep[j, 0], f_rep[j, 1] = rx, ry
+        if j + 1 == N:
+            break
+        h = grid[j + 1] - grid[j]
+        ax, ay = (fx + rx) / mass, (fy + ry) / mass
+        states[j + 1, 0] = px + vx * h + 0.5 * ax * h * h
+        states[j + 1, 1] = py + vy * h + 0.5 * ay * h * h
+        states[j + 1, 2] = vx + ax * h
+        states[j + 1, 3] = vy + ay * h
+    return states, f_att, f_rep

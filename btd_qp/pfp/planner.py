@@ -877,8 +877,9 @@ class BTDPFPPlanner(_HorizonPlanner):
         cfg = self.config
         if cfg.max_attractive_force is None and cfg.max_speed is None:
             return self.predictor._robot_attractive(x0, goal)
+        pred = self.predictor
         states, f_att, _ = kernels.robot_prediction(
-            _writable(x0), goal, self.predictor._A, self.predictor._B, self._m, cfg.robot_mass,
+            _writable(x0), _writable(goal), pred._A, pred._B, self._m, cfg.robot_mass,
             cfg.attractive_gain, cfg.damping_gain, _or_none(cfg.max_attractive_force),
             _or_none(cfg.max_speed), _NO_OBS, _NO_REACH, np.zeros(self._m), 0.0, 1.0, 1.0, False,
         )  # fmt: skip
@@ -974,7 +975,7 @@ class PFPPlanner(_HorizonPlanner):
                 kernels, robot, X, P, radii, self._rel_times, 1
             )
             states, f_att, f_rep = kernels.robot_prediction(
-                _writable(robot.x), goal, pred._A, pred._B, self._m, cfg.robot_mass,
+                _writable(robot.x), _writable(goal), pred._A, pred._B, self._m, cfg.robot_mass,
                 cfg.attractive_gain, cfg.damping_gain, _or_none(cfg.max_attractive_force),
                 _or_none(cfg.max_speed), obs_pos, reach, np.zeros(self._m), cfg.repulsive_gain,
                 cfg.influence_distance, cfg.max_repulsive_force, True,

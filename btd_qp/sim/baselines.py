@@ -24,12 +24,14 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .. import _accel
 from .._validation import as_float_array
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..pfp import (
     ObjectEstimate,
     PFPConfig,
     Plan,
+    _fast,
     uncertainty_radius,
 )
 from ..pfp.fields import _attractive, _firas
@@ -85,6 +87,9 @@ class KhatibPlanner:
         keep = np.concatenate([[True], np.diff(grid) > 1e-9 * max(1.0, cfg.horizon)])
         self._grid = grid[keep]
         self._predicted_index = np.searchsorted(self._grid, rel - 1e-9 * max(1.0, cfg.horizon))
+        self._accel_mode = _accel.requested()  # BTD_QP_ACCELERATOR (docs/pfp.md §8)
+        if self._accel_mode == "numba":
+            _fast.cycle_kernels("numba")
 
     def force(
         self,
@@ -149,6 +154,28 @@ class KhatibPlanner:
         unit = np.where(dist[:, None] > 0, d / np.where(dist > 0, dist, 1.0)[:, None], [1.0, 0.0])
         return f_att, (mag[:, None] * unit).sum(axis=0)
 
+    def _rollout(
+        self, x0: FloatArray, g: FloatArray, obs_pos: FloatArray, reach: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """States (N, 4) and attractive and repulsive forces (N, 2) along the roll-out."""
+        cfg = self.config
+        grid = self._grid
+        states = np.empty((grid.size, 4))
+        states[0] = x0
+        f_att_path = np.empty((grid.size, 2))
+        f_rep_path = np.empty((grid.size, 2))
+        for j in range(grid.size):
+            f_att_path[j], f_rep_path[j] = self._force(
+                states[j, :2], states[j, 2:], g, obs_pos, reach
+            )
+            if j + 1 == grid.size:
+                break
+            h = grid[j + 1] - grid[j]
+            a = (f_att_path[j] + f_rep_path[j]) / cfg.robot_mass
+            states[j + 1, :2] = states[j, :2] + states[j, 2:] * h + 0.5 * a * h * h
+            states[j + 1, 2:] = states[j, 2:] + a * h
+        return states, f_att_path, f_rep_path
+
     def plan(
         self,
         t_now: float,
@@ -199,20 +226,17 @@ class KhatibPlanner:
 
         # Particle model with the force held over each step (eq. 13, exact integration).
         grid = self._grid
-        states = np.empty((grid.size, 4))
-        states[0] = robot.x
-        f_att_path = np.empty((grid.size, 2))
-        f_rep_path = np.empty((grid.size, 2))
-        for j in range(grid.size):
-            f_att_path[j], f_rep_path[j] = self._force(
-                states[j, :2], states[j, 2:], g, obs_pos, reach
-            )
-            if j + 1 == grid.size:
-                break
-            h = grid[j + 1] - grid[j]
-            a = (f_att_path[j] + f_rep_path[j]) / cfg.robot_mass
-            states[j + 1, :2] = states[j, :2] + states[j, 2:] * h + 0.5 * a * h * h
-            states[j + 1, 2:] = states[j, 2:] + a * h
+        kernels = _fast.cycle_kernels(self._accel_mode)  # the compiled roll-out (same loop)
+        if kernels is not None:
+            states, f_att_path, f_rep_path = kernels.reactive_rollout(
+                np.array(robot.x), grid, np.array(g), obs_pos, np.array(reach, dtype=np.float64),
+                cfg.robot_mass, cfg.attractive_gain, cfg.damping_gain,
+                -1.0 if cfg.max_attractive_force is None else cfg.max_attractive_force,
+                -1.0 if cfg.max_speed is None else cfg.max_speed,
+                cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force,
+            )  # fmt: skip
+        else:
+            states, f_att_path, f_rep_path = self._rollout(robot.x, g, obs_pos, reach)
         control = np.stack([states[:-1, :2], states[1:, :2]], axis=1)  # (k, 2, 2)
         trajectory = PiecewiseBezier(control, t0 + grid)
 

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import _accel
 from ..exceptions import ConfigurationError
 from ..pfp import PFPConfig
 from .executors import Executor, SerialExecutor, TaskFailure
@@ -178,13 +179,13 @@ class RunTask:
 #: Planners built in this process, by (name, configuration): a worker builds each once (the
 #: BTD-PFP constructor precomputes its operator, ~15 ms) and :func:`simulate` starts every
 #: run afresh (``reset()``, ``set_room()``), so a reused planner gives the same run.
-_PLANNERS: dict[tuple[str, PFPConfig], Any] = {}
+_PLANNERS: dict[tuple[str, PFPConfig, str], Any] = {}
 
 
 def _planner(name: str, config: PFPConfig) -> Any:
     """``make_planner(name, config)``, built once per process and configuration."""
     try:
-        key = (name, config)
+        key = (name, config, _accel.requested())
         hash(key)
     except TypeError:  # pragma: no cover - a configuration holding arrays
         return make_planner(name, config)
