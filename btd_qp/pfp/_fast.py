@@ -58,7 +58,8 @@ def _warm_up(k: ModuleType) -> None:
         True, grid, q, np.zeros((4, 4)), q, 0.3, 2.0, 2,
     )  # fmt: skip
     k.field_iterations(
-        np.zeros((3, 2)), np.zeros((3, 4)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((4, 2)),
+        np.zeros((3, 2)), np.zeros(3, dtype=np.int64), np.zeros((3, 4)), np.zeros((2, 4)),
+        np.zeros((2, 3)), np.zeros((4, 2)),
         np.zeros(3), pos, reach, 1.0, 2.0, 3.0, 1,
     )  # fmt: skip
     k.robot_prediction(

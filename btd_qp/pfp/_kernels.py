@@ -190,7 +190,8 @@ def _push(
 @numba.njit(**_JIT)
 def field_iterations(
     base_grid: np.ndarray,
-    E: np.ndarray,
+    E_start: np.ndarray,
+    E_vals: np.ndarray,
     g_vt: np.ndarray,
     EGt: np.ndarray,
     eps_start: np.ndarray,
@@ -205,27 +206,32 @@ def field_iterations(
     """The continuous cycle's field iterations (``BTDPFPPlanner._plan_continuous``).
 
     ``points = base_grid + E ε``, ``ε = G_v Δ[1:] + ε_start``; each iteration adds
-    ``node_gain · F(points)`` to ``Δ``. ``EGt = (E G_v)ᵀ`` is the pre-folded map of ``Δ[1:]``
-    to the points and ``g_vt = G_vᵀ`` (both transposed: a node's column is contiguous; nodes
-    without displacement are skipped). Returns ``ε (K, 2)``, ``Δ (N, 2)`` and the last force.
+    ``node_gain · F(points)`` to ``Δ``. Row ``j`` of the evaluation matrix ``E`` is nonzero
+    only on its segment's control points: ``E[j, E_start[j] + w] = E_vals[j, w]``.
+    ``EGt = (E G_v)ᵀ`` is the pre-folded map of ``Δ[1:]`` to the points and ``g_vt = G_vᵀ``
+    (both transposed: a node's column is contiguous; nodes without displacement are skipped).
+    Returns ``ε (K, 2)``, ``Δ (N, 2)`` and the last force.
     """
     N = base_grid.shape[0]
-    K = E.shape[1]
+    K = eps_start.shape[0]
+    W = E_vals.shape[1]
     start = np.empty((N, 2))
     for j in range(N):
         for c in range(2):
             acc = base_grid[j, c]
-            for q in range(K):
-                acc += E[j, q] * eps_start[q, c]
+            for w in range(W):
+                acc += E_vals[j, w] * eps_start[E_start[j] + w, c]
             start[j, c] = acc
     points = start.copy()
     delta = np.zeros((N, 2))
     force = np.zeros((N, 2))
-    for _ in range(iterations):
+    for it in range(iterations):
         continuous_repulsion(points, obs, reach, gain, rho0, fmax, force)
         for j in range(N):
             delta[j, 0] += node_gain[j] * force[j, 0]
             delta[j, 1] += node_gain[j] * force[j, 1]
+        if it + 1 == iterations:
+            break  # the points of the last displacements are not needed
         points[:, :] = start
         for q in range(1, N):
             dx, dy = delta[q, 0], delta[q, 1]

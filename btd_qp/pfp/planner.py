@@ -83,6 +83,21 @@ def _trusted_trajectory(cp: FloatArray, breakpoints: FloatArray) -> PiecewiseBez
     return traj
 
 
+def _segment_rows(E: FloatArray, width: int) -> tuple[NDArray[np.int64], FloatArray]:
+    """Rows of an evaluation matrix as (first column, ``width`` values): a point of a Bézier
+    segment depends on that segment's control points only. Dense rows if that fails."""
+    K = E.shape[1]
+    first = np.array([np.flatnonzero(row)[0] if row.any() else 0 for row in E], dtype=np.int64)
+    first = np.minimum(first, K - width)
+    vals = np.array([row[f : f + width] for row, f in zip(E, first, strict=True)])
+    rebuilt = np.zeros_like(E)
+    for j, f in enumerate(first):
+        rebuilt[j, f : f + width] = vals[j]
+    if not np.array_equal(rebuilt, E):  # pragma: no cover - guaranteed by the layout
+        return np.zeros(E.shape[0], dtype=np.int64), np.ascontiguousarray(E)
+    return first, np.ascontiguousarray(vals)
+
+
 def _or_none(value: float | None) -> float:
     """An optional positive limit for the compiled kernels: ``None`` as ``-1``."""
     return -1.0 if value is None else float(value)
@@ -317,6 +332,22 @@ class _HorizonPlanner(ABC):
             raise InvalidInputError("obstacle_covariances has a negative position variance")
         return self._plan(start, t, rob, X, P, radii, g)
 
+    def _plan_trusted(
+        self,
+        t_now: float,
+        robot: ObjectEstimate,
+        obstacle_states: FloatArray,
+        obstacle_covariances: FloatArray,
+        obstacle_radii: FloatArray,
+        goal: FloatArray,
+    ) -> Plan:
+        """:meth:`plan_arrays` without its checks, for a caller's own float64 arrays of the
+        right shapes (the simulation loop's filter outputs): the same cycle."""
+        start = time.perf_counter()
+        radii = obstacle_radii.copy()
+        return self._plan(start, float(t_now), robot, obstacle_states, obstacle_covariances,
+                          radii, goal)  # fmt: skip
+
     @abstractmethod
     def _plan(
         self,
@@ -519,6 +550,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.ascontiguousarray(self.operator.g_s)  # (N, r+1)
             # pre-folded for the compiled cycle: Δ[1:] → points on the grid
+            self._E_start, self._E_vals = _segment_rows(self._E, cfg.degree + 1)
             self._EGt = np.ascontiguousarray((self._E @ self._g_v).T)
             self._g_vt = np.ascontiguousarray(self._g_v.T)
             self._node_gain_flat = np.ascontiguousarray(self._node_gain[:, 0])
@@ -840,9 +872,9 @@ class BTDPFPPlanner(_HorizonPlanner):
         base_grid = self._E_points @ S
         eps_start = self._g_s @ change
         eps, delta, force = kernels.field_iterations(
-            base_grid, self._E, self._g_vt, self._EGt, eps_start, self._node_gain_flat, obs_grid,
-            reach, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force,
-            cfg.field_iterations,
+            base_grid, self._E_start, self._E_vals, self._g_vt, self._EGt, eps_start,
+            self._node_gain_flat, obs_grid, reach, cfg.repulsive_gain, cfg.influence_distance,
+            cfg.max_repulsive_force, cfg.field_iterations,
         )  # fmt: skip
         if not self._use_operator:  # limits: one compiled re-solve with the final targets
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)

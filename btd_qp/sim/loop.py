@@ -531,10 +531,11 @@ def _plan_cycle(
     radii: FloatArray,
     goal: FloatArray,
 ) -> Any:
-    """One planner call on the loop's estimates: the stacked-array entry point where the
-    planner has one (``plan_arrays``), else ``plan`` with trusted estimates."""
+    """One planner call on the loop's estimates: the library planners' unchecked stacked-array
+    entry (``_plan_trusted``: the loop's arrays are its own filters' float64 outputs), else
+    ``plan_arrays``, else ``plan`` with trusted estimates."""
     robot_est = _trusted_estimate(*robot)
-    plan_arrays = getattr(planner, "plan_arrays", None)
+    plan_arrays = getattr(planner, "_plan_trusted", None) or getattr(planner, "plan_arrays", None)
     if plan_arrays is not None:
         return plan_arrays(t, robot_est, states, covariances, radii, goal)
     obstacles = [
@@ -646,11 +647,17 @@ def simulate(
     wall_cov = np.zeros((4, 4, 4))
     all_radii = radii.copy() if cfg.wall_radius is None else np.append(radii, [cfg.wall_radius] * 4)
 
+    # each obstacle's gap now, kept for the next period's lower bound (see below)
+    gap_now = np.full(n, math.inf)
+    speeds = scenario.obstacle_speeds  # kept by the reflections
+
     def gaps_now() -> float:
+        nonlocal gap_now
         if n == 0:
             return math.inf
         d = obstacles.positions - position
-        return float((np.hypot(d[:, 0], d[:, 1]) - reach).min())
+        gap_now = np.hypot(d[:, 0], d[:, 1]) - reach
+        return float(gap_now.min())
 
     times = [0.0]
     path = [position.copy()]
@@ -720,8 +727,17 @@ def simulate(
         position = motion.positions[-1].copy()
         errors.append(motion.tracking_error)
         if n:
-            period_gap, first_hit = _period_contacts(motion, pieces, reach, starts, velocities)
-            min_clear = min(min_clear, period_gap)
+            # The distance to obstacle i cannot shrink by more than the robot's path length
+            # plus |v_i| dt over the period: when that lower bound stays above the smallest
+            # gap so far (and above contact), the exact check cannot change the run.
+            step = np.diff(motion.positions, axis=0)
+            travel = float(np.hypot(step[:, 0], step[:, 1]).sum())
+            bound = float((gap_now - speeds * dt).min()) - travel
+            if bound > min_clear + 1e-9 and bound > 1e-9:
+                first_hit = None
+            else:
+                period_gap, first_hit = _period_contacts(motion, pieces, reach, starts, velocities)
+                min_clear = min(min_clear, period_gap)
         else:
             first_hit = None
         walls = wall_gaps(motion.positions)

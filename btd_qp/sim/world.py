@@ -21,6 +21,7 @@ however long the step is.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -286,6 +287,18 @@ class Scenario:
         }
 
 
+def _time_to_wall(p: float, v: float, lo: float, hi: float, other: float) -> float:
+    """Time for a coordinate at ``p`` moving at ``v`` to reach ``lo`` or ``hi`` (``inf`` below
+    1e-15 m/s, as in :meth:`ObstacleField._advance_one`), or ``other`` if that is sooner."""
+    if v > 1e-15:
+        t = max((hi - p) / v, 0.0)
+    elif v < -1e-15:
+        t = max((lo - p) / v, 0.0)
+    else:
+        return other
+    return min(t, other)
+
+
 @dataclass
 class ObstacleField:
     """Discs moving in straight lines and reflecting specularly off the room's walls.
@@ -362,26 +375,32 @@ class ObstacleField:
             raise ConfigurationError(f"dt must be finite and non-negative, got {dt!r}")
         dt = float(dt)
         p, v = self.positions, self.velocities
-        # Obstacles that reach no wall within the step fly straight (vectorised, the same
-        # arithmetic as _advance_one's first pass); the others go through the event loop.
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            t_hit = np.where(
-                v > 1e-15,
-                np.maximum((self._hi - p) / v, 0.0),
-                np.where(v < -1e-15, np.maximum((self._lo - p) / v, 0.0), np.inf),
-            ).min(axis=1, initial=np.inf)
-        straight = t_hit >= dt
-        pieces: list[list[tuple[float, FloatArray, FloatArray]]] = [[] for _ in range(self.n)]
-        if dt > 0:
-            for i in np.flatnonzero(straight):
-                pieces[i] = [(dt, p[i].copy(), v[i].copy())]
-        moved = np.clip(p + v * dt, self._lo, self._hi)
-        p[straight] = moved[straight]
-        if dt == 0:
-            for i in np.flatnonzero(straight):
-                pieces[i] = [(0.0, p[i].copy(), v[i].copy())]
-        for i in np.flatnonzero(~straight):
-            pieces[i] = self._advance_one(int(i), dt)
+        # Obstacles that reach no wall within the step fly straight: the first pass of
+        # _advance_one on Python floats (the same IEEE arithmetic, without the per-call cost
+        # of small numpy operations); the others go through the event loop.
+        lo, hi = self._lo.tolist(), self._hi.tolist()
+        pieces: list[list[tuple[float, FloatArray, FloatArray]]] = []
+        bouncing = []
+        for i, ((px, py), (vx, vy)) in enumerate(zip(p.tolist(), v.tolist(), strict=True)):
+            if (
+                _time_to_wall(
+                    px, vx, lo[i][0], hi[i][0], _time_to_wall(py, vy, lo[i][1], hi[i][1], math.inf)
+                )
+                < dt
+            ):
+                pieces.append([])
+                bouncing.append(i)
+                continue
+            if dt > 0:
+                pieces.append([(dt, p[i].copy(), v[i].copy())])
+            p[i] = (
+                min(max(px + vx * dt, lo[i][0]), hi[i][0]),
+                min(max(py + vy * dt, lo[i][1]), hi[i][1]),
+            )
+            if dt == 0:
+                pieces.append([(0.0, p[i].copy(), v[i].copy())])
+        for i in bouncing:
+            pieces[i] = self._advance_one(i, dt)
         self.time += dt
         return pieces
 
