@@ -126,3 +126,21 @@ def test_compiled_khatib_rollout_equals_the_numpy_rollout(monkeypatch) -> None:
 def _khatib_inputs(planner, obstacles):
     pos = np.array([o.position for o in obstacles])
     return pos, np.array([o.radius for o in obstacles]) + planner.config.robot_radius
+
+
+@numba_only
+@pytest.mark.parametrize("degree", [1, 2, 3, 5])
+def test_compiled_derivatives_equal_the_loop_reference(degree: int) -> None:
+    from btd_qp.pfp import _fast
+    from btd_qp.sim.robot import _derivatives
+
+    from .conftest import random_curve
+
+    k = _fast.cycle_kernels("numba")
+    traj = random_curve(np.random.default_rng(degree), 6, degree)
+    bp = traj.breakpoints
+    times = np.concatenate([bp, np.linspace(traj.t0, traj.tf, 37)])
+    got = k.bezier_derivatives(traj.control_points, bp, traj.durations, times)
+    for g, want, what in zip(got, _derivatives(traj, times), ("p", "v", "a"), strict=True):
+        scale = max(float(np.abs(want).max()), 1e-300)
+        assert np.abs(g - want).max() <= 1e-12 * scale, what

@@ -76,6 +76,10 @@ def _warm_up(k: ModuleType) -> None:
     cp = np.zeros((3, 2))
     cp.setflags(write=False)  # the previous plan's control points are read-only
     k.bezier_state(cp, np.zeros((2, 3)), np.zeros((1, 3)), 0.5)
+    cps, bp = np.zeros((1, 3, 2)), np.array([0.0, 1.0])
+    for a in (cps, bp):
+        a.setflags(write=False)  # as a PiecewiseBezier holds them
+    k.bezier_derivatives(cps, bp, bp[1:], np.array([0.0, 0.5]))
 
 
 def cycle_kernels(mode: str) -> ModuleType | None:

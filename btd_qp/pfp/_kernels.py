@@ -519,3 +519,46 @@ def reactive_rollout(
         states[j + 1, 2] = vx + ax * h
         states[j + 1, 3] = vy + ay * h
     return states, f_att, f_rep
+
+
+@numba.njit(**_JIT)
+def bezier_derivatives(
+    cp: np.ndarray, bp: np.ndarray, durations: np.ndarray, times: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # pragma: no cover
+    """Position, velocity and acceleration of a piecewise Bézier curve at ``times`` (m,)
+    (``btd_qp.sim.robot._derivatives``: de Casteljau stopped three points short), each (m, d).
+    """
+    k, n1, d = cp.shape
+    n = n1 - 1
+    m = times.shape[0]
+    pos = np.zeros((m, d))
+    vel = np.zeros((m, d))
+    acc = np.zeros((m, d))
+    b = np.empty((n1, d))
+    for i in range(m):
+        t = times[i]
+        seg = np.searchsorted(bp, t, side="right") - 1
+        seg = min(max(seg, 0), k - 1)
+        h = durations[seg]
+        u = min(max((t - bp[seg]) / h, 0.0), 1.0)
+        w = 1.0 - u
+        b[:, :] = cp[seg]
+        if n == 0:
+            pos[i] = b[0]
+            continue
+        for level in range(n - 2):  # down to three points
+            for q in range(n - level):
+                for c in range(d):
+                    b[q, c] = w * b[q, c] + u * b[q + 1, c]
+        if n == 1:
+            for c in range(d):
+                pos[i, c] = w * b[0, c] + u * b[1, c]
+                vel[i, c] = (b[1, c] - b[0, c]) / h
+            continue
+        for c in range(d):
+            e0 = w * b[0, c] + u * b[1, c]
+            e1 = w * b[1, c] + u * b[2, c]
+            pos[i, c] = w * e0 + u * e1
+            vel[i, c] = n * (e1 - e0) / h
+            acc[i, c] = (n * (n - 1)) * (b[2, c] - 2.0 * b[1, c] + b[0, c]) / (h * h)
+    return pos, vel, acc

@@ -642,6 +642,7 @@ def simulate(
     first = sensors.measure(0, position, obstacles.positions)
     prior = sensors.velocity_prior(obstacles.velocities)
     estimator = StateEstimator(dt, cfg.sensors, position, first, prior, vectorized=True)
+    kernels = estimator._kernels  # the compiled kernels when BTD_QP_ACCELERATOR loads them
     velocity = np.zeros(2)  # robot velocity at the end of the previous period [m/s]
     reach = radii + rr
     wall_cov = np.zeros((4, 4, 4))
@@ -716,7 +717,13 @@ def simulate(
             plans.append(_record_plan(plan, t, goal_index, cfg.trajectory_samples, n))
         # the executed plan piece: velocity and acceleration at both ends, peak acceleration
         t_next = min(t + dt, float(traj.tf))
-        _, d1, d2 = _derivatives(traj, np.array([t, 0.5 * (t + t_next), t_next]))
+        at = np.array([t, 0.5 * (t + t_next), t_next])
+        if kernels is not None:  # compiled (BTD_QP_ACCELERATOR): equal to rounding
+            _, d1, d2 = kernels.bezier_derivatives(
+                traj.control_points, traj.breakpoints, traj.durations, at
+            )
+        else:
+            _, d1, d2 = _derivatives(traj, at)
         switch.append(np.array([d1[0], d2[0], d1[2], d2[2]]))
         peaks.append(float(np.hypot(d2[:, 0], d2[:, 1]).max()))
 

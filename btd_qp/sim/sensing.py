@@ -168,6 +168,11 @@ class SensorSuite:
         self.config = config
         self.n_obstacles = int(n_obstacles)
         self._rng = rng
+        self._phases = (
+            np.arange(self.n_obstacles) % config.obstacle_every
+            if config.stagger
+            else np.zeros(self.n_obstacles, dtype=int)
+        )
 
     def scheduled(self, step: int) -> tuple[bool, FloatArray]:
         """Which objects the sensors try to measure at period ``step`` (before dropouts).
@@ -179,12 +184,7 @@ class SensorSuite:
         """
         cfg = self.config
         robot = step % cfg.robot_every == 0
-        phases = (
-            np.arange(self.n_obstacles) % cfg.obstacle_every
-            if cfg.stagger
-            else np.zeros(self.n_obstacles, dtype=int)
-        )
-        return robot, (step - phases) % cfg.obstacle_every == 0
+        return robot, (step - self._phases) % cfg.obstacle_every == 0
 
     def measure(
         self, step: int, robot_position: ArrayLike, obstacle_positions: ArrayLike
@@ -214,8 +214,8 @@ class SensorSuite:
             robot = np.asarray(robot_position, dtype=np.float64) + cfg.robot_noise * noise[0]
         obstacles = np.asarray(obstacle_positions, dtype=np.float64).reshape(n, 2)
         noisy = obstacles + cfg.obstacle_noise * noise[1:]
-        arrived = obstacle_due & ~lost[1:]
-        seen = tuple(noisy[i] if arrived[i] else None for i in range(n))
+        arrived = (obstacle_due & ~lost[1:]).tolist()
+        seen = tuple(row if a else None for row, a in zip(noisy, arrived, strict=True))
         return Measurements(robot=robot, obstacles=seen)
 
     def velocity_prior(self, obstacle_velocities: ArrayLike) -> FloatArray:
