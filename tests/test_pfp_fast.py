@@ -50,21 +50,26 @@ def _kernels():
 
 
 def test_numpy_mode_never_loads_numba() -> None:
-    code = (
-        "import sys, numpy as np\n"
-        "from btd_qp.sim.loop import simulation_pfp_config\n"
-        "from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate\n"
-        "p = BTDPFPPlanner(simulation_pfp_config(0.3))\n"
-        "r = ObjectEstimate([0, 0, 1, 0], np.eye(4) * 1e-3, 0.3)\n"
-        "for i in range(300):\n"
-        "    p.plan(0.1 * i, r, [ObjectEstimate([5, 0.5, -1, 0], np.eye(4) * 1e-3, 0.5)], [9, 0])\n"
-        "assert 'numba' not in sys.modules, 'the numpy mode loaded numba'\n"
+    script = "\n".join(
+        [
+            "import sys, numpy as np",
+            "from btd_qp.sim.loop import simulation_pfp_config",
+            "from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate",
+            "p = BTDPFPPlanner(simulation_pfp_config(0.3))",
+            "r = ObjectEstimate([0, 0, 1, 0], np.eye(4) * 1e-3, 0.3)",
+            "o = [ObjectEstimate([5, 0.5, -1, 0], np.eye(4) * 1e-3, 0.5)]",
+            "for i in range(300):",
+            "    p.plan(0.1 * i, r, o, [9, 0])",
+            "sys.exit(3 if 'numba' in sys.modules else 0)",
+        ]
     )
-    env = {"PYTHONPATH": str(ROOT), "PATH": "", "BTD_QP_ACCELERATOR": "numpy"}
-    proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        env={"PYTHONPATH": str(ROOT), "PATH": "", _accel.ENV: "numpy"},
+        capture_output=True,
+        timeout=120,
     )
-    assert proc.returncode == 0, proc.stderr
+    assert done.returncode == 0, done.stderr.decode() or "the numpy mode loaded numba"
 
 
 @numba_only
@@ -140,7 +145,9 @@ def test_robot_prediction_kernel_equals_the_predictor() -> None:
         obs_pos, reach, sigma, cfg.repulsive_gain, cfg.influence_distance,
         cfg.max_repulsive_force, True,
     )  # fmt: skip
-    ref = pred._robot_with_repulsion(x0, np.array([8.0, 0.0]), sigma, obs_pos, reach)
+    ref = pred._robot_with_repulsion(
+        x0, np.array([8.0, 0.0]), robot_sigma=sigma, obs_pos=obs_pos, obs_reach=reach
+    )
     assert np.abs(ref[2]).max() > 0
     for got, want, what in zip(
         (states, f_att, f_rep), ref, ("states", "f_att", "f_rep"), strict=True

@@ -25,25 +25,26 @@ _cycles = 0
 
 def _load(mode: str) -> ModuleType | None:
     global _module, _failed
-    if _module is not None:
-        return _module
-    if _failed and mode != "numba":
-        return None
-    try:
-        from . import _kernels
+    if _module is None and not (_failed and mode != "numba"):
+        try:
+            from . import _kernels
 
-        _warm_up(_kernels)
-    except Exception as exc:  # numba missing or broken: the numpy path stays
-        _failed = True
-        if mode == "numba":
-            raise ConfigurationError(
-                f"{_accel.ENV}=numba but numba cannot be used ({exc}); pip install "
-                f"'btd-qp[fast]' or unset {_accel.ENV}"
-            ) from exc
-        warnings.warn(f"numba is installed but unusable, numpy is used: {exc}", stacklevel=3)
-        return None
-    _module = _kernels
+            _warm_up(_kernels)
+            _module = _kernels
+        except Exception as exc:  # numba missing or broken: the numpy path stays
+            _failed = True
+            _unusable(mode, exc)
     return _module
+
+
+def _unusable(mode: str, exc: Exception) -> None:
+    """Refuse in ``"numba"`` mode; else warn once (the numpy path is used)."""
+    what = f"the compiled planning cycle cannot be used: {exc}"
+    if mode != "numba":
+        warnings.warn(f"{what}; the numpy path is used", stacklevel=4)
+        return
+    hint = f"pip install 'btd-qp[fast]' or unset {_accel.ENV}"
+    raise ConfigurationError(f"{_accel.ENV}=numba but {what} ({hint})") from exc
 
 
 def _warm_up(k: ModuleType) -> None:

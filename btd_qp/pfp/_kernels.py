@@ -213,7 +213,6 @@ def field_iterations(
     Returns ``ε (K, 2)``, ``Δ (N, 2)`` and the last force.
     """
     N = base_grid.shape[0]
-    K = eps_start.shape[0]
     W = E_vals.shape[1]
     start = np.empty((N, 2))
     for j in range(N):
@@ -233,22 +232,22 @@ def field_iterations(
         if it + 1 == iterations:
             break  # the points of the last displacements are not needed
         points[:, :] = start
-        for q in range(1, N):
-            dx, dy = delta[q, 0], delta[q, 1]
-            if dx == 0.0 and dy == 0.0:
-                continue
-            for j in range(N):
-                points[j, 0] += EGt[q - 1, j] * dx
-                points[j, 1] += EGt[q - 1, j] * dy
+        _add_columns(points, EGt, delta)
     eps = eps_start.copy()
-    for q in range(1, N):
+    _add_columns(eps, g_vt, delta)
+    return eps, delta, force
+
+
+@numba.njit(**_JIT)
+def _add_columns(out: np.ndarray, Mt: np.ndarray, delta: np.ndarray) -> None:  # pragma: no cover
+    """``out += Mt.T @ delta[1:]`` (``Mt (N−1, r)``, ``delta (N, 2)``), zero rows skipped."""
+    for q in range(1, delta.shape[0]):
         dx, dy = delta[q, 0], delta[q, 1]
         if dx == 0.0 and dy == 0.0:
             continue
-        for r in range(K):
-            eps[r, 0] += g_vt[q - 1, r] * dx
-            eps[r, 1] += g_vt[q - 1, r] * dy
-    return eps, delta, force
+        for r in range(out.shape[0]):
+            out[r, 0] += Mt[q - 1, r] * dx
+            out[r, 1] += Mt[q - 1, r] * dy
 
 
 @numba.njit(**_JIT)

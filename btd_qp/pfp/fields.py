@@ -30,7 +30,7 @@ the particle model (eq. 13), :func:`displacement_matrix`, and the targets of BTD
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, TypedDict, Unpack
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -289,6 +289,35 @@ def _check_geometry(
     return rp, op, radii, rr, rc, oc
 
 
+class _Geometry(TypedDict, total=False):
+    """The optional volumes and uncertainties of :func:`clearance` and :func:`repulsive_force`."""
+
+    robot_radius: float
+    robot_cov: ArrayLike | None
+    obstacle_cov: ArrayLike | None
+    k_sigma: float
+
+
+def _checked_reach(
+    robot_positions: ArrayLike,
+    obstacle_positions: ArrayLike,
+    obstacle_radii: ArrayLike,
+    geometry: _Geometry,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Checked positions ``(m, 2)``, ``(n, m, 2)`` and the reach ``(n, m)`` (sum of radii and
+    uncertainty radii) of :func:`clearance` and :func:`repulsive_force`."""
+    rp, op, radii, rr, rc, oc = _check_geometry(
+        robot_positions,
+        obstacle_positions,
+        obstacle_radii,
+        geometry.get("robot_radius", 0.0),
+        geometry.get("robot_cov"),
+        geometry.get("obstacle_cov"),
+    )
+    k_sigma = positive(geometry.get("k_sigma", 0.0), "k_sigma", allow_zero=True)
+    return rp, op, _reach(rr, rc, radii, oc, k_sigma, op.shape[:2])
+
+
 def clearance(
     robot_positions: ArrayLike,
     obstacle_positions: ArrayLike,
@@ -325,10 +354,13 @@ def clearance(
     ndarray, shape (n, m)
         Clearances [m]; negative when the grown discs overlap.
     """
-    rp, op, radii, rr, rc, oc = _check_geometry(
-        robot_positions, obstacle_positions, obstacle_radii, robot_radius, robot_cov, obstacle_cov
-    )
-    reach = _reach(rr, rc, radii, oc, positive(k_sigma, "k_sigma", allow_zero=True), op.shape[:2])
+    geometry: _Geometry = {
+        "robot_radius": robot_radius,
+        "robot_cov": robot_cov,
+        "obstacle_cov": obstacle_cov,
+        "k_sigma": k_sigma,
+    }
+    rp, op, reach = _checked_reach(robot_positions, obstacle_positions, obstacle_radii, geometry)
     return np.hypot(rp[..., 0] - op[..., 0], rp[..., 1] - op[..., 1]) - reach
 
 
@@ -340,10 +372,7 @@ def repulsive_force(
     gain: float,
     influence_distance: float,
     max_force: float,
-    robot_radius: float = 0.0,
-    robot_cov: ArrayLike | None = None,
-    obstacle_cov: ArrayLike | None = None,
-    k_sigma: float = 0.0,
+    **geometry: Unpack[_Geometry],
 ) -> NDArray[np.float64]:
     """Total FIRAS repulsion on the robot at every predicted instant, ``−∇U_rep,j``.
 
@@ -365,17 +394,17 @@ def repulsive_force(
     max_force : float
         Saturation per obstacle [N].
     robot_radius, robot_cov, obstacle_cov, k_sigma
-        As in :func:`clearance`.
+        Keyword-only, as in :func:`clearance` (the same defaults: no volume, no uncertainty).
 
     Returns
     -------
     ndarray, shape (m, 2)
         Force [N].
     """
-    rp, op, radii, rr, rc, oc = _check_geometry(
-        robot_positions, obstacle_positions, obstacle_radii, robot_radius, robot_cov, obstacle_cov
-    )
-    reach = _reach(rr, rc, radii, oc, positive(k_sigma, "k_sigma", allow_zero=True), op.shape[:2])
+    unknown = sorted(set(geometry) - set(_Geometry.__annotations__))
+    if unknown:
+        raise TypeError(f"repulsive_force() got an unexpected keyword argument {unknown[0]!r}")
+    rp, op, reach = _checked_reach(robot_positions, obstacle_positions, obstacle_radii, geometry)
     return _repulsion(
         rp,
         op,

@@ -782,7 +782,8 @@ class BTDPFPPlanner(_HorizonPlanner):
         """
         kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
         if kernels is not None:
-            return self._plan_continuous_compiled(kernels, start, t, robot, X, P, radii, goal)
+            parts = self._continuous_compiled(kernels, t, robot, (X, P, radii), goal)
+            return self._finish_continuous(start, t, *parts, goal, radii)
         self._kernels = None
         cfg = self.config
         pred = self.predictor
@@ -820,62 +821,33 @@ class BTDPFPPlanner(_HorizonPlanner):
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps
-        if not self._use_operator:  # limits: one compiled re-solve with the final targets
-            new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
-            if new_cp is not None:
-                eps = (new_cp - base_cp).reshape(-1, 2)
-        cp = base_cp + eps.reshape(base_cp.shape)
-        trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
-        self._remember(t, trajectory)
         at = slice(None, None, sub)
-        disp = np.ascontiguousarray(delta[at])
-        return self._make_plan(
-            start,
-            t,
-            trajectory,
-            times=self._rel_times + t,
-            robot_points=np.ascontiguousarray(S),
-            robot_cov=np.ascontiguousarray(rob_cov_grid[at]),
-            targets=S + disp,
-            obs_pos=np.ascontiguousarray(obs_grid[:, at]),
-            obs_cov=np.ascontiguousarray(obs_cov_grid[:, at]),
-            f_rep=np.ascontiguousarray(force[at]),
-            goal=goal,
-            displacements=disp,
-            f_att=f_att,
-            radii=radii,
-        )
+        return self._finish_continuous(
+            start, t, S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid,
+            np.ascontiguousarray(rob_cov_grid[at]), np.ascontiguousarray(obs_cov_grid[:, at]),
+            goal, radii,
+        )  # fmt: skip
 
-    def _plan_continuous_compiled(
+    def _finish_continuous(
         self,
-        kernels: Any,
         start: float,
         t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
+        S: FloatArray,
+        base_cp: FloatArray,
+        base_grid: FloatArray,
+        change: FloatArray,
+        eps: FloatArray,
+        delta: FloatArray,
+        force: FloatArray,
+        f_att: FloatArray,
+        obs_grid: FloatArray,
+        rob_cov: FloatArray,
+        obs_cov: FloatArray,
         goal: FloatArray,
+        radii: FloatArray,
     ) -> Plan:
-        """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`):
-        the same cycle, every stage tested equal to the numpy path to 1e-12 relative."""
-        self._kernels = kernels
-        cfg = self.config
-        grid, sub = self._grid, self._sub
-        obs_grid, reach, obs_cov, rob_cov = self._track_compiled(
-            kernels, robot, X, P, radii, grid, sub
-        )
-        states, f_att = self._robot_states(kernels, robot.x, goal)
-        S = states[:, :2]
-        base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
-        change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
-        base_grid = self._E_points @ S
-        eps_start = self._g_s @ change
-        eps, delta, force = kernels.field_iterations(
-            base_grid, self._E_start, self._E_vals, self._g_vt, self._EGt, eps_start,
-            self._node_gain_flat, obs_grid, reach, cfg.repulsive_gain, cfg.influence_distance,
-            cfg.max_repulsive_force, cfg.field_iterations,
-        )  # fmt: skip
+        """The end of a continuous cycle (both paths): the limits' re-solve, the trajectory,
+        the state kept for the C² start and the :class:`Plan` (covariances at the instants)."""
         if not self._use_operator:  # limits: one compiled re-solve with the final targets
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
             if new_cp is not None:
@@ -883,7 +855,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
-        at = slice(None, None, sub)
+        at = slice(None, None, self._sub)
         disp = np.ascontiguousarray(delta[at])
         return self._make_plan(
             start,
@@ -901,6 +873,36 @@ class BTDPFPPlanner(_HorizonPlanner):
             f_att=f_att,
             radii=radii,
         )
+
+    def _continuous_compiled(
+        self,
+        kernels: Any,
+        t: float,
+        robot: ObjectEstimate,
+        obstacles: tuple[FloatArray, FloatArray, FloatArray],
+        goal: FloatArray,
+    ) -> tuple[FloatArray, ...]:
+        """The numerical part of :meth:`_plan_continuous` through the compiled kernels
+        (:mod:`btd_qp.pfp._fast`; every stage tested equal to the numpy path to 1e-12
+        relative): the arguments of :meth:`_finish_continuous` after ``start, t``."""
+        self._kernels = kernels
+        cfg = self.config
+        X, P, radii = obstacles
+        obs_grid, reach, obs_cov, rob_cov = self._track_compiled(
+            kernels, robot, X, P, radii, self._grid, self._sub
+        )
+        states, f_att = self._robot_states(kernels, robot.x, goal)
+        S = states[:, :2]
+        base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
+        change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
+        base_grid = self._E_points @ S
+        eps_start = self._g_s @ change
+        eps, delta, force = kernels.field_iterations(
+            base_grid, self._E_start, self._E_vals, self._g_vt, self._EGt, eps_start,
+            self._node_gain_flat, obs_grid, reach, cfg.repulsive_gain, cfg.influence_distance,
+            cfg.max_repulsive_force, cfg.field_iterations,
+        )  # fmt: skip
+        return S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid, rob_cov, obs_cov
 
     def _robot_states(
         self, kernels: Any, x0: FloatArray, goal: FloatArray
@@ -1017,7 +1019,9 @@ class PFPPlanner(_HorizonPlanner):
             rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
             sigma = _uncertainty_radius(rob_cov, cfg.k_sigma)
             reach = _reach(cfg.robot_radius, None, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
-            states, f_att, f_rep = pred._robot_with_repulsion(robot.x, goal, sigma, obs_pos, reach)
+            states, f_att, f_rep = pred._robot_with_repulsion(
+                robot.x, goal, robot_sigma=sigma, obs_pos=obs_pos, obs_reach=reach
+            )
         S = np.ascontiguousarray(states[:, :2])
         times = self._rel_times + t
         # the polyline through the points (through_points(S, times, degree=1), unchecked)

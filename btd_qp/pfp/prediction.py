@@ -33,6 +33,8 @@ from .fields import _attractive, _reach, _repulsion, _uncertainty_radius
 
 __all__ = ["HorizonPredictor", "ObjectEstimate", "fold_into_room", "prediction_times"]
 
+FloatArray = NDArray[np.float64]
+
 #: An axis-aligned rectangular room ``(x_min, y_min, x_max, y_max)`` [m].
 Room = tuple[float, float, float, float]
 
@@ -360,6 +362,19 @@ class HorizonPredictor:
         cov += self._Qpos_obstacle if obstacle else self._Qpos_robot
         return cov
 
+    def _attraction(self, p: FloatArray, v: FloatArray, goal: FloatArray) -> FloatArray:
+        """The configured attractive force (saturated, velocity-limited) at one state."""
+        cfg = self.config
+        return _attractive(
+            p,
+            v,
+            goal,
+            cfg.attractive_gain,
+            cfg.damping_gain,
+            cfg.max_attractive_force,
+            cfg.max_speed,
+        )
+
     def _robot_attractive(
         self, x0: NDArray[np.float64], goal: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -378,27 +393,20 @@ class HorizonPredictor:
         forces = np.empty((self._m, 2))
         states[0] = x0
         for j in range(self._m):
-            forces[j] = _attractive(
-                states[j, :2],
-                states[j, 2:],
-                goal,
-                cfg.attractive_gain,
-                cfg.damping_gain,
-                cfg.max_attractive_force,
-                cfg.max_speed,
-            )
+            forces[j] = self._attraction(states[j, :2], states[j, 2:], goal)
             if j + 1 < self._m:
                 states[j + 1] = self._A @ states[j] + self._B @ (forces[j] / cfg.robot_mass)
         return states, forces
 
     def _robot_with_repulsion(
         self,
-        x0: NDArray[np.float64],
-        goal: NDArray[np.float64],
-        robot_sigma: NDArray[np.float64],
-        obs_pos: NDArray[np.float64],
-        obs_reach: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        x0: FloatArray,
+        goal: FloatArray,
+        *,
+        robot_sigma: FloatArray,
+        obs_pos: FloatArray,
+        obs_reach: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Original PFP: attractive + repulsive forces as inputs of the prediction.
 
         ``robot_sigma (m,)`` is the robot's uncertainty radius, ``obs_reach (n, m)`` the
@@ -413,15 +421,7 @@ class HorizonPredictor:
         states[0] = x0
         for j in range(m):  # sequential in time; vectorised over obstacles
             p = states[j, :2]
-            f_att[j] = _attractive(
-                p,
-                states[j, 2:],
-                goal,
-                cfg.attractive_gain,
-                cfg.damping_gain,
-                cfg.max_attractive_force,
-                cfg.max_speed,
-            )
+            f_att[j] = self._attraction(p, states[j, 2:], goal)
             f_rep[j] = _repulsion(
                 p,
                 obs_pos[:, j],
@@ -540,5 +540,7 @@ class HorizonPredictor:
         rcov = self._covariances(P0[None], obstacle=False)[0]
         sigma = _uncertainty_radius(rcov, cfg.k_sigma)
         reach = _reach(cfg.robot_radius, None, radii, oc, cfg.k_sigma, (n, m))
-        states, _, f_rep = self._robot_with_repulsion(x0, g, sigma, op, reach)
+        states, _, f_rep = self._robot_with_repulsion(
+            x0, g, robot_sigma=sigma, obs_pos=op, obs_reach=reach
+        )
         return states, rcov, f_rep

@@ -126,10 +126,8 @@ class Executor(ABC):
 
         Parameters
         ----------
-        fn : callable
-            A picklable (module-level) function of one argument.
-        items : sequence
-            Its arguments (picklable).
+        fn, items
+            As in :meth:`imap_unordered` (``items`` a sequence).
         progress : callable, optional
             Called with no argument each time one item finishes.
 

@@ -253,10 +253,8 @@ def peak_lateral_acceleration(points: ArrayLike, dt: float) -> float:
 
     Parameters
     ----------
-    points : array_like, shape (m, 2)
-        Positions [m].
-    dt : float
-        Sampling period [s].
+    points, dt
+        As in :func:`rms_jerk`: positions (m, 2) [m] sampled every ``dt`` [s].
 
     Returns
     -------
@@ -477,19 +475,19 @@ class ExecutedRun(Protocol):
     planner_name: str
     seed: int | None
     robot: str
+    end_reason: str
     goal_times: list[float]
     goals_reached: int
     collided: bool
-    collision_time: float
     collision_with: str
-    end_reason: str
-    min_clearance: float
+    collision_time: float
     min_wall_clearance: float
-    robot_path: FloatArray
+    min_clearance: float
     cycle_times: FloatArray
-    tracking_errors: FloatArray
-    plan_switch_states: FloatArray
+    robot_path: FloatArray
     plan_peak_accelerations: FloatArray
+    plan_switch_states: FloatArray
+    tracking_errors: FloatArray
 
     @property
     def control_period(self) -> float: ...

@@ -207,6 +207,10 @@ def run_task(task: RunTask) -> RunMetrics:
     return run.metrics(run_index=task.index)
 
 
+#: A two-sided confidence interval ``(low, high)``.
+Interval = tuple[float, float]
+
+
 @dataclass(frozen=True)
 class PlannerSummary:
     """Statistics of one planner over a batch (intervals are 95 % two-sided)."""
@@ -214,29 +218,29 @@ class PlannerSummary:
     planner: str
     runs: int
     success_rate: float
-    success_ci: tuple[float, float]
+    success_ci: Interval
     collision_rate: float
-    collision_ci: tuple[float, float]
+    collision_ci: Interval
     timeout_rate: float
     wall_collision_rate: float
     min_clearance_mean: float
-    min_clearance_ci: tuple[float, float]
+    min_clearance_ci: Interval
     time_to_goals_median: float
     path_length_mean: float
-    path_length_ci: tuple[float, float]
+    path_length_ci: Interval
     max_curvature_median: float
-    max_curvature_ci: tuple[float, float]
+    max_curvature_ci: Interval
     rms_jerk_mean: float
-    rms_jerk_ci: tuple[float, float]
+    rms_jerk_ci: Interval
     cycle_time_mean: float
-    cycle_time_ci: tuple[float, float]
+    cycle_time_ci: Interval
     cycle_time_p99: float
     peak_lateral_acceleration_mean: float = math.nan
-    peak_lateral_acceleration_ci: tuple[float, float] = (math.nan, math.nan)
+    peak_lateral_acceleration_ci: Interval = (math.nan, math.nan)
     max_acceleration_jump_median: float = math.nan
     max_velocity_jump_median: float = math.nan
     tracking_error_rms_mean: float = math.nan
-    tracking_error_rms_ci: tuple[float, float] = (math.nan, math.nan)
+    tracking_error_rms_ci: Interval = (math.nan, math.nan)
     tracking_error_max: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:

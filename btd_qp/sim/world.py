@@ -39,6 +39,9 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
+#: Default side of the square room [m] (the paper's Fig. 4 resembles a 20 m × 20 m room).
+ROOM_SIZE = 20.0
+
 
 def _require(condition: bool, message: str) -> None:
     if not condition:
@@ -190,8 +193,8 @@ class Scenario:
     obstacle_velocities: FloatArray
     obstacle_radii: FloatArray
     robot_radius: float = 0.4
-    width: float = 20.0
-    height: float = 20.0
+    width: float = ROOM_SIZE
+    height: float = ROOM_SIZE
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -325,8 +328,8 @@ class ObstacleField:
     positions: FloatArray
     velocities: FloatArray
     radii: FloatArray
-    width: float = 20.0
-    height: float = 20.0
+    width: float = ROOM_SIZE
+    height: float = ROOM_SIZE
     time: float = 0.0
     bounces: int = field(default=0)
 
