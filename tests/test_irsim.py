@@ -352,6 +352,24 @@ BAD_WORLDS = {
         """,
         "robot: robot 0 has kinematics 'acker'",
     ),
+    "planner_unknown": (
+        """
+        robot:
+          - kinematics: {name: omni}
+            goal: [4, 4, 0]
+        custom: {planner: {repulsion: 3.0}}
+        """,
+        "custom.planner.repulsion: not a planner setting",
+    ),
+    "planner_value": (
+        """
+        robot:
+          - kinematics: {name: omni}
+            goal: [4, 4, 0]
+        custom: {planner: {repulsive_gain: -1}}
+        """,
+        "custom.planner: repulsive_gain must be finite",
+    ),
     "grid_map": (
         """
         world: {obstacle_map: some.png}
@@ -404,6 +422,30 @@ def test_bundled_worlds_load_by_name() -> None:
     kinds = {load_world(name).robot_kinematics for name in worlds}
     assert kinds == {"omni", "diff"}
     assert load_world("crossing.yaml").path == worlds["crossing"].resolve()
+
+
+def test_a_worlds_planner_settings_are_the_planners(tmp_path: Path) -> None:
+    from btd_qp.irsim import planner_config
+
+    plain = _tiny(tmp_path, "omni")
+    tuned = _world(
+        tmp_path,
+        plain.read_text().replace(
+            "custom: {time_limit: 20}", "custom: {time_limit: 20, planner: {repulsive_gain: 3.0}}"
+        ),
+        name="tuned",
+    )
+    assert load_world(tuned).planner_settings == {"repulsive_gain": 3.0}
+    assert load_world(plain).planner_settings == {}
+    robot = load_world(plain).make_env().robot_list[0]
+    cfg = planner_config(robot, repulsive_gain=3.0)
+    assert cfg.repulsive_gain == 3.0 and cfg.max_speed == planner_config(robot).max_speed
+    # the file's settings give exactly the run of the same config passed explicitly
+    a = run_world(tuned, "btd-pfp", seed=2, time_limit=3.0)
+    b = run_world(plain, "btd-pfp", seed=2, time_limit=3.0, pfp=cfg)
+    c = run_world(plain, "btd-pfp", seed=2, time_limit=3.0)
+    np.testing.assert_array_equal(a.robot_path, b.robot_path)
+    assert not np.array_equal(a.robot_path, c.robot_path)
 
 
 def test_metrics_record_layout() -> None:

@@ -419,7 +419,8 @@ def run_world(
         Noise, rates and dropouts of the sensing (default: the simulation's, docs/simulation.md
         §2).
     pfp : PFPConfig, optional
-        Planner settings; default :func:`planner_config` for robot 0.
+        Planner settings; default :func:`planner_config` for robot 0 with the world file's
+        ``custom.planner`` settings (:attr:`IRSimWorld.planner_settings`).
     record : bool
         Keep the obstacle covariances (the other arrays are always kept).
     animate : bool
@@ -529,7 +530,7 @@ def _run(
         _set_baseline(robot, planner_name)
         _wrap_behavior_timer(robot, behaviour_times)
     else:
-        cfg = pfp if pfp is not None else planner_config(robot)
+        cfg = pfp if pfp is not None else planner_config(robot, **world.planner_settings)
         options = {"step": dt} if planner_name == "khatib" else {}
         planner = make_planner(planner_name, cfg, **options)
         if kind == "diff":

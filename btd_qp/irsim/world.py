@@ -143,6 +143,10 @@ class IRSimWorld:
         arrived nor collided by then ends as a time-out.
     description : str
         ``custom.description`` of the file, or ``""``.
+    planner_settings : dict
+        ``custom.planner`` of the file: :class:`~btd_qp.pfp.PFPConfig` fields the world sets
+        for the project's planners, applied over the adapter's settings
+        (:func:`btd_qp.irsim.planner_config`); empty when the file has none.
     """
 
     path: Path
@@ -152,6 +156,7 @@ class IRSimWorld:
     step_time: float
     time_limit: float
     description: str = ""
+    planner_settings: dict[str, Any] = field(default_factory=dict)
 
     def make_env(self, *, seed: int | None = None, render: bool = False) -> Any:
         """A fresh IR-SIM environment of this world.
@@ -339,6 +344,7 @@ def load_world(world: str | Path) -> IRSimWorld:
         raise _fail(path, "custom", f"must be a mapping, got {custom!r}")
     step_time = _positive(path, "world.step_time", world_block.get("step_time"), 0.1)
     time_limit = _positive(path, "custom.time_limit", custom.get("time_limit"), 60.0)
+    planner_settings = _planner_settings(path, custom.get("planner"))
     robot0 = _entries(config["robot"])[0]
     return IRSimWorld(
         path=path,
@@ -348,7 +354,35 @@ def load_world(world: str | Path) -> IRSimWorld:
         step_time=step_time,
         time_limit=time_limit,
         description=str(custom.get("description", "")),
+        planner_settings=planner_settings,
     )
+
+
+def _planner_settings(path: Path, block: Any) -> dict[str, Any]:
+    """``custom.planner``: a mapping of PFPConfig fields, each checked by PFPConfig itself."""
+    from dataclasses import fields
+
+    from ..pfp import PFPConfig
+    from ..sim.loop import simulation_pfp_config
+
+    if block is None:
+        return {}
+    if not isinstance(block, dict):
+        raise _fail(path, "custom.planner", f"must be a mapping of PFPConfig fields, got {block!r}")
+    known = {f.name for f in fields(PFPConfig)} - {"robot_radius"}
+    for name in block:
+        if name not in known:
+            raise _fail(
+                path,
+                f"custom.planner.{name}",
+                "not a planner setting (PFPConfig fields except robot_radius, which is the "
+                "robot's)",
+            )
+    try:
+        simulation_pfp_config(**block)
+    except ConfigurationError as exc:
+        raise _fail(path, "custom.planner", str(exc)) from exc
+    return dict(block)
 
 
 def _check_objects(path: Path, env: Any) -> None:

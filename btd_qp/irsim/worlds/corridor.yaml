@@ -42,3 +42,10 @@ obstacle:
 custom:
   time_limit: 60
   description: a corridor with oncoming traffic (omnidirectional robot, non-reactive dash walkers)
+  # Planner settings of this world (btd-qp reads them; IR-SIM ignores 'custom'; docs/irsim.md
+  # section 7). A stronger FIRAS gain (the preset's 0.5 N m^3): in a 4 m corridor the walls
+  # must push the robot back to the middle after each dodge, or it meets the next walker on
+  # the narrow side between that walker and the wall. At 0.8 m from a wall the preset pushes
+  # 0.6 N, a fifth of a close walker's capped 3 N; with 3.0 the wall reaches the cap there.
+  planner:
+    repulsive_gain: 3.0
