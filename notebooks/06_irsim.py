@@ -186,4 +186,5 @@ result = run_batch(
 )
 display(Markdown(result.summary_markdown()))
 print(f"settings the adapter puts on top of the simulation's: {IRSIM_PFP_SETTINGS}")
+print(f"the corridor file's own (custom.planner): {load_world('corridor').planner_settings}")
 print(f"notebook ran in {time.perf_counter() - T0:.0f} s")
