@@ -239,6 +239,54 @@ def bench_large(sizes: list[int], mode: str, reps: int) -> list[dict[str, float]
             os.environ[_accel.ENV] = old
 
 
+def bench_deform_modes(
+    sizes: list[int], modes: list[str], rounds: int
+) -> dict[str, list[dict[str, float]]]:
+    """End-to-end ``deform`` per size, the accelerator modes interleaved round by round (the
+    load hits them alike): per mode and size the median time, the median over rounds of the
+    ratio to the first mode, and the peak memory (tracemalloc)."""
+    rng = np.random.default_rng(2)
+    old = os.environ.get(_accel.ENV)
+    out: dict[str, list[dict[str, float]]] = {mode: [] for mode in modes}
+    try:
+        for k in sizes:
+            traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 0.0], 0.0, float(k), k=k)
+            tt = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
+            targets = traj(tt) + rng.normal(size=(k, 2))
+            times = {mode: np.empty(rounds) for mode in modes}
+            peaks = {}
+            for mode in modes:
+                os.environ[_accel.ENV] = mode
+                tracemalloc.start()
+                deform(traj, tt, targets)  # also the warm-up (and the kernels' load)
+                peaks[mode] = tracemalloc.get_traced_memory()[1] / 2**20
+                tracemalloc.stop()
+            for r in range(rounds if k < 10**5 else max(rounds // 2, 3)):
+                for mode in modes:
+                    os.environ[_accel.ENV] = mode
+                    t0 = time.perf_counter()
+                    deform(traj, tt, targets)
+                    times[mode][r] = time.perf_counter() - t0
+            n = r + 1
+            base = times[modes[0]][:n]
+            for mode in modes:
+                t = times[mode][:n]
+                out[mode].append(
+                    {
+                        "k": k,
+                        "total": float(np.median(t)),
+                        "ratio": float(np.median(t / base)),
+                        "peak_mb": peaks[mode],
+                    }
+                )
+    finally:
+        if old is None:
+            os.environ.pop(_accel.ENV, None)
+        else:
+            os.environ[_accel.ENV] = old
+    return out
+
+
 def bench_loading(quick: bool) -> dict[str, float]:
     """``import btd_qp`` and the one-off load of the compiled kernels [s], fresh interpreters
     (the interpreter's own start subtracted)."""
@@ -290,12 +338,12 @@ def report_goals(quick: bool) -> None:
     sizes = [1000, 10_000] if quick else [1000, 10_000, 100_000]
     modes = ["numpy", "numba"] if _accel.installed() else ["numpy"]
     print("Goal 1 — deform(method='kkt') end to end (≤ 1 µs/segment at k = 1e5, peak ≤ 120 MB):")
-    for mode in modes:
-        rows = bench_large(sizes, mode, 3 if quick else 5)
+    for mode, rows in bench_deform_modes(sizes, modes, 5 if quick else 9).items():
         per = ", ".join(f"k={r['k']:,}: {1e6 * r['total'] / r['k']:.2f}" for r in rows)
         print(
             f"  BTD_QP_ACCELERATOR={mode}: µs/segment {per}; growth {growth(rows):.2f} "
-            f"(1 = linear); peak {rows[-1]['peak_mb']:.0f} MB at k = {rows[-1]['k']:,}"
+            f"(1 = linear); peak {rows[-1]['peak_mb']:.0f} MB at k = {rows[-1]['k']:,}; "
+            f"× numpy at k = {rows[-1]['k']:,}: {rows[-1]['ratio']:.2f} (interleaved)"
         )
     single = bench_single(quick)
     bare, ratio = single["bare G_v @ v"][0], single["op.apply(v)"][1]

@@ -395,7 +395,9 @@ class DeformationOperator:
         kron = self._kron(d)
         for lo in range(0, batch, _CHUNK):
             hi = min(lo + _CHUNK, batch)
-            suspect = check and not math.isfinite(float(flat_v[lo:hi].sum()))
+            # NaN/inf make the sum non-finite (numpy's reduction: a BLAS dot would be
+            # threaded, and with 2 BLAS threads on a loaded machine 20x slower)
+            suspect = check and not _isfinite(float(flat_v[lo:hi].sum()))
             if suspect:
                 self._vectors(flat_v[lo:hi].reshape(hi - lo, m, d), True)  # exact: raises
             if kron is not None:
