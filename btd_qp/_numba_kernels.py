@@ -131,57 +131,53 @@ def kkt_residuals(
 
     With ``ε = x[:N]``, ``μ = x[N:]``: the constraint rows ``|rᵢ (Aε)ᵢ − rhs[N+i]|`` and the
     stationarity rows ``|c2 (Mε)_j + (Aᵀ(rμ))_j − rhs[j]|``, products summed in the same
-    order as scipy's. Returns ``(prow, pcol, tcol, max|ε|, max|μ|, max|rhs[:N]|, finite)``: the
-    constraint rows' largest residual per row (rows,) and per column (p,), the stationarity
-    rows' largest per column (p,), and whether ``x`` is finite.
+    order as scipy's, column by column. Returns ``(prow, pcol, tcol, max|ε|, max|μ|,
+    max|rhs[:N]|, finite)``: the constraint rows' largest residual per row (rows,) and per
+    column (p,), the stationarity rows' largest per column (p,), and whether ``x`` is finite.
     """
     rows = a_ptr.shape[0] - 1
     n = m_ptr.shape[0] - 1
     p = x.shape[1]
-    top = np.zeros((n, p))
+    top = np.empty(n)
     prow = np.zeros(rows)
     pcol = np.zeros(p)
     tcol = np.zeros(p)
-    acc = np.zeros(p)
     max_mu = 0.0
+    max_eps = 0.0
+    max_rhs = 0.0
     finite = True
-    for i in range(rows):
-        for c in range(p):
-            acc[c] = 0.0
-        ri = r[i]
-        for q in range(a_ptr[i], a_ptr[i + 1]):
-            j = a_ind[q]
-            a = a_data[q]
-            for c in range(p):
-                acc[c] += a * x[j, c]
-                top[j, c] += a * (ri * x[n + i, c])
+    for c in range(p):
+        top[:] = 0.0
         worst = 0.0
-        for c in range(p):
-            res = abs(ri * acc[c] - rhs[n + i, c])
+        for i in range(rows):
+            ri = r[i]
+            mu = x[n + i, c]
+            rmu = ri * mu
+            acc = 0.0
+            for q in range(a_ptr[i], a_ptr[i + 1]):
+                j = a_ind[q]
+                a = a_data[q]
+                acc += a * x[j, c]
+                top[j] += a * rmu
+            res = abs(ri * acc - rhs[n + i, c])
+            if res > prow[i]:
+                prow[i] = res
             if res > worst:
                 worst = res
-            if res > pcol[c]:
-                pcol[c] = res
-            mu = abs(x[n + i, c])
+            mu = abs(mu)
             if mu > max_mu:
                 max_mu = mu
             elif not mu <= max_mu:  # NaN
                 finite = False
-        prow[i] = worst
-    max_eps = 0.0
-    max_rhs = 0.0
-    for j in range(n):
-        for c in range(p):
-            acc[c] = 0.0
-        for q in range(m_ptr[j], m_ptr[j + 1]):
-            mj = m_data[q]
-            col = m_ind[q]
-            for c in range(p):
-                acc[c] += mj * x[col, c]
-        for c in range(p):
-            res = abs(c2 * acc[c] + top[j, c] - rhs[j, c])
-            if res > tcol[c]:
-                tcol[c] = res
+        pcol[c] = worst
+        worst = 0.0
+        for j in range(n):
+            acc = 0.0
+            for q in range(m_ptr[j], m_ptr[j + 1]):
+                acc += m_data[q] * x[m_ind[q], c]
+            res = abs(c2 * acc + top[j] - rhs[j, c])
+            if res > worst:
+                worst = res
             e = abs(x[j, c])
             if e > max_eps:
                 max_eps = e
@@ -190,6 +186,7 @@ def kkt_residuals(
             t = abs(rhs[j, c])
             if t > max_rhs:
                 max_rhs = t
+        tcol[c] = worst
     finite = finite and max_eps < np.inf and max_mu < np.inf
     return prow, pcol, tcol, max_eps, max_mu, max_rhs, finite
 
