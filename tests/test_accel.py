@@ -99,16 +99,17 @@ def _closed_form_case(degree: int, options: dict, kind: str, seed: int, k: int =
 
 
 @numba_only
+@pytest.mark.parametrize("k", [30, 90])
 @pytest.mark.parametrize(("degree", "options", "kind"), CLOSED_FORM_LAYOUTS)
 def test_compiled_closed_form_equals_lapack_and_a_dense_solve(
-    monkeypatch, degree, options, kind
+    monkeypatch, degree, options, kind, k
 ) -> None:
     """The compiled banded LU, solve and residuals give the LAPACK/numpy path's answer and
     accuracy to 1e-12 relative, and both equal a dense solve of the unscaled ``D X = b``."""
     from btd_qp import KKTSystem
     from btd_qp.kkt import kkt_blocks
 
-    layout, problem = _closed_form_case(degree, options, kind, seed=degree)
+    layout, problem = _closed_form_case(degree, options, kind, seed=degree + k, k=k)
     monkeypatch.setenv(_accel.ENV, "numpy")
     slow = KKTSystem(layout)
     monkeypatch.setenv(_accel.ENV, "numba")
@@ -169,6 +170,42 @@ def test_compiled_closed_form_in_deform_and_auto_mode(monkeypatch) -> None:
     assert KKTSystem(layout)._nb is None  # below AUTO_SIZE
     monkeypatch.setattr(_accel, "AUTO_SIZE", layout.n_control)
     assert KKTSystem(layout)._nb is not None
+
+
+@numba_only
+def test_compiled_closed_form_with_smoothness_plugin_and_refinement(monkeypatch) -> None:
+    """Through ``deform``: a ``SmoothnessCost`` plugin on a layout with freedom gives the
+    LAPACK path's answer to 1e-12 relative; a near-singular layout (two targets 1e-7 of a
+    segment apart, condition ~1e10) the same refusal, or answers that both hit every target
+    and agree as far as the conditioning allows."""
+    from btd_qp import deform
+    from btd_qp.constraints import SmoothnessCost
+    from btd_qp.exceptions import BTDError
+
+    _, problem = _closed_form_case(3, {}, "free", seed=7, k=80)
+    traj, times, targets = problem.trajectory, problem.target_times, problem.targets
+    close = np.sort(np.r_[times, times[10] + 1e-7 * (traj.breakpoints[1] - traj.t0)])
+    close_targets = traj(close) + 0.3
+    results = {}
+    for mode in ("numpy", "numba"):
+        monkeypatch.setenv(_accel.ENV, mode)
+        smooth = deform(traj, times, targets, constraints=[SmoothnessCost(2, 0.5)])
+        try:
+            near = deform(traj, close, close_targets).displacements
+        except BTDError as exc:
+            near = type(exc).__name__
+        results[mode] = (smooth, near)
+    (s_np, n_np), (s_nb, n_nb) = results["numpy"], results["numba"]
+    scale = np.abs(s_np.displacements).max()
+    assert np.abs(s_nb.displacements - s_np.displacements).max() <= 1e-12 * scale
+    assert s_nb.cost == pytest.approx(s_np.cost, rel=1e-12)
+    if isinstance(n_np, str) or isinstance(n_nb, str):
+        assert n_np == n_nb
+    else:
+        assert np.abs(n_nb - n_np).max() <= 1e-5 * np.abs(n_np).max()
+        for eps in (n_np, n_nb):
+            moved = traj.with_control_points(traj.control_points + eps)
+            assert np.abs(moved(close) - close_targets).max() <= 1e-9 * np.abs(close_targets).max()
 
 
 @numba_only
