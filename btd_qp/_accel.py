@@ -116,14 +116,14 @@ def band_kernels(size: int, mode: str | None = None) -> Any:
             piv, _ = nb.band_factor(ab, 1, 0)
             for trans in (False, True):
                 nb.band_solve(ab, 1, 0, piv, np.ones((2, 1)), trans)
-            for dtype in (np.int32, np.int64):  # the index types scipy's CSR may have
-                ind, ptr = np.zeros(1, dtype), np.array([0, 1], dtype)
-                one, col = np.ones(1), np.ones((2, 1))
-                nb.kkt_residuals(one, ind, ptr, 1.0, one, ind, ptr, one, col, col)
-                lu = np.ones((1, 1))
-                nb.square_solve(lu, 0, 0, piv[:1], np.zeros(1, np.intp), one, ind, ptr, 1.0, col)
-                nb.square_band(one, ind, ptr, one, 1)
-                nb.block_norms(one, ptr, one, ind, ptr, one, 1)
+            # int32 indices, as the layout builds M and A (another type compiles on first use)
+            ind, ptr = np.zeros(1, np.int32), np.array([0, 1], np.int32)
+            one, col = np.ones(1), np.ones((2, 1))
+            nb.kkt_residuals(one, ind, ptr, 1.0, one, ind, ptr, one, col, col)
+            lu = np.ones((1, 1))
+            nb.square_solve(lu, 0, 0, piv[:1], np.zeros(1, np.intp), one, ind, ptr, 1.0, col)
+            nb.square_band(one, ind, ptr, one, 1)
+            nb.block_norms(one, ptr, one, ind, ptr, one, 1)
 
         _band = _load(mode, warm_up)
     return _band
