@@ -312,12 +312,16 @@ class KKTSystem:
         return x[b.inv]
 
     def _m2_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``2cM ε``."""
-        return (2.0 * self._c) * (self._M @ eps)
+        """``2cM ε`` (a new array)."""
+        out = self._M @ eps
+        out *= 2.0 * self._c
+        return out
 
     def _ra_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``RA ε``."""
-        return self._r[:, None] * (self._A @ eps)
+        """``RA ε`` (a new array)."""
+        out = self._A @ eps
+        out *= self._r[:, None]
+        return out
 
     def _ra_t_dot(self, mu: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(RA)ᵀ μ``."""
@@ -384,8 +388,13 @@ class KKTSystem:
         if columns != "sum" and self._nb is not None:
             return self._accuracy_compiled(x, rhs, data_scale)
         eps, mu = x[:N], x[N:]
-        res_top = np.abs(self._m2_dot(eps) + self._ra_t_dot(mu) - rhs[:N])
-        res_bot = np.abs(self._ra_dot(eps) - rhs[N:])
+        res_top = self._m2_dot(eps)  # |2cMε + (RA)ᵀμ − rhs|, in place
+        res_top += self._ra_t_dot(mu)
+        res_top -= rhs[:N]
+        np.abs(res_top, out=res_top)
+        res_bot = self._ra_dot(eps)  # |RAε − rhs|, in place
+        res_bot -= rhs[N:]
+        np.abs(res_bot, out=res_bot)
         if columns == "sum":
             res = np.concatenate([res_top, res_bot])
             # sizes of the stationarity rows' terms, componentwise (the constraint rows are
@@ -413,7 +422,8 @@ class KKTSystem:
         else:
             given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
             pscale = max(given, tiny)
-            prow = res_bot.max(axis=1, initial=0.0) / pscale
+            prow = _row_max(res_bot)
+            prow /= pscale
             primal = float(prow.max(initial=0.0))
             pcol = res_bot.max(axis=0, initial=0.0) / pscale
             # stationarity rows, normwise: ‖2cM‖‖ε‖ + ‖(RA)ᵀ‖‖μ‖ + ‖cq‖ (max norms)
@@ -603,6 +613,17 @@ class KKTSystem:
     def solution_maps(self) -> tuple[NDArray, NDArray]:
         """``(G_v, G_Q)``: :meth:`target_map` and :meth:`reference_map`."""
         return self.target_map(), self.reference_map()
+
+
+def _row_max(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``a.max(axis=1, initial=0.0)`` of an (n, p) array with few columns, as p − 1
+    element-wise maxima of whole columns (NaN propagates alike)."""
+    if a.shape[1] == 0:
+        return np.zeros(a.shape[0])
+    out = np.maximum(a[:, 0], 0.0)
+    for c in range(1, a.shape[1]):
+        np.maximum(out, a[:, c], out=out)
+    return out
 
 
 def _accuracy(
