@@ -340,11 +340,12 @@ class KKTSystem:
                 M.data, M.indptr, A.data, A.indices, A.indptr, self._r, A.shape[1]
             )
             return 2.0 * self._c * m_max, a_max
-        m_rows = np.bincount(
-            np.repeat(np.arange(M.shape[0]), np.diff(M.indptr)), np.abs(M.data), M.shape[0]
+        # |M| 1 and |A|ᵀ r (the column sums of |RA|): two sparse products on the same structure
+        m_rows = sp.csr_matrix((np.abs(M.data), M.indices, M.indptr), shape=M.shape) @ np.ones(
+            M.shape[1]
         )
-        weights = np.abs(A.data) * np.repeat(self._r, np.diff(A.indptr))
-        a_cols = np.bincount(A.indices, weights, A.shape[1])  # column sums of |RA|
+        a_abs = sp.csr_matrix((np.abs(A.data), A.indices, A.indptr), shape=A.shape)
+        a_cols = a_abs.T @ self._r
         return 2.0 * self._c * float(m_rows.max(initial=0.0)), float(a_cols.max(initial=0.0))
 
     @property
