@@ -25,6 +25,7 @@ LAYERS: list[set[str]] = [
         "btd_qp.backends.cvxpy_",
         "btd_qp.backends.qpsolvers_",
         "btd_qp.backends.direct",
+        "btd_qp.backends.reduced",
     },
     {"btd_qp.answer", "btd_qp.solve", "btd_qp.compiled"},
 ]
