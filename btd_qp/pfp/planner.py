@@ -35,11 +35,13 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .. import _accel
 from .._validation import as_float_array
 from ..bernstein import bernstein_basis, derivative_matrix
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
+from . import _fast
 from .config import PFPConfig
 from .fields import (
     _continuous_repulsion,
@@ -58,6 +60,52 @@ FloatArray = NDArray[np.float64]
 def _frozen(a: FloatArray) -> FloatArray:
     a.setflags(write=False)
     return a
+
+
+def _writable(a: FloatArray) -> FloatArray:
+    """``a`` as a writable C-contiguous float64 array (one numba signature for every input)."""
+    if a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
+
+
+def _trusted_trajectory(cp: FloatArray, breakpoints: FloatArray) -> PiecewiseBezier:
+    """``PiecewiseBezier(cp, breakpoints, copy=False)`` without its checks, for the cycle's
+    own arrays (finite control points of the fixed layout, increasing breakpoints shifted by
+    a finite ``t_now``): the same object, attribute by attribute."""
+    traj = object.__new__(PiecewiseBezier)
+    durations = np.diff(breakpoints)
+    for a in (cp, breakpoints, durations):
+        a.setflags(write=False)
+    traj._control_points = cp
+    traj._breakpoints = breakpoints
+    traj._durations = durations
+    return traj
+
+
+def _segment_rows(E: FloatArray, width: int) -> tuple[NDArray[np.int64], FloatArray]:
+    """Rows of an evaluation matrix as (first column, ``width`` values): a point of a Bézier
+    segment depends on that segment's control points only. Dense rows if that fails."""
+    K = E.shape[1]
+    first = np.array([np.flatnonzero(row)[0] if row.any() else 0 for row in E], dtype=np.int64)
+    first = np.minimum(first, K - width)
+    vals = np.array([row[f : f + width] for row, f in zip(E, first, strict=True)])
+    rebuilt = np.zeros_like(E)
+    for j, f in enumerate(first):
+        rebuilt[j, f : f + width] = vals[j]
+    if not np.array_equal(rebuilt, E):  # pragma: no cover - guaranteed by the layout
+        return np.zeros(E.shape[0], dtype=np.int64), np.ascontiguousarray(E)
+    return first, np.ascontiguousarray(vals)
+
+
+def _or_none(value: float | None) -> float:
+    """An optional positive limit for the compiled kernels: ``None`` as ``-1``."""
+    return -1.0 if value is None else float(value)
+
+
+_ROOM_NONE = np.zeros(4)
+_NO_OBS = np.zeros((0, 1, 2))
+_NO_REACH = np.zeros((0, 1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,6 +206,11 @@ class _HorizonPlanner(ABC):
         self.predictor = HorizonPredictor(config, room)
         self._rel_times = config.relative_times()
         self._m = config.num_points
+        # compiled cycle (BTD_QP_ACCELERATOR, docs/pfp.md §8): "numba" loads it here
+        self._accel_mode = _accel.requested()
+        self._kernels = (
+            _fast.cycle_kernels(self._accel_mode) if self._accel_mode == "numba" else None
+        )
 
     @property
     def room(self) -> Room | None:
@@ -279,6 +332,22 @@ class _HorizonPlanner(ABC):
             raise InvalidInputError("obstacle_covariances has a negative position variance")
         return self._plan(start, t, rob, X, P, radii, g)
 
+    def _plan_trusted(
+        self,
+        t_now: float,
+        robot: ObjectEstimate,
+        obstacle_states: FloatArray,
+        obstacle_covariances: FloatArray,
+        obstacle_radii: FloatArray,
+        goal: FloatArray,
+    ) -> Plan:
+        """:meth:`plan_arrays` without its checks, for a caller's own float64 arrays of the
+        right shapes (the simulation loop's filter outputs): the same cycle."""
+        start = time.perf_counter()
+        radii = obstacle_radii.copy()
+        return self._plan(start, float(t_now), robot, obstacle_states, obstacle_covariances,
+                          radii, goal)  # fmt: skip
+
     @abstractmethod
     def _plan(
         self,
@@ -336,6 +405,30 @@ class _HorizonPlanner(ABC):
         self, X: FloatArray, P: FloatArray, radii: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         return self.predictor._obstacles(X, P, radii)
+
+    def _track_compiled(
+        self,
+        kernels: Any,
+        robot: ObjectEstimate,
+        X: FloatArray,
+        P: FloatArray,
+        radii: FloatArray,
+        times: FloatArray,
+        sub: int,
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Compiled ``predictor.track`` of the obstacles and the robot at ``times`` and the
+        reach ``r_r + r_o + k_σ√λ_max(P_r) + k_σ√λ_max(P_o)``; covariances every ``sub``-th
+        time (:func:`btd_qp.pfp._kernels.track_reach`)."""
+        cfg = self.config
+        pred = self.predictor
+        _, q_rob, q_obs = pred._grid(times)
+        room = pred.room
+        walls = _ROOM_NONE if room is None else np.array(room)
+        return kernels.track_reach(  # type: ignore[no-any-return]
+            _writable(X), _writable(P), _writable(radii), walls,
+            room is not None and X.shape[0] > 0, times, q_obs, _writable(robot.P), q_rob,
+            cfg.robot_radius, cfg.k_sigma, sub,
+        )  # fmt: skip
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(config={self.config!r})"
@@ -460,6 +553,11 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.ascontiguousarray(self.operator.g_s)  # (N, r+1)
+            # pre-folded for the compiled cycle: Δ[1:] → points on the grid
+            self._E_start, self._E_vals = _segment_rows(self._E, cfg.degree + 1)
+            self._EGt = np.ascontiguousarray((self._E @ self._g_v).T)
+            self._g_vt = np.ascontiguousarray(self._g_v.T)
+            self._node_gain_flat = np.ascontiguousarray(self._node_gain[:, 0])
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -587,6 +685,8 @@ class BTDPFPPlanner(_HorizonPlanner):
         d1, d2, h = rows
         u = (tau - bp[seg]) / h
         cp = prev.control_points[seg]  # (n+1, 2)
+        if self._kernels is not None:
+            return self._kernels.bezier_state(cp, d1, d2, u)  # cp: a read-only view
         n = self.config.degree
         v = bernstein_basis(n - 1, u) @ (d1 @ cp)
         a = bernstein_basis(n - 2, u) @ (d2 @ cp)
@@ -684,6 +784,11 @@ class BTDPFPPlanner(_HorizonPlanner):
         (``hold_start``), so the reference itself is never edited and the smoothness cost
         acts on the deformation alone.
         """
+        kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
+        if kernels is not None:
+            parts = self._continuous_compiled(kernels, t, robot, (X, P, radii), goal)
+            return self._finish_continuous(start, t, *parts, goal, radii)
+        self._kernels = None
         cfg = self.config
         pred = self.predictor
         grid, sub = self._grid, self._sub
@@ -720,14 +825,41 @@ class BTDPFPPlanner(_HorizonPlanner):
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps
+        at = slice(None, None, sub)
+        return self._finish_continuous(
+            start, t, S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid,
+            np.ascontiguousarray(rob_cov_grid[at]), np.ascontiguousarray(obs_cov_grid[:, at]),
+            goal, radii,
+        )  # fmt: skip
+
+    def _finish_continuous(
+        self,
+        start: float,
+        t: float,
+        S: FloatArray,
+        base_cp: FloatArray,
+        base_grid: FloatArray,
+        change: FloatArray,
+        eps: FloatArray,
+        delta: FloatArray,
+        force: FloatArray,
+        f_att: FloatArray,
+        obs_grid: FloatArray,
+        rob_cov: FloatArray,
+        obs_cov: FloatArray,
+        goal: FloatArray,
+        radii: FloatArray,
+    ) -> Plan:
+        """The end of a continuous cycle (both paths): the limits' re-solve, the trajectory,
+        the state kept for the C² start and the :class:`Plan` (covariances at the instants)."""
         if not self._use_operator:  # limits: one compiled re-solve with the final targets
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
             if new_cp is not None:
                 eps = (new_cp - base_cp).reshape(-1, 2)
         cp = base_cp + eps.reshape(base_cp.shape)
-        trajectory = PiecewiseBezier(cp, self._breakpoints_rel + t, copy=False)
+        trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
-        at = slice(None, None, sub)
+        at = slice(None, None, self._sub)
         disp = np.ascontiguousarray(delta[at])
         return self._make_plan(
             start,
@@ -735,16 +867,61 @@ class BTDPFPPlanner(_HorizonPlanner):
             trajectory,
             times=self._rel_times + t,
             robot_points=np.ascontiguousarray(S),
-            robot_cov=np.ascontiguousarray(rob_cov_grid[at]),
+            robot_cov=rob_cov,
             targets=S + disp,
             obs_pos=np.ascontiguousarray(obs_grid[:, at]),
-            obs_cov=np.ascontiguousarray(obs_cov_grid[:, at]),
+            obs_cov=obs_cov,
             f_rep=np.ascontiguousarray(force[at]),
             goal=goal,
             displacements=disp,
             f_att=f_att,
             radii=radii,
         )
+
+    def _continuous_compiled(
+        self,
+        kernels: Any,
+        t: float,
+        robot: ObjectEstimate,
+        obstacles: tuple[FloatArray, FloatArray, FloatArray],
+        goal: FloatArray,
+    ) -> tuple[FloatArray, ...]:
+        """The numerical part of :meth:`_plan_continuous` through the compiled kernels
+        (:mod:`btd_qp.pfp._fast`; every stage tested equal to the numpy path to 1e-12
+        relative): the arguments of :meth:`_finish_continuous` after ``start, t``."""
+        self._kernels = kernels
+        cfg = self.config
+        X, P, radii = obstacles
+        obs_grid, reach, obs_cov, rob_cov = self._track_compiled(
+            kernels, robot, X, P, radii, self._grid, self._sub
+        )
+        states, f_att = self._robot_states(kernels, robot.x, goal)
+        S = states[:, :2]
+        base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
+        change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
+        base_grid = self._E_points @ S
+        eps_start = self._g_s @ change
+        eps, delta, force = kernels.field_iterations(
+            base_grid, self._E_start, self._E_vals, self._g_vt, self._EGt, eps_start,
+            self._node_gain_flat, obs_grid, reach, cfg.repulsive_gain, cfg.influence_distance,
+            cfg.max_repulsive_force, cfg.field_iterations,
+        )  # fmt: skip
+        return S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid, rob_cov, obs_cov
+
+    def _robot_states(
+        self, kernels: Any, x0: FloatArray, goal: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """The robot's predicted states and attractive forces (compiled loop when saturated)."""
+        cfg = self.config
+        if cfg.max_attractive_force is None and cfg.max_speed is None:
+            return self.predictor._robot_attractive(x0, goal)
+        pred = self.predictor
+        states, f_att, _ = kernels.robot_prediction(
+            _writable(x0), _writable(goal), pred._A, pred._B, self._m, cfg.robot_mass,
+            cfg.attractive_gain, cfg.damping_gain, _or_none(cfg.max_attractive_force),
+            _or_none(cfg.max_speed), _NO_OBS, _NO_REACH, np.zeros(self._m), 0.0, 1.0, 1.0, False,
+        )  # fmt: skip
+        return states, f_att
 
     def _start_change(
         self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
@@ -830,14 +1007,29 @@ class PFPPlanner(_HorizonPlanner):
     ) -> Plan:
         cfg = self.config
         pred = self.predictor
-        obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
-        rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
-        sigma = _uncertainty_radius(rob_cov, cfg.k_sigma)
-        reach = _reach(cfg.robot_radius, None, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
-        states, f_att, f_rep = pred._robot_with_repulsion(robot.x, goal, sigma, obs_pos, reach)
+        kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
+        if kernels is not None:  # the same cycle compiled (docs/pfp.md §8)
+            obs_pos, reach, obs_cov, rob_cov = self._track_compiled(
+                kernels, robot, X, P, radii, self._rel_times, 1
+            )
+            states, f_att, f_rep = kernels.robot_prediction(
+                _writable(robot.x), _writable(goal), pred._A, pred._B, self._m, cfg.robot_mass,
+                cfg.attractive_gain, cfg.damping_gain, _or_none(cfg.max_attractive_force),
+                _or_none(cfg.max_speed), obs_pos, reach, np.zeros(self._m), cfg.repulsive_gain,
+                cfg.influence_distance, cfg.max_repulsive_force, True,
+            )  # fmt: skip
+        else:
+            obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
+            rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
+            sigma = _uncertainty_radius(rob_cov, cfg.k_sigma)
+            reach = _reach(cfg.robot_radius, None, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
+            states, f_att, f_rep = pred._robot_with_repulsion(
+                robot.x, goal, robot_sigma=sigma, obs_pos=obs_pos, obs_reach=reach
+            )
         S = np.ascontiguousarray(states[:, :2])
         times = self._rel_times + t
-        trajectory = PiecewiseBezier.through_points(S, times, degree=1)
+        # the polyline through the points (through_points(S, times, degree=1), unchecked)
+        trajectory = _trusted_trajectory(np.stack([S[:-1], S[1:]], axis=1), times)
         return self._make_plan(
             start,
             t,

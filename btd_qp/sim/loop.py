@@ -531,10 +531,11 @@ def _plan_cycle(
     radii: FloatArray,
     goal: FloatArray,
 ) -> Any:
-    """One planner call on the loop's estimates: the stacked-array entry point where the
-    planner has one (``plan_arrays``), else ``plan`` with trusted estimates."""
+    """One planner call on the loop's estimates: the library planners' unchecked stacked-array
+    entry (``_plan_trusted``: the loop's arrays are its own filters' float64 outputs), else
+    ``plan_arrays``, else ``plan`` with trusted estimates."""
     robot_est = _trusted_estimate(*robot)
-    plan_arrays = getattr(planner, "plan_arrays", None)
+    plan_arrays = getattr(planner, "_plan_trusted", None) or getattr(planner, "plan_arrays", None)
     if plan_arrays is not None:
         return plan_arrays(t, robot_est, states, covariances, radii, goal)
     obstacles = [
@@ -641,16 +642,23 @@ def simulate(
     first = sensors.measure(0, position, obstacles.positions)
     prior = sensors.velocity_prior(obstacles.velocities)
     estimator = StateEstimator(dt, cfg.sensors, position, first, prior, vectorized=True)
+    kernels = estimator._kernels  # the compiled kernels when BTD_QP_ACCELERATOR loads them
     velocity = np.zeros(2)  # robot velocity at the end of the previous period [m/s]
     reach = radii + rr
     wall_cov = np.zeros((4, 4, 4))
     all_radii = radii.copy() if cfg.wall_radius is None else np.append(radii, [cfg.wall_radius] * 4)
 
+    # each obstacle's gap now, kept for the next period's lower bound (see below)
+    gap_now = np.full(n, math.inf)
+    speeds = scenario.obstacle_speeds  # kept by the reflections
+
     def gaps_now() -> float:
+        nonlocal gap_now
         if n == 0:
             return math.inf
         d = obstacles.positions - position
-        return float((np.hypot(d[:, 0], d[:, 1]) - reach).min())
+        gap_now = np.hypot(d[:, 0], d[:, 1]) - reach
+        return float(gap_now.min())
 
     times = [0.0]
     path = [position.copy()]
@@ -709,7 +717,13 @@ def simulate(
             plans.append(_record_plan(plan, t, goal_index, cfg.trajectory_samples, n))
         # the executed plan piece: velocity and acceleration at both ends, peak acceleration
         t_next = min(t + dt, float(traj.tf))
-        _, d1, d2 = _derivatives(traj, np.array([t, 0.5 * (t + t_next), t_next]))
+        at = np.array([t, 0.5 * (t + t_next), t_next])
+        if kernels is not None:  # compiled (BTD_QP_ACCELERATOR): equal to rounding
+            _, d1, d2 = kernels.bezier_derivatives(
+                traj.control_points, traj.breakpoints, traj.durations, at
+            )
+        else:
+            _, d1, d2 = _derivatives(traj, at)
         switch.append(np.array([d1[0], d2[0], d1[2], d2[2]]))
         peaks.append(float(np.hypot(d2[:, 0], d2[:, 1]).max()))
 
@@ -720,8 +734,17 @@ def simulate(
         position = motion.positions[-1].copy()
         errors.append(motion.tracking_error)
         if n:
-            period_gap, first_hit = _period_contacts(motion, pieces, reach, starts, velocities)
-            min_clear = min(min_clear, period_gap)
+            # The distance to obstacle i cannot shrink by more than the robot's path length
+            # plus |v_i| dt over the period: when that lower bound stays above the smallest
+            # gap so far (and above contact), the exact check cannot change the run.
+            step = np.diff(motion.positions, axis=0)
+            travel = float(np.hypot(step[:, 0], step[:, 1]).sum())
+            bound = float((gap_now - speeds * dt).min()) - travel
+            if bound > min_clear + 1e-9 and bound > 1e-9:
+                first_hit = None
+            else:
+                period_gap, first_hit = _period_contacts(motion, pieces, reach, starts, velocities)
+                min_clear = min(min_clear, period_gap)
         else:
             first_hit = None
         walls = wall_gaps(motion.positions)
