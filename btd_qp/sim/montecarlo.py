@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import _accel
 from ..exceptions import ConfigurationError
 from ..pfp import PFPConfig
 from .executors import Executor, SerialExecutor, TaskFailure
@@ -175,14 +176,39 @@ class RunTask:
     robot: str = "omni"
 
 
+#: Planners built in this process, by (name, configuration): a worker builds each once (the
+#: BTD-PFP constructor precomputes its operator, ~15 ms) and :func:`simulate` starts every
+#: run afresh (``reset()``, ``set_room()``), so a reused planner gives the same run.
+_PLANNERS: dict[tuple[str, PFPConfig, str], Any] = {}
+
+
+def _planner(name: str, config: PFPConfig) -> Any:
+    """``make_planner(name, config)``, built once per process and configuration."""
+    try:
+        key = (name, config, _accel.requested())
+        hash(key)
+    except TypeError:  # pragma: no cover - a configuration holding arrays
+        return make_planner(name, config)
+    planner = _PLANNERS.get(key)
+    if planner is None:
+        if len(_PLANNERS) >= 16:
+            _PLANNERS.clear()
+        planner = _PLANNERS[key] = make_planner(name, config)
+    return planner
+
+
 def run_task(task: RunTask) -> RunMetrics:
     """Run one task and return its metrics (the function the executors map)."""
     scenario = random_scenario(task.seed, task.scenario)
-    planner = make_planner(task.planner, task.pfp)
+    planner = _planner(task.planner, task.pfp)
     run = simulate(
         scenario, planner, config=task.simulation, seed=task.seed, record=False, robot=task.robot
     )
     return run.metrics(run_index=task.index)
+
+
+#: A two-sided confidence interval ``(low, high)``.
+Interval = tuple[float, float]
 
 
 @dataclass(frozen=True)
@@ -192,29 +218,29 @@ class PlannerSummary:
     planner: str
     runs: int
     success_rate: float
-    success_ci: tuple[float, float]
+    success_ci: Interval
     collision_rate: float
-    collision_ci: tuple[float, float]
+    collision_ci: Interval
     timeout_rate: float
     wall_collision_rate: float
     min_clearance_mean: float
-    min_clearance_ci: tuple[float, float]
+    min_clearance_ci: Interval
     time_to_goals_median: float
     path_length_mean: float
-    path_length_ci: tuple[float, float]
+    path_length_ci: Interval
     max_curvature_median: float
-    max_curvature_ci: tuple[float, float]
+    max_curvature_ci: Interval
     rms_jerk_mean: float
-    rms_jerk_ci: tuple[float, float]
+    rms_jerk_ci: Interval
     cycle_time_mean: float
-    cycle_time_ci: tuple[float, float]
+    cycle_time_ci: Interval
     cycle_time_p99: float
     peak_lateral_acceleration_mean: float = math.nan
-    peak_lateral_acceleration_ci: tuple[float, float] = (math.nan, math.nan)
+    peak_lateral_acceleration_ci: Interval = (math.nan, math.nan)
     max_acceleration_jump_median: float = math.nan
     max_velocity_jump_median: float = math.nan
     tracking_error_rms_mean: float = math.nan
-    tracking_error_rms_ci: tuple[float, float] = (math.nan, math.nan)
+    tracking_error_rms_ci: Interval = (math.nan, math.nan)
     tracking_error_max: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
