@@ -178,6 +178,23 @@ class CompiledDeformation:
         **layout_options: Any,
     ) -> None:
         self.constraints: tuple[Constraint, ...] = tuple(check_constraints(constraints))
+        # how to build the same compiled problem on a subset of the plugins (solve_relaxed)
+        self._recipe = (
+            layout_or_reference,
+            target_times,
+            solver,
+            {
+                "settings": settings,
+                "solver_options": solver_options,
+                "feasibility_tol": feasibility_tol,
+                "optimality_tol": optimality_tol,
+                "time_limit": time_limit,
+                "options": options,
+                **layout_options,
+            },
+        )
+        self._subsets: dict[tuple[int, ...], CompiledDeformation] = {}
+        self._relaxed_keep: tuple[int, ...] | None = None
         self.spec = parse_method(solver)
         # refuse by the plugins' declared kind now, not at the first solve
         check_supports(
@@ -462,6 +479,112 @@ class CompiledDeformation:
         )
         result.info["compilations"] = self.compilations
         return result
+
+    def solve_relaxed(
+        self, trajectory: PiecewiseBezier, targets: ArrayLike, *, reuse: bool = False
+    ) -> tuple[DeformationResult, list[str]] | None:
+        """Solve with as many of the plugins as can hold; for when :meth:`solve` cannot.
+
+        Plugins whose terms cannot be formed for this reference (a
+        :class:`~btd_qp.exceptions.ConfigurationError`, e.g. ``CurvatureBound`` on a
+        reference that stops) are left out; if the rest is infeasible, an irreducible
+        conflicting set is found (:func:`btd_qp.solve.find_conflicting`) and its member
+        listed last in ``constraints`` is left out, until the rest holds. The subset of the
+        previous relaxed call is tried first (no diagnosis while it keeps working). Each
+        subset is compiled once (kept). The answer is checked like every other; what was left
+        out is returned, never hidden.
+
+        Parameters
+        ----------
+        trajectory, targets
+            As in :meth:`solve`.
+        reuse : bool, keyword-only
+            Solve on the subset of the previous relaxed call directly, without looking for
+            more plugins that could hold (a real-time loop's cheap path); the full search
+            only if that fails.
+
+        Returns
+        -------
+        (DeformationResult, list of str) or None
+            The result on the kept plugins and the names of those left out; ``None`` when
+            no plugin can be kept or the solver fails (not infeasible).
+        """
+        from .exceptions import InfeasibleError, SolverFailedError
+
+        if reuse and self._relaxed_keep is not None:
+            try:
+                return self._relaxed_result(self._relaxed_keep, trajectory, targets)
+            except (InfeasibleError, SolverFailedError, ConfigurationError):
+                pass
+
+        lay = self.layout
+        problem = DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
+        ctx = FormulationContext(problem)
+        keep = []
+        for i, plugin in enumerate(self.constraints):
+            try:
+                plugin.terms(ctx)
+            except ConfigurationError:
+                continue
+            keep.append(i)
+        kept = tuple(keep)
+        # solve() already failed on every plugin; first what has not been tried: the plugins
+        # that can be formed, then the subset that held last time
+        order = [kept] if kept != tuple(range(len(self.constraints))) else []
+        previous = self._relaxed_keep
+        if previous is not None and previous != kept and set(previous) <= set(kept):
+            order.append(previous)
+        for subset in order:
+            try:
+                return self._relaxed_result(subset, trajectory, targets)
+            except InfeasibleError:
+                continue
+            except (SolverFailedError, ConfigurationError):
+                return None
+        # then diagnose: leave out the member listed last of an irreducible conflict, repeat
+        subset = kept
+        while subset:
+            plugins = [self.constraints[i] for i in subset]
+            names = set(
+                find_conflicting(
+                    problem,  # on this layout: only which plugins conflict matters here
+                    plugins,
+                    self.spec.name,
+                    time_limit=self._time_limit,
+                )
+            )
+            culprit = [i for i in subset if self.constraints[i].name in names][-1:]
+            if not culprit:
+                return None
+            subset = tuple(i for i in subset if i not in culprit)
+            if not subset:
+                return None
+            try:
+                return self._relaxed_result(subset, trajectory, targets)
+            except InfeasibleError:
+                continue
+            except (SolverFailedError, ConfigurationError):
+                return None
+        return None
+
+    def _subset(self, subset: tuple[int, ...]) -> CompiledDeformation:
+        """The same compiled problem on the plugins ``subset`` (built once, kept)."""
+        comp = self._subsets.get(subset)
+        if comp is None:
+            layout_or_ref, times, solver, kwargs = self._recipe
+            plugins = [self.constraints[i] for i in subset]
+            comp = CompiledDeformation(layout_or_ref, times, plugins, solver, **kwargs)
+            self._subsets[subset] = comp
+        return comp
+
+    def _relaxed_result(
+        self, subset: tuple[int, ...], trajectory: PiecewiseBezier, targets: ArrayLike
+    ) -> tuple[DeformationResult, list[str]]:
+        result = self._subset(subset).solve(trajectory, targets, diagnose=False)
+        self._relaxed_keep = subset
+        left_out = [c.name for i, c in enumerate(self.constraints) if i not in subset]
+        result.info["relaxed"] = left_out
+        return result, left_out
 
     def _closed_form(self, program: ConvexProgram) -> Any:
         def exact() -> NDArray[np.float64]:

@@ -220,3 +220,60 @@ def test_an_infeasible_conic_program_is_reported_infeasible() -> None:
             comp.solve(traj, targets, diagnose=False)
         with pytest.raises(InfeasibleError):  # the same verdict as Clarabel's own
             deform(traj, times, targets, "direct:clarabel", constraints=[VelocityBound(v_max)])
+
+
+def test_solve_relaxed_leaves_out_the_infeasible_plugin_and_says_so() -> None:
+    # a 1.2 m swerve through hard targets cannot keep the curvature under 0.05 1/m
+    from btd_qp.exceptions import InfeasibleError
+
+    from .test_constraints_problems import max_speed
+
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    plugins = [CurvatureBound(0.05), VelocityBound(3.0)]
+    comp = CompiledDeformation(traj, times, plugins, METHOD)
+    with pytest.raises(InfeasibleError):
+        comp.solve(traj, targets, diagnose=False)
+    result, left_out = comp.solve_relaxed(traj, targets)
+    assert left_out == ["CurvatureBound"] and result.info["relaxed"] == left_out
+    alone = deform(traj, times, targets, METHOD, constraints=[VelocityBound(3.0)])
+    assert _rel(result.displacements, alone.displacements) <= 1e-9
+    assert max_speed(result.trajectory) <= 3.0 * (1 + 1e-6)  # the kept bound, densely
+    again, _ = comp.solve_relaxed(traj, targets, reuse=True)  # the subset compiled once
+    assert _rel(again.displacements, result.displacements) <= 1e-9
+    assert len(comp._subsets) == 1 and comp.compilations == 1
+
+
+def test_the_planner_keeps_the_limits_that_hold_when_the_curvature_cannot() -> None:
+    # a robot at 0.3 m/s toward a goal 12 m away: the curvature surrogate's ceiling
+    # κ(ρ·speed)² cannot hold the held start acceleration; velocity and acceleration can
+    from .test_constraints_problems import max_acceleration, max_speed
+
+    cfg = PFPConfig(
+        attractive_gain=0.5,
+        damping_gain=1.2,
+        max_speed=1.5,
+        max_attractive_force=1.8,
+        field_evaluation="continuous",
+        degree=5,
+        smoothness_weight=0.3,
+        displacement_time=1.0,
+        start_state="previous",
+    )
+    limits = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
+    planner = BTDPFPPlanner(cfg, constraints=limits)
+    P = np.diag([1e-3, 1e-3, 1e-4, 1e-4])
+    x = np.array([0.0, 0.0, 0.3, 0.0])
+    for k in range(4):
+        t = 0.1 * k
+        tr = planner.plan(t, ObjectEstimate(x, P, 0.3), [], [12.0, 0.0]).trajectory
+        assert max_speed(tr) <= 2.5 * (1 + 1e-6)
+        assert max_acceleration(tr) <= 3.0 * (1 + 1e-6)
+        x = np.r_[tr(t + 0.1), tr.derivative(1)(t + 0.1)]
+    assert planner.fallbacks == 0
+    assert planner.relaxed == 4 and planner.relaxed_plugins == {"CurvatureBound": 4}
+    # nothing rebuilt per cycle: the full set compiled at most once (its curvature terms
+    # could not even be formed here), the kept subset once
+    assert planner.compiled.compilations <= 1
+    subsets = planner.compiled._subsets
+    assert len(subsets) == 1 and all(c.compilations == 1 for c in subsets.values())

@@ -58,10 +58,13 @@ MAX_VARS = 2000
 #: ``STEP_TOL`` relative to ``max(1, |z|)``.
 CONE_TOL = 1e-11
 STEP_TOL = 1e-9
+#: A warm start whose first iteration leaves a cone violated by more than this (relative)
+#: is abandoned for a cold one.
+WARM_RESTART = 1e-3
 #: SQP iterations before the solve is handed to Clarabel (an interior-point method with
 #: infeasibility certificates): SQP stalls where the cones cannot all hold although every
 #: relaxation is feasible, and an infeasible problem must be reported as such.
-MAX_SQP = 25
+MAX_SQP = 30
 
 _ACTIVE = np.int32(1)
 
@@ -227,13 +230,21 @@ class ReducedHandle(HandleBase):
     def _safeguard(self, t0: float, iterations: int) -> Solution:
         """The program solved by Clarabel instead (SQP did not converge): its answer or its
         infeasibility certificate, marked in ``info["safeguard"]``."""
+        from ._patterns import PatternGrew
         from .direct import DirectHandle
 
-        handle = DirectHandle(
-            self.program, SetupRequest("clarabel", self.high_accuracy_clarabel(), False, None)
-        )
-        handle.native_limit = True
-        handle.interruptible = False
+        handle = getattr(self, "_guard", None)
+        if handle is not None:
+            try:
+                handle.update(self.program)
+            except PatternGrew:
+                handle = None
+        if handle is None:  # set up once, then only updated (a loop may come back here)
+            request = SetupRequest("clarabel", self.high_accuracy_clarabel(), True, None)
+            handle = DirectHandle(self.program, request)
+            handle.native_limit = True
+            handle.interruptible = False
+            self._guard = handle
         sol = handle.solve()
         sol.info["safeguard"] = f"direct:clarabel after {MAX_SQP} SQP iterations"
         sol.iterations = iterations + (sol.iterations or 0)
@@ -303,6 +314,7 @@ class ReducedHandle(HandleBase):
             use_prev = warm and self._dirs is not None and self._dirs.size == dirs.size
             H0 = self._H
             f = np.zeros(p)
+            start = 1  # the iteration whose half-planes come from the closed form's point
             while True:
                 outer += 1
                 if n_c:
@@ -316,11 +328,11 @@ class ReducedHandle(HandleBase):
                         unit = X / cones.per_row(safe)
                         # a cone at its apex keeps its previous direction (any unit works)
                         zero = cones.per_row(nrm <= 0)
-                        dirs = np.where(zero, dirs, unit) if outer > 1 else unit
-                        if zero.any() and outer == 1:
+                        dirs = np.where(zero, dirs, unit) if outer > start else unit
+                        if zero.any() and outer == start:
                             dirs[zero] = 0.0
                             dirs[cones.starts[nrm <= 0]] = 1.0
-                        curv = mu_c / safe if outer > 1 else None
+                        curv = mu_c / safe if outer > start else None
                     v = cones.dot(dirs, FN)  # (n_c, p): n̂_iᵀ F_i N
                     cut = v - CN
                     dcut = teq - cones.dot(dirs, Xeq)
@@ -366,6 +378,13 @@ class ReducedHandle(HandleBase):
                 t = teq + CN @ z
                 nrm = cones.norms(X)
                 viol = np.maximum(nrm - t, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
+                if outer == 1 and use_prev and viol.max(initial=0.0) > WARM_RESTART:
+                    # the previous half-planes are far from this problem's: start afresh
+                    # from the closed form (the next iteration is a cold first one)
+                    z = np.zeros(p)
+                    mu_c = np.zeros(n_c)
+                    start = 2
+                    continue
                 # Newton's local quadratic rate: after a step of δ the iterate is within
                 # O(δ²) of the optimum, so a step below STEP_TOL after a curvature step ends it
                 if (

@@ -434,6 +434,12 @@ class _HorizonPlanner(ABC):
         return f"{type(self).__name__}(config={self.config!r})"
 
 
+#: After a cycle whose limits could not all hold, the planner re-solves with the subset that
+#: held (cheap) and tries every limit again on the cycle after this many (proving
+#: infeasibility costs a diagnosis every time).
+RETRY_ALL_LIMITS = 10
+
+
 class BTDPFPPlanner(_HorizonPlanner):
     """BTD-PFP: PFP prediction deformed by BTD through the repulsive field (section V).
 
@@ -447,9 +453,12 @@ class BTDPFPPlanner(_HorizonPlanner):
         Constraint plugins (limits in the loop). Field at the points: each cycle solves the
         deformation with :func:`btd_qp.deform` on absolute times. Continuous mode: a
         :class:`~btd_qp.compiled.CompiledDeformation` built once here (``planner.compiled``)
-        is re-solved once per cycle; infeasible cycles keep the unconstrained solution and
-        are counted in ``planner.fallbacks``. Without constraints (and ``method="kkt"``) the
-        precomputed operator is used.
+        is re-solved once per cycle; a cycle whose limits cannot all hold keeps those that
+        can (``CompiledDeformation.solve_relaxed``; counted in ``planner.relaxed``, per plugin
+        left out in ``planner.relaxed_plugins``; the next cycles reuse that subset, and every
+        limit is tried again after :data:`RETRY_ALL_LIMITS` cycles), and one where none can
+        keeps the unconstrained solution (counted in ``planner.fallbacks``). Without
+        constraints (and ``method="kkt"``) the precomputed operator is used.
     method : str
         Field at the points: the method of :func:`btd_qp.deform` (``"kkt"``,
         ``"cvxpy:CLARABEL"``, …). Continuous mode with constraints: the compiled solver
@@ -529,6 +538,9 @@ class BTDPFPPlanner(_HorizonPlanner):
                 **self._continuous_layout_options(),
             )
             self.fallbacks = 0
+            self.relaxed = 0
+            self.relaxed_plugins: dict[str, int] = {}
+            self._keep_relaxed = 0
             self.compiled: Any = None
             if not self._use_operator:
                 from ..compiled import CompiledDeformation
@@ -964,13 +976,26 @@ class BTDPFPPlanner(_HorizonPlanner):
             a = own_a + change[2]
             cp[0, 2] = 2.0 * q1 - q0 + a * (h * h / (n * (n - 1)))
         reference = PiecewiseBezier(cp, self._breakpoints_rel, copy=False)
-        try:
-            result = self.compiled.solve(reference, targets, diagnose=False)
-        except (InfeasibleError, SolverFailedError, ConfigurationError):
-            # infeasible limits, or a plugin that cannot be formed for this reference (e.g.
-            # a curvature bound on a reference at rest): keep the unconstrained solution
+        relaxed = None
+        if self._keep_relaxed > 0:  # shortly after a relaxed cycle: the subset that held
+            self._keep_relaxed -= 1
+            relaxed = self.compiled.solve_relaxed(reference, targets, reuse=True)
+        if relaxed is None:
+            try:
+                result = self.compiled.solve(reference, targets, diagnose=False)
+                return np.array(result.trajectory.control_points)
+            except (InfeasibleError, SolverFailedError, ConfigurationError):
+                # infeasible limits, or a plugin that cannot be formed for this reference
+                # (a curvature bound on a reference at rest): keep the limits that can hold
+                relaxed = self.compiled.solve_relaxed(reference, targets)
+                self._keep_relaxed = RETRY_ALL_LIMITS - 1
+        if relaxed is None:  # none can: the unconstrained solution
             self.fallbacks += 1
             return None
+        result, left_out = relaxed
+        self.relaxed += 1
+        for name in left_out:
+            self.relaxed_plugins[name] = self.relaxed_plugins.get(name, 0) + 1
         return np.array(result.trajectory.control_points)
 
 
