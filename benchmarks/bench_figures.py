@@ -1,0 +1,132 @@
+"""The performance figures of issue 13 in one command (about a minute on a quiet 2-core machine).
+
+Run: ``python benchmarks/bench_figures.py`` (``--runs N`` for the Monte Carlo batch, default
+40 scenarios × 3 planners; ``--cycles N`` per planner case).
+
+Prints, with the machine and the load average before and after:
+
+1. the BTD-PFP planning cycle with 5 obstacles (``plan()`` with a list of
+   :class:`~btd_qp.pfp.ObjectEstimate`, the ``paper`` and ``simulation`` presets: continuous
+   field, three iterations, C² start; ``t_now`` advancing by 0.1 s), median wall and CPU time,
+   the numpy path (``BTD_QP_ACCELERATOR=numpy``, the default) and the compiled one
+   (``=numba``) interleaved in blocks in the same process, and their ratio;
+2. the Monte Carlo throughput: ``run_montecarlo`` on 2 worker processes (what
+   ``btd-qp montecarlo --runs N --workers 2`` runs; worker start-up included) with the compiled
+   path, and with the numpy path on half the runs for the ratio;
+3. the one-off costs: ``import btd_qp`` and the load of the compiled kernels from numba's
+   cache in a fresh process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ACCEL = "BTD_QP_ACCELERATOR"
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def load() -> str:
+    return ", ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def cycles(settings: str, n_cycles: int) -> dict[str, tuple[float, float]]:
+    """Median (wall, CPU) [s] of a BTD-PFP cycle per mode, blocks of 200 cycles interleaved."""
+    from bench_pfp import scenario
+
+    from btd_qp.pfp import BTDPFPPlanner
+    from btd_qp.sim.loop import simulation_pfp_config
+
+    cfg = simulation_pfp_config(0.3, settings)
+    robot, obstacles, goal = scenario(5, 0)
+    planners = {}
+    for mode in ("numpy", "numba"):
+        os.environ[ACCEL] = mode
+        planners[mode] = BTDPFPPlanner(cfg)
+    wall: dict[str, list[float]] = {m: [] for m in planners}
+    cpu: dict[str, list[float]] = {m: [] for m in planners}
+    clock = {m: iter(np.arange(10**7) * 0.1) for m in planners}
+    for block in range(max(n_cycles // 200, 1) + 1):
+        for mode, planner in planners.items():
+            for _ in range(200):
+                t = next(clock[mode])
+                w0, c0 = time.perf_counter(), time.thread_time()
+                planner.plan(t, robot, obstacles, goal)
+                if block:  # the first block warms up
+                    cpu[mode].append(time.thread_time() - c0)
+                    wall[mode].append(time.perf_counter() - w0)
+    return {m: (float(np.median(wall[m])), float(np.median(cpu[m]))) for m in planners}
+
+
+def montecarlo(runs: int, mode: str) -> tuple[int, float, float]:
+    """(simulations, elapsed [s], simulations/s) of a batch on 2 workers in ``mode``."""
+    from btd_qp.sim.executors import ProcessExecutor
+    from btd_qp.sim.montecarlo import MonteCarloConfig, run_montecarlo
+
+    os.environ[ACCEL] = mode  # inherited by the worker processes
+    with ProcessExecutor(2) as ex:
+        result = run_montecarlo(MonteCarloConfig(runs=runs), ex)
+    return len(result.records), result.elapsed, result.throughput
+
+
+def fresh(code: str) -> float:
+    """Seconds ``code`` takes in a fresh interpreter (numba mode)."""
+    env = {**os.environ, ACCEL: "numba", "PYTHONPATH": ROOT}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=40, help="Monte Carlo scenarios")
+    parser.add_argument("--cycles", type=int, default=2000, help="timed cycles per case")
+    args = parser.parse_args(argv)
+    print(
+        f"# Issue 13 figures\n\n{platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}; "
+        f"load average before: {load()}\n"
+    )
+    t_import = fresh("import time; t = time.perf_counter(); import btd_qp; "
+                     "print(time.perf_counter() - t)")  # fmt: skip
+    t_kernels = fresh(
+        "import time; from btd_qp.pfp import _fast; t = time.perf_counter(); "
+        "_fast.cycle_kernels('numba'); print(time.perf_counter() - t)"
+    )
+    print("## BTD-PFP cycle, 5 obstacles, plan() (goal: median <= 50 µs)\n")
+    print("| preset | numpy wall µs | numpy CPU µs | numba wall µs | numba CPU µs | ratio |")
+    print("|---|---|---|---|---|---|")
+    for settings in ("paper", "simulation"):
+        r = cycles(settings, args.cycles)
+        (nw, nc), (fw, fc) = r["numpy"], r["numba"]
+        print(
+            f"| {settings} | {1e6 * nw:.1f} | {1e6 * nc:.1f} | **{1e6 * fw:.1f}** "
+            f"| {1e6 * fc:.1f} | {nc / fc:.1f}× |"
+        )
+    print("\n## Monte Carlo on 2 workers (goal: >= 20 simulations/s)\n")
+    print("| mode | simulations | elapsed s (worker start-up included) | simulations/s |")
+    print("|---|---|---|---|")
+    fast = montecarlo(args.runs, "numba")
+    slow = montecarlo(max(args.runs // 2, 1), "numpy")
+    for mode, (n, elapsed, rate) in (("numba", fast), ("numpy", slow)):
+        best = "**" if mode == "numba" else ""
+        print(f"| {mode} | {n} | {elapsed:.1f} | {best}{rate:.1f}{best} |")
+    print(f"\nnumba / numpy throughput: {fast[2] / slow[2]:.1f}×")
+    print(
+        f"\nOne-off, fresh process: import btd_qp {1e3 * t_import:.0f} ms; compiled kernels "
+        f"from numba's cache {1e3 * t_kernels:.0f} ms (numba's import included)."
+    )
+    print(f"Load average after: {load()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
