@@ -471,15 +471,12 @@ def make_planner(name: str, config: Any = None, **options: Any) -> Planner:
 
 def _wall_states(position: FloatArray, width: float, height: float, radius: float) -> FloatArray:
     """States (4, 4) of the wall discs of :func:`wall_estimates` (left, right, bottom, top)."""
-    x, y = float(position[0]), float(position[1])
-    return np.array(
-        [
-            [-radius, y, 0.0, 0.0],
-            [width + radius, y, 0.0, 0.0],
-            [x, -radius, 0.0, 0.0],
-            [x, height + radius, 0.0, 0.0],
-        ]
-    )
+    walls = np.zeros((4, 4))
+    walls[:2, 0] = -radius, width + radius
+    walls[2:, 1] = -radius, height + radius
+    walls[:2, 1] = position[1]
+    walls[2:, 0] = position[0]
+    return walls
 
 
 def wall_estimates(
@@ -667,8 +664,8 @@ def simulate(
     gaps = [gaps_now()]
     cycles: list[float] = []
     errors: list[float] = []
-    switch: list[FloatArray] = []
-    peaks: list[float] = []
+    velocities_at: list[FloatArray] = []  # per cycle: the plan's (3, 2) velocities and
+    accelerations_at: list[FloatArray] = []  # accelerations at the period's start/middle/end
     rx, rP, ox, oP = [], [], [], []
     plans: list[PlanRecord] = []
 
@@ -724,8 +721,8 @@ def simulate(
             )
         else:
             _, d1, d2 = _derivatives(traj, at)
-        switch.append(np.array([d1[0], d2[0], d1[2], d2[2]]))
-        peaks.append(float(np.hypot(d2[:, 0], d2[:, 1]).max()))
+        velocities_at.append(d1)
+        accelerations_at.append(d2)
 
         # Obstacles move; the robot drives; check the whole period in continuous time.
         starts, velocities = obstacles.positions.copy(), obstacles.velocities.copy()
@@ -787,6 +784,8 @@ def simulate(
     def stack(items: list[FloatArray], shape: tuple[int, ...]) -> FloatArray:
         return np.array(items, dtype=np.float64) if items else np.zeros((0, *shape))
 
+    d1s, d2s = stack(velocities_at, (3, 2)), stack(accelerations_at, (3, 2))
+
     return SimulationRun(
         scenario=scenario,
         planner_name=str(getattr(planner, "name", type(planner).__name__)),
@@ -813,6 +812,6 @@ def simulate(
         robot=drive.kind,
         robot_headings=np.array(headings),
         tracking_errors=np.array(errors),
-        plan_switch_states=stack(switch, (4, 2)),
-        plan_peak_accelerations=np.array(peaks),
+        plan_switch_states=np.stack([d1s[:, 0], d2s[:, 0], d1s[:, 2], d2s[:, 2]], axis=1),
+        plan_peak_accelerations=np.hypot(d2s[..., 0], d2s[..., 1]).max(axis=1, initial=0.0),
     )
