@@ -69,6 +69,8 @@ OPTIMALITY_TOL: dict[str, float] = {
 # Below this multiple of the machine epsilon times the coordinates' magnitude, a violation
 # is beneath the resolution of the deformed control points themselves.
 _RESOLUTION = 1e3 * np.finfo(float).eps
+# Programs with at most this many unknowns keep P dense in the check's plan.
+_DENSE_P = 400
 
 
 @dataclass
@@ -135,8 +137,10 @@ def _fmt(value: float) -> str:
 class _Plan:
     """Everything the check needs that depends only on the program's matrices: every
     constraint row stacked once (``R``: equality and inequality rows, then per cone batch
-    the rows of ``F`` and of ``c``), its transposes, row norms and index arrays. Cached per
-    structure, so that a compiled re-solve pays a few vectorised operations per check."""
+    the rows of ``F`` and of ``c``) as CSR arrays, row norms and index arrays. Cached per
+    structure, so that a compiled re-solve pays a few vectorised operations per check; a
+    program with the same sparsity patterns but new numbers (a plugin re-evaluated for a new
+    reference) reuses the index work and only refreshes the values (:meth:`refreshed`)."""
 
     def __init__(self, program: ConvexProgram) -> None:
         mats: list[sp.csr_matrix] = []
@@ -153,13 +157,23 @@ class _Plan:
             else:
                 lin.append((i, b.source, r, r + b.rows))
                 r += b.rows
-        R = sp.vstack(mats, format="csr") if mats else sp.csr_matrix((0, program.n_vars))
-        absR = abs(R)
-        self.R = R
-        self.RT = R.T.tocsr()
-        self.absRT = absR.T.tocsr()
-        norms = np.asarray(absR.sum(axis=1)).ravel()
-        self.n_rows = R.shape[0]
+        mats = [m if sp.issparse(m) and m.format == "csr" else sp.csr_matrix(m) for m in mats]
+        self.n_rows = r
+        self.layout = weakref.ref(program.problem.layout)
+        # the structure: each matrix's pattern, and R's row and column of every stored entry
+        # (R is the matrices stacked, its values their values concatenated)
+        self.patterns = [(m.shape, m.indptr.copy(), m.indices.copy()) for m in mats]
+        self.n_vars = program.n_vars
+        offsets = np.cumsum([0, *[m.shape[0] for m in mats]])
+        rows = [
+            o + np.repeat(np.arange(m.shape[0]), np.diff(m.indptr))
+            for o, m in zip(offsets, mats, strict=False)
+        ]
+        self._row_of = np.concatenate(rows or [np.zeros(0, np.intp)]).astype(np.intp)
+        self._cols = np.concatenate([m.indices for m in mats] or [np.zeros(0, np.intp)]).astype(
+            np.intp
+        )
+        data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
         # linear rows (equalities and inequalities), vectorised
         self.lin_blocks = [i for i, *_ in lin]
         self.lin_idx = (
@@ -170,7 +184,6 @@ class _Plan:
         self.ineq_mask = np.repeat([k == "ineq" for k in kinds], sizes).astype(bool)
         self.eq_idx = self.lin_idx[~self.ineq_mask]
         self.ineq_idx = self.lin_idx[self.ineq_mask]
-        self.lin_norms = norms[self.lin_idx]
         self.lin_starts = np.cumsum([0, *sizes[:-1]]).astype(np.intp)
         self.lin_sources = [src for _, src, _, _ in lin]
         # the BTD rows grouped by constraint family (for the messages)
@@ -191,16 +204,99 @@ class _Plan:
         self.btd_starts = np.cumsum([0, *[len(rr) for rr in fam_rows.values()][:-1]]).astype(
             np.intp
         )
-        self.cone_norms = [
-            norms[start : start + p * q].reshape(p, q).sum(axis=1)
-            + norms[start + p * q : start + p * (q + 1)]
-            for _, _, start, p, q in self.cones
+        # the residual families' names as DeformationLayout.residuals_by_family spells them
+        self.btd_families = [name.removeprefix("btd: ") for name in self.btd_names]
+        self.all_families = [
+            name
+            for blk in lay.blocks
+            for name in (("C0", "C1") if blk.kind == "joints" else (blk.kind,))
         ]
-        self.P = program.P
-        self.p_norm = float(np.asarray(abs(self.P).sum(axis=1)).max(initial=0.0))
+        # every cone of every batch at once: rows of F (cone by cone) and of c in R
+        empty = np.zeros(0, np.intp)
+        self.cone_blocks = [i for i, *_ in self.cones]
+        self.cone_sources = [src for _, src, *_ in self.cones]
+        self.cone_F_idx = np.concatenate(
+            [np.arange(a, a + p * q) for _, _, a, p, q in self.cones] or [empty]
+        )
+        self.cone_t_idx = np.concatenate(
+            [np.arange(a + p * q, a + p * (q + 1)) for _, _, a, p, q in self.cones] or [empty]
+        )
+        dims = np.concatenate([np.full(p, q, np.intp) for *_, p, q in self.cones] or [empty])
+        self.cone_dims = dims
+        self.cone_row_starts = np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(np.intp)
+        counts = [p for *_, p, _ in self.cones]
+        self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
+        self._set_values(data, program.P)
+
+    def _set_values(self, data: NDArray[np.float64], P: sp.spmatrix) -> None:
+        """The value-dependent parts: ``R``'s values, row norms, ``P``."""
+        self._data = data
+        self._abs = np.abs(data)
+        norms = np.bincount(self._row_of, weights=self._abs, minlength=self.n_rows)
+        self.lin_norms = norms[self.lin_idx]
+        # per cone ‖F_i‖₁ + ‖c_i‖₁ (its rows' norms summed)
+        self.cone_norms = (
+            _segment_sum(norms[self.cone_F_idx], self.cone_row_starts) + norms[self.cone_t_idx]
+            if self.cone_t_idx.size
+            else np.zeros(0)
+        )
+        if P is not getattr(self, "P", None):
+            self.P = P
+            self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
+            # a small P is multiplied faster dense (no sparse dispatch per check)
+            self._P_dense = P.toarray() if self.n_vars <= _DENSE_P else None
+
+    def p_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``P x``."""
+        return self._P_dense @ x if self._P_dense is not None else self.P @ x
+
+    # R's products straight from its CSR arrays (no sparse objects per check)
+    def r_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``R x``."""
+        return np.bincount(self._row_of, self._data * x[self._cols], minlength=self.n_rows)
+
+    def rt_times(self, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``Rᵀ y``."""
+        return np.bincount(self._cols, self._data * y[self._row_of], minlength=self.n_vars)
+
+    def abs_rt_times(self, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``|R|ᵀ y``."""
+        return np.bincount(self._cols, self._abs * y[self._row_of], minlength=self.n_vars)
+
+    def matches(self, program: ConvexProgram) -> bool:
+        """Whether ``program``'s constraint matrices have exactly this plan's patterns."""
+        mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
+        if len(mats) != len(self.patterns) or program.n_vars != self.n_vars:
+            return False
+        for m, (shape, ptr, ind) in zip(mats, self.patterns, strict=True):
+            if (
+                not sp.issparse(m)
+                or m.format != "csr"
+                or m.shape != shape
+                or not np.array_equal(m.indptr, ptr)
+                or not np.array_equal(m.indices, ind)
+            ):
+                return False
+        return True
+
+    def refreshed(self, program: ConvexProgram) -> _Plan:
+        """A plan for ``program`` (same patterns, :meth:`matches`) with its own values."""
+        new = object.__new__(_Plan)
+        new.__dict__.update(self.__dict__)
+        mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
+        data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
+        new._set_values(data, program.P)
+        return new
+
+
+def _segment_sum(values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArray[np.float64]:
+    """Sums of consecutive non-empty segments starting at ``starts`` (every cone has ≥ 1 row)."""
+    return np.add.reduceat(values, starts) if starts.size else np.zeros(0)
 
 
 _PLANS: OrderedDict[tuple[int, ...], tuple[tuple[Any, ...], _Plan]] = OrderedDict()
+# the last plan per structure (layout, block kinds and shapes): new numbers, same patterns
+_BY_STRUCTURE: OrderedDict[tuple[Any, ...], _Plan] = OrderedDict()
 
 
 def _plan(program: ConvexProgram) -> _Plan:
@@ -210,7 +306,17 @@ def _plan(program: ConvexProgram) -> _Plan:
     if hit is not None:
         _PLANS.move_to_end(key)
         return hit[1]
-    plan = _Plan(program)
+    # shapes and patterns are compared by matches(); the key only narrows the candidates
+    skey = (id(program.problem.layout), program.n_vars, tuple(b.kind for b in program.blocks))
+    last = _BY_STRUCTURE.get(skey)
+    if last is not None and last.layout() is program.problem.layout and last.matches(program):
+        plan = last.refreshed(program)
+    else:
+        plan = _Plan(program)
+    _BY_STRUCTURE[skey] = plan
+    _BY_STRUCTURE.move_to_end(skey)
+    if len(_BY_STRUCTURE) > 16:
+        _BY_STRUCTURE.popitem(last=False)
     _PLANS[key] = (mats, plan)  # the matrices are kept alive: their ids stay valid
     if len(_PLANS) > 16:
         _PLANS.popitem(last=False)
@@ -224,8 +330,8 @@ class _Evaluation:
         plan = _plan(program)
         self.plan = plan
         self.program = program
-        self.values = plan.R @ x
-        self.px = plan.P @ x
+        self.values = plan.r_times(x)
+        self.px = plan.p_times(x)
         self.xmax = float(np.abs(x).max(initial=0.0))
         problem = program.problem
         self.coords = max(
@@ -243,14 +349,16 @@ class _Evaluation:
         self.lin_signed = signed
         self.lin_res = np.where(plan.ineq_mask, np.maximum(signed, 0.0), signed)
         self.lin_scale = np.maximum(np.abs(rhs), plan.lin_norms * self.xmax)
-        self.cone_parts = []
-        for (i, _, start, p, q), norms in zip(plan.cones, plan.cone_norms, strict=True):
-            b = blocks[i]
-            X = (self.values[start : start + p * q] + b.vecs[0]).reshape(p, q)
-            t = self.values[start + p * q : start + p * (q + 1)] + b.vecs[1]
-            res = np.maximum(np.linalg.norm(X, axis=1) - t, 0.0)
-            rhs_c = np.maximum(np.linalg.norm(b.vecs[0].reshape(p, q), axis=1), np.abs(b.vecs[1]))
-            self.cone_parts.append((X, t, res, np.maximum(rhs_c, norms * self.xmax), norms))
+        if plan.cone_t_idx.size:
+            g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
+            e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
+            starts = plan.cone_row_starts
+            self.cone_X = self.values[plan.cone_F_idx] + g  # every cone's rows, stacked
+            self.cone_t = self.values[plan.cone_t_idx] + e
+            self.cone_xnorm = np.sqrt(_segment_sum(self.cone_X * self.cone_X, starts))
+            self.cone_res = np.maximum(self.cone_xnorm - self.cone_t, 0.0)
+            rhs_c = np.maximum(np.sqrt(_segment_sum(g * g, starts)), np.abs(e))
+            self.cone_scale = np.maximum(rhs_c, plan.cone_norms * self.xmax)
 
     def _rel(self, res: NDArray, scale: NDArray, norms: NDArray) -> NDArray[np.float64]:
         viol = np.abs(res)
@@ -269,15 +377,33 @@ class _Evaluation:
             if plan.btd_order.size:
                 btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
                 out.update(zip(plan.btd_names, btd.tolist(), strict=True))
-        for (_, source, *_), (_, _, res, scale, norms) in zip(
-            plan.cones, self.cone_parts, strict=True
-        ):
-            value = float(self._rel(res, scale, norms).max(initial=0.0))
-            out[source] = max(out.get(source, 0.0), value)
+        if plan.cone_t_idx.size:
+            rel_c = self._rel(self.cone_res, self.cone_scale, plan.cone_norms)
+            per_batch = np.maximum.reduceat(rel_c, plan.cone_batch_starts)
+            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+                out[source] = max(out.get(source, 0.0), value)
         if not out:
             return 0.0, "", out
         worst = max(out, key=lambda k: out[k])
         return out[worst], worst, out
+
+    def btd_residuals(self) -> dict[str, float]:
+        """Largest residual of each BTD constraint family in its own units (m, m/s), as
+        :meth:`~btd_qp.problem.DeformationLayout.residuals_by_family` gives them."""
+        plan = self.plan
+        lay = self.program.problem.layout
+        if not plan.btd_order.size:
+            return lay.residuals_by_family(np.zeros((lay.n_rows, self.program.problem.dim)))
+        if not hasattr(plan, "btd_unscale"):
+            # scaled row r·d + c is unscaled by 1/row_scale[r]
+            plan.btd_unscale = (
+                1.0 / np.repeat(lay.row_scale, self.program.problem.dim)[plan.btd_order]
+            )
+        res = np.abs(self.lin_res[plan.btd_order]) * plan.btd_unscale
+        worst = np.maximum.reduceat(res, plan.btd_starts).tolist()
+        out = dict.fromkeys(plan.all_families, 0.0)  # empty families too, as the layout's
+        out.update(zip(plan.btd_families, worst, strict=True))
+        return out
 
     def violations(self) -> dict[str, float]:
         """Largest absolute violation per plugin (scaled units)."""
@@ -288,8 +414,10 @@ class _Evaluation:
             for source, value in zip(plan.lin_sources, per_block, strict=True):
                 if source != "btd":
                     out[source] = max(out.get(source, 0.0), float(value))
-        for (_, source, *_), (_, _, res, _, _) in zip(plan.cones, self.cone_parts, strict=True):
-            out[source] = max(out.get(source, 0.0), float(res.max(initial=0.0)))
+        if plan.cone_t_idx.size:
+            per_batch = np.maximum.reduceat(self.cone_res, plan.cone_batch_starts)
+            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+                out[source] = max(out.get(source, 0.0), value)
         return out
 
     def kkt_error(self, sol: Solution) -> float | None:
@@ -307,16 +435,19 @@ class _Evaluation:
         y = np.zeros(plan.n_rows)
         y[plan.eq_idx] = nu
         y[plan.ineq_idx] = mu
-        for (_, _, start, p, q), (w, u) in zip(plan.cones, cones, strict=True):
+        for (*_, p, q), (w, u) in zip(plan.cones, cones, strict=True):
             if w.shape != (p,) or u.shape != (p * q,):
                 return None
-            y[start : start + p * q] = -u
-            y[start + p * q : start + p * (q + 1)] = -w
-        grad = self.px + program.q + plan.RT @ y
+        if cones:
+            w_all = np.concatenate([w for w, _ in cones])
+            u_all = np.concatenate([u for _, u in cones])
+            y[plan.cone_F_idx] = -u_all
+            y[plan.cone_t_idx] = -w_all
+        grad = self.px + program.q + plan.rt_times(y)
         scale = max(
             float(np.abs(self.px).max(initial=0.0)),
             float(np.abs(program.q).max(initial=0.0)),
-            float((plan.absRT @ np.abs(y)).max(initial=0.0)),
+            float(plan.abs_rt_times(np.abs(y)).max(initial=0.0)),
             1e-8 * plan.p_norm * self.coords,  # "do nothing" answers: every term near zero
         )
         if scale == 0.0:
@@ -335,13 +466,15 @@ class _Evaluation:
                 np.abs(share) * slack, row_scale, out=np.zeros_like(slack), where=row_scale > 0
             )
             worst = max(worst, float(comp.max(initial=0.0)))
-        for (w, u), (X, t, _, row_scale, norms) in zip(cones, self.cone_parts, strict=True):
-            umat = u.reshape(X.shape)
-            share = norms / dual_scale
-            dual_viol = np.maximum(np.linalg.norm(umat, axis=1) - w, 0.0) * share
+        if cones and plan.cone_t_idx.size:
+            starts = plan.cone_row_starts
+            share = plan.cone_norms / dual_scale
+            unorm = np.sqrt(_segment_sum(u_all * u_all, starts))
+            dual_viol = np.maximum(unorm - w_all, 0.0) * share
             worst = max(worst, float(dual_viol.max(initial=0.0)))
-            gap = np.abs(w * t + np.sum(umat * X, axis=1)) * share
-            cscale = np.maximum(np.maximum(np.abs(t), np.linalg.norm(X, axis=1)), row_scale)
+            t = self.cone_t
+            gap = np.abs(w_all * t + _segment_sum(u_all * self.cone_X, starts)) * share
+            cscale = np.maximum(np.maximum(np.abs(t), self.cone_xnorm), self.cone_scale)
             rel = np.divide(gap, cscale, out=np.zeros_like(gap), where=cscale > 0)
             worst = max(worst, float(rel.max(initial=0.0)))
         return worst
@@ -506,6 +639,19 @@ def accept(
     return _result(program, sol, x, method, info, evaluation)
 
 
+def _deformed(reference: PiecewiseBezier, eps: NDArray[np.float64]) -> PiecewiseBezier:
+    """``S_ε = α + ε`` on ``α``'s breakpoints, without re-validating them: the reference was
+    validated when it was built and ``ε`` is finite (:attr:`Solution.success`). Equal to
+    ``PiecewiseBezier(α.control_points + ε, α.breakpoints)`` (tests/test_reduced.py)."""
+    cp = reference.control_points + eps
+    cp.setflags(write=False)
+    out = object.__new__(PiecewiseBezier)
+    out._control_points = cp
+    out._breakpoints = reference.breakpoints  # read-only arrays, shared
+    out._durations = reference.durations
+    return out
+
+
 def _result(
     program: ConvexProgram,
     sol: Solution,
@@ -527,8 +673,7 @@ def _result(
     if evaluation is None:
         residuals = problem.residuals(eps)
     else:
-        btd_res = evaluation.lin_res[:n_btd].reshape(lay.n_rows, d) / lay.row_scale[:, None]
-        residuals = lay.residuals_by_family(btd_res)
+        residuals = evaluation.btd_residuals()
     if lay.soft_index.size:
         miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
         residuals["soft_target"] = float(np.linalg.norm(miss, axis=1).max())
@@ -539,12 +684,16 @@ def _result(
     else:
         p0x = evaluation.px if evaluation.plan.P is program.P0 else program.P0 @ x
         cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
-        objective = program.objective(x) / c
+        # the plugins' cost terms on top (ConvexProgram.objective without a second P0 x)
+        extra = 0.0
+        for b in program.blocks:
+            if b.kind == "cost":
+                res = b.mats[0] @ x - b.vecs[0]
+                extra += float(res @ res)
+        objective = cost + extra / c
         violations = evaluation.violations()
     return DeformationResult(
-        trajectory=PiecewiseBezier(
-            problem.trajectory.control_points + eps, lay.breakpoints, copy=False
-        ),
+        trajectory=_deformed(problem.trajectory, eps),
         displacements=eps,
         cost=cost,
         objective=objective,
