@@ -209,3 +209,15 @@ def test_compiled_pfp_cycle_equals_the_numpy_cycle(monkeypatch) -> None:
         for name in names:
             _close(getattr(b, name), getattr(a, name), name)
         _close(b.trajectory.control_points, a.trajectory.control_points, "control points")
+
+
+@numba_only
+def test_auto_mode_loads_the_kernels_after_hot_cycles(monkeypatch) -> None:
+    from btd_qp.pfp import _fast
+
+    _fast.cycle_kernels("numba")  # loaded once per process; then "auto" finds it
+    monkeypatch.setattr(_fast, "_module", None)
+    monkeypatch.setattr(_fast, "_cycles", 0)
+    got = [_fast.cycle_kernels("auto") for _ in range(_fast.HOT_CYCLES + 1)]
+    assert all(k is None for k in got[:-1]) and got[-1] is not None
+    assert _fast.cycle_kernels("numpy") is None

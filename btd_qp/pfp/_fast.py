@@ -1,10 +1,10 @@
 """The planners' compiled fast path (numba), behind the switch of :mod:`btd_qp._accel`.
 
-``BTD_QP_ACCELERATOR`` chooses, as for the operator: ``numpy`` (default) never compiles;
+``BTD_QP_ACCELERATOR`` chooses, as for the closed form: ``numpy`` (default) never compiles;
 ``numba`` loads the kernels of :mod:`btd_qp.pfp._kernels` when a planner is built (numba's
 import and its on-disk cache, or a one-off compilation, happen before the control loop);
 ``auto`` loads them, when numba is installed, once this process has run
-:data:`~btd_qp._accel.HOT_CALLS` planning cycles. The numpy path is the reference; the
+:data:`HOT_CYCLES` planning cycles. The numpy path is the reference; the
 kernels are tested equal to it to 1e-12 relative (``tests/test_pfp_fast.py``).
 """
 
@@ -16,8 +16,11 @@ from types import ModuleType
 from .. import _accel
 from ..exceptions import ConfigurationError
 
-__all__ = ["cycle_kernels", "loaded_kernels"]
+__all__ = ["HOT_CYCLES", "cycle_kernels", "loaded_kernels"]
 
+#: Planning cycles of this process after which ``auto`` mode loads the kernels: the one-off
+#: load (numba's import and cache, ~0.5 s) is then small against the loop.
+HOT_CYCLES = 256
 _module: ModuleType | None = None
 _failed = False
 _cycles = 0
@@ -99,7 +102,7 @@ def cycle_kernels(mode: str) -> ModuleType | None:
     if mode == "numba":
         return _load(mode)
     _cycles += 1  # auto: only once this process plans in a loop
-    if _cycles <= _accel.HOT_CALLS or _failed or not _accel.installed():
+    if _cycles <= HOT_CYCLES or _failed or not _accel.installed():
         return None
     return _load(mode)
 
