@@ -66,6 +66,14 @@ def _warm_up(k: ModuleType) -> None:
         np.zeros((2, 3)), np.zeros((4, 2)),
         np.zeros(3), pos, reach, 1.0, 2.0, 3.0, 1,
     )  # fmt: skip
+    maps = (np.zeros(3, dtype=np.int64), np.zeros((3, 4)), np.zeros((2, 4)), np.zeros((2, 3)),
+            np.zeros(3))  # fmt: skip
+    k.continuous_cycle(
+        np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.array([-9.0, -9.0, 9.0, 9.0]),
+        True, grid, q, np.zeros((4, 4)), q, np.array([0.3, 2.0]), np.zeros((2, 2)),
+        np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((4, 2)), maps, np.array([1.0, 2.0, 3.0]),
+        2, 1,
+    )  # fmt: skip
     k.robot_prediction(
         z4, z2, np.eye(4), np.zeros((4, 2)), 3, 1.0, 0.1, 0.2, 1.0, 1.0,
         np.zeros((1, 3, 2)), np.zeros((1, 3)), np.zeros(3), 1.0, 2.0, 3.0, True,
@@ -77,6 +85,11 @@ def _warm_up(k: ModuleType) -> None:
     k.reactive_rollout(
         z4, grid, z2, np.zeros((1, 2)), np.ones(1), 1.0, 0.1, 0.2, 1.0, 1.0, 1.0, 2.0, 3.0
     )
+    x = np.zeros(4)
+    x.setflags(write=False)  # an ObjectEstimate's state is read-only
+    for v in (x[2:], z2):  # velocity and acceleration: the estimate's or computed
+        for a in (x[2:], z2):
+            k.start_change(np.zeros((1, 6, 2))[0], 5, 1.0, x[:2], v, a, 3)
     cp = np.zeros((3, 2))
     cp.setflags(write=False)  # the previous plan's control points are read-only
     k.bezier_state(cp, np.zeros((2, 3)), np.zeros((1, 3)), 0.5)

@@ -561,3 +561,73 @@ def bezier_derivatives(
             vel[i, c] = n * (e1 - e0) / h
             acc[i, c] = (n * (n - 1)) * (b[2, c] - 2.0 * b[1, c] + b[0, c]) / (h * h)
     return pos, vel, acc
+
+
+@numba.njit(**_JIT)
+def continuous_cycle(
+    X: np.ndarray,
+    P: np.ndarray,
+    radii: np.ndarray,
+    room: np.ndarray,
+    use_room: bool,
+    times: np.ndarray,
+    q_obs: np.ndarray,
+    robot_P: np.ndarray,
+    q_rob: np.ndarray,
+    sizes: np.ndarray,
+    S: np.ndarray,
+    change: np.ndarray,
+    E_points: np.ndarray,
+    g_s: np.ndarray,
+    maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    firas: np.ndarray,
+    sub: int,
+    iterations: int,
+) -> tuple[
+    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
+]:  # pragma: no cover
+    """The numerical core of a continuous BTD-PFP cycle in one call: :func:`track_reach`,
+    the Fig. 3 curve at the grid ``E_points S``, the held start ``ε_start = G_s s`` and
+    :func:`field_iterations`. ``sizes = (r_r, k_σ)``, ``firas = (η, ρ₀, F_max)``,
+    ``maps = (E_start, E_vals, G_vᵀ, (E G_v)ᵀ, node_gain)``.
+
+    Returns ``ε``, ``Δ``, the last force, the curve at the grid, the obstacles on the grid
+    and the obstacle and robot covariances at every ``sub``-th node.
+    """
+    pos, reach, obs_cov, rob_cov = track_reach(
+        X, P, radii, room, use_room, times, q_obs, robot_P, q_rob, sizes[0], sizes[1], sub
+    )
+    N, m = E_points.shape
+    base_grid = np.zeros((N, 2))
+    for j in range(N):
+        for q in range(m):
+            base_grid[j, 0] += E_points[j, q] * S[q, 0]
+            base_grid[j, 1] += E_points[j, q] * S[q, 1]
+    K, r1 = g_s.shape
+    eps_start = np.zeros((K, 2))
+    for q in range(K):
+        for c in range(r1):
+            eps_start[q, 0] += g_s[q, c] * change[c, 0]
+            eps_start[q, 1] += g_s[q, c] * change[c, 1]
+    E_start, E_vals, g_vt, EGt, node_gain = maps
+    eps, delta, force = field_iterations(
+        base_grid, E_start, E_vals, g_vt, EGt, eps_start, node_gain, pos, reach,
+        firas[0], firas[1], firas[2], iterations,
+    )  # fmt: skip
+    return eps, delta, force, base_grid, pos, obs_cov, rob_cov
+
+
+@numba.njit(**_JIT)
+def start_change(
+    q: np.ndarray, n: int, h: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, r1: int
+) -> np.ndarray:  # pragma: no cover
+    """``BTDPFPPlanner._start_change``: the wanted start position, velocity (and, for
+    ``r1 = 3``, acceleration) minus those of the first segment's control points ``q``
+    (``n`` its degree, ``h`` its duration), shape (r1, 2)."""
+    out = np.empty((r1, 2))
+    for c in range(2):
+        out[0, c] = p[c] - q[0, c]
+        out[1, c] = v[c] - (n / h) * (q[1, c] - q[0, c])
+        if r1 > 2:
+            out[2, c] = a[c] - (n * (n - 1) / (h * h)) * (q[2, c] - 2.0 * q[1, c] + q[0, c])
+    return out

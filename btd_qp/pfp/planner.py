@@ -26,6 +26,7 @@ the predicted points.
 
 from __future__ import annotations
 
+import bisect
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -505,6 +506,7 @@ class BTDPFPPlanner(_HorizonPlanner):
                 "the Fig. 3 target times do not match the predicted instants"
             )
         self._breakpoints_rel = np.array(layout.breakpoints)
+        self._breakpoints_list = self._breakpoints_rel.tolist()  # for bisect (exact floats)
         self._h0 = float(layout.durations[0])
         self._ref_map = self._linear_reference_map()
         self._previous: PiecewiseBezier | None = None
@@ -552,12 +554,17 @@ class BTDPFPPlanner(_HorizonPlanner):
             # the Fig. 3 curve on S_j at the grid, directly from the points: (N+1, m)
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
-            self._g_s = np.ascontiguousarray(self.operator.g_s)  # (N, r+1)
+            self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
             # pre-folded for the compiled cycle: Δ[1:] → points on the grid
             self._E_start, self._E_vals = _segment_rows(self._E, cfg.degree + 1)
             self._EGt = np.ascontiguousarray((self._E @ self._g_v).T)
             self._g_vt = np.ascontiguousarray(self._g_v.T)
             self._node_gain_flat = np.ascontiguousarray(self._node_gain[:, 0])
+            self._maps = (self._E_start, self._E_vals, self._g_vt, self._EGt, self._node_gain_flat)
+            self._sizes = np.array([cfg.robot_radius, cfg.k_sigma])
+            self._firas = np.array(
+                [cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force]
+            )
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -662,7 +669,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             state = self._previous_state(t)
             if state is not None:
                 v0, a0 = state
-                if float(np.hypot(*(v0 - robot.x[2:]))) <= cfg.start_velocity_tolerance:
+                x = robot.x
+                if float(np.hypot(v0[0] - x[2], v0[1] - x[3])) <= cfg.start_velocity_tolerance:
                     return None, v0, a0
         return None, robot.x[2:], None
 
@@ -674,7 +682,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         tau = t - self._previous_t
         if not (0.0 < tau <= bp[-1]):
             return None
-        seg = min(int(np.searchsorted(bp, tau, side="right")) - 1, bp.size - 2)
+        seg = min(bisect.bisect_right(self._breakpoints_list, tau) - 1, bp.size - 2)
         cache = self._derivative_rows
         rows = cache.get(seg)
         if rows is None:
@@ -892,19 +900,17 @@ class BTDPFPPlanner(_HorizonPlanner):
         self._kernels = kernels
         cfg = self.config
         X, P, radii = obstacles
-        obs_grid, reach, obs_cov, rob_cov = self._track_compiled(
-            kernels, robot, X, P, radii, self._grid, self._sub
-        )
         states, f_att = self._robot_states(kernels, robot.x, goal)
-        S = states[:, :2]
+        S = np.ascontiguousarray(states[:, :2])
         base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
         change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
-        base_grid = self._E_points @ S
-        eps_start = self._g_s @ change
-        eps, delta, force = kernels.field_iterations(
-            base_grid, self._E_start, self._E_vals, self._g_vt, self._EGt, eps_start,
-            self._node_gain_flat, obs_grid, reach, cfg.repulsive_gain, cfg.influence_distance,
-            cfg.max_repulsive_force, cfg.field_iterations,
+        _, q_rob, q_obs = self.predictor._grid(self._grid)
+        room = self.predictor.room
+        eps, delta, force, base_grid, obs_grid, obs_cov, rob_cov = kernels.continuous_cycle(
+            _writable(X), _writable(P), _writable(radii),
+            _ROOM_NONE if room is None else np.array(room), room is not None and X.shape[0] > 0,
+            self._grid, q_obs, _writable(robot.P), q_rob, self._sizes, S, change,
+            self._E_points, self._g_s, self._maps, self._firas, self._sub, cfg.field_iterations,
         )  # fmt: skip
         return S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid, rob_cov, obs_cov
 
@@ -929,13 +935,16 @@ class BTDPFPPlanner(_HorizonPlanner):
         """Wanted start state minus the reference's, shape (r+1, 2) (``hold_start = r``)."""
         cfg = self.config
         n, h = cfg.degree, self._h0
-        q0, q1, q2 = base_cp[0, 0], base_cp[0, 1], base_cp[0, 2]
-        own = [q0, (n / h) * (q1 - q0), (n * (n - 1) / (h * h)) * (q2 - 2.0 * q1 + q0)]
         p0, v0, a0 = self._start_state(t, robot)
         wanted = [robot.x[:2] if p0 is None else p0, v0]
         if cfg.start_state == "previous":
             wanted.append(a_att if a0 is None else a0)
         r1 = len(wanted)
+        if self._kernels is not None:  # the same differences, compiled
+            a = wanted[2] if r1 > 2 else wanted[1]
+            return self._kernels.start_change(base_cp[0], n, h, wanted[0], wanted[1], a, r1)
+        q0, q1, q2 = base_cp[0, 0], base_cp[0, 1], base_cp[0, 2]
+        own = [q0, (n / h) * (q1 - q0), (n * (n - 1) / (h * h)) * (q2 - 2.0 * q1 + q0)]
         return np.array(wanted) - np.array(own[:r1])
 
     def _deform_general(
