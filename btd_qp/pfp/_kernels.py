@@ -24,7 +24,8 @@ def _urad(
 ) -> float:  # pragma: no cover
     """``fields._uncertainty_radius`` of one 2 × 2 covariance."""
     b = 0.5 * (c01 + c10)
-    lam = 0.5 * (c00 + c11) + math.hypot(0.5 * (c00 - c11), b)
+    d = 0.5 * (c00 - c11)
+    lam = 0.5 * (c00 + c11) + math.sqrt(d * d + b * b)  # hypot: no overflow at these scales
     return k_sigma * math.sqrt(max(lam, 0.0))
 
 
