@@ -1,10 +1,10 @@
 """The planners' compiled fast path (numba), behind the switch of :mod:`btd_qp._accel`.
 
-``BTD_QP_ACCELERATOR`` chooses, as for the operator: ``numpy`` (default) never compiles;
+``BTD_QP_ACCELERATOR`` chooses, as for the closed form: ``numpy`` (default) never compiles;
 ``numba`` loads the kernels of :mod:`btd_qp.pfp._kernels` when a planner is built (numba's
 import and its on-disk cache, or a one-off compilation, happen before the control loop);
 ``auto`` loads them, when numba is installed, once this process has run
-:data:`~btd_qp._accel.HOT_CALLS` planning cycles. The numpy path is the reference; the
+:data:`HOT_CYCLES` planning cycles. The numpy path is the reference; the
 kernels are tested equal to it to 1e-12 relative (``tests/test_pfp_fast.py``).
 """
 
@@ -16,8 +16,11 @@ from types import ModuleType
 from .. import _accel
 from ..exceptions import ConfigurationError
 
-__all__ = ["cycle_kernels", "loaded_kernels"]
+__all__ = ["HOT_CYCLES", "cycle_kernels", "loaded_kernels"]
 
+#: Planning cycles of this process after which ``auto`` mode loads the kernels: the one-off
+#: load (numba's import and cache, ~0.5 s) is then small against the loop.
+HOT_CYCLES = 256
 _module: ModuleType | None = None
 _failed = False
 _cycles = 0
@@ -63,6 +66,14 @@ def _warm_up(k: ModuleType) -> None:
         np.zeros((2, 3)), np.zeros((4, 2)),
         np.zeros(3), pos, reach, 1.0, 2.0, 3.0, 1,
     )  # fmt: skip
+    maps = (np.zeros(3, dtype=np.int64), np.zeros((3, 4)), np.zeros((2, 4)), np.zeros((2, 3)),
+            np.zeros(3))  # fmt: skip
+    k.continuous_cycle(
+        np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.array([-9.0, -9.0, 9.0, 9.0]),
+        True, grid, q, np.zeros((4, 4)), q, np.array([0.3, 2.0]), np.zeros((2, 2)),
+        np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((4, 2)), maps, np.array([1.0, 2.0, 3.0]),
+        2, 1,
+    )  # fmt: skip
     k.robot_prediction(
         z4, z2, np.eye(4), np.zeros((4, 2)), 3, 1.0, 0.1, 0.2, 1.0, 1.0,
         np.zeros((1, 3, 2)), np.zeros((1, 3)), np.zeros(3), 1.0, 2.0, 3.0, True,
@@ -74,6 +85,11 @@ def _warm_up(k: ModuleType) -> None:
     k.reactive_rollout(
         z4, grid, z2, np.zeros((1, 2)), np.ones(1), 1.0, 0.1, 0.2, 1.0, 1.0, 1.0, 2.0, 3.0
     )
+    x = np.zeros(4)
+    x.setflags(write=False)  # an ObjectEstimate's state is read-only
+    for v in (x[2:], z2):  # velocity and acceleration: the estimate's or computed
+        for a in (x[2:], z2):
+            k.start_change(np.zeros((1, 6, 2))[0], 5, 1.0, x[:2], v, a, 3)
     cp = np.zeros((3, 2))
     cp.setflags(write=False)  # the previous plan's control points are read-only
     k.bezier_state(cp, np.zeros((2, 3)), np.zeros((1, 3)), 0.5)
@@ -99,7 +115,7 @@ def cycle_kernels(mode: str) -> ModuleType | None:
     if mode == "numba":
         return _load(mode)
     _cycles += 1  # auto: only once this process plans in a loop
-    if _cycles <= _accel.HOT_CALLS or _failed or not _accel.installed():
+    if _cycles <= HOT_CYCLES or _failed or not _accel.installed():
         return None
     return _load(mode)
 
