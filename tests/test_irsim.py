@@ -448,6 +448,45 @@ def test_a_worlds_planner_settings_are_the_planners(tmp_path: Path) -> None:
     assert not np.array_equal(a.robot_path, c.robot_path)
 
 
+def test_a_walker_met_by_the_wall_is_passed_with_the_corridors_setting(tmp_path: Path) -> None:
+    # the corridor's failure mode (docs/irsim.md §7), staged small: the robot starts 1.1 m
+    # from the upper wall of a 4 m corridor, a walker comes head on 0.2 m below its line, so
+    # the side it is on is the narrow one (0.95 m between walker and wall for a 0.6 m robot).
+    # Measured, seeds 0-11: the preset's repulsive_gain 0.5 collided in 4 of 12; the
+    # corridor file's 3.0 arrived in 12 of 12 (minimum clearance >= 0.44 m).
+    path = _world(
+        tmp_path,
+        """
+        world: {height: 4, width: 10, step_time: 0.1, collision_mode: unobstructed_obstacles}
+        robot:
+          - kinematics: {name: omni}
+            shape: {name: circle, radius: 0.3}
+            state: [1.0, 2.9, 0]
+            goal: [9.0, 2.0, 0]
+            goal_threshold: 0.3
+            vel_max: [1.2, 1.2]
+            vel_min: [-1.2, -1.2]
+        obstacle:
+          - kinematics: {name: omni}
+            shape: {name: circle, radius: 0.35}
+            behavior: {name: dash}
+            state: [4.0, 2.7, 0]
+            goal: [-1.0, 2.7, 0]
+            vel_max: [0.7, 0.7]
+            vel_min: [-0.7, -0.7]
+          - shape: {name: linestring, vertices: [[10, 0], [0, 0], [0, 4], [10, 4]]}
+            state: [0, 0, 0]
+        custom: {time_limit: 20, planner: {repulsive_gain: 3.0}}
+        """,
+        name="walker_by_the_wall",
+    )
+    assert load_world(path).planner_settings == load_world("corridor").planner_settings
+    for seed in range(8):
+        m = run_world(path, "btd-pfp", seed=seed).metrics
+        assert m.success and not m.collided, (seed, m.end_reason, m.collision_time)
+        assert m.min_clearance > 0.3
+
+
 def test_metrics_record_layout() -> None:
     names = IRSimMetrics.field_names()
     assert set(IRSimMetrics.RECORD_FIELDS) <= set(names)
