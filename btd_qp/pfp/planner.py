@@ -426,6 +426,9 @@ class BTDPFPPlanner(_HorizonPlanner):
             # future cannot be moved further than a constant acceleration moves it
             reach_t = np.minimum(self._grid, t_d)
             self._node_gain = (0.5 * reach_t * reach_t / cfg.robot_mass)[:, None]  # (N+1, 1)
+            if cfg.field_time_discount is not None:
+                tw = cfg.field_time_discount
+                self._node_gain = self._node_gain * (tw / np.maximum(self._grid, tw))[:, None]
             self.operator = DeformationOperator(
                 self._breakpoints_rel,
                 self._target_times_rel,
@@ -687,12 +690,13 @@ class BTDPFPPlanner(_HorizonPlanner):
         rob_cov_grid = pred.track(robot.x[None], robot.P[None], np.zeros(1), grid, obstacle=False)[
             1
         ][0]
-        reach = (
-            cfg.robot_radius
-            + radii[:, None]
-            + _uncertainty_radius(rob_cov_grid, cfg.k_sigma)[None]
-            + _uncertainty_radius(obs_cov_grid, cfg.k_sigma)
-        )
+        unc_rob = _uncertainty_radius(rob_cov_grid, cfg.k_sigma)
+        unc_obs = _uncertainty_radius(obs_cov_grid, cfg.k_sigma)
+        cap = cfg.field_uncertainty_cap
+        if cap is not None:
+            np.minimum(unc_rob, cap, out=unc_rob)
+            np.minimum(unc_obs, cap, out=unc_obs)
+        reach = cfg.robot_radius + radii[:, None] + unc_rob[None] + unc_obs
         states, f_att = pred._robot_attractive(robot.x, goal)
         S = states[:, :2]
         base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
@@ -713,6 +717,8 @@ class BTDPFPPlanner(_HorizonPlanner):
                 cfg.influence_distance,
                 cfg.max_repulsive_force,
             )
+            if cfg.field_curvature_cap is not None or cfg.field_along_weight != 1.0:
+                force = self._cap_lateral(points, force, cfg.field_curvature_cap)
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps
@@ -741,6 +747,23 @@ class BTDPFPPlanner(_HorizonPlanner):
             f_att=f_att,
             radii=radii,
         )
+
+    def _cap_lateral(self, points: FloatArray, force: FloatArray, kappa: float | None) -> FloatArray:
+        step = float(self._grid[1] - self._grid[0])
+        vel = np.gradient(points, step, axis=0)
+        speed2 = (vel * vel).sum(axis=1)
+        ok = speed2 > 0.05**2
+        tang = vel / np.sqrt(np.where(ok, speed2, 1.0))[:, None]
+        along = (force * tang).sum(axis=1)
+        lat = force - along[:, None] * tang
+        lat_n = np.hypot(lat[:, 0], lat[:, 1])
+        if kappa is None:
+            scale = np.ones_like(lat_n)
+        else:
+            cap = self.config.robot_mass * kappa * speed2
+            scale = np.where(ok & (lat_n > cap), cap / np.maximum(lat_n, 1e-300), 1.0)
+        aw = np.where(ok, self.config.field_along_weight, 1.0)
+        return (aw * along)[:, None] * tang + scale[:, None] * lat
 
     def _start_change(
         self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
