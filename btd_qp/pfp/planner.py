@@ -251,12 +251,10 @@ class _HorizonPlanner(ABC):
     ) -> Plan:
         """:meth:`plan` with the obstacles given as stacked arrays (no per-object objects).
 
+        ``t_now``, ``robot``, ``goal``, the result and the errors are those of :meth:`plan`.
+
         Parameters
         ----------
-        t_now : float
-            Current time [s].
-        robot : ObjectEstimate
-            Kalman estimate of the robot.
         obstacle_states : array_like, shape (n, 4)
             ``[x, y, vx, vy]`` of every obstacle [m, m, m/s, m/s].
         obstacle_covariances : array_like, shape (n, 4, 4)
@@ -264,8 +262,6 @@ class _HorizonPlanner(ABC):
             and non-negative position variances are checked here).
         obstacle_radii : array_like, shape (n,)
             Radii [m], ≥ 0.
-        goal : array_like, shape (2,)
-            Goal [m].
         """
         start = time.perf_counter()
         t, rob, _, _, _, g = self._gather(t_now, robot, (), goal)

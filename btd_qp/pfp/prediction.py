@@ -180,8 +180,10 @@ def _fold_room(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     lo = np.stack([room[0] + r, room[1] + r], axis=-1)[:, None, :]  # (n, 1, 2)
     hi = np.stack([room[2] - r, room[3] - r], axis=-1)[:, None, :]
-    tol = 1e-9
-    inside = ((P[:, :1] >= lo - tol) & (P[:, :1] <= hi + tol)).all(axis=-1, keepdims=True)
+    # fold every object whose centre is in the room, also one just past its contact line
+    # (a noisy estimate at a rebound): only the wall discs, centred outside, stay as they are
+    c = P[:, :1]
+    inside = ((c >= np.array(room[:2])) & (c <= np.array(room[2:]))).all(axis=-1, keepdims=True)
     folded, flips = _fold(P, lo, hi)
     return np.where(inside, folded, P), np.where(inside, flips, 0.0)
 

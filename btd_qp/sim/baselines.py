@@ -156,18 +156,8 @@ class KhatibPlanner:
         obstacles: Sequence[ObjectEstimate],
         goal: ArrayLike,
     ) -> Plan:
-        """Reactive plan from the current estimates.
-
-        Parameters
-        ----------
-        t_now : float
-            Current time [s].
-        robot : ObjectEstimate
-            Robot estimate (state [m, m, m/s, m/s], covariance, radius).
-        obstacles : sequence of ObjectEstimate
-            Obstacle estimates.
-        goal : array_like, shape (2,)
-            Goal [m].
+        """Reactive plan from the current estimates (the arguments of :meth:`Planner.plan
+        <btd_qp.pfp.Planner.plan>`: time [s], robot and obstacle estimates, goal [m]).
 
         Returns
         -------
