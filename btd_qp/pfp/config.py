@@ -185,9 +185,6 @@ class PFPConfig:
     pin_end: bool = False
     start_velocity_tolerance: float = 2.0
     field_uncertainty_cap: float | None = None
-    field_time_discount: float | None = None
-    field_curvature_cap: float | None = None
-    field_along_weight: float = 1.0
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
@@ -273,14 +270,7 @@ class PFPConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise ConfigurationError(f"{name} must be an integer >= {low}, got {v!r}")
             object.__setattr__(self, name, int(v))
-        for name in (
-            "field_step",
-            "target_weight",
-            "displacement_time",
-            "field_uncertainty_cap",
-            "field_time_discount",
-            "field_curvature_cap",
-        ):
+        for name in ("field_step", "target_weight", "displacement_time", "field_uncertainty_cap"):
             if getattr(self, name) is not None:
                 self._positive(name)
         self._positive("smoothness_weight", allow_zero=True)

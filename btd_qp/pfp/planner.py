@@ -30,7 +30,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -144,6 +144,19 @@ class Planner(Protocol):
         ...
 
 
+class _Cycle(NamedTuple):
+    """Validated inputs of one cycle: wall-clock start, ``t_now`` [s], robot estimate,
+    obstacle states (n, 4), covariances (n, 4, 4), radii (n,) [m] and goal (2,) [m]."""
+
+    start: float
+    t: float
+    robot: ObjectEstimate
+    X: FloatArray
+    P: FloatArray
+    radii: FloatArray
+    goal: FloatArray
+
+
 class _HorizonPlanner(ABC):
     """Shared input handling and obstacle prediction of the two planners."""
 
@@ -238,7 +251,7 @@ class _HorizonPlanner(ABC):
         """
         start = time.perf_counter()
         t, rob, X, P, radii, g = self._gather(t_now, robot, obstacles, goal)
-        return self._plan(start, t, rob, X, P, radii, g)
+        return self._plan(_Cycle(start, t, rob, X, P, radii, g))
 
     def plan_arrays(
         self,
@@ -273,19 +286,10 @@ class _HorizonPlanner(ABC):
             raise InvalidInputError("obstacle_radii must be >= 0")
         if (P[:, 0, 0] < 0).any() or (P[:, 1, 1] < 0).any():
             raise InvalidInputError("obstacle_covariances has a negative position variance")
-        return self._plan(start, t, rob, X, P, radii, g)
+        return self._plan(_Cycle(start, t, rob, X, P, radii, g))
 
     @abstractmethod
-    def _plan(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan(self, c: _Cycle) -> Plan:
         """One planning cycle from validated, stacked inputs (each planner's own method)."""
 
     def _make_plan(
@@ -422,9 +426,6 @@ class BTDPFPPlanner(_HorizonPlanner):
             # future cannot be moved further than a constant acceleration moves it
             reach_t = np.minimum(self._grid, t_d)
             self._node_gain = (0.5 * reach_t * reach_t / cfg.robot_mass)[:, None]  # (N+1, 1)
-            if cfg.field_time_discount is not None:
-                tw = cfg.field_time_discount
-                self._node_gain = self._node_gain * (tw / np.maximum(self._grid, tw))[:, None]
             self.operator = DeformationOperator(
                 self._breakpoints_rel,
                 self._target_times_rel,
@@ -587,18 +588,10 @@ class BTDPFPPlanner(_HorizonPlanner):
         a = bernstein_basis(n - 2, u) @ (d2 @ cp)
         return np.asarray(v).reshape(2), np.asarray(a).reshape(2)
 
-    def _plan(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan(self, c: _Cycle) -> Plan:
         if self._continuous:
-            return self._plan_continuous(start, t, robot, X, P, radii, goal)
+            return self._plan_continuous(c)
+        start, t, robot, X, P, radii, goal = c
         cfg = self.config
         pred = self.predictor
         obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
@@ -661,16 +654,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
         return result.trajectory
 
-    def _plan_continuous(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan_continuous(self, c: _Cycle) -> Plan:
         """The cycle with the field evaluated along the whole trajectory (continuous time).
 
         The reference is the Fig. 3 curve on the predicted points ``S_j``; the targets are
@@ -679,6 +663,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         (``hold_start``), so the reference itself is never edited and the smoothness cost
         acts on the deformation alone.
         """
+        start, t, robot, X, P, radii, goal = c
         cfg = self.config
         pred = self.predictor
         grid, sub = self._grid, self._sub
@@ -713,8 +698,6 @@ class BTDPFPPlanner(_HorizonPlanner):
                 cfg.influence_distance,
                 cfg.max_repulsive_force,
             )
-            if cfg.field_curvature_cap is not None or cfg.field_along_weight != 1.0:
-                force = self._cap_lateral(points, force, cfg.field_curvature_cap)
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps
@@ -743,23 +726,6 @@ class BTDPFPPlanner(_HorizonPlanner):
             f_att=f_att,
             radii=radii,
         )
-
-    def _cap_lateral(self, points: FloatArray, force: FloatArray, kappa: float | None) -> FloatArray:
-        step = float(self._grid[1] - self._grid[0])
-        vel = np.gradient(points, step, axis=0)
-        speed2 = (vel * vel).sum(axis=1)
-        ok = speed2 > 0.05**2
-        tang = vel / np.sqrt(np.where(ok, speed2, 1.0))[:, None]
-        along = (force * tang).sum(axis=1)
-        lat = force - along[:, None] * tang
-        lat_n = np.hypot(lat[:, 0], lat[:, 1])
-        if kappa is None:
-            scale = np.ones_like(lat_n)
-        else:
-            cap = self.config.robot_mass * kappa * speed2
-            scale = np.where(ok & (lat_n > cap), cap / np.maximum(lat_n, 1e-300), 1.0)
-        aw = np.where(ok, self.config.field_along_weight, 1.0)
-        return (aw * along)[:, None] * tang + scale[:, None] * lat
 
     def _start_change(
         self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
@@ -833,16 +799,8 @@ class PFPPlanner(_HorizonPlanner):
 
     name = "pfp"
 
-    def _plan(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan(self, c: _Cycle) -> Plan:
+        start, t, robot, X, P, radii, goal = c
         cfg = self.config
         pred = self.predictor
         obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
