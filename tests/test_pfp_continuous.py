@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -18,6 +20,7 @@ from btd_qp.pfp import (
     fold_into_room,
     window_clearance,
 )
+from btd_qp.sim.loop import simulation_pfp_config
 from btd_qp.sim.world import ObstacleField
 
 # ---------------------------------------------------------------------- window clearance
@@ -364,3 +367,75 @@ def test_continuous_cycle_uses_the_operator_maps_exactly():
     s = rng.normal(size=(3, 2))
     direct = (planner._g_v @ v + planner._g_s @ s).reshape(op.k, op.degree + 1, 2)
     np.testing.assert_allclose(direct, op.apply(v, start_change=s), rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------- rebounds of noisy estimates and the uncertainty cap
+
+
+def _simulated(positions, velocities, radii, times):
+    world = ObstacleField(positions, velocities, radii, 20.0, 20.0)
+    out = [world.positions.copy()]
+    for dt in np.diff(times):
+        world.step(float(dt))
+        out.append(world.positions.copy())
+    return np.stack(out, axis=1)
+
+
+def test_an_estimate_just_past_the_contact_line_is_predicted_as_a_rebound():
+    # a noisy estimate 8 cm past the right wall's contact line x_max − r, still moving out:
+    # the disc has in fact rebounded, i.e. it is the mirrored disc moving back
+    r = np.array([0.67])
+    p, v = np.array([20.0 - 0.67 + 0.08, 3.0]), np.array([0.8, 0.25])
+    times = np.linspace(0.0, 8.0, 33)
+    free = p + times[:, None] * v
+    folded, flips = fold_into_room(free[None], r, (0.0, 0.0, 20.0, 20.0))
+    mirrored = _simulated(
+        np.array([[2.0 * (20.0 - 0.67) - p[0], p[1]]]), np.array([[-v[0], v[1]]]), r, times
+    )
+    np.testing.assert_allclose(folded, mirrored, atol=1e-9)
+    assert folded[0, :, 0].max() <= 20.0 - 0.67 + 1e-12
+    assert flips[0, 0, 0] == 1.0 and flips[0, 0, 1] == 0.0
+
+
+def test_btd_pfp_avoids_an_obstacle_rebounding_at_the_goal():
+    # the goal lies in the path of an obstacle that is rebounding off the wall behind it;
+    # its estimate is just past the contact line (measurement noise). Predicted straight on
+    # through the wall (as before), it would be ignored and the plan would wait at the goal
+    # until the obstacle hits it (≈ 2.4 s); predicted as a rebound, the plan gets out of the
+    # way of the true motion.
+    cfg = simulation_pfp_config(0.4)
+    planner = BTDPFPPlanner(cfg, room=(0.0, 0.0, 20.0, 20.0))
+    goal = np.array([16.0, 3.0])
+    robot = ObjectEstimate(x=[16.0, 3.0, 0.0, 0.0], P=np.eye(4) * 1e-4, radius=0.4)
+    x_obs = np.array([20.0 - 0.67 + 0.08, 3.0, 0.9, 0.0])
+    obstacle = ObjectEstimate(x=x_obs, P=np.eye(4) * 1e-3, radius=0.67)
+    plan = planner.plan(0.0, robot, [obstacle], goal)
+    ts = np.linspace(0.0, 5.0, 2001)
+    true_obs = _simulated(
+        np.array([[2.0 * (20.0 - 0.67) - x_obs[0], 3.0]]), np.array([[-0.9, 0.0]]), [0.67], ts
+    )[0]
+    gap = np.hypot(*(plan.trajectory(ts) - true_obs).T) - 0.4 - 0.67
+    assert gap.min() > 0.3
+    # staying at the goal would collide
+    assert (np.hypot(*(goal - true_obs).T) - 1.07).min() < 0.0
+
+
+def test_uncertainty_cap_bounds_the_grown_radii():
+    # two estimates whose k-σ radii exceed the cap everywhere (a manoeuvre has just inflated
+    # the velocity variance) give the same plan with the cap, different plans without it
+    obstacle_pos = [6.0, 1.5, -0.3, 0.0]
+    small = ObjectEstimate(x=obstacle_pos, P=np.diag([0.09, 0.09, 1.0, 1.0]), radius=0.5)
+    large = ObjectEstimate(x=obstacle_pos, P=np.diag([1.0, 1.0, 1.0, 1.0]), radius=0.5)
+    capped = dataclasses.replace(CONT, field_uncertainty_cap=0.5)
+    a = BTDPFPPlanner(capped).plan(0.0, ROBOT, [small], GOAL)
+    b = BTDPFPPlanner(capped).plan(0.0, ROBOT, [large], GOAL)
+    np.testing.assert_allclose(a.trajectory.control_points, b.trajectory.control_points, atol=1e-12)
+    c = BTDPFPPlanner(CONT).plan(0.0, ROBOT, [small], GOAL)
+    d = BTDPFPPlanner(CONT).plan(0.0, ROBOT, [large], GOAL)
+    assert np.abs(c.trajectory.control_points - d.trajectory.control_points).max() > 0.1
+    # the capped plan still keeps the obstacle's own disc clear (its estimate's path)
+    ts = np.linspace(0.0, 8.0, 3201)
+    obs_path = np.array(obstacle_pos[:2]) + ts[:, None] * np.array(obstacle_pos[2:])
+    assert (np.hypot(*(a.trajectory(ts) - obs_path).T) - 0.8).min() > 0.0
+    with pytest.raises(ConfigurationError, match="field_uncertainty_cap"):
+        PFPConfig(field_uncertainty_cap=-1.0)

@@ -92,6 +92,7 @@ SIMULATION_PFP_SETTINGS: dict[str, Any] = {
     "field_evaluation": "continuous",
     "field_step": 0.25,
     "field_iterations": 3,
+    "field_uncertainty_cap": 0.5,
     "displacement_time": 1.0,
     "target_weight": 10.0,
     "degree": 5,
