@@ -143,6 +143,12 @@ class PFPConfig:
         [m/s], see :attr:`start_state`. Above the speed-limit shortfall of a robot that the
         loop held back (default 2 m/s: a 0.5 m/s tolerance reset the C² start in 2 of 14
         simulations whose 2 m/s limit clipped an avoidance).
+    field_uncertainty_cap : float or None
+        Largest k-σ uncertainty radius [m] the continuous field grows a disc by (robot and
+        obstacle, each); ``None`` (default): no cap. A rebound detected by the obstacle
+        filter inflates its velocity variance (1 m/s), and the k-σ circle of the far
+        predictions then covers much of the room (16 m at 8 s): a full-strength push from a
+        prediction that says nothing about where the obstacle goes. Continuous mode only.
 
     Raises
     ------
