@@ -397,6 +397,55 @@ for label, r in compare.items():
 # the robot on the right, at three instants evenly spaced over the whole run, the last
 # at its end (pass `times=[...]` to give several planners' sheets the same rows).
 
+# %% [markdown]
+# ### An obstacle rebounding at the goal
+#
+# Two details of the prediction decide the hard cases of the Monte Carlo below
+# (`docs/pfp.md` §2, §4b). (1) At a rebound the obstacle's noisy estimate can lie a
+# few centimetres past its contact line `x_max − r`; such an estimate used to be
+# predicted straight on, through the wall and out of the room, so a robot waiting at a
+# goal near the wall did not see the obstacle coming back. It is now folded like the
+# rest: the mirrored disc, already on its way back. (2) The filter's rebound detector
+# inflates the velocity variance (1 m/s), and the k-σ circle of a prediction 8 s ahead
+# then covers most of the room; the presets cap each k-σ radius of the field at
+# 0.5 m (`field_uncertainty_cap`), so such a prediction no longer pushes the whole plan.
+# Below: one cycle with the robot at rest at its goal, the obstacle's estimate 8 cm past
+# the contact line of the right wall, moving out at 0.9 m/s; the plan leaves the goal
+# before the true (rebounded) obstacle arrives.
+
+# %%
+from btd_qp.sim.loop import simulation_pfp_config
+from btd_qp.sim.world import ObstacleField
+
+stage_planner = BTDPFPPlanner(simulation_pfp_config(0.4), room=(0.0, 0.0, 20.0, 20.0))
+stage_goal = np.array([16.0, 3.0])
+stage_robot = ObjectEstimate(x=[16.0, 3.0, 0.0, 0.0], P=np.eye(4) * 1e-4, radius=0.4)
+x_est = np.array([20.0 - 0.67 + 0.08, 3.0, 0.9, 0.0])
+stage = stage_planner.plan(0.0, stage_robot,
+                           [ObjectEstimate(x=x_est, P=np.eye(4) * 1e-3, radius=0.67)], stage_goal)
+ts = np.linspace(0.0, 5.0, 501)
+truth = ObstacleField(np.array([[2 * (20.0 - 0.67) - x_est[0], 3.0]]), np.array([[-0.9, 0.0]]),
+                      np.array([0.67]), 20.0, 20.0)
+true_path = [truth.positions[0].copy()]
+for _ in ts[1:]:
+    truth.step(float(ts[1] - ts[0]))
+    true_path.append(truth.positions[0].copy())
+true_path = np.array(true_path)
+plan_pts = stage.trajectory(ts)
+gap = np.hypot(*(plan_pts - true_path).T) - 1.07
+fig, ax = plt.subplots(figsize=(8, 3.5))
+ax.plot(*plan_pts.T, color="C3", lw=2, label="BTD-PFP plan (5 s)")
+ax.plot(*true_path.T, color="goldenrod", lw=2, label="true obstacle centre (rebounded)")
+ax.plot(*stage.predicted_obstacles[0, :4].T, "o", color="goldenrod", mfc="none",
+        label="predicted obstacle at the instants")
+ax.plot(*stage_goal, "*", ms=14, color="purple", label="goal")
+ax.axvline(20.0, color="k", lw=2)
+ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="A rebound at the goal")
+ax.legend(fontsize=8, loc="upper left")
+show(fig)
+print(f"smallest gap between the plan and the true obstacle over 5 s: {gap.min():.2f} m; "
+      f"staying at the goal: {(np.hypot(*(stage_goal - true_path).T) - 1.07).min():.2f} m")
+
 # %%
 sheet = snapshot_sheet(run, OUT / "snapshots.png", count=3, dpi=70)
 print("Fig. 4-style snapshots (left: the room; right: detail around the robot):", sheet.name)
