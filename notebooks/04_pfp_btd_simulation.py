@@ -555,6 +555,9 @@ show(fig)
 # Matlab, "appropriate for real-time performance"). The rankings printed above are
 # for this run; a batch of eight scenarios supports no firm ranking: read the
 # intervals, not the means, and use `btd-qp montecarlo` for a real sample
-# (`docs/simulation.md` §8 has 200-run tables at both presets).
+# (`docs/simulation.md` §8 has 200-run tables at both presets: BTD-PFP 0.5 %
+# [0.1, 2.8] collisions, PFP 2.0 %, Khatib 32 %; BTD-PFP's RMS jerk lower than both in
+# 99–100 % of pairs, its maximum curvature lower than PFP's in 90 % and than Khatib's
+# in 68 % — the goal of 80 % missed there, by its slow turns before obstructed goals).
 #
 # **Next:** notebook 05 compares the solvers behind the deformation step.
