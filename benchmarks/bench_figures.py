@@ -14,7 +14,8 @@ Prints, with the machine and the load average before and after:
    ``btd-qp montecarlo --runs N --workers 2`` runs; worker start-up included) with the compiled
    path, and with the numpy path on half the runs for the ratio;
 3. the one-off costs: ``import btd_qp`` and the load of the compiled kernels from numba's
-   cache in a fresh process.
+   cache in a fresh process (the first run after an install or an edit of the kernels
+   compiles them into the cache first: 20–70 s once, reported).
 """
 
 from __future__ import annotations
@@ -97,10 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     t_import = fresh("import time; t = time.perf_counter(); import btd_qp; "
                      "print(time.perf_counter() - t)")  # fmt: skip
-    t_kernels = fresh(
+    load_kernels = (
         "import time; from btd_qp.pfp import _fast; t = time.perf_counter(); "
         "_fast.cycle_kernels('numba'); print(time.perf_counter() - t)"
     )
+    t_first = fresh(load_kernels)  # compiles once into an empty numba cache
+    t_kernels = fresh(load_kernels)
     print("## BTD-PFP cycle, 5 obstacles, plan() (goal: median <= 50 µs)\n")
     print("| preset | numpy wall µs | numpy CPU µs | numba wall µs | numba CPU µs | ratio |")
     print("|---|---|---|---|---|---|")
@@ -122,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nnumba / numpy throughput: {fast[2] / slow[2]:.1f}×")
     print(
         f"\nOne-off, fresh process: import btd_qp {1e3 * t_import:.0f} ms; compiled kernels "
-        f"from numba's cache {1e3 * t_kernels:.0f} ms (numba's import included)."
+        f"from numba's cache {1e3 * t_kernels:.0f} ms (numba's import included); this run's "
+        f"first load {t_first:.1f} s (a compilation when the cache was empty)."
     )
     print(f"Load average after: {load()}")
     return 0
