@@ -221,3 +221,16 @@ def test_auto_mode_loads_the_kernels_after_hot_cycles(monkeypatch) -> None:
     got = [_fast.cycle_kernels("auto") for _ in range(_fast.HOT_CYCLES + 1)]
     assert all(k is None for k in got[:-1]) and got[-1] is not None
     assert _fast.cycle_kernels("numpy") is None
+
+
+@numba_only
+def test_compiled_planners_pickle_and_plan_alike(monkeypatch) -> None:
+    import pickle
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    cfg = simulation_pfp_config(0.3, "simulation")
+    for planner in (BTDPFPPlanner(cfg, room=ROOM), PFPPlanner(cfg, room=ROOM)):
+        copy = pickle.loads(pickle.dumps(planner))
+        a = _cycles(planner, np.random.default_rng(6), 3, 4)[-1]
+        b = _cycles(copy, np.random.default_rng(6), 3, 4)[-1]
+        np.testing.assert_array_equal(a.trajectory.control_points, b.trajectory.control_points)

@@ -213,6 +213,10 @@ class _HorizonPlanner(ABC):
             _fast.cycle_kernels(self._accel_mode) if self._accel_mode == "numba" else None
         )
 
+    def __getstate__(self) -> dict[str, Any]:
+        # the compiled kernels are a module: dropped, loaded again at the next cycle
+        return {**self.__dict__, "_kernels": None}
+
     @property
     def room(self) -> Room | None:
         """The walls ``(x_min, y_min, x_max, y_max)`` [m] the obstacle predictions rebound off."""

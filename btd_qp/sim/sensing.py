@@ -339,6 +339,15 @@ class StateEstimator:
         for x in xs:
             self.obstacles.append(MultiRateKalmanFilter(A, B, C, q_obs, r_obs, x, P_obs))
 
+    def __getstate__(self) -> dict[str, object]:
+        # the compiled kernels are a module: the copy takes them from the switch again
+        return {**self.__dict__, "_kernels": None} if self.vectorized else self.__dict__
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        if self.vectorized:
+            self._kernels = _fast.loaded_kernels(_accel.requested())
+
     def step(self, robot_input: ArrayLike | None, measurements: Measurements) -> None:
         """Advance every filter one period and fuse what arrived.
 
