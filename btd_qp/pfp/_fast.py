@@ -69,8 +69,9 @@ def _warm_up(k: ModuleType) -> None:
     maps = (np.zeros(3, dtype=np.int64), np.zeros((3, 4)), np.zeros((2, 4)), np.zeros((2, 3)),
             np.zeros(3))  # fmt: skip
     k.continuous_cycle(
-        np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.array([-9.0, -9.0, 9.0, 9.0]),
-        True, grid, q, np.zeros((4, 4)), q, np.array([0.3, 2.0]), np.zeros((2, 2)),
+        (np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.zeros((4, 4))),
+        (np.array([-9.0, -9.0, 9.0, 9.0]), True), (grid, q, q), np.array([0.3, 2.0]),
+        np.zeros((2, 2)),
         np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((4, 2)), maps, np.array([1.0, 2.0, 3.0]),
         2, 1,
     )  # fmt: skip

@@ -566,15 +566,9 @@ def bezier_derivatives(
 
 @numba.njit(**_JIT)
 def continuous_cycle(
-    X: np.ndarray,
-    P: np.ndarray,
-    radii: np.ndarray,
-    room: np.ndarray,
-    use_room: bool,
-    times: np.ndarray,
-    q_obs: np.ndarray,
-    robot_P: np.ndarray,
-    q_rob: np.ndarray,
+    objects: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    walls: tuple[np.ndarray, bool],
+    grid: tuple[np.ndarray, np.ndarray, np.ndarray],
     sizes: np.ndarray,
     S: np.ndarray,
     change: np.ndarray,
@@ -589,27 +583,20 @@ def continuous_cycle(
 ]:  # pragma: no cover
     """The numerical core of a continuous BTD-PFP cycle in one call: :func:`track_reach`,
     the Fig. 3 curve at the grid ``E_points S``, the held start ``ε_start = G_s s`` and
-    :func:`field_iterations`. ``sizes = (r_r, k_σ)``, ``firas = (η, ρ₀, F_max)``,
-    ``maps = (E_start, E_vals, G_vᵀ, (E G_v)ᵀ, node_gain)``.
+    :func:`field_iterations`. ``objects = (X, P, radii, robot_P)``, ``walls = (room,
+    use_room)``, ``grid = (times, q_obs, q_rob)``, ``sizes = (r_r, k_σ)``,
+    ``firas = (η, ρ₀, F_max)``, ``maps = (E_start, E_vals, G_vᵀ, (E G_v)ᵀ, node_gain)``.
 
     Returns ``ε``, ``Δ``, the last force, the curve at the grid, the obstacles on the grid
     and the obstacle and robot covariances at every ``sub``-th node.
     """
+    X, P, radii, robot_P = objects
+    times, q_obs, q_rob = grid
     pos, reach, obs_cov, rob_cov = track_reach(
-        X, P, radii, room, use_room, times, q_obs, robot_P, q_rob, sizes[0], sizes[1], sub
+        X, P, radii, walls[0], walls[1], times, q_obs, robot_P, q_rob, sizes[0], sizes[1], sub
     )
-    N, m = E_points.shape
-    base_grid = np.zeros((N, 2))
-    for j in range(N):
-        for q in range(m):
-            base_grid[j, 0] += E_points[j, q] * S[q, 0]
-            base_grid[j, 1] += E_points[j, q] * S[q, 1]
-    K, r1 = g_s.shape
-    eps_start = np.zeros((K, 2))
-    for q in range(K):
-        for c in range(r1):
-            eps_start[q, 0] += g_s[q, c] * change[c, 0]
-            eps_start[q, 1] += g_s[q, c] * change[c, 1]
+    base_grid = _times_points(E_points, S)
+    eps_start = _times_points(g_s, change)
     E_start, E_vals, g_vt, EGt, node_gain = maps
     eps, delta, force = field_iterations(
         base_grid, E_start, E_vals, g_vt, EGt, eps_start, node_gain, pos, reach,
@@ -631,4 +618,15 @@ def start_change(
         out[1, c] = v[c] - (n / h) * (q[1, c] - q[0, c])
         if r1 > 2:
             out[2, c] = a[c] - (n * (n - 1) / (h * h)) * (q[2, c] - 2.0 * q[1, c] + q[0, c])
+    return out
+
+
+@numba.njit(**_JIT)
+def _times_points(M: np.ndarray, V: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """``M @ V`` for ``V (q, 2)``."""
+    out = np.zeros((M.shape[0], 2))
+    for j in range(M.shape[0]):
+        for q in range(M.shape[1]):
+            out[j, 0] += M[j, q] * V[q, 0]
+            out[j, 1] += M[j, q] * V[q, 1]
     return out

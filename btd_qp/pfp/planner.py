@@ -923,9 +923,9 @@ class BTDPFPPlanner(_HorizonPlanner):
         _, q_rob, q_obs = self.predictor._grid(self._grid)
         room = self.predictor.room
         eps, delta, force, base_grid, obs_grid, obs_cov, rob_cov = kernels.continuous_cycle(
-            _writable(X), _writable(P), _writable(radii),
-            _ROOM_NONE if room is None else np.array(room), room is not None and X.shape[0] > 0,
-            self._grid, q_obs, _writable(robot.P), q_rob, self._sizes, S, change,
+            (_writable(X), _writable(P), _writable(radii), _writable(robot.P)),
+            (_ROOM_NONE if room is None else np.array(room), room is not None and X.shape[0] > 0),
+            (self._grid, q_obs, q_rob), self._sizes, S, change,
             self._E_points, self._g_s, self._maps, self._firas, self._sub, cfg.field_iterations,
         )  # fmt: skip
         return S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid, rob_cov, obs_cov
