@@ -163,6 +163,7 @@ class _Plan:
         # the structure: each matrix's pattern, and R's row and column of every stored entry
         # (R is the matrices stacked, its values their values concatenated)
         self.patterns = [(m.shape, m.indptr.copy(), m.indices.copy()) for m in mats]
+        self.mats = list(mats)  # the matrices themselves: an unchanged one is the same object
         self.n_vars = program.n_vars
         offsets = np.cumsum([0, *[m.shape[0] for m in mats]])
         rows = [
@@ -268,7 +269,9 @@ class _Plan:
         mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
         if len(mats) != len(self.patterns) or program.n_vars != self.n_vars:
             return False
-        for m, (shape, ptr, ind) in zip(mats, self.patterns, strict=True):
+        for m, last, (shape, ptr, ind) in zip(mats, self.mats, self.patterns, strict=True):
+            if m is last:
+                continue
             if (
                 not sp.issparse(m)
                 or m.format != "csr"
@@ -286,6 +289,7 @@ class _Plan:
         mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
         data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
         new._set_values(data, program.P)
+        new.mats = mats
         return new
 
 

@@ -26,6 +26,7 @@ counted in :attr:`CompiledDeformation.compilations`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -64,6 +65,28 @@ __all__ = ["CompiledDeformation"]
 
 
 # ---------------------------------------------------------------------- plugin terms
+def _same_entries(a: sp.csr_matrix, b: sp.csr_matrix) -> bool:
+    """Whether two CSR matrices store exactly the same entries."""
+    return bool(
+        a is b
+        or (
+            a.shape == b.shape
+            and a.nnz == b.nnz
+            and np.array_equal(a.data, b.data)
+            and np.array_equal(a.indices, b.indices)
+            and np.array_equal(a.indptr, b.indptr)
+        )
+    )
+
+
+def _reuse(new: Block, old: Block) -> Block:
+    """``new`` with each matrix replaced by ``old``'s where their entries are equal."""
+    mats = tuple(o if _same_entries(m, o) else m for m, o in zip(new.mats, old.mats, strict=True))
+    if all(m is n for m, n in zip(mats, new.mats, strict=True)):
+        return new
+    return dataclasses.replace(new, mats=mats)
+
+
 class _CachedContext(FormulationContext):
     """A :class:`FormulationContext` that reuses the layout's matrices between calls.
 
@@ -315,15 +338,18 @@ class CompiledDeformation:
             if first:
                 self._plugin_blocks.append(blocks)
                 self._signatures.append(signature)
-            elif signature != self._signatures[i]:
+                continue
+            if signature != self._signatures[i]:
                 raise ConfigurationError(
                     f"plugin {plugin.name} returned terms of different shapes than when "
                     f"this CompiledDeformation was compiled ({self._signatures[i]} then "
                     f"{signature}); the compiled path needs term shapes that depend only on "
                     "the layout. Build a new CompiledDeformation, or use btd_qp.deform."
                 )
-            else:
-                self._plugin_blocks[i] = blocks
+            # a matrix with the same entries as before stays the same object: the backends
+            # and the answer check's plan then see at once that it did not change
+            old = self._plugin_blocks[i]
+            self._plugin_blocks[i] = [_reuse(b, o) for b, o in zip(blocks, old, strict=True)]
 
     def _program(
         self, trajectory: PiecewiseBezier, targets: ArrayLike, compile_now: bool = False
