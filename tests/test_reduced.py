@@ -277,3 +277,12 @@ def test_the_planner_keeps_the_limits_that_hold_when_the_curvature_cannot() -> N
     assert planner.compiled.compilations <= 1
     subsets = planner.compiled._subsets
     assert len(subsets) == 1 and all(c.compilations == 1 for c in subsets.values())
+
+
+def test_every_backend_family_can_be_run_by_the_comparison() -> None:
+    # issue 12: every method string accepted everywhere, the comparison included
+    from btd_qp.backends import BACKENDS
+    from btd_qp.compare.sweep import RUNNERS, WARM_MEANING
+
+    assert set(BACKENDS) <= set(RUNNERS)
+    assert set(BACKENDS) <= set(WARM_MEANING)

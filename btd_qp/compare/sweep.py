@@ -113,6 +113,8 @@ WARM_MEANING: dict[str, str] = {
     "(used by the backends that accept one, ignored by the others); setup 0",
     "direct": "second solve of the same handle (Clarabel / OSQP object kept; OSQP starts "
     "from the cold solution); setup 0",
+    "reduced": "second solve of the same handle (the elimination and its factor kept; DAQP "
+    "starts from the cold solve's active set, SQP from its half-planes); setup 0",
     "compiled": "second CompiledDeformation.solve(): the handle's data are only updated",
 }
 
@@ -141,8 +143,8 @@ class MethodSpec:
 
     @property
     def kind(self) -> str:
-        """``"kkt"``, ``"operator"``, ``"cvxpy"``, ``"qpsolvers"``, ``"direct"`` or
-        ``"compiled"``."""
+        """``"kkt"``, ``"operator"``, ``"cvxpy"``, ``"qpsolvers"``, ``"direct"``,
+        ``"reduced"`` or ``"compiled"``."""
         return self.base.split(":", 1)[0]
 
     @property
@@ -505,6 +507,7 @@ RUNNERS: dict[str, Callable[[ProblemSpec, MethodSpec, str], list[Attempt]]] = {
     "cvxpy": _run_handle,
     "qpsolvers": _run_handle,
     "direct": _run_handle,
+    "reduced": _run_handle,
     "compiled": _run_compiled,
 }
 
