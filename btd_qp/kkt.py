@@ -199,11 +199,10 @@ class KKTSystem:
         perm = np.argsort(key, kind="stable")
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
-        coo = ra.tocoo()
-        data = coo.data * self._r[coo.row]  # a new array: tocoo() may share data
-        i = inv[coo.row]
-        j = coo.col.astype(i.dtype)
-        del coo
+        counts = np.diff(ra.indptr)  # the CSR structure directly: no COO row array
+        data = ra.data * np.repeat(self._r, counts)
+        i = np.repeat(inv, counts)
+        j = ra.indices.astype(i.dtype)
         offset = i - j  # row minus column in the band, then the flat index (in place)
         lower = int(max(offset.max(), 0))
         upper = int(max(-offset.min(), 0))
