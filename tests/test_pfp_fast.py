@@ -81,10 +81,12 @@ def test_track_and_reach_kernel_equal_the_predictor(settings: str) -> None:
     pred, grid, sub = planner.predictor, planner._grid, planner._sub
     X, P, radii = _objects(np.random.default_rng(1), 7)
     X[0, :2] = [30.0, 0.0]  # starts outside the room: not folded (a wall disc)
+    X[2, :2] = [ROOM[2] - radii[2] + 0.05, 0.0]  # just past the contact line: folded
     robot_P = P[1].copy()
     _, q_rob, q_obs = pred._grid(grid)
+    cap = cfg.field_uncertainty_cap
     pos, reach, obs_cov, rob_cov = k.track_reach(
-        X, P, radii, np.array(ROOM), True, grid, q_obs, robot_P, q_rob, 0.3, cfg.k_sigma, sub
+        X, P, radii, np.array(ROOM), True, grid, q_obs, robot_P, q_rob, 0.3, cfg.k_sigma, sub, cap
     )
     ref_pos, ref_cov = pred.track(X, P, radii, grid)
     ref_rob = pred.track(X[:1], robot_P[None], np.zeros(1), grid, obstacle=False)[1][0]
@@ -92,8 +94,8 @@ def test_track_and_reach_kernel_equal_the_predictor(settings: str) -> None:
     ref_reach = (
         0.3
         + radii[:, None]
-        + _uncertainty_radius(ref_rob, cfg.k_sigma)[None]
-        + _uncertainty_radius(ref_cov, cfg.k_sigma)
+        + np.minimum(_uncertainty_radius(ref_rob, cfg.k_sigma), cap)[None]
+        + np.minimum(_uncertainty_radius(ref_cov, cfg.k_sigma), cap)
     )
     _close(pos, ref_pos, "positions")
     _close(reach, ref_reach, "reach")
@@ -221,3 +223,16 @@ def test_auto_mode_loads_the_kernels_after_hot_cycles(monkeypatch) -> None:
     got = [_fast.cycle_kernels("auto") for _ in range(_fast.HOT_CYCLES + 1)]
     assert all(k is None for k in got[:-1]) and got[-1] is not None
     assert _fast.cycle_kernels("numpy") is None
+
+
+@numba_only
+def test_compiled_planners_pickle_and_plan_alike(monkeypatch) -> None:
+    import pickle
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    cfg = simulation_pfp_config(0.3, "simulation")
+    for planner in (BTDPFPPlanner(cfg, room=ROOM), PFPPlanner(cfg, room=ROOM)):
+        copy = pickle.loads(pickle.dumps(planner))
+        a = _cycles(planner, np.random.default_rng(6), 3, 4)[-1]
+        b = _cycles(copy, np.random.default_rng(6), 3, 4)[-1]
+        np.testing.assert_array_equal(a.trajectory.control_points, b.trajectory.control_points)

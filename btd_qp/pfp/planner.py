@@ -31,7 +31,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -193,6 +193,19 @@ class Planner(Protocol):
         ...
 
 
+class _Cycle(NamedTuple):
+    """Validated inputs of one cycle: wall-clock start, ``t_now`` [s], robot estimate,
+    obstacle states (n, 4), covariances (n, 4, 4), radii (n,) [m] and goal (2,) [m]."""
+
+    start: float
+    t: float
+    robot: ObjectEstimate
+    X: FloatArray
+    P: FloatArray
+    radii: FloatArray
+    goal: FloatArray
+
+
 class _HorizonPlanner(ABC):
     """Shared input handling and obstacle prediction of the two planners."""
 
@@ -212,6 +225,10 @@ class _HorizonPlanner(ABC):
         self._kernels = (
             _fast.cycle_kernels(self._accel_mode) if self._accel_mode == "numba" else None
         )
+
+    def __getstate__(self) -> dict[str, Any]:
+        # the compiled kernels are a module: dropped, loaded again at the next cycle
+        return {**self.__dict__, "_kernels": None}
 
     @property
     def room(self) -> Room | None:
@@ -292,7 +309,7 @@ class _HorizonPlanner(ABC):
         """
         start = time.perf_counter()
         t, rob, X, P, radii, g = self._gather(t_now, robot, obstacles, goal)
-        return self._plan(start, t, rob, X, P, radii, g)
+        return self._plan(_Cycle(start, t, rob, X, P, radii, g))
 
     def plan_arrays(
         self,
@@ -305,12 +322,10 @@ class _HorizonPlanner(ABC):
     ) -> Plan:
         """:meth:`plan` with the obstacles given as stacked arrays (no per-object objects).
 
+        ``t_now``, ``robot``, ``goal``, the result and the errors are those of :meth:`plan`.
+
         Parameters
         ----------
-        t_now : float
-            Current time [s].
-        robot : ObjectEstimate
-            Kalman estimate of the robot.
         obstacle_states : array_like, shape (n, 4)
             ``[x, y, vx, vy]`` of every obstacle [m, m, m/s, m/s].
         obstacle_covariances : array_like, shape (n, 4, 4)
@@ -318,8 +333,6 @@ class _HorizonPlanner(ABC):
             and non-negative position variances are checked here).
         obstacle_radii : array_like, shape (n,)
             Radii [m], ≥ 0.
-        goal : array_like, shape (2,)
-            Goal [m].
         """
         start = time.perf_counter()
         t, rob, _, _, _, g = self._gather(t_now, robot, (), goal)
@@ -331,7 +344,7 @@ class _HorizonPlanner(ABC):
             raise InvalidInputError("obstacle_radii must be >= 0")
         if (P[:, 0, 0] < 0).any() or (P[:, 1, 1] < 0).any():
             raise InvalidInputError("obstacle_covariances has a negative position variance")
-        return self._plan(start, t, rob, X, P, radii, g)
+        return self._plan(_Cycle(start, t, rob, X, P, radii, g))
 
     def _plan_trusted(
         self,
@@ -346,20 +359,12 @@ class _HorizonPlanner(ABC):
         right shapes (the simulation loop's filter outputs): the same cycle."""
         start = time.perf_counter()
         radii = obstacle_radii.copy()
-        return self._plan(start, float(t_now), robot, obstacle_states, obstacle_covariances,
-                          radii, goal)  # fmt: skip
+        return self._plan(
+            _Cycle(start, float(t_now), robot, obstacle_states, obstacle_covariances, radii, goal)
+        )
 
     @abstractmethod
-    def _plan(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan(self, c: _Cycle) -> Plan:
         """One planning cycle from validated, stacked inputs (each planner's own method)."""
 
     def _make_plan(
@@ -416,10 +421,11 @@ class _HorizonPlanner(ABC):
         radii: FloatArray,
         times: FloatArray,
         sub: int,
+        cap: float = np.inf,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """Compiled ``predictor.track`` of the obstacles and the robot at ``times`` and the
-        reach ``r_r + r_o + k_σ√λ_max(P_r) + k_σ√λ_max(P_o)``; covariances every ``sub``-th
-        time (:func:`btd_qp.pfp._kernels.track_reach`)."""
+        reach ``r_r + r_o + k_σ√λ_max(P_r) + k_σ√λ_max(P_o)`` (uncertainty radii capped at
+        ``cap``); covariances every ``sub``-th time (:func:`btd_qp.pfp._kernels.track_reach`)."""
         cfg = self.config
         pred = self.predictor
         _, q_rob, q_obs = pred._grid(times)
@@ -428,7 +434,7 @@ class _HorizonPlanner(ABC):
         return kernels.track_reach(  # type: ignore[no-any-return]
             _writable(X), _writable(P), _writable(radii), walls,
             room is not None and X.shape[0] > 0, times, q_obs, _writable(robot.P), q_rob,
-            cfg.robot_radius, cfg.k_sigma, sub,
+            cfg.robot_radius, cfg.k_sigma, sub, cap,
         )  # fmt: skip
 
     def __repr__(self) -> str:
@@ -573,7 +579,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._g_vt = np.ascontiguousarray(self._g_v.T)
             self._node_gain_flat = np.ascontiguousarray(self._node_gain[:, 0])
             self._maps = (self._E_start, self._E_vals, self._g_vt, self._EGt, self._node_gain_flat)
-            self._sizes = np.array([cfg.robot_radius, cfg.k_sigma])
+            cap = np.inf if cfg.field_uncertainty_cap is None else cfg.field_uncertainty_cap
+            self._sizes = np.array([cfg.robot_radius, cfg.k_sigma, cap])
             self._firas = np.array(
                 [cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force]
             )
@@ -712,18 +719,10 @@ class BTDPFPPlanner(_HorizonPlanner):
         a = bernstein_basis(n - 2, u) @ (d2 @ cp)
         return np.asarray(v).reshape(2), np.asarray(a).reshape(2)
 
-    def _plan(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan(self, c: _Cycle) -> Plan:
         if self._continuous:
-            return self._plan_continuous(start, t, robot, X, P, radii, goal)
+            return self._plan_continuous(c)
+        start, t, robot, X, P, radii, goal = c
         cfg = self.config
         pred = self.predictor
         obs_pos, obs_cov = self._predict_obstacles(X, P, radii)
@@ -786,16 +785,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
         return result.trajectory
 
-    def _plan_continuous(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan_continuous(self, c: _Cycle) -> Plan:
         """The cycle with the field evaluated along the whole trajectory (continuous time).
 
         The reference is the Fig. 3 curve on the predicted points ``S_j``; the targets are
@@ -804,6 +794,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         (``hold_start``), so the reference itself is never edited and the smoothness cost
         acts on the deformation alone.
         """
+        start, t, robot, X, P, radii, goal = c
         kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
         if kernels is not None:
             parts = self._continuous_compiled(kernels, t, robot, (X, P, radii), goal)
@@ -816,12 +807,13 @@ class BTDPFPPlanner(_HorizonPlanner):
         rob_cov_grid = pred.track(robot.x[None], robot.P[None], np.zeros(1), grid, obstacle=False)[
             1
         ][0]
-        reach = (
-            cfg.robot_radius
-            + radii[:, None]
-            + _uncertainty_radius(rob_cov_grid, cfg.k_sigma)[None]
-            + _uncertainty_radius(obs_cov_grid, cfg.k_sigma)
-        )
+        unc_rob = _uncertainty_radius(rob_cov_grid, cfg.k_sigma)
+        unc_obs = _uncertainty_radius(obs_cov_grid, cfg.k_sigma)
+        cap = cfg.field_uncertainty_cap
+        if cap is not None:
+            np.minimum(unc_rob, cap, out=unc_rob)
+            np.minimum(unc_obs, cap, out=unc_obs)
+        reach = cfg.robot_radius + radii[:, None] + unc_rob[None] + unc_obs
         states, f_att = pred._robot_attractive(robot.x, goal)
         S = states[:, :2]
         base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
@@ -919,9 +911,9 @@ class BTDPFPPlanner(_HorizonPlanner):
         _, q_rob, q_obs = self.predictor._grid(self._grid)
         room = self.predictor.room
         eps, delta, force, base_grid, obs_grid, obs_cov, rob_cov = kernels.continuous_cycle(
-            _writable(X), _writable(P), _writable(radii),
-            _ROOM_NONE if room is None else np.array(room), room is not None and X.shape[0] > 0,
-            self._grid, q_obs, _writable(robot.P), q_rob, self._sizes, S, change,
+            (_writable(X), _writable(P), _writable(radii), _writable(robot.P)),
+            (_ROOM_NONE if room is None else np.array(room), room is not None and X.shape[0] > 0),
+            (self._grid, q_obs, q_rob), self._sizes, S, change,
             self._E_points, self._g_s, self._maps, self._firas, self._sub, cfg.field_iterations,
         )  # fmt: skip
         return S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid, rob_cov, obs_cov
@@ -1029,16 +1021,8 @@ class PFPPlanner(_HorizonPlanner):
 
     name = "pfp"
 
-    def _plan(
-        self,
-        start: float,
-        t: float,
-        robot: ObjectEstimate,
-        X: FloatArray,
-        P: FloatArray,
-        radii: FloatArray,
-        goal: FloatArray,
-    ) -> Plan:
+    def _plan(self, c: _Cycle) -> Plan:
+        start, t, robot, X, P, radii, goal = c
         cfg = self.config
         pred = self.predictor
         kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
