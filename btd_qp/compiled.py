@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -553,21 +553,30 @@ class CompiledDeformation:
             except ConfigurationError:
                 continue
             keep.append(i)
-        kept = tuple(keep)
-        # solve() already failed on every plugin; first what has not been tried: the plugins
-        # that can be formed, then the subset that held last time
-        order = [kept] if kept != tuple(range(len(self.constraints))) else []
-        previous = self._relaxed_keep
-        if previous is not None and previous != kept and set(previous) <= set(kept):
-            order.append(previous)
-        for subset in order:
+        for subset in self._relaxation_order(problem, tuple(keep)):
             try:
                 return self._relaxed_result(subset, trajectory, targets)
             except InfeasibleError:
                 continue
             except (SolverFailedError, ConfigurationError):
                 return None
-        # then diagnose: leave out the member listed last of an irreducible conflict, repeat
+        return None
+
+    def _relaxation_order(
+        self, problem: DeformationProblem, kept: tuple[int, ...]
+    ) -> Iterator[tuple[int, ...]]:
+        """The plugin subsets :meth:`solve_relaxed` tries, each one after the last was infeasible.
+
+        ``kept`` are the plugins whose terms can be formed. :meth:`solve` already failed on
+        every plugin; first what has not been tried: ``kept``, then the subset that held last
+        time; then diagnose: leave out the member listed last of an irreducible conflict,
+        repeat. Lazy, so the conflict search runs only when the subset before was infeasible.
+        """
+        if kept != tuple(range(len(self.constraints))):
+            yield kept
+        previous = self._relaxed_keep
+        if previous is not None and previous != kept and set(previous) <= set(kept):
+            yield previous
         subset = kept
         while subset:
             plugins = [self.constraints[i] for i in subset]
@@ -581,17 +590,10 @@ class CompiledDeformation:
             )
             culprit = [i for i in subset if self.constraints[i].name in names][-1:]
             if not culprit:
-                return None
+                return
             subset = tuple(i for i in subset if i not in culprit)
-            if not subset:
-                return None
-            try:
-                return self._relaxed_result(subset, trajectory, targets)
-            except InfeasibleError:
-                continue
-            except (SolverFailedError, ConfigurationError):
-                return None
-        return None
+            if subset:
+                yield subset
 
     def _subset(self, subset: tuple[int, ...]) -> CompiledDeformation:
         """The same compiled problem on the plugins ``subset`` (built once, kept)."""
