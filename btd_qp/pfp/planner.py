@@ -206,45 +206,15 @@ class _Cycle(NamedTuple):
     goal: FloatArray
 
 
-class _HorizonPlanner(ABC):
-    """Shared input handling and obstacle prediction of the two planners."""
+class _CyclePlanner(ABC):
+    """The entries every planner of the package shares (the PFP planners and the baselines).
+
+    :meth:`plan`, :meth:`plan_arrays` and the simulation loop's trusted entry check the
+    estimates (or take them stacked) into one :class:`_Cycle`, which the planner's own
+    :meth:`_plan` turns into a :class:`Plan`.
+    """
 
     name = "abstract"
-
-    def __init__(self, config: PFPConfig | None = None, *, room: Room | None = None) -> None:
-        if config is None:
-            config = PFPConfig()
-        if not isinstance(config, PFPConfig):
-            raise ConfigurationError(f"config must be a PFPConfig, got {type(config).__name__}")
-        self.config = config
-        self.predictor = HorizonPredictor(config, room)
-        self._rel_times = config.relative_times()
-        self._m = config.num_points
-        # compiled cycle (BTD_QP_ACCELERATOR, docs/pfp.md §8): "numba" loads it here
-        self._accel_mode = _accel.requested()
-        self._kernels = (
-            _fast.cycle_kernels(self._accel_mode) if self._accel_mode == "numba" else None
-        )
-
-    def __getstate__(self) -> dict[str, Any]:
-        # the compiled kernels are a module: dropped, loaded again at the next cycle
-        return {**self.__dict__, "_kernels": None}
-
-    @property
-    def room(self) -> Room | None:
-        """The walls ``(x_min, y_min, x_max, y_max)`` [m] the obstacle predictions rebound off."""
-        return self.predictor.room
-
-    def set_room(self, room: Room | None) -> None:
-        """Give the planner the room's walls (``None``: straight predictions through them).
-
-        Obstacles are then predicted with specular rebounds off the walls, like the world
-        moves them (docs/pfp.md §2).
-        """
-        self.predictor = HorizonPredictor(self.config, room)
-
-    def reset(self) -> None:  # noqa: B027 - a no-op by default, not abstract
-        """Forget the state kept between cycles (the previous plan); a no-op here."""
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
@@ -366,6 +336,45 @@ class _HorizonPlanner(ABC):
     @abstractmethod
     def _plan(self, c: _Cycle) -> Plan:
         """One planning cycle from validated, stacked inputs (each planner's own method)."""
+
+
+class _HorizonPlanner(_CyclePlanner):
+    """Shared configuration and obstacle prediction of the two PFP planners."""
+
+    def __init__(self, config: PFPConfig | None = None, *, room: Room | None = None) -> None:
+        if config is None:
+            config = PFPConfig()
+        if not isinstance(config, PFPConfig):
+            raise ConfigurationError(f"config must be a PFPConfig, got {type(config).__name__}")
+        self.config = config
+        self.predictor = HorizonPredictor(config, room)
+        self._rel_times = config.relative_times()
+        self._m = config.num_points
+        # compiled cycle (BTD_QP_ACCELERATOR, docs/pfp.md §8): "numba" loads it here
+        self._accel_mode = _accel.requested()
+        self._kernels = (
+            _fast.cycle_kernels(self._accel_mode) if self._accel_mode == "numba" else None
+        )
+
+    def __getstate__(self) -> dict[str, Any]:
+        # the compiled kernels are a module: dropped, loaded again at the next cycle
+        return {**self.__dict__, "_kernels": None}
+
+    @property
+    def room(self) -> Room | None:
+        """The walls ``(x_min, y_min, x_max, y_max)`` [m] the obstacle predictions rebound off."""
+        return self.predictor.room
+
+    def set_room(self, room: Room | None) -> None:
+        """Give the planner the room's walls (``None``: straight predictions through them).
+
+        Obstacles are then predicted with specular rebounds off the walls, like the world
+        moves them (docs/pfp.md §2).
+        """
+        self.predictor = HorizonPredictor(self.config, room)
+
+    def reset(self) -> None:  # a no-op by default, not abstract
+        """Forget the state kept between cycles (the previous plan); a no-op here."""
 
     def _make_plan(
         self,

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -28,13 +27,13 @@ from .. import _accel
 from .._validation import as_float_array
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..pfp import (
-    ObjectEstimate,
     PFPConfig,
     Plan,
     _fast,
     uncertainty_radius,
 )
 from ..pfp.fields import _attractive, _firas
+from ..pfp.planner import _Cycle, _CyclePlanner
 from ..trajectory import PiecewiseBezier
 
 __all__ = ["KhatibPlanner"]
@@ -42,7 +41,7 @@ __all__ = ["KhatibPlanner"]
 FloatArray = NDArray[np.float64]
 
 
-class KhatibPlanner:
+class KhatibPlanner(_CyclePlanner):
     """Reactive artificial potential field, no prediction.
 
     Parameters
@@ -176,15 +175,8 @@ class KhatibPlanner:
             states[j + 1, 2:] = states[j, 2:] + a * h
         return states, f_att_path, f_rep_path
 
-    def plan(
-        self,
-        t_now: float,
-        robot: ObjectEstimate,
-        obstacles: Sequence[ObjectEstimate],
-        goal: ArrayLike,
-    ) -> Plan:
-        """Reactive plan from the current estimates (the arguments of :meth:`Planner.plan
-        <btd_qp.pfp.Planner.plan>`: time [s], robot and obstacle estimates, goal [m]).
+    def _plan(self, c: _Cycle) -> Plan:
+        """Reactive plan from the current estimates (:meth:`plan` checks them).
 
         Returns
         -------
@@ -197,18 +189,12 @@ class KhatibPlanner:
             no growth of uncertainty); ``repulsive_forces`` are the FIRAS forces at the
             roll-out points.
         """
-        start = time.perf_counter()
-        t0 = float(t_now)
-        if not math.isfinite(t0):
-            raise InvalidInputError(f"t_now must be finite, got {t_now!r}")
-        if not isinstance(robot, ObjectEstimate):
-            raise InvalidInputError("robot must be an ObjectEstimate")
-        g = as_float_array(goal, "goal", shape=(2,))
+        start, t0, robot, g = c.start, c.t, c.robot, c.goal
         cfg = self.config
-        n = len(obstacles)
-        obs_pos = np.array([o.position for o in obstacles], dtype=np.float64).reshape(n, 2)
-        obs_cov = np.array([o.P[:2, :2] for o in obstacles], dtype=np.float64).reshape(n, 2, 2)
-        reach = np.array([o.radius for o in obstacles], dtype=np.float64) + cfg.robot_radius
+        n = c.X.shape[0]
+        obs_pos = np.ascontiguousarray(c.X[:, :2])
+        obs_cov = np.ascontiguousarray(c.P[:, :2, :2])
+        reach = c.radii + cfg.robot_radius
         robot_cov = np.array(robot.P[:2, :2])
         if self.use_uncertainty and n:
             reach = reach + uncertainty_radius(obs_cov, cfg.k_sigma)
@@ -251,6 +237,6 @@ class KhatibPlanner:
             displacements=np.zeros((m, 2)),
             attractive_forces=f_att,
             robot_radius=cfg.robot_radius,
-            obstacle_radii=np.array([o.radius for o in obstacles], dtype=np.float64),
+            obstacle_radii=c.radii,
             k_sigma=cfg.k_sigma if self.use_uncertainty else 0.0,
         )
