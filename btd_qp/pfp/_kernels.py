@@ -140,7 +140,7 @@ def continuous_repulsion(
     fmax: float,
     out: np.ndarray,
 ) -> None:  # pragma: no cover
-    """``fields._continuous_repulsion`` into ``out (N, 2)`` (window clearance, FIRAS, sum).
+    """``fields._repulsion(..., window=True)`` into ``out (N, 2)`` (window clearance, FIRAS, sum).
 
     Terms with a clearance ``≥ ρ₀`` are zero in FIRAS and skipped.
     """

@@ -196,8 +196,14 @@ def firas_magnitude(
     r = as_float_array(rho, "rho", finite=False)
     if np.isnan(r).any():
         raise InvalidInputError("rho contains NaN")
-    return _firas(
-        r,
+    return _firas(r, *_checked_firas(gain, influence_distance, max_force))
+
+
+def _checked_firas(
+    gain: float, influence_distance: float, max_force: float
+) -> tuple[float, float, float]:
+    """The public FIRAS arguments checked: ``η ≥ 0``, ``ρ₀ > 0``, ``F_max > 0``."""
+    return (
         positive(gain, "gain", allow_zero=True),
         positive(influence_distance, "influence_distance"),
         positive(max_force, "max_force"),
@@ -218,12 +224,26 @@ def _repulsion(
     gain: float,
     rho0: float,
     fmax: float,
+    *,
+    window: bool = False,
 ) -> NDArray[np.float64]:
-    """Total FIRAS force; ``robot_pos (..., 2)``, ``obs_pos (n, ..., 2)``, ``reach (n, ...)``."""
-    dx = robot_pos[..., 0] - obs_pos[..., 0]
-    dy = robot_pos[..., 1] - obs_pos[..., 1]
-    dist = np.hypot(dx, dy)
-    return _summed_push(_firas(dist - reach, gain, rho0, fmax), dx, dy, dist)
+    """Total FIRAS force; ``robot_pos (..., 2)``, ``obs_pos (n, ..., 2)``, ``reach (n, ...)``.
+
+    ``window=True``: at the nodes of a time grid (``robot_pos (N+1, 2)``), from the smallest
+    clearance in each node's window and the direction there (:func:`window_clearance`).
+    """
+    if window:
+        if obs_pos.shape[0] == 0:
+            return np.zeros((robot_pos.shape[0], 2))
+        rho, rel = _window_clearance(robot_pos, obs_pos, reach)
+        dx, dy = rel[..., 0], rel[..., 1]
+        dist = np.hypot(dx, dy)
+    else:
+        dx = robot_pos[..., 0] - obs_pos[..., 0]
+        dy = robot_pos[..., 1] - obs_pos[..., 1]
+        dist = np.hypot(dx, dy)
+        rho = dist - reach
+    return _summed_push(_firas(rho, gain, rho0, fmax), dx, dy, dist)
 
 
 def _summed_push(
@@ -405,14 +425,7 @@ def repulsive_force(
     if unknown:
         raise TypeError(f"repulsive_force() got an unexpected keyword argument {unknown[0]!r}")
     rp, op, reach = _checked_reach(robot_positions, obstacle_positions, obstacle_radii, geometry)
-    return _repulsion(
-        rp,
-        op,
-        reach,
-        positive(gain, "gain", allow_zero=True),
-        positive(influence_distance, "influence_distance"),
-        positive(max_force, "max_force"),
-    )
+    return _repulsion(rp, op, reach, *_checked_firas(gain, influence_distance, max_force))
 
 
 # ---------------------------------------------------------------------- continuous time
@@ -446,6 +459,19 @@ def _window_clearance(
     return rho, rel
 
 
+def _checked_grid(
+    robot_positions: ArrayLike, obstacle_positions: ArrayLike, reach: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The grid arguments of :func:`window_clearance` checked: ``(N+1, 2)``, ``N ≥ 1``;
+    ``(n, N+1, 2)``; ``(n, N+1)``."""
+    rp = as_float_array(robot_positions, "robot_positions", shape=(None, 2))
+    if rp.shape[0] < 2:
+        raise InvalidInputError("the grid needs at least 2 nodes")
+    op = as_float_array(obstacle_positions, "obstacle_positions", shape=(None, rp.shape[0], 2))
+    rc = as_float_array(reach, "reach", shape=op.shape[:2])
+    return rp, op, rc
+
+
 def window_clearance(
     robot_positions: ArrayLike, obstacle_positions: ArrayLike, reach: ArrayLike
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -477,28 +503,8 @@ def window_clearance(
     relative : ndarray, shape (n, N+1, 2)
         ``p_r − p_o`` where it is attained [m] (its direction is the repulsion's).
     """
-    rp = as_float_array(robot_positions, "robot_positions", shape=(None, 2))
-    if rp.shape[0] < 2:
-        raise InvalidInputError("the grid needs at least 2 nodes")
-    op = as_float_array(obstacle_positions, "obstacle_positions", shape=(None, rp.shape[0], 2))
-    rc = as_float_array(reach, "reach", shape=op.shape[:2])
+    rp, op, rc = _checked_grid(robot_positions, obstacle_positions, reach)
     return _window_clearance(rp, op, rc)
-
-
-def _continuous_repulsion(
-    robot: NDArray[np.float64],
-    obs: NDArray[np.float64],
-    reach: NDArray[np.float64],
-    gain: float,
-    rho0: float,
-    fmax: float,
-) -> NDArray[np.float64]:
-    """FIRAS force at every node from the window clearances, ``(N+1, 2)``."""
-    if obs.shape[0] == 0:
-        return np.zeros((robot.shape[0], 2))
-    rho, rel = _window_clearance(robot, obs, reach)
-    dx, dy = rel[..., 0], rel[..., 1]
-    return _summed_push(_firas(rho, gain, rho0, fmax), dx, dy, np.hypot(dx, dy))
 
 
 def continuous_repulsion(
@@ -528,19 +534,8 @@ def continuous_repulsion(
     ndarray, shape (N+1, 2)
         Force [N] at every node.
     """
-    rp = as_float_array(robot_positions, "robot_positions", shape=(None, 2))
-    if rp.shape[0] < 2:
-        raise InvalidInputError("the grid needs at least 2 nodes")
-    op = as_float_array(obstacle_positions, "obstacle_positions", shape=(None, rp.shape[0], 2))
-    rc = as_float_array(reach, "reach", shape=op.shape[:2])
-    return _continuous_repulsion(
-        rp,
-        op,
-        rc,
-        positive(gain, "gain", allow_zero=True),
-        positive(influence_distance, "influence_distance"),
-        positive(max_force, "max_force"),
-    )
+    rp, op, rc = _checked_grid(robot_positions, obstacle_positions, reach)
+    return _repulsion(rp, op, rc, *_checked_firas(gain, influence_distance, max_force), window=True)
 
 
 # ---------------------------------------------------------------------- forces → targets

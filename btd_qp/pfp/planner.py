@@ -45,7 +45,6 @@ from ..trajectory import PiecewiseBezier
 from . import _fast
 from .config import PFPConfig
 from .fields import (
-    _continuous_repulsion,
     _reach,
     _repulsion,
     _uncertainty_radius,
@@ -835,13 +834,14 @@ class BTDPFPPlanner(_HorizonPlanner):
         points = base_grid + self._E @ eps
         delta = np.zeros_like(points)
         for _ in range(cfg.field_iterations):
-            force = _continuous_repulsion(
+            force = _repulsion(
                 points,
                 obs_grid,
                 reach,
                 cfg.repulsive_gain,
                 cfg.influence_distance,
                 cfg.max_repulsive_force,
+                window=True,
             )
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
