@@ -60,6 +60,16 @@ class KhatibPlanner(_CyclePlanner):
     ----------
     name : str
         ``"khatib"``.
+
+    Notes
+    -----
+    :meth:`plan` (and ``plan_arrays``, the inputs checked as for the PFP planners) returns a
+    :class:`btd_qp.pfp.Plan` whose trajectory is the degree-1 roll-out over
+    ``[t_now, t_now + horizon]``; ``predicted_robot`` is the roll-out at ``t_now + j T``
+    (what the reactive field would do, not a prediction of the world); ``targets`` equal it
+    (nothing is deformed); ``predicted_obstacles`` and both covariances are the current
+    estimates repeated (obstacles assumed static, no growth of uncertainty);
+    ``repulsive_forces`` are the FIRAS forces at the roll-out points.
     """
 
     name = "khatib"
@@ -176,19 +186,7 @@ class KhatibPlanner(_CyclePlanner):
         return states, f_att_path, f_rep_path
 
     def _plan(self, c: _Cycle) -> Plan:
-        """Reactive plan from the current estimates (:meth:`plan` checks them).
-
-        Returns
-        -------
-        Plan
-            A :class:`btd_qp.pfp.Plan` whose trajectory is the degree-1 roll-out over
-            ``[t_now, t_now + horizon]``; ``predicted_robot`` is the roll-out at
-            ``t_now + j T`` (what the reactive field would do, not a prediction of the
-            world); ``targets`` equal it (nothing is deformed); ``predicted_obstacles`` and
-            both covariances are the current estimates repeated (obstacles assumed static,
-            no growth of uncertainty); ``repulsive_forces`` are the FIRAS forces at the
-            roll-out points.
-        """
+        """The reactive plan (class Notes) from the estimates :meth:`plan` checked."""
         start, t0, robot, g = c.start, c.t, c.robot, c.goal
         cfg = self.config
         n = c.X.shape[0]
