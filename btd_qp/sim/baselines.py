@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -28,13 +27,13 @@ from .. import _accel
 from .._validation import as_float_array
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..pfp import (
-    ObjectEstimate,
     PFPConfig,
     Plan,
     _fast,
     uncertainty_radius,
 )
 from ..pfp.fields import _attractive, _firas
+from ..pfp.planner import _Cycle, _CyclePlanner
 from ..trajectory import PiecewiseBezier
 
 __all__ = ["KhatibPlanner"]
@@ -42,7 +41,7 @@ __all__ = ["KhatibPlanner"]
 FloatArray = NDArray[np.float64]
 
 
-class KhatibPlanner:
+class KhatibPlanner(_CyclePlanner):
     """Reactive artificial potential field, no prediction.
 
     Parameters
@@ -61,6 +60,16 @@ class KhatibPlanner:
     ----------
     name : str
         ``"khatib"``.
+
+    Notes
+    -----
+    :meth:`plan` (and ``plan_arrays``, the inputs checked as for the PFP planners) returns a
+    :class:`btd_qp.pfp.Plan` whose trajectory is the degree-1 roll-out over
+    ``[t_now, t_now + horizon]``; ``predicted_robot`` is the roll-out at ``t_now + j T``
+    (what the reactive field would do, not a prediction of the world); ``targets`` equal it
+    (nothing is deformed); ``predicted_obstacles`` and both covariances are the current
+    estimates repeated (obstacles assumed static, no growth of uncertainty);
+    ``repulsive_forces`` are the FIRAS forces at the roll-out points.
     """
 
     name = "khatib"
@@ -176,39 +185,14 @@ class KhatibPlanner:
             states[j + 1, 2:] = states[j, 2:] + a * h
         return states, f_att_path, f_rep_path
 
-    def plan(
-        self,
-        t_now: float,
-        robot: ObjectEstimate,
-        obstacles: Sequence[ObjectEstimate],
-        goal: ArrayLike,
-    ) -> Plan:
-        """Reactive plan from the current estimates (the arguments of :meth:`Planner.plan
-        <btd_qp.pfp.Planner.plan>`: time [s], robot and obstacle estimates, goal [m]).
-
-        Returns
-        -------
-        Plan
-            A :class:`btd_qp.pfp.Plan` whose trajectory is the degree-1 roll-out over
-            ``[t_now, t_now + horizon]``; ``predicted_robot`` is the roll-out at
-            ``t_now + j T`` (what the reactive field would do, not a prediction of the
-            world); ``targets`` equal it (nothing is deformed); ``predicted_obstacles`` and
-            both covariances are the current estimates repeated (obstacles assumed static,
-            no growth of uncertainty); ``repulsive_forces`` are the FIRAS forces at the
-            roll-out points.
-        """
-        start = time.perf_counter()
-        t0 = float(t_now)
-        if not math.isfinite(t0):
-            raise InvalidInputError(f"t_now must be finite, got {t_now!r}")
-        if not isinstance(robot, ObjectEstimate):
-            raise InvalidInputError("robot must be an ObjectEstimate")
-        g = as_float_array(goal, "goal", shape=(2,))
+    def _plan(self, c: _Cycle) -> Plan:
+        """The reactive plan (class Notes) from the estimates :meth:`plan` checked."""
+        start, t0, robot, g = c.start, c.t, c.robot, c.goal
         cfg = self.config
-        n = len(obstacles)
-        obs_pos = np.array([o.position for o in obstacles], dtype=np.float64).reshape(n, 2)
-        obs_cov = np.array([o.P[:2, :2] for o in obstacles], dtype=np.float64).reshape(n, 2, 2)
-        reach = np.array([o.radius for o in obstacles], dtype=np.float64) + cfg.robot_radius
+        n = c.X.shape[0]
+        obs_pos = np.ascontiguousarray(c.X[:, :2])
+        obs_cov = np.ascontiguousarray(c.P[:, :2, :2])
+        reach = c.radii + cfg.robot_radius
         robot_cov = np.array(robot.P[:2, :2])
         if self.use_uncertainty and n:
             reach = reach + uncertainty_radius(obs_cov, cfg.k_sigma)
@@ -251,6 +235,6 @@ class KhatibPlanner:
             displacements=np.zeros((m, 2)),
             attractive_forces=f_att,
             robot_radius=cfg.robot_radius,
-            obstacle_radii=np.array([o.radius for o in obstacles], dtype=np.float64),
+            obstacle_radii=c.radii,
             k_sigma=cfg.k_sigma if self.use_uncertainty else 0.0,
         )
