@@ -238,6 +238,8 @@ class CompiledDeformation:
         self._ref_parts: tuple[NDArray[np.float64], ...] | None = None
         self._plugin_blocks: list[list[Block]] = []
         self._signatures: list[list[tuple]] = []
+        self._raw_terms: list[Any] = []  # what each plugin returned last (update_terms)
+        self._known: list[dict[int, tuple[object, sp.csr_matrix]]] = []
         if isinstance(layout_or_reference, PiecewiseBezier):
             ref = layout_or_reference
             targets = ref(self.layout.target_times) if self.layout.m else np.zeros((0, ref.dim))
@@ -333,7 +335,14 @@ class CompiledDeformation:
                 continue
             if ctx is None:
                 ctx = _CachedContext(problem, self._ctx_cache)
-            blocks = plugin_blocks(plugin, plugin.terms(ctx), problem.n_vars, c)
+            if first:
+                terms = plugin.terms(ctx)
+                self._raw_terms.append(terms)
+                self._known.append({})
+            else:  # the plugin's optional fast path (its default calls terms)
+                terms = plugin.update_terms(ctx, self._raw_terms[i])
+                self._raw_terms[i] = terms
+            blocks = plugin_blocks(plugin, terms, problem.n_vars, c, self._known[i])
             signature = [b.signature() for b in blocks]
             if first:
                 self._plugin_blocks.append(blocks)

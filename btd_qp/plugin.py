@@ -277,6 +277,27 @@ class Constraint(ABC):
         only on the layout, not on the reference or target values.
         """
 
+    def update_terms(
+        self, ctx: FormulationContext, previous: ConstraintTerms | None
+    ) -> ConstraintTerms | None:
+        """The terms for ``ctx`` given those this plugin returned on the same layout last time.
+
+        The optional fast path of :class:`~btd_qp.compiled.CompiledDeformation`, called in
+        place of :meth:`terms` on every re-evaluation after the first. It must return terms
+        equal to ``self.terms(ctx)``; a matrix *object* taken over from ``previous`` tells the
+        compiled path that it did not change, so it is neither validated nor compared again
+        (the object must then not have been modified in place). The default calls
+        :meth:`terms`, so a plugin that implements only :meth:`terms` works unchanged.
+
+        Parameters
+        ----------
+        ctx : FormulationContext
+            The context of this call (same layout as before, new reference or targets).
+        previous : ConstraintTerms or None
+            What :meth:`terms` or this method returned last time for this layout.
+        """
+        return self.terms(ctx)
+
     @abstractmethod
     def violation(
         self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None

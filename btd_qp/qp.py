@@ -332,7 +332,7 @@ def _finite_vector(value: object, rows: int, plugin: str, what: str) -> NDArray[
     return vec
 
 
-def _finite_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_matrix:
+def _checked_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_matrix:
     if np.iscomplexobj(value) or (sp.issparse(value) and np.iscomplexobj(value.data)):
         raise InvalidInputError(f"plugin {plugin} returned a complex {what}")
     try:
@@ -349,13 +349,21 @@ def _finite_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_matr
 
 
 def plugin_blocks(
-    plugin: Constraint, terms: ConstraintTerms | None, n: int, cost_scale: float
+    plugin: Constraint,
+    terms: ConstraintTerms | None,
+    n: int,
+    cost_scale: float,
+    known: dict[int, tuple[object, sp.csr_matrix]] | None = None,
 ) -> list[Block]:
     """Validate one plugin's terms and normalise them into blocks.
 
     Every matrix must have ``n`` columns and finite entries, every right-hand side the
     matching length, every cost weight be finite and ``≥ 0`` (so that the objective stays
     convex: ``w ||F x − g||²`` is positive semidefinite exactly when ``w ≥ 0``).
+
+    ``known`` (the compiled path): the plugin's matrix objects validated last time, keyed by
+    ``id``, each with its validated form. A matrix that *is* one of them is taken as it was
+    (not converted or checked again); on return ``known`` holds this call's matrices only.
 
     Raises
     ------
@@ -374,6 +382,20 @@ def plugin_blocks(
             f"plugin {name} declares kind='linear' but returned second-order cones; "
             "declare kind='conic'"
         )
+    seen = dict(known) if known is not None else {}
+    if known is not None:
+        known.clear()
+
+    def _finite_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_matrix:
+        hit = seen.get(id(value))
+        if hit is not None and hit[0] is value:
+            mat = hit[1]
+        else:
+            mat = _checked_matrix(value, n, plugin, what)
+        if known is not None:
+            known[id(value)] = (value, mat)
+        return mat
+
     out: list[Block] = []
     for kind, items in (("eq", terms.equalities), ("ineq", terms.inequalities)):
         for rows in items:

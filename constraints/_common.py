@@ -251,6 +251,39 @@ def norm_ball(
     raise InvalidInputError(f"unknown ball form {form!r}")
 
 
+def norm_ball_update(
+    inequalities: list[LinearRows],
+    cones: list[SecondOrderCones],
+    offset: NDArray[np.float64],
+    q: int,
+    radius: ArrayLike,
+    form: BallForm,
+    sides: int = 8,
+) -> tuple[list[LinearRows], list[SecondOrderCones]]:
+    """:func:`norm_ball` for a new offset and radius, on the matrices it returned before.
+
+    The matrices of :func:`norm_ball` depend only on the map's matrix. For the same matrix,
+    a new ``offset`` (the map's, shape (p·q,)) and ``radius`` (float or shape (p,)), this
+    returns what :func:`norm_ball` would, with the *same* matrix objects as
+    ``inequalities``/``cones`` (its earlier answer for ``form``): only vectors are computed.
+    """
+    p = offset.size // q
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
+    if form == "2":
+        (cone,) = cones
+        new = SecondOrderCones(cone.F, offset.copy(), cone.c, r.copy(), cone.dim, cone.name)
+        return [], [new]
+    (rows,) = inequalities
+    if form == "inf" or (form == "polygon" and q != 2):
+        rr = np.repeat(r, q) / (np.sqrt(q) if form == "polygon" else 1.0)
+        return [LinearRows(rows.matrix, np.r_[rr - offset, rr + offset], rows.name)], []
+    if form == "polygon":
+        proj = np.einsum("sc,pc->sp", polygon_normals(sides), offset.reshape(p, 2)).ravel()
+        rhs = np.tile(r * np.cos(np.pi / sides), sides) - proj
+        return [LinearRows(rows.matrix, rhs, rows.name)], []
+    raise InvalidInputError(f"unknown ball form {form!r}")
+
+
 def segment_values(traj: PiecewiseBezier, order: int, num: int) -> NDArray[np.float64]:
     """The ``order``-th time derivative on every segment at ``num`` uniform ``u`` in [0, 1].
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
-from ._common import SAFETY, check_int, check_norm, norm_ball, segment_values
+from ._common import SAFETY, check_int, check_norm, norm_ball, norm_ball_update, segment_values
 
 if TYPE_CHECKING:
     from btd_qp.problem import DeformationProblem
@@ -56,8 +56,25 @@ class _DerivativeBound(Constraint):
         hod = ctx.hodograph(self.order)  # (k, n−r+1, d)
         flat = hod.reshape(hod.shape[0] * hod.shape[1], hod.shape[2])
         form = "2" if self.norm == 2 else "inf"
-        rows, cones = norm_ball(flat, self.bound * (1.0 - SAFETY), form, self.quantity)
+        rows, cones = norm_ball(flat, self._radius(), form, self.quantity)
         return ConstraintTerms(inequalities=rows, cones=cones)
+
+    def update_terms(
+        self, ctx: FormulationContext, previous: ConstraintTerms | None
+    ) -> ConstraintTerms | None:
+        """:meth:`terms` on the matrices of ``previous``: only the offsets move with the
+        reference (the hodograph map is fixed by the layout)."""
+        if previous is None or ctx.degree < self.order:
+            return self.terms(ctx)
+        form = "2" if self.norm == 2 else "inf"
+        offset = ctx.hodograph(self.order).offset
+        rows, cones = norm_ball_update(
+            previous.inequalities, previous.cones, offset, ctx.dim, self._radius(), form
+        )
+        return ConstraintTerms(inequalities=rows, cones=cones)
+
+    def _radius(self) -> float:
+        return self.bound * (1.0 - SAFETY)
 
     def violation(
         self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from btd_qp.bernstein import derivative_matrix
@@ -23,6 +24,7 @@ from ._common import (
     check_fraction,
     check_int,
     norm_ball,
+    norm_ball_update,
     segment_values,
     weighted_rows,
 )
@@ -182,6 +184,7 @@ class CurvatureBound(Constraint):
         self.samples = check_int(samples, "samples", 2)
         self._blocks: dict[tuple, tuple[NDArray, NDArray]] = {}
         self._maps = BlockMapCache()
+        self._floor_pattern: tuple | None = None
 
     @property
     def kind(self) -> Literal["linear", "conic"]:
@@ -275,6 +278,63 @@ class CurvatureBound(Constraint):
             acc_rows, cones = norm_ball(acc, radius, form, "acceleration ceiling", self.sides)
             rows += acc_rows
         return ConstraintTerms(inequalities=rows, cones=cones)
+
+    def update_terms(
+        self, ctx: FormulationContext, previous: ConstraintTerms | None
+    ) -> ConstraintTerms:
+        """:meth:`terms` for a new reference on the layout of ``previous``.
+
+        The maps to the pieces' velocity and acceleration control points are fixed by the
+        layout: the acceleration rows or cones keep their matrices (new offsets and
+        ceilings), and the speed-floor rows, whose coefficients are the new directions, are
+        filled into a sparsity pattern computed once.
+        """
+        n, k, d, P = ctx.degree, ctx.k, ctx.dim, self.subdivisions
+        if previous is None or n < 2 or not previous.inequalities:
+            return self.terms(ctx)
+        dirs, floor, ceiling = self.design(ctx.reference)
+        durations = ctx.layout.durations
+        key = (n, durations.tobytes())
+        cp = ctx.control_points()
+        vel = self._maps.apply(cp, ("v", *key), lambda: self._piece_blocks(n, durations)[0])
+        w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)  # (k·P·n, d)
+        mat = self._floor_matrix(vel.matrix, w, d)
+        if mat is None:
+            return self.terms(ctx)
+        off = np.einsum("pc,pc->p", w, vel.offset.reshape(-1, d))
+        rows = [LinearRows(mat, -np.repeat(floor.ravel(), n) - off, name="speed floor")]
+        acc = self._maps.apply(cp, ("a", *key), lambda: self._piece_blocks(n, durations)[1])
+        radius = np.repeat(ceiling.ravel() * (1.0 - SAFETY), n - 1)
+        form = "polygon" if self.linear else "2"
+        acc_rows, cones = norm_ball_update(
+            previous.inequalities[1:], previous.cones, acc.offset, d, radius, form, self.sides
+        )
+        return ConstraintTerms(inequalities=rows + acc_rows, cones=cones)
+
+    def _floor_matrix(
+        self, vel: sp.csr_matrix, w: NDArray[np.float64], d: int
+    ) -> sp.csr_matrix | None:
+        """The matrix of :func:`~constraints._common.weighted_rows` ``(vel, w)`` (one row per
+        point, ``Σ_c w[p, c] · vel[p·d + c]``), filled into the pattern of ``vel`` found once
+        (``None`` if ``vel`` has entries that would add up, which the built-in maps never
+        have)."""
+        hit = self._floor_pattern
+        if hit is None or hit[0] is not vel:
+            coo = vel.tocoo()
+            point, coord = np.divmod(coo.row, d)
+            tag = sp.csr_matrix(
+                (np.arange(1.0, coo.nnz + 1.0), (point, coo.col)),
+                shape=(vel.shape[0] // d, vel.shape[1]),
+            )
+            if tag.nnz != coo.nnz:
+                return None
+            tag.sort_indices()
+            order = tag.data.astype(np.intp) - 1
+            hit = (vel, point[order], coord[order], coo.data[order], tag.indices, tag.indptr)
+            self._floor_pattern = hit
+        _, point, coord, values, indices, indptr = hit
+        shape = (vel.shape[0] // d, vel.shape[1])  # own index arrays: scipy may sort in place
+        return sp.csr_matrix((w[point, coord] * values, indices.copy(), indptr.copy()), shape)
 
     def violation(
         self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None

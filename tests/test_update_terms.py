@@ -1,0 +1,127 @@
+"""The compiled path's fast plugin re-evaluation (``Constraint.update_terms``) equals ``terms``.
+
+Each built-in fast path is checked against the straightforward ``terms(ctx)`` on a reference
+that moves (new control points, same layout): every matrix and vector to 1e-12 relative, the
+same term shapes, and matrices taken over from the previous call only where they are fixed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from btd_qp import PiecewiseBezier
+from btd_qp.compiled import CompiledDeformation
+from btd_qp.constraints import AccelerationBound, CurvatureBound, SoftTargets, VelocityBound
+from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
+from btd_qp.problem import DeformationProblem
+
+PLUGINS = [
+    VelocityBound(2.5),
+    VelocityBound(2.5, norm="inf"),
+    AccelerationBound(3.0),
+    AccelerationBound(3.0, norm="inf"),
+    CurvatureBound(1.0),
+    CurvatureBound(1.0, linear=True),
+    CurvatureBound(0.8, subdivisions=3, linear=True, sides=6),
+    CurvatureBound(0.8, subdivisions=2),
+]
+
+
+def _references(count: int) -> list[PiecewiseBezier]:
+    """A gently curving path whose control points move a little each step (same layout)."""
+    base = PiecewiseBezier.line([0.0, 0.0], [10.0, 0.0], 0.0, 8.0, k=4, degree=3)
+    rng = np.random.default_rng(3)
+    out = []
+    for _ in range(count):
+        cp = base.control_points.copy()
+        cp[..., 1] += 0.3 * np.sin(cp[..., 0] / 3.0) + rng.normal(scale=0.02, size=cp.shape[:2])
+        cp[1:, 0] = cp[:-1, -1]  # C0 at the joints
+        out.append(PiecewiseBezier(cp, base.breakpoints))
+    return out
+
+
+def _context(ref: PiecewiseBezier) -> FormulationContext:
+    times = np.array([2.0, 5.0])
+    return FormulationContext(DeformationProblem(ref, times, ref(times)))
+
+
+def _pairs(a: ConstraintTerms, b: ConstraintTerms):
+    for ra, rb in zip(a.equalities + a.inequalities, b.equalities + b.inequalities, strict=True):
+        yield ra.matrix, rb.matrix
+        yield ra.rhs, rb.rhs
+    for ca, cb in zip(a.cones, b.cones, strict=True):
+        assert ca.dim == cb.dim
+        yield from ((ca.F, cb.F), (ca.g, cb.g), (ca.c, cb.c), (ca.e, cb.e))
+
+
+def _close(x, y) -> None:
+    x = x.toarray() if sp.issparse(x) else np.asarray(x)
+    y = y.toarray() if sp.issparse(y) else np.asarray(y)
+    assert x.shape == y.shape
+    scale = max(float(np.abs(y).max(initial=0.0)), 1e-300)
+    assert float(np.abs(x - y).max(initial=0.0)) <= 1e-12 * scale
+
+
+@pytest.mark.parametrize("plugin", PLUGINS, ids=repr)
+def test_update_terms_equals_terms_on_a_moving_reference(plugin: Constraint) -> None:
+    refs = _references(4)
+    previous = plugin.terms(_context(refs[0]))
+    for ref in refs[1:]:
+        fast = plugin.update_terms(_context(ref), previous)
+        plain = plugin.terms(_context(ref))
+        assert len(fast.inequalities) == len(plain.inequalities)
+        assert len(fast.cones) == len(plain.cones)
+        for x, y in _pairs(fast, plain):
+            _close(x, y)
+        # the fixed matrices are taken over (no re-validation needed); vectors are new
+        for new, old in zip(fast.cones, previous.cones, strict=True):
+            assert new.F is old.F and new.c is old.c
+        previous = fast
+
+
+class _OnlyTerms(Constraint):
+    """A third-party plugin implementing only today's methods (no fast path)."""
+
+    uses_targets = False
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def terms(self, ctx: FormulationContext) -> ConstraintTerms:
+        self.calls += 1
+        y = ctx.control_points().select(..., 1)
+        return ConstraintTerms(inequalities=[LinearRows(y.matrix, 5.0 - y.offset)])
+
+    def violation(self, trajectory, problem=None) -> float:
+        return float(trajectory.sample(500)[1][:, 1].max() - 5.0)
+
+
+def test_compiled_limits_equal_a_fresh_compilation_and_compile_once() -> None:
+    """Re-solves through the fast paths equal a CompiledDeformation built for each reference
+    (which only calls ``terms``), to the solver tolerance; one compilation for the loop."""
+    refs = _references(5)
+    times = np.array([2.0, 5.0])
+
+    def plugins():
+        return [
+            CurvatureBound(1.0),
+            AccelerationBound(3.0),
+            VelocityBound(2.5),
+            SoftTargets(10.0),
+            _OnlyTerms(),
+        ]
+
+    loop_plugins = plugins()
+    comp = CompiledDeformation(refs[0], times, loop_plugins, "reduced:daqp")
+    for i, ref in enumerate(refs):
+        targets = ref(times) + np.array([[0.0, 0.2 * (-1) ** i], [0.0, -0.1]])
+        res = comp.solve(ref, targets)
+        fresh = CompiledDeformation(ref, times, plugins(), "reduced:daqp").solve(ref, targets)
+        scale = float(np.abs(ref.control_points).max())
+        err = np.abs(res.trajectory.control_points - fresh.trajectory.control_points).max()
+        assert err <= 1e-6 * scale
+    assert comp.compilations == 1
+    # the compilation and each new reference: the default update_terms calls terms
+    assert loop_plugins[-1].calls == len(refs)
