@@ -240,7 +240,15 @@ class CurvatureBound(Constraint):
             raise InvalidInputError(f"curvature needs dimension >= 2, got d = {reference.dim}")
         n, k, d, P = reference.degree, reference.k, reference.dim, self.subdivisions
         vel_b, _ = self._piece_blocks(n, reference.durations)
-        v = np.einsum("lij,ljd->lid", vel_b, reference.control_points).reshape(k, P, n, d)
+        v = np.einsum("lij,ljd->lid", vel_b, reference.control_points)
+        return self._design(v.reshape(k, P, n, d))
+
+    def _design(
+        self, v: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`design` from the reference's pieces' velocity control points, shape
+        (k, P, n, d)."""
+        P = self.subdivisions
         speed = np.linalg.norm(v, axis=-1)
         unit = np.where(speed[..., None] > 0, v / np.where(speed > 0, speed, 1.0)[..., None], 0.0)
         dirs, along = _best_directions(v, unit)
@@ -292,11 +300,14 @@ class CurvatureBound(Constraint):
         n, k, d, P = ctx.degree, ctx.k, ctx.dim, self.subdivisions
         if previous is None or n < 2 or not previous.inequalities:
             return self.terms(ctx)
-        dirs, floor, ceiling = self.design(ctx.reference)
+        if ctx.dim < 2:
+            raise InvalidInputError(f"curvature needs dimension >= 2, got d = {ctx.dim}")
         durations = ctx.layout.durations
         key = (n, durations.tobytes())
         cp = ctx.control_points()
         vel = self._maps.apply(cp, ("v", *key), lambda: self._piece_blocks(n, durations)[0])
+        # the reference's own velocity control points: the map's offset (ε = 0)
+        dirs, floor, ceiling = self._design(vel.offset.reshape(k, P, n, d))
         w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)  # (k·P·n, d)
         mat = self._floor_matrix(vel.matrix, w, d)
         if mat is None:

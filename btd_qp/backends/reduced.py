@@ -141,7 +141,7 @@ class ReducedHandle(HandleBase):
         self._kinds = [b.kind for b in program.blocks]
         self._eq_mats: tuple[Any, ...] = ()
         self._P_key: Any = None
-        self._mats: dict[str, tuple[tuple[Any, ...], Any]] = {}
+        self._mats: dict[Any, tuple[tuple[Any, ...], Any]] = {}
         self._sense: NDArray[np.int32] | None = None
         self._dirs: NDArray[np.float64] | None = None
         self._mu: NDArray[np.float64] | None = None
@@ -152,7 +152,7 @@ class ReducedHandle(HandleBase):
         self.update(program)
 
     # ------------------------------------------------------------------ data
-    def _cached(self, key: str, mats: tuple[Any, ...], make: Any) -> Any:
+    def _cached(self, key: Any, mats: tuple[Any, ...], make: Any) -> Any:
         """``make()`` unless the matrices equal those of last time (a plugin re-evaluated
         for a new reference returns new matrix objects, often with the same numbers)."""
         hit = self._mats.get(key)
@@ -216,12 +216,22 @@ class ReducedHandle(HandleBase):
         N = self._N
         imats = tuple(b.mats[0] for b in ineq)
         self._G = self._cached("G", imats, lambda: _stack(list(imats), self.n))
-        self._GN = self._cached("GN", imats, lambda: self._G @ N)
+        self._GT = self._cached("GT", imats, lambda: sp.csr_matrix(self._G.T))
+
+        def reduced_rows() -> NDArray[np.float64]:
+            # block by block: a plugin whose rows moved (new directions) costs only its own
+            parts = [self._cached(("GN", i), (m,), lambda m=m: m @ N) for i, m in enumerate(imats)]
+            return np.vstack(parts) if parts else np.zeros((0, N.shape[1]))
+
+        self._GN = self._cached("GN", imats, reduced_rows)
         smats = tuple(m for b in socs for m in b.mats)
         self._cones = self._cached("cones", smats, lambda: _Cones(socs, self.n))
         cones = self._cones
         self._FN = self._cached("FN", smats, lambda: cones.F @ N)
         self._CN = self._cached("CN", smats, lambda: cones.C @ N)
+        self._FCT = self._cached(
+            "FCT", smats, lambda: (sp.csr_matrix(cones.F.T), sp.csr_matrix(cones.C.T))
+        )
         self._h = np.concatenate([b.vecs[0] for b in ineq]) if ineq else np.zeros(0)
         self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
         self._e = np.concatenate([b.vecs[1] for b in socs]) if socs else np.zeros(0)
@@ -415,9 +425,10 @@ class ReducedHandle(HandleBase):
                 solve_time=t2 - t0,
             )
         # duals: μ for G, w = μ_c, u = −μ_c n̂ for the cones; ν from stationarity
-        grad = P @ x + q + G.T @ mu_lin
+        FT, CT = self._FCT
+        grad = P @ x + q + self._GT @ mu_lin
         if n_c:
-            grad = grad + cones.F.T @ (cones.per_row(mu_c) * dirs) - cones.C.T @ mu_c
+            grad = grad + FT @ (cones.per_row(mu_c) * dirs) - CT @ mu_c
         nu = -self._pinv.T @ grad
         cone_duals = []
         at = 0
