@@ -7,8 +7,11 @@ same *structure*; only numbers change with the reference trajectory and the targ
 * the BTD right-hand sides ``b = B_T T + B_Q Q`` and the linear cost ``q = C_T T + C_Q Q``
   (fixed sparse maps of the targets ``T`` and reference control points ``Q``, precomputed);
 * the plugins' matrices and vectors, which :class:`CompiledDeformation` re-evaluates through
-  the plugin's own ``terms(ctx)`` whenever the reference changes (and every call for
-  plugins that read the targets), with a context that caches the layout's maps.
+  the plugin's own ``terms(ctx)`` the first time and its
+  :meth:`~btd_qp.plugin.Constraint.update_terms` after that (the optional fast path that
+  keeps the matrices fixed by the layout; the default calls ``terms``) whenever the
+  reference changes (and every call for plugins that read the targets), with a context that
+  caches the layout's maps. A matrix object a plugin hands back again is not validated again.
 
 A :class:`CompiledDeformation` is "set up once, keep the handle": the backend's handle
 (:mod:`btd_qp.backends`) is built at the first solve with ``reusable=True`` and then only
