@@ -72,6 +72,8 @@ _ACTIVE = np.int32(1)
 def _stack(mats: list[sp.spmatrix], n: int) -> sp.csr_matrix:
     if not mats:
         return sp.csr_matrix((0, n))
+    if len(mats) == 1 and sp.issparse(mats[0]) and mats[0].format == "csr":
+        return mats[0]  # read only here, as every stacked matrix
     return sp.csr_matrix(sp.vstack(mats, format="csr"))
 
 
@@ -216,7 +218,6 @@ class ReducedHandle(HandleBase):
         N = self._N
         imats = tuple(b.mats[0] for b in ineq)
         self._G = self._cached("G", imats, lambda: _stack(list(imats), self.n))
-        self._GT = self._cached("GT", imats, lambda: sp.csr_matrix(self._G.T))
 
         def reduced_rows() -> NDArray[np.float64]:
             # block by block: a plugin whose rows moved (new directions) costs only its own
@@ -426,7 +427,7 @@ class ReducedHandle(HandleBase):
             )
         # duals: μ for G, w = μ_c, u = −μ_c n̂ for the cones; ν from stationarity
         FT, CT = self._FCT
-        grad = P @ x + q + self._GT @ mu_lin
+        grad = P @ x + q + G.T @ mu_lin
         if n_c:
             grad = grad + FT @ (cones.per_row(mu_c) * dirs) - CT @ mu_c
         nu = -self._pinv.T @ grad
