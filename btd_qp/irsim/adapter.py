@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import ConfigurationError
 from ..pfp import ObjectEstimate, PFPConfig
-from ..sim.loop import make_planner, simulation_pfp_config
+from ..sim.loop import PLANNER_NAMES, make_planner, simulation_pfp_config
 from ..sim.metrics import max_curvature, path_length, rms_jerk
 from ..sim.robot import TrackerGains, UnicycleTracker, reference_states
 from ..sim.sensing import SensorConfig, SensorSuite, StateEstimator
@@ -67,8 +67,8 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-#: The project's planners, driven through the adapter.
-PROJECT_PLANNERS = ("btd-pfp", "pfp", "khatib")
+#: The project's planners, driven through the adapter: those of :func:`make_planner`.
+PROJECT_PLANNERS = PLANNER_NAMES
 #: IR-SIM's own behaviours, driving robot 0 as baselines.
 BASELINE_NAMES = ("rvo", "sfm")
 #: Every planner name ``btd-qp irsim --planner`` accepts, in report order.
