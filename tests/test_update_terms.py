@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from btd_qp import PiecewiseBezier
+from btd_qp import PiecewiseBezier, deform
 from btd_qp.compiled import CompiledDeformation
 from btd_qp.constraints import AccelerationBound, CurvatureBound, SoftTargets, VelocityBound
 from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows
@@ -106,9 +106,9 @@ def test_compiled_limits_equal_a_fresh_compilation_and_compile_once() -> None:
 
     def plugins():
         return [
-            CurvatureBound(1.0),
-            AccelerationBound(3.0),
-            VelocityBound(2.5),
+            CurvatureBound(0.4),
+            AccelerationBound(0.3),
+            VelocityBound(1.35),
             SoftTargets(10.0),
             _OnlyTerms(),
         ]
@@ -116,12 +116,15 @@ def test_compiled_limits_equal_a_fresh_compilation_and_compile_once() -> None:
     loop_plugins = plugins()
     comp = CompiledDeformation(refs[0], times, loop_plugins, "reduced:daqp")
     for i, ref in enumerate(refs):
-        targets = ref(times) + np.array([[0.0, 0.2 * (-1) ** i], [0.0, -0.1]])
+        targets = ref(times) + np.array([[0.0, 0.6 * (-1) ** i], [0.0, -0.4]])
         res = comp.solve(ref, targets)
         fresh = CompiledDeformation(ref, times, plugins(), "reduced:daqp").solve(ref, targets)
+        # the three limits bind: the deformation without them breaks each one
+        free = deform(ref, times, targets, constraints=[SoftTargets(10.0)])
+        assert all(c.violation(free.trajectory) > 0 for c in loop_plugins[:3])
         scale = float(np.abs(ref.control_points).max())
         err = np.abs(res.trajectory.control_points - fresh.trajectory.control_points).max()
-        assert err <= 1e-6 * scale
+        assert err <= 1e-9 * scale  # reduced:daqp's cones hold to a relative 1e-11
     assert comp.compilations == 1
     # the compilation and each new reference: the default update_terms calls terms
     assert loop_plugins[-1].calls == len(refs)
