@@ -236,3 +236,56 @@ def test_compiled_planners_pickle_and_plan_alike(monkeypatch) -> None:
         a = _cycles(planner, np.random.default_rng(6), 3, 4)[-1]
         b = _cycles(copy, np.random.default_rng(6), 3, 4)[-1]
         np.testing.assert_array_equal(a.trajectory.control_points, b.trajectory.control_points)
+
+
+def test_trusted_plan_is_the_dataclass_plan() -> None:
+    """The cycle's unchecked ``Plan`` constructor gives the dataclass's object: the same
+    fields (all of them, nothing else), equal values, still frozen, equal repr."""
+    import dataclasses
+
+    from btd_qp.pfp.planner import Plan, _trusted_plan
+
+    planner = BTDPFPPlanner(simulation_pfp_config(0.3, "simulation"), room=ROOM)
+    plan = _cycles(planner, np.random.default_rng(7), 2, 3)[-1]
+    names = [f.name for f in dataclasses.fields(Plan)]
+    assert sorted(vars(plan)) == sorted(names)
+    values = {name: getattr(plan, name) for name in names}
+    ref = Plan(**values)
+    again = _trusted_plan(**values)
+    assert vars(again) == vars(ref) and repr(again) == repr(ref)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        again.t_now = 0.0  # type: ignore[misc]
+    assert not plan.targets.flags.writeable and not plan.goal.flags.writeable
+
+
+@numba_only
+@pytest.mark.parametrize("start_state", ["previous", "estimate"])
+@pytest.mark.parametrize("saturated", [True, False])
+def test_one_kernel_cycle_equals_the_numpy_cycle_start_states(
+    monkeypatch, start_state: str, saturated: bool
+) -> None:
+    """The single-kernel cycle (prediction, start state, fields) against the numpy planner
+    with the C² start on and off, saturated and PD attraction, the previous plan's state
+    used (robot velocity near the plan's) and refused (a jump beyond the tolerance)."""
+    import dataclasses
+
+    cfg = simulation_pfp_config(0.3, "simulation")
+    changes: dict = {"start_state": start_state}
+    if not saturated:
+        changes.update(max_speed=None, max_attractive_force=None, robot_mass=8.0)
+    cfg = dataclasses.replace(cfg, **changes)
+    monkeypatch.setenv(_accel.ENV, "numpy")
+    slow = BTDPFPPlanner(cfg, room=ROOM)
+    monkeypatch.setenv(_accel.ENV, "numba")
+    fast = BTDPFPPlanner(cfg, room=ROOM)
+    X, P, radii = _objects(np.random.default_rng(8), 4)
+    obstacles = [ObjectEstimate(X[j], P[j], radii[j]) for j in range(4)]
+    for i in range(12):
+        v = [1.0, 0.2] if i % 5 else [-1.0, 2.0]  # every 5th cycle: far from the plan's
+        t = 0.1 * i if i != 7 else 50.0  # and once beyond the previous plan's horizon
+        robot = ObjectEstimate([0.1 * i, 0.02 * i, *v], 1e-3 * np.eye(4), 0.3)
+        a = slow.plan(t, robot, obstacles, [12.0, 1.0])
+        b = fast.plan(t, robot, obstacles, [12.0, 1.0])
+        for name in ("targets", "displacements", "attractive_forces", "repulsive_forces"):
+            _close(getattr(b, name), getattr(a, name), name)
+        _close(b.trajectory.control_points, a.trajectory.control_points, "control points")

@@ -91,9 +91,20 @@ def _warm_up(k: ModuleType) -> None:
     for v in (x[2:], z2):  # velocity and acceleration: the estimate's or computed
         for a in (x[2:], z2):
             k.start_change(np.zeros((1, 6, 2))[0], 5, 1.0, x[:2], v, a, 3)
-    cp = np.zeros((3, 2))
-    cp.setflags(write=False)  # the previous plan's control points are read-only
-    k.bezier_state(cp, np.zeros((2, 3)), np.zeros((1, 3)), 0.5)
+    prev = np.zeros((2, 3, 2))
+    prev.setflags(write=False)  # the previous plan's control points are read-only
+    bps = np.array([0.0, 0.5, 1.0])  # two segments of degree 2: six control points
+    maps6 = (maps[0], maps[1], np.zeros((2, 6)), maps[3], maps[4])
+    for predict in (0.0, 1.0):
+        k.btd_cycle(
+            (np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.zeros((4, 4))),
+            (np.array([-9.0, -9.0, 9.0, 9.0]), True), (grid, q, q), np.array([0.3, 2.0, np.inf]),
+            (z4, z2, np.eye(4), np.zeros((4, 2)),
+             np.array([1.0, 0.1, 0.2, 1.0, 1.0, predict, 0.1]), np.zeros((2, 6))),
+            (np.zeros((6, 2)), bps, np.zeros((2, 2, 3)), np.zeros((2, 1, 3)),
+             np.array([3.0, 2.0, 0.5])),
+            prev, 0.25, np.zeros((3, 2)), np.zeros((6, 3)), maps6, np.array([1.0, 2.0, 3.0]), 2, 1,
+        )  # fmt: skip
     cps, bp = np.zeros((1, 3, 2)), np.array([0.0, 1.0])
     for a in (cps, bp):
         a.setflags(write=False)  # as a PiecewiseBezier holds them

@@ -361,15 +361,6 @@ def _hodograph_at(cp: np.ndarray, D: np.ndarray, u: float) -> np.ndarray:  # pra
 
 
 @numba.njit(**_JIT)
-def bezier_state(
-    cp: np.ndarray, d1: np.ndarray, d2: np.ndarray, u: float
-) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
-    """Velocity and acceleration of one Bézier segment at ``u`` from its hodograph maps
-    (``BTDPFPPlanner._previous_state``): ``B_{n−1}(u) (D1 Q)`` and ``B_{n−2}(u) (D2 Q)``."""
-    return _hodograph_at(cp, d1, u), _hodograph_at(cp, d2, u)
-
-
-@numba.njit(**_JIT)
 def kalman_step(
     x: np.ndarray,
     P: np.ndarray,
@@ -631,3 +622,78 @@ def _times_points(M: np.ndarray, V: np.ndarray) -> np.ndarray:  # pragma: no cov
             out[j, 0] += M[j, q] * V[q, 0]
             out[j, 1] += M[j, q] * V[q, 1]
     return out
+
+
+@numba.njit(**_JIT)
+def btd_cycle(
+    objects: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    walls: tuple[np.ndarray, bool],
+    grid: tuple[np.ndarray, np.ndarray, np.ndarray],
+    sizes: np.ndarray,
+    robot: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    start: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    prev_cp: np.ndarray,
+    tau: float,
+    E_points: np.ndarray,
+    g_s: np.ndarray,
+    maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    firas: np.ndarray,
+    sub: int,
+    iterations: int,
+) -> tuple[np.ndarray, ...]:  # pragma: no cover
+    """A whole continuous BTD-PFP cycle in one call (``BTDPFPPlanner._continuous_compiled``):
+    the robot's saturated prediction (:func:`robot_prediction`, or the ``states`` given),
+    the reference's control points ``ref_map S``, the start state (the previous plan's
+    velocity and acceleration at ``tau`` after its start when within the tolerance of the
+    estimate: ``BTDPFPPlanner._start_state``), the start change (:func:`start_change`) and
+    :func:`continuous_cycle`.
+
+    ``robot = (x0, goal, A, B, params, states)`` with ``params = (mass, k_p, k_v, F_max,
+    v_max, predict, tolerance)`` (``F_max``/``v_max`` ≤ 0: none; ``predict`` 0: the given
+    ``states (m, 4)`` and their attractive forces, stacked as ``states (m, 6)``);
+    ``start = (ref_map, breakpoints, D1, D2, params)`` with the hodograph maps of every
+    segment ``D1 (k, n, n+1)``, ``D2 (k, n−1, n+1)`` and ``params = (r + 1, n, h_1)``;
+    ``prev_cp (k, n+1, 2)`` the previous plan's control points (relative times), ``tau``
+    the time since its start (outside ``(0, T_h]``: no previous plan).
+
+    Returns ``S (m, 2)``, the attractive forces ``(m, 2)``, the reference's control points
+    ``(k (n+1), 2)``, the start change ``(r+1, 2)`` and :func:`continuous_cycle`'s seven.
+    """
+    x0, goal, A, B, rp, given = robot
+    ref_map, bp, D1, D2, sp = start
+    m = ref_map.shape[1]
+    mass = rp[0]
+    if rp[5] > 0.0:
+        states, f_att, _ = robot_prediction(
+            x0, goal, A, B, m, mass, rp[1], rp[2], rp[3], rp[4], np.zeros((0, 1, 2)),
+            np.zeros((0, 1)), np.zeros(m), 0.0, 1.0, 1.0, False,
+        )  # fmt: skip
+    else:
+        states = np.ascontiguousarray(given[:, :4])
+        f_att = np.ascontiguousarray(given[:, 4:])
+    S = np.ascontiguousarray(states[:, :2])
+    base_cp = _times_points(ref_map, S)
+    r1 = int(sp[0])
+    n = int(sp[1])
+    v = np.empty(2)
+    a = np.empty(2)
+    v[0], v[1] = x0[2], x0[3]
+    a[0], a[1] = f_att[0, 0] / mass, f_att[0, 1] / mass
+    K = bp.shape[0] - 1
+    if r1 > 2 and 0.0 < tau <= bp[K]:
+        seg = K - 1
+        for i in range(1, K + 1):
+            if bp[i] > tau:
+                seg = min(i - 1, K - 1)
+                break
+        h = bp[seg + 1] - bp[seg]
+        u = (tau - bp[seg]) / h
+        v0 = _hodograph_at(prev_cp[seg], D1[seg], u)
+        a0 = _hodograph_at(prev_cp[seg], D2[seg], u)
+        if math.hypot(v0[0] - x0[2], v0[1] - x0[3]) <= rp[6]:
+            v, a = v0, a0
+    change = start_change(base_cp[: n + 1], n, sp[2], x0[:2], v, a, r1)
+    eps, delta, force, base_grid, pos, obs_cov, rob_cov = continuous_cycle(
+        objects, walls, grid, sizes, S, change, E_points, g_s, maps, firas, sub, iterations
+    )
+    return S, f_att, base_cp, change, eps, delta, force, base_grid, pos, obs_cov, rob_cov

@@ -74,7 +74,7 @@ def _trusted_trajectory(cp: FloatArray, breakpoints: FloatArray) -> PiecewiseBez
     own arrays (finite control points of the fixed layout, increasing breakpoints shifted by
     a finite ``t_now``): the same object, attribute by attribute."""
     traj = object.__new__(PiecewiseBezier)
-    durations = np.diff(breakpoints)
+    durations = breakpoints[1:] - breakpoints[:-1]  # np.diff's own subtraction
     for a in (cp, breakpoints, durations):
         a.setflags(write=False)
     traj._control_points = cp
@@ -173,6 +173,15 @@ class Plan:
     def num_obstacles(self) -> int:
         """Number of obstacles the plan accounted for."""
         return int(self.predicted_obstacles.shape[0])
+
+
+def _trusted_plan(**values: Any) -> Plan:
+    """``Plan(**values)`` without the frozen dataclass's per-field ``__setattr__`` detour,
+    for the planners' own cycle results: the same object, attribute by attribute (every
+    field given, nothing else; tested in ``tests/test_pfp_fast.py``)."""
+    plan = object.__new__(Plan)
+    plan.__dict__.update(values)
+    return plan
 
 
 @runtime_checkable
@@ -395,7 +404,7 @@ class _HorizonPlanner(_CyclePlanner):
     ) -> Plan:
         """The cycle's :class:`Plan`, its arrays made read-only (``goal`` is copied first)."""
         cfg = self.config
-        return Plan(
+        return _trusted_plan(
             trajectory=trajectory,
             predicted_times=_frozen(times),
             predicted_robot=_frozen(robot_points),
@@ -535,6 +544,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         self._previous: PiecewiseBezier | None = None
         self._previous_t = -np.inf
         self._derivative_rows: dict[int, tuple[FloatArray, FloatArray, float]] = {}
+        self._cycle_consts: tuple[Any, ...] | None = None  # the compiled cycle's, made once
         if self._continuous:
             self._grid = cfg.field_times()
             self._sub = cfg.field_substeps
@@ -720,8 +730,6 @@ class BTDPFPPlanner(_HorizonPlanner):
         d1, d2, h = rows
         u = (tau - bp[seg]) / h
         cp = prev.control_points[seg]  # (n+1, 2)
-        if self._kernels is not None:
-            return self._kernels.bezier_state(cp, d1, d2, u)  # cp: a read-only view
         n = self.config.degree
         v = bernstein_basis(n - 1, u) @ (d1 @ cp)
         a = bernstein_basis(n - 2, u) @ (d2 @ cp)
@@ -909,38 +917,65 @@ class BTDPFPPlanner(_HorizonPlanner):
     ) -> tuple[FloatArray, ...]:
         """The numerical part of :meth:`_plan_continuous` through the compiled kernels
         (:mod:`btd_qp.pfp._fast`; every stage tested equal to the numpy path to 1e-12
-        relative): the arguments of :meth:`_finish_continuous` after ``start, t``."""
+        relative): the arguments of :meth:`_finish_continuous` after ``start, t``.
+
+        One kernel call (:func:`btd_qp.pfp._kernels.btd_cycle`): the robot's prediction,
+        the reference, the start state of :meth:`_start_state` and the field iterations;
+        the per-planner constants are prepared once (:meth:`_compiled_constants`).
+        """
         self._kernels = kernels
-        cfg = self.config
+        consts = self._cycle_consts
+        if consts is None or consts[0] is not self.predictor:
+            consts = self._cycle_consts = self._compiled_constants()
+        _, has_room, walls, grid, robot_consts, given_none, start, prev_none, fixed = consts
         X, P, radii = obstacles
-        states, f_att = self._robot_states(kernels, robot.x, goal)
-        S = np.ascontiguousarray(states[:, :2])
-        base_cp = (self._ref_map @ S).reshape(-1, cfg.degree + 1, 2)
-        change = self._start_change(t, robot, base_cp, f_att[0] / cfg.robot_mass)
-        _, q_rob, q_obs = self.predictor._grid(self._grid)
-        room = self.predictor.room
-        eps, delta, force, base_grid, obs_grid, obs_cov, rob_cov = kernels.continuous_cycle(
-            (_writable(X), _writable(P), _writable(radii), _writable(robot.P)),
-            (_ROOM_NONE if room is None else np.array(room), room is not None and X.shape[0] > 0),
-            (self._grid, q_obs, q_rob), self._sizes, S, change,
-            self._E_points, self._g_s, self._maps, self._firas, self._sub, cfg.field_iterations,
+        x0 = _writable(robot.x)
+        g = _writable(goal)
+        if given_none is None:  # the unsaturated prediction: numpy's closed-loop map
+            states, f_att = self.predictor._robot_attractive(x0, g)
+            given = np.concatenate([states, f_att], axis=1)
+        else:
+            given = given_none
+        prev = self._previous
+        prev_cp = prev_none if prev is None else prev._control_points
+        S, f_att, base_cp, change, eps, delta, force, base_grid, obs_grid, obs_cov, rob_cov = (
+            kernels.btd_cycle(
+                (_writable(X), _writable(P), _writable(radii), _writable(robot.P)),
+                (walls, has_room and X.shape[0] > 0), grid, fixed[0],
+                (x0, g, *robot_consts, given), start, prev_cp, t - self._previous_t,
+                *fixed[1:],
+            )
         )  # fmt: skip
+        base_cp = base_cp.reshape(-1, self.config.degree + 1, 2)
         return S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid, rob_cov, obs_cov
 
-    def _robot_states(
-        self, kernels: Any, x0: FloatArray, goal: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """The robot's predicted states and attractive forces (compiled loop when saturated)."""
+    def _compiled_constants(self) -> tuple[Any, ...]:
+        """The compiled cycle's per-planner arguments (rebuilt when the room changes)."""
         cfg = self.config
-        if cfg.max_attractive_force is None and cfg.max_speed is None:
-            return self.predictor._robot_attractive(x0, goal)
         pred = self.predictor
-        states, f_att, _ = kernels.robot_prediction(
-            _writable(x0), _writable(goal), pred._A, pred._B, self._m, cfg.robot_mass,
-            cfg.attractive_gain, cfg.damping_gain, _or_none(cfg.max_attractive_force),
-            _or_none(cfg.max_speed), _NO_OBS, _NO_REACH, np.zeros(self._m), 0.0, 1.0, 1.0, False,
+        n, k = cfg.degree, self._breakpoints_rel.size - 1
+        _, q_rob, q_obs = pred._grid(self._grid)
+        room = pred.room
+        walls = _ROOM_NONE if room is None else np.array(room, dtype=np.float64)
+        saturated = cfg.max_attractive_force is not None or cfg.max_speed is not None
+        robot_params = np.array(
+            [cfg.robot_mass, cfg.attractive_gain, cfg.damping_gain,
+             _or_none(cfg.max_attractive_force), _or_none(cfg.max_speed),
+             1.0 if saturated else 0.0, cfg.start_velocity_tolerance],
         )  # fmt: skip
-        return states, f_att
+        bp = self._breakpoints_rel
+        h = bp[1:] - bp[:-1]
+        d1 = np.stack([derivative_matrix(n, float(h[s]), 1) for s in range(k)])
+        d2 = np.stack([derivative_matrix(n, float(h[s]), 2) for s in range(k)])
+        r1 = 3 if cfg.start_state == "previous" else 2
+        start = (self._ref_map, np.array(bp), d1, d2, np.array([r1, n, self._h0], dtype=float))
+        prev_none = np.zeros((k, n + 1, 2))
+        prev_none.setflags(write=False)  # as a plan's control points
+        given_none = np.zeros((self._m, 6)) if saturated else None
+        fixed = (self._sizes, self._E_points, self._g_s, self._maps, self._firas, self._sub,
+                 cfg.field_iterations)  # fmt: skip
+        return (pred, room is not None, walls, (self._grid, q_obs, q_rob),
+                (pred._A, pred._B, robot_params), given_none, start, prev_none, fixed)  # fmt: skip
 
     def _start_change(
         self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
@@ -953,9 +988,6 @@ class BTDPFPPlanner(_HorizonPlanner):
         if cfg.start_state == "previous":
             wanted.append(a_att if a0 is None else a0)
         r1 = len(wanted)
-        if self._kernels is not None:  # the same differences, compiled
-            a = wanted[2] if r1 > 2 else wanted[1]
-            return self._kernels.start_change(base_cp[0], n, h, wanted[0], wanted[1], a, r1)
         q0, q1, q2 = base_cp[0, 0], base_cp[0, 1], base_cp[0, 2]
         own = [q0, (n / h) * (q1 - q0), (n * (n - 1) / (h * h)) * (q2 - 2.0 * q1 + q0)]
         return np.array(wanted) - np.array(own[:r1])
