@@ -95,11 +95,13 @@ def _warm_up(k: ModuleType) -> None:
     prev.setflags(write=False)  # the previous plan's control points are read-only
     bps = np.array([0.0, 0.5, 1.0])  # two segments of degree 2: six control points
     maps6 = (maps[0], maps[1], np.zeros((2, 6)), maps[3], maps[4])
+    robot_P = np.zeros((4, 4))
+    robot_P.setflags(write=False)  # an ObjectEstimate's arrays are read-only
     for predict in (0.0, 1.0):
         k.btd_cycle(
-            (np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.zeros((4, 4))),
+            (np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), robot_P),
             (np.array([-9.0, -9.0, 9.0, 9.0]), True), (grid, q, q), np.array([0.3, 2.0, np.inf]),
-            (z4, z2, np.eye(4), np.zeros((4, 2)),
+            (x, z2, np.eye(4), np.zeros((4, 2)),
              np.array([1.0, 0.1, 0.2, 1.0, 1.0, predict, 0.1]), np.zeros((2, 6))),
             (np.zeros((6, 2)), bps, np.zeros((2, 2, 3)), np.zeros((2, 1, 3)),
              np.array([3.0, 2.0, 0.5])),

@@ -657,7 +657,9 @@ def btd_cycle(
     the time since its start (outside ``(0, T_h]``: no previous plan).
 
     Returns ``S (m, 2)``, the attractive forces ``(m, 2)``, the reference's control points
-    ``(k (n+1), 2)``, the start change ``(r+1, 2)`` and :func:`continuous_cycle`'s seven.
+    ``(k (n+1), 2)``, the start change ``(r+1, 2)``, ``ε``, ``Δ``, the curve at the grid, the
+    obstacle and robot covariances at the instants, and at the instants (every ``sub``-th
+    node) ``Δ``, the targets ``S + Δ``, the last force and the obstacles' positions.
     """
     x0, goal, A, B, rp, given = robot
     ref_map, bp, D1, D2, sp = start
@@ -696,4 +698,19 @@ def btd_cycle(
     eps, delta, force, base_grid, pos, obs_cov, rob_cov = continuous_cycle(
         objects, walls, grid, sizes, S, change, E_points, g_s, maps, firas, sub, iterations
     )
-    return S, f_att, base_cp, change, eps, delta, force, base_grid, pos, obs_cov, rob_cov
+    M = (delta.shape[0] - 1) // sub + 1  # the instants: every sub-th node
+    disp = np.empty((M, 2))
+    targets = np.empty((M, 2))
+    f_rep = np.empty((M, 2))
+    obs_at = np.empty((pos.shape[0], M, 2))
+    for j in range(M):
+        for c in range(2):
+            disp[j, c] = delta[j * sub, c]
+            targets[j, c] = S[j, c] + delta[j * sub, c]
+            f_rep[j, c] = force[j * sub, c]
+            for i in range(pos.shape[0]):
+                obs_at[i, j, c] = pos[i, j * sub, c]
+    return (
+        S, f_att, base_cp, change, eps, delta, base_grid, obs_cov, rob_cov,
+        disp, targets, f_rep, obs_at,
+    )  # fmt: skip

@@ -27,6 +27,7 @@ the predicted points.
 from __future__ import annotations
 
 import bisect
+import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -236,7 +237,7 @@ class _CyclePlanner(ABC):
             t = float(t_now)
         except (TypeError, ValueError) as exc:
             raise InvalidInputError(f"t_now must be a number [s], got {t_now!r}") from exc
-        if not np.isfinite(t):
+        if not math.isfinite(t):
             raise InvalidInputError(f"t_now must be finite, got {t_now!r}")
         if not isinstance(robot, ObjectEstimate):
             raise InvalidInputError(f"robot must be an ObjectEstimate, got {type(robot).__name__}")
@@ -253,7 +254,16 @@ class _CyclePlanner(ABC):
             radii = np.array([o.radius for o in obs])
         else:
             X, P, radii = np.empty((0, 4)), np.empty((0, 4, 4)), np.empty(0)
-        g = as_float_array(goal, "goal", shape=(2,))
+        if (
+            type(goal) is np.ndarray
+            and goal.dtype == np.float64
+            and goal.shape == (2,)
+            and math.isfinite(goal[0])
+            and math.isfinite(goal[1])
+        ):
+            g = goal  # what as_float_array returns for it, without its general checks
+        else:
+            g = as_float_array(goal, "goal", shape=(2,))
         return t, robot, X, P, radii, g
 
     def plan(
@@ -855,10 +865,14 @@ class BTDPFPPlanner(_HorizonPlanner):
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps
         at = slice(None, None, sub)
+        disp = np.ascontiguousarray(delta[at])
+        instants = (
+            disp, S + disp, np.ascontiguousarray(force[at]), np.ascontiguousarray(obs_grid[:, at])
+        )  # fmt: skip
         return self._finish_continuous(
-            start, t, S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid,
+            start, t, S, base_cp, base_grid, change, eps, delta, f_att,
             np.ascontiguousarray(rob_cov_grid[at]), np.ascontiguousarray(obs_cov_grid[:, at]),
-            goal, radii,
+            instants, goal, radii,
         )  # fmt: skip
 
     def _finish_continuous(
@@ -871,16 +885,16 @@ class BTDPFPPlanner(_HorizonPlanner):
         change: FloatArray,
         eps: FloatArray,
         delta: FloatArray,
-        force: FloatArray,
         f_att: FloatArray,
-        obs_grid: FloatArray,
         rob_cov: FloatArray,
         obs_cov: FloatArray,
+        instants: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
         goal: FloatArray,
         radii: FloatArray,
     ) -> Plan:
         """The end of a continuous cycle (both paths): the limits' re-solve, the trajectory,
-        the state kept for the C² start and the :class:`Plan` (covariances at the instants)."""
+        the state kept for the C² start and the :class:`Plan` (covariances at the instants;
+        ``instants``: Δ, the targets, the last force and the obstacles at the instants)."""
         if not self._use_operator:  # limits: one compiled re-solve with the final targets
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
             if new_cp is not None:
@@ -888,8 +902,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
-        at = slice(None, None, self._sub)
-        disp = np.ascontiguousarray(delta[at])
+        disp, targets, f_rep, obs_at = instants
         return self._make_plan(
             start,
             t,
@@ -897,10 +910,10 @@ class BTDPFPPlanner(_HorizonPlanner):
             times=self._rel_times + t,
             robot_points=np.ascontiguousarray(S),
             robot_cov=rob_cov,
-            targets=S + disp,
-            obs_pos=np.ascontiguousarray(obs_grid[:, at]),
+            targets=targets,
+            obs_pos=obs_at,
             obs_cov=obs_cov,
-            f_rep=np.ascontiguousarray(force[at]),
+            f_rep=f_rep,
             goal=goal,
             displacements=disp,
             f_att=f_att,
@@ -929,25 +942,23 @@ class BTDPFPPlanner(_HorizonPlanner):
             consts = self._cycle_consts = self._compiled_constants()
         _, has_room, walls, grid, robot_consts, given_none, start, prev_none, fixed = consts
         X, P, radii = obstacles
-        x0 = _writable(robot.x)
         g = _writable(goal)
         if given_none is None:  # the unsaturated prediction: numpy's closed-loop map
-            states, f_att = self.predictor._robot_attractive(x0, g)
+            states, f_att = self.predictor._robot_attractive(robot.x, g)
             given = np.concatenate([states, f_att], axis=1)
         else:
             given = given_none
         prev = self._previous
         prev_cp = prev_none if prev is None else prev._control_points
-        S, f_att, base_cp, change, eps, delta, force, base_grid, obs_grid, obs_cov, rob_cov = (
-            kernels.btd_cycle(
-                (_writable(X), _writable(P), _writable(radii), _writable(robot.P)),
-                (walls, has_room and X.shape[0] > 0), grid, fixed[0],
-                (x0, g, *robot_consts, given), start, prev_cp, t - self._previous_t,
-                *fixed[1:],
-            )
+        out = kernels.btd_cycle(
+            (_writable(X), _writable(P), _writable(radii), robot.P),
+            (walls, has_room and X.shape[0] > 0), grid, fixed[0],
+            (robot.x, g, *robot_consts, given), start, prev_cp, t - self._previous_t,
+            *fixed[1:],
         )  # fmt: skip
+        S, f_att, base_cp, change, eps, delta, base_grid, obs_cov, rob_cov = out[:9]
         base_cp = base_cp.reshape(-1, self.config.degree + 1, 2)
-        return S, base_cp, base_grid, change, eps, delta, force, f_att, obs_grid, rob_cov, obs_cov
+        return S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov, out[9:]
 
     def _compiled_constants(self) -> tuple[Any, ...]:
         """The compiled cycle's per-planner arguments (rebuilt when the room changes)."""
