@@ -289,3 +289,19 @@ def test_one_kernel_cycle_equals_the_numpy_cycle_start_states(
         for name in ("targets", "displacements", "attractive_forces", "repulsive_forces"):
             _close(getattr(b, name), getattr(a, name), name)
         _close(b.trajectory.control_points, a.trajectory.control_points, "control points")
+
+
+@numba_only
+def test_compiled_cycle_takes_writable_estimates(monkeypatch) -> None:
+    """An estimate whose arrays are writable (unpickled) plans exactly as a read-only one."""
+    import pickle
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    cfg = simulation_pfp_config(0.3, "simulation")
+    robot = ObjectEstimate([0.0, 0.0, 1.0, 0.2], 1e-3 * np.eye(4), 0.3)
+    copy = pickle.loads(pickle.dumps(robot))
+    object.__setattr__(copy, "x", np.array(copy.x))  # writable, as numpy may unpickle it
+    obstacles = [ObjectEstimate([4.0, 0.3, -1.0, 0.0], 1e-3 * np.eye(4), 0.5)]
+    a = BTDPFPPlanner(cfg).plan(0.0, robot, obstacles, [12.0, 1.0])
+    b = BTDPFPPlanner(cfg).plan(0.0, copy, obstacles, [12.0, 1.0])
+    np.testing.assert_array_equal(a.trajectory.control_points, b.trajectory.control_points)

@@ -70,6 +70,16 @@ def _writable(a: FloatArray) -> FloatArray:
     return np.array(a, dtype=np.float64, order="C")
 
 
+def _read_only(a: FloatArray) -> FloatArray:
+    """``a`` as a read-only C-contiguous float64 array (an estimate's arrays already are: the
+    compiled cycle's signature; others, e.g. unpickled ones, are copied)."""
+    f = a.flags
+    if f.writeable or not f.c_contiguous or a.dtype != np.float64:
+        a = np.array(a, dtype=np.float64, order="C")
+        a.setflags(write=False)
+    return a
+
+
 def _trusted_trajectory(cp: FloatArray, breakpoints: FloatArray) -> PiecewiseBezier:
     """``PiecewiseBezier(cp, breakpoints, copy=False)`` without its checks, for the cycle's
     own arrays (finite control points of the fixed layout, increasing breakpoints shifted by
@@ -951,9 +961,9 @@ class BTDPFPPlanner(_HorizonPlanner):
         prev = self._previous
         prev_cp = prev_none if prev is None else prev._control_points
         out = kernels.btd_cycle(
-            (_writable(X), _writable(P), _writable(radii), robot.P),
+            (_writable(X), _writable(P), _writable(radii), _read_only(robot.P)),
             (walls, has_room and X.shape[0] > 0), grid, fixed[0],
-            (robot.x, g, *robot_consts, given), start, prev_cp, t - self._previous_t,
+            (_read_only(robot.x), g, *robot_consts, given), start, prev_cp, t - self._previous_t,
             *fixed[1:],
         )  # fmt: skip
         S, f_att, base_cp, change, eps, delta, base_grid, obs_cov, rob_cov = out[:9]
