@@ -409,26 +409,26 @@ class _HorizonPlanner(_CyclePlanner):
         start: float,
         t: float,
         trajectory: PiecewiseBezier,
-        *,
-        times: FloatArray,
-        robot_points: FloatArray,
-        robot_cov: FloatArray,
-        targets: FloatArray,
-        obs_pos: FloatArray,
+        S: FloatArray,
+        rob_cov: FloatArray,
         obs_cov: FloatArray,
-        f_rep: FloatArray,
-        goal: FloatArray,
-        displacements: FloatArray,
         f_att: FloatArray,
+        instants: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+        goal: FloatArray,
         radii: FloatArray,
     ) -> Plan:
-        """The cycle's :class:`Plan`, its arrays made read-only (``goal`` is copied first)."""
+        """The cycle's :class:`Plan`, its arrays made read-only (``goal`` is copied first).
+
+        ``S``: the predicted robot points; ``instants``: Δ, the targets, the repulsive forces
+        and the obstacles, all at the predicted instants (every planner's per-path pieces).
+        """
         cfg = self.config
+        disp, targets, f_rep, obs_pos = instants
         return _trusted_plan(
             trajectory=trajectory,
-            predicted_times=_frozen(times),
-            predicted_robot=_frozen(robot_points),
-            predicted_robot_cov=_frozen(robot_cov),
+            predicted_times=_frozen(self._rel_times + t),
+            predicted_robot=_frozen(np.ascontiguousarray(S)),
+            predicted_robot_cov=_frozen(rob_cov),
             targets=_frozen(targets),
             predicted_obstacles=_frozen(obs_pos),
             predicted_obstacle_cov=_frozen(obs_cov),
@@ -437,7 +437,7 @@ class _HorizonPlanner(_CyclePlanner):
             planner=self.name,
             t_now=t,
             goal=_frozen(goal.copy()),
-            displacements=_frozen(displacements),
+            displacements=_frozen(disp),
             attractive_forces=_frozen(f_att),
             robot_radius=cfg.robot_radius,
             obstacle_radii=_frozen(radii),
@@ -773,21 +773,9 @@ class BTDPFPPlanner(_HorizonPlanner):
         targets = S + delta
         reference = self._reference(S, states[0, 2:])
         trajectory = self._deform(t, reference, targets)
+        instants = (delta, targets, f_rep, obs_pos)
         return self._make_plan(
-            start,
-            t,
-            trajectory,
-            times=self._rel_times + t,
-            robot_points=np.ascontiguousarray(S),
-            robot_cov=rob_cov,
-            targets=targets,
-            obs_pos=obs_pos,
-            obs_cov=obs_cov,
-            f_rep=f_rep,
-            goal=goal,
-            displacements=delta,
-            f_att=f_att,
-            radii=radii,
+            start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
 
     def _remember(self, t: float, trajectory: PiecewiseBezier) -> None:
@@ -912,22 +900,8 @@ class BTDPFPPlanner(_HorizonPlanner):
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
-        disp, targets, f_rep, obs_at = instants
         return self._make_plan(
-            start,
-            t,
-            trajectory,
-            times=self._rel_times + t,
-            robot_points=np.ascontiguousarray(S),
-            robot_cov=rob_cov,
-            targets=targets,
-            obs_pos=obs_at,
-            obs_cov=obs_cov,
-            f_rep=f_rep,
-            goal=goal,
-            displacements=disp,
-            f_att=f_att,
-            radii=radii,
+            start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
 
     def _continuous_compiled(
@@ -1107,22 +1081,9 @@ class PFPPlanner(_HorizonPlanner):
                 robot.x, goal, robot_sigma=sigma, obs_pos=obs_pos, obs_reach=reach
             )
         S = np.ascontiguousarray(states[:, :2])
-        times = self._rel_times + t
         # the polyline through the points (through_points(S, times, degree=1), unchecked)
-        trajectory = _trusted_trajectory(np.stack([S[:-1], S[1:]], axis=1), times)
+        trajectory = _trusted_trajectory(np.stack([S[:-1], S[1:]], axis=1), self._rel_times + t)
+        instants = (np.zeros_like(S), S.copy(), f_rep, obs_pos)
         return self._make_plan(
-            start,
-            t,
-            trajectory,
-            times=times,
-            robot_points=S,
-            robot_cov=rob_cov,
-            targets=S.copy(),
-            obs_pos=obs_pos,
-            obs_cov=obs_cov,
-            f_rep=f_rep,
-            goal=goal,
-            displacements=np.zeros_like(S),
-            f_att=f_att,
-            radii=radii,
+            start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
