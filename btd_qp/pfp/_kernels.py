@@ -360,6 +360,25 @@ def _hodograph_at(cp: np.ndarray, D: np.ndarray, u: float) -> np.ndarray:  # pra
     return out
 
 
+@numba.njit(inline="always", **_JIT)
+def _left_times(M: np.ndarray, P: np.ndarray, o: int, T: np.ndarray) -> None:  # pragma: no cover
+    """``T = M P[o]`` for 4×4 ``M`` and ``P[o]``, in place."""
+    for r in range(4):
+        for c in range(4):
+            acc = 0.0
+            for q in range(4):
+                acc += M[r, q] * P[o, q, c]
+            T[r, c] = acc
+
+
+@numba.njit(inline="always", **_JIT)
+def _store_symmetric(P: np.ndarray, o: int, Pn: np.ndarray) -> None:  # pragma: no cover
+    """``P[o] = (Pn + Pnᵀ)/2`` (the filters' symmetrised covariance), in place."""
+    for r in range(4):
+        for c in range(4):
+            P[o, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+
+
 @numba.njit(**_JIT)
 def kalman_step(
     x: np.ndarray,
@@ -397,21 +416,14 @@ def kalman_step(
             for r in range(4):
                 xn[r] += B[r, 0] * u[0] + B[r, 1] * u[1]
         x[o, :] = xn
-        for r in range(4):  # T = A P
-            for c in range(4):
-                acc = 0.0
-                for q in range(4):
-                    acc += A[r, q] * P[o, q, c]
-                T[r, c] = acc
+        _left_times(A, P, o, T)  # T = A P
         for r in range(4):  # A P Aᵀ + Q
             for c in range(4):
                 acc = 0.0
                 for q in range(4):
                     acc += T[r, q] * A[c, q]
                 Pn[r, c] = acc + Q[o, r, c]
-        for r in range(4):
-            for c in range(4):
-                P[o, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+        _store_symmetric(P, o, Pn)
     boosts = 0
     K = np.empty((4, 2))
     IKC = np.empty((4, 4))
@@ -439,12 +451,7 @@ def kalman_step(
         for r in range(4):  # I − K C, C = [I 0]
             for c in range(4):
                 IKC[r, c] = (1.0 if r == c else 0.0) - (K[r, c] if c < 2 else 0.0)
-        for r in range(4):  # T = (I − KC) P
-            for c in range(4):
-                acc = 0.0
-                for q in range(4):
-                    acc += IKC[r, q] * P[o, q, c]
-                T[r, c] = acc
+        _left_times(IKC, P, o, T)  # T = (I − KC) P
         for r in range(4):  # T (I − KC)ᵀ + K R Kᵀ
             for c in range(4):
                 acc = 0.0
@@ -453,9 +460,7 @@ def kalman_step(
                 kr = (K[r, 0] * R[o, 0, 0] + K[r, 1] * R[o, 1, 0]) * K[c, 0]
                 kr += (K[r, 0] * R[o, 0, 1] + K[r, 1] * R[o, 1, 1]) * K[c, 1]
                 Pn[r, c] = acc + kr
-        for r in range(4):
-            for c in range(4):
-                P[o, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+        _store_symmetric(P, o, Pn)
     return boosts
 
 
