@@ -570,7 +570,6 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._sub = cfg.field_substeps
             self._target_times_rel = self._grid[1:]
             t_d = cfg.effective_displacement_time
-            self._gain = 0.5 * t_d * t_d / cfg.robot_mass  # displacement per newton [m/N]
             # a force acting from now on displaces node i by ½ (F/m) min(τ_i, T_d)²: the near
             # future cannot be moved further than a constant acceleration moves it
             reach_t = np.minimum(self._grid, t_d)
@@ -612,11 +611,14 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
             # pre-folded for the compiled cycle: Δ[1:] → points on the grid
-            self._E_start, self._E_vals = _segment_rows(self._E, cfg.degree + 1)
-            self._EGt = np.ascontiguousarray((self._E @ self._g_v).T)
-            self._g_vt = np.ascontiguousarray(self._g_v.T)
-            self._node_gain_flat = np.ascontiguousarray(self._node_gain[:, 0])
-            self._maps = (self._E_start, self._E_vals, self._g_vt, self._EGt, self._node_gain_flat)
+            e_start, e_vals = _segment_rows(self._E, cfg.degree + 1)
+            self._maps = (
+                e_start,
+                e_vals,
+                np.ascontiguousarray(self._g_v.T),
+                np.ascontiguousarray((self._E @ self._g_v).T),
+                np.ascontiguousarray(self._node_gain[:, 0]),
+            )
             cap = np.inf if cfg.field_uncertainty_cap is None else cfg.field_uncertainty_cap
             self._sizes = np.array([cfg.robot_radius, cfg.k_sigma, cap])
             self._firas = np.array(
