@@ -18,7 +18,7 @@ from btd_qp import _accel
 from btd_qp.exceptions import InvalidInputError
 from btd_qp.sim import montecarlo
 from btd_qp.sim.montecarlo import MonteCarloConfig, make_tasks, run_task
-from btd_qp.sim.sensing import SensorConfig, SensorSuite, StateEstimator
+from btd_qp.sim.sensing import Measurements, SensorConfig, SensorSuite, StateEstimator
 from btd_qp.sim.world import ObstacleField
 
 numba_only = pytest.mark.skipif(not _accel.installed(), reason="numba (btd-qp[fast]) missing")
@@ -78,6 +78,9 @@ def test_compiled_kalman_step_checks_its_input(monkeypatch) -> None:
     assert est._kernels is not None
     with pytest.raises(InvalidInputError, match="robot_input"):
         est.step(np.array([np.nan, 0.0]), sensors.measure(1, np.zeros(2), np.ones((1, 2))))
+    # a position of the wrong shape is refused as on the numpy path (not a reshape error)
+    with pytest.raises(InvalidInputError, match="shape"):
+        est.step(None, Measurements(robot=np.zeros(3), obstacles=(None,)))
 
 
 def test_reused_planners_give_the_runs_of_fresh_ones(monkeypatch) -> None:

@@ -239,6 +239,34 @@ _EYE4 = np.eye(4)
 _NO_INPUT = np.zeros(2)
 
 
+def _checked_input(robot_input: ArrayLike | None) -> FloatArray | None:
+    """The robot's input ``(2,)`` [m/s²] of a filter step, checked (``None``: no input)."""
+    if robot_input is None:
+        return None
+    u = np.asarray(robot_input, dtype=np.float64)
+    if u.shape != (2,) or not np.isfinite(u).all():
+        raise InvalidInputError(f"robot_input must be 2 finite numbers, got {u!r}")
+    return u
+
+
+def _stacked_measurements(measurements: Measurements) -> tuple[NDArray[np.int64], FloatArray]:
+    """The objects measured this period (0: the robot, ``i + 1``: obstacle ``i``) and their
+    positions ``(len(idx), 2)`` [m], checked."""
+    seen = [i + 1 for i, z in enumerate(measurements.obstacles) if z is not None]
+    if measurements.robot is not None:
+        seen.insert(0, 0)
+    idx = np.array(seen, dtype=np.int64)
+    if not seen:
+        return idx, np.empty((0, 2))
+    z = np.array(
+        [measurements.robot if i == 0 else measurements.obstacles[i - 1] for i in seen],
+        dtype=np.float64,
+    )
+    if z.shape != (idx.size, 2) or not np.isfinite(z).all():
+        raise InvalidInputError("measurements must be finite positions of shape (2,)")
+    return idx, z
+
+
 def _inverse_2x2(S: FloatArray) -> FloatArray:
     """Inverses of stacked 2 × 2 matrices (k, 2, 2) by the adjugate: exact up to rounding for
     the innovation covariances here (``S ⪰ R``, condition number bounded by the filter's)."""
@@ -383,26 +411,15 @@ class StateEstimator:
             return
         A = self._A
         x = self._x @ A.T
-        if robot_input is not None:
-            u = np.asarray(robot_input, dtype=np.float64)
-            if u.shape != (2,) or not np.isfinite(u).all():
-                raise InvalidInputError(f"robot_input must be 2 finite numbers, got {u!r}")
+        u = _checked_input(robot_input)
+        if u is not None:
             x[0] += self._B @ u
         P = A @ self._P @ A.T + self._Q
         self._x = x
         self._P = 0.5 * (P + P.transpose(0, 2, 1))
-        seen = [i + 1 for i, z in enumerate(measurements.obstacles) if z is not None]
-        if measurements.robot is not None:
-            seen.insert(0, 0)
-        if not seen:
+        idx, z = _stacked_measurements(measurements)
+        if not idx.size:
             return
-        idx = np.array(seen)
-        z = np.array(
-            [measurements.robot if i == 0 else measurements.obstacles[i - 1] for i in seen],
-            dtype=np.float64,
-        )
-        if z.shape != (idx.size, 2) or not np.isfinite(z).all():
-            raise InvalidInputError("measurements must be finite positions of shape (2,)")
         threshold = self.config.maneuver_threshold
         if threshold is not None:
             obs = idx > 0
@@ -419,25 +436,13 @@ class StateEstimator:
     def _step_compiled(self, robot_input: ArrayLike | None, measurements: Measurements) -> None:
         """:meth:`_step_stacked` through the compiled kernel (``BTD_QP_ACCELERATOR``; tested
         equal to 1e-12 relative): the same checks, one call for every object."""
-        u = _NO_INPUT
-        if robot_input is not None:
-            u = np.asarray(robot_input, dtype=np.float64)
-            if u.shape != (2,) or not np.isfinite(u).all():
-                raise InvalidInputError(f"robot_input must be 2 finite numbers, got {u!r}")
-        seen = [i + 1 for i, z in enumerate(measurements.obstacles) if z is not None]
-        if measurements.robot is not None:
-            seen.insert(0, 0)
-        idx = np.array(seen, dtype=np.int64)
-        z = np.array(
-            [measurements.robot if i == 0 else measurements.obstacles[i - 1] for i in seen],
-            dtype=np.float64,
-        ).reshape(-1, 2)
-        if z.shape != (idx.size, 2) or not np.isfinite(z).all():
-            raise InvalidInputError("measurements must be finite positions of shape (2,)")
+        u = _checked_input(robot_input)
+        idx, z = _stacked_measurements(measurements)
         threshold = self.config.maneuver_threshold
         self.maneuvers += self._kernels.kalman_step(
-            self._x, self._P, self._A, self._B, u, robot_input is not None, self._Q, self._R,
-            idx, z, -1.0 if threshold is None else float(threshold), self._boost[2, 2],
+            self._x, self._P, self._A, self._B, _NO_INPUT if u is None else u, u is not None,
+            self._Q, self._R, idx, z, -1.0 if threshold is None else float(threshold),
+            self._boost[2, 2],
         )  # fmt: skip
 
     def _update(self, idx: NDArray[np.intp], z: FloatArray) -> None:
