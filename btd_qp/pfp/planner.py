@@ -610,20 +610,6 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
-            # pre-folded for the compiled cycle: Δ[1:] → points on the grid
-            e_start, e_vals = _segment_rows(self._E, cfg.degree + 1)
-            self._maps = (
-                e_start,
-                e_vals,
-                np.ascontiguousarray(self._g_v.T),
-                np.ascontiguousarray((self._E @ self._g_v).T),
-                np.ascontiguousarray(self._node_gain[:, 0]),
-            )
-            cap = np.inf if cfg.field_uncertainty_cap is None else cfg.field_uncertainty_cap
-            self._sizes = np.array([cfg.robot_radius, cfg.k_sigma, cap])
-            self._firas = np.array(
-                [cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force]
-            )
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -969,8 +955,15 @@ class BTDPFPPlanner(_HorizonPlanner):
         prev_none = np.zeros((k, n + 1, 2))
         prev_none.setflags(write=False)  # as a plan's control points
         given_none = np.zeros((self._m, 6)) if saturated else None
-        fixed = (self._sizes, self._E_points, self._g_s, self._maps, self._firas, self._sub,
-                 cfg.field_iterations)  # fmt: skip
+        # pre-folded: Δ[1:] → points on the grid
+        e_start, e_vals = _segment_rows(self._E, n + 1)
+        maps = (e_start, e_vals, np.ascontiguousarray(self._g_v.T),
+                np.ascontiguousarray((self._E @ self._g_v).T),
+                np.ascontiguousarray(self._node_gain[:, 0]))  # fmt: skip
+        cap = np.inf if cfg.field_uncertainty_cap is None else cfg.field_uncertainty_cap
+        sizes = np.array([cfg.robot_radius, cfg.k_sigma, cap])
+        firas = np.array([cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force])
+        fixed = (sizes, self._E_points, self._g_s, maps, firas, self._sub, cfg.field_iterations)
         return (pred, room is not None, walls, (self._grid, q_obs, q_rob),
                 (pred._A, pred._B, robot_params), given_none, start, prev_none, fixed)  # fmt: skip
 
