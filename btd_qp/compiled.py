@@ -41,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 from ._validation import as_float_array
 from .answer import DeformationResult, accept
 from .backends import check_supports, parse_method
-from .backends._patterns import PatternGrew, block_patterns
+from .backends._patterns import PatternGrew, block_patterns, same_entries
 from .backends.kkt_ import KKTHandle
 from .exceptions import ConfigurationError, InvalidInputError
 from .options import LayoutOptions
@@ -68,23 +68,9 @@ __all__ = ["CompiledDeformation"]
 
 
 # ---------------------------------------------------------------------- plugin terms
-def _same_entries(a: sp.csr_matrix, b: sp.csr_matrix) -> bool:
-    """Whether two CSR matrices store exactly the same entries."""
-    return bool(
-        a is b
-        or (
-            a.shape == b.shape
-            and a.nnz == b.nnz
-            and np.array_equal(a.data, b.data)
-            and np.array_equal(a.indices, b.indices)
-            and np.array_equal(a.indptr, b.indptr)
-        )
-    )
-
-
 def _reuse(new: Block, old: Block) -> Block:
     """``new`` with each matrix replaced by ``old``'s where their entries are equal."""
-    mats = tuple(o if _same_entries(m, o) else m for m, o in zip(new.mats, old.mats, strict=True))
+    mats = tuple(o if same_entries(m, o) else m for m, o in zip(new.mats, old.mats, strict=True))
     if all(m is n for m, n in zip(mats, new.mats, strict=True)):
         return new
     return dataclasses.replace(new, mats=mats)

@@ -10,7 +10,14 @@ from numpy.typing import NDArray
 
 from ..qp import Block
 
-__all__ = ["Pattern", "PatternGrew", "block_patterns", "block_values", "changed_matrices"]
+__all__ = [
+    "Pattern",
+    "PatternGrew",
+    "block_patterns",
+    "block_values",
+    "changed_matrices",
+    "same_entries",
+]
 
 
 class PatternGrew(Exception):
@@ -95,6 +102,23 @@ def changed_matrices(old: Sequence[object], new: Sequence[Block]) -> list[int]:
         for i, b in enumerate(new)
         if old[i] is None or any(m is not n for m, n in zip(old[i].mats, b.mats, strict=True))  # type: ignore[attr-defined]
     ]
+
+
+def same_entries(a: sp.spmatrix, b: sp.spmatrix) -> bool:
+    """Whether two sparse matrices are the same object or store exactly the same entries
+    (same format, shape and stored arrays: a plugin re-evaluated for a new reference returns
+    new matrix objects, often with the same numbers)."""
+    return bool(
+        a is b
+        or (
+            a.format == b.format
+            and a.shape == b.shape
+            and a.nnz == b.nnz
+            and np.array_equal(a.data, b.data)
+            and np.array_equal(a.indices, b.indices)
+            and np.array_equal(a.indptr, b.indptr)
+        )
+    )
 
 
 def block_values(

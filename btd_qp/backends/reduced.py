@@ -48,6 +48,7 @@ from scipy.linalg.lapack import dpotrs as _potrs
 
 from ..exceptions import ConfigurationError, UnsupportedConstraintError
 from ..qp import ConvexProgram
+from ._patterns import same_entries
 from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
 
 __all__ = ["ReducedBackend", "ReducedHandle"]
@@ -75,20 +76,6 @@ def _stack(mats: list[sp.spmatrix], n: int) -> sp.csr_matrix:
     if len(mats) == 1 and sp.issparse(mats[0]) and mats[0].format == "csr":
         return mats[0]  # read only here, as every stacked matrix
     return sp.csr_matrix(sp.vstack(mats, format="csr"))
-
-
-def _same(a: Any, b: Any) -> bool:
-    """Whether two sparse matrices are the same object or have the same entries."""
-    if a is b:
-        return True
-    return bool(
-        a.shape == b.shape
-        and a.format == b.format == "csr"
-        and a.nnz == b.nnz
-        and np.array_equal(a.indptr, b.indptr)
-        and np.array_equal(a.indices, b.indices)
-        and np.array_equal(a.data, b.data)
-    )
 
 
 class _Cones:
@@ -159,7 +146,7 @@ class ReducedHandle(HandleBase):
         for a new reference returns new matrix objects, often with the same numbers)."""
         hit = self._mats.get(key)
         if hit is not None and len(hit[0]) == len(mats):
-            if all(_same(a, b) for a, b in zip(hit[0], mats, strict=True)):
+            if all(same_entries(a, b) for a, b in zip(hit[0], mats, strict=True)):
                 self._mats[key] = (mats, hit[1])
                 return hit[1]
         value = make()
