@@ -349,7 +349,9 @@ class ReducedHandle(HandleBase):
                         H, f = H0, np.zeros(p)
                 else:
                     M, d, H = GN, dG, H0
-                guess = _verified_active_set(H, f, M, d, sense)
+                # without curvature H is H0, whose factor is kept (no refactorisation)
+                L0 = self._chol[0] if H is H0 else None
+                guess = _verified_active_set(H, f, M, d, sense, L0)
                 if guess is not None:
                     z_new, lam = guess
                     iterations += 1
@@ -447,17 +449,20 @@ def _verified_active_set(
     M: NDArray[np.float64],
     d: NDArray[np.float64],
     sense: NDArray[np.int32],
+    L: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     """The QP ``min ½zᵀHz + fᵀz, M z ≤ d`` solved on the warm active set, if that is optimal.
 
     With the rows ``W`` of the previous solve held as equalities, the KKT system
     ``[H Mᵂᵀ; Mᵂ 0][z; λ] = [−f; dᵂ]`` is solved by its Schur complement; the answer is
     returned only when it is the QP's optimum — ``λ ≥ 0`` and every other row holds (to a
-    relative 1e-12) — and ``None`` otherwise (the caller then runs DAQP from ``W``).
+    relative 1e-12) — and ``None`` otherwise (the caller then runs DAQP from ``W``). ``L``:
+    the lower Cholesky factor of ``H`` if already known (only its lower triangle is read).
     """
-    L, info = _potrf(H, lower=1)
-    if info != 0:
-        return None
+    if L is None:
+        L, info = _potrf(H, lower=1)
+        if info != 0:
+            return None
     W = np.flatnonzero(sense & _ACTIVE)
     lam = np.zeros(d.size)
     hf = _potrs(L, f, lower=1)[0]
