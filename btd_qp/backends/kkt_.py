@@ -51,15 +51,12 @@ class KKTHandle:
             raise InvalidInputError("the kkt handle was set up for another layout")
         self.program = program
 
-    def _plain(self) -> bool:
-        return self.program.plain
-
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve exactly (``warm`` and ``time_limit`` do not apply: a factorisation is
         bounded and fast)."""
         program = self.program
         t0 = time.perf_counter()
-        if self._plain() and not self.sparse:
+        if program.plain and not self.sparse:
             if self._system is None:
                 self._system = KKTSystem(program.problem.layout)
             t1 = time.perf_counter()
