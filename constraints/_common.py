@@ -229,26 +229,22 @@ def norm_ball(
     """
     q = amap.shape[-1]
     p = int(np.prod(amap.shape[:-1]))
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
     M = sp.csr_matrix(amap.matrix)
     off = amap.offset
     n = M.shape[1]
+    # the matrices, which depend only on the map's matrix; the vectors by norm_ball_update
     if form == "2":
-        cone = SecondOrderCones(
-            F=M, g=off.copy(), c=sp.csr_matrix((p, n)), e=r.copy(), dim=q, name=name
-        )
-        return [], [cone]
+        cone = SecondOrderCones(M, off, sp.csr_matrix((p, n)), np.zeros(p), dim=q, name=name)
+        return norm_ball_update([], [cone], off, q, radius, form)
     if form == "inf" or (form == "polygon" and q != 2):
-        rr = np.repeat(r, q) / (np.sqrt(q) if form == "polygon" else 1.0)
-        rows = LinearRows(sp.vstack([M, -M], format="csr"), np.r_[rr - off, rr + off], name=name)
-        return [rows], []
-    if form == "polygon":
-        normals = polygon_normals(sides)
-        weights = np.broadcast_to(normals[:, None, :], (sides, p, 2))
-        mat, offset = weighted_rows(AffineMap(M, off, (p, 2)), weights)
-        rhs = np.tile(r * np.cos(np.pi / sides), sides) - offset
-        return [LinearRows(mat, rhs, name=name)], []
-    raise InvalidInputError(f"unknown ball form {form!r}")
+        mat = sp.vstack([M, -M], format="csr")
+    elif form == "polygon":
+        weights = np.broadcast_to(polygon_normals(sides)[:, None, :], (sides, p, 2))
+        mat, _ = weighted_rows(AffineMap(M, off, (p, 2)), weights)
+    else:
+        raise InvalidInputError(f"unknown ball form {form!r}")
+    rows = LinearRows(mat, np.zeros(mat.shape[0]), name=name)
+    return norm_ball_update([rows], [], off, q, radius, form, sides)
 
 
 def norm_ball_update(
