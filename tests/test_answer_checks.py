@@ -7,6 +7,8 @@ validation), and is checked here against an independent closed-form solve.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -14,13 +16,16 @@ import scipy.sparse as sp
 from btd_qp import PiecewiseBezier, available_methods, deform
 from btd_qp.backends import solver_class
 from btd_qp.constraints import Corridor, SoftTargets, TargetTolerance
-from btd_qp.exceptions import BTDError, InfeasibleError, InvalidInputError, SolverFailedError
+from btd_qp.exceptions import InfeasibleError, InvalidInputError, SolverFailedError
 from btd_qp.plugin import Constraint, ConstraintTerms, LeastSquares, LinearRows
 from btd_qp.solve import TOLERANCES
 
 from .conftest import random_curve
 
 INSTALLED = set(available_methods())
+# what a refusal must name: the violated target rows, or the missed optimum
+TARGET_MISS = r"violates the constraints .*'btd: target'"
+NOT_OPTIMAL = r"not optimal: it differs from the closed form"
 
 
 def _skip_missing(method: str) -> None:
@@ -37,15 +42,19 @@ def _scaled_problem(scale: float):
     return traj, tt, traj(tt) + scale * rng.normal(size=(4, 2))
 
 
-def _answer_is_right_or_refused(method: str, traj, tt, targets, **kwargs) -> None:
-    """Either a BTDError, or ε within the method's tolerance of the closed form, relative
-    to the closed form's own size (no floor of 1 m)."""
+def _answer_is_right_or_refused(method: str, traj, tt, targets, refusal: str, **kwargs) -> None:
+    """Either a SolverFailedError whose message matches ``refusal`` (the check that caught the
+    answer), or ε within the method's tolerance of the closed form, relative to the closed
+    form's own size (no floor of 1 m)."""
     exact = deform(traj, tt, targets, **{k: v for k, v in kwargs.items() if k == "soft_weight"})
     try:
         res = deform(traj, tt, targets, method, **kwargs)
-    except BTDError:
+    except SolverFailedError as exc:
+        assert exc.method == method, (exc.method, method)
+        assert re.search(refusal, str(exc)), f"{method} refused for another reason: {exc}"
         return
     size = np.abs(exact.displacements).max()
+    assert size > 0, "the closed form does not move: the comparison would be vacuous"
     error = np.abs(res.displacements - exact.displacements).max() / size
     assert error <= TOLERANCES[solver_class(method)], f"{method} returned ε off by {error:.2e}"
 
@@ -54,7 +63,7 @@ def test_tiny_coordinates_do_not_hide_a_missed_target() -> None:
     """1e-5 m coordinates, SCS at its default settings: ε off by 99 % was 'optimal'."""
     _skip_missing("qpsolvers:scs")
     traj, tt, targets = _scaled_problem(1e-5)
-    _answer_is_right_or_refused("qpsolvers:scs", traj, tt, targets, settings="default")
+    _answer_is_right_or_refused("qpsolvers:scs", traj, tt, targets, TARGET_MISS, settings="default")
 
 
 @pytest.mark.parametrize("method", ["qpsolvers:piqp", "qpsolvers:proxqp", "cvxpy:PIQP"])
@@ -62,7 +71,7 @@ def test_nanometre_coordinates_are_checked_relative_to_themselves(method: str) -
     """1e-8 m coordinates, tight settings: 0.005–0.05 % target misses were accepted."""
     _skip_missing(method)
     traj, tt, targets = _scaled_problem(1e-8)
-    _answer_is_right_or_refused(method, traj, tt, targets)
+    _answer_is_right_or_refused(method, traj, tt, targets, TARGET_MISS)
 
 
 def test_a_far_away_corridor_row_does_not_loosen_the_target_check() -> None:
@@ -99,7 +108,9 @@ def test_an_interior_point_answer_far_from_the_closed_form_is_not_optimal(weight
     """No inequalities: the closed form is the reference of optimality (CLARABEL's 4e-4
     relative error was "optimal")."""
     traj, tt, targets = _fast_soft_problem()
-    _answer_is_right_or_refused("cvxpy:CLARABEL", traj, tt, targets, soft_weight=weight)
+    _answer_is_right_or_refused(
+        "cvxpy:CLARABEL", traj, tt, targets, NOT_OPTIMAL, soft_weight=weight
+    )
 
 
 def test_the_optimality_refusal_names_the_exact_method() -> None:
