@@ -204,13 +204,16 @@ def test_compiled_pfp_cycle_equals_the_numpy_cycle(monkeypatch) -> None:
     slow = PFPPlanner(cfg, room=ROOM)
     monkeypatch.setenv(_accel.ENV, "numba")
     fast = PFPPlanner(cfg, room=ROOM)
-    for a, b in zip(_cycles(slow, np.random.default_rng(5), 10, 5),
-                    _cycles(fast, np.random.default_rng(5), 10, 5), strict=True):  # fmt: skip
-        names = ("predicted_robot", "predicted_robot_cov", "predicted_obstacles",
-                 "predicted_obstacle_cov", "repulsive_forces", "attractive_forces")  # fmt: skip
+    slow_plans = _cycles(slow, np.random.default_rng(5), 10, 5)
+    names = ("predicted_robot", "predicted_robot_cov", "predicted_obstacles",
+             "predicted_obstacle_cov", "repulsive_forces", "attractive_forces")  # fmt: skip
+    for a, b in zip(slow_plans, _cycles(fast, np.random.default_rng(5), 10, 5), strict=True):
         for name in names:
             _close(getattr(b, name), getattr(a, name), name)
         _close(b.trajectory.control_points, a.trajectory.control_points, "control points")
+    # the compared forces are not trivially zero: the obstacles repel within the horizon
+    for name in ("repulsive_forces", "attractive_forces"):
+        assert max(np.abs(getattr(a, name)).max() for a in slow_plans) > 0, name
 
 
 @numba_only
@@ -280,6 +283,9 @@ def test_one_kernel_cycle_equals_the_numpy_cycle_start_states(
     fast = BTDPFPPlanner(cfg, room=ROOM)
     X, P, radii = _objects(np.random.default_rng(8), 4)
     obstacles = [ObjectEstimate(X[j], P[j], radii[j]) for j in range(4)]
+    largest = dict.fromkeys(
+        ("targets", "displacements", "attractive_forces", "repulsive_forces"), 0.0
+    )
     for i in range(12):
         v = [1.0, 0.2] if i % 5 else [-1.0, 2.0]  # every 5th cycle: far from the plan's
         t = 0.1 * i if i != 7 else 50.0  # and once beyond the previous plan's horizon
@@ -288,7 +294,10 @@ def test_one_kernel_cycle_equals_the_numpy_cycle_start_states(
         b = fast.plan(t, robot, obstacles, [12.0, 1.0])
         for name in ("targets", "displacements", "attractive_forces", "repulsive_forces"):
             _close(getattr(b, name), getattr(a, name), name)
+            largest[name] = max(largest[name], float(np.abs(getattr(a, name)).max()))
         _close(b.trajectory.control_points, a.trajectory.control_points, "control points")
+    # the compared quantities are not trivially zero (the obstacles repel, the plan deforms)
+    assert min(largest.values()) > 0, largest
 
 
 @numba_only
