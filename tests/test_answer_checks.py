@@ -20,7 +20,7 @@ from btd_qp.exceptions import InfeasibleError, InvalidInputError, SolverFailedEr
 from btd_qp.plugin import Constraint, ConstraintTerms, LeastSquares, LinearRows
 from btd_qp.solve import TOLERANCES
 
-from .conftest import random_curve
+from .conftest import count_calls, random_curve
 
 INSTALLED = set(available_methods())
 # what a refusal must name: the violated target rows, or the missed optimum
@@ -202,14 +202,7 @@ def test_infeasibility_diagnosis_scales_with_the_number_of_plugins(monkeypatch) 
     innocent = [Floor(-100.0 - i, i % 3, f"floor{i}") for i in range(199)]
     culprits = [Corridor([[0.0, 1.0]], [-1.0]), TargetTolerance(0.1)]  # y ≤ −1, |T − S| ≤ 0.1
     plugins = [*innocent[:120], culprits[0], *innocent[120:], culprits[1]]
-    calls = {"n": 0}
-    original = solve.setup_handle
-
-    def counting(*args, **kwargs):
-        calls["n"] += 1
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(solve, "setup_handle", counting)
+    calls = count_calls(monkeypatch, solve, "setup_handle")
     with pytest.raises(InfeasibleError) as info:
         deform(traj, tt, targets, "cvxpy:CLARABEL", plugins)
     assert set(info.value.conflicting) == {"Corridor", "TargetTolerance"}

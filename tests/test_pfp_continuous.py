@@ -23,6 +23,8 @@ from btd_qp.pfp import (
 from btd_qp.sim.loop import simulation_pfp_config
 from btd_qp.sim.world import ObstacleField
 
+from .conftest import continuous_pfp_config, count_calls
+
 # ---------------------------------------------------------------------- window clearance
 
 
@@ -234,19 +236,7 @@ def test_config_validates_the_continuous_options():
 from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate  # noqa: E402
 from btd_qp.pfp import planner as planner_module  # noqa: E402
 
-CONT = PFPConfig(
-    attractive_gain=0.0,
-    damping_gain=0.0,
-    field_evaluation="continuous",
-    field_step=0.25,
-    degree=5,
-    smoothness_weight=0.3,
-    displacement_time=1.0,
-    max_repulsive_force=3.0,
-    repulsive_gain=0.5,
-    start_state="previous",
-    field_iterations=3,
-)
+CONT = continuous_pfp_config(attraction=False, field_step=0.25, field_iterations=3)
 ROBOT = ObjectEstimate(x=[0.0, 0.0, 1.0, 0.0], P=np.diag([1e-3, 1e-3, 1e-4, 1e-4]), radius=0.3)
 GOAL = np.array([14.0, 0.0])
 
@@ -286,14 +276,7 @@ def test_c2_start_joins_consecutive_plans_in_velocity_and_acceleration():
 
 
 def test_continuous_mode_builds_the_operator_once(monkeypatch):
-    count = {"n": 0}
-    real = planner_module.DeformationOperator
-
-    def counting(*args, **kwargs):
-        count["n"] += 1
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(planner_module, "DeformationOperator", counting)
+    count = count_calls(monkeypatch, planner_module, "DeformationOperator")
     planner = BTDPFPPlanner(CONT)
     for t in (0.0, 0.1, 0.2):
         planner.plan(t, ROBOT, [], GOAL)
@@ -321,19 +304,7 @@ def test_limits_in_the_loop_compile_once_and_hold_along_the_plan():
     from btd_qp.constraints import AccelerationBound, CurvatureBound, VelocityBound
     from btd_qp.constraints.curvature import curvature_samples
 
-    cfg = PFPConfig(
-        attractive_gain=0.5,
-        damping_gain=1.2,
-        max_speed=1.5,
-        max_attractive_force=1.8,
-        field_evaluation="continuous",
-        degree=5,
-        smoothness_weight=0.3,
-        displacement_time=1.0,
-        max_repulsive_force=3.0,
-        repulsive_gain=0.5,
-        start_state="previous",
-    )
+    cfg = continuous_pfp_config()
     limits = [CurvatureBound(0.5), AccelerationBound(2.0), VelocityBound(2.0)]
     planner = BTDPFPPlanner(cfg, constraints=limits, method="direct:clarabel")
     obstacle = ObjectEstimate(x=[8.0, 1.2, 0.0, -0.2], P=np.eye(4) * 1e-4, radius=0.5)

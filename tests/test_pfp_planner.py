@@ -29,6 +29,8 @@ from btd_qp.pfp import (
 from btd_qp.pfp import planner as planner_module
 from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows
 
+from .conftest import count_calls
+
 # The section V example: constant velocity 1 m/s along x (no attraction, so the prediction
 # is the straight, uniformly spaced line of Fig. 3), 8 points, T = 2 s, T_h = 14 s, and an
 # obstacle ahead, slightly to the left of the line.
@@ -137,14 +139,7 @@ def test_plan_is_invariant_to_the_time_offset():
 
 
 def test_operator_is_built_once(monkeypatch):
-    count = {"n": 0}
-    real = planner_module.DeformationOperator
-
-    def counting(*args, **kwargs):
-        count["n"] += 1
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(planner_module, "DeformationOperator", counting)
+    count = count_calls(monkeypatch, planner_module, "DeformationOperator")
     planner = BTDPFPPlanner(FIG3)
     for t in (0.0, 2.0, 4.0):
         planner.plan(t, ROBOT, [OBSTACLE], GOAL)

@@ -20,11 +20,12 @@ from btd_qp.constraints import (
     VelocityBound,
 )
 from btd_qp.exceptions import UnsupportedConstraintError
-from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate, PFPConfig
+from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate
 from btd_qp.problem import DeformationProblem
 from btd_qp.qp import build_program
 from btd_qp.solve import layout_with_plugins
 
+from .conftest import continuous_pfp_config
 from .test_constraints_problems import gentle_reference, inner_targets
 
 pytestmark = pytest.mark.skipif(
@@ -149,19 +150,7 @@ def test_the_check_refreshes_its_plan_to_the_same_numbers_as_a_fresh_one() -> No
 
 
 def test_the_planner_takes_it_by_default_for_limits_and_plans_as_with_clarabel() -> None:
-    cfg = PFPConfig(
-        attractive_gain=0.5,
-        damping_gain=1.2,
-        max_speed=1.5,
-        max_attractive_force=1.8,
-        field_evaluation="continuous",
-        degree=5,
-        smoothness_weight=0.3,
-        displacement_time=1.0,
-        max_repulsive_force=3.0,
-        repulsive_gain=0.5,
-        start_state="previous",
-    )
+    cfg = continuous_pfp_config()
     limits = [CurvatureBound(0.5), AccelerationBound(2.0), VelocityBound(2.0)]
     fast = BTDPFPPlanner(cfg, constraints=limits)  # method "kkt": the fastest re-solve
     clarabel = BTDPFPPlanner(cfg, constraints=limits, method="direct:clarabel")
@@ -249,17 +238,7 @@ def test_the_planner_keeps_the_limits_that_hold_when_the_curvature_cannot() -> N
     # κ(ρ·speed)² cannot hold the held start acceleration; velocity and acceleration can
     from .test_constraints_problems import max_acceleration, max_speed
 
-    cfg = PFPConfig(
-        attractive_gain=0.5,
-        damping_gain=1.2,
-        max_speed=1.5,
-        max_attractive_force=1.8,
-        field_evaluation="continuous",
-        degree=5,
-        smoothness_weight=0.3,
-        displacement_time=1.0,
-        start_state="previous",
-    )
+    cfg = continuous_pfp_config(repulsion=False)
     limits = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
     planner = BTDPFPPlanner(cfg, constraints=limits)
     P = np.diag([1e-3, 1e-3, 1e-4, 1e-4])
