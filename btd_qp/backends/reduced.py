@@ -48,6 +48,7 @@ from scipy.linalg.lapack import dpotrs as _potrs
 
 from ..exceptions import ConfigurationError, UnsupportedConstraintError
 from ..qp import ConvexProgram
+from ._patterns import same_entries
 from .base import Backend, HandleBase, SetupRequest, Solution, Status, run_solver
 
 __all__ = ["ReducedBackend", "ReducedHandle"]
@@ -75,20 +76,6 @@ def _stack(mats: list[sp.spmatrix], n: int) -> sp.csr_matrix:
     if len(mats) == 1 and sp.issparse(mats[0]) and mats[0].format == "csr":
         return mats[0]  # read only here, as every stacked matrix
     return sp.csr_matrix(sp.vstack(mats, format="csr"))
-
-
-def _same(a: Any, b: Any) -> bool:
-    """Whether two sparse matrices are the same object or have the same entries."""
-    if a is b:
-        return True
-    return bool(
-        a.shape == b.shape
-        and a.format == b.format == "csr"
-        and a.nnz == b.nnz
-        and np.array_equal(a.indptr, b.indptr)
-        and np.array_equal(a.indices, b.indices)
-        and np.array_equal(a.data, b.data)
-    )
 
 
 class _Cones:
@@ -159,7 +146,7 @@ class ReducedHandle(HandleBase):
         for a new reference returns new matrix objects, often with the same numbers)."""
         hit = self._mats.get(key)
         if hit is not None and len(hit[0]) == len(mats):
-            if all(_same(a, b) for a, b in zip(hit[0], mats, strict=True)):
+            if all(same_entries(a, b) for a, b in zip(hit[0], mats, strict=True)):
                 self._mats[key] = (mats, hit[1])
                 return hit[1]
         value = make()
@@ -362,7 +349,9 @@ class ReducedHandle(HandleBase):
                         H, f = H0, np.zeros(p)
                 else:
                     M, d, H = GN, dG, H0
-                guess = _verified_active_set(H, f, M, d, sense)
+                # without curvature H is H0, whose factor is kept (no refactorisation)
+                L0 = self._chol[0] if H is H0 else None
+                guess = _verified_active_set(H, f, M, d, sense, L0)
                 if guess is not None:
                     z_new, lam = guess
                     iterations += 1
@@ -460,17 +449,20 @@ def _verified_active_set(
     M: NDArray[np.float64],
     d: NDArray[np.float64],
     sense: NDArray[np.int32],
+    L: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     """The QP ``min ½zᵀHz + fᵀz, M z ≤ d`` solved on the warm active set, if that is optimal.
 
     With the rows ``W`` of the previous solve held as equalities, the KKT system
     ``[H Mᵂᵀ; Mᵂ 0][z; λ] = [−f; dᵂ]`` is solved by its Schur complement; the answer is
     returned only when it is the QP's optimum — ``λ ≥ 0`` and every other row holds (to a
-    relative 1e-12) — and ``None`` otherwise (the caller then runs DAQP from ``W``).
+    relative 1e-12) — and ``None`` otherwise (the caller then runs DAQP from ``W``). ``L``:
+    the lower Cholesky factor of ``H`` if already known (only its lower triangle is read).
     """
-    L, info = _potrf(H, lower=1)
-    if info != 0:
-        return None
+    if L is None:
+        L, info = _potrf(H, lower=1)
+        if info != 0:
+            return None
     W = np.flatnonzero(sense & _ACTIVE)
     lam = np.zeros(d.size)
     hf = _potrs(L, f, lower=1)[0]
