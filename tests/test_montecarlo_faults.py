@@ -264,6 +264,33 @@ def test_library_interrupt_carries_the_partial_result(tmp_path, monkeypatch):
     assert isinstance(info.value, KeyboardInterrupt)
 
 
+def test_an_interrupt_before_a_rows_flush_still_leaves_the_file_equal_to_the_result(
+    tmp_path, monkeypatch
+):
+    # The Ctrl-C lands after the third record arrived but before its row was written (the
+    # race that left the CLI's file one row short of the count it printed).
+    from btd_qp.sim.montecarlo import RunMetrics
+
+    real, calls = RunMetrics.to_dict, []
+
+    def interrupt_third(self):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(RunMetrics, "to_dict", interrupt_third)
+    with pytest.raises(MonteCarloInterrupted) as info:
+        run_montecarlo(CFG, SerialExecutor(), out=tmp_path)
+    monkeypatch.setattr(RunMetrics, "to_dict", real)
+    res = info.value.result
+    assert len(res.records) == 3
+    rows = read_records(tmp_path / RUNS_CSV)[0]
+    assert [(r.run_index, r.planner) for r in rows] == [
+        (r.run_index, r.planner) for r in res.records
+    ]
+
+
 def test_ctrl_c_on_a_dask_cluster_cancels_the_rest(tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     from btd_qp.sim.executors import DaskExecutor

@@ -813,7 +813,10 @@ def run_montecarlo(
         interrupted=interrupted,
         resumed=len(previous),
     )
-    if folder is not None and not interrupted:  # the finished batch in run order
+    if folder is not None:
+        # Rewritten in run order, interrupted or not: a Ctrl-C that lands between a
+        # record's arrival and its row's flush would otherwise leave the file one row
+        # short of ``result.records`` (the count the interrupt message reports).
         result.write_csv(folder / RUNS_CSV)
         if result.failed:
             _write_rows(
