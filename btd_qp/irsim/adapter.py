@@ -353,6 +353,41 @@ def _jitter(env: Any, robot: Any, radius: float, rng: np.random.Generator) -> No
     env.build_tree()
 
 
+def _circles(env: Any, robot: Any) -> list[Any]:
+    """The circular objects other than robot 0, in the estimator's order."""
+    return [o for o in env.objects if o is not robot and o.shape == "circle"]
+
+
+def _first_step_velocities(world: IRSimWorld, seed: int, jitter: float) -> FloatArray:
+    """Velocity of every circular obstacle over IR-SIM's first step, shape ``(n, 2)`` [m/s].
+
+    IR-SIM starts every object at rest: before the first step an object's velocity is zero,
+    whatever its behaviour is about to command, and a ``dash`` walker jumps to its full
+    speed in the first step. The filters' velocity priors are drawn around the velocity the
+    traffic actually holds from ``t = 0`` on (the section-VI convention: the obstacles have
+    been tracked for a while when the robot sets off, docs/simulation.md §2), read from a
+    throwaway copy of the run's world — same seed, same jittered starts — stepped once with
+    robot 0 at rest. (With the state's zero velocity, a 0.8 m/s walker was believed at rest
+    or moving the other way for the first second, and the first plans passed in front of it.)
+    """
+    env = world.make_env(seed=int(seed))
+    try:
+        robot = env.robot_list[0]
+        if jitter > 0:
+            _jitter(env, robot, jitter, np.random.default_rng(_jitter_seed(seed)))
+        circles = _circles(env, robot)
+        env.step(np.zeros((2, 1)))
+        return np.array([_velocity_xy(o) for o in circles]).reshape(len(circles), 2)
+    finally:
+        with contextlib.redirect_stdout(sys.stderr):
+            env.end(ending_time=0.0)
+
+
+def _jitter_seed(seed: int) -> np.random.SeedSequence:
+    """Seed of a run's jitter of the starts (``spawn_key=(2,)``)."""
+    return np.random.SeedSequence(seed, spawn_key=(2,))
+
+
 def _wrap_behavior_timer(robot: Any, sink: list[float]) -> None:
     behavior = robot.obj_behavior
     original = behavior.gen_vel
@@ -452,6 +487,9 @@ def run_world(
     if not (isinstance(frame_every, int) and frame_every >= 1):
         raise ConfigurationError(f"frame_every must be an integer >= 1, got {frame_every!r}")
 
+    # the traffic's velocity over the first step, from a throwaway copy of the world (built
+    # and ended before the run's own, so IR-SIM's per-environment state is not shared)
+    moving = None if planner in BASELINE_NAMES else _first_step_velocities(w, seed, jitter)
     env = w.make_env(seed=int(seed), render=animate)
     tmpdir = None
     if animate:
@@ -470,6 +508,7 @@ def run_world(
             float(jitter),
             limit,
             sensor_cfg,
+            moving,
             pfp,
             record,
             animate,
@@ -501,6 +540,7 @@ def _run(
     jitter: float,
     limit: float,
     sensor_cfg: SensorConfig,
+    moving: FloatArray | None,
     pfp: PFPConfig | None,
     record: bool,
     animate: bool,
@@ -511,10 +551,9 @@ def _run(
     robot = env.robot_list[0]
     dt = float(env.step_time)
     if jitter > 0:
-        jitter_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2,)))
-        _jitter(env, robot, jitter, jitter_rng)
+        _jitter(env, robot, jitter, np.random.default_rng(_jitter_seed(seed)))
     others = [o for o in env.objects if o is not robot]
-    circles = [o for o in others if o.shape == "circle"]
+    circles = _circles(env, robot)
     statics = StaticShapes([(o.name, o.geometry) for o in others if o.shape != "circle"])
     solid = [o for o in others if not o.unobstructed]
     radii = np.array([float(o.radius) for o in circles])
@@ -545,7 +584,8 @@ def _run(
 
     robot_xy = _xy(robot)
     first = suite.measure(0, robot_xy, circle_positions())
-    prior = suite.velocity_prior(np.array([_velocity_xy(o) for o in circles]).reshape(n, 2))
+    truth = np.array([_velocity_xy(o) for o in circles]).reshape(n, 2) if moving is None else moving
+    prior = suite.velocity_prior(truth)
     estimator = StateEstimator(dt, sensor_cfg, robot_xy, first, prior)
 
     def clearance() -> float:
