@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import textwrap
@@ -32,10 +33,10 @@ def _world(tmp_path: Path, text: str, name: str = "tiny") -> Path:
 
 
 def _tiny(tmp_path: Path, kinematics: str) -> Path:
-    # the bundled worlds' speed limit (1.2 m/s); at 1.0 m/s (cruise 0.8 m/s) the planner
-    # stalls at the start of this small world (docs/irsim.md §11)
-    vel = "[1.2, 1.2]" if kinematics == "omni" else "[1.2, 2.0]"
-    vmin = "[-1.2, -1.2]" if kinematics == "omni" else "[-1.2, -2.0]"
+    # a 1.0 m/s robot: the adapter's cruise speed is 0.8 m/s, at which the preset's field
+    # displacement stalled the planner at the start of this small world (docs/irsim.md §7)
+    vel = "[1.0, 1.0]" if kinematics == "omni" else "[1.0, 2.0]"
+    vmin = "[-1.0, -1.0]" if kinematics == "omni" else "[-1.0, -2.0]"
     return _world(
         tmp_path,
         f"""
@@ -73,25 +74,21 @@ def _tiny(tmp_path: Path, kinematics: str) -> Path:
 @pytest.mark.parametrize("kinematics", ["omni", "diff"])
 def test_tiny_world_end_to_end(tmp_path: Path, kinematics: str) -> None:
     path = _tiny(tmp_path, kinematics)
-    arrived = 0
     for seed in range(4):
         run = run_world(path, "btd-pfp", seed=seed)
         m = run.metrics
-        assert not m.collided and m.end_reason in ("arrived", "time limit")
-        assert m.success == (m.end_reason == "arrived")
+        # every seed arrives, without collision (with the preset's displacement: none did)
+        assert m.success and not m.collided, (seed, m.end_reason, m.collision_time)
+        assert m.end_reason == "arrived"
         assert run.cycle_times.shape == (m.n_cycles,)
         assert m.min_clearance > 0
         # the executed path is at least the straight distance it covered
         assert m.path_length >= np.hypot(*(run.robot_path[-1] - run.robot_path[0])) - 1e-12
-        if m.success:
-            arrived += 1
-            # IR-SIM's arrival test: the last position, not the one before, is within the
-            # goal threshold of the goal, and the time is the number of steps times dt
-            assert np.hypot(*(run.robot_path[-1] - [5.5, 2.0])) < 0.3
-            assert np.hypot(*(run.robot_path[-2] - [5.5, 2.0])) >= 0.3
-            assert m.time == pytest.approx(m.n_cycles * 0.1)
-    # measured 3/4 (omni) and 2/4 (diff) with the planner of issue 10 (docs/irsim.md §11)
-    assert arrived >= 2
+        # IR-SIM's arrival test: the last position, not the one before, is within the goal
+        # threshold of the goal, and the time is the number of steps times dt
+        assert np.hypot(*(run.robot_path[-1] - [5.5, 2.0])) < 0.3
+        assert np.hypot(*(run.robot_path[-2] - [5.5, 2.0])) >= 0.3
+        assert m.time == pytest.approx(m.n_cycles * 0.1)
 
 
 @pytest.mark.parametrize("planner", ["pfp", "khatib", "rvo", "sfm"])
@@ -169,6 +166,50 @@ def test_obstacle_estimates_match_irsim_states_within_the_sensor_noise(tmp_path:
     v_true = np.diff(truth, axis=0)[-10:].mean(axis=0) / 0.1
     v_est = run.obstacle_estimates[-1, :, 2:]
     assert np.abs(v_est - v_true).max() < 0.25
+
+
+def test_velocity_priors_are_the_traffics_first_step_velocities(tmp_path: Path) -> None:
+    # IR-SIM starts every object at rest and a dash walker holds its full speed from the
+    # first step on; the filters' priors are that velocity plus the sensing model's noise
+    # (initial_velocity_std), so the prior's error normalised by that standard deviation
+    # is a standard normal draw: over 4 walkers x 2 axes x 6 seeds its mean square is ~1
+    # (chi-square, 48 degrees of freedom: above 1.6 with probability below 0.5 %). Priors
+    # around the state's zero velocity instead give (0.8 / 0.2)^2 = 16 on the moving axis.
+    path = _world(
+        tmp_path,
+        """
+        world: {height: 10, width: 10, step_time: 0.1, collision_mode: unobstructed}
+        robot:
+          - kinematics: {name: omni}
+            shape: {name: circle, radius: 0.2}
+            state: [1.0, 1.0, 0]
+            goal: [1.0, 1.5, 0]
+            vel_max: [0.01, 0.01]
+        obstacle:
+          - number: 4
+            kinematics: {name: omni}
+            shape: {name: circle, radius: 0.3}
+            behavior: {name: dash}
+            distribution: {name: manual}
+            state: [[3, 2, 0], [8, 2, 0], [3, 8, 0], [8, 8, 0]]
+            goal: [[3, 40, 0], [-30, 2, 0], [40, 8, 0], [8, -30, 0]]
+            vel_max: [[0.8, 0.8], [0.8, 0.8], [0.8, 0.8], [0.8, 0.8]]
+            vel_min: [[-0.8, -0.8], [-0.8, -0.8], [-0.8, -0.8], [-0.8, -0.8]]
+          - shape: {name: circle, radius: 0.3}
+            state: [5, 5, 0]
+        """,
+        name="walkers",
+    )
+    std = SensorConfig().initial_velocity_std
+    z = []
+    for seed in range(6):
+        run = run_world(path, "btd-pfp", seed=seed, jitter=0.3, time_limit=0.2)
+        # IR-SIM's velocity over the first step, from the true centres it moved between
+        first_step = (run.obstacle_paths[1] - run.obstacle_paths[0]) / 0.1
+        assert np.abs(np.hypot(*first_step[:4].T) - 0.8).max() < 1e-9
+        assert np.abs(first_step[4]).max() == 0.0  # the static circle
+        z.append((run.obstacle_estimates[0, :4, 2:] - first_step[:4]) / std)
+    assert float(np.mean(np.square(z))) < 1.6
 
 
 # --------------------------------------------------------------------------- IR-SIM judges
@@ -448,12 +489,17 @@ def test_a_worlds_planner_settings_are_the_planners(tmp_path: Path) -> None:
     assert not np.array_equal(a.robot_path, c.robot_path)
 
 
-def test_a_walker_met_by_the_wall_is_passed_with_the_corridors_setting(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_a_walker_met_by_the_wall_is_passed_more_often_with_the_corridors_setting(
+    tmp_path: Path,
+) -> None:
     # the corridor's failure mode (docs/irsim.md §7), staged small: the robot starts 1.1 m
     # from the upper wall of a 4 m corridor, a walker comes head on 0.2 m below its line, so
     # the side it is on is the narrow one (0.95 m between walker and wall for a 0.6 m robot).
-    # Measured, seeds 0-11: the preset's repulsive_gain 0.5 collided in 4 of 12; the
-    # corridor file's 3.0 arrived in 12 of 12 (minimum clearance >= 0.44 m).
+    # Measured, seeds 0-11, with the filters' priors at the walker's real velocity: the
+    # preset's repulsive_gain 0.5 arrived in 5 of 12, the corridor file's 3.0 in 9 of 12
+    # (every failure a collision). (With priors at the state's zero velocity, which made
+    # the walker look parked for the first second: 8 and 12 of 12.)
     path = _world(
         tmp_path,
         """
@@ -476,15 +522,24 @@ def test_a_walker_met_by_the_wall_is_passed_with_the_corridors_setting(tmp_path:
             vel_min: [-0.7, -0.7]
           - shape: {name: linestring, vertices: [[10, 0], [0, 0], [0, 4], [10, 4]]}
             state: [0, 0, 0]
-        custom: {time_limit: 20, planner: {repulsive_gain: 3.0}}
+        custom:
+          time_limit: 20
+          planner: {repulsive_gain: 3.0, field_iterations: 3, displacement_time: 1.0}
         """,
         name="walker_by_the_wall",
     )
-    assert load_world(path).planner_settings == load_world("corridor").planner_settings
-    for seed in range(8):
-        m = run_world(path, "btd-pfp", seed=seed).metrics
-        assert m.success and not m.collided, (seed, m.end_reason, m.collision_time)
-        assert m.min_clearance > 0.3
+    world = load_world(path)
+    assert world.planner_settings == load_world("corridor").planner_settings
+    preset = dataclasses.replace(
+        world, planner_settings={**world.planner_settings, "repulsive_gain": 0.5}
+    )
+    corridor = [run_world(world, "btd-pfp", seed=seed).metrics for seed in range(12)]
+    weak = [run_world(preset, "btd-pfp", seed=seed).metrics for seed in range(12)]
+    for m in corridor + weak:
+        assert m.success != m.collided  # nothing else ends these runs
+    arrived = sum(m.success for m in corridor)
+    assert arrived >= 8 and arrived - sum(m.success for m in weak) >= 3
+    assert min(m.min_clearance for m in corridor if m.success) > 0.3
 
 
 def test_metrics_record_layout() -> None:

@@ -75,12 +75,26 @@ BASELINE_NAMES = ("rvo", "sfm")
 IRSIM_PLANNERS = PROJECT_PLANNERS + BASELINE_NAMES
 
 #: PFPConfig values the adapter uses on top of :func:`btd_qp.sim.simulation_pfp_config`
-#: (docs/irsim.md, "Planner settings"): uncertainty circles of one standard deviation
-#: instead of two. The obstacle filters' velocity uncertainty does not fall below about
-#: 0.13 m/s (their white-noise-acceleration model, docs/simulation.md §2), so the 2σ circles
-#: of the prediction grow by about 0.26 m per second of horizon; in IR-SIM rooms a few metres
-#: across they closed passages and kept the robot off goals next to a parked obstacle.
-IRSIM_PFP_SETTINGS: dict[str, float] = {"k_sigma": 1.0}
+#: (docs/irsim.md §7, "Planner settings"):
+#:
+#: * ``k_sigma`` 1: uncertainty circles of one standard deviation instead of two. The
+#:   obstacle filters' velocity uncertainty does not fall below about 0.13 m/s (their
+#:   white-noise-acceleration model, docs/simulation.md §2), so the 2σ circles of the
+#:   prediction grow by about 0.26 m per second of horizon; in IR-SIM rooms a few metres
+#:   across they closed passages and kept the robot off goals next to a parked obstacle.
+#: * ``field_iterations`` 2 and ``displacement_time`` 0.7 s instead of 3 and 1 s: at most
+#:   2 × ½ · 3 N · (0.7 s)² / 1 kg = 1.5 m of displacement at the force cap instead of 4.5 m.
+#:   The iterated displacement is the repulsion's alone (the goal's pull enters only through
+#:   the prediction), so every iteration moves a node further out of a passage flanked by
+#:   obstacles, and at its entrance their backward components add up: with the preset the
+#:   targets of the first seconds landed behind the robot, which stalled in front of a 2 m
+#:   gap at a 0.8 m/s cruise (the tests' small world, every seed) and in front of the
+#:   crossing hall's pillar.
+IRSIM_PFP_SETTINGS: dict[str, float] = {
+    "k_sigma": 1.0,
+    "field_iterations": 2,
+    "displacement_time": 0.7,
+}
 
 #: The planners' cruise speed ``max_attractive_force / damping_gain`` is capped at this
 #: fraction of the robot's speed limit, so that a dodge still has speed to spare.
