@@ -13,7 +13,7 @@ control points) and conservative in between.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, overload
 
 import numpy as np
 
@@ -28,21 +28,43 @@ if TYPE_CHECKING:
 __all__ = ["AccelerationBound", "VelocityBound"]
 
 
+class _BoundName:
+    """``bound`` under its physical name (``v_max``, ``a_max``): read-only, and the name the
+    constructor's error messages use (set on the class as ``bound_name``)."""
+
+    def __init__(self, doc: str) -> None:
+        self.__doc__ = doc
+
+    def __set_name__(self, owner: type[_DerivativeBound], name: str) -> None:
+        self.name = name
+        owner.bound_name = name
+
+    @overload
+    def __get__(self, obj: None, owner: Any = None) -> _BoundName: ...
+    @overload
+    def __get__(self, obj: _DerivativeBound, owner: Any = None) -> float: ...
+    def __get__(self, obj: _DerivativeBound | None, owner: Any = None) -> float | _BoundName:
+        return self if obj is None else obj.bound
+
+    def __set__(self, obj: _DerivativeBound, value: float) -> None:
+        raise AttributeError(f"{self.name} is read-only (construct a new bound)")
+
+
 class _DerivativeBound(Constraint):
-    """``||α^(r)(t)|| ≤ bound`` on the whole horizon, through the hodograph control points."""
+    """``||α^(r)(t)|| ≤ bound`` on the whole horizon, through the hodograph control points.
+
+    A subclass sets ``order`` and ``quantity`` and names the bound with :class:`_BoundName`.
+    """
 
     order: ClassVar[int] = 1
     quantity: ClassVar[str] = "derivative"
+    bound_name: ClassVar[str] = "bound"
     uses_targets = False
 
     def __init__(self, bound: float, norm: int | str = 2, *, samples: int = 257) -> None:
-        self.bound = positive(bound, self._bound_name())
+        self.bound = positive(bound, self.bound_name)
         self.norm: Literal[2, "inf"] = check_norm(norm)
         self.samples = check_int(samples, "samples", 2)
-
-    @classmethod
-    def _bound_name(cls) -> str:
-        return "v_max" if cls.order == 1 else "a_max"
 
     @property
     def kind(self) -> Literal["linear", "conic"]:
@@ -122,13 +144,10 @@ class VelocityBound(_DerivativeBound):
     order = 1
     quantity = "velocity"
 
+    v_max = _BoundName("The bound [m/s].")
+
     def __init__(self, v_max: float, norm: int | str = 2, *, samples: int = 257) -> None:
         super().__init__(v_max, norm, samples=samples)
-
-    @property
-    def v_max(self) -> float:
-        """The bound [m/s]."""
-        return self.bound
 
 
 class AccelerationBound(_DerivativeBound):
@@ -157,10 +176,7 @@ class AccelerationBound(_DerivativeBound):
     order = 2
     quantity = "acceleration"
 
+    a_max = _BoundName("The bound [m/s²].")
+
     def __init__(self, a_max: float, norm: int | str = 2, *, samples: int = 257) -> None:
         super().__init__(a_max, norm, samples=samples)
-
-    @property
-    def a_max(self) -> float:
-        """The bound [m/s²]."""
-        return self.bound

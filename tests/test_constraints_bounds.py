@@ -83,10 +83,19 @@ def test_acceleration_of_a_polyline_adds_nothing() -> None:
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "fast", None])
 def test_bounds_must_be_positive_numbers(bad) -> None:
-    with pytest.raises(InvalidInputError):
+    with pytest.raises(InvalidInputError, match="v_max"):
         VelocityBound(bad)
-    with pytest.raises(InvalidInputError):
-        AccelerationBound(bad)
+    with pytest.raises(InvalidInputError, match="a_max"):
+        AccelerationBound(a_max=bad)
+
+
+def test_the_named_bound_is_the_bound_and_read_only() -> None:
+    v, a = VelocityBound(v_max=2.5), AccelerationBound(a_max=1.5)
+    assert (v.v_max, v.bound, a.a_max, a.bound) == (2.5, 2.5, 1.5, 1.5)
+    for plugin, name in ((v, "v_max"), (a, "a_max")):
+        with pytest.raises(AttributeError, match=name):
+            setattr(plugin, name, 9.0)
+    assert (v.v_max, a.a_max) == (2.5, 1.5)
 
 
 @pytest.mark.parametrize("bad", [1, 3, "two", True, None])
