@@ -154,6 +154,30 @@ def test_recorded_run_shapes():
     assert run.plans[0].predicted_obstacles.shape == (n, m, 2)  # the wall discs are not kept
 
 
+def test_a_record_is_a_copy_of_its_plans_prediction():
+    inner = make_planner("pfp")
+    plans = []
+
+    class Keeping:
+        name = inner.name
+
+        def plan(self, *args):
+            plans.append(inner.plan(*args))
+            return plans[-1]
+
+    run = simulate(default_scenario(), Keeping(), config=SimulationConfig(time_limit=2.0))
+    n = run.scenario.n_obstacles
+    assert len(run.plans) == len(plans) and plans[0].predicted_obstacles.shape[0] > n  # walls
+    for plan, rec in zip(plans, run.plans, strict=True):
+        for name in ("predicted_times", "predicted_robot", "predicted_robot_cov", "targets"):
+            np.testing.assert_array_equal(getattr(rec, name), getattr(plan, name))
+            assert not np.shares_memory(getattr(rec, name), getattr(plan, name))
+        np.testing.assert_array_equal(rec.repulsive_forces, plan.repulsive_forces)
+        np.testing.assert_array_equal(rec.predicted_obstacles, plan.predicted_obstacles[:n])
+        np.testing.assert_array_equal(rec.predicted_obstacle_cov, plan.predicted_obstacle_cov[:n])
+        assert rec.deformation == plan.deformation and rec.time == plan.t_now
+
+
 def test_unrecorded_run_keeps_only_what_metrics_need():
     run = simulate(
         default_scenario(),

@@ -28,12 +28,13 @@ from .fields import (
 )
 from .kalman import MultiRateKalmanFilter
 from .model import ParticleModel, particle_model, white_noise_acceleration
-from .planner import BTDPFPPlanner, PFPPlanner, Plan, Planner
+from .planner import BTDPFPPlanner, CyclePrediction, PFPPlanner, Plan, Planner
 from .plotting import plot_plan
 from .prediction import HorizonPredictor, ObjectEstimate, fold_into_room, prediction_times
 
 __all__ = [
     "BTDPFPPlanner",
+    "CyclePrediction",
     "HorizonPredictor",
     "MultiRateKalmanFilter",
     "ObjectEstimate",

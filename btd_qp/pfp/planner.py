@@ -53,7 +53,7 @@ from .fields import (
 )
 from .prediction import HorizonPredictor, ObjectEstimate, Room
 
-__all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
+__all__ = ["BTDPFPPlanner", "CyclePrediction", "PFPPlanner", "Plan", "Planner"]
 
 FloatArray = NDArray[np.float64]
 
@@ -119,14 +119,13 @@ _NO_OBS = np.zeros((0, 1, 2))
 _NO_REACH = np.zeros((0, 1))
 
 
-@dataclass(frozen=True, eq=False)
-class Plan:
-    """Result of one planning cycle. Arrays are read-only; times are absolute [s].
+@dataclass(frozen=True, eq=False, kw_only=True)
+class CyclePrediction:
+    """What one planning cycle predicted over the horizon, and the targets it set: the part
+    a :class:`Plan` and a simulation's record of it (``btd_qp.sim.PlanRecord``) share.
 
     Attributes
     ----------
-    trajectory : PiecewiseBezier
-        Planned trajectory over ``[t_now, t_now + T_h]``; ``trajectory(t) -> (2,)`` [m].
     predicted_times : ndarray, shape (m,)
         ``t_now + j T``, ``j = 0 … T_h/T`` [s].
     predicted_robot : ndarray, shape (m, 2)
@@ -142,6 +141,34 @@ class Plan:
         Their position covariances [m²].
     repulsive_forces : ndarray, shape (m, 2)
         Total repulsive force on the robot at each predicted position [N].
+    """
+
+    predicted_times: FloatArray
+    predicted_robot: FloatArray
+    predicted_robot_cov: FloatArray
+    targets: FloatArray
+    predicted_obstacles: FloatArray
+    predicted_obstacle_cov: FloatArray
+    repulsive_forces: FloatArray
+
+    @property
+    def deformation(self) -> float:
+        """Largest distance between a target and its start point [m] (0 without obstacles)."""
+        d = self.targets - self.predicted_robot
+        return float(np.hypot(d[:, 0], d[:, 1]).max()) if d.size else 0.0
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Plan(CyclePrediction):
+    """Result of one planning cycle. Arrays are read-only; times are absolute [s].
+
+    The prediction's attributes (``predicted_times`` … ``repulsive_forces``, shapes and
+    units) are those of :class:`CyclePrediction`; the others are below. Construct by keyword.
+
+    Attributes
+    ----------
+    trajectory : PiecewiseBezier
+        Planned trajectory over ``[t_now, t_now + T_h]``; ``trajectory(t) -> (2,)`` [m].
     cycle_time : float
         Wall time of the ``plan()`` call [s].
     planner : str
@@ -163,13 +190,6 @@ class Plan:
     """
 
     trajectory: PiecewiseBezier
-    predicted_times: FloatArray
-    predicted_robot: FloatArray
-    predicted_robot_cov: FloatArray
-    targets: FloatArray
-    predicted_obstacles: FloatArray
-    predicted_obstacle_cov: FloatArray
-    repulsive_forces: FloatArray
     cycle_time: float
     planner: str
     t_now: float

@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import ConfigurationError
-from ..pfp import ObjectEstimate, PFPConfig, Planner
+from ..pfp import CyclePrediction, ObjectEstimate, PFPConfig, Planner
 from .metrics import (
     RunMetrics,
     _segments_first_contact,
@@ -210,9 +210,13 @@ class SimulationConfig:
         return dataclasses.replace(self, **changes)
 
 
-@dataclass(frozen=True)
-class PlanRecord:
+@dataclass(frozen=True, kw_only=True)
+class PlanRecord(CyclePrediction):
     """What one planner cycle produced, kept for the pictures.
+
+    The prediction is a copy of the :class:`~btd_qp.pfp.Plan`'s: the attributes of
+    :class:`~btd_qp.pfp.CyclePrediction` (shapes, units), with ``n_obs`` the scenario's
+    obstacles (the wall discs are left out). The others are below.
 
     Attributes
     ----------
@@ -220,20 +224,6 @@ class PlanRecord:
         Planning instant ``t_now`` [s].
     goal_index : int
         Index of the active goal.
-    predicted_times : ndarray (m,)
-        Instants of the prediction [s].
-    predicted_robot : ndarray (m, 2)
-        Predicted robot positions (the PFP start points ``S_j``) [m].
-    predicted_robot_cov : ndarray (m, 2, 2)
-        Their covariances [m²].
-    targets : ndarray (m, 2)
-        Target points ``T_j`` [m].
-    predicted_obstacles : ndarray (n, m, 2)
-        Predicted obstacle positions [m].
-    predicted_obstacle_cov : ndarray (n, m, 2, 2)
-        Their covariances [m²].
-    repulsive_forces : ndarray (m, 2)
-        Repulsive forces at the predicted instants [N].
     trajectory_times : ndarray (s,)
         Sample instants of the planned (deformed) trajectory [s].
     trajectory_points : ndarray (s, 2)
@@ -242,21 +232,8 @@ class PlanRecord:
 
     time: float
     goal_index: int
-    predicted_times: FloatArray
-    predicted_robot: FloatArray
-    predicted_robot_cov: FloatArray
-    targets: FloatArray
-    predicted_obstacles: FloatArray
-    predicted_obstacle_cov: FloatArray
-    repulsive_forces: FloatArray
     trajectory_times: FloatArray
     trajectory_points: FloatArray
-
-    @property
-    def deformation(self) -> float:
-        """Largest distance between a target and its start point [m] (0 without obstacles)."""
-        d = self.targets - self.predicted_robot
-        return float(np.hypot(d[:, 0], d[:, 1]).max()) if d.size else 0.0
 
 
 @dataclass
@@ -542,21 +519,27 @@ def _plan_cycle(
     return planner.plan(t, robot_est, obstacles, goal)
 
 
+_PER_OBSTACLE = ("predicted_obstacles", "predicted_obstacle_cov")
+
+
 def _record_plan(plan: Any, t: float, goal_index: int, samples: int, n: int) -> PlanRecord:
+    """The record of ``plan``: copies of its prediction (of the first ``n`` obstacles, the
+    scenario's) and its trajectory sampled at ``samples`` instants from ``t``."""
+    prediction = {
+        f.name: np.array(
+            getattr(plan, f.name)[:n] if f.name in _PER_OBSTACLE else getattr(plan, f.name),
+            dtype=np.float64,
+        )
+        for f in dataclasses.fields(CyclePrediction)
+    }
     traj = plan.trajectory
     ts = np.linspace(max(t, float(traj.t0)), float(traj.tf), samples)
     return PlanRecord(
         time=t,
         goal_index=goal_index,
-        predicted_times=np.array(plan.predicted_times, dtype=np.float64),
-        predicted_robot=np.array(plan.predicted_robot, dtype=np.float64),
-        predicted_robot_cov=np.array(plan.predicted_robot_cov, dtype=np.float64),
-        targets=np.array(plan.targets, dtype=np.float64),
-        predicted_obstacles=np.array(plan.predicted_obstacles[:n], dtype=np.float64),
-        predicted_obstacle_cov=np.array(plan.predicted_obstacle_cov[:n], dtype=np.float64),
-        repulsive_forces=np.array(plan.repulsive_forces, dtype=np.float64),
         trajectory_times=ts,
         trajectory_points=np.asarray(traj(ts), dtype=np.float64),
+        **prediction,
     )
 
 
