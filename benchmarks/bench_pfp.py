@@ -181,8 +181,7 @@ def main(argv: list[str] | None = None) -> int:
 
         def fields():
             reach = _reach(cfg.robot_radius, rob_cov, radii, obs_cov, cfg.k_sigma, (n, 8))
-            return _repulsion(S, obs_pos, reach, cfg.repulsive_gain, cfg.influence_distance,
-                              cfg.max_repulsive_force)  # fmt: skip
+            return _repulsion(S, obs_pos, reach, cfg.firas)
 
         targets = S + planner._W @ fields()
         reference = planner._reference(S, robot.velocity)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .exceptions import InvalidInputError
+from .exceptions import ConfigurationError, InvalidInputError
+
+_T = TypeVar("_T")
 
 
 def as_float_array(
@@ -112,3 +115,22 @@ def check_rtol(value: object, name: str = "rtol") -> float:
     if not (1e-15 <= tol < 1.0):
         raise InvalidInputError(f"{name} must lie in [1e-15, 1), got {show(value)}")
     return tol
+
+
+def parameter_object(
+    value: object, cls: type[_T], keywords: Collection[str], *, name: str, what: str
+) -> _T | None:
+    """A parameter object given as ``name=``, or ``None`` when it was not given.
+
+    ``value`` must be a ``cls`` (:class:`InvalidInputError`) and comes without any of the
+    ``keywords`` of its keyword form (the ``what`` keywords, :class:`ConfigurationError`).
+    """
+    if value is None:
+        return None
+    if not isinstance(value, cls):
+        raise InvalidInputError(f"{name} must be a {cls.__name__}, got {type(value).__name__}")
+    if keywords:
+        raise ConfigurationError(
+            f"give either {name}= or {what} keywords ({', '.join(keywords)}), not both"
+        )
+    return value

@@ -19,7 +19,7 @@ from typing import Any, Literal, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_float_array, positive, read_only
+from ._validation import as_float_array, parameter_object, positive, read_only
 from .exceptions import ConfigurationError, InvalidInputError
 
 __all__ = ["Continuity", "EndVelocity", "LayoutKeywords", "LayoutOptions"]
@@ -256,17 +256,8 @@ class LayoutOptions:
         cls, options: LayoutOptions | None, keywords: Mapping[str, Any], where: str = "layout"
     ) -> LayoutOptions:
         """``options`` or the keyword form (not both), as a :class:`LayoutOptions`."""
-        if options is not None:
-            if not isinstance(options, LayoutOptions):
-                raise InvalidInputError(
-                    f"options must be a LayoutOptions, got {type(options).__name__}"
-                )
-            if keywords:
-                raise ConfigurationError(
-                    f"give either options= or layout keywords ({', '.join(keywords)}), not both"
-                )
-            return options
-        return cls.from_keywords(keywords, where)
+        given = parameter_object(options, LayoutOptions, keywords, name="options", what="layout")
+        return cls.from_keywords(keywords, where) if given is None else given
 
     def replace(self, **changes: Any) -> LayoutOptions:
         """A copy with some options changed (validated again)."""

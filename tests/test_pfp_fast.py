@@ -17,7 +17,7 @@ import pytest
 
 from btd_qp import _accel
 from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate, PFPPlanner
-from btd_qp.pfp.fields import _attractive, _repulsion, _uncertainty_radius
+from btd_qp.pfp.fields import FirasParameters, _attractive, _repulsion, _uncertainty_radius
 from btd_qp.sim.loop import simulation_pfp_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,7 +116,7 @@ def test_field_kernel_equals_continuous_repulsion() -> None:
     for gain, rho0, fmax in [(0.5, 2.0, 3.0), (0.25, 1.0, 0.5), (2.0, 5.0, 100.0)]:
         out = np.empty((N, 2))
         k.continuous_repulsion(robot, obs, reach, gain, rho0, fmax, out)
-        ref = _repulsion(robot, obs, reach, gain, rho0, fmax, window=True)
+        ref = _repulsion(robot, obs, reach, FirasParameters(gain, rho0, fmax), window=True)
         assert np.abs(ref).max() > 0
         _close(out, ref, f"force {gain, rho0, fmax}")
 

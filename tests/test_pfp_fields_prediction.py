@@ -11,11 +11,13 @@ from hypothesis import strategies as st
 
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
 from btd_qp.pfp import (
+    FirasParameters,
     HorizonPredictor,
     MultiRateKalmanFilter,
     PFPConfig,
     attractive_force,
     clearance,
+    continuous_repulsion,
     displacement_matrix,
     firas_magnitude,
     repulsive_force,
@@ -273,6 +275,42 @@ def test_field_functions_validate_inputs():
         uncertainty_radius(np.zeros((3, 3)), 1.0)
     with pytest.raises(InvalidInputError, match="same shape"):
         attractive_force(np.zeros((2, 2)), np.zeros(2), [0, 0], 1.0, 1.0)
+
+
+def test_firas_parameters_stand_for_the_three_keywords():
+    f = FirasParameters(1.0, 2.0, 100.0)
+    # η (1/ρ − 1/ρ₀) ρ⁻² by hand: ρ = 1 → 0.5, ρ = 0.5 → 6, ρ = 3 > ρ₀ → 0
+    np.testing.assert_allclose(f.magnitude([1.0, 0.5, 3.0]), [0.5, 6.0, 0.0])
+    robot = np.array([[0.0, 0.0], [0.5, 0.0]])
+    obs = np.array([[[1.2, 0.0], [1.6, 0.3]]])
+    kw = dict(gain=1.0, influence_distance=2.0, max_force=100.0)
+    np.testing.assert_array_equal(
+        repulsive_force(robot, obs, [0.2], firas=f, robot_radius=0.1),
+        repulsive_force(robot, obs, [0.2], robot_radius=0.1, **kw),
+    )
+    reach = np.full((1, 2), 0.3)
+    np.testing.assert_array_equal(
+        continuous_repulsion(robot, obs, reach, firas=f),
+        continuous_repulsion(robot, obs, reach, **kw),
+    )
+    assert PFPConfig(repulsive_gain=0.3, influence_distance=1.5).firas == FirasParameters(
+        0.3, 1.5, PFPConfig().max_repulsive_force
+    )
+
+
+def test_firas_parameters_are_checked_and_not_mixed():
+    for bad in ((-1.0, 2.0, 1.0), (1.0, 0.0, 1.0), (1.0, 2.0, float("nan"))):
+        with pytest.raises(InvalidInputError):
+            FirasParameters(*bad)
+    f = FirasParameters(1.0, 2.0, 3.0)
+    with pytest.raises(ConfigurationError, match="not both"):
+        repulsive_force(np.zeros((1, 2)), np.zeros((1, 1, 2)), [0.1], firas=f, gain=1.0)
+    with pytest.raises(ConfigurationError, match="all three"):
+        repulsive_force(np.zeros((1, 2)), np.zeros((1, 1, 2)), [0.1], gain=1.0, max_force=1.0)
+    with pytest.raises(InvalidInputError, match="FirasParameters"):
+        continuous_repulsion(
+            np.zeros((2, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2)), firas=(1, 2, 3)
+        )
 
 
 # ---------------------------------------------------------------------- forces → targets

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from .config import PFPConfig
 from .fields import (
+    FirasParameters,
     attractive_force,
     clearance,
     continuous_repulsion,
@@ -35,6 +36,7 @@ from .prediction import HorizonPredictor, ObjectEstimate, fold_into_room, predic
 __all__ = [
     "BTDPFPPlanner",
     "CyclePrediction",
+    "FirasParameters",
     "HorizonPredictor",
     "MultiRateKalmanFilter",
     "ObjectEstimate",

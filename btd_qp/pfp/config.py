@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -20,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._validation import positive
 from ..exceptions import ConfigurationError, InvalidInputError
+from .fields import FirasParameters
 from .kalman import MultiRateKalmanFilter, check_covariance
 from .model import ParticleModel, particle_model, white_noise_acceleration
 
@@ -341,6 +343,14 @@ class PFPConfig:
         """Grid of the continuous field relative to ``t_now``, shape (steps·sub + 1,) [s]."""
         sub = self.field_substeps
         return np.arange(self.steps * sub + 1) * (self.period / sub)
+
+    @cached_property
+    def firas(self) -> FirasParameters:
+        """:attr:`repulsive_gain`, :attr:`influence_distance` and :attr:`max_repulsive_force`
+        as one :class:`~btd_qp.pfp.FirasParameters` (built once per configuration)."""
+        return FirasParameters(
+            self.repulsive_gain, self.influence_distance, self.max_repulsive_force
+        )
 
     @property
     def effective_target_weight(self) -> float:

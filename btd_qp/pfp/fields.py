@@ -30,15 +30,17 @@ the particle model (eq. 13), :func:`displacement_matrix`, and the targets of BTD
 
 from __future__ import annotations
 
-from typing import Literal, TypedDict, Unpack
+from dataclasses import dataclass
+from typing import Any, Literal, TypedDict, Unpack, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._validation import as_float_array, positive
-from ..exceptions import InvalidInputError
+from .._validation import as_float_array, parameter_object, positive
+from ..exceptions import ConfigurationError, InvalidInputError
 
 __all__ = [
+    "FirasParameters",
     "attractive_force",
     "clearance",
     "continuous_repulsion",
@@ -169,13 +171,90 @@ def uncertainty_radius(cov: ArrayLike, k_sigma: float) -> NDArray[np.float64]:
 
 
 # ---------------------------------------------------------------------- repulsive
+@dataclass(frozen=True)
+class FirasParameters:
+    """The three parameters of the FIRAS repulsion (Khatib 1986, eq. 17), checked once.
+
+    Passed as ``firas=`` to :func:`repulsive_force` and :func:`continuous_repulsion` (which
+    also take the three as keywords), and built from a configuration as
+    :attr:`btd_qp.pfp.PFPConfig.firas`; :meth:`magnitude` is :func:`firas_magnitude`.
+
+    Parameters
+    ----------
+    gain : float
+        ``η`` [N·m³], ≥ 0.
+    influence_distance : float
+        ``ρ₀`` [m], > 0: no repulsion at clearances beyond it.
+    max_force : float
+        ``F_max`` [N], > 0: the saturation per obstacle.
+
+    Raises
+    ------
+    InvalidInputError
+        A parameter that is not a finite number in its range.
+    """
+
+    gain: float
+    influence_distance: float
+    max_force: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gain", positive(self.gain, "gain", allow_zero=True))
+        object.__setattr__(
+            self, "influence_distance", positive(self.influence_distance, "influence_distance")
+        )
+        object.__setattr__(self, "max_force", positive(self.max_force, "max_force"))
+
+    def magnitude(self, rho: ArrayLike) -> NDArray[np.float64]:
+        """:func:`firas_magnitude` of the clearances ``rho`` [m] (any shape; may be negative,
+        not NaN) with these parameters: magnitudes [N], the shape of ``rho``."""
+        r = as_float_array(rho, "rho", finite=False)
+        if np.isnan(r).any():
+            raise InvalidInputError("rho contains NaN")
+        return _firas(r, self.gain, self.influence_distance, self.max_force)
+
+
+class _FirasKeywords(TypedDict, total=False):
+    """The FIRAS parameters one by one (all three, or ``firas=FirasParameters(...)``)."""
+
+    gain: float
+    influence_distance: float
+    max_force: float
+
+
+def _take_firas(
+    firas: FirasParameters | None, keywords: dict[str, Any], where: str
+) -> FirasParameters:
+    """``firas``, or the three FIRAS keywords popped from ``keywords`` and made into one (all
+    three, or ``firas``: not both); what is left in ``keywords`` is the caller's."""
+    given = {k: keywords.pop(k) for k in _FirasKeywords.__annotations__ if k in keywords}
+    checked = parameter_object(firas, FirasParameters, given, name="firas", what="FIRAS")
+    if checked is not None:
+        return checked
+    if len(given) != 3:
+        raise ConfigurationError(
+            f"{where}: give firas=FirasParameters(...) or all three of gain, "
+            f"influence_distance and max_force (got {', '.join(given) or 'none'})"
+        )
+    return FirasParameters(**given)
+
+
+def _firas_keywords(
+    gain: float | None, influence_distance: float | None, max_force: float | None
+) -> dict[str, Any]:
+    """The FIRAS keywords given explicitly (not ``None``)."""
+    given = {"gain": gain, "influence_distance": influence_distance, "max_force": max_force}
+    return {k: v for k, v in given.items() if v is not None}
+
+
 def firas_magnitude(
     rho: ArrayLike, gain: float, influence_distance: float, max_force: float
 ) -> NDArray[np.float64]:
     """Magnitude of the FIRAS repulsion (Khatib 1986) with saturation, elementwise.
 
     ``|F| = min(F_max, η (1/ρ − 1/ρ₀) ρ⁻²)`` for ``0 < ρ ≤ ρ₀``, ``0`` for ``ρ > ρ₀`` and
-    ``F_max`` for ``ρ ≤ 0``. Non-increasing and continuous in ``ρ``.
+    ``F_max`` for ``ρ ≤ 0``. Non-increasing and continuous in ``ρ``. The same as
+    ``FirasParameters(gain, influence_distance, max_force).magnitude(rho)``.
 
     Parameters
     ----------
@@ -193,21 +272,7 @@ def firas_magnitude(
     ndarray
         Magnitudes [N], same shape as ``rho``.
     """
-    r = as_float_array(rho, "rho", finite=False)
-    if np.isnan(r).any():
-        raise InvalidInputError("rho contains NaN")
-    return _firas(r, *_checked_firas(gain, influence_distance, max_force))
-
-
-def _checked_firas(
-    gain: float, influence_distance: float, max_force: float
-) -> tuple[float, float, float]:
-    """The public FIRAS arguments checked: ``η ≥ 0``, ``ρ₀ > 0``, ``F_max > 0``."""
-    return (
-        positive(gain, "gain", allow_zero=True),
-        positive(influence_distance, "influence_distance"),
-        positive(max_force, "max_force"),
-    )
+    return FirasParameters(gain, influence_distance, max_force).magnitude(rho)
 
 
 def _firas(rho: NDArray[np.float64], gain: float, rho0: float, fmax: float) -> NDArray[np.float64]:
@@ -221,9 +286,7 @@ def _repulsion(
     robot_pos: NDArray[np.float64],
     obs_pos: NDArray[np.float64],
     reach: NDArray[np.float64],
-    gain: float,
-    rho0: float,
-    fmax: float,
+    firas: FirasParameters,
     *,
     window: bool = False,
 ) -> NDArray[np.float64]:
@@ -243,7 +306,8 @@ def _repulsion(
         dy = robot_pos[..., 1] - obs_pos[..., 1]
         dist = np.hypot(dx, dy)
         rho = dist - reach
-    return _summed_push(_firas(rho, gain, rho0, fmax), dx, dy, dist)
+    mag = _firas(rho, firas.gain, firas.influence_distance, firas.max_force)
+    return _summed_push(mag, dx, dy, dist)
 
 
 def _summed_push(
@@ -318,6 +382,10 @@ class _Geometry(TypedDict, total=False):
     k_sigma: float
 
 
+class _RepulsionKeywords(_Geometry, _FirasKeywords, total=False):
+    """The keywords of :func:`repulsive_force` besides ``firas``."""
+
+
 def _checked_reach(
     robot_positions: ArrayLike,
     obstacle_positions: ArrayLike,
@@ -389,10 +457,8 @@ def repulsive_force(
     obstacle_positions: ArrayLike,
     obstacle_radii: ArrayLike,
     *,
-    gain: float,
-    influence_distance: float,
-    max_force: float,
-    **geometry: Unpack[_Geometry],
+    firas: FirasParameters | None = None,
+    **keywords: Unpack[_RepulsionKeywords],
 ) -> NDArray[np.float64]:
     """Total FIRAS repulsion on the robot at every predicted instant, ``−∇U_rep,j``.
 
@@ -413,6 +479,8 @@ def repulsive_force(
         ``ρ₀`` [m].
     max_force : float
         Saturation per obstacle [N].
+    firas : FirasParameters, optional
+        The three at once, instead of ``gain``, ``influence_distance`` and ``max_force``.
     robot_radius, robot_cov, obstacle_cov, k_sigma
         Keyword-only, as in :func:`clearance` (the same defaults: no volume, no uncertainty).
 
@@ -421,11 +489,15 @@ def repulsive_force(
     ndarray, shape (m, 2)
         Force [N].
     """
+    geometry: dict[str, Any] = dict(keywords)
+    f = _take_firas(firas, geometry, "repulsive_force")
     unknown = sorted(set(geometry) - set(_Geometry.__annotations__))
     if unknown:
         raise TypeError(f"repulsive_force() got an unexpected keyword argument {unknown[0]!r}")
-    rp, op, reach = _checked_reach(robot_positions, obstacle_positions, obstacle_radii, geometry)
-    return _repulsion(rp, op, reach, *_checked_firas(gain, influence_distance, max_force))
+    rp, op, reach = _checked_reach(
+        robot_positions, obstacle_positions, obstacle_radii, cast(_Geometry, geometry)
+    )
+    return _repulsion(rp, op, reach, f)
 
 
 # ---------------------------------------------------------------------- continuous time
@@ -512,9 +584,10 @@ def continuous_repulsion(
     obstacle_positions: ArrayLike,
     reach: ArrayLike,
     *,
-    gain: float,
-    influence_distance: float,
-    max_force: float,
+    firas: FirasParameters | None = None,
+    gain: float | None = None,
+    influence_distance: float | None = None,
+    max_force: float | None = None,
 ) -> NDArray[np.float64]:
     """FIRAS repulsion of every grid node, from the continuous-time window clearance.
 
@@ -528,14 +601,18 @@ def continuous_repulsion(
         As in :func:`window_clearance`.
     gain, influence_distance, max_force
         FIRAS ``η`` [N·m³], ``ρ₀`` [m] and the saturation per obstacle [N].
+    firas : FirasParameters, optional
+        The three at once, instead of the three keywords.
 
     Returns
     -------
     ndarray, shape (N+1, 2)
         Force [N] at every node.
     """
+    keywords = _firas_keywords(gain, influence_distance, max_force)
+    f = _take_firas(firas, keywords, "continuous_repulsion")
     rp, op, rc = _checked_grid(robot_positions, obstacle_positions, reach)
-    return _repulsion(rp, op, rc, *_checked_firas(gain, influence_distance, max_force), window=True)
+    return _repulsion(rp, op, rc, f, window=True)
 
 
 # ---------------------------------------------------------------------- forces → targets

@@ -774,9 +774,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
         S = states[:, :2]
         reach = _reach(cfg.robot_radius, rob_cov, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
-        f_rep = _repulsion(
-            S, obs_pos, reach, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force
-        )
+        f_rep = _repulsion(S, obs_pos, reach, cfg.firas)
         delta = self._W @ f_rep
         targets = S + delta
         reference = self._reference(S, states[0, 2:])
@@ -858,15 +856,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         points = base_grid + self._E @ eps
         delta = np.zeros_like(points)
         for _ in range(cfg.field_iterations):
-            force = _repulsion(
-                points,
-                obs_grid,
-                reach,
-                cfg.repulsive_gain,
-                cfg.influence_distance,
-                cfg.max_repulsive_force,
-                window=True,
-            )
+            force = _repulsion(points, obs_grid, reach, cfg.firas, window=True)
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps

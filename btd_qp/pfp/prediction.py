@@ -419,14 +419,7 @@ class HorizonPredictor:
         for j in range(m):  # sequential in time; vectorised over obstacles
             p = states[j, :2]
             f_att[j] = self._attraction(p, states[j, 2:], goal)
-            f_rep[j] = _repulsion(
-                p,
-                obs_pos[:, j],
-                obs_reach[:, j] + robot_sigma[j],
-                cfg.repulsive_gain,
-                cfg.influence_distance,
-                cfg.max_repulsive_force,
-            )
+            f_rep[j] = _repulsion(p, obs_pos[:, j], obs_reach[:, j] + robot_sigma[j], cfg.firas)
             if j + 1 < m:
                 a = (f_att[j] + f_rep[j]) / cfg.robot_mass
                 states[j + 1] = self._A @ states[j] + self._B @ a
