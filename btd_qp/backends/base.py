@@ -30,7 +30,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypedDict, TypeVar, Unpack
 
 import numpy as np
 from numpy.typing import NDArray
@@ -148,6 +148,23 @@ class Solution:
         )
 
 
+#: ``(ν, μ, cones)`` of a :class:`Solution` (each ``None`` when the solver gives none).
+Duals = tuple[
+    NDArray[np.float64] | None,
+    NDArray[np.float64] | None,
+    list[tuple[NDArray[np.float64], NDArray[np.float64]]] | None,
+]
+NO_DUALS: Duals = (None, None, None)
+
+
+class SolveStats(TypedDict, total=False):
+    """What a solver reports besides the point and the duals (fields of :class:`Solution`)."""
+
+    iterations: int | None
+    solver_time: float | None
+    info: dict[str, Any]
+
+
 def solver_error(exc: BaseException, setup_time: float, started: float) -> Solution:
     """The :class:`Solution` of a solver that raised (a failed solve, not a crash)."""
     return Solution(
@@ -203,8 +220,27 @@ class HandleBase:
         self.options = dict(request.options)
         self.native_limit = request.solver in self.time_limited
         self.interruptible = True
+        self._setup_time = 0.0
         if request.solver.lower() == "highs":
             silence_highs_banner()
+
+    def _solution(
+        self,
+        x: NDArray[np.float64] | None,
+        status: Status,
+        raw: str,
+        duals: Duals = NO_DUALS,
+        *,
+        solve_time: float,
+        **stats: Unpack[SolveStats],
+    ) -> Solution:
+        """The :class:`Solution` of one solve of this handle: point ``x`` (shape (n_vars,))
+        or ``None``, the classified and the solver's own status, ``duals = (ν, μ, cones)``
+        in the convention of the module docstring, ``solve_time`` [s], the handle's setup
+        time [s] (``_setup_time``, kept up to date by the handle) and the solver's ``stats``."""
+        return Solution(
+            x, status, raw, *duals, setup_time=self._setup_time, solve_time=solve_time, **stats
+        )
 
 
 class Backend(ABC):

@@ -276,16 +276,17 @@ class CvxpyHandle(HandleBase):
                 (np.asarray(w, float).ravel(), np.asarray(u, float).ravel())
                 for w, u in (c.dual_value for c in self.soc)
             ]
-        return Solution(
-            x=None if xv is None else np.asarray(xv, dtype=np.float64).ravel(),
-            status=status,
-            solver_status=raw,
-            eq_duals=duals(self.eq),
-            ineq_duals=duals(self.ineq) if self.ineq else np.zeros(0),
-            cone_duals=cone_duals if self.soc else [],
-            iterations=getattr(stats, "num_iters", None),
-            setup_time=self._setup_time,
+        return self._solution(
+            None if xv is None else np.asarray(xv, dtype=np.float64).ravel(),
+            status,
+            raw,
+            (
+                duals(self.eq),
+                duals(self.ineq) if self.ineq else np.zeros(0),
+                cone_duals if self.soc else [],
+            ),
             solve_time=t2 - t1,
+            iterations=getattr(stats, "num_iters", None),
             solver_time=getattr(stats, "solve_time", None),
         )
 

@@ -152,16 +152,13 @@ class QpsolversHandle(HandleBase):
             arr = np.asarray(v, dtype=np.float64).ravel()
             return arr if arr.shape == (size,) and np.isfinite(arr).all() else None
 
-        return Solution(
-            x=x,
-            status=classify(raw, found, x is None, self._has_ineq),
-            solver_status=raw,
-            eq_duals=vec(sol.y, self._problem.A.shape[0]),
-            ineq_duals=vec(sol.z, self._n_ineq),
-            cone_duals=[],
-            iterations=None if iters is None else int(iters),
-            setup_time=self._setup_time,
+        return self._solution(
+            x,
+            classify(raw, found, x is None, self._has_ineq),
+            raw,
+            (vec(sol.y, self._problem.A.shape[0]), vec(sol.z, self._n_ineq), []),
             solve_time=t2 - t1,
+            iterations=None if iters is None else int(iters),
             info={"sparse": self._sparse},
         )
 
