@@ -19,7 +19,9 @@ from ..exceptions import ConfigurationError
 from ..qp import ConvexProgram
 from ._patterns import Pattern, block_patterns, block_values, changed_matrices
 from .base import (
+    NO_DUALS,
     Backend,
+    Duals,
     HandleBase,
     SetupRequest,
     Solution,
@@ -221,7 +223,7 @@ class DirectHandle(HandleBase):
             s = clarabel.DefaultSolver(P, q, K, hi, cones, settings)
         self._solver = s
 
-    def _split_duals(self, y: NDArray[np.float64]) -> tuple[Any, Any, Any]:
+    def _split_duals(self, y: NDArray[np.float64]) -> Duals:
         nu = y[: self.n_eq]
         mu = y[self.n_eq : self.n_eq + self.n_ineq]
         cones = [(y[t_rows], y[x_rows]) for _, t_rows, x_rows in self._cone_ranges]
@@ -271,19 +273,16 @@ class DirectHandle(HandleBase):
             iterations, solver_time = int(sol.iterations), float(sol.solve_time)
         if x is not None and not np.isfinite(x).all():
             x = None
-        nu, mu, cones = (None, None, None)
+        duals = NO_DUALS
         if y is not None and status.claims_solution and np.isfinite(y).all():
-            nu, mu, cones = self._split_duals(y)
-        return Solution(
-            x=x,
-            status=status,
-            solver_status=raw,
-            eq_duals=nu,
-            ineq_duals=mu,
-            cone_duals=cones,
-            iterations=iterations,
-            setup_time=self._setup_time,
+            duals = self._split_duals(y)
+        return self._solution(
+            x,
+            status,
+            raw,
+            duals,
             solve_time=t2 - t1,
+            iterations=iterations,
             solver_time=solver_time,
         )
 

@@ -278,11 +278,10 @@ class ReducedHandle(HandleBase):
             float(np.abs(A).max(initial=0.0)) * float(np.abs(xp).max(initial=0.0)),
         )
         if np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300):
-            return Solution(
+            return self._solution(
                 None,
                 Status.INFEASIBLE,
                 "inconsistent equality constraints (A x = b has no solution)",
-                setup_time=self._setup_time,
                 solve_time=time.perf_counter() - t0,
             )
         p = N.shape[1]
@@ -406,14 +405,7 @@ class ReducedHandle(HandleBase):
         x = xeq + N @ z if p else xeq
         t2 = time.perf_counter()
         if status != Status.OPTIMAL:
-            return Solution(
-                None,
-                status,
-                raw,
-                iterations=iterations,
-                setup_time=self._setup_time,
-                solve_time=t2 - t0,
-            )
+            return self._solution(None, status, raw, solve_time=t2 - t0, iterations=iterations)
         # duals: μ for G, w = μ_c, u = −μ_c n̂ for the cones; ν from stationarity
         FT, CT = self._FCT
         grad = P @ x + q + G.T @ mu_lin
@@ -428,16 +420,13 @@ class ReducedHandle(HandleBase):
             u = -(np.repeat(w, dim) * dirs[s0 : s0 + count * dim])
             cone_duals.append((w, u))
             at += count
-        return Solution(
-            x=x,
-            status=Status.OPTIMAL,
-            solver_status=raw,
-            eq_duals=nu,
-            ineq_duals=mu_lin,
-            cone_duals=cone_duals,
-            iterations=iterations,
-            setup_time=self._setup_time,
+        return self._solution(
+            x,
+            Status.OPTIMAL,
+            raw,
+            (nu, mu_lin, cone_duals),
             solve_time=t2 - t0,
+            iterations=iterations,
             solver_time=t2 - t0,
             info={"sqp_iterations": outer, "reduced_dim": p},
         )
