@@ -531,12 +531,18 @@ def snapshot_sheet(
 ) -> Path:
     """Write a Fig. 4-style sheet: one row per instant, overview left, detail right.
 
+    Each row is the world at one instant as :func:`draw_state` draws it, titled with the
+    time, the active goal and the robot's clearance; the dash-dotted square in the overview
+    is the detail view on the right, centred on the robot. The sheet's title names the
+    planner, its outcome (goals reached and when, a collision) and the smallest clearance;
+    one legend below lists what was drawn.
+
     Parameters
     ----------
     run : SimulationRun
         A recorded run.
     path : str or Path
-        Output PNG.
+        Output image; matplotlib picks the format from the suffix (``.png``, ``.pdf``, …).
     instants : sequence of int, optional
         Instant indices to show (overrides ``times``).
     times : sequence of float, optional
