@@ -217,7 +217,13 @@ def _trusted_plan(**values: Any) -> Plan:
 
 @runtime_checkable
 class Planner(Protocol):
-    """What the simulation needs from a planner."""
+    """What the simulation needs from a planner: a ``name`` and :meth:`plan`.
+
+    The package's planners (:class:`BTDPFPPlanner`, :class:`PFPPlanner` and the baselines of
+    ``btd_qp.sim``) share one implementation of :meth:`plan`, documented (arguments, units,
+    errors) at :meth:`BTDPFPPlanner.plan`; a planner of one's own needs the same signature
+    and returns a :class:`Plan`.
+    """
 
     name: str
 
@@ -228,7 +234,7 @@ class Planner(Protocol):
         obstacles: Sequence[ObjectEstimate],
         goal: ArrayLike,
     ) -> Plan:
-        """One planning cycle."""
+        """One planning cycle from the estimates at ``t_now`` (see :meth:`BTDPFPPlanner.plan`)."""
         ...
 
 
