@@ -82,24 +82,34 @@ def _best_directions(
     along : ndarray, shape (k, P)
         ``min_i t̂ᵀ v_i`` for the chosen ``t̂`` [m/s].
     """
-    mean = unit.sum(axis=2, keepdims=True)
-    cands = [mean, unit]
-    if v.shape[-1] == 2:
-        ang = np.sort(np.arctan2(unit[..., 1], unit[..., 0]), axis=-1)  # (k, P, n)
-        gaps = np.diff(np.concatenate([ang, ang[..., :1] + 2 * np.pi], axis=-1), axis=-1)
+    # on the pieces flattened, (k·P, n, d): row-wise fancy indexing instead of the generic
+    # take_along_axis (the same numbers, fewer and cheaper numpy calls)
+    lead = v.shape[:2]
+    n, d = v.shape[2], v.shape[3]
+    vf = v.reshape(-1, n, d)
+    uf = unit.reshape(-1, n, d)
+    rows = np.arange(vf.shape[0])
+    cands = [uf.sum(axis=1, keepdims=True), uf]
+    if d == 2:
+        ang = np.sort(np.arctan2(uf[..., 1], uf[..., 0]), axis=-1)  # (k·P, n)
+        gaps = np.empty_like(ang)
+        gaps[:, :-1] = ang[:, 1:] - ang[:, :-1]
+        gaps[:, -1] = (ang[:, 0] + 2 * np.pi) - ang[:, -1]
         j = np.argmax(gaps, axis=-1)  # the arc starts after the largest gap
-        start = np.take_along_axis(ang, ((j + 1) % ang.shape[-1])[..., None], axis=-1)
-        width = 2 * np.pi - np.take_along_axis(gaps, j[..., None], axis=-1)
-        mid = start + 0.5 * width
-        cands.append(np.stack([np.cos(mid), np.sin(mid)], axis=-1))
-    cand = np.concatenate(cands, axis=2)  # (k, P, C, d)
-    norm = np.linalg.norm(cand, axis=-1, keepdims=True)
-    cand = np.where(norm > 0, cand / np.where(norm > 0, norm, 1.0), 0.0)
-    score = np.einsum("lpcd,lpid->lpci", cand, v).min(axis=-1)  # (k, P, C)
-    score = np.where(norm[..., 0] > 0, score, -np.inf)
+        mid = ang[rows, (j + 1) % n] + 0.5 * (2 * np.pi - gaps[rows, j])
+        bis = np.empty((vf.shape[0], 1, 2))
+        bis[:, 0, 0] = np.cos(mid)
+        bis[:, 0, 1] = np.sin(mid)
+        cands.append(bis)
+    cand = np.concatenate(cands, axis=1)  # (k·P, C, d)
+    norm = np.sqrt(np.einsum("pcd,pcd->pc", cand, cand))
+    pos = norm > 0
+    cand = np.where(pos[..., None], cand / np.where(pos, norm, 1.0)[..., None], 0.0)
+    score = np.einsum("pcd,pid->pci", cand, vf).min(axis=-1)  # (k·P, C)
+    score[~pos] = -np.inf
     best = np.argmax(score, axis=-1)
-    dirs = np.take_along_axis(cand, best[..., None, None], axis=2)[:, :, 0]
-    along = np.take_along_axis(score, best[..., None], axis=-1)[..., 0]
+    dirs = cand[rows, best].reshape(*lead, d)
+    along = score[rows, best].reshape(lead)
     return dirs, along
 
 
@@ -252,9 +262,9 @@ class CurvatureBound(Constraint):
         speed = np.linalg.norm(v, axis=-1)
         unit = np.where(speed[..., None] > 0, v / np.where(speed > 0, speed, 1.0)[..., None], 0.0)
         dirs, along = _best_directions(v, unit)
-        bad = np.argwhere(along <= _MIN_RELATIVE_SPEED * np.maximum(speed.max(axis=2), 1e-300))
-        if bad.size:
-            seg, piece = (int(i) for i in bad[0])
+        low = along <= _MIN_RELATIVE_SPEED * np.maximum(speed.max(axis=2), 1e-300)
+        if low.any():
+            seg, piece = (int(i) for i in np.argwhere(low)[0])
             raise ConfigurationError(
                 f"CurvatureBound: on segment {seg} (piece {piece} of {P}) the reference's "
                 "velocity control points do not lie in an open half-plane (it turns by 180° or "

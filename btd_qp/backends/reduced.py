@@ -103,9 +103,13 @@ class _Cones:
 
     def dot(self, a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
         """Per cone ``a_iᵀ b_i`` of row-stacked arrays (``b`` may have trailing columns)."""
+        if self.uniform:  # one contraction, no temporary of b's size
+            q = self.uniform
+            a3 = a.reshape(self.count, q)
+            if b.ndim == 2:
+                return np.einsum("ci,cip->cp", a3, b.reshape(self.count, q, b.shape[1]))
+            return np.einsum("ci,ci->c", a3, b.reshape(self.count, q))
         prod = a[:, None] * b if b.ndim == 2 else a * b
-        if self.uniform:
-            return prod.reshape(self.count, self.uniform, *prod.shape[1:]).sum(axis=1)
         return np.add.reduceat(prod, self.starts, axis=0)
 
 
@@ -167,6 +171,7 @@ class ReducedHandle(HandleBase):
                 same_A = True
             else:
                 self._A = A
+                self._A_max = float(np.abs(A).max(initial=0.0))
                 if A.shape[0]:
                     U, s, Vt = np.linalg.svd(A)
                     tol = max(A.shape) * np.finfo(float).eps * (s[0] if s.size else 0.0)
@@ -181,7 +186,7 @@ class ReducedHandle(HandleBase):
             Pd = np.asarray(P.toarray() if sp.issparse(P) else P)
             if same_A and hasattr(self, "_P") and np.array_equal(Pd, self._P):
                 self._P_key = P
-                return
+                return  # the maps are those of this A and P
             self._P, self._P_key = Pd, P
             N = self._N
             self._H = N.T @ Pd @ N
@@ -192,6 +197,15 @@ class ReducedHandle(HandleBase):
                     "reduced:daqp needs a positive definite cost on the null space of the "
                     f"equalities ({exc}); use 'direct:clarabel'"
                 ) from None
+            # the closed form as two fixed maps: x_eq = X_b b + X_q q, from
+            # x_eq = A⁺b + N z₀, H z₀ = −Nᵀ(P A⁺b + q) (one product each per solve)
+            if N.shape[1]:
+                K = -sla.cho_solve(self._chol, N.T)  # −H⁻¹Nᵀ, shape (p, n)
+                self._Xq = N @ K
+                self._Xb = self._pinv + self._Xq @ (Pd @ self._pinv)
+            else:
+                self._Xq = np.zeros((self.n, self.n))
+                self._Xb = self._pinv
 
     def update(self, program: ConvexProgram) -> None:
         """New numbers on the same structure."""
@@ -204,7 +218,8 @@ class ReducedHandle(HandleBase):
         socs = [b for b in program.blocks if b.kind == "soc"]
         N = self._N
         imats = tuple(b.mats[0] for b in ineq)
-        self._G = self._cached("G", imats, lambda: _stack(list(imats), self.n))
+        # G dense (G N is dense anyway): Gᵀμ as μᵀG, no sparse transpose per new matrix
+        self._Gd = self._cached("G", imats, lambda: _stack(list(imats), self.n).toarray())
 
         def reduced_rows() -> NDArray[np.float64]:
             # block by block: a plugin whose rows moved (new directions) costs only its own
@@ -270,12 +285,12 @@ class ReducedHandle(HandleBase):
         program = self.program
         N, P = self._N, self._P
         b, q = program.b, program.q
-        xp = self._pinv @ b
-        A = self._A
-        res = A @ xp - b
+        # the equality-constrained optimum (the closed form); A N = 0, so A x_eq = A A⁺ b
+        xeq = self._Xb @ b + self._Xq @ q
+        res = self._A @ xeq - b
         scale = max(
             float(np.abs(b).max(initial=0.0)),
-            float(np.abs(A).max(initial=0.0)) * float(np.abs(xp).max(initial=0.0)),
+            self._A_max * float(np.abs(xeq).max(initial=0.0)),
         )
         if np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300):
             return Solution(
@@ -286,14 +301,9 @@ class ReducedHandle(HandleBase):
                 solve_time=time.perf_counter() - t0,
             )
         p = N.shape[1]
-        if p:
-            z0 = -sla.cho_solve(self._chol, N.T @ (P @ xp + q))
-            xeq = xp + N @ z0
-        else:
-            xeq = xp
-        G, GN, cones = self._G, self._GN, self._cones
+        GN, cones = self._GN, self._cones
         n_lin, n_c = GN.shape[0], cones.count
-        dG = self._h - G @ xeq
+        dG = self._h - self._Gd @ xeq
         iterations = 0
         outer = 0
         z = np.zeros(p)
@@ -312,6 +322,11 @@ class ReducedHandle(HandleBase):
             use_prev = warm and self._dirs is not None and self._dirs.size == dirs.size
             H0 = self._H
             f = np.zeros(p)
+            if n_c:  # the subproblem's rows: G N, then one cut per cone (refilled per iteration)
+                M = np.empty((n_lin + n_c, p))
+                M[:n_lin] = GN
+                d = np.empty(n_lin + n_c)
+                d[:n_lin] = dG
             start = 1  # the iteration whose half-planes come from the closed form's point
             while True:
                 outer += 1
@@ -332,10 +347,8 @@ class ReducedHandle(HandleBase):
                             dirs[cones.starts[nrm <= 0]] = 1.0
                         curv = mu_c / safe if outer > start else None
                     v = cones.dot(dirs, FN)  # (n_c, p): n̂_iᵀ F_i N
-                    cut = v - CN
-                    dcut = teq - cones.dot(dirs, Xeq)
-                    M = np.vstack([GN, cut]) if n_lin else cut
-                    d = np.concatenate([dG, dcut]) if n_lin else dcut
+                    np.subtract(v, CN, out=M[n_lin:])  # the cones' cuts below G N
+                    np.subtract(teq, cones.dot(dirs, Xeq), out=d[n_lin:])
                     if curv is not None and (curv > 0).any():
                         act = curv > 0
                         on = cones.per_row(act)
@@ -367,7 +380,7 @@ class ReducedHandle(HandleBase):
                         break
                     lam = np.asarray(info["lam"], dtype=np.float64)
                     z_new = np.asarray(x_, dtype=np.float64)
-                sense = np.where(lam != 0, _ACTIVE, np.int32(0)).astype(np.int32)
+                sense = (lam != 0).astype(np.int32)  # _ACTIVE where a multiplier is
                 step = float(np.abs(z_new - z).max(initial=0.0))
                 z = z_new
                 mu_lin = np.maximum(lam[:n_lin], 0.0)
@@ -416,7 +429,7 @@ class ReducedHandle(HandleBase):
             )
         # duals: μ for G, w = μ_c, u = −μ_c n̂ for the cones; ν from stationarity
         FT, CT = self._FCT
-        grad = P @ x + q + G.T @ mu_lin
+        grad = P @ x + q + mu_lin @ self._Gd
         if n_c:
             grad = grad + FT @ (cones.per_row(mu_c) * dirs) - CT @ mu_c
         nu = -self._pinv.T @ grad
@@ -465,7 +478,7 @@ def _verified_active_set(
             return None
     W = np.flatnonzero(sense & _ACTIVE)
     lam = np.zeros(d.size)
-    hf = _potrs(L, f, lower=1)[0]
+    hf = _potrs(L, f, lower=1)[0] if f.any() else np.zeros(f.size)
     if W.size:
         MW = M[W]
         HinvMt = _potrs(L, MW.T, lower=1)[0]
