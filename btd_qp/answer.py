@@ -175,6 +175,8 @@ class _Plan:
             np.intp
         )
         data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
+        # where each matrix's values lie in R's values (a refresh rewrites only the new ones)
+        self._spans = np.cumsum([0, *[m.nnz for m in mats]]).tolist()
         # linear rows (equalities and inequalities), vectorised
         self.lin_blocks = [i for i, *_ in lin]
         self.lin_idx = (
@@ -235,12 +237,14 @@ class _Plan:
         self._abs = np.abs(data)
         norms = np.bincount(self._row_of, weights=self._abs, minlength=self.n_rows)
         self.lin_norms = norms[self.lin_idx]
+        self.lin_floor = _RESOLUTION * self.lin_norms  # times the coordinates: resolution
         # per cone ‖F_i‖₁ + ‖c_i‖₁ (its rows' norms summed)
         self.cone_norms = (
             _segment_sum(norms[self.cone_F_idx], self.cone_row_starts) + norms[self.cone_t_idx]
             if self.cone_t_idx.size
             else np.zeros(0)
         )
+        self.cone_floor = _RESOLUTION * self.cone_norms
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
@@ -287,7 +291,11 @@ class _Plan:
         new = object.__new__(_Plan)
         new.__dict__.update(self.__dict__)
         mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
-        data = np.concatenate([m.data for m in mats] or [np.zeros(0)]).astype(np.float64)
+        data = self._data.copy()  # the values of the matrices that are the same objects
+        spans = self._spans
+        for i, (m, last) in enumerate(zip(mats, self.mats, strict=True)):
+            if m is not last:
+                data[spans[i] : spans[i + 1]] = m.data
         new._set_values(data, program.P)
         new.mats = mats
         return new
@@ -364,15 +372,17 @@ class _Evaluation:
             rhs_c = np.maximum(np.sqrt(_segment_sum(g * g, starts)), np.abs(e))
             self.cone_scale = np.maximum(rhs_c, plan.cone_norms * self.xmax)
 
-    def _rel(self, res: NDArray, scale: NDArray, norms: NDArray) -> NDArray[np.float64]:
+    def _rel(self, res: NDArray, scale: NDArray, floor: NDArray) -> NDArray[np.float64]:
+        """``|res| / scale``, zero where ``|res|`` is below ``floor`` times the coordinates
+        (the resolution; ``floor = _RESOLUTION ‖row‖₁``)."""
         viol = np.abs(res)
-        viol[viol <= _RESOLUTION * norms * self.coords] = 0.0
-        return np.divide(viol, scale, out=np.zeros_like(viol), where=viol > 0)
+        keep = viol > floor * self.coords
+        return np.where(keep, viol, 0.0) / np.where(keep, scale, 1.0)
 
     def relative(self) -> tuple[float, str, dict[str, float]]:
         plan = self.plan
         out: dict[str, float] = {}
-        rel = self._rel(self.lin_res, self.lin_scale, plan.lin_norms)
+        rel = self._rel(self.lin_res, self.lin_scale, plan.lin_floor)
         if rel.size:
             per_block = np.maximum.reduceat(rel, plan.lin_starts)
             for source, value in zip(plan.lin_sources, per_block, strict=True):
@@ -382,7 +392,7 @@ class _Evaluation:
                 btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
                 out.update(zip(plan.btd_names, btd.tolist(), strict=True))
         if plan.cone_t_idx.size:
-            rel_c = self._rel(self.cone_res, self.cone_scale, plan.cone_norms)
+            rel_c = self._rel(self.cone_res, self.cone_scale, plan.cone_floor)
             per_batch = np.maximum.reduceat(rel_c, plan.cone_batch_starts)
             for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
                 out[source] = max(out.get(source, 0.0), value)
@@ -510,13 +520,16 @@ def stationarity(program: ConvexProgram, x: NDArray[np.float64], sol: Solution) 
     return _Evaluation(program, x).kkt_error(sol)
 
 
-_SOFT: weakref.WeakKeyDictionary[DeformationLayout, sp.csr_matrix] = weakref.WeakKeyDictionary()
+_SOFT: weakref.WeakKeyDictionary[DeformationLayout, Any] = weakref.WeakKeyDictionary()
 
 
-def _soft_rows(layout: DeformationLayout) -> sp.csr_matrix:
+def _soft_rows(layout: DeformationLayout) -> sp.csr_matrix | NDArray[np.float64]:
+    """The rows ``J_s`` of the soft targets (dense for a small layout: one BLAS product)."""
     rows = _SOFT.get(layout)
     if rows is None:
         rows = sp.csr_matrix(layout.J[layout.soft_index])
+        if rows.shape[1] <= _DENSE_P:
+            rows = rows.toarray()
         _SOFT[layout] = rows
     return rows
 
@@ -680,7 +693,7 @@ def _result(
         residuals = evaluation.btd_residuals()
     if lay.soft_index.size:
         miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
-        residuals["soft_target"] = float(np.linalg.norm(miss, axis=1).max())
+        residuals["soft_target"] = float(np.sqrt(np.einsum("jc,jc->j", miss, miss).max()))
     if evaluation is None:
         cost = problem.cost(eps)
         objective = cost

@@ -113,6 +113,32 @@ def _best_directions(
     return dirs, along
 
 
+#: The attributes of a scipy CSR matrix that :func:`_same_pattern` copies (scipy 1.11–1.17;
+#: the flags are set lazily); a matrix with any other falls back to the constructor.
+_CSR_STATE = frozenset(
+    {"_shape", "maxprint", "indices", "indptr", "data", "_has_canonical_format",
+     "_has_sorted_indices"}
+)  # fmt: skip
+_CSR_CORE = frozenset({"_shape", "indices", "indptr", "data"})
+
+
+def _same_pattern(template: sp.csr_matrix, data: NDArray[np.float64]) -> sp.csr_matrix:
+    """``csr_matrix((data, template.indices, template.indptr), template.shape)`` without the
+    constructor's checks, which ``template`` (built by it, canonical) has passed: its state
+    with ``data`` and copies of its index arrays (each matrix owns its arrays). Equal to the
+    constructor's result (tests/test_update_terms.py)."""
+    state = template.__dict__
+    if type(template) is not sp.csr_matrix or not _CSR_CORE <= state.keys() <= _CSR_STATE:
+        indices, indptr = template.indices.copy(), template.indptr.copy()
+        return sp.csr_matrix((data, indices, indptr), template.shape)
+    out = object.__new__(sp.csr_matrix)
+    out.__dict__.update(state)
+    out.data = data
+    out.indices = template.indices.copy()
+    out.indptr = template.indptr.copy()
+    return out
+
+
 class CurvatureBound(Constraint):
     """Curvature of the deformed path at most ``κ_max`` everywhere (a convex surrogate).
 
@@ -351,11 +377,13 @@ class CurvatureBound(Constraint):
                 return None
             tag.sort_indices()
             order = tag.data.astype(np.intp) - 1
-            hit = (vel, point[order], coord[order], coo.data[order], tag.indices, tag.indptr)
+            values = coo.data[order]
+            # the matrix built once by scipy's checked constructor: later ones copy its state
+            template = sp.csr_matrix((values, tag.indices, tag.indptr), tag.shape)
+            hit = (vel, point[order], coord[order], values, template)
             self._floor_pattern = hit
-        _, point, coord, values, indices, indptr = hit
-        shape = (vel.shape[0] // d, vel.shape[1])  # own index arrays: scipy may sort in place
-        return sp.csr_matrix((w[point, coord] * values, indices.copy(), indptr.copy()), shape)
+        _, point, coord, values, template = hit
+        return _same_pattern(template, w[point, coord] * values)
 
     def violation(
         self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None
