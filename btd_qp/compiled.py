@@ -66,6 +66,9 @@ from .trajectory import PiecewiseBezier
 
 __all__ = ["CompiledDeformation"]
 
+#: Layouts of at most this many control points keep the maps of the BTD data dense.
+_DENSE_MAPS = 400
+
 
 # ---------------------------------------------------------------------- plugin terms
 def _reuse(new: Block, old: Block) -> Block:
@@ -213,6 +216,7 @@ class CompiledDeformation:
             self.spec, sorted({c.name for c in self.constraints if c.kind == "conic"}), []
         )
         self.method = f"compiled:{self.spec.name}"
+        self._solver_class = self.spec.solver_class
         self._time_limit = _check_time_limit(time_limit)
         self._options = handle_options(self.spec, settings, solver_options, self._time_limit)
         self._tols = (feasibility_tol, optimality_tol)
@@ -295,6 +299,9 @@ class CompiledDeformation:
 
         self._J = J
         self._J_soft = sp.csr_matrix(J[lay.soft_index])
+        if N <= _DENSE_MAPS:  # small layouts: one BLAS product each, no sparse dispatch
+            for name in ("_BT", "_BQ", "_CT", "_CQ", "_J", "_J_soft"):
+                setattr(self, name, getattr(self, name).toarray())
         self._w_soft = lay.target_weights[lay.soft_index]
         self._A0: sp.csr_matrix | None = None
         self._P0: sp.csc_matrix | None = None
@@ -484,22 +491,21 @@ class CompiledDeformation:
         t1 = time.perf_counter()
         sol = self._handle.solve(warm=warm_start, time_limit=self._time_limit)
         sol.setup_time = t1 - t0
-        cons = list(self.constraints)
 
         def diagnosis() -> list[str]:
             return find_conflicting(
-                program.problem, cons, self.spec.name, time_limit=self._time_limit
+                program.problem, list(self.constraints), self.spec.name, time_limit=self._time_limit
             )
 
         result = accept(
             program,
             sol,
             self.method,
-            self.spec.solver_class,
+            self._solver_class,
             feasibility_tol=self._tols[0],
             optimality_tol=self._tols[1],
             closed_form=None if self.spec.family == "kkt" else self._closed_form(program),
-            diagnose=diagnosis if diagnose and cons else None,
+            diagnose=diagnosis if diagnose and self.constraints else None,
         )
         result.info["compilations"] = self.compilations
         return result

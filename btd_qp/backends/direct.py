@@ -31,6 +31,15 @@ from .base import (
 __all__ = ["DirectBackend"]
 
 _SOLVERS = ("clarabel", "osqp")
+_CLARABEL_STATUS = {
+    "Solved": Status.OPTIMAL,
+    "AlmostSolved": Status.INACCURATE,
+    "PrimalInfeasible": Status.INFEASIBLE,
+    "DualInfeasible": Status.INFEASIBLE,
+    "AlmostPrimalInfeasible": Status.INFEASIBLE,
+    "AlmostDualInfeasible": Status.INFEASIBLE,
+    "MaxTime": Status.TIME_LIMIT,
+}
 
 
 def _stack(
@@ -133,6 +142,10 @@ class DirectHandle(HandleBase):
         self._cone_ranges = [
             (i, self._rows[(i, 1)], self._rows[(i, 0)]) for i in order if blocks[i].kind == "soc"
         ]
+        # every cone batch's (t rows, X rows) in one gather, then split by slices (views)
+        parts = [rr for _, t_rows, x_rows in self._cone_ranges for rr in (t_rows, x_rows)]
+        self._cone_take = np.concatenate(parts) if parts else np.zeros(0, np.intp)
+        self._cone_cuts = np.cumsum([0, *[rr.size for rr in parts]]).tolist()
         self._construct_time = time.perf_counter() - t0
         self.update(program)
 
@@ -161,7 +174,8 @@ class DirectHandle(HandleBase):
                     self._Kdata[self._positions[slot]] = sign * values[i][j]
         k_changed = any(self._kinds[i] != "cost" for i in changed) or self._solver is None
         hi = np.zeros(self.n_rows)
-        lo = np.full(self.n_rows, -np.inf)
+        osqp = self.solver == "osqp"  # Clarabel's rows have no lower bounds
+        lo = np.full(self.n_rows, -np.inf) if osqp else None
         for i in self._order:
             b = blocks[i]
             if b.kind == "soc":
@@ -170,7 +184,7 @@ class DirectHandle(HandleBase):
             else:
                 rr = self._rows[(i, 0)]
                 hi[rr] = b.vecs[0]
-                if b.kind == "eq":
+                if osqp and b.kind == "eq":
                     lo[rr] = b.vecs[0]
         q = program.q
         pv = self._P_values(program.P) if self._has_costs else self._pv0
@@ -193,7 +207,7 @@ class DirectHandle(HandleBase):
         self._setup_time = time.perf_counter() - t0 + self._construct_time
         self._construct_time = 0.0
 
-    def _setup(self, pv: NDArray, q: NDArray, lo: NDArray, hi: NDArray) -> None:
+    def _setup(self, pv: NDArray, q: NDArray, lo: NDArray | None, hi: NDArray) -> None:
         P = sp.csc_matrix((pv, self._P_indices, self._P_indptr), shape=self._P_pattern.shape)
         K = sp.csc_matrix((self._Kdata, self.K.indices, self.K.indptr), shape=self.K.shape)
         if self.solver == "osqp":
@@ -224,7 +238,11 @@ class DirectHandle(HandleBase):
     def _split_duals(self, y: NDArray[np.float64]) -> tuple[Any, Any, Any]:
         nu = y[: self.n_eq]
         mu = y[self.n_eq : self.n_eq + self.n_ineq]
-        cones = [(y[t_rows], y[x_rows]) for _, t_rows, x_rows in self._cone_ranges]
+        taken = y[self._cone_take]
+        c = self._cone_cuts
+        cones = [
+            (taken[c[j] : c[j + 1]], taken[c[j + 1] : c[j + 2]]) for j in range(0, len(c) - 1, 2)
+        ]
         return nu, mu, cones
 
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
@@ -257,15 +275,7 @@ class DirectHandle(HandleBase):
             sol = run_solver(self._solver.solve, self, time_limit)
             t2 = time.perf_counter()
             raw = str(sol.status)
-            status = {
-                "Solved": Status.OPTIMAL,
-                "AlmostSolved": Status.INACCURATE,
-                "PrimalInfeasible": Status.INFEASIBLE,
-                "DualInfeasible": Status.INFEASIBLE,
-                "AlmostPrimalInfeasible": Status.INFEASIBLE,
-                "AlmostDualInfeasible": Status.INFEASIBLE,
-                "MaxTime": Status.TIME_LIMIT,
-            }.get(raw, Status.FAILED)
+            status = _CLARABEL_STATUS.get(raw, Status.FAILED)
             x = np.asarray(sol.x, dtype=np.float64)
             y = np.asarray(sol.z, dtype=np.float64)
             iterations, solver_time = int(sol.iterations), float(sol.solve_time)
