@@ -78,6 +78,11 @@ def _stack(mats: list[sp.spmatrix], n: int) -> sp.csr_matrix:
     return sp.csr_matrix(sp.vstack(mats, format="csr"))
 
 
+def _same_objects(a: tuple[Any, ...], b: tuple[Any, ...] | None) -> bool:
+    """Whether ``b`` holds exactly the objects of ``a`` (identity, not equality)."""
+    return b is not None and len(a) == len(b) and all(x is y for x, y in zip(a, b, strict=True))
+
+
 class _Cones:
     """All cone batches of a program as dense arrays, cones flattened (dims may differ)."""
 
@@ -94,7 +99,8 @@ class _Cones:
 
     def norms(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         if self.uniform:
-            return np.linalg.norm(X.reshape(self.count, self.uniform), axis=1)
+            X2 = X.reshape(self.count, self.uniform)
+            return np.sqrt(np.einsum("ci,ci->c", X2, X2))
         return np.sqrt(np.add.reduceat(X * X, self.starts)) if self.count else np.zeros(0)
 
     def per_row(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -135,6 +141,8 @@ class ReducedHandle(HandleBase):
         self._eq_mats: tuple[Any, ...] = ()
         self._P_key: Any = None
         self._mats: dict[Any, tuple[tuple[Any, ...], Any]] = {}
+        self._imats: tuple[Any, ...] | None = None  # the matrices of the last update
+        self._smats: tuple[Any, ...] | None = None
         self._sense: NDArray[np.int32] | None = None
         self._dirs: NDArray[np.float64] | None = None
         self._mu: NDArray[np.float64] | None = None
@@ -213,28 +221,38 @@ class ReducedHandle(HandleBase):
         if [b.kind for b in program.blocks] != self._kinds:
             raise ConfigurationError("reduced:daqp: the program's block structure changed")
         self.program = program
+        N_before = getattr(self, "_N", None)
         self._factor(program)
         ineq = [b for b in program.blocks if b.kind == "ineq"]
         socs = [b for b in program.blocks if b.kind == "soc"]
         N = self._N
         imats = tuple(b.mats[0] for b in ineq)
-        # G dense (G N is dense anyway): Gᵀμ as μᵀG, no sparse transpose per new matrix
-        self._Gd = self._cached("G", imats, lambda: _stack(list(imats), self.n).toarray())
+        # the same matrix objects as last time (the compiled loop's usual case): nothing to do
+        # (the factor of A and P was checked above)
+        same_factor = self._N is N_before
+        if not (same_factor and _same_objects(imats, self._imats)):
+            # G dense (G N is dense anyway): Gᵀμ as μᵀG, no sparse transpose per new matrix
+            self._Gd = self._cached("G", imats, lambda: _stack(list(imats), self.n).toarray())
 
-        def reduced_rows() -> NDArray[np.float64]:
-            # block by block: a plugin whose rows moved (new directions) costs only its own
-            parts = [self._cached(("GN", i), (m,), lambda m=m: m @ N) for i, m in enumerate(imats)]
-            return np.vstack(parts) if parts else np.zeros((0, N.shape[1]))
+            def reduced_rows() -> NDArray[np.float64]:
+                # block by block: a plugin whose rows moved (new directions) costs only its own
+                parts = [
+                    self._cached(("GN", i), (m,), lambda m=m: m @ N) for i, m in enumerate(imats)
+                ]
+                return np.vstack(parts) if parts else np.zeros((0, N.shape[1]))
 
-        self._GN = self._cached("GN", imats, reduced_rows)
+            self._GN = self._cached("GN", imats, reduced_rows)
+            self._imats = imats
         smats = tuple(m for b in socs for m in b.mats)
-        self._cones = self._cached("cones", smats, lambda: _Cones(socs, self.n))
-        cones = self._cones
-        self._FN = self._cached("FN", smats, lambda: cones.F @ N)
-        self._CN = self._cached("CN", smats, lambda: cones.C @ N)
-        self._FCT = self._cached(
-            "FCT", smats, lambda: (sp.csr_matrix(cones.F.T), sp.csr_matrix(cones.C.T))
-        )
+        if not (same_factor and _same_objects(smats, self._smats)):
+            self._cones = self._cached("cones", smats, lambda: _Cones(socs, self.n))
+            cones = self._cones
+            self._FN = self._cached("FN", smats, lambda: cones.F @ N)
+            self._CN = self._cached("CN", smats, lambda: cones.C @ N)
+            self._FCT = self._cached(
+                "FCT", smats, lambda: (sp.csr_matrix(cones.F.T), sp.csr_matrix(cones.C.T))
+            )
+            self._smats = smats
         self._h = np.concatenate([b.vecs[0] for b in ineq]) if ineq else np.zeros(0)
         self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
         self._e = np.concatenate([b.vecs[1] for b in socs]) if socs else np.zeros(0)
