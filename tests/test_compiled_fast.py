@@ -172,3 +172,35 @@ def test_a_wrong_answer_in_the_loop_is_still_refused(engine: str) -> None:
     _tamper(comp, wrong_duals)
     with pytest.raises(SolverFailedError, match="not optimal"):
         comp.solve(refs[2], targets)
+
+
+def _close(a, b) -> None:
+    a = a.toarray() if sp.issparse(a) else np.asarray(a, dtype=float)
+    b = b.toarray() if sp.issparse(b) else np.asarray(b, dtype=float)
+    assert a.shape == b.shape
+    scale = max(float(np.abs(b).max(initial=0.0)), 1e-300)
+    assert float(np.abs(a - b).max(initial=0.0)) <= 1e-12 * scale
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_compiled_program_equals_the_one_built_afresh(engine: str) -> None:
+    """Dense BTD maps, the plugins' fast re-evaluation and the trusted matrix copies give
+    the numbers of ``build_program`` on the same problem (a new reference each call)."""
+    from btd_qp.problem import DeformationProblem
+    from btd_qp.qp import build_program
+
+    refs, times, targets, plugins = _loop()
+    comp = CompiledDeformation(refs[0], times, plugins, engine)
+    rng = np.random.default_rng(8)
+    for ref in refs:
+        tg = targets + rng.normal(scale=0.05, size=targets.shape)
+        fast = comp._program(ref, tg)
+        plain = build_program(DeformationProblem(ref, times, tg, layout=comp.layout), plugins)
+        _close(fast.P, plain.P)
+        _close(fast.q, plain.q)
+        assert abs(fast.r0 - plain.r0) <= 1e-12 * max(abs(plain.r0), 1e-300)
+        assert [b.kind for b in fast.blocks] == [b.kind for b in plain.blocks]
+        for bf, bp in zip(fast.blocks, plain.blocks, strict=True):
+            for x, y in zip(bf.mats + bf.vecs, bp.mats + bp.vecs, strict=True):
+                _close(x, y)
+        comp.solve(ref, tg)
