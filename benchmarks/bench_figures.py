@@ -1,7 +1,8 @@
 """The performance figures of issue 13 in one command (about a minute on a quiet 2-core machine).
 
 Run: ``python benchmarks/bench_figures.py`` (``--runs N`` for the Monte Carlo batch, default
-40 scenarios × 3 planners; ``--cycles N`` per planner case).
+40 scenarios × 3 planners; ``--cycles N`` per planner case). ``--limits`` prints only case 4
+(about 20 s).
 
 Prints, with the machine and the load average before and after:
 
@@ -15,7 +16,16 @@ Prints, with the machine and the load average before and after:
    path, and with the numpy path on half the runs for the ratio;
 3. the one-off costs: ``import btd_qp`` and the load of the compiled kernels from numba's
    cache in a fresh process (the first run after an install or an edit of the kernels
-   compiles them into the cache first: 20–70 s once, reported).
+   compiles them into the cache first: 20–70 s once, reported);
+4. the cycle with limits in the loop (issue 10 item 3; goal: median <= 1 ms):
+   ``BTDPFPPlanner(cfg, constraints=[CurvatureBound(1), AccelerationBound(3),
+   VelocityBound(2.5)])``, the paper preset, 5 obstacles, through its compiled re-solve
+   (``reduced:daqp``, and ``direct:clarabel`` for comparison). The robot's estimate moves by a
+   few cm and cm/s every cycle (the scene stays), so the reference and every plugin's terms
+   are new each cycle, as in a receding-horizon loop. The planner without limits is the
+   baseline measured in the same process, blocks interleaved; the part spent in
+   ``CompiledDeformation.solve`` and its solver are timed inside the same cycles; the count
+   of compilations (1: never rebuilt) and of fallbacks is printed.
 """
 
 from __future__ import annotations
@@ -66,6 +76,110 @@ def cycles(settings: str, n_cycles: int) -> dict[str, tuple[float, float]]:
     return {m: (float(np.median(wall[m])), float(np.median(cpu[m]))) for m in planners}
 
 
+def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, float, int, int]]:
+    """Per planner: (label, median wall, median CPU, median in the compiled solve, median in
+    its solver [s], compilations, fallbacks); blocks of 100 cycles interleaved."""
+    from bench_pfp import scenario
+
+    from btd_qp import available_methods
+    from btd_qp.constraints import AccelerationBound, CurvatureBound, VelocityBound
+    from btd_qp.pfp import BTDPFPPlanner, ObjectEstimate
+    from btd_qp.sim.loop import simulation_pfp_config
+
+    os.environ[ACCEL] = mode
+    cfg = simulation_pfp_config(0.3, "paper")
+    robot, obstacles, _ = scenario(5, 2011)
+    goal = np.array([100.0, 0.0])  # beyond the horizon: the robot cruises at 1.5 m/s
+
+    # the robot's estimate moves a little every cycle: a new reference each time
+    def state(j: int) -> list[float]:
+        c, s = np.cos, np.sin
+        return [0.02 * s(j), 0.02 * c(1.3 * j), 1.5 + 0.05 * s(0.7 * j), 0.05 * c(0.9 * j)]
+
+    estimates = [ObjectEstimate(x=state(j), P=robot.P, radius=robot.radius) for j in range(1000)]
+    planners: dict[str, BTDPFPPlanner] = {"no limits (operator)": BTDPFPPlanner(cfg)}
+    inner: dict[str, list[tuple[float, float]]] = {}
+    for method in ("reduced:daqp", "direct:clarabel"):
+        if method not in available_methods():
+            continue
+        label = f"limits, {method}"
+        bounds = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
+        planner = BTDPFPPlanner(cfg, constraints=bounds, method=method)
+        planners[label] = planner
+        inner[label] = []
+        comp = planner.compiled
+        solve = comp.solve
+
+        def timed(*a: object, _solve=solve, _out=inner[label], **k: object) -> object:
+            t0 = time.perf_counter()
+            res = _solve(*a, **k)
+            _out.append((time.perf_counter() - t0, res.solve_time))
+            return res
+
+        comp.solve = timed
+    wall: dict[str, list[float]] = {m: [] for m in planners}
+    cpu: dict[str, list[float]] = {m: [] for m in planners}
+    blocks = max(n_cycles // 100, 1)
+    for block in range(blocks + 1):
+        for label, planner in planners.items():
+            if label in inner and block == 1:
+                inner[label].clear()  # the first block warms up
+            for i in range(100):
+                j = block * 100 + i
+                w0, c0 = time.perf_counter(), time.thread_time()
+                planner.plan(0.1 * j, estimates[j % len(estimates)], obstacles, goal)
+                if block:
+                    cpu[label].append(time.thread_time() - c0)
+                    wall[label].append(time.perf_counter() - w0)
+    out = []
+    for label, planner in planners.items():
+        arr = np.array(inner.get(label) or [(np.nan, np.nan)])
+        comp = planner.compiled
+        out.append(
+            (
+                label,
+                float(np.median(wall[label])),
+                float(np.median(cpu[label])),
+                float(np.median(arr[:, 0])),
+                float(np.median(arr[:, 1])),
+                comp.compilations if comp is not None else 0,
+                planner.fallbacks if comp is not None else 0,
+            )
+        )
+    return out
+
+
+def print_limits(n_cycles: int) -> None:
+    from btd_qp import _accel
+
+    modes = ["numba", "numpy"] if _accel.installed() else ["numpy"]
+    print(
+        "## BTD-PFP cycle with limits in the loop (goal: median <= 1 ms, no recompilation)\n\n"
+        "paper preset, 5 obstacles, CurvatureBound(1) + AccelerationBound(3) + "
+        "VelocityBound(2.5); a new reference every cycle. Base cycle: BTD_QP_ACCELERATOR.\n"
+    )
+    print(
+        "| base cycle | planner | median wall µs | median CPU µs | × no limits (CPU) "
+        "| in compiled solve µs | of which solver µs | compilations | fallbacks |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for mode in modes:
+        rows = limits(n_cycles, mode)
+        base_cpu = rows[0][2]
+        for label, w, c, s_in, s_solver, comps, falls in rows:
+            best = "**" if label.startswith("limits, reduced") else ""
+            extra = (
+                "— | — | — | —"
+                if label.startswith("no limits")
+                else f"{1e6 * s_in:.0f} | {1e6 * s_solver:.0f} | {comps} | {falls}"
+            )
+            print(
+                f"| {mode} | {label} | {best}{1e6 * w:.0f}{best} | {1e6 * c:.0f} | "
+                f"{c / base_cpu:.1f}× | {extra} |"
+            )
+    print()
+
+
 def montecarlo(runs: int, mode: str) -> tuple[int, float, float]:
     """(simulations, elapsed [s], simulations/s) of a batch on 2 workers in ``mode``."""
     from btd_qp.sim.executors import ProcessExecutor
@@ -90,12 +204,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=40, help="Monte Carlo scenarios")
     parser.add_argument("--cycles", type=int, default=2000, help="timed cycles per case")
+    parser.add_argument(
+        "--limits", action="store_true", help="only the cycle with limits in the loop"
+    )
     args = parser.parse_args(argv)
     print(
         f"# Issue 13 figures\n\n{platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}; "
         f"load average before: {load()}\n"
     )
+    if args.limits:
+        print_limits(min(args.cycles, 1000))
+        print(f"Load average after: {load()}")
+        return 0
     t_import = fresh("import time; t = time.perf_counter(); import btd_qp; "
                      "print(time.perf_counter() - t)")  # fmt: skip
     load_kernels = (
@@ -114,7 +235,9 @@ def main(argv: list[str] | None = None) -> int:
             f"| {settings} | {1e6 * nw:.1f} | {1e6 * nc:.1f} | **{1e6 * fw:.1f}** "
             f"| {1e6 * fc:.1f} | {nc / fc:.1f}× |"
         )
-    print("\n## Monte Carlo on 2 workers (goal: >= 20 simulations/s)\n")
+    print()
+    print_limits(min(args.cycles, 1000))
+    print("## Monte Carlo on 2 workers (goal: >= 20 simulations/s)\n")
     print("| mode | simulations | elapsed s (worker start-up included) | simulations/s |")
     print("|---|---|---|---|")
     fast = montecarlo(args.runs, "numba")
