@@ -110,20 +110,7 @@ def band_kernels(size: int, mode: str | None = None) -> Any:
     if _band is None and _usable(mode):
 
         def warm_up(nb: Any) -> None:
-            import numpy as np
-
-            ab = np.array([[0.0, 2.0, 1.0], [0.0, 1.0, 0.0]])  # [[2, 0], [1, 1]], kl = 1
-            piv, _ = nb.band_factor(ab, 1, 0)
-            for trans in (False, True):
-                nb.band_solve(ab, 1, 0, piv, np.ones((2, 1)), trans)
-            # int32 indices, as the layout builds M and A (another type compiles on first use)
-            ind, ptr = np.zeros(1, np.int32), np.array([0, 1], np.int32)
-            one, col = np.ones(1), np.ones((2, 1))
-            nb.kkt_residuals(one, ind, ptr, 1.0, one, ind, ptr, one, col, col)
-            lu = np.ones((1, 1))
-            nb.square_solve(lu, 0, 0, piv[:1], np.zeros(1, np.intp), one, ind, ptr, 1.0, col)
-            nb.square_band(one, ind, ptr, one, 1)
-            nb.block_norms(one, ptr, one, ind, ptr, one, 1)
+            nb.warm_up()  # every kernel with the argument types the closed form passes
 
         _band = _load(mode, warm_up)
     return _band

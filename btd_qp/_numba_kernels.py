@@ -114,10 +114,21 @@ def band_solve(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
+def _block_dot(blocks: np.ndarray, x: np.ndarray, j: int, c: int) -> float:  # pragma: no cover
+    """``(M x)[j, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
+    n1 = blocks.shape[1]
+    s = j // n1
+    a = j - s * n1
+    base = s * n1
+    acc = 0.0
+    for b in range(n1):
+        acc += blocks[s, a, b] * x[base + b, c]
+    return acc
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
 def kkt_residuals(
-    m_data: np.ndarray,
-    m_ind: np.ndarray,
-    m_ptr: np.ndarray,
+    blocks: np.ndarray,
     c2: float,
     a_data: np.ndarray,
     a_ind: np.ndarray,
@@ -126,8 +137,9 @@ def kkt_residuals(
     x: np.ndarray,
     rhs: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
-    """The residuals of the scaled KKT system from its blocks ``M`` and ``A`` (CSR) and the
-    scales ``c2 = 2c``, ``r``, reduced as :meth:`btd_qp.kkt.KKTSystem.accuracy` reduces them.
+    """The residuals of the scaled KKT system from its blocks ``M`` (segment blocks
+    (k, n+1, n+1)) and ``A`` (CSR) and the scales ``c2 = 2c``, ``r``, reduced as
+    :meth:`btd_qp.kkt.KKTSystem.accuracy` reduces them.
 
     With ``ε = x[:N]``, ``μ = x[N:]``: the constraint rows ``|rᵢ (Aε)ᵢ − rhs[N+i]|`` and the
     stationarity rows ``|c2 (Mε)_j + (Aᵀ(rμ))_j − rhs[j]|``, products summed in the same
@@ -136,7 +148,7 @@ def kkt_residuals(
     column (p,), the stationarity rows' largest per column (p,), and whether ``x`` is finite.
     """
     rows = a_ptr.shape[0] - 1
-    n = m_ptr.shape[0] - 1
+    n = blocks.shape[0] * blocks.shape[1]
     p = x.shape[1]
     top = np.empty(n)
     prow = np.zeros(rows)
@@ -172,10 +184,7 @@ def kkt_residuals(
         pcol[c] = worst
         worst = 0.0
         for j in range(n):
-            acc = 0.0
-            for q in range(m_ptr[j], m_ptr[j + 1]):
-                acc += m_data[q] * x[m_ind[q], c]
-            res = abs(c2 * acc + top[j] - rhs[j, c])
+            res = abs(c2 * _block_dot(blocks, x, j, c) + top[j] - rhs[j, c])
             if res > worst:
                 worst = res
             e = abs(x[j, c])
@@ -198,15 +207,14 @@ def square_solve(
     ku: int,
     piv: np.ndarray,
     perm: np.ndarray,
-    m_data: np.ndarray,
-    m_ind: np.ndarray,
-    m_ptr: np.ndarray,
+    blocks: np.ndarray,
     c2: float,
     rhs: np.ndarray,
 ) -> np.ndarray:  # pragma: no cover - compiled
     """``[ε; μ]`` of the scaled KKT system when ``RA`` is square (docs/design.md, fact 1),
     from the LU of ``P·RA`` (``P`` the row order ``perm``): ``ε`` from ``RA ε = rhs[N:]``,
-    ``μ`` from ``(RA)ᵀ μ = rhs[:N] − c2·M ε`` — what ``KKTSystem`` does with LAPACK."""
+    ``μ`` from ``(RA)ᵀ μ = rhs[:N] − c2·M ε`` — what ``KKTSystem`` does with LAPACK; ``M``
+    given by its segment blocks (k, n+1, n+1)."""
     n = lu_t.shape[0]
     p = rhs.shape[1]
     eps = np.empty((n, p))  # C-contiguous: band_solve is compiled for that layout only
@@ -217,10 +225,7 @@ def square_solve(
     t = np.empty((n, p))
     for j in range(n):
         for c in range(p):
-            acc = 0.0
-            for q in range(m_ptr[j], m_ptr[j + 1]):
-                acc += m_data[q] * eps[m_ind[q], c]
-            t[j, c] = rhs[j, c] - c2 * acc
+            t[j, c] = rhs[j, c] - c2 * _block_dot(blocks, eps, j, c)
     band_solve(lu_t, kl, ku, piv, t, True)
     out = np.empty((2 * n, p))
     for i in range(n):
@@ -231,32 +236,52 @@ def square_solve(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
-def square_band(
-    a_data: np.ndarray, a_ind: np.ndarray, a_ptr: np.ndarray, r: np.ndarray, n1: int
+def block_norms(
+    blocks: np.ndarray,
+    a_data: np.ndarray,
+    a_ind: np.ndarray,
+    a_ptr: np.ndarray,
+    r: np.ndarray,
+    n: int,
 ) -> tuple:  # pragma: no cover - compiled
-    """The band of ``RA`` (square, CSR) with its rows in segment order, in the storage of
-    :func:`band_factor`, as ``KKTSystem._make_square_banded`` builds it with numpy.
+    """Largest absolute row sum of ``M`` (its segment blocks) and largest absolute column
+    sum of ``RA`` (CSR)."""
+    m_max = 0.0
+    for s in range(blocks.shape[0]):
+        for i in range(blocks.shape[1]):
+            acc = 0.0
+            for j in range(blocks.shape[2]):
+                acc += abs(blocks[s, i, j])
+            m_max = max(m_max, acc)
+    cols = np.zeros(n)
+    for i in range(a_ptr.shape[0] - 1):
+        ri = r[i]
+        for q in range(a_ptr[i], a_ptr[i + 1]):
+            cols[a_ind[q]] += abs(a_data[q]) * ri
+    return m_max, cols.max() if n else 0.0
 
-    Row ``i`` gets the key ``2 l + (1 if it also touches segment l+1)``, ``l`` its first
-    column's segment; rows are ordered by key, ties in their order (a stable counting sort).
-    Returns ``(ab_t, perm, inv, lower, upper)``.
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def square_factor(
+    a_data: np.ndarray,
+    a_ind: np.ndarray,
+    a_ptr: np.ndarray,
+    r: np.ndarray,
+    key: np.ndarray,
+    n_keys: int,
+) -> tuple:  # pragma: no cover - compiled
+    """:func:`square_band` and :func:`band_factor` in one pass, with the rows' keys given
+    (``2 l + 1`` for a joint row between segments ``l`` and ``l+1``, else ``2 l``: what
+    :class:`btd_qp.problem.DeformationLayout` records while it writes the rows).
+
+    Also returns the largest column sum of ``|RA|`` (the normwise scale of the check).
+    Returns ``(ab_t, perm, inv, lower, upper, piv, info, a_max)``, ``ab_t`` factorised.
     """
     n = a_ptr.shape[0] - 1
-    key = np.empty(n, np.int64)
-    top = 0
-    for i in range(n):
-        lo = a_ind[a_ptr[i]]
-        hi = lo
-        for q in range(a_ptr[i], a_ptr[i + 1]):
-            j = a_ind[q]
-            lo = min(lo, j)
-            hi = max(hi, j)
-        key[i] = 2 * (lo // n1) + (1 if lo // n1 != hi // n1 else 0)
-        top = max(top, key[i])
-    start = np.zeros(top + 2, np.int64)
+    start = np.zeros(n_keys + 1, np.int64)
     for i in range(n):
         start[key[i] + 1] += 1
-    for s in range(top + 1):
+    for s in range(n_keys):
         start[s + 1] += start[s]
     perm = np.empty(n, np.int64)
     inv = np.empty(n, np.int64)
@@ -274,34 +299,143 @@ def square_band(
             upper = max(upper, -off)
     width = 2 * lower + upper + 1
     ab_t = np.zeros((n, width))
+    cols = np.zeros(n)
     for i in range(n):
         ri = r[i]
         for q in range(a_ptr[i], a_ptr[i + 1]):
             j = a_ind[q]
-            ab_t[j, lower + upper + inv[i] - j] = a_data[q] * ri
-    return ab_t, perm, inv, lower, upper
+            v = a_data[q] * ri
+            ab_t[j, lower + upper + inv[i] - j] = v
+            cols[j] += abs(v)
+    a_max = 0.0
+    for j in range(n):
+        a_max = max(a_max, cols[j])
+    piv, info = band_factor(ab_t, lower, upper)
+    return ab_t, perm, inv, lower, upper, piv, info, a_max
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
-def block_norms(
-    m_data: np.ndarray,
-    m_ptr: np.ndarray,
+def square_solve_checked(
+    lu_t: np.ndarray,
+    kl: int,
+    ku: int,
+    piv: np.ndarray,
+    perm: np.ndarray,
+    blocks: np.ndarray,
+    c: float,
+    c2: float,
+    r: np.ndarray,
+    top: np.ndarray,
+    bottom: np.ndarray,
     a_data: np.ndarray,
     a_ind: np.ndarray,
     a_ptr: np.ndarray,
-    r: np.ndarray,
-    n: int,
 ) -> tuple:  # pragma: no cover - compiled
-    """Largest absolute row sum of ``M`` and largest absolute column sum of ``RA`` (CSR)."""
-    m_max = 0.0
-    for i in range(m_ptr.shape[0] - 1):
-        acc = 0.0
-        for q in range(m_ptr[i], m_ptr[i + 1]):
-            acc += abs(m_data[q])
-        m_max = max(m_max, acc)
-    cols = np.zeros(n)
-    for i in range(a_ptr.shape[0] - 1):
-        ri = r[i]
-        for q in range(a_ptr[i], a_ptr[i + 1]):
-            cols[a_ind[q]] += abs(a_data[q]) * ri
-    return m_max, cols.max() if n else 0.0
+    """The square shortcut's solve (:func:`square_solve`) for *unscaled* right-hand sides
+    ``top`` (N, p) and ``bottom`` (N, p), with its residual check (:func:`kkt_residuals`)
+    in the same pass, ``M`` given by its segment blocks.
+
+    The scaled system's right-hand side is ``[c·top; r·bottom]``. Returns ``(x, prow,
+    pcol, tcol, raw, max_eps, max_mu, max_ctop, max_rbottom, finite)``: ``x = [ε; μ]``
+    (2N, p); the constraint rows' largest scaled residual ``|rᵢ(Aε)ᵢ − rᵢ bottomᵢ|`` per row
+    and per column; the stationarity rows' ``|c2 (Mε)_j + (Aᵀ(rμ))_j − c·top_j|`` per
+    column; ``raw``, the constraint rows' largest *unscaled* residual ``|(Aε)ᵢ − bottomᵢ|``
+    per row; the largest ``|ε|``, ``|μ|``, ``|c·top|``, ``|r·bottom|``; whether ``x`` is
+    finite.
+    """
+    n = lu_t.shape[0]
+    p = bottom.shape[1]
+    eps = np.empty((n, p))
+    max_rb = 0.0
+    for i in range(n):
+        src = perm[i]
+        ri = r[src]
+        for col in range(p):
+            v = ri * bottom[src, col]
+            eps[i, col] = v
+            max_rb = max(max_rb, abs(v))
+    band_solve(lu_t, kl, ku, piv, eps, False)
+    t = np.empty((n, p))
+    max_ct = 0.0
+    for j in range(n):
+        for col in range(p):
+            ct = c * top[j, col]
+            max_ct = max(max_ct, abs(ct))
+            t[j, col] = ct - c2 * _block_dot(blocks, eps, j, col)
+    band_solve(lu_t, kl, ku, piv, t, True)
+    out = np.empty((2 * n, p))
+    for i in range(n):
+        for col in range(p):
+            out[i, col] = eps[i, col]
+            out[n + perm[i], col] = t[i, col]
+    # the residuals of x, from A (CSR) and the blocks of M
+    prow = np.zeros(n)
+    raw = np.zeros(n)
+    pcol = np.zeros(p)
+    tcol = np.zeros(p)
+    max_mu = 0.0
+    max_eps = 0.0
+    finite = True
+    grad = np.empty(n)  # the scatter of Aᵀ(rμ), one column at a time
+    for col in range(p):
+        grad[:] = 0.0
+        worst = 0.0
+        for i in range(n):
+            ri = r[i]
+            mu = out[n + i, col]
+            rmu = ri * mu
+            acc = 0.0
+            for q in range(a_ptr[i], a_ptr[i + 1]):
+                j = a_ind[q]
+                a = a_data[q]
+                acc += a * out[j, col]
+                grad[j] += a * rmu
+            res = abs(ri * acc - ri * bottom[i, col])
+            prow[i] = max(prow[i], res)
+            worst = max(worst, res)
+            raw[i] = max(raw[i], abs(acc - bottom[i, col]))
+            mu = abs(mu)
+            if mu > max_mu:
+                max_mu = mu
+            elif not mu <= max_mu:  # NaN
+                finite = False
+        pcol[col] = worst
+        worst = 0.0
+        for j in range(n):
+            res = abs(c2 * _block_dot(blocks, out, j, col) + grad[j] - c * top[j, col])
+            worst = max(worst, res)
+            e = abs(out[j, col])
+            if e > max_eps:
+                max_eps = e
+            elif not e <= max_eps:  # NaN
+                finite = False
+        tcol[col] = worst
+    finite = finite and max_eps < np.inf and max_mu < np.inf
+    return out, prow, pcol, tcol, raw, max_eps, max_mu, max_ct, max_rb, finite
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel with the argument types that
+    :class:`btd_qp.kkt.KKTSystem` passes — int32 indices, the layout's read-only row scales
+    and cost blocks, the problem's read-only right-hand side — so that a failure shows at
+    load time and no other signature compiles later."""
+
+    def ro(a: np.ndarray) -> np.ndarray:
+        a.setflags(write=False)
+        return a
+
+    ab = np.array([[0.0, 2.0, 1.0], [0.0, 1.0, 0.0]])  # [[2, 0], [1, 1]], kl = 1
+    piv, _ = band_factor(ab, 1, 0)
+    for trans in (False, True):
+        band_solve(ab, 1, 0, piv, np.ones((2, 1)), trans)
+    ind, ptr = np.zeros(1, np.int32), np.array([0, 1], np.int32)
+    one, col = np.ones(1), np.ones((2, 1))
+    r, blocks = ro(np.ones(1)), ro(np.ones((1, 1, 1)))
+    kkt_residuals(blocks, 1.0, one, ind, ptr, r, col, col)
+    lu = np.ones((1, 1))
+    perm = np.zeros(1, np.int64)
+    square_solve(lu, 0, 0, piv[:1], perm, blocks, 1.0, col)
+    block_norms(blocks, one, ind, ptr, r, 1)
+    lu_t, perm, _, kl, ku, piv, _, _ = square_factor(one, ind, ptr, r, np.zeros(1, np.int64), 1)
+    top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
+    square_solve_checked(lu_t, kl, ku, piv, perm, blocks, 1.0, 1.0, r, top, bottom, one, ind, ptr)

@@ -122,18 +122,21 @@ class KKTSystem:
         self._r = r
         self.size = layout.n_control + layout.n_rows
         N = layout.n_control
-        # the blocks of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]], kept sparse
-        # the blocks of the scaled D are applied through the layout's own M and A (no copies)
-        self._M: sp.csr_matrix = sp.csr_matrix(layout.cost_matrix)
-        self._A: sp.csr_matrix = sp.csr_matrix(layout.A)
+        # the blocks of the scaled D = [[2cM, (RA)ᵀ], [RA, 0]] are applied through the
+        # layout's own A and M's segment blocks (M is block diagonal; no copies)
+        self._blocks: NDArray[np.float64] = layout.segment_cost_blocks
+        self._A: sp.csr_matrix = layout.A
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
         self._square: _Banded | None = None
         # compiled banded LU, solve and residuals (btd_qp._accel), or None: LAPACK and numpy
         mode = requested()  # a bad BTD_QP_ACCELERATOR is refused for every layout
         self._nb = None if self.size <= _DENSE_LIMIT else band_kernels(self.size, mode)
-        self._block_norms: tuple[float, float] = self._norms()  # here: its temporaries are
-        # freed before the factorisation's and the solve's
+        square = shortcut and layout.n_rows == N and self.size > _DENSE_LIMIT
+        # the normwise scales of the check (compiled square layouts: with the factorisation)
+        self._block_norms: tuple[float, float] = (
+            (0.0, 0.0) if square and self._nb is not None else self._norms()
+        )
         try:
             if self.size <= _DENSE_LIMIT:
                 # Small layouts keep the explicit (scaled) inverse, as the paper precomputes
@@ -147,7 +150,7 @@ class KKTSystem:
                 if piv.min() <= 1e-13 * piv.max():
                     raise np.linalg.LinAlgError("singular")
                 self._dense_inv = sla.lu_solve(lu, np.eye(self.size), check_finite=False)
-            elif shortcut and layout.n_rows == N:
+            elif square:
                 # A is square (fact 1): the constraints alone fix ε = (RA)⁻¹ R·rhs, and the
                 # multipliers follow from (RA)ᵀ μ = c q − 2cM ε. One banded LU of A, half the
                 # size of D's (detected, not assumed).
@@ -168,6 +171,12 @@ class KKTSystem:
             return "dense inverse"
         return "banded LU of A" if self._square is not None else "banded LU of D"
 
+    @cached_property
+    def _M(self) -> sp.csr_matrix:  # noqa: N802 - the paper's name
+        """The layout's cost matrix ``M`` (sparse; built on first use: the banded square
+        shortcut multiplies by its segment blocks instead)."""
+        return sp.csr_matrix(self.layout.cost_matrix)
+
     def _triplets(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
         """Entries of the scaled ``D`` as coordinate triplets (no duplicates)."""
         N = self.layout.n_control
@@ -181,35 +190,34 @@ class KKTSystem:
         return rows, cols, vals
 
     def _make_square_banded(self) -> _Banded:
-        """Banded LU of ``RA`` with its rows in segment order (columns stay in order)."""
+        """Banded LU of ``RA`` with its rows in segment order (columns stay in order).
+
+        The order: the rows of segment ``l`` that touch it alone, then the joint rows between
+        ``l`` and ``l+1`` (a stable sort on the keys the layout recorded with the rows).
+        """
         ra = self._A  # the row scaling does not change the order or the band
-        n1 = self.layout.degree + 1
+        lay = self.layout
+        key = 2 * lay._row_first + lay._row_spans  # local rows of segment l, then its joints
         if self._nb is not None:
-            ab_t, perm, inv, lower, upper = self._nb.square_band(
-                ra.data, ra.indices, ra.indptr, self._r, n1
+            ab_t, perm, inv, lower, upper, piv, info, a_max = self._nb.square_factor(
+                ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k
             )
-            return self._factor(ab_t, lower, upper, perm, inv)
-        if ra.has_sorted_indices:  # (as the layout builds A) each row's first and last column
-            first = ra.indices[ra.indptr[:-1]] // n1
-            last = ra.indices[ra.indptr[1:] - 1] // n1
-        else:
-            first = np.minimum.reduceat(ra.indices, ra.indptr[:-1]) // n1
-            last = np.maximum.reduceat(ra.indices, ra.indptr[:-1]) // n1
-        key = first * 2 + (first != last)  # local rows of segment l, then its joint rows
+            self._block_norms = (self._m_norm(), float(a_max))
+            return self._checked(ab_t.T, piv, info, lower, upper, perm, inv)
         perm = np.argsort(key, kind="stable")
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
         counts = np.diff(ra.indptr)  # the CSR structure directly: no COO row array
-        data = ra.data * np.repeat(self._r, counts)
-        i = np.repeat(inv, counts)
-        j = ra.indices.astype(i.dtype)
-        offset = i - j  # row minus column in the band, then the flat index (in place)
+        small = np.int32 if ra.shape[0] * (2 * lay.degree + 8) < 2**31 else np.intp
+        j = ra.indices.astype(small, copy=False)
+        offset = np.repeat(inv.astype(small), counts)  # each entry's row in the band order
+        offset -= j  # row minus column: the band, then the flat index (in place)
         lower = int(max(offset.max(), 0))
         upper = int(max(-offset.min(), 0))
         width = 2 * lower + upper + 1
         offset += lower + upper
-        offset += j * width
-        del i, j
+        offset += j * small(width)
+        data = ra.data * np.repeat(self._r, counts)
         ab_t = np.zeros((ra.shape[0], width))
         ab_t.reshape(-1)[offset] = data
         del offset, data
@@ -231,6 +239,20 @@ class KKTSystem:
             lu = ab_t.T
         else:
             lu, piv, info = sla.lapack.dgbtrf(ab_t.T, lower, upper, overwrite_ab=True)
+        return self._checked(lu, piv, info, lower, upper, perm, inv)
+
+    @staticmethod
+    def _checked(
+        lu: NDArray[np.float64],
+        piv: NDArray[np.int32],
+        info: int,
+        lower: int,
+        upper: int,
+        perm: NDArray[np.intp],
+        inv: NDArray[np.intp],
+    ) -> _Banded:
+        """The factors, refused (:class:`numpy.linalg.LinAlgError`) at an exactly zero pivot
+        (``info``) or one below 1e-13 of the largest."""
         if info != 0:
             raise np.linalg.LinAlgError(f"zero pivot at position {info}")
         diag = np.abs(lu[lower + upper])
@@ -294,10 +316,9 @@ class KKTSystem:
             sq = self._square
             N = self.layout.n_control
             if self._nb is not None:
-                M = self._M
                 return self._nb.square_solve(
-                    sq.lu.T, sq.lower, sq.upper, sq.piv, sq.perm, M.data, M.indices, M.indptr,
-                    2.0 * self._c, np.ascontiguousarray(rhs),
+                    sq.lu.T, sq.lower, sq.upper, sq.piv, sq.perm, self._blocks, 2.0 * self._c,
+                    np.ascontiguousarray(rhs),
                 )  # fmt: skip
             eps = self._band_solve(sq, rhs[N:][sq.perm])
             y = self._band_solve(sq, rhs[:N] - self._m2_dot(eps), trans=True)
@@ -311,10 +332,27 @@ class KKTSystem:
         return x[b.inv]
 
     def _m2_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``2cM ε`` (a new array)."""
-        out = self._M @ eps
+        """``2cM ε`` (a new array), from M's segment blocks: ``Σ_b M_l[a, b] ε_l[b]``
+        accumulated over ``b`` in order (the compiled kernels' order, so that both paths
+        round alike)."""
+        blocks = self._blocks
+        k, n1 = blocks.shape[:2]
+        x = eps.reshape(k, 1, n1, -1)
+        out = blocks[:, :, 0, None] * x[:, :, 0]
+        term = np.empty_like(out)
+        for b in range(1, n1):
+            np.multiply(blocks[:, :, b, None], x[:, :, b], out=term)
+            out += term
         out *= 2.0 * self._c
-        return out
+        return out.reshape(eps.shape)
+
+    def _m_norm(self) -> float:
+        """Largest absolute row sum of ``2cM`` (from its segment blocks)."""
+        blocks = self._blocks
+        rows = np.abs(blocks[:, :, 0])
+        for j in range(1, blocks.shape[2]):
+            rows += np.abs(blocks[:, :, j])
+        return 2.0 * self._c * float(rows.max(initial=0.0))
 
     def _ra_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
         """``RA ε`` (a new array)."""
@@ -333,19 +371,16 @@ class KKTSystem:
 
     def _norms(self) -> tuple[float, float]:
         """Largest absolute row sums of ``2cM`` and ``(RA)ᵀ`` (normwise scales)."""
-        M, A = self._M, self._A
+        A = self._A
         if self._nb is not None:
-            m_max, a_max = self._nb.block_norms(
-                M.data, M.indptr, A.data, A.indices, A.indptr, self._r, A.shape[1]
+            _, a_max = self._nb.block_norms(
+                self._blocks, A.data, A.indices, A.indptr, self._r, A.shape[1]
             )
-            return 2.0 * self._c * m_max, a_max
-        # |M| 1 and |A|ᵀ r (the column sums of |RA|): two sparse products on the same structure
-        m_rows = sp.csr_matrix((np.abs(M.data), M.indices, M.indptr), shape=M.shape) @ np.ones(
-            M.shape[1]
-        )
+            return self._m_norm(), a_max
+        # |A|ᵀ r (the column sums of |RA|): a sparse product on A's structure
         a_abs = sp.csr_matrix((np.abs(A.data), A.indices, A.indptr), shape=A.shape)
         a_cols = a_abs.T @ self._r
-        return 2.0 * self._c * float(m_rows.max(initial=0.0)), float(a_cols.max(initial=0.0))
+        return self._m_norm(), float(a_cols.max(initial=0.0))
 
     @property
     def matrix(self) -> sp.csr_matrix:
@@ -443,11 +478,9 @@ class KKTSystem:
     ) -> Accuracy:
         """:meth:`accuracy` with ``columns="max"``, the residuals from the blocks in one
         compiled pass (:func:`btd_qp._numba_kernels.kkt_residuals`); the same reductions."""
-        M, A = self._M, self._A
+        A = self._A
         prow, pcol, tcol, max_eps, max_mu, max_top, finite = self._nb.kkt_residuals(
-            M.data,
-            M.indices,
-            M.indptr,
+            self._blocks,
             2.0 * self._c,
             A.data,
             A.indices,
@@ -456,12 +489,27 @@ class KKTSystem:
             np.ascontiguousarray(x),
             np.ascontiguousarray(rhs),
         )
-        if not finite:
-            return Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
         N = self.layout.n_control
-        tiny = np.finfo(float).tiny
         given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
-        pscale = max(given, tiny)
+        return self._reduce(prow, pcol, tcol, max_eps, max_mu, max_top, finite, given)
+
+    def _reduce(
+        self,
+        prow: NDArray[np.float64],
+        pcol: NDArray[np.float64],
+        tcol: NDArray[np.float64],
+        max_eps: float,
+        max_mu: float,
+        max_top: float,
+        finite: bool,
+        data_scale: float,
+    ) -> Accuracy:
+        """The :class:`Accuracy` of the compiled residuals (``columns="max"``): constraint
+        rows relative to ``data_scale``, stationarity rows normwise (as :meth:`accuracy`)."""
+        if not finite:
+            return Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(pcol.size))
+        tiny = np.finfo(float).tiny
+        pscale = max(data_scale, tiny)
         prow /= pscale
         pcol /= pscale
         norm_m2, norm_ra_t = self._block_norms
@@ -479,6 +527,12 @@ class KKTSystem:
         rhs = self.scaled_rhs(top, bottom)
         x = self._solve_rhs(rhs)
         acc = self.accuracy(x, rhs, columns=columns, data_scale=data_scale)
+        return self._refined(x, rhs, acc, columns, data_scale)
+
+    def _refined(
+        self, x: _Array, rhs: _Array, acc: Accuracy, columns: str, data_scale: float | None
+    ) -> tuple[_Array, Accuracy]:
+        """``x`` after one step of iterative refinement when ``acc`` is above the tolerance."""
         # a non-finite x makes a residual NaN or inf (never <=): checked only then
         if not (acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL):
             if np.isfinite(x).all():
@@ -488,16 +542,46 @@ class KKTSystem:
                 acc = Accuracy(np.inf, np.inf, np.arange(self.layout.n_rows), np.arange(x.shape[1]))
         return x, acc
 
+    def _solve_square_compiled(
+        self, problem: DeformationProblem, top: _Array, bottom: _Array
+    ) -> tuple[_Array, Accuracy, NDArray[np.float64] | None]:
+        """:meth:`solve_checked` of the square shortcut in one compiled pass
+        (:func:`btd_qp._numba_kernels.square_solve_checked`): the solve, the residuals and the
+        scales at once; also the constraint rows' largest unscaled residual per row, shape
+        (rows,) (``None`` after a refinement step)."""
+        sq = self._square
+        assert sq is not None and self._nb is not None
+        A = self._A
+        x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite = (
+            self._nb.square_solve_checked(
+                sq.lu.T, sq.lower, sq.upper, sq.piv, sq.perm, self._blocks, self._c,
+                2.0 * self._c, self._r, np.ascontiguousarray(top), np.ascontiguousarray(bottom),
+                A.data, A.indices, A.indptr,
+            )
+        )  # fmt: skip
+        scale = self.data_scale(problem, bottom, scaled_max=max_rb)
+        acc = self._reduce(prow, pcol, tcol, max_eps, max_mu, max_top, finite, scale)
+        if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:
+            return x, acc, raw
+        x, acc = self._refined(x, self.scaled_rhs(top, bottom), acc, "max", scale)
+        return x, acc, None
+
     def data_scale(
-        self, problem: DeformationProblem, rhs: NDArray[np.float64] | None = None
+        self,
+        problem: DeformationProblem,
+        rhs: NDArray[np.float64] | None = None,
+        *,
+        scaled_max: float | None = None,
     ) -> float:
         """The problem's scale [m]: the largest of the scaled right-hand side (``rhs``, the
-        problem's :meth:`~DeformationProblem.equality_rhs` unless given), the field of vectors
-        (soft targets included) and, where the joint rows form ``H = −C Q``, the reference's
-        control points."""
+        problem's :meth:`~DeformationProblem.equality_rhs` unless given; ``scaled_max``: its
+        largest scaled entry, if known), the field of vectors (soft targets included) and,
+        where the joint rows form ``H = −C Q``, the reference's control points."""
         lay = self.layout
-        bottom = problem.equality_rhs() if rhs is None else rhs
-        scale = float(np.abs(self._r[:, None] * bottom).max(initial=0.0))
+        if scaled_max is None:
+            bottom = problem.equality_rhs() if rhs is None else rhs
+            scaled_max = float(np.abs(self._r[:, None] * bottom).max(initial=0.0))
+        scale = scaled_max
         scale = max(scale, float(np.abs(problem.vectors).max(initial=0.0)))
         if lay.structural.any():
             scale = max(scale, float(np.abs(problem.trajectory.control_points).max()))
@@ -525,10 +609,36 @@ class KKTSystem:
             :data:`ACCURACY_TOL` relative to the problem's scale (a numerically singular
             layout); the message names the worst rows.
         """
+        eps, mu, _ = self.solve_problem(problem, check=check)
+        return eps, self._r[:, None] * mu / self._c
+
+    def solve_problem(
+        self, problem: DeformationProblem, *, check: bool = True
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
+        """:meth:`solve` with the scaled multipliers ``μ`` (``λ = R μ / c``) and, where the
+        check measured them, the constraint rows' largest residual per row (unscaled).
+
+        Returns
+        -------
+        eps : ndarray, shape (k, n+1, d)
+        mu : ndarray, shape (rows, d)
+        residual_rows : ndarray, shape (rows,), or None
+            ``max_c |(A ε − rhs)_{i,c}|`` (m, m/s) from the compiled check, else ``None``.
+
+        Raises
+        ------
+        SolverFailedError
+            As :meth:`solve`.
+        """
         lay = self.layout
         top, bottom = problem.cost_linear(), problem.equality_rhs()
+        raw = None
         if check:
-            x, acc = self.solve_checked(top, bottom, data_scale=self.data_scale(problem, bottom))
+            if self._square is not None and self._nb is not None:
+                x, acc, raw = self._solve_square_compiled(problem, top, bottom)
+            else:
+                scale = self.data_scale(problem, bottom)
+                x, acc = self.solve_checked(top, bottom, data_scale=scale)
             if acc.worst > ACCURACY_TOL:
                 names = [lay.row_label(int(i)) for i in acc.rows[:4]]
                 close = lay.closest_targets()
@@ -547,9 +657,7 @@ class KKTSystem:
         else:
             x = self.solve_scaled(top, bottom)
         N = lay.n_control
-        eps = x[:N].reshape(lay.k, lay.degree + 1, problem.dim)
-        lam = self._r[:, None] * x[N:] / self._c
-        return eps, lam
+        return x[:N].reshape(lay.k, lay.degree + 1, problem.dim), x[N:], raw
 
     def target_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Unscaled right-hand sides ``(top (N, m), bottom (rows, m))`` of unit field vectors.

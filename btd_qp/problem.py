@@ -305,87 +305,142 @@ class DeformationLayout:
         self.target_u: NDArray[np.float64] = np.clip((tt - bp[seg]) / self.durations[seg], 0, 1)
 
     def _build_rows(self) -> None:
-        """Assemble ``A`` (eqs. 6–9) in the paper's block order and the Gram matrix."""
+        """Assemble ``A`` (eqs. 6–9) in the paper's block order, directly as CSR.
+
+        Every row's entries are written from the segment formulas in ascending column order
+        (no coordinate list, no sort): the targets' Bernstein rows, the end conditions, and
+        per joint the C0 row (2 entries) and the C1 row (4). Each row's largest absolute
+        entry (for :attr:`row_scale`) and its first segment (for the banded order of the
+        closed form) come from the same formulas. The Gram matrix is built on first use
+        (:attr:`cost_matrix`); the closed form reads its blocks (:attr:`segment_cost_blocks`).
+        """
         n, k, N = self.degree, self.k, self.n_control
+        n1 = n + 1
         h = self.durations
-        rows: list[NDArray] = []
-        cols: list[NDArray] = []
-        vals: list[NDArray] = []
+        index = np.int32 if 3 * N + n1 * self.m < 2**31 else np.int64  # half of int64's memory
+        indices: list[NDArray] = []
+        values: list[NDArray] = []
+        lengths: list[NDArray] = []
+        maxima: list[NDArray] = []
+        firsts: list[NDArray] = []  # each row's first segment
+        spans: list[NDArray] = []  # whether the row also touches the next segment (joints)
         blocks: list[_RowBlock] = []
         r = 0
 
-        def add(kind: str, rr: NDArray, cc: NDArray, vv: NDArray, count: int) -> None:
+        def add(kind: str, cols: NDArray, vals: NDArray, per_row: NDArray, seg: NDArray) -> None:
+            """Rows of one kind: their columns and values (row after row, ascending columns)
+            and their entry counts, on segments ``seg``."""
             nonlocal r
-            rows.append(rr + r)
-            cols.append(cc)
-            vals.append(vv)
+            count = per_row.shape[0]
+            indices.append(cols)
+            values.append(vals)
+            lengths.append(per_row)
+            bounds = np.concatenate([[0], np.cumsum(per_row)[:-1]]).astype(np.intp)
+            maxima.append(np.maximum.reduceat(np.abs(vals), bounds) if count else vals[:0])
+            firsts.append(seg)
+            spans.append(np.zeros(count, dtype=bool))
             blocks.append(_RowBlock(kind, r, r + count))
             r += count
 
         # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
-        self.J: sp.csr_matrix = self._evaluation_matrix(self.target_segments, self.target_u)
         hard_idx = np.flatnonzero(self.hard)
         self.hard_index: NDArray[np.intp] = hard_idx
-        jh = (self.J if hard_idx.size == self.m else self.J[hard_idx]).tocoo()
-        add("target", jh.row, jh.col, jh.data, hard_idx.size)
+        nh = hard_idx.size
+        basis = self.target_basis if nh == self.m else self.target_basis[hard_idx]
+        seg_h = self.target_segments if nh == self.m else self.target_segments[hard_idx]
+        indices.append((seg_h[:, None] * n1 + np.arange(n1)[None, :]).ravel())
+        values.append(basis.ravel())
+        lengths.append(np.full(nh, n1))
+        maxima.append(np.abs(basis).max(axis=1, initial=0.0))
+        firsts.append(seg_h)
+        spans.append(np.zeros(nh, dtype=bool))
+        blocks.append(_RowBlock("target", 0, nh))
+        r = nh
 
+        one = np.ones(1, dtype=np.intp)
+        first, last_seg = np.zeros(1, np.intp), np.full(1, k - 1, np.intp)
         # eq. (8): preserved end velocities (the start one is part of a held start state)
         if self.fix_end_velocity in ("both", "start") and (self.hold_start or 0) < 1:
-            add("start velocity", np.array([0, 0]), np.array([1, 0]), np.array([1.0, -1.0]), 1)
+            add("start velocity", np.array([0, 1]), np.array([-1.0, 1.0]), 2 * one, first)
         if self.fix_end_velocity in ("both", "end"):
-            last = (k - 1) * (n + 1)
+            last = (k - 1) * n1
             add(
                 "end velocity",
-                np.array([0, 0]),
-                np.array([last + n, last + n - 1]),
-                np.array([1.0, -1.0]),
-                1,
+                np.array([last + n - 1, last + n]),
+                np.array([-1.0, 1.0]),
+                2 * one,
+                last_seg,
             )
         if self.pin_start:
-            add("pin start", np.array([0]), np.array([0]), np.array([1.0]), 1)
+            add("pin start", np.array([0]), np.array([1.0]), one, first)
         if self.pin_end:
-            add("pin end", np.array([0]), np.array([N - 1]), np.array([1.0]), 1)
+            add("pin end", np.array([N - 1]), np.array([1.0]), one, last_seg)
         if self.hold_start is not None:
             # derivative j of segment 0 at u = 0, in time: row 0 of D_j (first j+1 points)
             r_max = self.hold_start
-            rows_ss = [derivative_matrix(n, float(h[0]), j)[0] for j in range(r_max + 1)]
-            dense = np.array(rows_ss)  # (r+1, n+1)
+            dense = np.array([derivative_matrix(n, float(h[0]), j)[0] for j in range(r_max + 1)])
             rr, cc = np.nonzero(dense)
-            add("start state", rr, cc, dense[rr, cc], r_max + 1)
+            add(
+                "start state",
+                cc,
+                dense[rr, cc],
+                np.bincount(rr, minlength=r_max + 1),
+                np.zeros(r_max + 1, np.intp),
+            )
 
-        # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector.
+        # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector:
+        # C0: ε_n^(l) − ε_0^(l+1); C1: sl (ε_n − ε_{n−1})^(l) − sr (ε_1 − ε_0)^(l+1)
         if k > 1:
-            j = np.arange(k - 1)
-            base_l = j * (n + 1)  # first unknown of segment l
-            base_r = (j + 1) * (n + 1)  # first unknown of segment l+1
-            c0 = 2 * j
-            c1 = 2 * j + 1
+            joints = k - 1
+            base_l = np.arange(joints) * n1  # first unknown of segment l
+            base_r = base_l + n1  # first unknown of segment l+1
             if self.continuity == "time":
                 sl, sr = n / h[:-1], n / h[1:]
             else:
-                sl = sr = np.full(k - 1, float(n))
-            rr = np.concatenate([c0, c0, c1, c1, c1, c1])
-            cc = np.concatenate(
-                [base_l + n, base_r, base_l + n, base_l + n - 1, base_r + 1, base_r]
-            )
-            vv = np.concatenate([np.ones(k - 1), -np.ones(k - 1), sl, -sl, -sr, sr])
-            rows.append(rr + r)
-            cols.append(cc)
-            vals.append(vv)
-            blocks.append(_RowBlock("joints", r, r + 2 * (k - 1)))
-            r += 2 * (k - 1)
+                sl = sr = np.full(joints, float(n))
+            cols = np.empty((joints, 6), dtype=np.intp)
+            cols[:, 0] = base_l + n
+            cols[:, 1] = base_r
+            cols[:, 2] = base_l + n - 1
+            cols[:, 3] = base_l + n
+            cols[:, 4] = base_r
+            cols[:, 5] = base_r + 1
+            vals = np.empty((joints, 6))
+            vals[:, 0] = 1.0
+            vals[:, 1] = -1.0
+            vals[:, 2] = -sl
+            vals[:, 3] = sl
+            vals[:, 4] = sr
+            vals[:, 5] = -sr
+            row_max = np.empty((joints, 2))
+            row_max[:, 0] = 1.0
+            np.maximum(np.abs(sl), np.abs(sr), out=row_max[:, 1])
+            indices.append(cols.ravel())
+            values.append(vals.ravel())
+            lengths.append(np.tile([2, 4], joints))
+            maxima.append(row_max.ravel())
+            firsts.append(np.repeat(np.arange(joints), 2))
+            spans.append(np.ones(2 * joints, dtype=bool))
+            blocks.append(_RowBlock("joints", r, r + 2 * joints))
+            r += 2 * joints
 
-        index = np.int32 if max(r, N) < 2**31 else np.int64  # half the memory of int64
-        self.A: sp.csr_matrix = sp.csr_matrix(
+        indptr = np.zeros(r + 1, dtype=index)
+        np.cumsum(np.concatenate(lengths), out=indptr[1:])
+        A = sp.csr_matrix(
             (
-                np.concatenate(vals),
-                (
-                    np.concatenate(rows).astype(index, copy=False),
-                    np.concatenate(cols).astype(index, copy=False),
-                ),
+                np.concatenate(values),
+                np.concatenate(indices).astype(index, copy=False),
+                indptr,
             ),
             shape=(r, N),
         )
+        A.has_sorted_indices = True  # ascending columns, no duplicates, by construction
+        A.has_canonical_format = True
+        self.A: sp.csr_matrix = A
+        self._row_max: NDArray[np.float64] = np.concatenate(maxima)
+        # each row's first segment and whether it reaches into the next (the joint rows)
+        self._row_first: NDArray[np.intp] = np.concatenate(firsts).astype(np.intp, copy=False)
+        self._row_spans: NDArray[np.bool_] = np.concatenate(spans)
         self.blocks: tuple[_RowBlock, ...] = tuple(blocks)
         # Rows whose right-hand side depends on the control points (joints): H = −C Q.
         self.structural = np.zeros(r, dtype=bool)
@@ -393,8 +448,8 @@ class DeformationLayout:
             if b.kind == "joints":
                 self.structural[b.start : b.stop] = True
 
-        # eq. (11): Gram blocks with the smoothness and extra costs, plus the soft-target
-        # penalty J_sᵀ W J_s.
+        # eq. (11): Gram blocks with the smoothness and extra costs (the soft-target penalty
+        # J_sᵀ W J_s is added in segment_cost_blocks and cost_matrix)
         blocks_m = h[:, None, None] * bernstein_gram(n, 1.0)[None]
         for order, weight in self.options.smoothness:
             unit = hodograph_gram(n, order, 1.0)
@@ -403,18 +458,58 @@ class DeformationLayout:
             blocks_m = blocks_m + self.options.extra_cost
         blocks_m.setflags(write=False)
         self.cost_blocks: NDArray[np.float64] = blocks_m
-        gram = block_diagonal(blocks_m)
-        soft = np.flatnonzero(self.soft)
-        self.soft_index: NDArray[np.intp] = soft
+        self.soft_index: NDArray[np.intp] = np.flatnonzero(self.soft)
+
+    @cached_property
+    def target_basis(self) -> NDArray[np.float64]:
+        """Bernstein basis at every target, ``B_i(u_j)``, shape (m, n+1) (read-only)."""
+        basis = bernstein_basis(self.degree, self.target_u)
+        basis.setflags(write=False)
+        return basis
+
+    @cached_property
+    def J(self) -> sp.csr_matrix:  # noqa: N802 - the paper's name
+        """Evaluation rows of all targets, shape (m, N): ``J @ ε[:, c]`` is the curve's
+        displacement at the target times."""
+        return self._evaluation_matrix(self.target_segments, self.target_u, self.target_basis)
+
+    @cached_property
+    def segment_cost_blocks(self) -> NDArray[np.float64]:
+        """The diagonal blocks of :attr:`cost_matrix`, shape (k, n+1, n+1): the Gram blocks
+        (:attr:`cost_blocks`) plus, per soft target ``j`` in segment ``l``,
+        ``w_j B(u_j) B(u_j)ᵀ`` (``J_sᵀ W J_s`` touches one segment per target)."""
+        blocks = self.cost_blocks
+        soft = self.soft_index
+        if soft.size:
+            b = self.target_basis[soft]
+            w = self.target_weights[soft]
+            blocks = blocks.copy()
+            np.add.at(blocks, self.target_segments[soft], w[:, None, None] * b[:, :, None] * b[:, None, :])
+            blocks.setflags(write=False)
+        return blocks
+
+    @cached_property
+    def cost_matrix(self) -> sp.csr_matrix:
+        """Per-coordinate cost matrix ``M`` (eq. 11) with the smoothness, extra and
+        soft-target terms, shape (N, N), block diagonal (built on first use)."""
+        gram = block_diagonal(self.cost_blocks)
+        soft = self.soft_index
         if soft.size:
             js = self.J[soft]
             gram = gram + js.T @ sp.diags(self.target_weights[soft]) @ js
-        self.cost_matrix: sp.csr_matrix = sp.csr_matrix(gram)
+        return sp.csr_matrix(gram)
 
-    def _evaluation_matrix(self, seg: NDArray[np.intp], u: NDArray[np.float64]) -> sp.csr_matrix:
-        """Rows mapping ε (per coordinate) to curve displacements at (segment, u) pairs."""
+    def _evaluation_matrix(
+        self,
+        seg: NDArray[np.intp],
+        u: NDArray[np.float64],
+        basis: NDArray[np.float64] | None = None,
+    ) -> sp.csr_matrix:
+        """Rows mapping ε (per coordinate) to curve displacements at (segment, u) pairs
+        (``basis``: the Bernstein basis at ``u``, if known)."""
         n = self.degree
-        basis = bernstein_basis(n, u)  # (m, n+1)
+        if basis is None:
+            basis = bernstein_basis(n, u)  # (m, n+1)
         m = seg.shape[0]
         # CSR directly: row j holds the n+1 control points of its segment, in order
         cols = (seg[:, None] * (n + 1) + np.arange(n + 1)[None, :]).ravel()
@@ -621,8 +716,8 @@ class DeformationLayout:
 
         Parameters
         ----------
-        residual : ndarray, shape (rows, d)
-            ``A ε − rhs`` in unscaled units.
+        residual : ndarray, shape (rows, d) or (rows,)
+            ``A ε − rhs`` in unscaled units (or its largest magnitude per row).
 
         Returns
         -------
@@ -647,13 +742,12 @@ class DeformationLayout:
 
     @cached_property
     def row_scale(self) -> NDArray[np.float64]:
-        """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``)."""
-        A = self.A
-        a = np.zeros(A.shape[0])
-        filled = np.flatnonzero(np.diff(A.indptr))
-        if filled.size:
-            a[filled] = np.maximum.reduceat(np.abs(A.data), A.indptr[filled])
-        return 1.0 / np.where(a > 0, a, 1.0)
+        """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``); the
+        maxima come from the row formulas (:meth:`_build_rows`), read-only."""
+        a = self._row_max
+        scale = 1.0 / np.where(a > 0, a, 1.0)
+        scale.setflags(write=False)
+        return scale
 
     @cached_property
     def structural_rows(self) -> sp.csr_matrix:
@@ -741,7 +835,13 @@ class DeformationProblem:
         self.trajectory = trajectory
         self.target_times = layout.target_times
         self.targets = tg
-        self.vectors: NDArray[np.float64] = tg - trajectory(layout.target_times) if layout.m else tg
+        # v = T − α(t_j), α evaluated with the layout's segments and basis at the targets
+        # (the same numbers as trajectory(target_times), computed once)
+        if layout.m:
+            cp = trajectory.control_points[layout.target_segments]  # (m, n+1, d)
+            self.vectors: NDArray[np.float64] = tg - np.einsum("mi,mid->md", layout.target_basis, cp)
+        else:
+            self.vectors = tg
         self.start_change: NDArray[np.float64] = layout.start_change(trajectory, start_state)
 
     @property
@@ -773,10 +873,25 @@ class DeformationProblem:
         rhs = np.zeros((lay.n_rows, self.dim))
         tb = next((b for b in lay.blocks if b.kind == "target"), None)
         if tb is not None and tb.stop > tb.start:
-            rhs[tb.start : tb.stop] = self.vectors[lay.hard_index]
-        if lay.structural.any():
-            # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0.
-            rhs[lay.structural] = -(lay.structural_rows @ self.control_points)
+            hard = lay.hard_index
+            rhs[tb.start : tb.stop] = self.vectors if hard.size == lay.m else self.vectors[hard]
+        jb = lay.block("joints")
+        if jb is not None:
+            # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0. From
+            # the rows' formulas (:meth:`DeformationLayout._build_rows`), their entries summed
+            # in column order as the sparse product C Q would sum them.
+            q = self.trajectory.control_points
+            n = lay.degree
+            left, right = q[:-1], q[1:]
+            ptr = lay.A.indptr
+            a = lay.A.data[ptr[jb.start] : ptr[jb.stop]].reshape(-1, 6)  # per joint: C0 2, C1 4
+            h = rhs[jb.start : jb.stop].reshape(-1, 2, self.dim)
+            np.subtract(right[:, 0], left[:, n], out=h[:, 0])  # −(ε_n^(l) − ε_0^(l+1))
+            c1 = a[:, 2, None] * left[:, n - 1]
+            c1 += a[:, 3, None] * left[:, n]
+            c1 += a[:, 4, None] * right[:, 0]
+            c1 += a[:, 5, None] * right[:, 1]
+            np.negative(c1, out=h[:, 1])
         sb = lay.block("start state")
         if sb is not None:
             rhs[sb.start : sb.stop] = self.start_change
@@ -800,7 +915,8 @@ class DeformationProblem:
         lay = self.layout
         eps3 = np.asarray(displacements, dtype=np.float64).reshape(lay.k, lay.degree + 1, -1)
         eps = eps3.reshape(-1, self.dim)
-        value = float(np.einsum("lid,lij,ljd->", eps3, lay.cost_blocks, eps3))
+        # Σ_l ε_lᵀ (M_l ε_l): one batched product of the segment blocks, then a dot
+        value = float(np.vdot(eps3, np.matmul(lay.cost_blocks, eps3)))
         if lay.soft_index.size:
             res = lay.J[lay.soft_index] @ eps - self.vectors[lay.soft_index]
             value += float(np.sum(lay.target_weights[lay.soft_index] * np.sum(res**2, axis=1)))

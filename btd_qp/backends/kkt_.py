@@ -60,24 +60,24 @@ class KKTHandle:
             if self._system is None:
                 self._system = KKTSystem(program.problem.layout)
             t1 = time.perf_counter()
-            eps, lam = self._system.solve(program.problem)
+            eps, mu, rows = self._system.solve_problem(program.problem)
             t2 = time.perf_counter()
-            lay = program.problem.layout
-            # back to the scaled program's multipliers: ν = c λ / r, per coordinate, C order
-            nu = (lay.cost_scale * lam / lay.row_scale[:, None]).ravel()
+            # the scaled program's multipliers are the scaled system's μ (the program scales
+            # as KKTSystem does: btd_qp.qp), per coordinate, C order
+            info: dict[str, Any] = {
+                "factorisation": "dense LU" if self._system._dense_inv is not None else "banded LU",
+                "checked_by": "KKTSystem",
+            }
+            if rows is not None:  # measured by the check: the result's residuals reuse them
+                info["residual_rows"] = rows
             return Solution(
                 x=eps.ravel(),
                 status=Status.OPTIMAL,
                 solver_status="solved",
-                eq_duals=nu,
+                eq_duals=mu.ravel(),
                 setup_time=t1 - t0,
                 solve_time=t2 - t1,
-                info={
-                    "factorisation": "dense LU"
-                    if self._system._dense_inv is not None
-                    else "banded LU",
-                    "checked_by": "KKTSystem",
-                },
+                info=info,
             )
         key = tuple(id(m) for b in program.blocks[1:] for m in b.mats)
         if self._lu is None or key != self._lu_key:

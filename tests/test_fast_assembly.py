@@ -1,0 +1,162 @@
+"""The closed form's direct assembly equals the straightforward one (issue 13).
+
+The layout writes ``A`` straight into CSR from the segment formulas, takes its row scales
+from the same formulas, forms ``H = −C Q`` and the field of vectors without sparse products,
+and the closed form multiplies by ``M`` segment by segment. Each is compared here with the
+straightforward construction — a coordinate list converted by scipy, sparse products, a
+trajectory evaluation — exactly where the arithmetic is the same, else to 1e-12 relative.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from btd_qp import DeformationProblem
+from btd_qp.bernstein import derivative_matrix
+from btd_qp.problem import DeformationLayout, block_diagonal
+
+from .conftest import random_curve
+
+LAYOUTS = [
+    (2, {}),
+    (2, {"continuity": "parametric"}),
+    (2, {"fix_end_velocity": "none"}),
+    (2, {"fix_end_velocity": "start", "pin_end": True}),
+    (3, {"fix_end_velocity": "end", "pin_start": True}),
+    (3, {"soft_weight": 4.0}),
+    (3, {"hold_start": 2, "smoothness": {2: 1.0}}),
+    (4, {"hold_start": 0, "fix_end_velocity": "both", "smoothness": {1: 0.3}}),
+    (5, {"target_weights": "mixed"}),
+]
+
+
+def _coo_matrix_of_rows(layout: DeformationLayout) -> sp.csr_matrix:
+    """``A`` from a coordinate list of every row (eqs. 6–9), converted by scipy."""
+    n, k, N = layout.degree, layout.k, layout.n_control
+    h = layout.durations
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+    r = 0
+
+    def add(rr, cc, vv, count):
+        nonlocal r
+        rows.append(np.asarray(rr) + r)
+        cols.append(np.asarray(cc))
+        vals.append(np.asarray(vv, dtype=float))
+        r += count
+
+    hard = np.flatnonzero(np.isinf(layout.target_weights))
+    u, seg = layout.target_u[hard], layout.target_segments[hard]
+    i = np.arange(n + 1)
+    from math import comb
+
+    basis = np.array([[comb(n, j) * (1 - uu) ** (n - j) * uu**j for j in i] for uu in u])
+    add(np.repeat(np.arange(hard.size), n + 1), (seg[:, None] * (n + 1) + i).ravel(),
+        basis.ravel(), hard.size)  # fmt: skip
+    if layout.fix_end_velocity in ("both", "start") and (layout.hold_start or 0) < 1:
+        add([0, 0], [1, 0], [1.0, -1.0], 1)
+    if layout.fix_end_velocity in ("both", "end"):
+        last = (k - 1) * (n + 1)
+        add([0, 0], [last + n, last + n - 1], [1.0, -1.0], 1)
+    if layout.pin_start:
+        add([0], [0], [1.0], 1)
+    if layout.pin_end:
+        add([0], [N - 1], [1.0], 1)
+    if layout.hold_start is not None:
+        dense = np.array(
+            [derivative_matrix(n, float(h[0]), j)[0] for j in range(layout.hold_start + 1)]
+        )
+        rr, cc = np.nonzero(dense)
+        add(rr, cc, dense[rr, cc], layout.hold_start + 1)
+    for j in range(k - 1):
+        bl, br = j * (n + 1), (j + 1) * (n + 1)
+        sl, sr = (n / h[j], n / h[j + 1]) if layout.continuity == "time" else (n, n)
+        add([0, 0], [bl + n, br], [1.0, -1.0], 1)
+        add([0, 0, 0, 0], [bl + n, bl + n - 1, br + 1, br], [sl, -sl, -sr, sr], 1)
+    coo = sp.coo_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r, N)
+    )
+    return coo.tocsr()
+
+
+def _case(degree: int, options: dict, seed: int, k: int = 9):
+    rng = np.random.default_rng(seed)
+    traj = random_curve(rng, k, degree)
+    bp = traj.breakpoints
+    # unsorted targets, one on a joint, one at each end, and one segment without any
+    times = np.r_[bp[-1], 0.3 * bp[1] + 0.7 * bp[2], bp[3], 0.5 * (bp[5] + bp[6]), bp[0]]
+    times = np.r_[times, 0.5 * (bp[7] + bp[8])]
+    options = dict(options)
+    if options.pop("target_weights", None) == "mixed":
+        options["target_weights"] = np.array([np.inf, 2.0, np.inf, 0.0, np.inf, 5.0])
+    if options.get("pin_start") or options.get("hold_start") is not None:
+        times = times[times > bp[0]]
+    if options.get("pin_end"):
+        times = times[times < bp[-1]]
+    layout = DeformationLayout(bp, times, degree, **options)
+    start = None
+    if layout.hold_start is not None:
+        start = traj.control_points[0, : layout.hold_start + 1] + 0.1
+    targets = traj(times) + rng.normal(size=(times.size, 2))
+    problem = DeformationProblem(traj, times, targets, layout=layout, start_state=start)
+    return layout, problem
+
+
+@pytest.mark.parametrize(("degree", "options"), LAYOUTS)
+def test_direct_csr_rows_equal_the_coordinate_list(degree, options) -> None:
+    layout, _ = _case(degree, options, seed=degree)
+    want = _coo_matrix_of_rows(layout)
+    got = layout.A
+    assert got.shape == want.shape and got.indices.dtype == want.indices.dtype
+    np.testing.assert_array_equal(got.indptr, want.indptr)
+    np.testing.assert_array_equal(got.indices, want.indices)  # explicit zeros kept alike
+    np.testing.assert_allclose(got.data, want.data, rtol=1e-15, atol=0)
+    assert got.has_canonical_format
+    # the row scales from the formulas: 1 / max |A_i|, row by row
+    dense = np.abs(want.toarray()).max(axis=1)
+    np.testing.assert_array_equal(layout.row_scale, 1.0 / dense)
+    # each row's first segment and whether it reaches the next (the banded order's keys)
+    first = want.indices[want.indptr[:-1]] // (degree + 1)
+    last = want.indices[want.indptr[1:] - 1] // (degree + 1)
+    np.testing.assert_array_equal(layout._row_first, first)
+    np.testing.assert_array_equal(layout._row_spans, last != first)
+
+
+@pytest.mark.parametrize(("degree", "options"), LAYOUTS)
+def test_right_hand_side_vectors_and_cost_equal_the_sparse_products(degree, options) -> None:
+    layout, problem = _case(degree, options, seed=10 + degree)
+    traj = problem.trajectory
+    # v = T − α(t_j) by evaluating the trajectory
+    want_v = problem.targets - traj(layout.target_times)
+    np.testing.assert_allclose(problem.vectors, want_v, rtol=0, atol=1e-14 * np.abs(want_v).max())
+    # H = −C Q on the joint rows, the targets' v on theirs
+    rhs = problem.equality_rhs()
+    q = traj.control_points.reshape(-1, 2)
+    want_h = -(layout.A[layout.structural] @ q)
+    got_h = rhs[layout.structural]
+    np.testing.assert_allclose(got_h, want_h, rtol=0, atol=1e-12 * np.abs(q).max())
+    tb = layout.block("target")
+    np.testing.assert_array_equal(rhs[tb.start : tb.stop], problem.vectors[layout.hard_index])
+    # the cost from the segment blocks and from the assembled block-diagonal Gram matrix
+    eps = np.random.default_rng(degree).normal(size=traj.control_points.shape)
+    flat = eps.reshape(-1, 2)
+    gram = block_diagonal(layout.cost_blocks)
+    want = float(np.sum(flat * (gram @ flat)))
+    soft = layout.soft_index
+    if soft.size:
+        miss = layout.J[soft] @ flat - problem.vectors[soft]
+        want += float(np.sum(layout.target_weights[soft] * np.sum(miss**2, axis=1)))
+    assert problem.cost(eps) == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.parametrize(("degree", "options"), LAYOUTS)
+def test_segment_cost_blocks_are_the_cost_matrix(degree, options) -> None:
+    """``M`` (Gram, smoothness, extra cost and the soft targets' ``J_sᵀ W J_s``) is block
+    diagonal; its blocks, built segment by segment, equal the assembled sparse matrix."""
+    layout, _ = _case(degree, options, seed=20 + degree)
+    want = layout.cost_matrix.toarray()
+    got = block_diagonal(layout.segment_cost_blocks).toarray()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
