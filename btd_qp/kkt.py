@@ -172,7 +172,7 @@ class KKTSystem:
         return "banded LU of A" if self._square is not None else "banded LU of D"
 
     @cached_property
-    def _M(self) -> sp.csr_matrix:  # noqa: N802 - the paper's name
+    def _M(self) -> sp.csr_matrix:
         """The layout's cost matrix ``M`` (sparse; built on first use: the banded square
         shortcut multiplies by its segment blocks instead)."""
         return sp.csr_matrix(self.layout.cost_matrix)

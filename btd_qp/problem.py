@@ -468,7 +468,7 @@ class DeformationLayout:
         return basis
 
     @cached_property
-    def J(self) -> sp.csr_matrix:  # noqa: N802 - the paper's name
+    def J(self) -> sp.csr_matrix:
         """Evaluation rows of all targets, shape (m, N): ``J @ ε[:, c]`` is the curve's
         displacement at the target times."""
         return self._evaluation_matrix(self.target_segments, self.target_u, self.target_basis)
@@ -484,7 +484,8 @@ class DeformationLayout:
             b = self.target_basis[soft]
             w = self.target_weights[soft]
             blocks = blocks.copy()
-            np.add.at(blocks, self.target_segments[soft], w[:, None, None] * b[:, :, None] * b[:, None, :])
+            outer = w[:, None, None] * b[:, :, None] * b[:, None, :]  # w_j B(u_j) B(u_j)ᵀ
+            np.add.at(blocks, self.target_segments[soft], outer)
             blocks.setflags(write=False)
         return blocks
 
@@ -839,7 +840,8 @@ class DeformationProblem:
         # (the same numbers as trajectory(target_times), computed once)
         if layout.m:
             cp = trajectory.control_points[layout.target_segments]  # (m, n+1, d)
-            self.vectors: NDArray[np.float64] = tg - np.einsum("mi,mid->md", layout.target_basis, cp)
+            at_targets = np.einsum("mi,mid->md", layout.target_basis, cp)
+            self.vectors: NDArray[np.float64] = tg - at_targets
         else:
             self.vectors = tg
         self.start_change: NDArray[np.float64] = layout.start_change(trajectory, start_state)
