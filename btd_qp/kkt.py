@@ -173,8 +173,8 @@ class KKTSystem:
 
     @cached_property
     def _M(self) -> sp.csr_matrix:
-        """The layout's cost matrix ``M`` (sparse; built on first use: the banded square
-        shortcut multiplies by its segment blocks instead)."""
+        """The layout's cost matrix ``M`` (sparse; built on first use: the compiled kernels
+        multiply by its segment blocks instead)."""
         return sp.csr_matrix(self.layout.cost_matrix)
 
     def _triplets(self) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
@@ -197,7 +197,7 @@ class KKTSystem:
         """
         ra = self._A  # the row scaling does not change the order or the band
         lay = self.layout
-        key = 2 * lay._row_first + lay._row_spans  # local rows of segment l, then its joints
+        key = lay._row_key  # local rows of segment l, then its joint rows
         if self._nb is not None:
             ab_t, perm, inv, lower, upper, piv, info, a_max = self._nb.square_factor(
                 ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k
@@ -332,19 +332,11 @@ class KKTSystem:
         return x[b.inv]
 
     def _m2_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``2cM ε`` (a new array), from M's segment blocks: ``Σ_b M_l[a, b] ε_l[b]``
-        accumulated over ``b`` in order (the compiled kernels' order, so that both paths
-        round alike)."""
-        blocks = self._blocks
-        k, n1 = blocks.shape[:2]
-        x = eps.reshape(k, 1, n1, -1)
-        out = blocks[:, :, 0, None] * x[:, :, 0]
-        term = np.empty_like(out)
-        for b in range(1, n1):
-            np.multiply(blocks[:, :, b, None], x[:, :, b], out=term)
-            out += term
+        """``2cM ε`` (a new array): the sparse product, each row's entries summed in column
+        order, the order of the compiled kernels' segment blocks (both paths round alike)."""
+        out = self._M @ eps
         out *= 2.0 * self._c
-        return out.reshape(eps.shape)
+        return out
 
     def _m_norm(self) -> float:
         """Largest absolute row sum of ``2cM`` (from its segment blocks)."""

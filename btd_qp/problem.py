@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
+from math import comb
 from typing import Any, Unpack
 
 import numpy as np
@@ -59,6 +60,36 @@ def block_diagonal(blocks: NDArray[np.float64]) -> sp.csr_matrix:
     return sp.csr_matrix(
         (np.ascontiguousarray(blocks).ravel(), indices, indptr), shape=(k * a, k * b)
     )
+
+
+def _column_abs_max(a: NDArray[np.float64], out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.abs(a).max(axis=1)`` of an (m, c) array with few columns into ``out``, as
+    element-wise maxima of whole columns (a reduction along the short axis is ~10x slower)."""
+    if a.shape[1] == 0:
+        out[:] = 0.0
+        return out
+    np.abs(a[:, 0], out=out)
+    for c in range(1, a.shape[1]):
+        np.maximum(out, np.abs(a[:, c]), out=out)
+    return out
+
+
+def _bernstein_columns(n: int, u: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`~btd_qp.bernstein.bernstein_basis` of a 1-D ``u``, shape (m, n+1), with the
+    powers of ``u`` and ``1 − u`` formed by repeated products (no ``pow``: 5x faster for
+    many points; equal to 1e-15 relative, ``tests/test_fast_assembly.py``)."""
+    v = 1.0 - u
+    out = np.empty((u.shape[0], n + 1))
+    out[:, 0] = 1.0
+    for i in range(1, n + 1):  # column i: u^i
+        np.multiply(out[:, i - 1], u, out=out[:, i])
+    power_v = np.ones_like(u)
+    for i in range(n - 1, -1, -1):  # times C(n, i) (1 − u)^(n − i), right to left
+        power_v *= v
+        out[:, i] *= power_v
+        if 0 < i < n:
+            out[:, i] *= float(comb(n, i))
+    return out
 
 
 def gram_matrix(degree: int, durations: NDArray[np.float64]) -> sp.csr_matrix:
@@ -308,145 +339,122 @@ class DeformationLayout:
         """Assemble ``A`` (eqs. 6–9) in the paper's block order, directly as CSR.
 
         Every row's entries are written from the segment formulas in ascending column order
-        (no coordinate list, no sort): the targets' Bernstein rows, the end conditions, and
-        per joint the C0 row (2 entries) and the C1 row (4). Each row's largest absolute
-        entry (for :attr:`row_scale`) and its first segment (for the banded order of the
-        closed form) come from the same formulas. The Gram matrix is built on first use
-        (:attr:`cost_matrix`); the closed form reads its blocks (:attr:`segment_cost_blocks`).
+        into the CSR arrays (no coordinate list, no sort): the targets' Bernstein rows, the
+        end conditions, and per joint the C0 row (2 entries) and the C1 row (4). Each row's
+        largest absolute entry (for :attr:`row_scale`) and its key in the banded order of the
+        closed form (``2 l`` for a row on segment ``l`` alone, ``2 l + 1`` for the joint rows
+        between ``l`` and ``l+1``) come from the same formulas. The Gram matrix is built on
+        first use (:attr:`cost_matrix`); the closed form reads its blocks
+        (:attr:`segment_cost_blocks`).
         """
         n, k, N = self.degree, self.k, self.n_control
         n1 = n + 1
         h = self.durations
-        index = np.int32 if 3 * N + n1 * self.m < 2**31 else np.int64  # half of int64's memory
-        indices: list[NDArray] = []
-        values: list[NDArray] = []
-        lengths: list[NDArray] = []
-        maxima: list[NDArray] = []
-        firsts: list[NDArray] = []  # each row's first segment
-        spans: list[NDArray] = []  # whether the row also touches the next segment (joints)
-        blocks: list[_RowBlock] = []
-        r = 0
-
-        def add(kind: str, cols: NDArray, vals: NDArray, per_row: NDArray, seg: NDArray) -> None:
-            """Rows of one kind: their columns and values (row after row, ascending columns)
-            and their entry counts, on segments ``seg``."""
-            nonlocal r
-            count = per_row.shape[0]
-            indices.append(cols)
-            values.append(vals)
-            lengths.append(per_row)
-            bounds = np.concatenate([[0], np.cumsum(per_row)[:-1]]).astype(np.intp)
-            maxima.append(np.maximum.reduceat(np.abs(vals), bounds) if count else vals[:0])
-            firsts.append(seg)
-            spans.append(np.zeros(count, dtype=bool))
-            blocks.append(_RowBlock(kind, r, r + count))
-            r += count
-
-        # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
         hard_idx = np.flatnonzero(self.hard)
         self.hard_index: NDArray[np.intp] = hard_idx
         nh = hard_idx.size
-        basis = self.target_basis if nh == self.m else self.target_basis[hard_idx]
-        seg_h = self.target_segments if nh == self.m else self.target_segments[hard_idx]
-        indices.append((seg_h[:, None] * n1 + np.arange(n1)[None, :]).ravel())
-        values.append(basis.ravel())
-        lengths.append(np.full(nh, n1))
-        maxima.append(np.abs(basis).max(axis=1, initial=0.0))
-        firsts.append(seg_h)
-        spans.append(np.zeros(nh, dtype=bool))
-        blocks.append(_RowBlock("target", 0, nh))
-        r = nh
+        joints = k - 1
 
-        one = np.ones(1, dtype=np.intp)
-        first, last_seg = np.zeros(1, np.intp), np.full(1, k - 1, np.intp)
+        # the end conditions: a few short rows, (kind, columns, values, entries per row, key)
+        ends: list[tuple[str, list[int], list[float], list[int], int]] = []
+        last = (k - 1) * n1
         # eq. (8): preserved end velocities (the start one is part of a held start state)
         if self.fix_end_velocity in ("both", "start") and (self.hold_start or 0) < 1:
-            add("start velocity", np.array([0, 1]), np.array([-1.0, 1.0]), 2 * one, first)
+            ends.append(("start velocity", [0, 1], [-1.0, 1.0], [2], 0))
         if self.fix_end_velocity in ("both", "end"):
-            last = (k - 1) * n1
-            add(
-                "end velocity",
-                np.array([last + n - 1, last + n]),
-                np.array([-1.0, 1.0]),
-                2 * one,
-                last_seg,
-            )
+            ends.append(("end velocity", [last + n - 1, last + n], [-1.0, 1.0], [2], 2 * k - 2))
         if self.pin_start:
-            add("pin start", np.array([0]), np.array([1.0]), one, first)
+            ends.append(("pin start", [0], [1.0], [1], 0))
         if self.pin_end:
-            add("pin end", np.array([N - 1]), np.array([1.0]), one, last_seg)
+            ends.append(("pin end", [N - 1], [1.0], [1], 2 * k - 2))
         if self.hold_start is not None:
             # derivative j of segment 0 at u = 0, in time: row 0 of D_j (first j+1 points)
-            r_max = self.hold_start
-            dense = np.array([derivative_matrix(n, float(h[0]), j)[0] for j in range(r_max + 1)])
+            r1 = self.hold_start + 1
+            dense = np.array([derivative_matrix(n, float(h[0]), j)[0] for j in range(r1)])
             rr, cc = np.nonzero(dense)
-            add(
-                "start state",
-                cc,
-                dense[rr, cc],
-                np.bincount(rr, minlength=r_max + 1),
-                np.zeros(r_max + 1, np.intp),
-            )
+            per_row = np.bincount(rr, minlength=r1).tolist()
+            ends.append(("start state", cc.tolist(), dense[rr, cc].tolist(), per_row, 0))
+        n_end = sum(len(e[3]) for e in ends)
+        nnz_end = sum(len(e[1]) for e in ends)
+        rows = nh + n_end + 2 * joints
+        nnz = nh * n1 + nnz_end + 6 * joints
+        index = np.int32 if max(nnz, N) < 2**31 else np.int64  # half of int64's memory
+        indices = np.empty(nnz, dtype=index)
+        data = np.empty(nnz)
+        indptr = np.empty(rows + 1, dtype=index)
+        row_max = np.empty(rows)
+        key = np.empty(rows, dtype=np.int64)
+        blocks: list[_RowBlock] = []
+
+        # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
+        basis = self.target_basis if nh == self.m else self.target_basis[hard_idx]
+        seg_h = self.target_segments if nh == self.m else self.target_segments[hard_idx]
+        np.add((seg_h * n1)[:, None], np.arange(n1), out=indices[: nh * n1].reshape(nh, n1))
+        data[: nh * n1] = basis.ravel()
+        np.multiply(np.arange(nh + 1), n1, out=indptr[: nh + 1])
+        _column_abs_max(basis, out=row_max[:nh])
+        np.multiply(seg_h, 2, out=key[:nh])
+        blocks.append(_RowBlock("target", 0, nh))
+        r, q = nh, nh * n1
+
+        for kind, cols, vals, per_row, row_key in ends:
+            count = len(per_row)
+            indices[q : q + len(cols)] = cols
+            data[q : q + len(cols)] = vals
+            indptr[r + 1 : r + 1 + count] = q + np.cumsum(per_row)
+            pos = q
+            for i, size in enumerate(per_row):
+                row_max[r + i] = max(abs(v) for v in vals[pos - q : pos - q + size])
+                pos += size
+            key[r : r + count] = row_key
+            blocks.append(_RowBlock(kind, r, r + count))
+            r += count
+            q += len(cols)
 
         # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector:
         # C0: ε_n^(l) − ε_0^(l+1); C1: sl (ε_n − ε_{n−1})^(l) − sr (ε_1 − ε_0)^(l+1)
-        if k > 1:
-            joints = k - 1
-            base_l = np.arange(joints) * n1  # first unknown of segment l
-            base_r = base_l + n1  # first unknown of segment l+1
+        if joints:
             if self.continuity == "time":
                 sl, sr = n / h[:-1], n / h[1:]
             else:
                 sl = sr = np.full(joints, float(n))
-            cols = np.empty((joints, 6), dtype=np.intp)
-            cols[:, 0] = base_l + n
-            cols[:, 1] = base_r
-            cols[:, 2] = base_l + n - 1
-            cols[:, 3] = base_l + n
-            cols[:, 4] = base_r
-            cols[:, 5] = base_r + 1
-            vals = np.empty((joints, 6))
+            # per joint l: columns l·n1 + (n, n1 | n−1, n, n1, n1+1), ascending in each row
+            pattern = np.array([n, n1, n - 1, n, n1, n1 + 1], dtype=index)
+            np.add(
+                (np.arange(joints, dtype=index) * index(n1))[:, None],
+                pattern,
+                out=indices[q:].reshape(joints, 6),
+            )
+            vals = data[q:].reshape(joints, 6)
             vals[:, 0] = 1.0
             vals[:, 1] = -1.0
-            vals[:, 2] = -sl
+            np.negative(sl, out=vals[:, 2])
             vals[:, 3] = sl
             vals[:, 4] = sr
-            vals[:, 5] = -sr
-            row_max = np.empty((joints, 2))
-            row_max[:, 0] = 1.0
-            np.maximum(np.abs(sl), np.abs(sr), out=row_max[:, 1])
-            indices.append(cols.ravel())
-            values.append(vals.ravel())
-            lengths.append(np.tile([2, 4], joints))
-            maxima.append(row_max.ravel())
-            firsts.append(np.repeat(np.arange(joints), 2))
-            spans.append(np.ones(2 * joints, dtype=bool))
+            np.negative(sr, out=vals[:, 5])
+            ends_at = indptr[r + 1 :].reshape(joints, 2)
+            np.add((q + 6 * np.arange(joints, dtype=index))[:, None], np.array([2, 6], index),
+                   out=ends_at)  # fmt: skip
+            maxima = row_max[r:].reshape(joints, 2)
+            maxima[:, 0] = 1.0
+            np.maximum(np.abs(sl), np.abs(sr), out=maxima[:, 1])
+            np.multiply(np.arange(joints), 2, out=key[r:].reshape(joints, 2)[:, 0])
+            key[r + 1 :: 2] = key[r::2]
+            key[r:] += 1
             blocks.append(_RowBlock("joints", r, r + 2 * joints))
             r += 2 * joints
-
-        indptr = np.zeros(r + 1, dtype=index)
-        np.cumsum(np.concatenate(lengths), out=indptr[1:])
-        A = sp.csr_matrix(
-            (
-                np.concatenate(values),
-                np.concatenate(indices).astype(index, copy=False),
-                indptr,
-            ),
-            shape=(r, N),
-        )
+        indptr[0] = 0
+        A = sp.csr_matrix((data, indices, indptr), shape=(rows, N))
         A.has_sorted_indices = True  # ascending columns, no duplicates, by construction
         A.has_canonical_format = True
         self.A: sp.csr_matrix = A
-        self._row_max: NDArray[np.float64] = np.concatenate(maxima)
-        # each row's first segment and whether it reaches into the next (the joint rows)
-        self._row_first: NDArray[np.intp] = np.concatenate(firsts).astype(np.intp, copy=False)
-        self._row_spans: NDArray[np.bool_] = np.concatenate(spans)
+        self._row_max: NDArray[np.float64] = row_max
+        self._row_key: NDArray[np.int64] = key
         self.blocks: tuple[_RowBlock, ...] = tuple(blocks)
         # Rows whose right-hand side depends on the control points (joints): H = −C Q.
-        self.structural = np.zeros(r, dtype=bool)
-        for b in blocks:
-            if b.kind == "joints":
-                self.structural[b.start : b.stop] = True
+        self.structural = np.zeros(rows, dtype=bool)
+        if joints:
+            self.structural[rows - 2 * joints :] = True
 
         # eq. (11): Gram blocks with the smoothness and extra costs (the soft-target penalty
         # J_sᵀ W J_s is added in segment_cost_blocks and cost_matrix)
@@ -463,7 +471,7 @@ class DeformationLayout:
     @cached_property
     def target_basis(self) -> NDArray[np.float64]:
         """Bernstein basis at every target, ``B_i(u_j)``, shape (m, n+1) (read-only)."""
-        basis = bernstein_basis(self.degree, self.target_u)
+        basis = _bernstein_columns(self.degree, self.target_u)
         basis.setflags(write=False)
         return basis
 

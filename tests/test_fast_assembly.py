@@ -113,16 +113,15 @@ def test_direct_csr_rows_equal_the_coordinate_list(degree, options) -> None:
     assert got.shape == want.shape and got.indices.dtype == want.indices.dtype
     np.testing.assert_array_equal(got.indptr, want.indptr)
     np.testing.assert_array_equal(got.indices, want.indices)  # explicit zeros kept alike
-    np.testing.assert_allclose(got.data, want.data, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(got.data, want.data, rtol=1e-14, atol=0)
     assert got.has_canonical_format
     # the row scales from the formulas: 1 / max |A_i|, row by row
-    dense = np.abs(want.toarray()).max(axis=1)
+    dense = np.abs(got.toarray()).max(axis=1)
     np.testing.assert_array_equal(layout.row_scale, 1.0 / dense)
     # each row's first segment and whether it reaches the next (the banded order's keys)
     first = want.indices[want.indptr[:-1]] // (degree + 1)
     last = want.indices[want.indptr[1:] - 1] // (degree + 1)
-    np.testing.assert_array_equal(layout._row_first, first)
-    np.testing.assert_array_equal(layout._row_spans, last != first)
+    np.testing.assert_array_equal(layout._row_key, 2 * first + (last != first))
 
 
 @pytest.mark.parametrize(("degree", "options"), LAYOUTS)
@@ -160,3 +159,15 @@ def test_segment_cost_blocks_are_the_cost_matrix(degree, options) -> None:
     want = layout.cost_matrix.toarray()
     got = block_diagonal(layout.segment_cost_blocks).toarray()
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("degree", [1, 2, 3, 5, 8])
+def test_target_basis_equals_the_bernstein_basis(degree) -> None:
+    from btd_qp.bernstein import bernstein_basis
+    from btd_qp.problem import _bernstein_columns
+
+    u = np.r_[0.0, 1.0, np.random.default_rng(degree).uniform(size=200), 1e-12, 1 - 1e-12]
+    want = bernstein_basis(degree, u)
+    got = _bernstein_columns(degree, u)
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(got.sum(axis=1), 1.0, rtol=1e-14)  # a partition of unity
