@@ -76,7 +76,8 @@ def band_solve(
     lu_t: np.ndarray, kl: int, ku: int, piv: np.ndarray, b: np.ndarray, trans: bool
 ) -> None:  # pragma: no cover - compiled
     """Solve ``A x = b`` (or ``Aᵀ x = b``) in place with :func:`band_factor`'s factors (or
-    LAPACK dgbtrf's, transposed); ``b`` (n, p) C-contiguous (LAPACK dgbtrs)."""
+    LAPACK dgbtrf's, transposed); ``b`` (n, p) C-contiguous (LAPACK dgbtrs; as its BLAS
+    calls do, a zero multiplier is skipped)."""
     n = lu_t.shape[0]
     p = b.shape[1]
     kv = kl + ku
@@ -86,22 +87,25 @@ def band_solve(
             _swap_rows(b, piv[j], j)
             for i in range(1, km + 1):
                 f = lu_t[j, kv + i]
-                for c in range(p):
-                    b[j + i, c] -= f * b[j, c]
+                if f != 0.0:
+                    for c in range(p):
+                        b[j + i, c] -= f * b[j, c]
         for col in range(n - 1, -1, -1):
             d = lu_t[col, kv]
             for c in range(p):
                 b[col, c] /= d
-            for i in range(max(0, col - kv), col):
-                f = lu_t[col, kv + i - col]
-                for c in range(p):
-                    b[i, c] -= f * b[col, c]
+            for off in range(1, min(kv, col) + 1):
+                f = lu_t[col, kv - off]
+                if f != 0.0:
+                    for c in range(p):
+                        b[col - off, c] -= f * b[col, c]
     else:
         for col in range(n):
+            lo = min(kv, col)
             for c in range(p):
                 acc = b[col, c]
-                for i in range(max(0, col - kv), col):
-                    acc -= lu_t[col, kv + i - col] * b[i, c]
+                for off in range(lo, 0, -1):
+                    acc -= lu_t[col, kv - off] * b[col - off, c]
                 b[col, c] = acc / lu_t[col, kv]
         for j in range(n - 2, -1, -1):
             km = min(kl, n - 1 - j)
@@ -333,7 +337,8 @@ def square_solve_checked(
 ) -> tuple:  # pragma: no cover - compiled
     """The square shortcut's solve (:func:`square_solve`) for *unscaled* right-hand sides
     ``top`` (N, p) and ``bottom`` (N, p), with its residual check (:func:`kkt_residuals`)
-    in the same pass, ``M`` given by its segment blocks.
+    in the same call, ``M`` given by its segment blocks; the products summed in the order
+    of :func:`kkt_residuals`.
 
     The scaled system's right-hand side is ``[c·top; r·bottom]``. Returns ``(x, prow,
     pcol, tcol, raw, max_eps, max_mu, max_ctop, max_rbottom, finite)``: ``x = [ε; μ]``
@@ -345,6 +350,7 @@ def square_solve_checked(
     """
     n = lu_t.shape[0]
     p = bottom.shape[1]
+    k, n1 = blocks.shape[0], blocks.shape[1]
     eps = np.empty((n, p))
     max_rb = 0.0
     for i in range(n):
@@ -357,59 +363,68 @@ def square_solve_checked(
     band_solve(lu_t, kl, ku, piv, eps, False)
     t = np.empty((n, p))
     max_ct = 0.0
-    for j in range(n):
-        for col in range(p):
-            ct = c * top[j, col]
-            max_ct = max(max_ct, abs(ct))
-            t[j, col] = ct - c2 * _block_dot(blocks, eps, j, col)
+    for s in range(k):
+        base = s * n1
+        for a in range(n1):
+            j = base + a
+            for col in range(p):
+                acc = 0.0
+                for b in range(n1):
+                    acc += blocks[s, a, b] * eps[base + b, col]
+                ct = c * top[j, col]
+                max_ct = max(max_ct, abs(ct))
+                t[j, col] = ct - c2 * acc
     band_solve(lu_t, kl, ku, piv, t, True)
     out = np.empty((2 * n, p))
     for i in range(n):
         for col in range(p):
             out[i, col] = eps[i, col]
             out[n + perm[i], col] = t[i, col]
-    # the residuals of x, from A (CSR) and the blocks of M
+    # the residuals of x, from A (CSR) and the blocks of M: all columns in one pass
     prow = np.zeros(n)
     raw = np.zeros(n)
     pcol = np.zeros(p)
     tcol = np.zeros(p)
+    grad = t  # reused for the scatter Aᵀ(rμ) (t is in out now)
+    grad[:] = 0.0
+    acc_c = np.empty(p)
     max_mu = 0.0
     max_eps = 0.0
     finite = True
-    grad = np.empty(n)  # the scatter of Aᵀ(rμ), one column at a time
-    for col in range(p):
-        grad[:] = 0.0
-        worst = 0.0
-        for i in range(n):
-            ri = r[i]
-            mu = out[n + i, col]
-            rmu = ri * mu
-            acc = 0.0
-            for q in range(a_ptr[i], a_ptr[i + 1]):
-                j = a_ind[q]
-                a = a_data[q]
-                acc += a * out[j, col]
-                grad[j] += a * rmu
-            res = abs(ri * acc - ri * bottom[i, col])
+    for i in range(n):
+        ri = r[i]
+        acc_c[:] = 0.0
+        for q in range(a_ptr[i], a_ptr[i + 1]):
+            j = a_ind[q]
+            a = a_data[q]
+            for col in range(p):
+                acc_c[col] += a * out[j, col]
+                grad[j, col] += a * (ri * out[n + i, col])
+        for col in range(p):
+            res = abs(ri * acc_c[col] - ri * bottom[i, col])
             prow[i] = max(prow[i], res)
-            worst = max(worst, res)
-            raw[i] = max(raw[i], abs(acc - bottom[i, col]))
-            mu = abs(mu)
+            pcol[col] = max(pcol[col], res)
+            raw[i] = max(raw[i], abs(acc_c[col] - bottom[i, col]))
+            mu = abs(out[n + i, col])
             if mu > max_mu:
                 max_mu = mu
             elif not mu <= max_mu:  # NaN
                 finite = False
-        pcol[col] = worst
-        worst = 0.0
-        for j in range(n):
-            res = abs(c2 * _block_dot(blocks, out, j, col) + grad[j] - c * top[j, col])
-            worst = max(worst, res)
-            e = abs(out[j, col])
-            if e > max_eps:
-                max_eps = e
-            elif not e <= max_eps:  # NaN
-                finite = False
-        tcol[col] = worst
+    for s in range(k):
+        base = s * n1
+        for a in range(n1):
+            j = base + a
+            for col in range(p):
+                acc = 0.0
+                for b in range(n1):
+                    acc += blocks[s, a, b] * out[base + b, col]
+                res = abs(c2 * acc + grad[j, col] - c * top[j, col])
+                tcol[col] = max(tcol[col], res)
+                e = abs(out[j, col])
+                if e > max_eps:
+                    max_eps = e
+                elif not e <= max_eps:  # NaN
+                    finite = False
     finite = finite and max_eps < np.inf and max_mu < np.inf
     return out, prow, pcol, tcol, raw, max_eps, max_mu, max_ct, max_rb, finite
 

@@ -171,3 +171,71 @@ def test_target_basis_equals_the_bernstein_basis(degree) -> None:
     got = _bernstein_columns(degree, u)
     np.testing.assert_allclose(got, want, rtol=1e-14, atol=0)
     np.testing.assert_allclose(got.sum(axis=1), 1.0, rtol=1e-14)  # a partition of unity
+
+
+numba_only = pytest.mark.skipif(
+    not __import__("btd_qp._accel", fromlist=["installed"]).installed(),
+    reason="numba (btd-qp[fast]) missing",
+)
+
+
+@numba_only
+@pytest.mark.parametrize("options", [{}, {"continuity": "parametric"}, {"smoothness": {1: 0.5}}])
+def test_fused_compiled_solve_and_check_equal_the_separate_ones(monkeypatch, options) -> None:
+    """The square shortcut solved and checked in one compiled call: the same point as the
+    LAPACK path, the same residuals as the numpy check of that point, and per row the
+    unscaled residuals ``|A ε − rhs|`` that the result reports."""
+    from btd_qp import PiecewiseBezier, _accel
+    from btd_qp.kkt import KKTSystem
+
+    k = 200
+    rng = np.random.default_rng(3)
+    traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 0.0], 0.0, float(k), k=k)
+    times = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
+    prob = DeformationProblem(traj, times, traj(times) + rng.normal(size=(k, 2)), **options)
+    monkeypatch.setenv(_accel.ENV, "numpy")
+    slow = KKTSystem(prob.layout)
+    monkeypatch.setenv(_accel.ENV, "numba")
+    fast = KKTSystem(prob.layout)
+    assert fast.method == "banded LU of A" and fast._nb is not None
+    top, bottom = prob.cost_linear(), prob.equality_rhs()
+    x, acc, raw = fast._solve_square_compiled(prob, top, bottom)
+    want = slow.solve_scaled(top, bottom)
+    assert np.abs(x - want).max() <= 1e-12 * np.abs(want).max()
+    rhs = slow.scaled_rhs(top, bottom)
+    scale = slow.data_scale(prob, bottom)
+    ref = slow.accuracy(x, rhs, data_scale=scale)  # numpy residuals of the same point
+    for got, exp in ((acc.primal, ref.primal), (acc.dual, ref.dual)):
+        assert abs(got - exp) <= 1e-12 * exp + 1e-300
+    np.testing.assert_array_equal(acc.rows, ref.rows)
+    eps = x[: prob.layout.n_control]
+    unscaled = np.abs(prob.layout.A @ eps - bottom).max(axis=1)
+    np.testing.assert_allclose(raw, unscaled, rtol=0, atol=1e-12 * np.abs(bottom).max())
+    assert prob.layout.residuals_by_family(raw) == pytest.approx(prob.residuals(eps), abs=1e-12)
+    # a perturbed point: large residuals, found alike
+    bent = x * (1.0 + 1e-6 * rng.normal(size=x.shape))
+    a_f, a_s = (
+        fast.accuracy(bent, rhs, data_scale=scale),
+        slow.accuracy(bent, rhs, data_scale=scale),
+    )
+    assert a_f.primal == pytest.approx(a_s.primal, rel=1e-12) and a_f.primal > 1e-9
+
+
+@numba_only
+def test_deform_reports_the_residuals_the_compiled_check_measured(monkeypatch) -> None:
+    from btd_qp import PiecewiseBezier, _accel, deform
+
+    k = 120
+    traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 1.0], 0.0, float(k), k=k)
+    times = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
+    targets = traj(times) + np.random.default_rng(8).normal(size=(k, 2))
+    results = {}
+    for mode in ("numpy", "numba"):
+        monkeypatch.setenv(_accel.ENV, mode)
+        results[mode] = deform(traj, times, targets)
+    got, want = results["numba"], results["numpy"]
+    assert "residual_rows" not in got.info and got.residuals.keys() == want.residuals.keys()
+    assert got.residuals == pytest.approx(want.residuals, abs=1e-12 * np.abs(targets).max())
+    assert got.multipliers == pytest.approx(want.multipliers, rel=1e-9, abs=1e-9)
+    moved = got.trajectory(times)
+    assert np.abs(moved - targets).max() <= 1e-9 * np.abs(targets).max()
