@@ -149,6 +149,14 @@ class PFPConfig:
         filter inflates its velocity variance (1 m/s), and the k-σ circle of the far
         predictions then covers much of the room (16 m at 8 s): a full-strength push from a
         prediction that says nothing about where the obstacle goes. Continuous mode only.
+    turn_weight : float
+        Weight ``w_κ`` [m⁴/s³] of a speed-aware bending cost on the plan's first segment,
+        ``w_κ / max(v₀, v_κ)⁴ · ∫ (n̂·p''(τ))² dτ``, with ``v₀`` the start velocity, ``n̂``
+        its normal and ``p`` the whole planned trajectory (reference plus deformation): at
+        the start speed this is ``w_κ ∫ κ² dτ``, the squared curvature. ``0`` (default)
+        disables it. Continuous mode without constraint plugins (docs/pfp.md §5).
+    turn_speed : float
+        ``v_κ`` [m/s], the speed below which the bending weight stops growing (default 0.5).
 
     Raises
     ------
@@ -192,6 +200,8 @@ class PFPConfig:
     pin_end: bool = False
     start_velocity_tolerance: float = 2.0
     field_uncertainty_cap: float | None = None
+    turn_weight: float = 0.0
+    turn_speed: float = 0.5
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
@@ -281,6 +291,8 @@ class PFPConfig:
             if getattr(self, name) is not None:
                 self._positive(name)
         self._positive("smoothness_weight", allow_zero=True)
+        self._positive("turn_weight", allow_zero=True)
+        self._positive("turn_speed")
         self._positive("start_velocity_tolerance")
         object.__setattr__(self, "pin_end", bool(self.pin_end))
         if self.field_step is not None:

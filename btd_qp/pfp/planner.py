@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _accel
 from .._validation import as_float_array
-from ..bernstein import bernstein_basis, derivative_matrix
+from ..bernstein import bernstein_basis, derivative_matrix, hodograph_gram
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
@@ -54,6 +54,10 @@ from .fields import (
 from .prediction import HorizonPredictor, ObjectEstimate, Room
 
 __all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
+
+#: Weight levels of the bending cost (:attr:`PFPConfig.turn_weight`): start speeds from
+#: ``turn_speed`` to ``turn_speed · 2^((L−1)/2)`` (0.5 to 2.8 m/s at the presets' 0.5 m/s).
+TURN_LEVELS = 6
 
 FloatArray = NDArray[np.float64]
 
@@ -610,6 +614,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
+            self._turn = self._turn_maps() if cfg.turn_weight > 0 and self._use_operator else None
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -638,6 +643,74 @@ class BTDPFPPlanner(_HorizonPlanner):
         if cfg.smoothness_weight > 0:
             options["smoothness"] = ((cfg.smoothness_order, cfg.smoothness_weight),)
         return options
+
+    def _turn_maps(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The bending cost's solution maps at :data:`TURN_LEVELS` weights (continuous mode).
+
+        Level ``j`` is the layout of :attr:`operator` with the extra cost
+        ``w_j ∫_{seg 0} (p'')² dτ`` on one coordinate, ``w_j = w_κ / v_κ⁴ · 4^(−j)`` (the
+        weight at the start speeds ``v_κ · 2^(j/2)``). The cost is on the whole trajectory
+        ``p = Q + ε`` (reference ``Q`` plus deformation), so besides the responses to the
+        field (``G_v``) and the start change (``G_s``) each level has the response ``G_b`` to
+        the reference's first-segment control points: its linear term ``−2 w_j X Q``.
+        Returns the weights ``(L,)`` and the stacked maps ``(L, N, N_nodes)``,
+        ``(L, N, r+1)``, ``(L, N, n+1)``.
+        """
+        cfg = self.config
+        n = cfg.degree
+        k = self._breakpoints_rel.size - 1
+        top_w = cfg.turn_weight / cfg.turn_speed**4
+        weights = top_w * 4.0 ** -np.arange(TURN_LEVELS)
+        gram = hodograph_gram(n, 2, self._h0)  # ∫_0^{h_0} (p'')² dτ = Qᵀ X Q
+        g_v, g_s, g_b = [], [], []
+        for w in weights:
+            blocks = np.zeros((k, n + 1, n + 1))
+            blocks[0] = w * gram
+            op = DeformationOperator(
+                self._breakpoints_rel,
+                self._target_times_rel,
+                degree=cfg.degree,
+                continuity=cfg.continuity,
+                target_weights=cfg.effective_target_weight,
+                extra_cost=blocks,
+                **self._continuous_layout_options(),
+            )
+            N = op.layout.n_control
+            top = np.zeros((N, n + 1))
+            top[: n + 1] = -2.0 * w * gram
+            bottom = np.zeros((op.layout.n_rows, n + 1))
+            g_b.append(op.kkt.solve_scaled(top, bottom)[:N])
+            g_v.append(np.asarray(op.g_v))
+            g_s.append(np.asarray(op.g_s))
+        return weights, np.stack(g_v), np.stack(g_s), np.stack(g_b)
+
+    def _bend(
+        self, base_cp: FloatArray, change: FloatArray, delta: FloatArray, eps: FloatArray
+    ) -> FloatArray:
+        """``eps`` with its component normal to the start velocity re-solved with the bending
+        cost of :attr:`PFPConfig.turn_weight` (weight by the start speed, interpolated in
+        log-weight between the two nearest levels of :meth:`_turn_maps`: a convex combination
+        of two feasible answers, so the held start state and every hard row still hold)."""
+        cfg = self.config
+        n, h = cfg.degree, self._h0
+        q = base_cp[0] + eps[: n + 1]
+        v0 = (n / h) * (q[1] - q[0])
+        speed = math.hypot(float(v0[0]), float(v0[1]))
+        if speed <= 1e-9:  # at rest: no direction to bend from
+            return eps
+        normal = np.array([-v0[1], v0[0]]) / speed
+        assert self._turn is not None
+        weights, g_v, g_s, g_b = self._turn
+        w = cfg.turn_weight / max(speed, cfg.turn_speed) ** 4
+        x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
+        j = min(int(x), weights.size - 2)
+        theta = min(max(x - j, 0.0), 1.0)
+        d_n = delta[1:] @ normal
+        s_n = change @ normal
+        b_n = base_cp[0] @ normal
+        e_n = [g_v[i] @ d_n + g_s[i] @ s_n + g_b[i] @ b_n for i in (j, j + 1)]
+        new_n = (1.0 - theta) * e_n[0] + theta * e_n[1]
+        return eps + np.outer(new_n - eps @ normal, normal)
 
     def reset(self) -> None:
         """Forget the previous plan (the C² start begins afresh at the next cycle)."""
@@ -885,6 +958,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
             if new_cp is not None:
                 eps = (new_cp - base_cp).reshape(-1, 2)
+        elif self._turn is not None:
+            eps = self._bend(base_cp, change, delta, eps)
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
