@@ -59,6 +59,8 @@ __all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
 #: ``turn_speed`` to ``turn_speed · 2^((L−1)/2)`` (0.5 to 2.8 m/s at the presets' 0.5 m/s).
 TURN_LEVELS = 6
 
+_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, ...]] = {}
+
 FloatArray = NDArray[np.float64]
 
 
@@ -614,7 +616,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
-            self._turn = self._turn_maps() if cfg.turn_weight > 0 and self._use_operator else None
+            self._turn = _turn_maps(self) if cfg.turn_weight > 0 and self._use_operator else None
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -644,52 +646,12 @@ class BTDPFPPlanner(_HorizonPlanner):
             options["smoothness"] = ((cfg.smoothness_order, cfg.smoothness_weight),)
         return options
 
-    def _turn_maps(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """The bending cost's solution maps at :data:`TURN_LEVELS` weights (continuous mode).
-
-        Level ``j`` is the layout of :attr:`operator` with the extra cost
-        ``w_j ∫_{seg 0} (p'')² dτ`` on one coordinate, ``w_j = w_κ / v_κ⁴ · 4^(−j)`` (the
-        weight at the start speeds ``v_κ · 2^(j/2)``). The cost is on the whole trajectory
-        ``p = Q + ε`` (reference ``Q`` plus deformation), so besides the responses to the
-        field (``G_v``) and the start change (``G_s``) each level has the response ``G_b`` to
-        the reference's first-segment control points: its linear term ``−2 w_j X Q``.
-        Returns the weights ``(L,)`` and the stacked maps ``(L, N, N_nodes)``,
-        ``(L, N, r+1)``, ``(L, N, n+1)``.
-        """
-        cfg = self.config
-        n = cfg.degree
-        k = self._breakpoints_rel.size - 1
-        top_w = cfg.turn_weight / cfg.turn_speed**4
-        weights = top_w * 4.0 ** -np.arange(TURN_LEVELS)
-        gram = hodograph_gram(n, 2, self._h0)  # ∫_0^{h_0} (p'')² dτ = Qᵀ X Q
-        g_v, g_s, g_b = [], [], []
-        for w in weights:
-            blocks = np.zeros((k, n + 1, n + 1))
-            blocks[0] = w * gram
-            op = DeformationOperator(
-                self._breakpoints_rel,
-                self._target_times_rel,
-                degree=cfg.degree,
-                continuity=cfg.continuity,
-                target_weights=cfg.effective_target_weight,
-                extra_cost=blocks,
-                **self._continuous_layout_options(),
-            )
-            N = op.layout.n_control
-            top = np.zeros((N, n + 1))
-            top[: n + 1] = -2.0 * w * gram
-            bottom = np.zeros((op.layout.n_rows, n + 1))
-            g_b.append(op.kkt.solve_scaled(top, bottom)[:N])
-            g_v.append(np.asarray(op.g_v))
-            g_s.append(np.asarray(op.g_s))
-        return weights, np.stack(g_v), np.stack(g_s), np.stack(g_b)
-
     def _bend(
         self, base_cp: FloatArray, change: FloatArray, delta: FloatArray, eps: FloatArray
     ) -> FloatArray:
         """``eps`` with its component normal to the start velocity re-solved with the bending
         cost of :attr:`PFPConfig.turn_weight` (weight by the start speed, interpolated in
-        log-weight between the two nearest levels of :meth:`_turn_maps`: a convex combination
+        log-weight between the two nearest levels of :func:`_turn_maps`: a convex combination
         of two feasible answers, so the held start state and every hard row still hold)."""
         cfg = self.config
         n, h = cfg.degree, self._h0
@@ -1104,6 +1066,57 @@ class BTDPFPPlanner(_HorizonPlanner):
         for name in left_out:
             self.relaxed_plugins[name] = self.relaxed_plugins.get(name, 0) + 1
         return np.array(result.trajectory.control_points)
+
+
+def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
+    """The bending cost's solution maps at :data:`TURN_LEVELS` weights (continuous mode).
+
+    Level ``j`` is the layout of :attr:`operator` with the extra cost
+    ``w_j ∫_{seg 0} (p'')² dτ`` on one coordinate, ``w_j = w_κ / v_κ⁴ · 4^(−j)`` (the
+    weight at the start speeds ``v_κ · 2^(j/2)``). The cost is on the whole trajectory
+    ``p = Q + ε`` (reference ``Q`` plus deformation), so besides the responses to the
+    field (``G_v``) and the start change (``G_s``) each level has the response ``G_b`` to
+    the reference's first-segment control points: its linear term ``−2 w_j X Q``.
+    Returns the weights ``(L,)`` and the stacked maps ``(L, N, N_nodes)``,
+    ``(L, N, r+1)``, ``(L, N, n+1)``, read-only and kept per configuration (the layout
+    depends on nothing else): 6 operators cost about 0.15 s.
+    """
+    cfg = planner.config
+    cached = _TURN_CACHE.get(cfg)
+    if cached is not None:
+        return cached
+    n = cfg.degree
+    k = planner._breakpoints_rel.size - 1
+    top_w = cfg.turn_weight / cfg.turn_speed**4
+    weights = top_w * 4.0 ** -np.arange(TURN_LEVELS)
+    gram = hodograph_gram(n, 2, planner._h0)  # ∫_0^{h_0} (p'')² dτ = Qᵀ X Q
+    g_v, g_s, g_b = [], [], []
+    for w in weights:
+        blocks = np.zeros((k, n + 1, n + 1))
+        blocks[0] = w * gram
+        op = DeformationOperator(
+            planner._breakpoints_rel,
+            planner._target_times_rel,
+            degree=cfg.degree,
+            continuity=cfg.continuity,
+            target_weights=cfg.effective_target_weight,
+            extra_cost=blocks,
+            **planner._continuous_layout_options(),
+        )
+        N = op.layout.n_control
+        top = np.zeros((N, n + 1))
+        top[: n + 1] = -2.0 * w * gram
+        bottom = np.zeros((op.layout.n_rows, n + 1))
+        g_b.append(op.kkt.solve_scaled(top, bottom)[:N])
+        g_v.append(np.asarray(op.g_v))
+        g_s.append(np.asarray(op.g_s))
+    maps = (weights, np.stack(g_v), np.stack(g_s), np.stack(g_b))
+    for arr in maps:
+        arr.setflags(write=False)
+    if len(_TURN_CACHE) >= 8:
+        _TURN_CACHE.clear()
+    _TURN_CACHE[cfg] = maps
+    return maps
 
 
 class PFPPlanner(_HorizonPlanner):

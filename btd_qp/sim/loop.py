@@ -99,6 +99,7 @@ SIMULATION_PFP_SETTINGS: dict[str, Any] = {
     "smoothness_order": 3,
     "smoothness_weight": 0.3,
     "start_state": "previous",
+    "turn_weight": 10.0,
 }
 
 #: The presets of ``btd-qp simulate|montecarlo --settings``: ``"paper"`` keeps the paper's
