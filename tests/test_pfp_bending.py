@@ -100,9 +100,7 @@ def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner) -> 
 
 
 @pytest.mark.parametrize("speed", [0.8, 1.3, 5.0])
-def test_bent_plan_keeps_the_start_state_at_any_speed(
-    planner: BTDPFPPlanner, speed: float
-) -> None:
+def test_bent_plan_keeps_the_start_state_at_any_speed(planner: BTDPFPPlanner, speed: float) -> None:
     # between two levels the answer is a convex combination: still feasible, C² start held
     cfg = planner.config
     n, h = cfg.degree, planner._h0
@@ -119,14 +117,25 @@ def test_bent_plan_keeps_the_start_state_at_any_speed(
     np.testing.assert_allclose(A @ bent, A @ eps, atol=1e-9 * np.abs(A @ eps).max())
 
 
-def _executed_curvature(run) -> float:
-    """Largest curvature ``|v × a| / |v|³`` of the executed plans, sampled 10 times per
-    control period where the speed is at least 0.5 m/s (the threshold of the metric)."""
+class _Recording(BTDPFPPlanner):
+    """Keeps every cycle's trajectory (``_remember`` gets the final plan of each cycle)."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.plans = []
+
+    def _remember(self, t, trajectory) -> None:
+        super()._remember(t, trajectory)
+        self.plans.append((t, trajectory))
+
+
+def _executed_curvature(planner: _Recording, dt: float) -> float:
+    """Largest curvature ``|v × a| / |v|³`` of the plans over the periods they were executed,
+    sampled 10 times per control period where the speed is at least 0.5 m/s (the threshold
+    of the metric)."""
     worst = 0.0
-    dt = run.config.control_period
-    for rec in run.plans:
-        traj = rec.trajectory
-        t = rec.time + np.linspace(0.0, dt, 11)
+    for t0, traj in planner.plans:
+        t = t0 + np.linspace(0.0, dt, 11)
         v = traj.derivative(1)(t)
         a = traj.derivative(2)(t)
         speed = np.hypot(v[:, 0], v[:, 1])
@@ -147,10 +156,12 @@ def test_no_sharp_low_speed_turn_before_a_goal() -> None:
     for weight in (0.0, None):
         over = {} if weight is None else {"turn_weight": weight}
         cfg = simulation_pfp_config(scenario.robot_radius, "simulation", **over)
-        run = simulate(scenario, BTDPFPPlanner(cfg), seed=seed)
+        planner = _Recording(cfg)
+        run = simulate(scenario, planner, seed=seed, record=False)
         metrics = run.metrics()
         assert metrics.success
-        curvature[weight] = (metrics.max_curvature, _executed_curvature(run))
+        dt = run.config.control_period
+        curvature[weight] = (metrics.max_curvature, _executed_curvature(planner, dt))
     old, new = curvature[0.0], curvature[None]
     assert old[0] > 5.0 and old[1] > 5.0
     assert new[0] < 3.0 and new[1] < 3.0
