@@ -57,23 +57,9 @@ def _warm_up(k: ModuleType) -> None:
     z2, z4 = np.zeros(2), np.zeros(4)
     grid = np.array([0.0, 0.5, 1.0])
     q = np.zeros((3, 2, 2))
-    pos, reach, _, _ = k.track_reach(
+    k.track_reach(
         np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.array([-9.0, -9.0, 9.0, 9.0]),
         True, grid, q, np.zeros((4, 4)), q, 0.3, 2.0, 2, np.inf,
-    )  # fmt: skip
-    k.field_iterations(
-        np.zeros((3, 2)), np.zeros(3, dtype=np.int64), np.zeros((3, 4)), np.zeros((2, 4)),
-        np.zeros((2, 3)), np.zeros((4, 2)),
-        np.zeros(3), pos, reach, 1.0, 2.0, 3.0, 1,
-    )  # fmt: skip
-    maps = (np.zeros(3, dtype=np.int64), np.zeros((3, 4)), np.zeros((2, 4)), np.zeros((2, 3)),
-            np.zeros(3))  # fmt: skip
-    k.continuous_cycle(
-        (np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), np.zeros((4, 4))),
-        (np.array([-9.0, -9.0, 9.0, 9.0]), True), (grid, q, q), np.array([0.3, 2.0, np.inf]),
-        np.zeros((2, 2)),
-        np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((4, 2)), maps, np.array([1.0, 2.0, 3.0]),
-        2, 1,
     )  # fmt: skip
     k.robot_prediction(
         z4, z2, np.eye(4), np.zeros((4, 2)), 3, 1.0, 0.1, 0.2, 1.0, 1.0,
@@ -87,30 +73,37 @@ def _warm_up(k: ModuleType) -> None:
         z4, grid, z2, np.zeros((1, 2)), np.ones(1), 1.0, 0.1, 0.2, 1.0, 1.0, 1.0, 2.0, 3.0
     )
     x = np.zeros(4)
-    x.setflags(write=False)  # an ObjectEstimate's state is read-only
-    for v in (x[2:], z2):  # velocity and acceleration: the estimate's or computed
-        for a in (x[2:], z2):
-            k.start_change(np.zeros((1, 6, 2))[0], 5, 1.0, x[:2], v, a, 3)
-    prev = np.zeros((2, 3, 2))
-    prev.setflags(write=False)  # the previous plan's control points are read-only
-    bps = np.array([0.0, 0.5, 1.0])  # two segments of degree 2: six control points
-    maps6 = (maps[0], maps[1], np.zeros((2, 6)), maps[3], maps[4])
-    robot_P = np.zeros((4, 4))
-    robot_P.setflags(write=False)  # an ObjectEstimate's arrays are read-only
-    for predict in (0.0, 1.0):
-        k.btd_cycle(
-            (np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), robot_P),
-            (np.array([-9.0, -9.0, 9.0, 9.0]), True), (grid, q, q), np.array([0.3, 2.0, np.inf]),
-            (x, z2, np.eye(4), np.zeros((4, 2)),
-             np.array([1.0, 0.1, 0.2, 1.0, 1.0, predict, 0.1]), np.zeros((2, 6))),
-            (np.zeros((6, 2)), bps, np.zeros((2, 2, 3)), np.zeros((2, 1, 3)),
-             np.array([3.0, 2.0, 0.5])),
-            prev, 0.25, np.zeros((3, 2)), np.zeros((6, 3)), maps6, np.array([1.0, 2.0, 3.0]), 2, 1,
-        )  # fmt: skip
+    robot_P, prev = np.zeros((4, 4)), np.zeros((2, 3, 2))
+    for a in (x, robot_P, prev):
+        a.setflags(write=False)  # an estimate's arrays, a plan's control points
+    k.btd_cycle(
+        *_small_cycle(k), np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), x, robot_P, z2,
+        np.zeros((2, 6)), prev, 0.25, 1.0, True,
+    )  # fmt: skip
     cps, bp = np.zeros((1, 3, 2)), np.array([0.0, 1.0])
     for a in (cps, bp):
         a.setflags(write=False)  # as a PiecewiseBezier holds them
     k.bezier_derivatives(cps, bp, bp[1:], np.array([0.0, 0.5]))
+
+
+def _small_cycle(k: ModuleType) -> tuple[object, object]:
+    """Packed constants of a two-point, two-segment quadratic cycle (the kernel's types)."""
+    import numpy as np
+
+    N, K = 3, 6  # grid nodes (every second one an instant), control points
+    arrays = {
+        "room": [-9.0, -9.0, 9.0, 9.0], "A": np.eye(4), "B": np.zeros((4, 2)),
+        "times": np.linspace(0.0, 1.0, N), "q_obs": np.zeros((N, 2, 2)),
+        "q_rob": np.zeros((N, 2, 2)), "ref_map": np.zeros((K, 2)), "breakpoints": [0, 0.5, 1],
+        "d1": np.zeros((2, 2, 3)), "d2": np.zeros((2, 1, 3)), "e_points": np.zeros((N, 2)),
+        "g_s": np.zeros((K, 3)), "e_vals": np.zeros((N, 3)), "g_vt": np.zeros((N - 1, K)),
+        "eg_t": np.zeros((N - 1, N)), "node_gain": np.zeros(N), "rel_times": [0.0, 1.0],
+        "e_start": np.zeros(N, dtype=np.int64),
+    }  # fmt: skip
+    scalars = dict.fromkeys(k.CYCLE_SCALARS, 1.0)
+    ints = {"m": 2, "N": N, "k": 2, "n": 2, "r1": 3, "sub": 2, "iterations": 2, "W": 3,
+            "has_room": 1, "predict": 1}  # fmt: skip
+    return k.pack_cycle(arrays, scalars, ints)  # type: ignore[no-any-return]
 
 
 def cycle_kernels(mode: str) -> ModuleType | None:

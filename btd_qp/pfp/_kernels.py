@@ -85,18 +85,13 @@ def track_reach(
     rob_r = np.empty(N)
     for j in range(N):
         t = times[j]
-        c = np.empty((2, 2))
-        for a in range(2):
-            for b in range(2):
-                c[a, b] = (
-                    robot_P[a, b]
-                    + t * (robot_P[a, 2 + b] + robot_P[b, 2 + a])
-                    + t * t * robot_P[2 + a, 2 + b]
-                    + q_rob[j, a, b]
-                )
-        rob_r[j] = min(_urad(c[0, 0], c[0, 1], c[1, 0], c[1, 1], k_sigma), cap)
+        c00 = _cov_at(robot_P, q_rob, j, t, 0, 0)  # scalars: no array per node
+        c01 = _cov_at(robot_P, q_rob, j, t, 0, 1)
+        c10 = _cov_at(robot_P, q_rob, j, t, 1, 0)
+        c11 = _cov_at(robot_P, q_rob, j, t, 1, 1)
+        rob_r[j] = min(_urad(c00, c01, c10, c11, k_sigma), cap)
         if j % sub == 0:
-            rob_cov[j // sub] = c
+            _store_cov(rob_cov[j // sub], c00, c01, c10, c11)
     for i in range(n):
         lo0, lo1 = room[0] + radii[i], room[1] + radii[i]
         hi0, hi1 = room[2] - radii[i], room[3] - radii[i]
@@ -123,11 +118,28 @@ def track_reach(
             c10 *= sign
             reach[i, j] = base + rob_r[j] + min(_urad(c00, c01, c10, c11, k_sigma), cap)
             if j % sub == 0:
-                obs_cov[i, j // sub, 0, 0] = c00
-                obs_cov[i, j // sub, 0, 1] = c01
-                obs_cov[i, j // sub, 1, 0] = c10
-                obs_cov[i, j // sub, 1, 1] = c11
+                _store_cov(obs_cov[i, j // sub], c00, c01, c10, c11)
     return pos, reach, obs_cov, rob_cov
+
+
+@numba.njit(inline="always", **_JIT)
+def _cov_at(
+    P: np.ndarray, q: np.ndarray, j: int, t: float, a: int, b: int
+) -> float:  # pragma: no cover
+    """Entry ``(a, b)`` of the position covariance ``t`` after ``P``: ``P_ab + t (P_a,2+b +
+    P_b,2+a) + t² P_2+a,2+b + q[j]_ab`` (the robot's, unmirrored)."""
+    return P[a, b] + t * (P[a, 2 + b] + P[b, 2 + a]) + t * t * P[2 + a, 2 + b] + q[j, a, b]
+
+
+@numba.njit(inline="always", **_JIT)
+def _store_cov(
+    out: np.ndarray, c00: float, c01: float, c10: float, c11: float
+) -> None:  # pragma: no cover
+    """``out (2, 2) = [[c00, c01], [c10, c11]]``."""
+    out[0, 0] = c00
+    out[0, 1] = c01
+    out[1, 0] = c10
+    out[1, 1] = c11
 
 
 @numba.njit(**_JIT)
@@ -140,52 +152,113 @@ def continuous_repulsion(
     fmax: float,
     out: np.ndarray,
 ) -> None:  # pragma: no cover
-    """``fields._repulsion(..., window=True)`` into ``out (N, 2)`` (window clearance, FIRAS, sum).
+    """``fields._repulsion(..., window=True)`` into ``out (N, 2)`` (window clearance, FIRAS, sum):
+    :func:`_repulsion_xy` on the robot's coordinates."""
+    N = out.shape[0]
+    fx = np.empty(N)
+    fy = np.empty(N)
+    _repulsion_xy(robot[:, 0], robot[:, 1], obs, reach, gain, rho0, fmax, fx, fy)
+    out[:, 0] = fx
+    out[:, 1] = fy
 
-    Terms with a clearance ``≥ ρ₀`` are zero in FIRAS and skipped.
-    """
-    n, N = reach.shape
-    out[:, :] = 0.0
-    for i in range(n):
-        # the candidate of the node's left half-window (second half of interval j − 1)
-        left_r, left_d, left_x, left_y = 0.0, 0.0, 0.0, 0.0
-        for j in range(N - 1):
-            ax = robot[j, 0] - obs[i, j, 0]
-            ay = robot[j, 1] - obs[i, j, 1]
-            bx = robot[j + 1, 0] - obs[i, j + 1, 0] - ax
-            by = robot[j + 1, 1] - obs[i, j + 1, 1] - ay
-            bb = bx * bx + by * by
-            ab = ax * bx + ay * by
-            s = -ab / bb if bb > 0.0 else 0.0
-            R = max(reach[i, j], reach[i, j + 1])
-            s1 = min(max(s, 0.0), 0.5)
-            s2 = min(max(s, 0.5), 1.0)
-            q1x, q1y = ax + s1 * bx, ay + s1 * by
-            q2x, q2y = ax + s2 * bx, ay + s2 * by
-            d1 = math.sqrt(q1x * q1x + q1y * q1y)
-            d2 = math.sqrt(q2x * q2x + q2y * q2y)
-            r1 = d1 - R
-            if j == 0 or not left_r <= r1:
-                if r1 < rho0:
-                    _push(out, j, _firas(r1, gain, rho0, fmax), q1x, q1y, d1)
-            elif left_r < rho0:
-                _push(out, j, _firas(left_r, gain, rho0, fmax), left_x, left_y, left_d)
-            left_r, left_d, left_x, left_y = d2 - R, d2, q2x, q2y
-        if left_r < rho0:
-            _push(out, N - 1, _firas(left_r, gain, rho0, fmax), left_x, left_y, left_d)
+
+#: An interval whose relative path stays farther than ``(ρ₀ + R) · _FAR`` along x or y from
+#: the obstacle has both clearances ``≥ ρ₀`` as :func:`_repulsion_xy` rounds them (the
+#: margin is ~10⁷ times their rounding), so its FIRAS terms are zero without computing them.
+_FAR = 1.0 + 1e-9
 
 
 @numba.njit(**_JIT)
-def _push(
-    out: np.ndarray, j: int, mag: float, dx: float, dy: float, dist: float
+def _repulsion_xy(
+    px: np.ndarray,
+    py: np.ndarray,
+    obs: np.ndarray,
+    reach: np.ndarray,
+    gain: float,
+    rho0: float,
+    fmax: float,
+    fx: np.ndarray,
+    fy: np.ndarray,
 ) -> None:  # pragma: no cover
+    """``fields._repulsion(..., window=True)`` of the points ``(px, py) (N,)`` into ``fx, fy``.
+
+    On every interval, the closest approach on each half; a node takes the smaller of its
+    two half-windows. A clearance ``≥ ρ₀`` gives no FIRAS term; an interval certified that
+    far (:data:`_FAR`) gets ``+∞`` for both, which selects and pushes exactly as the computed
+    values would: the forces are those of the full computation, bit for bit.
+    """
+    n, N = reach.shape
+    fx[:] = 0.0
+    fy[:] = 0.0
+    for i in range(n):
+        # the candidate of the node's left half-window (second half of interval j − 1)
+        left_r, left_d, left_x, left_y = math.inf, 0.0, 0.0, 0.0
+        for j in range(N - 1):
+            ax = px[j] - obs[i, j, 0]
+            ay = py[j] - obs[i, j, 1]
+            bx = px[j + 1] - obs[i, j + 1, 0] - ax
+            by = py[j + 1] - obs[i, j + 1, 1] - ay
+            R = max(reach[i, j], reach[i, j + 1])
+            lim = (R + rho0) * _FAR
+            ex, ey = ax + bx, ay + by  # a + s b lies between a and a + b, rounded or not
+            if min(ax, ex) > lim or max(ax, ex) < -lim or min(ay, ey) > lim or max(ay, ey) < -lim:
+                r1, d1, q1x, q1y = math.inf, 0.0, 0.0, 0.0
+                r2, d2, q2x, q2y = math.inf, 0.0, 0.0, 0.0
+            else:
+                bb = bx * bx + by * by
+                ab = ax * bx + ay * by
+                s = -ab / bb if bb > 0.0 else 0.0
+                s1 = min(max(s, 0.0), 0.5)
+                s2 = min(max(s, 0.5), 1.0)
+                q1x, q1y = ax + s1 * bx, ay + s1 * by
+                q2x, q2y = ax + s2 * bx, ay + s2 * by
+                d1 = math.sqrt(q1x * q1x + q1y * q1y)
+                d2 = math.sqrt(q2x * q2x + q2y * q2y)
+                r1 = d1 - R
+                r2 = d2 - R
+            if j == 0 or not left_r <= r1:
+                if r1 < rho0:
+                    _add_push(fx, fy, j, _firas(r1, gain, rho0, fmax), q1x, q1y, d1)
+            elif left_r < rho0:
+                _add_push(fx, fy, j, _firas(left_r, gain, rho0, fmax), left_x, left_y, left_d)
+            left_r, left_d, left_x, left_y = r2, d2, q2x, q2y
+        if left_r < rho0:
+            _add_push(fx, fy, N - 1, _firas(left_r, gain, rho0, fmax), left_x, left_y, left_d)
+
+
+@numba.njit(inline="always", **_JIT)
+def _push(mag: float, dx: float, dy: float, dist: float) -> tuple[float, float]:  # pragma: no cover
     """``fields._summed_push`` of one term: ``mag`` along ``(dx, dy)/dist`` (+x if ``dist = 0``)."""
     if dist > 0.0:
         scale = mag / dist
-        out[j, 0] += scale * dx
-        out[j, 1] += scale * dy
-    else:
-        out[j, 0] += mag
+        return scale * dx, scale * dy
+    return mag, 0.0
+
+
+@numba.njit(inline="always", **_JIT)
+def _add_push(
+    fx: np.ndarray, fy: np.ndarray, j: int, mag: float, dx: float, dy: float, dist: float
+) -> None:  # pragma: no cover
+    """:func:`_push` added to node ``j`` of ``fx, fy``."""
+    px, py = _push(mag, dx, dy, dist)
+    fx[j] += px
+    fy[j] += py
+
+
+@numba.njit(**_JIT)
+def _point_push(
+    dx: float, dy: float, reach: float, gain: float, rho0: float, fmax: float, unit: bool
+) -> tuple[float, float]:  # pragma: no cover
+    """FIRAS push of one obstacle on a point ``(dx, dy)`` away, clearance ``|d| − reach``.
+
+    ``unit``: ``mag · (d/|d|)`` (the reactive baseline's ``_force``); else ``(mag/|d|) · d``
+    (``fields._summed_push``). Coincident centres push along +x.
+    """
+    dist = math.hypot(dx, dy)
+    mag = _firas(dist - reach, gain, rho0, fmax)
+    if unit and dist > 0.0:
+        return mag * (dx / dist), mag * (dy / dist)
+    return _push(mag, dx, dy, dist)
 
 
 @numba.njit(**_JIT)
@@ -211,44 +284,60 @@ def field_iterations(
     only on its segment's control points: ``E[j, E_start[j] + w] = E_vals[j, w]``.
     ``EGt = (E G_v)ᵀ`` is the pre-folded map of ``Δ[1:]`` to the points and ``g_vt = G_vᵀ``
     (both transposed: a node's column is contiguous; nodes without displacement are skipped).
-    Returns ``ε (K, 2)``, ``Δ (N, 2)`` and the last force.
+    The points are kept as x and y arrays (contiguous columns: vector loops; every entry
+    summed in the same order). Returns ``ε (K, 2)``, ``Δ (N, 2)`` and the last force.
     """
     N = base_grid.shape[0]
     W = E_vals.shape[1]
-    start = np.empty((N, 2))
+    sx = np.empty(N)
+    sy = np.empty(N)
     for j in range(N):
-        for c in range(2):
-            acc = base_grid[j, c]
-            for w in range(W):
-                acc += E_vals[j, w] * eps_start[E_start[j] + w, c]
-            start[j, c] = acc
-    points = start.copy()
+        acc_x, acc_y = base_grid[j, 0], base_grid[j, 1]
+        for w in range(W):
+            acc_x += E_vals[j, w] * eps_start[E_start[j] + w, 0]
+            acc_y += E_vals[j, w] * eps_start[E_start[j] + w, 1]
+        sx[j], sy[j] = acc_x, acc_y
+    px, py = sx.copy(), sy.copy()
     delta = np.zeros((N, 2))
-    force = np.zeros((N, 2))
+    fx, fy = np.zeros(N), np.zeros(N)
     for it in range(iterations):
-        continuous_repulsion(points, obs, reach, gain, rho0, fmax, force)
+        _repulsion_xy(px, py, obs, reach, gain, rho0, fmax, fx, fy)
         for j in range(N):
-            delta[j, 0] += node_gain[j] * force[j, 0]
-            delta[j, 1] += node_gain[j] * force[j, 1]
+            delta[j, 0] += node_gain[j] * fx[j]
+            delta[j, 1] += node_gain[j] * fy[j]
         if it + 1 == iterations:
             break  # the points of the last displacements are not needed
-        points[:, :] = start
-        _add_columns(points, EGt, delta)
-    eps = eps_start.copy()
-    _add_columns(eps, g_vt, delta)
+        px[:] = sx
+        py[:] = sy
+        _add_columns(px, py, EGt, delta)
+    K = eps_start.shape[0]
+    ex, ey = np.empty(K), np.empty(K)
+    for r in range(K):
+        ex[r], ey[r] = eps_start[r, 0], eps_start[r, 1]
+    _add_columns(ex, ey, g_vt, delta)
+    eps = np.empty((K, 2))
+    eps[:, 0] = ex
+    eps[:, 1] = ey
+    force = np.empty((N, 2))
+    force[:, 0] = fx
+    force[:, 1] = fy
     return eps, delta, force
 
 
 @numba.njit(**_JIT)
-def _add_columns(out: np.ndarray, Mt: np.ndarray, delta: np.ndarray) -> None:  # pragma: no cover
-    """``out += Mt.T @ delta[1:]`` (``Mt (N−1, r)``, ``delta (N, 2)``), zero rows skipped."""
+def _add_columns(
+    x: np.ndarray, y: np.ndarray, Mt: np.ndarray, delta: np.ndarray
+) -> None:  # pragma: no cover
+    """``(x, y) += Mt.T @ delta[1:]`` (``Mt (N−1, r)``, ``delta (N, 2)``), zero rows skipped."""
     for q in range(1, delta.shape[0]):
         dx, dy = delta[q, 0], delta[q, 1]
         if dx == 0.0 and dy == 0.0:
             continue
-        for r in range(out.shape[0]):
-            out[r, 0] += Mt[q - 1, r] * dx
-            out[r, 1] += Mt[q - 1, r] * dy
+        col = Mt[q - 1]
+        for r in range(x.shape[0]):
+            x[r] += col[r] * dx
+        for r in range(y.shape[0]):
+            y[r] += col[r] * dy
 
 
 @numba.njit(**_JIT)
@@ -321,15 +410,12 @@ def robot_prediction(
         if repulsion:
             rx, ry = 0.0, 0.0
             for i in range(n):
-                dx = px - obs_pos[i, j, 0]
-                dy = py - obs_pos[i, j, 1]
-                dist = math.hypot(dx, dy)
-                mag = _firas(dist - (obs_reach[i, j] + robot_sigma[j]), gain, rho0, fmax)
-                if dist > 0.0:
-                    rx += mag / dist * dx
-                    ry += mag / dist * dy
-                else:
-                    rx += mag
+                reach = obs_reach[i, j] + robot_sigma[j]
+                fx_i, fy_i = _point_push(
+                    px - obs_pos[i, j, 0], py - obs_pos[i, j, 1], reach, gain, rho0, fmax, False
+                )
+                rx += fx_i
+                ry += fy_i
             f_rep[j, 0], f_rep[j, 1] = rx, ry
             ax, ay = fx + rx, fy + ry
         if j + 1 < m:
@@ -496,15 +582,11 @@ def reactive_rollout(
         f_att[j, 0], f_att[j, 1] = fx, fy
         rx, ry = 0.0, 0.0
         for i in range(obs_pos.shape[0]):
-            dx = px - obs_pos[i, 0]
-            dy = py - obs_pos[i, 1]
-            dist = math.hypot(dx, dy)
-            mag = _firas(dist - reach[i], gain, rho0, fmax)
-            if dist > 0.0:
-                rx += mag * (dx / dist)
-                ry += mag * (dy / dist)
-            else:
-                rx += mag
+            fx_i, fy_i = _point_push(
+                px - obs_pos[i, 0], py - obs_pos[i, 1], reach[i], gain, rho0, fmax, True
+            )
+            rx += fx_i
+            ry += fy_i
         f_rep[j, 0], f_rep[j, 1] = rx, ry
         if j + 1 == N:
             break
@@ -561,48 +643,6 @@ def bezier_derivatives(
 
 
 @numba.njit(**_JIT)
-def continuous_cycle(
-    objects: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-    walls: tuple[np.ndarray, bool],
-    grid: tuple[np.ndarray, np.ndarray, np.ndarray],
-    sizes: np.ndarray,
-    S: np.ndarray,
-    change: np.ndarray,
-    E_points: np.ndarray,
-    g_s: np.ndarray,
-    maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-    firas: np.ndarray,
-    sub: int,
-    iterations: int,
-) -> tuple[
-    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
-]:  # pragma: no cover
-    """The numerical core of a continuous BTD-PFP cycle in one call: :func:`track_reach`,
-    the Fig. 3 curve at the grid ``E_points S``, the held start ``ε_start = G_s s`` and
-    :func:`field_iterations`. ``objects = (X, P, radii, robot_P)``, ``walls = (room,
-    use_room)``, ``grid = (times, q_obs, q_rob)``, ``sizes = (r_r, k_σ, cap)``,
-    ``firas = (η, ρ₀, F_max)``, ``maps = (E_start, E_vals, G_vᵀ, (E G_v)ᵀ, node_gain)``.
-
-    Returns ``ε``, ``Δ``, the last force, the curve at the grid, the obstacles on the grid
-    and the obstacle and robot covariances at every ``sub``-th node.
-    """
-    X, P, radii, robot_P = objects
-    times, q_obs, q_rob = grid
-    pos, reach, obs_cov, rob_cov = track_reach(
-        X, P, radii, walls[0], walls[1], times, q_obs, robot_P, q_rob, sizes[0], sizes[1], sub,
-        sizes[2],
-    )  # fmt: skip
-    base_grid = _times_points(E_points, S)
-    eps_start = _times_points(g_s, change)
-    E_start, E_vals, g_vt, EGt, node_gain = maps
-    eps, delta, force = field_iterations(
-        base_grid, E_start, E_vals, g_vt, EGt, eps_start, node_gain, pos, reach,
-        firas[0], firas[1], firas[2], iterations,
-    )  # fmt: skip
-    return eps, delta, force, base_grid, pos, obs_cov, rob_cov
-
-
-@numba.njit(**_JIT)
 def start_change(
     q: np.ndarray, n: int, h: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, r1: int
 ) -> np.ndarray:  # pragma: no cover
@@ -629,93 +669,197 @@ def _times_points(M: np.ndarray, V: np.ndarray) -> np.ndarray:  # pragma: no cov
     return out
 
 
+#: The float slots of :func:`btd_cycle`'s packed constants (:func:`pack_cycle`), in order.
+CYCLE_ARRAYS = (
+    "scalars", "room", "A", "B", "times", "q_obs", "q_rob", "ref_map", "breakpoints", "d1",
+    "d2", "e_points", "g_s", "e_vals", "g_vt", "eg_t", "node_gain", "rel_times",
+)  # fmt: skip
+#: The entries of ``scalars``.
+CYCLE_SCALARS = (
+    "robot_radius", "k_sigma", "cap", "gain", "rho0", "fmax", "mass", "k_p", "k_v",
+    "max_force", "max_speed", "tolerance", "h1",
+)  # fmt: skip
+#: The integers, after the slots' offsets; then ``E_start (N,)``.
+CYCLE_INTS = ("m", "N", "k", "n", "r1", "sub", "iterations", "W", "has_room", "predict")
+_NA, _NS = len(CYCLE_ARRAYS), len(CYCLE_SCALARS)
+(_R_ROBOT, _K_SIGMA, _CAP, _GAIN, _RHO0, _FMAX, _MASS, _K_P, _K_V, _F_ATT, _V_MAX, _TOL,
+ _H1) = range(_NS)  # fmt: skip
+(_SC, _ROOM, _A, _B, _TIMES, _QOBS, _QROB, _REF, _BP, _D1, _D2, _EPTS, _GS, _EVALS, _GVT,
+ _EGT, _NGAIN, _RELT) = range(_NA)  # fmt: skip
+
+
+def pack_cycle(
+    arrays: dict[str, np.ndarray], scalars: dict[str, float], ints: dict[str, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The per-planner constants of :func:`btd_cycle` as one float and one int array.
+
+    numba unboxes every array argument on every call (~0.1 µs each): two arrays instead of
+    the ~25 constants. ``arrays`` holds every name of :data:`CYCLE_ARRAYS` but ``scalars``,
+    and ``e_start``; ``scalars`` every :data:`CYCLE_SCALARS`; ``ints`` every
+    :data:`CYCLE_INTS`.
+    Returns ``F`` (float64) and ``I`` (int64: the slots' offsets into ``F``, the integers,
+    ``E_start``), both read-only.
+    """
+    m, N, k, n, r1 = (ints[s] for s in ("m", "N", "k", "n", "r1"))
+    K, W = k * (n + 1), ints["W"]
+    shapes = {
+        "scalars": (_NS,), "room": (4,), "A": (4, 4), "B": (4, 2), "times": (N,),
+        "q_obs": (N, 2, 2), "q_rob": (N, 2, 2), "ref_map": (K, m), "breakpoints": (k + 1,),
+        "d1": (k, n, n + 1), "d2": (k, n - 1, n + 1), "e_points": (N, m), "g_s": (K, r1),
+        "e_vals": (N, W), "g_vt": (N - 1, K), "eg_t": (N - 1, N), "node_gain": (N,),
+        "rel_times": (m,),
+    }  # fmt: skip
+    if (N - 1) % ints["sub"] or (N - 1) // ints["sub"] + 1 != m or n < 2:
+        raise ValueError("the grid's every sub-th node must be the m instants; degree >= 2")
+    arrays = {**arrays, "scalars": [scalars[s] for s in CYCLE_SCALARS]}
+    parts, offsets, at = [], [], 0
+    for name in CYCLE_ARRAYS:
+        a = np.asarray(arrays[name], dtype=np.float64)
+        if a.shape != shapes[name]:
+            raise ValueError(f"{name}: shape {a.shape}, expected {shapes[name]}")
+        parts.append(a.ravel())
+        offsets.append(at)
+        at += a.size
+    F = np.concatenate(parts)
+    e_start = np.asarray(arrays["e_start"], dtype=np.int64)
+    I = np.concatenate([offsets, [int(ints[s]) for s in CYCLE_INTS], e_start]).astype(np.int64)
+    for a in (F, I):
+        a.setflags(write=False)
+    return F, I
+
+
+@numba.njit(inline="always", **_JIT)
+def _slot(F: np.ndarray, I: np.ndarray, s: int, size: int) -> np.ndarray:  # pragma: no cover
+    """Slot ``s`` of the packed constants, flat (``size`` entries)."""
+    return F[I[s] : I[s] + size]
+
+
 @numba.njit(**_JIT)
 def btd_cycle(
-    objects: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-    walls: tuple[np.ndarray, bool],
-    grid: tuple[np.ndarray, np.ndarray, np.ndarray],
-    sizes: np.ndarray,
-    robot: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-    start: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    F: np.ndarray,
+    I: np.ndarray,
+    X: np.ndarray,
+    P: np.ndarray,
+    radii: np.ndarray,
+    x0: np.ndarray,
+    robot_P: np.ndarray,
+    goal: np.ndarray,
+    given: np.ndarray,
     prev_cp: np.ndarray,
     tau: float,
-    E_points: np.ndarray,
-    g_s: np.ndarray,
-    maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-    firas: np.ndarray,
-    sub: int,
-    iterations: int,
+    t: float,
+    extra: bool,
 ) -> tuple[np.ndarray, ...]:  # pragma: no cover
-    """A whole continuous BTD-PFP cycle in one call (``BTDPFPPlanner._continuous_compiled``):
-    the robot's saturated prediction (:func:`robot_prediction`, or the ``states`` given),
-    the reference's control points ``ref_map S``, the start state (the previous plan's
-    velocity and acceleration at ``tau`` after its start when within the tolerance of the
-    estimate: ``BTDPFPPlanner._start_state``), the start change (:func:`start_change`) and
-    :func:`continuous_cycle`.
+    """A whole continuous BTD-PFP cycle in one call (``BTDPFPPlanner._continuous_compiled``).
 
-    ``robot = (x0, goal, A, B, params, states)`` with ``params = (mass, k_p, k_v, F_max,
-    v_max, predict, tolerance)`` (``F_max``/``v_max`` ≤ 0: none; ``predict`` 0: the given
-    ``states (m, 4)`` and their attractive forces, stacked as ``states (m, 6)``);
-    ``start = (ref_map, breakpoints, D1, D2, params)`` with the hodograph maps of every
-    segment ``D1 (k, n, n+1)``, ``D2 (k, n−1, n+1)`` and ``params = (r + 1, n, h_1)``;
-    ``prev_cp (k, n+1, 2)`` the previous plan's control points (relative times), ``tau``
-    the time since its start (outside ``(0, T_h]``: no previous plan).
+    The robot's saturated prediction (:func:`robot_prediction`; with ``predict`` 0 the
+    ``given`` states and attractive forces, stacked ``(m, 6)``), the reference's control
+    points ``ref_map S``, the start state (the previous plan's velocity and acceleration at
+    ``tau`` after its start when within the tolerance of the estimate:
+    ``BTDPFPPlanner._start_state``), the start change (:func:`start_change`), the obstacles
+    and the reach on the grid (:func:`track_reach`), the Fig. 3 curve at the grid
+    ``E_points S``, the held start ``ε_start = G_s s``, :func:`field_iterations` and the
+    new control points ``ref_map S + ε``.
 
-    Returns ``S (m, 2)``, the attractive forces ``(m, 2)``, the reference's control points
-    ``(k (n+1), 2)``, the start change ``(r+1, 2)``, ``ε``, ``Δ``, the curve at the grid, the
-    obstacle and robot covariances at the instants, and at the instants (every ``sub``-th
-    node) ``Δ``, the targets ``S + Δ``, the last force and the obstacles' positions.
+    ``F, I``: the planner's constants (:func:`pack_cycle`); ``X (n, 4)``, ``P (n, 4, 4)``,
+    ``radii (n,)``: the obstacles; ``x0``, ``robot_P``: the robot's estimate; ``prev_cp
+    (k, n+1, 2)`` the previous plan's control points (relative times), ``tau`` the time
+    since its start (outside ``(0, T_h]``: no previous plan); ``t`` the planning instant.
+
+    Returns ``points (5, m, 2)`` (``S``, the attractive forces, and at the instants ``Δ``,
+    the targets ``S + Δ`` and the last force), the new control points ``(k, n+1, 2)``, the
+    obstacles at the instants ``(n, m, 2)``, their and the robot's covariances there
+    ``(n, m, 2, 2)``, ``(m, 2, 2)``, ``times (m + 2k + 3)`` (the instants, the breakpoints
+    and the durations, all absolute, and the goal) and, with ``extra`` (else empty), the
+    reference's control points ``(K·2)``, the curve's targets ``(base_grid + Δ)[1:]``
+    (``(N−1)·2``) and the start change ``(r1·2)`` for the limits' re-solve, flat.
     """
-    x0, goal, A, B, rp, given = robot
-    ref_map, bp, D1, D2, sp = start
-    m = ref_map.shape[1]
-    mass = rp[0]
-    if rp[5] > 0.0:
+    m, N, k, n, r1 = I[_NA], I[_NA + 1], I[_NA + 2], I[_NA + 3], I[_NA + 4]
+    sub, iterations, W = I[_NA + 5], I[_NA + 6], I[_NA + 7]
+    has_room, predict = I[_NA + 8] > 0, I[_NA + 9] > 0
+    E_start = I[_NA + 10 : _NA + 10 + N]
+    K = k * (n + 1)
+    sc = _slot(F, I, _SC, _NS)
+    mass = sc[_MASS]
+    if predict:
+        A = _slot(F, I, _A, 16).reshape((4, 4))
+        B = _slot(F, I, _B, 8).reshape((4, 2))
         states, f_att, _ = robot_prediction(
-            x0, goal, A, B, m, mass, rp[1], rp[2], rp[3], rp[4], np.zeros((0, 1, 2)),
-            np.zeros((0, 1)), np.zeros(m), 0.0, 1.0, 1.0, False,
+            x0, goal, A, B, m, mass, sc[_K_P], sc[_K_V], sc[_F_ATT], sc[_V_MAX],
+            np.zeros((0, 1, 2)), np.zeros((0, 1)), np.zeros(m), 0.0, 1.0, 1.0, False,
         )  # fmt: skip
     else:
-        states = np.ascontiguousarray(given[:, :4])
-        f_att = np.ascontiguousarray(given[:, 4:])
-    S = np.ascontiguousarray(states[:, :2])
-    base_cp = _times_points(ref_map, S)
-    r1 = int(sp[0])
-    n = int(sp[1])
+        states, f_att = given[:, :4], given[:, 4:]
+    pts = np.empty((5, m, 2))
+    for j in range(m):
+        for c in range(2):
+            pts[0, j, c] = states[j, c]
+            pts[1, j, c] = f_att[j, c]
+    S = pts[0]
+    base_cp = _times_points(_slot(F, I, _REF, K * m).reshape((K, m)), S)
+    # the start state: the previous plan's where usable (BTDPFPPlanner._start_state)
+    bp = _slot(F, I, _BP, k + 1)
     v = np.empty(2)
     a = np.empty(2)
     v[0], v[1] = x0[2], x0[3]
     a[0], a[1] = f_att[0, 0] / mass, f_att[0, 1] / mass
-    K = bp.shape[0] - 1
-    if r1 > 2 and 0.0 < tau <= bp[K]:
-        seg = K - 1
-        for i in range(1, K + 1):
+    if r1 > 2 and 0.0 < tau <= bp[k]:
+        seg = k - 1
+        for i in range(1, k + 1):
             if bp[i] > tau:
-                seg = min(i - 1, K - 1)
+                seg = min(i - 1, k - 1)
                 break
         h = bp[seg + 1] - bp[seg]
         u = (tau - bp[seg]) / h
+        D1 = _slot(F, I, _D1, k * n * (n + 1)).reshape((k, n, n + 1))
+        D2 = _slot(F, I, _D2, k * (n - 1) * (n + 1)).reshape((k, n - 1, n + 1))
         v0 = _hodograph_at(prev_cp[seg], D1[seg], u)
         a0 = _hodograph_at(prev_cp[seg], D2[seg], u)
-        if math.hypot(v0[0] - x0[2], v0[1] - x0[3]) <= rp[6]:
+        if math.hypot(v0[0] - x0[2], v0[1] - x0[3]) <= sc[_TOL]:
             v, a = v0, a0
-    change = start_change(base_cp[: n + 1], n, sp[2], x0[:2], v, a, r1)
-    eps, delta, force, base_grid, pos, obs_cov, rob_cov = continuous_cycle(
-        objects, walls, grid, sizes, S, change, E_points, g_s, maps, firas, sub, iterations
-    )
-    M = (delta.shape[0] - 1) // sub + 1  # the instants: every sub-th node
-    disp = np.empty((M, 2))
-    targets = np.empty((M, 2))
-    f_rep = np.empty((M, 2))
-    obs_at = np.empty((pos.shape[0], M, 2))
-    for j in range(M):
+    change = start_change(base_cp[: n + 1], n, sc[_H1], x0[:2], v, a, r1)
+    # the obstacles and the field on the grid
+    times = _slot(F, I, _TIMES, N)
+    q_obs = _slot(F, I, _QOBS, 4 * N).reshape((N, 2, 2))
+    q_rob = _slot(F, I, _QROB, 4 * N).reshape((N, 2, 2))
+    pos, reach, obs_cov, rob_cov = track_reach(
+        X, P, radii, _slot(F, I, _ROOM, 4), has_room and X.shape[0] > 0, times, q_obs, robot_P,
+        q_rob, sc[_R_ROBOT], sc[_K_SIGMA], sub, sc[_CAP],
+    )  # fmt: skip
+    base_grid = _times_points(_slot(F, I, _EPTS, N * m).reshape((N, m)), S)
+    eps_start = _times_points(_slot(F, I, _GS, K * r1).reshape((K, r1)), change)
+    eps, delta, force = field_iterations(
+        base_grid, E_start, _slot(F, I, _EVALS, N * W).reshape((N, W)),
+        _slot(F, I, _GVT, (N - 1) * K).reshape((N - 1, K)),
+        _slot(F, I, _EGT, (N - 1) * N).reshape((N - 1, N)), eps_start,
+        _slot(F, I, _NGAIN, N), pos, reach, sc[_GAIN], sc[_RHO0], sc[_FMAX], iterations,
+    )  # fmt: skip
+    cp = np.empty((K, 2))
+    for r in range(K):
         for c in range(2):
-            disp[j, c] = delta[j * sub, c]
-            targets[j, c] = S[j, c] + delta[j * sub, c]
-            f_rep[j, c] = force[j * sub, c]
+            cp[r, c] = base_cp[r, c] + eps[r, c]
+    obs_at = np.empty((pos.shape[0], m, 2))
+    for j in range(m):  # the instants: every sub-th node
+        for c in range(2):
+            pts[2, j, c] = delta[j * sub, c]
+            pts[3, j, c] = S[j, c] + delta[j * sub, c]
+            pts[4, j, c] = force[j * sub, c]
             for i in range(pos.shape[0]):
                 obs_at[i, j, c] = pos[i, j * sub, c]
-    return (
-        S, f_att, base_cp, change, eps, delta, base_grid, obs_cov, rob_cov,
-        disp, targets, f_rep, obs_at,
-    )  # fmt: skip
+    rel = _slot(F, I, _RELT, m)
+    tm = np.empty(m + 2 * k + 3)
+    for j in range(m):
+        tm[j] = rel[j] + t
+    for j in range(k + 1):
+        tm[m + j] = bp[j] + t
+    for j in range(k):
+        tm[m + k + 1 + j] = tm[m + j + 1] - tm[m + j]
+    tm[m + 2 * k + 1], tm[m + 2 * k + 2] = goal[0], goal[1]
+    more = np.empty(2 * (K + N - 1 + r1) if extra else 0)
+    if extra:
+        more[: 2 * K] = base_cp.ravel()
+        for j in range(1, N):
+            for c in range(2):
+                more[2 * K + 2 * (j - 1) + c] = base_grid[j, c] + delta[j, c]
+        more[2 * (K + N - 1) :] = change.ravel()
+    return pts, cp.reshape((k, n + 1, 2)), obs_at, obs_cov, rob_cov, tm, more

@@ -80,14 +80,18 @@ def _read_only(a: FloatArray) -> FloatArray:
     return a
 
 
-def _trusted_trajectory(cp: FloatArray, breakpoints: FloatArray) -> PiecewiseBezier:
+def _trusted_trajectory(
+    cp: FloatArray, breakpoints: FloatArray, durations: FloatArray | None = None
+) -> PiecewiseBezier:
     """``PiecewiseBezier(cp, breakpoints, copy=False)`` without its checks, for the cycle's
     own arrays (finite control points of the fixed layout, increasing breakpoints shifted by
-    a finite ``t_now``): the same object, attribute by attribute."""
+    a finite ``t_now``): the same object, attribute by attribute. ``durations``: the
+    breakpoints' differences, given read-only with them (the compiled cycle's)."""
     traj = object.__new__(PiecewiseBezier)
-    durations = breakpoints[1:] - breakpoints[:-1]  # np.diff's own subtraction
-    for a in (cp, breakpoints, durations):
-        a.setflags(write=False)
+    if durations is None:
+        durations = breakpoints[1:] - breakpoints[:-1]  # np.diff's own subtraction
+        for a in (cp, breakpoints, durations):
+            a.setflags(write=False)
     traj._control_points = cp
     traj._breakpoints = breakpoints
     traj._durations = durations
@@ -422,25 +426,50 @@ class _HorizonPlanner(_CyclePlanner):
         ``S``: the predicted robot points; ``instants``: Δ, the targets, the repulsive forces
         and the obstacles, all at the predicted instants (every planner's per-path pieces).
         """
-        cfg = self.config
         disp, targets, f_rep, obs_pos = instants
+        arrays = (self._rel_times + t, np.ascontiguousarray(S), rob_cov, obs_cov, f_att, disp,
+                  targets, f_rep, obs_pos, goal.copy(), radii)  # fmt: skip
+        for a in arrays:
+            a.setflags(write=False)
+        return self._frozen_plan(start, t, trajectory, *arrays)
+
+    def _frozen_plan(
+        self,
+        start: float,
+        t: float,
+        trajectory: PiecewiseBezier,
+        times: FloatArray,
+        S: FloatArray,
+        rob_cov: FloatArray,
+        obs_cov: FloatArray,
+        f_att: FloatArray,
+        disp: FloatArray,
+        targets: FloatArray,
+        f_rep: FloatArray,
+        obs_pos: FloatArray,
+        goal: FloatArray,
+        radii: FloatArray,
+    ) -> Plan:
+        """The :class:`Plan` of read-only arrays, as they are (``times``: the instants,
+        absolute; ``goal``: the plan's own copy)."""
+        cfg = self.config
         return _trusted_plan(
             trajectory=trajectory,
-            predicted_times=_frozen(self._rel_times + t),
-            predicted_robot=_frozen(np.ascontiguousarray(S)),
-            predicted_robot_cov=_frozen(rob_cov),
-            targets=_frozen(targets),
-            predicted_obstacles=_frozen(obs_pos),
-            predicted_obstacle_cov=_frozen(obs_cov),
-            repulsive_forces=_frozen(f_rep),
+            predicted_times=times,
+            predicted_robot=S,
+            predicted_robot_cov=rob_cov,
+            targets=targets,
+            predicted_obstacles=obs_pos,
+            predicted_obstacle_cov=obs_cov,
+            repulsive_forces=f_rep,
             cycle_time=time.perf_counter() - start,
             planner=self.name,
             t_now=t,
-            goal=_frozen(goal.copy()),
-            displacements=_frozen(disp),
-            attractive_forces=_frozen(f_att),
+            goal=goal,
+            displacements=disp,
+            attractive_forces=f_att,
             robot_radius=cfg.robot_radius,
-            obstacle_radii=_frozen(radii),
+            obstacle_radii=radii,
             k_sigma=cfg.k_sigma,
         )
 
@@ -809,8 +838,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         start, t, robot, X, P, radii, goal = c
         kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
         if kernels is not None:
-            parts = self._continuous_compiled(kernels, t, robot, (X, P, radii), goal)
-            return self._finish_continuous(start, t, *parts, goal, radii)
+            return self._continuous_compiled(kernels, c)
         self._kernels = None
         cfg = self.config
         pred = self.predictor
@@ -892,28 +920,22 @@ class BTDPFPPlanner(_HorizonPlanner):
             start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
 
-    def _continuous_compiled(
-        self,
-        kernels: Any,
-        t: float,
-        robot: ObjectEstimate,
-        obstacles: tuple[FloatArray, FloatArray, FloatArray],
-        goal: FloatArray,
-    ) -> tuple[FloatArray, ...]:
-        """The numerical part of :meth:`_plan_continuous` through the compiled kernels
-        (:mod:`btd_qp.pfp._fast`; every stage tested equal to the numpy path to 1e-12
-        relative): the arguments of :meth:`_finish_continuous` after ``start, t``.
+    def _continuous_compiled(self, kernels: Any, c: _Cycle) -> Plan:
+        """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`;
+        tested equal to the numpy path to 1e-12 relative).
 
         One kernel call (:func:`btd_qp.pfp._kernels.btd_cycle`): the robot's prediction,
-        the reference, the start state of :meth:`_start_state` and the field iterations;
-        the per-planner constants are prepared once (:meth:`_compiled_constants`).
+        the reference, the start state of :meth:`_start_state`, the field iterations and the
+        new control points, with the per-planner constants packed once
+        (:meth:`_compiled_constants`); the plan's arrays are the kernel's few outputs
+        frozen, or views of them (nothing copied). As :meth:`_finish_continuous` after.
         """
         self._kernels = kernels
+        start, t, robot, X, P, radii, goal = c
         consts = self._cycle_consts
         if consts is None or consts[0] is not self.predictor:
-            consts = self._cycle_consts = self._compiled_constants()
-        _, has_room, walls, grid, robot_consts, given_none, start, prev_none, fixed = consts
-        X, P, radii = obstacles
+            consts = self._cycle_consts = self._compiled_constants(kernels)
+        _, F, I, given_none, prev_none = consts
         g = _writable(goal)
         if given_none is None:  # the unsaturated prediction: numpy's closed-loop map
             states, f_att = self.predictor._robot_attractive(robot.x, g)
@@ -921,51 +943,74 @@ class BTDPFPPlanner(_HorizonPlanner):
         else:
             given = given_none
         prev = self._previous
-        prev_cp = prev_none if prev is None else prev._control_points
-        out = kernels.btd_cycle(
-            (_writable(X), _writable(P), _writable(radii), _read_only(robot.P)),
-            (walls, has_room and X.shape[0] > 0), grid, fixed[0],
-            (_read_only(robot.x), g, *robot_consts, given), start, prev_cp, t - self._previous_t,
-            *fixed[1:],
+        limits = not self._use_operator
+        pts, cp, obs_at, obs_cov, rob_cov, times, more = kernels.btd_cycle(
+            F, I, _writable(X), _writable(P), _writable(radii), _read_only(robot.x),
+            _read_only(robot.P), g, given, prev_none if prev is None else prev._control_points,
+            t - self._previous_t, t, limits,
         )  # fmt: skip
-        S, f_att, base_cp, change, eps, delta, base_grid, obs_cov, rob_cov = out[:9]
-        base_cp = base_cp.reshape(-1, self.config.degree + 1, 2)
-        return S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov, out[9:]
+        if limits:  # one compiled re-solve with the final targets
+            size, r1 = cp.size, self._g_s.shape[1]
+            base_cp = more[:size].reshape(cp.shape)
+            targets = more[size : more.size - 2 * r1].reshape(-1, 2)
+            new_cp = self._deform_general(
+                base_cp, targets, more[more.size - 2 * r1 :].reshape(r1, 2)
+            )
+            if new_cp is not None:
+                cp = base_cp + (new_cp - base_cp)  # as _finish_continuous: ε, then base + ε
+        for a in (pts, cp, obs_at, obs_cov, rob_cov, times):
+            a.setflags(write=False)  # their views (the plan's arrays) are read-only too
+        S, f_att, disp, targets, f_rep = pts
+        m, k = self._m, cp.shape[0]
+        trajectory = _trusted_trajectory(cp, times[m : m + k + 1], times[m + k + 1 : m + 2 * k + 1])
+        self._remember(t, trajectory)
+        return self._frozen_plan(
+            start, t, trajectory, times[:m], S, rob_cov, obs_cov, f_att, disp, targets, f_rep,
+            obs_at, times[m + 2 * k + 1 :], _frozen(radii),
+        )  # fmt: skip
 
-    def _compiled_constants(self) -> tuple[Any, ...]:
-        """The compiled cycle's per-planner arguments (rebuilt when the room changes)."""
+    def _compiled_constants(self, kernels: Any) -> tuple[Any, ...]:
+        """The compiled cycle's per-planner arguments (rebuilt when the room changes):
+        the predictor they belong to, the packed constants
+        (:func:`btd_qp.pfp._kernels.pack_cycle`), the stand-ins for the given prediction and
+        for no previous plan."""
         cfg = self.config
         pred = self.predictor
         n, k = cfg.degree, self._breakpoints_rel.size - 1
         _, q_rob, q_obs = pred._grid(self._grid)
         room = pred.room
-        walls = _ROOM_NONE if room is None else np.array(room, dtype=np.float64)
         saturated = cfg.max_attractive_force is not None or cfg.max_speed is not None
-        robot_params = np.array(
-            [cfg.robot_mass, cfg.attractive_gain, cfg.damping_gain,
-             _or_none(cfg.max_attractive_force), _or_none(cfg.max_speed),
-             1.0 if saturated else 0.0, cfg.start_velocity_tolerance],
-        )  # fmt: skip
         bp = self._breakpoints_rel
         h = bp[1:] - bp[:-1]
         d1 = np.stack([derivative_matrix(n, float(h[s]), 1) for s in range(k)])
         d2 = np.stack([derivative_matrix(n, float(h[s]), 2) for s in range(k)])
-        r1 = 3 if cfg.start_state == "previous" else 2
-        start = (self._ref_map, np.array(bp), d1, d2, np.array([r1, n, self._h0], dtype=float))
+        e_start, e_vals = _segment_rows(self._E, n + 1)  # pre-folded: Δ[1:] → the grid points
+        arrays = {
+            "room": _ROOM_NONE if room is None else room, "A": pred._A, "B": pred._B,
+            "times": self._grid, "q_obs": q_obs, "q_rob": q_rob, "ref_map": self._ref_map,
+            "breakpoints": bp, "d1": d1, "d2": d2, "e_points": self._E_points, "g_s": self._g_s,
+            "e_vals": e_vals, "g_vt": self._g_v.T, "eg_t": (self._E @ self._g_v).T,
+            "node_gain": self._node_gain[:, 0], "rel_times": self._rel_times, "e_start": e_start,
+        }  # fmt: skip
+        cap = cfg.field_uncertainty_cap
+        scalars = {
+            "robot_radius": cfg.robot_radius, "k_sigma": cfg.k_sigma,
+            "cap": np.inf if cap is None else cap, "gain": cfg.repulsive_gain,
+            "rho0": cfg.influence_distance, "fmax": cfg.max_repulsive_force,
+            "mass": cfg.robot_mass, "k_p": cfg.attractive_gain, "k_v": cfg.damping_gain,
+            "max_force": _or_none(cfg.max_attractive_force), "max_speed": _or_none(cfg.max_speed),
+            "tolerance": cfg.start_velocity_tolerance, "h1": self._h0,
+        }  # fmt: skip
+        ints = {
+            "m": self._m, "N": self._grid.size, "k": k, "n": n, "r1": self._g_s.shape[1],
+            "sub": self._sub, "iterations": cfg.field_iterations, "W": e_vals.shape[1],
+            "has_room": room is not None, "predict": saturated,
+        }  # fmt: skip
+        F, I = kernels.pack_cycle(arrays, scalars, ints)
         prev_none = np.zeros((k, n + 1, 2))
         prev_none.setflags(write=False)  # as a plan's control points
         given_none = np.zeros((self._m, 6)) if saturated else None
-        # pre-folded: Δ[1:] → points on the grid
-        e_start, e_vals = _segment_rows(self._E, n + 1)
-        maps = (e_start, e_vals, np.ascontiguousarray(self._g_v.T),
-                np.ascontiguousarray((self._E @ self._g_v).T),
-                np.ascontiguousarray(self._node_gain[:, 0]))  # fmt: skip
-        cap = np.inf if cfg.field_uncertainty_cap is None else cfg.field_uncertainty_cap
-        sizes = np.array([cfg.robot_radius, cfg.k_sigma, cap])
-        firas = np.array([cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force])
-        fixed = (sizes, self._E_points, self._g_s, maps, firas, self._sub, cfg.field_iterations)
-        return (pred, room is not None, walls, (self._grid, q_obs, q_rob),
-                (pred._A, pred._B, robot_params), given_none, start, prev_none, fixed)  # fmt: skip
+        return pred, F, I, given_none, prev_none
 
     def _start_change(
         self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
