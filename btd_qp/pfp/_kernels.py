@@ -14,6 +14,8 @@ import math
 import numba
 import numpy as np
 
+from ..exceptions import ConfigurationError
+
 _JIT = {"cache": True, "nogil": True, "boundscheck": False, "error_model": "numpy"}
 _RHO_FLOOR = 1e-12  # as fields._RHO_FLOOR
 
@@ -199,23 +201,11 @@ def _repulsion_xy(
             bx = px[j + 1] - obs[i, j + 1, 0] - ax
             by = py[j + 1] - obs[i, j + 1, 1] - ay
             R = max(reach[i, j], reach[i, j + 1])
-            lim = (R + rho0) * _FAR
-            ex, ey = ax + bx, ay + by  # a + s b lies between a and a + b, rounded or not
-            if min(ax, ex) > lim or max(ax, ex) < -lim or min(ay, ey) > lim or max(ay, ey) < -lim:
+            if _far(ax, ay, bx, by, (R + rho0) * _FAR):
                 r1, d1, q1x, q1y = math.inf, 0.0, 0.0, 0.0
                 r2, d2, q2x, q2y = math.inf, 0.0, 0.0, 0.0
             else:
-                bb = bx * bx + by * by
-                ab = ax * bx + ay * by
-                s = -ab / bb if bb > 0.0 else 0.0
-                s1 = min(max(s, 0.0), 0.5)
-                s2 = min(max(s, 0.5), 1.0)
-                q1x, q1y = ax + s1 * bx, ay + s1 * by
-                q2x, q2y = ax + s2 * bx, ay + s2 * by
-                d1 = math.sqrt(q1x * q1x + q1y * q1y)
-                d2 = math.sqrt(q2x * q2x + q2y * q2y)
-                r1 = d1 - R
-                r2 = d2 - R
+                r1, d1, q1x, q1y, r2, d2, q2x, q2y = _half_clearances(ax, ay, bx, by, R)
             if j == 0 or not left_r <= r1:
                 if r1 < rho0:
                     _add_push(fx, fy, j, _firas(r1, gain, rho0, fmax), q1x, q1y, d1)
@@ -224,6 +214,34 @@ def _repulsion_xy(
             left_r, left_d, left_x, left_y = r2, d2, q2x, q2y
         if left_r < rho0:
             _add_push(fx, fy, N - 1, _firas(left_r, gain, rho0, fmax), left_x, left_y, left_d)
+
+
+@numba.njit(inline="always", **_JIT)
+def _far(ax: float, ay: float, bx: float, by: float, lim: float) -> bool:  # pragma: no cover
+    """Whether the relative path ``a + s b``, ``s ∈ [0, 1]``, stays beyond ``lim`` along x or
+    y: it lies between ``a`` and ``a + b`` coordinate by coordinate, rounded or not (a
+    rounded ``a + fl(s b)`` is monotone in ``s``)."""
+    ex, ey = ax + bx, ay + by
+    return min(ax, ex) > lim or max(ax, ex) < -lim or min(ay, ey) > lim or max(ay, ey) < -lim
+
+
+@numba.njit(inline="always", **_JIT)
+def _half_clearances(
+    ax: float, ay: float, bx: float, by: float, R: float
+) -> tuple[float, float, float, float, float, float, float, float]:  # pragma: no cover
+    """``fields._window_clearance`` of one interval: the closest approach of ``a + s b`` on
+    each half (``s ∈ [0, ½]``, ``[½, 1]``) as clearance, distance and relative position
+    ``(r, d, qx, qy)``, first half then second."""
+    bb = bx * bx + by * by
+    ab = ax * bx + ay * by
+    s = -ab / bb if bb > 0.0 else 0.0
+    s1 = min(max(s, 0.0), 0.5)
+    s2 = min(max(s, 0.5), 1.0)
+    q1x, q1y = ax + s1 * bx, ay + s1 * by
+    q2x, q2y = ax + s2 * bx, ay + s2 * by
+    d1 = math.sqrt(q1x * q1x + q1y * q1y)
+    d2 = math.sqrt(q2x * q2x + q2y * q2y)
+    return d1 - R, d1, q1x, q1y, d2 - R, d2, q2x, q2y
 
 
 @numba.njit(inline="always", **_JIT)
@@ -710,13 +728,18 @@ def pack_cycle(
         "rel_times": (m,),
     }  # fmt: skip
     if (N - 1) % ints["sub"] or (N - 1) // ints["sub"] + 1 != m or n < 2:
-        raise ValueError("the grid's every sub-th node must be the m instants; degree >= 2")
+        raise ConfigurationError(
+            f"the compiled cycle needs the grid's every sub-th node at the m = {m} instants "
+            f"(N = {N}, sub = {ints['sub']}) and a degree >= 2 (n = {n})"
+        )
     arrays = {**arrays, "scalars": [scalars[s] for s in CYCLE_SCALARS]}
     parts, offsets, at = [], [], 0
     for name in CYCLE_ARRAYS:
         a = np.asarray(arrays[name], dtype=np.float64)
         if a.shape != shapes[name]:
-            raise ValueError(f"{name}: shape {a.shape}, expected {shapes[name]}")
+            raise ConfigurationError(
+                f"compiled cycle constant {name!r}: shape {a.shape}, expected {shapes[name]}"
+            )
         parts.append(a.ravel())
         offsets.append(at)
         at += a.size
