@@ -635,14 +635,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             # future cannot be moved further than a constant acceleration moves it
             reach_t = np.minimum(self._grid, t_d)
             self._node_gain = (0.5 * reach_t * reach_t / cfg.robot_mass)[:, None]  # (N+1, 1)
-            self.operator = DeformationOperator(
-                self._breakpoints_rel,
-                self._target_times_rel,
-                degree=cfg.degree,
-                continuity=cfg.continuity,
-                target_weights=cfg.effective_target_weight,
-                **self._continuous_layout_options(),
-            )
+            self.operator = self._continuous_operator()
             self.fallbacks = 0
             self.relaxed = 0
             self.relaxed_plugins: dict[str, int] = {}
@@ -683,8 +676,9 @@ class BTDPFPPlanner(_HorizonPlanner):
                 pin_start=False,
             )
 
-    def _continuous_layout_options(self) -> dict[str, Any]:
-        """Start/end conditions and smoothness cost of the continuous-mode layout.
+    def _continuous_operator(self, extra_cost: FloatArray | None = None) -> DeformationOperator:
+        """The continuous mode's operator: soft targets at the grid nodes, the start/end
+        conditions and smoothness cost below, and ``extra_cost`` (k, n+1, n+1) on top.
 
         The start is the reference's: position and velocity (``pin_start`` and eq. 8), plus
         the acceleration with ``start_state="previous"`` (``hold_start=2``: the reference's
@@ -699,7 +693,15 @@ class BTDPFPPlanner(_HorizonPlanner):
             options["pin_end"] = True
         if cfg.smoothness_weight > 0:
             options["smoothness"] = ((cfg.smoothness_order, cfg.smoothness_weight),)
-        return options
+        return DeformationOperator(
+            self._breakpoints_rel,
+            self._target_times_rel,
+            degree=cfg.degree,
+            continuity=cfg.continuity,
+            target_weights=cfg.effective_target_weight,
+            extra_cost=extra_cost,
+            **options,
+        )
 
     def _bend(
         self, base_cp: FloatArray, change: FloatArray, delta: FloatArray, eps: FloatArray
@@ -1155,15 +1157,7 @@ def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
     for w in weights:
         blocks = np.zeros((k, n + 1, n + 1))
         blocks[0] = w * gram
-        op = DeformationOperator(
-            planner._breakpoints_rel,
-            planner._target_times_rel,
-            degree=cfg.degree,
-            continuity=cfg.continuity,
-            target_weights=cfg.effective_target_weight,
-            extra_cost=blocks,
-            **planner._continuous_layout_options(),
-        )
+        op = planner._continuous_operator(extra_cost=blocks)
         N = op.layout.n_control
         top = np.zeros((N, n + 1))
         top[: n + 1] = -2.0 * w * gram
