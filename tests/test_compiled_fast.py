@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from btd_qp import answer, available_methods
+from btd_qp import answer, available_methods, deform
 from btd_qp.backends.base import Solution
 from btd_qp.compiled import CompiledDeformation
 from btd_qp.constraints import AccelerationBound, CurvatureBound, SoftTargets, VelocityBound
@@ -204,3 +204,35 @@ def test_the_compiled_program_equals_the_one_built_afresh(engine: str) -> None:
             for x, y in zip(bf.mats + bf.vecs, bp.mats + bp.vecs, strict=True):
                 _close(x, y)
         comp.solve(ref, tg)
+
+
+@pytest.mark.skipif("reduced:daqp" not in available_methods(), reason="daqp is not installed")
+def test_the_one_subproblem_stop_gives_clarabels_optimum_with_and_without_binding_cones() -> None:
+    """A warm SQP subproblem without curvature term is a relaxation of the program: when its
+    optimum lies in every cone it is the program's optimum (one subproblem). Checked against
+    Clarabel at tight tolerances in a loop where the cones bind in some calls and not in
+    others; the objective may not exceed Clarabel's."""
+    tight = {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-14, "tol_ktratio": 1e-12}
+    refs, times, targets, _ = _loop()
+    rng = np.random.default_rng(11)
+    one, binding = 0, 0
+    for speed in (6.0, 3.0):  # loose, then binding in some calls
+        plugins = [VelocityBound(speed), SoftTargets(10.0)]
+        comp = CompiledDeformation(refs[0], times, plugins, "reduced:daqp")
+        exact = CompiledDeformation(
+            refs[0], times, plugins, "direct:clarabel", solver_options=tight
+        )
+        for i in range(8):
+            ref = refs[i % len(refs)]
+            tg = targets + rng.normal(scale=0.3, size=targets.shape)
+            res = comp.solve(ref, tg)
+            ref_res = exact.solve(ref, tg)
+            scale = max(1.0, float(np.abs(ref_res.displacements).max()))
+            assert np.abs(res.displacements - ref_res.displacements).max() <= 1e-6 * scale
+            assert res.objective <= ref_res.objective * (1 + 1e-12)
+            one += res.info["sqp_iterations"] == 1
+            # the speed cones bind when the answer without them breaks the bound
+            free = deform(ref, times, tg, constraints=[SoftTargets(10.0)])
+            binding += plugins[0].violation(free.trajectory) > 0
+    assert one > 0  # the shortcut was taken
+    assert binding > 0  # and the cones bound in some of the calls

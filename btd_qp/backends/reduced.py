@@ -23,8 +23,11 @@ supporting half-plane at the current point, ``n̂_iᵀ(F_i x + g_i) ≤ c_i x + 
 relaxation), and adds the cone's curvature ``μ_i F_iᵀ (I − n̂_i n̂_iᵀ) F_i / ||F_i x + g_i||``
 weighted by its multiplier to the Hessian (the exact Hessian of the Lagrangian: local
 quadratic convergence, Nocedal & Wright, *Numerical Optimization*, 2nd ed., §18.1). The
-iteration stops when every cone holds to a relative ``1e-11`` and the step is below
-``1e-10`` relative; the cone duals are ``w_i = μ_i``, ``u_i = −μ_i n̂_i``. The compiled path
+iteration stops when every cone holds to a relative ``1e-11`` and either the step is below
+``1e-9`` relative, or the subproblem had no curvature term: it was then a relaxation of the
+program (same cost, each cone replaced by a half-plane it implies) whose optimum lies in
+every cone, hence the program's optimum — the usual case of a warm re-solve whose cones do
+not bind, done in one subproblem. The cone duals are ``w_i = μ_i``, ``u_i = −μ_i n̂_i``. The compiled path
 carries the half-planes and the active set from one solve to the next: a re-solve of a
 slightly changed problem starts at the previous optimum's supporting half-planes, where the
 first subproblem already has the previous solution's active set and multipliers.
@@ -416,12 +419,18 @@ class ReducedHandle(HandleBase):
                     mu_c = np.zeros(n_c)
                     start = 2
                     continue
-                # Newton's local quadratic rate: after a step of δ the iterate is within
-                # O(δ²) of the optimum, so a step below STEP_TOL after a curvature step ends it
-                if (
-                    viol.max(initial=0.0) <= CONE_TOL
-                    and step <= STEP_TOL * max(1.0, float(np.abs(z).max(initial=0.0)))
-                    and (outer > 1 or not use_prev)
+                # Done when every cone holds and either (a) the subproblem was the program
+                # itself with each cone replaced by a half-plane it implies (no curvature
+                # term): a relaxation whose optimum lies in every cone is the program's
+                # optimum; or (b) Newton's local quadratic rate: after a step of δ the iterate
+                # is within O(δ²) of the optimum, so a step below STEP_TOL after a curvature
+                # step ends it
+                if viol.max(initial=0.0) <= CONE_TOL and (
+                    H is H0
+                    or (
+                        step <= STEP_TOL * max(1.0, float(np.abs(z).max(initial=0.0)))
+                        and (outer > 1 or not use_prev)
+                    )
                 ):
                     break
                 if outer >= MAX_SQP:
