@@ -209,30 +209,36 @@ def test_the_compiled_program_equals_the_one_built_afresh(engine: str) -> None:
 @pytest.mark.skipif("reduced:daqp" not in available_methods(), reason="daqp is not installed")
 def test_the_one_subproblem_stop_gives_clarabels_optimum_with_and_without_binding_cones() -> None:
     """A warm SQP subproblem without curvature term is a relaxation of the program: when its
-    optimum lies in every cone it is the program's optimum (one subproblem). Checked against
-    Clarabel at tight tolerances in a loop where the cones bind in some calls and not in
-    others; the objective may not exceed Clarabel's."""
-    tight = {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-14, "tol_ktratio": 1e-12}
+    optimum lies in every cone it is the program's optimum (one subproblem). Checked in a
+    loop where the cones bind in some calls (against a cold solve, the KKT residual and
+    Clarabel, whose objective it may not exceed) and not in others (the closed form)."""
     refs, times, targets, _ = _loop()
     rng = np.random.default_rng(11)
     one, binding = 0, 0
     for speed in (6.0, 3.0):  # loose, then binding in some calls
         plugins = [VelocityBound(speed), SoftTargets(10.0)]
         comp = CompiledDeformation(refs[0], times, plugins, "reduced:daqp")
-        exact = CompiledDeformation(
-            refs[0], times, plugins, "direct:clarabel", solver_options=tight
-        )
+        exact = CompiledDeformation(refs[0], times, plugins, "direct:clarabel")
         for i in range(8):
             ref = refs[i % len(refs)]
             tg = targets + rng.normal(scale=0.3, size=targets.shape)
             res = comp.solve(ref, tg)
-            ref_res = exact.solve(ref, tg)
-            scale = max(1.0, float(np.abs(ref_res.displacements).max()))
-            assert np.abs(res.displacements - ref_res.displacements).max() <= 1e-6 * scale
-            assert res.objective <= ref_res.objective * (1 + 1e-12)
             one += res.info["sqp_iterations"] == 1
-            # the speed cones bind when the answer without them breaks the bound
+            # the answer without the cones: where it keeps the bound, it is the optimum
             free = deform(ref, times, tg, constraints=[SoftTargets(10.0)])
-            binding += plugins[0].violation(free.trajectory) > 0
+            scale = max(1.0, float(np.abs(free.displacements).max()))
+            if plugins[0].violation(free.trajectory) <= 0:
+                err = np.abs(res.displacements - free.displacements).max()
+                assert err <= 1e-9 * scale
+                continue
+            binding += 1
+            # the same as a cold solve, a KKT point, and no worse than Clarabel (whose answers
+            # on this problem are accurate to ~1e-5 only)
+            cold = deform(ref, times, tg, "reduced:daqp", constraints=plugins)
+            assert np.abs(res.displacements - cold.displacements).max() <= 1e-9 * scale
+            assert res.info["optimality"] <= 1e-9
+            ref_res = exact.solve(ref, tg)
+            assert np.abs(res.displacements - ref_res.displacements).max() <= 1e-4 * scale
+            assert res.objective <= ref_res.objective * (1 + 1e-12)
     assert one > 0  # the shortcut was taken
     assert binding > 0  # and the cones bound in some of the calls
