@@ -1007,7 +1007,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             own_a = (n * (n - 1) / (h * h)) * (base_cp[0, 2] - 2 * base_cp[0, 1] + base_cp[0, 0])
             a = own_a + change[2]
             cp[0, 2] = 2.0 * q1 - q0 + a * (h * h / (n * (n - 1)))
-        reference = PiecewiseBezier(cp, self._breakpoints_rel, copy=False)
+        # the cycle's own finite arrays on the fixed layout: no re-validation
+        reference = _trusted_trajectory(cp, self._breakpoints_rel.copy())
         relaxed = None
         if self._keep_relaxed > 0:  # shortly after a relaxed cycle: the subset that held
             self._keep_relaxed -= 1
