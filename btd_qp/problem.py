@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
+from math import comb
 from typing import Any, Unpack
 
 import numpy as np
@@ -59,6 +60,36 @@ def block_diagonal(blocks: NDArray[np.float64]) -> sp.csr_matrix:
     return sp.csr_matrix(
         (np.ascontiguousarray(blocks).ravel(), indices, indptr), shape=(k * a, k * b)
     )
+
+
+def _column_abs_max(a: NDArray[np.float64], out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.abs(a).max(axis=1)`` of an (m, c) array with few columns into ``out``, as
+    element-wise maxima of whole columns (a reduction along the short axis is ~10x slower)."""
+    if a.shape[1] == 0:
+        out[:] = 0.0
+        return out
+    np.abs(a[:, 0], out=out)
+    for c in range(1, a.shape[1]):
+        np.maximum(out, np.abs(a[:, c]), out=out)
+    return out
+
+
+def _bernstein_columns(n: int, u: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`~btd_qp.bernstein.bernstein_basis` of a 1-D ``u``, shape (m, n+1), with the
+    powers of ``u`` and ``1 − u`` formed by repeated products (no ``pow``: 5x faster for
+    many points; equal to 1e-15 relative, ``tests/test_fast_assembly.py``)."""
+    v = 1.0 - u
+    out = np.empty((u.shape[0], n + 1))
+    out[:, 0] = 1.0
+    for i in range(1, n + 1):  # column i: u^i
+        np.multiply(out[:, i - 1], u, out=out[:, i])
+    power_v = np.ones_like(u)
+    for i in range(n - 1, -1, -1):  # times C(n, i) (1 − u)^(n − i), right to left
+        power_v *= v
+        out[:, i] *= power_v
+        if 0 < i < n:
+            out[:, i] *= float(comb(n, i))
+    return out
 
 
 def gram_matrix(degree: int, durations: NDArray[np.float64]) -> sp.csr_matrix:
@@ -305,96 +336,128 @@ class DeformationLayout:
         self.target_u: NDArray[np.float64] = np.clip((tt - bp[seg]) / self.durations[seg], 0, 1)
 
     def _build_rows(self) -> None:
-        """Assemble ``A`` (eqs. 6–9) in the paper's block order and the Gram matrix."""
+        """Assemble ``A`` (eqs. 6–9) in the paper's block order, directly as CSR.
+
+        Every row's entries are written from the segment formulas in ascending column order
+        into the CSR arrays (no coordinate list, no sort): the targets' Bernstein rows, the
+        end conditions, and per joint the C0 row (2 entries) and the C1 row (4). Each row's
+        largest absolute entry (for :attr:`row_scale`) and its key in the banded order of the
+        closed form (``2 l`` for a row on segment ``l`` alone, ``2 l + 1`` for the joint rows
+        between ``l`` and ``l+1``) come from the same formulas. The Gram matrix is built on
+        first use (:attr:`cost_matrix`); the closed form reads its blocks
+        (:attr:`segment_cost_blocks`).
+        """
         n, k, N = self.degree, self.k, self.n_control
+        n1 = n + 1
         h = self.durations
-        rows: list[NDArray] = []
-        cols: list[NDArray] = []
-        vals: list[NDArray] = []
-        blocks: list[_RowBlock] = []
-        r = 0
-
-        def add(kind: str, rr: NDArray, cc: NDArray, vv: NDArray, count: int) -> None:
-            nonlocal r
-            rows.append(rr + r)
-            cols.append(cc)
-            vals.append(vv)
-            blocks.append(_RowBlock(kind, r, r + count))
-            r += count
-
-        # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
-        self.J: sp.csr_matrix = self._evaluation_matrix(self.target_segments, self.target_u)
         hard_idx = np.flatnonzero(self.hard)
         self.hard_index: NDArray[np.intp] = hard_idx
-        jh = (self.J if hard_idx.size == self.m else self.J[hard_idx]).tocoo()
-        add("target", jh.row, jh.col, jh.data, hard_idx.size)
+        nh = hard_idx.size
+        joints = k - 1
 
+        # the end conditions: a few short rows, (kind, columns, values, entries per row, key)
+        ends: list[tuple[str, list[int], list[float], list[int], int]] = []
+        last = (k - 1) * n1
         # eq. (8): preserved end velocities (the start one is part of a held start state)
         if self.fix_end_velocity in ("both", "start") and (self.hold_start or 0) < 1:
-            add("start velocity", np.array([0, 0]), np.array([1, 0]), np.array([1.0, -1.0]), 1)
+            ends.append(("start velocity", [0, 1], [-1.0, 1.0], [2], 0))
         if self.fix_end_velocity in ("both", "end"):
-            last = (k - 1) * (n + 1)
-            add(
-                "end velocity",
-                np.array([0, 0]),
-                np.array([last + n, last + n - 1]),
-                np.array([1.0, -1.0]),
-                1,
-            )
+            ends.append(("end velocity", [last + n - 1, last + n], [-1.0, 1.0], [2], 2 * k - 2))
         if self.pin_start:
-            add("pin start", np.array([0]), np.array([0]), np.array([1.0]), 1)
+            ends.append(("pin start", [0], [1.0], [1], 0))
         if self.pin_end:
-            add("pin end", np.array([0]), np.array([N - 1]), np.array([1.0]), 1)
+            ends.append(("pin end", [N - 1], [1.0], [1], 2 * k - 2))
         if self.hold_start is not None:
             # derivative j of segment 0 at u = 0, in time: row 0 of D_j (first j+1 points)
-            r_max = self.hold_start
-            rows_ss = [derivative_matrix(n, float(h[0]), j)[0] for j in range(r_max + 1)]
-            dense = np.array(rows_ss)  # (r+1, n+1)
+            r1 = self.hold_start + 1
+            dense = np.array([derivative_matrix(n, float(h[0]), j)[0] for j in range(r1)])
             rr, cc = np.nonzero(dense)
-            add("start state", rr, cc, dense[rr, cc], r_max + 1)
+            per_row = np.bincount(rr, minlength=r1).tolist()
+            ends.append(("start state", cc.tolist(), dense[rr, cc].tolist(), per_row, 0))
+        n_end = sum(len(e[3]) for e in ends)
+        nnz_end = sum(len(e[1]) for e in ends)
+        rows = nh + n_end + 2 * joints
+        nnz = nh * n1 + nnz_end + 6 * joints
+        index = np.int32 if max(nnz, N) < 2**31 else np.int64  # half of int64's memory
+        indices = np.empty(nnz, dtype=index)
+        data = np.empty(nnz)
+        indptr = np.empty(rows + 1, dtype=index)
+        row_max = np.empty(rows)
+        key = np.empty(rows, dtype=np.int64)
+        blocks: list[_RowBlock] = []
 
-        # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector.
-        if k > 1:
-            j = np.arange(k - 1)
-            base_l = j * (n + 1)  # first unknown of segment l
-            base_r = (j + 1) * (n + 1)  # first unknown of segment l+1
-            c0 = 2 * j
-            c1 = 2 * j + 1
+        # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
+        basis = self.target_basis if nh == self.m else self.target_basis[hard_idx]
+        seg_h = self.target_segments if nh == self.m else self.target_segments[hard_idx]
+        np.add((seg_h * n1)[:, None], np.arange(n1), out=indices[: nh * n1].reshape(nh, n1))
+        data[: nh * n1] = basis.ravel()
+        np.multiply(np.arange(nh + 1), n1, out=indptr[: nh + 1])
+        _column_abs_max(basis, out=row_max[:nh])
+        np.multiply(seg_h, 2, out=key[:nh])
+        blocks.append(_RowBlock("target", 0, nh))
+        r, q = nh, nh * n1
+
+        for kind, cols, vals, per_row, row_key in ends:
+            count = len(per_row)
+            indices[q : q + len(cols)] = cols
+            data[q : q + len(cols)] = vals
+            indptr[r + 1 : r + 1 + count] = q + np.cumsum(per_row)
+            pos = q
+            for i, size in enumerate(per_row):
+                row_max[r + i] = max(abs(v) for v in vals[pos - q : pos - q + size])
+                pos += size
+            key[r : r + count] = row_key
+            blocks.append(_RowBlock(kind, r, r + count))
+            r += count
+            q += len(cols)
+
+        # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector:
+        # C0: ε_n^(l) − ε_0^(l+1); C1: sl (ε_n − ε_{n−1})^(l) − sr (ε_1 − ε_0)^(l+1)
+        if joints:
             if self.continuity == "time":
                 sl, sr = n / h[:-1], n / h[1:]
             else:
-                sl = sr = np.full(k - 1, float(n))
-            rr = np.concatenate([c0, c0, c1, c1, c1, c1])
-            cc = np.concatenate(
-                [base_l + n, base_r, base_l + n, base_l + n - 1, base_r + 1, base_r]
+                sl = sr = np.full(joints, float(n))
+            # per joint l: columns l·n1 + (n, n1 | n−1, n, n1, n1+1), ascending in each row
+            pattern = np.array([n, n1, n - 1, n, n1, n1 + 1], dtype=index)
+            np.add(
+                (np.arange(joints, dtype=index) * index(n1))[:, None],
+                pattern,
+                out=indices[q:].reshape(joints, 6),
             )
-            vv = np.concatenate([np.ones(k - 1), -np.ones(k - 1), sl, -sl, -sr, sr])
-            rows.append(rr + r)
-            cols.append(cc)
-            vals.append(vv)
-            blocks.append(_RowBlock("joints", r, r + 2 * (k - 1)))
-            r += 2 * (k - 1)
-
-        index = np.int32 if max(r, N) < 2**31 else np.int64  # half the memory of int64
-        self.A: sp.csr_matrix = sp.csr_matrix(
-            (
-                np.concatenate(vals),
-                (
-                    np.concatenate(rows).astype(index, copy=False),
-                    np.concatenate(cols).astype(index, copy=False),
-                ),
-            ),
-            shape=(r, N),
-        )
+            vals = data[q:].reshape(joints, 6)
+            vals[:, 0] = 1.0
+            vals[:, 1] = -1.0
+            np.negative(sl, out=vals[:, 2])
+            vals[:, 3] = sl
+            vals[:, 4] = sr
+            np.negative(sr, out=vals[:, 5])
+            ends_at = indptr[r + 1 :].reshape(joints, 2)
+            np.add((q + 6 * np.arange(joints, dtype=index))[:, None], np.array([2, 6], index),
+                   out=ends_at)  # fmt: skip
+            maxima = row_max[r:].reshape(joints, 2)
+            maxima[:, 0] = 1.0
+            np.maximum(np.abs(sl), np.abs(sr), out=maxima[:, 1])
+            np.multiply(np.arange(joints), 2, out=key[r:].reshape(joints, 2)[:, 0])
+            key[r + 1 :: 2] = key[r::2]
+            key[r:] += 1
+            blocks.append(_RowBlock("joints", r, r + 2 * joints))
+            r += 2 * joints
+        indptr[0] = 0
+        A = sp.csr_matrix((data, indices, indptr), shape=(rows, N))
+        A.has_sorted_indices = True  # ascending columns, no duplicates, by construction
+        A.has_canonical_format = True
+        self.A: sp.csr_matrix = A
+        self._row_max: NDArray[np.float64] = row_max
+        self._row_key: NDArray[np.int64] = key
         self.blocks: tuple[_RowBlock, ...] = tuple(blocks)
         # Rows whose right-hand side depends on the control points (joints): H = −C Q.
-        self.structural = np.zeros(r, dtype=bool)
-        for b in blocks:
-            if b.kind == "joints":
-                self.structural[b.start : b.stop] = True
+        self.structural = np.zeros(rows, dtype=bool)
+        if joints:
+            self.structural[rows - 2 * joints :] = True
 
-        # eq. (11): Gram blocks with the smoothness and extra costs, plus the soft-target
-        # penalty J_sᵀ W J_s.
+        # eq. (11): Gram blocks with the smoothness and extra costs (the soft-target penalty
+        # J_sᵀ W J_s is added in segment_cost_blocks and cost_matrix)
         blocks_m = h[:, None, None] * bernstein_gram(n, 1.0)[None]
         for order, weight in self.options.smoothness:
             unit = hodograph_gram(n, order, 1.0)
@@ -403,18 +466,59 @@ class DeformationLayout:
             blocks_m = blocks_m + self.options.extra_cost
         blocks_m.setflags(write=False)
         self.cost_blocks: NDArray[np.float64] = blocks_m
-        gram = block_diagonal(blocks_m)
-        soft = np.flatnonzero(self.soft)
-        self.soft_index: NDArray[np.intp] = soft
+        self.soft_index: NDArray[np.intp] = np.flatnonzero(self.soft)
+
+    @cached_property
+    def target_basis(self) -> NDArray[np.float64]:
+        """Bernstein basis at every target, ``B_i(u_j)``, shape (m, n+1) (read-only)."""
+        basis = _bernstein_columns(self.degree, self.target_u)
+        basis.setflags(write=False)
+        return basis
+
+    @cached_property
+    def J(self) -> sp.csr_matrix:
+        """Evaluation rows of all targets, shape (m, N): ``J @ ε[:, c]`` is the curve's
+        displacement at the target times."""
+        return self._evaluation_matrix(self.target_segments, self.target_u, self.target_basis)
+
+    @cached_property
+    def segment_cost_blocks(self) -> NDArray[np.float64]:
+        """The diagonal blocks of :attr:`cost_matrix`, shape (k, n+1, n+1): the Gram blocks
+        (:attr:`cost_blocks`) plus, per soft target ``j`` in segment ``l``,
+        ``w_j B(u_j) B(u_j)ᵀ`` (``J_sᵀ W J_s`` touches one segment per target)."""
+        blocks = self.cost_blocks
+        soft = self.soft_index
+        if soft.size:
+            b = self.target_basis[soft]
+            w = self.target_weights[soft]
+            blocks = blocks.copy()
+            outer = w[:, None, None] * b[:, :, None] * b[:, None, :]  # w_j B(u_j) B(u_j)ᵀ
+            np.add.at(blocks, self.target_segments[soft], outer)
+            blocks.setflags(write=False)
+        return blocks
+
+    @cached_property
+    def cost_matrix(self) -> sp.csr_matrix:
+        """Per-coordinate cost matrix ``M`` (eq. 11) with the smoothness, extra and
+        soft-target terms, shape (N, N), block diagonal (built on first use)."""
+        gram = block_diagonal(self.cost_blocks)
+        soft = self.soft_index
         if soft.size:
             js = self.J[soft]
             gram = gram + js.T @ sp.diags(self.target_weights[soft]) @ js
-        self.cost_matrix: sp.csr_matrix = sp.csr_matrix(gram)
+        return sp.csr_matrix(gram)
 
-    def _evaluation_matrix(self, seg: NDArray[np.intp], u: NDArray[np.float64]) -> sp.csr_matrix:
-        """Rows mapping ε (per coordinate) to curve displacements at (segment, u) pairs."""
+    def _evaluation_matrix(
+        self,
+        seg: NDArray[np.intp],
+        u: NDArray[np.float64],
+        basis: NDArray[np.float64] | None = None,
+    ) -> sp.csr_matrix:
+        """Rows mapping ε (per coordinate) to curve displacements at (segment, u) pairs
+        (``basis``: the Bernstein basis at ``u``, if known)."""
         n = self.degree
-        basis = bernstein_basis(n, u)  # (m, n+1)
+        if basis is None:
+            basis = bernstein_basis(n, u)  # (m, n+1)
         m = seg.shape[0]
         # CSR directly: row j holds the n+1 control points of its segment, in order
         cols = (seg[:, None] * (n + 1) + np.arange(n + 1)[None, :]).ravel()
@@ -621,8 +725,8 @@ class DeformationLayout:
 
         Parameters
         ----------
-        residual : ndarray, shape (rows, d)
-            ``A ε − rhs`` in unscaled units.
+        residual : ndarray, shape (rows, d) or (rows,)
+            ``A ε − rhs`` in unscaled units (or its largest magnitude per row).
 
         Returns
         -------
@@ -647,13 +751,12 @@ class DeformationLayout:
 
     @cached_property
     def row_scale(self) -> NDArray[np.float64]:
-        """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``)."""
-        A = self.A
-        a = np.zeros(A.shape[0])
-        filled = np.flatnonzero(np.diff(A.indptr))
-        if filled.size:
-            a[filled] = np.maximum.reduceat(np.abs(A.data), A.indptr[filled])
-        return 1.0 / np.where(a > 0, a, 1.0)
+        """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``); the
+        maxima come from the row formulas (:meth:`_build_rows`), read-only."""
+        a = self._row_max
+        scale = 1.0 / np.where(a > 0, a, 1.0)
+        scale.setflags(write=False)
+        return scale
 
     @cached_property
     def structural_rows(self) -> sp.csr_matrix:
@@ -741,7 +844,14 @@ class DeformationProblem:
         self.trajectory = trajectory
         self.target_times = layout.target_times
         self.targets = tg
-        self.vectors: NDArray[np.float64] = tg - trajectory(layout.target_times) if layout.m else tg
+        # v = T − α(t_j), α evaluated with the layout's segments and basis at the targets
+        # (the same numbers as trajectory(target_times), computed once)
+        if layout.m:
+            cp = trajectory.control_points[layout.target_segments]  # (m, n+1, d)
+            at_targets = np.einsum("mi,mid->md", layout.target_basis, cp)
+            self.vectors: NDArray[np.float64] = tg - at_targets
+        else:
+            self.vectors = tg
         self.start_change: NDArray[np.float64] = layout.start_change(trajectory, start_state)
 
     @property
@@ -773,10 +883,25 @@ class DeformationProblem:
         rhs = np.zeros((lay.n_rows, self.dim))
         tb = next((b for b in lay.blocks if b.kind == "target"), None)
         if tb is not None and tb.stop > tb.start:
-            rhs[tb.start : tb.stop] = self.vectors[lay.hard_index]
-        if lay.structural.any():
-            # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0.
-            rhs[lay.structural] = -(lay.structural_rows @ self.control_points)
+            hard = lay.hard_index
+            rhs[tb.start : tb.stop] = self.vectors if hard.size == lay.m else self.vectors[hard]
+        jb = lay.block("joints")
+        if jb is not None:
+            # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0. From
+            # the rows' formulas (:meth:`DeformationLayout._build_rows`), their entries summed
+            # in column order as the sparse product C Q would sum them.
+            q = self.trajectory.control_points
+            n = lay.degree
+            left, right = q[:-1], q[1:]
+            ptr = lay.A.indptr
+            a = lay.A.data[ptr[jb.start] : ptr[jb.stop]].reshape(-1, 6)  # per joint: C0 2, C1 4
+            h = rhs[jb.start : jb.stop].reshape(-1, 2, self.dim)
+            np.subtract(right[:, 0], left[:, n], out=h[:, 0])  # −(ε_n^(l) − ε_0^(l+1))
+            c1 = a[:, 2, None] * left[:, n - 1]
+            c1 += a[:, 3, None] * left[:, n]
+            c1 += a[:, 4, None] * right[:, 0]
+            c1 += a[:, 5, None] * right[:, 1]
+            np.negative(c1, out=h[:, 1])
         sb = lay.block("start state")
         if sb is not None:
             rhs[sb.start : sb.stop] = self.start_change
@@ -800,7 +925,8 @@ class DeformationProblem:
         lay = self.layout
         eps3 = np.asarray(displacements, dtype=np.float64).reshape(lay.k, lay.degree + 1, -1)
         eps = eps3.reshape(-1, self.dim)
-        value = float(np.einsum("lid,lij,ljd->", eps3, lay.cost_blocks, eps3))
+        # Σ_l ε_lᵀ (M_l ε_l): one batched product of the segment blocks, then a dot
+        value = float(np.vdot(eps3, np.matmul(lay.cost_blocks, eps3)))
         if lay.soft_index.size:
             res = lay.J[lay.soft_index] @ eps - self.vectors[lay.soft_index]
             value += float(np.sum(lay.target_weights[lay.soft_index] * np.sum(res**2, axis=1)))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from .config import PFPConfig
 from .fields import (
+    FirasParameters,
     attractive_force,
     clearance,
     continuous_repulsion,
@@ -28,12 +29,14 @@ from .fields import (
 )
 from .kalman import MultiRateKalmanFilter
 from .model import ParticleModel, particle_model, white_noise_acceleration
-from .planner import BTDPFPPlanner, PFPPlanner, Plan, Planner
+from .planner import BTDPFPPlanner, CyclePrediction, PFPPlanner, Plan, Planner
 from .plotting import plot_plan
 from .prediction import HorizonPredictor, ObjectEstimate, fold_into_room, prediction_times
 
 __all__ = [
     "BTDPFPPlanner",
+    "CyclePrediction",
+    "FirasParameters",
     "HorizonPredictor",
     "MultiRateKalmanFilter",
     "ObjectEstimate",
