@@ -79,6 +79,11 @@ def _reuse(new: Block, old: Block) -> Block:
     return dataclasses.replace(new, mats=mats)
 
 
+def _small_dense(mat: sp.spmatrix) -> Any:
+    """``mat`` as a dense array when small (a BLAS product, no sparse dispatch), else itself."""
+    return mat.toarray() if mat.shape[0] * mat.shape[1] <= 250_000 else mat
+
+
 class _CachedContext(FormulationContext):
     """A :class:`FormulationContext` that reuses the layout's matrices between calls.
 
@@ -114,10 +119,10 @@ class _CachedContext(FormulationContext):
         hit = self._cache.get(key)
         if hit is None:
             full = super().hodograph(order)
-            hit = (full.matrix, full.shape)
+            hit = (full.matrix, full.shape, _small_dense(full.matrix))
             self._cache[key] = hit
-        mat, shape = hit
-        return AffineMap(mat, mat @ self.reference.control_points.ravel(), shape)
+        mat, shape, dense = hit
+        return AffineMap(mat, dense @ self.reference.control_points.ravel(), shape)
 
     def points(self, times: ArrayLike) -> AffineMap:
         ts = np.atleast_1d(np.asarray(times, dtype=np.float64))

@@ -27,10 +27,11 @@ iteration stops when every cone holds to a relative ``1e-11`` and either the ste
 ``1e-9`` relative, or the subproblem had no curvature term: it was then a relaxation of the
 program (same cost, each cone replaced by a half-plane it implies) whose optimum lies in
 every cone, hence the program's optimum — the usual case of a warm re-solve whose cones do
-not bind, done in one subproblem. The cone duals are ``w_i = μ_i``, ``u_i = −μ_i n̂_i``. The compiled path
-carries the half-planes and the active set from one solve to the next: a re-solve of a
-slightly changed problem starts at the previous optimum's supporting half-planes, where the
-first subproblem already has the previous solution's active set and multipliers.
+not bind, done in one subproblem. The cone duals are ``w_i = μ_i``, ``u_i = −μ_i n̂_i``.
+The compiled path carries the half-planes and the active set from one solve to the next: a
+re-solve of a slightly changed problem starts at the previous optimum's supporting
+half-planes, where the first subproblem already has the previous solution's active set and
+multipliers.
 
 Every answer goes through :func:`btd_qp.answer.accept` like any other backend's. Dense
 linear algebra: meant for the small programs of a real-time loop (up to a few hundred
@@ -252,9 +253,8 @@ class ReducedHandle(HandleBase):
             cones = self._cones
             self._FN = self._cached("FN", smats, lambda: cones.F @ N)
             self._CN = self._cached("CN", smats, lambda: cones.C @ N)
-            self._FCT = self._cached(
-                "FCT", smats, lambda: (sp.csr_matrix(cones.F.T), sp.csr_matrix(cones.C.T))
-            )
+            # dense (as F N and C N): one BLAS product each per solve, no sparse dispatch
+            self._FCd = self._cached("FCd", smats, lambda: (cones.F.toarray(), cones.C.toarray()))
             self._smats = smats
         self._h = np.concatenate([b.vecs[0] for b in ineq]) if ineq else np.zeros(0)
         self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
@@ -336,8 +336,9 @@ class ReducedHandle(HandleBase):
             sense = np.zeros(n_lin + n_c, dtype=np.int32)
             if warm and self._sense is not None and self._sense.size == sense.size:
                 sense[:] = self._sense
-            Xeq = cones.F @ xeq + self._g
-            teq = cones.C @ xeq + self._e
+            Fd, Cd = self._FCd
+            Xeq = Fd @ xeq + self._g
+            teq = Cd @ xeq + self._e
             FN, CN = self._FN, self._CN
             use_prev = warm and self._dirs is not None and self._dirs.size == dirs.size
             H0 = self._H
@@ -447,10 +448,10 @@ class ReducedHandle(HandleBase):
         if status != Status.OPTIMAL:
             return self._solution(None, status, raw, solve_time=t2 - t0, iterations=iterations)
         # duals: μ for G, w = μ_c, u = −μ_c n̂ for the cones; ν from stationarity
-        FT, CT = self._FCT
+        Fd, Cd = self._FCd
         grad = P @ x + q + mu_lin @ self._Gd
         if n_c:
-            grad = grad + FT @ (cones.per_row(mu_c) * dirs) - CT @ mu_c
+            grad = grad + (cones.per_row(mu_c) * dirs) @ Fd - mu_c @ Cd
         nu = -self._pinv.T @ grad
         cone_duals = []
         at = 0
