@@ -4,7 +4,9 @@ Run: ``python benchmarks/bench_constraints.py`` (``--quick`` for a smoke run, ``
 to time the process's CPU only, which ignores other jobs on a shared machine).
 ``--summary`` prints only the headline figures in under a minute: the BTD-PFP cycle with
 limits in the loop (``reduced:daqp`` against ``direct:clarabel`` and the planner without
-limits) and the compiled re-solve's Python overhead.
+limits; ``BTD_QP_ACCELERATOR=numba`` for the compiled base cycle, as in
+``benchmarks/bench_figures.py --limits``, which also moves the reference every cycle) and
+the compiled re-solve's Python overhead.
 
 The problem: the paper's k = 8 layout (Fig. 3 example) elevated to degree 3, soft targets
 (``SoftTargets(10)``), a curvature bound and a velocity bound chosen so that both bind. Each
@@ -314,7 +316,8 @@ def summary(args: argparse.Namespace) -> str:
         "# bench_constraints --summary",
         "",
         f"- machine: {machine()}; BLAS threads: {_threads}; load (1, 5, 15 min): "
-        f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}",
+        f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}; base cycle: "
+        f"BTD_QP_ACCELERATOR={os.environ.get('BTD_QP_ACCELERATOR', 'numpy')}",
         f"- planner: BTD-PFP, paper preset (T = {cfg.period:g} s, T_h = {cfg.horizon:g} s, degree "
         f"{cfg.degree}, continuous field, C² start), 5 obstacles, {cycles} cycles after 10 "
         "warm-up, t_now advancing by 0.1 s; limits = CurvatureBound(1), AccelerationBound(3), "
