@@ -72,6 +72,8 @@ WARM_RESTART = 1e-3
 MAX_SQP = 30
 
 _ACTIVE = np.int32(1)
+#: Up to this many unknowns ``G N`` is one dense product (else block by block, sparse).
+_DENSE_N = 400
 
 
 def _stack(mats: list[sp.spmatrix], n: int) -> sp.csr_matrix:
@@ -239,6 +241,8 @@ class ReducedHandle(HandleBase):
             self._Gd = self._cached("G", imats, lambda: _stack(list(imats), self.n).toarray())
 
             def reduced_rows() -> NDArray[np.float64]:
+                if self.n <= _DENSE_N:  # small: one BLAS product beats sparse block products
+                    return self._Gd @ N
                 # block by block: a plugin whose rows moved (new directions) costs only its own
                 parts = [
                     self._cached(("GN", i), (m,), lambda m=m: m @ N) for i, m in enumerate(imats)
