@@ -71,6 +71,33 @@ OPTIMALITY_TOL: dict[str, float] = {
 _RESOLUTION = 1e3 * np.finfo(float).eps
 # Programs with at most this many unknowns keep P dense in the check's plan.
 _DENSE_P = 400
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
+# The compiled check (btd_qp._check_kernels): None until asked for, False if unusable.
+_CHECK: Any = None
+
+
+def _kernels() -> Any:
+    """:mod:`btd_qp._check_kernels` in ``BTD_QP_ACCELERATOR=numba`` mode, else ``None``
+    (numba unusable: the numpy path, with one warning)."""
+    global _CHECK
+    from . import _accel
+
+    if _accel.requested() != "numba":
+        return None
+    if _CHECK is None:
+        try:
+            from . import _check_kernels
+
+            _CHECK = _check_kernels
+        except Exception as exc:  # numba missing or broken: the numpy check stays
+            import warnings
+
+            warnings.warn(
+                f"the compiled answer check is unusable, numpy is used: {exc}", stacklevel=3
+            )
+            _CHECK = False
+    return _CHECK or None
 
 
 @dataclass
@@ -336,15 +363,19 @@ def _plan(program: ConvexProgram) -> _Plan:
 
 
 class _Evaluation:
-    """The point ``x`` evaluated once: every constraint row, residuals, scales, ``P x``."""
+    """The point ``x`` evaluated once: every constraint row, residuals, scales, ``P x``.
 
-    def __init__(self, program: ConvexProgram, x: NDArray[np.float64]) -> None:
+    The arithmetic runs in numpy, or in the compiled kernels of :mod:`btd_qp._check_kernels`
+    (``BTD_QP_ACCELERATOR=numba``: one call instead of some sixty small ones; the same
+    formulas and order of summation, tested equal to 1e-12 relative).
+    """
+
+    def __init__(self, program: ConvexProgram, x: NDArray[np.float64], kernels: Any = None) -> None:
         plan = _plan(program)
         self.plan = plan
         self.program = program
-        self.values = plan.r_times(x)
+        self.kernels = kernels
         self.px = plan.p_times(x)
-        self.xmax = float(np.abs(x).max(initial=0.0))
         problem = program.problem
         self.coords = max(
             float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
@@ -356,21 +387,65 @@ class _Evaluation:
             if plan.lin_blocks
             else np.zeros(0)
         )
-        self.lin_rhs = rhs
-        signed = self.values[plan.lin_idx] - rhs
+        has_cones = bool(plan.cone_t_idx.size)
+        if has_cones:
+            g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
+            e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
+        else:
+            g = e = _EMPTY
+        if kernels is not None:
+            (
+                self.xmax,
+                self.lin_signed,
+                self.lin_res,
+                self.lin_scale,
+                self.lin_rel,
+                self.cone_X,
+                self.cone_t,
+                self.cone_xnorm,
+                self.cone_res,
+                self.cone_scale,
+                self.cone_rel,
+            ) = kernels.evaluate(
+                np.ascontiguousarray(x, dtype=np.float64),
+                plan._row_of,
+                plan._cols,
+                plan._data,
+                plan.n_rows,
+                plan.lin_idx,
+                plan.ineq_mask,
+                rhs,
+                plan.lin_norms,
+                plan.lin_floor,
+                plan.cone_F_idx,
+                plan.cone_t_idx,
+                plan.cone_row_starts,
+                g,
+                e,
+                plan.cone_norms,
+                plan.cone_floor,
+                self.coords,
+            )
+            return
+        values = plan.r_times(x)
+        self.xmax = float(np.abs(x).max(initial=0.0))
+        signed = values[plan.lin_idx] - rhs
         self.lin_signed = signed
         self.lin_res = np.where(plan.ineq_mask, np.maximum(signed, 0.0), signed)
         self.lin_scale = np.maximum(np.abs(rhs), plan.lin_norms * self.xmax)
-        if plan.cone_t_idx.size:
-            g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
-            e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
+        self.lin_rel = self._rel(self.lin_res, self.lin_scale, plan.lin_floor)
+        if has_cones:
             starts = plan.cone_row_starts
-            self.cone_X = self.values[plan.cone_F_idx] + g  # every cone's rows, stacked
-            self.cone_t = self.values[plan.cone_t_idx] + e
+            self.cone_X = values[plan.cone_F_idx] + g  # every cone's rows, stacked
+            self.cone_t = values[plan.cone_t_idx] + e
             self.cone_xnorm = np.sqrt(_segment_sum(self.cone_X * self.cone_X, starts))
             self.cone_res = np.maximum(self.cone_xnorm - self.cone_t, 0.0)
             rhs_c = np.maximum(np.sqrt(_segment_sum(g * g, starts)), np.abs(e))
             self.cone_scale = np.maximum(rhs_c, plan.cone_norms * self.xmax)
+            self.cone_rel = self._rel(self.cone_res, self.cone_scale, plan.cone_floor)
+        else:
+            self.cone_X = self.cone_t = self.cone_xnorm = _EMPTY
+            self.cone_res = self.cone_scale = self.cone_rel = _EMPTY
 
     def _rel(self, res: NDArray, scale: NDArray, floor: NDArray) -> NDArray[np.float64]:
         """``|res| / scale``, zero where ``|res|`` is below ``floor`` times the coordinates
@@ -382,7 +457,7 @@ class _Evaluation:
     def relative(self) -> tuple[float, str, dict[str, float]]:
         plan = self.plan
         out: dict[str, float] = {}
-        rel = self._rel(self.lin_res, self.lin_scale, plan.lin_floor)
+        rel = self.lin_rel
         if rel.size:
             per_block = np.maximum.reduceat(rel, plan.lin_starts)
             for source, value in zip(plan.lin_sources, per_block, strict=True):
@@ -392,7 +467,7 @@ class _Evaluation:
                 btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
                 out.update(zip(plan.btd_names, btd.tolist(), strict=True))
         if plan.cone_t_idx.size:
-            rel_c = self._rel(self.cone_res, self.cone_scale, plan.cone_floor)
+            rel_c = self.cone_rel
             per_batch = np.maximum.reduceat(rel_c, plan.cone_batch_starts)
             for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
                 out[source] = max(out.get(source, 0.0), value)
@@ -446,15 +521,51 @@ class _Evaluation:
             return None
         if len(cones) != len(plan.cones):
             return None
-        y = np.zeros(plan.n_rows)
-        y[plan.eq_idx] = nu
-        y[plan.ineq_idx] = mu
         for (*_, p, q), (w, u) in zip(plan.cones, cones, strict=True):
             if w.shape != (p,) or u.shape != (p * q,):
                 return None
         if cones:
             w_all = np.concatenate([w for w, _ in cones])
             u_all = np.concatenate([u for _, u in cones])
+        else:
+            w_all = u_all = _EMPTY
+        if self.kernels is not None:
+            m = plan.ineq_mask
+            return float(
+                self.kernels.kkt_error(
+                    self.px,
+                    np.ascontiguousarray(program.q, dtype=np.float64),
+                    plan._row_of,
+                    plan._cols,
+                    plan._data,
+                    plan._abs,
+                    plan.n_rows,
+                    plan.eq_idx,
+                    plan.ineq_idx,
+                    np.ascontiguousarray(nu, dtype=np.float64),
+                    np.ascontiguousarray(mu, dtype=np.float64),
+                    plan.lin_norms[m],
+                    self.lin_signed[m],
+                    self.lin_scale[m],
+                    plan.cone_F_idx,
+                    plan.cone_t_idx,
+                    plan.cone_row_starts,
+                    np.ascontiguousarray(w_all, dtype=np.float64),
+                    np.ascontiguousarray(u_all, dtype=np.float64),
+                    plan.cone_norms,
+                    self.cone_X,
+                    self.cone_t,
+                    self.cone_xnorm,
+                    self.cone_scale,
+                    plan.p_norm,
+                    self.coords,
+                    self.xmax,
+                )
+            )
+        y = np.zeros(plan.n_rows)
+        y[plan.eq_idx] = nu
+        y[plan.ineq_idx] = mu
+        if cones:
             y[plan.cone_F_idx] = -u_all
             y[plan.cone_t_idx] = -w_all
         grad = self.px + program.q + plan.rt_times(y)
@@ -611,10 +722,10 @@ def accept(
     }
     if checked_by_kkt:  # the plain closed form: KKTSystem checked its own accuracy
         return _result(program, sol, x, method, info, None)
-    evaluation = _Evaluation(program, x)
+    evaluation = _Evaluation(program, x, _kernels())
     worst, where, per_source = evaluation.relative()
     info["feasibility"] = worst
-    if worst > feas_tol:
+    if not worst <= feas_tol:  # NaN too
         raise SolverFailedError(
             f"{method} reported '{sol.solver_status}' but its point violates the "
             f"constraints (largest relative violation {_fmt(worst)} in {where!r}, "
@@ -643,7 +754,7 @@ def accept(
         error_kkt = evaluation.kkt_error(sol)
         if error_kkt is not None:
             info["optimality"] = error_kkt
-            if error_kkt > opt_tol:
+            if not error_kkt <= opt_tol:  # NaN too
                 raise SolverFailedError(
                     f"{method} reported '{sol.solver_status}' but its point is not "
                     f"optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "

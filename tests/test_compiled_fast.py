@@ -242,3 +242,67 @@ def test_the_one_subproblem_stop_gives_clarabels_optimum_with_and_without_bindin
             assert res.objective <= ref_res.objective * (1 + 1e-12)
     assert one > 0  # the shortcut was taken
     assert binding > 0  # and the cones bound in some of the calls
+
+
+def _numba_available() -> bool:
+    from btd_qp import _accel
+
+    return _accel.installed()
+
+
+@pytest.mark.skipif(not _numba_available(), reason="numba is not installed")
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_compiled_check_equals_the_numpy_check(engine: str) -> None:
+    """Every array and verdict of the check in numba mode equals the numpy path's (to 1e-12
+    relative), on right answers and on wrong ones (moved point, wrong multipliers)."""
+    from btd_qp import _check_kernels
+
+    refs, times, targets, plugins = _loop()
+    for bounds in (plugins, [VelocityBound(2.5), SoftTargets(10.0)], [SoftTargets(10.0)]):
+        comp = CompiledDeformation(refs[0], times, bounds, engine)
+        captured = []
+        accept_of = answer.accept
+
+        def spy(program, sol, *a, _accept=accept_of, _out=captured, **k):
+            _out.append((program, sol))
+            return _accept(program, sol, *a, **k)
+
+        import btd_qp.compiled as compiled_module
+
+        compiled_module.accept = spy
+        try:
+            for ref in refs:
+                comp.solve(ref, targets)
+        finally:
+            compiled_module.accept = accept_of
+        for program, sol in captured:
+            variants = [sol.x, sol.x + 1e-3 * np.sin(np.arange(sol.x.size))]
+            for x in variants:
+                a = answer._Evaluation(program, x)
+                b = answer._Evaluation(program, x, _check_kernels)
+                names = ("lin_signed", "lin_res", "lin_scale", "lin_rel")
+                names += ("cone_X", "cone_t", "cone_xnorm", "cone_res", "cone_scale", "cone_rel")
+                for name in names:
+                    _close(getattr(b, name), getattr(a, name))
+                assert a.xmax == b.xmax
+                assert a.relative()[0] == pytest.approx(b.relative()[0], rel=1e-12, abs=0)
+                for mu_shift in (0.0, 1.0):
+                    wrong = Solution(
+                        x,
+                        sol.status,
+                        eq_duals=sol.eq_duals,
+                        ineq_duals=None if sol.ineq_duals is None else sol.ineq_duals + mu_shift,
+                        cone_duals=sol.cone_duals,
+                    )
+                    ka, kb = a.kkt_error(wrong), b.kkt_error(wrong)
+                    assert (ka is None) == (kb is None)
+                    if ka is not None:
+                        assert kb == pytest.approx(ka, rel=1e-12, abs=1e-300)
+
+
+@pytest.mark.skipif(not _numba_available(), reason="numba is not installed")
+@pytest.mark.parametrize("engine", ENGINES)
+def test_a_wrong_answer_is_refused_by_the_compiled_check_too(engine, monkeypatch) -> None:
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", "numba")
+    test_a_wrong_answer_in_the_loop_is_still_refused(engine)
+    assert answer._kernels() is not None

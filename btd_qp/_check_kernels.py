@@ -1,0 +1,199 @@
+"""Compiled kernels (numba) for the answer check of :mod:`btd_qp.answer`; numba mode only.
+
+Each kernel computes what the numpy path of :class:`btd_qp.answer._Evaluation` computes —
+the constraint rows at ``x``, their residuals, scales and relative violations, and the
+relative KKT error — with the same formulas and the same order of summation, in one call
+instead of some sixty small numpy calls (tested equal to 1e-12 relative,
+``tests/test_compiled_fast.py``). The caller keeps every decision and message of the check;
+only the arithmetic moves here. Loaded by :func:`btd_qp.answer._kernels` when
+``BTD_QP_ACCELERATOR=numba`` (the real-time loop's mode).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def evaluate(  # pragma: no cover - compiled
+    x: np.ndarray,
+    row_of: np.ndarray,
+    cols: np.ndarray,
+    data: np.ndarray,
+    n_rows: int,
+    lin_idx: np.ndarray,
+    ineq_mask: np.ndarray,
+    rhs: np.ndarray,
+    lin_norms: np.ndarray,
+    lin_floor: np.ndarray,
+    cone_F_idx: np.ndarray,
+    cone_t_idx: np.ndarray,
+    cone_row_starts: np.ndarray,
+    g: np.ndarray,
+    e: np.ndarray,
+    cone_norms: np.ndarray,
+    cone_floor: np.ndarray,
+    coords: float,
+) -> tuple:
+    """The rows of :class:`~btd_qp.answer._Evaluation` at ``x``.
+
+    Returns ``(xmax, lin_signed, lin_res, lin_scale, lin_rel, cone_X, cone_t, cone_xnorm,
+    cone_res, cone_scale, cone_rel)``.
+    """
+    values = np.zeros(n_rows)
+    for k in range(data.size):  # R x in the order of np.bincount
+        values[row_of[k]] += data[k] * x[cols[k]]
+    xmax = 0.0
+    for v in x:
+        xmax = max(xmax, abs(v))
+    n_lin = lin_idx.size
+    lin_signed = np.empty(n_lin)
+    lin_res = np.empty(n_lin)
+    lin_scale = np.empty(n_lin)
+    lin_rel = np.zeros(n_lin)
+    for i in range(n_lin):
+        s = values[lin_idx[i]] - rhs[i]
+        lin_signed[i] = s
+        r = max(s, 0.0) if ineq_mask[i] else s
+        lin_res[i] = r
+        lin_scale[i] = max(abs(rhs[i]), lin_norms[i] * xmax)
+        viol = abs(r)
+        if viol > lin_floor[i] * coords:
+            lin_rel[i] = viol / lin_scale[i]
+    n_c = cone_t_idx.size
+    cone_X = np.empty(cone_F_idx.size)
+    cone_t = np.empty(n_c)
+    cone_xnorm = np.empty(n_c)
+    cone_res = np.empty(n_c)
+    cone_scale = np.empty(n_c)
+    cone_rel = np.zeros(n_c)
+    for c in range(n_c):
+        a = cone_row_starts[c]
+        b = cone_row_starts[c + 1] if c + 1 < n_c else cone_F_idx.size
+        ss = 0.0
+        gg = 0.0
+        for j in range(a, b):
+            X = values[cone_F_idx[j]] + g[j]
+            cone_X[j] = X
+            ss += X * X
+            gg += g[j] * g[j]
+        xn = np.sqrt(ss)
+        t = values[cone_t_idx[c]] + e[c]
+        cone_t[c] = t
+        cone_xnorm[c] = xn
+        r = max(xn - t, 0.0)
+        cone_res[c] = r
+        sc = max(max(np.sqrt(gg), abs(e[c])), cone_norms[c] * xmax)
+        cone_scale[c] = sc
+        if r > cone_floor[c] * coords:
+            cone_rel[c] = r / sc
+    return (
+        xmax,
+        lin_signed,
+        lin_res,
+        lin_scale,
+        lin_rel,
+        cone_X,
+        cone_t,
+        cone_xnorm,
+        cone_res,
+        cone_scale,
+        cone_rel,
+    )
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def kkt_error(  # pragma: no cover - compiled
+    px: np.ndarray,
+    q: np.ndarray,
+    row_of: np.ndarray,
+    cols: np.ndarray,
+    data: np.ndarray,
+    abs_data: np.ndarray,
+    n_rows: int,
+    eq_idx: np.ndarray,
+    ineq_idx: np.ndarray,
+    nu: np.ndarray,
+    mu: np.ndarray,
+    ineq_norms: np.ndarray,
+    ineq_signed: np.ndarray,
+    ineq_scale: np.ndarray,
+    cone_F_idx: np.ndarray,
+    cone_t_idx: np.ndarray,
+    cone_row_starts: np.ndarray,
+    w_all: np.ndarray,
+    u_all: np.ndarray,
+    cone_norms: np.ndarray,
+    cone_X: np.ndarray,
+    cone_t: np.ndarray,
+    cone_xnorm: np.ndarray,
+    cone_scale: np.ndarray,
+    p_norm: float,
+    coords: float,
+    xmax: float,
+) -> float:
+    """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays."""
+    n = px.size
+    y = np.zeros(n_rows)
+    for i in range(eq_idx.size):
+        y[eq_idx[i]] = nu[i]
+    for i in range(ineq_idx.size):
+        y[ineq_idx[i]] = mu[i]
+    for j in range(cone_F_idx.size):
+        y[cone_F_idx[j]] = -u_all[j]
+    for c in range(cone_t_idx.size):
+        y[cone_t_idx[c]] = -w_all[c]
+    rty = np.zeros(n)
+    abs_rty = np.zeros(n)
+    for k in range(data.size):  # Rᵀ y and |R|ᵀ|y| in the order of np.bincount
+        yk = y[row_of[k]]
+        rty[cols[k]] += data[k] * yk
+        abs_rty[cols[k]] += abs_data[k] * abs(yk)
+    m_px = 0.0
+    m_q = 0.0
+    m_ry = 0.0
+    for i in range(n):
+        m_px = max(m_px, abs(px[i]))
+        m_q = max(m_q, abs(q[i]))
+        m_ry = max(m_ry, abs_rty[i])
+    scale = max(max(max(m_px, m_q), m_ry), 1e-8 * p_norm * coords)
+    if scale == 0.0:
+        return 0.0
+    g_max = 0.0
+    for i in range(n):
+        g_max = max(g_max, abs((px[i] + q[i]) + rty[i]))
+    worst = g_max / scale
+    dual_scale = max(scale, p_norm * max(coords, xmax))
+    if mu.size:
+        share_min = np.inf
+        comp_max = 0.0
+        for i in range(mu.size):
+            share = mu[i] * ineq_norms[i] / dual_scale
+            share_min = min(share_min, share)
+            slack = max(-ineq_signed[i], 0.0)
+            if ineq_scale[i] > 0:
+                comp_max = max(comp_max, abs(share) * slack / ineq_scale[i])
+        worst = max(worst, max(0.0, -share_min))
+        worst = max(worst, comp_max)
+    n_c = cone_t_idx.size
+    if n_c:
+        dv_max = 0.0
+        rel_max = 0.0
+        for c in range(n_c):
+            a = cone_row_starts[c]
+            b = cone_row_starts[c + 1] if c + 1 < n_c else cone_F_idx.size
+            uu = 0.0
+            ux = 0.0
+            for j in range(a, b):
+                uu += u_all[j] * u_all[j]
+                ux += u_all[j] * cone_X[j]
+            share = cone_norms[c] / dual_scale
+            dv_max = max(dv_max, max(np.sqrt(uu) - w_all[c], 0.0) * share)
+            gap = abs(w_all[c] * cone_t[c] + ux) * share
+            cscale = max(max(abs(cone_t[c]), cone_xnorm[c]), cone_scale[c])
+            if cscale > 0:
+                rel_max = max(rel_max, gap / cscale)
+        worst = max(worst, dv_max)
+        worst = max(worst, rel_max)
+    return worst
