@@ -341,9 +341,8 @@ class KKTSystem:
     def _m_norm(self) -> float:
         """Largest absolute row sum of ``2cM`` (from its segment blocks)."""
         blocks = self._blocks
-        rows = np.abs(blocks[:, :, 0])
-        for j in range(1, blocks.shape[2]):
-            rows += np.abs(blocks[:, :, j])
+        n1 = blocks.shape[2]
+        rows = np.abs(blocks.reshape(-1, n1)) @ np.ones(n1)  # one product: no short-axis sum
         return 2.0 * self._c * float(rows.max(initial=0.0))
 
     def _ra_dot(self, eps: NDArray[np.float64]) -> NDArray[np.float64]:

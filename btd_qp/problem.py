@@ -890,18 +890,22 @@ class DeformationProblem:
             # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0. From
             # the rows' formulas (:meth:`DeformationLayout._build_rows`), their entries summed
             # in column order as the sparse product C Q would sum them.
+            # One coordinate at a time: 1-D strided arrays (numpy's inner loops are slow on
+            # a trailing axis of length d).
             q = self.trajectory.control_points
             n = lay.degree
-            left, right = q[:-1], q[1:]
             ptr = lay.A.indptr
             a = lay.A.data[ptr[jb.start] : ptr[jb.stop]].reshape(-1, 6)  # per joint: C0 2, C1 4
             h = rhs[jb.start : jb.stop].reshape(-1, 2, self.dim)
-            np.subtract(right[:, 0], left[:, n], out=h[:, 0])  # −(ε_n^(l) − ε_0^(l+1))
-            c1 = a[:, 2, None] * left[:, n - 1]
-            c1 += a[:, 3, None] * left[:, n]
-            c1 += a[:, 4, None] * right[:, 0]
-            c1 += a[:, 5, None] * right[:, 1]
-            np.negative(c1, out=h[:, 1])
+            c1 = np.empty(lay.k - 1)
+            term = np.empty_like(c1)
+            for c in range(self.dim):
+                left, right = q[:-1, :, c], q[1:, :, c]
+                np.subtract(right[:, 0], left[:, n], out=h[:, 0, c])  # −(ε_n^(l) − ε_0^(l+1))
+                np.multiply(a[:, 2], left[:, n - 1], out=c1)
+                for col, pts in ((3, left[:, n]), (4, right[:, 0]), (5, right[:, 1])):
+                    c1 += np.multiply(a[:, col], pts, out=term)
+                np.negative(c1, out=h[:, 1, c])
         sb = lay.block("start state")
         if sb is not None:
             rhs[sb.start : sb.stop] = self.start_change
@@ -925,8 +929,18 @@ class DeformationProblem:
         lay = self.layout
         eps3 = np.asarray(displacements, dtype=np.float64).reshape(lay.k, lay.degree + 1, -1)
         eps = eps3.reshape(-1, self.dim)
-        # Σ_l ε_lᵀ (M_l ε_l): one batched product of the segment blocks, then a dot
-        value = float(np.vdot(eps3, np.matmul(lay.cost_blocks, eps3)))
+        # Σ_l ε_lᵀ M_l ε_l = Σ_{a,b} Σ_l M_l[a,b] Σ_c ε_l[a,c] ε_l[b,c], over 1-D arrays of
+        # length k (the pairs a < b once, with M_l[a,b] + M_l[b,a])
+        blocks = lay.cost_blocks
+        n1 = blocks.shape[1]
+        value = 0.0
+        for a in range(n1):
+            for b in range(a, n1):
+                cross = eps3[:, a, 0] * eps3[:, b, 0]
+                for c in range(1, eps3.shape[2]):
+                    cross += eps3[:, a, c] * eps3[:, b, c]
+                weight = blocks[:, a, b] if a == b else blocks[:, a, b] + blocks[:, b, a]
+                value += float(np.dot(weight, cross))
         if lay.soft_index.size:
             res = lay.J[lay.soft_index] @ eps - self.vectors[lay.soft_index]
             value += float(np.sum(lay.target_weights[lay.soft_index] * np.sum(res**2, axis=1)))
