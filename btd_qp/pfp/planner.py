@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _accel
 from .._validation import as_float_array
-from ..bernstein import bernstein_basis, derivative_matrix
+from ..bernstein import bernstein_basis, derivative_matrix, hodograph_gram
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
@@ -53,7 +53,13 @@ from .fields import (
 )
 from .prediction import HorizonPredictor, ObjectEstimate, Room
 
-__all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
+__all__ = ["BTDPFPPlanner", "CyclePrediction", "PFPPlanner", "Plan", "Planner"]
+
+#: Weight levels of the bending cost (:attr:`PFPConfig.turn_weight`): start speeds from
+#: ``turn_speed`` to ``turn_speed · 2^((L−1)/2)`` (0.5 to 2.8 m/s at the presets' 0.5 m/s).
+TURN_LEVELS = 6
+
+_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, ...]] = {}
 
 FloatArray = NDArray[np.float64]
 
@@ -80,14 +86,18 @@ def _read_only(a: FloatArray) -> FloatArray:
     return a
 
 
-def _trusted_trajectory(cp: FloatArray, breakpoints: FloatArray) -> PiecewiseBezier:
+def _trusted_trajectory(
+    cp: FloatArray, breakpoints: FloatArray, durations: FloatArray | None = None
+) -> PiecewiseBezier:
     """``PiecewiseBezier(cp, breakpoints, copy=False)`` without its checks, for the cycle's
     own arrays (finite control points of the fixed layout, increasing breakpoints shifted by
-    a finite ``t_now``): the same object, attribute by attribute."""
+    a finite ``t_now``): the same object, attribute by attribute. ``durations``: the
+    breakpoints' differences, given read-only with them (the compiled cycle's)."""
     traj = object.__new__(PiecewiseBezier)
-    durations = breakpoints[1:] - breakpoints[:-1]  # np.diff's own subtraction
-    for a in (cp, breakpoints, durations):
-        a.setflags(write=False)
+    if durations is None:
+        durations = breakpoints[1:] - breakpoints[:-1]  # np.diff's own subtraction
+        for a in (cp, breakpoints, durations):
+            a.setflags(write=False)
     traj._control_points = cp
     traj._breakpoints = breakpoints
     traj._durations = durations
@@ -119,14 +129,13 @@ _NO_OBS = np.zeros((0, 1, 2))
 _NO_REACH = np.zeros((0, 1))
 
 
-@dataclass(frozen=True, eq=False)
-class Plan:
-    """Result of one planning cycle. Arrays are read-only; times are absolute [s].
+@dataclass(frozen=True, eq=False, kw_only=True)
+class CyclePrediction:
+    """What one planning cycle predicted over the horizon, and the targets it set: the part
+    a :class:`Plan` and a simulation's record of it (``btd_qp.sim.PlanRecord``) share.
 
     Attributes
     ----------
-    trajectory : PiecewiseBezier
-        Planned trajectory over ``[t_now, t_now + T_h]``; ``trajectory(t) -> (2,)`` [m].
     predicted_times : ndarray, shape (m,)
         ``t_now + j T``, ``j = 0 … T_h/T`` [s].
     predicted_robot : ndarray, shape (m, 2)
@@ -142,6 +151,34 @@ class Plan:
         Their position covariances [m²].
     repulsive_forces : ndarray, shape (m, 2)
         Total repulsive force on the robot at each predicted position [N].
+    """
+
+    predicted_times: FloatArray
+    predicted_robot: FloatArray
+    predicted_robot_cov: FloatArray
+    targets: FloatArray
+    predicted_obstacles: FloatArray
+    predicted_obstacle_cov: FloatArray
+    repulsive_forces: FloatArray
+
+    @property
+    def deformation(self) -> float:
+        """Largest distance between a target and its start point [m] (0 without obstacles)."""
+        d = self.targets - self.predicted_robot
+        return float(np.hypot(d[:, 0], d[:, 1]).max()) if d.size else 0.0
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Plan(CyclePrediction):
+    """Result of one planning cycle. Arrays are read-only; times are absolute [s].
+
+    The prediction's attributes (``predicted_times`` … ``repulsive_forces``, shapes and
+    units) are those of :class:`CyclePrediction`; the others are below. Construct by keyword.
+
+    Attributes
+    ----------
+    trajectory : PiecewiseBezier
+        Planned trajectory over ``[t_now, t_now + T_h]``; ``trajectory(t) -> (2,)`` [m].
     cycle_time : float
         Wall time of the ``plan()`` call [s].
     planner : str
@@ -163,13 +200,6 @@ class Plan:
     """
 
     trajectory: PiecewiseBezier
-    predicted_times: FloatArray
-    predicted_robot: FloatArray
-    predicted_robot_cov: FloatArray
-    targets: FloatArray
-    predicted_obstacles: FloatArray
-    predicted_obstacle_cov: FloatArray
-    repulsive_forces: FloatArray
     cycle_time: float
     planner: str
     t_now: float
@@ -197,7 +227,13 @@ def _trusted_plan(**values: Any) -> Plan:
 
 @runtime_checkable
 class Planner(Protocol):
-    """What the simulation needs from a planner."""
+    """What the simulation needs from a planner: a ``name`` and :meth:`plan`.
+
+    The package's planners (:class:`BTDPFPPlanner`, :class:`PFPPlanner` and the baselines of
+    ``btd_qp.sim``) share one implementation of :meth:`plan`, documented (arguments, units,
+    errors) at :meth:`BTDPFPPlanner.plan`; a planner of one's own needs the same signature
+    and returns a :class:`Plan`.
+    """
 
     name: str
 
@@ -208,7 +244,7 @@ class Planner(Protocol):
         obstacles: Sequence[ObjectEstimate],
         goal: ArrayLike,
     ) -> Plan:
-        """One planning cycle."""
+        """One planning cycle from the estimates at ``t_now`` (see :meth:`BTDPFPPlanner.plan`)."""
         ...
 
 
@@ -422,25 +458,50 @@ class _HorizonPlanner(_CyclePlanner):
         ``S``: the predicted robot points; ``instants``: Δ, the targets, the repulsive forces
         and the obstacles, all at the predicted instants (every planner's per-path pieces).
         """
-        cfg = self.config
         disp, targets, f_rep, obs_pos = instants
+        arrays = (self._rel_times + t, np.ascontiguousarray(S), rob_cov, obs_cov, f_att, disp,
+                  targets, f_rep, obs_pos, goal.copy(), radii)  # fmt: skip
+        for a in arrays:
+            a.setflags(write=False)
+        return self._frozen_plan(start, t, trajectory, *arrays)
+
+    def _frozen_plan(
+        self,
+        start: float,
+        t: float,
+        trajectory: PiecewiseBezier,
+        times: FloatArray,
+        S: FloatArray,
+        rob_cov: FloatArray,
+        obs_cov: FloatArray,
+        f_att: FloatArray,
+        disp: FloatArray,
+        targets: FloatArray,
+        f_rep: FloatArray,
+        obs_pos: FloatArray,
+        goal: FloatArray,
+        radii: FloatArray,
+    ) -> Plan:
+        """The :class:`Plan` of read-only arrays, as they are (``times``: the instants,
+        absolute; ``goal``: the plan's own copy)."""
+        cfg = self.config
         return _trusted_plan(
             trajectory=trajectory,
-            predicted_times=_frozen(self._rel_times + t),
-            predicted_robot=_frozen(np.ascontiguousarray(S)),
-            predicted_robot_cov=_frozen(rob_cov),
-            targets=_frozen(targets),
-            predicted_obstacles=_frozen(obs_pos),
-            predicted_obstacle_cov=_frozen(obs_cov),
-            repulsive_forces=_frozen(f_rep),
+            predicted_times=times,
+            predicted_robot=S,
+            predicted_robot_cov=rob_cov,
+            targets=targets,
+            predicted_obstacles=obs_pos,
+            predicted_obstacle_cov=obs_cov,
+            repulsive_forces=f_rep,
             cycle_time=time.perf_counter() - start,
             planner=self.name,
             t_now=t,
-            goal=_frozen(goal.copy()),
-            displacements=_frozen(disp),
-            attractive_forces=_frozen(f_att),
+            goal=goal,
+            displacements=disp,
+            attractive_forces=f_att,
             robot_radius=cfg.robot_radius,
-            obstacle_radii=_frozen(radii),
+            obstacle_radii=radii,
             k_sigma=cfg.k_sigma,
         )
 
@@ -610,6 +671,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
+            self._turn = _turn_maps(self) if cfg.turn_weight > 0 and self._use_operator else None
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -638,6 +700,34 @@ class BTDPFPPlanner(_HorizonPlanner):
         if cfg.smoothness_weight > 0:
             options["smoothness"] = ((cfg.smoothness_order, cfg.smoothness_weight),)
         return options
+
+    def _bend(
+        self, base_cp: FloatArray, change: FloatArray, delta: FloatArray, eps: FloatArray
+    ) -> FloatArray:
+        """``eps`` with its component normal to the start velocity re-solved with the bending
+        cost of :attr:`PFPConfig.turn_weight` (weight by the start speed, interpolated in
+        log-weight between the two nearest levels of :func:`_turn_maps`: a convex combination
+        of two feasible answers, so the held start state and every hard row still hold)."""
+        cfg = self.config
+        n, h = cfg.degree, self._h0
+        q = base_cp[0] + eps[: n + 1]
+        v0 = (n / h) * (q[1] - q[0])
+        speed = math.hypot(float(v0[0]), float(v0[1]))
+        if speed <= 1e-9:  # at rest: no direction to bend from
+            return eps
+        normal = np.array([-v0[1], v0[0]]) / speed
+        assert self._turn is not None
+        weights, g_v, g_s, g_b = self._turn
+        w = cfg.turn_weight / max(speed, cfg.turn_speed) ** 4
+        x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
+        j = min(int(x), weights.size - 2)
+        theta = min(max(x - j, 0.0), 1.0)
+        d_n = delta[1:] @ normal
+        s_n = change @ normal
+        b_n = base_cp[0] @ normal
+        e_n = [g_v[i] @ d_n + g_s[i] @ s_n + g_b[i] @ b_n for i in (j, j + 1)]
+        new_n = (1.0 - theta) * e_n[0] + theta * e_n[1]
+        return eps + np.outer(new_n - eps @ normal, normal)
 
     def reset(self) -> None:
         """Forget the previous plan (the C² start begins afresh at the next cycle)."""
@@ -754,9 +844,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
         S = states[:, :2]
         reach = _reach(cfg.robot_radius, rob_cov, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
-        f_rep = _repulsion(
-            S, obs_pos, reach, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force
-        )
+        f_rep = _repulsion(S, obs_pos, reach, cfg.firas)
         delta = self._W @ f_rep
         targets = S + delta
         reference = self._reference(S, states[0, 2:])
@@ -809,8 +897,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         start, t, robot, X, P, radii, goal = c
         kernels = self._kernels or _fast.cycle_kernels(self._accel_mode)
         if kernels is not None:
-            parts = self._continuous_compiled(kernels, t, robot, (X, P, radii), goal)
-            return self._finish_continuous(start, t, *parts, goal, radii)
+            return self._continuous_compiled(kernels, c)
         self._kernels = None
         cfg = self.config
         pred = self.predictor
@@ -838,15 +925,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         points = base_grid + self._E @ eps
         delta = np.zeros_like(points)
         for _ in range(cfg.field_iterations):
-            force = _repulsion(
-                points,
-                obs_grid,
-                reach,
-                cfg.repulsive_gain,
-                cfg.influence_distance,
-                cfg.max_repulsive_force,
-                window=True,
-            )
+            force = _repulsion(points, obs_grid, reach, cfg.firas, window=True)
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps
@@ -885,6 +964,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
             if new_cp is not None:
                 eps = (new_cp - base_cp).reshape(-1, 2)
+        elif self._turn is not None:
+            eps = self._bend(base_cp, change, delta, eps)
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
@@ -892,28 +973,22 @@ class BTDPFPPlanner(_HorizonPlanner):
             start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
 
-    def _continuous_compiled(
-        self,
-        kernels: Any,
-        t: float,
-        robot: ObjectEstimate,
-        obstacles: tuple[FloatArray, FloatArray, FloatArray],
-        goal: FloatArray,
-    ) -> tuple[FloatArray, ...]:
-        """The numerical part of :meth:`_plan_continuous` through the compiled kernels
-        (:mod:`btd_qp.pfp._fast`; every stage tested equal to the numpy path to 1e-12
-        relative): the arguments of :meth:`_finish_continuous` after ``start, t``.
+    def _continuous_compiled(self, kernels: Any, c: _Cycle) -> Plan:
+        """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`;
+        tested equal to the numpy path to 1e-12 relative).
 
         One kernel call (:func:`btd_qp.pfp._kernels.btd_cycle`): the robot's prediction,
-        the reference, the start state of :meth:`_start_state` and the field iterations;
-        the per-planner constants are prepared once (:meth:`_compiled_constants`).
+        the reference, the start state of :meth:`_start_state`, the field iterations and the
+        new control points, with the per-planner constants packed once
+        (:meth:`_compiled_constants`); the plan's arrays are the kernel's few outputs
+        frozen, or views of them (nothing copied). As :meth:`_finish_continuous` after.
         """
         self._kernels = kernels
+        start, t, robot, X, P, radii, goal = c
         consts = self._cycle_consts
         if consts is None or consts[0] is not self.predictor:
-            consts = self._cycle_consts = self._compiled_constants()
-        _, has_room, walls, grid, robot_consts, given_none, start, prev_none, fixed = consts
-        X, P, radii = obstacles
+            consts = self._cycle_consts = self._compiled_constants(kernels)
+        _, F, I, given_none, prev_none = consts
         g = _writable(goal)
         if given_none is None:  # the unsaturated prediction: numpy's closed-loop map
             states, f_att = self.predictor._robot_attractive(robot.x, g)
@@ -921,51 +996,74 @@ class BTDPFPPlanner(_HorizonPlanner):
         else:
             given = given_none
         prev = self._previous
-        prev_cp = prev_none if prev is None else prev._control_points
-        out = kernels.btd_cycle(
-            (_writable(X), _writable(P), _writable(radii), _read_only(robot.P)),
-            (walls, has_room and X.shape[0] > 0), grid, fixed[0],
-            (_read_only(robot.x), g, *robot_consts, given), start, prev_cp, t - self._previous_t,
-            *fixed[1:],
+        limits = not self._use_operator
+        pts, cp, obs_at, obs_cov, rob_cov, times, more = kernels.btd_cycle(
+            F, I, _writable(X), _writable(P), _writable(radii), _read_only(robot.x),
+            _read_only(robot.P), g, given, prev_none if prev is None else prev._control_points,
+            t - self._previous_t, t, limits,
         )  # fmt: skip
-        S, f_att, base_cp, change, eps, delta, base_grid, obs_cov, rob_cov = out[:9]
-        base_cp = base_cp.reshape(-1, self.config.degree + 1, 2)
-        return S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov, out[9:]
+        if limits:  # one compiled re-solve with the final targets
+            size, r1 = cp.size, self._g_s.shape[1]
+            base_cp = more[:size].reshape(cp.shape)
+            targets = more[size : more.size - 2 * r1].reshape(-1, 2)
+            new_cp = self._deform_general(
+                base_cp, targets, more[more.size - 2 * r1 :].reshape(r1, 2)
+            )
+            if new_cp is not None:
+                cp = base_cp + (new_cp - base_cp)  # as _finish_continuous: ε, then base + ε
+        for a in (pts, cp, obs_at, obs_cov, rob_cov, times):
+            a.setflags(write=False)  # their views (the plan's arrays) are read-only too
+        S, f_att, disp, targets, f_rep = pts
+        m, k = self._m, cp.shape[0]
+        trajectory = _trusted_trajectory(cp, times[m : m + k + 1], times[m + k + 1 : m + 2 * k + 1])
+        self._remember(t, trajectory)
+        return self._frozen_plan(
+            start, t, trajectory, times[:m], S, rob_cov, obs_cov, f_att, disp, targets, f_rep,
+            obs_at, times[m + 2 * k + 1 :], _frozen(radii),
+        )  # fmt: skip
 
-    def _compiled_constants(self) -> tuple[Any, ...]:
-        """The compiled cycle's per-planner arguments (rebuilt when the room changes)."""
+    def _compiled_constants(self, kernels: Any) -> tuple[Any, ...]:
+        """The compiled cycle's per-planner arguments (rebuilt when the room changes):
+        the predictor they belong to, the packed constants
+        (:func:`btd_qp.pfp._kernels.pack_cycle`), the stand-ins for the given prediction and
+        for no previous plan."""
         cfg = self.config
         pred = self.predictor
         n, k = cfg.degree, self._breakpoints_rel.size - 1
         _, q_rob, q_obs = pred._grid(self._grid)
         room = pred.room
-        walls = _ROOM_NONE if room is None else np.array(room, dtype=np.float64)
         saturated = cfg.max_attractive_force is not None or cfg.max_speed is not None
-        robot_params = np.array(
-            [cfg.robot_mass, cfg.attractive_gain, cfg.damping_gain,
-             _or_none(cfg.max_attractive_force), _or_none(cfg.max_speed),
-             1.0 if saturated else 0.0, cfg.start_velocity_tolerance],
-        )  # fmt: skip
         bp = self._breakpoints_rel
         h = bp[1:] - bp[:-1]
         d1 = np.stack([derivative_matrix(n, float(h[s]), 1) for s in range(k)])
         d2 = np.stack([derivative_matrix(n, float(h[s]), 2) for s in range(k)])
-        r1 = 3 if cfg.start_state == "previous" else 2
-        start = (self._ref_map, np.array(bp), d1, d2, np.array([r1, n, self._h0], dtype=float))
+        e_start, e_vals = _segment_rows(self._E, n + 1)  # pre-folded: Δ[1:] → the grid points
+        arrays = {
+            "room": _ROOM_NONE if room is None else room, "A": pred._A, "B": pred._B,
+            "times": self._grid, "q_obs": q_obs, "q_rob": q_rob, "ref_map": self._ref_map,
+            "breakpoints": bp, "d1": d1, "d2": d2, "e_points": self._E_points, "g_s": self._g_s,
+            "e_vals": e_vals, "g_vt": self._g_v.T, "eg_t": (self._E @ self._g_v).T,
+            "node_gain": self._node_gain[:, 0], "rel_times": self._rel_times, "e_start": e_start,
+        }  # fmt: skip
+        cap = cfg.field_uncertainty_cap
+        scalars = {
+            "robot_radius": cfg.robot_radius, "k_sigma": cfg.k_sigma,
+            "cap": np.inf if cap is None else cap, "gain": cfg.repulsive_gain,
+            "rho0": cfg.influence_distance, "fmax": cfg.max_repulsive_force,
+            "mass": cfg.robot_mass, "k_p": cfg.attractive_gain, "k_v": cfg.damping_gain,
+            "max_force": _or_none(cfg.max_attractive_force), "max_speed": _or_none(cfg.max_speed),
+            "tolerance": cfg.start_velocity_tolerance, "h1": self._h0,
+        }  # fmt: skip
+        ints = {
+            "m": self._m, "N": self._grid.size, "k": k, "n": n, "r1": self._g_s.shape[1],
+            "sub": self._sub, "iterations": cfg.field_iterations, "W": e_vals.shape[1],
+            "has_room": room is not None, "predict": saturated,
+        }  # fmt: skip
+        F, I = kernels.pack_cycle(arrays, scalars, ints)
         prev_none = np.zeros((k, n + 1, 2))
         prev_none.setflags(write=False)  # as a plan's control points
         given_none = np.zeros((self._m, 6)) if saturated else None
-        # pre-folded: Δ[1:] → points on the grid
-        e_start, e_vals = _segment_rows(self._E, n + 1)
-        maps = (e_start, e_vals, np.ascontiguousarray(self._g_v.T),
-                np.ascontiguousarray((self._E @ self._g_v).T),
-                np.ascontiguousarray(self._node_gain[:, 0]))  # fmt: skip
-        cap = np.inf if cfg.field_uncertainty_cap is None else cfg.field_uncertainty_cap
-        sizes = np.array([cfg.robot_radius, cfg.k_sigma, cap])
-        firas = np.array([cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force])
-        fixed = (sizes, self._E_points, self._g_s, maps, firas, self._sub, cfg.field_iterations)
-        return (pred, room is not None, walls, (self._grid, q_obs, q_rob),
-                (pred._A, pred._B, robot_params), given_none, start, prev_none, fixed)  # fmt: skip
+        return pred, F, I, given_none, prev_none
 
     def _start_change(
         self, t: float, robot: ObjectEstimate, base_cp: FloatArray, a_att: FloatArray
@@ -1029,6 +1127,57 @@ class BTDPFPPlanner(_HorizonPlanner):
         for name in left_out:
             self.relaxed_plugins[name] = self.relaxed_plugins.get(name, 0) + 1
         return np.array(result.trajectory.control_points)
+
+
+def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
+    """The bending cost's solution maps at :data:`TURN_LEVELS` weights (continuous mode).
+
+    Level ``j`` is the layout of :attr:`operator` with the extra cost
+    ``w_j ∫_{seg 0} (p'')² dτ`` on one coordinate, ``w_j = w_κ / v_κ⁴ · 4^(−j)`` (the
+    weight at the start speeds ``v_κ · 2^(j/2)``). The cost is on the whole trajectory
+    ``p = Q + ε`` (reference ``Q`` plus deformation), so besides the responses to the
+    field (``G_v``) and the start change (``G_s``) each level has the response ``G_b`` to
+    the reference's first-segment control points: its linear term ``−2 w_j X Q``.
+    Returns the weights ``(L,)`` and the stacked maps ``(L, N, N_nodes)``,
+    ``(L, N, r+1)``, ``(L, N, n+1)``, read-only and kept per configuration (the layout
+    depends on nothing else): 6 operators cost about 0.15 s.
+    """
+    cfg = planner.config
+    cached = _TURN_CACHE.get(cfg)
+    if cached is not None:
+        return cached
+    n = cfg.degree
+    k = planner._breakpoints_rel.size - 1
+    top_w = cfg.turn_weight / cfg.turn_speed**4
+    weights = top_w * 4.0 ** -np.arange(TURN_LEVELS)
+    gram = hodograph_gram(n, 2, planner._h0)  # ∫_0^{h_0} (p'')² dτ = Qᵀ X Q
+    g_v, g_s, g_b = [], [], []
+    for w in weights:
+        blocks = np.zeros((k, n + 1, n + 1))
+        blocks[0] = w * gram
+        op = DeformationOperator(
+            planner._breakpoints_rel,
+            planner._target_times_rel,
+            degree=cfg.degree,
+            continuity=cfg.continuity,
+            target_weights=cfg.effective_target_weight,
+            extra_cost=blocks,
+            **planner._continuous_layout_options(),
+        )
+        N = op.layout.n_control
+        top = np.zeros((N, n + 1))
+        top[: n + 1] = -2.0 * w * gram
+        bottom = np.zeros((op.layout.n_rows, n + 1))
+        g_b.append(op.kkt.solve_scaled(top, bottom)[:N])
+        g_v.append(np.asarray(op.g_v))
+        g_s.append(np.asarray(op.g_s))
+    maps = (weights, np.stack(g_v), np.stack(g_s), np.stack(g_b))
+    for arr in maps:
+        arr.setflags(write=False)
+    if len(_TURN_CACHE) >= 8:
+        _TURN_CACHE.clear()
+    _TURN_CACHE[cfg] = maps
+    return maps
 
 
 class PFPPlanner(_HorizonPlanner):
