@@ -273,13 +273,18 @@ def square_factor(
     r: np.ndarray,
     key: np.ndarray,
     n_keys: int,
+    blocks: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
-    """:func:`square_band` and :func:`band_factor` in one pass, with the rows' keys given
-    (``2 l + 1`` for a joint row between segments ``l`` and ``l+1``, else ``2 l``: what
-    :class:`btd_qp.problem.DeformationLayout` records while it writes the rows).
+    """The band of ``RA`` (square, CSR) with its rows in segment order, in the storage of
+    :func:`band_factor`, factorised by it: what ``KKTSystem._make_square_banded`` does with
+    numpy and LAPACK. The rows' keys are given (``2 l + 1`` for a joint row between
+    segments ``l`` and ``l+1``, else ``2 l``: what :class:`btd_qp.problem.DeformationLayout`
+    records while it writes the rows); rows are ordered by key, ties in their order (a
+    stable counting sort).
 
-    Also returns the largest column sum of ``|RA|`` (the normwise scale of the check).
-    Returns ``(ab_t, perm, inv, lower, upper, piv, info, a_max)``, ``ab_t`` factorised.
+    Also the check's normwise scales: the largest absolute row sum of ``M`` (its segment
+    blocks) and column sum of ``RA``. Returns ``(ab_t, perm, inv, lower, upper, piv, info,
+    m_max, a_max)``, ``ab_t`` factorised.
     """
     n = a_ptr.shape[0] - 1
     start = np.zeros(n_keys + 1, np.int64)
@@ -314,8 +319,15 @@ def square_factor(
     a_max = 0.0
     for j in range(n):
         a_max = max(a_max, cols[j])
+    m_max = 0.0
+    for s in range(blocks.shape[0]):
+        for i in range(blocks.shape[1]):
+            acc = 0.0
+            for j in range(blocks.shape[2]):
+                acc += abs(blocks[s, i, j])
+            m_max = max(m_max, acc)
     piv, info = band_factor(ab_t, lower, upper)
-    return ab_t, perm, inv, lower, upper, piv, info, a_max
+    return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -451,6 +463,7 @@ def warm_up() -> None:
     perm = np.zeros(1, np.int64)
     square_solve(lu, 0, 0, piv[:1], perm, blocks, 1.0, col)
     block_norms(blocks, one, ind, ptr, r, 1)
-    lu_t, perm, _, kl, ku, piv, _, _ = square_factor(one, ind, ptr, r, np.zeros(1, np.int64), 1)
+    key = np.zeros(1, np.int64)
+    lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(one, ind, ptr, r, key, 1, blocks)
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
     square_solve_checked(lu_t, kl, ku, piv, perm, blocks, 1.0, 1.0, r, top, bottom, one, ind, ptr)

@@ -199,10 +199,10 @@ class KKTSystem:
         lay = self.layout
         key = lay._row_key  # local rows of segment l, then its joint rows
         if self._nb is not None:
-            ab_t, perm, inv, lower, upper, piv, info, a_max = self._nb.square_factor(
-                ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k
+            ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
+                ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k, self._blocks
             )
-            self._block_norms = (self._m_norm(), float(a_max))
+            self._block_norms = (2.0 * self._c * m_max, float(a_max))
             return self._checked(ab_t.T, piv, info, lower, upper, perm, inv)
         perm = np.argsort(key, kind="stable")
         inv = np.empty_like(perm)

@@ -389,7 +389,10 @@ class DeformationLayout:
         # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
         basis = self.target_basis if nh == self.m else self.target_basis[hard_idx]
         seg_h = self.target_segments if nh == self.m else self.target_segments[hard_idx]
-        np.add((seg_h * n1)[:, None], np.arange(n1), out=indices[: nh * n1].reshape(nh, n1))
+        # (whole strided columns, here and below: numpy's inner loops are slow on short axes)
+        first_col = (seg_h * n1).astype(index, copy=False)
+        for c in range(n1):
+            np.add(first_col, index(c), out=indices[c : nh * n1 : n1])
         data[: nh * n1] = basis.ravel()
         np.multiply(np.arange(nh + 1), n1, out=indptr[: nh + 1])
         _column_abs_max(basis, out=row_max[:nh])
@@ -419,12 +422,9 @@ class DeformationLayout:
             else:
                 sl = sr = np.full(joints, float(n))
             # per joint l: columns l·n1 + (n, n1 | n−1, n, n1, n1+1), ascending in each row
-            pattern = np.array([n, n1, n - 1, n, n1, n1 + 1], dtype=index)
-            np.add(
-                (np.arange(joints, dtype=index) * index(n1))[:, None],
-                pattern,
-                out=indices[q:].reshape(joints, 6),
-            )
+            base_l = np.arange(joints, dtype=index) * index(n1)
+            for c, offset in enumerate((n, n1, n - 1, n, n1, n1 + 1)):
+                np.add(base_l, index(offset), out=indices[q + c :: 6])
             vals = data[q:].reshape(joints, 6)
             vals[:, 0] = 1.0
             vals[:, 1] = -1.0
@@ -432,15 +432,17 @@ class DeformationLayout:
             vals[:, 3] = sl
             vals[:, 4] = sr
             np.negative(sr, out=vals[:, 5])
-            ends_at = indptr[r + 1 :].reshape(joints, 2)
-            np.add((q + 6 * np.arange(joints, dtype=index))[:, None], np.array([2, 6], index),
-                   out=ends_at)  # fmt: skip
+            # row i of the block (C0 of joint i/2 or C1 of joint (i−1)/2) ends at entry
+            # q + 3i + 2 + (i odd); its key is 2·(joint) + 1 = i | 1
+            i = np.arange(2 * joints, dtype=index)
+            ends_at = indptr[r + 1 :]
+            np.multiply(i, index(3), out=ends_at)
+            ends_at += index(q + 2)
+            ends_at += i & 1
             maxima = row_max[r:].reshape(joints, 2)
             maxima[:, 0] = 1.0
             np.maximum(np.abs(sl), np.abs(sr), out=maxima[:, 1])
-            np.multiply(np.arange(joints), 2, out=key[r:].reshape(joints, 2)[:, 0])
-            key[r + 1 :: 2] = key[r::2]
-            key[r:] += 1
+            np.bitwise_or(i, 1, out=key[r:])
             blocks.append(_RowBlock("joints", r, r + 2 * joints))
             r += 2 * joints
         indptr[0] = 0
@@ -929,18 +931,8 @@ class DeformationProblem:
         lay = self.layout
         eps3 = np.asarray(displacements, dtype=np.float64).reshape(lay.k, lay.degree + 1, -1)
         eps = eps3.reshape(-1, self.dim)
-        # Σ_l ε_lᵀ M_l ε_l = Σ_{a,b} Σ_l M_l[a,b] Σ_c ε_l[a,c] ε_l[b,c], over 1-D arrays of
-        # length k (the pairs a < b once, with M_l[a,b] + M_l[b,a])
-        blocks = lay.cost_blocks
-        n1 = blocks.shape[1]
-        value = 0.0
-        for a in range(n1):
-            for b in range(a, n1):
-                cross = eps3[:, a, 0] * eps3[:, b, 0]
-                for c in range(1, eps3.shape[2]):
-                    cross += eps3[:, a, c] * eps3[:, b, c]
-                weight = blocks[:, a, b] if a == b else blocks[:, a, b] + blocks[:, b, a]
-                value += float(np.dot(weight, cross))
+        # Σ_l ε_lᵀ (M_l ε_l): one batched product of the segment blocks, then a dot
+        value = float(np.vdot(eps3, np.matmul(lay.cost_blocks, eps3)))
         if lay.soft_index.size:
             res = lay.J[lay.soft_index] @ eps - self.vectors[lay.soft_index]
             value += float(np.sum(lay.target_weights[lay.soft_index] * np.sum(res**2, axis=1)))
