@@ -29,6 +29,7 @@ _MAX_MAP_ENTRIES = 50_000_000
 _F64 = np.dtype(np.float64)
 _isfinite = math.isfinite
 _NDARRAY = np.ndarray
+_HEAD = slice(None, -1)  # the rows of ε in G_v's product with a row of ones appended
 # Batches are processed in chunks of this many deformations (input and output stay in cache).
 _CHUNK = 1024
 # Largest (G_v ⊗ I_d)ᵀ built for a batch; above it the per-coordinate product is used.
@@ -344,12 +345,13 @@ class DeformationOperator:
             if type(vectors) is _NDARRAY and vectors.dtype is _F64:
                 res = self._dot(vectors)  # (N+1, d): ε and the column sums of v
                 # NaN/inf anywhere in v makes its column's sum, hence the total, non-finite
-                if check:
-                    item = res.item
-                    if not _isfinite(item(-1) + item(-2) if planar else sum(res[-1].tolist())):
-                        self._vectors(vectors, True)  # raises unless a huge sum overflowed
-                        _finite_result(res[:-1])
-                return res[:-1].reshape(shape)
+                # (two direct item() calls: cheaper than a bound method or a reduction)
+                if check and not _isfinite(
+                    res.item(-1) + res.item(-2) if planar else sum(res[-1].tolist())
+                ):
+                    self._vectors(vectors, True)  # raises unless a huge sum overflowed
+                    _finite_result(res[_HEAD])
+                return res[_HEAD].reshape(shape)
         return self._apply_general(vectors, start_change, check, out)
 
     def _apply_first(self, vectors: ArrayLike, check: bool) -> NDArray[np.float64]:
