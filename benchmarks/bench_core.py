@@ -169,8 +169,14 @@ def bench_single(quick: bool) -> dict[str, tuple[float, float]]:
     )
 
 
+# bytes a deformation of the paper's layout moves at least: 8 × 2 inputs, 24 × 2 outputs
+_BYTES = 8 * (8 * 2 + 24 * 2)
+
+
 def bench_batch(batch: int, quick: bool) -> dict[str, float]:
-    """Deformations per second: apply(out=), apply() and a bare chunked GEMM."""
+    """Deformations per second: apply(out=), apply(), a bare chunked GEMM, and the memory
+    traffic alone (the inputs read and the outputs written, chunk by chunk: the bound of any
+    implementation once the batch leaves the caches)."""
     ex = fig3_example()
     op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
     vs = np.random.default_rng(1).normal(size=(batch, 8, 2))
@@ -182,12 +188,18 @@ def bench_batch(batch: int, quick: bool) -> dict[str, float]:
         for lo in range(0, batch, 1024):
             np.matmul(flat_v[lo : lo + 1024], kron, out=flat_out[lo : lo + 1024])
 
+    def stream() -> None:  # the memory traffic alone: read every input, write every output
+        for lo in range(0, batch, 1024):
+            flat_v[lo : lo + 1024].sum()
+            flat_out[lo : lo + 1024].fill(0.0)
+
     reps = 3 if quick else 5
-    rates: dict[str, list[float]] = {"out": [], "fresh": [], "bare": []}
+    rates: dict[str, list[float]] = {"out": [], "fresh": [], "bare": [], "stream": []}
     for _ in range(3):  # interleaved rounds
         rates["out"].append(batch / median_time(lambda: op.apply(vs, out=out), reps))
         rates["fresh"].append(batch / median_time(lambda: op.apply(vs), reps))
         rates["bare"].append(batch / median_time(bare, reps))
+        rates["stream"].append(batch / median_time(stream, reps))
     return {"batch": batch, **{k: float(np.median(v)) for k, v in rates.items()}}
 
 
@@ -366,8 +378,10 @@ def batch_text(threads: int, batch: int, quick: bool) -> str:
     return (
         f"BLAS threads {threads}: **{br['out'] / 1e6:,.1f} M/s** with out=, "
         f"{br['fresh'] / 1e6:,.1f} M/s into a fresh array; bare chunked GEMM "
-        f"{br['bare'] / 1e6:,.1f} M/s (apply(out=) / bare = {br['out'] / br['bare']:.2f}; "
-        f"{br['batch']:,} deformations in one call)"
+        f"{br['bare'] / 1e6:,.1f} M/s (apply(out=) / bare = {br['out'] / br['bare']:.2f}); "
+        f"memory traffic alone (read the inputs, write the outputs, {_BYTES} B per "
+        f"deformation) {br['stream'] / 1e6:,.1f} M/s (apply(out=) / that = "
+        f"{br['out'] / br['stream']:.2f}); {br['batch']:,} deformations in one call"
     )
 
 

@@ -397,11 +397,6 @@ class DeformationOperator:
         kron = self._kron(d)
         for lo in range(0, batch, _CHUNK):
             hi = min(lo + _CHUNK, batch)
-            # NaN/inf make the sum non-finite (numpy's reduction: a BLAS dot would be
-            # threaded, and with 2 BLAS threads on a loaded machine 20x slower)
-            suspect = check and not _isfinite(float(flat_v[lo:hi].sum()))
-            if suspect:
-                self._vectors(flat_v[lo:hi].reshape(hi - lo, m, d), True)  # exact: raises
             if kron is not None:
                 np.matmul(flat_v[lo:hi], kron, out=flat_out[lo:hi])
             else:
@@ -410,7 +405,11 @@ class DeformationOperator:
                     flat_v[lo:hi].reshape(hi - lo, m, d),
                     out=flat_out[lo:hi].reshape(hi - lo, N, d),
                 )
-            if suspect:
+            # NaN/inf make the sum non-finite (numpy's reduction: a BLAS dot would be
+            # threaded, and with 2 BLAS threads on a loaded machine 20x slower); after the
+            # product, so that the chunk is read from the cache, not from memory again
+            if check and not _isfinite(float(flat_v[lo:hi].sum())):
+                self._vectors(flat_v[lo:hi].reshape(hi - lo, m, d), True)  # exact: raises
                 _finite_result(flat_out[lo:hi])
         if s is not None:
             eps = out.reshape((*lead, N, d))
