@@ -118,16 +118,24 @@ def band_solve(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
-def _block_dot(blocks: np.ndarray, x: np.ndarray, j: int, c: int) -> float:  # pragma: no cover
-    """``(M x)[j, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
+def _segment_dot(
+    blocks: np.ndarray, x: np.ndarray, s: int, a: int, c: int
+) -> float:  # pragma: no cover - compiled
+    """``(M x)[s·(n+1) + a, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1):
+    row ``a`` of segment ``s``'s block times its control points, summed in column order."""
     n1 = blocks.shape[1]
-    s = j // n1
-    a = j - s * n1
     base = s * n1
     acc = 0.0
     for b in range(n1):
         acc += blocks[s, a, b] * x[base + b, c]
     return acc
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def _block_dot(blocks: np.ndarray, x: np.ndarray, j: int, c: int) -> float:  # pragma: no cover
+    """``(M x)[j, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
+    s = j // blocks.shape[1]
+    return _segment_dot(blocks, x, s, j - s * blocks.shape[1], c)
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -240,6 +248,19 @@ def square_solve(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
+def _block_norm(blocks: np.ndarray) -> float:  # pragma: no cover - compiled
+    """Largest absolute row sum of the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
+    m_max = 0.0
+    for s in range(blocks.shape[0]):
+        for i in range(blocks.shape[1]):
+            acc = 0.0
+            for j in range(blocks.shape[2]):
+                acc += abs(blocks[s, i, j])
+            m_max = max(m_max, acc)
+    return m_max
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
 def block_norms(
     blocks: np.ndarray,
     a_data: np.ndarray,
@@ -250,13 +271,7 @@ def block_norms(
 ) -> tuple:  # pragma: no cover - compiled
     """Largest absolute row sum of ``M`` (its segment blocks) and largest absolute column
     sum of ``RA`` (CSR)."""
-    m_max = 0.0
-    for s in range(blocks.shape[0]):
-        for i in range(blocks.shape[1]):
-            acc = 0.0
-            for j in range(blocks.shape[2]):
-                acc += abs(blocks[s, i, j])
-            m_max = max(m_max, acc)
+    m_max = _block_norm(blocks)
     cols = np.zeros(n)
     for i in range(a_ptr.shape[0] - 1):
         ri = r[i]
@@ -319,13 +334,7 @@ def square_factor(
     a_max = 0.0
     for j in range(n):
         a_max = max(a_max, cols[j])
-    m_max = 0.0
-    for s in range(blocks.shape[0]):
-        for i in range(blocks.shape[1]):
-            acc = 0.0
-            for j in range(blocks.shape[2]):
-                acc += abs(blocks[s, i, j])
-            m_max = max(m_max, acc)
+    m_max = _block_norm(blocks)
     piv, info = band_factor(ab_t, lower, upper)
     return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max
 
@@ -380,9 +389,7 @@ def square_solve_checked(
         for a in range(n1):
             j = base + a
             for col in range(p):
-                acc = 0.0
-                for b in range(n1):
-                    acc += blocks[s, a, b] * eps[base + b, col]
+                acc = _segment_dot(blocks, eps, s, a, col)
                 ct = c * top[j, col]
                 max_ct = max(max_ct, abs(ct))
                 t[j, col] = ct - c2 * acc
@@ -427,9 +434,7 @@ def square_solve_checked(
         for a in range(n1):
             j = base + a
             for col in range(p):
-                acc = 0.0
-                for b in range(n1):
-                    acc += blocks[s, a, b] * out[base + b, col]
+                acc = _segment_dot(blocks, out, s, a, col)
                 res = abs(c2 * acc + grad[j, col] - c * top[j, col])
                 tcol[col] = max(tcol[col], res)
                 e = abs(out[j, col])
