@@ -230,14 +230,36 @@ def square_solve(
     n = lu_t.shape[0]
     p = rhs.shape[1]
     eps = np.empty((n, p))  # C-contiguous: band_solve is compiled for that layout only
+    t = np.empty((n, p))
     for i in range(n):
         for c in range(p):
             eps[i, c] = rhs[n + perm[i], c]
+            t[i, c] = rhs[i, c]
+    return _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def _square_solve_into(
+    lu_t: np.ndarray,
+    kl: int,
+    ku: int,
+    piv: np.ndarray,
+    perm: np.ndarray,
+    blocks: np.ndarray,
+    c2: float,
+    eps: np.ndarray,
+    t: np.ndarray,
+) -> np.ndarray:  # pragma: no cover - compiled
+    """The square shortcut's two solves: ``eps`` (N, p) holds the constraint rows'
+    right-hand side in ``perm`` order and becomes ``ε``; ``t`` holds the cost rows' and
+    becomes ``P μ``, solved from ``(RA)ᵀ μ = t − c2·M ε``. Returns ``[ε; μ]`` (2N, p)."""
+    n, p = eps.shape
     band_solve(lu_t, kl, ku, piv, eps, False)
-    t = np.empty((n, p))
-    for j in range(n):
-        for c in range(p):
-            t[j, c] = rhs[j, c] - c2 * _block_dot(blocks, eps, j, c)
+    for s in range(blocks.shape[0]):
+        for a in range(blocks.shape[1]):
+            j = s * blocks.shape[1] + a
+            for c in range(p):
+                t[j, c] -= c2 * _segment_dot(blocks, eps, s, a, c)
     band_solve(lu_t, kl, ku, piv, t, True)
     out = np.empty((2 * n, p))
     for i in range(n):
@@ -381,24 +403,14 @@ def square_solve_checked(
             v = ri * bottom[src, col]
             eps[i, col] = v
             max_rb = max(max_rb, abs(v))
-    band_solve(lu_t, kl, ku, piv, eps, False)
     t = np.empty((n, p))
     max_ct = 0.0
-    for s in range(k):
-        base = s * n1
-        for a in range(n1):
-            j = base + a
-            for col in range(p):
-                acc = _segment_dot(blocks, eps, s, a, col)
-                ct = c * top[j, col]
-                max_ct = max(max_ct, abs(ct))
-                t[j, col] = ct - c2 * acc
-    band_solve(lu_t, kl, ku, piv, t, True)
-    out = np.empty((2 * n, p))
-    for i in range(n):
+    for j in range(n):
         for col in range(p):
-            out[i, col] = eps[i, col]
-            out[n + perm[i], col] = t[i, col]
+            ct = c * top[j, col]
+            max_ct = max(max_ct, abs(ct))
+            t[j, col] = ct
+    out = _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
     # the residuals of x, from A (CSR) and the blocks of M: all columns in one pass
     prow = np.zeros(n)
     raw = np.zeros(n)
