@@ -253,13 +253,15 @@ def _square_solve_into(
     """The square shortcut's two solves: ``eps`` (N, p) holds the constraint rows'
     right-hand side in ``perm`` order and becomes ``ε``; ``t`` holds the cost rows' and
     becomes ``P μ``, solved from ``(RA)ᵀ μ = t − c2·M ε``. Returns ``[ε; μ]`` (2N, p)."""
-    n, p = eps.shape
+    n = eps.shape[0]
+    p = eps.shape[1]
+    k, n1 = blocks.shape[0], blocks.shape[1]
     band_solve(lu_t, kl, ku, piv, eps, False)
-    for s in range(blocks.shape[0]):
-        for a in range(blocks.shape[1]):
-            j = s * blocks.shape[1] + a
+    for s in range(k):
+        for a in range(n1):
+            j = s * n1 + a
             for c in range(p):
-                t[j, c] -= c2 * _segment_dot(blocks, eps, s, a, c)
+                t[j, c] = t[j, c] - c2 * _segment_dot(blocks, eps, s, a, c)
     band_solve(lu_t, kl, ku, piv, t, True)
     out = np.empty((2 * n, p))
     for i in range(n):
