@@ -255,8 +255,9 @@ def bench_deform_modes(
     sizes: list[int], modes: list[str], rounds: int
 ) -> dict[str, list[dict[str, float]]]:
     """End-to-end ``deform`` per size, the accelerator modes interleaved round by round (the
-    load hits them alike): per mode and size the median time, the median over rounds of the
-    ratio to the first mode, and the peak memory (tracemalloc)."""
+    load hits them alike): per mode and size the median time, the median CPU time of the
+    calling thread (what the load does not add to), the median over rounds of the ratio to
+    the first mode, and the peak memory (tracemalloc)."""
     rng = np.random.default_rng(2)
     old = os.environ.get(_accel.ENV)
     out: dict[str, list[dict[str, float]]] = {mode: [] for mode in modes}
@@ -266,6 +267,7 @@ def bench_deform_modes(
             tt = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
             targets = traj(tt) + rng.normal(size=(k, 2))
             times = {mode: np.empty(rounds) for mode in modes}
+            cpu = {mode: np.empty(rounds) for mode in modes}  # this thread's CPU time
             peaks = {}
             for mode in modes:
                 os.environ[_accel.ENV] = mode
@@ -276,9 +278,10 @@ def bench_deform_modes(
             for r in range(rounds if k < 10**5 else max(rounds // 2, 3)):
                 for mode in modes:
                     os.environ[_accel.ENV] = mode
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.thread_time()
                     deform(traj, tt, targets)
                     times[mode][r] = time.perf_counter() - t0
+                    cpu[mode][r] = time.thread_time() - c0
             n = r + 1
             base = times[modes[0]][:n]
             for mode in modes:
@@ -287,6 +290,7 @@ def bench_deform_modes(
                     {
                         "k": k,
                         "total": float(np.median(t)),
+                        "cpu": float(np.median(cpu[mode][:n])),
                         "ratio": float(np.median(t / base)),
                         "peak_mb": peaks[mode],
                     }
@@ -352,8 +356,10 @@ def report_goals(quick: bool) -> None:
     print("Goal 1 — deform(method='kkt') end to end (≤ 1 µs/segment at k = 1e5, peak ≤ 120 MB):")
     for mode, rows in bench_deform_modes(sizes, modes, 5 if quick else 9).items():
         per = ", ".join(f"k={r['k']:,}: {1e6 * r['total'] / r['k']:.2f}" for r in rows)
+        cpu = ", ".join(f"{1e6 * r['cpu'] / r['k']:.2f}" for r in rows)
         print(
-            f"  BTD_QP_ACCELERATOR={mode}: µs/segment {per}; growth {growth(rows):.2f} "
+            f"  BTD_QP_ACCELERATOR={mode}: µs/segment {per} (CPU: {cpu}); "
+            f"growth {growth(rows):.2f} "
             f"(1 = linear); peak {rows[-1]['peak_mb']:.0f} MB at k = {rows[-1]['k']:,}; "
             f"× numpy at k = {rows[-1]['k']:,}: {rows[-1]['ratio']:.2f} (interleaved)"
         )
