@@ -169,8 +169,14 @@ def bench_single(quick: bool) -> dict[str, tuple[float, float]]:
     )
 
 
+# bytes a deformation of the paper's layout moves at least: 8 × 2 inputs, 24 × 2 outputs
+_BYTES = 8 * (8 * 2 + 24 * 2)
+
+
 def bench_batch(batch: int, quick: bool) -> dict[str, float]:
-    """Deformations per second: apply(out=), apply() and a bare chunked GEMM."""
+    """Deformations per second: apply(out=), apply(), a bare chunked GEMM, and the memory
+    traffic alone (the inputs read and the outputs written, chunk by chunk: the bound of any
+    implementation once the batch leaves the caches)."""
     ex = fig3_example()
     op = DeformationOperator(ex.trajectory.breakpoints, ex.target_times)
     vs = np.random.default_rng(1).normal(size=(batch, 8, 2))
@@ -182,12 +188,18 @@ def bench_batch(batch: int, quick: bool) -> dict[str, float]:
         for lo in range(0, batch, 1024):
             np.matmul(flat_v[lo : lo + 1024], kron, out=flat_out[lo : lo + 1024])
 
+    def stream() -> None:  # the memory traffic alone: read every input, write every output
+        for lo in range(0, batch, 1024):
+            flat_v[lo : lo + 1024].sum()
+            flat_out[lo : lo + 1024].fill(0.0)
+
     reps = 3 if quick else 5
-    rates: dict[str, list[float]] = {"out": [], "fresh": [], "bare": []}
+    rates: dict[str, list[float]] = {"out": [], "fresh": [], "bare": [], "stream": []}
     for _ in range(3):  # interleaved rounds
         rates["out"].append(batch / median_time(lambda: op.apply(vs, out=out), reps))
         rates["fresh"].append(batch / median_time(lambda: op.apply(vs), reps))
         rates["bare"].append(batch / median_time(bare, reps))
+        rates["stream"].append(batch / median_time(stream, reps))
     return {"batch": batch, **{k: float(np.median(v)) for k, v in rates.items()}}
 
 
@@ -243,8 +255,9 @@ def bench_deform_modes(
     sizes: list[int], modes: list[str], rounds: int
 ) -> dict[str, list[dict[str, float]]]:
     """End-to-end ``deform`` per size, the accelerator modes interleaved round by round (the
-    load hits them alike): per mode and size the median time, the median over rounds of the
-    ratio to the first mode, and the peak memory (tracemalloc)."""
+    load hits them alike): per mode and size the median time, the median CPU time of the
+    calling thread (what the load does not add to), the median over rounds of the ratio to
+    the first mode, and the peak memory (tracemalloc)."""
     rng = np.random.default_rng(2)
     old = os.environ.get(_accel.ENV)
     out: dict[str, list[dict[str, float]]] = {mode: [] for mode in modes}
@@ -254,6 +267,7 @@ def bench_deform_modes(
             tt = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
             targets = traj(tt) + rng.normal(size=(k, 2))
             times = {mode: np.empty(rounds) for mode in modes}
+            cpu = {mode: np.empty(rounds) for mode in modes}  # this thread's CPU time
             peaks = {}
             for mode in modes:
                 os.environ[_accel.ENV] = mode
@@ -264,9 +278,10 @@ def bench_deform_modes(
             for r in range(rounds if k < 10**5 else max(rounds // 2, 3)):
                 for mode in modes:
                     os.environ[_accel.ENV] = mode
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.thread_time()
                     deform(traj, tt, targets)
                     times[mode][r] = time.perf_counter() - t0
+                    cpu[mode][r] = time.thread_time() - c0
             n = r + 1
             base = times[modes[0]][:n]
             for mode in modes:
@@ -275,6 +290,7 @@ def bench_deform_modes(
                     {
                         "k": k,
                         "total": float(np.median(t)),
+                        "cpu": float(np.median(cpu[mode][:n])),
                         "ratio": float(np.median(t / base)),
                         "peak_mb": peaks[mode],
                     }
@@ -340,8 +356,10 @@ def report_goals(quick: bool) -> None:
     print("Goal 1 — deform(method='kkt') end to end (≤ 1 µs/segment at k = 1e5, peak ≤ 120 MB):")
     for mode, rows in bench_deform_modes(sizes, modes, 5 if quick else 9).items():
         per = ", ".join(f"k={r['k']:,}: {1e6 * r['total'] / r['k']:.2f}" for r in rows)
+        cpu = ", ".join(f"{1e6 * r['cpu'] / r['k']:.2f}" for r in rows)
         print(
-            f"  BTD_QP_ACCELERATOR={mode}: µs/segment {per}; growth {growth(rows):.2f} "
+            f"  BTD_QP_ACCELERATOR={mode}: µs/segment {per} (CPU: {cpu}); "
+            f"growth {growth(rows):.2f} "
             f"(1 = linear); peak {rows[-1]['peak_mb']:.0f} MB at k = {rows[-1]['k']:,}; "
             f"× numpy at k = {rows[-1]['k']:,}: {rows[-1]['ratio']:.2f} (interleaved)"
         )
@@ -366,8 +384,10 @@ def batch_text(threads: int, batch: int, quick: bool) -> str:
     return (
         f"BLAS threads {threads}: **{br['out'] / 1e6:,.1f} M/s** with out=, "
         f"{br['fresh'] / 1e6:,.1f} M/s into a fresh array; bare chunked GEMM "
-        f"{br['bare'] / 1e6:,.1f} M/s (apply(out=) / bare = {br['out'] / br['bare']:.2f}; "
-        f"{br['batch']:,} deformations in one call)"
+        f"{br['bare'] / 1e6:,.1f} M/s (apply(out=) / bare = {br['out'] / br['bare']:.2f}); "
+        f"memory traffic alone (read the inputs, write the outputs, {_BYTES} B per "
+        f"deformation) {br['stream'] / 1e6:,.1f} M/s (apply(out=) / that = "
+        f"{br['out'] / br['stream']:.2f}); {br['batch']:,} deformations in one call"
     )
 
 

@@ -118,16 +118,24 @@ def band_solve(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
-def _block_dot(blocks: np.ndarray, x: np.ndarray, j: int, c: int) -> float:  # pragma: no cover
-    """``(M x)[j, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
+def _segment_dot(
+    blocks: np.ndarray, x: np.ndarray, s: int, a: int, c: int
+) -> float:  # pragma: no cover - compiled
+    """``(M x)[s·(n+1) + a, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1):
+    row ``a`` of segment ``s``'s block times its control points, summed in column order."""
     n1 = blocks.shape[1]
-    s = j // n1
-    a = j - s * n1
     base = s * n1
     acc = 0.0
     for b in range(n1):
         acc += blocks[s, a, b] * x[base + b, c]
     return acc
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def _block_dot(blocks: np.ndarray, x: np.ndarray, j: int, c: int) -> float:  # pragma: no cover
+    """``(M x)[j, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
+    s = j // blocks.shape[1]
+    return _segment_dot(blocks, x, s, j - s * blocks.shape[1], c)
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -222,14 +230,38 @@ def square_solve(
     n = lu_t.shape[0]
     p = rhs.shape[1]
     eps = np.empty((n, p))  # C-contiguous: band_solve is compiled for that layout only
+    t = np.empty((n, p))
     for i in range(n):
         for c in range(p):
             eps[i, c] = rhs[n + perm[i], c]
+            t[i, c] = rhs[i, c]
+    return _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def _square_solve_into(
+    lu_t: np.ndarray,
+    kl: int,
+    ku: int,
+    piv: np.ndarray,
+    perm: np.ndarray,
+    blocks: np.ndarray,
+    c2: float,
+    eps: np.ndarray,
+    t: np.ndarray,
+) -> np.ndarray:  # pragma: no cover - compiled
+    """The square shortcut's two solves: ``eps`` (N, p) holds the constraint rows'
+    right-hand side in ``perm`` order and becomes ``ε``; ``t`` holds the cost rows' and
+    becomes ``P μ``, solved from ``(RA)ᵀ μ = t − c2·M ε``. Returns ``[ε; μ]`` (2N, p)."""
+    n = eps.shape[0]
+    p = eps.shape[1]
+    k, n1 = blocks.shape[0], blocks.shape[1]
     band_solve(lu_t, kl, ku, piv, eps, False)
-    t = np.empty((n, p))
-    for j in range(n):
-        for c in range(p):
-            t[j, c] = rhs[j, c] - c2 * _block_dot(blocks, eps, j, c)
+    for s in range(k):
+        for a in range(n1):
+            j = s * n1 + a
+            for c in range(p):
+                t[j, c] = t[j, c] - c2 * _segment_dot(blocks, eps, s, a, c)
     band_solve(lu_t, kl, ku, piv, t, True)
     out = np.empty((2 * n, p))
     for i in range(n):
@@ -237,6 +269,19 @@ def square_solve(
             out[i, c] = eps[i, c]
             out[n + perm[i], c] = t[i, c]
     return out
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def _block_norm(blocks: np.ndarray) -> float:  # pragma: no cover - compiled
+    """Largest absolute row sum of the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
+    m_max = 0.0
+    for s in range(blocks.shape[0]):
+        for i in range(blocks.shape[1]):
+            acc = 0.0
+            for j in range(blocks.shape[2]):
+                acc += abs(blocks[s, i, j])
+            m_max = max(m_max, acc)
+    return m_max
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -250,13 +295,7 @@ def block_norms(
 ) -> tuple:  # pragma: no cover - compiled
     """Largest absolute row sum of ``M`` (its segment blocks) and largest absolute column
     sum of ``RA`` (CSR)."""
-    m_max = 0.0
-    for s in range(blocks.shape[0]):
-        for i in range(blocks.shape[1]):
-            acc = 0.0
-            for j in range(blocks.shape[2]):
-                acc += abs(blocks[s, i, j])
-            m_max = max(m_max, acc)
+    m_max = _block_norm(blocks)
     cols = np.zeros(n)
     for i in range(a_ptr.shape[0] - 1):
         ri = r[i]
@@ -273,13 +312,18 @@ def square_factor(
     r: np.ndarray,
     key: np.ndarray,
     n_keys: int,
+    blocks: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
-    """:func:`square_band` and :func:`band_factor` in one pass, with the rows' keys given
-    (``2 l + 1`` for a joint row between segments ``l`` and ``l+1``, else ``2 l``: what
-    :class:`btd_qp.problem.DeformationLayout` records while it writes the rows).
+    """The band of ``RA`` (square, CSR) with its rows in segment order, in the storage of
+    :func:`band_factor`, factorised by it: what ``KKTSystem._make_square_banded`` does with
+    numpy and LAPACK. The rows' keys are given (``2 l + 1`` for a joint row between
+    segments ``l`` and ``l+1``, else ``2 l``: what :class:`btd_qp.problem.DeformationLayout`
+    records while it writes the rows); rows are ordered by key, ties in their order (a
+    stable counting sort).
 
-    Also returns the largest column sum of ``|RA|`` (the normwise scale of the check).
-    Returns ``(ab_t, perm, inv, lower, upper, piv, info, a_max)``, ``ab_t`` factorised.
+    Also the check's normwise scales: the largest absolute row sum of ``M`` (its segment
+    blocks) and column sum of ``RA``. Returns ``(ab_t, perm, inv, lower, upper, piv, info,
+    m_max, a_max)``, ``ab_t`` factorised.
     """
     n = a_ptr.shape[0] - 1
     start = np.zeros(n_keys + 1, np.int64)
@@ -314,8 +358,9 @@ def square_factor(
     a_max = 0.0
     for j in range(n):
         a_max = max(a_max, cols[j])
+    m_max = _block_norm(blocks)
     piv, info = band_factor(ab_t, lower, upper)
-    return ab_t, perm, inv, lower, upper, piv, info, a_max
+    return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -360,26 +405,14 @@ def square_solve_checked(
             v = ri * bottom[src, col]
             eps[i, col] = v
             max_rb = max(max_rb, abs(v))
-    band_solve(lu_t, kl, ku, piv, eps, False)
     t = np.empty((n, p))
     max_ct = 0.0
-    for s in range(k):
-        base = s * n1
-        for a in range(n1):
-            j = base + a
-            for col in range(p):
-                acc = 0.0
-                for b in range(n1):
-                    acc += blocks[s, a, b] * eps[base + b, col]
-                ct = c * top[j, col]
-                max_ct = max(max_ct, abs(ct))
-                t[j, col] = ct - c2 * acc
-    band_solve(lu_t, kl, ku, piv, t, True)
-    out = np.empty((2 * n, p))
-    for i in range(n):
+    for j in range(n):
         for col in range(p):
-            out[i, col] = eps[i, col]
-            out[n + perm[i], col] = t[i, col]
+            ct = c * top[j, col]
+            max_ct = max(max_ct, abs(ct))
+            t[j, col] = ct
+    out = _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
     # the residuals of x, from A (CSR) and the blocks of M: all columns in one pass
     prow = np.zeros(n)
     raw = np.zeros(n)
@@ -415,9 +448,7 @@ def square_solve_checked(
         for a in range(n1):
             j = base + a
             for col in range(p):
-                acc = 0.0
-                for b in range(n1):
-                    acc += blocks[s, a, b] * out[base + b, col]
+                acc = _segment_dot(blocks, out, s, a, col)
                 res = abs(c2 * acc + grad[j, col] - c * top[j, col])
                 tcol[col] = max(tcol[col], res)
                 e = abs(out[j, col])
@@ -451,6 +482,7 @@ def warm_up() -> None:
     perm = np.zeros(1, np.int64)
     square_solve(lu, 0, 0, piv[:1], perm, blocks, 1.0, col)
     block_norms(blocks, one, ind, ptr, r, 1)
-    lu_t, perm, _, kl, ku, piv, _, _ = square_factor(one, ind, ptr, r, np.zeros(1, np.int64), 1)
+    key = np.zeros(1, np.int64)
+    lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(one, ind, ptr, r, key, 1, blocks)
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
     square_solve_checked(lu_t, kl, ku, piv, perm, blocks, 1.0, 1.0, r, top, bottom, one, ind, ptr)

@@ -389,7 +389,10 @@ class DeformationLayout:
         # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
         basis = self.target_basis if nh == self.m else self.target_basis[hard_idx]
         seg_h = self.target_segments if nh == self.m else self.target_segments[hard_idx]
-        np.add((seg_h * n1)[:, None], np.arange(n1), out=indices[: nh * n1].reshape(nh, n1))
+        # (whole strided columns, here and below: numpy's inner loops are slow on short axes)
+        first_col = (seg_h * n1).astype(index, copy=False)
+        for c in range(n1):
+            np.add(first_col, index(c), out=indices[c : nh * n1 : n1])
         data[: nh * n1] = basis.ravel()
         np.multiply(np.arange(nh + 1), n1, out=indptr[: nh + 1])
         _column_abs_max(basis, out=row_max[:nh])
@@ -419,12 +422,9 @@ class DeformationLayout:
             else:
                 sl = sr = np.full(joints, float(n))
             # per joint l: columns l·n1 + (n, n1 | n−1, n, n1, n1+1), ascending in each row
-            pattern = np.array([n, n1, n - 1, n, n1, n1 + 1], dtype=index)
-            np.add(
-                (np.arange(joints, dtype=index) * index(n1))[:, None],
-                pattern,
-                out=indices[q:].reshape(joints, 6),
-            )
+            base_l = np.arange(joints, dtype=index) * index(n1)
+            for c, offset in enumerate((n, n1, n - 1, n, n1, n1 + 1)):
+                np.add(base_l, index(offset), out=indices[q + c :: 6])
             vals = data[q:].reshape(joints, 6)
             vals[:, 0] = 1.0
             vals[:, 1] = -1.0
@@ -432,15 +432,17 @@ class DeformationLayout:
             vals[:, 3] = sl
             vals[:, 4] = sr
             np.negative(sr, out=vals[:, 5])
-            ends_at = indptr[r + 1 :].reshape(joints, 2)
-            np.add((q + 6 * np.arange(joints, dtype=index))[:, None], np.array([2, 6], index),
-                   out=ends_at)  # fmt: skip
+            # row i of the block (C0 of joint i/2 or C1 of joint (i−1)/2) ends at entry
+            # q + 3i + 2 + (i odd); its key is 2·(joint) + 1 = i | 1
+            i = np.arange(2 * joints, dtype=index)
+            ends_at = indptr[r + 1 :]
+            np.multiply(i, index(3), out=ends_at)
+            ends_at += index(q + 2)
+            ends_at += i & 1
             maxima = row_max[r:].reshape(joints, 2)
             maxima[:, 0] = 1.0
             np.maximum(np.abs(sl), np.abs(sr), out=maxima[:, 1])
-            np.multiply(np.arange(joints), 2, out=key[r:].reshape(joints, 2)[:, 0])
-            key[r + 1 :: 2] = key[r::2]
-            key[r:] += 1
+            np.bitwise_or(i, 1, out=key[r:])
             blocks.append(_RowBlock("joints", r, r + 2 * joints))
             r += 2 * joints
         indptr[0] = 0
@@ -890,18 +892,22 @@ class DeformationProblem:
             # H = −C Q on the joint rows: the deformed curve S = Q + ε satisfies C S = 0. From
             # the rows' formulas (:meth:`DeformationLayout._build_rows`), their entries summed
             # in column order as the sparse product C Q would sum them.
+            # One coordinate at a time: 1-D strided arrays (numpy's inner loops are slow on
+            # a trailing axis of length d).
             q = self.trajectory.control_points
             n = lay.degree
-            left, right = q[:-1], q[1:]
             ptr = lay.A.indptr
             a = lay.A.data[ptr[jb.start] : ptr[jb.stop]].reshape(-1, 6)  # per joint: C0 2, C1 4
             h = rhs[jb.start : jb.stop].reshape(-1, 2, self.dim)
-            np.subtract(right[:, 0], left[:, n], out=h[:, 0])  # −(ε_n^(l) − ε_0^(l+1))
-            c1 = a[:, 2, None] * left[:, n - 1]
-            c1 += a[:, 3, None] * left[:, n]
-            c1 += a[:, 4, None] * right[:, 0]
-            c1 += a[:, 5, None] * right[:, 1]
-            np.negative(c1, out=h[:, 1])
+            c1 = np.empty(lay.k - 1)
+            term = np.empty_like(c1)
+            for c in range(self.dim):
+                left, right = q[:-1, :, c], q[1:, :, c]
+                np.subtract(right[:, 0], left[:, n], out=h[:, 0, c])  # −(ε_n^(l) − ε_0^(l+1))
+                np.multiply(a[:, 2], left[:, n - 1], out=c1)
+                for col, pts in ((3, left[:, n]), (4, right[:, 0]), (5, right[:, 1])):
+                    c1 += np.multiply(a[:, col], pts, out=term)
+                np.negative(c1, out=h[:, 1, c])
         sb = lay.block("start state")
         if sb is not None:
             rhs[sb.start : sb.stop] = self.start_change
