@@ -1,7 +1,8 @@
 """The performance figures of issue 13 in one command (about a minute on a quiet 2-core machine).
 
 Run: ``python benchmarks/bench_figures.py`` (``--runs N`` for the Monte Carlo batch, default
-40 scenarios × 3 planners; ``--cycles N`` per planner case).
+40 scenarios × 3 planners; ``--cycles N`` per planner case; ``--cycle-only`` for section 1
+alone; ``--against REV`` adds an A/B of the compiled cycle against git revision ``REV``).
 
 Prints, with the machine and the load average before and after:
 
@@ -16,15 +17,24 @@ Prints, with the machine and the load average before and after:
 3. the one-off costs: ``import btd_qp`` and the load of the compiled kernels from numba's
    cache in a fresh process (the first run after an install or an edit of the kernels
    compiles them into the cache first: 20–70 s once, reported).
+
+With ``--against REV`` (e.g. ``main`` or a commit), section 1 also times the compiled cycle
+of this tree and of ``REV`` (exported with ``git archive`` into the temporary directory,
+numba's cache kept there between runs) in two worker processes driven in alternating blocks
+of 200 cycles, so both see the same machine; it prints both medians, their ratio, and the
+largest difference between the two trees' plans over the first 100 cycles (0 when the
+change is speed only).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -66,6 +76,88 @@ def cycles(settings: str, n_cycles: int) -> dict[str, tuple[float, float]]:
     return {m: (float(np.median(wall[m])), float(np.median(cpu[m]))) for m in planners}
 
 
+#: A worker of ``--against``: the compiled ``paper``/``simulation`` cycle of the ``btd_qp`` on
+#: its path; ``plans PATH`` saves the first 100 cycles' plan arrays, ``N`` times N cycles.
+_WORKER = """
+import json, sys, time
+import numpy as np
+from bench_pfp import scenario
+from btd_qp.pfp import BTDPFPPlanner
+from btd_qp.sim.loop import simulation_pfp_config
+
+planner = BTDPFPPlanner(simulation_pfp_config(0.3, sys.argv[1]))
+robot, obstacles, goal = scenario(5, 0)
+names = ("predicted_robot", "predicted_robot_cov", "targets", "predicted_obstacles",
+         "predicted_obstacle_cov", "repulsive_forces", "displacements", "attractive_forces")
+clock = iter(np.arange(10**7) * 0.1)
+print("ready", flush=True)
+for line in sys.stdin:
+    cmd = line.split()
+    if cmd[0] == "plans":
+        plans = [planner.plan(next(clock), robot, obstacles, goal) for _ in range(100)]
+        arrays = {n: np.stack([getattr(p, n) for p in plans]) for n in names}
+        arrays["control_points"] = np.stack([p.trajectory.control_points for p in plans])
+        np.savez(cmd[1], **arrays)
+        print("saved", flush=True)
+        continue
+    out = []
+    for _ in range(int(cmd[0])):
+        t = next(clock)
+        w0 = time.perf_counter()
+        planner.plan(t, robot, obstacles, goal)
+        out.append(time.perf_counter() - w0)
+    print(json.dumps(out), flush=True)
+"""
+
+
+def against(rev: str, settings: str, n_cycles: int) -> tuple[float, float, float]:
+    """Median compiled cycle [s] of this tree and of git revision ``rev``, and the largest
+    plan difference, from two workers driven in alternating blocks of 200 cycles."""
+    sha = subprocess.run(["git", "-C", ROOT, "rev-parse", rev], capture_output=True,
+                         text=True, check=True).stdout.strip()  # fmt: skip
+    tree = os.path.join(tempfile.gettempdir(), f"btd_qp_bench_{sha[:12]}")
+    if not os.path.isdir(tree):
+        os.makedirs(tree)
+        archive = subprocess.run(["git", "-C", ROOT, "archive", sha, "btd_qp", "constraints"],
+                                 capture_output=True, check=True).stdout  # fmt: skip
+        subprocess.run(["tar", "-x", "-C", tree], input=archive, check=True)
+    workers = {}
+    for name, path in (("this tree", ROOT), (rev, tree)):
+        env = {**os.environ, ACCEL: "numba",
+               "PYTHONPATH": os.pathsep.join([path, os.path.join(ROOT, "benchmarks")])}  # fmt: skip
+        workers[name] = subprocess.Popen(
+            [sys.executable, "-c", _WORKER, settings], stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE, text=True, env=env, cwd=tempfile.gettempdir(),
+        )  # fmt: skip
+
+    def ask(w: subprocess.Popen, line: str) -> str:
+        assert w.stdin is not None and w.stdout is not None
+        w.stdin.write(line + "\n")
+        w.stdin.flush()
+        return w.stdout.readline()
+
+    for w in workers.values():  # numba's load (or a first compilation of the revision's)
+        assert w.stdout is not None and w.stdout.readline().strip() == "ready"
+    saved = {}
+    for i, w in enumerate(workers.values()):
+        saved[i] = os.path.join(tempfile.gettempdir(), f"btd_qp_bench_plans_{os.getpid()}_{i}.npz")
+        ask(w, f"plans {saved[i]}")
+    with np.load(saved[0]) as a, np.load(saved[1]) as b:
+        diff = max(float(np.abs(a[k] - b[k]).max()) for k in a.files)
+    times: dict[str, list[float]] = {name: [] for name in workers}
+    for block in range(max(n_cycles // 200, 1) + 1):
+        for name, w in workers.items():
+            got = json.loads(ask(w, "200"))
+            if block:  # the first block warms up
+                times[name].extend(got)
+    for w in workers.values():
+        assert w.stdin is not None
+        w.stdin.close()
+        w.wait()
+    this, other = (float(np.median(times[name])) for name in workers)
+    return this, other, diff
+
+
 def montecarlo(runs: int, mode: str) -> tuple[int, float, float]:
     """(simulations, elapsed [s], simulations/s) of a batch on 2 workers in ``mode``."""
     from btd_qp.sim.executors import ProcessExecutor
@@ -90,20 +182,23 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=40, help="Monte Carlo scenarios")
     parser.add_argument("--cycles", type=int, default=2000, help="timed cycles per case")
+    parser.add_argument("--cycle-only", action="store_true", help="only the planning cycle")
+    parser.add_argument("--against", metavar="REV", help="A/B of the compiled cycle vs REV")
     args = parser.parse_args(argv)
     print(
         f"# Issue 13 figures\n\n{platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}; "
         f"load average before: {load()}\n"
     )
-    t_import = fresh("import time; t = time.perf_counter(); import btd_qp; "
-                     "print(time.perf_counter() - t)")  # fmt: skip
-    load_kernels = (
-        "import time; from btd_qp.pfp import _fast; t = time.perf_counter(); "
-        "_fast.cycle_kernels('numba'); print(time.perf_counter() - t)"
-    )
-    t_first = fresh(load_kernels)  # compiles once into an empty numba cache
-    t_kernels = fresh(load_kernels)
+    if not args.cycle_only:  # first: the first load after an edit of the kernels compiles
+        t_import = fresh("import time; t = time.perf_counter(); import btd_qp; "
+                         "print(time.perf_counter() - t)")  # fmt: skip
+        load_kernels = (
+            "import time; from btd_qp.pfp import _fast; t = time.perf_counter(); "
+            "_fast.cycle_kernels('numba'); print(time.perf_counter() - t)"
+        )
+        t_first = fresh(load_kernels)  # compiles once into an empty numba cache
+        t_kernels = fresh(load_kernels)
     print("## BTD-PFP cycle, 5 obstacles, plan() (goal: median <= 50 µs)\n")
     print("| preset | numpy wall µs | numpy CPU µs | numba wall µs | numba CPU µs | ratio |")
     print("|---|---|---|---|---|---|")
@@ -114,6 +209,20 @@ def main(argv: list[str] | None = None) -> int:
             f"| {settings} | {1e6 * nw:.1f} | {1e6 * nc:.1f} | **{1e6 * fw:.1f}** "
             f"| {1e6 * fc:.1f} | {nc / fc:.1f}× |"
         )
+    if args.against:
+        rev = args.against
+        print(f"\n### The compiled cycle against {rev} (two workers, alternating blocks)\n")
+        print(f"| preset | this tree µs | {rev} µs | this / {rev} | largest plan difference |")
+        print("|---|---|---|---|---|")
+        for settings in ("paper", "simulation"):
+            this, other, diff = against(rev, settings, args.cycles)
+            print(
+                f"| {settings} | **{1e6 * this:.1f}** | {1e6 * other:.1f} | {this / other:.3f} "
+                f"| {diff:.3g} |"
+            )
+    if args.cycle_only:
+        print(f"\nLoad average after: {load()}")
+        return 0
     print("\n## Monte Carlo on 2 workers (goal: >= 20 simulations/s)\n")
     print("| mode | simulations | elapsed s (worker start-up included) | simulations/s |")
     print("|---|---|---|---|")

@@ -794,8 +794,9 @@ def btd_cycle(
     obstacles at the instants ``(n, m, 2)``, their and the robot's covariances there
     ``(n, m, 2, 2)``, ``(m, 2, 2)``, ``times (m + 2k + 3)`` (the instants, the breakpoints
     and the durations, all absolute, and the goal) and, with ``extra`` (else empty), the
-    reference's control points ``(K·2)``, the curve's targets ``(base_grid + Δ)[1:]``
-    (``(N−1)·2``) and the start change ``(r1·2)`` for the limits' re-solve, flat.
+    intermediate arrays for a finish in Python (``BTDPFPPlanner._finish_continuous``: the
+    limits' re-solve), flat: the reference's control points ``(K, 2)``, the curve at the
+    grid ``(N, 2)``, ``Δ (N, 2)``, the start change ``(r1, 2)`` and ``ε (K, 2)``.
     """
     m, N, k, n, r1 = I[_NA], I[_NA + 1], I[_NA + 2], I[_NA + 3], I[_NA + 4]
     sub, iterations, W = I[_NA + 5], I[_NA + 6], I[_NA + 7]
@@ -878,11 +879,10 @@ def btd_cycle(
     for j in range(k):
         tm[m + k + 1 + j] = tm[m + j + 1] - tm[m + j]
     tm[m + 2 * k + 1], tm[m + 2 * k + 2] = goal[0], goal[1]
-    more = np.empty(2 * (K + N - 1 + r1) if extra else 0)
-    if extra:
-        more[: 2 * K] = base_cp.ravel()
-        for j in range(1, N):
-            for c in range(2):
-                more[2 * K + 2 * (j - 1) + c] = base_grid[j, c] + delta[j, c]
-        more[2 * (K + N - 1) :] = change.ravel()
+    more = np.empty(2 * (2 * K + 2 * N + r1) if extra else 0)
+    if extra:  # what BTDPFPPlanner._finish_continuous takes
+        at = 0
+        for part in (base_cp, base_grid, delta, change, eps):
+            more[at : at + part.size] = part.ravel()
+            at += part.size
     return pts, cp.reshape((k, n + 1, 2)), obs_at, obs_cov, rob_cov, tm, more

@@ -920,6 +920,13 @@ class BTDPFPPlanner(_HorizonPlanner):
             start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
 
+    def _python_finish(self) -> bool:
+        """Whether :meth:`_finish_continuous` changes ``ε`` after the field iterations (the
+        limits' re-solve): the compiled cycle then hands it the kernel's intermediate arrays
+        instead of finishing in the kernel. A step added there must be added here too
+        (``tests/test_pfp_fast.py`` compares both paths' plans)."""
+        return not self._use_operator
+
     def _continuous_compiled(self, kernels: Any, c: _Cycle) -> Plan:
         """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`;
         tested equal to the numpy path to 1e-12 relative).
@@ -943,21 +950,22 @@ class BTDPFPPlanner(_HorizonPlanner):
         else:
             given = given_none
         prev = self._previous
-        limits = not self._use_operator
+        python_finish = self._python_finish()
         pts, cp, obs_at, obs_cov, rob_cov, times, more = kernels.btd_cycle(
             F, I, _writable(X), _writable(P), _writable(radii), _read_only(robot.x),
             _read_only(robot.P), g, given, prev_none if prev is None else prev._control_points,
-            t - self._previous_t, t, limits,
+            t - self._previous_t, t, python_finish,
         )  # fmt: skip
-        if limits:  # one compiled re-solve with the final targets
-            size, r1 = cp.size, self._g_s.shape[1]
-            base_cp = more[:size].reshape(cp.shape)
-            targets = more[size : more.size - 2 * r1].reshape(-1, 2)
-            new_cp = self._deform_general(
-                base_cp, targets, more[more.size - 2 * r1 :].reshape(r1, 2)
-            )
-            if new_cp is not None:
-                cp = base_cp + (new_cp - base_cp)  # as _finish_continuous: ε, then base + ε
+        if python_finish:  # the shared finish, from the kernel's intermediate arrays
+            S, f_att, disp, targets, f_rep = pts
+            K2, N2, R2 = cp.size, 2 * self._grid.size, 2 * self._g_s.shape[1]
+            parts = np.split(more, np.cumsum([K2, N2, N2, R2]))
+            base_cp = parts[0].reshape(cp.shape)
+            base_grid, delta, change, eps = (part.reshape(-1, 2) for part in parts[1:])
+            return self._finish_continuous(
+                start, t, S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov,
+                (disp, targets, f_rep, obs_at), goal, radii,
+            )  # fmt: skip
         for a in (pts, cp, obs_at, obs_cov, rob_cov, times):
             a.setflags(write=False)  # their views (the plan's arrays) are read-only too
         S, f_att, disp, targets, f_rep = pts
