@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _accel
 from .._validation import as_float_array
-from ..bernstein import bernstein_basis, derivative_matrix
+from ..bernstein import bernstein_basis, derivative_matrix, hodograph_gram
 from ..exceptions import ConfigurationError, InvalidInputError
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
@@ -53,7 +53,13 @@ from .fields import (
 )
 from .prediction import HorizonPredictor, ObjectEstimate, Room
 
-__all__ = ["BTDPFPPlanner", "PFPPlanner", "Plan", "Planner"]
+__all__ = ["BTDPFPPlanner", "CyclePrediction", "PFPPlanner", "Plan", "Planner"]
+
+#: Weight levels of the bending cost (:attr:`PFPConfig.turn_weight`): start speeds from
+#: ``turn_speed`` to ``turn_speed · 2^((L−1)/2)`` (0.5 to 2.8 m/s at the presets' 0.5 m/s).
+TURN_LEVELS = 6
+
+_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, ...]] = {}
 
 FloatArray = NDArray[np.float64]
 
@@ -123,14 +129,13 @@ _NO_OBS = np.zeros((0, 1, 2))
 _NO_REACH = np.zeros((0, 1))
 
 
-@dataclass(frozen=True, eq=False)
-class Plan:
-    """Result of one planning cycle. Arrays are read-only; times are absolute [s].
+@dataclass(frozen=True, eq=False, kw_only=True)
+class CyclePrediction:
+    """What one planning cycle predicted over the horizon, and the targets it set: the part
+    a :class:`Plan` and a simulation's record of it (``btd_qp.sim.PlanRecord``) share.
 
     Attributes
     ----------
-    trajectory : PiecewiseBezier
-        Planned trajectory over ``[t_now, t_now + T_h]``; ``trajectory(t) -> (2,)`` [m].
     predicted_times : ndarray, shape (m,)
         ``t_now + j T``, ``j = 0 … T_h/T`` [s].
     predicted_robot : ndarray, shape (m, 2)
@@ -146,6 +151,34 @@ class Plan:
         Their position covariances [m²].
     repulsive_forces : ndarray, shape (m, 2)
         Total repulsive force on the robot at each predicted position [N].
+    """
+
+    predicted_times: FloatArray
+    predicted_robot: FloatArray
+    predicted_robot_cov: FloatArray
+    targets: FloatArray
+    predicted_obstacles: FloatArray
+    predicted_obstacle_cov: FloatArray
+    repulsive_forces: FloatArray
+
+    @property
+    def deformation(self) -> float:
+        """Largest distance between a target and its start point [m] (0 without obstacles)."""
+        d = self.targets - self.predicted_robot
+        return float(np.hypot(d[:, 0], d[:, 1]).max()) if d.size else 0.0
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Plan(CyclePrediction):
+    """Result of one planning cycle. Arrays are read-only; times are absolute [s].
+
+    The prediction's attributes (``predicted_times`` … ``repulsive_forces``, shapes and
+    units) are those of :class:`CyclePrediction`; the others are below. Construct by keyword.
+
+    Attributes
+    ----------
+    trajectory : PiecewiseBezier
+        Planned trajectory over ``[t_now, t_now + T_h]``; ``trajectory(t) -> (2,)`` [m].
     cycle_time : float
         Wall time of the ``plan()`` call [s].
     planner : str
@@ -167,13 +200,6 @@ class Plan:
     """
 
     trajectory: PiecewiseBezier
-    predicted_times: FloatArray
-    predicted_robot: FloatArray
-    predicted_robot_cov: FloatArray
-    targets: FloatArray
-    predicted_obstacles: FloatArray
-    predicted_obstacle_cov: FloatArray
-    repulsive_forces: FloatArray
     cycle_time: float
     planner: str
     t_now: float
@@ -201,7 +227,13 @@ def _trusted_plan(**values: Any) -> Plan:
 
 @runtime_checkable
 class Planner(Protocol):
-    """What the simulation needs from a planner."""
+    """What the simulation needs from a planner: a ``name`` and :meth:`plan`.
+
+    The package's planners (:class:`BTDPFPPlanner`, :class:`PFPPlanner` and the baselines of
+    ``btd_qp.sim``) share one implementation of :meth:`plan`, documented (arguments, units,
+    errors) at :meth:`BTDPFPPlanner.plan`; a planner of one's own needs the same signature
+    and returns a :class:`Plan`.
+    """
 
     name: str
 
@@ -212,7 +244,7 @@ class Planner(Protocol):
         obstacles: Sequence[ObjectEstimate],
         goal: ArrayLike,
     ) -> Plan:
-        """One planning cycle."""
+        """One planning cycle from the estimates at ``t_now`` (see :meth:`BTDPFPPlanner.plan`)."""
         ...
 
 
@@ -639,6 +671,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._E_points = np.ascontiguousarray(self._E @ self._ref_map)
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
+            self._turn = _turn_maps(self) if cfg.turn_weight > 0 and self._use_operator else None
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -667,6 +700,34 @@ class BTDPFPPlanner(_HorizonPlanner):
         if cfg.smoothness_weight > 0:
             options["smoothness"] = ((cfg.smoothness_order, cfg.smoothness_weight),)
         return options
+
+    def _bend(
+        self, base_cp: FloatArray, change: FloatArray, delta: FloatArray, eps: FloatArray
+    ) -> FloatArray:
+        """``eps`` with its component normal to the start velocity re-solved with the bending
+        cost of :attr:`PFPConfig.turn_weight` (weight by the start speed, interpolated in
+        log-weight between the two nearest levels of :func:`_turn_maps`: a convex combination
+        of two feasible answers, so the held start state and every hard row still hold)."""
+        cfg = self.config
+        n, h = cfg.degree, self._h0
+        q = base_cp[0] + eps[: n + 1]
+        v0 = (n / h) * (q[1] - q[0])
+        speed = math.hypot(float(v0[0]), float(v0[1]))
+        if speed <= 1e-9:  # at rest: no direction to bend from
+            return eps
+        normal = np.array([-v0[1], v0[0]]) / speed
+        assert self._turn is not None
+        weights, g_v, g_s, g_b = self._turn
+        w = cfg.turn_weight / max(speed, cfg.turn_speed) ** 4
+        x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
+        j = min(int(x), weights.size - 2)
+        theta = min(max(x - j, 0.0), 1.0)
+        d_n = delta[1:] @ normal
+        s_n = change @ normal
+        b_n = base_cp[0] @ normal
+        e_n = [g_v[i] @ d_n + g_s[i] @ s_n + g_b[i] @ b_n for i in (j, j + 1)]
+        new_n = (1.0 - theta) * e_n[0] + theta * e_n[1]
+        return eps + np.outer(new_n - eps @ normal, normal)
 
     def reset(self) -> None:
         """Forget the previous plan (the C² start begins afresh at the next cycle)."""
@@ -783,9 +844,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         rob_cov = pred._covariances(robot.P[None], obstacle=False)[0]
         S = states[:, :2]
         reach = _reach(cfg.robot_radius, rob_cov, radii, obs_cov, cfg.k_sigma, obs_pos.shape[:2])
-        f_rep = _repulsion(
-            S, obs_pos, reach, cfg.repulsive_gain, cfg.influence_distance, cfg.max_repulsive_force
-        )
+        f_rep = _repulsion(S, obs_pos, reach, cfg.firas)
         delta = self._W @ f_rep
         targets = S + delta
         reference = self._reference(S, states[0, 2:])
@@ -866,15 +925,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         points = base_grid + self._E @ eps
         delta = np.zeros_like(points)
         for _ in range(cfg.field_iterations):
-            force = _repulsion(
-                points,
-                obs_grid,
-                reach,
-                cfg.repulsive_gain,
-                cfg.influence_distance,
-                cfg.max_repulsive_force,
-                window=True,
-            )
+            force = _repulsion(points, obs_grid, reach, cfg.firas, window=True)
             delta += self._node_gain * force  # zero at the start, which is held
             eps = g_v @ delta[1:] + eps_start
             points = base_grid + self._E @ eps
@@ -913,6 +964,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             new_cp = self._deform_general(base_cp, base_grid[1:] + delta[1:], change)
             if new_cp is not None:
                 eps = (new_cp - base_cp).reshape(-1, 2)
+        elif self._turn is not None:
+            eps = self._bend(base_cp, change, delta, eps)
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
@@ -922,10 +975,10 @@ class BTDPFPPlanner(_HorizonPlanner):
 
     def _python_finish(self) -> bool:
         """Whether :meth:`_finish_continuous` changes ``ε`` after the field iterations (the
-        limits' re-solve): the compiled cycle then hands it the kernel's intermediate arrays
-        instead of finishing in the kernel. A step added there must be added here too
-        (``tests/test_pfp_fast.py`` compares both paths' plans)."""
-        return not self._use_operator
+        limits' re-solve, the bending cost): the compiled cycle then hands it the kernel's
+        intermediate arrays instead of finishing in the kernel. A step added there must be
+        added here too (``tests/test_pfp_fast.py`` compares both paths' plans)."""
+        return not self._use_operator or self._turn is not None
 
     def _continuous_compiled(self, kernels: Any, c: _Cycle) -> Plan:
         """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`;
@@ -1082,6 +1135,57 @@ class BTDPFPPlanner(_HorizonPlanner):
         for name in left_out:
             self.relaxed_plugins[name] = self.relaxed_plugins.get(name, 0) + 1
         return np.array(result.trajectory.control_points)
+
+
+def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
+    """The bending cost's solution maps at :data:`TURN_LEVELS` weights (continuous mode).
+
+    Level ``j`` is the layout of :attr:`operator` with the extra cost
+    ``w_j ∫_{seg 0} (p'')² dτ`` on one coordinate, ``w_j = w_κ / v_κ⁴ · 4^(−j)`` (the
+    weight at the start speeds ``v_κ · 2^(j/2)``). The cost is on the whole trajectory
+    ``p = Q + ε`` (reference ``Q`` plus deformation), so besides the responses to the
+    field (``G_v``) and the start change (``G_s``) each level has the response ``G_b`` to
+    the reference's first-segment control points: its linear term ``−2 w_j X Q``.
+    Returns the weights ``(L,)`` and the stacked maps ``(L, N, N_nodes)``,
+    ``(L, N, r+1)``, ``(L, N, n+1)``, read-only and kept per configuration (the layout
+    depends on nothing else): 6 operators cost about 0.15 s.
+    """
+    cfg = planner.config
+    cached = _TURN_CACHE.get(cfg)
+    if cached is not None:
+        return cached
+    n = cfg.degree
+    k = planner._breakpoints_rel.size - 1
+    top_w = cfg.turn_weight / cfg.turn_speed**4
+    weights = top_w * 4.0 ** -np.arange(TURN_LEVELS)
+    gram = hodograph_gram(n, 2, planner._h0)  # ∫_0^{h_0} (p'')² dτ = Qᵀ X Q
+    g_v, g_s, g_b = [], [], []
+    for w in weights:
+        blocks = np.zeros((k, n + 1, n + 1))
+        blocks[0] = w * gram
+        op = DeformationOperator(
+            planner._breakpoints_rel,
+            planner._target_times_rel,
+            degree=cfg.degree,
+            continuity=cfg.continuity,
+            target_weights=cfg.effective_target_weight,
+            extra_cost=blocks,
+            **planner._continuous_layout_options(),
+        )
+        N = op.layout.n_control
+        top = np.zeros((N, n + 1))
+        top[: n + 1] = -2.0 * w * gram
+        bottom = np.zeros((op.layout.n_rows, n + 1))
+        g_b.append(op.kkt.solve_scaled(top, bottom)[:N])
+        g_v.append(np.asarray(op.g_v))
+        g_s.append(np.asarray(op.g_s))
+    maps = (weights, np.stack(g_v), np.stack(g_s), np.stack(g_b))
+    for arr in maps:
+        arr.setflags(write=False)
+    if len(_TURN_CACHE) >= 8:
+        _TURN_CACHE.clear()
+    _TURN_CACHE[cfg] = maps
+    return maps
 
 
 class PFPPlanner(_HorizonPlanner):
