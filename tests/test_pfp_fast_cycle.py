@@ -180,7 +180,7 @@ def test_packed_constants_refuse_an_inconsistent_layout() -> None:
     F, I = _fast._small_cycle(k)
     assert not F.flags.writeable and not I.flags.writeable
     good = {"m": 2, "N": 3, "k": 2, "n": 2, "r1": 3, "sub": 2, "iterations": 1, "W": 3,
-            "has_room": 0, "predict": 1}  # fmt: skip
+            "has_room": 0, "predict": 1, "levels": 0}  # fmt: skip
     arrays = {name: np.zeros(1) for name in k.CYCLE_ARRAYS}
     scalars = dict.fromkeys(k.CYCLE_SCALARS, 1.0)
     with pytest.raises(ConfigurationError, match="'room'"):

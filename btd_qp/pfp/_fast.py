@@ -98,11 +98,13 @@ def _small_cycle(k: ModuleType) -> tuple[object, object]:
         "d1": np.zeros((2, 2, 3)), "d2": np.zeros((2, 1, 3)), "e_points": np.zeros((N, 2)),
         "g_s": np.zeros((K, 3)), "e_vals": np.zeros((N, 3)), "g_vt": np.zeros((N - 1, K)),
         "eg_t": np.zeros((N - 1, N)), "node_gain": np.zeros(N), "rel_times": [0.0, 1.0],
-        "e_start": np.zeros(N, dtype=np.int64),
+        "e_start": np.zeros(N, dtype=np.int64), "turn_weights": [4.0, 1.0],
+        "turn_gv": np.zeros((2, N - 1, K)), "turn_gs": np.zeros((2, 3, K)),
+        "turn_gb": np.zeros((2, 3, K)),
     }  # fmt: skip
     scalars = dict.fromkeys(k.CYCLE_SCALARS, 1.0)
     ints = {"m": 2, "N": N, "k": 2, "n": 2, "r1": 3, "sub": 2, "iterations": 2, "W": 3,
-            "has_room": 1, "predict": 1}  # fmt: skip
+            "has_room": 1, "predict": 1, "levels": 2}  # fmt: skip
     return k.pack_cycle(arrays, scalars, ints)  # type: ignore[no-any-return]
 
 

@@ -691,19 +691,23 @@ def _times_points(M: np.ndarray, V: np.ndarray) -> np.ndarray:  # pragma: no cov
 CYCLE_ARRAYS = (
     "scalars", "room", "A", "B", "times", "q_obs", "q_rob", "ref_map", "breakpoints", "d1",
     "d2", "e_points", "g_s", "e_vals", "g_vt", "eg_t", "node_gain", "rel_times",
+    "turn_weights", "turn_gv", "turn_gs", "turn_gb",
 )  # fmt: skip
 #: The entries of ``scalars``.
 CYCLE_SCALARS = (
     "robot_radius", "k_sigma", "cap", "gain", "rho0", "fmax", "mass", "k_p", "k_v",
-    "max_force", "max_speed", "tolerance", "h1",
+    "max_force", "max_speed", "tolerance", "h1", "turn_weight", "turn_speed",
 )  # fmt: skip
-#: The integers, after the slots' offsets; then ``E_start (N,)``.
-CYCLE_INTS = ("m", "N", "k", "n", "r1", "sub", "iterations", "W", "has_room", "predict")
+#: The integers, after the slots' offsets; then ``E_start (N,)``. ``levels``: of the bending
+#: cost's maps (``turn_*``, ``BTDPFPPlanner._turn`` with each map transposed), 0 for none.
+CYCLE_INTS = (
+    "m", "N", "k", "n", "r1", "sub", "iterations", "W", "has_room", "predict", "levels",
+)  # fmt: skip
 _NA, _NS = len(CYCLE_ARRAYS), len(CYCLE_SCALARS)
 (_R_ROBOT, _K_SIGMA, _CAP, _GAIN, _RHO0, _FMAX, _MASS, _K_P, _K_V, _F_ATT, _V_MAX, _TOL,
- _H1) = range(_NS)  # fmt: skip
+ _H1, _TURN_W, _TURN_V) = range(_NS)  # fmt: skip
 (_SC, _ROOM, _A, _B, _TIMES, _QOBS, _QROB, _REF, _BP, _D1, _D2, _EPTS, _GS, _EVALS, _GVT,
- _EGT, _NGAIN, _RELT) = range(_NA)  # fmt: skip
+ _EGT, _NGAIN, _RELT, _TW, _TGV, _TGS, _TGB) = range(_NA)  # fmt: skip
 
 
 def pack_cycle(
@@ -719,13 +723,14 @@ def pack_cycle(
     ``E_start``), both read-only.
     """
     m, N, k, n, r1 = (ints[s] for s in ("m", "N", "k", "n", "r1"))
-    K, W = k * (n + 1), ints["W"]
+    K, W, L = k * (n + 1), ints["W"], ints["levels"]
     shapes = {
         "scalars": (_NS,), "room": (4,), "A": (4, 4), "B": (4, 2), "times": (N,),
         "q_obs": (N, 2, 2), "q_rob": (N, 2, 2), "ref_map": (K, m), "breakpoints": (k + 1,),
         "d1": (k, n, n + 1), "d2": (k, n - 1, n + 1), "e_points": (N, m), "g_s": (K, r1),
         "e_vals": (N, W), "g_vt": (N - 1, K), "eg_t": (N - 1, N), "node_gain": (N,),
-        "rel_times": (m,),
+        "rel_times": (m,), "turn_weights": (L,), "turn_gv": (L, N - 1, K),
+        "turn_gs": (L, r1, K), "turn_gb": (L, n + 1, K),
     }  # fmt: skip
     if (N - 1) % ints["sub"] or (N - 1) // ints["sub"] + 1 != m or n < 2:
         raise ConfigurationError(
@@ -749,6 +754,70 @@ def pack_cycle(
     for a in (F, I):
         a.setflags(write=False)
     return F, I
+
+
+@numba.njit(**_JIT)
+def _bend(
+    eps: np.ndarray,
+    base_cp: np.ndarray,
+    change: np.ndarray,
+    delta: np.ndarray,
+    n: int,
+    h: float,
+    turn_weight: float,
+    turn_speed: float,
+    weights: np.ndarray,
+    gvt: np.ndarray,
+    gst: np.ndarray,
+    gbt: np.ndarray,
+) -> None:  # pragma: no cover
+    """``BTDPFPPlanner._bend`` in place: ``ε (K, 2)``'s component normal to the start
+    velocity re-solved with the bending cost, interpolated between the two levels nearest
+    the start speed's weight. ``gvt, gst, gbt``: the levels' maps ``G_v, G_s, G_b``, each
+    transposed ``(L, ·, K)`` (a column per input: vector loops, summed in the same order)."""
+    v0x = (n / h) * ((base_cp[1, 0] + eps[1, 0]) - (base_cp[0, 0] + eps[0, 0]))
+    v0y = (n / h) * ((base_cp[1, 1] + eps[1, 1]) - (base_cp[0, 1] + eps[0, 1]))
+    speed = math.hypot(v0x, v0y)
+    if speed <= 1e-9:  # at rest: no direction to bend from
+        return
+    nx, ny = -v0y / speed, v0x / speed
+    w = turn_weight / max(speed, turn_speed) ** 4.0
+    x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
+    j = min(int(x), weights.shape[0] - 2)
+    theta = min(max(x - j, 0.0), 1.0)
+    K = eps.shape[0]
+    d_n = np.empty(delta.shape[0] - 1)
+    for q in range(d_n.shape[0]):
+        d_n[q] = delta[q + 1, 0] * nx + delta[q + 1, 1] * ny
+    s_n = np.empty(change.shape[0])
+    for q in range(s_n.shape[0]):
+        s_n[q] = change[q, 0] * nx + change[q, 1] * ny
+    b_n = np.empty(n + 1)
+    for q in range(n + 1):
+        b_n[q] = base_cp[q, 0] * nx + base_cp[q, 1] * ny
+    new_n = np.zeros(K)
+    for lev, share in ((j, 1.0 - theta), (j + 1, theta)):
+        e_v, e_s, e_b = np.zeros(K), np.zeros(K), np.zeros(K)
+        _axpy_columns(e_v, gvt[lev], d_n)
+        _axpy_columns(e_s, gst[lev], s_n)
+        _axpy_columns(e_b, gbt[lev], b_n)
+        for r in range(K):
+            new_n[r] += share * (e_v[r] + e_s[r] + e_b[r])
+    for r in range(K):
+        along = new_n[r] - (eps[r, 0] * nx + eps[r, 1] * ny)
+        eps[r, 0] += along * nx
+        eps[r, 1] += along * ny
+
+
+@numba.njit(**_JIT)
+def _axpy_columns(out: np.ndarray, Mt: np.ndarray, v: np.ndarray) -> None:  # pragma: no cover
+    """``out += Mt.T @ v`` (``Mt (q, r)``), zero entries of ``v`` skipped."""
+    for q in range(v.shape[0]):
+        if v[q] == 0.0:
+            continue
+        col = Mt[q]
+        for r in range(out.shape[0]):
+            out[r] += col[r] * v[q]
 
 
 @numba.njit(inline="always", **_JIT)
@@ -800,8 +869,8 @@ def btd_cycle(
     """
     m, N, k, n, r1 = I[_NA], I[_NA + 1], I[_NA + 2], I[_NA + 3], I[_NA + 4]
     sub, iterations, W = I[_NA + 5], I[_NA + 6], I[_NA + 7]
-    has_room, predict = I[_NA + 8] > 0, I[_NA + 9] > 0
-    E_start = I[_NA + 10 : _NA + 10 + N]
+    has_room, predict, L = I[_NA + 8] > 0, I[_NA + 9] > 0, I[_NA + 10]
+    E_start = I[_NA + 11 : _NA + 11 + N]
     K = k * (n + 1)
     sc = _slot(F, I, _SC, _NS)
     mass = sc[_MASS]
@@ -858,6 +927,13 @@ def btd_cycle(
         _slot(F, I, _EGT, (N - 1) * N).reshape((N - 1, N)), eps_start,
         _slot(F, I, _NGAIN, N), pos, reach, sc[_GAIN], sc[_RHO0], sc[_FMAX], iterations,
     )  # fmt: skip
+    if L > 0:  # the bending cost (BTDPFPPlanner._bend)
+        _bend(
+            eps, base_cp, change, delta, n, sc[_H1], sc[_TURN_W], sc[_TURN_V],
+            _slot(F, I, _TW, L), _slot(F, I, _TGV, L * (N - 1) * K).reshape((L, N - 1, K)),
+            _slot(F, I, _TGS, L * r1 * K).reshape((L, r1, K)),
+            _slot(F, I, _TGB, L * (n + 1) * K).reshape((L, n + 1, K)),
+        )  # fmt: skip
     cp = np.empty((K, 2))
     for r in range(K):
         for c in range(2):

@@ -974,11 +974,12 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
 
     def _python_finish(self) -> bool:
-        """Whether :meth:`_finish_continuous` changes ``ε`` after the field iterations (the
-        limits' re-solve, the bending cost): the compiled cycle then hands it the kernel's
-        intermediate arrays instead of finishing in the kernel. A step added there must be
-        added here too (``tests/test_pfp_fast.py`` compares both paths' plans)."""
-        return not self._use_operator or self._turn is not None
+        """Whether :meth:`_finish_continuous` changes ``ε`` after the field iterations in a
+        way the kernel does not (the limits' re-solve; the kernel has the bending cost): the
+        compiled cycle then hands it the kernel's intermediate arrays instead of finishing
+        in the kernel. A step added there must be added here or to the kernel too
+        (``tests/test_pfp_fast.py`` compares both paths' plans)."""
+        return not self._use_operator
 
     def _continuous_compiled(self, kernels: Any, c: _Cycle) -> Plan:
         """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`;
@@ -1053,6 +1054,12 @@ class BTDPFPPlanner(_HorizonPlanner):
             "e_vals": e_vals, "g_vt": self._g_v.T, "eg_t": (self._E @ self._g_v).T,
             "node_gain": self._node_gain[:, 0], "rel_times": self._rel_times, "e_start": e_start,
         }  # fmt: skip
+        turn = self._turn  # the bending cost's levels, each map transposed (vector loops)
+        L, K, r1 = (0 if turn is None else turn[0].size), self._g_s.shape[0], self._g_s.shape[1]
+        arrays["turn_weights"] = np.zeros(0) if turn is None else turn[0]
+        for name, maps, cols in (("turn_gv", 1, self._grid.size - 1), ("turn_gs", 2, r1),
+                                 ("turn_gb", 3, n + 1)):  # fmt: skip
+            arrays[name] = np.zeros((0, cols, K)) if turn is None else turn[maps].transpose(0, 2, 1)
         cap = cfg.field_uncertainty_cap
         scalars = {
             "robot_radius": cfg.robot_radius, "k_sigma": cfg.k_sigma,
@@ -1061,11 +1068,12 @@ class BTDPFPPlanner(_HorizonPlanner):
             "mass": cfg.robot_mass, "k_p": cfg.attractive_gain, "k_v": cfg.damping_gain,
             "max_force": _or_none(cfg.max_attractive_force), "max_speed": _or_none(cfg.max_speed),
             "tolerance": cfg.start_velocity_tolerance, "h1": self._h0,
+            "turn_weight": cfg.turn_weight, "turn_speed": cfg.turn_speed,
         }  # fmt: skip
         ints = {
             "m": self._m, "N": self._grid.size, "k": k, "n": n, "r1": self._g_s.shape[1],
             "sub": self._sub, "iterations": cfg.field_iterations, "W": e_vals.shape[1],
-            "has_room": room is not None, "predict": saturated,
+            "has_room": room is not None, "predict": saturated, "levels": L,
         }  # fmt: skip
         F, I = kernels.pack_cycle(arrays, scalars, ints)
         prev_none = np.zeros((k, n + 1, 2))
