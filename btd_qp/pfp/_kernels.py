@@ -37,7 +37,9 @@ def _fold1(p: float, lo: float, hi: float) -> tuple[float, float]:  # pragma: no
     w = hi - lo
     if not w > 0:
         return p, 0.0
-    y = np.mod(p - lo, 2.0 * w)
+    y = p - lo
+    if not 0.0 < y < 2.0 * w:  # inside: np.mod's result is y itself (fmod is exact)
+        y = np.mod(y, 2.0 * w)
     if y > w:
         return lo + (2.0 * w - y), 1.0
     return lo + y, 0.0
@@ -101,6 +103,10 @@ def track_reach(
         # centre in the room (also just past the contact line): folded; wall discs are not
         inside = use_room and room[0] <= x0 <= room[2] and room[1] <= x1 <= room[3]
         base = robot_radius + radii[i]
+        # the reach first: a mirrored covariance (sign −1 off diagonal) has the same radius
+        for j in range(N):
+            c00, c01, c10, c11 = _obstacle_cov_at(P, q_obs, i, j, times[j])
+            reach[i, j] = base + rob_r[j] + min(_urad(c00, c01, c10, c11, k_sigma), cap)
         for j in range(N):
             t = times[j]
             p0 = X[i, 0] + t * X[i, 2]
@@ -112,15 +118,9 @@ def track_reach(
                 sign = 1.0 - 2.0 * np.mod(f0 + f1, 2.0)
             pos[i, j, 0] = p0
             pos[i, j, 1] = p1
-            c00 = P[i, 0, 0] + t * (P[i, 0, 2] + P[i, 0, 2]) + t * t * P[i, 2, 2] + q_obs[j, 0, 0]
-            c01 = P[i, 0, 1] + t * (P[i, 0, 3] + P[i, 1, 2]) + t * t * P[i, 2, 3] + q_obs[j, 0, 1]
-            c10 = P[i, 1, 0] + t * (P[i, 1, 2] + P[i, 0, 3]) + t * t * P[i, 3, 2] + q_obs[j, 1, 0]
-            c11 = P[i, 1, 1] + t * (P[i, 1, 3] + P[i, 1, 3]) + t * t * P[i, 3, 3] + q_obs[j, 1, 1]
-            c01 *= sign
-            c10 *= sign
-            reach[i, j] = base + rob_r[j] + min(_urad(c00, c01, c10, c11, k_sigma), cap)
             if j % sub == 0:
-                _store_cov(obs_cov[i, j // sub], c00, c01, c10, c11)
+                c00, c01, c10, c11 = _obstacle_cov_at(P, q_obs, i, j, t)
+                _store_cov(obs_cov[i, j // sub], c00, c01 * sign, c10 * sign, c11)
     return pos, reach, obs_cov, rob_cov
 
 
@@ -131,6 +131,19 @@ def _cov_at(
     """Entry ``(a, b)`` of the position covariance ``t`` after ``P``: ``P_ab + t (P_a,2+b +
     P_b,2+a) + t² P_2+a,2+b + q[j]_ab`` (the robot's, unmirrored)."""
     return P[a, b] + t * (P[a, 2 + b] + P[b, 2 + a]) + t * t * P[2 + a, 2 + b] + q[j, a, b]
+
+
+@numba.njit(inline="always", **_JIT)
+def _obstacle_cov_at(
+    P: np.ndarray, q: np.ndarray, i: int, j: int, t: float
+) -> tuple[float, float, float, float]:  # pragma: no cover
+    """Obstacle ``i``'s position covariance ``t`` after ``P[i]`` (before any mirroring),
+    ``(c00, c01, c10, c11)``."""
+    c00 = P[i, 0, 0] + t * (P[i, 0, 2] + P[i, 0, 2]) + t * t * P[i, 2, 2] + q[j, 0, 0]
+    c01 = P[i, 0, 1] + t * (P[i, 0, 3] + P[i, 1, 2]) + t * t * P[i, 2, 3] + q[j, 0, 1]
+    c10 = P[i, 1, 0] + t * (P[i, 1, 2] + P[i, 0, 3]) + t * t * P[i, 3, 2] + q[j, 1, 0]
+    c11 = P[i, 1, 1] + t * (P[i, 1, 3] + P[i, 1, 3]) + t * t * P[i, 3, 3] + q[j, 1, 1]
+    return c00, c01, c10, c11
 
 
 @numba.njit(inline="always", **_JIT)
