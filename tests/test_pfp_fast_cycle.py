@@ -187,3 +187,24 @@ def test_packed_constants_refuse_an_inconsistent_layout() -> None:
         k.pack_cycle({**arrays, "e_start": np.zeros(3)}, scalars, good)
     with pytest.raises(ConfigurationError, match="instants"):
         k.pack_cycle(arrays, scalars, {**good, "sub": 1})
+
+
+@numba_only
+def test_an_unpickled_planner_reuses_the_compiled_cycle(monkeypatch) -> None:
+    """A planner pickled after a compiled cycle (its packed constants built) plans alike
+    after unpickling without a second specialisation of the kernel (unpickled arrays are
+    writable: a constant carried over would be a new signature, i.e. a compilation)."""
+    import pickle
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    planner = BTDPFPPlanner(simulation_pfp_config(0.3, "simulation"))
+    k = planner._kernels
+    planner.plan(0.0, *_estimates(0), [12.0, 1.0])
+    before = len(k.btd_cycle.signatures)
+    copy = pickle.loads(pickle.dumps(planner))
+    a = planner.plan(0.1, *_estimates(1), [12.0, 1.0])
+    b = copy.plan(0.1, *_estimates(1), [12.0, 1.0])
+    np.testing.assert_array_equal(a.trajectory.control_points, b.trajectory.control_points)
+    assert len(k.btd_cycle.signatures) == before
+    _, F, I, _, prev_none = copy._cycle_consts  # rebuilt, read-only as the kernel was built for
+    assert not (F.flags.writeable or I.flags.writeable or prev_none.flags.writeable)

@@ -421,8 +421,13 @@ class _HorizonPlanner(_CyclePlanner):
         )
 
     def __getstate__(self) -> dict[str, Any]:
-        # the compiled kernels are a module: dropped, loaded again at the next cycle
-        return {**self.__dict__, "_kernels": None}
+        # the compiled kernels are a module: dropped, loaded again at the next cycle; the
+        # compiled cycle's constants are rebuilt (unpickled arrays are writable: another
+        # signature, a second compilation)
+        state = {**self.__dict__, "_kernels": None}
+        if "_cycle_consts" in state:
+            state["_cycle_consts"] = None
+        return state
 
     @property
     def room(self) -> Room | None:
