@@ -69,9 +69,13 @@ def _frozen(a: FloatArray) -> FloatArray:
     return a
 
 
+_F64 = np.dtype(np.float64)  # native float64: `a.dtype is _F64` (a non-native one is copied)
+
+
 def _writable(a: FloatArray) -> FloatArray:
     """``a`` as a writable C-contiguous float64 array (one numba signature for every input)."""
-    if a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64:
+    f = a.flags
+    if f.c_contiguous and f.writeable and a.dtype is _F64:
         return a
     return np.array(a, dtype=np.float64, order="C")
 
@@ -80,7 +84,7 @@ def _read_only(a: FloatArray) -> FloatArray:
     """``a`` as a read-only C-contiguous float64 array (an estimate's arrays already are: the
     compiled cycle's signature; others, e.g. unpickled ones, are copied)."""
     f = a.flags
-    if f.writeable or not f.c_contiguous or a.dtype != np.float64:
+    if f.writeable or not f.c_contiguous or a.dtype is not _F64:
         a = np.array(a, dtype=np.float64, order="C")
         a.setflags(write=False)
     return a
