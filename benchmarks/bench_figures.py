@@ -126,11 +126,12 @@ def against(rev: str, settings: str, n_cycles: int) -> tuple[float, float, float
     sha = subprocess.run(["git", "-C", ROOT, "rev-parse", rev], capture_output=True,
                          text=True, check=True).stdout.strip()  # fmt: skip
     tree = os.path.join(tempfile.gettempdir(), f"btd_qp_bench_{sha[:12]}")
-    if not os.path.isdir(tree):
-        os.makedirs(tree)
+    if not os.path.isdir(tree):  # exported once (whole, or not at all), then reused
+        part = tempfile.mkdtemp(dir=tempfile.gettempdir())
         archive = subprocess.run(["git", "-C", ROOT, "archive", sha, "btd_qp", "constraints"],
                                  capture_output=True, check=True).stdout  # fmt: skip
-        subprocess.run(["tar", "-x", "-C", tree], input=archive, check=True)
+        subprocess.run(["tar", "-x", "-C", part], input=archive, check=True)
+        os.rename(part, tree)
     workers = {}
     for name, path in (("this tree", ROOT), (rev, tree)):
         env = {**os.environ, ACCEL: "numba",
