@@ -155,6 +155,8 @@ def against(rev: str, settings: str, n_cycles: int) -> tuple[float, float, float
         ask(w, f"plans {saved[i]}")
     with np.load(saved[0]) as a, np.load(saved[1]) as b:
         diff = max(float(np.abs(a[k] - b[k]).max()) for k in a.files)
+    for path in saved.values():
+        os.remove(path)
     times: dict[str, list[float]] = {name: [] for name in workers}
     for block in range(max(n_cycles // 200, 1) + 1):
         for name, w in workers.items():
