@@ -37,7 +37,9 @@ def _fold1(p: float, lo: float, hi: float) -> tuple[float, float]:  # pragma: no
     w = hi - lo
     if not w > 0:
         return p, 0.0
-    y = np.mod(p - lo, 2.0 * w)
+    y = p - lo
+    if not 0.0 < y < 2.0 * w:  # inside: np.mod's result is y itself (fmod is exact)
+        y = np.mod(y, 2.0 * w)
     if y > w:
         return lo + (2.0 * w - y), 1.0
     return lo + y, 0.0
@@ -101,6 +103,10 @@ def track_reach(
         # centre in the room (also just past the contact line): folded; wall discs are not
         inside = use_room and room[0] <= x0 <= room[2] and room[1] <= x1 <= room[3]
         base = robot_radius + radii[i]
+        # the reach first: a mirrored covariance (sign −1 off diagonal) has the same radius
+        for j in range(N):
+            c00, c01, c10, c11 = _obstacle_cov_at(P, q_obs, i, j, times[j])
+            reach[i, j] = base + rob_r[j] + min(_urad(c00, c01, c10, c11, k_sigma), cap)
         for j in range(N):
             t = times[j]
             p0 = X[i, 0] + t * X[i, 2]
@@ -112,15 +118,9 @@ def track_reach(
                 sign = 1.0 - 2.0 * np.mod(f0 + f1, 2.0)
             pos[i, j, 0] = p0
             pos[i, j, 1] = p1
-            c00 = P[i, 0, 0] + t * (P[i, 0, 2] + P[i, 0, 2]) + t * t * P[i, 2, 2] + q_obs[j, 0, 0]
-            c01 = P[i, 0, 1] + t * (P[i, 0, 3] + P[i, 1, 2]) + t * t * P[i, 2, 3] + q_obs[j, 0, 1]
-            c10 = P[i, 1, 0] + t * (P[i, 1, 2] + P[i, 0, 3]) + t * t * P[i, 3, 2] + q_obs[j, 1, 0]
-            c11 = P[i, 1, 1] + t * (P[i, 1, 3] + P[i, 1, 3]) + t * t * P[i, 3, 3] + q_obs[j, 1, 1]
-            c01 *= sign
-            c10 *= sign
-            reach[i, j] = base + rob_r[j] + min(_urad(c00, c01, c10, c11, k_sigma), cap)
             if j % sub == 0:
-                _store_cov(obs_cov[i, j // sub], c00, c01, c10, c11)
+                c00, c01, c10, c11 = _obstacle_cov_at(P, q_obs, i, j, t)
+                _store_cov(obs_cov[i, j // sub], c00, c01 * sign, c10 * sign, c11)
     return pos, reach, obs_cov, rob_cov
 
 
@@ -131,6 +131,19 @@ def _cov_at(
     """Entry ``(a, b)`` of the position covariance ``t`` after ``P``: ``P_ab + t (P_a,2+b +
     P_b,2+a) + t² P_2+a,2+b + q[j]_ab`` (the robot's, unmirrored)."""
     return P[a, b] + t * (P[a, 2 + b] + P[b, 2 + a]) + t * t * P[2 + a, 2 + b] + q[j, a, b]
+
+
+@numba.njit(inline="always", **_JIT)
+def _obstacle_cov_at(
+    P: np.ndarray, q: np.ndarray, i: int, j: int, t: float
+) -> tuple[float, float, float, float]:  # pragma: no cover
+    """Obstacle ``i``'s position covariance ``t`` after ``P[i]`` (before any mirroring),
+    ``(c00, c01, c10, c11)``."""
+    c00 = P[i, 0, 0] + t * (P[i, 0, 2] + P[i, 0, 2]) + t * t * P[i, 2, 2] + q[j, 0, 0]
+    c01 = P[i, 0, 1] + t * (P[i, 0, 3] + P[i, 1, 2]) + t * t * P[i, 2, 3] + q[j, 0, 1]
+    c10 = P[i, 1, 0] + t * (P[i, 1, 2] + P[i, 0, 3]) + t * t * P[i, 3, 2] + q[j, 1, 0]
+    c11 = P[i, 1, 1] + t * (P[i, 1, 3] + P[i, 1, 3]) + t * t * P[i, 3, 3] + q[j, 1, 1]
+    return c00, c01, c10, c11
 
 
 @numba.njit(inline="always", **_JIT)
@@ -691,19 +704,23 @@ def _times_points(M: np.ndarray, V: np.ndarray) -> np.ndarray:  # pragma: no cov
 CYCLE_ARRAYS = (
     "scalars", "room", "A", "B", "times", "q_obs", "q_rob", "ref_map", "breakpoints", "d1",
     "d2", "e_points", "g_s", "e_vals", "g_vt", "eg_t", "node_gain", "rel_times",
+    "turn_weights", "turn_gv", "turn_gs", "turn_gb",
 )  # fmt: skip
 #: The entries of ``scalars``.
 CYCLE_SCALARS = (
     "robot_radius", "k_sigma", "cap", "gain", "rho0", "fmax", "mass", "k_p", "k_v",
-    "max_force", "max_speed", "tolerance", "h1",
+    "max_force", "max_speed", "tolerance", "h1", "turn_weight", "turn_speed",
 )  # fmt: skip
-#: The integers, after the slots' offsets; then ``E_start (N,)``.
-CYCLE_INTS = ("m", "N", "k", "n", "r1", "sub", "iterations", "W", "has_room", "predict")
+#: The integers, after the slots' offsets; then ``E_start (N,)``. ``levels``: of the bending
+#: cost's maps (``turn_*``, ``BTDPFPPlanner._turn`` with each map transposed), 0 for none.
+CYCLE_INTS = (
+    "m", "N", "k", "n", "r1", "sub", "iterations", "W", "has_room", "predict", "levels",
+)  # fmt: skip
 _NA, _NS = len(CYCLE_ARRAYS), len(CYCLE_SCALARS)
 (_R_ROBOT, _K_SIGMA, _CAP, _GAIN, _RHO0, _FMAX, _MASS, _K_P, _K_V, _F_ATT, _V_MAX, _TOL,
- _H1) = range(_NS)  # fmt: skip
+ _H1, _TURN_W, _TURN_V) = range(_NS)  # fmt: skip
 (_SC, _ROOM, _A, _B, _TIMES, _QOBS, _QROB, _REF, _BP, _D1, _D2, _EPTS, _GS, _EVALS, _GVT,
- _EGT, _NGAIN, _RELT) = range(_NA)  # fmt: skip
+ _EGT, _NGAIN, _RELT, _TW, _TGV, _TGS, _TGB) = range(_NA)  # fmt: skip
 
 
 def pack_cycle(
@@ -719,13 +736,14 @@ def pack_cycle(
     ``E_start``), both read-only.
     """
     m, N, k, n, r1 = (ints[s] for s in ("m", "N", "k", "n", "r1"))
-    K, W = k * (n + 1), ints["W"]
+    K, W, L = k * (n + 1), ints["W"], ints["levels"]
     shapes = {
         "scalars": (_NS,), "room": (4,), "A": (4, 4), "B": (4, 2), "times": (N,),
         "q_obs": (N, 2, 2), "q_rob": (N, 2, 2), "ref_map": (K, m), "breakpoints": (k + 1,),
         "d1": (k, n, n + 1), "d2": (k, n - 1, n + 1), "e_points": (N, m), "g_s": (K, r1),
         "e_vals": (N, W), "g_vt": (N - 1, K), "eg_t": (N - 1, N), "node_gain": (N,),
-        "rel_times": (m,),
+        "rel_times": (m,), "turn_weights": (L,), "turn_gv": (L, N - 1, K),
+        "turn_gs": (L, r1, K), "turn_gb": (L, n + 1, K),
     }  # fmt: skip
     if (N - 1) % ints["sub"] or (N - 1) // ints["sub"] + 1 != m or n < 2:
         raise ConfigurationError(
@@ -749,6 +767,70 @@ def pack_cycle(
     for a in (F, I):
         a.setflags(write=False)
     return F, I
+
+
+@numba.njit(**_JIT)
+def _bend(
+    eps: np.ndarray,
+    base_cp: np.ndarray,
+    change: np.ndarray,
+    delta: np.ndarray,
+    n: int,
+    h: float,
+    turn_weight: float,
+    turn_speed: float,
+    weights: np.ndarray,
+    gvt: np.ndarray,
+    gst: np.ndarray,
+    gbt: np.ndarray,
+) -> None:  # pragma: no cover
+    """``BTDPFPPlanner._bend`` in place: ``ε (K, 2)``'s component normal to the start
+    velocity re-solved with the bending cost, interpolated between the two levels nearest
+    the start speed's weight. ``gvt, gst, gbt``: the levels' maps ``G_v, G_s, G_b``, each
+    transposed ``(L, ·, K)`` (a column per input: vector loops, summed in the same order)."""
+    v0x = (n / h) * ((base_cp[1, 0] + eps[1, 0]) - (base_cp[0, 0] + eps[0, 0]))
+    v0y = (n / h) * ((base_cp[1, 1] + eps[1, 1]) - (base_cp[0, 1] + eps[0, 1]))
+    speed = math.hypot(v0x, v0y)
+    if speed <= 1e-9:  # at rest: no direction to bend from
+        return
+    nx, ny = -v0y / speed, v0x / speed
+    w = turn_weight / max(speed, turn_speed) ** 4.0
+    x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
+    j = min(int(x), weights.shape[0] - 2)
+    theta = min(max(x - j, 0.0), 1.0)
+    K = eps.shape[0]
+    d_n = np.empty(delta.shape[0] - 1)
+    for q in range(d_n.shape[0]):
+        d_n[q] = delta[q + 1, 0] * nx + delta[q + 1, 1] * ny
+    s_n = np.empty(change.shape[0])
+    for q in range(s_n.shape[0]):
+        s_n[q] = change[q, 0] * nx + change[q, 1] * ny
+    b_n = np.empty(n + 1)
+    for q in range(n + 1):
+        b_n[q] = base_cp[q, 0] * nx + base_cp[q, 1] * ny
+    new_n = np.zeros(K)
+    for lev, share in ((j, 1.0 - theta), (j + 1, theta)):
+        e_v, e_s, e_b = np.zeros(K), np.zeros(K), np.zeros(K)
+        _axpy_columns(e_v, gvt[lev], d_n)
+        _axpy_columns(e_s, gst[lev], s_n)
+        _axpy_columns(e_b, gbt[lev], b_n)
+        for r in range(K):
+            new_n[r] += share * (e_v[r] + e_s[r] + e_b[r])
+    for r in range(K):
+        along = new_n[r] - (eps[r, 0] * nx + eps[r, 1] * ny)
+        eps[r, 0] += along * nx
+        eps[r, 1] += along * ny
+
+
+@numba.njit(**_JIT)
+def _axpy_columns(out: np.ndarray, Mt: np.ndarray, v: np.ndarray) -> None:  # pragma: no cover
+    """``out += Mt.T @ v`` (``Mt (q, r)``), zero entries of ``v`` skipped."""
+    for q in range(v.shape[0]):
+        if v[q] == 0.0:
+            continue
+        col = Mt[q]
+        for r in range(out.shape[0]):
+            out[r] += col[r] * v[q]
 
 
 @numba.njit(inline="always", **_JIT)
@@ -794,13 +876,14 @@ def btd_cycle(
     obstacles at the instants ``(n, m, 2)``, their and the robot's covariances there
     ``(n, m, 2, 2)``, ``(m, 2, 2)``, ``times (m + 2k + 3)`` (the instants, the breakpoints
     and the durations, all absolute, and the goal) and, with ``extra`` (else empty), the
-    reference's control points ``(K·2)``, the curve's targets ``(base_grid + Δ)[1:]``
-    (``(N−1)·2``) and the start change ``(r1·2)`` for the limits' re-solve, flat.
+    intermediate arrays for a finish in Python (``BTDPFPPlanner._finish_continuous``: the
+    limits' re-solve), flat: the reference's control points ``(K, 2)``, the curve at the
+    grid ``(N, 2)``, ``Δ (N, 2)``, the start change ``(r1, 2)`` and ``ε (K, 2)``.
     """
     m, N, k, n, r1 = I[_NA], I[_NA + 1], I[_NA + 2], I[_NA + 3], I[_NA + 4]
     sub, iterations, W = I[_NA + 5], I[_NA + 6], I[_NA + 7]
-    has_room, predict = I[_NA + 8] > 0, I[_NA + 9] > 0
-    E_start = I[_NA + 10 : _NA + 10 + N]
+    has_room, predict, L = I[_NA + 8] > 0, I[_NA + 9] > 0, I[_NA + 10]
+    E_start = I[_NA + 11 : _NA + 11 + N]
     K = k * (n + 1)
     sc = _slot(F, I, _SC, _NS)
     mass = sc[_MASS]
@@ -857,6 +940,13 @@ def btd_cycle(
         _slot(F, I, _EGT, (N - 1) * N).reshape((N - 1, N)), eps_start,
         _slot(F, I, _NGAIN, N), pos, reach, sc[_GAIN], sc[_RHO0], sc[_FMAX], iterations,
     )  # fmt: skip
+    if L > 0:  # the bending cost (BTDPFPPlanner._bend)
+        _bend(
+            eps, base_cp, change, delta, n, sc[_H1], sc[_TURN_W], sc[_TURN_V],
+            _slot(F, I, _TW, L), _slot(F, I, _TGV, L * (N - 1) * K).reshape((L, N - 1, K)),
+            _slot(F, I, _TGS, L * r1 * K).reshape((L, r1, K)),
+            _slot(F, I, _TGB, L * (n + 1) * K).reshape((L, n + 1, K)),
+        )  # fmt: skip
     cp = np.empty((K, 2))
     for r in range(K):
         for c in range(2):
@@ -878,11 +968,10 @@ def btd_cycle(
     for j in range(k):
         tm[m + k + 1 + j] = tm[m + j + 1] - tm[m + j]
     tm[m + 2 * k + 1], tm[m + 2 * k + 2] = goal[0], goal[1]
-    more = np.empty(2 * (K + N - 1 + r1) if extra else 0)
-    if extra:
-        more[: 2 * K] = base_cp.ravel()
-        for j in range(1, N):
-            for c in range(2):
-                more[2 * K + 2 * (j - 1) + c] = base_grid[j, c] + delta[j, c]
-        more[2 * (K + N - 1) :] = change.ravel()
+    more = np.empty(2 * (2 * K + 2 * N + r1) if extra else 0)
+    if extra:  # what BTDPFPPlanner._finish_continuous takes
+        at = 0
+        for part in (base_cp, base_grid, delta, change, eps):
+            more[at : at + part.size] = part.ravel()
+            at += part.size
     return pts, cp.reshape((k, n + 1, 2)), obs_at, obs_cov, rob_cov, tm, more

@@ -69,9 +69,13 @@ def _frozen(a: FloatArray) -> FloatArray:
     return a
 
 
+_F64 = np.dtype(np.float64)  # native float64: `a.dtype is _F64` (a non-native one is copied)
+
+
 def _writable(a: FloatArray) -> FloatArray:
     """``a`` as a writable C-contiguous float64 array (one numba signature for every input)."""
-    if a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64:
+    f = a.flags
+    if f.c_contiguous and f.writeable and a.dtype is _F64:
         return a
     return np.array(a, dtype=np.float64, order="C")
 
@@ -80,7 +84,7 @@ def _read_only(a: FloatArray) -> FloatArray:
     """``a`` as a read-only C-contiguous float64 array (an estimate's arrays already are: the
     compiled cycle's signature; others, e.g. unpickled ones, are copied)."""
     f = a.flags
-    if f.writeable or not f.c_contiguous or a.dtype != np.float64:
+    if f.writeable or not f.c_contiguous or a.dtype is not _F64:
         a = np.array(a, dtype=np.float64, order="C")
         a.setflags(write=False)
     return a
@@ -421,8 +425,13 @@ class _HorizonPlanner(_CyclePlanner):
         )
 
     def __getstate__(self) -> dict[str, Any]:
-        # the compiled kernels are a module: dropped, loaded again at the next cycle
-        return {**self.__dict__, "_kernels": None}
+        # the compiled kernels are a module: dropped, loaded again at the next cycle; the
+        # compiled cycle's constants are rebuilt (unpickled arrays are writable: another
+        # signature, a second compilation)
+        state = {**self.__dict__, "_kernels": None}
+        if "_cycle_consts" in state:
+            state["_cycle_consts"] = None
+        return state
 
     @property
     def room(self) -> Room | None:
@@ -975,6 +984,14 @@ class BTDPFPPlanner(_HorizonPlanner):
             start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
 
+    def _python_finish(self) -> bool:
+        """Whether :meth:`_finish_continuous` changes ``ε`` after the field iterations in a
+        way the kernel does not (the limits' re-solve; the kernel has the bending cost): the
+        compiled cycle then hands it the kernel's intermediate arrays instead of finishing
+        in the kernel. A step added there must be added here or to the kernel too
+        (``tests/test_pfp_fast.py`` compares both paths' plans)."""
+        return not self._use_operator
+
     def _continuous_compiled(self, kernels: Any, c: _Cycle) -> Plan:
         """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`;
         tested equal to the numpy path to 1e-12 relative).
@@ -998,21 +1015,22 @@ class BTDPFPPlanner(_HorizonPlanner):
         else:
             given = given_none
         prev = self._previous
-        limits = not self._use_operator
+        python_finish = self._python_finish()
         pts, cp, obs_at, obs_cov, rob_cov, times, more = kernels.btd_cycle(
             F, I, _writable(X), _writable(P), _writable(radii), _read_only(robot.x),
             _read_only(robot.P), g, given, prev_none if prev is None else prev._control_points,
-            t - self._previous_t, t, limits,
+            t - self._previous_t, t, python_finish,
         )  # fmt: skip
-        if limits:  # one compiled re-solve with the final targets
-            size, r1 = cp.size, self._g_s.shape[1]
-            base_cp = more[:size].reshape(cp.shape)
-            targets = more[size : more.size - 2 * r1].reshape(-1, 2)
-            new_cp = self._deform_general(
-                base_cp, targets, more[more.size - 2 * r1 :].reshape(r1, 2)
-            )
-            if new_cp is not None:
-                cp = base_cp + (new_cp - base_cp)  # as _finish_continuous: ε, then base + ε
+        if python_finish:  # the shared finish, from the kernel's intermediate arrays
+            S, f_att, disp, targets, f_rep = pts
+            K2, N2, R2 = cp.size, 2 * self._grid.size, 2 * self._g_s.shape[1]
+            parts = np.split(more, np.cumsum([K2, N2, N2, R2]))
+            base_cp = parts[0].reshape(cp.shape)
+            base_grid, delta, change, eps = (part.reshape(-1, 2) for part in parts[1:])
+            return self._finish_continuous(
+                start, t, S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov,
+                (disp, targets, f_rep, obs_at), goal, radii,
+            )  # fmt: skip
         for a in (pts, cp, obs_at, obs_cov, rob_cov, times):
             a.setflags(write=False)  # their views (the plan's arrays) are read-only too
         S, f_att, disp, targets, f_rep = pts
@@ -1047,6 +1065,12 @@ class BTDPFPPlanner(_HorizonPlanner):
             "e_vals": e_vals, "g_vt": self._g_v.T, "eg_t": (self._E @ self._g_v).T,
             "node_gain": self._node_gain[:, 0], "rel_times": self._rel_times, "e_start": e_start,
         }  # fmt: skip
+        turn = self._turn  # the bending cost's levels, each map transposed (vector loops)
+        L, K, r1 = (0 if turn is None else turn[0].size), self._g_s.shape[0], self._g_s.shape[1]
+        arrays["turn_weights"] = np.zeros(0) if turn is None else turn[0]
+        for name, maps, cols in (("turn_gv", 1, self._grid.size - 1), ("turn_gs", 2, r1),
+                                 ("turn_gb", 3, n + 1)):  # fmt: skip
+            arrays[name] = np.zeros((0, cols, K)) if turn is None else turn[maps].transpose(0, 2, 1)
         cap = cfg.field_uncertainty_cap
         scalars = {
             "robot_radius": cfg.robot_radius, "k_sigma": cfg.k_sigma,
@@ -1055,11 +1079,12 @@ class BTDPFPPlanner(_HorizonPlanner):
             "mass": cfg.robot_mass, "k_p": cfg.attractive_gain, "k_v": cfg.damping_gain,
             "max_force": _or_none(cfg.max_attractive_force), "max_speed": _or_none(cfg.max_speed),
             "tolerance": cfg.start_velocity_tolerance, "h1": self._h0,
+            "turn_weight": cfg.turn_weight, "turn_speed": cfg.turn_speed,
         }  # fmt: skip
         ints = {
             "m": self._m, "N": self._grid.size, "k": k, "n": n, "r1": self._g_s.shape[1],
             "sub": self._sub, "iterations": cfg.field_iterations, "W": e_vals.shape[1],
-            "has_room": room is not None, "predict": saturated,
+            "has_room": room is not None, "predict": saturated, "levels": L,
         }  # fmt: skip
         F, I = kernels.pack_cycle(arrays, scalars, ints)
         prev_none = np.zeros((k, n + 1, 2))
