@@ -78,11 +78,15 @@ def cycles(settings: str, n_cycles: int) -> dict[str, tuple[float, float]]:
         for mode, planner in planners.items():
             for _ in range(200):
                 t = next(clock[mode])
-                w0, c0 = time.perf_counter(), time.thread_time()
+                # the CPU clock outside the wall one: it is a system call (~0.6 µs here)
+                c0 = time.thread_time()
+                w0 = time.perf_counter()
                 planner.plan(t, robot, obstacles, goal)
+                w1 = time.perf_counter()
+                c1 = time.thread_time()
                 if block:  # the first block warms up
-                    cpu[mode].append(time.thread_time() - c0)
-                    wall[mode].append(time.perf_counter() - w0)
+                    cpu[mode].append(c1 - c0)
+                    wall[mode].append(w1 - w0)
     return {m: (float(np.median(wall[m])), float(np.median(cpu[m]))) for m in planners}
 
 
