@@ -69,7 +69,7 @@ def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner) -> 
     n, h = cfg.degree, planner._h0
     # at the start speed turn_speed the weight is exactly the first level's
     base_cp, change, delta, eps, v0 = _cycle_inputs(planner, cfg.turn_speed)
-    bent = planner._bend(base_cp, change, delta, eps)
+    bent = planner._bend(base_cp, change, delta[1:], eps)
     normal = np.array([-v0[1], v0[0]]) / np.hypot(*v0)
     tangent = v0 / np.hypot(*v0)
     # the tangential component is the operator's
@@ -105,7 +105,7 @@ def test_bent_plan_keeps_the_start_state_at_any_speed(planner: BTDPFPPlanner, sp
     cfg = planner.config
     n, h = cfg.degree, planner._h0
     base_cp, change, delta, eps, _ = _cycle_inputs(planner, speed, seed=5)
-    bent = planner._bend(base_cp, change, delta, eps)
+    bent = planner._bend(base_cp, change, delta[1:], eps)
     for e in (eps, bent):
         q = base_cp[0] + e[: n + 1]
         state = [q[0], (n / h) * (q[1] - q[0]), (n * (n - 1) / h**2) * (q[2] - 2 * q[1] + q[0])]

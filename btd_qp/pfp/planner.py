@@ -702,12 +702,17 @@ class BTDPFPPlanner(_HorizonPlanner):
         return options
 
     def _bend(
-        self, base_cp: FloatArray, change: FloatArray, delta: FloatArray, eps: FloatArray
+        self, base_cp: FloatArray, change: FloatArray, field: FloatArray, eps: FloatArray
     ) -> FloatArray:
         """``eps`` with its component normal to the start velocity re-solved with the bending
         cost of :attr:`PFPConfig.turn_weight` (weight by the start speed, interpolated in
         log-weight between the two nearest levels of :func:`_turn_maps`: a convex combination
-        of two feasible answers, so the held start state and every hard row still hold)."""
+        of two feasible answers, so the held start state and every hard row still hold).
+
+        ``base_cp (k, n+1, 2)``: the reference; ``change (r+1, 2)``: the start change;
+        ``field (N−1, 2)``: the field's displacements ``Δ`` of the grid nodes after the
+        start; ``eps (k·(n+1), 2)``: the operator's answer for them. Returns the new ``ε``.
+        """
         cfg = self.config
         n, h = cfg.degree, self._h0
         q = base_cp[0] + eps[: n + 1]
@@ -722,7 +727,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
         j = min(int(x), weights.size - 2)
         theta = min(max(x - j, 0.0), 1.0)
-        d_n = delta[1:] @ normal
+        d_n = field @ normal
         s_n = change @ normal
         b_n = base_cp[0] @ normal
         e_n = [g_v[i] @ d_n + g_s[i] @ s_n + g_b[i] @ b_n for i in (j, j + 1)]
@@ -965,7 +970,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             if new_cp is not None:
                 eps = (new_cp - base_cp).reshape(-1, 2)
         elif self._turn is not None:
-            eps = self._bend(base_cp, change, delta, eps)
+            eps = self._bend(base_cp, change, delta[1:], eps)
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
@@ -1000,8 +1005,16 @@ class BTDPFPPlanner(_HorizonPlanner):
         pts, cp, obs_at, obs_cov, rob_cov, times, more = kernels.btd_cycle(
             F, I, _writable(X), _writable(P), _writable(radii), _read_only(robot.x),
             _read_only(robot.P), g, given, prev_none if prev is None else prev._control_points,
-            t - self._previous_t, t, limits,
+            t - self._previous_t, t, limits or self._turn is not None,
         )  # fmt: skip
+        if not limits and self._turn is not None:  # as _finish_continuous: the bending cost
+            size, r1 = cp.size, self._g_s.shape[1]
+            base_cp = more[:size].reshape(cp.shape)
+            curve = more[size : more.size - 2 * r1].reshape(-1, 2)  # (base_grid + Δ)[1:]
+            field = curve - self._E_points[1:] @ pts[0]
+            change = more[more.size - 2 * r1 :].reshape(r1, 2)
+            eps = self._bend(base_cp, change, field, (cp - base_cp).reshape(-1, 2))
+            cp = base_cp + eps.reshape(cp.shape)
         if limits:  # one compiled re-solve with the final targets
             size, r1 = cp.size, self._g_s.shape[1]
             base_cp = more[:size].reshape(cp.shape)
