@@ -59,7 +59,7 @@ __all__ = ["BTDPFPPlanner", "CyclePrediction", "PFPPlanner", "Plan", "Planner"]
 #: ``turn_speed`` to ``turn_speed · 2^((L−1)/2)`` (0.5 to 2.8 m/s at the presets' 0.5 m/s).
 TURN_LEVELS = 6
 
-_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, ...]] = {}
+_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, FloatArray]] = {}
 
 FloatArray = NDArray[np.float64]
 
@@ -715,24 +715,24 @@ class BTDPFPPlanner(_HorizonPlanner):
         """
         cfg = self.config
         n, h = cfg.degree, self._h0
-        q = base_cp[0] + eps[: n + 1]
-        v0 = (n / h) * (q[1] - q[0])
-        speed = math.hypot(float(v0[0]), float(v0[1]))
+        q = base_cp[0, :2] + eps[:2]
+        vx = (n / h) * float(q[1, 0] - q[0, 0])
+        vy = (n / h) * float(q[1, 1] - q[0, 1])
+        speed = math.hypot(vx, vy)
         if speed <= 1e-9:  # at rest: no direction to bend from
             return eps
-        normal = np.array([-v0[1], v0[0]]) / speed
+        normal = np.array([-vy / speed, vx / speed])
         assert self._turn is not None
-        weights, g_v, g_s, g_b = self._turn
+        weights, maps = self._turn
         w = cfg.turn_weight / max(speed, cfg.turn_speed) ** 4
         x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
         j = min(int(x), weights.size - 2)
         theta = min(max(x - j, 0.0), 1.0)
-        d_n = field @ normal
-        s_n = change @ normal
-        b_n = base_cp[0] @ normal
-        e_n = [g_v[i] @ d_n + g_s[i] @ s_n + g_b[i] @ b_n for i in (j, j + 1)]
-        new_n = (1.0 - theta) * e_n[0] + theta * e_n[1]
-        return eps + np.outer(new_n - eps @ normal, normal)
+        # the normal components of the field, the start change and the reference's first
+        # segment, through the stacked maps [G_v | G_s | G_b] of the two levels
+        e_n = maps[j : j + 2] @ (np.concatenate((field, change, base_cp[0])) @ normal)
+        new_n = e_n[0] + theta * (e_n[1] - e_n[0])
+        return eps + np.multiply.outer(new_n - eps @ normal, normal)
 
     def reset(self) -> None:
         """Forget the previous plan (the C² start begins afresh at the next cycle)."""
@@ -1142,7 +1142,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         return np.array(result.trajectory.control_points)
 
 
-def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
+def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, FloatArray]:
     """The bending cost's solution maps at :data:`TURN_LEVELS` weights (continuous mode).
 
     Level ``j`` is the layout of :attr:`operator` with the extra cost
@@ -1151,9 +1151,9 @@ def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
     ``p = Q + ε`` (reference ``Q`` plus deformation), so besides the responses to the
     field (``G_v``) and the start change (``G_s``) each level has the response ``G_b`` to
     the reference's first-segment control points: its linear term ``−2 w_j X Q``.
-    Returns the weights ``(L,)`` and the stacked maps ``(L, N, N_nodes)``,
-    ``(L, N, r+1)``, ``(L, N, n+1)``, read-only and kept per configuration (the layout
-    depends on nothing else): 6 operators cost about 0.15 s.
+    Returns the weights ``(L,)`` and the maps ``[G_v | G_s | G_b]`` of every level side by
+    side, ``(L, N, (N_nodes − 1) + (r+1) + (n+1))``, read-only and kept per configuration
+    (the layout depends on nothing else): 6 operators cost about 0.15 s.
     """
     cfg = planner.config
     cached = _TURN_CACHE.get(cfg)
@@ -1184,7 +1184,7 @@ def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
         g_b.append(op.kkt.solve_scaled(top, bottom)[:N])
         g_v.append(np.asarray(op.g_v))
         g_s.append(np.asarray(op.g_s))
-    maps = (weights, np.stack(g_v), np.stack(g_s), np.stack(g_b))
+    maps = (weights, np.concatenate([np.stack(g_v), np.stack(g_s), np.stack(g_b)], axis=2))
     for arr in maps:
         arr.setflags(write=False)
     if len(_TURN_CACHE) >= 8:
