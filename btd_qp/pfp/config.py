@@ -152,11 +152,12 @@ class PFPConfig:
         predictions then covers much of the room (16 m at 8 s): a full-strength push from a
         prediction that says nothing about where the obstacle goes. Continuous mode only.
     turn_weight : float
-        Weight ``w_κ`` [m⁴/s³] of a speed-aware bending cost on the plan's first segment,
-        ``w_κ / max(v₀, v_κ)⁴ · ∫ (n̂·p''(τ))² dτ``, with ``v₀`` the start velocity, ``n̂``
-        its normal and ``p`` the whole planned trajectory (reference plus deformation): at
-        the start speed this is ``w_κ ∫ κ² dτ``, the squared curvature. ``0`` (default)
-        disables it. Continuous mode without constraint plugins (docs/pfp.md §5).
+        Weight ``w_κ`` [m⁴] of a speed-aware bending cost on the plan's first segment,
+        ``w_κ / max(|v₀|, v_κ)⁴ · ∫ (n̂·p''(τ))² dτ``, with ``v₀`` the start velocity, ``n̂``
+        its unit normal and ``p`` the whole planned trajectory (reference plus
+        deformation): while the speed stays near ``|v₀| ≥ v_κ`` this is ``w_κ ∫ κ² dτ``,
+        the squared curvature ``κ = |a_n| / v²``. ``0`` (default) disables it. Continuous
+        mode without constraint plugins (docs/pfp.md §5).
     turn_speed : float
         ``v_κ`` [m/s], the speed below which the bending weight stops growing (default 0.5).
 
