@@ -635,14 +635,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             # future cannot be moved further than a constant acceleration moves it
             reach_t = np.minimum(self._grid, t_d)
             self._node_gain = (0.5 * reach_t * reach_t / cfg.robot_mass)[:, None]  # (N+1, 1)
-            self.operator = DeformationOperator(
-                self._breakpoints_rel,
-                self._target_times_rel,
-                degree=cfg.degree,
-                continuity=cfg.continuity,
-                target_weights=cfg.effective_target_weight,
-                **self._continuous_layout_options(),
-            )
+            self.operator = self._continuous_operator()
             self.fallbacks = 0
             self.relaxed = 0
             self.relaxed_plugins: dict[str, int] = {}
@@ -682,6 +675,20 @@ class BTDPFPPlanner(_HorizonPlanner):
                 fix_end_velocity=True,
                 pin_start=False,
             )
+
+    def _continuous_operator(self, **extra: Any) -> DeformationOperator:
+        """The continuous mode's operator on the grid's nodes (soft targets), with the layout
+        options of :meth:`_continuous_layout_options` and ``extra`` ones."""
+        cfg = self.config
+        return DeformationOperator(
+            self._breakpoints_rel,
+            self._target_times_rel,
+            degree=cfg.degree,
+            continuity=cfg.continuity,
+            target_weights=cfg.effective_target_weight,
+            **self._continuous_layout_options(),
+            **extra,
+        )
 
     def _continuous_layout_options(self) -> dict[str, Any]:
         """Start/end conditions and smoothness cost of the continuous-mode layout.
@@ -1168,15 +1175,7 @@ def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, FloatArray]:
     for w in weights:
         blocks = np.zeros((k, n + 1, n + 1))
         blocks[0] = w * gram
-        op = DeformationOperator(
-            planner._breakpoints_rel,
-            planner._target_times_rel,
-            degree=cfg.degree,
-            continuity=cfg.continuity,
-            target_weights=cfg.effective_target_weight,
-            extra_cost=blocks,
-            **planner._continuous_layout_options(),
-        )
+        op = planner._continuous_operator(extra_cost=blocks)
         N = op.layout.n_control
         top = np.zeros((N, n + 1))
         top[: n + 1] = -2.0 * w * gram
