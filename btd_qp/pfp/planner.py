@@ -676,22 +676,9 @@ class BTDPFPPlanner(_HorizonPlanner):
                 pin_start=False,
             )
 
-    def _continuous_operator(self, **extra: Any) -> DeformationOperator:
-        """The continuous mode's operator on the grid's nodes (soft targets), with the layout
-        options of :meth:`_continuous_layout_options` and ``extra`` ones."""
-        cfg = self.config
-        return DeformationOperator(
-            self._breakpoints_rel,
-            self._target_times_rel,
-            degree=cfg.degree,
-            continuity=cfg.continuity,
-            target_weights=cfg.effective_target_weight,
-            **self._continuous_layout_options(),
-            **extra,
-        )
-
-    def _continuous_layout_options(self) -> dict[str, Any]:
-        """Start/end conditions and smoothness cost of the continuous-mode layout.
+    def _continuous_operator(self, extra_cost: FloatArray | None = None) -> DeformationOperator:
+        """The continuous mode's operator: soft targets at the grid nodes, the start/end
+        conditions and smoothness cost below, and ``extra_cost`` (k, n+1, n+1) on top.
 
         The start is the reference's: position and velocity (``pin_start`` and eq. 8), plus
         the acceleration with ``start_state="previous"`` (``hold_start=2``: the reference's
@@ -706,7 +693,15 @@ class BTDPFPPlanner(_HorizonPlanner):
             options["pin_end"] = True
         if cfg.smoothness_weight > 0:
             options["smoothness"] = ((cfg.smoothness_order, cfg.smoothness_weight),)
-        return options
+        return DeformationOperator(
+            self._breakpoints_rel,
+            self._target_times_rel,
+            degree=cfg.degree,
+            continuity=cfg.continuity,
+            target_weights=cfg.effective_target_weight,
+            extra_cost=extra_cost,
+            **options,
+        )
 
     def _bend(
         self, base_cp: FloatArray, change: FloatArray, field: FloatArray, eps: FloatArray
