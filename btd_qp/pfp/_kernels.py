@@ -886,3 +886,63 @@ def btd_cycle(
                 more[2 * K + 2 * (j - 1) + c] = base_grid[j, c] + delta[j, c]
         more[2 * (K + N - 1) :] = change.ravel()
     return pts, cp.reshape((k, n + 1, 2)), obs_at, obs_cov, rob_cov, tm, more
+
+
+@numba.njit(**_JIT)
+def bend_normal(
+    cp: np.ndarray,
+    more: np.ndarray,
+    S: np.ndarray,
+    E_points: np.ndarray,
+    weights: np.ndarray,
+    maps: np.ndarray,
+    params: np.ndarray,
+) -> np.ndarray:  # pragma: no cover
+    """``BTDPFPPlanner._bend`` after :func:`btd_cycle` (called with ``extra``): the new
+    control points ``(k, n+1, 2)``, the component of ``ε = cp − Q`` normal to the start
+    velocity re-solved through the bending levels ``maps (L, K, M)`` (``[G_v | G_s | G_b]``)
+    of ``weights (L,)``, interpolated in log-weight. ``more``: the kernel's reference, curve
+    targets and start change; ``params = (n, h_1, w_κ, v_κ, r1)``."""
+    n, h, w_k, v_k, r1 = int(params[0]), params[1], params[2], params[3], int(params[4])
+    k = cp.shape[0]
+    K = k * (n + 1)
+    N1 = E_points.shape[0] - 1
+    vx = (n / h) * (cp[0, 1, 0] - cp[0, 0, 0])
+    vy = (n / h) * (cp[0, 1, 1] - cp[0, 0, 1])
+    speed = math.hypot(vx, vy)
+    out = cp.copy()
+    if speed <= 1e-9:
+        return out
+    nx, ny = -vy / speed, vx / speed
+    L = weights.shape[0]
+    w = w_k / max(speed, v_k) ** 4
+    x = math.log(weights[0] / w) / math.log(4.0)
+    j = min(int(x), L - 2)
+    theta = min(max(x - j, 0.0), 1.0)
+    M = maps.shape[2]
+    u = np.empty(M)
+    for q in range(N1):  # the field Δ: the curve's targets minus the Fig. 3 curve
+        fx = more[2 * K + 2 * q]
+        fy = more[2 * K + 2 * q + 1]
+        for s in range(S.shape[0]):
+            fx -= E_points[q + 1, s] * S[s, 0]
+            fy -= E_points[q + 1, s] * S[s, 1]
+        u[q] = fx * nx + fy * ny
+    c0 = 2 * (K + N1)
+    for q in range(r1):
+        u[N1 + q] = more[c0 + 2 * q] * nx + more[c0 + 2 * q + 1] * ny
+    for q in range(n + 1):
+        u[N1 + r1 + q] = more[2 * q] * nx + more[2 * q + 1] * ny
+    flat = out.reshape((K, 2))
+    for r in range(K):
+        e0 = 0.0
+        e1 = 0.0
+        for q in range(M):
+            e0 += maps[j, r, q] * u[q]
+            e1 += maps[j + 1, r, q] * u[q]
+        bx = more[2 * r]
+        by = more[2 * r + 1]
+        d = e0 + theta * (e1 - e0) - ((flat[r, 0] - bx) * nx + (flat[r, 1] - by) * ny)
+        flat[r, 0] += d * nx
+        flat[r, 1] += d * ny
+    return out

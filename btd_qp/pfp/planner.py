@@ -665,6 +665,9 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
             self._turn = _turn_maps(self) if cfg.turn_weight > 0 and self._use_operator else None
+            # the compiled bending's scalars: n, h_1, w_κ, v_κ, r + 1
+            r1 = 3 if cfg.start_state == "previous" else 2
+            self._bends = np.array([cfg.degree, self._h0, cfg.turn_weight, cfg.turn_speed, r1])
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -1010,13 +1013,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             t - self._previous_t, t, limits or self._turn is not None,
         )  # fmt: skip
         if not limits and self._turn is not None:  # as _finish_continuous: the bending cost
-            size, r1 = cp.size, self._g_s.shape[1]
-            base_cp = more[:size].reshape(cp.shape)
-            curve = more[size : more.size - 2 * r1].reshape(-1, 2)  # (base_grid + Δ)[1:]
-            field = curve - self._E_points[1:] @ pts[0]
-            change = more[more.size - 2 * r1 :].reshape(r1, 2)
-            eps = self._bend(base_cp, change, field, (cp - base_cp).reshape(-1, 2))
-            cp = base_cp + eps.reshape(cp.shape)
+            weights, maps = self._turn
+            cp = kernels.bend_normal(cp, more, pts[0], self._E_points, weights, maps, self._bends)
         if limits:  # one compiled re-solve with the final targets
             size, r1 = cp.size, self._g_s.shape[1]
             base_cp = more[:size].reshape(cp.shape)
