@@ -59,9 +59,10 @@ __all__ = ["BTDPFPPlanner", "CyclePrediction", "PFPPlanner", "Plan", "Planner"]
 #: ``turn_speed`` to ``turn_speed · 2^((L−1)/2)`` (0.5 to 2.8 m/s at the presets' 0.5 m/s).
 TURN_LEVELS = 6
 
-_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, FloatArray]] = {}
-
 FloatArray = NDArray[np.float64]
+
+#: The bending levels of each configuration (:func:`_turn_maps`), built once per process.
+_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, FloatArray]] = {}
 
 
 def _frozen(a: FloatArray) -> FloatArray:
