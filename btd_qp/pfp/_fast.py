@@ -80,6 +80,13 @@ def _warm_up(k: ModuleType) -> None:
         *_small_cycle(k), np.zeros((1, 4)), np.zeros((1, 4, 4)), np.ones(1), x, robot_P, z2,
         np.zeros((2, 6)), prev, 0.25, 1.0, True,
     )  # fmt: skip
+    weights, maps = np.ones(2), np.zeros((2, 6, 7))
+    for a in (weights, maps):
+        a.setflags(write=False)  # as the planner's bending levels
+    k.bend_normal(
+        np.zeros((2, 3, 2)), np.zeros(22), np.zeros((5, 2, 2))[0], np.zeros((3, 2)), weights,
+        maps, np.array([2.0, 1.0, 1.0, 0.5, 3.0]),
+    )  # fmt: skip
     cps, bp = np.zeros((1, 3, 2)), np.array([0.0, 1.0])
     for a in (cps, bp):
         a.setflags(write=False)  # as a PiecewiseBezier holds them
