@@ -557,7 +557,8 @@ show(fig)
 # intervals, not the means, and use `btd-qp montecarlo` for a real sample
 # (`docs/simulation.md` §8 has 200-run tables at both presets: BTD-PFP 0.5 %
 # [0.1, 2.8] collisions, PFP 2.0 %, Khatib 32 %; BTD-PFP's RMS jerk lower than both in
-# 99–100 % of pairs, its maximum curvature lower than PFP's in 90 % and than Khatib's
-# in 68 % — the goal of 80 % missed there, by its slow turns before obstructed goals).
+# 99–100 % of pairs, its maximum curvature lower than PFP's in 93 % and than Khatib's
+# in 88 % — the goal of 80 % met since the presets weight the lateral acceleration of
+# the plan's first second by 1/v⁴, which flattens its slow turns before obstructed goals).
 #
 # **Next:** notebook 05 compares the solvers behind the deformation step.
