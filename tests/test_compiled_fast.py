@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from btd_qp import answer, available_methods
+from btd_qp import answer, available_methods, deform
 from btd_qp.backends.base import Solution
 from btd_qp.compiled import CompiledDeformation
 from btd_qp.constraints import AccelerationBound, CurvatureBound, SoftTargets, VelocityBound
@@ -204,3 +204,105 @@ def test_the_compiled_program_equals_the_one_built_afresh(engine: str) -> None:
             for x, y in zip(bf.mats + bf.vecs, bp.mats + bp.vecs, strict=True):
                 _close(x, y)
         comp.solve(ref, tg)
+
+
+@pytest.mark.skipif("reduced:daqp" not in available_methods(), reason="daqp is not installed")
+def test_the_one_subproblem_stop_gives_clarabels_optimum_with_and_without_binding_cones() -> None:
+    """A warm SQP subproblem without curvature term is a relaxation of the program: when its
+    optimum lies in every cone it is the program's optimum (one subproblem). Checked in a
+    loop where the cones bind in some calls (against a cold solve, the KKT residual and
+    Clarabel, whose objective it may not exceed) and not in others (the closed form)."""
+    refs, times, targets, _ = _loop()
+    rng = np.random.default_rng(11)
+    one, binding = 0, 0
+    for speed in (6.0, 3.0):  # loose, then binding in some calls
+        plugins = [VelocityBound(speed), SoftTargets(10.0)]
+        comp = CompiledDeformation(refs[0], times, plugins, "reduced:daqp")
+        exact = CompiledDeformation(refs[0], times, plugins, "direct:clarabel")
+        for i in range(8):
+            ref = refs[i % len(refs)]
+            tg = targets + rng.normal(scale=0.3, size=targets.shape)
+            res = comp.solve(ref, tg)
+            one += res.info["sqp_iterations"] == 1
+            # the answer without the cones: where it keeps the bound, it is the optimum
+            free = deform(ref, times, tg, constraints=[SoftTargets(10.0)])
+            scale = max(1.0, float(np.abs(free.displacements).max()))
+            if plugins[0].violation(free.trajectory) <= 0:
+                err = np.abs(res.displacements - free.displacements).max()
+                assert err <= 1e-9 * scale
+                continue
+            binding += 1
+            # the same as a cold solve, a KKT point, and no worse than Clarabel (whose answers
+            # on this problem are accurate to ~1e-5 only)
+            cold = deform(ref, times, tg, "reduced:daqp", constraints=plugins)
+            assert np.abs(res.displacements - cold.displacements).max() <= 1e-9 * scale
+            assert res.info["optimality"] <= 1e-9
+            ref_res = exact.solve(ref, tg)
+            assert np.abs(res.displacements - ref_res.displacements).max() <= 1e-4 * scale
+            assert res.objective <= ref_res.objective * (1 + 1e-12)
+    assert one > 0  # the shortcut was taken
+    assert binding > 0  # and the cones bound in some of the calls
+
+
+def _numba_available() -> bool:
+    from btd_qp import _accel
+
+    return _accel.installed()
+
+
+@pytest.mark.skipif(not _numba_available(), reason="numba is not installed")
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_compiled_check_equals_the_numpy_check(engine: str) -> None:
+    """Every array and verdict of the check in numba mode equals the numpy path's (to 1e-12
+    relative), on right answers and on wrong ones (moved point, wrong multipliers)."""
+    from btd_qp import _check_kernels
+
+    refs, times, targets, plugins = _loop()
+    for bounds in (plugins, [VelocityBound(2.5), SoftTargets(10.0)], [SoftTargets(10.0)]):
+        comp = CompiledDeformation(refs[0], times, bounds, engine)
+        captured = []
+        accept_of = answer.accept
+
+        def spy(program, sol, *a, _accept=accept_of, _out=captured, **k):
+            _out.append((program, sol))
+            return _accept(program, sol, *a, **k)
+
+        import btd_qp.compiled as compiled_module
+
+        compiled_module.accept = spy
+        try:
+            for ref in refs:
+                comp.solve(ref, targets)
+        finally:
+            compiled_module.accept = accept_of
+        for program, sol in captured:
+            variants = [sol.x, sol.x + 1e-3 * np.sin(np.arange(sol.x.size))]
+            for x in variants:
+                a = answer._Evaluation(program, x)
+                b = answer._Evaluation(program, x, _check_kernels)
+                names = ("lin_signed", "lin_res", "lin_scale", "lin_rel")
+                names += ("cone_X", "cone_t", "cone_xnorm", "cone_res", "cone_scale", "cone_rel")
+                for name in names:
+                    _close(getattr(b, name), getattr(a, name))
+                assert a.xmax == b.xmax
+                assert a.relative()[0] == pytest.approx(b.relative()[0], rel=1e-12, abs=0)
+                for mu_shift in (0.0, 1.0):
+                    wrong = Solution(
+                        x,
+                        sol.status,
+                        eq_duals=sol.eq_duals,
+                        ineq_duals=None if sol.ineq_duals is None else sol.ineq_duals + mu_shift,
+                        cone_duals=sol.cone_duals,
+                    )
+                    ka, kb = a.kkt_error(wrong), b.kkt_error(wrong)
+                    assert (ka is None) == (kb is None)
+                    if ka is not None:
+                        assert kb == pytest.approx(ka, rel=1e-12, abs=1e-300)
+
+
+@pytest.mark.skipif(not _numba_available(), reason="numba is not installed")
+@pytest.mark.parametrize("engine", ENGINES)
+def test_a_wrong_answer_is_refused_by_the_compiled_check_too(engine, monkeypatch) -> None:
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", "numba")
+    test_a_wrong_answer_in_the_loop_is_still_refused(engine)
+    assert answer._kernels() is not None

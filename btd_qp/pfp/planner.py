@@ -59,10 +59,9 @@ __all__ = ["BTDPFPPlanner", "CyclePrediction", "PFPPlanner", "Plan", "Planner"]
 #: ``turn_speed`` to ``turn_speed · 2^((L−1)/2)`` (0.5 to 2.8 m/s at the presets' 0.5 m/s).
 TURN_LEVELS = 6
 
-FloatArray = NDArray[np.float64]
+_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, ...]] = {}
 
-#: The bending levels of each configuration (:func:`_turn_maps`), built once per process.
-_TURN_CACHE: dict[PFPConfig, tuple[FloatArray, FloatArray]] = {}
+FloatArray = NDArray[np.float64]
 
 
 def _frozen(a: FloatArray) -> FloatArray:
@@ -70,9 +69,13 @@ def _frozen(a: FloatArray) -> FloatArray:
     return a
 
 
+_F64 = np.dtype(np.float64)  # native float64: `a.dtype is _F64` (a non-native one is copied)
+
+
 def _writable(a: FloatArray) -> FloatArray:
     """``a`` as a writable C-contiguous float64 array (one numba signature for every input)."""
-    if a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64:
+    f = a.flags
+    if f.c_contiguous and f.writeable and a.dtype is _F64:
         return a
     return np.array(a, dtype=np.float64, order="C")
 
@@ -81,7 +84,7 @@ def _read_only(a: FloatArray) -> FloatArray:
     """``a`` as a read-only C-contiguous float64 array (an estimate's arrays already are: the
     compiled cycle's signature; others, e.g. unpickled ones, are copied)."""
     f = a.flags
-    if f.writeable or not f.c_contiguous or a.dtype != np.float64:
+    if f.writeable or not f.c_contiguous or a.dtype is not _F64:
         a = np.array(a, dtype=np.float64, order="C")
         a.setflags(write=False)
     return a
@@ -422,8 +425,13 @@ class _HorizonPlanner(_CyclePlanner):
         )
 
     def __getstate__(self) -> dict[str, Any]:
-        # the compiled kernels are a module: dropped, loaded again at the next cycle
-        return {**self.__dict__, "_kernels": None}
+        # the compiled kernels are a module: dropped, loaded again at the next cycle; the
+        # compiled cycle's constants are rebuilt (unpickled arrays are writable: another
+        # signature, a second compilation)
+        state = {**self.__dict__, "_kernels": None}
+        if "_cycle_consts" in state:
+            state["_cycle_consts"] = None
+        return state
 
     @property
     def room(self) -> Room | None:
@@ -666,9 +674,6 @@ class BTDPFPPlanner(_HorizonPlanner):
             self._g_v = np.ascontiguousarray(self.operator.g_v)  # (N, m)
             self._g_s = np.array(self.operator.g_s, order="C")  # (N, r+1), writable
             self._turn = _turn_maps(self) if cfg.turn_weight > 0 and self._use_operator else None
-            # the compiled bending's scalars: n, h_1, w_κ, v_κ, r + 1
-            r1 = 3 if cfg.start_state == "previous" else 2
-            self._bends = np.array([cfg.degree, self._h0, cfg.turn_weight, cfg.turn_speed, r1])
         else:
             self._target_times_rel = self._rel_times
             self.operator = DeformationOperator(
@@ -708,37 +713,32 @@ class BTDPFPPlanner(_HorizonPlanner):
         )
 
     def _bend(
-        self, base_cp: FloatArray, change: FloatArray, field: FloatArray, eps: FloatArray
+        self, base_cp: FloatArray, change: FloatArray, delta: FloatArray, eps: FloatArray
     ) -> FloatArray:
         """``eps`` with its component normal to the start velocity re-solved with the bending
         cost of :attr:`PFPConfig.turn_weight` (weight by the start speed, interpolated in
         log-weight between the two nearest levels of :func:`_turn_maps`: a convex combination
-        of two feasible answers, so the held start state and every hard row still hold).
-
-        ``base_cp (k, n+1, 2)``: the reference; ``change (r+1, 2)``: the start change;
-        ``field (N−1, 2)``: the field's displacements ``Δ`` of the grid nodes after the
-        start; ``eps (k·(n+1), 2)``: the operator's answer for them. Returns the new ``ε``.
-        """
+        of two feasible answers, so the held start state and every hard row still hold)."""
         cfg = self.config
         n, h = cfg.degree, self._h0
-        q = base_cp[0, :2] + eps[:2]
-        vx = (n / h) * float(q[1, 0] - q[0, 0])
-        vy = (n / h) * float(q[1, 1] - q[0, 1])
-        speed = math.hypot(vx, vy)
+        q = base_cp[0] + eps[: n + 1]
+        v0 = (n / h) * (q[1] - q[0])
+        speed = math.hypot(float(v0[0]), float(v0[1]))
         if speed <= 1e-9:  # at rest: no direction to bend from
             return eps
-        normal = np.array([-vy / speed, vx / speed])
+        normal = np.array([-v0[1], v0[0]]) / speed
         assert self._turn is not None
-        weights, maps = self._turn
+        weights, g_v, g_s, g_b = self._turn
         w = cfg.turn_weight / max(speed, cfg.turn_speed) ** 4
         x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
         j = min(int(x), weights.size - 2)
         theta = min(max(x - j, 0.0), 1.0)
-        # the normal components of the field, the start change and the reference's first
-        # segment, through the stacked maps [G_v | G_s | G_b] of the two levels
-        e_n = maps[j : j + 2] @ (np.concatenate((field, change, base_cp[0])) @ normal)
-        new_n = e_n[0] + theta * (e_n[1] - e_n[0])
-        return eps + np.multiply.outer(new_n - eps @ normal, normal)
+        d_n = delta[1:] @ normal
+        s_n = change @ normal
+        b_n = base_cp[0] @ normal
+        e_n = [g_v[i] @ d_n + g_s[i] @ s_n + g_b[i] @ b_n for i in (j, j + 1)]
+        new_n = (1.0 - theta) * e_n[0] + theta * e_n[1]
+        return eps + np.outer(new_n - eps @ normal, normal)
 
     def reset(self) -> None:
         """Forget the previous plan (the C² start begins afresh at the next cycle)."""
@@ -976,13 +976,21 @@ class BTDPFPPlanner(_HorizonPlanner):
             if new_cp is not None:
                 eps = (new_cp - base_cp).reshape(-1, 2)
         elif self._turn is not None:
-            eps = self._bend(base_cp, change, delta[1:], eps)
+            eps = self._bend(base_cp, change, delta, eps)
         cp = base_cp + eps.reshape(base_cp.shape)
         trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
         return self._make_plan(
             start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
         )
+
+    def _python_finish(self) -> bool:
+        """Whether :meth:`_finish_continuous` changes ``ε`` after the field iterations in a
+        way the kernel does not (the limits' re-solve; the kernel has the bending cost): the
+        compiled cycle then hands it the kernel's intermediate arrays instead of finishing
+        in the kernel. A step added there must be added here or to the kernel too
+        (``tests/test_pfp_fast.py`` compares both paths' plans)."""
+        return not self._use_operator
 
     def _continuous_compiled(self, kernels: Any, c: _Cycle) -> Plan:
         """:meth:`_plan_continuous` through the compiled kernels (:mod:`btd_qp.pfp._fast`;
@@ -1007,24 +1015,22 @@ class BTDPFPPlanner(_HorizonPlanner):
         else:
             given = given_none
         prev = self._previous
-        limits = not self._use_operator
+        python_finish = self._python_finish()
         pts, cp, obs_at, obs_cov, rob_cov, times, more = kernels.btd_cycle(
             F, I, _writable(X), _writable(P), _writable(radii), _read_only(robot.x),
             _read_only(robot.P), g, given, prev_none if prev is None else prev._control_points,
-            t - self._previous_t, t, limits or self._turn is not None,
+            t - self._previous_t, t, python_finish,
         )  # fmt: skip
-        if not limits and self._turn is not None:  # as _finish_continuous: the bending cost
-            weights, maps = self._turn
-            cp = kernels.bend_normal(cp, more, pts[0], self._E_points, weights, maps, self._bends)
-        if limits:  # one compiled re-solve with the final targets
-            size, r1 = cp.size, self._g_s.shape[1]
-            base_cp = more[:size].reshape(cp.shape)
-            targets = more[size : more.size - 2 * r1].reshape(-1, 2)
-            new_cp = self._deform_general(
-                base_cp, targets, more[more.size - 2 * r1 :].reshape(r1, 2)
-            )
-            if new_cp is not None:
-                cp = base_cp + (new_cp - base_cp)  # as _finish_continuous: ε, then base + ε
+        if python_finish:  # the shared finish, from the kernel's intermediate arrays
+            S, f_att, disp, targets, f_rep = pts
+            K2, N2, R2 = cp.size, 2 * self._grid.size, 2 * self._g_s.shape[1]
+            parts = np.split(more, np.cumsum([K2, N2, N2, R2]))
+            base_cp = parts[0].reshape(cp.shape)
+            base_grid, delta, change, eps = (part.reshape(-1, 2) for part in parts[1:])
+            return self._finish_continuous(
+                start, t, S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov,
+                (disp, targets, f_rep, obs_at), goal, radii,
+            )  # fmt: skip
         for a in (pts, cp, obs_at, obs_cov, rob_cov, times):
             a.setflags(write=False)  # their views (the plan's arrays) are read-only too
         S, f_att, disp, targets, f_rep = pts
@@ -1059,6 +1065,12 @@ class BTDPFPPlanner(_HorizonPlanner):
             "e_vals": e_vals, "g_vt": self._g_v.T, "eg_t": (self._E @ self._g_v).T,
             "node_gain": self._node_gain[:, 0], "rel_times": self._rel_times, "e_start": e_start,
         }  # fmt: skip
+        turn = self._turn  # the bending cost's levels, each map transposed (vector loops)
+        L, K, r1 = (0 if turn is None else turn[0].size), self._g_s.shape[0], self._g_s.shape[1]
+        arrays["turn_weights"] = np.zeros(0) if turn is None else turn[0]
+        for name, maps, cols in (("turn_gv", 1, self._grid.size - 1), ("turn_gs", 2, r1),
+                                 ("turn_gb", 3, n + 1)):  # fmt: skip
+            arrays[name] = np.zeros((0, cols, K)) if turn is None else turn[maps].transpose(0, 2, 1)
         cap = cfg.field_uncertainty_cap
         scalars = {
             "robot_radius": cfg.robot_radius, "k_sigma": cfg.k_sigma,
@@ -1067,11 +1079,12 @@ class BTDPFPPlanner(_HorizonPlanner):
             "mass": cfg.robot_mass, "k_p": cfg.attractive_gain, "k_v": cfg.damping_gain,
             "max_force": _or_none(cfg.max_attractive_force), "max_speed": _or_none(cfg.max_speed),
             "tolerance": cfg.start_velocity_tolerance, "h1": self._h0,
+            "turn_weight": cfg.turn_weight, "turn_speed": cfg.turn_speed,
         }  # fmt: skip
         ints = {
             "m": self._m, "N": self._grid.size, "k": k, "n": n, "r1": self._g_s.shape[1],
             "sub": self._sub, "iterations": cfg.field_iterations, "W": e_vals.shape[1],
-            "has_room": room is not None, "predict": saturated,
+            "has_room": room is not None, "predict": saturated, "levels": L,
         }  # fmt: skip
         F, I = kernels.pack_cycle(arrays, scalars, ints)
         prev_none = np.zeros((k, n + 1, 2))
@@ -1119,7 +1132,8 @@ class BTDPFPPlanner(_HorizonPlanner):
             own_a = (n * (n - 1) / (h * h)) * (base_cp[0, 2] - 2 * base_cp[0, 1] + base_cp[0, 0])
             a = own_a + change[2]
             cp[0, 2] = 2.0 * q1 - q0 + a * (h * h / (n * (n - 1)))
-        reference = PiecewiseBezier(cp, self._breakpoints_rel, copy=False)
+        # the cycle's own finite arrays on the fixed layout: no re-validation
+        reference = _trusted_trajectory(cp, self._breakpoints_rel.copy())
         relaxed = None
         if self._keep_relaxed > 0:  # shortly after a relaxed cycle: the subset that held
             self._keep_relaxed -= 1
@@ -1143,7 +1157,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         return np.array(result.trajectory.control_points)
 
 
-def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, FloatArray]:
+def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
     """The bending cost's solution maps at :data:`TURN_LEVELS` weights (continuous mode).
 
     Level ``j`` is the layout of :attr:`operator` with the extra cost
@@ -1152,9 +1166,9 @@ def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, FloatArray]:
     ``p = Q + ε`` (reference ``Q`` plus deformation), so besides the responses to the
     field (``G_v``) and the start change (``G_s``) each level has the response ``G_b`` to
     the reference's first-segment control points: its linear term ``−2 w_j X Q``.
-    Returns the weights ``(L,)`` and the maps ``[G_v | G_s | G_b]`` of every level side by
-    side, ``(L, N, (N_nodes − 1) + (r+1) + (n+1))``, read-only and kept per configuration
-    (the layout depends on nothing else): 6 operators cost about 0.15 s.
+    Returns the weights ``(L,)`` and the stacked maps ``(L, N, N_nodes)``,
+    ``(L, N, r+1)``, ``(L, N, n+1)``, read-only and kept per configuration (the layout
+    depends on nothing else): 6 operators cost about 0.15 s.
     """
     cfg = planner.config
     cached = _TURN_CACHE.get(cfg)
@@ -1177,7 +1191,7 @@ def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, FloatArray]:
         g_b.append(op.kkt.solve_scaled(top, bottom)[:N])
         g_v.append(np.asarray(op.g_v))
         g_s.append(np.asarray(op.g_s))
-    maps = (weights, np.concatenate([np.stack(g_v), np.stack(g_s), np.stack(g_b)], axis=2))
+    maps = (weights, np.stack(g_v), np.stack(g_s), np.stack(g_b))
     for arr in maps:
         arr.setflags(write=False)
     if len(_TURN_CACHE) >= 8:
