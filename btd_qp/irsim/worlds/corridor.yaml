@@ -48,9 +48,12 @@ custom:
   # the narrow side between that walker and the wall. At 0.8 m from a wall the preset pushes
   # 0.6 N, a fifth of a close walker's capped 3 N; with 3.0 the wall reaches the cap there.
   # The simulation preset's field displacement (3 iterations, T_d = 1 s; the adapter's
-  # default is 2 and 0.7 s): walkers come head on and a dodge must clear a robot and a
-  # walker sideways within about 2 s; nothing static stands in the robot's way here.
+  # default is 2 and 0.7 s) and no bending cost (the preset's turn_weight is 10): walkers
+  # come head on and a dodge must clear a robot and a walker sideways within about 2 s;
+  # nothing static stands in the robot's way here, and the omnidirectional robot has no
+  # curvature limit to respect.
   planner:
     repulsive_gain: 3.0
     field_iterations: 3
     displacement_time: 1.0
+    turn_weight: 0.0
