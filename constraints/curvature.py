@@ -61,6 +61,29 @@ def curvature_samples(trajectory: PiecewiseBezier, samples: int = 257) -> NDArra
     return kappa
 
 
+_KERNEL: object = None  # constraints._kernels once loaded, False if unusable
+
+
+def _kernel() -> object:
+    """The compiled direction choice (``BTD_QP_ACCELERATOR=numba``), else ``None``."""
+    global _KERNEL
+    from btd_qp import _accel
+
+    if _accel.requested() != "numba":
+        return None
+    if _KERNEL is None:
+        try:
+            from . import _kernels
+
+            _KERNEL = _kernels
+        except Exception as exc:  # numba missing or broken: the numpy path stays
+            import warnings
+
+            warnings.warn(f"the compiled curvature design is unusable: {exc}", stacklevel=3)
+            _KERNEL = False
+    return _KERNEL or None
+
+
 def _best_directions(
     v: NDArray[np.float64], unit: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -285,10 +308,19 @@ class CurvatureBound(Constraint):
         """:meth:`design` from the reference's pieces' velocity control points, shape
         (k, P, n, d)."""
         P = self.subdivisions
-        speed = np.linalg.norm(v, axis=-1)
-        unit = np.where(speed[..., None] > 0, v / np.where(speed > 0, speed, 1.0)[..., None], 0.0)
-        dirs, along = _best_directions(v, unit)
-        low = along <= _MIN_RELATIVE_SPEED * np.maximum(speed.max(axis=2), 1e-300)
+        kernel = _kernel()
+        if kernel is not None:  # the same numbers in one compiled call
+            k, _, n, d = v.shape
+            dirs, along, top = kernel.best_directions(np.ascontiguousarray(v).reshape(-1, n, d))
+            dirs, along, top = dirs.reshape(k, P, d), along.reshape(k, P), top.reshape(k, P)
+        else:
+            speed = np.linalg.norm(v, axis=-1)
+            unit = np.where(
+                speed[..., None] > 0, v / np.where(speed > 0, speed, 1.0)[..., None], 0.0
+            )
+            dirs, along = _best_directions(v, unit)
+            top = speed.max(axis=2)
+        low = along <= _MIN_RELATIVE_SPEED * np.maximum(top, 1e-300)
         if low.any():
             seg, piece = (int(i) for i in np.argwhere(low)[0])
             raise ConfigurationError(

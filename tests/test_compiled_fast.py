@@ -306,3 +306,39 @@ def test_a_wrong_answer_is_refused_by_the_compiled_check_too(engine, monkeypatch
     monkeypatch.setenv("BTD_QP_ACCELERATOR", "numba")
     test_a_wrong_answer_in_the_loop_is_still_refused(engine)
     assert answer._kernels() is not None
+
+
+@pytest.mark.skipif(not _numba_available(), reason="numba is not installed")
+@pytest.mark.parametrize("d", [2, 3])
+def test_the_compiled_curvature_design_equals_the_numpy_one(d: int, monkeypatch) -> None:
+    from btd_qp.constraints import _kernels
+
+    rng = np.random.default_rng(10 + d)
+    for trial in range(60):
+        k, P, n = rng.integers(1, 5), rng.integers(1, 4), rng.integers(1, 8)
+        v = rng.normal(size=(k, P, n, d)) + 1.5 * rng.normal(size=(1, 1, 1, d))
+        if trial % 5 == 0:
+            v[0, 0, 0] = 0.0  # a zero velocity point: a zero candidate
+        speed = np.linalg.norm(v, axis=-1)
+        unit = np.where(speed[..., None] > 0, v / np.where(speed > 0, speed, 1.0)[..., None], 0)
+        dirs, along = _best_directions(v, unit)
+        kd, ka, top = _kernels.best_directions(np.ascontiguousarray(v).reshape(-1, n, d))
+        np.testing.assert_allclose(kd.reshape(dirs.shape), dirs, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(ka.reshape(along.shape), along, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(top.reshape(k, P), speed.max(axis=2), rtol=1e-14)
+    # the plugin's terms in numba mode equal those of the numpy path
+    refs, times, _, _ = _loop()
+    from btd_qp.plugin import FormulationContext
+    from btd_qp.problem import DeformationProblem
+
+    plugin = CurvatureBound(1.0, subdivisions=2)
+    ctx = FormulationContext(DeformationProblem(refs[1], times, refs[1](times)))
+    plain = plugin.terms(ctx)
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", "numba")
+    fast = plugin.terms(ctx)
+    for a, b in zip(fast.inequalities, plain.inequalities, strict=True):
+        _close(a.matrix, b.matrix)
+        _close(a.rhs, b.rhs)
+    for a, b in zip(fast.cones, plain.cones, strict=True):
+        _close(a.g, b.g)
+        _close(a.e, b.e)
