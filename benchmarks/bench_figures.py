@@ -26,7 +26,9 @@ Prints, with the machine and the load average before and after:
    are new each cycle, as in a receding-horizon loop. The planner without limits is the
    baseline measured in the same process, blocks interleaved; the part spent in
    ``CompiledDeformation.solve`` and its solver are timed inside the same cycles; the count
-   of compilations (1: never rebuilt) and of fallbacks is printed.
+   of compilations (1: never rebuilt) and of fallbacks is printed. With numba also the same
+   re-solve with the answer check and ``CurvatureBound``'s design in numpy (they follow
+   ``BTD_QP_ACCELERATOR`` at each call), interleaved: what their compiled calls save.
 
 With ``--against REV`` (a commit; a branch is resolved when the run starts), case 1 also
 times the compiled cycle of this tree and of ``REV`` (exported with ``git archive`` into the
@@ -194,10 +196,17 @@ def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, flo
     estimates = [ObjectEstimate(x=state(j), P=robot.P, radius=robot.radius) for j in range(1000)]
     planners: dict[str, BTDPFPPlanner] = {"no limits (operator)": BTDPFPPlanner(cfg)}
     inner: dict[str, list[tuple[float, float]]] = {}
-    for method in ("reduced:daqp", "direct:clarabel"):
+    # in numba mode also the same re-solve with the check and the curvature design in numpy
+    # (they follow BTD_QP_ACCELERATOR at each call): the compiled parts' share, same process
+    cases = [("reduced:daqp", mode), ("direct:clarabel", mode)]
+    if mode == "numba":
+        cases.insert(1, ("reduced:daqp", "numpy"))
+    check_mode: dict[str, str] = {}
+    for method, check in cases:
         if method not in available_methods():
             continue
-        label = f"limits, {method}"
+        label = f"limits, {method}" + (", numpy check and design" if check != mode else "")
+        check_mode[label] = check
         bounds = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
         planner = BTDPFPPlanner(cfg, constraints=bounds, method=method)
         planners[label] = planner
@@ -219,6 +228,7 @@ def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, flo
         for label, planner in planners.items():
             if label in inner and block == 1:
                 inner[label].clear()  # the first block warms up
+            os.environ[ACCEL] = check_mode.get(label, mode)
             for i in range(100):
                 j = block * 100 + i
                 w0, c0 = time.perf_counter(), time.thread_time()
@@ -226,6 +236,7 @@ def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, flo
                 if block:
                     cpu[label].append(time.thread_time() - c0)
                     wall[label].append(time.perf_counter() - w0)
+            os.environ[ACCEL] = mode
     out = []
     for label, planner in planners.items():
         arr = np.array(inner.get(label) or [(np.nan, np.nan)])
@@ -262,7 +273,7 @@ def print_limits(n_cycles: int) -> None:
         rows = limits(n_cycles, mode)
         base_cpu = rows[0][2]
         for label, w, c, s_in, s_solver, comps, falls in rows:
-            best = "**" if label.startswith("limits, reduced") else ""
+            best = "**" if label == "limits, reduced:daqp" else ""
             extra = (
                 "— | — | — | —"
                 if label.startswith("no limits")
