@@ -82,8 +82,12 @@ def _kernels() -> Any:
     (numba unusable: the numpy path, with one warning)."""
     global _CHECK
     from . import _accel
+    from .exceptions import ConfigurationError
 
-    if _accel.requested() != "numba":
+    try:
+        if _accel.requested() != "numba":
+            return None
+    except ConfigurationError:  # a bad mode is reported where the mode is chosen, not here
         return None
     if _CHECK is None:
         try:

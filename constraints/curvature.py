@@ -69,7 +69,10 @@ def _kernel() -> object:
     global _KERNEL
     from btd_qp import _accel
 
-    if _accel.requested() != "numba":
+    try:
+        if _accel.requested() != "numba":
+            return None
+    except ConfigurationError:  # a bad mode is reported where the mode is chosen, not here
         return None
     if _KERNEL is None:
         try:
