@@ -62,7 +62,7 @@ def band_factor(ab_t: np.ndarray, kl: int, ku: int) -> tuple:  # pragma: no cove
     return piv, info
 
 
-@numba.njit(cache=True, boundscheck=False, nogil=True)
+@numba.njit(cache=True, boundscheck=False, nogil=True, inline="always")
 def _swap_rows(b: np.ndarray, i: int, j: int) -> None:  # pragma: no cover - compiled
     if i != j:
         for c in range(b.shape[1]):
@@ -76,8 +76,9 @@ def band_solve(
     lu_t: np.ndarray, kl: int, ku: int, piv: np.ndarray, b: np.ndarray, trans: bool
 ) -> None:  # pragma: no cover - compiled
     """Solve ``A x = b`` (or ``Aᵀ x = b``) in place with :func:`band_factor`'s factors (or
-    LAPACK dgbtrf's, transposed); ``b`` (n, p) C-contiguous (LAPACK dgbtrs; as its BLAS
-    calls do, a zero multiplier is skipped)."""
+    LAPACK dgbtrf's, transposed); ``b`` (n, p) C-contiguous (LAPACK dgbtrs; a zero entry of
+    the factors is skipped: half the band is zero, and for finite ``b`` the result is the
+    same)."""
     n = lu_t.shape[0]
     p = b.shape[1]
     kv = kl + ku
@@ -105,19 +106,23 @@ def band_solve(
             for c in range(p):
                 acc = b[col, c]
                 for off in range(lo, 0, -1):
-                    acc -= lu_t[col, kv - off] * b[col - off, c]
+                    f = lu_t[col, kv - off]
+                    if f != 0.0:
+                        acc -= f * b[col - off, c]
                 b[col, c] = acc / lu_t[col, kv]
         for j in range(n - 2, -1, -1):
             km = min(kl, n - 1 - j)
             for c in range(p):
                 acc = b[j, c]
                 for i in range(1, km + 1):
-                    acc -= lu_t[j, kv + i] * b[j + i, c]
+                    f = lu_t[j, kv + i]
+                    if f != 0.0:
+                        acc -= f * b[j + i, c]
                 b[j, c] = acc
             _swap_rows(b, piv[j], j)
 
 
-@numba.njit(cache=True, boundscheck=False, nogil=True)
+@numba.njit(cache=True, boundscheck=False, nogil=True, inline="always")
 def _segment_dot(
     blocks: np.ndarray, x: np.ndarray, s: int, a: int, c: int
 ) -> float:  # pragma: no cover - compiled
@@ -131,7 +136,7 @@ def _segment_dot(
     return acc
 
 
-@numba.njit(cache=True, boundscheck=False, nogil=True)
+@numba.njit(cache=True, boundscheck=False, nogil=True, inline="always")
 def _block_dot(blocks: np.ndarray, x: np.ndarray, j: int, c: int) -> float:  # pragma: no cover
     """``(M x)[j, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
     s = j // blocks.shape[1]
