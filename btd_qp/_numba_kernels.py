@@ -234,13 +234,15 @@ def square_solve(
     given by its segment blocks (k, n+1, n+1)."""
     n = lu_t.shape[0]
     p = rhs.shape[1]
-    eps = np.empty((n, p))  # C-contiguous: band_solve is compiled for that layout only
+    out = np.empty((2 * n, p))
+    eps = out[:n]  # C-contiguous: band_solve is compiled for that layout only
     t = np.empty((n, p))
     for i in range(n):
         for c in range(p):
             eps[i, c] = rhs[n + perm[i], c]
             t[i, c] = rhs[i, c]
-    return _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
+    _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, out, t)
+    return out
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -252,14 +254,15 @@ def _square_solve_into(
     perm: np.ndarray,
     blocks: np.ndarray,
     c2: float,
-    eps: np.ndarray,
+    out: np.ndarray,
     t: np.ndarray,
-) -> np.ndarray:  # pragma: no cover - compiled
-    """The square shortcut's two solves: ``eps`` (N, p) holds the constraint rows'
-    right-hand side in ``perm`` order and becomes ``ε``; ``t`` holds the cost rows' and
-    becomes ``P μ``, solved from ``(RA)ᵀ μ = t − c2·M ε``. Returns ``[ε; μ]`` (2N, p)."""
-    n = eps.shape[0]
-    p = eps.shape[1]
+) -> None:  # pragma: no cover - compiled
+    """The square shortcut's two solves into ``out = [ε; μ]`` (2N, p): ``out[:N]`` holds the
+    constraint rows' right-hand side in ``perm`` order and becomes ``ε``; ``t`` (N, p) holds
+    the cost rows' and becomes ``P μ``, solved from ``(RA)ᵀ μ = t − c2·M ε``."""
+    n = t.shape[0]
+    p = t.shape[1]
+    eps = out[:n]
     k, n1 = blocks.shape[0], blocks.shape[1]
     band_solve(lu_t, kl, ku, piv, eps, False)
     for s in range(k):
@@ -268,12 +271,9 @@ def _square_solve_into(
             for c in range(p):
                 t[j, c] = t[j, c] - c2 * _segment_dot(blocks, eps, s, a, c)
     band_solve(lu_t, kl, ku, piv, t, True)
-    out = np.empty((2 * n, p))
     for i in range(n):
         for c in range(p):
-            out[i, c] = eps[i, c]
             out[n + perm[i], c] = t[i, c]
-    return out
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -401,7 +401,8 @@ def square_solve_checked(
     n = lu_t.shape[0]
     p = bottom.shape[1]
     k, n1 = blocks.shape[0], blocks.shape[1]
-    eps = np.empty((n, p))
+    out = np.empty((2 * n, p))
+    eps = out[:n]  # ε is solved in place
     max_rb = 0.0
     for i in range(n):
         src = perm[i]
@@ -417,7 +418,7 @@ def square_solve_checked(
             ct = c * top[j, col]
             max_ct = max(max_ct, abs(ct))
             t[j, col] = ct
-    out = _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
+    _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, out, t)
     # the residuals of x, from A (CSR) and the blocks of M: all columns in one pass
     prow = np.zeros(n)
     raw = np.zeros(n)
