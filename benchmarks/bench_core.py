@@ -1,7 +1,9 @@
 """Benchmarks of the core (issue 13: speed of BTD). Prints a markdown report.
 
 Run: ``python benchmarks/bench_core.py`` (the full report), ``--goals`` for issue 13's three
-figures alone in well under 90 s, ``--quick`` for a smoke run.
+figures alone in well under 90 s, ``--quick`` for a smoke run, ``--compare-to REV`` for
+``deform(kkt)`` at k = 10⁵ against an earlier git revision (fresh interpreters alternated,
+wall and CPU time: the A/B that survives a loaded machine).
 
 Measured, all medians, in one process so that ratios share a baseline:
 
@@ -432,14 +434,78 @@ def report_full(quick: bool) -> None:
     print(f"\nLoad average at end (1, 5, 15 min): {load()}")
 
 
+def deform_json(k: int, calls: int) -> dict[str, float]:
+    """``deform(kkt)`` at ``k`` segments in this interpreter: the median wall time and the
+    least CPU time of this thread over ``calls`` calls, per segment [s]."""
+    traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 0.0], 0.0, float(k), k=k)
+    tt = np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)]
+    targets = traj(tt) + np.random.default_rng(2).normal(size=(k, 2))
+    deform(traj, tt, targets)
+    wall, cpu = [], []
+    for _ in range(calls):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        deform(traj, tt, targets)
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return {"wall": float(np.median(wall)) / k, "cpu": float(np.min(cpu)) / k}
+
+
+def compare_to(rev: str, k: int, rounds: int) -> None:
+    """``deform(kkt)`` of this tree against revision ``rev`` (``git archive`` into a
+    temporary folder): fresh interpreters alternated round by round, each mode of
+    ``BTD_QP_ACCELERATOR``; per segment the median over rounds of the wall time, of the CPU
+    time, and of the ratio this / ``rev``."""
+    print(f"Machine: {machine()}; load average at start: {load()}")
+    with tempfile.TemporaryDirectory() as old:
+        archive = subprocess.run(
+            ["git", "-C", ROOT, "archive", rev], check=True, capture_output=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", old], input=archive, check=True)
+        trees = {rev: old, "this tree": ROOT}
+        modes = ["numpy", "numba"] if _accel.installed() else ["numpy"]
+        got: dict[tuple[str, str], list[dict[str, float]]] = {}
+        code = (
+            "import sys; sys.path.insert(0, sys.argv[1]); import bench_core, json; "
+            f"print(json.dumps(bench_core.deform_json({k}, 5)))"
+        )
+        for _ in range(rounds):
+            for mode in modes:
+                for name, tree in trees.items():
+                    env = {**os.environ, "PYTHONPATH": tree, _accel.ENV: mode}
+                    proc = subprocess.run(  # in the tree: its btd_qp first on the path
+                        [sys.executable, "-c", code, os.path.join(ROOT, "benchmarks")],
+                        check=True, capture_output=True, text=True, env=env, cwd=tree,
+                    )  # fmt: skip
+                    got.setdefault((name, mode), []).append(json.loads(proc.stdout))
+    for mode in modes:
+        base, new = got[(rev, mode)], got[("this tree", mode)]
+        parts = []
+        for key in ("wall", "cpu"):
+            b = np.array([r[key] for r in base])
+            n = np.array([r[key] for r in new])
+            parts.append(
+                f"{key} {1e6 * np.median(b):.2f} → {1e6 * np.median(n):.2f} µs/segment "
+                f"({np.median(n / b):.2f}×)"
+            )
+        print(f"k = {k:,}, BTD_QP_ACCELERATOR={mode}, {rev} → this tree: " + "; ".join(parts))
+    print(f"Load average at end: {load()}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller sizes")
     parser.add_argument("--goals", action="store_true", help="issue 13's figures only")
     parser.add_argument("--blas-threads", default="1", help="BLAS threads (default 1)")
     parser.add_argument("--batch-json", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--compare-to",
+        metavar="REV",
+        help="deform(kkt) at k = 1e5 against git revision REV, fresh interpreters alternated",
+    )
     args = parser.parse_args()
-    if args.batch_json:
+    if args.compare_to:
+        compare_to(args.compare_to, 10_000 if args.quick else 100_000, 3 if args.quick else 5)
+    elif args.batch_json:
         print(json.dumps(bench_batch(args.batch_json, args.quick)))
     elif args.goals:
         report_goals(args.quick)
