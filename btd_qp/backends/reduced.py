@@ -250,6 +250,7 @@ class ReducedHandle(HandleBase):
                 return np.vstack(parts) if parts else np.zeros((0, N.shape[1]))
 
             self._GN = self._cached("GN", imats, reduced_rows)
+            self._absGN = np.abs(self._GN)
             self._imats = imats
         smats = tuple(m for b in socs for m in b.mats)
         if not (same_factor and _same_objects(smats, self._smats)):
@@ -350,18 +351,20 @@ class ReducedHandle(HandleBase):
             if n_c:  # the subproblem's rows: G N, then one cut per cone (refilled per iteration)
                 M = np.empty((n_lin + n_c, p))
                 M[:n_lin] = GN
+                absM = np.empty((n_lin + n_c, p))  # |M| for the shortcut's row scales
+                absM[:n_lin] = self._absGN
                 d = np.empty(n_lin + n_c)
                 d[:n_lin] = dG
             start = 1  # the iteration whose half-planes come from the closed form's point
             while True:
                 outer += 1
                 if n_c:
-                    X = Xeq + FN @ z
-                    nrm = cones.norms(X)
                     if outer == 1 and use_prev:
                         dirs = self._dirs.copy()  # the previous optimum's half-planes
                         curv = None
                     else:
+                        X = Xeq + FN @ z
+                        nrm = cones.norms(X)
                         safe = np.where(nrm > 0, nrm, 1.0)
                         unit = X / cones.per_row(safe)
                         # a cone at its apex keeps its previous direction (any unit works)
@@ -373,6 +376,7 @@ class ReducedHandle(HandleBase):
                         curv = mu_c / safe if outer > start else None
                     v = cones.dot(dirs, FN)  # (n_c, p): n̂_iᵀ F_i N
                     np.subtract(v, CN, out=M[n_lin:])  # the cones' cuts below G N
+                    np.abs(M[n_lin:], out=absM[n_lin:])
                     np.subtract(teq, cones.dot(dirs, Xeq), out=d[n_lin:])
                     if curv is not None and (curv > 0).any():
                         act = curv > 0
@@ -387,9 +391,10 @@ class ReducedHandle(HandleBase):
                         H, f = H0, np.zeros(p)
                 else:
                     M, d, H = GN, dG, H0
+                    absM = self._absGN
                 # without curvature H is H0, whose factor is kept (no refactorisation)
                 L0 = self._chol[0] if H is H0 else None
-                guess = _verified_active_set(H, f, M, d, sense, L0)
+                guess = _verified_active_set(H, f, M, d, sense, L0, absM)
                 if guess is not None:
                     z_new, lam = guess
                     iterations += 1
@@ -484,6 +489,7 @@ def _verified_active_set(
     d: NDArray[np.float64],
     sense: NDArray[np.int32],
     L: NDArray[np.float64] | None = None,
+    absM: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     """The QP ``min ½zᵀHz + fᵀz, M z ≤ d`` solved on the warm active set, if that is optimal.
 
@@ -491,7 +497,8 @@ def _verified_active_set(
     ``[H Mᵂᵀ; Mᵂ 0][z; λ] = [−f; dᵂ]`` is solved by its Schur complement; the answer is
     returned only when it is the QP's optimum — ``λ ≥ 0`` and every other row holds (to a
     relative 1e-12) — and ``None`` otherwise (the caller then runs DAQP from ``W``). ``L``:
-    the lower Cholesky factor of ``H`` if already known (only its lower triangle is read).
+    the lower Cholesky factor of ``H`` if already known (only its lower triangle is read);
+    ``absM``: ``|M|`` if already known (the row scales of the optimality test).
     """
     if L is None:
         L, info = _potrf(H, lower=1)
@@ -518,7 +525,7 @@ def _verified_active_set(
     else:
         z = -hf
     slack = M @ z - d
-    row_scale = np.abs(d) + np.abs(M) @ np.abs(z)
+    row_scale = np.abs(d) + (np.abs(M) if absM is None else absM) @ np.abs(z)
     if (slack > 1e-12 * np.maximum(row_scale, 1e-300)).any():
         return None
     return z, lam
