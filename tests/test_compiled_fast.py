@@ -79,9 +79,11 @@ def test_the_trusted_csr_copy_equals_scipys_checked_constructor() -> None:
     assert type(fast) is sp.csr_matrix and fast.shape == plain.shape
     np.testing.assert_array_equal(fast.toarray(), plain.toarray())
     # each matrix owns its arrays: editing one leaves the template alone
-    assert fast.indices is not template.indices and fast.indptr is not template.indptr
-    fast.indices[0] = 0
-    assert template.indices is not fast.indices
+    before = template.indices.copy(), template.indptr.copy()
+    fast.indices[:] = 0
+    fast.indptr[:] = 0
+    np.testing.assert_array_equal(template.indices, before[0])
+    np.testing.assert_array_equal(template.indptr, before[1])
 
     class Other(sp.csr_matrix):  # an unknown type: the checked constructor
         pass
