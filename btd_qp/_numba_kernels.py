@@ -218,21 +218,17 @@ def kkt_residuals(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
-def square_solve(
-    lu_t: np.ndarray,
-    kl: int,
-    ku: int,
-    piv: np.ndarray,
-    perm: np.ndarray,
-    blocks: np.ndarray,
-    c2: float,
-    rhs: np.ndarray,
-) -> np.ndarray:  # pragma: no cover - compiled
-    """``[ε; μ]`` of the scaled KKT system when ``RA`` is square (docs/design.md, fact 1),
-    from the LU of ``P·RA`` (``P`` the row order ``perm``): ``ε`` from ``RA ε = rhs[N:]``,
-    ``μ`` from ``(RA)ᵀ μ = rhs[:N] − c2·M ε`` — what ``KKTSystem`` does with LAPACK; ``M``
-    given by its segment blocks (k, n+1, n+1)."""
-    n = lu_t.shape[0]
+def square_solve(system: tuple, rhs: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """``[ε; μ]`` (2N, p) of the scaled KKT system when ``RA`` is square (docs/design.md,
+    fact 1), for the scaled right-hand side ``rhs`` (2N, p): ``ε`` from ``RA ε = rhs[N:]``,
+    ``μ`` from ``(RA)ᵀ μ = rhs[:N] − 2c·M ε`` — what ``KKTSystem`` does with LAPACK.
+
+    ``system`` is the factorised shortcut ``(lu_t, kl, ku, piv, perm, blocks, c)``: the LU of
+    ``P·RA`` (``P`` the row order ``perm``) in :func:`band_factor`'s storage, ``M`` by its
+    segment blocks (k, n+1, n+1), and the cost scale ``c`` (``KKTSystem._square_system``).
+    """
+    perm = system[4]
+    n = perm.shape[0]
     p = rhs.shape[1]
     out = np.empty((2 * n, p))
     eps = out[:n]  # C-contiguous: band_solve is compiled for that layout only
@@ -241,25 +237,20 @@ def square_solve(
         for c in range(p):
             eps[i, c] = rhs[n + perm[i], c]
             t[i, c] = rhs[i, c]
-    _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, out, t)
+    _square_solve_into(system, out, t)
     return out
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
 def _square_solve_into(
-    lu_t: np.ndarray,
-    kl: int,
-    ku: int,
-    piv: np.ndarray,
-    perm: np.ndarray,
-    blocks: np.ndarray,
-    c2: float,
-    out: np.ndarray,
-    t: np.ndarray,
+    system: tuple, out: np.ndarray, t: np.ndarray
 ) -> None:  # pragma: no cover - compiled
-    """The square shortcut's two solves into ``out = [ε; μ]`` (2N, p): ``out[:N]`` holds the
-    constraint rows' right-hand side in ``perm`` order and becomes ``ε``; ``t`` (N, p) holds
-    the cost rows' and becomes ``P μ``, solved from ``(RA)ᵀ μ = t − c2·M ε``."""
+    """The square shortcut's two solves (``system`` as :func:`square_solve` takes it) into
+    ``out = [ε; μ]`` (2N, p): ``out[:N]`` holds the constraint rows' right-hand side in
+    ``perm`` order and becomes ``ε``; ``t`` (N, p) holds the cost rows' and becomes ``P μ``,
+    solved from ``(RA)ᵀ μ = t − 2c·M ε``."""
+    lu_t, kl, ku, piv, perm, blocks, c = system
+    c2 = 2.0 * c
     n = t.shape[0]
     p = t.shape[1]
     eps = out[:n]
@@ -370,14 +361,7 @@ def square_factor(
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
 def square_solve_checked(
-    lu_t: np.ndarray,
-    kl: int,
-    ku: int,
-    piv: np.ndarray,
-    perm: np.ndarray,
-    blocks: np.ndarray,
-    c: float,
-    c2: float,
+    system: tuple,
     r: np.ndarray,
     top: np.ndarray,
     bottom: np.ndarray,
@@ -385,10 +369,10 @@ def square_solve_checked(
     a_ind: np.ndarray,
     a_ptr: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
-    """The square shortcut's solve (:func:`square_solve`) for *unscaled* right-hand sides
-    ``top`` (N, p) and ``bottom`` (N, p), with its residual check (:func:`kkt_residuals`)
-    in the same call, ``M`` given by its segment blocks; the products summed in the order
-    of :func:`kkt_residuals`.
+    """The square shortcut's solve (:func:`square_solve`, ``system`` as it takes it) for
+    *unscaled* right-hand sides ``top`` (N, p) and ``bottom`` (N, p), with its residual
+    check (:func:`kkt_residuals`) in the same call, ``A`` (CSR) and the row scales ``r``
+    (N,) given; the products summed in the order of :func:`kkt_residuals`.
 
     The scaled system's right-hand side is ``[c·top; r·bottom]``. Returns ``(x, prow,
     pcol, tcol, raw, max_eps, max_mu, max_ctop, max_rbottom, finite)``: ``x = [ε; μ]``
@@ -398,7 +382,9 @@ def square_solve_checked(
     per row; the largest ``|ε|``, ``|μ|``, ``|c·top|``, ``|r·bottom|``; whether ``x`` is
     finite.
     """
-    n = lu_t.shape[0]
+    perm, blocks, c = system[4], system[5], system[6]
+    c2 = 2.0 * c
+    n = perm.shape[0]
     p = bottom.shape[1]
     k, n1 = blocks.shape[0], blocks.shape[1]
     out = np.empty((2 * n, p))
@@ -418,7 +404,7 @@ def square_solve_checked(
             ct = c * top[j, col]
             max_ct = max(max_ct, abs(ct))
             t[j, col] = ct
-    _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, out, t)
+    _square_solve_into(system, out, t)
     # the residuals of x, from A (CSR) and the blocks of M: all columns in one pass
     prow = np.zeros(n)
     raw = np.zeros(n)
@@ -486,9 +472,10 @@ def warm_up() -> None:
     kkt_residuals(blocks, 1.0, one, ind, ptr, r, col, col)
     lu = np.ones((1, 1))
     perm = np.zeros(1, np.int64)
-    square_solve(lu, 0, 0, piv[:1], perm, blocks, 1.0, col)
+    square_solve((lu, 0, 0, piv[:1], perm, blocks, 1.0), col)
     block_norms(blocks, one, ind, ptr, r, 1)
     key = np.zeros(1, np.int64)
     lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(one, ind, ptr, r, key, 1, blocks)
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
-    square_solve_checked(lu_t, kl, ku, piv, perm, blocks, 1.0, 1.0, r, top, bottom, one, ind, ptr)
+    system = (lu_t, kl, ku, piv, perm, blocks, 1.0)
+    square_solve_checked(system, r, top, bottom, one, ind, ptr)

@@ -129,6 +129,9 @@ class KKTSystem:
         self._dense_inv: NDArray[np.float64] | None = None
         self._banded: _Banded | None = None
         self._square: _Banded | None = None
+        # the square shortcut as the compiled kernels take it (square_solve): its factors,
+        # M's segment blocks and the cost scale, (lu_t, kl, ku, piv, perm, blocks, c)
+        self._square_system: tuple | None = None
         # compiled banded LU, solve and residuals (btd_qp._accel), or None: LAPACK and numpy
         mode = requested()  # a bad BTD_QP_ACCELERATOR is refused for every layout
         self._nb = None if self.size <= _DENSE_LIMIT else band_kernels(self.size, mode)
@@ -154,7 +157,17 @@ class KKTSystem:
                 # A is square (fact 1): the constraints alone fix ε = (RA)⁻¹ R·rhs, and the
                 # multipliers follow from (RA)ᵀ μ = c q − 2cM ε. One banded LU of A, half the
                 # size of D's (detected, not assumed).
-                self._square = self._make_square_banded()
+                self._square = sq = self._make_square_banded()
+                if self._nb is not None:
+                    self._square_system = (
+                        sq.lu.T,
+                        sq.lower,
+                        sq.upper,
+                        sq.piv,
+                        sq.perm,
+                        self._blocks,
+                        self._c,
+                    )
             else:
                 self._banded = self._make_banded()
         except (np.linalg.LinAlgError, ValueError) as exc:
@@ -315,11 +328,8 @@ class KKTSystem:
         if self._square is not None:
             sq = self._square
             N = self.layout.n_control
-            if self._nb is not None:
-                return self._nb.square_solve(
-                    sq.lu.T, sq.lower, sq.upper, sq.piv, sq.perm, self._blocks, 2.0 * self._c,
-                    np.ascontiguousarray(rhs),
-                )  # fmt: skip
+            if self._square_system is not None:
+                return self._nb.square_solve(self._square_system, np.ascontiguousarray(rhs))
             eps = self._band_solve(sq, rhs[N:][sq.perm])
             y = self._band_solve(sq, rhs[:N] - self._m2_dot(eps), trans=True)
             out = np.empty_like(rhs)
@@ -540,13 +550,12 @@ class KKTSystem:
         (:func:`btd_qp._numba_kernels.square_solve_checked`): the solve, the residuals and the
         scales at once; also the constraint rows' largest unscaled residual per row, shape
         (rows,) (``None`` after a refinement step)."""
-        sq = self._square
-        assert sq is not None and self._nb is not None
+        system = self._square_system
+        assert system is not None and self._nb is not None
         A = self._A
         x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite = (
             self._nb.square_solve_checked(
-                sq.lu.T, sq.lower, sq.upper, sq.piv, sq.perm, self._blocks, self._c,
-                2.0 * self._c, self._r, np.ascontiguousarray(top), np.ascontiguousarray(bottom),
+                system, self._r, np.ascontiguousarray(top), np.ascontiguousarray(bottom),
                 A.data, A.indices, A.indptr,
             )
         )  # fmt: skip
@@ -625,7 +634,7 @@ class KKTSystem:
         top, bottom = problem.cost_linear(), problem.equality_rhs()
         raw = None
         if check:
-            if self._square is not None and self._nb is not None:
+            if self._square_system is not None:
                 x, acc, raw = self._solve_square_compiled(problem, top, bottom)
             else:
                 scale = self.data_scale(problem, bottom)
