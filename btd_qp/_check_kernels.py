@@ -7,6 +7,14 @@ instead of some sixty small numpy calls (tested equal to 1e-12 relative,
 ``tests/test_compiled_fast.py``). The caller keeps every decision and message of the check;
 only the arithmetic moves here. Loaded by :func:`btd_qp.answer._kernels` when
 ``BTD_QP_ACCELERATOR=numba`` (the real-time loop's mode).
+
+Both kernels take the plan's constant parts in two tuples, built once per plan values
+(:meth:`btd_qp.answer._Plan._set_values`): ``r_coo = (row_of, cols, data, abs_data,
+n_rows)``, the stacked constraint matrix ``R`` entry by entry (row and column indices (nnz,),
+values and their absolute values (nnz,), its number of rows); ``cones = (F_idx, t_idx,
+row_ptr, norms)``, every cone's rows of ``F`` in ``R`` (Σ p·q,), its row of ``c`` (n_c,),
+where its rows lie in ``F_idx`` (cone ``i``: ``row_ptr[i]`` to ``row_ptr[i + 1]``, (n_c + 1,))
+and its norm ``‖F_i‖₁ + ‖c_i‖₁`` (n_c,).
 """
 
 from __future__ import annotations
@@ -18,21 +26,15 @@ import numpy as np
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
 def evaluate(  # pragma: no cover - compiled
     x: np.ndarray,
-    row_of: np.ndarray,
-    cols: np.ndarray,
-    data: np.ndarray,
-    n_rows: int,
+    r_coo: tuple,
     lin_idx: np.ndarray,
     ineq_mask: np.ndarray,
     rhs: np.ndarray,
     lin_norms: np.ndarray,
     lin_floor: np.ndarray,
-    cone_F_idx: np.ndarray,
-    cone_t_idx: np.ndarray,
-    cone_row_starts: np.ndarray,
+    cones: tuple,
     g: np.ndarray,
     e: np.ndarray,
-    cone_norms: np.ndarray,
     cone_floor: np.ndarray,
     coords: float,
 ) -> tuple:
@@ -41,6 +43,8 @@ def evaluate(  # pragma: no cover - compiled
     Returns ``(xmax, lin_signed, lin_res, lin_scale, lin_rel, cone_X, cone_t, cone_xnorm,
     cone_res, cone_scale, cone_rel)``.
     """
+    row_of, cols, data, _, n_rows = r_coo
+    cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
     values = np.zeros(n_rows)
     for k in range(data.size):  # R x in the order of np.bincount
         values[row_of[k]] += data[k] * x[cols[k]]
@@ -69,11 +73,9 @@ def evaluate(  # pragma: no cover - compiled
     cone_scale = np.empty(n_c)
     cone_rel = np.zeros(n_c)
     for c in range(n_c):
-        a = cone_row_starts[c]
-        b = cone_row_starts[c + 1] if c + 1 < n_c else cone_F_idx.size
         ss = 0.0
         gg = 0.0
-        for j in range(a, b):
+        for j in range(cone_ptr[c], cone_ptr[c + 1]):
             X = values[cone_F_idx[j]] + g[j]
             cone_X[j] = X
             ss += X * X
@@ -107,11 +109,7 @@ def evaluate(  # pragma: no cover - compiled
 def kkt_error(  # pragma: no cover - compiled
     px: np.ndarray,
     q: np.ndarray,
-    row_of: np.ndarray,
-    cols: np.ndarray,
-    data: np.ndarray,
-    abs_data: np.ndarray,
-    n_rows: int,
+    r_coo: tuple,
     eq_idx: np.ndarray,
     ineq_idx: np.ndarray,
     nu: np.ndarray,
@@ -119,12 +117,9 @@ def kkt_error(  # pragma: no cover - compiled
     ineq_norms: np.ndarray,
     ineq_signed: np.ndarray,
     ineq_scale: np.ndarray,
-    cone_F_idx: np.ndarray,
-    cone_t_idx: np.ndarray,
-    cone_row_starts: np.ndarray,
+    cones: tuple,
     w_all: np.ndarray,
     u_all: np.ndarray,
-    cone_norms: np.ndarray,
     cone_X: np.ndarray,
     cone_t: np.ndarray,
     cone_xnorm: np.ndarray,
@@ -134,6 +129,8 @@ def kkt_error(  # pragma: no cover - compiled
     xmax: float,
 ) -> float:
     """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays."""
+    row_of, cols, data, abs_data, n_rows = r_coo
+    cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
     n = px.size
     y = np.zeros(n_rows)
     for i in range(eq_idx.size):
@@ -181,11 +178,9 @@ def kkt_error(  # pragma: no cover - compiled
         dv_max = 0.0
         rel_max = 0.0
         for c in range(n_c):
-            a = cone_row_starts[c]
-            b = cone_row_starts[c + 1] if c + 1 < n_c else cone_F_idx.size
             uu = 0.0
             ux = 0.0
-            for j in range(a, b):
+            for j in range(cone_ptr[c], cone_ptr[c + 1]):
                 uu += u_all[j] * u_all[j]
                 ux += u_all[j] * cone_X[j]
             share = cone_norms[c] / dual_scale

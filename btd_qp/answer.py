@@ -258,6 +258,8 @@ class _Plan:
         dims = np.concatenate([np.full(p, q, np.intp) for *_, p, q in self.cones] or [empty])
         self.cone_dims = dims
         self.cone_row_starts = np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(np.intp)
+        # cone i's rows in cone_F_idx: _cone_ptr[i] to _cone_ptr[i + 1] (CSR-like, n_c + 1)
+        self._cone_ptr = np.append(self.cone_row_starts[: dims.size], self.cone_F_idx.size)
         counts = [p for *_, p, _ in self.cones]
         self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
         self._set_values(data, program.P)
@@ -276,6 +278,9 @@ class _Plan:
             else np.zeros(0)
         )
         self.cone_floor = _RESOLUTION * self.cone_norms
+        # R and the cones as the compiled check takes them (btd_qp._check_kernels)
+        self.r_coo = (self._row_of, self._cols, data, self._abs, self.n_rows)
+        self.cones_coo = (self.cone_F_idx, self.cone_t_idx, self._cone_ptr, self.cone_norms)
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
@@ -412,21 +417,15 @@ class _Evaluation:
                 self.cone_rel,
             ) = kernels.evaluate(
                 np.ascontiguousarray(x, dtype=np.float64),
-                plan._row_of,
-                plan._cols,
-                plan._data,
-                plan.n_rows,
+                plan.r_coo,
                 plan.lin_idx,
                 plan.ineq_mask,
                 rhs,
                 plan.lin_norms,
                 plan.lin_floor,
-                plan.cone_F_idx,
-                plan.cone_t_idx,
-                plan.cone_row_starts,
+                plan.cones_coo,
                 g,
                 e,
-                plan.cone_norms,
                 plan.cone_floor,
                 self.coords,
             )
@@ -539,11 +538,7 @@ class _Evaluation:
                 self.kernels.kkt_error(
                     self.px,
                     np.ascontiguousarray(program.q, dtype=np.float64),
-                    plan._row_of,
-                    plan._cols,
-                    plan._data,
-                    plan._abs,
-                    plan.n_rows,
+                    plan.r_coo,
                     plan.eq_idx,
                     plan.ineq_idx,
                     np.ascontiguousarray(nu, dtype=np.float64),
@@ -551,12 +546,9 @@ class _Evaluation:
                     plan.lin_norms[m],
                     self.lin_signed[m],
                     self.lin_scale[m],
-                    plan.cone_F_idx,
-                    plan.cone_t_idx,
-                    plan.cone_row_starts,
+                    plan.cones_coo,
                     np.ascontiguousarray(w_all, dtype=np.float64),
                     np.ascontiguousarray(u_all, dtype=np.float64),
-                    plan.cone_norms,
                     self.cone_X,
                     self.cone_t,
                     self.cone_xnorm,
