@@ -671,6 +671,23 @@ def _fail(
     )
 
 
+_TIGHTEN = "Tighten the solver's tolerances (settings='high') or use another method."
+
+
+def _rejected(
+    method: str, sol: Solution, finding: str, status: str, details: dict[str, float]
+) -> SolverFailedError:
+    """The error for a point that ``method`` reported solved (``sol.solver_status``) and the
+    check rejects: "<method> reported '<status>' but its point <finding>"; ``status`` and
+    ``details`` (the measured figures) as :class:`SolverFailedError` carries them."""
+    return SolverFailedError(
+        f"{method} reported '{sol.solver_status}' but its point {finding}",
+        method=method,
+        status=status,
+        details=details,
+    )
+
+
 def accept(
     program: ConvexProgram,
     sol: Solution,
@@ -722,14 +739,13 @@ def accept(
     worst, where, per_source = evaluation.relative()
     info["feasibility"] = worst
     if not worst <= feas_tol:  # NaN too
-        raise SolverFailedError(
-            f"{method} reported '{sol.solver_status}' but its point violates the "
-            f"constraints (largest relative violation {_fmt(worst)} in {where!r}, "
-            f"tolerance {_fmt(feas_tol)}); the answer is rejected. Tighten the solver's "
-            "tolerances (settings='high') or use another method.",
-            method=method,
-            status="constraint violation",
-            details=per_source,
+        raise _rejected(
+            method,
+            sol,
+            f"violates the constraints (largest relative violation {_fmt(worst)} in "
+            f"{where!r}, tolerance {_fmt(feas_tol)}); the answer is rejected. {_TIGHTEN}",
+            "constraint violation",
+            per_source,
         )
     if not program.has_inequalities and closed_form is not None:
         exact = closed_form()
@@ -737,28 +753,27 @@ def accept(
         error = float(np.abs(x - exact).max(initial=0.0)) / size
         info["optimality"] = error
         if error > opt_tol:
-            raise SolverFailedError(
-                f"{method} reported '{sol.solver_status}' but its point is not optimal: "
-                f"it differs from the closed form by {_fmt(error)} (relative; tolerance "
-                f"{_fmt(opt_tol)}). This problem has no inequalities: method='kkt' "
-                "solves it exactly.",
-                method=method,
-                status="not optimal",
-                details={"relative_error": error},
+            raise _rejected(
+                method,
+                sol,
+                f"is not optimal: it differs from the closed form by {_fmt(error)} "
+                f"(relative; tolerance {_fmt(opt_tol)}). This problem has no inequalities: "
+                "method='kkt' solves it exactly.",
+                "not optimal",
+                {"relative_error": error},
             )
     elif program.has_inequalities:
         error_kkt = evaluation.kkt_error(sol)
         if error_kkt is not None:
             info["optimality"] = error_kkt
             if not error_kkt <= opt_tol:  # NaN too
-                raise SolverFailedError(
-                    f"{method} reported '{sol.solver_status}' but its point is not "
-                    f"optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "
-                    f"complementarity; tolerance {_fmt(opt_tol)}). Tighten the solver's "
-                    "tolerances (settings='high') or use another method.",
-                    method=method,
-                    status="not optimal",
-                    details={"kkt_residual": error_kkt},
+                raise _rejected(
+                    method,
+                    sol,
+                    f"is not optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "
+                    f"complementarity; tolerance {_fmt(opt_tol)}). {_TIGHTEN}",
+                    "not optimal",
+                    {"kkt_residual": error_kkt},
                 )
     return _result(program, sol, x, method, info, evaluation)
 
