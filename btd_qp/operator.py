@@ -51,17 +51,30 @@ class DeformationOperator:
 
     Parameters
     ----------
-    breakpoints : array_like, shape (k+1,)
-        Segment boundary times [s].
+    breakpoints : array_like, shape (k+1,), or DeformationLayout
+        Segment boundary times [s]; or the whole layout
+        (:class:`~btd_qp.problem.DeformationLayout`), given alone: it fixes the target
+        times, the degree and the options.
     target_times : array_like, shape (m,)
-        Instants of the target points [s].
-    degree : int
-        Degree ``n`` of the segments.
+        Instants of the target points [s] (required with breakpoints).
+    degree : int, optional
+        Degree ``n`` of the segments (default 2).
     options : LayoutOptions, optional, keyword-only
         The layout options (:class:`~btd_qp.options.LayoutOptions`).
     **keywords
         The same options as keywords (``continuity``, ``fix_end_velocity``, ``pin_start``,
         ``target_weights``, ``soft_weight``, …), not together with ``options``.
+
+    Raises
+    ------
+    InvalidInputError
+        Malformed breakpoints or target times (as :class:`~btd_qp.problem.DeformationLayout`),
+        or no target times with breakpoints.
+    ConfigurationError
+        A layout together with target times, a degree or options; bad options; a map too
+        large to precompute.
+    SingularLayoutError
+        The layout's ``D`` is (numerically) singular.
 
     Examples
     --------
@@ -74,6 +87,8 @@ class DeformationOperator:
     >>> moved = ex.trajectory.with_control_points(ex.trajectory.control_points + eps)
     >>> bool(np.allclose(moved(ex.target_times), ex.targets))
     True
+    >>> DeformationOperator(op.layout).g_v.shape  # the same map from the layout itself
+    (24, 8)
     """
 
     __slots__ = (
@@ -92,15 +107,26 @@ class DeformationOperator:
 
     def __init__(
         self,
-        breakpoints: ArrayLike,
-        target_times: ArrayLike,
-        degree: int = 2,
+        breakpoints: ArrayLike | DeformationLayout,
+        target_times: ArrayLike | None = None,
+        degree: int | None = None,
         *,
         options: LayoutOptions | None = None,
         **keywords: Unpack[LayoutKeywords],
     ) -> None:
+        if isinstance(breakpoints, DeformationLayout):
+            if target_times is not None or degree is not None or options is not None or keywords:
+                raise ConfigurationError(
+                    "DeformationOperator(layout) takes the layout alone: its target times, "
+                    "degree and options are the layout's (layout.with_options(...) changes them)"
+                )
+            self._init_from_layout(breakpoints)
+            return
+        if target_times is None:
+            raise InvalidInputError("target_times is required with breakpoints")
         opts = LayoutOptions.resolve(options, keywords, where="operator")
-        self._init_from_layout(DeformationLayout(breakpoints, target_times, degree, options=opts))
+        n = 2 if degree is None else degree
+        self._init_from_layout(DeformationLayout(breakpoints, target_times, n, options=opts))
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, object]:
@@ -134,10 +160,9 @@ class DeformationOperator:
 
     @classmethod
     def from_layout(cls, layout: DeformationLayout) -> DeformationOperator:
-        """Operator of an existing :class:`~btd_qp.problem.DeformationLayout`."""
-        self = cls.__new__(cls)
-        self._init_from_layout(layout)
-        return self
+        """Operator of an existing :class:`~btd_qp.problem.DeformationLayout` (the same as
+        ``DeformationOperator(layout)``)."""
+        return cls(layout)
 
     def _init_from_layout(self, layout: DeformationLayout) -> None:
         N, m = layout.n_control, layout.m

@@ -65,6 +65,31 @@ def test_operator_options_match_deform(rng, options) -> None:
     )
 
 
+def test_an_operator_from_a_layout_is_the_one_from_its_parameters(rng) -> None:
+    """``DeformationOperator(layout)`` builds the same maps as the layout's own parameters
+    (an independent construction of the same layout), and refuses parameters next to it."""
+    from btd_qp import LayoutOptions
+    from btd_qp.problem import DeformationLayout
+
+    traj = random_curve(rng, 6, 3)
+    times = np.linspace(traj.t0 + 0.2, traj.tf, 5)
+    opts = LayoutOptions(soft_weight=10.0, smoothness={2: 0.1})
+    layout = DeformationLayout(traj.breakpoints, times, 3, options=opts)
+    from_layout = DeformationOperator(layout)
+    from_parameters = DeformationOperator(traj.breakpoints, times, 3, options=opts)
+    assert from_layout.layout is layout
+    np.testing.assert_array_equal(from_layout.g_v, from_parameters.g_v)
+    np.testing.assert_array_equal(from_layout.g_s, from_parameters.g_s)
+    v = rng.normal(size=(5, 2))
+    ref = deform(traj, times, traj(times) + v, options=opts).displacements
+    np.testing.assert_allclose(from_layout.apply(v), ref, atol=1e-10)
+    for extra in ({"target_times": times}, {"degree": 3}, {"options": opts}, {"pin_end": True}):
+        with pytest.raises(ConfigurationError, match="takes the layout alone"):
+            DeformationOperator(layout, **extra)
+    with pytest.raises(InvalidInputError, match="target_times is required"):
+        DeformationOperator(traj.breakpoints)
+
+
 def test_operator_is_time_shift_invariant(fig3_trajectory: PiecewiseBezier, rng) -> None:
     traj = fig3_trajectory
     times = traj.fig3_target_times()
