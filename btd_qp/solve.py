@@ -191,24 +191,6 @@ def layout_with_plugins(
     return DeformationLayout(trajectory.breakpoints, tt, trajectory.degree, options=opts)
 
 
-def make_problem(
-    trajectory: PiecewiseBezier,
-    target_times: ArrayLike,
-    targets: ArrayLike,
-    constraints: Sequence[Constraint],
-    options: dict[str, Any],
-    layout_options: LayoutOptions | None = None,
-) -> DeformationProblem:
-    """The :class:`DeformationProblem` of :func:`deform`'s arguments (plugins' options in);
-    ``options`` may carry ``start_state``."""
-    opts = dict(options)
-    start_state = opts.pop("start_state", None)
-    layout = layout_with_plugins(trajectory, target_times, constraints, opts, layout_options)
-    return DeformationProblem(
-        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
-    )
-
-
 def _as_constraints(constraints: Sequence[Constraint] | Constraint | None) -> list[Constraint]:
     if constraints is None:
         return []
@@ -230,6 +212,7 @@ def deform(
     optimality_tol: float | None = None,
     time_limit: float | None = DEFAULT_TIME_LIMIT,
     diagnose: bool = True,
+    start_state: ArrayLike | None = None,
     options: LayoutOptions | None = None,
     **layout_keywords: Any,
 ) -> DeformationResult:
@@ -261,13 +244,15 @@ def deform(
         that have a limit, enforced from outside for the others. ``None``: no limit.
     diagnose : bool
         On infeasibility, name the conflicting plugins (a few extra solves).
+    start_state : array_like, shape (r+1, d), optional
+        The start derivatives held with ``hold_start = r`` [m, m/s, m/s², …] (default: the
+        reference's own), as :class:`~btd_qp.problem.DeformationProblem` takes them.
     options : LayoutOptions, optional
         The layout options as one validated object (or give them as keywords, not both).
     **layout_keywords
         Layout options (:class:`~btd_qp.options.LayoutOptions`): ``continuity``,
         ``fix_end_velocity``, ``pin_start``, ``pin_end``, ``hold_start``, ``target_weights``,
-        ``soft_weight``, ``smoothness``, ``extra_cost``; and ``start_state`` (shape (r+1, d),
-        the values held with ``hold_start = r``, default the reference's own).
+        ``soft_weight``, ``smoothness``, ``extra_cost``.
 
     Returns
     -------
@@ -294,7 +279,10 @@ def deform(
     spec = parse_method(method)
     limit = _check_time_limit(time_limit)
     t0 = time.perf_counter()
-    problem = make_problem(trajectory, target_times, targets, cons, layout_keywords, options)
+    layout = layout_with_plugins(trajectory, target_times, cons, layout_keywords, options)
+    problem = DeformationProblem(
+        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
+    )
     program = build_program(problem, cons)
     t1 = time.perf_counter()
     result = solve_program(
@@ -458,6 +446,7 @@ def cross_check(
     *,
     settings: str = "high",
     time_limit: float | None = DEFAULT_TIME_LIMIT,
+    start_state: ArrayLike | None = None,
     options: LayoutOptions | None = None,
     **layout_keywords: Any,
 ) -> CrossCheckReport:
@@ -468,6 +457,10 @@ def cross_check(
     methods : sequence of str, optional
         Default: :func:`available_methods` (those that cannot take the plugins are listed
         with their error).
+    trajectory, target_times, targets, constraints, settings, time_limit
+        As :func:`deform`.
+    start_state, options, **layout_keywords
+        As :func:`deform`.
 
     Returns
     -------
@@ -475,7 +468,10 @@ def cross_check(
     """
     cons = _as_constraints(constraints)
     specs = [parse_method(m) for m in (methods if methods is not None else available_methods())]
-    problem = make_problem(trajectory, target_times, targets, cons, layout_keywords, options)
+    layout = layout_with_plugins(trajectory, target_times, cons, layout_keywords, options)
+    problem = DeformationProblem(
+        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
+    )
     program = build_program(problem, cons)
     reference = "kkt" if not program.has_inequalities else "cvxpy:CLARABEL"
     ref = solve_program(program, reference, constraints=cons, time_limit=time_limit)
