@@ -27,6 +27,7 @@ from .backends import (
     parse_method,
     settings_for,
 )
+from .backends.base import SetupRequest
 from .backends.kkt_ import KKTHandle
 from .exceptions import BTDError, InvalidInputError
 from .options import LayoutOptions
@@ -97,11 +98,12 @@ def setup_handle(
     reusable: bool = False,
     patterns: Any = None,
 ) -> Handle:
-    """Refuse what ``method`` cannot take (naming the plugins), then set up its handle."""
+    """Refuse what ``method`` cannot take (naming the plugins), then set up its handle
+    (:meth:`~btd_qp.backends.base.Backend.setup`, the fields of its
+    :class:`~btd_qp.backends.base.SetupRequest` as arguments)."""
     check_supports(method, program.sources("soc"), program.sources("ineq", "soc"))
-    return method.backend.setup(
-        program, method.solver, options, reusable=reusable, patterns=patterns
-    )
+    request = SetupRequest(method.solver, options, reusable, patterns)
+    return method.backend.setup(program, request)
 
 
 def closed_form(program: ConvexProgram) -> Callable[[], NDArray[np.float64]]:

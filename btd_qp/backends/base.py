@@ -3,7 +3,7 @@
 A backend family (``"kkt"``, ``"cvxpy"``, ``"qpsolvers"``, ``"direct"``) turns a
 :class:`~btd_qp.qp.ConvexProgram` into a :class:`Handle`::
 
-    handle = backend.setup(program, solver, options, reusable=False)
+    handle = backend.setup(program, SetupRequest(solver, options, reusable=False))
     sol = handle.solve(warm=False, time_limit=30.0)      # -> Solution
     handle.update(next_program)                           # same structure, new numbers
     sol = handle.solve(warm=True)
@@ -190,7 +190,19 @@ class Handle(Protocol):
 
 @dataclass(frozen=True)
 class SetupRequest:
-    """What a handle is built from besides the program (see :meth:`Backend.setup`)."""
+    """What a handle is built from besides the program (see :meth:`Backend.setup`).
+
+    Attributes
+    ----------
+    solver : str
+        The solver's name within the family (``"CLARABEL"``, ``"osqp"``, …).
+    options : dict
+        The solver's options (preset, time limit and the caller's, merged).
+    reusable : bool
+        Prepare for :meth:`Handle.update` (parameters, fixed sparsity patterns).
+    patterns : optional
+        Wider sparsity patterns to impose after a pattern grew (the family's own form).
+    """
 
     solver: str
     options: dict[str, Any]
@@ -286,21 +298,12 @@ class Backend(ABC):
     #: The handle class: ``handle(program, SetupRequest)``.
     handle: ClassVar[Callable[..., Handle]]
 
-    def setup(
-        self,
-        program: ConvexProgram,
-        solver: str,
-        options: dict[str, Any],
-        *,
-        reusable: bool = False,
-        patterns: Any = None,
-    ) -> Handle:
-        """Build the solver problem for ``program``.
-
-        ``reusable=True`` prepares for :meth:`Handle.update` (parameters, fixed sparsity
-        patterns); ``patterns`` imposes wider patterns after a pattern grew.
-        """
-        return type(self).handle(program, SetupRequest(solver, options, reusable, patterns))
+    def setup(self, program: ConvexProgram, request: SetupRequest) -> Handle:
+        """Build the solver problem for ``program`` as ``request`` says (the solver, its
+        options; ``reusable=True`` prepares for :meth:`Handle.update` (parameters, fixed
+        sparsity patterns); ``patterns`` imposes wider patterns after a pattern grew).
+        :func:`btd_qp.solve.setup_handle` is the keyword form, with the support check."""
+        return type(self).handle(program, request)
 
 
 def osqp_polish_key() -> str:
