@@ -747,34 +747,34 @@ def accept(
             "constraint violation",
             per_source,
         )
+    # the optimality figure: the distance from the closed form (equalities only) or the
+    # relative KKT residual; (figure, its key in the details, the finding's wording)
+    optimality: tuple[float, str, str] | None = None
     if not program.has_inequalities and closed_form is not None:
         exact = closed_form()
         size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
         error = float(np.abs(x - exact).max(initial=0.0)) / size
-        info["optimality"] = error
-        if error > opt_tol:
-            raise _rejected(
-                method,
-                sol,
-                f"is not optimal: it differs from the closed form by {_fmt(error)} "
-                f"(relative; tolerance {_fmt(opt_tol)}). This problem has no inequalities: "
-                "method='kkt' solves it exactly.",
-                "not optimal",
-                {"relative_error": error},
-            )
+        optimality = (
+            error,
+            "relative_error",
+            "it differs from the closed form by {} (relative; tolerance {}). This problem has "
+            "no inequalities: method='kkt' solves it exactly.",
+        )
     elif program.has_inequalities:
         error_kkt = evaluation.kkt_error(sol)
         if error_kkt is not None:
-            info["optimality"] = error_kkt
-            if not error_kkt <= opt_tol:  # NaN too
-                raise _rejected(
-                    method,
-                    sol,
-                    f"is not optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "
-                    f"complementarity; tolerance {_fmt(opt_tol)}). {_TIGHTEN}",
-                    "not optimal",
-                    {"kkt_residual": error_kkt},
-                )
+            optimality = (
+                error_kkt,
+                "kkt_residual",
+                "relative KKT residual {} (stationarity, complementarity; tolerance {}). "
+                + _TIGHTEN,
+            )
+    if optimality is not None:
+        error, key, wording = optimality
+        info["optimality"] = error
+        if not error <= opt_tol:  # NaN too
+            finding = "is not optimal: " + wording.format(_fmt(error), _fmt(opt_tol))
+            raise _rejected(method, sol, finding, "not optimal", {key: error})
     return _result(program, sol, x, method, info, evaluation)
 
 
