@@ -794,10 +794,12 @@ def _bend(
     if speed <= 1e-9:  # at rest: no direction to bend from
         return
     nx, ny = -v0y / speed, v0x / speed
-    w = turn_weight / max(speed, turn_speed) ** 4.0
+    # planner.turn_weight_at: symmetric in log-speed about turn_speed
+    w = turn_weight / max(speed, turn_speed) ** 4.0 * min(speed / turn_speed, 1.0) ** 4.0
     x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
     j = min(int(x), weights.shape[0] - 2)
     theta = min(max(x - j, 0.0), 1.0)
+    fade = min(w / weights[weights.shape[0] - 1], 1.0)  # below the lowest level
     K = eps.shape[0]
     d_n = np.empty(delta.shape[0] - 1)
     for q in range(d_n.shape[0]):
@@ -817,7 +819,7 @@ def _bend(
         for r in range(K):
             new_n[r] += share * (e_v[r] + e_s[r] + e_b[r])
     for r in range(K):
-        along = new_n[r] - (eps[r, 0] * nx + eps[r, 1] * ny)
+        along = fade * (new_n[r] - (eps[r, 0] * nx + eps[r, 1] * ny))
         eps[r, 0] += along * nx
         eps[r, 1] += along * ny
 

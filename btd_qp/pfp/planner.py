@@ -729,16 +729,19 @@ class BTDPFPPlanner(_HorizonPlanner):
         normal = np.array([-v0[1], v0[0]]) / speed
         assert self._turn is not None
         weights, g_v, g_s, g_b = self._turn
-        w = cfg.turn_weight / max(speed, cfg.turn_speed) ** 4
+        w = turn_weight_at(cfg.turn_weight, cfg.turn_speed, speed)
         x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
         j = min(int(x), weights.size - 2)
         theta = min(max(x - j, 0.0), 1.0)
+        # below the lowest level: its answer's share w / w_{L-1} (the answer's first-order
+        # change in w), down to the unbent answer at rest
+        fade = min(w / weights[-1], 1.0)
         d_n = delta[1:] @ normal
         s_n = change @ normal
         b_n = base_cp[0] @ normal
         e_n = [g_v[i] @ d_n + g_s[i] @ s_n + g_b[i] @ b_n for i in (j, j + 1)]
         new_n = (1.0 - theta) * e_n[0] + theta * e_n[1]
-        return eps + np.outer(new_n - eps @ normal, normal)
+        return eps + np.outer(fade * (new_n - eps @ normal), normal)
 
     def reset(self) -> None:
         """Forget the previous plan (the C² start begins afresh at the next cycle)."""
@@ -1155,6 +1158,19 @@ class BTDPFPPlanner(_HorizonPlanner):
         for name in left_out:
             self.relaxed_plugins[name] = self.relaxed_plugins.get(name, 0) + 1
         return np.array(result.trajectory.control_points)
+
+
+def turn_weight_at(turn_weight: float, turn_speed: float, speed: float) -> float:
+    """Weight of the bending cost ``∫ (n̂·p'')² dτ`` at the start speed ``speed`` [m/s].
+
+    ``w_κ / |v₀|⁴`` above ``v_κ`` (``w_κ ∫ κ² dτ`` while the speed stays near ``|v₀|``) and
+    ``w_κ |v₀|⁴ / v_κ⁸`` below it: symmetric in log-speed about ``v_κ``, zero at rest
+    (docs/pfp.md §5). Curvature is a property of motion; near rest the start velocity is
+    the first push out of rest or estimation noise, its normal no direction the robot is
+    committed to, and bending against it at the top weight ``w_κ / v_κ⁴`` kept a robot
+    starting from rest from turning toward its goal or around an obstacle.
+    """
+    return turn_weight / max(speed, turn_speed) ** 4 * min(speed / turn_speed, 1.0) ** 4
 
 
 def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
