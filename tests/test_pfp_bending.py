@@ -16,6 +16,7 @@ import pytest
 import scipy.linalg as sla
 
 from btd_qp.pfp import BTDPFPPlanner
+from btd_qp.pfp.prediction import ObjectEstimate
 from btd_qp.sim.loop import simulate, simulation_pfp_config
 from btd_qp.sim.montecarlo import run_seed
 from btd_qp.sim.world import ScenarioConfig, random_scenario
@@ -64,11 +65,13 @@ def planner() -> BTDPFPPlanner:
     return BTDPFPPlanner(simulation_pfp_config(0.4, "simulation"))
 
 
-def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner) -> None:
+@pytest.mark.parametrize("share", [1.0, 0.5])
+def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner, share: float) -> None:
     cfg = planner.config
     n, h = cfg.degree, planner._h0
-    # at the start speed turn_speed the weight is exactly the first level's
-    base_cp, change, delta, eps, v0 = _cycle_inputs(planner, cfg.turn_speed)
+    # at the start speed turn_speed the weight is exactly the first level's, at half of it
+    # (w_κ v⁴ / v_κ⁸ below v_κ) the third level's: a level's QP solved, not interpolated
+    base_cp, change, delta, eps, v0 = _cycle_inputs(planner, share * cfg.turn_speed)
     bent = planner._bend(base_cp, change, delta, eps)
     normal = np.array([-v0[1], v0[0]]) / np.hypot(*v0)
     tangent = v0 / np.hypot(*v0)
@@ -82,7 +85,7 @@ def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner) -> 
     np.testing.assert_allclose(A @ e_new, A @ e_old, atol=1e-9 * np.abs(A @ e_old).max())
     # stationarity on the feasible set: the unbent answer minimises εᵀMε − qᵀε there, so the
     # bent one must make Zᵀ[M(ε − ε₀) + w X (b + ε)] vanish
-    w = cfg.turn_weight / cfg.turn_speed**4
+    w = cfg.turn_weight / cfg.turn_speed**4 * share**4
     N = lay.n_control
     X = np.zeros((N, N))
     X[: n + 1, : n + 1] = _second_derivative_gram(n, h)
@@ -115,6 +118,44 @@ def test_bent_plan_keeps_the_start_state_at_any_speed(planner: BTDPFPPlanner, sp
             np.testing.assert_allclose(state, wanted, atol=1e-9)
     A = planner.operator.layout.A.toarray()
     np.testing.assert_allclose(A @ bent, A @ eps, atol=1e-9 * np.abs(A @ eps).max())
+
+
+def test_the_bending_fades_out_toward_rest(planner: BTDPFPPlanner) -> None:
+    # below the lowest level's speed the bent answer's share is w(v) / w_{L-1} = (v/v_L)⁴:
+    # at a tenth of that speed the change is 1e-4 of the one at that speed (the same
+    # inputs: the start change scaled with the speed keeps the normal and the other terms)
+    cfg = planner.config
+    v_low = cfg.turn_speed * 2.0 ** (-(planner._turn[0].size - 1) / 2)
+    changes = []
+    for v in (v_low, 0.1 * v_low):
+        base_cp, change, delta, eps, _ = _cycle_inputs(planner, v, seed=7)
+        changes.append(np.abs(planner._bend(base_cp, change, delta, eps) - eps).max())
+    assert changes[0] > 1e-3
+    assert changes[1] == pytest.approx(1e-4 * changes[0], rel=1e-6)
+
+
+def _from_rest(turn_weight: float | None, noise: float) -> np.ndarray:
+    """Planned positions [m] at 0.5, 1 and 2 s of one cycle from rest at the origin, the goal
+    6 m along x behind a 0.4 m disc at 1.8 m, the velocity estimate ``noise`` m/s along y."""
+    over = {} if turn_weight is None else {"turn_weight": turn_weight}
+    planner = BTDPFPPlanner(simulation_pfp_config(0.4, "simulation", **over))
+    robot = ObjectEstimate(np.array([0.0, 0.0, 0.0, noise]), np.diag([1e-3, 1e-3, 1e-2, 1e-2]), 0.4)
+    disc = ObjectEstimate(np.array([1.8, 0.0, 0.0, 0.0]), np.diag([1e-3, 1e-3, 1e-4, 1e-4]), 0.4)
+    plan = planner.plan(0.0, robot, [disc], np.array([6.0, 0.0]))
+    return np.asarray(plan.trajectory(np.array([0.5, 1.0, 2.0])))
+
+
+@pytest.mark.parametrize("noise", [0.02, 0.1])
+def test_a_start_from_rest_moves_toward_the_goal(noise: float) -> None:
+    # the start velocity is estimation noise normal to the goal's direction; the old weight
+    # (w_κ / v_κ⁴ at every speed below v_κ) bent against its normal, the goal's direction,
+    # and the plan covered 0.37 m of the 2.1 m toward the goal in its first second
+    free = _from_rest(0.0, noise)
+    bent = _from_rest(None, noise)
+    assert free[1, 0] > 1.5  # the free plan heads for the goal
+    np.testing.assert_array_less(0.95 * free[:, 0], bent[:, 0])
+    # and goes around the disc as the free plan does (the same side, clear of it)
+    assert np.all(np.sign(bent[:, 1]) == np.sign(free[:, 1]))
 
 
 class _Recording(BTDPFPPlanner):
