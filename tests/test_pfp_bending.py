@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
+from btd_qp import _accel
 from btd_qp.pfp import BTDPFPPlanner
 from btd_qp.pfp.prediction import ObjectEstimate
 from btd_qp.sim.loop import simulate, simulation_pfp_config
@@ -134,15 +135,35 @@ def test_the_bending_fades_out_toward_rest(planner: BTDPFPPlanner) -> None:
     assert changes[1] == pytest.approx(1e-4 * changes[0], rel=1e-6)
 
 
-def _from_rest(turn_weight: float | None, noise: float) -> np.ndarray:
-    """Planned positions [m] at 0.5, 1 and 2 s of one cycle from rest at the origin, the goal
-    6 m along x behind a 0.4 m disc at 1.8 m, the velocity estimate ``noise`` m/s along y."""
-    over = {} if turn_weight is None else {"turn_weight": turn_weight}
-    planner = BTDPFPPlanner(simulation_pfp_config(0.4, "simulation", **over))
+def _rest_plan(planner: BTDPFPPlanner, noise: float):
+    """One cycle from rest at the origin, the goal 6 m along x behind a 0.4 m disc at 1.8 m,
+    the velocity estimate ``noise`` m/s along y."""
     robot = ObjectEstimate(np.array([0.0, 0.0, 0.0, noise]), np.diag([1e-3, 1e-3, 1e-2, 1e-2]), 0.4)
     disc = ObjectEstimate(np.array([1.8, 0.0, 0.0, 0.0]), np.diag([1e-3, 1e-3, 1e-4, 1e-4]), 0.4)
-    plan = planner.plan(0.0, robot, [disc], np.array([6.0, 0.0]))
+    return planner.plan(0.0, robot, [disc], np.array([6.0, 0.0]))
+
+
+def _from_rest(turn_weight: float | None, noise: float) -> np.ndarray:
+    """Planned positions [m] at 0.5, 1 and 2 s of :func:`_rest_plan`."""
+    over = {} if turn_weight is None else {"turn_weight": turn_weight}
+    plan = _rest_plan(BTDPFPPlanner(simulation_pfp_config(0.4, "simulation", **over)), noise)
     return np.asarray(plan.trajectory(np.array([0.5, 1.0, 2.0])))
+
+
+@pytest.mark.skipif(not _accel.installed(), reason="numba (btd-qp[fast]) missing")
+def test_compiled_bending_equals_the_numpy_bending_at_low_speed(monkeypatch) -> None:
+    # the speeds of the fade (0.02, 0.05 m/s), the levels below v_κ (0.3) and the first
+    # level (0.5): the kernel's branch of each against the numpy path's
+    cfg = simulation_pfp_config(0.4, "simulation")
+    for noise in (0.02, 0.05, 0.3, 0.5):
+        cps = []
+        for mode in ("numpy", "numba"):
+            monkeypatch.setenv(_accel.ENV, mode)
+            planner = BTDPFPPlanner(cfg)
+            assert (planner._kernels is None) == (mode == "numpy")
+            cps.append(_rest_plan(planner, noise).trajectory.control_points)
+        scale = np.abs(cps[0]).max()
+        np.testing.assert_allclose(cps[1], cps[0], rtol=0, atol=1e-12 * scale, err_msg=noise)
 
 
 @pytest.mark.parametrize("noise", [0.02, 0.1])
