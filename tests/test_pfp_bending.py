@@ -9,6 +9,7 @@ planner without it turns sharply at low speed before a goal.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -66,13 +67,11 @@ def planner() -> BTDPFPPlanner:
     return BTDPFPPlanner(simulation_pfp_config(0.4, "simulation"))
 
 
-@pytest.mark.parametrize("share", [1.0, 0.5])
-def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner, share: float) -> None:
+def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner) -> None:
     cfg = planner.config
     n, h = cfg.degree, planner._h0
-    # at the start speed turn_speed the weight is exactly the first level's, at half of it
-    # (w_κ v⁴ / v_κ⁸ below v_κ) the third level's: a level's QP solved, not interpolated
-    base_cp, change, delta, eps, v0 = _cycle_inputs(planner, share * cfg.turn_speed)
+    # at the start speed turn_speed the weight is exactly the first level's
+    base_cp, change, delta, eps, v0 = _cycle_inputs(planner, cfg.turn_speed)
     bent = planner._bend(base_cp, change, delta, eps)
     normal = np.array([-v0[1], v0[0]]) / np.hypot(*v0)
     tangent = v0 / np.hypot(*v0)
@@ -86,7 +85,7 @@ def test_bent_normal_component_solves_the_bending_qp(planner: BTDPFPPlanner, sha
     np.testing.assert_allclose(A @ e_new, A @ e_old, atol=1e-9 * np.abs(A @ e_old).max())
     # stationarity on the feasible set: the unbent answer minimises εᵀMε − qᵀε there, so the
     # bent one must make Zᵀ[M(ε − ε₀) + w X (b + ε)] vanish
-    w = cfg.turn_weight / cfg.turn_speed**4 * share**4
+    w = cfg.turn_weight / cfg.turn_speed**4
     N = lay.n_control
     X = np.zeros((N, N))
     X[: n + 1, : n + 1] = _second_derivative_gram(n, h)
@@ -121,18 +120,19 @@ def test_bent_plan_keeps_the_start_state_at_any_speed(planner: BTDPFPPlanner, sp
     np.testing.assert_allclose(A @ bent, A @ eps, atol=1e-9 * np.abs(A @ eps).max())
 
 
-def test_the_bending_fades_out_toward_rest(planner: BTDPFPPlanner) -> None:
-    # below the lowest level's speed the bent answer's share is w(v) / w_{L-1} = (v/v_L)⁴:
-    # at a tenth of that speed the change is 1e-4 of the one at that speed (the same
-    # inputs: the start change scaled with the speed keeps the normal and the other terms)
+@pytest.mark.parametrize("speed", [0.002, 0.05, 0.09])
+def test_the_bending_fades_out_toward_rest(planner: BTDPFPPlanner, speed: float) -> None:
+    # below turn_fade_speed v_f the bent answer's share is (v/v_f)⁴: against the same
+    # planner without the fade (v_f far below the speeds), on the same inputs
     cfg = planner.config
-    v_low = cfg.turn_speed * 2.0 ** (-(planner._turn[0].size - 1) / 2)
-    changes = []
-    for v in (v_low, 0.1 * v_low):
-        base_cp, change, delta, eps, _ = _cycle_inputs(planner, v, seed=7)
-        changes.append(np.abs(planner._bend(base_cp, change, delta, eps) - eps).max())
-    assert changes[0] > 1e-3
-    assert changes[1] == pytest.approx(1e-4 * changes[0], rel=1e-6)
+    unfaded = BTDPFPPlanner(dataclasses.replace(cfg, turn_fade_speed=1e-6))
+    base_cp, change, delta, eps, _ = _cycle_inputs(planner, speed, seed=7)
+    full = unfaded._bend(base_cp, change, delta, eps) - eps
+    share = (speed / cfg.turn_fade_speed) ** 4
+    assert np.abs(full).max() > 1e-2  # the cost does something at these speeds
+    np.testing.assert_allclose(
+        planner._bend(base_cp, change, delta, eps) - eps, share * full, rtol=0, atol=1e-12
+    )
 
 
 def _rest_plan(planner: BTDPFPPlanner, noise: float):
@@ -152,10 +152,10 @@ def _from_rest(turn_weight: float | None, noise: float) -> np.ndarray:
 
 @pytest.mark.skipif(not _accel.installed(), reason="numba (btd-qp[fast]) missing")
 def test_compiled_bending_equals_the_numpy_bending_at_low_speed(monkeypatch) -> None:
-    # the speeds of the fade (0.02, 0.05 m/s), the levels below v_κ (0.3) and the first
+    # start speeds in the fade (0.02, 0.08 m/s), at the top weight (0.3) and at the first
     # level (0.5): the kernel's branch of each against the numpy path's
     cfg = simulation_pfp_config(0.4, "simulation")
-    for noise in (0.02, 0.05, 0.3, 0.5):
+    for noise in (0.02, 0.08, 0.3, 0.5):
         cps = []
         for mode in ("numpy", "numba"):
             monkeypatch.setenv(_accel.ENV, mode)
@@ -166,7 +166,7 @@ def test_compiled_bending_equals_the_numpy_bending_at_low_speed(monkeypatch) -> 
         np.testing.assert_allclose(cps[1], cps[0], rtol=0, atol=1e-12 * scale, err_msg=noise)
 
 
-@pytest.mark.parametrize("noise", [0.02, 0.1])
+@pytest.mark.parametrize("noise", [0.02, 0.04])
 def test_a_start_from_rest_moves_toward_the_goal(noise: float) -> None:
     # the start velocity is estimation noise normal to the goal's direction; the old weight
     # (w_κ / v_κ⁴ at every speed below v_κ) bent against its normal, the goal's direction,

@@ -710,6 +710,7 @@ CYCLE_ARRAYS = (
 CYCLE_SCALARS = (
     "robot_radius", "k_sigma", "cap", "gain", "rho0", "fmax", "mass", "k_p", "k_v",
     "max_force", "max_speed", "tolerance", "h1", "turn_weight", "turn_speed",
+    "turn_fade_speed",
 )  # fmt: skip
 #: The integers, after the slots' offsets; then ``E_start (N,)``. ``levels``: of the bending
 #: cost's maps (``turn_*``, ``BTDPFPPlanner._turn`` with each map transposed), 0 for none.
@@ -718,7 +719,7 @@ CYCLE_INTS = (
 )  # fmt: skip
 _NA, _NS = len(CYCLE_ARRAYS), len(CYCLE_SCALARS)
 (_R_ROBOT, _K_SIGMA, _CAP, _GAIN, _RHO0, _FMAX, _MASS, _K_P, _K_V, _F_ATT, _V_MAX, _TOL,
- _H1, _TURN_W, _TURN_V) = range(_NS)  # fmt: skip
+ _H1, _TURN_W, _TURN_V, _TURN_F) = range(_NS)  # fmt: skip
 (_SC, _ROOM, _A, _B, _TIMES, _QOBS, _QROB, _REF, _BP, _D1, _D2, _EPTS, _GS, _EVALS, _GVT,
  _EGT, _NGAIN, _RELT, _TW, _TGV, _TGS, _TGB) = range(_NA)  # fmt: skip
 
@@ -779,6 +780,7 @@ def _bend(
     h: float,
     turn_weight: float,
     turn_speed: float,
+    fade_speed: float,
     weights: np.ndarray,
     gvt: np.ndarray,
     gst: np.ndarray,
@@ -786,20 +788,21 @@ def _bend(
 ) -> None:  # pragma: no cover
     """``BTDPFPPlanner._bend`` in place: ``ε (K, 2)``'s component normal to the start
     velocity re-solved with the bending cost, interpolated between the two levels nearest
-    the start speed's weight. ``gvt, gst, gbt``: the levels' maps ``G_v, G_s, G_b``, each
-    transposed ``(L, ·, K)`` (a column per input: vector loops, summed in the same order)."""
+    the start speed's weight, its share faded near rest (``planner.turn_fade``).
+    ``gvt, gst, gbt``: the levels' maps ``G_v, G_s, G_b``, each transposed ``(L, ·, K)``
+    (a column per input: vector loops, summed in the same order)."""
     v0x = (n / h) * ((base_cp[1, 0] + eps[1, 0]) - (base_cp[0, 0] + eps[0, 0]))
     v0y = (n / h) * ((base_cp[1, 1] + eps[1, 1]) - (base_cp[0, 1] + eps[0, 1]))
     speed = math.hypot(v0x, v0y)
     if speed <= 1e-9:  # at rest: no direction to bend from
         return
     nx, ny = -v0y / speed, v0x / speed
-    # planner.turn_weight_at: symmetric in log-speed about turn_speed
-    w = turn_weight / max(speed, turn_speed) ** 4.0 * min(speed / turn_speed, 1.0) ** 4.0
+    w = turn_weight / max(speed, turn_speed) ** 4.0
     x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
     j = min(int(x), weights.shape[0] - 2)
     theta = min(max(x - j, 0.0), 1.0)
-    fade = min(w / weights[weights.shape[0] - 1], 1.0)  # below the lowest level
+    r = speed / fade_speed
+    fade = 1.0 if speed >= fade_speed else (r * r) * (r * r)  # planner.turn_fade
     K = eps.shape[0]
     d_n = np.empty(delta.shape[0] - 1)
     for q in range(d_n.shape[0]):
@@ -944,7 +947,7 @@ def btd_cycle(
     )  # fmt: skip
     if L > 0:  # the bending cost (BTDPFPPlanner._bend)
         _bend(
-            eps, base_cp, change, delta, n, sc[_H1], sc[_TURN_W], sc[_TURN_V],
+            eps, base_cp, change, delta, n, sc[_H1], sc[_TURN_W], sc[_TURN_V], sc[_TURN_F],
             _slot(F, I, _TW, L), _slot(F, I, _TGV, L * (N - 1) * K).reshape((L, N - 1, K)),
             _slot(F, I, _TGS, L * r1 * K).reshape((L, r1, K)),
             _slot(F, I, _TGB, L * (n + 1) * K).reshape((L, n + 1, K)),

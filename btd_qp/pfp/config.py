@@ -153,13 +153,19 @@ class PFPConfig:
         prediction that says nothing about where the obstacle goes. Continuous mode only.
     turn_weight : float
         Weight ``w_κ`` [m⁴] of a speed-aware bending cost on the plan's first segment,
-        ``w_κ / max(|v₀|, v_κ)⁴ · ∫ (n̂·p''(τ))² dτ``, with ``v₀`` the start velocity, ``n̂``
-        its unit normal and ``p`` the whole planned trajectory (reference plus
-        deformation): while the speed stays near ``|v₀| ≥ v_κ`` this is ``w_κ ∫ κ² dτ``,
-        the squared curvature ``κ = |a_n| / v²``. ``0`` (default) disables it. Continuous
-        mode without constraint plugins (docs/pfp.md §5).
+        ``w(|v₀|) · ∫ (n̂·p''(τ))² dτ``, with ``v₀`` the start velocity, ``n̂`` its unit
+        normal and ``p`` the whole planned trajectory (reference plus deformation),
+        ``w = w_κ / max(|v₀|, v_κ)⁴``: while the speed stays near ``|v₀| ≥ v_κ`` this is
+        ``w_κ ∫ κ² dτ``, the squared curvature ``κ = |a_n| / v²``. Below
+        ``turn_fade_speed`` the bent answer's share fades to zero at rest, where the start
+        velocity's normal is no direction the robot is committed to. ``0`` (default)
+        disables it. Continuous mode without constraint plugins (docs/pfp.md §5).
     turn_speed : float
         ``v_κ`` [m/s], the speed below which the bending weight stops growing (default 0.5).
+    turn_fade_speed : float
+        ``v_f`` [m/s], ``0 < v_f ≤ v_κ``: below it the bending cost's answer is blended
+        with the unbent one with the share ``(|v₀| / v_f)⁴`` (default 0.1, the order of the
+        velocity estimates' uncertainty).
 
     Raises
     ------
@@ -205,6 +211,7 @@ class PFPConfig:
     field_uncertainty_cap: float | None = None
     turn_weight: float = 0.0
     turn_speed: float = 0.5
+    turn_fade_speed: float = 0.1
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
@@ -296,6 +303,12 @@ class PFPConfig:
         self._positive("smoothness_weight", allow_zero=True)
         self._positive("turn_weight", allow_zero=True)
         self._positive("turn_speed")
+        self._positive("turn_fade_speed")
+        if self.turn_fade_speed > self.turn_speed:
+            raise ConfigurationError(
+                f"turn_fade_speed must not exceed turn_speed ({self.turn_speed} m/s), "
+                f"got {self.turn_fade_speed} m/s"
+            )
         self._positive("start_velocity_tolerance")
         object.__setattr__(self, "pin_end", bool(self.pin_end))
         if self.field_step is not None:

@@ -717,8 +717,9 @@ class BTDPFPPlanner(_HorizonPlanner):
     ) -> FloatArray:
         """``eps`` with its component normal to the start velocity re-solved with the bending
         cost of :attr:`PFPConfig.turn_weight` (weight by the start speed, interpolated in
-        log-weight between the two nearest levels of :func:`_turn_maps`: a convex combination
-        of two feasible answers, so the held start state and every hard row still hold)."""
+        log-weight between the two nearest levels of :func:`_turn_maps`, and near rest
+        blended with the unbent answer, :func:`turn_fade`: convex combinations of feasible
+        answers, so the held start state and every hard row still hold)."""
         cfg = self.config
         n, h = cfg.degree, self._h0
         q = base_cp[0] + eps[: n + 1]
@@ -729,13 +730,11 @@ class BTDPFPPlanner(_HorizonPlanner):
         normal = np.array([-v0[1], v0[0]]) / speed
         assert self._turn is not None
         weights, g_v, g_s, g_b = self._turn
-        w = turn_weight_at(cfg.turn_weight, cfg.turn_speed, speed)
+        w = cfg.turn_weight / max(speed, cfg.turn_speed) ** 4
         x = math.log(weights[0] / w) / math.log(4.0)  # fractional level
         j = min(int(x), weights.size - 2)
         theta = min(max(x - j, 0.0), 1.0)
-        # below the lowest level: its answer's share w / w_{L-1} (the answer's first-order
-        # change in w), down to the unbent answer at rest
-        fade = min(w / weights[-1], 1.0)
+        fade = turn_fade(speed, cfg.turn_fade_speed)
         d_n = delta[1:] @ normal
         s_n = change @ normal
         b_n = base_cp[0] @ normal
@@ -1083,6 +1082,7 @@ class BTDPFPPlanner(_HorizonPlanner):
             "max_force": _or_none(cfg.max_attractive_force), "max_speed": _or_none(cfg.max_speed),
             "tolerance": cfg.start_velocity_tolerance, "h1": self._h0,
             "turn_weight": cfg.turn_weight, "turn_speed": cfg.turn_speed,
+            "turn_fade_speed": cfg.turn_fade_speed,
         }  # fmt: skip
         ints = {
             "m": self._m, "N": self._grid.size, "k": k, "n": n, "r1": self._g_s.shape[1],
@@ -1160,17 +1160,22 @@ class BTDPFPPlanner(_HorizonPlanner):
         return np.array(result.trajectory.control_points)
 
 
-def turn_weight_at(turn_weight: float, turn_speed: float, speed: float) -> float:
-    """Weight of the bending cost ``∫ (n̂·p'')² dτ`` at the start speed ``speed`` [m/s].
+def turn_fade(speed: float, fade_speed: float) -> float:
+    """Share of the bent answer at the start speed ``speed`` [m/s]: ``(|v₀| / v_f)⁴`` below
+    ``v_f`` (:attr:`PFPConfig.turn_fade_speed`), ``1`` above (docs/pfp.md §5). To first
+    order in a small share the blend is the answer at the weight share × w: from rest the
+    weight rises as ``|v₀|⁴``, the mirror of its ``|v₀|⁻⁴`` fall above ``v_κ``.
 
-    ``w_κ / |v₀|⁴`` above ``v_κ`` (``w_κ ∫ κ² dτ`` while the speed stays near ``|v₀|``) and
-    ``w_κ |v₀|⁴ / v_κ⁸`` below it: symmetric in log-speed about ``v_κ``, zero at rest
-    (docs/pfp.md §5). Curvature is a property of motion; near rest the start velocity is
-    the first push out of rest or estimation noise, its normal no direction the robot is
-    committed to, and bending against it at the top weight ``w_κ / v_κ⁴`` kept a robot
-    starting from rest from turning toward its goal or around an obstacle.
+    Curvature is a property of motion: near rest the start velocity is the first push out of
+    rest or the velocity estimate's noise, and its normal no direction the robot is committed
+    to. Bent against it at the full weight, a plan from rest could hardly head for a goal
+    off that direction. The blend of the operator's and the bent answer is convex, so the
+    held start state and every hard row still hold exactly.
     """
-    return turn_weight / max(speed, turn_speed) ** 4 * min(speed / turn_speed, 1.0) ** 4
+    if speed >= fade_speed:
+        return 1.0
+    r = speed / fade_speed
+    return (r * r) * (r * r)
 
 
 def _turn_maps(planner: BTDPFPPlanner) -> tuple[FloatArray, ...]:
