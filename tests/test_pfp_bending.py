@@ -120,7 +120,7 @@ def test_bent_plan_keeps_the_start_state_at_any_speed(planner: BTDPFPPlanner, sp
     np.testing.assert_allclose(A @ bent, A @ eps, atol=1e-9 * np.abs(A @ eps).max())
 
 
-@pytest.mark.parametrize("speed", [0.002, 0.05, 0.09])
+@pytest.mark.parametrize("speed", [0.001, 0.025, 0.045])
 def test_the_bending_fades_out_toward_rest(planner: BTDPFPPlanner, speed: float) -> None:
     # below turn_fade_speed v_f the bent answer's share is (v/v_f)⁴: against the same
     # planner without the fade (v_f far below the speeds), on the same inputs
@@ -152,10 +152,10 @@ def _from_rest(turn_weight: float | None, noise: float) -> np.ndarray:
 
 @pytest.mark.skipif(not _accel.installed(), reason="numba (btd-qp[fast]) missing")
 def test_compiled_bending_equals_the_numpy_bending_at_low_speed(monkeypatch) -> None:
-    # start speeds in the fade (0.02, 0.08 m/s), at the top weight (0.3) and at the first
+    # start speeds in the fade (0.02, 0.04 m/s), at the top weight (0.3) and at the first
     # level (0.5): the kernel's branch of each against the numpy path's
     cfg = simulation_pfp_config(0.4, "simulation")
-    for noise in (0.02, 0.08, 0.3, 0.5):
+    for noise in (0.02, 0.04, 0.3, 0.5):
         cps = []
         for mode in ("numpy", "numba"):
             monkeypatch.setenv(_accel.ENV, mode)
@@ -166,7 +166,7 @@ def test_compiled_bending_equals_the_numpy_bending_at_low_speed(monkeypatch) -> 
         np.testing.assert_allclose(cps[1], cps[0], rtol=0, atol=1e-12 * scale, err_msg=noise)
 
 
-@pytest.mark.parametrize("noise", [0.02, 0.04])
+@pytest.mark.parametrize("noise", [0.01, 0.02])
 def test_a_start_from_rest_moves_toward_the_goal(noise: float) -> None:
     # the start velocity is estimation noise normal to the goal's direction; the old weight
     # (w_κ / v_κ⁴ at every speed below v_κ) bent against its normal, the goal's direction,

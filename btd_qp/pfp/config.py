@@ -164,8 +164,8 @@ class PFPConfig:
         ``v_κ`` [m/s], the speed below which the bending weight stops growing (default 0.5).
     turn_fade_speed : float
         ``v_f`` [m/s], ``0 < v_f ≤ v_κ``: below it the bending cost's answer is blended
-        with the unbent one with the share ``(|v₀| / v_f)⁴`` (default 0.1, the order of the
-        velocity estimates' uncertainty).
+        with the unbent one with the share ``(|v₀| / v_f)⁴`` (default 0.05, a tenth of
+        ``v_κ``; docs/pfp.md §5).
 
     Raises
     ------
@@ -211,7 +211,7 @@ class PFPConfig:
     field_uncertainty_cap: float | None = None
     turn_weight: float = 0.0
     turn_speed: float = 0.5
-    turn_fade_speed: float = 0.1
+    turn_fade_speed: float = 0.05
 
     # ------------------------------------------------------------------ validation
     def __post_init__(self) -> None:
