@@ -9,13 +9,16 @@ planner without it turns sharply at low speed before a goal.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 import scipy.linalg as sla
 
+from btd_qp import _accel
 from btd_qp.pfp import BTDPFPPlanner
+from btd_qp.pfp.prediction import ObjectEstimate
 from btd_qp.sim.loop import simulate, simulation_pfp_config
 from btd_qp.sim.montecarlo import run_seed
 from btd_qp.sim.world import ScenarioConfig, random_scenario
@@ -115,6 +118,65 @@ def test_bent_plan_keeps_the_start_state_at_any_speed(planner: BTDPFPPlanner, sp
             np.testing.assert_allclose(state, wanted, atol=1e-9)
     A = planner.operator.layout.A.toarray()
     np.testing.assert_allclose(A @ bent, A @ eps, atol=1e-9 * np.abs(A @ eps).max())
+
+
+@pytest.mark.parametrize("speed", [0.001, 0.025, 0.045])
+def test_the_bending_fades_out_toward_rest(planner: BTDPFPPlanner, speed: float) -> None:
+    # below turn_fade_speed v_f the bent answer's share is (v/v_f)⁴: against the same
+    # planner without the fade (v_f far below the speeds), on the same inputs
+    cfg = planner.config
+    unfaded = BTDPFPPlanner(dataclasses.replace(cfg, turn_fade_speed=1e-6))
+    base_cp, change, delta, eps, _ = _cycle_inputs(planner, speed, seed=7)
+    full = unfaded._bend(base_cp, change, delta, eps) - eps
+    share = (speed / cfg.turn_fade_speed) ** 4
+    assert np.abs(full).max() > 1e-2  # the cost does something at these speeds
+    np.testing.assert_allclose(
+        planner._bend(base_cp, change, delta, eps) - eps, share * full, rtol=0, atol=1e-12
+    )
+
+
+def _rest_plan(planner: BTDPFPPlanner, noise: float):
+    """One cycle from rest at the origin, the goal 6 m along x behind a 0.4 m disc at 1.8 m,
+    the velocity estimate ``noise`` m/s along y."""
+    robot = ObjectEstimate(np.array([0.0, 0.0, 0.0, noise]), np.diag([1e-3, 1e-3, 1e-2, 1e-2]), 0.4)
+    disc = ObjectEstimate(np.array([1.8, 0.0, 0.0, 0.0]), np.diag([1e-3, 1e-3, 1e-4, 1e-4]), 0.4)
+    return planner.plan(0.0, robot, [disc], np.array([6.0, 0.0]))
+
+
+def _from_rest(turn_weight: float | None, noise: float) -> np.ndarray:
+    """Planned positions [m] at 0.5, 1 and 2 s of :func:`_rest_plan`."""
+    over = {} if turn_weight is None else {"turn_weight": turn_weight}
+    plan = _rest_plan(BTDPFPPlanner(simulation_pfp_config(0.4, "simulation", **over)), noise)
+    return np.asarray(plan.trajectory(np.array([0.5, 1.0, 2.0])))
+
+
+@pytest.mark.skipif(not _accel.installed(), reason="numba (btd-qp[fast]) missing")
+def test_compiled_bending_equals_the_numpy_bending_at_low_speed(monkeypatch) -> None:
+    # start speeds in the fade (0.02, 0.04 m/s), at the top weight (0.3) and at the first
+    # level (0.5): the kernel's branch of each against the numpy path's
+    cfg = simulation_pfp_config(0.4, "simulation")
+    for noise in (0.02, 0.04, 0.3, 0.5):
+        cps = []
+        for mode in ("numpy", "numba"):
+            monkeypatch.setenv(_accel.ENV, mode)
+            planner = BTDPFPPlanner(cfg)
+            assert (planner._kernels is None) == (mode == "numpy")
+            cps.append(_rest_plan(planner, noise).trajectory.control_points)
+        scale = np.abs(cps[0]).max()
+        np.testing.assert_allclose(cps[1], cps[0], rtol=0, atol=1e-12 * scale, err_msg=noise)
+
+
+@pytest.mark.parametrize("noise", [0.01, 0.02])
+def test_a_start_from_rest_moves_toward_the_goal(noise: float) -> None:
+    # the start velocity is estimation noise normal to the goal's direction; the old weight
+    # (w_κ / v_κ⁴ at every speed below v_κ) bent against its normal, the goal's direction,
+    # and the plan covered 0.37 m of the 2.1 m toward the goal in its first second
+    free = _from_rest(0.0, noise)
+    bent = _from_rest(None, noise)
+    assert free[1, 0] > 1.5  # the free plan heads for the goal
+    np.testing.assert_array_less(0.95 * free[:, 0], bent[:, 0])
+    # and goes around the disc as the free plan does (the same side, clear of it)
+    assert np.all(np.sign(bent[:, 1]) == np.sign(free[:, 1]))
 
 
 class _Recording(BTDPFPPlanner):
