@@ -62,7 +62,7 @@ def band_factor(ab_t: np.ndarray, kl: int, ku: int) -> tuple:  # pragma: no cove
     return piv, info
 
 
-@numba.njit(cache=True, boundscheck=False, nogil=True)
+@numba.njit(cache=True, boundscheck=False, nogil=True, inline="always")
 def _swap_rows(b: np.ndarray, i: int, j: int) -> None:  # pragma: no cover - compiled
     if i != j:
         for c in range(b.shape[1]):
@@ -76,8 +76,9 @@ def band_solve(
     lu_t: np.ndarray, kl: int, ku: int, piv: np.ndarray, b: np.ndarray, trans: bool
 ) -> None:  # pragma: no cover - compiled
     """Solve ``A x = b`` (or ``Aᵀ x = b``) in place with :func:`band_factor`'s factors (or
-    LAPACK dgbtrf's, transposed); ``b`` (n, p) C-contiguous (LAPACK dgbtrs; as its BLAS
-    calls do, a zero multiplier is skipped)."""
+    LAPACK dgbtrf's, transposed); ``b`` (n, p) C-contiguous (LAPACK dgbtrs; a zero entry of
+    the factors is skipped: half the band is zero, and for finite ``b`` the result is the
+    same)."""
     n = lu_t.shape[0]
     p = b.shape[1]
     kv = kl + ku
@@ -105,19 +106,23 @@ def band_solve(
             for c in range(p):
                 acc = b[col, c]
                 for off in range(lo, 0, -1):
-                    acc -= lu_t[col, kv - off] * b[col - off, c]
+                    f = lu_t[col, kv - off]
+                    if f != 0.0:
+                        acc -= f * b[col - off, c]
                 b[col, c] = acc / lu_t[col, kv]
         for j in range(n - 2, -1, -1):
             km = min(kl, n - 1 - j)
             for c in range(p):
                 acc = b[j, c]
                 for i in range(1, km + 1):
-                    acc -= lu_t[j, kv + i] * b[j + i, c]
+                    f = lu_t[j, kv + i]
+                    if f != 0.0:
+                        acc -= f * b[j + i, c]
                 b[j, c] = acc
             _swap_rows(b, piv[j], j)
 
 
-@numba.njit(cache=True, boundscheck=False, nogil=True)
+@numba.njit(cache=True, boundscheck=False, nogil=True, inline="always")
 def _segment_dot(
     blocks: np.ndarray, x: np.ndarray, s: int, a: int, c: int
 ) -> float:  # pragma: no cover - compiled
@@ -131,7 +136,7 @@ def _segment_dot(
     return acc
 
 
-@numba.njit(cache=True, boundscheck=False, nogil=True)
+@numba.njit(cache=True, boundscheck=False, nogil=True, inline="always")
 def _block_dot(blocks: np.ndarray, x: np.ndarray, j: int, c: int) -> float:  # pragma: no cover
     """``(M x)[j, c]`` for the block-diagonal ``M`` of ``blocks`` (k, n+1, n+1)."""
     s = j // blocks.shape[1]
@@ -213,48 +218,42 @@ def kkt_residuals(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
-def square_solve(
-    lu_t: np.ndarray,
-    kl: int,
-    ku: int,
-    piv: np.ndarray,
-    perm: np.ndarray,
-    blocks: np.ndarray,
-    c2: float,
-    rhs: np.ndarray,
-) -> np.ndarray:  # pragma: no cover - compiled
-    """``[ε; μ]`` of the scaled KKT system when ``RA`` is square (docs/design.md, fact 1),
-    from the LU of ``P·RA`` (``P`` the row order ``perm``): ``ε`` from ``RA ε = rhs[N:]``,
-    ``μ`` from ``(RA)ᵀ μ = rhs[:N] − c2·M ε`` — what ``KKTSystem`` does with LAPACK; ``M``
-    given by its segment blocks (k, n+1, n+1)."""
-    n = lu_t.shape[0]
+def square_solve(system: tuple, rhs: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """``[ε; μ]`` (2N, p) of the scaled KKT system when ``RA`` is square (docs/design.md,
+    fact 1), for the scaled right-hand side ``rhs`` (2N, p): ``ε`` from ``RA ε = rhs[N:]``,
+    ``μ`` from ``(RA)ᵀ μ = rhs[:N] − 2c·M ε`` — what ``KKTSystem`` does with LAPACK.
+
+    ``system`` is the factorised shortcut ``(lu_t, kl, ku, piv, perm, blocks, c)``: the LU of
+    ``P·RA`` (``P`` the row order ``perm``) in :func:`band_factor`'s storage, ``M`` by its
+    segment blocks (k, n+1, n+1), and the cost scale ``c`` (``KKTSystem._square_system``).
+    """
+    perm = system[4]
+    n = perm.shape[0]
     p = rhs.shape[1]
-    eps = np.empty((n, p))  # C-contiguous: band_solve is compiled for that layout only
+    out = np.empty((2 * n, p))
+    eps = out[:n]  # C-contiguous: band_solve is compiled for that layout only
     t = np.empty((n, p))
     for i in range(n):
         for c in range(p):
             eps[i, c] = rhs[n + perm[i], c]
             t[i, c] = rhs[i, c]
-    return _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
+    _square_solve_into(system, out, t)
+    return out
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
 def _square_solve_into(
-    lu_t: np.ndarray,
-    kl: int,
-    ku: int,
-    piv: np.ndarray,
-    perm: np.ndarray,
-    blocks: np.ndarray,
-    c2: float,
-    eps: np.ndarray,
-    t: np.ndarray,
-) -> np.ndarray:  # pragma: no cover - compiled
-    """The square shortcut's two solves: ``eps`` (N, p) holds the constraint rows'
-    right-hand side in ``perm`` order and becomes ``ε``; ``t`` holds the cost rows' and
-    becomes ``P μ``, solved from ``(RA)ᵀ μ = t − c2·M ε``. Returns ``[ε; μ]`` (2N, p)."""
-    n = eps.shape[0]
-    p = eps.shape[1]
+    system: tuple, out: np.ndarray, t: np.ndarray
+) -> None:  # pragma: no cover - compiled
+    """The square shortcut's two solves (``system`` as :func:`square_solve` takes it) into
+    ``out = [ε; μ]`` (2N, p): ``out[:N]`` holds the constraint rows' right-hand side in
+    ``perm`` order and becomes ``ε``; ``t`` (N, p) holds the cost rows' and becomes ``P μ``,
+    solved from ``(RA)ᵀ μ = t − 2c·M ε``."""
+    lu_t, kl, ku, piv, perm, blocks, c = system
+    c2 = 2.0 * c
+    n = t.shape[0]
+    p = t.shape[1]
+    eps = out[:n]
     k, n1 = blocks.shape[0], blocks.shape[1]
     band_solve(lu_t, kl, ku, piv, eps, False)
     for s in range(k):
@@ -263,12 +262,9 @@ def _square_solve_into(
             for c in range(p):
                 t[j, c] = t[j, c] - c2 * _segment_dot(blocks, eps, s, a, c)
     band_solve(lu_t, kl, ku, piv, t, True)
-    out = np.empty((2 * n, p))
     for i in range(n):
         for c in range(p):
-            out[i, c] = eps[i, c]
             out[n + perm[i], c] = t[i, c]
-    return out
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -365,14 +361,7 @@ def square_factor(
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
 def square_solve_checked(
-    lu_t: np.ndarray,
-    kl: int,
-    ku: int,
-    piv: np.ndarray,
-    perm: np.ndarray,
-    blocks: np.ndarray,
-    c: float,
-    c2: float,
+    system: tuple,
     r: np.ndarray,
     top: np.ndarray,
     bottom: np.ndarray,
@@ -380,10 +369,10 @@ def square_solve_checked(
     a_ind: np.ndarray,
     a_ptr: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
-    """The square shortcut's solve (:func:`square_solve`) for *unscaled* right-hand sides
-    ``top`` (N, p) and ``bottom`` (N, p), with its residual check (:func:`kkt_residuals`)
-    in the same call, ``M`` given by its segment blocks; the products summed in the order
-    of :func:`kkt_residuals`.
+    """The square shortcut's solve (:func:`square_solve`, ``system`` as it takes it) for
+    *unscaled* right-hand sides ``top`` (N, p) and ``bottom`` (N, p), with its residual
+    check (:func:`kkt_residuals`) in the same call, ``A`` (CSR) and the row scales ``r``
+    (N,) given; the products summed in the order of :func:`kkt_residuals`.
 
     The scaled system's right-hand side is ``[c·top; r·bottom]``. Returns ``(x, prow,
     pcol, tcol, raw, max_eps, max_mu, max_ctop, max_rbottom, finite)``: ``x = [ε; μ]``
@@ -393,10 +382,13 @@ def square_solve_checked(
     per row; the largest ``|ε|``, ``|μ|``, ``|c·top|``, ``|r·bottom|``; whether ``x`` is
     finite.
     """
-    n = lu_t.shape[0]
+    perm, blocks, c = system[4], system[5], system[6]
+    c2 = 2.0 * c
+    n = perm.shape[0]
     p = bottom.shape[1]
     k, n1 = blocks.shape[0], blocks.shape[1]
-    eps = np.empty((n, p))
+    out = np.empty((2 * n, p))
+    eps = out[:n]  # ε is solved in place
     max_rb = 0.0
     for i in range(n):
         src = perm[i]
@@ -412,7 +404,7 @@ def square_solve_checked(
             ct = c * top[j, col]
             max_ct = max(max_ct, abs(ct))
             t[j, col] = ct
-    out = _square_solve_into(lu_t, kl, ku, piv, perm, blocks, c2, eps, t)
+    _square_solve_into(system, out, t)
     # the residuals of x, from A (CSR) and the blocks of M: all columns in one pass
     prow = np.zeros(n)
     raw = np.zeros(n)
@@ -480,9 +472,10 @@ def warm_up() -> None:
     kkt_residuals(blocks, 1.0, one, ind, ptr, r, col, col)
     lu = np.ones((1, 1))
     perm = np.zeros(1, np.int64)
-    square_solve(lu, 0, 0, piv[:1], perm, blocks, 1.0, col)
+    square_solve((lu, 0, 0, piv[:1], perm, blocks, 1.0), col)
     block_norms(blocks, one, ind, ptr, r, 1)
     key = np.zeros(1, np.int64)
     lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(one, ind, ptr, r, key, 1, blocks)
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
-    square_solve_checked(lu_t, kl, ku, piv, perm, blocks, 1.0, 1.0, r, top, bottom, one, ind, ptr)
+    system = (lu_t, kl, ku, piv, perm, blocks, 1.0)
+    square_solve_checked(system, r, top, bottom, one, ind, ptr)

@@ -82,8 +82,12 @@ def _kernels() -> Any:
     (numba unusable: the numpy path, with one warning)."""
     global _CHECK
     from . import _accel
+    from .exceptions import ConfigurationError
 
-    if _accel.requested() != "numba":
+    try:
+        if _accel.requested() != "numba":
+            return None
+    except ConfigurationError:  # a bad mode is reported where the mode is chosen, not here
         return None
     if _CHECK is None:
         try:
@@ -254,6 +258,8 @@ class _Plan:
         dims = np.concatenate([np.full(p, q, np.intp) for *_, p, q in self.cones] or [empty])
         self.cone_dims = dims
         self.cone_row_starts = np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(np.intp)
+        # cone i's rows in cone_F_idx: _cone_ptr[i] to _cone_ptr[i + 1] (CSR-like, n_c + 1)
+        self._cone_ptr = np.append(self.cone_row_starts[: dims.size], self.cone_F_idx.size)
         counts = [p for *_, p, _ in self.cones]
         self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
         self._set_values(data, program.P)
@@ -272,6 +278,9 @@ class _Plan:
             else np.zeros(0)
         )
         self.cone_floor = _RESOLUTION * self.cone_norms
+        # R and the cones as the compiled check takes them (btd_qp._check_kernels)
+        self.r_coo = (self._row_of, self._cols, data, self._abs, self.n_rows)
+        self.cones_coo = (self.cone_F_idx, self.cone_t_idx, self._cone_ptr, self.cone_norms)
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
@@ -408,21 +417,15 @@ class _Evaluation:
                 self.cone_rel,
             ) = kernels.evaluate(
                 np.ascontiguousarray(x, dtype=np.float64),
-                plan._row_of,
-                plan._cols,
-                plan._data,
-                plan.n_rows,
+                plan.r_coo,
                 plan.lin_idx,
                 plan.ineq_mask,
                 rhs,
                 plan.lin_norms,
                 plan.lin_floor,
-                plan.cone_F_idx,
-                plan.cone_t_idx,
-                plan.cone_row_starts,
+                plan.cones_coo,
                 g,
                 e,
-                plan.cone_norms,
                 plan.cone_floor,
                 self.coords,
             )
@@ -535,11 +538,7 @@ class _Evaluation:
                 self.kernels.kkt_error(
                     self.px,
                     np.ascontiguousarray(program.q, dtype=np.float64),
-                    plan._row_of,
-                    plan._cols,
-                    plan._data,
-                    plan._abs,
-                    plan.n_rows,
+                    plan.r_coo,
                     plan.eq_idx,
                     plan.ineq_idx,
                     np.ascontiguousarray(nu, dtype=np.float64),
@@ -547,12 +546,9 @@ class _Evaluation:
                     plan.lin_norms[m],
                     self.lin_signed[m],
                     self.lin_scale[m],
-                    plan.cone_F_idx,
-                    plan.cone_t_idx,
-                    plan.cone_row_starts,
+                    plan.cones_coo,
                     np.ascontiguousarray(w_all, dtype=np.float64),
                     np.ascontiguousarray(u_all, dtype=np.float64),
-                    plan.cone_norms,
                     self.cone_X,
                     self.cone_t,
                     self.cone_xnorm,
@@ -675,6 +671,23 @@ def _fail(
     )
 
 
+_TIGHTEN = "Tighten the solver's tolerances (settings='high') or use another method."
+
+
+def _rejected(
+    method: str, sol: Solution, finding: str, status: str, details: dict[str, float]
+) -> SolverFailedError:
+    """The error for a point that ``method`` reported solved (``sol.solver_status``) and the
+    check rejects: "<method> reported '<status>' but its point <finding>"; ``status`` and
+    ``details`` (the measured figures) as :class:`SolverFailedError` carries them."""
+    return SolverFailedError(
+        f"{method} reported '{sol.solver_status}' but its point {finding}",
+        method=method,
+        status=status,
+        details=details,
+    )
+
+
 def accept(
     program: ConvexProgram,
     sol: Solution,
@@ -726,44 +739,42 @@ def accept(
     worst, where, per_source = evaluation.relative()
     info["feasibility"] = worst
     if not worst <= feas_tol:  # NaN too
-        raise SolverFailedError(
-            f"{method} reported '{sol.solver_status}' but its point violates the "
-            f"constraints (largest relative violation {_fmt(worst)} in {where!r}, "
-            f"tolerance {_fmt(feas_tol)}); the answer is rejected. Tighten the solver's "
-            "tolerances (settings='high') or use another method.",
-            method=method,
-            status="constraint violation",
-            details=per_source,
+        raise _rejected(
+            method,
+            sol,
+            f"violates the constraints (largest relative violation {_fmt(worst)} in "
+            f"{where!r}, tolerance {_fmt(feas_tol)}); the answer is rejected. {_TIGHTEN}",
+            "constraint violation",
+            per_source,
         )
+    # the optimality figure: the distance from the closed form (equalities only) or the
+    # relative KKT residual; (figure, its key in the details, the finding's wording)
+    optimality: tuple[float, str, str] | None = None
     if not program.has_inequalities and closed_form is not None:
         exact = closed_form()
         size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
         error = float(np.abs(x - exact).max(initial=0.0)) / size
-        info["optimality"] = error
-        if error > opt_tol:
-            raise SolverFailedError(
-                f"{method} reported '{sol.solver_status}' but its point is not optimal: "
-                f"it differs from the closed form by {_fmt(error)} (relative; tolerance "
-                f"{_fmt(opt_tol)}). This problem has no inequalities: method='kkt' "
-                "solves it exactly.",
-                method=method,
-                status="not optimal",
-                details={"relative_error": error},
-            )
+        optimality = (
+            error,
+            "relative_error",
+            "it differs from the closed form by {} (relative; tolerance {}). This problem has "
+            "no inequalities: method='kkt' solves it exactly.",
+        )
     elif program.has_inequalities:
         error_kkt = evaluation.kkt_error(sol)
         if error_kkt is not None:
-            info["optimality"] = error_kkt
-            if not error_kkt <= opt_tol:  # NaN too
-                raise SolverFailedError(
-                    f"{method} reported '{sol.solver_status}' but its point is not "
-                    f"optimal: relative KKT residual {_fmt(error_kkt)} (stationarity, "
-                    f"complementarity; tolerance {_fmt(opt_tol)}). Tighten the solver's "
-                    "tolerances (settings='high') or use another method.",
-                    method=method,
-                    status="not optimal",
-                    details={"kkt_residual": error_kkt},
-                )
+            optimality = (
+                error_kkt,
+                "kkt_residual",
+                "relative KKT residual {} (stationarity, complementarity; tolerance {}). "
+                + _TIGHTEN,
+            )
+    if optimality is not None:
+        error, key, wording = optimality
+        info["optimality"] = error
+        if not error <= opt_tol:  # NaN too
+            finding = "is not optimal: " + wording.format(_fmt(error), _fmt(opt_tol))
+            raise _rejected(method, sol, finding, "not optimal", {key: error})
     return _result(program, sol, x, method, info, evaluation)
 
 
