@@ -193,6 +193,21 @@ def layout_with_plugins(
     return DeformationLayout(trajectory.breakpoints, tt, trajectory.degree, options=opts)
 
 
+def _program(
+    trajectory: PiecewiseBezier,
+    layout: DeformationLayout,
+    targets: ArrayLike,
+    constraints: Sequence[Constraint],
+    start_state: ArrayLike | None,
+) -> ConvexProgram:
+    """What :func:`deform` and :func:`cross_check` solve: ``trajectory`` on ``layout`` (from
+    :func:`layout_with_plugins`) through ``targets`` (m, d) [m], with the plugins' terms."""
+    problem = DeformationProblem(
+        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
+    )
+    return build_program(problem, constraints)
+
+
 def _as_constraints(constraints: Sequence[Constraint] | Constraint | None) -> list[Constraint]:
     if constraints is None:
         return []
@@ -282,10 +297,7 @@ def deform(
     limit = _check_time_limit(time_limit)
     t0 = time.perf_counter()
     layout = layout_with_plugins(trajectory, target_times, cons, layout_keywords, options)
-    problem = DeformationProblem(
-        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
-    )
-    program = build_program(problem, cons)
+    program = _program(trajectory, layout, targets, cons, start_state)
     t1 = time.perf_counter()
     result = solve_program(
         program,
@@ -471,10 +483,7 @@ def cross_check(
     cons = _as_constraints(constraints)
     specs = [parse_method(m) for m in (methods if methods is not None else available_methods())]
     layout = layout_with_plugins(trajectory, target_times, cons, layout_keywords, options)
-    problem = DeformationProblem(
-        trajectory, layout.target_times, targets, layout=layout, start_state=start_state
-    )
-    program = build_program(problem, cons)
+    program = _program(trajectory, layout, targets, cons, start_state)
     reference = "kkt" if not program.has_inequalities else "cvxpy:CLARABEL"
     ref = solve_program(program, reference, constraints=cons, time_limit=time_limit)
     scale = max(1.0, float(np.abs(ref.displacements).max()))
