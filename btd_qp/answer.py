@@ -688,14 +688,24 @@ def _rejected(
     )
 
 
+def check_tolerances(
+    solver_class: str, feasibility_tol: float | None = None, optimality_tol: float | None = None
+) -> tuple[float, float]:
+    """The check's ``(feasibility, optimality)`` tolerances (relative) for a solver class:
+    :data:`FEASIBILITY_TOL` and :data:`OPTIMALITY_TOL` of ``solver_class`` (the key of the
+    tables), a given ``feasibility_tol`` / ``optimality_tol`` overriding its class's."""
+    return (
+        FEASIBILITY_TOL[solver_class] if feasibility_tol is None else feasibility_tol,
+        OPTIMALITY_TOL[solver_class] if optimality_tol is None else optimality_tol,
+    )
+
+
 def accept(
     program: ConvexProgram,
     sol: Solution,
     method: str,
-    solver_class: str,
+    tolerances: tuple[float, float],
     *,
-    feasibility_tol: float | None = None,
-    optimality_tol: float | None = None,
     closed_form: Callable[[], NDArray[np.float64]] | None = None,
     diagnose: Callable[[], list[str]] | None = None,
 ) -> DeformationResult:
@@ -707,10 +717,9 @@ def accept(
     sol : Solution
     method : str
         Name used in messages and in the result.
-    solver_class : str
-        Key of the tolerance tables.
-    feasibility_tol, optimality_tol : float, optional
-        Override the class's tolerances.
+    tolerances : (float, float)
+        The largest accepted relative violation of a constraint row and relative distance
+        from optimality (:func:`check_tolerances`).
     closed_form : callable, optional
         Returns the exact ``x`` of an equality-only program (the optimality reference);
         ``None`` skips that comparison (the closed form itself).
@@ -726,8 +735,7 @@ def accept(
     x = sol.x
     assert x is not None
     checked_by_kkt = sol.info.get("checked_by") == "KKTSystem"
-    feas_tol = FEASIBILITY_TOL[solver_class] if feasibility_tol is None else feasibility_tol
-    opt_tol = OPTIMALITY_TOL[solver_class] if optimality_tol is None else optimality_tol
+    feas_tol, opt_tol = tolerances
     info: dict[str, Any] = {
         **sol.info,
         "solver_status": sol.solver_status,

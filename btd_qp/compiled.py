@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array
-from .answer import DeformationResult, accept
+from .answer import DeformationResult, accept, check_tolerances
 from .backends import check_supports, parse_method
 from .backends._patterns import PatternGrew, block_patterns, same_entries
 from .backends.kkt_ import KKTHandle
@@ -221,10 +221,10 @@ class CompiledDeformation:
             self.spec, sorted({c.name for c in self.constraints if c.kind == "conic"}), []
         )
         self.method = f"compiled:{self.spec.name}"
-        self._solver_class = self.spec.solver_class
         self._time_limit = _check_time_limit(time_limit)
         self._options = handle_options(self.spec, settings, solver_options, self._time_limit)
-        self._tols = (feasibility_tol, optimality_tol)
+        # the check's tolerances, resolved once (a given one overrides its solver class's)
+        self._tols = check_tolerances(self.spec.solver_class, feasibility_tol, optimality_tol)
         self.layout = self._make_layout(layout_or_reference, target_times, layout_options, options)
         self._prepare_btd_maps()
         self.compilations = 0
@@ -506,9 +506,7 @@ class CompiledDeformation:
             program,
             sol,
             self.method,
-            self._solver_class,
-            feasibility_tol=self._tols[0],
-            optimality_tol=self._tols[1],
+            self._tols,
             closed_form=None if self.spec.family == "kkt" else self._closed_form(program),
             diagnose=diagnosis if diagnose and self.constraints else None,
         )

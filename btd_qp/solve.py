@@ -16,7 +16,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array, show
-from .answer import FEASIBILITY_TOL, OPTIMALITY_TOL, TOLERANCES, DeformationResult, accept
+from .answer import (
+    FEASIBILITY_TOL,
+    OPTIMALITY_TOL,
+    TOLERANCES,
+    DeformationResult,
+    accept,
+    check_tolerances,
+)
 from .backends import (
     Handle,
     Method,
@@ -162,9 +169,7 @@ def solve_program(
         program,
         sol,
         spec.name,
-        spec.solver_class,
-        feasibility_tol=feasibility_tol,
-        optimality_tol=optimality_tol,
+        check_tolerances(spec.solver_class, feasibility_tol, optimality_tol),
         closed_form=None if spec.family == "kkt" else closed_form(program),
         diagnose=diagnosis if diagnose and cons else None,
     )
