@@ -524,7 +524,8 @@ def test_a_walker_met_by_the_wall_is_passed_more_often_with_the_corridors_settin
             state: [0, 0, 0]
         custom:
           time_limit: 20
-          planner: {repulsive_gain: 3.0, field_iterations: 3, displacement_time: 1.0}
+          planner:
+            {repulsive_gain: 3.0, field_iterations: 3, displacement_time: 1.0, turn_weight: 0.0}
         """,
         name="walker_by_the_wall",
     )

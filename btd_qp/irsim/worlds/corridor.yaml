@@ -50,7 +50,12 @@ custom:
   # The simulation preset's field displacement (3 iterations, T_d = 1 s; the adapter's
   # default is 2 and 0.7 s): walkers come head on and a dodge must clear a robot and a
   # walker sideways within about 2 s; nothing static stands in the robot's way here.
+  # No bending cost (turn_weight 0, docs/pfp.md §5): it stiffens the plan's first second
+  # against the sideways dodge of a head-on walker met soon after the start from rest
+  # (tests/test_irsim.py's staged walker, seeds 0-11: minimum clearance 0.085 m with it,
+  # 0.50 m without); this world, 20 seeds with 0.5 m jitter: 20/20 either way.
   planner:
     repulsive_gain: 3.0
     field_iterations: 3
     displacement_time: 1.0
+    turn_weight: 0.0
