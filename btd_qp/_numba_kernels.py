@@ -452,6 +452,124 @@ def square_solve_checked(
     return out, prow, pcol, tcol, raw, max_eps, max_mu, max_ct, max_rb, finite
 
 
+# ---------------------------------------------------------------- the layout and the problem
+# What btd_qp.problem builds with whole-array numpy operations, one pass per array here: the
+# same entries, written in the same order (the values are copies, negations and products of
+# the same operands, so equal to the last bit up to the order of a sum, tests/test_accel.py).
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def layout_rows(
+    seg: np.ndarray,
+    basis: np.ndarray,
+    sl: np.ndarray,
+    sr: np.ndarray,
+    n: int,
+    r0: int,
+    q0: int,
+    indices: np.ndarray,
+    data: np.ndarray,
+    indptr: np.ndarray,
+    row_max: np.ndarray,
+    key: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """The target rows ``0 … nh−1`` and the joint rows from ``r0`` (entries from ``q0``) of
+    ``A`` in CSR, their largest absolute entries and banded-order keys
+    (:meth:`btd_qp.problem.DeformationLayout._build_rows`): target ``j`` on segment
+    ``seg[j]`` holds ``basis[j]`` in columns ``seg[j](n+1) + 0 … n``; joint ``l`` a C0 row
+    (``1, −1`` in columns ``l(n+1) + n, n+1``) and a C1 row (``−sl, sl, sr, −sr`` in columns
+    ``l(n+1) + n−1, n, n+1, n+2``)."""
+    n1 = n + 1
+    nh = seg.shape[0]
+    for j in range(nh):
+        first = seg[j] * n1
+        q = j * n1
+        best = 0.0
+        for c in range(n1):
+            v = basis[j, c]
+            indices[q + c] = first + c
+            data[q + c] = v
+            a = abs(v)
+            if c == 0 or a > best:
+                best = a
+        indptr[j] = q
+        row_max[j] = best
+        key[j] = 2 * seg[j]
+    indptr[nh] = nh * n1
+    joints = sl.shape[0]
+    for l in range(joints):
+        q = q0 + 6 * l
+        base = l * n1
+        indices[q] = base + n
+        indices[q + 1] = base + n1
+        indices[q + 2] = base + n - 1
+        indices[q + 3] = base + n
+        indices[q + 4] = base + n1
+        indices[q + 5] = base + n1 + 1
+        data[q] = 1.0
+        data[q + 1] = -1.0
+        data[q + 2] = -sl[l]
+        data[q + 3] = sl[l]
+        data[q + 4] = sr[l]
+        data[q + 5] = -sr[l]
+        r = r0 + 2 * l
+        indptr[r + 1] = q + 2
+        indptr[r + 2] = q + 6
+        row_max[r] = 1.0
+        row_max[r + 1] = max(abs(sl[l]), abs(sr[l]))
+        key[r] = 2 * l + 1
+        key[r + 1] = 2 * l + 1
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def joint_rhs(q: np.ndarray, a: np.ndarray, h: np.ndarray) -> None:  # pragma: no cover
+    """``H = −C Q`` on the joint rows into ``h`` (joints, 2, d) from the reference's control
+    points ``q`` (k, n+1, d) and the joint rows' entries ``a`` (joints, 6), summed in column
+    order (:meth:`btd_qp.problem.DeformationProblem.equality_rhs`)."""
+    n = q.shape[1] - 1
+    for l in range(a.shape[0]):
+        for c in range(q.shape[2]):
+            h[l, 0, c] = q[l + 1, 0, c] - q[l, n, c]
+            acc = a[l, 2] * q[l, n - 1, c]
+            acc += a[l, 3] * q[l, n, c]
+            acc += a[l, 4] * q[l + 1, 0, c]
+            acc += a[l, 5] * q[l + 1, 1, c]
+            h[l, 1, c] = -acc
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def field_vectors(
+    targets: np.ndarray, basis: np.ndarray, seg: np.ndarray, q: np.ndarray
+) -> np.ndarray:  # pragma: no cover - compiled
+    """``v_j = T_j − Σ_i B_i(u_j) Q_i^(seg_j)``, shape (m, d) (the paper's field of vectors)."""
+    m, d = targets.shape
+    out = np.empty((m, d))
+    for j in range(m):
+        s = seg[j]
+        for c in range(d):
+            acc = 0.0
+            for i in range(basis.shape[1]):
+                acc += basis[j, i] * q[s, i, c]
+            out[j, c] = targets[j, c] - acc
+    return out
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def block_cost(blocks: np.ndarray, eps: np.ndarray) -> float:  # pragma: no cover - compiled
+    """``Σ_l Σ_c ε_lcᵀ M_l ε_lc`` of the segment blocks ``M_l`` (k, n+1, n+1) and
+    displacements ``ε`` (k, n+1, d)."""
+    total = 0.0
+    n1 = blocks.shape[1]
+    for s in range(blocks.shape[0]):
+        for i in range(n1):
+            for c in range(eps.shape[2]):
+                acc = 0.0
+                for j in range(n1):
+                    acc += blocks[s, i, j] * eps[s, j, c]
+                total += eps[s, i, c] * acc
+    return total
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel with the argument types that
     :class:`btd_qp.kkt.KKTSystem` passes — int32 indices, the layout's read-only row scales
@@ -479,3 +597,14 @@ def warm_up() -> None:
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
     system = (lu_t, kl, ku, piv, perm, blocks, 1.0)
     square_solve_checked(system, r, top, bottom, one, ind, ptr)
+    seg = np.zeros(1, np.int64)
+    for basis in (ro(np.ones((1, 2))), np.ones((1, 2))):  # all targets hard, or some
+        ind2, ptr2, key2 = np.zeros(8, np.int32), np.zeros(4, np.int32), np.zeros(3, np.int64)
+        ones = np.ones(1)
+        layout_rows(seg, basis, ones, ones, 1, 1, 2, ind2, np.ones(8), ptr2, np.ones(3), key2)
+    cp = ro(np.ones((2, 2, 1)))
+    joint_rhs(cp, np.ones((1, 6)), np.ones((1, 2, 1)))
+    for given in (ro(np.ones((1, 1))), np.ones((1, 1))):  # targets: the caller's array
+        field_vectors(given, ro(np.ones((1, 2))), seg, cp)
+    for eps in (ro(np.ones((1, 1, 1))), np.ones((1, 1, 1))):
+        block_cost(blocks, eps)

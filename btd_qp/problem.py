@@ -24,6 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from ._accel import band_kernels
 from ._validation import as_float_array, strictly_increasing
 from .bernstein import bernstein_basis, bernstein_gram, derivative_matrix, hodograph_gram
 from .exceptions import ConfigurationError, InvalidInputError, SingularLayoutError
@@ -389,14 +390,29 @@ class DeformationLayout:
         # eq. (9): target rows, Σ_i B_i(u_j) ε_i^(l_j) = T_j − α(t_j)
         basis = self.target_basis if nh == self.m else self.target_basis[hard_idx]
         seg_h = self.target_segments if nh == self.m else self.target_segments[hard_idx]
-        # (whole strided columns, here and below: numpy's inner loops are slow on short axes)
-        first_col = (seg_h * n1).astype(index, copy=False)
-        for c in range(n1):
-            np.add(first_col, index(c), out=indices[c : nh * n1 : n1])
-        data[: nh * n1] = basis.ravel()
-        np.multiply(np.arange(nh + 1), n1, out=indptr[: nh + 1])
-        _column_abs_max(basis, out=row_max[:nh])
-        np.multiply(seg_h, 2, out=key[:nh])
+        # eqs. (6)–(7): the joints' C1 factors (time or parametric continuity)
+        if self.continuity == "time":
+            sl, sr = n / h[:-1], n / h[1:]
+        else:
+            sl = sr = np.full(joints, float(n))
+        # the compiled kernels when the closed form uses them (btd_qp._accel): the target
+        # and joint rows in one pass each, the same entries (tests/test_accel.py)
+        nb = band_kernels(N + rows)
+        if nb is not None:
+            nb.layout_rows(
+                seg_h, basis, sl, sr, n, nh + n_end, nh * n1 + nnz_end,
+                indices, data, indptr, row_max, key,
+            )  # fmt: skip
+        else:
+            # (whole strided columns, here and below: numpy's inner loops are slow on short
+            # axes)
+            first_col = (seg_h * n1).astype(index, copy=False)
+            for c in range(n1):
+                np.add(first_col, index(c), out=indices[c : nh * n1 : n1])
+            data[: nh * n1] = basis.ravel()
+            np.multiply(np.arange(nh + 1), n1, out=indptr[: nh + 1])
+            _column_abs_max(basis, out=row_max[:nh])
+            np.multiply(seg_h, 2, out=key[:nh])
         blocks.append(_RowBlock("target", 0, nh))
         r, q = nh, nh * n1
 
@@ -416,11 +432,7 @@ class DeformationLayout:
 
         # eqs. (6)–(7): joints, interleaved (C0, C1) per joint as in the paper's H vector:
         # C0: ε_n^(l) − ε_0^(l+1); C1: sl (ε_n − ε_{n−1})^(l) − sr (ε_1 − ε_0)^(l+1)
-        if joints:
-            if self.continuity == "time":
-                sl, sr = n / h[:-1], n / h[1:]
-            else:
-                sl = sr = np.full(joints, float(n))
+        if joints and nb is None:
             # per joint l: columns l·n1 + (n, n1 | n−1, n, n1, n1+1), ascending in each row
             base_l = np.arange(joints, dtype=index) * index(n1)
             for c, offset in enumerate((n, n1, n - 1, n, n1, n1 + 1)):
@@ -443,6 +455,7 @@ class DeformationLayout:
             maxima[:, 0] = 1.0
             np.maximum(np.abs(sl), np.abs(sr), out=maxima[:, 1])
             np.bitwise_or(i, 1, out=key[r:])
+        if joints:
             blocks.append(_RowBlock("joints", r, r + 2 * joints))
             r += 2 * joints
         indptr[0] = 0
@@ -628,13 +641,19 @@ class DeformationLayout:
         """Raise :class:`SingularLayoutError` when the hard constraints are dependent."""
         n = self.degree
         hard = self.hard_index
-        tt = self.target_times[hard]
-        seg = self.target_segments[hard]
+        every = hard.size == self.m  # all targets hard: no copies
+        tt = self.target_times if every else self.target_times[hard]
+        seg = self.target_segments if every else self.target_segments[hard]
         # 1. two hard targets at the same instant (also across a joint, where C0 links them)
         if hard.size > 1:
-            order = np.argsort(tt, kind="stable")
-            gaps = np.diff(tt[order])
-            scale = self.durations[seg[order][1:]]
+            gaps = np.diff(tt)
+            if (gaps >= 0).all():  # in time order already (the usual case): the order is 0…
+                order = np.arange(tt.size)
+                scale = self.durations[seg[1:]]
+            else:
+                order = np.argsort(tt, kind="stable")
+                gaps = np.diff(tt[order])
+                scale = self.durations[seg[order][1:]]
             close = np.flatnonzero(gaps <= _SAME_INSTANT * scale)
             if close.size:
                 a, b = hard[order[close[0]]], hard[order[close[0] + 1]]
@@ -772,6 +791,12 @@ def _rebuild_layout(
     return DeformationLayout(breakpoints, target_times, degree, options=options)
 
 
+def _kernels(layout: DeformationLayout) -> Any:
+    """The compiled kernels (:mod:`btd_qp._numba_kernels`) when the closed form of
+    ``layout`` uses them (:func:`btd_qp._accel.band_kernels`), else ``None``: numpy."""
+    return band_kernels(layout.n_control + layout.n_rows)
+
+
 class DeformationProblem:
     """One BTD instance: a reference trajectory, target times and target points.
 
@@ -848,10 +873,18 @@ class DeformationProblem:
         self.targets = tg
         # v = T − α(t_j), α evaluated with the layout's segments and basis at the targets
         # (the same numbers as trajectory(target_times), computed once)
-        if layout.m:
+        nb = _kernels(layout)
+        if layout.m and nb is not None:
+            self.vectors: NDArray[np.float64] = nb.field_vectors(
+                np.ascontiguousarray(tg),
+                layout.target_basis,
+                layout.target_segments,
+                trajectory.control_points,
+            )
+        elif layout.m:
             cp = trajectory.control_points[layout.target_segments]  # (m, n+1, d)
             at_targets = np.einsum("mi,mid->md", layout.target_basis, cp)
-            self.vectors: NDArray[np.float64] = tg - at_targets
+            self.vectors = tg - at_targets
         else:
             self.vectors = tg
         self.start_change: NDArray[np.float64] = layout.start_change(trajectory, start_state)
@@ -899,9 +932,12 @@ class DeformationProblem:
             ptr = lay.A.indptr
             a = lay.A.data[ptr[jb.start] : ptr[jb.stop]].reshape(-1, 6)  # per joint: C0 2, C1 4
             h = rhs[jb.start : jb.stop].reshape(-1, 2, self.dim)
+            nb = _kernels(lay)
+            if nb is not None:
+                nb.joint_rhs(q, a, h)
             c1 = np.empty(lay.k - 1)
             term = np.empty_like(c1)
-            for c in range(self.dim):
+            for c in range(self.dim if nb is None else 0):  # numpy: the same sums, by column
                 left, right = q[:-1, :, c], q[1:, :, c]
                 np.subtract(right[:, 0], left[:, n], out=h[:, 0, c])  # −(ε_n^(l) − ε_0^(l+1))
                 np.multiply(a[:, 2], left[:, n - 1], out=c1)
@@ -932,7 +968,11 @@ class DeformationProblem:
         eps3 = np.asarray(displacements, dtype=np.float64).reshape(lay.k, lay.degree + 1, -1)
         eps = eps3.reshape(-1, self.dim)
         # Σ_l ε_lᵀ (M_l ε_l): one batched product of the segment blocks, then a dot
-        value = float(np.vdot(eps3, np.matmul(lay.cost_blocks, eps3)))
+        nb = _kernels(lay)
+        if nb is not None and eps3.flags.c_contiguous:
+            value = float(nb.block_cost(lay.cost_blocks, eps3))
+        else:
+            value = float(np.vdot(eps3, np.matmul(lay.cost_blocks, eps3)))
         if lay.soft_index.size:
             res = lay.J[lay.soft_index] @ eps - self.vectors[lay.soft_index]
             value += float(np.sum(lay.target_weights[lay.soft_index] * np.sum(res**2, axis=1)))

@@ -1,0 +1,95 @@
+"""The compiled assembly of the layout and the problem (numba) equals the numpy one.
+
+``DeformationLayout`` writes ``A`` straight into CSR arrays, and ``DeformationProblem`` forms
+the field of vectors, the joint rows' ``H = −C Q`` and the cost; with the compiled kernels on
+(``BTD_QP_ACCELERATOR=numba``) each is one compiled pass. Both paths must give the same
+matrix (entries, structure, row scales, banded-order keys) and the same numbers, to 1e-12
+relative; the cost is also checked against ``Σ_c ε_cᵀ M ε_c`` with the sparse ``M``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btd_qp import DeformationProblem, _accel
+from btd_qp.exceptions import SingularLayoutError
+from btd_qp.problem import DeformationLayout, block_diagonal
+
+from .conftest import random_curve
+from .test_accel import CLOSED_FORM_LAYOUTS, _closed_form_case, numba_only
+
+
+def _build(monkeypatch, mode: str, degree: int, options: dict, kind: str, k: int):
+    monkeypatch.setenv(_accel.ENV, mode)
+    layout, problem = _closed_form_case(degree, options, kind, seed=3 * degree + k, k=k)
+    assert (_accel.band_kernels(layout.n_control + layout.n_rows) is None) == (mode == "numpy")
+    return layout, problem
+
+
+def _close(got: np.ndarray, want: np.ndarray) -> None:
+    assert got.shape == want.shape
+    assert np.abs(got - want).max(initial=0.0) <= 1e-12 * np.abs(want).max(initial=1e-300)
+
+
+@numba_only
+@pytest.mark.parametrize("k", [2, 40])
+@pytest.mark.parametrize(
+    ("degree", "options", "kind"),
+    [
+        *CLOSED_FORM_LAYOUTS,
+        (2, {"soft_weight": 3.0}, "square"),
+        (3, {"continuity": "parametric"}, "free"),
+    ],
+)
+def test_compiled_layout_and_problem_equal_numpy(monkeypatch, degree, options, kind, k) -> None:
+    slow, p_slow = _build(monkeypatch, "numpy", degree, options, kind, k)
+    fast, p_fast = _build(monkeypatch, "numba", degree, options, kind, k)
+    # the same CSR arrays (structure exactly, entries to 1e-12), row scales and keys
+    for name in ("indices", "indptr"):
+        np.testing.assert_array_equal(getattr(fast.A, name), getattr(slow.A, name))
+    assert fast.A.indices.dtype == slow.A.indices.dtype
+    _close(fast.A.data, slow.A.data)
+    _close(fast.row_scale, slow.row_scale)
+    np.testing.assert_array_equal(fast._row_key, slow._row_key)
+    assert [(b.kind, b.start, b.stop) for b in fast.blocks] == [
+        (b.kind, b.start, b.stop) for b in slow.blocks
+    ]
+    # the row maxima are those of the matrix itself (an independent reduction)
+    dense = slow.A.toarray()
+    _close(fast._row_max, np.abs(dense).max(axis=1))
+    # the problem: field of vectors (against evaluating the curve), H, the cost
+    _close(p_fast.vectors, p_slow.vectors)
+    _close(p_fast.vectors, p_slow.targets - p_slow.trajectory(p_slow.target_times))
+    _close(p_fast.equality_rhs(), p_slow.equality_rhs())
+    eps = np.random.default_rng(k).normal(size=p_slow.trajectory.control_points.shape)
+    want = p_slow.cost(eps)
+    assert abs(p_fast.cost(eps) - want) <= 1e-12 * abs(want)
+    flat = eps.reshape(-1, 2)
+    gram = block_diagonal(slow.cost_blocks)  # M without the soft-target penalty
+    direct = sum(float(flat[:, c] @ (gram @ flat[:, c])) for c in range(2))
+    soft = slow.soft_index
+    if soft.size:  # w_j ||S_ε(α(t_j)) − T_j||², from the evaluation rows
+        res = slow.J[soft] @ flat - p_slow.vectors[soft]
+        direct += float(np.sum(slow.target_weights[soft] * np.sum(res**2, axis=1)))
+    assert abs(p_fast.cost(eps) - direct) <= 1e-12 * abs(direct)
+    # a non-contiguous eps takes the numpy path with the same value
+    wide = np.repeat(eps, 2, axis=2)[:, :, ::2]
+    assert abs(p_fast.cost(wide) - want) <= 1e-12 * abs(want)
+
+
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_same_instant_targets_found_in_any_order(monkeypatch, mode) -> None:
+    """The check of hard targets at the same instant, with the times in order (no sort) and
+    shuffled (sorted first): the same error."""
+    monkeypatch.setenv(_accel.ENV, mode)
+    traj = random_curve(np.random.default_rng(0), 30, 3)
+    bp = traj.breakpoints
+    times = 0.5 * (bp[:-1] + bp[1:])
+    times = np.r_[times[:10], times[9], times[10:]]  # target 10 repeats target 9
+    for order in (np.arange(times.size), np.random.default_rng(1).permutation(times.size)):
+        with pytest.raises(SingularLayoutError, match="same instant"):
+            DeformationLayout(bp, times[order], 3)
+    fine = DeformationLayout(bp, np.delete(times, 10)[::-1], 3)  # reversed: sorted first
+    problem = DeformationProblem(traj, fine.target_times, traj(fine.target_times), layout=fine)
+    assert np.abs(problem.vectors).max() <= 1e-12 * np.abs(traj.control_points).max()
