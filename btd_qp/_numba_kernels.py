@@ -309,6 +309,7 @@ def square_factor(
     key: np.ndarray,
     n_keys: int,
     blocks: np.ndarray,
+    work: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
     """The band of ``RA`` (square, CSR) with its rows in segment order, in the storage of
     :func:`band_factor`, factorised by it: what ``KKTSystem._make_square_banded`` does with
@@ -319,7 +320,9 @@ def square_factor(
 
     Also the check's normwise scales: the largest absolute row sum of ``M`` (its segment
     blocks) and column sum of ``RA``. Returns ``(ab_t, perm, inv, lower, upper, piv, info,
-    m_max, a_max)``, ``ab_t`` factorised.
+    m_max, a_max)``, ``ab_t`` factorised, a view of the first ``n·width`` entries of the
+    buffer ``work`` (1-D; memory already touched is faster to fill than fresh pages). When
+    ``work`` is shorter, nothing is filled: ``info`` is ``−n·width``, the length needed.
     """
     n = a_ptr.shape[0] - 1
     start = np.zeros(n_keys + 1, np.int64)
@@ -342,7 +345,20 @@ def square_factor(
             lower = max(lower, off)
             upper = max(upper, -off)
     width = 2 * lower + upper + 1
-    ab_t = np.zeros((n, width))
+    if work.shape[0] < n * width:
+        return (
+            work[:0].reshape((0, width)),
+            perm,
+            inv,
+            lower,
+            upper,
+            np.empty(0, np.int32),
+            -n * width,
+            0.0,
+            0.0,
+        )
+    ab_t = work[: n * width].reshape((n, width))
+    ab_t[:] = 0.0
     cols = np.zeros(n)
     for i in range(n):
         ri = r[i]
@@ -593,7 +609,9 @@ def warm_up() -> None:
     square_solve((lu, 0, 0, piv[:1], perm, blocks, 1.0), col)
     block_norms(blocks, one, ind, ptr, r, 1)
     key = np.zeros(1, np.int64)
-    lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(one, ind, ptr, r, key, 1, blocks)
+    lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(
+        one, ind, ptr, r, key, 1, blocks, np.empty(1)
+    )
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
     system = (lu_t, kl, ku, piv, perm, blocks, 1.0)
     square_solve_checked(system, r, top, bottom, one, ind, ptr)

@@ -9,6 +9,7 @@ whose LU factorisation costs O(k) (fact 6).
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -95,6 +96,24 @@ class _Banded:
     upper: int
     lu: NDArray[np.float64]  # LAPACK gbtrf factors, shape (2·lower + upper + 1, size)
     piv: NDArray[np.int32]
+
+
+# The band buffer of the last compiled square factorisation (btd_qp._numba_kernels.
+# square_factor): the next one of at most its size refills it when no system holds it any
+# more, instead of touching fresh pages (their first touch costs as much as the fill).
+_SPARE: list[NDArray[np.float64]] = []
+_NO_SPARE = np.empty(0)
+
+
+def _spare_band() -> NDArray[np.float64]:
+    """The spare band buffer when no :class:`KKTSystem` uses it (its factors are views of it),
+    else an empty array; taken off the list (one thread at a time gets it)."""
+    try:
+        work = _SPARE.pop()
+    except IndexError:
+        return _NO_SPARE
+    # references: this name and getrefcount's argument; more = factors alive in a system
+    return work if sys.getrefcount(work) <= 2 else _NO_SPARE
 
 
 class KKTSystem:
@@ -212,9 +231,18 @@ class KKTSystem:
         lay = self.layout
         key = lay._row_key  # local rows of segment l, then its joint rows
         if self._nb is not None:
+            work = _spare_band()
+            args = (ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k, self._blocks)
             ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
-                ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k, self._blocks
+                *args, work
             )
+            if info < 0:  # the buffer is too short: a new one of the length needed
+                work = np.empty(-info)
+                ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
+                    *args, work
+                )
+            if not _SPARE:
+                _SPARE.append(work)
             self._block_norms = (2.0 * self._c * m_max, float(a_max))
             return self._checked(ab_t.T, piv, info, lower, upper, perm, inv)
         perm = np.argsort(key, kind="stable")

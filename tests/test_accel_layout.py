@@ -93,3 +93,39 @@ def test_same_instant_targets_found_in_any_order(monkeypatch, mode) -> None:
     fine = DeformationLayout(bp, np.delete(times, 10)[::-1], 3)  # reversed: sorted first
     problem = DeformationProblem(traj, fine.target_times, traj(fine.target_times), layout=fine)
     assert np.abs(problem.vectors).max() <= 1e-12 * np.abs(traj.control_points).max()
+
+
+@numba_only
+def test_spare_band_is_reused_only_when_free(monkeypatch) -> None:
+    """The compiled square factorisation refills the band buffer of the last system once it
+    is discarded, never one whose factors are alive: every system keeps its own answer,
+    equal to that of a fresh buffer."""
+    import gc
+
+    from btd_qp import KKTSystem, kkt
+
+    def address(system: KKTSystem) -> int:
+        return system._square.lu.__array_interface__["data"][0]
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    layout, problem = _closed_form_case(2, {}, "square", seed=5, k=50)
+    small, p_small = _closed_form_case(2, {}, "square", seed=6, k=30)
+    first = KKTSystem(layout)
+    want = first.solve(problem)
+    kept = first._square.lu.copy()
+    second = KKTSystem(layout)  # first alive: a buffer of its own
+    assert not np.shares_memory(first._square.lu, second._square.lu)
+    freed = address(second)
+    del second
+    gc.collect()
+    third = KKTSystem(small)  # smaller: the free buffer of the second refilled
+    assert address(third) == freed
+    np.testing.assert_array_equal(first._square.lu, kept)  # untouched
+    for got, ref in zip(first.solve(problem), want, strict=True):
+        np.testing.assert_array_equal(got, ref)
+    monkeypatch.setattr(kkt, "_SPARE", [])  # a fresh buffer: the same factors and answer
+    fresh = KKTSystem(small)
+    assert address(fresh) != address(third)
+    np.testing.assert_array_equal(third._square.lu, fresh._square.lu)
+    for got, ref in zip(third.solve(p_small), fresh.solve(p_small), strict=True):
+        np.testing.assert_array_equal(got, ref)
