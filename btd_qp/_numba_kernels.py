@@ -384,9 +384,11 @@ def square_solve_checked(
     a_data: np.ndarray,
     a_ind: np.ndarray,
     a_ptr: np.ndarray,
+    work: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
     """The square shortcut's solve (:func:`square_solve`, ``system`` as it takes it) for
-    *unscaled* right-hand sides ``top`` (N, p) and ``bottom`` (N, p), with its residual
+    *unscaled* right-hand sides ``top`` (N, p; or (0, p): zeros, none read) and ``bottom``
+    (N, p), the workspace ``work`` (1-D, of length ≥ N·p, else one is made), with its residual
     check (:func:`kkt_residuals`) in the same call, ``A`` (CSR) and the row scales ``r``
     (N,) given; the products summed in the order of :func:`kkt_residuals`.
 
@@ -413,11 +415,14 @@ def square_solve_checked(
             v = ri * bottom[src, col]
             eps[i, col] = v
             max_rb = max(max_rb, abs(v))
-    t = np.empty((n, p))
+    if work.shape[0] < n * p:
+        work = np.empty(n * p)
+    t = work[: n * p].reshape((n, p))
+    has_top = top.shape[0] > 0
     max_ct = 0.0
     for j in range(n):
         for col in range(p):
-            ct = c * top[j, col]
+            ct = c * top[j, col] if has_top else 0.0
             max_ct = max(max_ct, abs(ct))
             t[j, col] = ct
     _square_solve_into(system, out, t)
@@ -457,7 +462,10 @@ def square_solve_checked(
             j = base + a
             for col in range(p):
                 acc = _segment_dot(blocks, out, s, a, col)
-                res = abs(c2 * acc + grad[j, col] - c * top[j, col])
+                res = c2 * acc + grad[j, col]
+                if has_top:
+                    res -= c * top[j, col]
+                res = abs(res)
                 tcol[col] = max(tcol[col], res)
                 e = abs(out[j, col])
                 if e > max_eps:
@@ -614,7 +622,8 @@ def warm_up() -> None:
     )
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
     system = (lu_t, kl, ku, piv, perm, blocks, 1.0)
-    square_solve_checked(system, r, top, bottom, one, ind, ptr)
+    for given_top in (top, np.zeros((0, 1))):  # soft targets, or none
+        square_solve_checked(system, r, given_top, bottom, one, ind, ptr, np.empty(1))
     seg = np.zeros(1, np.int64)
     for basis in (ro(np.ones((1, 2))), np.ones((1, 2))):  # all targets hard, or some
         ind2, ptr2, key2 = np.zeros(8, np.int32), np.zeros(4, np.int32), np.zeros(3, np.int64)

@@ -101,15 +101,19 @@ class _Banded:
 # The band buffer of the last compiled square factorisation (btd_qp._numba_kernels.
 # square_factor): the next one of at most its size refills it when no system holds it any
 # more, instead of touching fresh pages (their first touch costs as much as the fill).
+# Also the workspace of the compiled square solve (square_solve_checked), free after it.
 _SPARE: list[NDArray[np.float64]] = []
+_SPARE_T: list[NDArray[np.float64]] = []
 _NO_SPARE = np.empty(0)
+_NO_TOP = np.zeros((0, 1))  # the compiled square solve without soft targets: top is zero
 
 
-def _spare_band() -> NDArray[np.float64]:
-    """The spare band buffer when no :class:`KKTSystem` uses it (its factors are views of it),
-    else an empty array; taken off the list (one thread at a time gets it)."""
+def _spare(pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """The spare buffer of ``pool`` when nothing uses it (the band: no :class:`KKTSystem`'s
+    factors are views of it), else an empty array; taken off the list (one thread at a time
+    gets it)."""
     try:
-        work = _SPARE.pop()
+        work = pool.pop()
     except IndexError:
         return _NO_SPARE
     # references: this name and getrefcount's argument; more = factors alive in a system
@@ -231,7 +235,7 @@ class KKTSystem:
         lay = self.layout
         key = lay._row_key  # local rows of segment l, then its joint rows
         if self._nb is not None:
-            work = _spare_band()
+            work = _spare(_SPARE)
             args = (ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k, self._blocks)
             ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
                 *args, work
@@ -572,25 +576,35 @@ class KKTSystem:
         return x, acc
 
     def _solve_square_compiled(
-        self, problem: DeformationProblem, top: _Array, bottom: _Array
+        self, problem: DeformationProblem, top: _Array | None, bottom: _Array
     ) -> tuple[_Array, Accuracy, NDArray[np.float64] | None]:
         """:meth:`solve_checked` of the square shortcut in one compiled pass
         (:func:`btd_qp._numba_kernels.square_solve_checked`): the solve, the residuals and the
         scales at once; also the constraint rows' largest unscaled residual per row, shape
-        (rows,) (``None`` after a refinement step)."""
+        (rows,) (``None`` after a refinement step). ``top`` ``None``: zeros (no soft
+        targets)."""
         system = self._square_system
         assert system is not None and self._nb is not None
         A = self._A
+        # no soft targets: a zero top is not read (nor formed: fresh zero pages cost faults)
+        given = np.ascontiguousarray(top) if top is not None else _NO_TOP
+        work = _spare(_SPARE_T)
+        if work.shape[0] < bottom.size:
+            work = np.empty(bottom.size)
         x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite = (
             self._nb.square_solve_checked(
-                system, self._r, np.ascontiguousarray(top), np.ascontiguousarray(bottom),
-                A.data, A.indices, A.indptr,
+                system, self._r, given, np.ascontiguousarray(bottom),
+                A.data, A.indices, A.indptr, work,
             )
         )  # fmt: skip
+        if not _SPARE_T:
+            _SPARE_T.append(work)
         scale = self.data_scale(problem, bottom, scaled_max=max_rb)
         acc = self._reduce(prow, pcol, tcol, max_eps, max_mu, max_top, finite, scale)
         if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:
             return x, acc, raw
+        if top is None:
+            top = problem.cost_linear()
         x, acc = self._refined(x, self.scaled_rhs(top, bottom), acc, "max", scale)
         return x, acc, None
 
@@ -659,8 +673,12 @@ class KKTSystem:
             As :meth:`solve`.
         """
         lay = self.layout
-        top, bottom = problem.cost_linear(), problem.equality_rhs()
+        bottom = problem.equality_rhs()
         raw = None
+        if check and self._square_system is not None:
+            top = problem.cost_linear() if lay.soft_index.size else None  # None: zeros
+        else:
+            top = problem.cost_linear()
         if check:
             if self._square_system is not None:
                 x, acc, raw = self._solve_square_compiled(problem, top, bottom)
