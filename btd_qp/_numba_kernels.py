@@ -483,6 +483,61 @@ def square_solve_checked(
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
+def locate_targets(
+    bp: np.ndarray, tt: np.ndarray, h: np.ndarray, n: int
+) -> tuple:  # pragma: no cover - compiled
+    """Each target's segment (the last breakpoint ``<= t``, clipped to ``0 … k−1``: numpy's
+    ``searchsorted(bp, t, "right") − 1``), its ``u = clip((t − τ_l)/h_l, 0, 1)`` and the
+    Bernstein basis at ``u``, shape (m, n+1), with the products of
+    :func:`btd_qp.problem._bernstein_columns` in its order
+    (:meth:`btd_qp.problem.DeformationLayout._locate_targets`). Returns ``(seg, u, basis)``."""
+    m = tt.shape[0]
+    k = bp.shape[0] - 1
+    seg = np.empty(m, np.intp)
+    u = np.empty(m)
+    basis = np.empty((m, n + 1))
+    binom = np.empty(n + 1)
+    binom[0] = 1.0
+    for i in range(1, n + 1):
+        binom[i] = binom[i - 1] * (n - i + 1) / i  # C(n, i), exact for the degrees used
+    for j in range(m):
+        t = tt[j]
+        lo, hi = 0, k + 1  # the first breakpoint > t, by bisection
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if bp[mid] <= t:
+                lo = mid + 1
+            else:
+                hi = mid
+        s = min(max(lo - 1, 0), k - 1)
+        seg[j] = s
+        x = (t - bp[s]) / h[s]
+        x = min(max(x, 0.0), 1.0)
+        u[j] = x
+        v = 1.0 - x
+        basis[j, 0] = 1.0
+        for i in range(1, n + 1):
+            basis[j, i] = basis[j, i - 1] * x
+        power_v = 1.0
+        for i in range(n - 1, -1, -1):
+            power_v *= v
+            basis[j, i] *= power_v
+            if 0 < i < n:
+                basis[j, i] *= binom[i]
+    return seg, u, basis
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
+def row_scales(row_max: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """``1/max_j |A_ij|`` per row, 1 for an empty row (``DeformationLayout.row_scale``)."""
+    out = np.empty(row_max.shape[0])
+    for i in range(row_max.shape[0]):
+        a = row_max[i]
+        out[i] = 1.0 / (a if a > 0 else 1.0)
+    return out
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True)
 def layout_rows(
     seg: np.ndarray,
     basis: np.ndarray,
@@ -635,3 +690,7 @@ def warm_up() -> None:
         field_vectors(given, ro(np.ones((1, 2))), seg, cp)
     for eps in (ro(np.ones((1, 1, 1))), np.ones((1, 1, 1))):
         block_cost(blocks, eps)
+    bp = ro(np.array([0.0, 1.0, 2.0]))
+    for given_t in (ro(np.array([0.5])), np.array([0.5])):  # the caller's target times
+        locate_targets(bp, given_t, ro(np.ones(2)), 2)
+    row_scales(np.ones(1))

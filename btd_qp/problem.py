@@ -332,9 +332,20 @@ class DeformationLayout:
                 f"target {j} at t = {tt[j]!r} s is outside the horizon [{bp[0]!r}, {bp[-1]!r}] s"
                 + (f" ({outside.size} targets outside in all)" if outside.size > 1 else "")
             )
-        seg = np.clip(np.searchsorted(bp, tt, side="right") - 1, 0, self.k - 1)
+        # the compiled kernels when the closed form uses them: the segments, u and the
+        # Bernstein basis (target_basis) in one pass, the same numbers (tests/test_accel.py)
+        nb = band_kernels(self.k * (self.degree + 1) + tt.shape[0] + 2 * self.k)  # ~ its size
+        if nb is not None:
+            seg, u, basis = nb.locate_targets(
+                np.ascontiguousarray(bp), np.ascontiguousarray(tt), self.durations, self.degree
+            )
+            basis.setflags(write=False)
+            self.__dict__["target_basis"] = basis
+        else:
+            seg = np.clip(np.searchsorted(bp, tt, side="right") - 1, 0, self.k - 1)
+            u = np.clip((tt - bp[seg]) / self.durations[seg], 0, 1)
         self.target_segments: NDArray[np.intp] = seg
-        self.target_u: NDArray[np.float64] = np.clip((tt - bp[seg]) / self.durations[seg], 0, 1)
+        self.target_u: NDArray[np.float64] = u
 
     def _build_rows(self) -> None:
         """Assemble ``A`` (eqs. 6–9) in the paper's block order, directly as CSR.
@@ -775,7 +786,8 @@ class DeformationLayout:
         """Per-row scale ``r_i = 1/max_j |A_ij|`` (equilibrates the C1 rows' ``n/h``); the
         maxima come from the row formulas (:meth:`_build_rows`), read-only."""
         a = self._row_max
-        scale = 1.0 / np.where(a > 0, a, 1.0)
+        nb = band_kernels(self.n_control + self.n_rows)
+        scale = nb.row_scales(a) if nb is not None else 1.0 / np.where(a > 0, a, 1.0)
         scale.setflags(write=False)
         return scale
 

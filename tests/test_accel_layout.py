@@ -129,3 +129,29 @@ def test_spare_band_is_reused_only_when_free(monkeypatch) -> None:
     np.testing.assert_array_equal(third._square.lu, fresh._square.lu)
     for got, ref in zip(third.solve(p_small), fresh.solve(p_small), strict=True):
         np.testing.assert_array_equal(got, ref)
+
+
+@numba_only
+@pytest.mark.parametrize("degree", [2, 3, 5])
+def test_compiled_target_location_equals_numpy(monkeypatch, degree) -> None:
+    """Segments, ``u`` and the Bernstein basis of targets anywhere, at the joints (the later
+    segment), at both ends and just inside them: the compiled pass gives numpy's numbers;
+    the basis sums to one and matches :func:`btd_qp.bernstein.bernstein_basis`."""
+    from btd_qp.bernstein import bernstein_basis
+
+    rng = np.random.default_rng(degree)
+    bp = np.cumsum(np.r_[0.3, rng.uniform(0.1, 2.0, size=12)])
+    times = np.r_[bp, bp[0] + 1e-15, bp[-1] - 1e-13, rng.uniform(bp[0], bp[-1], size=40)]
+    got = {}
+    for mode in ("numpy", "numba"):
+        monkeypatch.setenv(_accel.ENV, mode)
+        lay = DeformationLayout(bp, times[::-1][::2], degree, target_weights=0.0)  # strided
+        got[mode] = (lay.target_segments, lay.target_u, lay.target_basis, lay.row_scale)
+    for fast, slow in zip(got["numba"], got["numpy"], strict=True):
+        assert fast.dtype == slow.dtype
+        _close(fast, slow)
+    seg, u, basis, _ = got["numba"]
+    t = times[::-1][::2]
+    np.testing.assert_array_equal(seg, np.clip(np.searchsorted(bp, t, "right") - 1, 0, 11))
+    _close(basis, bernstein_basis(degree, u))
+    _close(basis.sum(axis=1), np.ones(t.size))
