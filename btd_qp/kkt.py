@@ -623,10 +623,9 @@ class KKTSystem:
         if scaled_max is None:
             bottom = problem.equality_rhs() if rhs is None else rhs
             scaled_max = float(np.abs(self._r[:, None] * bottom).max(initial=0.0))
-        scale = scaled_max
-        scale = max(scale, float(np.abs(problem.vectors).max(initial=0.0)))
+        scale = max(scaled_max, _abs_max(problem.vectors))
         if lay.structural.any():
-            scale = max(scale, float(np.abs(problem.trajectory.control_points).max()))
+            scale = max(scale, _abs_max(problem.trajectory.control_points))
         return scale
 
     def solve(self, problem: DeformationProblem, *, check: bool = True) -> tuple[NDArray, NDArray]:
@@ -767,6 +766,12 @@ class KKTSystem:
     def solution_maps(self) -> tuple[NDArray, NDArray]:
         """``(G_v, G_Q)``: :meth:`target_map` and :meth:`reference_map`."""
         return self.target_map(), self.reference_map()
+
+
+def _abs_max(a: NDArray[np.float64]) -> float:
+    """``max |a|`` (0 for an empty array; NaN propagates) from the largest and the smallest
+    entry: no temporary array of ``|a|`` (large ones cost their page faults)."""
+    return float(np.maximum(a.max(initial=0.0), 0.0 - a.min(initial=0.0)))
 
 
 def _row_max(a: NDArray[np.float64]) -> NDArray[np.float64]:

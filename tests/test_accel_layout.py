@@ -155,3 +155,16 @@ def test_compiled_target_location_equals_numpy(monkeypatch, degree) -> None:
     np.testing.assert_array_equal(seg, np.clip(np.searchsorted(bp, t, "right") - 1, 0, 11))
     _close(basis, bernstein_basis(degree, u))
     _close(basis.sum(axis=1), np.ones(t.size))
+
+
+def test_abs_max_without_a_temporary_equals_numpy() -> None:
+    """``max |a|`` from the extremes: numpy's ``np.abs(a).max(initial=0)``, NaN included."""
+    from btd_qp.kkt import _abs_max
+
+    rng = np.random.default_rng(0)
+    cases = [rng.normal(size=(50, 3, 2)), -np.abs(rng.normal(size=7)), np.zeros((0, 2))]
+    cases += [np.array([1.0, np.nan, -2.0]), np.array([-np.inf, 1.0]), np.zeros(4)]
+    for a in cases:
+        want = float(np.abs(a).max(initial=0.0))
+        got = _abs_max(a)
+        assert (np.isnan(got) and np.isnan(want)) or (got == want and np.signbit(got) == 0)
