@@ -237,7 +237,7 @@ class CompiledDeformation:
         self._plugin_blocks: list[list[Block]] = []
         self._signatures: list[list[tuple]] = []
         self._raw_terms: list[Any] = []  # what each plugin returned last (update_terms)
-        self._known: list[dict[int, tuple[object, sp.csr_matrix]]] = []
+        self._known: list[dict[object, Any]] = []
         if isinstance(layout_or_reference, PiecewiseBezier):
             ref = layout_or_reference
             targets = ref(self.layout.target_times) if self.layout.m else np.zeros((0, ref.dim))

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -348,12 +348,33 @@ def _checked_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_mat
     return mat
 
 
+def _same_pattern(value: object, last: sp.csr_matrix) -> sp.csr_matrix | None:
+    """``value`` itself if it is a float CSR matrix with exactly the shape and sparsity
+    pattern of ``last`` (a matrix :func:`_checked_matrix` validated: scipy's constructor
+    checked its index arrays), else ``None``. Its values are still to be checked."""
+    if type(value) is not sp.csr_matrix or value.shape != last.shape:
+        return None
+    data, ptr, ind = value.data, value.indptr, value.indices
+    if (
+        data.dtype != np.float64
+        or data.shape != last.data.shape
+        or ptr.shape != last.indptr.shape
+        or ind.shape != last.indices.shape
+        or ptr.dtype.kind != "i"
+        or ind.dtype.kind != "i"
+        or not np.array_equal(ptr, last.indptr)
+        or not np.array_equal(ind, last.indices)
+    ):
+        return None
+    return value
+
+
 def plugin_blocks(
     plugin: Constraint,
     terms: ConstraintTerms | None,
     n: int,
     cost_scale: float,
-    known: dict[int, tuple[object, sp.csr_matrix]] | None = None,
+    known: dict[object, Any] | None = None,
 ) -> list[Block]:
     """Validate one plugin's terms and normalise them into blocks.
 
@@ -363,7 +384,9 @@ def plugin_blocks(
 
     ``known`` (the compiled path): the plugin's matrix objects validated last time, keyed by
     ``id``, each with its validated form. A matrix that *is* one of them is taken as it was
-    (not converted or checked again); on return ``known`` holds this call's matrices only.
+    (not converted or checked again); a new float CSR matrix with exactly the shape and
+    sparsity pattern of the validated matrix in the same place last time has only its values
+    checked (finite); on return ``known`` holds this call's matrices only.
 
     Raises
     ------
@@ -385,15 +408,24 @@ def plugin_blocks(
     seen = dict(known) if known is not None else {}
     if known is not None:
         known.clear()
+    slot = 0
 
     def _finite_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_matrix:
+        nonlocal slot
         hit = seen.get(id(value))
         if hit is not None and hit[0] is value:
             mat = hit[1]
         else:
-            mat = _checked_matrix(value, n, plugin, what)
+            last = seen.get(("slot", slot))
+            mat = _same_pattern(value, last) if last is not None else None
+            if mat is None:
+                mat = _checked_matrix(value, n, plugin, what)
+            elif not np.isfinite(mat.data).all():
+                raise InvalidInputError(f"plugin {plugin} returned NaN or infinity in {what}")
         if known is not None:
             known[id(value)] = (value, mat)
+            known[("slot", slot)] = mat
+        slot += 1
         return mat
 
     out: list[Block] = []

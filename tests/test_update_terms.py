@@ -128,3 +128,65 @@ def test_compiled_limits_equal_a_fresh_compilation_and_compile_once() -> None:
     assert comp.compilations == 1
     # the compilation and each new reference: the default update_terms calls terms
     assert loop_plugins[-1].calls == len(refs)
+
+
+class _NewMatrixEachCall(Constraint):
+    """A third-party plugin returning a new CSR matrix of the same pattern at every call,
+    with whatever values it is told to (a NaN, a different pattern)."""
+
+    uses_targets = False
+
+    def __init__(self) -> None:
+        self.scale = 1.0
+        self.pattern: sp.csr_matrix | None = None
+
+    def terms(self, ctx: FormulationContext) -> ConstraintTerms:
+        y = ctx.control_points().select(..., 1)
+        m = sp.csr_matrix(y.matrix)
+        mat = self.pattern if self.pattern is not None else m
+        mat = sp.csr_matrix(
+            (self.scale * mat.data, mat.indices.copy(), mat.indptr.copy()), mat.shape
+        )
+        return ConstraintTerms(inequalities=[LinearRows(mat, 5.0 - y.offset)])
+
+    def violation(self, trajectory, problem=None) -> float:
+        return float(trajectory.sample(500)[1][:, 1].max() - 5.0)
+
+
+def test_plugin_blocks_pattern_fast_path_still_checks_values_and_patterns() -> None:
+    """A new matrix with last call's pattern has its values checked (a NaN is refused) and
+    gives the blocks of the full check; a matrix of another pattern is checked in full."""
+    from btd_qp.exceptions import InvalidInputError
+    from btd_qp.qp import plugin_blocks
+
+    ref = _references(1)[0]
+    ctx = _context(ref)
+    n = ctx.problem.n_vars
+    plugin = _NewMatrixEachCall()
+    known: dict = {}
+    plugin_blocks(plugin, plugin.terms(ctx), n, 1.0, known)
+    plugin.scale = 2.0
+    terms = plugin.terms(ctx)
+    fast = plugin_blocks(plugin, terms, n, 1.0, known)
+    plain = plugin_blocks(plugin, terms, n, 1.0)
+    assert fast[0].mats[0] is terms.inequalities[0].matrix  # the pattern fast path was taken
+    for a, b in zip(fast, plain, strict=True):
+        assert a.signature() == b.signature()
+        assert (a.mats[0] != b.mats[0]).nnz == 0
+        np.testing.assert_array_equal(a.vecs[0], b.vecs[0])
+    plugin.scale = np.nan
+    with pytest.raises(InvalidInputError, match="NaN or infinity"):
+        plugin_blocks(plugin, plugin.terms(ctx), n, 1.0, known)
+    # another pattern (one entry fewer) or shape: the full check, which refuses a NaN and
+    # a wrong number of columns
+    plugin.scale = 1.0
+    good = terms.inequalities[0].matrix
+    first = good.tocoo()
+    fewer = sp.csr_matrix(([np.nan], ([first.row[0]], [first.col[0]])), shape=good.shape)
+    assert 0 < fewer.nnz < good.nnz
+    plugin.pattern = fewer
+    with pytest.raises(InvalidInputError, match="NaN or infinity"):
+        plugin_blocks(plugin, plugin.terms(ctx), n, 1.0, known)
+    plugin.pattern = sp.csr_matrix(good[:, :-1])
+    with pytest.raises(InvalidInputError, match="shape"):
+        plugin_blocks(plugin, plugin.terms(ctx), n, 1.0, known)
