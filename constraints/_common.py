@@ -150,15 +150,19 @@ class BlockMapCache:
         if entry is None:
             if len(self._store) >= self._LIMIT:
                 self._store.clear()
-            blocks = make_blocks()
+            blocks = np.ascontiguousarray(make_blocks(), dtype=np.float64)
             lifted = sp.kron(block_diagonal(blocks), sp.identity(d), format="csr")
-            entry = [blocks.shape, lifted, None, None]
+            entry = [blocks, lifted, None, None]
             self._store[(key, d)] = entry
-        shape, lifted, source, composed = entry
+        blocks, lifted, source, composed = entry
         if source is not cp.matrix:
             composed = sp.csr_matrix(lifted @ cp.matrix)
             entry[2], entry[3] = cp.matrix, composed
-        return AffineMap(composed, lifted @ cp.offset, (shape[0], shape[1], d))
+        # the offset (B ⊗ I_d) o as one batched product B_l O_l per segment (no sparse
+        # dispatch; equal to ``lifted @ cp.offset``, tests/test_update_terms.py)
+        L, rows, cols = blocks.shape
+        offset = np.matmul(blocks, cp.offset.reshape(L, cols, d)).ravel()
+        return AffineMap(composed, offset, (L, rows, d))
 
 
 def weighted_rows(

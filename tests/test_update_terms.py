@@ -190,3 +190,22 @@ def test_plugin_blocks_pattern_fast_path_still_checks_values_and_patterns() -> N
     plugin.pattern = sp.csr_matrix(good[:, :-1])
     with pytest.raises(InvalidInputError, match="shape"):
         plugin_blocks(plugin, plugin.terms(ctx), n, 1.0, known)
+
+
+def test_block_map_cache_equals_block_map() -> None:
+    """The cached map (its offset by one batched product per segment) equals
+    ``block_map``'s sparse product, on several references of one layout."""
+    from btd_qp.constraints._common import BlockMapCache, block_map
+
+    cache = BlockMapCache()
+    rng = np.random.default_rng(5)
+    blocks = rng.normal(size=(4, 5, 4))
+    for ref in _references(3):
+        cp = _context(ref).control_points()
+        fast = cache.apply(cp, ("test",), lambda: blocks)
+        plain = block_map(cp, blocks)
+        assert fast.shape == plain.shape
+        _close(fast.matrix, plain.matrix)
+        _close(fast.offset, plain.offset)
+        # the reference's own derived points (the map's offset is the value at ε = 0)
+        _close(fast.offset, np.einsum("lij,ljd->lid", blocks, ref.control_points).ravel())
