@@ -265,3 +265,29 @@ def test_every_backend_family_can_be_run_by_the_comparison() -> None:
 
     assert set(BACKENDS) <= set(RUNNERS)
     assert set(BACKENDS) <= set(WARM_MEANING)
+
+
+def test_new_rows_of_g_and_gn_equal_the_whole_stack() -> None:
+    """Re-solves for moving references (the speed-floor rows get new directions, the other
+    matrices stay the same objects): the handle's ``G`` and ``G N``, refilled row block by
+    row block, equal those built from all the matrices."""
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    comp = CompiledDeformation(traj, times, [CurvatureBound(1.0), VelocityBound(3.0)], METHOD)
+    whole = []
+    for i, scale in enumerate((1.0, 1.1, 1.25, 0.95)):
+        ref = traj.with_control_points(traj.control_points * [1.0, scale])
+        comp.solve(ref, targets)
+        h = comp._handle
+        if not i:  # from now on: count the whole stacks
+
+            def counted(imats, N, h=h, plain=h._all_rows):
+                whole.append(1)
+                plain(imats, N)
+
+            h._all_rows = counted
+        G = sp.vstack(list(h._imats), format="csr").toarray()
+        np.testing.assert_array_equal(h._Gd, G)
+        np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())
+        np.testing.assert_array_equal(h._absGN, np.abs(h._GN))
+    assert not whole  # the refill was used every time

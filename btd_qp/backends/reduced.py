@@ -237,19 +237,9 @@ class ReducedHandle(HandleBase):
         # (the factor of A and P was checked above)
         same_factor = self._N is N_before
         if not (same_factor and _same_objects(imats, self._imats)):
-            # G dense (G N is dense anyway): Gᵀμ as μᵀG, no sparse transpose per new matrix
-            self._Gd = self._cached("G", imats, lambda: _stack(list(imats), self.n).toarray())
-
-            def reduced_rows() -> NDArray[np.float64]:
-                if self.n <= _DENSE_N:  # small: one BLAS product beats sparse block products
-                    return self._Gd @ N
-                # block by block: a plugin whose rows moved (new directions) costs only its own
-                parts = [
-                    self._cached(("GN", i), (m,), lambda m=m: m @ N) for i, m in enumerate(imats)
-                ]
-                return np.vstack(parts) if parts else np.zeros((0, N.shape[1]))
-
-            self._GN = self._cached("GN", imats, reduced_rows)
+            # on the same N only the rows of the new matrices are refilled where it can be
+            if not (same_factor and self._new_rows(imats)):
+                self._all_rows(imats, N)
             self._absGN = np.abs(self._GN)
             self._imats = imats
         smats = tuple(m for b in socs for m in b.mats)
@@ -265,6 +255,50 @@ class ReducedHandle(HandleBase):
         self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
         self._e = np.concatenate([b.vecs[1] for b in socs]) if socs else np.zeros(0)
         self._setup_time = time.perf_counter() - t0
+
+    def _all_rows(self, imats: tuple[Any, ...], N: NDArray[np.float64]) -> None:
+        """``G`` (dense) and ``G N`` for the inequality matrices ``imats``."""
+        # G dense (G N is dense anyway): Gᵀμ as μᵀG, no sparse transpose per new matrix
+        self._Gd = self._cached("G", imats, lambda: _stack(list(imats), self.n).toarray())
+
+        def reduced_rows() -> NDArray[np.float64]:
+            if self.n <= _DENSE_N:  # small: one BLAS product beats sparse block products
+                return self._Gd @ N
+            # block by block: a plugin whose rows moved (new directions) costs only its own
+            parts = [self._cached(("GN", i), (m,), lambda m=m: m @ N) for i, m in enumerate(imats)]
+            return np.vstack(parts) if parts else np.zeros((0, N.shape[1]))
+
+        self._GN = self._cached("GN", imats, reduced_rows)
+
+    def _new_rows(self, imats: tuple[Any, ...]) -> bool:
+        """On the same null space ``N``: refill only the rows of ``G`` and ``G N`` of the
+        matrices that are new objects of the shapes of last time (the compiled loop's usual
+        case: one plugin's rows moved), in copies; ``False`` (nothing done) otherwise.
+        Equal to :meth:`_all_rows` (tests/test_reduced.py)."""
+        last = self._imats
+        if (
+            last is None
+            or self.n > _DENSE_N
+            or len(last) != len(imats)
+            or any(
+                not sp.issparse(m) or m.shape != o.shape for m, o in zip(imats, last, strict=True)
+            )
+            or self._mats.get("G", (None,))[0] is not last
+            or self._mats.get("GN", (None,))[0] is not last
+        ):
+            return False
+        Gd, GN, N = self._Gd.copy(), self._GN.copy(), self._N
+        start = 0
+        for m, o in zip(imats, last, strict=True):
+            stop = start + m.shape[0]
+            if m is not o:
+                Gd[start:stop] = m.toarray()
+                GN[start:stop] = Gd[start:stop] @ N
+            start = stop
+        self._Gd, self._GN = Gd, GN
+        self._mats["G"] = (imats, Gd)
+        self._mats["GN"] = (imats, GN)
+        return True
 
     def _safeguard(self, t0: float, iterations: int) -> Solution:
         """The program solved by Clarabel instead (SQP did not converge): its answer or its
