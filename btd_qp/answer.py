@@ -306,9 +306,13 @@ class _Plan:
 
     def matches(self, program: ConvexProgram) -> bool:
         """Whether ``program``'s constraint matrices have exactly this plan's patterns."""
+        return self._matching(program) is not None
+
+    def _matching(self, program: ConvexProgram) -> list[Any] | None:
+        """``program``'s constraint matrices if they have exactly this plan's patterns."""
         mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
         if len(mats) != len(self.patterns) or program.n_vars != self.n_vars:
-            return False
+            return None
         for m, last, (shape, ptr, ind) in zip(mats, self.mats, self.patterns, strict=True):
             if m is last:
                 continue
@@ -319,14 +323,16 @@ class _Plan:
                 or not np.array_equal(m.indptr, ptr)
                 or not np.array_equal(m.indices, ind)
             ):
-                return False
-        return True
+                return None
+        return mats
 
-    def refreshed(self, program: ConvexProgram) -> _Plan:
-        """A plan for ``program`` (same patterns, :meth:`matches`) with its own values."""
+    def refreshed(self, program: ConvexProgram, mats: list[Any] | None = None) -> _Plan:
+        """A plan for ``program`` (same patterns, :meth:`matches`) with its own values
+        (``mats``: its constraint matrices, as :meth:`_matching` returned them)."""
         new = object.__new__(_Plan)
         new.__dict__.update(self.__dict__)
-        mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
+        if mats is None:
+            mats = [m for b in program.blocks if b.kind != "cost" and b.rows for m in b.mats]
         data = self._data.copy()  # the values of the matrices that are the same objects
         spans = self._spans
         for i, (m, last) in enumerate(zip(mats, self.mats, strict=True)):
@@ -357,10 +363,12 @@ def _plan(program: ConvexProgram) -> _Plan:
     # shapes and patterns are compared by matches(); the key only narrows the candidates
     skey = (id(program.problem.layout), program.n_vars, tuple(b.kind for b in program.blocks))
     last = _BY_STRUCTURE.get(skey)
-    if last is not None and last.layout() is program.problem.layout and last.matches(program):
-        plan = last.refreshed(program)
-    else:
-        plan = _Plan(program)
+    same = (
+        last._matching(program)
+        if last is not None and last.layout() is program.problem.layout
+        else None
+    )
+    plan = last.refreshed(program, same) if same is not None else _Plan(program)
     _BY_STRUCTURE[skey] = plan
     _BY_STRUCTURE.move_to_end(skey)
     if len(_BY_STRUCTURE) > 16:

@@ -323,7 +323,7 @@ class CompiledDeformation:
         r = 0.0
         if lay.soft_index.size:
             v = T[lay.soft_index] - jq
-            r = lay.cost_scale * float(np.sum(self._w_soft * np.sum(v**2, axis=1)))
+            r = lay.cost_scale * float(self._w_soft @ np.einsum("jc,jc->j", v, v))
         return b, q, r
 
     def _evaluate_plugins(self, problem: DeformationProblem, reference_changed: bool) -> None:
