@@ -377,8 +377,9 @@ class CompiledDeformation:
                 f"this CompiledDeformation was compiled for d = {self._dim}, got a "
                 f"{trajectory.dim}-D trajectory"
             )
-        if trajectory.degree != lay.degree or not np.array_equal(
-            trajectory.breakpoints, lay.breakpoints
+        bp = trajectory.breakpoints
+        if trajectory.degree != lay.degree or (
+            bp is not lay.breakpoints and not np.array_equal(bp, lay.breakpoints)
         ):  # the constructor's message
             DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
         cp = trajectory.control_points

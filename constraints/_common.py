@@ -268,7 +268,9 @@ def norm_ball_update(
     ``inequalities``/``cones`` (its earlier answer for ``form``): only vectors are computed.
     """
     p = offset.size // q
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
+    r = radius  # the built-ins' radii per point as they are (no broadcast view)
+    if not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (p,)):
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
     if form == "2":
         (cone,) = cones
         new = SecondOrderCones(cone.F, offset.copy(), cone.c, r.copy(), cone.dim, cone.name)
