@@ -31,7 +31,7 @@ from typing import Any
 
 from .exceptions import ConfigurationError
 
-__all__ = ["AUTO_SIZE", "ENV", "band_kernels", "installed", "requested"]
+__all__ = ["AUTO_SIZE", "ENV", "band_kernels", "compiled_module", "installed", "requested"]
 
 ENV = "BTD_QP_ACCELERATOR"
 # Size of a banded KKT system (unknowns and multipliers per coordinate) from which auto mode
@@ -42,6 +42,8 @@ _MODES = ("auto", "numba", "numpy")
 _band: Any = None
 _failed = False
 _installed: bool | None = None
+# compiled_module: the modules loaded so far (False for one that failed), by loader
+_modules: dict[Callable[[], Any], Any] = {}
 
 
 def requested() -> str:
@@ -56,6 +58,38 @@ def requested() -> str:
     if value not in _MODES:
         raise ConfigurationError(f"{ENV} must be one of {', '.join(_MODES)}, got {value!r}")
     return value
+
+
+def compiled_module(load: Callable[[], Any], what: str) -> Any:
+    """The module ``load()`` imports, in ``BTD_QP_ACCELERATOR=numba`` mode; else ``None``.
+
+    For optional compiled helpers (numba kernels) that have a numpy path beside them: the
+    module is imported once per ``load`` and kept; if that import fails (numba missing or
+    broken), one :class:`RuntimeWarning` names ``what`` and ``None`` is returned from then
+    on, so the numpy path stays. A bad value of :data:`ENV` also gives ``None`` here: it is
+    reported where the mode is chosen (:func:`requested`), not from inside a helper.
+
+    Parameters
+    ----------
+    load : callable
+        ``() -> module``, e.g. ``lambda: importlib.import_module("mypkg._kernels")``.
+    what : str
+        What the module computes, for the warning ("the compiled answer check").
+    """
+    try:
+        if requested() != "numba":
+            return None
+    except ConfigurationError:
+        return None
+    module = _modules.get(load)
+    if module is None:
+        try:
+            module = load()
+        except Exception as exc:  # numba missing or broken: the numpy path stays
+            warnings.warn(f"{what} is unusable, numpy is used: {exc}", RuntimeWarning, stacklevel=3)
+            module = False
+        _modules[load] = module
+    return module or None
 
 
 def installed() -> bool:

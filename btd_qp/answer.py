@@ -73,35 +73,20 @@ _RESOLUTION = 1e3 * np.finfo(float).eps
 _DENSE_P = 400
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
-# The compiled check (btd_qp._check_kernels): None until asked for, False if unusable.
-_CHECK: Any = None
+
+
+def _load_check() -> Any:
+    from . import _check_kernels
+
+    return _check_kernels
 
 
 def _kernels() -> Any:
     """:mod:`btd_qp._check_kernels` in ``BTD_QP_ACCELERATOR=numba`` mode, else ``None``
     (numba unusable: the numpy path, with one warning)."""
-    global _CHECK
-    from . import _accel
-    from .exceptions import ConfigurationError
+    from ._accel import compiled_module
 
-    try:
-        if _accel.requested() != "numba":
-            return None
-    except ConfigurationError:  # a bad mode is reported where the mode is chosen, not here
-        return None
-    if _CHECK is None:
-        try:
-            from . import _check_kernels
-
-            _CHECK = _check_kernels
-        except Exception as exc:  # numba missing or broken: the numpy check stays
-            import warnings
-
-            warnings.warn(
-                f"the compiled answer check is unusable, numpy is used: {exc}", stacklevel=3
-            )
-            _CHECK = False
-    return _CHECK or None
+    return compiled_module(_load_check, "the compiled answer check")
 
 
 @dataclass

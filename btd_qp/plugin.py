@@ -41,6 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from ._accel import compiled_module
 from ._validation import as_float_array, check_rtol, positive, show
 from .bernstein import derivative_matrix
 from .problem import block_diagonal
@@ -60,6 +61,7 @@ __all__ = [
     "as_float_array",
     "block_diagonal",
     "check_rtol",
+    "compiled_module",
     "discover_constraints",
     "positive",
     "show",

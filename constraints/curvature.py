@@ -15,7 +15,14 @@ from numpy.typing import NDArray
 
 from btd_qp.bernstein import derivative_matrix
 from btd_qp.exceptions import ConfigurationError, InvalidInputError
-from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, LinearRows, positive
+from btd_qp.plugin import (
+    Constraint,
+    ConstraintTerms,
+    FormulationContext,
+    LinearRows,
+    compiled_module,
+    positive,
+)
 
 from ._common import (
     SAFETY,
@@ -61,30 +68,15 @@ def curvature_samples(trajectory: PiecewiseBezier, samples: int = 257) -> NDArra
     return kappa
 
 
-_KERNEL: object = None  # constraints._kernels once loaded, False if unusable
+def _load_kernels() -> object:
+    from . import _kernels
+
+    return _kernels
 
 
 def _kernel() -> object:
     """The compiled direction choice (``BTD_QP_ACCELERATOR=numba``), else ``None``."""
-    global _KERNEL
-    from btd_qp import _accel
-
-    try:
-        if _accel.requested() != "numba":
-            return None
-    except ConfigurationError:  # a bad mode is reported where the mode is chosen, not here
-        return None
-    if _KERNEL is None:
-        try:
-            from . import _kernels
-
-            _KERNEL = _kernels
-        except Exception as exc:  # numba missing or broken: the numpy path stays
-            import warnings
-
-            warnings.warn(f"the compiled curvature design is unusable: {exc}", stacklevel=3)
-            _KERNEL = False
-    return _KERNEL or None
+    return compiled_module(_load_kernels, "the compiled curvature design")
 
 
 def _best_directions(

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -226,3 +227,31 @@ def test_compiled_factor_refuses_what_lapack_refuses(monkeypatch) -> None:
         tiny[1, 1] += 1e-15
         with pytest.raises(np.linalg.LinAlgError, match="numerically zero pivot"):
             system._factor(tiny, *args)
+
+
+def test_compiled_module_loads_once_only_in_numba_mode_and_warns_once_on_failure(monkeypatch):
+    from btd_qp.plugin import compiled_module
+
+    calls: list[int] = []
+
+    def broken() -> object:
+        calls.append(1)
+        raise ImportError("no numba here")
+
+    def fine() -> object:
+        calls.append(2)
+        return np  # any module
+
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", "numpy")
+    assert compiled_module(fine, "x") is None and not calls  # not even imported
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", "bogus")
+    assert compiled_module(fine, "x") is None and not calls  # reported where chosen
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", "numba")
+    assert compiled_module(fine, "x") is np and compiled_module(fine, "x") is np
+    assert calls == [2]  # imported once, then kept
+    with pytest.warns(RuntimeWarning, match="the thing is unusable.*no numba here"):
+        assert compiled_module(broken, "the thing") is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no second warning
+        assert compiled_module(broken, "the thing") is None
+    assert calls == [2, 1]

@@ -138,7 +138,9 @@ def test_no_import_cycles() -> None:
 @pytest.mark.parametrize("path", sorted(PLUGINS.glob("*.py")), ids=lambda p: p.name)
 def test_plugins_use_only_the_public_plugin_api(path: Path) -> None:
     module = _module_name(path, PLUGINS, "btd_qp.constraints")
-    used = {i for i in _imports(path, module) if i.startswith("btd_qp.")}
+    # the imports inside functions count too: a lazy ``from btd_qp import _accel`` is as
+    # private as a module-level one
+    used = {i for i in _imports(path, module, lazy=True) if i.startswith("btd_qp.")}
     private = sorted(
         i
         for i in used
