@@ -237,7 +237,7 @@ class CompiledDeformation:
         self._plugin_blocks: list[list[Block]] = []
         self._signatures: list[list[tuple]] = []
         self._raw_terms: list[Any] = []  # what each plugin returned last (update_terms)
-        self._known: list[dict[int, tuple[object, sp.csr_matrix]]] = []
+        self._known: list[dict[object, Any]] = []
         if isinstance(layout_or_reference, PiecewiseBezier):
             ref = layout_or_reference
             targets = ref(self.layout.target_times) if self.layout.m else np.zeros((0, ref.dim))
@@ -323,7 +323,7 @@ class CompiledDeformation:
         r = 0.0
         if lay.soft_index.size:
             v = T[lay.soft_index] - jq
-            r = lay.cost_scale * float(np.sum(self._w_soft * np.sum(v**2, axis=1)))
+            r = lay.cost_scale * float(self._w_soft @ np.einsum("jc,jc->j", v, v))
         return b, q, r
 
     def _evaluate_plugins(self, problem: DeformationProblem, reference_changed: bool) -> None:
@@ -377,8 +377,9 @@ class CompiledDeformation:
                 f"this CompiledDeformation was compiled for d = {self._dim}, got a "
                 f"{trajectory.dim}-D trajectory"
             )
-        if trajectory.degree != lay.degree or not np.array_equal(
-            trajectory.breakpoints, lay.breakpoints
+        bp = trajectory.breakpoints
+        if trajectory.degree != lay.degree or (
+            bp is not lay.breakpoints and not np.array_equal(bp, lay.breakpoints)
         ):  # the constructor's message
             DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
         cp = trajectory.control_points

@@ -150,15 +150,19 @@ class BlockMapCache:
         if entry is None:
             if len(self._store) >= self._LIMIT:
                 self._store.clear()
-            blocks = make_blocks()
+            blocks = np.ascontiguousarray(make_blocks(), dtype=np.float64)
             lifted = sp.kron(block_diagonal(blocks), sp.identity(d), format="csr")
-            entry = [blocks.shape, lifted, None, None]
+            entry = [blocks, lifted, None, None]
             self._store[(key, d)] = entry
-        shape, lifted, source, composed = entry
+        blocks, lifted, source, composed = entry
         if source is not cp.matrix:
             composed = sp.csr_matrix(lifted @ cp.matrix)
             entry[2], entry[3] = cp.matrix, composed
-        return AffineMap(composed, lifted @ cp.offset, (shape[0], shape[1], d))
+        # the offset (B ⊗ I_d) o as one batched product B_l O_l per segment (no sparse
+        # dispatch; equal to ``lifted @ cp.offset``, tests/test_update_terms.py)
+        L, rows, cols = blocks.shape
+        offset = np.matmul(blocks, cp.offset.reshape(L, cols, d)).ravel()
+        return AffineMap(composed, offset, (L, rows, d))
 
 
 def weighted_rows(
@@ -264,7 +268,9 @@ def norm_ball_update(
     ``inequalities``/``cones`` (its earlier answer for ``form``): only vectors are computed.
     """
     p = offset.size // q
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
+    r = radius  # the built-ins' radii per point as they are (no broadcast view)
+    if not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (p,)):
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
     if form == "2":
         (cone,) = cones
         new = SecondOrderCones(cone.F, offset.copy(), cone.c, r.copy(), cone.dim, cone.name)
