@@ -42,7 +42,7 @@ def _scaled_problem(scale: float):
     return traj, tt, traj(tt) + scale * rng.normal(size=(4, 2))
 
 
-def _answer_is_right_or_refused(method: str, traj, tt, targets, refusal: str, **kwargs) -> None:
+def _assert_right_or_refused(method: str, traj, tt, targets, refusal: str, **kwargs) -> None:
     """Either a SolverFailedError whose message matches ``refusal`` (the check that caught the
     answer), or ε within the method's tolerance of the closed form, relative to the closed
     form's own size (no floor of 1 m)."""
@@ -63,7 +63,7 @@ def test_tiny_coordinates_do_not_hide_a_missed_target() -> None:
     """1e-5 m coordinates, SCS at its default settings: ε off by 99 % was 'optimal'."""
     _skip_missing("qpsolvers:scs")
     traj, tt, targets = _scaled_problem(1e-5)
-    _answer_is_right_or_refused("qpsolvers:scs", traj, tt, targets, TARGET_MISS, settings="default")
+    _assert_right_or_refused("qpsolvers:scs", traj, tt, targets, TARGET_MISS, settings="default")
 
 
 @pytest.mark.parametrize("method", ["qpsolvers:piqp", "qpsolvers:proxqp", "cvxpy:PIQP"])
@@ -71,7 +71,7 @@ def test_nanometre_coordinates_are_checked_relative_to_themselves(method: str) -
     """1e-8 m coordinates, tight settings: 0.005–0.05 % target misses were accepted."""
     _skip_missing(method)
     traj, tt, targets = _scaled_problem(1e-8)
-    _answer_is_right_or_refused(method, traj, tt, targets, TARGET_MISS)
+    _assert_right_or_refused(method, traj, tt, targets, TARGET_MISS)
 
 
 def test_a_far_away_corridor_row_does_not_loosen_the_target_check() -> None:
@@ -108,9 +108,7 @@ def test_an_interior_point_answer_far_from_the_closed_form_is_not_optimal(weight
     """No inequalities: the closed form is the reference of optimality (CLARABEL's 4e-4
     relative error was "optimal")."""
     traj, tt, targets = _fast_soft_problem()
-    _answer_is_right_or_refused(
-        "cvxpy:CLARABEL", traj, tt, targets, NOT_OPTIMAL, soft_weight=weight
-    )
+    _assert_right_or_refused("cvxpy:CLARABEL", traj, tt, targets, NOT_OPTIMAL, soft_weight=weight)
 
 
 def test_the_optimality_refusal_names_the_exact_method() -> None:
