@@ -243,18 +243,23 @@ def test_ctrl_c_writes_the_finished_runs_and_one_line(tmp_path, executor):
     assert not _pool_workers(proc.pid)  # no worker left behind
 
 
+def _interrupting(real, nth: int):
+    """``real`` that raises KeyboardInterrupt (a Ctrl-C) on its ``nth`` call instead."""
+    calls = []
+
+    def wrapper(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == nth:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    return wrapper
+
+
 def test_library_interrupt_carries_the_partial_result(tmp_path, monkeypatch):
     from btd_qp.sim import montecarlo
 
-    real, calls = montecarlo.run_task, []
-
-    def interrupt_third(task):
-        calls.append(task)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(task)
-
-    monkeypatch.setattr(montecarlo, "run_task", interrupt_third)
+    monkeypatch.setattr(montecarlo, "run_task", _interrupting(montecarlo.run_task, 3))
     with pytest.raises(MonteCarloInterrupted) as info:
         run_montecarlo(CFG, SerialExecutor(), out=tmp_path)
     res = info.value.result
@@ -271,15 +276,8 @@ def test_an_interrupt_before_a_rows_flush_still_leaves_the_file_equal_to_the_res
     # race that left the CLI's file one row short of the count it printed).
     from btd_qp.sim.montecarlo import RunMetrics
 
-    real, calls = RunMetrics.to_dict, []
-
-    def interrupt_third(self):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(self)
-
-    monkeypatch.setattr(RunMetrics, "to_dict", interrupt_third)
+    real = RunMetrics.to_dict
+    monkeypatch.setattr(RunMetrics, "to_dict", _interrupting(real, 3))
     with pytest.raises(MonteCarloInterrupted) as info:
         run_montecarlo(CFG, SerialExecutor(), out=tmp_path)
     monkeypatch.setattr(RunMetrics, "to_dict", real)
