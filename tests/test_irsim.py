@@ -124,10 +124,10 @@ def test_jitter_moves_only_movable_objects_and_by_at_most_r(tmp_path: Path) -> N
 # --------------------------------------------------------------------------- estimation
 
 
-def test_obstacle_estimates_match_irsim_states_within_the_sensor_noise(tmp_path: Path) -> None:
-    path = _world(
-        tmp_path,
-        """
+def _watching_world(tmp_path: Path, obstacles: str, name: str = "tiny") -> Path:
+    """A 10 m room whose robot stays put (0.01 m/s, goal 0.5 m away) to watch ``obstacles``
+    (the YAML list under ``obstacle:``, indented by 10 spaces in the test's text)."""
+    room = """
         world: {height: 10, width: 10, step_time: 0.1, collision_mode: unobstructed}
         robot:
           - kinematics: {name: omni}
@@ -136,6 +136,14 @@ def test_obstacle_estimates_match_irsim_states_within_the_sensor_noise(tmp_path:
             goal: [1.0, 1.5, 0]
             vel_max: [0.01, 0.01]
         obstacle:
+"""
+    return _world(tmp_path, room + obstacles.lstrip("\n"), name)
+
+
+def test_obstacle_estimates_match_irsim_states_within_the_sensor_noise(tmp_path: Path) -> None:
+    path = _watching_world(
+        tmp_path,
+        """
           - number: 3
             kinematics: {name: omni}
             shape: {name: circle, radius: 0.3}
@@ -175,17 +183,9 @@ def test_velocity_priors_are_the_traffics_first_step_velocities(tmp_path: Path) 
     # is a standard normal draw: over 4 walkers x 2 axes x 6 seeds its mean square is ~1
     # (chi-square, 48 degrees of freedom: above 1.6 with probability below 0.5 %). Priors
     # around the state's zero velocity instead give (0.8 / 0.2)^2 = 16 on the moving axis.
-    path = _world(
+    path = _watching_world(
         tmp_path,
         """
-        world: {height: 10, width: 10, step_time: 0.1, collision_mode: unobstructed}
-        robot:
-          - kinematics: {name: omni}
-            shape: {name: circle, radius: 0.2}
-            state: [1.0, 1.0, 0]
-            goal: [1.0, 1.5, 0]
-            vel_max: [0.01, 0.01]
-        obstacle:
           - number: 4
             kinematics: {name: omni}
             shape: {name: circle, radius: 0.3}
