@@ -220,6 +220,8 @@ def test_the_one_subproblem_stop_gives_clarabels_optimum_with_and_without_bindin
     for speed in (6.0, 3.0):  # loose, then binding in some calls
         plugins = [VelocityBound(speed), SoftTargets(10.0)]
         comp = CompiledDeformation(refs[0], times, plugins, "reduced:daqp")
+        comp._handle.closed_form_first = False  # the SQP itself (the closed form's stop:
+        # tests/test_reduced.py)
         exact = CompiledDeformation(refs[0], times, plugins, "direct:clarabel")
         for i in range(8):
             ref = refs[i % len(refs)]

@@ -147,7 +147,14 @@ class ReducedHandle(HandleBase):
         self._eq_mats: tuple[Any, ...] = ()
         self._P_key: Any = None
         self._mats: dict[Any, tuple[tuple[Any, ...], Any]] = {}
-        self._imats: tuple[Any, ...] | None = None  # the matrices of the last update
+        self._imats: tuple[Any, ...] | None = None  # the matrices G and G N were made of
+        self._pending: tuple[Any, ...] = ()  # the inequality matrices of the last update
+        self._rows_N: NDArray[np.float64] | None = None  # the N that G N was made with
+        #: Whether a solve first tries the closed form (the answer when it holds every row);
+        #: ``False`` runs the SQP on every solve (the straightforward path, for the tests).
+        self.closed_form_first = True
+        #: Solves answered by the closed form alone (it held every row: no subproblem).
+        self.closed_form_hits = 0
         self._smats: tuple[Any, ...] | None = None
         self._sense: NDArray[np.int32] | None = None
         self._dirs: NDArray[np.float64] | None = None
@@ -233,15 +240,12 @@ class ReducedHandle(HandleBase):
         socs = [b for b in program.blocks if b.kind == "soc"]
         N = self._N
         imats = tuple(b.mats[0] for b in ineq)
-        # the same matrix objects as last time (the compiled loop's usual case): nothing to do
-        # (the factor of A and P was checked above)
         same_factor = self._N is N_before
-        if not (same_factor and _same_objects(imats, self._imats)):
-            # on the same N only the rows of the new matrices are refilled where it can be
-            if not (same_factor and self._new_rows(imats)):
-                self._all_rows(imats, N)
-            self._absGN = np.abs(self._GN)
-            self._imats = imats
+        if not same_factor:
+            self._rows_N = None  # every row of G N is to be made again
+        # G and G N are made when a solve needs them (_rows): a re-solve whose closed form
+        # holds every row needs only G x (_closed_form_holds)
+        self._pending = imats
         smats = tuple(m for b in socs for m in b.mats)
         if not (same_factor and _same_objects(smats, self._smats)):
             self._cones = self._cached("cones", smats, lambda: _Cones(socs, self.n))
@@ -255,6 +259,30 @@ class ReducedHandle(HandleBase):
         self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
         self._e = np.concatenate([b.vecs[1] for b in socs]) if socs else np.zeros(0)
         self._setup_time = time.perf_counter() - t0
+
+    def _rows(self) -> None:
+        """``G`` (dense), ``G N`` and ``|G N|`` for the inequality matrices of the last
+        :meth:`update`, made here on first need (nothing when they are those of last time)."""
+        imats, N = self._pending, self._N
+        if self._rows_N is N and _same_objects(imats, self._imats):
+            return  # the same matrix objects as last time (the compiled loop's usual case)
+        # on the same N only the rows of the new matrices are refilled where it can be
+        if not (self._rows_N is N and self._new_rows(imats)):
+            self._all_rows(imats, N)
+        self._absGN = np.abs(self._GN)
+        self._imats = imats
+        self._rows_N = N
+
+    def _g_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``G x`` from the matrices of the last :meth:`update` (whether or not ``G`` is made)."""
+        imats = self._pending
+        if self._rows_N is self._N and _same_objects(imats, self._imats):
+            return self._Gd @ x
+        if not imats:
+            return np.zeros(0)
+        if len(imats) == 1:
+            return np.asarray(imats[0] @ x, dtype=np.float64).ravel()
+        return np.concatenate([np.asarray(m @ x, dtype=np.float64).ravel() for m in imats])
 
     def _all_rows(self, imats: tuple[Any, ...], N: NDArray[np.float64]) -> None:
         """``G`` (dense) and ``G N`` for the inequality matrices ``imats``."""
@@ -333,6 +361,61 @@ class ReducedHandle(HandleBase):
         return dict(HIGH_ACCURACY["clarabel"])
 
     # ------------------------------------------------------------------ solving
+    def _closed_form_answer(
+        self, xeq: NDArray[np.float64], warm: bool, t0: float
+    ) -> Solution | None:
+        """The closed form ``x_eq`` as the answer, if it holds every row; else ``None``.
+
+        ``x_eq`` minimises the cost on ``A x = b`` alone, a relaxation of the program: when
+        it meets every inequality (``G x_eq ≤ h`` exactly) and every cone (to the SQP's own
+        relative ``CONE_TOL``) it is the program's optimum, with zero multipliers on every
+        inequality and cone: what the SQP returns after one subproblem on the empty active
+        set (``z = 0``), without forming that subproblem (tests/test_reduced.py). The state
+        carried to the next solve is the SQP's: an empty active set, and the half-planes of
+        the previous solve (warm) or those at ``x_eq`` (cold).
+        """
+        cones = self._cones
+        n_lin, n_c = self._h.size, cones.count
+        if n_lin and not (self._h - self._g_times(xeq) >= 0.0).all():  # NaN too
+            return None
+        dirs = None
+        if n_c:
+            Fd, Cd = self._FCd
+            X = Fd @ xeq + self._g
+            t = Cd @ xeq + self._e
+            nrm = cones.norms(X)
+            viol = np.maximum(nrm - t, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
+            if not viol.max(initial=0.0) <= CONE_TOL:
+                return None
+            prev = self._dirs
+            if not (warm and prev is not None and prev.size == X.size):
+                zero = nrm <= 0
+                dirs = X / cones.per_row(np.where(zero, 1.0, nrm))
+                if zero.any():  # a cone at its apex: any unit direction (the SQP's choice)
+                    dirs[cones.per_row(zero)] = 0.0
+                    dirs[cones.starts[zero]] = 1.0
+            else:
+                dirs = prev
+        self._sense = np.zeros(n_lin + n_c, dtype=np.int32)
+        if dirs is not None:
+            self._dirs = dirs
+        self.closed_form_hits += 1
+        x = xeq
+        t2 = time.perf_counter()
+        # duals: every multiplier of G and of the cones is zero; ν from stationarity
+        nu = -self._pinv.T @ (self._P @ x + self.program.q)
+        cone_duals = [(np.zeros(count), np.zeros(count * dim)) for count, dim in cones.batches]
+        return self._solution(
+            x,
+            Status.OPTIMAL,
+            "solved",
+            (nu, np.zeros(n_lin), cone_duals),
+            solve_time=t2 - t0,
+            iterations=0,
+            solver_time=t2 - t0,
+            info={"sqp_iterations": 0, "reduced_dim": int(self._N.shape[1]), "closed_form": True},
+        )
+
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve; ``warm`` starts from the previous active set and cone half-planes."""
         limit = time_limit if time_limit is not None else self._time_limit
@@ -360,8 +443,14 @@ class ReducedHandle(HandleBase):
                 solve_time=time.perf_counter() - t0,
             )
         p = N.shape[1]
-        GN, cones = self._GN, self._cones
-        n_lin, n_c = GN.shape[0], cones.count
+        cones = self._cones
+        n_lin, n_c = self._h.size, cones.count
+        if p and (n_lin or n_c) and self.closed_form_first:
+            sol = self._closed_form_answer(xeq, warm, t0)
+            if sol is not None:
+                return sol
+        self._rows()
+        GN = self._GN
         dG = self._h - self._Gd @ xeq
         iterations = 0
         outer = 0
