@@ -79,6 +79,17 @@ def _reuse(new: Block, old: Block) -> Block:
     return dataclasses.replace(new, mats=mats)
 
 
+def _same_matrices(new: list[Block], old: list[Block]) -> bool:
+    """Whether ``new`` has the kinds, cone dimensions and matrix objects of ``old``."""
+    return len(new) == len(old) and all(
+        b.kind == o.kind
+        and b.dim == o.dim
+        and len(b.mats) == len(o.mats)
+        and all(m is n for m, n in zip(b.mats, o.mats, strict=True))
+        for b, o in zip(new, old, strict=True)
+    )
+
+
 def _small_dense(mat: sp.spmatrix) -> Any:
     """``mat`` as a dense array when small (a BLAS product, no sparse dispatch), else itself."""
     return mat.toarray() if mat.shape[0] * mat.shape[1] <= 250_000 else mat
@@ -344,6 +355,11 @@ class CompiledDeformation:
                 terms = plugin.update_terms(ctx, self._raw_terms[i])
                 self._raw_terms[i] = terms
             blocks = plugin_blocks(plugin, terms, problem.n_vars, c, self._known[i])
+            if not first and _same_matrices(blocks, self._plugin_blocks[i]):
+                # every matrix the one of last time (so are the shapes: plugin_blocks
+                # matched each vector to its matrix): nothing to compare
+                self._plugin_blocks[i] = blocks
+                continue
             signature = [b.signature() for b in blocks]
             if first:
                 self._plugin_blocks.append(blocks)

@@ -87,3 +87,45 @@ def best_directions(v: np.ndarray) -> tuple:  # pragma: no cover - compiled
             dirs[p, c] = cand[best, c]
         along[p] = best_score
     return dirs, along, top
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def floor_terms(
+    v: np.ndarray,
+    point: np.ndarray,
+    coord: np.ndarray,
+    values: np.ndarray,
+    rho: float,
+    kappa: float,
+    shrink: float,
+    min_rel: float,
+) -> tuple:  # pragma: no cover - compiled
+    """The numbers of ``CurvatureBound.update_terms`` from the pieces' velocity control points
+    ``v`` (shape (m, n, d)) in one call: ``(data, rhs, radius, low)`` — the speed-floor
+    matrix's values on its pattern (``point``, ``coord``, ``values``: per stored entry, its
+    row, coordinate and map value), the floor rows' right-hand side (m·n,), the acceleration
+    radii (m·(n−1),) and the first piece without a floor (−1: none). The numpy path's
+    formulas in its order (tests/test_update_terms.py)."""
+    m, n, d = v.shape
+    dirs, along, top = best_directions(v)
+    low = -1
+    for p in range(m):
+        if along[p] <= min_rel * max(top[p], 1e-300):
+            low = p
+            break
+    data = np.empty(values.size)
+    for j in range(values.size):
+        data[j] = -dirs[point[j] // n, coord[j]] * values[j]
+    rhs = np.empty(m * n)
+    radius = np.empty(m * max(n - 1, 0))
+    for p in range(m):
+        floor = rho * along[p]
+        ceiling = kappa * (floor * floor)
+        for i in range(n):
+            off = 0.0
+            for c in range(d):
+                off += -dirs[p, c] * v[p, i, c]
+            rhs[p * n + i] = -floor - off
+        for i in range(n - 1):
+            radius[p * (n - 1) + i] = ceiling * shrink
+    return data, rhs, radius, low

@@ -79,6 +79,16 @@ def _kernel() -> object:
     return compiled_module(_load_kernels, "the compiled curvature design")
 
 
+def _no_floor(seg: int, piece: int, pieces: int) -> ConfigurationError:
+    """The error for a piece of the reference without a speed floor."""
+    return ConfigurationError(
+        f"CurvatureBound: on segment {seg} (piece {piece} of {pieces}) the reference's "
+        "velocity control points do not lie in an open half-plane (it turns by 180° or "
+        "more, or stops), so no speed floor along one direction exists there. Raise "
+        "subdivisions= (pieces per segment) or use a reference that keeps moving."
+    )
+
+
 def _best_directions(
     v: NDArray[np.float64], unit: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -317,13 +327,7 @@ class CurvatureBound(Constraint):
             top = speed.max(axis=2)
         low = along <= _MIN_RELATIVE_SPEED * np.maximum(top, 1e-300)
         if low.any():
-            seg, piece = (int(i) for i in np.argwhere(low)[0])
-            raise ConfigurationError(
-                f"CurvatureBound: on segment {seg} (piece {piece} of {P}) the reference's "
-                "velocity control points do not lie in an open half-plane (it turns by 180° or "
-                "more, or stops), so no speed floor along one direction exists there. Raise "
-                "subdivisions= (pieces per segment) or use a reference that keeps moving."
-            )
+            raise _no_floor(*(int(i) for i in np.argwhere(low)[0]), P)
         floor = self.speed_fraction * along
         return dirs, floor, self.kappa_max * floor**2
 
@@ -369,29 +373,45 @@ class CurvatureBound(Constraint):
         key = (n, durations.tobytes())
         cp = ctx.control_points()
         vel = self._maps.apply(cp, ("v", *key), lambda: self._piece_blocks(n, durations)[0])
-        # the reference's own velocity control points: the map's offset (ε = 0)
-        dirs, floor, ceiling = self._design(vel.offset.reshape(k, P, n, d))
-        w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)  # (k·P·n, d)
-        mat = self._floor_matrix(vel.matrix, w, d)
-        if mat is None:
+        pattern = self._floor_layout(vel.matrix, d)
+        if pattern is None:
             return self.terms(ctx)
-        off = np.einsum("pc,pc->p", w, vel.offset.reshape(-1, d))
-        rows = [LinearRows(mat, -np.repeat(floor.ravel(), n) - off, name="speed floor")]
+        _, point, coord, values, template = pattern
+        kernel = _kernel()
+        if kernel is not None:  # the numbers below in one compiled call
+            v = np.ascontiguousarray(vel.offset).reshape(k * P, n, d)
+            data, rhs, radius, low = kernel.floor_terms(
+                v, point, coord, values, self.speed_fraction, self.kappa_max, 1.0 - SAFETY,
+                _MIN_RELATIVE_SPEED,
+            )  # fmt: skip
+            if low >= 0:
+                raise _no_floor(*divmod(int(low), P), P)
+            mat = _same_pattern(template, data)
+        else:
+            # the reference's own velocity control points: the map's offset (ε = 0)
+            dirs, floor, ceiling = self._design(vel.offset.reshape(k, P, n, d))
+            w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)  # (k·P·n, d)
+            mat = _same_pattern(template, w[point, coord] * values)
+            off = np.einsum("pc,pc->p", w, vel.offset.reshape(-1, d))
+            rhs = -np.repeat(floor.ravel(), n) - off
+            radius = np.repeat(ceiling.ravel() * (1.0 - SAFETY), n - 1)
+        rows = [LinearRows(mat, rhs, name="speed floor")]
         acc = self._maps.apply(cp, ("a", *key), lambda: self._piece_blocks(n, durations)[1])
-        radius = np.repeat(ceiling.ravel() * (1.0 - SAFETY), n - 1)
         form = "polygon" if self.linear else "2"
         acc_rows, cones = norm_ball_update(
             previous.inequalities[1:], previous.cones, acc.offset, d, radius, form, self.sides
         )
         return ConstraintTerms(inequalities=rows + acc_rows, cones=cones)
 
-    def _floor_matrix(
-        self, vel: sp.csr_matrix, w: NDArray[np.float64], d: int
-    ) -> sp.csr_matrix | None:
-        """The matrix of :func:`~constraints._common.weighted_rows` ``(vel, w)`` (one row per
-        point, ``Σ_c w[p, c] · vel[p·d + c]``), filled into the pattern of ``vel`` found once
-        (``None`` if ``vel`` has entries that would add up, which the built-in maps never
-        have)."""
+    def _floor_layout(self, vel: sp.csr_matrix, d: int) -> tuple | None:
+        """The pattern of the speed-floor matrix for the velocity map ``vel``, found once.
+
+        The matrix is that of :func:`~constraints._common.weighted_rows` ``(vel, w)`` (one
+        row per point, ``Σ_c w[p, c] · vel[p·d + c]``); its values are
+        ``w[point, coord] * values`` on ``template``'s pattern. Returns ``(vel, point,
+        coord, values, template)`` — per stored entry its point (row), coordinate and value of
+        ``vel``, and the matrix built once by scipy's checked constructor — or ``None`` if
+        entries of ``vel`` would add up (which the built-in maps never have)."""
         hit = self._floor_pattern
         if hit is None or hit[0] is not vel:
             coo = vel.tocoo()
@@ -409,8 +429,7 @@ class CurvatureBound(Constraint):
             template = sp.csr_matrix((values, tag.indices, tag.indptr), tag.shape)
             hit = (vel, point[order], coord[order], values, template)
             self._floor_pattern = hit
-        _, point, coord, values, template = hit
-        return _same_pattern(template, w[point, coord] * values)
+        return hit
 
     def violation(
         self, trajectory: PiecewiseBezier, problem: DeformationProblem | None = None
