@@ -279,6 +279,7 @@ def test_new_rows_of_g_and_gn_equal_the_whole_stack() -> None:
         ref = traj.with_control_points(traj.control_points * [1.0, scale])
         comp.solve(ref, targets)
         h = comp._handle
+        h._rows()  # made when a solve needs them (here: made now, as the SQP would)
         if not i:  # from now on: count the whole stacks
 
             def counted(imats, N, h=h, plain=h._all_rows):
@@ -291,3 +292,61 @@ def test_new_rows_of_g_and_gn_equal_the_whole_stack() -> None:
         np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())
         np.testing.assert_array_equal(h._absGN, np.abs(h._GN))
     assert not whole  # the refill was used every time
+
+
+def test_the_closed_form_stop_equals_the_sqp_and_a_wrong_one_is_still_refused() -> None:
+    """A re-solve whose closed form holds every row returns it without a subproblem: the same
+    point, multipliers and carried state as the SQP run on every solve (``closed_form_first
+    = False``), in a loop where the bounds bind in some calls and not in others."""
+    from btd_qp.backends.base import Solution
+    from btd_qp.exceptions import SolverFailedError
+
+    traj = gentle_reference()
+    times, _ = inner_targets(traj)
+    hits = sqp = 0
+    for speed in (6.0, 2.0):  # loose, then binding in some calls
+        plugins = [CurvatureBound(1.0), VelocityBound(speed), SoftTargets(10.0)]
+        fast = CompiledDeformation(traj, times, plugins, METHOD)
+        plain = CompiledDeformation(traj, times, plugins, METHOD)
+        plain._handle.closed_form_first = False
+        for targets in _targets(traj, times, count=6, seed=2, scale=0.05):
+            before = fast._handle.closed_form_hits
+            a, b = fast.solve(traj, targets), plain.solve(traj, targets)
+            hit = fast._handle.closed_form_hits > before
+            hits += hit
+            sqp += not hit
+            assert _rel(a.displacements, b.displacements) <= 1e-12
+            assert _rel(a.multipliers, b.multipliers) <= 1e-12
+            assert a.info["optimality"] <= 1e-9  # accept() checked its KKT residual
+            ha, hb = fast._handle, plain._handle
+            np.testing.assert_array_equal(ha._sense, hb._sense)
+            np.testing.assert_array_equal(ha._dirs, hb._dirs)
+        assert plain._handle.closed_form_hits == 0
+    assert hits > 0 and sqp > 0  # both branches were taken
+
+    # a wrong point or wrong multipliers handed back by the closed-form stop are refused
+    def moved(sol: Solution) -> None:  # one coordinate off by 1 mm: C1 no longer holds
+        sol.x = sol.x.copy()
+        sol.x[5] += 1e-3
+
+    def wrong_duals(sol: Solution) -> None:  # the point kept, its multipliers wrong
+        sol.eq_duals = sol.eq_duals + 1.0
+
+    for change, finding in ((moved, "violates the constraints"), (wrong_duals, "not optimal")):
+        comp = CompiledDeformation(traj, times, [CurvatureBound(1.0), SoftTargets(10.0)], METHOD)
+        first, second, third = _targets(traj, times, count=3, seed=2, scale=0.05)
+        comp.solve(traj, first)  # these two bind: the SQP answers
+        comp.solve(traj, second)
+        handle = comp._handle
+        real = handle._closed_form_answer
+
+        def tampered(*args: object, real=real, change=change) -> Solution | None:
+            sol = real(*args)
+            if sol is not None:
+                change(sol)
+            return sol
+
+        handle._closed_form_answer = tampered
+        with pytest.raises(SolverFailedError, match=finding):
+            comp.solve(traj, third)
+        assert handle.closed_form_hits == 1  # it was the closed form's answer

@@ -64,12 +64,25 @@ def _close(x, y) -> None:
     assert float(np.abs(x - y).max(initial=0.0)) <= 1e-12 * scale
 
 
+def _modes() -> list[str]:
+    from btd_qp import _accel
+
+    return ["numpy", "numba"] if _accel.installed() else ["numpy"]
+
+
+@pytest.mark.parametrize("mode", _modes())
 @pytest.mark.parametrize("plugin", PLUGINS, ids=repr)
-def test_update_terms_equals_terms_on_a_moving_reference(plugin: Constraint) -> None:
+def test_update_terms_equals_terms_on_a_moving_reference(
+    plugin: Constraint, mode: str, monkeypatch
+) -> None:
+    """In both accelerator modes (numba: ``CurvatureBound``'s numbers in one compiled call)
+    against ``terms`` in the numpy mode."""
     refs = _references(4)
     previous = plugin.terms(_context(refs[0]))
     for ref in refs[1:]:
+        monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
         fast = plugin.update_terms(_context(ref), previous)
+        monkeypatch.setenv("BTD_QP_ACCELERATOR", "numpy")
         plain = plugin.terms(_context(ref))
         assert len(fast.inequalities) == len(plain.inequalities)
         assert len(fast.cones) == len(plain.cones)
@@ -209,3 +222,31 @@ def test_block_map_cache_equals_block_map() -> None:
         _close(fast.offset, plain.offset)
         # the reference's own derived points (the map's offset is the value at ε = 0)
         _close(fast.offset, np.einsum("lij,ljd->lid", blocks, ref.control_points).ravel())
+
+
+@pytest.mark.parametrize("mode", _modes())
+def test_update_terms_refuses_a_reference_that_turns_back_as_terms_does(
+    mode: str, monkeypatch
+) -> None:
+    """The compiled numbers' path names the same segment and piece as the design does."""
+    from btd_qp.exceptions import ConfigurationError
+
+    refs = _references(2)
+    plugin = CurvatureBound(1.0)
+    previous = plugin.terms(_context(refs[0]))
+    cp = refs[1].control_points.copy()
+    h = float(refs[1].durations[2])
+    # segment 2 turns back: velocity control points (1, 0), (0, 1), (-1, 0) m/s, in no open
+    # half-plane, so no direction has a positive floor there
+    steps = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]) * (h / 3)
+    cp[2, 1:] = cp[2, 0] + np.cumsum(steps, axis=0)
+    cp[3] += cp[2, -1] - cp[3, 0]  # C0 at the joint
+    back = PiecewiseBezier(cp, refs[1].breakpoints)
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", "numpy")
+    with pytest.raises(ConfigurationError) as plain:
+        plugin.terms(_context(back))
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    with pytest.raises(ConfigurationError) as fast:
+        plugin.update_terms(_context(back), previous)
+    assert "segment 2 (piece 0 of 1)" in str(plain.value)
+    assert str(fast.value) == str(plain.value)
