@@ -269,11 +269,15 @@ def norm_ball_update(
     """
     p = offset.size // q
     r = radius  # the built-ins' radii per point as they are (no broadcast view)
-    if not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (p,)):
+    own = False  # whether r is a new array of this call's own
+    if isinstance(r, (float, int)) and not isinstance(r, bool):
+        r, own = np.full(p, float(r)), True  # a scalar radius (what the bounds give)
+    elif not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (p,)):
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
     if form == "2":
         (cone,) = cones
-        new = SecondOrderCones(cone.F, offset.copy(), cone.c, r.copy(), cone.dim, cone.name)
+        e = r if own else r.copy()
+        new = SecondOrderCones(cone.F, offset.copy(), cone.c, e, cone.dim, cone.name)
         return [], [new]
     (rows,) = inequalities
     if form == "inf" or (form == "polygon" and q != 2):

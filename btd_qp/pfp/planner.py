@@ -1025,10 +1025,14 @@ class BTDPFPPlanner(_HorizonPlanner):
         )  # fmt: skip
         if python_finish:  # the shared finish, from the kernel's intermediate arrays
             S, f_att, disp, targets, f_rep = pts
-            K2, N2, R2 = cp.size, 2 * self._grid.size, 2 * self._g_s.shape[1]
-            parts = np.split(more, np.cumsum([K2, N2, N2, R2]))
-            base_cp = parts[0].reshape(cp.shape)
-            base_grid, delta, change, eps = (part.reshape(-1, 2) for part in parts[1:])
+            # views of the kernel's packed output: (K·2, (N+1)·2, (N+1)·2, (r+1)·2, rest)
+            a = cp.size
+            b = a + 2 * self._grid.size
+            c = b + 2 * self._grid.size
+            e = c + 2 * self._g_s.shape[1]
+            base_cp = more[:a].reshape(cp.shape)
+            base_grid, delta = more[a:b].reshape(-1, 2), more[b:c].reshape(-1, 2)
+            change, eps = more[c:e].reshape(-1, 2), more[e:].reshape(-1, 2)
             return self._finish_continuous(
                 start, t, S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov,
                 (disp, targets, f_rep, obs_at), goal, radii,
@@ -1135,8 +1139,11 @@ class BTDPFPPlanner(_HorizonPlanner):
             own_a = (n * (n - 1) / (h * h)) * (base_cp[0, 2] - 2 * base_cp[0, 1] + base_cp[0, 0])
             a = own_a + change[2]
             cp[0, 2] = 2.0 * q1 - q0 + a * (h * h / (n * (n - 1)))
-        # the cycle's own finite arrays on the fixed layout: no re-validation
-        reference = _trusted_trajectory(cp, self._breakpoints_rel.copy())
+        # the cycle's own finite arrays on the fixed layout: no re-validation; the layout's
+        # own (read-only) breakpoints, which the compiled re-solve then knows at once
+        lay = self.compiled.layout
+        cp.setflags(write=False)
+        reference = _trusted_trajectory(cp, lay.breakpoints, lay.durations)
         relaxed = None
         if self._keep_relaxed > 0:  # shortly after a relaxed cycle: the subset that held
             self._keep_relaxed -= 1
