@@ -201,6 +201,7 @@ class ReducedHandle(HandleBase):
                     U, s, Vt, rank = np.zeros((0, 0)), np.zeros(0), np.eye(self.n), 0
                 self._N = np.ascontiguousarray(Vt[rank:].T)
                 self._pinv = (Vt[:rank].T / s[:rank]) @ U[:, :rank].T  # A⁺, shape (n, m)
+                self._pinvT = np.ascontiguousarray(self._pinv.T)  # for ν = −A⁺ᵀ(…)
                 self._mats.clear()
             self._eq_mats = mats
         if not same_A or P is not self._P_key:
@@ -254,6 +255,7 @@ class ReducedHandle(HandleBase):
             self._CN = self._cached("CN", smats, lambda: cones.C @ N)
             # dense (as F N and C N): one BLAS product each per solve, no sparse dispatch
             self._FCd = self._cached("FCd", smats, lambda: (cones.F.toarray(), cones.C.toarray()))
+            self._C_zero = cones.C.nnz == 0 or not self._FCd[1].any()  # t = e (the bounds)
             self._smats = smats
         self._h = np.concatenate([b.vecs[0] for b in ineq]) if ineq else np.zeros(0)
         self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
@@ -382,7 +384,7 @@ class ReducedHandle(HandleBase):
         if n_c:
             Fd, Cd = self._FCd
             X = Fd @ xeq + self._g
-            t = Cd @ xeq + self._e
+            t = self._e if self._C_zero else Cd @ xeq + self._e  # C = 0: C x + e is e
             nrm = cones.norms(X)
             viol = np.maximum(nrm - t, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
             if not viol.max(initial=0.0) <= CONE_TOL:
@@ -403,7 +405,7 @@ class ReducedHandle(HandleBase):
         x = xeq
         t2 = time.perf_counter()
         # duals: every multiplier of G and of the cones is zero; ν from stationarity
-        nu = -self._pinv.T @ (self._P @ x + self.program.q)
+        nu = -(self._pinvT @ (self._P @ x + self.program.q))
         cone_duals = [(np.zeros(count), np.zeros(count * dim)) for count, dim in cones.batches]
         return self._solution(
             x,
@@ -584,7 +586,7 @@ class ReducedHandle(HandleBase):
         grad = P @ x + q + mu_lin @ self._Gd
         if n_c:
             grad = grad + (cones.per_row(mu_c) * dirs) @ Fd - mu_c @ Cd
-        nu = -self._pinv.T @ grad
+        nu = -(self._pinvT @ grad)
         cone_duals = []
         at = 0
         for count, dim in cones.batches:
