@@ -81,13 +81,15 @@ def _reuse(new: Block, old: Block) -> Block:
 
 def _same_matrices(new: list[Block], old: list[Block]) -> bool:
     """Whether ``new`` has the kinds, cone dimensions and matrix objects of ``old``."""
-    return len(new) == len(old) and all(
-        b.kind == o.kind
-        and b.dim == o.dim
-        and len(b.mats) == len(o.mats)
-        and all(m is n for m, n in zip(b.mats, o.mats, strict=True))
-        for b, o in zip(new, old, strict=True)
-    )
+    if len(new) != len(old):
+        return False
+    for b, o in zip(new, old, strict=True):  # loops, not generators: a few per cycle
+        if b.kind != o.kind or b.dim != o.dim or len(b.mats) != len(o.mats):
+            return False
+        for m, n in zip(b.mats, o.mats, strict=True):
+            if m is not n:
+                return False
+    return True
 
 
 def _small_dense(mat: sp.spmatrix) -> Any:

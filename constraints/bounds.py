@@ -17,9 +17,18 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal, overload
 
 import numpy as np
 
+from btd_qp.bernstein import derivative_matrix
 from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
-from ._common import SAFETY, check_int, check_norm, norm_ball, norm_ball_update, segment_values
+from ._common import (
+    SAFETY,
+    BlockMapCache,
+    check_int,
+    check_norm,
+    norm_ball,
+    norm_ball_update,
+    segment_values,
+)
 
 if TYPE_CHECKING:
     from btd_qp.problem import DeformationProblem
@@ -65,6 +74,7 @@ class _DerivativeBound(Constraint):
         self.bound = positive(bound, self.bound_name)
         self.norm: Literal[2, "inf"] = check_norm(norm)
         self.samples = check_int(samples, "samples", 2)
+        self._maps = BlockMapCache()
 
     @property
     def kind(self) -> Literal["linear", "conic"]:
@@ -89,7 +99,16 @@ class _DerivativeBound(Constraint):
         if previous is None or ctx.degree < self.order:
             return self.terms(ctx)
         form = "2" if self.norm == 2 else "inf"
-        offset = ctx.hodograph(self.order).offset
+        # the hodograph's offset (its control points at ε = 0) as one batched product of the
+        # per-segment derivative matrices with the reference's control points (no product
+        # with the whole lifted map; equal to ``ctx.hodograph(order).offset``)
+        n, r, durations = ctx.degree, self.order, ctx.layout.durations
+        hod = self._maps.apply(
+            ctx.control_points(),
+            (n, r, durations.tobytes()),
+            lambda: np.stack([derivative_matrix(n, float(h), r) for h in durations]),
+        )
+        offset = hod.offset
         rows, cones = norm_ball_update(
             previous.inequalities, previous.cones, offset, ctx.dim, self._radius(), form
         )
