@@ -143,8 +143,9 @@ class BlockMapCache:
     def __init__(self) -> None:
         self._store: dict[tuple, list] = {}
 
-    def apply(self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]) -> AffineMap:
-        """``block_map(cp, make_blocks())``, cached under ``key`` (which must fix the blocks)."""
+    def _entry(self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]) -> list:
+        """``[blocks, lifted, source, composed]`` for ``key``, ``composed = lifted @
+        cp.matrix`` made again only when ``cp.matrix`` is another object than ``source``."""
         d = cp.shape[-1]
         entry = self._store.get((key, d))
         if entry is None:
@@ -154,10 +155,21 @@ class BlockMapCache:
             lifted = sp.kron(block_diagonal(blocks), sp.identity(d), format="csr")
             entry = [blocks, lifted, None, None]
             self._store[(key, d)] = entry
-        blocks, lifted, source, composed = entry
-        if source is not cp.matrix:
-            composed = sp.csr_matrix(lifted @ cp.matrix)
-            entry[2], entry[3] = cp.matrix, composed
+        if entry[2] is not cp.matrix:
+            entry[2], entry[3] = cp.matrix, sp.csr_matrix(entry[1] @ cp.matrix)
+        return entry
+
+    def matrix(
+        self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]
+    ) -> tuple[NDArray[np.float64], sp.csr_matrix]:
+        """The blocks and the matrix of :meth:`apply` (without its offset)."""
+        entry = self._entry(cp, key, make_blocks)
+        return entry[0], entry[3]
+
+    def apply(self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]) -> AffineMap:
+        """``block_map(cp, make_blocks())``, cached under ``key`` (which must fix the blocks)."""
+        d = cp.shape[-1]
+        blocks, _, _, composed = self._entry(cp, key, make_blocks)
         # the offset (B ⊗ I_d) o as one batched product B_l O_l per segment (no sparse
         # dispatch; equal to ``lifted @ cp.offset``, tests/test_update_terms.py)
         L, rows, cols = blocks.shape

@@ -90,6 +90,52 @@ def best_directions(v: np.ndarray) -> tuple:  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def curvature_terms(
+    vel_b: np.ndarray,
+    acc_b: np.ndarray,
+    Q: np.ndarray,
+    point: np.ndarray,
+    coord: np.ndarray,
+    values: np.ndarray,
+    rho: float,
+    kappa: float,
+    shrink: float,
+    min_rel: float,
+) -> tuple:  # pragma: no cover - compiled
+    """The numbers of ``CurvatureBound.update_terms`` in one call, from the per-segment maps
+    to the pieces' velocity and acceleration control points (``vel_b`` (k, P·n, n+1),
+    ``acc_b`` (k, P·(n−1), n+1)) and the reference's control points ``Q`` (k, n+1, d):
+    ``(data, rhs, radius, acc_offset, low)`` — the speed-floor matrix's values on its pattern
+    (``point``, ``coord``, ``values``: per stored entry its row, coordinate and value of the
+    velocity map), the floor rows' right-hand side (k·P·n,), the acceleration radii
+    (k·P·(n−1),), the acceleration map's offset (k·P·(n−1)·d,) and the first piece without a
+    floor (−1: none). The numpy path's formulas (tests/test_update_terms.py)."""
+    k, rows_v, cols = vel_b.shape
+    rows_a = acc_b.shape[1]
+    d = Q.shape[2]
+    n = cols - 1  # velocity control points per piece
+    m = k * (rows_v // n)  # pieces, k·P
+    v = np.empty((m, n, d))  # the velocity control points of every piece
+    for seg in range(k):
+        for r in range(rows_v):
+            for c in range(d):
+                acc = 0.0
+                for j in range(cols):
+                    acc += vel_b[seg, r, j] * Q[seg, j, c]
+                v[(seg * rows_v + r) // n, r % n, c] = acc
+    acc_off = np.empty(k * rows_a * d)
+    for seg in range(k):
+        for r in range(rows_a):
+            for c in range(d):
+                acc = 0.0
+                for j in range(cols):
+                    acc += acc_b[seg, r, j] * Q[seg, j, c]
+                acc_off[(seg * rows_a + r) * d + c] = acc
+    data, rhs, radius, low = floor_terms(v, point, coord, values, rho, kappa, shrink, min_rel)
+    return data, rhs, radius, acc_off, low
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
 def floor_terms(
     v: np.ndarray,
     point: np.ndarray,

@@ -7,6 +7,7 @@ the speed along a fixed direction, and a ceiling on the acceleration.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -372,32 +373,41 @@ class CurvatureBound(Constraint):
         durations = ctx.layout.durations
         key = (n, durations.tobytes())
         cp = ctx.control_points()
-        vel = self._maps.apply(cp, ("v", *key), lambda: self._piece_blocks(n, durations)[0])
-        pattern = self._floor_layout(vel.matrix, d)
+
+        def blocks(which: int) -> Callable[[], NDArray[np.float64]]:
+            return lambda: self._piece_blocks(n, durations)[which]
+
+        vel_b, vel_m = self._maps.matrix(cp, ("v", *key), blocks(0))
+        pattern = self._floor_layout(vel_m, d)
         if pattern is None:
             return self.terms(ctx)
         _, point, coord, values, template = pattern
+        form = "polygon" if self.linear else "2"
         kernel = _kernel()
-        if kernel is not None:  # the numbers below in one compiled call
-            v = np.ascontiguousarray(vel.offset).reshape(k * P, n, d)
-            data, rhs, radius, low = kernel.floor_terms(
-                v, point, coord, values, self.speed_fraction, self.kappa_max, 1.0 - SAFETY,
-                _MIN_RELATIVE_SPEED,
+        if kernel is not None:  # the numbers below, and both maps' offsets, in one call
+            acc_b, _ = self._maps.matrix(cp, ("a", *key), blocks(1))
+            Q = np.ascontiguousarray(cp.offset).reshape(k, n + 1, d)
+            data, rhs, radius, acc_off, low = kernel.curvature_terms(
+                vel_b, acc_b, Q, point, coord, values, self.speed_fraction, self.kappa_max,
+                1.0 - SAFETY, _MIN_RELATIVE_SPEED,
             )  # fmt: skip
             if low >= 0:
                 raise _no_floor(*divmod(int(low), P), P)
-            mat = _same_pattern(template, data)
-        else:
-            # the reference's own velocity control points: the map's offset (ε = 0)
-            dirs, floor, ceiling = self._design(vel.offset.reshape(k, P, n, d))
-            w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)  # (k·P·n, d)
-            mat = _same_pattern(template, w[point, coord] * values)
-            off = np.einsum("pc,pc->p", w, vel.offset.reshape(-1, d))
-            rhs = -np.repeat(floor.ravel(), n) - off
-            radius = np.repeat(ceiling.ravel() * (1.0 - SAFETY), n - 1)
+            acc_rows, cones = norm_ball_update(
+                previous.inequalities[1:], previous.cones, acc_off, d, radius, form, self.sides
+            )
+            rows = [LinearRows(_same_pattern(template, data), rhs, name="speed floor")]
+            return ConstraintTerms(inequalities=rows + acc_rows, cones=cones)
+        vel = self._maps.apply(cp, ("v", *key), blocks(0))
+        # the reference's own velocity control points: the map's offset (ε = 0)
+        dirs, floor, ceiling = self._design(vel.offset.reshape(k, P, n, d))
+        w = -np.repeat(dirs.reshape(k * P, d), n, axis=0)  # (k·P·n, d)
+        mat = _same_pattern(template, w[point, coord] * values)
+        off = np.einsum("pc,pc->p", w, vel.offset.reshape(-1, d))
+        rhs = -np.repeat(floor.ravel(), n) - off
+        radius = np.repeat(ceiling.ravel() * (1.0 - SAFETY), n - 1)
         rows = [LinearRows(mat, rhs, name="speed floor")]
-        acc = self._maps.apply(cp, ("a", *key), lambda: self._piece_blocks(n, durations)[1])
-        form = "polygon" if self.linear else "2"
+        acc = self._maps.apply(cp, ("a", *key), blocks(1))
         acc_rows, cones = norm_ball_update(
             previous.inequalities[1:], previous.cones, acc.offset, d, radius, form, self.sides
         )
