@@ -351,7 +351,8 @@ def _checked_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_mat
 def _same_pattern(value: object, last: sp.csr_matrix) -> sp.csr_matrix | None:
     """``value`` itself if it is a float CSR matrix with exactly the shape and sparsity
     pattern of ``last`` (a matrix :func:`_checked_matrix` validated: scipy's constructor
-    checked its index arrays), else ``None``. Its values are still to be checked."""
+    checked its index arrays), else ``None``. Its values are still to be checked. Index
+    arrays shared read-only with ``last`` are its pattern (``CurvatureBound``'s)."""
     if type(value) is not sp.csr_matrix or value.shape != last.shape:
         return None
     data, ptr, ind = value.data, value.indptr, value.indices
@@ -362,11 +363,16 @@ def _same_pattern(value: object, last: sp.csr_matrix) -> sp.csr_matrix | None:
         or ind.shape != last.indices.shape
         or ptr.dtype.kind != "i"
         or ind.dtype.kind != "i"
-        or not np.array_equal(ptr, last.indptr)
-        or not np.array_equal(ind, last.indices)
+        or not _same_index(ptr, last.indptr)
+        or not _same_index(ind, last.indices)
     ):
         return None
     return value
+
+
+def _same_index(a: NDArray[Any], b: NDArray[Any]) -> bool:
+    """Whether two index arrays are equal: at once when they are one read-only array."""
+    return (a is b and not a.flags.writeable) or np.array_equal(a, b)
 
 
 def plugin_blocks(

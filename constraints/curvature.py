@@ -154,17 +154,20 @@ _CSR_CORE = frozenset({"_shape", "indices", "indptr", "data"})
 def _same_pattern(template: sp.csr_matrix, data: NDArray[np.float64]) -> sp.csr_matrix:
     """``csr_matrix((data, template.indices, template.indptr), template.shape)`` without the
     constructor's checks, which ``template`` (built by it, canonical) has passed: its state
-    with ``data`` and copies of its index arrays (each matrix owns its arrays). Equal to the
-    constructor's result (tests/test_update_terms.py)."""
+    with ``data`` and its index arrays, shared read-only (nothing can change the pattern of
+    one matrix under another; the compiled path then sees the same pattern at once). Equal to
+    the constructor's result (tests/test_update_terms.py)."""
     state = template.__dict__
     if type(template) is not sp.csr_matrix or not _CSR_CORE <= state.keys() <= _CSR_STATE:
         indices, indptr = template.indices.copy(), template.indptr.copy()
         return sp.csr_matrix((data, indices, indptr), template.shape)
+    indices, indptr = template.indices, template.indptr
+    if indices.flags.writeable or indptr.flags.writeable:
+        indices.setflags(write=False)  # the template's own arrays (made by the constructor)
+        indptr.setflags(write=False)
     out = object.__new__(sp.csr_matrix)
     out.__dict__.update(state)
     out.data = data
-    out.indices = template.indices.copy()
-    out.indptr = template.indptr.copy()
     return out
 
 

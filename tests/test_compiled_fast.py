@@ -78,12 +78,14 @@ def test_the_trusted_csr_copy_equals_scipys_checked_constructor() -> None:
     fast.check_format(full_check=True)
     assert type(fast) is sp.csr_matrix and fast.shape == plain.shape
     np.testing.assert_array_equal(fast.toarray(), plain.toarray())
-    # each matrix owns its arrays: editing one leaves the template alone
+    # the index arrays are shared read-only: no matrix can change the pattern of another
     before = template.indices.copy(), template.indptr.copy()
-    fast.indices[:] = 0
-    fast.indptr[:] = 0
+    for arr in (fast.indices, fast.indptr):
+        with pytest.raises(ValueError, match="read-only"):
+            arr[:] = 0
     np.testing.assert_array_equal(template.indices, before[0])
     np.testing.assert_array_equal(template.indptr, before[1])
+    assert _same_pattern(template, data).indptr is fast.indptr
 
     class Other(sp.csr_matrix):  # an unknown type: the checked constructor
         pass
