@@ -350,3 +350,25 @@ def test_the_closed_form_stop_equals_the_sqp_and_a_wrong_one_is_still_refused() 
         with pytest.raises(SolverFailedError, match=finding):
             comp.solve(traj, third)
         assert handle.closed_form_hits == 1  # it was the closed form's answer
+
+
+def test_a_program_without_cost_blocks_has_the_objective_its_properties_make() -> None:
+    """``ConvexProgram`` sets ``P``, ``q``, ``r`` at construction when no block is a cost:
+    the values its properties compute (their functions called directly)."""
+    from btd_qp.qp import ConvexProgram
+
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    comp = CompiledDeformation(traj, times, [CurvatureBound(1.0), VelocityBound(3.0)], METHOD)
+    comp.solve(traj, targets)
+    program = comp._handle.program
+    assert all(b.kind != "cost" for b in program.blocks)
+    for name in ("P", "q", "r"):
+        assert name in vars(program)  # set, not computed on first use
+        made = getattr(ConvexProgram, name).func(program)
+        got = getattr(program, name)
+        if sp.issparse(made):
+            assert (made != got).nnz == 0
+        else:
+            np.testing.assert_array_equal(got, made)
+    assert program.q is not program.q0  # its own array, as the property's copy
