@@ -314,3 +314,24 @@ def test_compiled_cycle_takes_writable_estimates(monkeypatch) -> None:
     a = BTDPFPPlanner(cfg).plan(0.0, robot, obstacles, [12.0, 1.0])
     b = BTDPFPPlanner(cfg).plan(0.0, copy, obstacles, [12.0, 1.0])
     np.testing.assert_array_equal(a.trajectory.control_points, b.trajectory.control_points)
+
+
+def test_the_start_written_in_floats_is_the_array_formula_bit_for_bit() -> None:
+    """The limits' reference start (``_start_written``, Python floats on the few numbers)
+    equals the array formulas it replaced, bit for bit, with and without the acceleration."""
+    from btd_qp.pfp.planner import _start_written
+
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        n = int(rng.integers(3, 8))
+        h = float(rng.uniform(0.2, 3.0))
+        base = rng.normal(scale=10.0, size=(4, n + 1, 2))
+        change = rng.normal(size=(2 + trial % 2, 2))
+        cp = base.copy()  # the array formulas
+        q0 = cp[0, 0] + change[0]
+        q1 = cp[0, 1] + change[0] + change[1] * (h / n)
+        cp[0, 0], cp[0, 1] = q0, q1
+        if change.shape[0] > 2:
+            own_a = (n * (n - 1) / (h * h)) * (base[0, 2] - 2 * base[0, 1] + base[0, 0])
+            cp[0, 2] = 2.0 * q1 - q0 + (own_a + change[2]) * (h * h / (n * (n - 1)))
+        np.testing.assert_array_equal(_start_written(base, change, n, h), cp)

@@ -386,9 +386,12 @@ class ReducedHandle(HandleBase):
             X = Fd @ xeq + self._g
             t = self._e if self._C_zero else Cd @ xeq + self._e  # C = 0: C x + e is e
             nrm = cones.norms(X)
-            viol = np.maximum(nrm - t, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
-            if not viol.max(initial=0.0) <= CONE_TOL:
-                return None
+            over = nrm - t
+            # every cone inside (the usual case): each relative violation below is zero
+            if not over.max(initial=0.0) <= 0.0:
+                viol = np.maximum(over, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
+                if not viol.max(initial=0.0) <= CONE_TOL:  # NaN too
+                    return None
             prev = self._dirs
             if not (warm and prev is not None and prev.size == X.size):
                 zero = nrm <= 0
@@ -406,12 +409,17 @@ class ReducedHandle(HandleBase):
         t2 = time.perf_counter()
         # duals: every multiplier of G and of the cones is zero; ν from stationarity
         nu = -(self._pinvT @ (self._P @ x + self.program.q))
-        cone_duals = [(np.zeros(count), np.zeros(count * dim)) for count, dim in cones.batches]
+        zeros = np.zeros(n_lin + n_c + cones.F.shape[0])  # every multiplier, as views
+        cone_duals = []
+        at = n_lin
+        for count, dim in cones.batches:
+            cone_duals.append((zeros[at : at + count], zeros[at + count : at + count * (1 + dim)]))
+            at += count * (1 + dim)
         return self._solution(
             x,
             Status.OPTIMAL,
             "solved",
-            (nu, np.zeros(n_lin), cone_duals),
+            (nu, zeros[:n_lin], cone_duals),
             solve_time=t2 - t0,
             iterations=0,
             solver_time=t2 - t0,

@@ -40,7 +40,12 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _accel
 from .._validation import as_float_array
 from ..bernstein import bernstein_basis, derivative_matrix, hodograph_gram
-from ..exceptions import ConfigurationError, InvalidInputError
+from ..exceptions import (
+    ConfigurationError,
+    InfeasibleError,
+    InvalidInputError,
+    SolverFailedError,
+)
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
 from . import _fast
@@ -106,6 +111,27 @@ def _trusted_trajectory(
     traj._breakpoints = breakpoints
     traj._durations = durations
     return traj
+
+
+def _start_written(base_cp: FloatArray, change: FloatArray, n: int, h: float) -> FloatArray:
+    """``base_cp`` (k, n+1, 2) with the start state moved by ``change`` (r+1, 2; position,
+    velocity and, for r = 2, acceleration) written into its first r + 1 control points: the
+    planar start formulas in Python floats on the few numbers (the same operations in the
+    same order as on the arrays, so the same bits; tests/test_pfp_fast.py)."""
+    cp = base_cp.copy()
+    (b0x, b0y), (b1x, b1y), (b2x, b2y) = base_cp[0, :3].tolist()
+    ch = change.tolist()
+    step = h / n
+    q0 = [b0x + ch[0][0], b0y + ch[0][1]]
+    q1 = [b1x + ch[0][0] + ch[1][0] * step, b1y + ch[0][1] + ch[1][1] * step]
+    rows = [q0, q1]
+    if len(ch) > 2:  # the acceleration: own (from the control points) plus its change
+        to_a, from_a = n * (n - 1) / (h * h), h * h / (n * (n - 1))
+        ax = to_a * (b2x - 2 * b1x + b0x) + ch[2][0]
+        ay = to_a * (b2y - 2 * b1y + b0y) + ch[2][1]
+        rows.append([2.0 * q1[0] - q0[0] + ax * from_a, 2.0 * q1[1] - q0[1] + ay * from_a])
+    cp[0, : len(rows)] = rows
+    return cp
 
 
 def _segment_rows(E: FloatArray, width: int) -> tuple[NDArray[np.int64], FloatArray]:
@@ -1126,19 +1152,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         the solver reports the constrained problem infeasible or fails (the caller then uses
         the unconstrained operator solution and counts it in :attr:`fallbacks`).
         """
-        from ..exceptions import InfeasibleError, SolverFailedError
-
-        cfg = self.config
-        n, h = cfg.degree, self._h0
-        cp = base_cp.copy()
-        r1 = change.shape[0]
-        q0 = cp[0, 0] + change[0]
-        q1 = cp[0, 1] + change[0] + change[1] * (h / n)
-        cp[0, 0], cp[0, 1] = q0, q1
-        if r1 > 2:
-            own_a = (n * (n - 1) / (h * h)) * (base_cp[0, 2] - 2 * base_cp[0, 1] + base_cp[0, 0])
-            a = own_a + change[2]
-            cp[0, 2] = 2.0 * q1 - q0 + a * (h * h / (n * (n - 1)))
+        cp = _start_written(base_cp, change, self.config.degree, self._h0)
         # the cycle's own finite arrays on the fixed layout: no re-validation; the layout's
         # own (read-only) breakpoints, which the compiled re-solve then knows at once
         lay = self.compiled.layout
