@@ -26,7 +26,10 @@ Prints, with the machine and the load average before and after:
    are new each cycle, as in a receding-horizon loop. The planner without limits is the
    baseline measured in the same process, blocks interleaved; the part spent in
    ``CompiledDeformation.solve`` and its solver are timed inside the same cycles; the count
-   of compilations (1: never rebuilt) and of fallbacks is printed. With numba also the same
+   of compilations (1: never rebuilt) and of fallbacks is printed, and the share of the
+   re-solves that ``reduced:daqp`` answered by the closed form alone (no bound binds: the
+   equality-constrained optimum holds every row, so no subproblem is formed; its "solver"
+   time is then that check). With numba also the same
    re-solve with the answer check and ``CurvatureBound``'s design in numpy (they follow
    ``BTD_QP_ACCELERATOR`` at each call), interleaved: what their compiled calls save.
 
@@ -177,9 +180,13 @@ def against(rev: str, settings: str, n_cycles: int) -> tuple[float, float, float
     return this, other, diff
 
 
-def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, float, int, int]]:
+def limits(
+    n_cycles: int, mode: str
+) -> list[tuple[str, float, float, float, float, int, int, float]]:
     """Per planner: (label, median wall, median CPU, median in the compiled solve, median in
-    its solver [s], compilations, fallbacks); blocks of 100 cycles interleaved."""
+    its solver [s], compilations, fallbacks, share of the timed solves the closed form
+    answered (``reduced:daqp``'s stop when no bound binds; NaN for other engines)); blocks
+    of 100 cycles interleaved."""
     from bench_pfp import scenario
 
     from btd_qp import available_methods
@@ -227,11 +234,17 @@ def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, flo
         comp.solve = timed
     wall: dict[str, list[float]] = {m: [] for m in planners}
     cpu: dict[str, list[float]] = {m: [] for m in planners}
+    hits: dict[str, int] = {}  # the closed-form stops before the timed blocks
+
+    def stops(planner: BTDPFPPlanner) -> int:  # -1: an engine without that stop
+        return int(getattr(planner.compiled._handle, "closed_form_hits", -1))
+
     blocks = max(n_cycles // 100, 1)
     for block in range(blocks + 1):
         for label, planner in planners.items():
             if label in inner and block == 1:
                 inner[label].clear()  # the first block warms up
+                hits[label] = stops(planner)
             os.environ[ACCEL] = check_mode.get(label, mode)
             for i in range(100):
                 j = block * 100 + i
@@ -245,6 +258,9 @@ def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, flo
     for label, planner in planners.items():
         arr = np.array(inner.get(label) or [(np.nan, np.nan)])
         comp = planner.compiled
+        share = np.nan
+        if label in hits and hits[label] >= 0 and len(inner[label]):
+            share = (stops(planner) - hits[label]) / len(inner[label])
         out.append(
             (
                 label,
@@ -254,6 +270,7 @@ def limits(n_cycles: int, mode: str) -> list[tuple[str, float, float, float, flo
                 float(np.median(arr[:, 1])),
                 comp.compilations if comp is not None else 0,
                 planner.fallbacks if comp is not None else 0,
+                float(share),
             )
         )
     return out
@@ -270,18 +287,20 @@ def print_limits(n_cycles: int) -> None:
     )
     print(
         "| base cycle | planner | median wall µs | median CPU µs | × no limits (CPU) "
-        "| in compiled solve µs | of which solver µs | compilations | fallbacks |"
+        "| in compiled solve µs | of which solver µs | compilations | fallbacks "
+        "| closed-form stops |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for mode in modes:
         rows = limits(n_cycles, mode)
         base_cpu = rows[0][2]
-        for label, w, c, s_in, s_solver, comps, falls in rows:
+        for label, w, c, s_in, s_solver, comps, falls, share in rows:
             best = "**" if label == "limits, reduced:daqp" else ""
+            stop = "—" if np.isnan(share) else f"{100 * share:.0f} %"
             extra = (
-                "— | — | — | —"
+                "— | — | — | — | —"
                 if label.startswith("no limits")
-                else f"{1e6 * s_in:.0f} | {1e6 * s_solver:.0f} | {comps} | {falls}"
+                else f"{1e6 * s_in:.0f} | {1e6 * s_solver:.0f} | {comps} | {falls} | {stop}"
             )
             print(
                 f"| {mode} | {label} | {best}{1e6 * w:.0f}{best} | {1e6 * c:.0f} | "
