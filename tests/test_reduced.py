@@ -372,3 +372,38 @@ def test_a_program_without_cost_blocks_has_the_objective_its_properties_make() -
         else:
             np.testing.assert_array_equal(got, made)
     assert program.q is not program.q0  # its own array, as the property's copy
+
+
+def test_inconsistent_equalities_are_reported_and_consistent_duplicates_solved() -> None:
+    """Rank-deficient equalities (a plugin repeating the start rows): the per-solve check of
+    ``A x = b`` reports a conflicting right-hand side infeasible and solves a repeated one;
+    with full row rank (the BTD rows alone) every ``b`` is consistent and nothing is checked."""
+    from btd_qp.exceptions import InfeasibleError
+    from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows
+
+    class PinFirst(Constraint):  # the first control point at the reference's plus `shift`
+        uses_targets = False
+
+        def __init__(self, shift: float) -> None:
+            self.shift = shift
+
+        def terms(self, ctx):
+            first = ctx.displacements().select(0, 0)
+            rhs = np.full(first.matrix.shape[0], self.shift)
+            return ConstraintTerms(equalities=[LinearRows(first.matrix, rhs)])
+
+        def violation(self, trajectory, problem=None) -> float:
+            return 0.0
+
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    pinned = {"pin_start": True}  # the BTD rows pin the start already: the plugin repeats
+    plugins = [PinFirst(0.0), VelocityBound(9.0)]
+    kept = deform(traj, times, targets, METHOD, constraints=plugins, **pinned)
+    exact = deform(traj, times, targets, "kkt", **pinned)
+    assert _rel(kept.displacements, exact.displacements) <= 1e-9
+    with pytest.raises(InfeasibleError):
+        deform(traj, times, targets, METHOD, constraints=[PinFirst(0.1), *plugins[1:]], **pinned)
+    comp = CompiledDeformation(traj, times, [VelocityBound(9.0)], METHOD, **pinned)
+    comp.solve(traj, targets)
+    assert comp._handle._full_rank

@@ -199,6 +199,8 @@ class ReducedHandle(HandleBase):
                     rank = int((s > tol).sum())
                 else:
                     U, s, Vt, rank = np.zeros((0, 0)), np.zeros(0), np.eye(self.n), 0
+                # full row rank: every b is consistent (A A⁺ = I), nothing to check per solve
+                self._full_rank = rank == A.shape[0]
                 self._N = np.ascontiguousarray(Vt[rank:].T)
                 self._pinv = (Vt[:rank].T / s[:rank]) @ U[:, :rank].T  # A⁺, shape (n, m)
                 self._pinvT = np.ascontiguousarray(self._pinv.T)  # for ν = −A⁺ᵀ(…)
@@ -363,6 +365,15 @@ class ReducedHandle(HandleBase):
         return dict(HIGH_ACCURACY["clarabel"])
 
     # ------------------------------------------------------------------ solving
+    def _consistent(self, xeq: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+        """Whether ``A x_eq = b`` holds (``A`` rank-deficient: ``b`` may be outside its range)."""
+        res = self._A @ xeq - b
+        scale = max(
+            float(np.abs(b).max(initial=0.0)),
+            self._A_max * float(np.abs(xeq).max(initial=0.0)),
+        )
+        return not np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300)
+
     def _closed_form_answer(
         self, xeq: NDArray[np.float64], warm: bool, t0: float
     ) -> Solution | None:
@@ -440,12 +451,7 @@ class ReducedHandle(HandleBase):
         b, q = program.b, program.q
         # the equality-constrained optimum (the closed form); A N = 0, so A x_eq = A A⁺ b
         xeq = self._Xb @ b + self._Xq @ q
-        res = self._A @ xeq - b
-        scale = max(
-            float(np.abs(b).max(initial=0.0)),
-            self._A_max * float(np.abs(xeq).max(initial=0.0)),
-        )
-        if np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300):
+        if not self._full_rank and not self._consistent(xeq, b):
             return self._solution(
                 None,
                 Status.INFEASIBLE,
