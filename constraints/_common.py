@@ -271,6 +271,8 @@ def norm_ball_update(
     radius: ArrayLike,
     form: BallForm,
     sides: int = 8,
+    *,
+    owned: bool = False,
 ) -> tuple[list[LinearRows], list[SecondOrderCones]]:
     """:func:`norm_ball` for a new offset and radius, on the matrices it returned before.
 
@@ -278,6 +280,7 @@ def norm_ball_update(
     a new ``offset`` (the map's, shape (p·q,)) and ``radius`` (float or shape (p,)), this
     returns what :func:`norm_ball` would, with the *same* matrix objects as
     ``inequalities``/``cones`` (its earlier answer for ``form``): only vectors are computed.
+    ``owned``: ``offset`` is the caller's new array, taken as the cones' ``g`` (no copy).
     """
     p = offset.size // q
     r = radius  # the built-ins' radii per point as they are (no broadcast view)
@@ -289,7 +292,8 @@ def norm_ball_update(
     if form == "2":
         (cone,) = cones
         e = r if own else r.copy()
-        new = SecondOrderCones(cone.F, offset.copy(), cone.c, e, cone.dim, cone.name)
+        g = offset if owned else offset.copy()
+        new = SecondOrderCones(cone.F, g, cone.c, e, cone.dim, cone.name)
         return [], [new]
     (rows,) = inequalities
     if form == "inf" or (form == "polygon" and q != 2):

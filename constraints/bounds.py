@@ -16,13 +16,13 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, ClassVar, Literal, overload
 
 import numpy as np
+from numpy.typing import NDArray
 
 from btd_qp.bernstein import derivative_matrix
 from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
 from ._common import (
     SAFETY,
-    BlockMapCache,
     check_int,
     check_norm,
     norm_ball,
@@ -74,7 +74,7 @@ class _DerivativeBound(Constraint):
         self.bound = positive(bound, self.bound_name)
         self.norm: Literal[2, "inf"] = check_norm(norm)
         self.samples = check_int(samples, "samples", 2)
-        self._maps = BlockMapCache()
+        self._blocks: dict[tuple, NDArray[np.float64]] = {}  # per-segment maps, by layout
 
     @property
     def kind(self) -> Literal["linear", "conic"]:
@@ -103,15 +103,18 @@ class _DerivativeBound(Constraint):
         # per-segment derivative matrices with the reference's control points (no product
         # with the whole lifted map; equal to ``ctx.hodograph(order).offset``)
         n, r, durations = ctx.degree, self.order, ctx.layout.durations
-        hod = self._maps.apply(
-            ctx.control_points(),
-            (n, r, durations.tobytes()),
-            lambda: np.stack([derivative_matrix(n, float(h), r) for h in durations]),
-        )
-        offset = hod.offset
+        key = (n, r, durations.tobytes())
+        blocks = self._blocks.get(key)
+        if blocks is None:
+            if len(self._blocks) >= 16:
+                self._blocks.clear()
+            blocks = np.stack([derivative_matrix(n, float(h), r) for h in durations])
+            self._blocks[key] = blocks
+        offset = np.matmul(blocks, ctx.reference.control_points).ravel()
         rows, cones = norm_ball_update(
-            previous.inequalities, previous.cones, offset, ctx.dim, self._radius(), form
-        )
+            previous.inequalities, previous.cones, offset, ctx.dim, self._radius(), form,
+            owned=True,
+        )  # fmt: skip
         return ConstraintTerms(inequalities=rows, cones=cones)
 
     def _radius(self) -> float:

@@ -397,8 +397,9 @@ class CurvatureBound(Constraint):
             if low >= 0:
                 raise _no_floor(*divmod(int(low), P), P)
             acc_rows, cones = norm_ball_update(
-                previous.inequalities[1:], previous.cones, acc_off, d, radius, form, self.sides
-            )
+                previous.inequalities[1:], previous.cones, acc_off, d, radius, form, self.sides,
+                owned=True,
+            )  # fmt: skip
             rows = [LinearRows(_same_pattern(template, data), rhs, name="speed floor")]
             return ConstraintTerms(inequalities=rows + acc_rows, cones=cones)
         vel = self._maps.apply(cp, ("v", *key), blocks(0))
