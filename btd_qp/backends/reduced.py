@@ -247,7 +247,7 @@ class ReducedHandle(HandleBase):
         if not same_factor:
             self._rows_N = None  # every row of G N is to be made again
         # G and G N are made when a solve needs them (_rows): a re-solve whose closed form
-        # holds every row needs only G x (_closed_form_holds)
+        # holds every row needs only G x (_closed_form_answer)
         self._pending = imats
         smats = tuple(m for b in socs for m in b.mats)
         if not (same_factor and _same_objects(smats, self._smats)):
