@@ -420,12 +420,15 @@ class ReducedHandle(HandleBase):
         t2 = time.perf_counter()
         # duals: every multiplier of G and of the cones is zero; ν from stationarity
         nu = -(self._pinvT @ (self._P @ x + self.program.q))
-        zeros = np.zeros(n_lin + n_c + cones.F.shape[0])  # every multiplier, as views
+        # every multiplier zero, as views of one array: μ, then every cone's w, then its u
+        zeros = np.zeros(n_lin + n_c + cones.F.shape[0])
+        w_all, u_all = zeros[n_lin : n_lin + n_c], zeros[n_lin + n_c :]
         cone_duals = []
-        at = n_lin
+        at = 0
         for count, dim in cones.batches:
-            cone_duals.append((zeros[at : at + count], zeros[at + count : at + count * (1 + dim)]))
-            at += count * (1 + dim)
+            u0 = int(cones.starts[at]) if count else 0
+            cone_duals.append((w_all[at : at + count], u_all[u0 : u0 + count * dim]))
+            at += count
         return self._solution(
             x,
             Status.OPTIMAL,
