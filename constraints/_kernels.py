@@ -5,8 +5,12 @@ computes from the velocity control points — the unit points, the candidate dir
 normalised mean, each unit point, the 2D arc bisector), each candidate's floor
 ``min_i t̂ᵀ v_i`` and the best one — with the same formulas and order of summation, one piece
 at a time in a single call instead of some thirty small numpy calls (tested equal to the numpy
-function to 1e-12, ``tests/test_compiled_fast.py``). Loaded by
-:func:`btd_qp.constraints.curvature._kernel` when ``BTD_QP_ACCELERATOR=numba``.
+function to 1e-12, ``tests/test_compiled_fast.py``). :func:`curvature_terms` computes, for a
+re-solve's new reference, every number ``CurvatureBound.update_terms`` needs — both maps'
+offsets, the directions, the speed-floor matrix's values, its right-hand side and the
+acceleration radii — in one call (tested equal to ``terms`` in numpy mode to 1e-12,
+``tests/test_update_terms.py``). Loaded by :func:`btd_qp.constraints.curvature._kernel`
+when ``BTD_QP_ACCELERATOR=numba``.
 """
 
 from __future__ import annotations
@@ -90,6 +94,23 @@ def best_directions(v: np.ndarray) -> tuple:  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def _per_segment(blocks: np.ndarray, Q: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """``blocks[l] @ Q[l]`` for every segment ``l`` (shapes (k, r, n+1), (k, n+1, d)),
+    flattened to (k·r·d,)."""
+    k, rows, cols = blocks.shape
+    d = Q.shape[2]
+    out = np.empty(k * rows * d)
+    for seg in range(k):
+        for r in range(rows):
+            for c in range(d):
+                acc = 0.0
+                for j in range(cols):
+                    acc += blocks[seg, r, j] * Q[seg, j, c]
+                out[(seg * rows + r) * d + c] = acc
+    return out
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
 def curvature_terms(
     vel_b: np.ndarray,
     acc_b: np.ndarray,
@@ -109,50 +130,13 @@ def curvature_terms(
     (``point``, ``coord``, ``values``: per stored entry its row, coordinate and value of the
     velocity map), the floor rows' right-hand side (k·P·n,), the acceleration radii
     (k·P·(n−1),), the acceleration map's offset (k·P·(n−1)·d,) and the first piece without a
-    floor (−1: none). The numpy path's formulas (tests/test_update_terms.py)."""
+    floor (−1: none). The numpy path's formulas in its order (tests/test_update_terms.py)."""
     k, rows_v, cols = vel_b.shape
-    rows_a = acc_b.shape[1]
     d = Q.shape[2]
     n = cols - 1  # velocity control points per piece
     m = k * (rows_v // n)  # pieces, k·P
-    v = np.empty((m, n, d))  # the velocity control points of every piece
-    for seg in range(k):
-        for r in range(rows_v):
-            for c in range(d):
-                acc = 0.0
-                for j in range(cols):
-                    acc += vel_b[seg, r, j] * Q[seg, j, c]
-                v[(seg * rows_v + r) // n, r % n, c] = acc
-    acc_off = np.empty(k * rows_a * d)
-    for seg in range(k):
-        for r in range(rows_a):
-            for c in range(d):
-                acc = 0.0
-                for j in range(cols):
-                    acc += acc_b[seg, r, j] * Q[seg, j, c]
-                acc_off[(seg * rows_a + r) * d + c] = acc
-    data, rhs, radius, low = floor_terms(v, point, coord, values, rho, kappa, shrink, min_rel)
-    return data, rhs, radius, acc_off, low
-
-
-@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
-def floor_terms(
-    v: np.ndarray,
-    point: np.ndarray,
-    coord: np.ndarray,
-    values: np.ndarray,
-    rho: float,
-    kappa: float,
-    shrink: float,
-    min_rel: float,
-) -> tuple:  # pragma: no cover - compiled
-    """The numbers of ``CurvatureBound.update_terms`` from the pieces' velocity control points
-    ``v`` (shape (m, n, d)) in one call: ``(data, rhs, radius, low)`` — the speed-floor
-    matrix's values on its pattern (``point``, ``coord``, ``values``: per stored entry, its
-    row, coordinate and map value), the floor rows' right-hand side (m·n,), the acceleration
-    radii (m·(n−1),) and the first piece without a floor (−1: none). The numpy path's
-    formulas in its order (tests/test_update_terms.py)."""
-    m, n, d = v.shape
+    v = _per_segment(vel_b, Q).reshape(m, n, d)  # every piece's velocity control points
+    acc_off = _per_segment(acc_b, Q)
     dirs, along, top = best_directions(v)
     low = -1
     for p in range(m):
@@ -174,4 +158,4 @@ def floor_terms(
             rhs[p * n + i] = -floor - off
         for i in range(n - 1):
             radius[p * (n - 1) + i] = ceiling * shrink
-    return data, rhs, radius, low
+    return data, rhs, radius, acc_off, low
