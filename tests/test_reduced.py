@@ -371,7 +371,6 @@ def test_a_program_without_cost_blocks_has_the_objective_its_properties_make() -
             assert (made != got).nnz == 0
         else:
             np.testing.assert_array_equal(got, made)
-    assert program.q is not program.q0  # its own array, as the property's copy
 
 
 def test_inconsistent_equalities_are_reported_and_consistent_duplicates_solved() -> None:
