@@ -323,7 +323,30 @@ def scaled_btd_rows(layout: DeformationLayout, dim: int) -> sp.csr_matrix:
     )
 
 
+def _block(
+    kind: BlockKind,
+    source: str,
+    mats: tuple[Any, ...],
+    vecs: tuple[NDArray[np.float64], ...],
+    dim: int = 0,
+    name: str = "",
+) -> Block:
+    """``Block(kind, source, mats, vecs, dim, name)`` without the frozen dataclass's
+    ``__init__`` (one ``object.__setattr__`` per field): the same fields, for the blocks of
+    the compiled re-solve's every call (tests/test_update_terms.py)."""
+    block = object.__new__(Block)
+    block.__dict__.update(kind=kind, source=source, mats=mats, vecs=vecs, dim=dim, name=name)
+    return block
+
+
 def _finite_vector(value: object, rows: int, plugin: str, what: str) -> NDArray[np.float64]:
+    if (
+        type(value) is np.ndarray
+        and value.dtype == np.float64
+        and value.shape == (rows,)
+        and np.isfinite(value).all()
+    ):  # a float vector of the right length (the built-ins'): what the checks below return
+        return value
     try:
         vec = np.asarray(value, dtype=np.float64).ravel()
     except (TypeError, ValueError) as exc:
@@ -445,7 +468,7 @@ def plugin_blocks(
             label = f"rows {rows.name!r}" if rows.name else "rows"
             mat = _finite_matrix(rows.matrix, n, name, label)
             rhs = _finite_vector(rows.rhs, mat.shape[0], name, f"the right-hand side of {label}")
-            out.append(Block(kind, name, (mat,), (rhs,), name=rows.name))  # type: ignore[arg-type]
+            out.append(_block(kind, name, (mat,), (rhs,), name=rows.name))  # type: ignore[arg-type]
     for cone in terms.cones:
         label = f"cones {cone.name!r}" if cone.name else "cones"
         q = int(cone.dim)
@@ -459,7 +482,7 @@ def plugin_blocks(
             )
         g = _finite_vector(cone.g, F.shape[0], name, f"g of {label}")
         e = _finite_vector(cone.e, count, name, f"e of {label}")
-        out.append(Block("soc", name, (F, c), (g, e), dim=q, name=cone.name))
+        out.append(_block("soc", name, (F, c), (g, e), dim=q, name=cone.name))
     for cost in terms.costs:
         label = f"cost {cost.name!r}" if cost.name else "cost"
         w = float(cost.weight)
@@ -471,7 +494,7 @@ def plugin_blocks(
         F = _finite_matrix(cost.F, n, name, f"F of {label}")
         g = _finite_vector(cost.g, F.shape[0], name, f"g of {label}")
         s = float(np.sqrt(cost_scale * w))
-        out.append(Block("cost", name, (s * F,), (s * g,), name=cost.name))
+        out.append(_block("cost", name, (s * F,), (s * g,), name=cost.name))
     return out
 
 

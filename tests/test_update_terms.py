@@ -250,3 +250,27 @@ def test_update_terms_refuses_a_reference_that_turns_back_as_terms_does(
         plugin.update_terms(_context(back), previous)
     assert "segment 2 (piece 0 of 1)" in str(plain.value)
     assert str(fast.value) == str(plain.value)
+
+
+def test_the_trusted_block_is_the_dataclass_block() -> None:
+    """``qp._block`` (the compiled path's blocks) has every field of ``Block(...)``, stays
+    frozen and computes its row norms the same way."""
+    import dataclasses
+
+    from btd_qp.qp import Block, _block
+
+    mat = sp.random(6, 9, density=0.4, format="csr", random_state=3)
+    cmat = sp.csr_matrix((3, 9))
+    vecs = (np.arange(6.0), np.ones(3))
+    plain = Block("soc", "P", (mat, cmat), vecs, dim=2, name="n")
+    fast = _block("soc", "P", (mat, cmat), vecs, dim=2, name="n")
+    for f in dataclasses.fields(Block):
+        a, b = getattr(fast, f.name), getattr(plain, f.name)
+        if isinstance(b, tuple):  # the same objects in the same order
+            assert len(a) == len(b) and all(x is y for x, y in zip(a, b, strict=True))
+        else:
+            assert a == b
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.kind = "eq"  # type: ignore[misc]
+    np.testing.assert_array_equal(fast.row_norms, plain.row_norms)
+    assert fast.signature() == plain.signature()
