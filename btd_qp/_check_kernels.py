@@ -192,3 +192,114 @@ def kkt_error(  # pragma: no cover - compiled
         worst = max(worst, dv_max)
         worst = max(worst, rel_max)
     return worst
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def _segment_max(  # pragma: no cover - compiled
+    values: np.ndarray, order: np.ndarray, starts: np.ndarray, scale: np.ndarray, absolute: bool
+) -> np.ndarray:
+    """``np.maximum.reduceat(v, starts)`` of ``v = values[order]`` (``order`` empty: the
+    values themselves), in absolute value if ``absolute``, times ``scale`` if not empty;
+    segment ``j`` from ``starts[j]`` to ``starts[j + 1]`` (the last one to the end), each
+    non-empty; a NaN kept, as numpy keeps it."""
+    n = order.size if order.size else values.size
+    out = np.empty(starts.size)
+    for j in range(starts.size):
+        stop = starts[j + 1] if j + 1 < starts.size else n
+        m = -np.inf
+        for i in range(starts[j], stop):
+            v = values[order[i]] if order.size else values[i]
+            if absolute:
+                v = abs(v)
+            if scale.size:
+                v = v * scale[i]
+            if v != v:
+                m = v
+                break
+            m = max(m, v)
+        out[j] = m
+    return out
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def check(  # pragma: no cover - compiled
+    x: np.ndarray,
+    px: np.ndarray,
+    q: np.ndarray,
+    reference: np.ndarray,
+    targets: np.ndarray,
+    r_coo: tuple,
+    lin: tuple,
+    rhs: np.ndarray,
+    cones: tuple,
+    g: np.ndarray,
+    e: np.ndarray,
+    cone_floor: np.ndarray,
+    groups: tuple,
+    duals: tuple,
+    with_kkt: bool,
+    p_norm: float,
+) -> tuple:
+    """The whole check of :class:`~btd_qp.answer._Evaluation` in one call: the coordinates'
+    magnitude, :func:`evaluate`, the maxima per block, BTD family and cone batch that its
+    ``relative``, ``violations`` and ``btd_residuals`` read, and (``with_kkt``)
+    :func:`kkt_error`.
+
+    ``reference`` and ``targets`` are the raveled control points and targets (the
+    coordinates are ``max(|Q|, |T|)``); ``lin = (lin_idx, ineq_mask, lin_norms, lin_floor,
+    eq_idx, ineq_idx)``; ``groups = (lin_starts, btd_order, btd_starts, btd_unscale,
+    cone_batch_starts)``, the plan's segments; ``duals = (nu, mu, w_all, u_all)`` (empty
+    arrays without ``with_kkt``).
+
+    Returns ``(coords, evaluate's 11 outputs, (lin_block_rel, lin_block_res, btd_rel,
+    btd_res, cone_batch_rel, cone_batch_res), kkt)`` (``kkt`` −1 without ``with_kkt``).
+    """
+    lin_idx, ineq_mask, lin_norms, lin_floor, eq_idx, ineq_idx = lin
+    lin_starts, btd_order, btd_starts, btd_unscale, batch_starts = groups
+    coords = 0.0
+    for v in reference:
+        coords = max(coords, abs(v))
+    for v in targets:
+        coords = max(coords, abs(v))
+    ev = evaluate(
+        x, r_coo, lin_idx, ineq_mask, rhs, lin_norms, lin_floor, cones, g, e, cone_floor, coords
+    )
+    lin_signed, lin_res, lin_scale, lin_rel = ev[1], ev[2], ev[3], ev[4]
+    none_i = np.zeros(0, np.intp)
+    none_f = np.zeros(0)
+    maxima = (
+        _segment_max(lin_rel, none_i, lin_starts, none_f, False),
+        _segment_max(lin_res, none_i, lin_starts, none_f, True),
+        _segment_max(lin_rel, btd_order, btd_starts, none_f, False) if btd_order.size else none_f,
+        _segment_max(lin_res, btd_order, btd_starts, btd_unscale, True)
+        if btd_order.size
+        else none_f,
+        _segment_max(ev[10], none_i, batch_starts, none_f, False),
+        _segment_max(ev[8], none_i, batch_starts, none_f, False),
+    )
+    kkt = -1.0
+    if with_kkt:
+        nu, mu, w_all, u_all = duals
+        kkt = kkt_error(
+            px,
+            q,
+            r_coo,
+            eq_idx,
+            ineq_idx,
+            nu,
+            mu,
+            lin_norms[ineq_mask],
+            lin_signed[ineq_mask],
+            lin_scale[ineq_mask],
+            cones,
+            w_all,
+            u_all,
+            ev[5],
+            ev[6],
+            ev[7],
+            ev[9],
+            p_norm,
+            coords,
+            ev[0],
+        )
+    return coords, ev, maxima, kkt

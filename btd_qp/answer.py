@@ -247,6 +247,16 @@ class _Plan:
         self._cone_ptr = np.append(self.cone_row_starts[: dims.size], self.cone_F_idx.size)
         counts = [p for *_, p, _ in self.cones]
         self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
+        # scaled BTD row r·d + c is unscaled by 1/row_scale[r]
+        self.btd_unscale = 1.0 / np.repeat(lay.row_scale, d)[self.btd_order]
+        # the segments of the maxima, as the compiled check takes them
+        self.groups = (
+            self.lin_starts,
+            self.btd_order,
+            self.btd_starts,
+            self.btd_unscale,
+            self.cone_batch_starts,
+        )
         self._set_values(data, program.P)
 
     def _set_values(self, data: NDArray[np.float64], P: sp.spmatrix) -> None:
@@ -266,6 +276,14 @@ class _Plan:
         # R and the cones as the compiled check takes them (btd_qp._check_kernels)
         self.r_coo = (self._row_of, self._cols, data, self._abs, self.n_rows)
         self.cones_coo = (self.cone_F_idx, self.cone_t_idx, self._cone_ptr, self.cone_norms)
+        self.lin = (
+            self.lin_idx,
+            self.ineq_mask,
+            self.lin_norms,
+            self.lin_floor,
+            self.eq_idx,
+            self.ineq_idx,
+        )
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
@@ -364,25 +382,55 @@ def _plan(program: ConvexProgram) -> _Plan:
     return plan
 
 
+def _stacked_duals(plan: _Plan, sol: Solution) -> tuple[NDArray[np.float64], ...] | None:
+    """``(ν, μ, w, u)`` of ``sol``, every cone batch's ``w`` and ``u`` stacked, or ``None``
+    without duals in the shapes the plan expects."""
+    nu, mu, cones = sol.eq_duals, sol.ineq_duals, sol.cone_duals
+    if nu is None or mu is None or cones is None:
+        return None
+    if nu.shape != plan.eq_idx.shape or mu.shape != plan.ineq_idx.shape:
+        return None
+    if len(cones) != len(plan.cones):
+        return None
+    for (*_, p, q), (w, u) in zip(plan.cones, cones, strict=True):
+        if w.shape != (p,) or u.shape != (p * q,):
+            return None
+    if cones:
+        return nu, mu, np.concatenate([w for w, _ in cones]), np.concatenate([u for _, u in cones])
+    return nu, mu, _EMPTY, _EMPTY
+
+
+def _contiguous(a: NDArray[Any]) -> NDArray[np.float64]:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+_NO_DUALS = (_EMPTY, _EMPTY, _EMPTY, _EMPTY)
+
+
 class _Evaluation:
     """The point ``x`` evaluated once: every constraint row, residuals, scales, ``P x``.
 
     The arithmetic runs in numpy, or in the compiled kernels of :mod:`btd_qp._check_kernels`
-    (``BTD_QP_ACCELERATOR=numba``: one call instead of some sixty small ones; the same
+    (``BTD_QP_ACCELERATOR=numba``: one call, :func:`~btd_qp._check_kernels.check`, instead
+    of some eighty small ones, with the KKT error of ``sol``'s duals when given; the same
     formulas and order of summation, tested equal to 1e-12 relative).
     """
 
-    def __init__(self, program: ConvexProgram, x: NDArray[np.float64], kernels: Any = None) -> None:
+    def __init__(
+        self,
+        program: ConvexProgram,
+        x: NDArray[np.float64],
+        kernels: Any = None,
+        sol: Solution | None = None,
+    ) -> None:
         plan = _plan(program)
         self.plan = plan
         self.program = program
         self.kernels = kernels
         self.px = plan.p_times(x)
+        self._maxima: tuple[NDArray[np.float64], ...] | None = None
+        self._kkt_of: tuple[Solution, float] | None = None  # the KKT error found with the rows
         problem = program.problem
-        self.coords = max(
-            float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
-            float(np.abs(problem.targets).max(initial=0.0)),
-        )
         blocks = program.blocks
         rhs = (
             np.concatenate([blocks[i].vecs[0] for i in plan.lin_blocks])
@@ -396,6 +444,25 @@ class _Evaluation:
         else:
             g = e = _EMPTY
         if kernels is not None:
+            duals = None if sol is None else _stacked_duals(plan, sol)
+            self.coords, evaluated, self._maxima, kkt = kernels.check(
+                _contiguous(x),
+                self.px,
+                _contiguous(program.q),
+                _contiguous(problem.trajectory.control_points).ravel(),
+                _contiguous(problem.targets).ravel(),
+                plan.r_coo,
+                plan.lin,
+                rhs,
+                plan.cones_coo,
+                g,
+                e,
+                plan.cone_floor,
+                plan.groups,
+                _NO_DUALS if duals is None else tuple(_contiguous(a) for a in duals),
+                duals is not None,
+                plan.p_norm,
+            )
             (
                 self.xmax,
                 self.lin_signed,
@@ -408,21 +475,14 @@ class _Evaluation:
                 self.cone_res,
                 self.cone_scale,
                 self.cone_rel,
-            ) = kernels.evaluate(
-                np.ascontiguousarray(x, dtype=np.float64),
-                plan.r_coo,
-                plan.lin_idx,
-                plan.ineq_mask,
-                rhs,
-                plan.lin_norms,
-                plan.lin_floor,
-                plan.cones_coo,
-                g,
-                e,
-                plan.cone_floor,
-                self.coords,
-            )
+            ) = evaluated
+            if sol is not None and duals is not None:
+                self._kkt_of = (sol, kkt)
             return
+        self.coords = max(
+            float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
+            float(np.abs(problem.targets).max(initial=0.0)),
+        )
         values = plan.r_times(x)
         self.xmax = float(np.abs(x).max(initial=0.0))
         signed = values[plan.lin_idx] - rhs
@@ -450,22 +510,41 @@ class _Evaluation:
         keep = viol > floor * self.coords
         return np.where(keep, viol, 0.0) / np.where(keep, scale, 1.0)
 
+    def maxima(self) -> tuple[NDArray[np.float64], ...]:
+        """The largest values per group: ``(relative violation per linear block, |residual|
+        per linear block, relative violation per BTD family, unscaled |residual| per BTD
+        family, relative violation per cone batch, residual per cone batch)`` (empty where
+        there is no such row)."""
+        if self._maxima is None:
+            plan = self.plan
+            lin = bool(self.lin_rel.size)
+            btd = bool(plan.btd_order.size)
+            cone = bool(plan.cone_t_idx.size)
+            rel, res = self.lin_rel, self.lin_res
+            self._maxima = (
+                np.maximum.reduceat(rel, plan.lin_starts) if lin else _EMPTY,
+                np.maximum.reduceat(np.abs(res), plan.lin_starts) if lin else _EMPTY,
+                np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts) if btd else _EMPTY,
+                np.maximum.reduceat(np.abs(res[plan.btd_order]) * plan.btd_unscale, plan.btd_starts)
+                if btd
+                else _EMPTY,
+                np.maximum.reduceat(self.cone_rel, plan.cone_batch_starts) if cone else _EMPTY,
+                np.maximum.reduceat(self.cone_res, plan.cone_batch_starts) if cone else _EMPTY,
+            )
+        return self._maxima
+
     def relative(self) -> tuple[float, str, dict[str, float]]:
         plan = self.plan
         out: dict[str, float] = {}
-        rel = self.lin_rel
-        if rel.size:
-            per_block = np.maximum.reduceat(rel, plan.lin_starts)
-            for source, value in zip(plan.lin_sources, per_block, strict=True):
+        lin_rel, _, btd_rel, _, cone_rel, _ = self.maxima()
+        if self.lin_rel.size:
+            for source, value in zip(plan.lin_sources, lin_rel, strict=True):
                 if source != "btd":
                     out[source] = max(out.get(source, 0.0), float(value))
             if plan.btd_order.size:
-                btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
-                out.update(zip(plan.btd_names, btd.tolist(), strict=True))
+                out.update(zip(plan.btd_names, btd_rel.tolist(), strict=True))
         if plan.cone_t_idx.size:
-            rel_c = self.cone_rel
-            per_batch = np.maximum.reduceat(rel_c, plan.cone_batch_starts)
-            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+            for source, value in zip(plan.cone_sources, cone_rel.tolist(), strict=True):
                 out[source] = max(out.get(source, 0.0), value)
         if not out:
             return 0.0, "", out
@@ -479,69 +558,53 @@ class _Evaluation:
         lay = self.program.problem.layout
         if not plan.btd_order.size:
             return lay.residuals_by_family(np.zeros((lay.n_rows, self.program.problem.dim)))
-        if not hasattr(plan, "btd_unscale"):
-            # scaled row r·d + c is unscaled by 1/row_scale[r]
-            plan.btd_unscale = (
-                1.0 / np.repeat(lay.row_scale, self.program.problem.dim)[plan.btd_order]
-            )
-        res = np.abs(self.lin_res[plan.btd_order]) * plan.btd_unscale
-        worst = np.maximum.reduceat(res, plan.btd_starts).tolist()
         out = dict.fromkeys(plan.all_families, 0.0)  # empty families too, as the layout's
-        out.update(zip(plan.btd_families, worst, strict=True))
+        out.update(zip(plan.btd_families, self.maxima()[3].tolist(), strict=True))
         return out
 
     def violations(self) -> dict[str, float]:
         """Largest absolute violation per plugin (scaled units)."""
         plan = self.plan
         out: dict[str, float] = {}
+        _, lin_res, _, _, _, cone_res = self.maxima()
         if self.lin_res.size:
-            per_block = np.maximum.reduceat(np.abs(self.lin_res), plan.lin_starts)
-            for source, value in zip(plan.lin_sources, per_block, strict=True):
+            for source, value in zip(plan.lin_sources, lin_res, strict=True):
                 if source != "btd":
                     out[source] = max(out.get(source, 0.0), float(value))
         if plan.cone_t_idx.size:
-            per_batch = np.maximum.reduceat(self.cone_res, plan.cone_batch_starts)
-            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+            for source, value in zip(plan.cone_sources, cone_res.tolist(), strict=True):
                 out[source] = max(out.get(source, 0.0), value)
         return out
 
     def kkt_error(self, sol: Solution) -> float | None:
         """Relative KKT error: stationarity, dual feasibility, complementarity (``None``
         without duals in the expected shapes)."""
+        if self._kkt_of is not None and self._kkt_of[0] is sol:
+            return float(self._kkt_of[1])
         plan = self.plan
         program = self.program
-        nu, mu, cones = sol.eq_duals, sol.ineq_duals, sol.cone_duals
-        if nu is None or mu is None or cones is None:
+        duals = _stacked_duals(plan, sol)
+        if duals is None:
             return None
-        if nu.shape != plan.eq_idx.shape or mu.shape != plan.ineq_idx.shape:
-            return None
-        if len(cones) != len(plan.cones):
-            return None
-        for (*_, p, q), (w, u) in zip(plan.cones, cones, strict=True):
-            if w.shape != (p,) or u.shape != (p * q,):
-                return None
-        if cones:
-            w_all = np.concatenate([w for w, _ in cones])
-            u_all = np.concatenate([u for _, u in cones])
-        else:
-            w_all = u_all = _EMPTY
+        nu, mu, w_all, u_all = duals
+        has_cones = bool(plan.cones)
         if self.kernels is not None:
             m = plan.ineq_mask
             return float(
                 self.kernels.kkt_error(
                     self.px,
-                    np.ascontiguousarray(program.q, dtype=np.float64),
+                    _contiguous(program.q),
                     plan.r_coo,
                     plan.eq_idx,
                     plan.ineq_idx,
-                    np.ascontiguousarray(nu, dtype=np.float64),
-                    np.ascontiguousarray(mu, dtype=np.float64),
+                    _contiguous(nu),
+                    _contiguous(mu),
                     plan.lin_norms[m],
                     self.lin_signed[m],
                     self.lin_scale[m],
                     plan.cones_coo,
-                    np.ascontiguousarray(w_all, dtype=np.float64),
-                    np.ascontiguousarray(u_all, dtype=np.float64),
+                    _contiguous(w_all),
+                    _contiguous(u_all),
                     self.cone_X,
                     self.cone_t,
                     self.cone_xnorm,
@@ -554,7 +617,7 @@ class _Evaluation:
         y = np.zeros(plan.n_rows)
         y[plan.eq_idx] = nu
         y[plan.ineq_idx] = mu
-        if cones:
+        if has_cones:
             y[plan.cone_F_idx] = -u_all
             y[plan.cone_t_idx] = -w_all
         grad = self.px + program.q + plan.rt_times(y)
@@ -580,7 +643,7 @@ class _Evaluation:
                 np.abs(share) * slack, row_scale, out=np.zeros_like(slack), where=row_scale > 0
             )
             worst = max(worst, float(comp.max(initial=0.0)))
-        if cones and plan.cone_t_idx.size:
+        if has_cones and plan.cone_t_idx.size:
             starts = plan.cone_row_starts
             share = plan.cone_norms / dual_scale
             unorm = np.sqrt(_segment_sum(u_all * u_all, starts))
@@ -736,7 +799,7 @@ def accept(
     }
     if checked_by_kkt:  # the plain closed form: KKTSystem checked its own accuracy
         return _result(program, sol, x, method, info, None)
-    evaluation = _Evaluation(program, x, _kernels())
+    evaluation = _Evaluation(program, x, _kernels(), sol if program.has_inequalities else None)
     worst, where, per_source = evaluation.relative()
     info["feasibility"] = worst
     if not worst <= feas_tol:  # NaN too
