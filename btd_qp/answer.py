@@ -75,6 +75,10 @@ _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
 
 
+#: :func:`accept`'s default: the check's kernels as ``BTD_QP_ACCELERATOR`` says.
+_FROM_ENV: Any = object()
+
+
 def _load_check() -> Any:
     from . import _check_kernels
 
@@ -764,6 +768,7 @@ def accept(
     *,
     closed_form: Callable[[], NDArray[np.float64]] | None = None,
     diagnose: Callable[[], list[str]] | None = None,
+    kernels: Any = _FROM_ENV,
 ) -> DeformationResult:
     """Check ``sol`` against ``program`` and return the unscaled result.
 
@@ -781,6 +786,9 @@ def accept(
         ``None`` skips that comparison (the closed form itself).
     diagnose : callable, optional
         Returns the conflicting plugins' names when the solver reports infeasibility.
+    kernels : module or None, optional
+        The compiled check (:func:`_kernels`, resolved once by a caller that checks many
+        answers) or ``None`` for the numpy path; by default as ``BTD_QP_ACCELERATOR`` says.
 
     Raises
     ------
@@ -799,7 +807,9 @@ def accept(
     }
     if checked_by_kkt:  # the plain closed form: KKTSystem checked its own accuracy
         return _result(program, sol, x, method, info, None)
-    evaluation = _Evaluation(program, x, _kernels(), sol if program.has_inequalities else None)
+    if kernels is _FROM_ENV:
+        kernels = _kernels()
+    evaluation = _Evaluation(program, x, kernels, sol if program.has_inequalities else None)
     worst, where, per_source = evaluation.relative()
     info["feasibility"] = worst
     if not worst <= feas_tol:  # NaN too

@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array
-from .answer import DeformationResult, accept, check_tolerances
+from .answer import DeformationResult, _kernels, accept, check_tolerances
 from .backends import check_supports, parse_method
 from .backends._patterns import PatternGrew, block_patterns, same_entries
 from .backends.kkt_ import KKTHandle
@@ -238,6 +238,12 @@ class CompiledDeformation:
         self._signatures: list[list[tuple]] = []
         self._raw_terms: list[Any] = []  # what each plugin returned last (update_terms)
         self._known: list[dict[object, Any]] = []
+        # the plugins to re-evaluate when only the targets change
+        self._by_targets = any(c.uses_targets for c in self.constraints)
+        self._checked_breakpoints: Any = None  # the last breakpoints found equal the layout's
+        self._no_start_change: NDArray[np.float64] | None = None  # (0 or r+1, d) zeros, shared
+        # the answer check's compiled kernels (BTD_QP_ACCELERATOR, read once here)
+        self._kernels = _kernels()
         if isinstance(layout_or_reference, PiecewiseBezier):
             ref = layout_or_reference
             targets = ref(self.layout.target_times) if self.layout.m else np.zeros((0, ref.dim))
@@ -377,11 +383,14 @@ class CompiledDeformation:
                 f"this CompiledDeformation was compiled for d = {self._dim}, got a "
                 f"{trajectory.dim}-D trajectory"
             )
-        bp = trajectory.breakpoints
+        bp = trajectory.breakpoints  # read-only: the same object has the same numbers
         if trajectory.degree != lay.degree or (
-            bp is not lay.breakpoints and not np.array_equal(bp, lay.breakpoints)
+            bp is not lay.breakpoints
+            and bp is not self._checked_breakpoints
+            and not np.array_equal(bp, lay.breakpoints)
         ):  # the constructor's message
             DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
+        self._checked_breakpoints = bp
         cp = trajectory.control_points
         changed = self._ref_cp is None or (
             cp is not self._ref_cp and not np.array_equal(cp, self._ref_cp)
@@ -391,7 +400,8 @@ class CompiledDeformation:
             Q = cp.reshape(-1, trajectory.dim)
             self._ref_parts = (self._BQ @ Q, self._CQ @ Q, self._J_soft @ Q, self._J @ Q)
         problem = self._problem(trajectory, targets)
-        self._evaluate_plugins(problem, changed)
+        if changed or self._by_targets or not self._plugin_blocks:
+            self._evaluate_plugins(problem, changed)
         self._ref_cp = cp
         b, q, r = self._btd_data(problem.targets)
         if self._A0 is None or self._A0.shape[1] != problem.n_vars:
@@ -413,11 +423,24 @@ class CompiledDeformation:
         the layout's precomputed maps: the vectors ``T − J Q`` by the same matrix ``J`` the
         program's data use (no curve evaluation); the same checks of the targets."""
         lay = self.layout  # degree and breakpoints checked by _program
-        tg = as_float_array(targets, "targets", ndim=2)
-        if tg.shape != (lay.m, trajectory.dim):
-            raise InvalidInputError(
-                f"targets must have shape (m, d) = ({lay.m}, {trajectory.dim}), got {tg.shape}"
-            )
+        shape = (lay.m, trajectory.dim)
+        tg = targets
+        if not (  # the usual case checked at once; anything else by the full validation
+            type(tg) is np.ndarray
+            and tg.dtype == np.float64
+            and tg.shape == shape
+            and np.isfinite(tg).all()
+        ):
+            tg = as_float_array(targets, "targets", ndim=2)
+            if tg.shape != shape:
+                raise InvalidInputError(
+                    f"targets must have shape (m, d) = ({lay.m}, {trajectory.dim}), got {tg.shape}"
+                )
+        start = self._no_start_change
+        if start is None or start.shape[1] != trajectory.dim:
+            start = lay.start_change(trajectory, None)  # zeros: hold the reference's start
+            start.setflags(write=False)
+            self._no_start_change = start
         problem = object.__new__(DeformationProblem)
         problem.__dict__.update(
             layout=lay,
@@ -425,7 +448,7 @@ class CompiledDeformation:
             target_times=lay.target_times,
             targets=tg,
             vectors=tg - self._ref_parts[3] if lay.m else tg,
-            start_change=lay.start_change(trajectory, None),
+            start_change=start,
         )
         return problem
 
@@ -510,6 +533,7 @@ class CompiledDeformation:
             self._tols,
             closed_form=None if self.spec.family == "kkt" else self._closed_form(program),
             diagnose=diagnosis if diagnose and self.constraints else None,
+            kernels=self._kernels,
         )
         result.info["compilations"] = self.compilations
         return result

@@ -44,6 +44,11 @@ _CLARABEL_STATUS = {
 }
 
 
+def _from_list(values: list[float]) -> NDArray[np.float64]:
+    """Clarabel's answer (a list of floats) as an array (``np.fromiter``: the fastest)."""
+    return np.fromiter(values, np.float64, len(values))
+
+
 def _stack(
     blocks: list[tuple[Pattern, NDArray[np.intp]]], n_rows: int, n: int
 ) -> tuple[sp.csc_matrix, list[NDArray[np.intp]]]:
@@ -175,11 +180,20 @@ class DirectHandle(HandleBase):
                 if i in changed_set:
                     self._Kdata[self._positions[slot]] = sign * values[i][j]
         k_changed = any(self._kinds[i] != "cost" for i in changed) or self._solver is None
-        hi = np.zeros(self.n_rows)
+        # the right-hand sides: only a block that is another object than before has new
+        # vectors (a plugin that was not re-evaluated hands back the same block)
         osqp = self.solver == "osqp"  # Clarabel's rows have no lower bounds
-        lo = np.full(self.n_rows, -np.inf) if osqp else None
+        if self._solver is None or osqp:  # new arrays: the first solve and OSQP keep them
+            self._hi = np.zeros(self.n_rows)
+            self._lo = np.full(self.n_rows, -np.inf) if osqp else None
+            old: list[Any] = [None] * len(blocks)
+        else:
+            old = self._blocks
+        hi, lo = self._hi, self._lo
         for i in self._order:
             b = blocks[i]
+            if b is old[i]:
+                continue
             if b.kind == "soc":
                 hi[self._rows[(i, 0)]] = b.vecs[0]
                 hi[self._rows[(i, 1)]] = b.vecs[1]
@@ -205,7 +219,8 @@ class DirectHandle(HandleBase):
             extra = {"A": self._Kdata} if k_changed else {}
             if p_changed:
                 extra["P"] = pv
-            self._solver.update(q=q, b=hi, **extra)
+            # lists cross into Clarabel faster than arrays (the same numbers)
+            self._solver.update(q=q.tolist(), b=hi.tolist(), **extra)
         self._setup_time = time.perf_counter() - t0 + self._construct_time
         self._construct_time = 0.0
 
@@ -278,8 +293,8 @@ class DirectHandle(HandleBase):
             t2 = time.perf_counter()
             raw = str(sol.status)
             status = _CLARABEL_STATUS.get(raw, Status.FAILED)
-            x = np.asarray(sol.x, dtype=np.float64)
-            y = np.asarray(sol.z, dtype=np.float64)
+            x = _from_list(sol.x)
+            y = _from_list(sol.z)
             iterations, solver_time = int(sol.iterations), float(sol.solve_time)
         if x is not None and not np.isfinite(x).all():
             x = None
