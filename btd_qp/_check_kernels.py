@@ -1,20 +1,24 @@
 """Compiled kernels (numba) for the answer check of :mod:`btd_qp.answer`; numba mode only.
 
 Each kernel computes what the numpy path of :class:`btd_qp.answer._Evaluation` computes —
-the constraint rows at ``x``, their residuals, scales and relative violations, and the
-relative KKT error — with the same formulas and the same order of summation, in one call
-instead of some sixty small numpy calls (tested equal to 1e-12 relative,
-``tests/test_compiled_fast.py``). The caller keeps every decision and message of the check;
-only the arithmetic moves here. Loaded by :func:`btd_qp.answer._kernels` when
-``BTD_QP_ACCELERATOR=numba`` (the real-time loop's mode).
+the constraint rows at ``x``, their residuals, scales and relative violations, their maxima
+per block, BTD family and cone batch, and the relative KKT error — with the same formulas
+and the same order of summation, in one call instead of some eighty small numpy calls
+(tested equal to 1e-12 relative, ``tests/test_compiled_fast.py``). The caller keeps every
+decision and message of the check; only the arithmetic moves here. Loaded by
+:func:`btd_qp.answer._kernels` when ``BTD_QP_ACCELERATOR=numba`` (the real-time loop's mode).
 
-Both kernels take the plan's constant parts in two tuples, built once per plan values
+The kernels take the plan's constant parts in tuples, built once per plan values
 (:meth:`btd_qp.answer._Plan._set_values`): ``r_coo = (row_of, cols, data, abs_data,
 n_rows)``, the stacked constraint matrix ``R`` entry by entry (row and column indices (nnz,),
 values and their absolute values (nnz,), its number of rows); ``cones = (F_idx, t_idx,
 row_ptr, norms)``, every cone's rows of ``F`` in ``R`` (Σ p·q,), its row of ``c`` (n_c,),
 where its rows lie in ``F_idx`` (cone ``i``: ``row_ptr[i]`` to ``row_ptr[i + 1]``, (n_c + 1,))
 and its norm ``‖F_i‖₁ + ‖c_i‖₁`` (n_c,).
+
+:func:`check` writes every array into one buffer ``work`` that the caller allocates (one
+allocation per check, views taken only where read), cut by ``cuts`` into the parts named by
+:data:`btd_qp.answer._WORK_PARTS`, in that order.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
-def evaluate(  # pragma: no cover - compiled
+def _rows_into(  # pragma: no cover - compiled
     x: np.ndarray,
     r_coo: tuple,
     lin_idx: np.ndarray,
@@ -37,42 +41,30 @@ def evaluate(  # pragma: no cover - compiled
     e: np.ndarray,
     cone_floor: np.ndarray,
     coords: float,
-) -> tuple:
-    """The rows of :class:`~btd_qp.answer._Evaluation` at ``x``.
-
-    Returns ``(xmax, lin_signed, lin_res, lin_scale, lin_rel, cone_X, cone_t, cone_xnorm,
-    cone_res, cone_scale, cone_rel)``.
-    """
-    row_of, cols, data, _, n_rows = r_coo
+    out: tuple,
+) -> float:
+    """The rows of :class:`~btd_qp.answer._Evaluation` at ``x`` written into ``out =
+    (values, lin_signed, lin_res, lin_scale, lin_rel, cone_X, cone_t, cone_xnorm, cone_res,
+    cone_scale, cone_rel)``; returns ``xmax = ‖x‖∞``."""
+    row_of, cols, data, _, _ = r_coo
     cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
-    values = np.zeros(n_rows)
+    values, lin_signed, lin_res, lin_scale, lin_rel = out[0], out[1], out[2], out[3], out[4]
+    cone_X, cone_t, cone_xnorm, cone_res, cone_scale, cone_rel = out[5:]
+    values[:] = 0.0
     for k in range(data.size):  # R x in the order of np.bincount
         values[row_of[k]] += data[k] * x[cols[k]]
     xmax = 0.0
     for v in x:
         xmax = max(xmax, abs(v))
-    n_lin = lin_idx.size
-    lin_signed = np.empty(n_lin)
-    lin_res = np.empty(n_lin)
-    lin_scale = np.empty(n_lin)
-    lin_rel = np.zeros(n_lin)
-    for i in range(n_lin):
+    for i in range(lin_idx.size):
         s = values[lin_idx[i]] - rhs[i]
         lin_signed[i] = s
         r = max(s, 0.0) if ineq_mask[i] else s
         lin_res[i] = r
         lin_scale[i] = max(abs(rhs[i]), lin_norms[i] * xmax)
         viol = abs(r)
-        if viol > lin_floor[i] * coords:
-            lin_rel[i] = viol / lin_scale[i]
-    n_c = cone_t_idx.size
-    cone_X = np.empty(cone_F_idx.size)
-    cone_t = np.empty(n_c)
-    cone_xnorm = np.empty(n_c)
-    cone_res = np.empty(n_c)
-    cone_scale = np.empty(n_c)
-    cone_rel = np.zeros(n_c)
-    for c in range(n_c):
+        lin_rel[i] = viol / lin_scale[i] if viol > lin_floor[i] * coords else 0.0
+    for c in range(cone_t_idx.size):
         ss = 0.0
         gg = 0.0
         for j in range(cone_ptr[c], cone_ptr[c + 1]):
@@ -88,25 +80,12 @@ def evaluate(  # pragma: no cover - compiled
         cone_res[c] = r
         sc = max(max(np.sqrt(gg), abs(e[c])), cone_norms[c] * xmax)
         cone_scale[c] = sc
-        if r > cone_floor[c] * coords:
-            cone_rel[c] = r / sc
-    return (
-        xmax,
-        lin_signed,
-        lin_res,
-        lin_scale,
-        lin_rel,
-        cone_X,
-        cone_t,
-        cone_xnorm,
-        cone_res,
-        cone_scale,
-        cone_rel,
-    )
+        cone_rel[c] = r / sc if r > cone_floor[c] * coords else 0.0
+    return xmax
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
-def kkt_error(  # pragma: no cover - compiled
+def _kkt_into(  # pragma: no cover - compiled
     px: np.ndarray,
     q: np.ndarray,
     r_coo: tuple,
@@ -127,12 +106,16 @@ def kkt_error(  # pragma: no cover - compiled
     p_norm: float,
     coords: float,
     xmax: float,
+    y: np.ndarray,
+    rty: np.ndarray,
+    abs_rty: np.ndarray,
 ) -> float:
-    """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays."""
-    row_of, cols, data, abs_data, n_rows = r_coo
+    """:func:`kkt_error` with its scratch arrays ``y`` (n_rows,), ``rty``, ``abs_rty``
+    (n,) given."""
+    row_of, cols, data, abs_data, _ = r_coo
     cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
     n = px.size
-    y = np.zeros(n_rows)
+    y[:] = 0.0
     for i in range(eq_idx.size):
         y[eq_idx[i]] = nu[i]
     for i in range(ineq_idx.size):
@@ -141,8 +124,8 @@ def kkt_error(  # pragma: no cover - compiled
         y[cone_F_idx[j]] = -u_all[j]
     for c in range(cone_t_idx.size):
         y[cone_t_idx[c]] = -w_all[c]
-    rty = np.zeros(n)
-    abs_rty = np.zeros(n)
+    rty[:] = 0.0
+    abs_rty[:] = 0.0
     for k in range(data.size):  # Rᵀ y and |R|ᵀ|y| in the order of np.bincount
         yk = y[row_of[k]]
         rty[cols[k]] += data[k] * yk
@@ -195,16 +178,71 @@ def kkt_error(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def kkt_error(  # pragma: no cover - compiled
+    px: np.ndarray,
+    q: np.ndarray,
+    r_coo: tuple,
+    eq_idx: np.ndarray,
+    ineq_idx: np.ndarray,
+    nu: np.ndarray,
+    mu: np.ndarray,
+    ineq_norms: np.ndarray,
+    ineq_signed: np.ndarray,
+    ineq_scale: np.ndarray,
+    cones: tuple,
+    w_all: np.ndarray,
+    u_all: np.ndarray,
+    cone_X: np.ndarray,
+    cone_t: np.ndarray,
+    cone_xnorm: np.ndarray,
+    cone_scale: np.ndarray,
+    p_norm: float,
+    coords: float,
+    xmax: float,
+) -> float:
+    """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays."""
+    return _kkt_into(
+        px,
+        q,
+        r_coo,
+        eq_idx,
+        ineq_idx,
+        nu,
+        mu,
+        ineq_norms,
+        ineq_signed,
+        ineq_scale,
+        cones,
+        w_all,
+        u_all,
+        cone_X,
+        cone_t,
+        cone_xnorm,
+        cone_scale,
+        p_norm,
+        coords,
+        xmax,
+        np.empty(r_coo[4]),
+        np.empty(px.size),
+        np.empty(px.size),
+    )
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
 def _segment_max(  # pragma: no cover - compiled
-    values: np.ndarray, order: np.ndarray, starts: np.ndarray, scale: np.ndarray, absolute: bool
-) -> np.ndarray:
-    """``np.maximum.reduceat(v, starts)`` of ``v = values[order]`` (``order`` empty: the
-    values themselves), in absolute value if ``absolute``, times ``scale`` if not empty;
-    segment ``j`` from ``starts[j]`` to ``starts[j + 1]`` (the last one to the end), each
-    non-empty; a NaN kept, as numpy keeps it."""
+    values: np.ndarray,
+    order: np.ndarray,
+    starts: np.ndarray,
+    scale: np.ndarray,
+    absolute: bool,
+    out: np.ndarray,
+) -> None:
+    """``out = np.maximum.reduceat(v, starts)`` of ``v = values[order]`` (``order`` empty:
+    the values themselves), in absolute value if ``absolute``, times ``scale`` if not
+    empty; segment ``j`` from ``starts[j]`` to ``starts[j + 1]`` (the last one to the end),
+    each non-empty; a NaN kept, as numpy keeps it."""
     n = order.size if order.size else values.size
-    out = np.empty(starts.size)
-    for j in range(starts.size):
+    for j in range(out.size):
         stop = starts[j + 1] if j + 1 < starts.size else n
         m = -np.inf
         for i in range(starts[j], stop):
@@ -218,7 +256,6 @@ def _segment_max(  # pragma: no cover - compiled
                 break
             m = max(m, v)
         out[j] = m
-    return out
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
@@ -239,11 +276,14 @@ def check(  # pragma: no cover - compiled
     duals: tuple,
     with_kkt: bool,
     p_norm: float,
+    work: np.ndarray,
+    cuts: np.ndarray,
 ) -> tuple:
     """The whole check of :class:`~btd_qp.answer._Evaluation` in one call: the coordinates'
-    magnitude, :func:`evaluate`, the maxima per block, BTD family and cone batch that its
-    ``relative``, ``violations`` and ``btd_residuals`` read, and (``with_kkt``)
-    :func:`kkt_error`.
+    magnitude, the rows, the maxima per block, BTD family and cone batch that its
+    ``relative``, ``violations`` and ``btd_residuals`` read, and (``with_kkt``) the KKT
+    error, every array written into ``work`` (cut at ``cuts`` into the parts
+    :data:`btd_qp.answer._WORK_PARTS`).
 
     ``reference`` and ``targets`` are the raveled control points and targets (the
     coordinates are ``max(|Q|, |T|)``); ``lin = (lin_idx, ineq_mask, lin_norms, lin_floor,
@@ -251,36 +291,54 @@ def check(  # pragma: no cover - compiled
     cone_batch_starts)``, the plan's segments; ``duals = (nu, mu, w_all, u_all)`` (empty
     arrays without ``with_kkt``).
 
-    Returns ``(coords, evaluate's 11 outputs, (lin_block_rel, lin_block_res, btd_rel,
-    btd_res, cone_batch_rel, cone_batch_res), kkt)`` (``kkt`` −1 without ``with_kkt``).
+    Returns ``(coords, xmax, kkt)`` (``kkt`` −1 without ``with_kkt``).
     """
     lin_idx, ineq_mask, lin_norms, lin_floor, eq_idx, ineq_idx = lin
     lin_starts, btd_order, btd_starts, btd_unscale, batch_starts = groups
+    parts = [work[cuts[i] : cuts[i + 1]] for i in range(cuts.size - 1)]
     coords = 0.0
     for v in reference:
         coords = max(coords, abs(v))
     for v in targets:
         coords = max(coords, abs(v))
-    ev = evaluate(
-        x, r_coo, lin_idx, ineq_mask, rhs, lin_norms, lin_floor, cones, g, e, cone_floor, coords
+    rows = (parts[0], parts[1], parts[2], parts[3], parts[4], parts[5])
+    rows_c = (parts[6], parts[7], parts[8], parts[9], parts[10])
+    xmax = _rows_into(
+        x,
+        r_coo,
+        lin_idx,
+        ineq_mask,
+        rhs,
+        lin_norms,
+        lin_floor,
+        cones,
+        g,
+        e,
+        cone_floor,
+        coords,
+        rows + rows_c,
     )
-    lin_signed, lin_res, lin_scale, lin_rel = ev[1], ev[2], ev[3], ev[4]
+    lin_signed, lin_res, lin_scale, lin_rel = parts[1], parts[2], parts[3], parts[4]
     none_i = np.zeros(0, np.intp)
     none_f = np.zeros(0)
-    maxima = (
-        _segment_max(lin_rel, none_i, lin_starts, none_f, False),
-        _segment_max(lin_res, none_i, lin_starts, none_f, True),
-        _segment_max(lin_rel, btd_order, btd_starts, none_f, False) if btd_order.size else none_f,
-        _segment_max(lin_res, btd_order, btd_starts, btd_unscale, True)
-        if btd_order.size
-        else none_f,
-        _segment_max(ev[10], none_i, batch_starts, none_f, False),
-        _segment_max(ev[8], none_i, batch_starts, none_f, False),
-    )
+    _segment_max(lin_rel, none_i, lin_starts, none_f, False, parts[11])
+    _segment_max(lin_res, none_i, lin_starts, none_f, True, parts[12])
+    _segment_max(lin_rel, btd_order, btd_starts, none_f, False, parts[13])
+    _segment_max(lin_res, btd_order, btd_starts, btd_unscale, True, parts[14])
+    _segment_max(parts[10], none_i, batch_starts, none_f, False, parts[15])
+    _segment_max(parts[8], none_i, batch_starts, none_f, False, parts[16])
     kkt = -1.0
     if with_kkt:
         nu, mu, w_all, u_all = duals
-        kkt = kkt_error(
+        ineq_norms, ineq_signed, ineq_scale = parts[20], parts[21], parts[22]
+        j = 0
+        for i in range(lin_idx.size):  # the inequality rows, in order (a boolean mask)
+            if ineq_mask[i]:
+                ineq_norms[j] = lin_norms[i]
+                ineq_signed[j] = lin_signed[i]
+                ineq_scale[j] = lin_scale[i]
+                j += 1
+        kkt = _kkt_into(
             px,
             q,
             r_coo,
@@ -288,18 +346,21 @@ def check(  # pragma: no cover - compiled
             ineq_idx,
             nu,
             mu,
-            lin_norms[ineq_mask],
-            lin_signed[ineq_mask],
-            lin_scale[ineq_mask],
+            ineq_norms,
+            ineq_signed,
+            ineq_scale,
             cones,
             w_all,
             u_all,
-            ev[5],
-            ev[6],
-            ev[7],
-            ev[9],
+            parts[5],
+            parts[6],
+            parts[7],
+            parts[9],
             p_norm,
             coords,
-            ev[0],
+            xmax,
+            parts[17],
+            parts[18],
+            parts[19],
         )
-    return coords, ev, maxima, kkt
+    return coords, xmax, kkt

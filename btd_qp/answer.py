@@ -18,6 +18,8 @@ The tolerances are in :data:`FEASIBILITY_TOL`, :data:`OPTIMALITY_TOL` (docs/guar
 
 from __future__ import annotations
 
+import itertools
+import math
 import weakref
 from collections import OrderedDict
 from collections.abc import Callable
@@ -73,6 +75,33 @@ _RESOLUTION = 1e3 * np.finfo(float).eps
 _DENSE_P = 400
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
+# The parts of the compiled check's buffer (btd_qp._check_kernels.check), in its order
+_WORK_PARTS = (
+    "values",  # R x (n_rows,)
+    "lin_signed",  # the linear rows (n_lin,) …
+    "lin_res",
+    "lin_scale",
+    "lin_rel",
+    "cone_X",  # every cone's X = F x + g (Σ p·q,)
+    "cone_t",  # per cone (n_c,) …
+    "cone_xnorm",
+    "cone_res",
+    "cone_scale",
+    "cone_rel",
+    "lin_block_rel",  # the maxima per linear block, BTD family and cone batch …
+    "lin_block_res",
+    "btd_rel",
+    "btd_res",
+    "cone_batch_rel",
+    "cone_batch_res",
+    "y",  # the KKT error's scratch: the duals per row (n_rows,), Rᵀy and |R|ᵀ|y| (n,) …
+    "rty",
+    "abs_rty",
+    "ineq_norms",  # the inequality rows' norms, signed residuals and scales (n_ineq,)
+    "ineq_signed",
+    "ineq_scale",
+)
+_WORK_INDEX = {name: i for i, name in enumerate(_WORK_PARTS)}
 
 
 #: :func:`accept`'s default: the check's kernels as ``BTD_QP_ACCELERATOR`` says.
@@ -253,6 +282,12 @@ class _Plan:
         self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
         # scaled BTD row r·d + c is unscaled by 1/row_scale[r]
         self.btd_unscale = 1.0 / np.repeat(lay.row_scale, d)[self.btd_order]
+        # the result's constants: λ = row_scale ν / c, the soft targets' rows, cost blocks
+        self.n_btd = lay.n_rows * d
+        self.lam_scale = lay.row_scale[:, None] / lay.cost_scale
+        self.soft_all = bool(np.array_equal(lay.soft_index, np.arange(lay.m)))
+        self.cost_blocks = [b for b in program.blocks if b.kind == "cost"]
+        self.has_inequalities = program.has_inequalities
         # the segments of the maxima, as the compiled check takes them
         self.groups = (
             self.lin_starts,
@@ -261,6 +296,20 @@ class _Plan:
             self.btd_unscale,
             self.cone_batch_starts,
         )
+        n_lin, n_c, n = self.lin_idx.size, self.cone_t_idx.size, self.n_vars
+        n_blocks = self.lin_starts.size if n_lin else 0
+        n_fam = self.btd_starts.size if self.btd_order.size else 0
+        n_batches = self.cone_batch_starts.size if n_c else 0
+        sizes = [r, *[n_lin] * 4, self.cone_F_idx.size, *[n_c] * 5]
+        sizes += [n_blocks, n_blocks, n_fam, n_fam, n_batches, n_batches, r, n, n]
+        sizes += [self.ineq_idx.size] * 3
+        self.work_cuts = np.cumsum([0, *sizes]).astype(np.intp)
+        cuts = self.work_cuts.tolist()
+        self.work_slices = [slice(a, b) for a, b in itertools.pairwise(cuts)]
+        # the six maxima lie side by side (parts 11 to 16)
+        first = _WORK_INDEX["lin_block_rel"]
+        self.max_cuts = cuts[first : first + 7]
+        self.max_spans = list(itertools.pairwise(self.max_cuts))
         self._set_values(data, program.P)
 
     def _set_values(self, data: NDArray[np.float64], P: sp.spmatrix) -> None:
@@ -433,6 +482,7 @@ class _Evaluation:
         self.kernels = kernels
         self.px = plan.p_times(x)
         self._maxima: tuple[NDArray[np.float64], ...] | None = None
+        self._work: NDArray[np.float64] | None = None  # the compiled check's buffer
         self._kkt_of: tuple[Solution, float] | None = None  # the KKT error found with the rows
         problem = program.problem
         blocks = program.blocks
@@ -449,7 +499,8 @@ class _Evaluation:
             g = e = _EMPTY
         if kernels is not None:
             duals = None if sol is None else _stacked_duals(plan, sol)
-            self.coords, evaluated, self._maxima, kkt = kernels.check(
+            self._work = np.empty(int(plan.work_cuts[-1]))
+            self.coords, self.xmax, kkt = kernels.check(
                 _contiguous(x),
                 self.px,
                 _contiguous(program.q),
@@ -466,20 +517,9 @@ class _Evaluation:
                 _NO_DUALS if duals is None else tuple(_contiguous(a) for a in duals),
                 duals is not None,
                 plan.p_norm,
+                self._work,
+                plan.work_cuts,
             )
-            (
-                self.xmax,
-                self.lin_signed,
-                self.lin_res,
-                self.lin_scale,
-                self.lin_rel,
-                self.cone_X,
-                self.cone_t,
-                self.cone_xnorm,
-                self.cone_res,
-                self.cone_scale,
-                self.cone_rel,
-            ) = evaluated
             if sol is not None and duals is not None:
                 self._kkt_of = (sol, kkt)
             return
@@ -507,6 +547,17 @@ class _Evaluation:
             self.cone_X = self.cone_t = self.cone_xnorm = _EMPTY
             self.cone_res = self.cone_scale = self.cone_rel = _EMPTY
 
+    def __getattr__(self, name: str) -> NDArray[np.float64]:
+        """An array of the compiled check (``lin_res``, ``cone_X``, …): a view of its
+        buffer, made when first read."""
+        work = self.__dict__.get("_work")
+        part = _WORK_INDEX.get(name)
+        if work is None or part is None:
+            raise AttributeError(name)
+        view = work[self.plan.work_slices[part]]
+        setattr(self, name, view)
+        return view
+
     def _rel(self, res: NDArray, scale: NDArray, floor: NDArray) -> NDArray[np.float64]:
         """``|res| / scale``, zero where ``|res|`` is below ``floor`` times the coordinates
         (the resolution; ``floor = _RESOLUTION ‖row‖₁``)."""
@@ -514,56 +565,60 @@ class _Evaluation:
         keep = viol > floor * self.coords
         return np.where(keep, viol, 0.0) / np.where(keep, scale, 1.0)
 
-    def maxima(self) -> tuple[NDArray[np.float64], ...]:
+    def maxima(self) -> tuple[list[float], ...]:
         """The largest values per group: ``(relative violation per linear block, |residual|
         per linear block, relative violation per BTD family, unscaled |residual| per BTD
         family, relative violation per cone batch, residual per cone batch)`` (empty where
         there is no such row)."""
-        if self._maxima is None:
-            plan = self.plan
-            lin = bool(self.lin_rel.size)
-            btd = bool(plan.btd_order.size)
-            cone = bool(plan.cone_t_idx.size)
-            rel, res = self.lin_rel, self.lin_res
-            self._maxima = (
-                np.maximum.reduceat(rel, plan.lin_starts) if lin else _EMPTY,
-                np.maximum.reduceat(np.abs(res), plan.lin_starts) if lin else _EMPTY,
-                np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts) if btd else _EMPTY,
-                np.maximum.reduceat(np.abs(res[plan.btd_order]) * plan.btd_unscale, plan.btd_starts)
-                if btd
-                else _EMPTY,
-                np.maximum.reduceat(self.cone_rel, plan.cone_batch_starts) if cone else _EMPTY,
-                np.maximum.reduceat(self.cone_res, plan.cone_batch_starts) if cone else _EMPTY,
-            )
+        if self._maxima is not None:
+            return self._maxima
+        plan = self.plan
+        if self._work is not None:  # the compiled check wrote them side by side
+            cuts = plan.max_cuts
+            values = self._work[cuts[0] : cuts[-1]].tolist()
+            self._maxima = tuple(values[a - cuts[0] : b - cuts[0]] for a, b in plan.max_spans)
+            return self._maxima
+        lin = bool(plan.lin_idx.size)
+        btd = bool(plan.btd_order.size)
+        cone = bool(plan.cone_t_idx.size)
+        rel, res = self.lin_rel, self.lin_res
+        maxima = (
+            np.maximum.reduceat(rel, plan.lin_starts) if lin else _EMPTY,
+            np.maximum.reduceat(np.abs(res), plan.lin_starts) if lin else _EMPTY,
+            np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts) if btd else _EMPTY,
+            np.maximum.reduceat(np.abs(res[plan.btd_order]) * plan.btd_unscale, plan.btd_starts)
+            if btd
+            else _EMPTY,
+            np.maximum.reduceat(self.cone_rel, plan.cone_batch_starts) if cone else _EMPTY,
+            np.maximum.reduceat(self.cone_res, plan.cone_batch_starts) if cone else _EMPTY,
+        )
+        self._maxima = tuple(m.tolist() for m in maxima)
         return self._maxima
 
     def relative(self) -> tuple[float, str, dict[str, float]]:
         plan = self.plan
         out: dict[str, float] = {}
         lin_rel, _, btd_rel, _, cone_rel, _ = self.maxima()
-        if self.lin_rel.size:
-            for source, value in zip(plan.lin_sources, lin_rel, strict=True):
-                if source != "btd":
-                    out[source] = max(out.get(source, 0.0), float(value))
-            if plan.btd_order.size:
-                out.update(zip(plan.btd_names, btd_rel.tolist(), strict=True))
-        if plan.cone_t_idx.size:
-            for source, value in zip(plan.cone_sources, cone_rel.tolist(), strict=True):
+        for source, value in zip(plan.lin_sources, lin_rel, strict=True):
+            if source != "btd":
                 out[source] = max(out.get(source, 0.0), value)
+        out.update(zip(plan.btd_names, btd_rel, strict=True))
+        for source, value in zip(plan.cone_sources, cone_rel, strict=True):
+            out[source] = max(out.get(source, 0.0), value)
         if not out:
             return 0.0, "", out
-        worst = max(out, key=lambda k: out[k])
+        worst = max(out, key=out.__getitem__)
         return out[worst], worst, out
 
     def btd_residuals(self) -> dict[str, float]:
         """Largest residual of each BTD constraint family in its own units (m, m/s), as
         :meth:`~btd_qp.problem.DeformationLayout.residuals_by_family` gives them."""
         plan = self.plan
-        lay = self.program.problem.layout
         if not plan.btd_order.size:
+            lay = self.program.problem.layout
             return lay.residuals_by_family(np.zeros((lay.n_rows, self.program.problem.dim)))
         out = dict.fromkeys(plan.all_families, 0.0)  # empty families too, as the layout's
-        out.update(zip(plan.btd_families, self.maxima()[3].tolist(), strict=True))
+        out.update(zip(plan.btd_families, self.maxima()[3], strict=True))
         return out
 
     def violations(self) -> dict[str, float]:
@@ -571,13 +626,11 @@ class _Evaluation:
         plan = self.plan
         out: dict[str, float] = {}
         _, lin_res, _, _, _, cone_res = self.maxima()
-        if self.lin_res.size:
-            for source, value in zip(plan.lin_sources, lin_res, strict=True):
-                if source != "btd":
-                    out[source] = max(out.get(source, 0.0), float(value))
-        if plan.cone_t_idx.size:
-            for source, value in zip(plan.cone_sources, cone_res.tolist(), strict=True):
+        for source, value in zip(plan.lin_sources, lin_res, strict=True):
+            if source != "btd":
                 out[source] = max(out.get(source, 0.0), value)
+        for source, value in zip(plan.cone_sources, cone_res, strict=True):
+            out[source] = max(out.get(source, 0.0), value)
         return out
 
     def kkt_error(self, sol: Solution) -> float | None:
@@ -876,21 +929,31 @@ def _result(
     """The unscaled result (``evaluation`` None: the plain closed form, no plugin rows)."""
     problem = program.problem
     lay = problem.layout
-    d = problem.dim
-    eps = x.reshape(lay.k, lay.degree + 1, d)
+    cp = problem.trajectory.control_points
+    d = cp.shape[-1]
+    eps = x.reshape(cp.shape)
     c = lay.cost_scale
     lam = None
-    n_btd = program.n_btd_rows
-    if sol.eq_duals is not None and sol.eq_duals.size >= n_btd:
-        lam = lay.row_scale[:, None] * sol.eq_duals[:n_btd].reshape(lay.n_rows, d) / c
+    nu = sol.eq_duals
     if evaluation is None:  # the closed form's check may have measured its rows already
+        n_btd = program.n_btd_rows
+        if nu is not None and nu.size >= n_btd:
+            lam = lay.row_scale[:, None] * nu[:n_btd].reshape(lay.n_rows, d) / c
         rows = info.pop("residual_rows", None)
         residuals = problem.residuals(eps) if rows is None else lay.residuals_by_family(rows)
     else:
+        plan = evaluation.plan
+        if nu is not None and nu.size >= plan.n_btd:
+            lam = plan.lam_scale * nu[: plan.n_btd].reshape(lay.n_rows, d)
         residuals = evaluation.btd_residuals()
     if lay.soft_index.size:
-        miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
-        residuals["soft_target"] = float(np.sqrt(np.einsum("jc,jc->j", miss, miss).max()))
+        miss = _soft_rows(lay) @ eps.reshape(-1, d)
+        miss -= (
+            problem.vectors
+            if evaluation is not None and plan.soft_all
+            else (problem.vectors[lay.soft_index])
+        )
+        residuals["soft_target"] = math.sqrt(float(np.einsum("jc,jc->j", miss, miss).max()))
     if evaluation is None:
         cost = problem.cost(eps)
         objective = cost
@@ -900,10 +963,11 @@ def _result(
         cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
         # the plugins' cost terms on top (ConvexProgram.objective without a second P0 x)
         extra = 0.0
-        for b in program.blocks:
-            if b.kind == "cost":
-                res = b.mats[0] @ x - b.vecs[0]
-                extra += float(res @ res)
+        if plan.cost_blocks:
+            for b in program.blocks:
+                if b.kind == "cost":
+                    res = b.mats[0] @ x - b.vecs[0]
+                    extra += float(res @ res)
         objective = cost + extra / c
         violations = evaluation.violations()
     return DeformationResult(

@@ -310,10 +310,15 @@ class CompiledDeformation:
 
         self._J = J
         self._J_soft = sp.csr_matrix(J[lay.soft_index])
-        if N <= _DENSE_MAPS:  # small layouts: one BLAS product each, no sparse dispatch
+        # small layouts: dense maps, b and q from one BLAS product [B_T; C_T] T
+        self._stacked = N <= _DENSE_MAPS
+        if self._stacked:
             for name in ("_BT", "_BQ", "_CT", "_CQ", "_J", "_J_soft"):
                 setattr(self, name, getattr(self, name).toarray())
+            self._BCT = np.vstack([self._BT, self._CT])
         self._w_soft = lay.target_weights[lay.soft_index]
+        self._soft_all = bool(np.array_equal(lay.soft_index, np.arange(m)))
+        self._names = [c.name for c in self.constraints]
         self._A0: sp.csr_matrix | None = None
         self._P0: sp.csc_matrix | None = None
 
@@ -322,13 +327,19 @@ class CompiledDeformation:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """``b`` (rows·d,), ``q`` (N·d,) and the constant ``r`` of the scaled program, from
         the targets and the reference's parts ``B_Q Q``, ``C_Q Q``, ``J_s Q``."""
-        bq, cq, jq, _ = self._ref_parts
-        b = (self._BT @ T + bq).ravel()
-        q = (self._CT @ T + cq).ravel()
+        bq, cq, jq, _, bcq = self._ref_parts
+        if self._stacked:  # b and q as views of one product
+            bc = self._BCT @ T
+            bc += bcq
+            rows = bq.shape[0]
+            b, q = bc[:rows].ravel(), bc[rows:].ravel()
+        else:
+            b = (self._BT @ T + bq).ravel()
+            q = (self._CT @ T + cq).ravel()
         lay = self.layout
         r = 0.0
         if lay.soft_index.size:
-            v = T[lay.soft_index] - jq
+            v = (T if self._soft_all else T[lay.soft_index]) - jq
             r = lay.cost_scale * float(self._w_soft @ np.einsum("jc,jc->j", v, v))
         return b, q, r
 
@@ -398,7 +409,9 @@ class CompiledDeformation:
         if changed or self._ref_parts is None:
             # the reference's share of the data, kept while the reference stays the same
             Q = cp.reshape(-1, trajectory.dim)
-            self._ref_parts = (self._BQ @ Q, self._CQ @ Q, self._J_soft @ Q, self._J @ Q)
+            bq, cq = self._BQ @ Q, self._CQ @ Q
+            stacked = np.vstack([bq, cq]) if self._stacked else None
+            self._ref_parts = (bq, cq, self._J_soft @ Q, self._J @ Q, stacked)
         problem = self._problem(trajectory, targets)
         if changed or self._by_targets or not self._plugin_blocks:
             self._evaluate_plugins(problem, changed)
@@ -413,7 +426,7 @@ class CompiledDeformation:
         blocks = [Block("eq", "btd", (self._A0,), (b,), name="btd")]
         for plugin in self._plugin_blocks:
             blocks += plugin
-        program = ConvexProgram(problem, self._P0, q, r, blocks, [c.name for c in self.constraints])
+        program = ConvexProgram(problem, self._P0, q, r, blocks, self._names)
         if compile_now or self._handle is None:
             self._compile(program)
         return program

@@ -100,7 +100,8 @@ def changed_matrices(old: Sequence[object], new: Sequence[Block]) -> list[int]:
     return [
         i
         for i, b in enumerate(new)
-        if old[i] is None or any(m is not n for m, n in zip(old[i].mats, b.mats, strict=True))  # type: ignore[attr-defined]
+        if old[i] is not b
+        and (old[i] is None or any(m is not n for m, n in zip(old[i].mats, b.mats, strict=True)))  # type: ignore[attr-defined]
     ]
 
 

@@ -124,6 +124,13 @@ class DirectHandle(HandleBase):
         self.n_eq = sum(blocks[i].rows for i in order if blocks[i].kind == "eq")
         self.n_ineq = sum(blocks[i].rows for i in order if blocks[i].kind == "ineq")
         self._order = order
+        # where each block's right-hand side goes (a slice where its rows are consecutive)
+        self._rhs_at = {
+            key: slice(int(rr[0]), int(rr[-1]) + 1)
+            if rr.size and np.array_equal(rr, np.arange(rr[0], rr[-1] + 1))
+            else rr
+            for key, rr in self._rows.items()
+        }
         self._cone_dims = cone_dims
         self._kinds = [b.kind for b in blocks]
         self.K, self._positions = _stack(placed, r, n)
@@ -152,7 +159,11 @@ class DirectHandle(HandleBase):
         # every cone batch's (t rows, X rows) in one gather, then split by slices (views)
         parts = [rr for _, t_rows, x_rows in self._cone_ranges for rr in (t_rows, x_rows)]
         self._cone_take = np.concatenate(parts) if parts else np.zeros(0, np.intp)
-        self._cone_cuts = np.cumsum([0, *[rr.size for rr in parts]]).tolist()
+        cuts = np.cumsum([0, *[rr.size for rr in parts]]).tolist()
+        self._cone_spans = [  # per batch (w, u): slices of the gathered rows
+            (slice(cuts[j], cuts[j + 1]), slice(cuts[j + 1], cuts[j + 2]))
+            for j in range(0, len(cuts) - 1, 2)
+        ]
         self._construct_time = time.perf_counter() - t0
         self.update(program)
 
@@ -190,15 +201,16 @@ class DirectHandle(HandleBase):
         else:
             old = self._blocks
         hi, lo = self._hi, self._lo
+        at = self._rhs_at
         for i in self._order:
             b = blocks[i]
             if b is old[i]:
                 continue
             if b.kind == "soc":
-                hi[self._rows[(i, 0)]] = b.vecs[0]
-                hi[self._rows[(i, 1)]] = b.vecs[1]
+                hi[at[(i, 0)]] = b.vecs[0]
+                hi[at[(i, 1)]] = b.vecs[1]
             else:
-                rr = self._rows[(i, 0)]
+                rr = at[(i, 0)]
                 hi[rr] = b.vecs[0]
                 if osqp and b.kind == "eq":
                     lo[rr] = b.vecs[0]
@@ -256,11 +268,7 @@ class DirectHandle(HandleBase):
         nu = y[: self.n_eq]
         mu = y[self.n_eq : self.n_eq + self.n_ineq]
         taken = y[self._cone_take]
-        c = self._cone_cuts
-        cones = [
-            (taken[c[j] : c[j + 1]], taken[c[j + 1] : c[j + 2]]) for j in range(0, len(c) - 1, 2)
-        ]
-        return nu, mu, cones
+        return nu, mu, [(taken[w], taken[u]) for w, u in self._cone_spans]
 
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve (the solver's own time limit was set at setup, from the options)."""
