@@ -364,3 +364,60 @@ def check(  # pragma: no cover - compiled
             parts[19],
         )
     return coords, xmax, kkt
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def btd_data(  # pragma: no cover - compiled
+    T: np.ndarray,
+    maps: np.ndarray,
+    offsets: np.ndarray,
+    n_b: int,
+    JQ: np.ndarray,
+    soft: tuple,
+    cost_scale: float,
+) -> tuple:
+    """The BTD data of :meth:`btd_qp.compiled.CompiledDeformation._btd_data` in one call.
+
+    ``T`` (m, d) are the targets; ``maps`` ``[B_T; C_T]`` (rows + N, m) and ``offsets``
+    ``[B_Q Q; C_Q Q]`` (rows + N, d) the stacked maps of the right-hand sides and the linear
+    cost; ``n_b`` the number of rows of ``B_T``; ``JQ`` (m, d) the reference at the target
+    times; ``soft = (index, J_s Q, weights)`` the soft targets (index (m_s,), (m_s, d),
+    (m_s,)).
+
+    Returns ``(finite, b, q, r, vectors)``: whether every target is finite (if not, the
+    rest is not computed: the caller's validation reports it), ``b = B_T T + B_Q Q``
+    raveled (rows·d,), ``q = C_T T + C_Q Q`` raveled (N·d,), ``r = c Σ_j w_j ‖T_j − J_j
+    Q‖²`` over the soft targets and the vectors ``T − J Q`` (m, d).
+    """
+    m, d = T.shape
+    soft_index, jq, w = soft
+    vectors = np.empty((m, d))
+    for j in range(m):
+        for c in range(d):
+            if not np.isfinite(T[j, c]):
+                return False, np.empty(0), np.empty(0), 0.0, vectors
+    for j in range(m):
+        for c in range(d):
+            vectors[j, c] = T[j, c] - JQ[j, c]
+    rows = maps.shape[0]
+    b = np.empty(n_b * d)
+    q = np.empty((rows - n_b) * d)
+    for i in range(rows):
+        for c in range(d):
+            s = 0.0
+            for j in range(m):
+                s += maps[i, j] * T[j, c]
+            s += offsets[i, c]
+            if i < n_b:
+                b[i * d + c] = s
+            else:
+                q[(i - n_b) * d + c] = s
+    r = 0.0
+    for k in range(soft_index.size):
+        j = soft_index[k]
+        acc = 0.0
+        for c in range(d):
+            v = T[j, c] - jq[k, c]
+            acc += v * v
+        r += w[k] * acc
+    return True, b, q, cost_scale * r, vectors

@@ -410,8 +410,10 @@ _BY_STRUCTURE: OrderedDict[tuple[Any, ...], _Plan] = OrderedDict()
 
 
 def _plan(program: ConvexProgram) -> _Plan:
-    mats = (program.P0, *(m for b in program.blocks for m in b.mats))
-    key = tuple(id(m) for m in mats)
+    mats = [program.P0]
+    for b in program.blocks:
+        mats += b.mats
+    key = tuple(map(id, mats))
     hit = _PLANS.get(key)
     if hit is not None:
         _PLANS.move_to_end(key)
@@ -429,7 +431,7 @@ def _plan(program: ConvexProgram) -> _Plan:
     _BY_STRUCTURE.move_to_end(skey)
     if len(_BY_STRUCTURE) > 16:
         _BY_STRUCTURE.popitem(last=False)
-    _PLANS[key] = (mats, plan)  # the matrices are kept alive: their ids stay valid
+    _PLANS[key] = (tuple(mats), plan)  # the matrices are kept alive: their ids stay valid
     if len(_PLANS) > 16:
         _PLANS.popitem(last=False)
     return plan
@@ -498,7 +500,8 @@ class _Evaluation:
         else:
             g = e = _EMPTY
         if kernels is not None:
-            duals = None if sol is None else _stacked_duals(plan, sol)
+            # the KKT error at once, where the check will need it (inequalities)
+            duals = None if sol is None or not plan.has_inequalities else _stacked_duals(plan, sol)
             self._work = np.empty(int(plan.work_cuts[-1]))
             self.coords, self.xmax, kkt = kernels.check(
                 _contiguous(x),
@@ -862,7 +865,7 @@ def accept(
         return _result(program, sol, x, method, info, None)
     if kernels is _FROM_ENV:
         kernels = _kernels()
-    evaluation = _Evaluation(program, x, kernels, sol if program.has_inequalities else None)
+    evaluation = _Evaluation(program, x, kernels, sol)
     worst, where, per_source = evaluation.relative()
     info["feasibility"] = worst
     if not worst <= feas_tol:  # NaN too
@@ -877,7 +880,8 @@ def accept(
     # the optimality figure: the distance from the closed form (equalities only) or the
     # relative KKT residual; (figure, its key in the details, the finding's wording)
     optimality: tuple[float, str, str] | None = None
-    if not program.has_inequalities and closed_form is not None:
+    has_inequalities = evaluation.plan.has_inequalities
+    if not has_inequalities and closed_form is not None:
         exact = closed_form()
         size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
         error = float(np.abs(x - exact).max(initial=0.0)) / size
@@ -887,7 +891,7 @@ def accept(
             "it differs from the closed form by {} (relative; tolerance {}). This problem has "
             "no inequalities: method='kkt' solves it exactly.",
         )
-    elif program.has_inequalities:
+    elif has_inequalities:
         error_kkt = evaluation.kkt_error(sol)
         if error_kkt is not None:
             optimality = (

@@ -412,11 +412,32 @@ class CompiledDeformation:
             bq, cq = self._BQ @ Q, self._CQ @ Q
             stacked = np.vstack([bq, cq]) if self._stacked else None
             self._ref_parts = (bq, cq, self._J_soft @ Q, self._J @ Q, stacked)
-        problem = self._problem(trajectory, targets)
+        fused = None
+        if (  # numba mode: the BTD data and the targets' check in one compiled call
+            self._kernels is not None
+            and self._stacked
+            and type(targets) is np.ndarray
+            and targets.dtype == np.float64
+            and targets.shape == (lay.m, trajectory.dim)
+            and targets.flags.c_contiguous
+        ):
+            _, _, jq, JQ, bcq = self._ref_parts
+            fused = self._kernels.btd_data(
+                targets,
+                self._BCT,
+                bcq,
+                self._BT.shape[0],
+                JQ,
+                (lay.soft_index, jq, self._w_soft),
+                lay.cost_scale,
+            )
+            if not fused[0]:  # not finite: the validation's message
+                fused = None
+        problem = self._problem(trajectory, targets, None if fused is None else fused[4])
         if changed or self._by_targets or not self._plugin_blocks:
             self._evaluate_plugins(problem, changed)
         self._ref_cp = cp
-        b, q, r = self._btd_data(problem.targets)
+        b, q, r = self._btd_data(problem.targets) if fused is None else fused[1:4]
         if self._A0 is None or self._A0.shape[1] != problem.n_vars:
             self._A0 = scaled_btd_rows(lay, self._dim)
             self._P0 = sp.csc_matrix(
@@ -426,19 +447,28 @@ class CompiledDeformation:
         blocks = [Block("eq", "btd", (self._A0,), (b,), name="btd")]
         for plugin in self._plugin_blocks:
             blocks += plugin
+        self._cost_terms = any(blk.kind == "cost" for blk in blocks)
         program = ConvexProgram(problem, self._P0, q, r, blocks, self._names)
+        if not self._cost_terms:  # P = P0 and q = q0 without plugin cost terms: set at once
+            program.__dict__.update(P=self._P0, q=q)
         if compile_now or self._handle is None:
             self._compile(program)
         return program
 
-    def _problem(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> DeformationProblem:
+    def _problem(
+        self,
+        trajectory: PiecewiseBezier,
+        targets: ArrayLike,
+        vectors: NDArray[np.float64] | None = None,
+    ) -> DeformationProblem:
         """``DeformationProblem(trajectory, times, targets, layout=self.layout)``, built from
         the layout's precomputed maps: the vectors ``T − J Q`` by the same matrix ``J`` the
-        program's data use (no curve evaluation); the same checks of the targets."""
+        program's data use (no curve evaluation); the same checks of the targets. Given
+        ``vectors``, the targets were checked with them (finite, float64, shape (m, d))."""
         lay = self.layout  # degree and breakpoints checked by _program
         shape = (lay.m, trajectory.dim)
         tg = targets
-        if not (  # the usual case checked at once; anything else by the full validation
+        if vectors is None and not (  # the usual case checked at once; else in full
             type(tg) is np.ndarray
             and tg.dtype == np.float64
             and tg.shape == shape
@@ -460,7 +490,7 @@ class CompiledDeformation:
             trajectory=trajectory,
             target_times=lay.target_times,
             targets=tg,
-            vectors=tg - self._ref_parts[3] if lay.m else tg,
+            vectors=vectors if vectors is not None else tg - self._ref_parts[3] if lay.m else tg,
             start_change=start,
         )
         return problem
