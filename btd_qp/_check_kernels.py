@@ -263,8 +263,9 @@ def check(  # pragma: no cover - compiled
     x: np.ndarray,
     px: np.ndarray,
     q: np.ndarray,
-    reference: np.ndarray,
+    ref_max: float,
     targets: np.ndarray,
+    soft: tuple,
     r_coo: tuple,
     lin: tuple,
     rhs: np.ndarray,
@@ -285,20 +286,23 @@ def check(  # pragma: no cover - compiled
     error, every array written into ``work`` (cut at ``cuts`` into the parts
     :data:`btd_qp.answer._WORK_PARTS`).
 
-    ``reference`` and ``targets`` are the raveled control points and targets (the
-    coordinates are ``max(|Q|, |T|)``); ``lin = (lin_idx, ineq_mask, lin_norms, lin_floor,
+    ``ref_max`` is ``max |Q|`` of the reference and ``targets`` the raveled targets (the
+    coordinates are ``max(|Q|, |T|)``); ``soft = (J_s, vectors, index)`` the soft targets'
+    rows (m_s, N) dense, or (0, 0) to leave their miss to the caller, the problem's vectors
+    ``T − J Q`` (m, d) and the soft targets' indices (m_s,); ``lin = (lin_idx, ineq_mask, lin_norms, lin_floor,
     eq_idx, ineq_idx)``; ``groups = (lin_starts, btd_order, btd_starts, btd_unscale,
     cone_batch_starts)``, the plan's segments; ``duals = (nu, mu, w_all, u_all)`` (empty
     arrays without ``with_kkt``).
 
-    Returns ``(coords, xmax, kkt)`` (``kkt`` −1 without ``with_kkt``).
+    Returns ``(coords, xmax, kkt, soft_miss)``: ``kkt`` −1 without ``with_kkt``;
+    ``soft_miss = max_j ‖J_j (x as (N, d)) − vectors_j‖`` over the soft targets (the largest
+    miss of a soft target, as :func:`btd_qp.answer._result` reports it), −1 when not
+    computed.
     """
     lin_idx, ineq_mask, lin_norms, lin_floor, eq_idx, ineq_idx = lin
     lin_starts, btd_order, btd_starts, btd_unscale, batch_starts = groups
     parts = [work[cuts[i] : cuts[i + 1]] for i in range(cuts.size - 1)]
-    coords = 0.0
-    for v in reference:
-        coords = max(coords, abs(v))
+    coords = ref_max
     for v in targets:
         coords = max(coords, abs(v))
     rows = (parts[0], parts[1], parts[2], parts[3], parts[4], parts[5])
@@ -363,7 +367,23 @@ def check(  # pragma: no cover - compiled
             parts[18],
             parts[19],
         )
-    return coords, xmax, kkt
+    soft_rows, vectors, soft_index = soft
+    soft_miss = -1.0
+    if soft_rows.shape[0]:
+        d = vectors.shape[1]
+        best = 0.0
+        for k in range(soft_rows.shape[0]):
+            j = soft_index[k]
+            acc = 0.0
+            for c in range(d):
+                s = 0.0
+                for i in range(soft_rows.shape[1]):
+                    s += soft_rows[k, i] * x[i * d + c]
+                miss = s - vectors[j, c]
+                acc += miss * miss
+            best = max(best, acc)
+        soft_miss = np.sqrt(best)
+    return coords, xmax, kkt, soft_miss
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")

@@ -304,6 +304,15 @@ class _Plan:
         sizes += [n_blocks, n_blocks, n_fam, n_fam, n_batches, n_batches, r, n, n]
         sizes += [self.ineq_idx.size] * 3
         self.work_cuts = np.cumsum([0, *sizes]).astype(np.intp)
+        self.work_size = int(self.work_cuts[-1])
+        self.reference: tuple[Any, float] = (None, 0.0)  # the last reference, its max |Q|
+        soft_rows = _soft_rows(lay) if lay.soft_index.size else None
+        self.soft_dense = (
+            np.ascontiguousarray(soft_rows, dtype=np.float64)
+            if isinstance(soft_rows, np.ndarray)
+            else np.zeros((0, 0))
+        )
+        self.soft_index = lay.soft_index.astype(np.intp)
         cuts = self.work_cuts.tolist()
         self.work_slices = [slice(a, b) for a, b in itertools.pairwise(cuts)]
         # the six maxima lie side by side (parts 11 to 16)
@@ -485,6 +494,7 @@ class _Evaluation:
         self.px = plan.p_times(x)
         self._maxima: tuple[NDArray[np.float64], ...] | None = None
         self._work: NDArray[np.float64] | None = None  # the compiled check's buffer
+        self.soft_miss = -1.0  # the largest soft-target miss (≥ 0 where the kernel found it)
         self._kkt_of: tuple[Solution, float] | None = None  # the KKT error found with the rows
         problem = program.problem
         blocks = program.blocks
@@ -502,13 +512,18 @@ class _Evaluation:
         if kernels is not None:
             # the KKT error at once, where the check will need it (inequalities)
             duals = None if sol is None or not plan.has_inequalities else _stacked_duals(plan, sol)
-            self._work = np.empty(int(plan.work_cuts[-1]))
-            self.coords, self.xmax, kkt = kernels.check(
-                _contiguous(x),
+            self._work = np.empty(plan.work_size)
+            cp = problem.trajectory.control_points
+            ref = plan.reference  # (control points, max |Q|) of the last reference
+            if ref[0] is not cp:
+                ref = plan.reference = (cp, float(np.abs(cp).max(initial=0.0)))
+            self.coords, self.xmax, kkt, self.soft_miss = kernels.check(
+                np.ascontiguousarray(x, dtype=np.float64),
                 self.px,
-                _contiguous(program.q),
-                _contiguous(problem.trajectory.control_points).ravel(),
-                _contiguous(problem.targets).ravel(),
+                np.ascontiguousarray(program.q, dtype=np.float64),
+                ref[1],
+                np.ascontiguousarray(problem.targets, dtype=np.float64).ravel(),
+                (plan.soft_dense, problem.vectors, plan.soft_index),
                 plan.r_coo,
                 plan.lin,
                 rhs,
@@ -950,7 +965,9 @@ def _result(
         if nu is not None and nu.size >= plan.n_btd:
             lam = plan.lam_scale * nu[: plan.n_btd].reshape(lay.n_rows, d)
         residuals = evaluation.btd_residuals()
-    if lay.soft_index.size:
+    if evaluation is not None and evaluation.soft_miss >= 0.0:  # the compiled check's
+        residuals["soft_target"] = evaluation.soft_miss
+    elif lay.soft_index.size:
         miss = _soft_rows(lay) @ eps.reshape(-1, d)
         miss -= (
             problem.vectors
