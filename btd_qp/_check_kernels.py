@@ -289,10 +289,10 @@ def check(  # pragma: no cover - compiled
     ``ref_max`` is ``max |Q|`` of the reference and ``targets`` the raveled targets (the
     coordinates are ``max(|Q|, |T|)``); ``soft = (J_s, vectors, index)`` the soft targets'
     rows (m_s, N) dense, or (0, 0) to leave their miss to the caller, the problem's vectors
-    ``T − J Q`` (m, d) and the soft targets' indices (m_s,); ``lin = (lin_idx, ineq_mask, lin_norms, lin_floor,
-    eq_idx, ineq_idx)``; ``groups = (lin_starts, btd_order, btd_starts, btd_unscale,
-    cone_batch_starts)``, the plan's segments; ``duals = (nu, mu, w_all, u_all)`` (empty
-    arrays without ``with_kkt``).
+    ``T − J Q`` (m, d) and the soft targets' indices (m_s,); ``lin = (lin_idx, ineq_mask,
+    lin_norms, lin_floor, eq_idx, ineq_idx)``; ``groups = (lin_starts, btd_order,
+    btd_starts, btd_unscale, cone_batch_starts)``, the plan's segments; ``duals = (nu, mu,
+    w_all, u_all)`` (empty arrays without ``with_kkt``).
 
     Returns ``(coords, xmax, kkt, soft_miss)``: ``kkt`` −1 without ``with_kkt``;
     ``soft_miss = max_j ‖J_j (x as (N, d)) − vectors_j‖`` over the soft targets (the largest
