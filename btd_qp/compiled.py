@@ -242,6 +242,7 @@ class CompiledDeformation:
         self._by_targets = any(c.uses_targets for c in self.constraints)
         self._checked_breakpoints: Any = None  # the last breakpoints found equal the layout's
         self._no_start_change: NDArray[np.float64] | None = None  # (0 or r+1, d) zeros, shared
+        self._cost_terms = False  # whether a plugin adds cost terms (P ≠ P0)
         # the answer check's compiled kernels (BTD_QP_ACCELERATOR, read once here)
         self._kernels = _kernels()
         if isinstance(layout_or_reference, PiecewiseBezier):
@@ -377,6 +378,7 @@ class CompiledDeformation:
             # and the answer check's plan then see at once that it did not change
             old = self._plugin_blocks[i]
             self._plugin_blocks[i] = [_reuse(b, o) for b, o in zip(blocks, old, strict=True)]
+        self._cost_terms = any(b.kind == "cost" for pb in self._plugin_blocks for b in pb)
 
     def _program(
         self, trajectory: PiecewiseBezier, targets: ArrayLike, compile_now: bool = False
@@ -447,7 +449,6 @@ class CompiledDeformation:
         blocks = [Block("eq", "btd", (self._A0,), (b,), name="btd")]
         for plugin in self._plugin_blocks:
             blocks += plugin
-        self._cost_terms = any(blk.kind == "cost" for blk in blocks)
         program = ConvexProgram(problem, self._P0, q, r, blocks, self._names)
         if not self._cost_terms:  # P = P0 and q = q0 without plugin cost terms: set at once
             program.__dict__.update(P=self._P0, q=q)

@@ -178,8 +178,8 @@ class DirectHandle(HandleBase):
         t0 = time.perf_counter()
         blocks = program.blocks
         changed = changed_matrices(self._blocks, blocks)
-        changed_set = set(changed)
         if changed:
+            changed_set = set(changed)
             values = dict(
                 zip(
                     changed,
@@ -190,7 +190,7 @@ class DirectHandle(HandleBase):
             for i, j, slot, sign in self._slots:
                 if i in changed_set:
                     self._Kdata[self._positions[slot]] = sign * values[i][j]
-        k_changed = any(self._kinds[i] != "cost" for i in changed) or self._solver is None
+        k_changed = self._solver is None or any(self._kinds[i] != "cost" for i in changed)
         # the right-hand sides: only a block that is another object than before has new
         # vectors (a plugin that was not re-evaluated hands back the same block)
         osqp = self.solver == "osqp"  # Clarabel's rows have no lower bounds
@@ -216,7 +216,9 @@ class DirectHandle(HandleBase):
                     lo[rr] = b.vecs[0]
         q = program.q
         pv = self._P_values(program.P) if self._has_costs else self._pv0
-        p_changed = self._has_costs and any(self._kinds[i] == "cost" for i in changed)
+        p_changed = (
+            bool(changed) and self._has_costs and any(self._kinds[i] == "cost" for i in changed)
+        )
         self._blocks = list(blocks)
         if self._solver is None:
             # set up at the first solve, with the numbers it solves (the solvers' own
@@ -227,12 +229,14 @@ class DirectHandle(HandleBase):
             if p_changed:
                 extra["Px"] = pv
             self._solver.update(q=q, l=lo, u=hi, **extra)
-        else:
+        elif k_changed or p_changed:
             extra = {"A": self._Kdata} if k_changed else {}
             if p_changed:
                 extra["P"] = pv
             # lists cross into Clarabel faster than arrays (the same numbers)
             self._solver.update(q=q.tolist(), b=hi.tolist(), **extra)
+        else:
+            self._solver.update(q=q.tolist(), b=hi.tolist())
         self._setup_time = time.perf_counter() - t0 + self._construct_time
         self._construct_time = 0.0
 
