@@ -258,6 +258,12 @@ def _segment_max(  # pragma: no cover - compiled
         out[j] = m
 
 
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy", inline="always")
+def _part(work: np.ndarray, cuts: np.ndarray, i: int) -> np.ndarray:  # pragma: no cover
+    """Part ``i`` of the buffer ``work`` (``cuts[i]`` to ``cuts[i + 1]``)."""
+    return work[cuts[i] : cuts[i + 1]]
+
+
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
 def check(  # pragma: no cover - compiled
     x: np.ndarray,
@@ -301,12 +307,24 @@ def check(  # pragma: no cover - compiled
     """
     lin_idx, ineq_mask, lin_norms, lin_floor, eq_idx, ineq_idx = lin
     lin_starts, btd_order, btd_starts, btd_unscale, batch_starts = groups
-    parts = [work[cuts[i] : cuts[i + 1]] for i in range(cuts.size - 1)]
     coords = ref_max
     for v in targets:
         coords = max(coords, abs(v))
-    rows = (parts[0], parts[1], parts[2], parts[3], parts[4], parts[5])
-    rows_c = (parts[6], parts[7], parts[8], parts[9], parts[10])
+    rows = (
+        _part(work, cuts, 0),
+        _part(work, cuts, 1),
+        _part(work, cuts, 2),
+        _part(work, cuts, 3),
+        _part(work, cuts, 4),
+        _part(work, cuts, 5),
+    )
+    rows_c = (
+        _part(work, cuts, 6),
+        _part(work, cuts, 7),
+        _part(work, cuts, 8),
+        _part(work, cuts, 9),
+        _part(work, cuts, 10),
+    )
     xmax = _rows_into(
         x,
         r_coo,
@@ -322,19 +340,28 @@ def check(  # pragma: no cover - compiled
         coords,
         rows + rows_c,
     )
-    lin_signed, lin_res, lin_scale, lin_rel = parts[1], parts[2], parts[3], parts[4]
+    lin_signed, lin_res, lin_scale, lin_rel = (
+        _part(work, cuts, 1),
+        _part(work, cuts, 2),
+        _part(work, cuts, 3),
+        _part(work, cuts, 4),
+    )
     none_i = np.zeros(0, np.intp)
     none_f = np.zeros(0)
-    _segment_max(lin_rel, none_i, lin_starts, none_f, False, parts[11])
-    _segment_max(lin_res, none_i, lin_starts, none_f, True, parts[12])
-    _segment_max(lin_rel, btd_order, btd_starts, none_f, False, parts[13])
-    _segment_max(lin_res, btd_order, btd_starts, btd_unscale, True, parts[14])
-    _segment_max(parts[10], none_i, batch_starts, none_f, False, parts[15])
-    _segment_max(parts[8], none_i, batch_starts, none_f, False, parts[16])
+    _segment_max(lin_rel, none_i, lin_starts, none_f, False, _part(work, cuts, 11))
+    _segment_max(lin_res, none_i, lin_starts, none_f, True, _part(work, cuts, 12))
+    _segment_max(lin_rel, btd_order, btd_starts, none_f, False, _part(work, cuts, 13))
+    _segment_max(lin_res, btd_order, btd_starts, btd_unscale, True, _part(work, cuts, 14))
+    _segment_max(_part(work, cuts, 10), none_i, batch_starts, none_f, False, _part(work, cuts, 15))
+    _segment_max(_part(work, cuts, 8), none_i, batch_starts, none_f, False, _part(work, cuts, 16))
     kkt = -1.0
     if with_kkt:
         nu, mu, w_all, u_all = duals
-        ineq_norms, ineq_signed, ineq_scale = parts[20], parts[21], parts[22]
+        ineq_norms, ineq_signed, ineq_scale = (
+            _part(work, cuts, 20),
+            _part(work, cuts, 21),
+            _part(work, cuts, 22),
+        )
         j = 0
         for i in range(lin_idx.size):  # the inequality rows, in order (a boolean mask)
             if ineq_mask[i]:
@@ -356,16 +383,16 @@ def check(  # pragma: no cover - compiled
             cones,
             w_all,
             u_all,
-            parts[5],
-            parts[6],
-            parts[7],
-            parts[9],
+            _part(work, cuts, 5),
+            _part(work, cuts, 6),
+            _part(work, cuts, 7),
+            _part(work, cuts, 9),
             p_norm,
             coords,
             xmax,
-            parts[17],
-            parts[18],
-            parts[19],
+            _part(work, cuts, 17),
+            _part(work, cuts, 18),
+            _part(work, cuts, 19),
         )
     soft_rows, vectors, soft_index = soft
     soft_miss = -1.0
@@ -395,6 +422,7 @@ def btd_data(  # pragma: no cover - compiled
     JQ: np.ndarray,
     soft: tuple,
     cost_scale: float,
+    out: np.ndarray,
 ) -> tuple:
     """The BTD data of :meth:`btd_qp.compiled.CompiledDeformation._btd_data` in one call.
 
@@ -402,36 +430,30 @@ def btd_data(  # pragma: no cover - compiled
     ``[B_Q Q; C_Q Q]`` (rows + N, d) the stacked maps of the right-hand sides and the linear
     cost; ``n_b`` the number of rows of ``B_T``; ``JQ`` (m, d) the reference at the target
     times; ``soft = (index, J_s Q, weights)`` the soft targets (index (m_s,), (m_s, d),
-    (m_s,)).
+    (m_s,)). Written into ``out`` ((rows + N + m)·d,): ``b = B_T T + B_Q Q`` (rows·d,), then
+    ``q = C_T T + C_Q Q`` (N·d,), then the vectors ``T − J Q`` (m·d,), all raveled.
 
-    Returns ``(finite, b, q, r, vectors)``: whether every target is finite (if not, the
-    rest is not computed: the caller's validation reports it), ``b = B_T T + B_Q Q``
-    raveled (rows·d,), ``q = C_T T + C_Q Q`` raveled (N·d,), ``r = c Σ_j w_j ‖T_j − J_j
-    Q‖²`` over the soft targets and the vectors ``T − J Q`` (m, d).
+    Returns ``(finite, r)``: whether every target is finite (if not, nothing is computed:
+    the caller's validation reports it) and ``r = c Σ_j w_j ‖T_j − J_j Q‖²`` over the soft
+    targets.
     """
     m, d = T.shape
     soft_index, jq, w = soft
-    vectors = np.empty((m, d))
     for j in range(m):
         for c in range(d):
             if not np.isfinite(T[j, c]):
-                return False, np.empty(0), np.empty(0), 0.0, vectors
-    for j in range(m):
-        for c in range(d):
-            vectors[j, c] = T[j, c] - JQ[j, c]
+                return False, 0.0
     rows = maps.shape[0]
-    b = np.empty(n_b * d)
-    q = np.empty((rows - n_b) * d)
     for i in range(rows):
         for c in range(d):
             s = 0.0
             for j in range(m):
                 s += maps[i, j] * T[j, c]
-            s += offsets[i, c]
-            if i < n_b:
-                b[i * d + c] = s
-            else:
-                q[(i - n_b) * d + c] = s
+            out[i * d + c] = s + offsets[i, c]
+    at = rows * d
+    for j in range(m):
+        for c in range(d):
+            out[at + j * d + c] = T[j, c] - JQ[j, c]
     r = 0.0
     for k in range(soft_index.size):
         j = soft_index[k]
@@ -440,4 +462,4 @@ def btd_data(  # pragma: no cover - compiled
             v = T[j, c] - jq[k, c]
             acc += v * v
         r += w[k] * acc
-    return True, b, q, cost_scale * r, vectors
+    return True, cost_scale * r

@@ -424,7 +424,10 @@ class CompiledDeformation:
             and targets.flags.c_contiguous
         ):
             _, _, jq, JQ, bcq = self._ref_parts
-            fused = self._kernels.btd_data(
+            d = trajectory.dim
+            n_b, n_q = self._BT.shape[0] * d, bcq.size - self._BT.shape[0] * d
+            out = np.empty(bcq.size + targets.size)
+            finite, r = self._kernels.btd_data(
                 targets,
                 self._BCT,
                 bcq,
@@ -432,14 +435,20 @@ class CompiledDeformation:
                 JQ,
                 (lay.soft_index, jq, self._w_soft),
                 lay.cost_scale,
+                out,
             )
-            if not fused[0]:  # not finite: the validation's message
-                fused = None
-        problem = self._problem(trajectory, targets, None if fused is None else fused[4])
+            if finite:  # else the validation's message
+                fused = (
+                    out[:n_b],
+                    out[n_b : n_b + n_q],
+                    r,
+                    out[n_b + n_q :].reshape(targets.shape),
+                )
+        problem = self._problem(trajectory, targets, None if fused is None else fused[3])
         if changed or self._by_targets or not self._plugin_blocks:
             self._evaluate_plugins(problem, changed)
         self._ref_cp = cp
-        b, q, r = self._btd_data(problem.targets) if fused is None else fused[1:4]
+        b, q, r = self._btd_data(problem.targets) if fused is None else fused[:3]
         if self._A0 is None or self._A0.shape[1] != problem.n_vars:
             self._A0 = scaled_btd_rows(lay, self._dim)
             self._P0 = sp.csc_matrix(
