@@ -33,7 +33,8 @@ def _rows_into(  # pragma: no cover - compiled
     r_coo: tuple,
     lin_idx: np.ndarray,
     ineq_mask: np.ndarray,
-    rhs: np.ndarray,
+    rhs_head: np.ndarray,
+    rhs_tail: np.ndarray,
     lin_norms: np.ndarray,
     lin_floor: np.ndarray,
     cones: tuple,
@@ -45,7 +46,8 @@ def _rows_into(  # pragma: no cover - compiled
 ) -> float:
     """The rows of :class:`~btd_qp.answer._Evaluation` at ``x`` written into ``out =
     (values, lin_signed, lin_res, lin_scale, lin_rel, cone_X, cone_t, cone_xnorm, cone_res,
-    cone_scale, cone_rel)``; returns ``xmax = ‖x‖∞``."""
+    cone_scale, cone_rel)``; returns ``xmax = ‖x‖∞``. The linear rows' right-hand sides
+    are ``rhs_head`` then ``rhs_tail``."""
     row_of, cols, data, _, _ = r_coo
     cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
     values, lin_signed, lin_res, lin_scale, lin_rel = out[0], out[1], out[2], out[3], out[4]
@@ -56,12 +58,14 @@ def _rows_into(  # pragma: no cover - compiled
     xmax = 0.0
     for v in x:
         xmax = max(xmax, abs(v))
+    n_head = rhs_head.size
     for i in range(lin_idx.size):
-        s = values[lin_idx[i]] - rhs[i]
+        rhs = rhs_head[i] if i < n_head else rhs_tail[i - n_head]
+        s = values[lin_idx[i]] - rhs
         lin_signed[i] = s
         r = max(s, 0.0) if ineq_mask[i] else s
         lin_res[i] = r
-        lin_scale[i] = max(abs(rhs[i]), lin_norms[i] * xmax)
+        lin_scale[i] = max(abs(rhs), lin_norms[i] * xmax)
         viol = abs(r)
         lin_rel[i] = viol / lin_scale[i] if viol > lin_floor[i] * coords else 0.0
     for c in range(cone_t_idx.size):
@@ -274,7 +278,8 @@ def check(  # pragma: no cover - compiled
     soft: tuple,
     r_coo: tuple,
     lin: tuple,
-    rhs: np.ndarray,
+    rhs_head: np.ndarray,
+    rhs_tail: np.ndarray,
     cones: tuple,
     g: np.ndarray,
     e: np.ndarray,
@@ -296,7 +301,8 @@ def check(  # pragma: no cover - compiled
     coordinates are ``max(|Q|, |T|)``); ``soft = (J_s, vectors, index)`` the soft targets'
     rows (m_s, N) dense, or (0, 0) to leave their miss to the caller, the problem's vectors
     ``T − J Q`` (m, d) and the soft targets' indices (m_s,); ``lin = (lin_idx, ineq_mask,
-    lin_norms, lin_floor, eq_idx, ineq_idx)``; ``groups = (lin_starts, btd_order,
+    lin_norms, lin_floor, eq_idx, ineq_idx)``; the linear rows' right-hand sides are
+    ``rhs_head`` then ``rhs_tail``; ``groups = (lin_starts, btd_order,
     btd_starts, btd_unscale, cone_batch_starts)``, the plan's segments; ``duals = (nu, mu,
     w_all, u_all)`` (empty arrays without ``with_kkt``).
 
@@ -330,7 +336,8 @@ def check(  # pragma: no cover - compiled
         r_coo,
         lin_idx,
         ineq_mask,
-        rhs,
+        rhs_head,
+        rhs_tail,
         lin_norms,
         lin_floor,
         cones,

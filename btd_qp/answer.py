@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 import weakref
 from collections import OrderedDict
 from collections.abc import Callable
@@ -228,6 +229,8 @@ class _Plan:
         self._spans = np.cumsum([0, *[m.nnz for m in mats]]).tolist()
         # linear rows (equalities and inequalities), vectorised
         self.lin_blocks = [i for i, *_ in lin]
+        self.lin_head = int(bool(self.lin_blocks) and self.lin_blocks[0] == 0)  # the BTD block's
+        self.vec_cache: tuple[Any, ...] | None = None  # the plugins' right-hand sides, stacked
         self.lin_idx = (
             np.concatenate([np.arange(a, b) for _, _, a, b in lin]) if lin else np.zeros(0, int)
         )
@@ -236,6 +239,7 @@ class _Plan:
         self.ineq_mask = np.repeat([k == "ineq" for k in kinds], sizes).astype(bool)
         self.eq_idx = self.lin_idx[~self.ineq_mask]
         self.ineq_idx = self.lin_idx[self.ineq_mask]
+        self.eq_shape, self.ineq_shape = self.eq_idx.shape, self.ineq_idx.shape
         self.lin_starts = np.cumsum([0, *sizes[:-1]]).astype(np.intp)
         self.lin_sources = [src for _, src, _, _ in lin]
         # the BTD rows grouped by constraint family (for the messages)
@@ -280,6 +284,7 @@ class _Plan:
         self._cone_ptr = np.append(self.cone_row_starts[: dims.size], self.cone_F_idx.size)
         counts = [p for *_, p, _ in self.cones]
         self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
+        self.cone_shapes = [((p,), (p * q,)) for *_, p, q in self.cones]  # (w, u) per batch
         # scaled BTD row r·d + c is unscaled by 1/row_scale[r]
         self.btd_unscale = 1.0 / np.repeat(lay.row_scale, d)[self.btd_order]
         # the result's constants: λ = row_scale ν / c, the soft targets' rows, cost blocks
@@ -447,21 +452,25 @@ def _plan(program: ConvexProgram) -> _Plan:
 
 
 def _stacked_duals(plan: _Plan, sol: Solution) -> tuple[NDArray[np.float64], ...] | None:
-    """``(ν, μ, w, u)`` of ``sol``, every cone batch's ``w`` and ``u`` stacked, or ``None``
-    without duals in the shapes the plan expects."""
+    """``(ν, μ, w, u)`` of ``sol``, every cone batch's ``w`` and ``u`` stacked (as the
+    backend stacked them, :attr:`~btd_qp.backends.Solution.cone_stack`, while its cone
+    duals are still those), or ``None`` without duals in the shapes the plan expects."""
     nu, mu, cones = sol.eq_duals, sol.ineq_duals, sol.cone_duals
     if nu is None or mu is None or cones is None:
         return None
-    if nu.shape != plan.eq_idx.shape or mu.shape != plan.ineq_idx.shape:
+    if nu.shape != plan.eq_shape or mu.shape != plan.ineq_shape:
         return None
-    if len(cones) != len(plan.cones):
+    if len(cones) != len(plan.cone_shapes):
         return None
-    for (*_, p, q), (w, u) in zip(plan.cones, cones, strict=True):
-        if w.shape != (p,) or u.shape != (p * q,):
+    for (w, u), (w_shape, u_shape) in zip(cones, plan.cone_shapes, strict=True):
+        if w.shape != w_shape or u.shape != u_shape:
             return None
-    if cones:
-        return nu, mu, np.concatenate([w for w, _ in cones]), np.concatenate([u for _, u in cones])
-    return nu, mu, _EMPTY, _EMPTY
+    if not cones:
+        return nu, mu, _EMPTY, _EMPTY
+    stack = sol.cone_stack
+    if stack is not None and stack[0] is cones and all(map(operator.is_, cones, stack[1])):
+        return nu, mu, stack[2], stack[3]
+    return nu, mu, np.concatenate([w for w, _ in cones]), np.concatenate([u for _, u in cones])
 
 
 def _contiguous(a: NDArray[Any]) -> NDArray[np.float64]:
@@ -498,17 +507,27 @@ class _Evaluation:
         self._kkt_of: tuple[Solution, float] | None = None  # the KKT error found with the rows
         problem = program.problem
         blocks = program.blocks
-        rhs = (
-            np.concatenate([blocks[i].vecs[0] for i in plan.lin_blocks])
-            if plan.lin_blocks
-            else np.zeros(0)
-        )
         has_cones = bool(plan.cone_t_idx.size)
-        if has_cones:
-            g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
-            e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
+        # the right-hand sides: the BTD block's (new every call), then the plugins' stacked
+        # (kept while the plugins' blocks are the same objects: blocks are immutable)
+        head = blocks[0].vecs[0] if plan.lin_head else _EMPTY
+        rest = blocks[1:]
+        cache = plan.vec_cache
+        if (
+            cache is not None
+            and len(rest) == len(cache[0])
+            and all(map(operator.is_, rest, cache[0]))
+        ):
+            tail, g, e = cache[1:]
         else:
-            g = e = _EMPTY
+            lin_rest = [blocks[i].vecs[0] for i in plan.lin_blocks[plan.lin_head :]]
+            tail = np.concatenate(lin_rest) if lin_rest else _EMPTY
+            if has_cones:
+                g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
+                e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
+            else:
+                g = e = _EMPTY
+            plan.vec_cache = (tuple(rest), tail, g, e)
         if kernels is not None:
             # the KKT error at once, where the check will need it (inequalities)
             duals = None if sol is None or not plan.has_inequalities else _stacked_duals(plan, sol)
@@ -526,7 +545,8 @@ class _Evaluation:
                 (plan.soft_dense, problem.vectors, plan.soft_index),
                 plan.r_coo,
                 plan.lin,
-                rhs,
+                head,
+                tail,
                 plan.cones_coo,
                 g,
                 e,
@@ -545,6 +565,7 @@ class _Evaluation:
             float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
             float(np.abs(problem.targets).max(initial=0.0)),
         )
+        rhs = np.concatenate([head, tail])
         values = plan.r_times(x)
         self.xmax = float(np.abs(x).max(initial=0.0))
         signed = values[plan.lin_idx] - rhs

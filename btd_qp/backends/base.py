@@ -126,6 +126,11 @@ class Solution:
         The solver's own report of its solve time.
     info : dict
         Anything else the solver reports.
+    cone_stack : tuple or None
+        ``(cone_duals, pairs, w, u)``: every batch's ``w`` and ``u`` stacked, where the
+        backend has them side by side (``w`` and ``u`` the arrays the batches' duals are
+        views of, ``cone_duals`` the list and ``pairs`` its tuples as handed out); the check
+        uses them only while ``cone_duals`` is still that list holding those tuples.
     """
 
     x: NDArray[np.float64] | None
@@ -139,6 +144,7 @@ class Solution:
     solve_time: float = 0.0
     solver_time: float | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    cone_stack: tuple[Any, ...] | None = field(default=None, repr=False)
 
     @property
     def success(self) -> bool:

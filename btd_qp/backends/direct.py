@@ -157,12 +157,18 @@ class DirectHandle(HandleBase):
             (i, self._rows[(i, 1)], self._rows[(i, 0)]) for i in order if blocks[i].kind == "soc"
         ]
         # every cone batch's (t rows, X rows) in one gather, then split by slices (views)
-        parts = [rr for _, t_rows, x_rows in self._cone_ranges for rr in (t_rows, x_rows)]
+        # every batch's t rows, then every batch's X rows, in one gather: the batches' (w, u)
+        # are slices of it, and all w (all u) side by side
+        t_parts = [t_rows for _, t_rows, _ in self._cone_ranges]
+        x_parts = [x_rows for _, _, x_rows in self._cone_ranges]
+        parts = t_parts + x_parts
         self._cone_take = np.concatenate(parts) if parts else np.zeros(0, np.intp)
+        self._n_cone_t = sum(rr.size for rr in t_parts)
         cuts = np.cumsum([0, *[rr.size for rr in parts]]).tolist()
+        n_b = len(t_parts)
         self._cone_spans = [  # per batch (w, u): slices of the gathered rows
-            (slice(cuts[j], cuts[j + 1]), slice(cuts[j + 1], cuts[j + 2]))
-            for j in range(0, len(cuts) - 1, 2)
+            (slice(cuts[j], cuts[j + 1]), slice(cuts[n_b + j], cuts[n_b + j + 1]))
+            for j in range(n_b)
         ]
         self._construct_time = time.perf_counter() - t0
         self.update(program)
@@ -268,11 +274,16 @@ class DirectHandle(HandleBase):
             s = clarabel.DefaultSolver(P, q, K, hi, cones, settings)
         self._solver = s
 
-    def _split_duals(self, y: NDArray[np.float64]) -> Duals:
+    def _split_duals(self, y: NDArray[np.float64]) -> tuple[Duals, tuple[Any, ...]]:
+        """``(ν, μ, cones)`` from Clarabel's ``z``, and the cones' :attr:`Solution.cone_stack`
+        (the batches' ``(w, u)`` are views of one gathered array: every ``w``, then every
+        ``u``)."""
         nu = y[: self.n_eq]
         mu = y[self.n_eq : self.n_eq + self.n_ineq]
         taken = y[self._cone_take]
-        return nu, mu, [(taken[w], taken[u]) for w, u in self._cone_spans]
+        cones = [(taken[w], taken[u]) for w, u in self._cone_spans]
+        n_t = self._n_cone_t
+        return (nu, mu, cones), (cones, tuple(cones), taken[:n_t], taken[n_t:])
 
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve (the solver's own time limit was set at setup, from the options)."""
@@ -310,10 +321,10 @@ class DirectHandle(HandleBase):
             iterations, solver_time = int(sol.iterations), float(sol.solve_time)
         if x is not None and not np.isfinite(x).all():
             x = None
-        duals = NO_DUALS
+        duals, stack = NO_DUALS, None
         if y is not None and status.claims_solution and np.isfinite(y).all():
-            duals = self._split_duals(y)
-        return self._solution(
+            duals, stack = self._split_duals(y)
+        sol = self._solution(
             x,
             status,
             raw,
@@ -322,6 +333,8 @@ class DirectHandle(HandleBase):
             iterations=iterations,
             solver_time=solver_time,
         )
+        sol.cone_stack = stack
+        return sol
 
 
 class DirectBackend(Backend):
