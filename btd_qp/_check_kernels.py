@@ -262,6 +262,40 @@ def _segment_max(  # pragma: no cover - compiled
         out[j] = m
 
 
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def _per_source(work: np.ndarray, cuts: np.ndarray, keys: tuple) -> None:  # pragma: no cover
+    """The figures per source of :meth:`btd_qp.answer._Evaluation.relative` and
+    ``violations`` from the maxima per block, family and batch (parts 11 to 16), in the order
+    of the plan's keys: ``keys = (rel_lin, rel_btd, rel_cone, viol_lin, viol_cone)``, the
+    position of each linear block's, BTD family's and cone batch's maximum (−1: the BTD block,
+    not a source). A plugin's figure is the largest of its blocks' (from 0, with Python's
+    ``max``); a BTD family's its own maximum."""
+    rel_lin, rel_btd, rel_cone, viol_lin, viol_cone = keys
+    rel = _part(work, cuts, 23)
+    viol = _part(work, cuts, 24)
+    rel[:] = 0.0
+    viol[:] = 0.0
+    lin_rel, lin_res = _part(work, cuts, 11), _part(work, cuts, 12)
+    btd_rel = _part(work, cuts, 13)
+    cone_rel, cone_res = _part(work, cuts, 15), _part(work, cuts, 16)
+    for j in range(rel_lin.size):
+        k = rel_lin[j]
+        if k >= 0:
+            rel[k] = lin_rel[j] if lin_rel[j] > rel[k] else rel[k]
+    for f in range(rel_btd.size):
+        rel[rel_btd[f]] = btd_rel[f]
+    for b in range(rel_cone.size):
+        k = rel_cone[b]
+        rel[k] = cone_rel[b] if cone_rel[b] > rel[k] else rel[k]
+    for j in range(viol_lin.size):
+        k = viol_lin[j]
+        if k >= 0:
+            viol[k] = lin_res[j] if lin_res[j] > viol[k] else viol[k]
+    for b in range(viol_cone.size):
+        k = viol_cone[b]
+        viol[k] = cone_res[b] if cone_res[b] > viol[k] else viol[k]
+
+
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy", inline="always")
 def _part(work: np.ndarray, cuts: np.ndarray, i: int) -> np.ndarray:  # pragma: no cover
     """Part ``i`` of the buffer ``work`` (``cuts[i]`` to ``cuts[i + 1]``)."""
@@ -285,6 +319,7 @@ def check(  # pragma: no cover - compiled
     e: np.ndarray,
     cone_floor: np.ndarray,
     groups: tuple,
+    keys: tuple,
     duals: tuple,
     with_kkt: bool,
     p_norm: float,
@@ -303,7 +338,8 @@ def check(  # pragma: no cover - compiled
     ``T − J Q`` (m, d) and the soft targets' indices (m_s,); ``lin = (lin_idx, ineq_mask,
     lin_norms, lin_floor, eq_idx, ineq_idx)``; the linear rows' right-hand sides are
     ``rhs_head`` then ``rhs_tail``; ``groups = (lin_starts, btd_order,
-    btd_starts, btd_unscale, cone_batch_starts)``, the plan's segments; ``duals = (nu, mu,
+    btd_starts, btd_unscale, cone_batch_starts)``, the plan's segments; ``keys`` where each
+    maximum goes in the figures per source (:func:`_per_source`); ``duals = (nu, mu,
     w_all, u_all)`` (empty arrays without ``with_kkt``).
 
     Returns ``(coords, xmax, kkt, soft_miss)``: ``kkt`` −1 without ``with_kkt``;
@@ -361,6 +397,7 @@ def check(  # pragma: no cover - compiled
     _segment_max(lin_res, btd_order, btd_starts, btd_unscale, True, _part(work, cuts, 14))
     _segment_max(_part(work, cuts, 10), none_i, batch_starts, none_f, False, _part(work, cuts, 15))
     _segment_max(_part(work, cuts, 8), none_i, batch_starts, none_f, False, _part(work, cuts, 16))
+    _per_source(work, cuts, keys)
     kkt = -1.0
     if with_kkt:
         nu, mu, w_all, u_all = duals

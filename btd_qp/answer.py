@@ -101,6 +101,8 @@ _WORK_PARTS = (
     "ineq_norms",  # the inequality rows' norms, signed residuals and scales (n_ineq,)
     "ineq_signed",
     "ineq_scale",
+    "rel_values",  # the figures per source: of relative() (its keys' order), violations()
+    "viol_values",
 )
 _WORK_INDEX = {name: i for i, name in enumerate(_WORK_PARTS)}
 
@@ -308,6 +310,30 @@ class _Plan:
         sizes = [r, *[n_lin] * 4, self.cone_F_idx.size, *[n_c] * 5]
         sizes += [n_blocks, n_blocks, n_fam, n_fam, n_batches, n_batches, r, n, n]
         sizes += [self.ineq_idx.size] * 3
+        # the figures per source, in the order relative() and violations() build them
+        rel_keys: dict[str, int] = {}
+        for src in self.lin_sources:
+            if src != "btd":
+                rel_keys.setdefault(src, len(rel_keys))
+        for name in self.btd_names:
+            rel_keys.setdefault(name, len(rel_keys))
+        for src in self.cone_sources:
+            rel_keys.setdefault(src, len(rel_keys))
+        viol_keys: dict[str, int] = {}
+        for src in [s for s in self.lin_sources if s != "btd"] + self.cone_sources:
+            viol_keys.setdefault(src, len(viol_keys))
+        self.rel_keys, self.viol_keys = list(rel_keys), list(viol_keys)
+        self.source_keys = tuple(
+            np.array(pos, dtype=np.intp)
+            for pos in (
+                [rel_keys.get(s, -1) if s != "btd" else -1 for s in self.lin_sources],
+                [rel_keys[name] for name in self.btd_names],
+                [rel_keys[s] for s in self.cone_sources],
+                [viol_keys.get(s, -1) if s != "btd" else -1 for s in self.lin_sources],
+                [viol_keys[s] for s in self.cone_sources],
+            )
+        )
+        sizes += [len(rel_keys), len(viol_keys)]
         self.work_cuts = np.cumsum([0, *sizes]).astype(np.intp)
         self.work_size = int(self.work_cuts[-1])
         self.reference: tuple[Any, float] = (None, 0.0)  # the last reference, its max |Q|
@@ -465,12 +491,18 @@ def _stacked_duals(plan: _Plan, sol: Solution) -> tuple[NDArray[np.float64], ...
     for (w, u), (w_shape, u_shape) in zip(cones, plan.cone_shapes, strict=True):
         if w.shape != w_shape or u.shape != u_shape:
             return None
+    nu, mu = np.ascontiguousarray(nu, dtype=np.float64), np.ascontiguousarray(mu, dtype=np.float64)
     if not cones:
         return nu, mu, _EMPTY, _EMPTY
     stack = sol.cone_stack
     if stack is not None and stack[0] is cones and all(map(operator.is_, cones, stack[1])):
         return nu, mu, stack[2], stack[3]
-    return nu, mu, np.concatenate([w for w, _ in cones]), np.concatenate([u for _, u in cones])
+    return (  # float64 arrays, contiguous (as the compiled check takes them)
+        nu,
+        mu,
+        np.concatenate([w for w, _ in cones]).astype(np.float64, copy=False),
+        np.concatenate([u for _, u in cones]).astype(np.float64, copy=False),
+    )
 
 
 def _contiguous(a: NDArray[Any]) -> NDArray[np.float64]:
@@ -552,7 +584,8 @@ class _Evaluation:
                 e,
                 plan.cone_floor,
                 plan.groups,
-                _NO_DUALS if duals is None else tuple(_contiguous(a) for a in duals),
+                plan.source_keys,
+                _NO_DUALS if duals is None else duals,
                 duals is not None,
                 plan.p_norm,
                 self._work,
@@ -636,7 +669,14 @@ class _Evaluation:
 
     def relative(self) -> tuple[float, str, dict[str, float]]:
         plan = self.plan
-        out: dict[str, float] = {}
+        if self._work is not None:  # the compiled check merged them per source
+            sl = plan.work_slices[_WORK_INDEX["rel_values"]]
+            out = dict(zip(plan.rel_keys, self._work[sl].tolist(), strict=True))
+            if not out:
+                return 0.0, "", out
+            worst = max(out, key=out.__getitem__)
+            return out[worst], worst, out
+        out = {}
         lin_rel, _, btd_rel, _, cone_rel, _ = self.maxima()
         for source, value in zip(plan.lin_sources, lin_rel, strict=True):
             if source != "btd":
@@ -663,6 +703,9 @@ class _Evaluation:
     def violations(self) -> dict[str, float]:
         """Largest absolute violation per plugin (scaled units)."""
         plan = self.plan
+        if self._work is not None:  # the compiled check merged them per source
+            sl = plan.work_slices[_WORK_INDEX["viol_values"]]
+            return dict(zip(plan.viol_keys, self._work[sl].tolist(), strict=True))
         out: dict[str, float] = {}
         _, lin_res, _, _, _, cone_res = self.maxima()
         for source, value in zip(plan.lin_sources, lin_res, strict=True):
