@@ -697,7 +697,11 @@ class _Evaluation:
             lay = self.program.problem.layout
             return lay.residuals_by_family(np.zeros((lay.n_rows, self.program.problem.dim)))
         out = dict.fromkeys(plan.all_families, 0.0)  # empty families too, as the layout's
-        out.update(zip(plan.btd_families, self.maxima()[3], strict=True))
+        if self._work is not None and self._maxima is None:  # straight from the buffer
+            worst = self._work[plan.work_slices[_WORK_INDEX["btd_res"]]].tolist()
+        else:
+            worst = self.maxima()[3]
+        out.update(zip(plan.btd_families, worst, strict=True))
         return out
 
     def violations(self) -> dict[str, float]:
@@ -1055,7 +1059,9 @@ def _result(
                     extra += float(res @ res)
         objective = cost + extra / c
         violations = evaluation.violations()
-    return DeformationResult(
+    # DeformationResult(...) without its generated __init__ (the same fields, all given)
+    result = object.__new__(DeformationResult)
+    result.__dict__.update(
         trajectory=_deformed(problem.trajectory, eps),
         displacements=eps,
         cost=cost,
@@ -1071,3 +1077,4 @@ def _result(
         problem=problem,
         info=info,
     )
+    return result

@@ -143,8 +143,8 @@ def test_kept_right_hand_sides_equal_a_full_assembly(monkeypatch, mode: str) -> 
     solver = handle._solver
 
     class Recording:  # Clarabel's solver, with the data of each update kept
-        def update(self, **data):
-            sent.append(data)
+        def update(self, **data):  # copies: the handle may reuse its buffers
+            sent.append({key: np.array(value, dtype=float) for key, value in data.items()})
             return solver.update(**data)
 
         def solve(self):
@@ -329,3 +329,26 @@ def test_a_violated_cone_is_refused_and_named(monkeypatch, mode: str) -> None:
     cones = {p.name for p in plugins[:2]}
     worst = max(err.value.details, key=err.value.details.get)
     assert worst in cones, err.value.details
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_the_result_built_without_its_init_equals_the_constructors(monkeypatch, mode) -> None:
+    """The check builds DeformationResult from its fields directly: the same fields, values
+    and defaults as ``DeformationResult(**fields)``; its deformed trajectory equals the one
+    the public constructor builds (and is read-only)."""
+    import dataclasses
+
+    from btd_qp import PiecewiseBezier
+
+    traj, times, sets, plugins = _problem()
+    comp = _compiled(monkeypatch, mode, traj, times, plugins, "direct:clarabel")
+    res = comp.solve(traj, sets[0])
+    fields = {f.name: getattr(res, f.name) for f in dataclasses.fields(res)}
+    plain = answer.DeformationResult(**fields)
+    assert list(vars(res)) == list(vars(plain))
+    assert all(vars(res)[k] is vars(plain)[k] for k in fields)
+    assert res.max_residual == plain.max_residual
+    built = PiecewiseBezier(traj.control_points + res.displacements, traj.breakpoints)
+    np.testing.assert_array_equal(res.trajectory.control_points, built.control_points)
+    np.testing.assert_array_equal(res.trajectory.breakpoints, built.breakpoints)
+    assert not res.trajectory.control_points.flags.writeable

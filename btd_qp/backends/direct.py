@@ -208,6 +208,8 @@ class DirectHandle(HandleBase):
             old = self._blocks
         hi, lo = self._hi, self._lo
         at = self._rhs_at
+        # Clarabel takes hi as a list: kept too, its consecutive rows rewritten as such
+        hi_list = None if self._solver is None or osqp else self._hi_list
         for i in self._order:
             b = blocks[i]
             if b is old[i]:
@@ -215,11 +217,19 @@ class DirectHandle(HandleBase):
             if b.kind == "soc":
                 hi[at[(i, 0)]] = b.vecs[0]
                 hi[at[(i, 1)]] = b.vecs[1]
+                hi_list = None
             else:
                 rr = at[(i, 0)]
                 hi[rr] = b.vecs[0]
+                if hi_list is not None:
+                    if type(rr) is slice:
+                        hi_list[rr] = b.vecs[0].tolist()
+                    else:
+                        hi_list = None
                 if osqp and b.kind == "eq":
                     lo[rr] = b.vecs[0]
+        if not osqp:
+            self._hi_list = hi.tolist() if hi_list is None else hi_list
         q = program.q
         pv = self._P_values(program.P) if self._has_costs else self._pv0
         p_changed = (
@@ -240,9 +250,9 @@ class DirectHandle(HandleBase):
             if p_changed:
                 extra["P"] = pv
             # lists cross into Clarabel faster than arrays (the same numbers)
-            self._solver.update(q=q.tolist(), b=hi.tolist(), **extra)
+            self._solver.update(q=q.tolist(), b=self._hi_list, **extra)
         else:
-            self._solver.update(q=q.tolist(), b=hi.tolist())
+            self._solver.update(q=q.tolist(), b=self._hi_list)
         self._setup_time = time.perf_counter() - t0 + self._construct_time
         self._construct_time = 0.0
 
