@@ -871,6 +871,11 @@ def _fail(
 
 
 _TIGHTEN = "Tighten the solver's tolerances (settings='high') or use another method."
+_CLOSED_FORM_WORDING = (
+    "it differs from the closed form by {} (relative; tolerance {}). This problem has "
+    "no inequalities: method='kkt' solves it exactly."
+)
+_KKT_WORDING = "relative KKT residual {} (stationarity, complementarity; tolerance {}). " + _TIGHTEN
 
 
 def _rejected(
@@ -968,21 +973,11 @@ def accept(
         exact = closed_form()
         size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
         error = float(np.abs(x - exact).max(initial=0.0)) / size
-        optimality = (
-            error,
-            "relative_error",
-            "it differs from the closed form by {} (relative; tolerance {}). This problem has "
-            "no inequalities: method='kkt' solves it exactly.",
-        )
+        optimality = (error, "relative_error", _CLOSED_FORM_WORDING)
     elif has_inequalities:
         error_kkt = evaluation.kkt_error(sol)
         if error_kkt is not None:
-            optimality = (
-                error_kkt,
-                "kkt_residual",
-                "relative KKT residual {} (stationarity, complementarity; tolerance {}). "
-                + _TIGHTEN,
-            )
+            optimality = (error_kkt, "kkt_residual", _KKT_WORDING)
     if optimality is not None:
         error, key, wording = optimality
         info["optimality"] = error

@@ -84,6 +84,14 @@ def _small_dense(mat: sp.spmatrix) -> Any:
     return mat.toarray() if mat.shape[0] * mat.shape[1] <= 250_000 else mat
 
 
+def _btd_block(A0: sp.csr_matrix, b: NDArray[np.float64]) -> Block:
+    """``Block("eq", "btd", (A0,), (b,), name="btd")`` without the frozen dataclass's
+    per-field ``object.__setattr__`` (the same fields; tests/test_compiled_resolve.py)."""
+    block = object.__new__(Block)
+    block.__dict__.update(kind="eq", source="btd", mats=(A0,), vecs=(b,), dim=0, name="btd")
+    return block
+
+
 class _CachedContext(FormulationContext):
     """A :class:`FormulationContext` that reuses the layout's matrices between calls.
 
@@ -449,13 +457,13 @@ class CompiledDeformation:
             self._evaluate_plugins(problem, changed)
         self._ref_cp = cp
         b, q, r = self._btd_data(problem.targets) if fused is None else fused[:3]
-        if self._A0 is None or self._A0.shape[1] != problem.n_vars:
+        if self._A0 is None:  # d is fixed by the first call (checked above)
             self._A0 = scaled_btd_rows(lay, self._dim)
             self._P0 = sp.csc_matrix(
                 (2.0 * lay.cost_scale)
                 * sp.kron(lay.cost_matrix, sp.identity(self._dim), format="csc")
             )
-        blocks = [Block("eq", "btd", (self._A0,), (b,), name="btd")]
+        blocks = [_btd_block(self._A0, b)]
         for plugin in self._plugin_blocks:
             blocks += plugin
         program = ConvexProgram(problem, self._P0, q, r, blocks, self._names)

@@ -352,3 +352,26 @@ def test_the_result_built_without_its_init_equals_the_constructors(monkeypatch, 
     np.testing.assert_array_equal(res.trajectory.control_points, built.control_points)
     np.testing.assert_array_equal(res.trajectory.breakpoints, built.breakpoints)
     assert not res.trajectory.control_points.flags.writeable
+
+
+def test_the_btd_block_built_without_its_init_equals_the_constructors() -> None:
+    import dataclasses
+
+    from btd_qp.compiled import _btd_block
+    from btd_qp.qp import Block
+
+    traj, times, sets, plugins = _problem()
+    comp = CompiledDeformation(traj, times, plugins, "direct:clarabel")
+    program = comp._program(traj, sets[0])
+    fast = program.blocks[0]
+    plain = Block("eq", "btd", fast.mats, fast.vecs, name="btd")
+    assert type(fast) is Block
+    for f in dataclasses.fields(Block):
+        assert getattr(fast, f.name) is getattr(plain, f.name) or (
+            getattr(fast, f.name) == getattr(plain, f.name)
+        )
+    assert fast.signature() == plain.signature() and fast.rows == plain.rows
+    np.testing.assert_array_equal(fast.row_norms, plain.row_norms)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.kind = "ineq"
+    assert _btd_block(fast.mats[0], fast.vecs[0]).__dict__.keys() >= {"kind", "vecs"}
