@@ -302,6 +302,23 @@ def _part(work: np.ndarray, cuts: np.ndarray, i: int) -> np.ndarray:  # pragma: 
     return work[cuts[i] : cuts[i + 1]]
 
 
+#: The number of index arrays and of value arrays packed for :func:`check` (their order:
+#: :data:`btd_qp.answer._INT_PARTS`, :data:`btd_qp.answer._FLOAT_PARTS`).
+N_INTS, N_FLOATS = 20, 7
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy", inline="always")
+def _ints(ints: np.ndarray, i: int) -> np.ndarray:  # pragma: no cover - compiled
+    """Index array ``i`` of the packed ``ints`` (its first entries are the offsets)."""
+    return ints[ints[i] : ints[i + 1]]
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy", inline="always")
+def _floats(ints: np.ndarray, floats: np.ndarray, i: int) -> np.ndarray:  # pragma: no cover
+    """Value array ``i`` of the packed ``floats`` (offsets after the index arrays')."""
+    return floats[ints[N_INTS + 1 + i] : ints[N_INTS + 2 + i]]
+
+
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
 def check(  # pragma: no cover - compiled
     x: np.ndarray,
@@ -309,46 +326,61 @@ def check(  # pragma: no cover - compiled
     q: np.ndarray,
     ref_max: float,
     targets: np.ndarray,
-    soft: tuple,
-    r_coo: tuple,
-    lin: tuple,
+    soft_rows: np.ndarray,
+    vectors: np.ndarray,
     rhs_head: np.ndarray,
     rhs_tail: np.ndarray,
-    cones: tuple,
     g: np.ndarray,
     e: np.ndarray,
-    cone_floor: np.ndarray,
-    groups: tuple,
-    keys: tuple,
-    duals: tuple,
+    nu: np.ndarray,
+    mu: np.ndarray,
+    w_all: np.ndarray,
+    u_all: np.ndarray,
     with_kkt: bool,
     p_norm: float,
+    n_rows: int,
     work: np.ndarray,
-    cuts: np.ndarray,
+    ints: np.ndarray,
+    floats: np.ndarray,
 ) -> tuple:
     """The whole check of :class:`~btd_qp.answer._Evaluation` in one call: the coordinates'
-    magnitude, the rows, the maxima per block, BTD family and cone batch that its
-    ``relative``, ``violations`` and ``btd_residuals`` read, and (``with_kkt``) the KKT
-    error, every array written into ``work`` (cut at ``cuts`` into the parts
-    :data:`btd_qp.answer._WORK_PARTS`).
+    magnitude, the rows, the maxima per block, BTD family and cone batch, the figures per
+    source that its ``relative``, ``violations`` and ``btd_residuals`` read, the soft
+    targets' miss and (``with_kkt``) the KKT error, every array written into ``work`` (cut
+    into the parts :data:`btd_qp.answer._WORK_PARTS`).
+
+    The plan's constant arrays come packed (few arguments: the call's dispatch costs per
+    argument): ``ints`` holds the offsets of its index arrays and of ``floats``' value
+    arrays, then the index arrays (:data:`btd_qp.answer._INT_PARTS`: the rows and columns of
+    ``R``'s entries, the linear rows, the cones' rows, the segments of the maxima, the soft
+    targets, where each figure goes, the cuts of ``work``); ``floats`` the value arrays
+    (:data:`btd_qp.answer._FLOAT_PARTS`: ``R``'s values and their absolute values, the
+    linear rows' norms and floors, the cones' norms and floors, the BTD rows' unscaling).
 
     ``ref_max`` is ``max |Q|`` of the reference and ``targets`` the raveled targets (the
-    coordinates are ``max(|Q|, |T|)``); ``soft = (J_s, vectors, index)`` the soft targets'
-    rows (m_s, N) dense, or (0, 0) to leave their miss to the caller, the problem's vectors
-    ``T − J Q`` (m, d) and the soft targets' indices (m_s,); ``lin = (lin_idx, ineq_mask,
-    lin_norms, lin_floor, eq_idx, ineq_idx)``; the linear rows' right-hand sides are
-    ``rhs_head`` then ``rhs_tail``; ``groups = (lin_starts, btd_order,
-    btd_starts, btd_unscale, cone_batch_starts)``, the plan's segments; ``keys`` where each
-    maximum goes in the figures per source (:func:`_per_source`); ``duals = (nu, mu,
-    w_all, u_all)`` (empty arrays without ``with_kkt``).
+    coordinates are ``max(|Q|, |T|)``); ``soft_rows`` the soft targets' rows ``J_s``
+    (m_s, N) dense, or (0, 0) to leave their miss to the caller; ``vectors`` the problem's
+    ``T − J Q`` (m, d); the linear rows' right-hand sides are ``rhs_head`` then
+    ``rhs_tail``; ``g``, ``e`` the cones' vectors; ``(nu, mu, w_all, u_all)`` the duals
+    (empty without ``with_kkt``).
 
     Returns ``(coords, xmax, kkt, soft_miss)``: ``kkt`` −1 without ``with_kkt``;
     ``soft_miss = max_j ‖J_j (x as (N, d)) − vectors_j‖`` over the soft targets (the largest
     miss of a soft target, as :func:`btd_qp.answer._result` reports it), −1 when not
     computed.
     """
-    lin_idx, ineq_mask, lin_norms, lin_floor, eq_idx, ineq_idx = lin
-    lin_starts, btd_order, btd_starts, btd_unscale, batch_starts = groups
+    r_coo = (_ints(ints, 0), _ints(ints, 1), _floats(ints, floats, 0), _floats(ints, floats, 1))
+    r_coo = (r_coo[0], r_coo[1], r_coo[2], r_coo[3], n_rows)
+    lin_idx, ineq_mask = _ints(ints, 2), _ints(ints, 3)
+    lin_norms, lin_floor = _floats(ints, floats, 2), _floats(ints, floats, 3)
+    eq_idx, ineq_idx = _ints(ints, 4), _ints(ints, 5)
+    cones = (_ints(ints, 6), _ints(ints, 7), _ints(ints, 8), _floats(ints, floats, 4))
+    cone_floor = _floats(ints, floats, 5)
+    lin_starts, btd_order, btd_starts = _ints(ints, 9), _ints(ints, 10), _ints(ints, 11)
+    btd_unscale, batch_starts = _floats(ints, floats, 6), _ints(ints, 12)
+    soft_index = _ints(ints, 13)
+    keys = (_ints(ints, 14), _ints(ints, 15), _ints(ints, 16), _ints(ints, 17), _ints(ints, 18))
+    cuts = _ints(ints, 19)
     coords = ref_max
     for v in targets:
         coords = max(coords, abs(v))
@@ -400,7 +432,6 @@ def check(  # pragma: no cover - compiled
     _per_source(work, cuts, keys)
     kkt = -1.0
     if with_kkt:
-        nu, mu, w_all, u_all = duals
         ineq_norms, ineq_signed, ineq_scale = (
             _part(work, cuts, 20),
             _part(work, cuts, 21),
@@ -438,7 +469,6 @@ def check(  # pragma: no cover - compiled
             _part(work, cuts, 18),
             _part(work, cuts, 19),
         )
-    soft_rows, vectors, soft_index = soft
     soft_miss = -1.0
     if soft_rows.shape[0]:
         d = vectors.shape[1]

@@ -105,6 +105,38 @@ _WORK_PARTS = (
     "viol_values",
 )
 _WORK_INDEX = {name: i for i, name in enumerate(_WORK_PARTS)}
+# The plan's arrays packed for the compiled check (btd_qp._check_kernels.check), in its order
+_INT_PARTS = (
+    "_row_of",  # R's entries: rows, columns
+    "_cols",
+    "lin_idx",  # the linear rows, which are inequalities, the equality and inequality rows
+    "ineq_mask",
+    "eq_idx",
+    "ineq_idx",
+    "cone_F_idx",  # the cones' rows of F and c in R, where each cone's rows start
+    "cone_t_idx",
+    "_cone_ptr",
+    "lin_starts",  # the segments of the maxima
+    "btd_order",
+    "btd_starts",
+    "cone_batch_starts",
+    "soft_index",
+    "rel_lin",  # where each maximum goes in the figures per source
+    "rel_btd",
+    "rel_cone",
+    "viol_lin",
+    "viol_cone",
+    "work_cuts",
+)
+_FLOAT_PARTS = (
+    "_data",
+    "_abs",
+    "lin_norms",
+    "lin_floor",
+    "cone_norms",
+    "cone_floor",
+    "btd_unscale",
+)
 
 
 #: :func:`accept`'s default: the check's kernels as ``BTD_QP_ACCELERATOR`` says.
@@ -295,14 +327,6 @@ class _Plan:
         self.soft_all = bool(np.array_equal(lay.soft_index, np.arange(lay.m)))
         self.cost_blocks = [b for b in program.blocks if b.kind == "cost"]
         self.has_inequalities = program.has_inequalities
-        # the segments of the maxima, as the compiled check takes them
-        self.groups = (
-            self.lin_starts,
-            self.btd_order,
-            self.btd_starts,
-            self.btd_unscale,
-            self.cone_batch_starts,
-        )
         n_lin, n_c, n = self.lin_idx.size, self.cone_t_idx.size, self.n_vars
         n_blocks = self.lin_starts.size if n_lin else 0
         n_fam = self.btd_starts.size if self.btd_order.size else 0
@@ -323,7 +347,7 @@ class _Plan:
         for src in [s for s in self.lin_sources if s != "btd"] + self.cone_sources:
             viol_keys.setdefault(src, len(viol_keys))
         self.rel_keys, self.viol_keys = list(rel_keys), list(viol_keys)
-        self.source_keys = tuple(
+        self.rel_lin, self.rel_btd, self.rel_cone, self.viol_lin, self.viol_cone = (
             np.array(pos, dtype=np.intp)
             for pos in (
                 [rel_keys.get(s, -1) if s != "btd" else -1 for s in self.lin_sources],
@@ -344,6 +368,16 @@ class _Plan:
             else np.zeros((0, 0))
         )
         self.soft_index = lay.soft_index.astype(np.intp)
+        self.n_rows_intp = int(self.n_rows)
+        # the index arrays packed (their offsets first: the index arrays', then the value
+        # arrays' in kernel_floats), as the compiled check takes them
+        ints = [np.asarray(getattr(self, name)).astype(np.intp) for name in _INT_PARTS]
+        head = len(_INT_PARTS) + 1 + len(_FLOAT_PARTS) + 1
+        int_cuts = head + np.cumsum([0, *[a.size for a in ints]])
+        float_sizes = [self._spans[-1]] * 2 + [self.lin_idx.size] * 2 + [n_c] * 2
+        float_sizes += [self.btd_order.size]
+        float_cuts = np.cumsum([0, *float_sizes])
+        self.kernel_ints = np.concatenate([int_cuts, float_cuts, *ints]).astype(np.intp)
         cuts = self.work_cuts.tolist()
         self.work_slices = [slice(a, b) for a, b in itertools.pairwise(cuts)]
         # the six maxima lie side by side (parts 11 to 16)
@@ -369,14 +403,8 @@ class _Plan:
         # R and the cones as the compiled check takes them (btd_qp._check_kernels)
         self.r_coo = (self._row_of, self._cols, data, self._abs, self.n_rows)
         self.cones_coo = (self.cone_F_idx, self.cone_t_idx, self._cone_ptr, self.cone_norms)
-        self.lin = (
-            self.lin_idx,
-            self.ineq_mask,
-            self.lin_norms,
-            self.lin_floor,
-            self.eq_idx,
-            self.ineq_idx,
-        )
+        if hasattr(self, "btd_unscale"):  # (set in __init__ before the first call)
+            self.kernel_floats = np.concatenate([getattr(self, name) for name in _FLOAT_PARTS])
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
@@ -568,28 +596,29 @@ class _Evaluation:
             ref = plan.reference  # (control points, max |Q|) of the last reference
             if ref[0] is not cp:
                 ref = plan.reference = (cp, float(np.abs(cp).max(initial=0.0)))
+            nu, mu, w_all, u_all = _NO_DUALS if duals is None else duals
             self.coords, self.xmax, kkt, self.soft_miss = kernels.check(
                 np.ascontiguousarray(x, dtype=np.float64),
                 self.px,
                 np.ascontiguousarray(program.q, dtype=np.float64),
                 ref[1],
                 np.ascontiguousarray(problem.targets, dtype=np.float64).ravel(),
-                (plan.soft_dense, problem.vectors, plan.soft_index),
-                plan.r_coo,
-                plan.lin,
+                plan.soft_dense,
+                problem.vectors,
                 head,
                 tail,
-                plan.cones_coo,
                 g,
                 e,
-                plan.cone_floor,
-                plan.groups,
-                plan.source_keys,
-                _NO_DUALS if duals is None else duals,
+                nu,
+                mu,
+                w_all,
+                u_all,
                 duals is not None,
                 plan.p_norm,
+                plan.n_rows_intp,
                 self._work,
-                plan.work_cuts,
+                plan.kernel_ints,
+                plan.kernel_floats,
             )
             if sol is not None and duals is not None:
                 self._kkt_of = (sol, kkt)
