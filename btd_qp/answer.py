@@ -1055,7 +1055,7 @@ def _result(
     else:
         plan = evaluation.plan
         if nu is not None and nu.size >= plan.n_btd:
-            lam = plan.lam_scale * nu[: plan.n_btd].reshape(lay.n_rows, d)
+            lam = plan.lam_scale * nu[: plan.n_btd].reshape(plan.lam_scale.shape[0], d)
         residuals = evaluation.btd_residuals()
     if evaluation is not None and evaluation.soft_miss >= 0.0:  # the compiled check's
         residuals["soft_target"] = evaluation.soft_miss

@@ -421,37 +421,33 @@ class CompiledDeformation:
             Q = cp.reshape(-1, trajectory.dim)
             bq, cq = self._BQ @ Q, self._CQ @ Q
             stacked = np.vstack([bq, cq]) if self._stacked else None
-            self._ref_parts = (bq, cq, self._J_soft @ Q, self._J @ Q, stacked)
+            jq, JQ = self._J_soft @ Q, self._J @ Q
+            self._ref_parts = (bq, cq, jq, JQ, stacked)
+            if self._stacked:  # the compiled BTD data's arguments, and where b, q, T − J Q lie
+                n_b = bq.size
+                self._fused_args = (
+                    self._BCT,
+                    stacked,
+                    bq.shape[0],
+                    JQ,
+                    (lay.soft_index, jq, self._w_soft),
+                    lay.cost_scale,
+                )
+                self._fused_cuts = (n_b, stacked.size, stacked.size + JQ.size, JQ.shape)
         fused = None
         if (  # numba mode: the BTD data and the targets' check in one compiled call
             self._kernels is not None
             and self._stacked
             and type(targets) is np.ndarray
             and targets.dtype == np.float64
-            and targets.shape == (lay.m, trajectory.dim)
+            and targets.shape == self._fused_cuts[3]
             and targets.flags.c_contiguous
         ):
-            _, _, jq, JQ, bcq = self._ref_parts
-            d = trajectory.dim
-            n_b, n_q = self._BT.shape[0] * d, bcq.size - self._BT.shape[0] * d
-            out = np.empty(bcq.size + targets.size)
-            finite, r = self._kernels.btd_data(
-                targets,
-                self._BCT,
-                bcq,
-                self._BT.shape[0],
-                JQ,
-                (lay.soft_index, jq, self._w_soft),
-                lay.cost_scale,
-                out,
-            )
+            n_b, n_bq, size, shape = self._fused_cuts
+            out = np.empty(size)
+            finite, r = self._kernels.btd_data(targets, *self._fused_args, out)
             if finite:  # else the validation's message
-                fused = (
-                    out[:n_b],
-                    out[n_b : n_b + n_q],
-                    r,
-                    out[n_b + n_q :].reshape(targets.shape),
-                )
+                fused = (out[:n_b], out[n_b:n_bq], r, out[n_bq:].reshape(shape))
         problem = self._problem(trajectory, targets, None if fused is None else fused[3])
         if changed or self._by_targets or not self._plugin_blocks:
             self._evaluate_plugins(problem, changed)

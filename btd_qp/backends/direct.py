@@ -334,17 +334,17 @@ class DirectHandle(HandleBase):
         duals, stack = NO_DUALS, None
         if y is not None and status.claims_solution and np.isfinite(y).all():
             duals, stack = self._split_duals(y)
-        sol = self._solution(
+        return Solution(  # HandleBase._solution with the cones' stack
             x,
             status,
             raw,
-            duals,
-            solve_time=t2 - t1,
+            *duals,
             iterations=iterations,
+            setup_time=self._setup_time,
+            solve_time=t2 - t1,
             solver_time=solver_time,
+            cone_stack=stack,
         )
-        sol.cone_stack = stack
-        return sol
 
 
 class DirectBackend(Backend):
