@@ -473,11 +473,30 @@ def _segment_sum(values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArr
 
 
 _PLANS: OrderedDict[tuple[int, ...], tuple[tuple[Any, ...], _Plan]] = OrderedDict()
+# the plan of the last program checked, found again by identity (blocks are immutable)
+_LAST_PLAN: list[tuple[Any, ...] | None] = [None]
 # the last plan per structure (layout, block kinds and shapes): new numbers, same patterns
 _BY_STRUCTURE: OrderedDict[tuple[Any, ...], _Plan] = OrderedDict()
 
 
 def _plan(program: ConvexProgram) -> _Plan:
+    blocks = program.blocks
+    last = _LAST_PLAN[0]  # (P0, the first block's matrices, the other blocks, plan)
+    if (  # the last program's matrices again (a compiled re-solve): its plan
+        last is not None
+        and program.P0 is last[0]
+        and len(blocks) == len(last[2]) + 1
+        and len(blocks[0].mats) == len(last[1])
+        and all(map(operator.is_, blocks[0].mats, last[1]))
+        and all(map(operator.is_, blocks[1:], last[2]))
+    ):
+        return last[3]
+    plan = _find_plan(program)
+    _LAST_PLAN[0] = (program.P0, blocks[0].mats, tuple(blocks[1:]), plan) if blocks else None
+    return plan
+
+
+def _find_plan(program: ConvexProgram) -> _Plan:
     mats = [program.P0]
     for b in program.blocks:
         mats += b.mats

@@ -375,3 +375,22 @@ def test_the_btd_block_built_without_its_init_equals_the_constructors() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         fast.kind = "ineq"
     assert _btd_block(fast.mats[0], fast.vecs[0]).__dict__.keys() >= {"kind", "vecs"}
+
+
+def test_the_last_plan_is_found_again_only_for_the_same_matrices() -> None:
+    """The check finds the last program's plan by identity: for a re-solve with new targets
+    (the same matrices) it is the plan the full lookup gives; new matrices (a new
+    reference: the plugins re-evaluated) are looked up in full."""
+    traj, times, sets, plugins = _problem()
+    comp = CompiledDeformation(traj, times, plugins, "direct:clarabel")
+    first, second = comp._program(traj, sets[0]), comp._program(traj, sets[1])
+    plan = answer._plan(first)
+    assert answer._plan(second) is plan is answer._find_plan(second)
+    other = traj.with_control_points(traj.control_points + 0.05)
+    moved = comp._program(other, sets[1])
+    assert [b for b in moved.blocks[1:]] != [b for b in second.blocks[1:]]
+    found = answer._plan(moved)
+    assert found is answer._find_plan(moved)
+    x = np.random.default_rng(2).normal(size=found.n_vars)
+    fresh = answer._Plan(moved)
+    np.testing.assert_array_equal(found.r_times(x), fresh.r_times(x))
