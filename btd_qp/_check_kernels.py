@@ -89,7 +89,7 @@ def _rows_into(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
-def _kkt_into(  # pragma: no cover - compiled
+def kkt_error(  # pragma: no cover - compiled
     px: np.ndarray,
     q: np.ndarray,
     r_coo: tuple,
@@ -114,8 +114,8 @@ def _kkt_into(  # pragma: no cover - compiled
     rty: np.ndarray,
     abs_rty: np.ndarray,
 ) -> float:
-    """:func:`kkt_error` with its scratch arrays ``y`` (n_rows,), ``rty``, ``abs_rty``
-    (n,) given."""
+    """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays; ``y``
+    (n_rows,), ``rty`` and ``abs_rty`` (n,) are scratch arrays (overwritten)."""
     row_of, cols, data, abs_data, _ = r_coo
     cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
     n = px.size
@@ -179,57 +179,6 @@ def _kkt_into(  # pragma: no cover - compiled
         worst = max(worst, dv_max)
         worst = max(worst, rel_max)
     return worst
-
-
-@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
-def kkt_error(  # pragma: no cover - compiled
-    px: np.ndarray,
-    q: np.ndarray,
-    r_coo: tuple,
-    eq_idx: np.ndarray,
-    ineq_idx: np.ndarray,
-    nu: np.ndarray,
-    mu: np.ndarray,
-    ineq_norms: np.ndarray,
-    ineq_signed: np.ndarray,
-    ineq_scale: np.ndarray,
-    cones: tuple,
-    w_all: np.ndarray,
-    u_all: np.ndarray,
-    cone_X: np.ndarray,
-    cone_t: np.ndarray,
-    cone_xnorm: np.ndarray,
-    cone_scale: np.ndarray,
-    p_norm: float,
-    coords: float,
-    xmax: float,
-) -> float:
-    """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays."""
-    return _kkt_into(
-        px,
-        q,
-        r_coo,
-        eq_idx,
-        ineq_idx,
-        nu,
-        mu,
-        ineq_norms,
-        ineq_signed,
-        ineq_scale,
-        cones,
-        w_all,
-        u_all,
-        cone_X,
-        cone_t,
-        cone_xnorm,
-        cone_scale,
-        p_norm,
-        coords,
-        xmax,
-        np.empty(r_coo[4]),
-        np.empty(px.size),
-        np.empty(px.size),
-    )
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
@@ -444,7 +393,7 @@ def check(  # pragma: no cover - compiled
                 ineq_signed[j] = lin_signed[i]
                 ineq_scale[j] = lin_scale[i]
                 j += 1
-        kkt = _kkt_into(
+        kkt = kkt_error(
             px,
             q,
             r_coo,

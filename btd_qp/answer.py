@@ -803,6 +803,9 @@ class _Evaluation:
                     plan.p_norm,
                     self.coords,
                     self.xmax,
+                    np.empty(plan.n_rows),  # scratch: y, Rᵀy, |R|ᵀ|y|
+                    np.empty(self.px.size),
+                    np.empty(self.px.size),
                 )
             )
         y = np.zeros(plan.n_rows)
