@@ -19,7 +19,9 @@ updated — a cvxpy problem in DPP form for ``"cvxpy:<SOLVER>"``, Clarabel's or 
 data update for ``"direct:clarabel"`` / ``"direct:osqp"`` (the fastest), a refactorisation
 for ``"kkt"``, a new ``qpsolvers.Problem`` for ``"qpsolvers:<solver>"``. Every method string
 of :func:`btd_qp.available_methods` is accepted, and every answer is checked by
-:func:`btd_qp.answer.accept`, as in :func:`btd_qp.deform`.
+:func:`btd_qp.answer.accept`, as in :func:`btd_qp.deform` (in ``BTD_QP_ACCELERATOR=numba``
+mode, read when the :class:`CompiledDeformation` is built, the check and the BTD data of
+each call run as compiled kernels: :mod:`btd_qp._check_kernels`).
 
 A plugin whose term *shapes* change between calls raises
 :class:`~btd_qp.exceptions.ConfigurationError`; a sparsity pattern that grows (a
