@@ -1,23 +1,27 @@
-"""Compiled kernels (numba) for the answer check of :mod:`btd_qp.answer`; numba mode only.
+"""Compiled kernels (numba) for the answer check of :mod:`btd_qp.answer` and the compiled
+re-solve's data (:mod:`btd_qp.compiled`); numba mode only.
 
-Each kernel computes what the numpy path of :class:`btd_qp.answer._Evaluation` computes —
+:func:`check` computes what the numpy path of :class:`btd_qp.answer._Evaluation` computes —
 the constraint rows at ``x``, their residuals, scales and relative violations, their maxima
-per block, BTD family and cone batch, and the relative KKT error — with the same formulas
-and the same order of summation, in one call instead of some eighty small numpy calls
-(tested equal to 1e-12 relative, ``tests/test_compiled_fast.py``). The caller keeps every
-decision and message of the check; only the arithmetic moves here. Loaded by
-:func:`btd_qp.answer._kernels` when ``BTD_QP_ACCELERATOR=numba`` (the real-time loop's mode).
+per block, BTD family and cone batch and per source, the relative KKT error and the soft
+targets' largest miss — with the same formulas and the same order of summation, in one call
+instead of some eighty small numpy calls (tested equal to 1e-12 relative,
+``tests/test_compiled_fast.py``, ``tests/test_compiled_resolve.py``). The caller keeps every
+decision and message of the check; only the arithmetic moves here. :func:`btd_data` computes
+a re-solve's BTD right-hand sides, linear cost and constant from the targets (and checks that
+they are finite). Loaded by :func:`btd_qp.answer._kernels` when ``BTD_QP_ACCELERATOR=numba``
+(the real-time loop's mode).
 
-The kernels take the plan's constant parts in tuples, built once per plan values
-(:meth:`btd_qp.answer._Plan._set_values`): ``r_coo = (row_of, cols, data, abs_data,
-n_rows)``, the stacked constraint matrix ``R`` entry by entry (row and column indices (nnz,),
-values and their absolute values (nnz,), its number of rows); ``cones = (F_idx, t_idx,
-row_ptr, norms)``, every cone's rows of ``F`` in ``R`` (Σ p·q,), its row of ``c`` (n_c,),
-where its rows lie in ``F_idx`` (cone ``i``: ``row_ptr[i]`` to ``row_ptr[i + 1]``, (n_c + 1,))
-and its norm ``‖F_i‖₁ + ‖c_i‖₁`` (n_c,).
-
-:func:`check` writes every array into one buffer ``work`` that the caller allocates (one
-allocation per check, views taken only where read), cut by ``cuts`` into the parts named by
+:func:`kkt_error` (the KKT error of other duals than the check's) takes the plan's constant
+parts in tuples, built once per plan values (:meth:`btd_qp.answer._Plan._set_values`):
+``r_coo = (row_of, cols, data, abs_data, n_rows)``, the stacked constraint matrix ``R`` entry
+by entry (row and column indices (nnz,), values and their absolute values (nnz,), its number
+of rows); ``cones = (F_idx, t_idx, row_ptr, norms)``, every cone's rows of ``F`` in ``R``
+(Σ p·q,), its row of ``c`` (n_c,), where its rows lie in ``F_idx`` (cone ``i``: ``row_ptr[i]``
+to ``row_ptr[i + 1]``, (n_c + 1,)) and its norm ``‖F_i‖₁ + ‖c_i‖₁`` (n_c,). :func:`check`
+takes the same arrays packed into two (fewer arguments: a call's dispatch costs per
+argument) and writes every array into one buffer ``work`` that the caller allocates (one
+allocation per check, views taken only where read), cut into the parts named by
 :data:`btd_qp.answer._WORK_PARTS`, in that order.
 """
 
