@@ -1,20 +1,28 @@
-"""Compiled kernels (numba) for the answer check of :mod:`btd_qp.answer`; numba mode only.
+"""Compiled kernels (numba) for the answer check of :mod:`btd_qp.answer` and the compiled
+re-solve's data (:mod:`btd_qp.compiled`); numba mode only.
 
-Each kernel computes what the numpy path of :class:`btd_qp.answer._Evaluation` computes —
-the constraint rows at ``x``, their residuals, scales and relative violations, and the
-relative KKT error — with the same formulas and the same order of summation, in one call
-instead of some sixty small numpy calls (tested equal to 1e-12 relative,
-``tests/test_compiled_fast.py``). The caller keeps every decision and message of the check;
-only the arithmetic moves here. Loaded by :func:`btd_qp.answer._kernels` when
-``BTD_QP_ACCELERATOR=numba`` (the real-time loop's mode).
+:func:`check` computes what the numpy path of :class:`btd_qp.answer._Evaluation` computes —
+the constraint rows at ``x``, their residuals, scales and relative violations, their maxima
+per block, BTD family and cone batch and per source, the relative KKT error and the soft
+targets' largest miss — with the same formulas and the same order of summation, in one call
+instead of some eighty small numpy calls (tested equal to 1e-12 relative,
+``tests/test_compiled_fast.py``, ``tests/test_compiled_resolve.py``). The caller keeps every
+decision and message of the check; only the arithmetic moves here. :func:`btd_data` computes
+a re-solve's BTD right-hand sides, linear cost and constant from the targets (and checks that
+they are finite). Loaded by :func:`btd_qp.answer._kernels` when ``BTD_QP_ACCELERATOR=numba``
+(the real-time loop's mode).
 
-Both kernels take the plan's constant parts in two tuples, built once per plan values
-(:meth:`btd_qp.answer._Plan._set_values`): ``r_coo = (row_of, cols, data, abs_data,
-n_rows)``, the stacked constraint matrix ``R`` entry by entry (row and column indices (nnz,),
-values and their absolute values (nnz,), its number of rows); ``cones = (F_idx, t_idx,
-row_ptr, norms)``, every cone's rows of ``F`` in ``R`` (Σ p·q,), its row of ``c`` (n_c,),
-where its rows lie in ``F_idx`` (cone ``i``: ``row_ptr[i]`` to ``row_ptr[i + 1]``, (n_c + 1,))
-and its norm ``‖F_i‖₁ + ‖c_i‖₁`` (n_c,).
+:func:`kkt_error` (the KKT error of other duals than the check's) takes the plan's constant
+parts in tuples, built once per plan values (:meth:`btd_qp.answer._Plan._set_values`):
+``r_coo = (row_of, cols, data, abs_data, n_rows)``, the stacked constraint matrix ``R`` entry
+by entry (row and column indices (nnz,), values and their absolute values (nnz,), its number
+of rows); ``cones = (F_idx, t_idx, row_ptr, norms)``, every cone's rows of ``F`` in ``R``
+(Σ p·q,), its row of ``c`` (n_c,), where its rows lie in ``F_idx`` (cone ``i``: ``row_ptr[i]``
+to ``row_ptr[i + 1]``, (n_c + 1,)) and its norm ``‖F_i‖₁ + ‖c_i‖₁`` (n_c,). :func:`check`
+takes the same arrays packed into two (fewer arguments: a call's dispatch costs per
+argument) and writes every array into one buffer ``work`` that the caller allocates (one
+allocation per check, views taken only where read), cut into the parts named by
+:data:`btd_qp.answer._WORK_PARTS`, in that order.
 """
 
 from __future__ import annotations
@@ -24,12 +32,13 @@ import numpy as np
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
-def evaluate(  # pragma: no cover - compiled
+def _rows_into(  # pragma: no cover - compiled
     x: np.ndarray,
     r_coo: tuple,
     lin_idx: np.ndarray,
     ineq_mask: np.ndarray,
-    rhs: np.ndarray,
+    rhs_head: np.ndarray,
+    rhs_tail: np.ndarray,
     lin_norms: np.ndarray,
     lin_floor: np.ndarray,
     cones: tuple,
@@ -37,42 +46,33 @@ def evaluate(  # pragma: no cover - compiled
     e: np.ndarray,
     cone_floor: np.ndarray,
     coords: float,
-) -> tuple:
-    """The rows of :class:`~btd_qp.answer._Evaluation` at ``x``.
-
-    Returns ``(xmax, lin_signed, lin_res, lin_scale, lin_rel, cone_X, cone_t, cone_xnorm,
-    cone_res, cone_scale, cone_rel)``.
-    """
-    row_of, cols, data, _, n_rows = r_coo
+    out: tuple,
+) -> float:
+    """The rows of :class:`~btd_qp.answer._Evaluation` at ``x`` written into ``out =
+    (values, lin_signed, lin_res, lin_scale, lin_rel, cone_X, cone_t, cone_xnorm, cone_res,
+    cone_scale, cone_rel)``; returns ``xmax = ‖x‖∞``. The linear rows' right-hand sides
+    are ``rhs_head`` then ``rhs_tail``."""
+    row_of, cols, data, _, _ = r_coo
     cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
-    values = np.zeros(n_rows)
+    values, lin_signed, lin_res, lin_scale, lin_rel = out[0], out[1], out[2], out[3], out[4]
+    cone_X, cone_t, cone_xnorm, cone_res, cone_scale, cone_rel = out[5:]
+    values[:] = 0.0
     for k in range(data.size):  # R x in the order of np.bincount
         values[row_of[k]] += data[k] * x[cols[k]]
     xmax = 0.0
     for v in x:
         xmax = max(xmax, abs(v))
-    n_lin = lin_idx.size
-    lin_signed = np.empty(n_lin)
-    lin_res = np.empty(n_lin)
-    lin_scale = np.empty(n_lin)
-    lin_rel = np.zeros(n_lin)
-    for i in range(n_lin):
-        s = values[lin_idx[i]] - rhs[i]
+    n_head = rhs_head.size
+    for i in range(lin_idx.size):
+        rhs = rhs_head[i] if i < n_head else rhs_tail[i - n_head]
+        s = values[lin_idx[i]] - rhs
         lin_signed[i] = s
         r = max(s, 0.0) if ineq_mask[i] else s
         lin_res[i] = r
-        lin_scale[i] = max(abs(rhs[i]), lin_norms[i] * xmax)
+        lin_scale[i] = max(abs(rhs), lin_norms[i] * xmax)
         viol = abs(r)
-        if viol > lin_floor[i] * coords:
-            lin_rel[i] = viol / lin_scale[i]
-    n_c = cone_t_idx.size
-    cone_X = np.empty(cone_F_idx.size)
-    cone_t = np.empty(n_c)
-    cone_xnorm = np.empty(n_c)
-    cone_res = np.empty(n_c)
-    cone_scale = np.empty(n_c)
-    cone_rel = np.zeros(n_c)
-    for c in range(n_c):
+        lin_rel[i] = viol / lin_scale[i] if viol > lin_floor[i] * coords else 0.0
+    for c in range(cone_t_idx.size):
         ss = 0.0
         gg = 0.0
         for j in range(cone_ptr[c], cone_ptr[c + 1]):
@@ -88,21 +88,8 @@ def evaluate(  # pragma: no cover - compiled
         cone_res[c] = r
         sc = max(max(np.sqrt(gg), abs(e[c])), cone_norms[c] * xmax)
         cone_scale[c] = sc
-        if r > cone_floor[c] * coords:
-            cone_rel[c] = r / sc
-    return (
-        xmax,
-        lin_signed,
-        lin_res,
-        lin_scale,
-        lin_rel,
-        cone_X,
-        cone_t,
-        cone_xnorm,
-        cone_res,
-        cone_scale,
-        cone_rel,
-    )
+        cone_rel[c] = r / sc if r > cone_floor[c] * coords else 0.0
+    return xmax
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
@@ -127,12 +114,16 @@ def kkt_error(  # pragma: no cover - compiled
     p_norm: float,
     coords: float,
     xmax: float,
+    y: np.ndarray,
+    rty: np.ndarray,
+    abs_rty: np.ndarray,
 ) -> float:
-    """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays."""
-    row_of, cols, data, abs_data, n_rows = r_coo
+    """:meth:`btd_qp.answer._Evaluation.kkt_error` from the evaluation's arrays; ``y``
+    (n_rows,), ``rty`` and ``abs_rty`` (n,) are scratch arrays (overwritten)."""
+    row_of, cols, data, abs_data, _ = r_coo
     cone_F_idx, cone_t_idx, cone_ptr, cone_norms = cones
     n = px.size
-    y = np.zeros(n_rows)
+    y[:] = 0.0
     for i in range(eq_idx.size):
         y[eq_idx[i]] = nu[i]
     for i in range(ineq_idx.size):
@@ -141,8 +132,8 @@ def kkt_error(  # pragma: no cover - compiled
         y[cone_F_idx[j]] = -u_all[j]
     for c in range(cone_t_idx.size):
         y[cone_t_idx[c]] = -w_all[c]
-    rty = np.zeros(n)
-    abs_rty = np.zeros(n)
+    rty[:] = 0.0
+    abs_rty[:] = 0.0
     for k in range(data.size):  # Rᵀ y and |R|ᵀ|y| in the order of np.bincount
         yk = y[row_of[k]]
         rty[cols[k]] += data[k] * yk
@@ -192,3 +183,310 @@ def kkt_error(  # pragma: no cover - compiled
         worst = max(worst, dv_max)
         worst = max(worst, rel_max)
     return worst
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def _segment_max(  # pragma: no cover - compiled
+    values: np.ndarray,
+    order: np.ndarray,
+    starts: np.ndarray,
+    scale: np.ndarray,
+    absolute: bool,
+    out: np.ndarray,
+) -> None:
+    """``out = np.maximum.reduceat(v, starts)`` of ``v = values[order]`` (``order`` empty:
+    the values themselves), in absolute value if ``absolute``, times ``scale`` if not
+    empty; segment ``j`` from ``starts[j]`` to ``starts[j + 1]`` (the last one to the end),
+    each non-empty; a NaN kept, as numpy keeps it."""
+    n = order.size if order.size else values.size
+    for j in range(out.size):
+        stop = starts[j + 1] if j + 1 < starts.size else n
+        m = -np.inf
+        for i in range(starts[j], stop):
+            v = values[order[i]] if order.size else values[i]
+            if absolute:
+                v = abs(v)
+            if scale.size:
+                v = v * scale[i]
+            if v != v:
+                m = v
+                break
+            m = max(m, v)
+        out[j] = m
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def _per_source(work: np.ndarray, cuts: np.ndarray, keys: tuple) -> None:  # pragma: no cover
+    """The figures per source of :meth:`btd_qp.answer._Evaluation.relative` and
+    ``violations`` from the maxima per block, family and batch (parts 11 to 16), in the order
+    of the plan's keys: ``keys = (rel_lin, rel_btd, rel_cone, viol_lin, viol_cone)``, the
+    position of each linear block's, BTD family's and cone batch's maximum (−1: the BTD block,
+    not a source). A plugin's figure is the largest of its blocks' (from 0, with Python's
+    ``max``); a BTD family's its own maximum."""
+    rel_lin, rel_btd, rel_cone, viol_lin, viol_cone = keys
+    rel = _part(work, cuts, 23)
+    viol = _part(work, cuts, 24)
+    rel[:] = 0.0
+    viol[:] = 0.0
+    lin_rel, lin_res = _part(work, cuts, 11), _part(work, cuts, 12)
+    btd_rel = _part(work, cuts, 13)
+    cone_rel, cone_res = _part(work, cuts, 15), _part(work, cuts, 16)
+    for j in range(rel_lin.size):
+        k = rel_lin[j]
+        if k >= 0:
+            rel[k] = lin_rel[j] if lin_rel[j] > rel[k] else rel[k]
+    for f in range(rel_btd.size):
+        rel[rel_btd[f]] = btd_rel[f]
+    for b in range(rel_cone.size):
+        k = rel_cone[b]
+        rel[k] = cone_rel[b] if cone_rel[b] > rel[k] else rel[k]
+    for j in range(viol_lin.size):
+        k = viol_lin[j]
+        if k >= 0:
+            viol[k] = lin_res[j] if lin_res[j] > viol[k] else viol[k]
+    for b in range(viol_cone.size):
+        k = viol_cone[b]
+        viol[k] = cone_res[b] if cone_res[b] > viol[k] else viol[k]
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy", inline="always")
+def _part(work: np.ndarray, cuts: np.ndarray, i: int) -> np.ndarray:  # pragma: no cover
+    """Part ``i`` of the buffer ``work`` (``cuts[i]`` to ``cuts[i + 1]``)."""
+    return work[cuts[i] : cuts[i + 1]]
+
+
+#: The number of index arrays and of value arrays packed for :func:`check` (their order:
+#: :data:`btd_qp.answer._INT_PARTS`, :data:`btd_qp.answer._FLOAT_PARTS`).
+N_INTS, N_FLOATS = 20, 7
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy", inline="always")
+def _ints(ints: np.ndarray, i: int) -> np.ndarray:  # pragma: no cover - compiled
+    """Index array ``i`` of the packed ``ints`` (its first entries are the offsets)."""
+    return ints[ints[i] : ints[i + 1]]
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy", inline="always")
+def _floats(ints: np.ndarray, floats: np.ndarray, i: int) -> np.ndarray:  # pragma: no cover
+    """Value array ``i`` of the packed ``floats`` (offsets after the index arrays')."""
+    return floats[ints[N_INTS + 1 + i] : ints[N_INTS + 2 + i]]
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def check(  # pragma: no cover - compiled
+    x: np.ndarray,
+    px: np.ndarray,
+    q: np.ndarray,
+    ref_max: float,
+    targets: np.ndarray,
+    soft_rows: np.ndarray,
+    vectors: np.ndarray,
+    rhs_head: np.ndarray,
+    rhs_tail: np.ndarray,
+    g: np.ndarray,
+    e: np.ndarray,
+    nu: np.ndarray,
+    mu: np.ndarray,
+    w_all: np.ndarray,
+    u_all: np.ndarray,
+    with_kkt: bool,
+    p_norm: float,
+    n_rows: int,
+    work: np.ndarray,
+    ints: np.ndarray,
+    floats: np.ndarray,
+) -> tuple:
+    """The whole check of :class:`~btd_qp.answer._Evaluation` in one call: the coordinates'
+    magnitude, the rows, the maxima per block, BTD family and cone batch, the figures per
+    source that its ``relative``, ``violations`` and ``btd_residuals`` read, the soft
+    targets' miss and (``with_kkt``) the KKT error, every array written into ``work`` (cut
+    into the parts :data:`btd_qp.answer._WORK_PARTS`).
+
+    The plan's constant arrays come packed (few arguments: the call's dispatch costs per
+    argument): ``ints`` holds the offsets of its index arrays and of ``floats``' value
+    arrays, then the index arrays (:data:`btd_qp.answer._INT_PARTS`: the rows and columns of
+    ``R``'s entries, the linear rows, the cones' rows, the segments of the maxima, the soft
+    targets, where each figure goes, the cuts of ``work``); ``floats`` the value arrays
+    (:data:`btd_qp.answer._FLOAT_PARTS`: ``R``'s values and their absolute values, the
+    linear rows' norms and floors, the cones' norms and floors, the BTD rows' unscaling).
+
+    ``ref_max`` is ``max |Q|`` of the reference and ``targets`` the raveled targets (the
+    coordinates are ``max(|Q|, |T|)``); ``soft_rows`` the soft targets' rows ``J_s``
+    (m_s, N) dense, or (0, 0) to leave their miss to the caller; ``vectors`` the problem's
+    ``T − J Q`` (m, d); the linear rows' right-hand sides are ``rhs_head`` then
+    ``rhs_tail``; ``g``, ``e`` the cones' vectors; ``(nu, mu, w_all, u_all)`` the duals
+    (empty without ``with_kkt``).
+
+    Returns ``(coords, xmax, kkt, soft_miss)``: ``kkt`` −1 without ``with_kkt``;
+    ``soft_miss = max_j ‖J_j (x as (N, d)) − vectors_j‖`` over the soft targets (the largest
+    miss of a soft target, as :func:`btd_qp.answer._result` reports it), −1 when not
+    computed.
+    """
+    r_coo = (_ints(ints, 0), _ints(ints, 1), _floats(ints, floats, 0), _floats(ints, floats, 1))
+    r_coo = (r_coo[0], r_coo[1], r_coo[2], r_coo[3], n_rows)
+    lin_idx, ineq_mask = _ints(ints, 2), _ints(ints, 3)
+    lin_norms, lin_floor = _floats(ints, floats, 2), _floats(ints, floats, 3)
+    eq_idx, ineq_idx = _ints(ints, 4), _ints(ints, 5)
+    cones = (_ints(ints, 6), _ints(ints, 7), _ints(ints, 8), _floats(ints, floats, 4))
+    cone_floor = _floats(ints, floats, 5)
+    lin_starts, btd_order, btd_starts = _ints(ints, 9), _ints(ints, 10), _ints(ints, 11)
+    btd_unscale, batch_starts = _floats(ints, floats, 6), _ints(ints, 12)
+    soft_index = _ints(ints, 13)
+    keys = (_ints(ints, 14), _ints(ints, 15), _ints(ints, 16), _ints(ints, 17), _ints(ints, 18))
+    cuts = _ints(ints, 19)
+    coords = ref_max
+    for v in targets:
+        coords = max(coords, abs(v))
+    rows = (
+        _part(work, cuts, 0),
+        _part(work, cuts, 1),
+        _part(work, cuts, 2),
+        _part(work, cuts, 3),
+        _part(work, cuts, 4),
+        _part(work, cuts, 5),
+    )
+    rows_c = (
+        _part(work, cuts, 6),
+        _part(work, cuts, 7),
+        _part(work, cuts, 8),
+        _part(work, cuts, 9),
+        _part(work, cuts, 10),
+    )
+    xmax = _rows_into(
+        x,
+        r_coo,
+        lin_idx,
+        ineq_mask,
+        rhs_head,
+        rhs_tail,
+        lin_norms,
+        lin_floor,
+        cones,
+        g,
+        e,
+        cone_floor,
+        coords,
+        rows + rows_c,
+    )
+    lin_signed, lin_res, lin_scale, lin_rel = (
+        _part(work, cuts, 1),
+        _part(work, cuts, 2),
+        _part(work, cuts, 3),
+        _part(work, cuts, 4),
+    )
+    none_i = np.zeros(0, np.intp)
+    none_f = np.zeros(0)
+    _segment_max(lin_rel, none_i, lin_starts, none_f, False, _part(work, cuts, 11))
+    _segment_max(lin_res, none_i, lin_starts, none_f, True, _part(work, cuts, 12))
+    _segment_max(lin_rel, btd_order, btd_starts, none_f, False, _part(work, cuts, 13))
+    _segment_max(lin_res, btd_order, btd_starts, btd_unscale, True, _part(work, cuts, 14))
+    _segment_max(_part(work, cuts, 10), none_i, batch_starts, none_f, False, _part(work, cuts, 15))
+    _segment_max(_part(work, cuts, 8), none_i, batch_starts, none_f, False, _part(work, cuts, 16))
+    _per_source(work, cuts, keys)
+    kkt = -1.0
+    if with_kkt:
+        ineq_norms, ineq_signed, ineq_scale = (
+            _part(work, cuts, 20),
+            _part(work, cuts, 21),
+            _part(work, cuts, 22),
+        )
+        j = 0
+        for i in range(lin_idx.size):  # the inequality rows, in order (a boolean mask)
+            if ineq_mask[i]:
+                ineq_norms[j] = lin_norms[i]
+                ineq_signed[j] = lin_signed[i]
+                ineq_scale[j] = lin_scale[i]
+                j += 1
+        kkt = kkt_error(
+            px,
+            q,
+            r_coo,
+            eq_idx,
+            ineq_idx,
+            nu,
+            mu,
+            ineq_norms,
+            ineq_signed,
+            ineq_scale,
+            cones,
+            w_all,
+            u_all,
+            _part(work, cuts, 5),
+            _part(work, cuts, 6),
+            _part(work, cuts, 7),
+            _part(work, cuts, 9),
+            p_norm,
+            coords,
+            xmax,
+            _part(work, cuts, 17),
+            _part(work, cuts, 18),
+            _part(work, cuts, 19),
+        )
+    soft_miss = -1.0
+    if soft_rows.shape[0]:
+        d = vectors.shape[1]
+        best = 0.0
+        for k in range(soft_rows.shape[0]):
+            j = soft_index[k]
+            acc = 0.0
+            for c in range(d):
+                s = 0.0
+                for i in range(soft_rows.shape[1]):
+                    s += soft_rows[k, i] * x[i * d + c]
+                miss = s - vectors[j, c]
+                acc += miss * miss
+            best = max(best, acc)
+        soft_miss = np.sqrt(best)
+    return coords, xmax, kkt, soft_miss
+
+
+@numba.njit(cache=True, boundscheck=False, nogil=True, error_model="numpy")
+def btd_data(  # pragma: no cover - compiled
+    T: np.ndarray,
+    maps: np.ndarray,
+    offsets: np.ndarray,
+    n_b: int,
+    JQ: np.ndarray,
+    soft: tuple,
+    cost_scale: float,
+    out: np.ndarray,
+) -> tuple:
+    """The BTD data of :meth:`btd_qp.compiled.CompiledDeformation._btd_data` in one call.
+
+    ``T`` (m, d) are the targets; ``maps`` ``[B_T; C_T]`` (rows + N, m) and ``offsets``
+    ``[B_Q Q; C_Q Q]`` (rows + N, d) the stacked maps of the right-hand sides and the linear
+    cost; ``n_b`` the number of rows of ``B_T``; ``JQ`` (m, d) the reference at the target
+    times; ``soft = (index, J_s Q, weights)`` the soft targets (index (m_s,), (m_s, d),
+    (m_s,)). Written into ``out`` ((rows + N + m)·d,): ``b = B_T T + B_Q Q`` (rows·d,), then
+    ``q = C_T T + C_Q Q`` (N·d,), then the vectors ``T − J Q`` (m·d,), all raveled.
+
+    Returns ``(finite, r)``: whether every target is finite (if not, nothing is computed:
+    the caller's validation reports it) and ``r = c Σ_j w_j ‖T_j − J_j Q‖²`` over the soft
+    targets.
+    """
+    m, d = T.shape
+    soft_index, jq, w = soft
+    for j in range(m):
+        for c in range(d):
+            if not np.isfinite(T[j, c]):
+                return False, 0.0
+    rows = maps.shape[0]
+    for i in range(rows):
+        for c in range(d):
+            s = 0.0
+            for j in range(m):
+                s += maps[i, j] * T[j, c]
+            out[i * d + c] = s + offsets[i, c]
+    at = rows * d
+    for j in range(m):
+        for c in range(d):
+            out[at + j * d + c] = T[j, c] - JQ[j, c]
+    r = 0.0
+    for k in range(soft_index.size):
+        j = soft_index[k]
+        acc = 0.0
+        for c in range(d):
+            v = T[j, c] - jq[k, c]
+            acc += v * v
+        r += w[k] * acc
+    return True, cost_scale * r

@@ -19,7 +19,9 @@ updated — a cvxpy problem in DPP form for ``"cvxpy:<SOLVER>"``, Clarabel's or 
 data update for ``"direct:clarabel"`` / ``"direct:osqp"`` (the fastest), a refactorisation
 for ``"kkt"``, a new ``qpsolvers.Problem`` for ``"qpsolvers:<solver>"``. Every method string
 of :func:`btd_qp.available_methods` is accepted, and every answer is checked by
-:func:`btd_qp.answer.accept`, as in :func:`btd_qp.deform`.
+:func:`btd_qp.answer.accept`, as in :func:`btd_qp.deform` (in ``BTD_QP_ACCELERATOR=numba``
+mode, read when the :class:`CompiledDeformation` is built, the check and the BTD data of
+each call run as compiled kernels: :mod:`btd_qp._check_kernels`).
 
 A plugin whose term *shapes* change between calls raises
 :class:`~btd_qp.exceptions.ConfigurationError`; a sparsity pattern that grows (a
@@ -39,7 +41,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_float_array
-from .answer import DeformationResult, accept, check_tolerances
+from .answer import DeformationResult, _kernels, accept, check_tolerances
 from .backends import check_supports, parse_method
 from .backends._patterns import PatternGrew, block_patterns, same_entries
 from .backends.kkt_ import KKTHandle
@@ -95,6 +97,14 @@ def _same_matrices(new: list[Block], old: list[Block]) -> bool:
 def _small_dense(mat: sp.spmatrix) -> Any:
     """``mat`` as a dense array when small (a BLAS product, no sparse dispatch), else itself."""
     return mat.toarray() if mat.shape[0] * mat.shape[1] <= 250_000 else mat
+
+
+def _btd_block(A0: sp.csr_matrix, b: NDArray[np.float64]) -> Block:
+    """``Block("eq", "btd", (A0,), (b,), name="btd")`` without the frozen dataclass's
+    per-field ``object.__setattr__`` (the same fields; tests/test_compiled_resolve.py)."""
+    block = object.__new__(Block)
+    block.__dict__.update(kind="eq", source="btd", mats=(A0,), vecs=(b,), dim=0, name="btd")
+    return block
 
 
 class _CachedContext(FormulationContext):
@@ -251,6 +261,13 @@ class CompiledDeformation:
         self._signatures: list[list[tuple]] = []
         self._raw_terms: list[Any] = []  # what each plugin returned last (update_terms)
         self._known: list[dict[object, Any]] = []
+        # the plugins to re-evaluate when only the targets change
+        self._by_targets = any(c.uses_targets for c in self.constraints)
+        self._checked_breakpoints: Any = None  # the last breakpoints found equal the layout's
+        self._no_start_change: NDArray[np.float64] | None = None  # (0 or r+1, d) zeros, shared
+        self._cost_terms = False  # whether a plugin adds cost terms (P ≠ P0)
+        # the answer check's compiled kernels (BTD_QP_ACCELERATOR, read once here)
+        self._kernels = _kernels()
         if isinstance(layout_or_reference, PiecewiseBezier):
             ref = layout_or_reference
             targets = ref(self.layout.target_times) if self.layout.m else np.zeros((0, ref.dim))
@@ -317,10 +334,15 @@ class CompiledDeformation:
 
         self._J = J
         self._J_soft = sp.csr_matrix(J[lay.soft_index])
-        if N <= _DENSE_MAPS:  # small layouts: one BLAS product each, no sparse dispatch
+        # small layouts: dense maps, b and q from one BLAS product [B_T; C_T] T
+        self._stacked = N <= _DENSE_MAPS
+        if self._stacked:
             for name in ("_BT", "_BQ", "_CT", "_CQ", "_J", "_J_soft"):
                 setattr(self, name, getattr(self, name).toarray())
+            self._BCT = np.vstack([self._BT, self._CT])
         self._w_soft = lay.target_weights[lay.soft_index]
+        self._soft_all = bool(np.array_equal(lay.soft_index, np.arange(m)))
+        self._names = [c.name for c in self.constraints]
         self._A0: sp.csr_matrix | None = None
         self._P0: sp.csc_matrix | None = None
 
@@ -329,13 +351,19 @@ class CompiledDeformation:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """``b`` (rows·d,), ``q`` (N·d,) and the constant ``r`` of the scaled program, from
         the targets and the reference's parts ``B_Q Q``, ``C_Q Q``, ``J_s Q``."""
-        bq, cq, jq, _ = self._ref_parts
-        b = (self._BT @ T + bq).ravel()
-        q = (self._CT @ T + cq).ravel()
+        bq, cq, jq, _, bcq = self._ref_parts
+        if self._stacked:  # b and q as views of one product
+            bc = self._BCT @ T
+            bc += bcq
+            rows = bq.shape[0]
+            b, q = bc[:rows].ravel(), bc[rows:].ravel()
+        else:
+            b = (self._BT @ T + bq).ravel()
+            q = (self._CT @ T + cq).ravel()
         lay = self.layout
         r = 0.0
         if lay.soft_index.size:
-            v = T[lay.soft_index] - jq
+            v = (T if self._soft_all else T[lay.soft_index]) - jq
             r = lay.cost_scale * float(self._w_soft @ np.einsum("jc,jc->j", v, v))
         return b, q, r
 
@@ -378,6 +406,7 @@ class CompiledDeformation:
             # and the answer check's plan then see at once that it did not change
             old = self._plugin_blocks[i]
             self._plugin_blocks[i] = [_reuse(b, o) for b, o in zip(blocks, old, strict=True)]
+        self._cost_terms = any(b.kind == "cost" for pb in self._plugin_blocks for b in pb)
 
     def _program(
         self, trajectory: PiecewiseBezier, targets: ArrayLike, compile_now: bool = False
@@ -395,11 +424,14 @@ class CompiledDeformation:
                 f"this CompiledDeformation was compiled for d = {self._dim}, got a "
                 f"{trajectory.dim}-D trajectory"
             )
-        bp = trajectory.breakpoints
+        bp = trajectory.breakpoints  # read-only: the same object has the same numbers
         if trajectory.degree != lay.degree or (
-            bp is not lay.breakpoints and not np.array_equal(bp, lay.breakpoints)
+            bp is not lay.breakpoints
+            and bp is not self._checked_breakpoints
+            and not np.array_equal(bp, lay.breakpoints)
         ):  # the constructor's message
             DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
+        self._checked_breakpoints = bp
         cp = trajectory.control_points
         changed = self._ref_cp is None or (
             cp is not self._ref_cp and not np.array_equal(cp, self._ref_cp)
@@ -407,43 +439,93 @@ class CompiledDeformation:
         if changed or self._ref_parts is None:
             # the reference's share of the data, kept while the reference stays the same
             Q = cp.reshape(-1, trajectory.dim)
-            self._ref_parts = (self._BQ @ Q, self._CQ @ Q, self._J_soft @ Q, self._J @ Q)
-        problem = self._problem(trajectory, targets)
-        self._evaluate_plugins(problem, changed)
+            bq, cq = self._BQ @ Q, self._CQ @ Q
+            stacked = np.vstack([bq, cq]) if self._stacked else None
+            jq, JQ = self._J_soft @ Q, self._J @ Q
+            self._ref_parts = (bq, cq, jq, JQ, stacked)
+            if self._stacked:  # the compiled BTD data's arguments, and where b, q, T − J Q lie
+                n_b = bq.size
+                self._fused_args = (
+                    self._BCT,
+                    stacked,
+                    bq.shape[0],
+                    JQ,
+                    (lay.soft_index, jq, self._w_soft),
+                    lay.cost_scale,
+                )
+                self._fused_cuts = (n_b, stacked.size, stacked.size + JQ.size, JQ.shape)
+        fused = None
+        if (  # numba mode: the BTD data and the targets' check in one compiled call
+            self._kernels is not None
+            and self._stacked
+            and type(targets) is np.ndarray
+            and targets.dtype == np.float64
+            and targets.shape == self._fused_cuts[3]
+            and targets.flags.c_contiguous
+        ):
+            n_b, n_bq, size, shape = self._fused_cuts
+            out = np.empty(size)
+            finite, r = self._kernels.btd_data(targets, *self._fused_args, out)
+            if finite:  # else the validation's message
+                fused = (out[:n_b], out[n_b:n_bq], r, out[n_bq:].reshape(shape))
+        problem = self._problem(trajectory, targets, None if fused is None else fused[3])
+        if changed or self._by_targets or not self._plugin_blocks:
+            self._evaluate_plugins(problem, changed)
         self._ref_cp = cp
-        b, q, r = self._btd_data(problem.targets)
-        if self._A0 is None or self._A0.shape[1] != problem.n_vars:
+        b, q, r = self._btd_data(problem.targets) if fused is None else fused[:3]
+        if self._A0 is None:  # d is fixed by the first call (checked above)
             self._A0 = scaled_btd_rows(lay, self._dim)
             self._P0 = sp.csc_matrix(
                 (2.0 * lay.cost_scale)
                 * sp.kron(lay.cost_matrix, sp.identity(self._dim), format="csc")
             )
-        blocks = [Block("eq", "btd", (self._A0,), (b,), name="btd")]
+        blocks = [_btd_block(self._A0, b)]
         for plugin in self._plugin_blocks:
             blocks += plugin
-        program = ConvexProgram(problem, self._P0, q, r, blocks, [c.name for c in self.constraints])
+        program = ConvexProgram(problem, self._P0, q, r, blocks, self._names)
+        if not self._cost_terms:  # P = P0 and q = q0 without plugin cost terms: set at once
+            program.__dict__.update(P=self._P0, q=q)
         if compile_now or self._handle is None:
             self._compile(program)
         return program
 
-    def _problem(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> DeformationProblem:
+    def _problem(
+        self,
+        trajectory: PiecewiseBezier,
+        targets: ArrayLike,
+        vectors: NDArray[np.float64] | None = None,
+    ) -> DeformationProblem:
         """``DeformationProblem(trajectory, times, targets, layout=self.layout)``, built from
         the layout's precomputed maps: the vectors ``T − J Q`` by the same matrix ``J`` the
-        program's data use (no curve evaluation); the same checks of the targets."""
+        program's data use (no curve evaluation); the same checks of the targets. Given
+        ``vectors``, the targets were checked with them (finite, float64, shape (m, d))."""
         lay = self.layout  # degree and breakpoints checked by _program
-        tg = as_float_array(targets, "targets", ndim=2)
-        if tg.shape != (lay.m, trajectory.dim):
-            raise InvalidInputError(
-                f"targets must have shape (m, d) = ({lay.m}, {trajectory.dim}), got {tg.shape}"
-            )
+        shape = (lay.m, trajectory.dim)
+        tg = targets
+        if vectors is None and not (  # the usual case checked at once; else in full
+            type(tg) is np.ndarray
+            and tg.dtype == np.float64
+            and tg.shape == shape
+            and np.isfinite(tg).all()
+        ):
+            tg = as_float_array(targets, "targets", ndim=2)
+            if tg.shape != shape:
+                raise InvalidInputError(
+                    f"targets must have shape (m, d) = ({lay.m}, {trajectory.dim}), got {tg.shape}"
+                )
+        start = self._no_start_change
+        if start is None or start.shape[1] != trajectory.dim:
+            start = lay.start_change(trajectory, None)  # zeros: hold the reference's start
+            start.setflags(write=False)
+            self._no_start_change = start
         problem = object.__new__(DeformationProblem)
         problem.__dict__.update(
             layout=lay,
             trajectory=trajectory,
             target_times=lay.target_times,
             targets=tg,
-            vectors=tg - self._ref_parts[3] if lay.m else tg,
-            start_change=lay.start_change(trajectory, None),
+            vectors=vectors if vectors is not None else tg - self._ref_parts[3] if lay.m else tg,
+            start_change=start,
         )
         return problem
 
@@ -528,6 +610,7 @@ class CompiledDeformation:
             self._tols,
             closed_form=None if self.spec.family == "kkt" else self._closed_form(program),
             diagnose=diagnosis if diagnose and self.constraints else None,
+            kernels=self._kernels,
         )
         result.info["compilations"] = self.compilations
         return result

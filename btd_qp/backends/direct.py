@@ -44,6 +44,11 @@ _CLARABEL_STATUS = {
 }
 
 
+def _from_list(values: list[float]) -> NDArray[np.float64]:
+    """Clarabel's answer (a list of floats) as an array (``np.fromiter``: the fastest)."""
+    return np.fromiter(values, np.float64, len(values))
+
+
 def _stack(
     blocks: list[tuple[Pattern, NDArray[np.intp]]], n_rows: int, n: int
 ) -> tuple[sp.csc_matrix, list[NDArray[np.intp]]]:
@@ -119,6 +124,13 @@ class DirectHandle(HandleBase):
         self.n_eq = sum(blocks[i].rows for i in order if blocks[i].kind == "eq")
         self.n_ineq = sum(blocks[i].rows for i in order if blocks[i].kind == "ineq")
         self._order = order
+        # where each block's right-hand side goes (a slice where its rows are consecutive)
+        self._rhs_at = {
+            key: slice(int(rr[0]), int(rr[-1]) + 1)
+            if rr.size and np.array_equal(rr, np.arange(rr[0], rr[-1] + 1))
+            else rr
+            for key, rr in self._rows.items()
+        }
         self._cone_dims = cone_dims
         self._kinds = [b.kind for b in blocks]
         self.K, self._positions = _stack(placed, r, n)
@@ -145,9 +157,19 @@ class DirectHandle(HandleBase):
             (i, self._rows[(i, 1)], self._rows[(i, 0)]) for i in order if blocks[i].kind == "soc"
         ]
         # every cone batch's (t rows, X rows) in one gather, then split by slices (views)
-        parts = [rr for _, t_rows, x_rows in self._cone_ranges for rr in (t_rows, x_rows)]
+        # every batch's t rows, then every batch's X rows, in one gather: the batches' (w, u)
+        # are slices of it, and all w (all u) side by side
+        t_parts = [t_rows for _, t_rows, _ in self._cone_ranges]
+        x_parts = [x_rows for _, _, x_rows in self._cone_ranges]
+        parts = t_parts + x_parts
         self._cone_take = np.concatenate(parts) if parts else np.zeros(0, np.intp)
-        self._cone_cuts = np.cumsum([0, *[rr.size for rr in parts]]).tolist()
+        self._n_cone_t = sum(rr.size for rr in t_parts)
+        cuts = np.cumsum([0, *[rr.size for rr in parts]]).tolist()
+        n_b = len(t_parts)
+        self._cone_spans = [  # per batch (w, u): slices of the gathered rows
+            (slice(cuts[j], cuts[j + 1]), slice(cuts[n_b + j], cuts[n_b + j + 1]))
+            for j in range(n_b)
+        ]
         self._construct_time = time.perf_counter() - t0
         self.update(program)
 
@@ -162,8 +184,8 @@ class DirectHandle(HandleBase):
         t0 = time.perf_counter()
         blocks = program.blocks
         changed = changed_matrices(self._blocks, blocks)
-        changed_set = set(changed)
         if changed:
+            changed_set = set(changed)
             values = dict(
                 zip(
                     changed,
@@ -174,23 +196,45 @@ class DirectHandle(HandleBase):
             for i, j, slot, sign in self._slots:
                 if i in changed_set:
                     self._Kdata[self._positions[slot]] = sign * values[i][j]
-        k_changed = any(self._kinds[i] != "cost" for i in changed) or self._solver is None
-        hi = np.zeros(self.n_rows)
+        k_changed = self._solver is None or any(self._kinds[i] != "cost" for i in changed)
+        # the right-hand sides: only a block that is another object than before has new
+        # vectors (a plugin that was not re-evaluated hands back the same block)
         osqp = self.solver == "osqp"  # Clarabel's rows have no lower bounds
-        lo = np.full(self.n_rows, -np.inf) if osqp else None
+        if self._solver is None or osqp:  # new arrays: the first solve and OSQP keep them
+            self._hi = np.zeros(self.n_rows)
+            self._lo = np.full(self.n_rows, -np.inf) if osqp else None
+            old: list[Any] = [None] * len(blocks)
+        else:
+            old = self._blocks
+        hi, lo = self._hi, self._lo
+        at = self._rhs_at
+        # Clarabel takes hi as a list: kept too, its consecutive rows rewritten as such
+        hi_list = None if self._solver is None or osqp else self._hi_list
         for i in self._order:
             b = blocks[i]
+            if b is old[i]:
+                continue
             if b.kind == "soc":
-                hi[self._rows[(i, 0)]] = b.vecs[0]
-                hi[self._rows[(i, 1)]] = b.vecs[1]
+                hi[at[(i, 0)]] = b.vecs[0]
+                hi[at[(i, 1)]] = b.vecs[1]
+                hi_list = None
             else:
-                rr = self._rows[(i, 0)]
+                rr = at[(i, 0)]
                 hi[rr] = b.vecs[0]
+                if hi_list is not None:
+                    if type(rr) is slice:
+                        hi_list[rr] = b.vecs[0].tolist()
+                    else:
+                        hi_list = None
                 if osqp and b.kind == "eq":
                     lo[rr] = b.vecs[0]
+        if not osqp:
+            self._hi_list = hi.tolist() if hi_list is None else hi_list
         q = program.q
         pv = self._P_values(program.P) if self._has_costs else self._pv0
-        p_changed = self._has_costs and any(self._kinds[i] == "cost" for i in changed)
+        p_changed = (
+            bool(changed) and self._has_costs and any(self._kinds[i] == "cost" for i in changed)
+        )
         self._blocks = list(blocks)
         if self._solver is None:
             # set up at the first solve, with the numbers it solves (the solvers' own
@@ -201,11 +245,14 @@ class DirectHandle(HandleBase):
             if p_changed:
                 extra["Px"] = pv
             self._solver.update(q=q, l=lo, u=hi, **extra)
-        else:
+        elif k_changed or p_changed:
             extra = {"A": self._Kdata} if k_changed else {}
             if p_changed:
                 extra["P"] = pv
-            self._solver.update(q=q, b=hi, **extra)
+            # lists cross into Clarabel faster than arrays (the same numbers)
+            self._solver.update(q=q.tolist(), b=self._hi_list, **extra)
+        else:
+            self._solver.update(q=q.tolist(), b=self._hi_list)
         self._setup_time = time.perf_counter() - t0 + self._construct_time
         self._construct_time = 0.0
 
@@ -237,15 +284,16 @@ class DirectHandle(HandleBase):
             s = clarabel.DefaultSolver(P, q, K, hi, cones, settings)
         self._solver = s
 
-    def _split_duals(self, y: NDArray[np.float64]) -> Duals:
+    def _split_duals(self, y: NDArray[np.float64]) -> tuple[Duals, tuple[Any, ...]]:
+        """``(ν, μ, cones)`` from Clarabel's ``z``, and the cones' :attr:`Solution.cone_stack`
+        (the batches' ``(w, u)`` are views of one gathered array: every ``w``, then every
+        ``u``)."""
         nu = y[: self.n_eq]
         mu = y[self.n_eq : self.n_eq + self.n_ineq]
         taken = y[self._cone_take]
-        c = self._cone_cuts
-        cones = [
-            (taken[c[j] : c[j + 1]], taken[c[j + 1] : c[j + 2]]) for j in range(0, len(c) - 1, 2)
-        ]
-        return nu, mu, cones
+        cones = [(taken[w], taken[u]) for w, u in self._cone_spans]
+        n_t = self._n_cone_t
+        return (nu, mu, cones), (cones, tuple(cones), taken[:n_t], taken[n_t:])
 
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve (the solver's own time limit was set at setup, from the options)."""
@@ -278,22 +326,24 @@ class DirectHandle(HandleBase):
             t2 = time.perf_counter()
             raw = str(sol.status)
             status = _CLARABEL_STATUS.get(raw, Status.FAILED)
-            x = np.asarray(sol.x, dtype=np.float64)
-            y = np.asarray(sol.z, dtype=np.float64)
+            x = _from_list(sol.x)
+            y = _from_list(sol.z)
             iterations, solver_time = int(sol.iterations), float(sol.solve_time)
         if x is not None and not np.isfinite(x).all():
             x = None
-        duals = NO_DUALS
+        duals, stack = NO_DUALS, None
         if y is not None and status.claims_solution and np.isfinite(y).all():
-            duals = self._split_duals(y)
-        return self._solution(
+            duals, stack = self._split_duals(y)
+        return Solution(  # HandleBase._solution with the cones' stack
             x,
             status,
             raw,
-            duals,
-            solve_time=t2 - t1,
+            *duals,
             iterations=iterations,
+            setup_time=self._setup_time,
+            solve_time=t2 - t1,
             solver_time=solver_time,
+            cone_stack=stack,
         )
 
 
