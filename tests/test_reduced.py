@@ -406,3 +406,30 @@ def test_inconsistent_equalities_are_reported_and_consistent_duplicates_solved()
     comp = CompiledDeformation(traj, times, [VelocityBound(9.0)], METHOD, **pinned)
     comp.solve(traj, targets)
     assert comp._handle._full_rank
+
+
+def test_the_stacked_cone_duals_are_the_batches_concatenated() -> None:
+    """Both stops (the closed form's and the SQP's) hand the check their cone duals stacked
+    (``Solution.cone_stack``): the same arrays as the batches concatenated, and the check's
+    KKT figure the same without the stack."""
+    from btd_qp import answer
+
+    traj = gentle_reference()
+    times, _ = inner_targets(traj)
+    comp = CompiledDeformation(traj, times, [CurvatureBound(1.0), SoftTargets(10.0)], METHOD)
+    handle = comp._handle
+    seen = set()
+    for targets in _targets(traj, times, count=4, seed=2, scale=0.05):  # binding, then not
+        program = comp._program(traj, targets)
+        handle.update(program)
+        sol = handle.solve()
+        seen.add(bool(sol.info.get("closed_form")))
+        stack = sol.cone_stack
+        assert stack is not None and stack[0] is sol.cone_duals
+        np.testing.assert_array_equal(stack[2], np.concatenate([w for w, _ in sol.cone_duals]))
+        np.testing.assert_array_equal(stack[3], np.concatenate([u for _, u in sol.cone_duals]))
+        tols = comp._tols
+        with_stack = answer.accept(program, sol, "m", tols).info["optimality"]
+        sol.cone_stack = None
+        assert answer.accept(program, sol, "m", tols).info["optimality"] == with_stack
+    assert seen == {True, False}  # both stops

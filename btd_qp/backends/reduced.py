@@ -423,22 +423,17 @@ class ReducedHandle(HandleBase):
         # every multiplier zero, as views of one array: μ, then every cone's w, then its u
         zeros = np.zeros(n_lin + n_c + cones.F.shape[0])
         w_all, u_all = zeros[n_lin : n_lin + n_c], zeros[n_lin + n_c :]
-        cone_duals = []
-        at = 0
-        for count, dim in cones.batches:
-            u0 = int(cones.starts[at]) if count else 0
-            cone_duals.append((w_all[at : at + count], u_all[u0 : u0 + count * dim]))
-            at += count
-        return self._solution(
+        sol = self._solution(
             x,
             Status.OPTIMAL,
             "solved",
-            (nu, zeros[:n_lin], cone_duals),
+            (nu, zeros[:n_lin], self._batches(w_all, u_all)),
             solve_time=t2 - t0,
             iterations=0,
             solver_time=t2 - t0,
             info={"sqp_iterations": 0, "reduced_dim": int(self._N.shape[1]), "closed_form": True},
         )
+        return self._stacked(sol, w_all, u_all)
 
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve; ``warm`` starts from the previous active set and cone half-planes."""
@@ -604,24 +599,40 @@ class ReducedHandle(HandleBase):
         if n_c:
             grad = grad + (cones.per_row(mu_c) * dirs) @ Fd - mu_c @ Cd
         nu = -(self._pinvT @ grad)
-        cone_duals = []
-        at = 0
-        for count, dim in cones.batches:
-            w = mu_c[at : at + count]
-            s0 = int(cones.starts[at]) if count else 0
-            u = -(np.repeat(w, dim) * dirs[s0 : s0 + count * dim])
-            cone_duals.append((w, u))
-            at += count
-        return self._solution(
+        u_all = -(cones.per_row(mu_c) * dirs)  # every cone's u, stacked (views per batch)
+        sol = self._solution(
             x,
             Status.OPTIMAL,
             raw,
-            (nu, mu_lin, cone_duals),
+            (nu, mu_lin, self._batches(mu_c, u_all)),
             solve_time=t2 - t0,
             iterations=iterations,
             solver_time=t2 - t0,
             info={"sqp_iterations": outer, "reduced_dim": p},
         )
+        return self._stacked(sol, mu_c, u_all)
+
+    def _batches(
+        self, w_all: NDArray[np.float64], u_all: NDArray[np.float64]
+    ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        """Per cone batch ``(w, u)``, views of every cone's ``w`` and ``u`` stacked."""
+        cones = self._cones
+        out = []
+        at = 0
+        for count, dim in cones.batches:
+            u0 = int(cones.starts[at]) if count else 0
+            out.append((w_all[at : at + count], u_all[u0 : u0 + count * dim]))
+            at += count
+        return out
+
+    @staticmethod
+    def _stacked(sol: Solution, w_all: NDArray[np.float64], u_all: NDArray[np.float64]) -> Solution:
+        """``sol`` with its cone duals' stack (:attr:`Solution.cone_stack`: the check takes
+        ``w_all`` and ``u_all`` as they are while the batches are those handed out)."""
+        cones = sol.cone_duals
+        if cones:
+            sol.cone_stack = (cones, tuple(cones), w_all, u_all)
+        return sol
 
 
 def _verified_active_set(
