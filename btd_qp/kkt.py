@@ -9,7 +9,7 @@ whose LU factorisation costs O(k) (fact 6).
 
 from __future__ import annotations
 
-import sys
+import weakref
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -98,26 +98,62 @@ class _Banded:
     piv: NDArray[np.int32]
 
 
-# The band buffer of the last compiled square factorisation (btd_qp._numba_kernels.
-# square_factor): the next one of at most its size refills it when no system holds it any
-# more, instead of touching fresh pages (their first touch costs as much as the fill).
-# Also the workspace of the compiled square solve (square_solve_checked), free after it.
+# Buffers reused between calls (memory already touched is faster to fill than fresh pages:
+# their first touch costs as much as the fill), each owned by one user at a time.
+# _SPARE: the band of the compiled square factorisation (btd_qp._numba_kernels.
+# square_factor), lent through a _Lease: it comes back only when no array made from it (the
+# factors of a KKTSystem, any view of them, wherever kept) is left.
+# _SPARE_T: the workspace of the compiled square solve (square_solve_checked); none of the
+# arrays that kernel returns views it, so it is taken off the list for the call and put back.
+# Taking one off a list (list.pop) is atomic: one thread at a time gets a buffer.
 _SPARE: list[NDArray[np.float64]] = []
 _SPARE_T: list[NDArray[np.float64]] = []
 _NO_SPARE = np.empty(0)
 _NO_TOP = np.zeros((0, 1))  # the compiled square solve without soft targets: top is zero
 
 
-def _spare(pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
-    """The spare buffer of ``pool`` when nothing uses it (the band: no :class:`KKTSystem`'s
-    factors are views of it), else an empty array; taken off the list (one thread at a time
-    gets it)."""
+class _Lease:
+    """The owner of a lent buffer: the base of the one array :func:`_lend` makes from it.
+
+    numpy keeps the base of every view (and numba the array it was given, under the arrays
+    it returns), so this object lives exactly as long as some array made from the buffer
+    does; its finalizer then gives the buffer back (:func:`_give_back`). Reuse therefore
+    depends on no interpreter detail (reference counts), only on reachability.
+    """
+
+    __slots__ = ("__array_interface__", "__weakref__", "_buffer")
+
+    def __init__(self, buffer: NDArray[np.float64]) -> None:
+        self._buffer = buffer  # the memory stays valid while any view lives
+        self.__array_interface__ = buffer.__array_interface__
+
+
+def _lend(buffer: NDArray[np.float64], pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """A writable array on ``buffer`` (1-D) that gives ``buffer`` back to ``pool`` once it and
+    every array made from it are gone (garbage: immediately in CPython, at the next
+    collection elsewhere)."""
+    lease = _Lease(buffer)
+    view = np.asarray(lease)
+    done = weakref.finalize(lease, _give_back, pool, buffer)
+    done.atexit = False  # nothing to give back at exit
+    return view
+
+
+def _give_back(pool: list[NDArray[np.float64]], buffer: NDArray[np.float64]) -> None:
+    """Put ``buffer`` back in ``pool`` (which keeps one buffer: the larger)."""
+    if pool and pool[-1].size >= buffer.size:
+        return
+    pool[:] = [buffer]
+
+
+def _borrow(pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """The spare buffer of ``pool``, lent (:func:`_lend`), or an empty array when there is
+    none (in use, or none made yet)."""
     try:
-        work = pool.pop()
+        buffer = pool.pop()
     except IndexError:
         return _NO_SPARE
-    # references: this name and getrefcount's argument; more = factors alive in a system
-    return work if sys.getrefcount(work) <= 2 else _NO_SPARE
+    return _lend(buffer, pool)
 
 
 class KKTSystem:
@@ -235,18 +271,17 @@ class KKTSystem:
         lay = self.layout
         key = lay._row_key  # local rows of segment l, then its joint rows
         if self._nb is not None:
-            work = _spare(_SPARE)
+            work = _borrow(_SPARE)  # the factors below are views of it: it stays lent
             args = (ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k, self._blocks)
             ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
                 *args, work
             )
-            if info < 0:  # the buffer is too short: a new one of the length needed
-                work = np.empty(-info)
+            if info < 0:  # the buffer is too short: a new one of the length needed, lent
+                work = _lend(np.empty(-info), _SPARE)
                 ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
                     *args, work
                 )
-            if not _SPARE:
-                _SPARE.append(work)
+            del work
             self._block_norms = (2.0 * self._c * m_max, float(a_max))
             return self._checked(ab_t.T, piv, info, lower, upper, perm, inv)
         perm = np.argsort(key, kind="stable")
@@ -588,7 +623,10 @@ class KKTSystem:
         A = self._A
         # no soft targets: a zero top is not read (nor formed: fresh zero pages cost faults)
         given = np.ascontiguousarray(top) if top is not None else _NO_TOP
-        work = _spare(_SPARE_T)
+        try:  # this call's own: off the list until it is done
+            work = _SPARE_T.pop()
+        except IndexError:
+            work = _NO_SPARE
         if work.shape[0] < bottom.size:
             work = np.empty(bottom.size)
         x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite = (
@@ -597,8 +635,7 @@ class KKTSystem:
                 A.data, A.indices, A.indptr, work,
             )
         )  # fmt: skip
-        if not _SPARE_T:
-            _SPARE_T.append(work)
+        _give_back(_SPARE_T, work)  # nothing returned views it
         scale = self.data_scale(problem, bottom, scaled_max=max_rb)
         acc = self._reduce(prow, pcol, tcol, max_eps, max_mu, max_top, finite, scale)
         if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:

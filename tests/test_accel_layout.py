@@ -95,6 +95,20 @@ def test_same_instant_targets_found_in_any_order(monkeypatch, mode) -> None:
     assert np.abs(problem.vectors).max() <= 1e-12 * np.abs(traj.control_points).max()
 
 
+def _address(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+def _band_address(system) -> int:
+    """Where the factors of a compiled square system start (the band buffer)."""
+    return _address(system._square.lu)
+
+
+def _square_cases(*seeds: int, k: int = 50):
+    """Square layouts of the same size but different numbers (different factors)."""
+    return [_closed_form_case(2, {}, "square", seed=s, k=k) for s in seeds]
+
+
 @numba_only
 def test_spare_band_is_reused_only_when_free(monkeypatch) -> None:
     """The compiled square factorisation refills the band buffer of the last system once it
@@ -104,31 +118,129 @@ def test_spare_band_is_reused_only_when_free(monkeypatch) -> None:
 
     from btd_qp import KKTSystem, kkt
 
-    def address(system: KKTSystem) -> int:
-        return system._square.lu.__array_interface__["data"][0]
-
     monkeypatch.setenv(_accel.ENV, "numba")
-    layout, problem = _closed_form_case(2, {}, "square", seed=5, k=50)
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    (layout, problem), (other, _) = _square_cases(5, 7)
     small, p_small = _closed_form_case(2, {}, "square", seed=6, k=30)
     first = KKTSystem(layout)
     want = first.solve(problem)
     kept = first._square.lu.copy()
-    second = KKTSystem(layout)  # first alive: a buffer of its own
+    second = KKTSystem(other)  # first alive: a buffer of its own
     assert not np.shares_memory(first._square.lu, second._square.lu)
-    freed = address(second)
+    freed = _band_address(second)
     del second
     gc.collect()
     third = KKTSystem(small)  # smaller: the free buffer of the second refilled
-    assert address(third) == freed
+    assert _band_address(third) == freed
     np.testing.assert_array_equal(first._square.lu, kept)  # untouched
     for got, ref in zip(first.solve(problem), want, strict=True):
         np.testing.assert_array_equal(got, ref)
     monkeypatch.setattr(kkt, "_SPARE", [])  # a fresh buffer: the same factors and answer
     fresh = KKTSystem(small)
-    assert address(fresh) != address(third)
+    assert _band_address(fresh) != _band_address(third)
     np.testing.assert_array_equal(third._square.lu, fresh._square.lu)
     for got, ref in zip(third.solve(p_small), fresh.solve(p_small), strict=True):
         np.testing.assert_array_equal(got, ref)
+
+
+@numba_only
+def test_two_live_systems_never_share_or_overwrite_a_band(monkeypatch) -> None:
+    """Systems alive at once each own their band, however many are made and dropped between
+    them: the factors of both stay bit for bit those they were made with, and so do their
+    answers (each equal to a system built on a fresh buffer)."""
+    import gc
+
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    cases = _square_cases(11, 12, 13, 14)
+    a, b = KKTSystem(cases[0][0]), KKTSystem(cases[1][0])
+    kept = [s._square.lu.copy() for s in (a, b)]
+    answers = [s.solve(c[1]) for s, c in zip((a, b), cases[:2], strict=True)]
+    assert not np.shares_memory(a._square.lu, b._square.lu)
+    for layout, _ in cases[2:] * 3:  # made and dropped while a and b live
+        temp = KKTSystem(layout)
+        for live in (a, b):
+            assert not np.shares_memory(temp._square.lu, live._square.lu)
+        del temp
+        gc.collect()
+    for system, lu, (layout, problem), want in zip((a, b), kept, cases[:2], answers, strict=True):
+        np.testing.assert_array_equal(system._square.lu, lu)
+        monkeypatch.setattr(kkt, "_SPARE", [])
+        fresh = KKTSystem(layout)
+        np.testing.assert_array_equal(fresh._square.lu, lu)
+        for got, ref in zip(system.solve(problem), want, strict=True):
+            np.testing.assert_array_equal(got, ref)
+
+
+@numba_only
+def test_factors_kept_past_their_system_keep_the_band(monkeypatch) -> None:
+    """The band comes back only when no array made from it is left, not when its system
+    goes: factors (or views of them) kept after the system is dropped, or a system kept
+    alive by a reference cycle until a collection, are never refilled."""
+    import gc
+
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    (layout, _), (other, _) = _square_cases(21, 22)
+    system = KKTSystem(layout)
+    lu = system._square.lu
+    view = system._square_system[0][1:]  # a view of a view, as the compiled solve takes it
+    kept = lu.copy()
+    held = _band_address(system)
+    del system
+    gc.collect()
+    assert kkt._SPARE == []  # still lent: the factors live
+    again = KKTSystem(other)
+    assert not np.shares_memory(again._square.lu, lu)
+    np.testing.assert_array_equal(lu, kept)
+    np.testing.assert_array_equal(view, kept.T[1:])
+    del lu
+    gc.collect()
+    assert kkt._SPARE == []  # the view still holds it
+    mine = {held, _band_address(again)}
+    del view, again
+    gc.collect()
+    assert len(kkt._SPARE) == 1 and _address(kkt._SPARE[0]) in mine  # both back, one kept
+    cyclic = KKTSystem(layout)
+    held = _band_address(cyclic)
+    assert held in mine and kkt._SPARE == []
+    cyclic.loop = cyclic  # alive until the collector finds the cycle
+    gc.disable()
+    try:
+        del cyclic
+        unrelated = KKTSystem(other)  # the cycle still holds the band: a buffer of its own
+    finally:
+        gc.enable()
+    assert _band_address(unrelated) != held
+    gc.collect()  # the cycle's band back (the pool keeps one of the same size)
+    assert len(kkt._SPARE) == 1
+    np.testing.assert_array_equal(unrelated._square.lu, KKTSystem(other)._square.lu)
+
+
+@numba_only
+def test_solve_workspace_is_never_part_of_an_answer(monkeypatch) -> None:
+    """The compiled square solve's workspace is reused call after call; no answer views it,
+    so earlier answers stay as they were when later ones are solved."""
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setattr(kkt, "_SPARE_T", [])
+    cases = _square_cases(31, 32, 33)
+    systems = [KKTSystem(layout) for layout, _ in cases]
+    answers = [s.solve_problem(c[1]) for s, c in zip(systems, cases, strict=True)]
+    kept = [[a.copy() for a in ans] for ans in answers]
+    (work,) = kkt._SPARE_T
+    for system, (_, problem) in zip(systems[::-1], cases[::-1], strict=True):
+        system.solve_problem(problem)
+    assert [_address(w) for w in kkt._SPARE_T] == [_address(work)]  # the same one reused
+    for ans, copies in zip(answers, kept, strict=True):
+        for got, want in zip(ans, copies, strict=True):
+            assert not np.shares_memory(got, work)
+            np.testing.assert_array_equal(got, want)
 
 
 @numba_only
