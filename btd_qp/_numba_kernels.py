@@ -487,7 +487,8 @@ def locate_targets(
     bp: np.ndarray, tt: np.ndarray, h: np.ndarray, n: int
 ) -> tuple:  # pragma: no cover - compiled
     """Each target's segment (the last breakpoint ``<= t``, clipped to ``0 … k−1``: numpy's
-    ``searchsorted(bp, t, "right") − 1``), its ``u = clip((t − τ_l)/h_l, 0, 1)`` and the
+    ``searchsorted(bp, t, "right") − 1``; searched from the previous target's, so targets in
+    order cost O(m + k) in all), its ``u = clip((t − τ_l)/h_l, 0, 1)`` and the
     Bernstein basis at ``u``, shape (m, n+1), with the products of
     :func:`btd_qp.problem._bernstein_columns` in its order
     (:meth:`btd_qp.problem.DeformationLayout._locate_targets`). Returns ``(seg, u, basis)``."""
@@ -500,15 +501,28 @@ def locate_targets(
     binom[0] = 1.0
     for i in range(1, n + 1):
         binom[i] = binom[i - 1] * (n - i + 1) / i  # C(n, i), exact for the degrees used
+    first = 0  # the previous target's first breakpoint > t: where this one's search starts
     for j in range(m):
         t = tt[j]
-        lo, hi = 0, k + 1  # the first breakpoint > t, by bisection
+        # the first breakpoint > t (k + 1: none), bracketed from the previous one by steps
+        # of 1, 2, 4, … (targets in order, a few per segment: one or two steps), then by
+        # bisection in the bracket; the same index as a bisection of the whole
+        if first > 0 and bp[first - 1] > t:  # behind: in 0 … first − 1
+            lo, hi = 0, first - 1
+        else:
+            lo, hi, step = first, first, 1
+            while hi <= k and bp[hi] <= t:
+                lo = hi + 1
+                hi += step
+                step *= 2
+            hi = min(hi, k + 1)
         while lo < hi:
             mid = (lo + hi) >> 1
             if bp[mid] <= t:
                 lo = mid + 1
             else:
                 hi = mid
+        first = lo
         s = min(max(lo - 1, 0), k - 1)
         seg[j] = s
         x = (t - bp[s]) / h[s]

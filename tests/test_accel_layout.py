@@ -245,28 +245,36 @@ def test_solve_workspace_is_never_part_of_an_answer(monkeypatch) -> None:
 
 @numba_only
 @pytest.mark.parametrize("degree", [2, 3, 5])
-def test_compiled_target_location_equals_numpy(monkeypatch, degree) -> None:
+@pytest.mark.parametrize("order", ["reversed", "sorted", "shuffled", "runs"])
+def test_compiled_target_location_equals_numpy(monkeypatch, degree, order) -> None:
     """Segments, ``u`` and the Bernstein basis of targets anywhere, at the joints (the later
-    segment), at both ends and just inside them: the compiled pass gives numpy's numbers;
-    the basis sums to one and matches :func:`btd_qp.bernstein.bernstein_basis`."""
+    segment), at both ends and just inside them, in any order (the search starts from the
+    previous target's segment): the compiled pass gives numpy's numbers; the segments are
+    ``searchsorted``'s, the basis sums to one and matches
+    :func:`btd_qp.bernstein.bernstein_basis`."""
     from btd_qp.bernstein import bernstein_basis
 
     rng = np.random.default_rng(degree)
     bp = np.cumsum(np.r_[0.3, rng.uniform(0.1, 2.0, size=12)])
     times = np.r_[bp, bp[0] + 1e-15, bp[-1] - 1e-13, rng.uniform(bp[0], bp[-1], size=40)]
+    times = {
+        "reversed": times[::-1][::2],  # strided
+        "sorted": np.sort(times),
+        "shuffled": rng.permutation(times),
+        "runs": np.r_[np.sort(times)[20:], np.sort(times)[:20], bp[::-3]],  # jumps both ways
+    }[order]
     got = {}
     for mode in ("numpy", "numba"):
         monkeypatch.setenv(_accel.ENV, mode)
-        lay = DeformationLayout(bp, times[::-1][::2], degree, target_weights=0.0)  # strided
+        lay = DeformationLayout(bp, times, degree, target_weights=0.0)
         got[mode] = (lay.target_segments, lay.target_u, lay.target_basis, lay.row_scale)
     for fast, slow in zip(got["numba"], got["numpy"], strict=True):
         assert fast.dtype == slow.dtype
         _close(fast, slow)
     seg, u, basis, _ = got["numba"]
-    t = times[::-1][::2]
-    np.testing.assert_array_equal(seg, np.clip(np.searchsorted(bp, t, "right") - 1, 0, 11))
+    np.testing.assert_array_equal(seg, np.clip(np.searchsorted(bp, times, "right") - 1, 0, 11))
     _close(basis, bernstein_basis(degree, u))
-    _close(basis.sum(axis=1), np.ones(t.size))
+    _close(basis.sum(axis=1), np.ones(times.size))
 
 
 def test_abs_max_without_a_temporary_equals_numpy() -> None:
