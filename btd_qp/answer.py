@@ -819,7 +819,9 @@ def _result(
         miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
         residuals["soft_target"] = float(np.sqrt(np.einsum("jc,jc->j", miss, miss).max()))
     if evaluation is None:
-        cost = problem.cost(eps)
+        cost = info.pop("cost", None)  # the closed form's check may have summed it too
+        if cost is None:
+            cost = problem.cost(eps)
         objective = cost
         violations: dict[str, float] = {}
     else:

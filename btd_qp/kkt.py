@@ -12,6 +12,7 @@ from __future__ import annotations
 import weakref
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -98,16 +99,13 @@ class _Banded:
     piv: NDArray[np.int32]
 
 
-# Buffers reused between calls (memory already touched is faster to fill than fresh pages:
-# their first touch costs as much as the fill), each owned by one user at a time.
-# _SPARE: the band of the compiled square factorisation (btd_qp._numba_kernels.
-# square_factor), lent through a _Lease: it comes back only when no array made from it (the
-# factors of a KKTSystem, any view of them, wherever kept) is left.
-# _SPARE_T: the workspace of the compiled square solve (square_solve_checked); none of the
-# arrays that kernel returns views it, so it is taken off the list for the call and put back.
-# Taking one off a list (list.pop) is atomic: one thread at a time gets a buffer.
+# The band of the compiled square factorisation (btd_qp._numba_kernels.square_factor) is
+# reused between calls (memory already touched is faster to fill than fresh pages: their
+# first touch costs as much as the fill), owned by one system at a time: lent through a
+# _Lease, it comes back only when no array made from it (the factors of a KKTSystem, any
+# view of them, wherever kept) is left. Taking it off the list (list.pop) is atomic: one
+# thread at a time gets it.
 _SPARE: list[NDArray[np.float64]] = []
-_SPARE_T: list[NDArray[np.float64]] = []
 _NO_SPARE = np.empty(0)
 _NO_TOP = np.zeros((0, 1))  # the compiled square solve without soft targets: top is zero
 
@@ -612,38 +610,34 @@ class KKTSystem:
 
     def _solve_square_compiled(
         self, problem: DeformationProblem, top: _Array | None, bottom: _Array
-    ) -> tuple[_Array, Accuracy, NDArray[np.float64] | None]:
+    ) -> tuple[_Array, Accuracy, NDArray[np.float64] | None, float | None]:
         """:meth:`solve_checked` of the square shortcut in one compiled pass
         (:func:`btd_qp._numba_kernels.square_solve_checked`): the solve, the residuals and the
         scales at once; also the constraint rows' largest unscaled residual per row, shape
-        (rows,) (``None`` after a refinement step). ``top`` ``None``: zeros (no soft
-        targets)."""
+        (rows,), and the problem's cost :meth:`DeformationProblem.cost` of ``ε`` when the
+        layout has no soft targets (both ``None`` after a refinement step; the cost ``None``
+        with soft targets). ``top`` ``None``: zeros (no soft targets)."""
         system = self._square_system
         assert system is not None and self._nb is not None
         A = self._A
         # no soft targets: a zero top is not read (nor formed: fresh zero pages cost faults)
         given = np.ascontiguousarray(top) if top is not None else _NO_TOP
-        try:  # this call's own: off the list until it is done
-            work = _SPARE_T.pop()
-        except IndexError:
-            work = _NO_SPARE
-        if work.shape[0] < bottom.size:
-            work = np.empty(bottom.size)
-        x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite = (
+        x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite, cost = (
             self._nb.square_solve_checked(
                 system, self._r, given, np.ascontiguousarray(bottom),
-                A.data, A.indices, A.indptr, work,
+                A.data, A.indices, A.indptr,
             )
         )  # fmt: skip
-        _give_back(_SPARE_T, work)  # nothing returned views it
         scale = self.data_scale(problem, bottom, scaled_max=max_rb)
         acc = self._reduce(prow, pcol, tcol, max_eps, max_mu, max_top, finite, scale)
         if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:
-            return x, acc, raw
+            # Σ εᵀ M ε over the blocks of segment_cost_blocks: the cost's own blocks (and sum,
+            # btd_qp._numba_kernels.block_cost) when no soft target adds to them
+            return x, acc, raw, None if self.layout.soft_index.size else cost
         if top is None:
             top = problem.cost_linear()
         x, acc = self._refined(x, self.scaled_rhs(top, bottom), acc, "max", scale)
-        return x, acc, None
+        return x, acc, None, None
 
     def data_scale(
         self,
@@ -708,16 +702,43 @@ class KKTSystem:
         SolverFailedError
             As :meth:`solve`.
         """
+        eps, mu, measured = self.solve_measured(problem, check=check)
+        return eps, mu, measured.get("residual_rows")
+
+    def solve_measured(
+        self, problem: DeformationProblem, *, check: bool = True
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, Any]]:
+        """:meth:`solve_problem` with what the check measured of the answer on the way.
+
+        Returns
+        -------
+        eps : ndarray, shape (k, n+1, d)
+        mu : ndarray, shape (rows, d)
+        measured : dict
+            From the compiled check of the square shortcut: ``"residual_rows"``, the
+            constraint rows' largest residual per row (unscaled, shape (rows,)), and, without
+            soft targets, ``"cost"``, ``problem.cost(eps)`` (the same sum, in the same
+            order); empty otherwise.
+
+        Raises
+        ------
+        SolverFailedError
+            As :meth:`solve`.
+        """
         lay = self.layout
         bottom = problem.equality_rhs()
-        raw = None
+        measured: dict[str, Any] = {}
         if check and self._square_system is not None:
             top = problem.cost_linear() if lay.soft_index.size else None  # None: zeros
         else:
             top = problem.cost_linear()
         if check:
             if self._square_system is not None:
-                x, acc, raw = self._solve_square_compiled(problem, top, bottom)
+                x, acc, raw, cost = self._solve_square_compiled(problem, top, bottom)
+                if raw is not None:
+                    measured["residual_rows"] = raw
+                if cost is not None:
+                    measured["cost"] = cost
             else:
                 scale = self.data_scale(problem, bottom)
                 x, acc = self.solve_checked(top, bottom, data_scale=scale)
@@ -739,7 +760,7 @@ class KKTSystem:
         else:
             x = self.solve_scaled(top, bottom)
         N = lay.n_control
-        return x[:N].reshape(lay.k, lay.degree + 1, problem.dim), x[N:], raw
+        return x[:N].reshape(lay.k, lay.degree + 1, problem.dim), x[N:], measured
 
     def target_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Unscaled right-hand sides ``(top (N, m), bottom (rows, m))`` of unit field vectors.

@@ -222,24 +222,27 @@ def test_factors_kept_past_their_system_keep_the_band(monkeypatch) -> None:
 
 
 @numba_only
-def test_solve_workspace_is_never_part_of_an_answer(monkeypatch) -> None:
-    """The compiled square solve's workspace is reused call after call; no answer views it,
-    so earlier answers stay as they were when later ones are solved."""
-    from btd_qp import KKTSystem, kkt
+def test_answers_of_one_system_never_share_memory(monkeypatch) -> None:
+    """Answers solved one after another, by one system and by several, are each their own:
+    the earlier ones stay as they were when later ones are solved, and no two share memory
+    (nor any with the factors)."""
+    from btd_qp import KKTSystem
 
     monkeypatch.setenv(_accel.ENV, "numba")
-    monkeypatch.setattr(kkt, "_SPARE_T", [])
     cases = _square_cases(31, 32, 33)
     systems = [KKTSystem(layout) for layout, _ in cases]
     answers = [s.solve_problem(c[1]) for s, c in zip(systems, cases, strict=True)]
-    kept = [[a.copy() for a in ans] for ans in answers]
-    (work,) = kkt._SPARE_T
+    kept = [[a.copy() for a in ans[:2]] for ans in answers]
     for system, (_, problem) in zip(systems[::-1], cases[::-1], strict=True):
-        system.solve_problem(problem)
-    assert [_address(w) for w in kkt._SPARE_T] == [_address(work)]  # the same one reused
-    for ans, copies in zip(answers, kept, strict=True):
-        for got, want in zip(ans, copies, strict=True):
-            assert not np.shares_memory(got, work)
+        answers.append(system.solve_problem(problem))
+    for i, one in enumerate(answers):
+        mine = [a for a in one if a is not None]  # ε, μ (one array) and the row residuals
+        assert not any(np.shares_memory(a, s._square.lu) for a in mine for s in systems)
+        for other in answers[i + 1 :]:
+            theirs = [b for b in other if b is not None]
+            assert not any(np.shares_memory(a, b) for a in mine for b in theirs)
+    for ans, copies in zip(answers, kept, strict=False):
+        for got, want in zip(ans[:2], copies, strict=True):
             np.testing.assert_array_equal(got, want)
 
 

@@ -199,7 +199,7 @@ def test_fused_compiled_solve_and_check_equal_the_separate_ones(monkeypatch, opt
     fast = KKTSystem(prob.layout)
     assert fast.method == "banded LU of A" and fast._nb is not None
     top, bottom = prob.cost_linear(), prob.equality_rhs()
-    x, acc, raw = fast._solve_square_compiled(prob, top, bottom)
+    x, acc, raw, cost = fast._solve_square_compiled(prob, top, bottom)
     want = slow.solve_scaled(top, bottom)
     assert np.abs(x - want).max() <= 1e-12 * np.abs(want).max()
     rhs = slow.scaled_rhs(top, bottom)
@@ -212,6 +212,12 @@ def test_fused_compiled_solve_and_check_equal_the_separate_ones(monkeypatch, opt
     unscaled = np.abs(prob.layout.A @ eps - bottom).max(axis=1)
     np.testing.assert_allclose(raw, unscaled, rtol=0, atol=1e-12 * np.abs(bottom).max())
     assert prob.layout.residuals_by_family(raw) == pytest.approx(prob.residuals(eps), abs=1e-12)
+    # no soft targets: the cost summed on the way is the problem's, to the last bit, and
+    # εᵀMε with the sparse M to 1e-12
+    assert cost == prob.cost(eps.reshape(k, 3, 2))
+    gram = block_diagonal(prob.layout.cost_blocks)
+    direct = sum(float(eps[:, c] @ (gram @ eps[:, c])) for c in range(2))
+    assert abs(cost - direct) <= 1e-12 * direct
     # a perturbed point: large residuals, found alike
     bent = x * (1.0 + 1e-6 * rng.normal(size=x.shape))
     a_f, a_s = (

@@ -60,7 +60,7 @@ class KKTHandle:
             if self._system is None:
                 self._system = KKTSystem(program.problem.layout)
             t1 = time.perf_counter()
-            eps, mu, rows = self._system.solve_problem(program.problem)
+            eps, mu, measured = self._system.solve_measured(program.problem)
             t2 = time.perf_counter()
             # the scaled program's multipliers are the scaled system's μ (the program scales
             # as KKTSystem does: btd_qp.qp), per coordinate, C order
@@ -68,8 +68,8 @@ class KKTHandle:
                 "factorisation": "dense LU" if self._system._dense_inv is not None else "banded LU",
                 "checked_by": "KKTSystem",
             }
-            if rows is not None:  # measured by the check: the result's residuals reuse them
-                info["residual_rows"] = rows
+            # measured by the check (the residuals per row, the cost): the result reuses them
+            info.update(measured)
             return Solution(
                 x=eps.ravel(),
                 status=Status.OPTIMAL,
