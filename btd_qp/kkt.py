@@ -99,7 +99,7 @@ class _Banded:
     piv: NDArray[np.int32]
 
 
-# The band of the compiled square factorisation (btd_qp._numba_kernels.square_factor) is
+# The band of the banded factorisations (LAPACK's or the compiled square_factor) is
 # reused between calls (memory already touched is faster to fill than fresh pages: their
 # first touch costs as much as the fill), owned by one system at a time: lent through a
 # _Lease, it comes back only when no array made from it (the factors of a KKTSystem, any
@@ -142,6 +142,18 @@ def _give_back(pool: list[NDArray[np.float64]], buffer: NDArray[np.float64]) -> 
     if pool and pool[-1].size >= buffer.size:
         return
     pool[:] = [buffer]
+
+
+def _band_buffer(rows: int, width: int) -> NDArray[np.float64]:
+    """A zero band (rows, width), C order, on the spare band buffer when it is free and long
+    enough, else on a new one; lent either way (LAPACK's dgbtrf factorises its transpose in
+    place, so the factors are views of it)."""
+    work = _borrow(_SPARE)
+    if work.shape[0] < rows * width:
+        work = _lend(np.empty(rows * width), _SPARE)
+    ab_t = work[: rows * width].reshape(rows, width)
+    ab_t[:] = 0.0
+    return ab_t
 
 
 def _borrow(pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
@@ -296,7 +308,7 @@ class KKTSystem:
         offset += lower + upper
         offset += j * small(width)
         data = ra.data * np.repeat(self._r, counts)
-        ab_t = np.zeros((ra.shape[0], width))
+        ab_t = _band_buffer(ra.shape[0], width)
         ab_t.reshape(-1)[offset] = data
         del offset, data
         return self._factor(ab_t, lower, upper, perm, inv)
@@ -365,7 +377,7 @@ class KKTSystem:
         # gbtrf storage, Fortran order: `lower` extra rows on top for the fill-in of partial
         # pivoting. Filled through its C-ordered transpose, one contiguous row per column.
         width = 2 * lower + upper + 1
-        ab_t = np.zeros((self.size, width))
+        ab_t = _band_buffer(self.size, width)
         ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = vals  # no duplicates
         return self._factor(ab_t, lower, upper, perm, inv)
 
@@ -526,7 +538,7 @@ class KKTSystem:
             prow = _row_max(res_bot)
             prow /= pscale
             primal = float(prow.max(initial=0.0))
-            pcol = res_bot.max(axis=0, initial=0.0) / pscale
+            pcol = _col_max(res_bot) / pscale
             # stationarity rows, normwise: ‖2cM‖‖ε‖ + ‖(RA)ᵀ‖‖μ‖ + ‖cq‖ (max norms)
             norm_m2, norm_ra_t = self._block_norms
             dscale = max(
@@ -535,7 +547,7 @@ class KKTSystem:
                 + float(np.abs(rhs[:N]).max(initial=0.0)),
                 tiny,
             )
-            dcol = res_top.max(axis=0, initial=0.0) / dscale
+            dcol = _col_max(res_top) / dscale
             dual = float(dcol.max(initial=0.0))
         return _accuracy(primal, dual, prow, pcol, dcol)
 
@@ -840,6 +852,16 @@ def _row_max(a: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.maximum(a[:, 0], 0.0)
     for c in range(1, a.shape[1]):
         np.maximum(out, a[:, c], out=out)
+    return out
+
+
+def _col_max(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``a.max(axis=0, initial=0.0)`` of an (n, p) array with few columns, one strided column
+    at a time (numpy's reduction across the rows of a C-ordered array is ~10x slower; NaN
+    propagates alike)."""
+    out = np.empty(a.shape[1])
+    for c in range(a.shape[1]):
+        out[c] = a[:, c].max(initial=0.0)
     return out
 
 

@@ -99,9 +99,14 @@ def _address(a: np.ndarray) -> int:
     return a.__array_interface__["data"][0]
 
 
+def _factors(system) -> np.ndarray:
+    """The banded LU factors of a system (of ``A`` when square, else of ``D``)."""
+    return (system._square or system._banded).lu
+
+
 def _band_address(system) -> int:
-    """Where the factors of a compiled square system start (the band buffer)."""
-    return _address(system._square.lu)
+    """Where the factors of a banded system start (the band buffer)."""
+    return _address(_factors(system))
 
 
 def _square_cases(*seeds: int, k: int = 50):
@@ -109,16 +114,16 @@ def _square_cases(*seeds: int, k: int = 50):
     return [_closed_form_case(2, {}, "square", seed=s, k=k) for s in seeds]
 
 
-@numba_only
-def test_spare_band_is_reused_only_when_free(monkeypatch) -> None:
-    """The compiled square factorisation refills the band buffer of the last system once it
-    is discarded, never one whose factors are alive: every system keeps its own answer,
-    equal to that of a fresh buffer."""
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_spare_band_is_reused_only_when_free(monkeypatch, mode) -> None:
+    """The square factorisation (LAPACK's or the compiled one) refills the band buffer of the
+    last system once it is discarded, never one whose factors are alive: every system keeps
+    its own answer, equal to that of a fresh buffer."""
     import gc
 
     from btd_qp import KKTSystem, kkt
 
-    monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setenv(_accel.ENV, mode)
     monkeypatch.setattr(kkt, "_SPARE", [])
     (layout, problem), (other, _) = _square_cases(5, 7)
     small, p_small = _closed_form_case(2, {}, "square", seed=6, k=30)
@@ -143,8 +148,8 @@ def test_spare_band_is_reused_only_when_free(monkeypatch) -> None:
         np.testing.assert_array_equal(got, ref)
 
 
-@numba_only
-def test_two_live_systems_never_share_or_overwrite_a_band(monkeypatch) -> None:
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_two_live_systems_never_share_or_overwrite_a_band(monkeypatch, mode) -> None:
     """Systems alive at once each own their band, however many are made and dropped between
     them: the factors of both stay bit for bit those they were made with, and so do their
     answers (each equal to a system built on a fresh buffer)."""
@@ -152,30 +157,31 @@ def test_two_live_systems_never_share_or_overwrite_a_band(monkeypatch) -> None:
 
     from btd_qp import KKTSystem, kkt
 
-    monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setenv(_accel.ENV, mode)
     monkeypatch.setattr(kkt, "_SPARE", [])
-    cases = _square_cases(11, 12, 13, 14)
-    a, b = KKTSystem(cases[0][0]), KKTSystem(cases[1][0])
-    kept = [s._square.lu.copy() for s in (a, b)]
-    answers = [s.solve(c[1]) for s, c in zip((a, b), cases[:2], strict=True)]
-    assert not np.shares_memory(a._square.lu, b._square.lu)
-    for layout, _ in cases[2:] * 3:  # made and dropped while a and b live
+    free = [_closed_form_case(3, {}, "free", seed=s, k=50) for s in (15, 16)]
+    cases = _square_cases(11, 12, 13, 14) + free  # banded LU of A, and of D
+    a, b = KKTSystem(cases[0][0]), KKTSystem(cases[4][0])
+    kept = [_factors(s).copy() for s in (a, b)]
+    answers = [s.solve(c[1]) for s, c in zip((a, b), cases[::4], strict=True)]
+    assert not np.shares_memory(_factors(a), _factors(b))
+    for layout, _ in (cases[1:4] + cases[5:]) * 2:  # made and dropped while a and b live
         temp = KKTSystem(layout)
         for live in (a, b):
-            assert not np.shares_memory(temp._square.lu, live._square.lu)
+            assert not np.shares_memory(_factors(temp), _factors(live))
         del temp
         gc.collect()
-    for system, lu, (layout, problem), want in zip((a, b), kept, cases[:2], answers, strict=True):
-        np.testing.assert_array_equal(system._square.lu, lu)
+    for system, lu, (layout, problem), want in zip((a, b), kept, cases[::4], answers, strict=True):
+        np.testing.assert_array_equal(_factors(system), lu)
         monkeypatch.setattr(kkt, "_SPARE", [])
         fresh = KKTSystem(layout)
-        np.testing.assert_array_equal(fresh._square.lu, lu)
+        np.testing.assert_array_equal(_factors(fresh), lu)
         for got, ref in zip(system.solve(problem), want, strict=True):
             np.testing.assert_array_equal(got, ref)
 
 
-@numba_only
-def test_factors_kept_past_their_system_keep_the_band(monkeypatch) -> None:
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_factors_kept_past_their_system_keep_the_band(monkeypatch, mode) -> None:
     """The band comes back only when no array made from it is left, not when its system
     goes: factors (or views of them) kept after the system is dropped, or a system kept
     alive by a reference cycle until a collection, are never refilled."""
@@ -183,12 +189,12 @@ def test_factors_kept_past_their_system_keep_the_band(monkeypatch) -> None:
 
     from btd_qp import KKTSystem, kkt
 
-    monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setenv(_accel.ENV, mode)
     monkeypatch.setattr(kkt, "_SPARE", [])
     (layout, _), (other, _) = _square_cases(21, 22)
     system = KKTSystem(layout)
     lu = system._square.lu
-    view = system._square_system[0][1:]  # a view of a view, as the compiled solve takes it
+    view = system._square.lu.T[1:]  # a view of a view (the compiled solve takes lu.T)
     kept = lu.copy()
     held = _band_address(system)
     del system
