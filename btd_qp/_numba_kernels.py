@@ -337,16 +337,15 @@ def square_factor(
         start[s + 1] += start[s]
     perm = np.empty(n, np.int64)
     inv = np.empty(n, np.int64)
+    lower = 0
+    upper = 0
     for i in range(n):
         pos = start[key[i]]
         start[key[i]] = pos + 1
         perm[pos] = i
         inv[i] = pos
-    lower = 0
-    upper = 0
-    for i in range(n):
-        for q in range(a_ptr[i], a_ptr[i + 1]):
-            off = inv[i] - a_ind[q]
+        for q in range(a_ptr[i], a_ptr[i + 1]):  # the band: row (in its new place) − column
+            off = pos - a_ind[q]
             lower = max(lower, off)
             upper = max(upper, -off)
     width = 2 * lower + upper + 1
