@@ -363,17 +363,19 @@ def square_factor(
         )
     ab_t = work[: n * width].reshape((n, width))
     ab_t[:] = 0.0
-    cols = np.zeros(n)
     for i in range(n):
         ri = r[i]
         for q in range(a_ptr[i], a_ptr[i + 1]):
             j = a_ind[q]
-            v = a_data[q] * ri
-            ab_t[j, lower + upper + inv[i] - j] = v
-            cols[j] += abs(v)
+            ab_t[j, lower + upper + inv[i] - j] = a_data[q] * ri
+    # column j of RA is row j of the band (before the factorisation): its absolute sum, in
+    # the band's row order, without an array of column sums
     a_max = 0.0
     for j in range(n):
-        a_max = max(a_max, cols[j])
+        acc = 0.0
+        for w in range(width):
+            acc += abs(ab_t[j, w])
+        a_max = max(a_max, acc)
     m_max = _block_norm(blocks)
     piv, info = band_factor(ab_t, lower, upper)
     return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max
