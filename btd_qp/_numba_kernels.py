@@ -237,35 +237,30 @@ def square_solve(system: tuple, rhs: np.ndarray) -> np.ndarray:  # pragma: no co
         for c in range(p):
             eps[i, c] = rhs[n + perm[i], c]
             t[i, c] = rhs[i, c]
-    _square_solve_into(system, out, t, t[:0])
+    _square_solve_into(system, out, t)
     return out
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
 def _square_solve_into(
-    system: tuple, out: np.ndarray, t: np.ndarray, m_eps: np.ndarray
+    system: tuple, out: np.ndarray, t: np.ndarray
 ) -> None:  # pragma: no cover - compiled
     """The square shortcut's two solves (``system`` as :func:`square_solve` takes it) into
     ``out = [ε; μ]`` (2N, p): ``out[:N]`` holds the constraint rows' right-hand side in
     ``perm`` order and becomes ``ε``; ``t`` (N, p) holds the cost rows' and becomes ``P μ``,
-    solved from ``(RA)ᵀ μ = t − 2c·M ε``. ``m_eps`` (N, p), unless empty, receives the
-    products ``M ε`` (for the check: the same numbers)."""
+    solved from ``(RA)ᵀ μ = t − 2c·M ε``."""
     lu_t, kl, ku, piv, perm, blocks, c = system
     c2 = 2.0 * c
     n = t.shape[0]
     p = t.shape[1]
     eps = out[:n]
     k, n1 = blocks.shape[0], blocks.shape[1]
-    keep = m_eps.shape[0] > 0
     band_solve(lu_t, kl, ku, piv, eps, False)
     for s in range(k):
         for a in range(n1):
             j = s * n1 + a
             for c in range(p):
-                me = _segment_dot(blocks, eps, s, a, c)
-                if keep:
-                    m_eps[j, c] = me
-                t[j, c] = t[j, c] - c2 * me
+                t[j, c] = t[j, c] - c2 * _segment_dot(blocks, eps, s, a, c)
     band_solve(lu_t, kl, ku, piv, t, True)
     for i in range(n):
         for c in range(p):
@@ -390,28 +385,29 @@ def square_solve_checked(
     a_data: np.ndarray,
     a_ind: np.ndarray,
     a_ptr: np.ndarray,
+    work: np.ndarray,
 ) -> tuple:  # pragma: no cover - compiled
     """The square shortcut's solve (:func:`square_solve`, ``system`` as it takes it) for
     *unscaled* right-hand sides ``top`` (N, p; or (0, p): zeros, none read) and ``bottom``
-    (N, p), with its residual check (:func:`kkt_residuals`) in the same call, ``A`` (CSR) and
-    the row scales ``r`` (N,) given; the products summed in the order of
-    :func:`kkt_residuals`. (A workspace reused between calls was measured slower at
-    k = 10⁵: a large block kept by the process changes how glibc's allocator returns the
-    freed results to the system, and the next call faults more pages than it saves.)
+    (N, p), the workspace ``work`` (1-D, of length ≥ N·p, else one is made; no array returned
+    views it), with its residual check (:func:`kkt_residuals`) in the same call, ``A`` (CSR)
+    and the row scales ``r`` (N,) given; the products summed in the order of
+    :func:`kkt_residuals`.
 
     The scaled system's right-hand side is ``[c·top; r·bottom]``. Returns ``(x, prow,
     pcol, tcol, raw, max_eps, max_mu, max_ctop, max_rbottom, finite, cost)``: ``x = [ε; μ]``
     (2N, p); the constraint rows' largest scaled residual ``|rᵢ(Aε)ᵢ − rᵢ bottomᵢ|`` per row
-    and per column; the stationarity rows' ``|c2 (Mε)_j + (Aᵀ(rμ))_j − c·top_j|``
-    per column; ``raw``, the constraint rows' largest *unscaled* residual
-    ``|(Aε)ᵢ − bottomᵢ|`` per row; the largest ``|ε|``, ``|μ|``, ``|c·top|``,
-    ``|r·bottom|``; whether ``x`` is finite; and ``Σ_c ε_cᵀ M ε_c`` for the blocks of
-    ``M`` given (:func:`block_cost`'s sum, in its order).
+    and per column; the stationarity rows' ``|c2 (Mε)_j + (Aᵀ(rμ))_j − c·top_j|`` per
+    column; ``raw``, the constraint rows' largest *unscaled* residual ``|(Aε)ᵢ − bottomᵢ|``
+    per row; the largest ``|ε|``, ``|μ|``, ``|c·top|``, ``|r·bottom|``; whether ``x`` is
+    finite; and ``Σ_c ε_cᵀ M ε_c`` for the blocks of ``M`` given (:func:`block_cost`'s sum,
+    in its order).
     """
-    perm, c = system[4], system[6]
+    perm, blocks, c = system[4], system[5], system[6]
     c2 = 2.0 * c
     n = perm.shape[0]
     p = bottom.shape[1]
+    k, n1 = blocks.shape[0], blocks.shape[1]
     out = np.empty((2 * n, p))
     eps = out[:n]  # ε is solved in place
     max_rb = 0.0
@@ -422,10 +418,9 @@ def square_solve_checked(
             v = ri * bottom[src, col]
             eps[i, col] = v
             max_rb = max(max_rb, abs(v))
-    work = np.empty((2 * p + 1) * n)  # t, M ε, the per-row residuals
+    if work.shape[0] < n * p:
+        work = np.empty(n * p)
     t = work[: n * p].reshape((n, p))
-    m_eps = work[n * p : 2 * n * p].reshape((n, p))  # M ε, from the solve, for the check
-    prow_w = work[2 * n * p : (2 * p + 1) * n]
     has_top = top.shape[0] > 0
     max_ct = 0.0
     for j in range(n):
@@ -433,8 +428,9 @@ def square_solve_checked(
             ct = c * top[j, col] if has_top else 0.0
             max_ct = max(max_ct, abs(ct))
             t[j, col] = ct
-    _square_solve_into(system, out, t, m_eps)
-    # the residuals of x, from A (CSR) and the products M ε
+    _square_solve_into(system, out, t)
+    # the residuals of x, from A (CSR) and the blocks of M
+    prow = np.empty(n)
     raw = np.empty(n)
     pcol = np.zeros(p)
     tcol = np.zeros(p)
@@ -466,26 +462,29 @@ def square_solve_checked(
                 max_mu = mu
             elif not mu <= max_mu:  # NaN
                 finite = False
-        prow_w[i] = worst
+        prow[i] = worst
         raw[i] = worst_raw
     cost = 0.0
-    for j in range(n):
-        for col in range(p):
-            me = m_eps[j, col]
-            e = out[j, col]
-            cost += e * me  # block_cost's order: segment, row, column
-            res = c2 * me + grad[j, col]
-            if has_top:
-                res -= c * top[j, col]
-            res = abs(res)
-            tcol[col] = max(tcol[col], res)
-            e = abs(e)
-            if e > max_eps:
-                max_eps = e
-            elif not e <= max_eps:  # NaN
-                finite = False
+    for s in range(k):
+        base = s * n1
+        for a in range(n1):
+            j = base + a
+            for col in range(p):
+                me = _segment_dot(blocks, out, s, a, col)
+                e = out[j, col]
+                cost += e * me  # block_cost's order: segment, row, column
+                res = c2 * me + grad[j, col]
+                if has_top:
+                    res -= c * top[j, col]
+                res = abs(res)
+                tcol[col] = max(tcol[col], res)
+                e = abs(e)
+                if e > max_eps:
+                    max_eps = e
+                elif not e <= max_eps:  # NaN
+                    finite = False
     finite = finite and max_eps < np.inf and max_mu < np.inf
-    return out, prow_w, pcol, tcol, raw, max_eps, max_mu, max_ct, max_rb, finite, cost
+    return out, prow, pcol, tcol, raw, max_eps, max_mu, max_ct, max_rb, finite, cost
 
 
 # ---------------------------------------------------------------- the layout and the problem
@@ -704,7 +703,7 @@ def warm_up() -> None:
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))
     system = (lu_t, kl, ku, piv, perm, blocks, 1.0)
     for given_top in (top, np.zeros((0, 1))):  # soft targets, or none
-        square_solve_checked(system, r, given_top, bottom, one, ind, ptr)
+        square_solve_checked(system, r, given_top, bottom, one, ind, ptr, np.empty(1))
     seg = np.zeros(1, np.int64)
     for basis in (ro(np.ones((1, 2))), np.ones((1, 2))):  # all targets hard, or some
         ind2, ptr2, key2 = np.zeros(8, np.int32), np.zeros(4, np.int32), np.zeros(3, np.int64)

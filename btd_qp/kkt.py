@@ -106,6 +106,9 @@ class _Banded:
 # view of them, wherever kept) is left. Taking it off the list (list.pop) is atomic: one
 # thread at a time gets it.
 _SPARE: list[NDArray[np.float64]] = []
+# The workspace of the compiled square solve (square_solve_checked): no array that kernel
+# returns views it, so it is taken off this list for the call and put back after.
+_SPARE_T: list[NDArray[np.float64]] = []
 _NO_SPARE = np.empty(0)
 _NO_TOP = np.zeros((0, 1))  # the compiled square solve without soft targets: top is zero
 
@@ -634,12 +637,19 @@ class KKTSystem:
         A = self._A
         # no soft targets: a zero top is not read (nor formed: fresh zero pages cost faults)
         given = np.ascontiguousarray(top) if top is not None else _NO_TOP
+        try:  # this call's own: off the list until it is done
+            work = _SPARE_T.pop()
+        except IndexError:
+            work = _NO_SPARE
+        if work.shape[0] < bottom.size:
+            work = np.empty(bottom.size)
         x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite, cost = (
             self._nb.square_solve_checked(
                 system, self._r, given, np.ascontiguousarray(bottom),
-                A.data, A.indices, A.indptr,
+                A.data, A.indices, A.indptr, work,
             )
         )  # fmt: skip
+        _give_back(_SPARE_T, work)  # nothing returned views it
         scale = self.data_scale(problem, bottom, scaled_max=max_rb)
         acc = self._reduce(prow, pcol, tcol, max_eps, max_mu, max_top, finite, scale)
         if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:

@@ -228,19 +228,24 @@ def test_factors_kept_past_their_system_keep_the_band(monkeypatch, mode) -> None
 
 
 @numba_only
-def test_answers_of_one_system_never_share_memory(monkeypatch) -> None:
-    """Answers solved one after another, by one system and by several, are each their own:
-    the earlier ones stay as they were when later ones are solved, and no two share memory
-    (nor any with the factors)."""
-    from btd_qp import KKTSystem
+def test_answers_never_share_memory_with_the_reused_workspace(monkeypatch) -> None:
+    """The compiled square solve's workspace is reused call after call; answers solved one
+    after another, by one system and by several, are each their own: the earlier ones stay
+    as they were when later ones are solved, and none shares memory with another, with the
+    workspace or with the factors."""
+    from btd_qp import KKTSystem, kkt
 
     monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setattr(kkt, "_SPARE_T", [])
     cases = _square_cases(31, 32, 33)
     systems = [KKTSystem(layout) for layout, _ in cases]
     answers = [s.solve_problem(c[1]) for s, c in zip(systems, cases, strict=True)]
     kept = [[a.copy() for a in ans[:2]] for ans in answers]
+    (work,) = kkt._SPARE_T
     for system, (_, problem) in zip(systems[::-1], cases[::-1], strict=True):
         answers.append(system.solve_problem(problem))
+    assert [_address(w) for w in kkt._SPARE_T] == [_address(work)]  # the same one reused
+    assert not any(np.shares_memory(a, work) for ans in answers for a in ans if a is not None)
     for i, one in enumerate(answers):
         mine = [a for a in one if a is not None]  # ε, μ (one array) and the row residuals
         assert not any(np.shares_memory(a, s._square.lu) for a in mine for s in systems)
