@@ -54,10 +54,12 @@ _DERIVATIVE_NAMES = {0: "position", 1: "velocity", 2: "acceleration", 3: "jerk"}
 def block_diagonal(blocks: NDArray[np.float64]) -> sp.csr_matrix:
     """Sparse block-diagonal matrix from a stack of equal blocks, shape (k, a, b) -> (ka, kb)."""
     k, a, b = blocks.shape
-    # CSR directly: row i of block l holds columns l·b … l·b+b−1 (no COO conversion)
-    base_c = np.arange(k)[:, None, None] * b + np.arange(b)[None, None, :]
+    # CSR directly: row i of block l holds columns l·b … l·b+b−1 (no COO conversion), with
+    # the index type scipy would convert to (int32 while it fits: no conversion pass)
+    index = np.int32 if k * a * b < 2**31 and k * b < 2**31 else np.int64
+    base_c = np.arange(k, dtype=index)[:, None, None] * index(b) + np.arange(b, dtype=index)
     indices = np.broadcast_to(base_c, blocks.shape).ravel()
-    indptr = np.arange(k * a + 1) * b
+    indptr = np.arange(k * a + 1, dtype=index) * index(b)
     return sp.csr_matrix(
         (np.ascontiguousarray(blocks).ravel(), indices, indptr), shape=(k * a, k * b)
     )
