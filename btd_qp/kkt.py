@@ -500,59 +500,92 @@ class KKTSystem:
         Accuracy
         """
         N = self.layout.n_control
-        tiny = np.finfo(float).tiny
-        if columns != "sum" and self._nb is not None:
-            return self._accuracy_compiled(x, rhs, data_scale)
+        if columns != "sum":
+            if self._nb is not None:
+                return self._accuracy_compiled(x, rhs, data_scale)
+            return self._accuracy_max(x, rhs, data_scale)[0]
         eps, mu = x[:N], x[N:]
-        res_top = self._m2_dot(eps)  # |2cMε + (RA)ᵀμ − rhs|, in place
-        res_top += self._ra_t_dot(mu)
-        res_top -= rhs[:N]
-        np.abs(res_top, out=res_top)
+        res_top = self._stationarity_residual(eps, mu, rhs[:N])
         res_bot = self._ra_dot(eps)  # |RAε − rhs|, in place
         res_bot -= rhs[N:]
         np.abs(res_bot, out=res_bot)
-        if columns == "sum":
-            res = np.concatenate([res_top, res_bot])
-            # sizes of the stationarity rows' terms, componentwise (the constraint rows are
-            # measured against the inputs, below); the bottom block is unused
-            abs_m2, abs_ra_t = self._abs_blocks
-            size = np.zeros_like(x)
-            size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
-            # A solution map: column j answers a unit input.
-            # The worst case over inputs with max |input| = 1 is the row sum of the
-            # column-normalised residuals. Constraint rows are measured against the input
-            # alone (conservative: one input may have a large response, another a small one).
-            # Inputs on constraint rows are sized in their scaled units (metres); inputs that
-            # enter only the cost (a soft target's vector) are unit vectors of 1 m.
-            size_in = np.abs(rhs[N:]).max(axis=0, initial=0.0)
-            w = 1.0 / np.where(size_in > 0, size_in, 1.0)
-            res, size = res * w, size * w
-            prow = res[N:].sum(axis=1)
-            primal = float(prow.max(initial=0.0))
-            pcol = res[N:].max(axis=0, initial=0.0)
-            dscale = max(1.0, float(size[:N].sum(axis=1).max(initial=0.0)))
-            dual = float(res[:N].sum(axis=1).max(initial=0.0)) / dscale
-            dcol = res[:N].max(axis=0, initial=0.0) / np.maximum(
-                size[:N].max(axis=0, initial=0.0), 1.0
-            )
-        else:
-            given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
-            pscale = max(given, tiny)
-            prow = _row_max(res_bot)
-            prow /= pscale
-            primal = float(prow.max(initial=0.0))
-            pcol = _col_max(res_bot) / pscale
-            # stationarity rows, normwise: ‖2cM‖‖ε‖ + ‖(RA)ᵀ‖‖μ‖ + ‖cq‖ (max norms)
-            norm_m2, norm_ra_t = self._block_norms
-            dscale = max(
-                norm_m2 * float(np.abs(eps).max(initial=0.0))
-                + norm_ra_t * float(np.abs(mu).max(initial=0.0))
-                + float(np.abs(rhs[:N]).max(initial=0.0)),
-                tiny,
-            )
-            dcol = _col_max(res_top) / dscale
-            dual = float(dcol.max(initial=0.0))
+        res = np.concatenate([res_top, res_bot])
+        # sizes of the stationarity rows' terms, componentwise (the constraint rows are
+        # measured against the inputs, below); the bottom block is unused
+        abs_m2, abs_ra_t = self._abs_blocks
+        size = np.zeros_like(x)
+        size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
+        # A solution map: column j answers a unit input.
+        # The worst case over inputs with max |input| = 1 is the row sum of the
+        # column-normalised residuals. Constraint rows are measured against the input
+        # alone (conservative: one input may have a large response, another a small one).
+        # Inputs on constraint rows are sized in their scaled units (metres); inputs that
+        # enter only the cost (a soft target's vector) are unit vectors of 1 m.
+        size_in = np.abs(rhs[N:]).max(axis=0, initial=0.0)
+        w = 1.0 / np.where(size_in > 0, size_in, 1.0)
+        res, size = res * w, size * w
+        prow = res[N:].sum(axis=1)
+        primal = float(prow.max(initial=0.0))
+        pcol = res[N:].max(axis=0, initial=0.0)
+        dscale = max(1.0, float(size[:N].sum(axis=1).max(initial=0.0)))
+        dual = float(res[:N].sum(axis=1).max(initial=0.0)) / dscale
+        dcol = res[:N].max(axis=0, initial=0.0) / np.maximum(size[:N].max(axis=0, initial=0.0), 1.0)
         return _accuracy(primal, dual, prow, pcol, dcol)
+
+    def _stationarity_residual(
+        self, eps: NDArray[np.float64], mu: NDArray[np.float64], top: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """``|2cMε + (RA)ᵀμ − top|`` (a new array, (N, p))."""
+        res = self._m2_dot(eps)  # in place from here
+        res += self._ra_t_dot(mu)
+        res -= top
+        np.abs(res, out=res)
+        return res
+
+    def _accuracy_max(
+        self,
+        x: _Array,
+        rhs: _Array,
+        data_scale: float | None,
+        bottom: _Array | None = None,
+    ) -> tuple[Accuracy, NDArray[np.float64] | None]:
+        """:meth:`accuracy` with ``columns="max"`` (numpy) and, given the unscaled ``bottom``
+        (rows, p) whose scaled rows are ``rhs[N:]``, the constraint rows' largest unscaled
+        residual ``max_c |(Aε − bottom)_{i,c}|`` per row, shape (rows,), from the same
+        product ``Aε`` (:meth:`DeformationProblem.residuals`'s numbers)."""
+        N = self.layout.n_control
+        tiny = np.finfo(float).tiny
+        eps, mu = x[:N], x[N:]
+        res_top = self._stationarity_residual(eps, mu, rhs[:N])
+        a_eps = self._A @ eps
+        raw = None
+        if bottom is not None:  # column by column: one (rows,) temporary
+            raw = np.zeros(a_eps.shape[0])
+            diff = np.empty(a_eps.shape[0])
+            for c in range(a_eps.shape[1]):
+                np.subtract(a_eps[:, c], bottom[:, c], out=diff)
+                np.maximum(raw, np.abs(diff, out=diff), out=raw)
+        res_bot = a_eps  # |RAε − rhs|, in place (RAε as _ra_dot forms it)
+        res_bot *= self._r[:, None]
+        res_bot -= rhs[N:]
+        np.abs(res_bot, out=res_bot)
+        given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
+        pscale = max(given, tiny)
+        prow = _row_max(res_bot)
+        prow /= pscale
+        primal = float(prow.max(initial=0.0))
+        pcol = _col_max(res_bot) / pscale
+        # stationarity rows, normwise: ‖2cM‖‖ε‖ + ‖(RA)ᵀ‖‖μ‖ + ‖cq‖ (max norms)
+        norm_m2, norm_ra_t = self._block_norms
+        dscale = max(
+            norm_m2 * float(np.abs(eps).max(initial=0.0))
+            + norm_ra_t * float(np.abs(mu).max(initial=0.0))
+            + float(np.abs(rhs[:N]).max(initial=0.0)),
+            tiny,
+        )
+        dcol = _col_max(res_top) / dscale
+        dual = float(dcol.max(initial=0.0))
+        return _accuracy(primal, dual, prow, pcol, dcol), raw
 
     def _accuracy_compiled(
         self, x: NDArray[np.float64], rhs: NDArray[np.float64], data_scale: float | None
@@ -717,7 +750,7 @@ class KKTSystem:
         eps : ndarray, shape (k, n+1, d)
         mu : ndarray, shape (rows, d)
         residual_rows : ndarray, shape (rows,), or None
-            ``max_c |(A ε − rhs)_{i,c}|`` (m, m/s) from the compiled check, else ``None``.
+            ``max_c |(A ε − rhs)_{i,c}|`` (m, m/s) from the check, else ``None``.
 
         Raises
         ------
@@ -737,10 +770,11 @@ class KKTSystem:
         eps : ndarray, shape (k, n+1, d)
         mu : ndarray, shape (rows, d)
         measured : dict
-            From the compiled check of the square shortcut: ``"residual_rows"``, the
-            constraint rows' largest residual per row (unscaled, shape (rows,)), and, without
-            soft targets, ``"cost"``, ``problem.cost(eps)`` (the same sum, in the same
-            order); empty otherwise.
+            From the check (unless it refined the answer): ``"residual_rows"``, the
+            constraint rows' largest residual per row (unscaled, shape (rows,)); from the
+            compiled check of the square shortcut without soft targets also ``"cost"``,
+            ``problem.cost(eps)`` (the same sum, in the same order). Empty with
+            ``check=False``.
 
         Raises
         ------
@@ -761,9 +795,19 @@ class KKTSystem:
                     measured["residual_rows"] = raw
                 if cost is not None:
                     measured["cost"] = cost
-            else:
-                scale = self.data_scale(problem, bottom)
-                x, acc = self.solve_checked(top, bottom, data_scale=scale)
+            else:  # solve_checked, the scaled right-hand side formed once
+                rhs = self.scaled_rhs(top, bottom)
+                scale = self.data_scale(problem, scaled_max=_abs_max(rhs[lay.n_control :]))
+                x = self._solve_rhs(rhs)
+                if self._nb is not None:  # the compiled residuals (no rows measured)
+                    acc, raw = self._accuracy_compiled(x, rhs, scale), None
+                else:
+                    acc, raw = self._accuracy_max(x, rhs, scale, bottom)
+                if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:
+                    if raw is not None:
+                        measured["residual_rows"] = raw
+                else:
+                    x, acc = self._refined(x, rhs, acc, "max", scale)
             if acc.worst > ACCURACY_TOL:
                 names = [lay.row_label(int(i)) for i in acc.rows[:4]]
                 close = lay.closest_targets()

@@ -245,3 +245,30 @@ def test_deform_reports_the_residuals_the_compiled_check_measured(monkeypatch) -
     assert got.multipliers == pytest.approx(want.multipliers, rel=1e-9, abs=1e-9)
     moved = got.trajectory(times)
     assert np.abs(moved - targets).max() <= 1e-9 * np.abs(targets).max()
+
+
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+@pytest.mark.parametrize(
+    ("k", "options", "every"),
+    [
+        (120, {}, 1),  # square: the banded LU of A
+        (120, {"soft_weight": 3.0}, 1),
+        (90, {"smoothness": {1: 0.5}}, 2),  # freedom: the banded LU of D
+        (6, {}, 1),  # small: the dense inverse
+    ],
+)
+def test_residuals_and_cost_reported_are_the_problems_own(monkeypatch, mode, k, options, every):
+    """What the check measured on the way (the constraint rows' residuals, and the cost where
+    the compiled check sums it) is reported as is: the result's residuals and cost are, to
+    the last bit, what the problem computes from the result's displacements."""
+    from btd_qp import PiecewiseBezier, _accel, deform
+
+    monkeypatch.setenv(_accel.ENV, mode)
+    traj = PiecewiseBezier.line([0.0, 0.0], [float(k), 1.0], 0.0, float(k), k=k)
+    times = (np.r_[0.0, np.arange(1, k - 1) + 0.5, float(k)])[::every]
+    targets = traj(times) + np.random.default_rng(k).normal(size=(times.size, 2))
+    result = deform(traj, times, targets, **options)
+    eps = result.displacements
+    own = result.problem.residuals(eps)
+    assert {name: result.residuals[name] for name in own} == own  # (soft targets: one more)
+    assert result.cost == result.problem.cost(eps)
