@@ -319,10 +319,11 @@ def square_factor(
     stable counting sort).
 
     Also the check's normwise scales: the largest absolute row sum of ``M`` (its segment
-    blocks) and column sum of ``RA``. Returns ``(ab_t, perm, inv, lower, upper, piv, info,
-    m_max, a_max)``, ``ab_t`` factorised, a view of the first ``n·width`` entries of the
-    buffer ``work`` (1-D; memory already touched is faster to fill than fresh pages). When
-    ``work`` is shorter, nothing is filled: ``info`` is ``−n·width``, the length needed.
+    blocks) and column sum of ``RA``, and the smallest and largest absolute pivot. Returns
+    ``(ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, (d_min, d_max))``, ``ab_t``
+    factorised, a view of the first ``n·width`` entries of the buffer ``work`` (1-D; memory
+    already touched is faster to fill than fresh pages). When ``work`` is shorter, nothing is
+    filled: ``info`` is ``−n·width``, the length needed.
     """
     n = a_ptr.shape[0] - 1
     start = np.zeros(n_keys + 1, np.int64)
@@ -355,6 +356,7 @@ def square_factor(
             -n * width,
             0.0,
             0.0,
+            (0.0, 0.0),
         )
     ab_t = work[: n * width].reshape((n, width))
     ab_t[:] = 0.0
@@ -373,7 +375,16 @@ def square_factor(
         a_max = max(a_max, acc)
     m_max = _block_norm(blocks)
     piv, info = band_factor(ab_t, lower, upper)
-    return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max
+    kv = lower + upper
+    d_min = np.inf
+    d_max = 0.0
+    for j in range(n):  # the pivots' range (a NaN propagates, as numpy's min and max)
+        d = abs(ab_t[j, kv])
+        if d < d_min or d != d:
+            d_min = d
+        if d > d_max or d != d:
+            d_max = d
+    return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, (d_min, d_max)
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -697,7 +708,7 @@ def warm_up() -> None:
     square_solve((lu, 0, 0, piv[:1], perm, blocks, 1.0), col)
     block_norms(blocks, one, ind, ptr, r, 1)
     key = np.zeros(1, np.int64)
-    lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(
+    lu_t, perm, _, kl, ku, piv, _, _, _, _ = square_factor(
         one, ind, ptr, r, key, 1, blocks, np.empty(1)
     )
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))

@@ -809,7 +809,8 @@ def _result(
     lam = None
     n_btd = program.n_btd_rows
     if sol.eq_duals is not None and sol.eq_duals.size >= n_btd:
-        lam = lay.row_scale[:, None] * sol.eq_duals[:n_btd].reshape(lay.n_rows, d) / c
+        lam = lay.row_scale[:, None] * sol.eq_duals[:n_btd].reshape(lay.n_rows, d)
+        lam /= c  # in place: no second (rows, d) temporary
     if evaluation is None:  # the closed form's check may have measured its rows already
         rows = info.pop("residual_rows", None)
         residuals = problem.residuals(eps) if rows is None else lay.residuals_by_family(rows)

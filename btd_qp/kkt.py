@@ -286,17 +286,17 @@ class KKTSystem:
         if self._nb is not None:
             work = _borrow(_SPARE)  # the factors below are views of it: it stays lent
             args = (ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k, self._blocks)
-            ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
+            ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, pivots = self._nb.square_factor(
                 *args, work
             )
             if info < 0:  # the buffer is too short: a new one of the length needed, lent
                 work = _lend(np.empty(-info), _SPARE)
-                ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
-                    *args, work
+                ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, pivots = (
+                    self._nb.square_factor(*args, work)
                 )
             del work
             self._block_norms = (2.0 * self._c * m_max, float(a_max))
-            return self._checked(ab_t.T, piv, info, lower, upper, perm, inv)
+            return self._checked(ab_t.T, piv, info, lower, upper, perm, inv, pivots)
         perm = np.argsort(key, kind="stable")
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
@@ -343,13 +343,17 @@ class KKTSystem:
         upper: int,
         perm: NDArray[np.intp],
         inv: NDArray[np.intp],
+        pivots: tuple[float, float] | None = None,
     ) -> _Banded:
         """The factors, refused (:class:`numpy.linalg.LinAlgError`) at an exactly zero pivot
-        (``info``) or one below 1e-13 of the largest."""
+        (``info``) or one below 1e-13 of the largest (``pivots``: the smallest and largest
+        absolute pivot, if known)."""
         if info != 0:
             raise np.linalg.LinAlgError(f"zero pivot at position {info}")
-        diag = np.abs(lu[lower + upper])
-        if diag.min() <= 1e-13 * diag.max():
+        if pivots is None:
+            diag = np.abs(lu[lower + upper])
+            pivots = (diag.min(), diag.max())
+        if pivots[0] <= 1e-13 * pivots[1]:
             raise np.linalg.LinAlgError("numerically zero pivot")
         return _Banded(perm, inv, lower, upper, lu, piv)
 
