@@ -141,10 +141,16 @@ def _lend(buffer: NDArray[np.float64], pool: list[NDArray[np.float64]]) -> NDArr
 
 
 def _give_back(pool: list[NDArray[np.float64]], buffer: NDArray[np.float64]) -> None:
-    """Put ``buffer`` back in ``pool`` (which keeps one buffer: the larger)."""
-    if pool and pool[-1].size >= buffer.size:
-        return
-    pool[:] = [buffer]
+    """Put ``buffer`` back in ``pool`` (which keeps one buffer: the larger). Called from any
+    thread (finalizers run where the last view dies): another may take or give back a buffer
+    meanwhile, which at worst drops one of two free buffers; only a buffer nothing views ever
+    gets here."""
+    try:
+        kept = pool[-1]
+    except IndexError:  # none, or just taken
+        kept = None
+    if kept is None or kept.size < buffer.size:
+        pool[:] = [buffer]
 
 
 def _band_buffer(rows: int, width: int) -> NDArray[np.float64]:

@@ -227,6 +227,32 @@ def test_factors_kept_past_their_system_keep_the_band(monkeypatch, mode) -> None
     np.testing.assert_array_equal(unrelated._square.lu, KKTSystem(other)._square.lu)
 
 
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_systems_built_in_threads_keep_their_own_bands(monkeypatch, mode) -> None:
+    """Threads building and solving systems at once (the compiled kernels release the GIL)
+    each take a band of their own: every answer is, bit for bit, the one solved alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, mode)
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    cases = _square_cases(41, 42, 43, 44)
+    want = [KKTSystem(layout).solve(problem) for layout, problem in cases]
+
+    def work(i: int) -> bool:
+        layout, problem = cases[i % len(cases)]
+        same = True
+        for _ in range(6):
+            system = KKTSystem(layout)
+            got = system.solve(problem)
+            same &= all(map(np.array_equal, got, want[i % len(cases)]))
+        return same
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(work, range(8)))
+
+
 @numba_only
 def test_answers_never_share_memory_with_the_reused_workspace(monkeypatch) -> None:
     """The compiled square solve's workspace is reused call after call; answers solved one
