@@ -18,6 +18,9 @@ The tolerances are in :data:`FEASIBILITY_TOL`, :data:`OPTIMALITY_TOL` (docs/guar
 
 from __future__ import annotations
 
+import itertools
+import math
+import operator
 import weakref
 from collections import OrderedDict
 from collections.abc import Callable
@@ -73,6 +76,71 @@ _RESOLUTION = 1e3 * np.finfo(float).eps
 _DENSE_P = 400
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
+# The parts of the compiled check's buffer (btd_qp._check_kernels.check), in its order
+_WORK_PARTS = (
+    "values",  # R x (n_rows,)
+    "lin_signed",  # the linear rows (n_lin,) …
+    "lin_res",
+    "lin_scale",
+    "lin_rel",
+    "cone_X",  # every cone's X = F x + g (Σ p·q,)
+    "cone_t",  # per cone (n_c,) …
+    "cone_xnorm",
+    "cone_res",
+    "cone_scale",
+    "cone_rel",
+    "lin_block_rel",  # the maxima per linear block, BTD family and cone batch …
+    "lin_block_res",
+    "btd_rel",
+    "btd_res",
+    "cone_batch_rel",
+    "cone_batch_res",
+    "y",  # the KKT error's scratch: the duals per row (n_rows,), Rᵀy and |R|ᵀ|y| (n,) …
+    "rty",
+    "abs_rty",
+    "ineq_norms",  # the inequality rows' norms, signed residuals and scales (n_ineq,)
+    "ineq_signed",
+    "ineq_scale",
+    "rel_values",  # the figures per source: of relative() (its keys' order), violations()
+    "viol_values",
+)
+_WORK_INDEX = {name: i for i, name in enumerate(_WORK_PARTS)}
+# The plan's arrays packed for the compiled check (btd_qp._check_kernels.check), in its order
+_INT_PARTS = (
+    "_row_of",  # R's entries: rows, columns
+    "_cols",
+    "lin_idx",  # the linear rows, which are inequalities, the equality and inequality rows
+    "ineq_mask",
+    "eq_idx",
+    "ineq_idx",
+    "cone_F_idx",  # the cones' rows of F and c in R, where each cone's rows start
+    "cone_t_idx",
+    "_cone_ptr",
+    "lin_starts",  # the segments of the maxima
+    "btd_order",
+    "btd_starts",
+    "cone_batch_starts",
+    "soft_index",
+    "rel_lin",  # where each maximum goes in the figures per source
+    "rel_btd",
+    "rel_cone",
+    "viol_lin",
+    "viol_cone",
+    "work_cuts",
+)
+_FLOAT_PARTS = (
+    "_data",
+    "_abs",
+    "lin_norms",
+    "lin_floor",
+    "cone_norms",
+    "cone_floor",
+    "btd_unscale",
+)
+
+
+#: :func:`accept`'s default: the check's kernels as ``BTD_QP_ACCELERATOR`` says.
+_FROM_ENV: Any = object()
 
 
 def _load_check() -> Any:
@@ -195,6 +263,8 @@ class _Plan:
         self._spans = np.cumsum([0, *[m.nnz for m in mats]]).tolist()
         # linear rows (equalities and inequalities), vectorised
         self.lin_blocks = [i for i, *_ in lin]
+        self.lin_head = int(bool(self.lin_blocks) and self.lin_blocks[0] == 0)  # the BTD block's
+        self.vec_cache: tuple[Any, ...] | None = None  # the plugins' right-hand sides, stacked
         self.lin_idx = (
             np.concatenate([np.arange(a, b) for _, _, a, b in lin]) if lin else np.zeros(0, int)
         )
@@ -203,6 +273,7 @@ class _Plan:
         self.ineq_mask = np.repeat([k == "ineq" for k in kinds], sizes).astype(bool)
         self.eq_idx = self.lin_idx[~self.ineq_mask]
         self.ineq_idx = self.lin_idx[self.ineq_mask]
+        self.eq_shape, self.ineq_shape = self.eq_idx.shape, self.ineq_idx.shape
         self.lin_starts = np.cumsum([0, *sizes[:-1]]).astype(np.intp)
         self.lin_sources = [src for _, src, _, _ in lin]
         # the BTD rows grouped by constraint family (for the messages)
@@ -247,6 +318,72 @@ class _Plan:
         self._cone_ptr = np.append(self.cone_row_starts[: dims.size], self.cone_F_idx.size)
         counts = [p for *_, p, _ in self.cones]
         self.cone_batch_starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
+        self.cone_shapes = [((p,), (p * q,)) for *_, p, q in self.cones]  # (w, u) per batch
+        # scaled BTD row r·d + c is unscaled by 1/row_scale[r]
+        self.btd_unscale = 1.0 / np.repeat(lay.row_scale, d)[self.btd_order]
+        # the result's constants: λ = row_scale ν / c, the soft targets' rows, cost blocks
+        self.n_btd = lay.n_rows * d
+        self.lam_scale = lay.row_scale[:, None] / lay.cost_scale
+        self.soft_all = bool(np.array_equal(lay.soft_index, np.arange(lay.m)))
+        self.cost_blocks = [b for b in program.blocks if b.kind == "cost"]
+        self.has_inequalities = program.has_inequalities
+        n_lin, n_c, n = self.lin_idx.size, self.cone_t_idx.size, self.n_vars
+        n_blocks = self.lin_starts.size if n_lin else 0
+        n_fam = self.btd_starts.size if self.btd_order.size else 0
+        n_batches = self.cone_batch_starts.size if n_c else 0
+        sizes = [r, *[n_lin] * 4, self.cone_F_idx.size, *[n_c] * 5]
+        sizes += [n_blocks, n_blocks, n_fam, n_fam, n_batches, n_batches, r, n, n]
+        sizes += [self.ineq_idx.size] * 3
+        # the figures per source, in the order relative() and violations() build them
+        rel_keys: dict[str, int] = {}
+        for src in self.lin_sources:
+            if src != "btd":
+                rel_keys.setdefault(src, len(rel_keys))
+        for name in self.btd_names:
+            rel_keys.setdefault(name, len(rel_keys))
+        for src in self.cone_sources:
+            rel_keys.setdefault(src, len(rel_keys))
+        viol_keys: dict[str, int] = {}
+        for src in [s for s in self.lin_sources if s != "btd"] + self.cone_sources:
+            viol_keys.setdefault(src, len(viol_keys))
+        self.rel_keys, self.viol_keys = list(rel_keys), list(viol_keys)
+        self.rel_lin, self.rel_btd, self.rel_cone, self.viol_lin, self.viol_cone = (
+            np.array(pos, dtype=np.intp)
+            for pos in (
+                [rel_keys.get(s, -1) if s != "btd" else -1 for s in self.lin_sources],
+                [rel_keys[name] for name in self.btd_names],
+                [rel_keys[s] for s in self.cone_sources],
+                [viol_keys.get(s, -1) if s != "btd" else -1 for s in self.lin_sources],
+                [viol_keys[s] for s in self.cone_sources],
+            )
+        )
+        sizes += [len(rel_keys), len(viol_keys)]
+        self.work_cuts = np.cumsum([0, *sizes]).astype(np.intp)
+        self.work_size = int(self.work_cuts[-1])
+        self.reference: tuple[Any, float] = (None, 0.0)  # the last reference, its max |Q|
+        soft_rows = _soft_rows(lay) if lay.soft_index.size else None
+        self.soft_dense = (
+            np.ascontiguousarray(soft_rows, dtype=np.float64)
+            if isinstance(soft_rows, np.ndarray)
+            else np.zeros((0, 0))
+        )
+        self.soft_index = lay.soft_index.astype(np.intp)
+        self.n_rows_intp = int(self.n_rows)
+        # the index arrays packed (their offsets first: the index arrays', then the value
+        # arrays' in kernel_floats), as the compiled check takes them
+        ints = [np.asarray(getattr(self, name)).astype(np.intp) for name in _INT_PARTS]
+        head = len(_INT_PARTS) + 1 + len(_FLOAT_PARTS) + 1
+        int_cuts = head + np.cumsum([0, *[a.size for a in ints]])
+        float_sizes = [self._spans[-1]] * 2 + [self.lin_idx.size] * 2 + [n_c] * 2
+        float_sizes += [self.btd_order.size]
+        float_cuts = np.cumsum([0, *float_sizes])
+        self.kernel_ints = np.concatenate([int_cuts, float_cuts, *ints]).astype(np.intp)
+        cuts = self.work_cuts.tolist()
+        self.work_slices = [slice(a, b) for a, b in itertools.pairwise(cuts)]
+        # the six maxima lie side by side (parts 11 to 16)
+        first = _WORK_INDEX["lin_block_rel"]
+        self.max_cuts = cuts[first : first + 7]
+        self.max_spans = list(itertools.pairwise(self.max_cuts))
         self._set_values(data, program.P)
 
     def _set_values(self, data: NDArray[np.float64], P: sp.spmatrix) -> None:
@@ -266,6 +403,8 @@ class _Plan:
         # R and the cones as the compiled check takes them (btd_qp._check_kernels)
         self.r_coo = (self._row_of, self._cols, data, self._abs, self.n_rows)
         self.cones_coo = (self.cone_F_idx, self.cone_t_idx, self._cone_ptr, self.cone_norms)
+        if hasattr(self, "btd_unscale"):  # (set in __init__ before the first call)
+            self.kernel_floats = np.concatenate([getattr(self, name) for name in _FLOAT_PARTS])
         if P is not getattr(self, "P", None):
             self.P = P
             self.p_norm = float(np.asarray(abs(P).sum(axis=1)).max(initial=0.0))
@@ -334,13 +473,34 @@ def _segment_sum(values: NDArray[np.float64], starts: NDArray[np.intp]) -> NDArr
 
 
 _PLANS: OrderedDict[tuple[int, ...], tuple[tuple[Any, ...], _Plan]] = OrderedDict()
+# the plan of the last program checked, found again by identity (blocks are immutable)
+_LAST_PLAN: list[tuple[Any, ...] | None] = [None]
 # the last plan per structure (layout, block kinds and shapes): new numbers, same patterns
 _BY_STRUCTURE: OrderedDict[tuple[Any, ...], _Plan] = OrderedDict()
 
 
 def _plan(program: ConvexProgram) -> _Plan:
-    mats = (program.P0, *(m for b in program.blocks for m in b.mats))
-    key = tuple(id(m) for m in mats)
+    blocks = program.blocks
+    last = _LAST_PLAN[0]  # (P0, the first block's matrices, the other blocks, plan)
+    if (  # the last program's matrices again (a compiled re-solve): its plan
+        last is not None
+        and program.P0 is last[0]
+        and len(blocks) == len(last[2]) + 1
+        and len(blocks[0].mats) == len(last[1])
+        and all(map(operator.is_, blocks[0].mats, last[1]))
+        and all(map(operator.is_, blocks[1:], last[2]))
+    ):
+        return last[3]
+    plan = _find_plan(program)
+    _LAST_PLAN[0] = (program.P0, blocks[0].mats, tuple(blocks[1:]), plan) if blocks else None
+    return plan
+
+
+def _find_plan(program: ConvexProgram) -> _Plan:
+    mats = [program.P0]
+    for b in program.blocks:
+        mats += b.mats
+    key = tuple(map(id, mats))
     hit = _PLANS.get(key)
     if hit is not None:
         _PLANS.move_to_end(key)
@@ -358,71 +518,135 @@ def _plan(program: ConvexProgram) -> _Plan:
     _BY_STRUCTURE.move_to_end(skey)
     if len(_BY_STRUCTURE) > 16:
         _BY_STRUCTURE.popitem(last=False)
-    _PLANS[key] = (mats, plan)  # the matrices are kept alive: their ids stay valid
+    _PLANS[key] = (tuple(mats), plan)  # the matrices are kept alive: their ids stay valid
     if len(_PLANS) > 16:
         _PLANS.popitem(last=False)
     return plan
+
+
+def _stacked_duals(plan: _Plan, sol: Solution) -> tuple[NDArray[np.float64], ...] | None:
+    """``(ν, μ, w, u)`` of ``sol``, every cone batch's ``w`` and ``u`` stacked (as the
+    backend stacked them, :attr:`~btd_qp.backends.Solution.cone_stack`, while its cone
+    duals are still those), or ``None`` without duals in the shapes the plan expects."""
+    nu, mu, cones = sol.eq_duals, sol.ineq_duals, sol.cone_duals
+    if nu is None or mu is None or cones is None:
+        return None
+    if nu.shape != plan.eq_shape or mu.shape != plan.ineq_shape:
+        return None
+    if len(cones) != len(plan.cone_shapes):
+        return None
+    for (w, u), (w_shape, u_shape) in zip(cones, plan.cone_shapes, strict=True):
+        if w.shape != w_shape or u.shape != u_shape:
+            return None
+    nu, mu = np.ascontiguousarray(nu, dtype=np.float64), np.ascontiguousarray(mu, dtype=np.float64)
+    if not cones:
+        return nu, mu, _EMPTY, _EMPTY
+    stack = sol.cone_stack
+    if stack is not None and stack[0] is cones and all(map(operator.is_, cones, stack[1])):
+        return nu, mu, stack[2], stack[3]
+    return (  # float64 arrays, contiguous (as the compiled check takes them)
+        nu,
+        mu,
+        np.concatenate([w for w, _ in cones]).astype(np.float64, copy=False),
+        np.concatenate([u for _, u in cones]).astype(np.float64, copy=False),
+    )
+
+
+def _contiguous(a: NDArray[Any]) -> NDArray[np.float64]:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+_NO_DUALS = (_EMPTY, _EMPTY, _EMPTY, _EMPTY)
 
 
 class _Evaluation:
     """The point ``x`` evaluated once: every constraint row, residuals, scales, ``P x``.
 
     The arithmetic runs in numpy, or in the compiled kernels of :mod:`btd_qp._check_kernels`
-    (``BTD_QP_ACCELERATOR=numba``: one call instead of some sixty small ones; the same
+    (``BTD_QP_ACCELERATOR=numba``: one call, :func:`~btd_qp._check_kernels.check`, instead
+    of some eighty small ones, with the KKT error of ``sol``'s duals when given; the same
     formulas and order of summation, tested equal to 1e-12 relative).
     """
 
-    def __init__(self, program: ConvexProgram, x: NDArray[np.float64], kernels: Any = None) -> None:
+    def __init__(
+        self,
+        program: ConvexProgram,
+        x: NDArray[np.float64],
+        kernels: Any = None,
+        sol: Solution | None = None,
+    ) -> None:
         plan = _plan(program)
         self.plan = plan
         self.program = program
         self.kernels = kernels
         self.px = plan.p_times(x)
+        self._maxima: tuple[NDArray[np.float64], ...] | None = None
+        self._work: NDArray[np.float64] | None = None  # the compiled check's buffer
+        self.soft_miss = -1.0  # the largest soft-target miss (≥ 0 where the kernel found it)
+        self._kkt_of: tuple[Solution, float] | None = None  # the KKT error found with the rows
         problem = program.problem
+        blocks = program.blocks
+        has_cones = bool(plan.cone_t_idx.size)
+        # the right-hand sides: the BTD block's (new every call), then the plugins' stacked
+        # (kept while the plugins' blocks are the same objects: blocks are immutable)
+        head = blocks[0].vecs[0] if plan.lin_head else _EMPTY
+        rest = blocks[1:]
+        cache = plan.vec_cache
+        if (
+            cache is not None
+            and len(rest) == len(cache[0])
+            and all(map(operator.is_, rest, cache[0]))
+        ):
+            tail, g, e = cache[1:]
+        else:
+            lin_rest = [blocks[i].vecs[0] for i in plan.lin_blocks[plan.lin_head :]]
+            tail = np.concatenate(lin_rest) if lin_rest else _EMPTY
+            if has_cones:
+                g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
+                e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
+            else:
+                g = e = _EMPTY
+            plan.vec_cache = (tuple(rest), tail, g, e)
+        if kernels is not None:
+            # the KKT error at once, where the check will need it (inequalities)
+            duals = None if sol is None or not plan.has_inequalities else _stacked_duals(plan, sol)
+            self._work = np.empty(plan.work_size)
+            cp = problem.trajectory.control_points
+            ref = plan.reference  # (control points, max |Q|) of the last reference
+            if ref[0] is not cp:
+                ref = plan.reference = (cp, float(np.abs(cp).max(initial=0.0)))
+            nu, mu, w_all, u_all = _NO_DUALS if duals is None else duals
+            self.coords, self.xmax, kkt, self.soft_miss = kernels.check(
+                np.ascontiguousarray(x, dtype=np.float64),
+                self.px,
+                np.ascontiguousarray(program.q, dtype=np.float64),
+                ref[1],
+                np.ascontiguousarray(problem.targets, dtype=np.float64).ravel(),
+                plan.soft_dense,
+                problem.vectors,
+                head,
+                tail,
+                g,
+                e,
+                nu,
+                mu,
+                w_all,
+                u_all,
+                duals is not None,
+                plan.p_norm,
+                plan.n_rows_intp,
+                self._work,
+                plan.kernel_ints,
+                plan.kernel_floats,
+            )
+            if sol is not None and duals is not None:
+                self._kkt_of = (sol, kkt)
+            return
         self.coords = max(
             float(np.abs(problem.trajectory.control_points).max(initial=0.0)),
             float(np.abs(problem.targets).max(initial=0.0)),
         )
-        blocks = program.blocks
-        rhs = (
-            np.concatenate([blocks[i].vecs[0] for i in plan.lin_blocks])
-            if plan.lin_blocks
-            else np.zeros(0)
-        )
-        has_cones = bool(plan.cone_t_idx.size)
-        if has_cones:
-            g = np.concatenate([blocks[i].vecs[0] for i in plan.cone_blocks])
-            e = np.concatenate([blocks[i].vecs[1] for i in plan.cone_blocks])
-        else:
-            g = e = _EMPTY
-        if kernels is not None:
-            (
-                self.xmax,
-                self.lin_signed,
-                self.lin_res,
-                self.lin_scale,
-                self.lin_rel,
-                self.cone_X,
-                self.cone_t,
-                self.cone_xnorm,
-                self.cone_res,
-                self.cone_scale,
-                self.cone_rel,
-            ) = kernels.evaluate(
-                np.ascontiguousarray(x, dtype=np.float64),
-                plan.r_coo,
-                plan.lin_idx,
-                plan.ineq_mask,
-                rhs,
-                plan.lin_norms,
-                plan.lin_floor,
-                plan.cones_coo,
-                g,
-                e,
-                plan.cone_floor,
-                self.coords,
-            )
-            return
+        rhs = np.concatenate([head, tail])
         values = plan.r_times(x)
         self.xmax = float(np.abs(x).max(initial=0.0))
         signed = values[plan.lin_idx] - rhs
@@ -443,6 +667,17 @@ class _Evaluation:
             self.cone_X = self.cone_t = self.cone_xnorm = _EMPTY
             self.cone_res = self.cone_scale = self.cone_rel = _EMPTY
 
+    def __getattr__(self, name: str) -> NDArray[np.float64]:
+        """An array of the compiled check (``lin_res``, ``cone_X``, …): a view of its
+        buffer, made when first read."""
+        work = self.__dict__.get("_work")
+        part = _WORK_INDEX.get(name)
+        if work is None or part is None:
+            raise AttributeError(name)
+        view = work[self.plan.work_slices[part]]
+        setattr(self, name, view)
+        return view
+
     def _rel(self, res: NDArray, scale: NDArray, floor: NDArray) -> NDArray[np.float64]:
         """``|res| / scale``, zero where ``|res|`` is below ``floor`` times the coordinates
         (the resolution; ``floor = _RESOLUTION ‖row‖₁``)."""
@@ -450,98 +685,117 @@ class _Evaluation:
         keep = viol > floor * self.coords
         return np.where(keep, viol, 0.0) / np.where(keep, scale, 1.0)
 
+    def maxima(self) -> tuple[list[float], ...]:
+        """The largest values per group: ``(relative violation per linear block, |residual|
+        per linear block, relative violation per BTD family, unscaled |residual| per BTD
+        family, relative violation per cone batch, residual per cone batch)`` (empty where
+        there is no such row)."""
+        if self._maxima is not None:
+            return self._maxima
+        plan = self.plan
+        if self._work is not None:  # the compiled check wrote them side by side
+            cuts = plan.max_cuts
+            values = self._work[cuts[0] : cuts[-1]].tolist()
+            self._maxima = tuple(values[a - cuts[0] : b - cuts[0]] for a, b in plan.max_spans)
+            return self._maxima
+        lin = bool(plan.lin_idx.size)
+        btd = bool(plan.btd_order.size)
+        cone = bool(plan.cone_t_idx.size)
+        rel, res = self.lin_rel, self.lin_res
+        maxima = (
+            np.maximum.reduceat(rel, plan.lin_starts) if lin else _EMPTY,
+            np.maximum.reduceat(np.abs(res), plan.lin_starts) if lin else _EMPTY,
+            np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts) if btd else _EMPTY,
+            np.maximum.reduceat(np.abs(res[plan.btd_order]) * plan.btd_unscale, plan.btd_starts)
+            if btd
+            else _EMPTY,
+            np.maximum.reduceat(self.cone_rel, plan.cone_batch_starts) if cone else _EMPTY,
+            np.maximum.reduceat(self.cone_res, plan.cone_batch_starts) if cone else _EMPTY,
+        )
+        self._maxima = tuple(m.tolist() for m in maxima)
+        return self._maxima
+
     def relative(self) -> tuple[float, str, dict[str, float]]:
         plan = self.plan
-        out: dict[str, float] = {}
-        rel = self.lin_rel
-        if rel.size:
-            per_block = np.maximum.reduceat(rel, plan.lin_starts)
-            for source, value in zip(plan.lin_sources, per_block, strict=True):
-                if source != "btd":
-                    out[source] = max(out.get(source, 0.0), float(value))
-            if plan.btd_order.size:
-                btd = np.maximum.reduceat(rel[plan.btd_order], plan.btd_starts)
-                out.update(zip(plan.btd_names, btd.tolist(), strict=True))
-        if plan.cone_t_idx.size:
-            rel_c = self.cone_rel
-            per_batch = np.maximum.reduceat(rel_c, plan.cone_batch_starts)
-            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+        if self._work is not None:  # the compiled check merged them per source
+            sl = plan.work_slices[_WORK_INDEX["rel_values"]]
+            out = dict(zip(plan.rel_keys, self._work[sl].tolist(), strict=True))
+            if not out:
+                return 0.0, "", out
+            worst = max(out, key=out.__getitem__)
+            return out[worst], worst, out
+        out = {}
+        lin_rel, _, btd_rel, _, cone_rel, _ = self.maxima()
+        for source, value in zip(plan.lin_sources, lin_rel, strict=True):
+            if source != "btd":
                 out[source] = max(out.get(source, 0.0), value)
+        out.update(zip(plan.btd_names, btd_rel, strict=True))
+        for source, value in zip(plan.cone_sources, cone_rel, strict=True):
+            out[source] = max(out.get(source, 0.0), value)
         if not out:
             return 0.0, "", out
-        worst = max(out, key=lambda k: out[k])
+        worst = max(out, key=out.__getitem__)
         return out[worst], worst, out
 
     def btd_residuals(self) -> dict[str, float]:
         """Largest residual of each BTD constraint family in its own units (m, m/s), as
         :meth:`~btd_qp.problem.DeformationLayout.residuals_by_family` gives them."""
         plan = self.plan
-        lay = self.program.problem.layout
         if not plan.btd_order.size:
+            lay = self.program.problem.layout
             return lay.residuals_by_family(np.zeros((lay.n_rows, self.program.problem.dim)))
-        if not hasattr(plan, "btd_unscale"):
-            # scaled row r·d + c is unscaled by 1/row_scale[r]
-            plan.btd_unscale = (
-                1.0 / np.repeat(lay.row_scale, self.program.problem.dim)[plan.btd_order]
-            )
-        res = np.abs(self.lin_res[plan.btd_order]) * plan.btd_unscale
-        worst = np.maximum.reduceat(res, plan.btd_starts).tolist()
         out = dict.fromkeys(plan.all_families, 0.0)  # empty families too, as the layout's
+        if self._work is not None and self._maxima is None:  # straight from the buffer
+            worst = self._work[plan.work_slices[_WORK_INDEX["btd_res"]]].tolist()
+        else:
+            worst = self.maxima()[3]
         out.update(zip(plan.btd_families, worst, strict=True))
         return out
 
     def violations(self) -> dict[str, float]:
         """Largest absolute violation per plugin (scaled units)."""
         plan = self.plan
+        if self._work is not None:  # the compiled check merged them per source
+            sl = plan.work_slices[_WORK_INDEX["viol_values"]]
+            return dict(zip(plan.viol_keys, self._work[sl].tolist(), strict=True))
         out: dict[str, float] = {}
-        if self.lin_res.size:
-            per_block = np.maximum.reduceat(np.abs(self.lin_res), plan.lin_starts)
-            for source, value in zip(plan.lin_sources, per_block, strict=True):
-                if source != "btd":
-                    out[source] = max(out.get(source, 0.0), float(value))
-        if plan.cone_t_idx.size:
-            per_batch = np.maximum.reduceat(self.cone_res, plan.cone_batch_starts)
-            for source, value in zip(plan.cone_sources, per_batch.tolist(), strict=True):
+        _, lin_res, _, _, _, cone_res = self.maxima()
+        for source, value in zip(plan.lin_sources, lin_res, strict=True):
+            if source != "btd":
                 out[source] = max(out.get(source, 0.0), value)
+        for source, value in zip(plan.cone_sources, cone_res, strict=True):
+            out[source] = max(out.get(source, 0.0), value)
         return out
 
     def kkt_error(self, sol: Solution) -> float | None:
         """Relative KKT error: stationarity, dual feasibility, complementarity (``None``
         without duals in the expected shapes)."""
+        if self._kkt_of is not None and self._kkt_of[0] is sol:
+            return float(self._kkt_of[1])
         plan = self.plan
         program = self.program
-        nu, mu, cones = sol.eq_duals, sol.ineq_duals, sol.cone_duals
-        if nu is None or mu is None or cones is None:
+        duals = _stacked_duals(plan, sol)
+        if duals is None:
             return None
-        if nu.shape != plan.eq_idx.shape or mu.shape != plan.ineq_idx.shape:
-            return None
-        if len(cones) != len(plan.cones):
-            return None
-        for (*_, p, q), (w, u) in zip(plan.cones, cones, strict=True):
-            if w.shape != (p,) or u.shape != (p * q,):
-                return None
-        if cones:
-            w_all = np.concatenate([w for w, _ in cones])
-            u_all = np.concatenate([u for _, u in cones])
-        else:
-            w_all = u_all = _EMPTY
+        nu, mu, w_all, u_all = duals
+        has_cones = bool(plan.cones)
         if self.kernels is not None:
             m = plan.ineq_mask
             return float(
                 self.kernels.kkt_error(
                     self.px,
-                    np.ascontiguousarray(program.q, dtype=np.float64),
+                    _contiguous(program.q),
                     plan.r_coo,
                     plan.eq_idx,
                     plan.ineq_idx,
-                    np.ascontiguousarray(nu, dtype=np.float64),
-                    np.ascontiguousarray(mu, dtype=np.float64),
+                    _contiguous(nu),
+                    _contiguous(mu),
                     plan.lin_norms[m],
                     self.lin_signed[m],
                     self.lin_scale[m],
                     plan.cones_coo,
-                    np.ascontiguousarray(w_all, dtype=np.float64),
-                    np.ascontiguousarray(u_all, dtype=np.float64),
+                    _contiguous(w_all),
+                    _contiguous(u_all),
                     self.cone_X,
                     self.cone_t,
                     self.cone_xnorm,
@@ -549,12 +803,15 @@ class _Evaluation:
                     plan.p_norm,
                     self.coords,
                     self.xmax,
+                    np.empty(plan.n_rows),  # scratch: y, Rᵀy, |R|ᵀ|y|
+                    np.empty(self.px.size),
+                    np.empty(self.px.size),
                 )
             )
         y = np.zeros(plan.n_rows)
         y[plan.eq_idx] = nu
         y[plan.ineq_idx] = mu
-        if cones:
+        if has_cones:
             y[plan.cone_F_idx] = -u_all
             y[plan.cone_t_idx] = -w_all
         grad = self.px + program.q + plan.rt_times(y)
@@ -580,7 +837,7 @@ class _Evaluation:
                 np.abs(share) * slack, row_scale, out=np.zeros_like(slack), where=row_scale > 0
             )
             worst = max(worst, float(comp.max(initial=0.0)))
-        if cones and plan.cone_t_idx.size:
+        if has_cones and plan.cone_t_idx.size:
             starts = plan.cone_row_starts
             share = plan.cone_norms / dual_scale
             unorm = np.sqrt(_segment_sum(u_all * u_all, starts))
@@ -665,6 +922,11 @@ def _fail(
 
 
 _TIGHTEN = "Tighten the solver's tolerances (settings='high') or use another method."
+_CLOSED_FORM_WORDING = (
+    "it differs from the closed form by {} (relative; tolerance {}). This problem has "
+    "no inequalities: method='kkt' solves it exactly."
+)
+_KKT_WORDING = "relative KKT residual {} (stationarity, complementarity; tolerance {}). " + _TIGHTEN
 
 
 def _rejected(
@@ -701,6 +963,7 @@ def accept(
     *,
     closed_form: Callable[[], NDArray[np.float64]] | None = None,
     diagnose: Callable[[], list[str]] | None = None,
+    kernels: Any = _FROM_ENV,
 ) -> DeformationResult:
     """Check ``sol`` against ``program`` and return the unscaled result.
 
@@ -718,6 +981,9 @@ def accept(
         ``None`` skips that comparison (the closed form itself).
     diagnose : callable, optional
         Returns the conflicting plugins' names when the solver reports infeasibility.
+    kernels : module or None, optional
+        The compiled check (:func:`_kernels`, resolved once by a caller that checks many
+        answers) or ``None`` for the numpy path; by default as ``BTD_QP_ACCELERATOR`` says.
 
     Raises
     ------
@@ -736,7 +1002,9 @@ def accept(
     }
     if checked_by_kkt:  # the plain closed form: KKTSystem checked its own accuracy
         return _result(program, sol, x, method, info, None)
-    evaluation = _Evaluation(program, x, _kernels())
+    if kernels is _FROM_ENV:
+        kernels = _kernels()
+    evaluation = _Evaluation(program, x, kernels, sol)
     worst, where, per_source = evaluation.relative()
     info["feasibility"] = worst
     if not worst <= feas_tol:  # NaN too
@@ -751,25 +1019,16 @@ def accept(
     # the optimality figure: the distance from the closed form (equalities only) or the
     # relative KKT residual; (figure, its key in the details, the finding's wording)
     optimality: tuple[float, str, str] | None = None
-    if not program.has_inequalities and closed_form is not None:
+    has_inequalities = evaluation.plan.has_inequalities
+    if not has_inequalities and closed_form is not None:
         exact = closed_form()
         size = max(float(np.abs(exact).max(initial=0.0)), _RESOLUTION)
         error = float(np.abs(x - exact).max(initial=0.0)) / size
-        optimality = (
-            error,
-            "relative_error",
-            "it differs from the closed form by {} (relative; tolerance {}). This problem has "
-            "no inequalities: method='kkt' solves it exactly.",
-        )
-    elif program.has_inequalities:
+        optimality = (error, "relative_error", _CLOSED_FORM_WORDING)
+    elif has_inequalities:
         error_kkt = evaluation.kkt_error(sol)
         if error_kkt is not None:
-            optimality = (
-                error_kkt,
-                "kkt_residual",
-                "relative KKT residual {} (stationarity, complementarity; tolerance {}). "
-                + _TIGHTEN,
-            )
+            optimality = (error_kkt, "kkt_residual", _KKT_WORDING)
     if optimality is not None:
         error, key, wording = optimality
         info["optimality"] = error
@@ -803,22 +1062,34 @@ def _result(
     """The unscaled result (``evaluation`` None: the plain closed form, no plugin rows)."""
     problem = program.problem
     lay = problem.layout
-    d = problem.dim
-    eps = x.reshape(lay.k, lay.degree + 1, d)
+    cp = problem.trajectory.control_points
+    d = cp.shape[-1]
+    eps = x.reshape(cp.shape)
     c = lay.cost_scale
     lam = None
-    n_btd = program.n_btd_rows
-    if sol.eq_duals is not None and sol.eq_duals.size >= n_btd:
-        lam = lay.row_scale[:, None] * sol.eq_duals[:n_btd].reshape(lay.n_rows, d)
-        lam /= c  # in place: no second (rows, d) temporary
+    nu = sol.eq_duals
     if evaluation is None:  # the closed form's check may have measured its rows already
+        n_btd = program.n_btd_rows
+        if nu is not None and nu.size >= n_btd:
+            lam = lay.row_scale[:, None] * nu[:n_btd].reshape(lay.n_rows, d)
+            lam /= c  # in place: no second (rows, d) temporary
         rows = info.pop("residual_rows", None)
         residuals = problem.residuals(eps) if rows is None else lay.residuals_by_family(rows)
     else:
+        plan = evaluation.plan
+        if nu is not None and nu.size >= plan.n_btd:
+            lam = plan.lam_scale * nu[: plan.n_btd].reshape(plan.lam_scale.shape[0], d)
         residuals = evaluation.btd_residuals()
-    if lay.soft_index.size:
-        miss = _soft_rows(lay) @ eps.reshape(-1, d) - problem.vectors[lay.soft_index]
-        residuals["soft_target"] = float(np.sqrt(np.einsum("jc,jc->j", miss, miss).max()))
+    if evaluation is not None and evaluation.soft_miss >= 0.0:  # the compiled check's
+        residuals["soft_target"] = evaluation.soft_miss
+    elif lay.soft_index.size:
+        miss = _soft_rows(lay) @ eps.reshape(-1, d)
+        miss -= (
+            problem.vectors
+            if evaluation is not None and plan.soft_all
+            else (problem.vectors[lay.soft_index])
+        )
+        residuals["soft_target"] = math.sqrt(float(np.einsum("jc,jc->j", miss, miss).max()))
     if evaluation is None:
         cost = info.pop("cost", None)  # the closed form's check may have summed it too
         if cost is None:
@@ -830,13 +1101,16 @@ def _result(
         cost = (0.5 * float(x @ p0x) + float(program.q0 @ x) + program.r0) / c
         # the plugins' cost terms on top (ConvexProgram.objective without a second P0 x)
         extra = 0.0
-        for b in program.blocks:
-            if b.kind == "cost":
-                res = b.mats[0] @ x - b.vecs[0]
-                extra += float(res @ res)
+        if plan.cost_blocks:
+            for b in program.blocks:
+                if b.kind == "cost":
+                    res = b.mats[0] @ x - b.vecs[0]
+                    extra += float(res @ res)
         objective = cost + extra / c
         violations = evaluation.violations()
-    return DeformationResult(
+    # DeformationResult(...) without its generated __init__ (the same fields, all given)
+    result = object.__new__(DeformationResult)
+    result.__dict__.update(
         trajectory=_deformed(problem.trajectory, eps),
         displacements=eps,
         cost=cost,
@@ -852,3 +1126,4 @@ def _result(
         problem=problem,
         info=info,
     )
+    return result
