@@ -9,9 +9,10 @@ whose LU factorisation costs O(k) (fact 6).
 
 from __future__ import annotations
 
-import sys
+import weakref
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -98,26 +99,80 @@ class _Banded:
     piv: NDArray[np.int32]
 
 
-# The band buffer of the last compiled square factorisation (btd_qp._numba_kernels.
-# square_factor): the next one of at most its size refills it when no system holds it any
-# more, instead of touching fresh pages (their first touch costs as much as the fill).
-# Also the workspace of the compiled square solve (square_solve_checked), free after it.
+# The band of the banded factorisations (LAPACK's or the compiled square_factor) is
+# reused between calls (memory already touched is faster to fill than fresh pages: their
+# first touch costs as much as the fill), owned by one system at a time: lent through a
+# _Lease, it comes back only when no array made from it (the factors of a KKTSystem, any
+# view of them, wherever kept) is left. Taking it off the list (list.pop) is atomic: one
+# thread at a time gets it.
 _SPARE: list[NDArray[np.float64]] = []
+# The workspace of the compiled square solve (square_solve_checked): no array that kernel
+# returns views it, so it is taken off this list for the call and put back after.
 _SPARE_T: list[NDArray[np.float64]] = []
 _NO_SPARE = np.empty(0)
 _NO_TOP = np.zeros((0, 1))  # the compiled square solve without soft targets: top is zero
 
 
-def _spare(pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
-    """The spare buffer of ``pool`` when nothing uses it (the band: no :class:`KKTSystem`'s
-    factors are views of it), else an empty array; taken off the list (one thread at a time
-    gets it)."""
+class _Lease:
+    """The owner of a lent buffer: the base of the one array :func:`_lend` makes from it.
+
+    numpy keeps the base of every view (and numba the array it was given, under the arrays
+    it returns), so this object lives exactly as long as some array made from the buffer
+    does; its finalizer then gives the buffer back (:func:`_give_back`). Reuse therefore
+    depends on no interpreter detail (reference counts), only on reachability.
+    """
+
+    __slots__ = ("__array_interface__", "__weakref__", "_buffer")
+
+    def __init__(self, buffer: NDArray[np.float64]) -> None:
+        self._buffer = buffer  # the memory stays valid while any view lives
+        self.__array_interface__ = buffer.__array_interface__
+
+
+def _lend(buffer: NDArray[np.float64], pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """A writable array on ``buffer`` (1-D) that gives ``buffer`` back to ``pool`` once it and
+    every array made from it are gone (garbage: immediately in CPython, at the next
+    collection elsewhere)."""
+    lease = _Lease(buffer)
+    view = np.asarray(lease)
+    done = weakref.finalize(lease, _give_back, pool, buffer)
+    done.atexit = False  # nothing to give back at exit
+    return view
+
+
+def _give_back(pool: list[NDArray[np.float64]], buffer: NDArray[np.float64]) -> None:
+    """Put ``buffer`` back in ``pool`` (which keeps one buffer: the larger). Called from any
+    thread (finalizers run where the last view dies): another may take or give back a buffer
+    meanwhile, which at worst drops one of two free buffers; only a buffer nothing views ever
+    gets here."""
     try:
-        work = pool.pop()
+        kept = pool[-1]
+    except IndexError:  # none, or just taken
+        kept = None
+    if kept is None or kept.size < buffer.size:
+        pool[:] = [buffer]
+
+
+def _band_buffer(rows: int, width: int) -> NDArray[np.float64]:
+    """A zero band (rows, width), C order, on the spare band buffer when it is free and long
+    enough, else on a new one; lent either way (LAPACK's dgbtrf factorises its transpose in
+    place, so the factors are views of it)."""
+    work = _borrow(_SPARE)
+    if work.shape[0] < rows * width:
+        work = _lend(np.empty(rows * width), _SPARE)
+    ab_t = work[: rows * width].reshape(rows, width)
+    ab_t[:] = 0.0
+    return ab_t
+
+
+def _borrow(pool: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """The spare buffer of ``pool``, lent (:func:`_lend`), or an empty array when there is
+    none (in use, or none made yet)."""
+    try:
+        buffer = pool.pop()
     except IndexError:
         return _NO_SPARE
-    # references: this name and getrefcount's argument; more = factors alive in a system
-    return work if sys.getrefcount(work) <= 2 else _NO_SPARE
+    return _lend(buffer, pool)
 
 
 class KKTSystem:
@@ -235,20 +290,19 @@ class KKTSystem:
         lay = self.layout
         key = lay._row_key  # local rows of segment l, then its joint rows
         if self._nb is not None:
-            work = _spare(_SPARE)
+            work = _borrow(_SPARE)  # the factors below are views of it: it stays lent
             args = (ra.data, ra.indices, ra.indptr, self._r, key, 2 * lay.k, self._blocks)
-            ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
+            ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, pivots = self._nb.square_factor(
                 *args, work
             )
-            if info < 0:  # the buffer is too short: a new one of the length needed
-                work = np.empty(-info)
-                ab_t, perm, inv, lower, upper, piv, info, m_max, a_max = self._nb.square_factor(
-                    *args, work
+            if info < 0:  # the buffer is too short: a new one of the length needed, lent
+                work = _lend(np.empty(-info), _SPARE)
+                ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, pivots = (
+                    self._nb.square_factor(*args, work)
                 )
-            if not _SPARE:
-                _SPARE.append(work)
+            del work
             self._block_norms = (2.0 * self._c * m_max, float(a_max))
-            return self._checked(ab_t.T, piv, info, lower, upper, perm, inv)
+            return self._checked(ab_t.T, piv, info, lower, upper, perm, inv, pivots)
         perm = np.argsort(key, kind="stable")
         inv = np.empty_like(perm)
         inv[perm] = np.arange(perm.size)
@@ -263,7 +317,7 @@ class KKTSystem:
         offset += lower + upper
         offset += j * small(width)
         data = ra.data * np.repeat(self._r, counts)
-        ab_t = np.zeros((ra.shape[0], width))
+        ab_t = _band_buffer(ra.shape[0], width)
         ab_t.reshape(-1)[offset] = data
         del offset, data
         return self._factor(ab_t, lower, upper, perm, inv)
@@ -295,13 +349,17 @@ class KKTSystem:
         upper: int,
         perm: NDArray[np.intp],
         inv: NDArray[np.intp],
+        pivots: tuple[float, float] | None = None,
     ) -> _Banded:
         """The factors, refused (:class:`numpy.linalg.LinAlgError`) at an exactly zero pivot
-        (``info``) or one below 1e-13 of the largest."""
+        (``info``) or one below 1e-13 of the largest (``pivots``: the smallest and largest
+        absolute pivot, if known)."""
         if info != 0:
             raise np.linalg.LinAlgError(f"zero pivot at position {info}")
-        diag = np.abs(lu[lower + upper])
-        if diag.min() <= 1e-13 * diag.max():
+        if pivots is None:
+            diag = np.abs(lu[lower + upper])
+            pivots = (diag.min(), diag.max())
+        if pivots[0] <= 1e-13 * pivots[1]:
             raise np.linalg.LinAlgError("numerically zero pivot")
         return _Banded(perm, inv, lower, upper, lu, piv)
 
@@ -332,7 +390,7 @@ class KKTSystem:
         # gbtrf storage, Fortran order: `lower` extra rows on top for the fill-in of partial
         # pivoting. Filled through its C-ordered transpose, one contiguous row per column.
         width = 2 * lower + upper + 1
-        ab_t = np.zeros((self.size, width))
+        ab_t = _band_buffer(self.size, width)
         ab_t.reshape(-1)[j * width + (lower + upper + i - j)] = vals  # no duplicates
         return self._factor(ab_t, lower, upper, perm, inv)
 
@@ -452,59 +510,92 @@ class KKTSystem:
         Accuracy
         """
         N = self.layout.n_control
-        tiny = np.finfo(float).tiny
-        if columns != "sum" and self._nb is not None:
-            return self._accuracy_compiled(x, rhs, data_scale)
+        if columns != "sum":
+            if self._nb is not None:
+                return self._accuracy_compiled(x, rhs, data_scale)
+            return self._accuracy_max(x, rhs, data_scale)[0]
         eps, mu = x[:N], x[N:]
-        res_top = self._m2_dot(eps)  # |2cMε + (RA)ᵀμ − rhs|, in place
-        res_top += self._ra_t_dot(mu)
-        res_top -= rhs[:N]
-        np.abs(res_top, out=res_top)
+        res_top = self._stationarity_residual(eps, mu, rhs[:N])
         res_bot = self._ra_dot(eps)  # |RAε − rhs|, in place
         res_bot -= rhs[N:]
         np.abs(res_bot, out=res_bot)
-        if columns == "sum":
-            res = np.concatenate([res_top, res_bot])
-            # sizes of the stationarity rows' terms, componentwise (the constraint rows are
-            # measured against the inputs, below); the bottom block is unused
-            abs_m2, abs_ra_t = self._abs_blocks
-            size = np.zeros_like(x)
-            size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
-            # A solution map: column j answers a unit input.
-            # The worst case over inputs with max |input| = 1 is the row sum of the
-            # column-normalised residuals. Constraint rows are measured against the input
-            # alone (conservative: one input may have a large response, another a small one).
-            # Inputs on constraint rows are sized in their scaled units (metres); inputs that
-            # enter only the cost (a soft target's vector) are unit vectors of 1 m.
-            size_in = np.abs(rhs[N:]).max(axis=0, initial=0.0)
-            w = 1.0 / np.where(size_in > 0, size_in, 1.0)
-            res, size = res * w, size * w
-            prow = res[N:].sum(axis=1)
-            primal = float(prow.max(initial=0.0))
-            pcol = res[N:].max(axis=0, initial=0.0)
-            dscale = max(1.0, float(size[:N].sum(axis=1).max(initial=0.0)))
-            dual = float(res[:N].sum(axis=1).max(initial=0.0)) / dscale
-            dcol = res[:N].max(axis=0, initial=0.0) / np.maximum(
-                size[:N].max(axis=0, initial=0.0), 1.0
-            )
-        else:
-            given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
-            pscale = max(given, tiny)
-            prow = _row_max(res_bot)
-            prow /= pscale
-            primal = float(prow.max(initial=0.0))
-            pcol = res_bot.max(axis=0, initial=0.0) / pscale
-            # stationarity rows, normwise: ‖2cM‖‖ε‖ + ‖(RA)ᵀ‖‖μ‖ + ‖cq‖ (max norms)
-            norm_m2, norm_ra_t = self._block_norms
-            dscale = max(
-                norm_m2 * float(np.abs(eps).max(initial=0.0))
-                + norm_ra_t * float(np.abs(mu).max(initial=0.0))
-                + float(np.abs(rhs[:N]).max(initial=0.0)),
-                tiny,
-            )
-            dcol = res_top.max(axis=0, initial=0.0) / dscale
-            dual = float(dcol.max(initial=0.0))
+        res = np.concatenate([res_top, res_bot])
+        # sizes of the stationarity rows' terms, componentwise (the constraint rows are
+        # measured against the inputs, below); the bottom block is unused
+        abs_m2, abs_ra_t = self._abs_blocks
+        size = np.zeros_like(x)
+        size[:N] = abs_m2 @ np.abs(eps) + abs_ra_t @ np.abs(mu) + np.abs(rhs[:N])
+        # A solution map: column j answers a unit input.
+        # The worst case over inputs with max |input| = 1 is the row sum of the
+        # column-normalised residuals. Constraint rows are measured against the input
+        # alone (conservative: one input may have a large response, another a small one).
+        # Inputs on constraint rows are sized in their scaled units (metres); inputs that
+        # enter only the cost (a soft target's vector) are unit vectors of 1 m.
+        size_in = np.abs(rhs[N:]).max(axis=0, initial=0.0)
+        w = 1.0 / np.where(size_in > 0, size_in, 1.0)
+        res, size = res * w, size * w
+        prow = res[N:].sum(axis=1)
+        primal = float(prow.max(initial=0.0))
+        pcol = res[N:].max(axis=0, initial=0.0)
+        dscale = max(1.0, float(size[:N].sum(axis=1).max(initial=0.0)))
+        dual = float(res[:N].sum(axis=1).max(initial=0.0)) / dscale
+        dcol = res[:N].max(axis=0, initial=0.0) / np.maximum(size[:N].max(axis=0, initial=0.0), 1.0)
         return _accuracy(primal, dual, prow, pcol, dcol)
+
+    def _stationarity_residual(
+        self, eps: NDArray[np.float64], mu: NDArray[np.float64], top: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """``|2cMε + (RA)ᵀμ − top|`` (a new array, (N, p))."""
+        res = self._m2_dot(eps)  # in place from here
+        res += self._ra_t_dot(mu)
+        res -= top
+        np.abs(res, out=res)
+        return res
+
+    def _accuracy_max(
+        self,
+        x: _Array,
+        rhs: _Array,
+        data_scale: float | None,
+        bottom: _Array | None = None,
+    ) -> tuple[Accuracy, NDArray[np.float64] | None]:
+        """:meth:`accuracy` with ``columns="max"`` (numpy) and, given the unscaled ``bottom``
+        (rows, p) whose scaled rows are ``rhs[N:]``, the constraint rows' largest unscaled
+        residual ``max_c |(Aε − bottom)_{i,c}|`` per row, shape (rows,), from the same
+        product ``Aε`` (:meth:`DeformationProblem.residuals`'s numbers)."""
+        N = self.layout.n_control
+        tiny = np.finfo(float).tiny
+        eps, mu = x[:N], x[N:]
+        res_top = self._stationarity_residual(eps, mu, rhs[:N])
+        a_eps = self._A @ eps
+        raw = None
+        if bottom is not None:  # column by column: one (rows,) temporary
+            raw = np.zeros(a_eps.shape[0])
+            diff = np.empty(a_eps.shape[0])
+            for c in range(a_eps.shape[1]):
+                np.subtract(a_eps[:, c], bottom[:, c], out=diff)
+                np.maximum(raw, np.abs(diff, out=diff), out=raw)
+        res_bot = a_eps  # |RAε − rhs|, in place (RAε as _ra_dot forms it)
+        res_bot *= self._r[:, None]
+        res_bot -= rhs[N:]
+        np.abs(res_bot, out=res_bot)
+        given = float(np.abs(rhs[N:]).max(initial=0.0)) if data_scale is None else data_scale
+        pscale = max(given, tiny)
+        prow = _row_max(res_bot)
+        prow /= pscale
+        primal = float(prow.max(initial=0.0))
+        pcol = _col_max(res_bot) / pscale
+        # stationarity rows, normwise: ‖2cM‖‖ε‖ + ‖(RA)ᵀ‖‖μ‖ + ‖cq‖ (max norms)
+        norm_m2, norm_ra_t = self._block_norms
+        dscale = max(
+            norm_m2 * float(np.abs(eps).max(initial=0.0))
+            + norm_ra_t * float(np.abs(mu).max(initial=0.0))
+            + float(np.abs(rhs[:N]).max(initial=0.0)),
+            tiny,
+        )
+        dcol = _col_max(res_top) / dscale
+        dual = float(dcol.max(initial=0.0))
+        return _accuracy(primal, dual, prow, pcol, dcol), raw
 
     def _accuracy_compiled(
         self, x: NDArray[np.float64], rhs: NDArray[np.float64], data_scale: float | None
@@ -577,36 +668,41 @@ class KKTSystem:
 
     def _solve_square_compiled(
         self, problem: DeformationProblem, top: _Array | None, bottom: _Array
-    ) -> tuple[_Array, Accuracy, NDArray[np.float64] | None]:
+    ) -> tuple[_Array, Accuracy, NDArray[np.float64] | None, float | None]:
         """:meth:`solve_checked` of the square shortcut in one compiled pass
         (:func:`btd_qp._numba_kernels.square_solve_checked`): the solve, the residuals and the
         scales at once; also the constraint rows' largest unscaled residual per row, shape
-        (rows,) (``None`` after a refinement step). ``top`` ``None``: zeros (no soft
-        targets)."""
+        (rows,), and the problem's cost :meth:`DeformationProblem.cost` of ``ε`` when the
+        layout has no soft targets (both ``None`` after a refinement step; the cost ``None``
+        with soft targets). ``top`` ``None``: zeros (no soft targets)."""
         system = self._square_system
         assert system is not None and self._nb is not None
         A = self._A
         # no soft targets: a zero top is not read (nor formed: fresh zero pages cost faults)
         given = np.ascontiguousarray(top) if top is not None else _NO_TOP
-        work = _spare(_SPARE_T)
+        try:  # this call's own: off the list until it is done
+            work = _SPARE_T.pop()
+        except IndexError:
+            work = _NO_SPARE
         if work.shape[0] < bottom.size:
             work = np.empty(bottom.size)
-        x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite = (
+        x, prow, pcol, tcol, raw, max_eps, max_mu, max_top, max_rb, finite, cost = (
             self._nb.square_solve_checked(
                 system, self._r, given, np.ascontiguousarray(bottom),
                 A.data, A.indices, A.indptr, work,
             )
         )  # fmt: skip
-        if not _SPARE_T:
-            _SPARE_T.append(work)
+        _give_back(_SPARE_T, work)  # nothing returned views it
         scale = self.data_scale(problem, bottom, scaled_max=max_rb)
         acc = self._reduce(prow, pcol, tcol, max_eps, max_mu, max_top, finite, scale)
         if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:
-            return x, acc, raw
+            # Σ εᵀ M ε over the blocks of segment_cost_blocks: the cost's own blocks (and sum,
+            # btd_qp._numba_kernels.block_cost) when no soft target adds to them
+            return x, acc, raw, None if self.layout.soft_index.size else cost
         if top is None:
             top = problem.cost_linear()
         x, acc = self._refined(x, self.scaled_rhs(top, bottom), acc, "max", scale)
-        return x, acc, None
+        return x, acc, None, None
 
     def data_scale(
         self,
@@ -664,7 +760,31 @@ class KKTSystem:
         eps : ndarray, shape (k, n+1, d)
         mu : ndarray, shape (rows, d)
         residual_rows : ndarray, shape (rows,), or None
-            ``max_c |(A ε − rhs)_{i,c}|`` (m, m/s) from the compiled check, else ``None``.
+            ``max_c |(A ε − rhs)_{i,c}|`` (m, m/s) from the check, else ``None``.
+
+        Raises
+        ------
+        SolverFailedError
+            As :meth:`solve`.
+        """
+        eps, mu, measured = self.solve_measured(problem, check=check)
+        return eps, mu, measured.get("residual_rows")
+
+    def solve_measured(
+        self, problem: DeformationProblem, *, check: bool = True
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, Any]]:
+        """:meth:`solve_problem` with what the check measured of the answer on the way.
+
+        Returns
+        -------
+        eps : ndarray, shape (k, n+1, d)
+        mu : ndarray, shape (rows, d)
+        measured : dict
+            From the check (unless it refined the answer): ``"residual_rows"``, the
+            constraint rows' largest residual per row (unscaled, shape (rows,)); from the
+            compiled check of the square shortcut without soft targets also ``"cost"``,
+            ``problem.cost(eps)`` (the same sum, in the same order). Empty with
+            ``check=False``.
 
         Raises
         ------
@@ -673,17 +793,31 @@ class KKTSystem:
         """
         lay = self.layout
         bottom = problem.equality_rhs()
-        raw = None
+        measured: dict[str, Any] = {}
         if check and self._square_system is not None:
             top = problem.cost_linear() if lay.soft_index.size else None  # None: zeros
         else:
             top = problem.cost_linear()
         if check:
             if self._square_system is not None:
-                x, acc, raw = self._solve_square_compiled(problem, top, bottom)
-            else:
-                scale = self.data_scale(problem, bottom)
-                x, acc = self.solve_checked(top, bottom, data_scale=scale)
+                x, acc, raw, cost = self._solve_square_compiled(problem, top, bottom)
+                if raw is not None:
+                    measured["residual_rows"] = raw
+                if cost is not None:
+                    measured["cost"] = cost
+            else:  # solve_checked, the scaled right-hand side formed once
+                rhs = self.scaled_rhs(top, bottom)
+                scale = self.data_scale(problem, scaled_max=_abs_max(rhs[lay.n_control :]))
+                x = self._solve_rhs(rhs)
+                if self._nb is not None:  # the compiled residuals (no rows measured)
+                    acc, raw = self._accuracy_compiled(x, rhs, scale), None
+                else:
+                    acc, raw = self._accuracy_max(x, rhs, scale, bottom)
+                if acc.primal <= ACCURACY_TOL and acc.dual <= ACCURACY_TOL:
+                    if raw is not None:
+                        measured["residual_rows"] = raw
+                else:
+                    x, acc = self._refined(x, rhs, acc, "max", scale)
             if acc.worst > ACCURACY_TOL:
                 names = [lay.row_label(int(i)) for i in acc.rows[:4]]
                 close = lay.closest_targets()
@@ -702,7 +836,7 @@ class KKTSystem:
         else:
             x = self.solve_scaled(top, bottom)
         N = lay.n_control
-        return x[:N].reshape(lay.k, lay.degree + 1, problem.dim), x[N:], raw
+        return x[:N].reshape(lay.k, lay.degree + 1, problem.dim), x[N:], measured
 
     def target_rhs(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Unscaled right-hand sides ``(top (N, m), bottom (rows, m))`` of unit field vectors.
@@ -782,6 +916,16 @@ def _row_max(a: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.maximum(a[:, 0], 0.0)
     for c in range(1, a.shape[1]):
         np.maximum(out, a[:, c], out=out)
+    return out
+
+
+def _col_max(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``a.max(axis=0, initial=0.0)`` of an (n, p) array with few columns, one strided column
+    at a time (numpy's reduction across the rows of a C-ordered array is ~10x slower; NaN
+    propagates alike)."""
+    out = np.empty(a.shape[1])
+    for c in range(a.shape[1]):
+        out[c] = a[:, c].max(initial=0.0)
     return out
 
 
