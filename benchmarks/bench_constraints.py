@@ -294,6 +294,10 @@ def _time_solver_calls(
         handle._solve = timed
 
 
+FREE = (1.0, 3.0, 2.5)  # CurvatureBound, AccelerationBound, VelocityBound: never bind here
+BINDING = (0.1, 0.5, 1.8)  # tightened: they bind in most cycles of the summary's cruise
+
+
 def summary(args: argparse.Namespace) -> str:
     """The headline figures in under a minute (``--summary``): the planner cycle with limits
     in the loop, and the compiled re-solve's Python overhead, each against a baseline
@@ -312,6 +316,14 @@ def summary(args: argparse.Namespace) -> str:
     # cruise speed and a goal beyond the horizon: the curvature surrogate needs a moving robot
     robot = ObjectEstimate(x=[0.0, 0.0, 1.5, 0.0], P=robot.P, radius=robot.radius)
     goal = np.array([100.0, 0.0])
+
+    def state(j: int) -> list[float]:  # the estimate of bench_figures --limits
+        c, s = np.cos, np.sin
+        return [0.02 * s(j), 0.02 * c(1.3 * j), 1.5 + 0.05 * s(0.7 * j), 0.05 * c(0.9 * j)]
+
+    moving = [
+        ObjectEstimate(x=state(j), P=robot.P, radius=robot.radius) for j in range(cycles + 10)
+    ]
     lines = [
         "# bench_constraints --summary",
         "",
@@ -321,16 +333,21 @@ def summary(args: argparse.Namespace) -> str:
         f"- planner: BTD-PFP, paper preset (T = {cfg.period:g} s, T_h = {cfg.horizon:g} s, degree "
         f"{cfg.degree}, continuous field, C² start), 5 obstacles, {cycles} cycles after 10 "
         "warm-up, t_now advancing by 0.1 s; limits = CurvatureBound(1), AccelerationBound(3), "
-        "VelocityBound(2.5)",
+        'VelocityBound(2.5), which never bind on this cruise; "binding": the same bounds '
+        f"tightened to {BINDING} and the robot's estimate moving by a few cm and cm/s every "
+        "cycle (as in bench_figures --limits), so that they bind in most cycles (closed-form "
+        "share: the re-solves where none binds, answered without a subproblem)",
         "",
-        "| planner cycle | median CPU [ms] | median wall [ms] | in the compiled re-solve "
-        "[ms] | of which the solver [ms] | compilations | fallbacks |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| planner cycle | median CPU [ms] | median wall [ms] | p90 wall [ms] | in the compiled "
+        "re-solve [ms] | of which the solver [ms] | compilations | fallbacks | closed-form "
+        "share |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    variants = [("no limits (operator)", None)]
-    variants += [(f"limits, {m}", m) for m in (*FAST, "direct:clarabel")]
-    for label, method in variants:
-        limits = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
+    variants = [("no limits (operator)", None, FREE)]
+    variants += [(f"limits, {m}", m, FREE) for m in (*FAST, "direct:clarabel")]
+    variants.insert(2, ("binding limits, reduced:daqp", "reduced:daqp", BINDING))
+    for label, method, (kappa, acc, vel) in variants:
+        limits = [CurvatureBound(kappa), AccelerationBound(acc), VelocityBound(vel)]
         planner = (
             BTDPFPPlanner(cfg)
             if method is None
@@ -351,26 +368,35 @@ def summary(args: argparse.Namespace) -> str:
 
             comp.solve = timed_solve
         t_now = iter(np.arange(10**6) * 0.1)
-        for _ in range(10):
-            planner.plan(next(t_now), robot, obstacles, goal)
+        # the binding variant: a new estimate every cycle (a fixed one gives the same plan)
+        ests = moving if label.startswith("binding") else [robot] * (cycles + 10)
+        for i in range(10):
+            planner.plan(next(t_now), ests[i], obstacles, goal)
         inner.clear()
+        handle = getattr(planner.compiled, "_handle", None)
+        hits0 = getattr(handle, "closed_form_hits", None)
         c_times, w_times = np.empty(cycles), np.empty(cycles)
         for i in range(cycles):
             t = next(t_now)
             c0, w0 = cpu(), wall()
-            planner.plan(t, robot, obstacles, goal)
+            planner.plan(t, ests[10 + i], obstacles, goal)
             c_times[i], w_times[i] = cpu() - c0, wall() - w0
         if method is None:
-            extra = "— | — | — | —"
+            extra = "— | — | — | — | —"
         else:
             arr = np.array(inner) if inner else np.full((1, 2), np.nan)
+            share = (
+                "—"
+                if hits0 is None or not len(inner)
+                else f"{(handle.closed_form_hits - hits0) / len(inner):.0%}"
+            )
             extra = (
                 f"{1e3 * np.median(arr[:, 0]):.3f} | {1e3 * np.median(arr[:, 1]):.3f} | "
-                f"{planner.compiled.compilations} | {planner.fallbacks}"
+                f"{planner.compiled.compilations} | {planner.fallbacks} | {share}"
             )
         lines.append(
             f"| {label} | {1e3 * np.median(c_times):.3f} | {1e3 * np.median(w_times):.3f} | "
-            f"{extra} |"
+            f"{1e3 * np.percentile(w_times, 90):.3f} | {extra} |"
         )
 
     traj, tt, targets, conic, _, _ = problem(args.seed, 64)

@@ -180,13 +180,19 @@ def against(rev: str, settings: str, n_cycles: int) -> tuple[float, float, float
     return this, other, diff
 
 
+FREE = (1.0, 3.0, 2.5)  # CurvatureBound, AccelerationBound, VelocityBound: never bind here
+BINDING = (0.1, 0.5, 1.8)  # the same bounds tightened: they bind in most cycles
+
+
 def limits(
-    n_cycles: int, mode: str
+    n_cycles: int, mode: str, p90: dict[str, float] | None = None
 ) -> list[tuple[str, float, float, float, float, int, int, float]]:
     """Per planner: (label, median wall, median CPU, median in the compiled solve, median in
     its solver [s], compilations, fallbacks, share of the timed solves the closed form
     answered (``reduced:daqp``'s stop when no bound binds; NaN for other engines)); blocks
-    of 100 cycles interleaved."""
+    of 100 cycles interleaved. ``p90``, when given, receives each planner's 90th percentile
+    of the wall time [s]."""
+    p90 = {} if p90 is None else p90
     from bench_pfp import scenario
 
     from btd_qp import available_methods
@@ -209,16 +215,20 @@ def limits(
     inner: dict[str, list[tuple[float, float]]] = {}
     # in numba mode also the same re-solve with the check and the curvature design in numpy
     # (they follow BTD_QP_ACCELERATOR at each call): the compiled parts' share, same process
-    cases = [("reduced:daqp", mode), ("direct:clarabel", mode)]
+    # the bounds binding in most cycles (BINDING) as well as the default ones (FREE)
+    cases = [("reduced:daqp", mode, FREE), ("direct:clarabel", mode, FREE)]
+    cases.insert(1, ("reduced:daqp", mode, BINDING))
     if mode == "numba":
-        cases.insert(1, ("reduced:daqp", "numpy"))
+        cases.insert(1, ("reduced:daqp", "numpy", FREE))
     check_mode: dict[str, str] = {}
-    for method, check in cases:
+    for method, check, (kappa, acc, vel) in cases:
         if method not in available_methods():
             continue
         label = f"limits, {method}" + (", numpy check and design" if check != mode else "")
+        if (kappa, acc, vel) != FREE:
+            label = f"binding limits ({kappa:g}, {acc:g}, {vel:g}), {method}"
         check_mode[label] = check
-        bounds = [CurvatureBound(1.0), AccelerationBound(3.0), VelocityBound(2.5)]
+        bounds = [CurvatureBound(kappa), AccelerationBound(acc), VelocityBound(vel)]
         planner = BTDPFPPlanner(cfg, constraints=bounds, method=method)
         planners[label] = planner
         inner[label] = []
@@ -257,6 +267,7 @@ def limits(
     out = []
     for label, planner in planners.items():
         arr = np.array(inner.get(label) or [(np.nan, np.nan)])
+        p90[label] = float(np.percentile(wall[label], 90))
         comp = planner.compiled
         share = np.nan
         if label in hits and hits[label] >= 0 and len(inner[label]):
@@ -283,16 +294,20 @@ def print_limits(n_cycles: int) -> None:
     print(
         "## BTD-PFP cycle with limits in the loop (goal: median <= 1 ms, no recompilation)\n\n"
         "paper preset, 5 obstacles, CurvatureBound(1) + AccelerationBound(3) + "
-        "VelocityBound(2.5); a new reference every cycle. Base cycle: BTD_QP_ACCELERATOR.\n"
+        "VelocityBound(2.5) (no bound binds on this 1.5 m/s cruise), and the same bounds "
+        f"tightened to {BINDING} so that they bind in most cycles (the closed-form stops "
+        "column: the share of cycles where none binds); a new reference every cycle. "
+        "Base cycle: BTD_QP_ACCELERATOR.\n"
     )
     print(
         "| base cycle | planner | median wall µs | median CPU µs | × no limits (CPU) "
         "| in compiled solve µs | of which solver µs | compilations | fallbacks "
-        "| closed-form stops |"
+        "| closed-form stops | p90 wall µs |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for mode in modes:
-        rows = limits(n_cycles, mode)
+        p90: dict[str, float] = {}
+        rows = limits(n_cycles, mode, p90)
         base_cpu = rows[0][2]
         for label, w, c, s_in, s_solver, comps, falls, share in rows:
             best = "**" if label == "limits, reduced:daqp" else ""
@@ -304,7 +319,7 @@ def print_limits(n_cycles: int) -> None:
             )
             print(
                 f"| {mode} | {label} | {best}{1e6 * w:.0f}{best} | {1e6 * c:.0f} | "
-                f"{c / base_cpu:.1f}× | {extra} |"
+                f"{c / base_cpu:.1f}× | {extra} | {1e6 * p90[label]:.0f} |"
             )
     print()
 
