@@ -433,3 +433,57 @@ def test_the_stacked_cone_duals_are_the_batches_concatenated() -> None:
         sol.cone_stack = None
         assert answer.accept(program, sol, "m", tols).info["optimality"] == with_stack
     assert seen == {True, False}  # both stops
+
+
+def test_binding_limits_in_the_planner_loop_warm_start_on_the_active_set_alone() -> None:
+    """Bounds that bind in most cycles, the bound that binds moving between cycles: the
+    default warm re-solve (carried active set, half-planes at its own closed form) plans the
+    same trajectories (1e-12 relative) as the one starting at the previous optimum's
+    half-planes, in fewer SQP iterations, and every bound holds by dense sampling."""
+    from .test_constraints_problems import max_acceleration, max_speed
+
+    cfg = continuous_pfp_config()
+    kappa, acc, vel = 0.1, 0.5, 1.8
+    obstacle = ObjectEstimate(x=[8.0, 1.2, 0.0, -0.2], P=np.eye(4) * 1e-4, radius=0.5)
+    P = np.diag([1e-3, 1e-3, 1e-4, 1e-4])
+
+    def robot(j: int) -> ObjectEstimate:  # a new estimate each cycle (bench_figures --limits)
+        c, s = np.cos, np.sin
+        x = [0.02 * s(j), 0.02 * c(1.3 * j), 1.5 + 0.05 * s(0.7 * j), 0.05 * c(0.9 * j)]
+        return ObjectEstimate(x, P, 0.3)
+
+    planners = [
+        BTDPFPPlanner(
+            cfg,
+            constraints=[CurvatureBound(kappa), AccelerationBound(acc), VelocityBound(vel)],
+            method=METHOD,
+        )
+        for _ in range(2)
+    ]
+    sqp = [0, 0]
+    hits_before = None
+    for j in range(12):
+        plans = []
+        for i, planner in enumerate(planners):
+            plans.append(planner.plan(0.1 * j, robot(j), [obstacle], [100.0, 0.0]).trajectory)
+            handle = planner.compiled._handle
+            if j == 0:
+                handle.warm_half_planes = i == 1  # the first solve is cold either way
+                if i == 0:
+                    hits_before = handle.closed_form_hits
+
+                def counted(*a, _solve=handle._solve, _i=i, **k):
+                    sol = _solve(*a, **k)
+                    sqp[_i] += sol.info.get("sqp_iterations", 0)
+                    return sol
+
+                handle._solve = counted
+        a, b = plans
+        assert _rel(a.control_points, b.control_points) <= 1e-12
+        assert max_speed(a) <= vel * (1 + 1e-6)
+        assert max_acceleration(a) <= acc * (1 + 1e-6)
+    for planner in planners:
+        assert planner.compiled.compilations == 1 and planner.fallbacks == 0
+    binding = 11 - (planners[0].compiled._handle.closed_form_hits - hits_before)
+    assert binding >= 6  # the bounds bind in most cycles
+    assert sqp[0] < sqp[1]

@@ -28,10 +28,12 @@ iteration stops when every cone holds to a relative ``1e-11`` and either the ste
 program (same cost, each cone replaced by a half-plane it implies) whose optimum lies in
 every cone, hence the program's optimum — the usual case of a warm re-solve whose cones do
 not bind, done in one subproblem. The cone duals are ``w_i = μ_i``, ``u_i = −μ_i n̂_i``.
-The compiled path carries the half-planes and the active set from one solve to the next: a
-re-solve of a slightly changed problem starts at the previous optimum's supporting
-half-planes, where the first subproblem already has the previous solution's active set and
-multipliers.
+The compiled path carries the active set from one solve to the next: a re-solve of a
+slightly changed problem starts its first subproblem (cut at the half-planes of its own
+closed form) on the previous solution's active set, which is often that subproblem's (then
+solved by one KKT system, no DAQP call). Starting at the previous optimum's half-planes
+instead (``ReducedHandle.warm_half_planes``) was abandoned in most binding re-solves of the
+planner loop: the bound that binds moves between cycles.
 
 Every answer goes through :func:`btd_qp.answer.accept` like any other backend's. Dense
 linear algebra: meant for the small programs of a real-time loop (up to a few hundred
@@ -72,6 +74,7 @@ WARM_RESTART = 1e-3
 MAX_SQP = 30
 
 _ACTIVE = np.int32(1)
+_daqp: Any = None  # the daqp module, imported on the first solve
 #: Up to this many unknowns ``G N`` is one dense product (else block by block, sparse).
 _DENSE_N = 400
 
@@ -155,6 +158,14 @@ class ReducedHandle(HandleBase):
         self.closed_form_first = True
         #: Solves answered by the closed form alone (it held every row: no subproblem).
         self.closed_form_hits = 0
+        #: Whether a warm solve's first SQP iteration cuts the cones by the previous
+        #: optimum's half-planes (``True``) or by those at this solve's closed form, like a
+        #: cold one (``False``, the default; the active set is carried either way). In the
+        #: planner loop with binding bounds (benchmarks/bench_figures.py --limits) the bound
+        #: that binds moves from cycle to cycle: the previous half-planes left a cone
+        #: violated by more than ``WARM_RESTART`` in 97 % of the warm re-solves, which were
+        #: then started again from the closed form's, one subproblem later.
+        self.warm_half_planes = False
         self._smats: tuple[Any, ...] | None = None
         self._sense: NDArray[np.int32] | None = None
         self._dirs: NDArray[np.float64] | None = None
@@ -385,7 +396,7 @@ class ReducedHandle(HandleBase):
         inequality and cone: what the SQP returns after one subproblem on the empty active
         set (``z = 0``), without forming that subproblem (tests/test_reduced.py). The state
         carried to the next solve is the SQP's: an empty active set, and the half-planes of
-        the previous solve (warm) or those at ``x_eq`` (cold).
+        the previous solve (warm, with ``warm_half_planes``) or those at ``x_eq``.
         """
         cones = self._cones
         n_lin, n_c = self._h.size, cones.count
@@ -404,7 +415,7 @@ class ReducedHandle(HandleBase):
                 if not viol.max(initial=0.0) <= CONE_TOL:  # NaN too
                     return None
             prev = self._dirs
-            if not (warm and prev is not None and prev.size == X.size):
+            if not (warm and self.warm_half_planes and prev is not None and prev.size == X.size):
                 zero = nrm <= 0
                 dirs = X / cones.per_row(np.where(zero, 1.0, nrm))
                 if zero.any():  # a cone at its apex: any unit direction (the SQP's choice)
@@ -441,7 +452,12 @@ class ReducedHandle(HandleBase):
         return run_solver(lambda: self._solve(warm, limit), self, limit)
 
     def _solve(self, warm: bool, time_limit: float | None) -> Solution:
-        import daqp
+        global _daqp
+        if _daqp is None:
+            import daqp as _daqp_module
+
+            _daqp = _daqp_module
+        daqp = _daqp
 
         t0 = time.perf_counter()
         program = self.program
@@ -482,7 +498,12 @@ class ReducedHandle(HandleBase):
             Xeq = Fd @ xeq + self._g
             teq = Cd @ xeq + self._e
             FN, CN = self._FN, self._CN
-            use_prev = warm and self._dirs is not None and self._dirs.size == dirs.size
+            use_prev = (
+                warm
+                and self.warm_half_planes
+                and self._dirs is not None
+                and self._dirs.size == dirs.size
+            )
             H0 = self._H
             f = np.zeros(p)
             if n_c:  # the subproblem's rows: G N, then one cut per cone (refilled per iteration)
