@@ -292,6 +292,35 @@ def test_new_rows_of_g_and_gn_equal_the_whole_stack() -> None:
         np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())
         np.testing.assert_array_equal(h._absGN, np.abs(h._GN))
     assert not whole  # the refill was used every time
+    assert any(kept[3] is not None for kept in h._patterns.values())  # written by position
+
+    # G x and G for new matrices: the same pattern, another pattern, duplicate entries
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=h.n)
+    last = h._imats
+    for change in ("numbers", "pattern", "numbers", "duplicates", "duplicates", "numbers"):
+        mats = []
+        for m in last:
+            m = m.tocsr()
+            if change == "numbers":
+                m = sp.csr_matrix((rng.normal(size=m.nnz), m.indices, m.indptr), shape=m.shape)
+            elif change == "pattern":
+                m = sp.random(*m.shape, density=0.1, format="csr", random_state=rng)
+            else:  # row 0's first entry stored twice (toarray sums the two)
+                coo = m.tocoo()
+                rows, cols = np.r_[coo.row[:1], coo.row], np.r_[coo.col[:1], coo.col]
+                indptr = np.searchsorted(rows, np.arange(m.shape[0] + 1))
+                data = rng.normal(size=rows.size)
+                m = sp.csr_matrix((data, cols, indptr), shape=m.shape)
+                assert not m.has_canonical_format
+            mats.append(m)
+        G = sp.vstack(mats, format="csr").toarray()
+        h._pending = tuple(mats)
+        np.testing.assert_allclose(h._g_times(x), G @ x, rtol=0, atol=1e-13 * np.abs(G).max())
+        h._rows()
+        np.testing.assert_array_equal(h._Gd, G)
+        np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())
+        last = h._imats
 
 
 def test_the_closed_form_stop_equals_the_sqp_and_a_wrong_one_is_still_refused() -> None:

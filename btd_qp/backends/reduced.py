@@ -153,6 +153,9 @@ class ReducedHandle(HandleBase):
         self._imats: tuple[Any, ...] | None = None  # the matrices G and G N were made of
         self._pending: tuple[Any, ...] = ()  # the inequality matrices of the last update
         self._rows_N: NDArray[np.float64] | None = None  # the N that G N was made with
+        self._g_next: tuple[tuple[Any, ...], NDArray[np.float64]] | None = None  # _next_g's
+        #: per row block of G: (first row, indptr, indices, flat positions or None)
+        self._patterns: dict[int, tuple[int, Any, Any, NDArray[np.intp] | None]] = {}
         #: Whether a solve first tries the closed form (the answer when it holds every row);
         #: ``False`` runs the SQP on every solve (the straightforward path, for the tests).
         self.closed_form_first = True
@@ -289,15 +292,78 @@ class ReducedHandle(HandleBase):
         self._rows_N = N
 
     def _g_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``G x`` from the matrices of the last :meth:`update` (whether or not ``G`` is made)."""
+        """``G x`` from the matrices of the last :meth:`update` (whether or not ``G N`` is
+        made): the dense ``G`` when it is made or can be refilled (:meth:`_next_g`)."""
         imats = self._pending
         if self._rows_N is self._N and _same_objects(imats, self._imats):
             return self._Gd @ x
         if not imats:
             return np.zeros(0)
+        Gd = self._next_g(imats)
+        if Gd is not None:
+            return Gd @ x
         if len(imats) == 1:
             return np.asarray(imats[0] @ x, dtype=np.float64).ravel()
         return np.concatenate([np.asarray(m @ x, dtype=np.float64).ravel() for m in imats])
+
+    def _next_g(self, imats: tuple[Any, ...]) -> NDArray[np.float64] | None:
+        """The dense ``G`` of ``imats`` as a refilled copy of that of the last made rows
+        (:attr:`_imats`): only the row blocks whose matrix is a new object, each written
+        through the flat positions of its sparsity pattern when that is the pattern this
+        block had before (a plugin's new numbers on its fixed pattern: no ``toarray``), else
+        by ``toarray``; ``None`` where the refill does not apply (then :meth:`_all_rows`).
+        Kept for :meth:`_new_rows` of the same ``imats``."""
+        hit = self._g_next
+        if hit is not None and _same_objects(imats, hit[0]):
+            return hit[1]
+        last = self._imats
+        if (
+            last is None
+            or self._rows_N is not self._N
+            or self.n > _DENSE_N
+            or len(last) != len(imats)
+            or any(
+                not sp.issparse(m) or m.shape != o.shape for m, o in zip(imats, last, strict=True)
+            )
+            or self._mats.get("G", (None,))[0] is not last
+            or self._mats.get("GN", (None,))[0] is not last
+        ):
+            return None
+        Gd = self._Gd.copy()
+        start = 0
+        for i, (m, o) in enumerate(zip(imats, last, strict=True)):
+            stop = start + m.shape[0]
+            if m is not o:
+                pos = self._positions(i, m, start)
+                if pos is None:
+                    Gd[start:stop] = m.toarray()
+                else:
+                    Gd.ravel()[pos] = m.data  # the other entries of the block stay zero
+            start = stop
+        self._g_next = (imats, Gd)
+        return Gd
+
+    def _positions(self, slot: int, m: Any, start: int) -> NDArray[np.intp] | None:
+        """The flat positions in the dense ``G`` of the stored entries of CSR matrix ``m``
+        (row block ``slot``, from row ``start``), when ``m`` has the pattern the block had
+        last time (kept per block) and no duplicate entries; ``None`` otherwise."""
+        if m.format != "csr":
+            return None
+        kept = self._patterns.get(slot)
+        if (
+            kept is not None
+            and kept[0] == start
+            and np.array_equal(kept[1], m.indptr)
+            and np.array_equal(kept[2], m.indices)
+        ):
+            return kept[3]
+        self._patterns[slot] = (start, m.indptr.copy(), m.indices.copy(), None)
+        if not m.has_canonical_format:  # duplicates: toarray sums them
+            return None
+        rows = np.repeat(np.arange(m.shape[0]), np.diff(m.indptr))
+        pos = (start + rows) * self.n + m.indices
+        self._patterns[slot] = (start, m.indptr.copy(), m.indices.copy(), pos)
+        return None  # the first time of a pattern: toarray (the positions from the next)
 
     def _all_rows(self, imats: tuple[Any, ...], N: NDArray[np.float64]) -> None:
         """``G`` (dense) and ``G N`` for the inequality matrices ``imats``."""
@@ -314,28 +380,18 @@ class ReducedHandle(HandleBase):
         self._GN = self._cached("GN", imats, reduced_rows)
 
     def _new_rows(self, imats: tuple[Any, ...]) -> bool:
-        """On the same null space ``N``: refill only the rows of ``G`` and ``G N`` of the
-        matrices that are new objects of the shapes of last time (the compiled loop's usual
-        case: one plugin's rows moved), in copies; ``False`` (nothing done) otherwise.
-        Equal to :meth:`_all_rows` (tests/test_reduced.py)."""
-        last = self._imats
-        if (
-            last is None
-            or self.n > _DENSE_N
-            or len(last) != len(imats)
-            or any(
-                not sp.issparse(m) or m.shape != o.shape for m, o in zip(imats, last, strict=True)
-            )
-            or self._mats.get("G", (None,))[0] is not last
-            or self._mats.get("GN", (None,))[0] is not last
-        ):
+        """On the same null space ``N``: refill only the rows of ``G`` (:meth:`_next_g`) and
+        ``G N`` of the matrices that are new objects of the shapes of last time (the
+        compiled loop's usual case: one plugin's rows moved), in copies; ``False`` (nothing
+        done) otherwise. Equal to :meth:`_all_rows` (tests/test_reduced.py)."""
+        Gd = self._next_g(imats)
+        if Gd is None:
             return False
-        Gd, GN, N = self._Gd.copy(), self._GN.copy(), self._N
+        GN, N = self._GN.copy(), self._N
         start = 0
-        for m, o in zip(imats, last, strict=True):
+        for m, o in zip(imats, self._imats, strict=True):
             stop = start + m.shape[0]
             if m is not o:
-                Gd[start:stop] = m.toarray()
                 GN[start:stop] = Gd[start:stop] @ N
             start = stop
         self._Gd, self._GN = Gd, GN
