@@ -516,3 +516,45 @@ def test_binding_limits_in_the_planner_loop_warm_start_on_the_active_set_alone()
     binding = 11 - (planners[0].compiled._handle.closed_form_hits - hits_before)
     assert binding >= 6  # the bounds bind in most cycles
     assert sqp[0] < sqp[1]
+
+
+def test_an_amended_warm_active_set_gives_daqps_optimum_or_nothing() -> None:
+    """The warm guess amended a row at a time (a bound starting or stopping to bind): when
+    it answers, it is the QP's optimum that DAQP finds (1e-12 relative), multipliers too;
+    a wrong set that it cannot amend within its budget gives ``None`` (DAQP then runs)."""
+    import daqp
+
+    from btd_qp.backends.reduced import _verified_active_set
+
+    rng = np.random.default_rng(11)
+    settings = {"primal_tol": 1e-12, "dual_tol": 1e-12, "iter_limit": 10_000}
+    answered = refused = 0
+    for _ in range(40):
+        p, m = 12, 30
+        R = rng.normal(size=(p, p))
+        H = R @ R.T + p * np.eye(p)
+        f = rng.normal(size=p)
+        M = rng.normal(size=(m, p))
+        d = np.abs(rng.normal(size=m)) + 0.05  # z = 0 is feasible
+        f = f * 8.0 / np.linalg.norm(f)  # the unconstrained optimum well outside: rows bind
+        lower, cold = np.full(m, -1e30), np.zeros(m, np.int32)
+        x, _, flag, info = daqp.solve(H, f, M, d, lower, cold, **settings)
+        assert flag == 1
+        lam = np.asarray(info["lam"])
+        best = (lam != 0).astype(np.int32)
+        wrong = best.copy()
+        flip = rng.choice(m, size=2, replace=False)  # two rows in or out
+        wrong[flip] = 1 - wrong[flip]
+        exact = _verified_active_set(H, f, M, d, best)
+        assert exact is not None  # the optimum's own set is verified as such
+        for sense, changes in ((wrong, 0), (wrong, 4)):
+            guess = _verified_active_set(H, f, M, d, sense, changes=changes)
+            if guess is None:
+                refused += 1
+                continue
+            answered += 1
+            z, mult = guess
+            assert _rel(z, np.asarray(x)) <= 1e-12
+            assert _rel(mult, np.maximum(lam, 0.0)) <= 1e-12 * max(1.0, np.abs(lam).max())
+        assert _verified_active_set(H, f, M, d, wrong) is None  # not amended: refused
+    assert answered > 0 and refused > 0

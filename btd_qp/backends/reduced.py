@@ -73,6 +73,10 @@ WARM_RESTART = 1e-3
 #: relaxation is feasible, and an infeasible problem must be reported as such.
 MAX_SQP = 30
 
+#: Changes of the carried active set (a row in, or out) tried before DAQP is called: each is
+#: one small KKT solve, verified optimal like the first guess (DAQP's call costs several).
+GUESS_CHANGES = 3
+
 _ACTIVE = np.int32(1)
 _daqp: Any = None  # the daqp module, imported on the first solve
 #: Up to this many unknowns ``G N`` is one dense product (else block by block, sparse).
@@ -608,7 +612,7 @@ class ReducedHandle(HandleBase):
                     absM = self._absGN
                 # without curvature H is H0, whose factor is kept (no refactorisation)
                 L0 = self._chol[0] if H is H0 else None
-                guess = _verified_active_set(H, f, M, d, sense, L0, absM)
+                guess = _verified_active_set(H, f, M, d, sense, L0, absM, GUESS_CHANGES)
                 if guess is not None:
                     z_new, lam = guess
                     iterations += 1
@@ -720,45 +724,61 @@ def _verified_active_set(
     sense: NDArray[np.int32],
     L: NDArray[np.float64] | None = None,
     absM: NDArray[np.float64] | None = None,
+    changes: int = 0,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     """The QP ``min ½zᵀHz + fᵀz, M z ≤ d`` solved on the warm active set, if that is optimal.
 
     With the rows ``W`` of the previous solve held as equalities, the KKT system
     ``[H Mᵂᵀ; Mᵂ 0][z; λ] = [−f; dᵂ]`` is solved by its Schur complement; the answer is
     returned only when it is the QP's optimum — ``λ ≥ 0`` and every other row holds (to a
-    relative 1e-12) — and ``None`` otherwise (the caller then runs DAQP from ``W``). ``L``:
-    the lower Cholesky factor of ``H`` if already known (only its lower triangle is read);
-    ``absM``: ``|M|`` if already known (the row scales of the optimality test).
+    relative 1e-12): the KKT conditions of a strictly convex QP, so its unique optimum,
+    whichever way ``W`` was found — and ``None`` otherwise (the caller then runs DAQP from
+    the given ``sense``). Up to ``changes`` times a failed guess is amended before giving up:
+    the most violated row (relative) joins ``W``, or else the most negative multiplier's row
+    leaves it (a bound that starts or stops binding between two re-solves). ``L``: the lower
+    Cholesky factor of ``H`` if already known (only its lower triangle is read); ``absM``:
+    ``|M|`` if already known (the row scales of the optimality test).
     """
     if L is None:
         L, info = _potrf(H, lower=1)
         if info != 0:
             return None
     W = np.flatnonzero(sense & _ACTIVE)
-    lam = np.zeros(d.size)
     hf = _potrs(L, f, lower=1)[0] if f.any() else np.zeros(f.size)
-    if W.size:
-        MW = M[W]
-        HinvMt = _potrs(L, MW.T, lower=1)[0]
-        S = MW @ HinvMt
-        Ls, info = _potrf(S, lower=1)
-        if info != 0:  # dependent active rows: DAQP handles degeneracy
+    absM = np.abs(M) if absM is None else absM
+    absd = np.abs(d)
+    for change in range(changes + 1):
+        lam = np.zeros(d.size)
+        if W.size:
+            MW = M[W]
+            HinvMt = _potrs(L, MW.T, lower=1)[0]
+            S = MW @ HinvMt
+            Ls, info = _potrf(S, lower=1)
+            if info != 0:  # dependent active rows: DAQP handles degeneracy
+                return None
+            lw = _potrs(Ls, -d[W] - MW @ hf, lower=1)[0]
+            if not np.isfinite(lw).all():
+                return None
+            z = -hf - HinvMt @ lw
+            scale = float(np.abs(lw).max(initial=0.0))
+            low = int(np.argmin(lw))
+            if lw[low] < -1e-12 * max(scale, 1e-300):
+                if change == changes:
+                    return None
+                W = np.delete(W, low)  # that row's bound no longer binds
+                continue
+            lam[W] = np.maximum(lw, 0.0)
+        else:
+            z = -hf
+        slack = M @ z - d
+        excess = slack / np.maximum(absd + absM @ np.abs(z), 1e-300)
+        worst = int(np.argmax(excess))
+        if excess[worst] <= 1e-12:  # NaN: not optimal
+            return z, lam
+        if change == changes:
             return None
-        lw = _potrs(Ls, -d[W] - MW @ hf, lower=1)[0]
-        if not np.isfinite(lw).all():
-            return None
-        z = -hf - HinvMt @ lw
-        scale = float(np.abs(lw).max(initial=0.0))
-        if lw.min(initial=0.0) < -1e-12 * max(scale, 1e-300):
-            return None
-        lam[W] = np.maximum(lw, 0.0)
-    else:
-        z = -hf
-    slack = M @ z - d
-    row_scale = np.abs(d) + (np.abs(M) if absM is None else absM) @ np.abs(z)
-    if (slack > 1e-12 * np.maximum(row_scale, 1e-300)).any():
-        return None
-    return z, lam
+        W = np.sort(np.r_[W, worst])  # the most violated row starts binding
+    return None
 
 
 class ReducedBackend(Backend):
