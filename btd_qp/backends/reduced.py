@@ -158,6 +158,8 @@ class ReducedHandle(HandleBase):
         self._pending: tuple[Any, ...] = ()  # the inequality matrices of the last update
         self._rows_N: NDArray[np.float64] | None = None  # the N that G N was made with
         self._g_next: tuple[tuple[Any, ...], NDArray[np.float64]] | None = None  # _next_g's
+        self._gx_with: NDArray[np.float64] | None = None  # the G of _g_times' last product
+        self._at_xeq: tuple[Any, ...] | None = None  # the closed form check's products
         #: per row block of G: (first row, indptr, indices, flat positions or None)
         self._patterns: dict[int, tuple[int, Any, Any, NDArray[np.intp] | None]] = {}
         #: Whether a solve first tries the closed form (the answer when it holds every row);
@@ -299,12 +301,15 @@ class ReducedHandle(HandleBase):
         """``G x`` from the matrices of the last :meth:`update` (whether or not ``G N`` is
         made): the dense ``G`` when it is made or can be refilled (:meth:`_next_g`)."""
         imats = self._pending
+        self._gx_with = None  # the dense G the product was made with (None: sparse)
         if self._rows_N is self._N and _same_objects(imats, self._imats):
+            self._gx_with = self._Gd
             return self._Gd @ x
         if not imats:
             return np.zeros(0)
         Gd = self._next_g(imats)
         if Gd is not None:
+            self._gx_with = Gd
             return Gd @ x
         if len(imats) == 1:
             return np.asarray(imats[0] @ x, dtype=np.float64).ravel()
@@ -460,7 +465,10 @@ class ReducedHandle(HandleBase):
         """
         cones = self._cones
         n_lin, n_c = self._h.size, cones.count
-        if n_lin and not (self._h - self._g_times(xeq) >= 0.0).all():  # NaN too
+        slack = self._h - self._g_times(xeq) if n_lin else self._h
+        # kept for the SQP when this is not the answer: the same products at x_eq
+        self._at_xeq = (xeq, self._gx_with, slack, None)
+        if n_lin and not (slack >= 0.0).all():  # NaN too
             return None
         dirs = None
         if n_c:
@@ -468,6 +476,7 @@ class ReducedHandle(HandleBase):
             X = Fd @ xeq + self._g
             t = self._e if self._C_zero else Cd @ xeq + self._e  # C = 0: C x + e is e
             nrm = cones.norms(X)
+            self._at_xeq = (xeq, self._gx_with, slack, (X, nrm))
             over = nrm - t
             # every cone inside (the usual case): each relative violation below is zero
             if not over.max(initial=0.0) <= 0.0:
@@ -541,7 +550,13 @@ class ReducedHandle(HandleBase):
                 return sol
         self._rows()
         GN = self._GN
-        dG = self._h - self._Gd @ xeq
+        # G x_eq, F x_eq + g and its norms as the closed form's check made them, if it did
+        # (the same products: G is the dense matrix it used)
+        seen = self._at_xeq
+        self._at_xeq = None
+        if seen is None or seen[0] is not xeq:
+            seen = (xeq, None, None, None)
+        dG = seen[2] if seen[1] is self._Gd and n_lin else self._h - self._Gd @ xeq
         iterations = 0
         outer = 0
         z = np.zeros(p)
@@ -555,7 +570,7 @@ class ReducedHandle(HandleBase):
             if warm and self._sense is not None and self._sense.size == sense.size:
                 sense[:] = self._sense
             Fd, Cd = self._FCd
-            Xeq = Fd @ xeq + self._g
+            Xeq = Fd @ xeq + self._g if seen[3] is None else seen[3][0]
             teq = Cd @ xeq + self._e
             FN, CN = self._FN, self._CN
             use_prev = (
@@ -581,8 +596,11 @@ class ReducedHandle(HandleBase):
                         dirs = self._dirs.copy()  # the previous optimum's half-planes
                         curv = None
                     else:
-                        X = Xeq + FN @ z
-                        nrm = cones.norms(X)
+                        if outer == 1 and seen[3] is not None:  # z = 0: at x_eq
+                            X, nrm = Xeq, seen[3][1]
+                        else:
+                            X = Xeq + FN @ z
+                            nrm = cones.norms(X)
                         safe = np.where(nrm > 0, nrm, 1.0)
                         unit = X / cones.per_row(safe)
                         # a cone at its apex keeps its previous direction (any unit works)
