@@ -251,6 +251,7 @@ class CompiledDeformation:
         # the plugins to re-evaluate when only the targets change
         self._by_targets = any(c.uses_targets for c in self.constraints)
         self._checked_breakpoints: Any = None  # the last breakpoints found equal the layout's
+        self._checked_trajectory: Any = None  # the last reference checked (_check_reference)
         self._no_start_change: NDArray[np.float64] | None = None  # (0 or r+1, d) zeros, shared
         self._cost_terms = False  # whether a plugin adds cost terms (P ≠ P0)
         # the answer check's compiled kernels (BTD_QP_ACCELERATOR, read once here)
@@ -395,29 +396,16 @@ class CompiledDeformation:
     ) -> ConvexProgram:
         """The program of this call (new numbers on the compiled structure)."""
         lay = self.layout
-        if not isinstance(trajectory, PiecewiseBezier):
-            raise InvalidInputError(
-                f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
+        if trajectory is self._checked_trajectory and trajectory.control_points is self._ref_cp:
+            # the reference of the last call again (read-only arrays): checked then, unchanged
+            cp = self._ref_cp
+            changed = False
+        else:
+            self._check_reference(trajectory, targets)
+            cp = trajectory.control_points
+            changed = self._ref_cp is None or (
+                cp is not self._ref_cp and not np.array_equal(cp, self._ref_cp)
             )
-        if self._dim is None:
-            self._dim = trajectory.dim
-        elif trajectory.dim != self._dim:
-            raise InvalidInputError(
-                f"this CompiledDeformation was compiled for d = {self._dim}, got a "
-                f"{trajectory.dim}-D trajectory"
-            )
-        bp = trajectory.breakpoints  # read-only: the same object has the same numbers
-        if trajectory.degree != lay.degree or (
-            bp is not lay.breakpoints
-            and bp is not self._checked_breakpoints
-            and not np.array_equal(bp, lay.breakpoints)
-        ):  # the constructor's message
-            DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
-        self._checked_breakpoints = bp
-        cp = trajectory.control_points
-        changed = self._ref_cp is None or (
-            cp is not self._ref_cp and not np.array_equal(cp, self._ref_cp)
-        )
         if changed or self._ref_parts is None:
             # the reference's share of the data, kept while the reference stays the same
             Q = cp.reshape(-1, trajectory.dim)
@@ -464,12 +452,49 @@ class CompiledDeformation:
         blocks = [_btd_block(self._A0, b)]
         for plugin in self._plugin_blocks:
             blocks += plugin
-        program = ConvexProgram(problem, self._P0, q, r, blocks, self._names)
-        if not self._cost_terms:  # P = P0 and q = q0 without plugin cost terms: set at once
-            program.__dict__.update(P=self._P0, q=q)
+        # ConvexProgram(problem, P0, q, r, blocks, names) without its __init__ (the same
+        # fields; tests/test_compiled_resolve.py); without plugin cost terms P = P0, q = q0
+        # and r = r0 are set at once (nothing writes into q: it can be q0 itself)
+        program = object.__new__(ConvexProgram)
+        program.__dict__.update(
+            problem=problem,
+            plugin_names=list(self._names),
+            plain=len(blocks) == 1,
+            P0=self._P0,
+            q0=q,
+            r0=float(r),
+            blocks=blocks,
+        )
+        if not self._cost_terms:
+            program.__dict__.update(P=self._P0, q=q, r=float(r))
         if compile_now or self._handle is None:
             self._compile(program)
         return program
+
+    def _check_reference(self, trajectory: PiecewiseBezier, targets: ArrayLike) -> None:
+        """``trajectory``'s type, dimension, degree and breakpoints against the compiled
+        layout (the dimension fixed by the first call)."""
+        lay = self.layout
+        if not isinstance(trajectory, PiecewiseBezier):
+            raise InvalidInputError(
+                f"trajectory must be a PiecewiseBezier, got {type(trajectory).__name__}"
+            )
+        if self._dim is None:
+            self._dim = trajectory.dim
+        elif trajectory.dim != self._dim:
+            raise InvalidInputError(
+                f"this CompiledDeformation was compiled for d = {self._dim}, got a "
+                f"{trajectory.dim}-D trajectory"
+            )
+        bp = trajectory.breakpoints  # read-only: the same object has the same numbers
+        if trajectory.degree != lay.degree or (
+            bp is not lay.breakpoints
+            and bp is not self._checked_breakpoints
+            and not np.array_equal(bp, lay.breakpoints)
+        ):  # the constructor's message
+            DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
+        self._checked_breakpoints = bp
+        self._checked_trajectory = trajectory
 
     def _problem(
         self,
@@ -481,22 +506,22 @@ class CompiledDeformation:
         the layout's precomputed maps: the vectors ``T − J Q`` by the same matrix ``J`` the
         program's data use (no curve evaluation); the same checks of the targets. Given
         ``vectors``, the targets were checked with them (finite, float64, shape (m, d))."""
-        lay = self.layout  # degree and breakpoints checked by _program
-        shape = (lay.m, trajectory.dim)
+        lay = self.layout  # dimension, degree and breakpoints checked by _program
+        d = self._dim
         tg = targets
         if vectors is None and not (  # the usual case checked at once; else in full
             type(tg) is np.ndarray
             and tg.dtype == np.float64
-            and tg.shape == shape
+            and tg.shape == (lay.m, d)
             and np.isfinite(tg).all()
         ):
             tg = as_float_array(targets, "targets", ndim=2)
-            if tg.shape != shape:
+            if tg.shape != (lay.m, d):
                 raise InvalidInputError(
-                    f"targets must have shape (m, d) = ({lay.m}, {trajectory.dim}), got {tg.shape}"
+                    f"targets must have shape (m, d) = ({lay.m}, {d}), got {tg.shape}"
                 )
         start = self._no_start_change
-        if start is None or start.shape[1] != trajectory.dim:
+        if start is None:  # d is fixed by the first call
             start = lay.start_change(trajectory, None)  # zeros: hold the reference's start
             start.setflags(write=False)
             self._no_start_change = start

@@ -394,3 +394,91 @@ def test_the_last_plan_is_found_again_only_for_the_same_matrices() -> None:
     x = np.random.default_rng(2).normal(size=found.n_vars)
     fresh = answer._Plan(moved)
     np.testing.assert_array_equal(found.r_times(x), fresh.r_times(x))
+
+
+def test_the_program_built_without_its_init_equals_the_constructors() -> None:
+    """The compiled re-solve builds its ConvexProgram from its fields: the same fields and
+    the same P, q and r the properties compute from ``ConvexProgram(...)``'s arguments."""
+    from btd_qp.qp import ConvexProgram
+
+    traj, times, sets, plugins = _problem()
+    comp = CompiledDeformation(traj, times, plugins, "direct:clarabel")
+    comp._program(traj, sets[0])
+    fast = comp._program(traj, sets[1])
+    plain = ConvexProgram(
+        fast.problem, fast.P0, fast.q0.copy(), fast.r0, list(fast.blocks), fast.plugin_names
+    )
+    assert type(fast) is ConvexProgram
+    assert fast.plain == plain.plain and fast.plugin_names == plain.plugin_names
+    assert fast.blocks == plain.blocks and fast.n_vars == plain.n_vars
+    assert (fast.P != plain.P).nnz == 0
+    np.testing.assert_array_equal(fast.q, plain.q)
+    assert fast.r == plain.r and type(fast.r) is float
+    for name in ("A", "b", "G", "h"):
+        got, want = getattr(fast, name), getattr(plain, name)
+        if hasattr(want, "toarray"):
+            np.testing.assert_array_equal(got.toarray(), want.toarray())
+        else:
+            np.testing.assert_array_equal(got, want)
+
+
+def test_the_solution_built_without_its_init_equals_the_constructors() -> None:
+    """The direct handle builds its Solution from its fields: the same fields, values and
+    defaults (a fresh ``info`` dict per solution) as ``Solution(...)``."""
+    import dataclasses
+
+    traj, times, sets, plugins = _problem()
+    comp = CompiledDeformation(traj, times, plugins, "direct:clarabel")
+    (_, sol), (_, other) = _captured(comp, lambda c: [c.solve(traj, t) for t in sets[:2]])
+    fields = {f.name: getattr(sol, f.name) for f in dataclasses.fields(sol)}
+    plain = Solution(**fields)
+    assert list(vars(sol)) == list(vars(plain))
+    assert all(vars(sol)[k] is vars(plain)[k] for k in fields)
+    assert sol.success and sol.info == {} and sol.info is not other.info
+
+
+def test_a_reference_seen_again_is_not_checked_again_but_another_one_is() -> None:
+    """The same reference object (read-only arrays) skips its checks; any other one is
+    checked in full: another dimension or other breakpoints are refused as before."""
+    from btd_qp import PiecewiseBezier
+
+    traj, times, sets, plugins = _problem()
+    comp = CompiledDeformation(traj, times, plugins, "direct:clarabel")
+    comp.solve(traj, sets[0])
+    assert comp._checked_trajectory is traj
+    again = comp._program(traj, sets[1])  # the shortcut
+    comp._checked_trajectory = None
+    full = comp._program(traj, sets[1])  # checked in full
+    assert comp._checked_trajectory is traj
+    np.testing.assert_array_equal(again.problem.vectors, full.problem.vectors)
+    for a, b in zip(again.blocks, full.blocks, strict=True):
+        assert all(m is n for m, n in zip(a.mats, b.mats, strict=True))
+        for u, v in zip(a.vecs, b.vecs, strict=True):
+            np.testing.assert_array_equal(u, v)
+    bp = traj.breakpoints.copy()
+    bp[1:] *= 1.01
+    with pytest.raises(InvalidInputError):
+        comp.solve(PiecewiseBezier(traj.control_points, bp), sets[0])
+    flat = PiecewiseBezier(traj.control_points[..., :1], traj.breakpoints)
+    with pytest.raises(InvalidInputError, match="compiled for d"):
+        comp.solve(flat, sets[0][:, :1])
+    with pytest.raises(InvalidInputError, match="PiecewiseBezier"):
+        comp.solve(traj.control_points, sets[0])
+
+
+def test_changed_matrices_names_exactly_the_blocks_with_other_matrices() -> None:
+    from btd_qp.backends._patterns import changed_matrices
+    from btd_qp.qp import Block
+
+    traj, times, sets, plugins = _problem()
+    comp = CompiledDeformation(traj, times, plugins, "direct:clarabel")
+    old = comp._program(traj, sets[0]).blocks
+    new = list(comp._program(traj, sets[1]).blocks)  # new BTD block, the same matrices
+    assert changed_matrices(old, new) == []
+    assert changed_matrices([None, *old[1:]], new) == [0]
+    b = new[1]
+    new[1] = Block(b.kind, b.source, tuple(m.copy() for m in b.mats), b.vecs, b.dim, b.name)
+    new[2] = Block(new[2].kind, new[2].source, new[2].mats[:1], new[2].vecs[:1], 0, "x")
+    assert changed_matrices(old, new) == [1, 2]
+    with pytest.raises(ValueError):
+        changed_matrices(old[:-1], new)

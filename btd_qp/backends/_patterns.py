@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -97,12 +98,17 @@ def block_patterns(
 def changed_matrices(old: Sequence[object], new: Sequence[Block]) -> list[int]:
     """Indices of the blocks whose matrices are other objects than before (a block's
     vectors change every call; its matrices only when the plugin was re-evaluated)."""
-    return [
-        i
-        for i, b in enumerate(new)
-        if old[i] is not b
-        and (old[i] is None or any(m is not n for m, n in zip(old[i].mats, b.mats, strict=True)))  # type: ignore[attr-defined]
-    ]
+    out = []
+    for i, (o, b) in enumerate(zip(old, new, strict=True)):
+        if o is b:
+            continue
+        if o is None:
+            out.append(i)
+            continue
+        mats, last = b.mats, o.mats  # type: ignore[attr-defined]
+        if len(mats) != len(last) or not all(map(operator.is_, mats, last)):
+            out.append(i)
+    return out
 
 
 def same_entries(a: sp.spmatrix, b: sp.spmatrix) -> bool:

@@ -196,7 +196,9 @@ class DirectHandle(HandleBase):
             for i, j, slot, sign in self._slots:
                 if i in changed_set:
                     self._Kdata[self._positions[slot]] = sign * values[i][j]
-        k_changed = self._solver is None or any(self._kinds[i] != "cost" for i in changed)
+        k_changed = self._solver is None or (
+            bool(changed) and any(self._kinds[i] != "cost" for i in changed)
+        )
         # the right-hand sides: only a block that is another object than before has new
         # vectors (a plugin that was not re-evaluated hands back the same block)
         osqp = self.solver == "osqp"  # Clarabel's rows have no lower bounds
@@ -235,7 +237,7 @@ class DirectHandle(HandleBase):
         p_changed = (
             bool(changed) and self._has_costs and any(self._kinds[i] == "cost" for i in changed)
         )
-        self._blocks = list(blocks)
+        self._blocks = blocks.copy() if type(blocks) is list else list(blocks)
         if self._solver is None:
             # set up at the first solve, with the numbers it solves (the solvers' own
             # equilibration depends on them)
@@ -334,17 +336,25 @@ class DirectHandle(HandleBase):
         duals, stack = NO_DUALS, None
         if y is not None and status.claims_solution and np.isfinite(y).all():
             duals, stack = self._split_duals(y)
-        return Solution(  # HandleBase._solution with the cones' stack
-            x,
-            status,
-            raw,
-            *duals,
+        # Solution(x, status, raw, *duals, ...) (HandleBase._solution with the cones' stack)
+        # without the dataclass's __init__: every field given
+        nu, mu, cones = duals
+        out = object.__new__(Solution)
+        out.__dict__.update(
+            x=x,
+            status=status,
+            solver_status=raw,
+            eq_duals=nu,
+            ineq_duals=mu,
+            cone_duals=cones,
             iterations=iterations,
             setup_time=self._setup_time,
             solve_time=t2 - t1,
             solver_time=solver_time,
+            info={},
             cone_stack=stack,
         )
+        return out
 
 
 class DirectBackend(Backend):
