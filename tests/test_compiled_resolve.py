@@ -482,3 +482,37 @@ def test_changed_matrices_names_exactly_the_blocks_with_other_matrices() -> None
     assert changed_matrices(old, new) == [1, 2]
     with pytest.raises(ValueError):
         changed_matrices(old[:-1], new)
+
+
+def test_clarabels_lists_are_checked_finite_as_entry_by_entry() -> None:
+    """The direct handle checks Clarabel's lists finite by their sum: a NaN or an infinity
+    anywhere is found (no point, no duals), a finite answer whose sum overflows is kept."""
+    import types
+
+    traj, times, sets, plugins = _problem()
+    comp = CompiledDeformation(traj, times, plugins, "direct:clarabel")
+    comp.solve(traj, sets[0])
+    handle = comp._handle
+    real = handle._solver.solve()
+
+    def answered(x: list, z: list) -> Solution:
+        fake = types.SimpleNamespace(
+            x=x, z=z, status=real.status, iterations=real.iterations, solve_time=0.0
+        )
+        handle._solver = types.SimpleNamespace(solve=lambda: fake)
+        return handle.solve()
+
+    x, z = list(real.x), list(real.z)
+    sol = answered(x, z)
+    np.testing.assert_array_equal(sol.x, np.array(x))
+    assert sol.success and sol.eq_duals is not None
+    for bad in (np.nan, np.inf, -np.inf):
+        for at in (0, len(x) - 1):
+            wrong = answered([*x[:at], bad, *x[at + 1 :]], z)
+            assert wrong.x is None and not wrong.success
+        wrong = answered(x, [*z[:3], bad, *z[4:]])
+        assert wrong.success and wrong.eq_duals is None and wrong.cone_duals is None
+    big = [1e308, 1e308, *x[2:]]  # finite entries, an infinite sum
+    kept = answered(big, [1e308, 1e308, *z[2:]])
+    np.testing.assert_array_equal(kept.x, np.array(big))
+    assert kept.eq_duals is not None

@@ -8,6 +8,7 @@ rebuild. Clarabel takes cones; OSQP is a QP solver (cones are refused before set
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -323,18 +324,26 @@ class DirectHandle(HandleBase):
                 status = Status.FAILED
             y = None if res.y is None else np.asarray(res.y, dtype=np.float64)
             iterations, solver_time = int(res.info.iter), float(res.info.solve_time)
+            if x is not None and not np.isfinite(x).all():
+                x = None
+            if y is not None and not np.isfinite(y).all():
+                y = None
         else:
             sol = run_solver(self._solver.solve, self, time_limit)
             t2 = time.perf_counter()
             raw = str(sol.status)
             status = _CLARABEL_STATUS.get(raw, Status.FAILED)
-            x = _from_list(sol.x)
-            y = _from_list(sol.z)
+            xs, zs = sol.x, sol.z
+            x, y = _from_list(xs), _from_list(zs)
             iterations, solver_time = int(sol.iterations), float(sol.solve_time)
-        if x is not None and not np.isfinite(x).all():
-            x = None
+            # a finite sum of the lists' floats: every entry finite (a NaN or an infinity
+            # makes the sum one), checked at once; else (or an overflowing sum) entry by entry
+            if not math.isfinite(sum(xs)) and not np.isfinite(x).all():
+                x = None
+            if status.claims_solution and not math.isfinite(sum(zs)) and not np.isfinite(y).all():
+                y = None
         duals, stack = NO_DUALS, None
-        if y is not None and status.claims_solution and np.isfinite(y).all():
+        if y is not None and status.claims_solution:
             duals, stack = self._split_duals(y)
         # Solution(x, status, raw, *duals, ...) (HandleBase._solution with the cones' stack)
         # without the dataclass's __init__: every field given
