@@ -319,10 +319,11 @@ def square_factor(
     stable counting sort).
 
     Also the check's normwise scales: the largest absolute row sum of ``M`` (its segment
-    blocks) and column sum of ``RA``. Returns ``(ab_t, perm, inv, lower, upper, piv, info,
-    m_max, a_max)``, ``ab_t`` factorised, a view of the first ``n·width`` entries of the
-    buffer ``work`` (1-D; memory already touched is faster to fill than fresh pages). When
-    ``work`` is shorter, nothing is filled: ``info`` is ``−n·width``, the length needed.
+    blocks) and column sum of ``RA``, and the smallest and largest absolute pivot. Returns
+    ``(ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, (d_min, d_max))``, ``ab_t``
+    factorised, a view of the first ``n·width`` entries of the buffer ``work`` (1-D; memory
+    already touched is faster to fill than fresh pages). When ``work`` is shorter, nothing is
+    filled: ``info`` is ``−n·width``, the length needed.
     """
     n = a_ptr.shape[0] - 1
     start = np.zeros(n_keys + 1, np.int64)
@@ -332,16 +333,15 @@ def square_factor(
         start[s + 1] += start[s]
     perm = np.empty(n, np.int64)
     inv = np.empty(n, np.int64)
+    lower = 0
+    upper = 0
     for i in range(n):
         pos = start[key[i]]
         start[key[i]] = pos + 1
         perm[pos] = i
         inv[i] = pos
-    lower = 0
-    upper = 0
-    for i in range(n):
-        for q in range(a_ptr[i], a_ptr[i + 1]):
-            off = inv[i] - a_ind[q]
+        for q in range(a_ptr[i], a_ptr[i + 1]):  # the band: row (in its new place) − column
+            off = pos - a_ind[q]
             lower = max(lower, off)
             upper = max(upper, -off)
     width = 2 * lower + upper + 1
@@ -356,23 +356,35 @@ def square_factor(
             -n * width,
             0.0,
             0.0,
+            (0.0, 0.0),
         )
     ab_t = work[: n * width].reshape((n, width))
     ab_t[:] = 0.0
-    cols = np.zeros(n)
     for i in range(n):
         ri = r[i]
         for q in range(a_ptr[i], a_ptr[i + 1]):
             j = a_ind[q]
-            v = a_data[q] * ri
-            ab_t[j, lower + upper + inv[i] - j] = v
-            cols[j] += abs(v)
+            ab_t[j, lower + upper + inv[i] - j] = a_data[q] * ri
+    # column j of RA is row j of the band (before the factorisation): its absolute sum, in
+    # the band's row order, without an array of column sums
     a_max = 0.0
     for j in range(n):
-        a_max = max(a_max, cols[j])
+        acc = 0.0
+        for w in range(width):
+            acc += abs(ab_t[j, w])
+        a_max = max(a_max, acc)
     m_max = _block_norm(blocks)
     piv, info = band_factor(ab_t, lower, upper)
-    return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max
+    kv = lower + upper
+    d_min = np.inf
+    d_max = 0.0
+    for j in range(n):  # the pivots' range (a NaN propagates, as numpy's min and max)
+        d = abs(ab_t[j, kv])
+        if d < d_min or d != d:
+            d_min = d
+        if d > d_max or d != d:
+            d_max = d
+    return ab_t, perm, inv, lower, upper, piv, info, m_max, a_max, (d_min, d_max)
 
 
 @numba.njit(cache=True, boundscheck=False, nogil=True)
@@ -388,17 +400,19 @@ def square_solve_checked(
 ) -> tuple:  # pragma: no cover - compiled
     """The square shortcut's solve (:func:`square_solve`, ``system`` as it takes it) for
     *unscaled* right-hand sides ``top`` (N, p; or (0, p): zeros, none read) and ``bottom``
-    (N, p), the workspace ``work`` (1-D, of length ≥ N·p, else one is made), with its residual
-    check (:func:`kkt_residuals`) in the same call, ``A`` (CSR) and the row scales ``r``
-    (N,) given; the products summed in the order of :func:`kkt_residuals`.
+    (N, p), the workspace ``work`` (1-D, of length ≥ N·p, else one is made; no array returned
+    views it), with its residual check (:func:`kkt_residuals`) in the same call, ``A`` (CSR)
+    and the row scales ``r`` (N,) given; the products summed in the order of
+    :func:`kkt_residuals`.
 
     The scaled system's right-hand side is ``[c·top; r·bottom]``. Returns ``(x, prow,
-    pcol, tcol, raw, max_eps, max_mu, max_ctop, max_rbottom, finite)``: ``x = [ε; μ]``
+    pcol, tcol, raw, max_eps, max_mu, max_ctop, max_rbottom, finite, cost)``: ``x = [ε; μ]``
     (2N, p); the constraint rows' largest scaled residual ``|rᵢ(Aε)ᵢ − rᵢ bottomᵢ|`` per row
     and per column; the stationarity rows' ``|c2 (Mε)_j + (Aᵀ(rμ))_j − c·top_j|`` per
     column; ``raw``, the constraint rows' largest *unscaled* residual ``|(Aε)ᵢ − bottomᵢ|``
     per row; the largest ``|ε|``, ``|μ|``, ``|c·top|``, ``|r·bottom|``; whether ``x`` is
-    finite.
+    finite; and ``Σ_c ε_cᵀ M ε_c`` for the blocks of ``M`` given (:func:`block_cost`'s sum,
+    in its order).
     """
     perm, blocks, c = system[4], system[5], system[6]
     c2 = 2.0 * c
@@ -426,54 +440,62 @@ def square_solve_checked(
             max_ct = max(max_ct, abs(ct))
             t[j, col] = ct
     _square_solve_into(system, out, t)
-    # the residuals of x, from A (CSR) and the blocks of M: all columns in one pass
-    prow = np.zeros(n)
-    raw = np.zeros(n)
+    # the residuals of x, from A (CSR) and the blocks of M
+    prow = np.empty(n)
+    raw = np.empty(n)
     pcol = np.zeros(p)
     tcol = np.zeros(p)
     grad = t  # reused for the scatter Aᵀ(rμ) (t is in out now)
     grad[:] = 0.0
-    acc_c = np.empty(p)
     max_mu = 0.0
     max_eps = 0.0
     finite = True
     for i in range(n):
         ri = r[i]
-        acc_c[:] = 0.0
-        for q in range(a_ptr[i], a_ptr[i + 1]):
-            j = a_ind[q]
-            a = a_data[q]
-            for col in range(p):
-                acc_c[col] += a * out[j, col]
-                grad[j, col] += a * (ri * out[n + i, col])
-        for col in range(p):
-            res = abs(ri * acc_c[col] - ri * bottom[i, col])
-            prow[i] = max(prow[i], res)
+        lo, hi = a_ptr[i], a_ptr[i + 1]
+        worst = 0.0
+        worst_raw = 0.0
+        for col in range(p):  # the row's few entries once per column: no accumulator array
+            mu = out[n + i, col]
+            rmu = ri * mu
+            acc = 0.0
+            for q in range(lo, hi):
+                j = a_ind[q]
+                a = a_data[q]
+                acc += a * out[j, col]
+                grad[j, col] += a * rmu
+            res = abs(ri * acc - ri * bottom[i, col])
+            worst = max(worst, res)
             pcol[col] = max(pcol[col], res)
-            raw[i] = max(raw[i], abs(acc_c[col] - bottom[i, col]))
-            mu = abs(out[n + i, col])
+            worst_raw = max(worst_raw, abs(acc - bottom[i, col]))
+            mu = abs(mu)
             if mu > max_mu:
                 max_mu = mu
             elif not mu <= max_mu:  # NaN
                 finite = False
+        prow[i] = worst
+        raw[i] = worst_raw
+    cost = 0.0
     for s in range(k):
         base = s * n1
         for a in range(n1):
             j = base + a
             for col in range(p):
-                acc = _segment_dot(blocks, out, s, a, col)
-                res = c2 * acc + grad[j, col]
+                me = _segment_dot(blocks, out, s, a, col)
+                e = out[j, col]
+                cost += e * me  # block_cost's order: segment, row, column
+                res = c2 * me + grad[j, col]
                 if has_top:
                     res -= c * top[j, col]
                 res = abs(res)
                 tcol[col] = max(tcol[col], res)
-                e = abs(out[j, col])
+                e = abs(e)
                 if e > max_eps:
                     max_eps = e
                 elif not e <= max_eps:  # NaN
                     finite = False
     finite = finite and max_eps < np.inf and max_mu < np.inf
-    return out, prow, pcol, tcol, raw, max_eps, max_mu, max_ct, max_rb, finite
+    return out, prow, pcol, tcol, raw, max_eps, max_mu, max_ct, max_rb, finite, cost
 
 
 # ---------------------------------------------------------------- the layout and the problem
@@ -487,7 +509,8 @@ def locate_targets(
     bp: np.ndarray, tt: np.ndarray, h: np.ndarray, n: int
 ) -> tuple:  # pragma: no cover - compiled
     """Each target's segment (the last breakpoint ``<= t``, clipped to ``0 … k−1``: numpy's
-    ``searchsorted(bp, t, "right") − 1``), its ``u = clip((t − τ_l)/h_l, 0, 1)`` and the
+    ``searchsorted(bp, t, "right") − 1``; searched from the previous target's, so targets in
+    order cost O(m + k) in all), its ``u = clip((t − τ_l)/h_l, 0, 1)`` and the
     Bernstein basis at ``u``, shape (m, n+1), with the products of
     :func:`btd_qp.problem._bernstein_columns` in its order
     (:meth:`btd_qp.problem.DeformationLayout._locate_targets`). Returns ``(seg, u, basis)``."""
@@ -500,15 +523,28 @@ def locate_targets(
     binom[0] = 1.0
     for i in range(1, n + 1):
         binom[i] = binom[i - 1] * (n - i + 1) / i  # C(n, i), exact for the degrees used
+    first = 0  # the previous target's first breakpoint > t: where this one's search starts
     for j in range(m):
         t = tt[j]
-        lo, hi = 0, k + 1  # the first breakpoint > t, by bisection
+        # the first breakpoint > t (k + 1: none), bracketed from the previous one by steps
+        # of 1, 2, 4, … (targets in order, a few per segment: one or two steps), then by
+        # bisection in the bracket; the same index as a bisection of the whole
+        if first > 0 and bp[first - 1] > t:  # behind: in 0 … first − 1
+            lo, hi = 0, first - 1
+        else:
+            lo, hi, step = first, first, 1
+            while hi <= k and bp[hi] <= t:
+                lo = hi + 1
+                hi += step
+                step *= 2
+            hi = min(hi, k + 1)
         while lo < hi:
             mid = (lo + hi) >> 1
             if bp[mid] <= t:
                 lo = mid + 1
             else:
                 hi = mid
+        first = lo
         s = min(max(lo - 1, 0), k - 1)
         seg[j] = s
         x = (t - bp[s]) / h[s]
@@ -672,7 +708,7 @@ def warm_up() -> None:
     square_solve((lu, 0, 0, piv[:1], perm, blocks, 1.0), col)
     block_norms(blocks, one, ind, ptr, r, 1)
     key = np.zeros(1, np.int64)
-    lu_t, perm, _, kl, ku, piv, _, _, _ = square_factor(
+    lu_t, perm, _, kl, ku, piv, _, _, _, _ = square_factor(
         one, ind, ptr, r, key, 1, blocks, np.empty(1)
     )
     top, bottom = np.ones((1, 1)), ro(np.ones((1, 1)))

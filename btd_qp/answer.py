@@ -1071,7 +1071,8 @@ def _result(
     if evaluation is None:  # the closed form's check may have measured its rows already
         n_btd = program.n_btd_rows
         if nu is not None and nu.size >= n_btd:
-            lam = lay.row_scale[:, None] * nu[:n_btd].reshape(lay.n_rows, d) / c
+            lam = lay.row_scale[:, None] * nu[:n_btd].reshape(lay.n_rows, d)
+            lam /= c  # in place: no second (rows, d) temporary
         rows = info.pop("residual_rows", None)
         residuals = problem.residuals(eps) if rows is None else lay.residuals_by_family(rows)
     else:
@@ -1090,7 +1091,9 @@ def _result(
         )
         residuals["soft_target"] = math.sqrt(float(np.einsum("jc,jc->j", miss, miss).max()))
     if evaluation is None:
-        cost = problem.cost(eps)
+        cost = info.pop("cost", None)  # the closed form's check may have summed it too
+        if cost is None:
+            cost = problem.cost(eps)
         objective = cost
         violations: dict[str, float] = {}
     else:

@@ -95,66 +95,226 @@ def test_same_instant_targets_found_in_any_order(monkeypatch, mode) -> None:
     assert np.abs(problem.vectors).max() <= 1e-12 * np.abs(traj.control_points).max()
 
 
-@numba_only
-def test_spare_band_is_reused_only_when_free(monkeypatch) -> None:
-    """The compiled square factorisation refills the band buffer of the last system once it
-    is discarded, never one whose factors are alive: every system keeps its own answer,
-    equal to that of a fresh buffer."""
+def _address(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+def _factors(system) -> np.ndarray:
+    """The banded LU factors of a system (of ``A`` when square, else of ``D``)."""
+    return (system._square or system._banded).lu
+
+
+def _band_address(system) -> int:
+    """Where the factors of a banded system start (the band buffer)."""
+    return _address(_factors(system))
+
+
+def _square_cases(*seeds: int, k: int = 50):
+    """Square layouts of the same size but different numbers (different factors)."""
+    return [_closed_form_case(2, {}, "square", seed=s, k=k) for s in seeds]
+
+
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_spare_band_is_reused_only_when_free(monkeypatch, mode) -> None:
+    """The square factorisation (LAPACK's or the compiled one) refills the band buffer of the
+    last system once it is discarded, never one whose factors are alive: every system keeps
+    its own answer, equal to that of a fresh buffer."""
     import gc
 
     from btd_qp import KKTSystem, kkt
 
-    def address(system: KKTSystem) -> int:
-        return system._square.lu.__array_interface__["data"][0]
-
-    monkeypatch.setenv(_accel.ENV, "numba")
-    layout, problem = _closed_form_case(2, {}, "square", seed=5, k=50)
+    monkeypatch.setenv(_accel.ENV, mode)
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    (layout, problem), (other, _) = _square_cases(5, 7)
     small, p_small = _closed_form_case(2, {}, "square", seed=6, k=30)
     first = KKTSystem(layout)
     want = first.solve(problem)
     kept = first._square.lu.copy()
-    second = KKTSystem(layout)  # first alive: a buffer of its own
+    second = KKTSystem(other)  # first alive: a buffer of its own
     assert not np.shares_memory(first._square.lu, second._square.lu)
-    freed = address(second)
+    freed = _band_address(second)
     del second
     gc.collect()
     third = KKTSystem(small)  # smaller: the free buffer of the second refilled
-    assert address(third) == freed
+    assert _band_address(third) == freed
     np.testing.assert_array_equal(first._square.lu, kept)  # untouched
     for got, ref in zip(first.solve(problem), want, strict=True):
         np.testing.assert_array_equal(got, ref)
     monkeypatch.setattr(kkt, "_SPARE", [])  # a fresh buffer: the same factors and answer
     fresh = KKTSystem(small)
-    assert address(fresh) != address(third)
+    assert _band_address(fresh) != _band_address(third)
     np.testing.assert_array_equal(third._square.lu, fresh._square.lu)
     for got, ref in zip(third.solve(p_small), fresh.solve(p_small), strict=True):
         np.testing.assert_array_equal(got, ref)
 
 
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_two_live_systems_never_share_or_overwrite_a_band(monkeypatch, mode) -> None:
+    """Systems alive at once each own their band, however many are made and dropped between
+    them: the factors of both stay bit for bit those they were made with, and so do their
+    answers (each equal to a system built on a fresh buffer)."""
+    import gc
+
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, mode)
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    free = [_closed_form_case(3, {}, "free", seed=s, k=50) for s in (15, 16)]
+    cases = _square_cases(11, 12, 13, 14) + free  # banded LU of A, and of D
+    a, b = KKTSystem(cases[0][0]), KKTSystem(cases[4][0])
+    kept = [_factors(s).copy() for s in (a, b)]
+    answers = [s.solve(c[1]) for s, c in zip((a, b), cases[::4], strict=True)]
+    assert not np.shares_memory(_factors(a), _factors(b))
+    for layout, _ in (cases[1:4] + cases[5:]) * 2:  # made and dropped while a and b live
+        temp = KKTSystem(layout)
+        for live in (a, b):
+            assert not np.shares_memory(_factors(temp), _factors(live))
+        del temp
+        gc.collect()
+    for system, lu, (layout, problem), want in zip((a, b), kept, cases[::4], answers, strict=True):
+        np.testing.assert_array_equal(_factors(system), lu)
+        monkeypatch.setattr(kkt, "_SPARE", [])
+        fresh = KKTSystem(layout)
+        np.testing.assert_array_equal(_factors(fresh), lu)
+        for got, ref in zip(system.solve(problem), want, strict=True):
+            np.testing.assert_array_equal(got, ref)
+
+
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_factors_kept_past_their_system_keep_the_band(monkeypatch, mode) -> None:
+    """The band comes back only when no array made from it is left, not when its system
+    goes: factors (or views of them) kept after the system is dropped, or a system kept
+    alive by a reference cycle until a collection, are never refilled."""
+    import gc
+
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, mode)
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    (layout, _), (other, _) = _square_cases(21, 22)
+    system = KKTSystem(layout)
+    lu = system._square.lu
+    view = system._square.lu.T[1:]  # a view of a view (the compiled solve takes lu.T)
+    kept = lu.copy()
+    held = _band_address(system)
+    del system
+    gc.collect()
+    assert kkt._SPARE == []  # still lent: the factors live
+    again = KKTSystem(other)
+    assert not np.shares_memory(again._square.lu, lu)
+    np.testing.assert_array_equal(lu, kept)
+    np.testing.assert_array_equal(view, kept.T[1:])
+    del lu
+    gc.collect()
+    assert kkt._SPARE == []  # the view still holds it
+    mine = {held, _band_address(again)}
+    del view, again
+    gc.collect()
+    assert len(kkt._SPARE) == 1 and _address(kkt._SPARE[0]) in mine  # both back, one kept
+    cyclic = KKTSystem(layout)
+    held = _band_address(cyclic)
+    assert held in mine and kkt._SPARE == []
+    cyclic.loop = cyclic  # alive until the collector finds the cycle
+    gc.disable()
+    try:
+        del cyclic
+        unrelated = KKTSystem(other)  # the cycle still holds the band: a buffer of its own
+    finally:
+        gc.enable()
+    assert _band_address(unrelated) != held
+    gc.collect()  # the cycle's band back (the pool keeps one of the same size)
+    assert len(kkt._SPARE) == 1
+    np.testing.assert_array_equal(unrelated._square.lu, KKTSystem(other)._square.lu)
+
+
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_systems_built_in_threads_keep_their_own_bands(monkeypatch, mode) -> None:
+    """Threads building and solving systems at once (the compiled kernels release the GIL)
+    each take a band of their own: every answer is, bit for bit, the one solved alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, mode)
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    cases = _square_cases(41, 42, 43, 44)
+    want = [KKTSystem(layout).solve(problem) for layout, problem in cases]
+
+    def work(i: int) -> bool:
+        layout, problem = cases[i % len(cases)]
+        same = True
+        for _ in range(6):
+            system = KKTSystem(layout)
+            got = system.solve(problem)
+            same &= all(map(np.array_equal, got, want[i % len(cases)]))
+        return same
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(work, range(8)))
+
+
+@numba_only
+def test_answers_never_share_memory_with_the_reused_workspace(monkeypatch) -> None:
+    """The compiled square solve's workspace is reused call after call; answers solved one
+    after another, by one system and by several, are each their own: the earlier ones stay
+    as they were when later ones are solved, and none shares memory with another, with the
+    workspace or with the factors."""
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, "numba")
+    monkeypatch.setattr(kkt, "_SPARE_T", [])
+    cases = _square_cases(31, 32, 33)
+    systems = [KKTSystem(layout) for layout, _ in cases]
+    answers = [s.solve_problem(c[1]) for s, c in zip(systems, cases, strict=True)]
+    kept = [[a.copy() for a in ans[:2]] for ans in answers]
+    (work,) = kkt._SPARE_T
+    for system, (_, problem) in zip(systems[::-1], cases[::-1], strict=True):
+        answers.append(system.solve_problem(problem))
+    assert [_address(w) for w in kkt._SPARE_T] == [_address(work)]  # the same one reused
+    assert not any(np.shares_memory(a, work) for ans in answers for a in ans if a is not None)
+    for i, one in enumerate(answers):
+        mine = [a for a in one if a is not None]  # ε, μ (one array) and the row residuals
+        assert not any(np.shares_memory(a, s._square.lu) for a in mine for s in systems)
+        for other in answers[i + 1 :]:
+            theirs = [b for b in other if b is not None]
+            assert not any(np.shares_memory(a, b) for a in mine for b in theirs)
+    for ans, copies in zip(answers, kept, strict=False):
+        for got, want in zip(ans[:2], copies, strict=True):
+            np.testing.assert_array_equal(got, want)
+
+
 @numba_only
 @pytest.mark.parametrize("degree", [2, 3, 5])
-def test_compiled_target_location_equals_numpy(monkeypatch, degree) -> None:
+@pytest.mark.parametrize("order", ["reversed", "sorted", "shuffled", "runs"])
+def test_compiled_target_location_equals_numpy(monkeypatch, degree, order) -> None:
     """Segments, ``u`` and the Bernstein basis of targets anywhere, at the joints (the later
-    segment), at both ends and just inside them: the compiled pass gives numpy's numbers;
-    the basis sums to one and matches :func:`btd_qp.bernstein.bernstein_basis`."""
+    segment), at both ends and just inside them, in any order (the search starts from the
+    previous target's segment): the compiled pass gives numpy's numbers; the segments are
+    ``searchsorted``'s, the basis sums to one and matches
+    :func:`btd_qp.bernstein.bernstein_basis`."""
     from btd_qp.bernstein import bernstein_basis
 
     rng = np.random.default_rng(degree)
     bp = np.cumsum(np.r_[0.3, rng.uniform(0.1, 2.0, size=12)])
     times = np.r_[bp, bp[0] + 1e-15, bp[-1] - 1e-13, rng.uniform(bp[0], bp[-1], size=40)]
+    times = {
+        "reversed": times[::-1][::2],  # strided
+        "sorted": np.sort(times),
+        "shuffled": rng.permutation(times),
+        "runs": np.r_[np.sort(times)[20:], np.sort(times)[:20], bp[::-3]],  # jumps both ways
+    }[order]
     got = {}
     for mode in ("numpy", "numba"):
         monkeypatch.setenv(_accel.ENV, mode)
-        lay = DeformationLayout(bp, times[::-1][::2], degree, target_weights=0.0)  # strided
+        lay = DeformationLayout(bp, times, degree, target_weights=0.0)
         got[mode] = (lay.target_segments, lay.target_u, lay.target_basis, lay.row_scale)
     for fast, slow in zip(got["numba"], got["numpy"], strict=True):
         assert fast.dtype == slow.dtype
         _close(fast, slow)
     seg, u, basis, _ = got["numba"]
-    t = times[::-1][::2]
-    np.testing.assert_array_equal(seg, np.clip(np.searchsorted(bp, t, "right") - 1, 0, 11))
+    np.testing.assert_array_equal(seg, np.clip(np.searchsorted(bp, times, "right") - 1, 0, 11))
     _close(basis, bernstein_basis(degree, u))
-    _close(basis.sum(axis=1), np.ones(t.size))
+    _close(basis.sum(axis=1), np.ones(times.size))
 
 
 def test_abs_max_without_a_temporary_equals_numpy() -> None:
