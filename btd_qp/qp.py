@@ -122,6 +122,11 @@ class ConvexProgram:
         self.plain = blocks is None or len(blocks) == 1
         if P0 is not None and q0 is not None and blocks is not None:
             self.__dict__.update(P0=P0, q0=q0, r0=float(r0), blocks=blocks)
+            if all(b.kind != "cost" for b in blocks):
+                # without cost blocks the objective is the BTD part's: set here what the
+                # properties P, q and r would make at their first use (the compiled
+                # re-solve's programs read each of them once)
+                self.__dict__.update(P=P0, q=q0.copy(), r=float(r0))
 
     @cached_property
     def _parts(self) -> tuple[sp.csc_matrix, NDArray[np.float64], float, list[Block]]:
@@ -318,7 +323,30 @@ def scaled_btd_rows(layout: DeformationLayout, dim: int) -> sp.csr_matrix:
     )
 
 
+def _block(
+    kind: BlockKind,
+    source: str,
+    mats: tuple[Any, ...],
+    vecs: tuple[NDArray[np.float64], ...],
+    dim: int = 0,
+    name: str = "",
+) -> Block:
+    """``Block(kind, source, mats, vecs, dim, name)`` without the frozen dataclass's
+    ``__init__`` (one ``object.__setattr__`` per field): the same fields, for the blocks of
+    the compiled re-solve's every call (tests/test_update_terms.py)."""
+    block = object.__new__(Block)
+    block.__dict__.update(kind=kind, source=source, mats=mats, vecs=vecs, dim=dim, name=name)
+    return block
+
+
 def _finite_vector(value: object, rows: int, plugin: str, what: str) -> NDArray[np.float64]:
+    if (
+        type(value) is np.ndarray
+        and value.dtype == np.float64
+        and value.shape == (rows,)
+        and np.isfinite(value).all()
+    ):  # a float vector of the right length (the built-ins'): what the checks below return
+        return value
     try:
         vec = np.asarray(value, dtype=np.float64).ravel()
     except (TypeError, ValueError) as exc:
@@ -351,7 +379,8 @@ def _checked_matrix(value: object, n: int, plugin: str, what: str) -> sp.csr_mat
 def _same_pattern(value: object, last: sp.csr_matrix) -> sp.csr_matrix | None:
     """``value`` itself if it is a float CSR matrix with exactly the shape and sparsity
     pattern of ``last`` (a matrix :func:`_checked_matrix` validated: scipy's constructor
-    checked its index arrays), else ``None``. Its values are still to be checked."""
+    checked its index arrays), else ``None``. Its values are still to be checked. Index
+    arrays shared read-only with ``last`` are its pattern (``CurvatureBound``'s)."""
     if type(value) is not sp.csr_matrix or value.shape != last.shape:
         return None
     data, ptr, ind = value.data, value.indptr, value.indices
@@ -362,11 +391,16 @@ def _same_pattern(value: object, last: sp.csr_matrix) -> sp.csr_matrix | None:
         or ind.shape != last.indices.shape
         or ptr.dtype.kind != "i"
         or ind.dtype.kind != "i"
-        or not np.array_equal(ptr, last.indptr)
-        or not np.array_equal(ind, last.indices)
+        or not _same_index(ptr, last.indptr)
+        or not _same_index(ind, last.indices)
     ):
         return None
     return value
+
+
+def _same_index(a: NDArray[Any], b: NDArray[Any]) -> bool:
+    """Whether two index arrays are equal: at once when they are one read-only array."""
+    return (a is b and not a.flags.writeable) or np.array_equal(a, b)
 
 
 def plugin_blocks(
@@ -434,7 +468,7 @@ def plugin_blocks(
             label = f"rows {rows.name!r}" if rows.name else "rows"
             mat = _finite_matrix(rows.matrix, n, name, label)
             rhs = _finite_vector(rows.rhs, mat.shape[0], name, f"the right-hand side of {label}")
-            out.append(Block(kind, name, (mat,), (rhs,), name=rows.name))  # type: ignore[arg-type]
+            out.append(_block(kind, name, (mat,), (rhs,), name=rows.name))  # type: ignore[arg-type]
     for cone in terms.cones:
         label = f"cones {cone.name!r}" if cone.name else "cones"
         q = int(cone.dim)
@@ -448,7 +482,7 @@ def plugin_blocks(
             )
         g = _finite_vector(cone.g, F.shape[0], name, f"g of {label}")
         e = _finite_vector(cone.e, count, name, f"e of {label}")
-        out.append(Block("soc", name, (F, c), (g, e), dim=q, name=cone.name))
+        out.append(_block("soc", name, (F, c), (g, e), dim=q, name=cone.name))
     for cost in terms.costs:
         label = f"cost {cost.name!r}" if cost.name else "cost"
         w = float(cost.weight)
@@ -460,7 +494,7 @@ def plugin_blocks(
         F = _finite_matrix(cost.F, n, name, f"F of {label}")
         g = _finite_vector(cost.g, F.shape[0], name, f"g of {label}")
         s = float(np.sqrt(cost_scale * w))
-        out.append(Block("cost", name, (s * F,), (s * g,), name=cost.name))
+        out.append(_block("cost", name, (s * F,), (s * g,), name=cost.name))
     return out
 
 

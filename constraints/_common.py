@@ -143,8 +143,9 @@ class BlockMapCache:
     def __init__(self) -> None:
         self._store: dict[tuple, list] = {}
 
-    def apply(self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]) -> AffineMap:
-        """``block_map(cp, make_blocks())``, cached under ``key`` (which must fix the blocks)."""
+    def _entry(self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]) -> list:
+        """``[blocks, lifted, source, composed]`` for ``key``, ``composed = lifted @
+        cp.matrix`` made again only when ``cp.matrix`` is another object than ``source``."""
         d = cp.shape[-1]
         entry = self._store.get((key, d))
         if entry is None:
@@ -154,10 +155,21 @@ class BlockMapCache:
             lifted = sp.kron(block_diagonal(blocks), sp.identity(d), format="csr")
             entry = [blocks, lifted, None, None]
             self._store[(key, d)] = entry
-        blocks, lifted, source, composed = entry
-        if source is not cp.matrix:
-            composed = sp.csr_matrix(lifted @ cp.matrix)
-            entry[2], entry[3] = cp.matrix, composed
+        if entry[2] is not cp.matrix:
+            entry[2], entry[3] = cp.matrix, sp.csr_matrix(entry[1] @ cp.matrix)
+        return entry
+
+    def matrix(
+        self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]
+    ) -> tuple[NDArray[np.float64], sp.csr_matrix]:
+        """The blocks and the matrix of :meth:`apply` (without its offset)."""
+        entry = self._entry(cp, key, make_blocks)
+        return entry[0], entry[3]
+
+    def apply(self, cp: AffineMap, key: tuple, make_blocks: Callable[[], NDArray]) -> AffineMap:
+        """``block_map(cp, make_blocks())``, cached under ``key`` (which must fix the blocks)."""
+        d = cp.shape[-1]
+        blocks, _, _, composed = self._entry(cp, key, make_blocks)
         # the offset (B ⊗ I_d) o as one batched product B_l O_l per segment (no sparse
         # dispatch; equal to ``lifted @ cp.offset``, tests/test_update_terms.py)
         L, rows, cols = blocks.shape
@@ -259,6 +271,8 @@ def norm_ball_update(
     radius: ArrayLike,
     form: BallForm,
     sides: int = 8,
+    *,
+    owned: bool = False,
 ) -> tuple[list[LinearRows], list[SecondOrderCones]]:
     """:func:`norm_ball` for a new offset and radius, on the matrices it returned before.
 
@@ -266,14 +280,20 @@ def norm_ball_update(
     a new ``offset`` (the map's, shape (p·q,)) and ``radius`` (float or shape (p,)), this
     returns what :func:`norm_ball` would, with the *same* matrix objects as
     ``inequalities``/``cones`` (its earlier answer for ``form``): only vectors are computed.
+    ``owned``: ``offset`` is the caller's new array, taken as the cones' ``g`` (no copy).
     """
     p = offset.size // q
     r = radius  # the built-ins' radii per point as they are (no broadcast view)
-    if not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (p,)):
+    own = False  # whether r is a new array of this call's own
+    if isinstance(r, (float, int)) and not isinstance(r, bool):
+        r, own = np.full(p, float(r)), True  # a scalar radius (what the bounds give)
+    elif not (isinstance(r, np.ndarray) and r.dtype == np.float64 and r.shape == (p,)):
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (p,))
     if form == "2":
         (cone,) = cones
-        new = SecondOrderCones(cone.F, offset.copy(), cone.c, r.copy(), cone.dim, cone.name)
+        e = r if own else r.copy()
+        g = offset if owned else offset.copy()
+        new = SecondOrderCones(cone.F, g, cone.c, e, cone.dim, cone.name)
         return [], [new]
     (rows,) = inequalities
     if form == "inf" or (form == "polygon" and q != 2):

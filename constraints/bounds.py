@@ -16,10 +16,19 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, ClassVar, Literal, overload
 
 import numpy as np
+from numpy.typing import NDArray
 
+from btd_qp.bernstein import derivative_matrix
 from btd_qp.plugin import Constraint, ConstraintTerms, FormulationContext, positive
 
-from ._common import SAFETY, check_int, check_norm, norm_ball, norm_ball_update, segment_values
+from ._common import (
+    SAFETY,
+    check_int,
+    check_norm,
+    norm_ball,
+    norm_ball_update,
+    segment_values,
+)
 
 if TYPE_CHECKING:
     from btd_qp.problem import DeformationProblem
@@ -65,6 +74,7 @@ class _DerivativeBound(Constraint):
         self.bound = positive(bound, self.bound_name)
         self.norm: Literal[2, "inf"] = check_norm(norm)
         self.samples = check_int(samples, "samples", 2)
+        self._blocks: dict[tuple, NDArray[np.float64]] = {}  # per-segment maps, by layout
 
     @property
     def kind(self) -> Literal["linear", "conic"]:
@@ -89,10 +99,22 @@ class _DerivativeBound(Constraint):
         if previous is None or ctx.degree < self.order:
             return self.terms(ctx)
         form = "2" if self.norm == 2 else "inf"
-        offset = ctx.hodograph(self.order).offset
+        # the hodograph's offset (its control points at ε = 0) as one batched product of the
+        # per-segment derivative matrices with the reference's control points (no product
+        # with the whole lifted map; equal to ``ctx.hodograph(order).offset``)
+        n, r, durations = ctx.degree, self.order, ctx.layout.durations
+        key = (n, r, durations.tobytes())
+        blocks = self._blocks.get(key)
+        if blocks is None:
+            if len(self._blocks) >= 16:
+                self._blocks.clear()
+            blocks = np.stack([derivative_matrix(n, float(h), r) for h in durations])
+            self._blocks[key] = blocks
+        offset = np.matmul(blocks, ctx.reference.control_points).ravel()
         rows, cones = norm_ball_update(
-            previous.inequalities, previous.cones, offset, ctx.dim, self._radius(), form
-        )
+            previous.inequalities, previous.cones, offset, ctx.dim, self._radius(), form,
+            owned=True,
+        )  # fmt: skip
         return ConstraintTerms(inequalities=rows, cones=cones)
 
     def _radius(self) -> float:

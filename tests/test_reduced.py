@@ -279,6 +279,7 @@ def test_new_rows_of_g_and_gn_equal_the_whole_stack() -> None:
         ref = traj.with_control_points(traj.control_points * [1.0, scale])
         comp.solve(ref, targets)
         h = comp._handle
+        h._rows()  # made when a solve needs them (here: made now, as the SQP would)
         if not i:  # from now on: count the whole stacks
 
             def counted(imats, N, h=h, plain=h._all_rows):
@@ -291,3 +292,144 @@ def test_new_rows_of_g_and_gn_equal_the_whole_stack() -> None:
         np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())
         np.testing.assert_array_equal(h._absGN, np.abs(h._GN))
     assert not whole  # the refill was used every time
+
+
+def test_the_closed_form_stop_equals_the_sqp_and_a_wrong_one_is_still_refused() -> None:
+    """A re-solve whose closed form holds every row returns it without a subproblem: the same
+    point, multipliers and carried state as the SQP run on every solve (``closed_form_first
+    = False``), in a loop where the bounds bind in some calls and not in others."""
+    from btd_qp.backends.base import Solution
+    from btd_qp.exceptions import SolverFailedError
+
+    traj = gentle_reference()
+    times, _ = inner_targets(traj)
+    hits = sqp = 0
+    for speed in (6.0, 2.0):  # loose, then binding in some calls
+        plugins = [CurvatureBound(1.0), VelocityBound(speed), SoftTargets(10.0)]
+        fast = CompiledDeformation(traj, times, plugins, METHOD)
+        plain = CompiledDeformation(traj, times, plugins, METHOD)
+        plain._handle.closed_form_first = False
+        for targets in _targets(traj, times, count=6, seed=2, scale=0.05):
+            before = fast._handle.closed_form_hits
+            a, b = fast.solve(traj, targets), plain.solve(traj, targets)
+            hit = fast._handle.closed_form_hits > before
+            hits += hit
+            sqp += not hit
+            assert _rel(a.displacements, b.displacements) <= 1e-12
+            assert _rel(a.multipliers, b.multipliers) <= 1e-12
+            assert a.info["optimality"] <= 1e-9  # accept() checked its KKT residual
+            ha, hb = fast._handle, plain._handle
+            np.testing.assert_array_equal(ha._sense, hb._sense)
+            np.testing.assert_array_equal(ha._dirs, hb._dirs)
+        assert plain._handle.closed_form_hits == 0
+    assert hits > 0 and sqp > 0  # both branches were taken
+
+    # a wrong point or wrong multipliers handed back by the closed-form stop are refused
+    def moved(sol: Solution) -> None:  # one coordinate off by 1 mm: C1 no longer holds
+        sol.x = sol.x.copy()
+        sol.x[5] += 1e-3
+
+    def wrong_duals(sol: Solution) -> None:  # the point kept, its multipliers wrong
+        sol.eq_duals = sol.eq_duals + 1.0
+
+    for change, finding in ((moved, "violates the constraints"), (wrong_duals, "not optimal")):
+        comp = CompiledDeformation(traj, times, [CurvatureBound(1.0), SoftTargets(10.0)], METHOD)
+        first, second, third = _targets(traj, times, count=3, seed=2, scale=0.05)
+        comp.solve(traj, first)  # these two bind: the SQP answers
+        comp.solve(traj, second)
+        handle = comp._handle
+        real = handle._closed_form_answer
+
+        def tampered(*args: object, real=real, change=change) -> Solution | None:
+            sol = real(*args)
+            if sol is not None:
+                change(sol)
+            return sol
+
+        handle._closed_form_answer = tampered
+        with pytest.raises(SolverFailedError, match=finding):
+            comp.solve(traj, third)
+        assert handle.closed_form_hits == 1  # it was the closed form's answer
+
+
+def test_a_program_without_cost_blocks_has_the_objective_its_properties_make() -> None:
+    """``ConvexProgram`` sets ``P``, ``q``, ``r`` at construction when no block is a cost:
+    the values its properties compute (their functions called directly)."""
+    from btd_qp.qp import ConvexProgram
+
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    comp = CompiledDeformation(traj, times, [CurvatureBound(1.0), VelocityBound(3.0)], METHOD)
+    comp.solve(traj, targets)
+    program = comp._handle.program
+    assert all(b.kind != "cost" for b in program.blocks)
+    for name in ("P", "q", "r"):
+        assert name in vars(program)  # set, not computed on first use
+        made = getattr(ConvexProgram, name).func(program)
+        got = getattr(program, name)
+        if sp.issparse(made):
+            assert (made != got).nnz == 0
+        else:
+            np.testing.assert_array_equal(got, made)
+
+
+def test_inconsistent_equalities_are_reported_and_consistent_duplicates_solved() -> None:
+    """Rank-deficient equalities (a plugin repeating the start rows): the per-solve check of
+    ``A x = b`` reports a conflicting right-hand side infeasible and solves a repeated one;
+    with full row rank (the BTD rows alone) every ``b`` is consistent and nothing is checked."""
+    from btd_qp.exceptions import InfeasibleError
+    from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows
+
+    class PinFirst(Constraint):  # the first control point at the reference's plus `shift`
+        uses_targets = False
+
+        def __init__(self, shift: float) -> None:
+            self.shift = shift
+
+        def terms(self, ctx):
+            first = ctx.displacements().select(0, 0)
+            rhs = np.full(first.matrix.shape[0], self.shift)
+            return ConstraintTerms(equalities=[LinearRows(first.matrix, rhs)])
+
+        def violation(self, trajectory, problem=None) -> float:
+            return 0.0
+
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    pinned = {"pin_start": True}  # the BTD rows pin the start already: the plugin repeats
+    plugins = [PinFirst(0.0), VelocityBound(9.0)]
+    kept = deform(traj, times, targets, METHOD, constraints=plugins, **pinned)
+    exact = deform(traj, times, targets, "kkt", **pinned)
+    assert _rel(kept.displacements, exact.displacements) <= 1e-9
+    with pytest.raises(InfeasibleError):
+        deform(traj, times, targets, METHOD, constraints=[PinFirst(0.1), *plugins[1:]], **pinned)
+    comp = CompiledDeformation(traj, times, [VelocityBound(9.0)], METHOD, **pinned)
+    comp.solve(traj, targets)
+    assert comp._handle._full_rank
+
+
+def test_the_stacked_cone_duals_are_the_batches_concatenated() -> None:
+    """Both stops (the closed form's and the SQP's) hand the check their cone duals stacked
+    (``Solution.cone_stack``): the same arrays as the batches concatenated, and the check's
+    KKT figure the same without the stack."""
+    from btd_qp import answer
+
+    traj = gentle_reference()
+    times, _ = inner_targets(traj)
+    comp = CompiledDeformation(traj, times, [CurvatureBound(1.0), SoftTargets(10.0)], METHOD)
+    handle = comp._handle
+    seen = set()
+    for targets in _targets(traj, times, count=4, seed=2, scale=0.05):  # binding, then not
+        program = comp._program(traj, targets)
+        handle.update(program)
+        sol = handle.solve()
+        seen.add(bool(sol.info.get("closed_form")))
+        stack = sol.cone_stack
+        assert stack is not None and stack[0] is sol.cone_duals
+        np.testing.assert_array_equal(stack[2], np.concatenate([w for w, _ in sol.cone_duals]))
+        np.testing.assert_array_equal(stack[3], np.concatenate([u for _, u in sol.cone_duals]))
+        tols = comp._tols
+        with_stack = answer.accept(program, sol, "m", tols).info["optimality"]
+        sol.cone_stack = None
+        assert answer.accept(program, sol, "m", tols).info["optimality"] == with_stack
+    assert seen == {True, False}  # both stops

@@ -147,7 +147,14 @@ class ReducedHandle(HandleBase):
         self._eq_mats: tuple[Any, ...] = ()
         self._P_key: Any = None
         self._mats: dict[Any, tuple[tuple[Any, ...], Any]] = {}
-        self._imats: tuple[Any, ...] | None = None  # the matrices of the last update
+        self._imats: tuple[Any, ...] | None = None  # the matrices G and G N were made of
+        self._pending: tuple[Any, ...] = ()  # the inequality matrices of the last update
+        self._rows_N: NDArray[np.float64] | None = None  # the N that G N was made with
+        #: Whether a solve first tries the closed form (the answer when it holds every row);
+        #: ``False`` runs the SQP on every solve (the straightforward path, for the tests).
+        self.closed_form_first = True
+        #: Solves answered by the closed form alone (it held every row: no subproblem).
+        self.closed_form_hits = 0
         self._smats: tuple[Any, ...] | None = None
         self._sense: NDArray[np.int32] | None = None
         self._dirs: NDArray[np.float64] | None = None
@@ -192,8 +199,11 @@ class ReducedHandle(HandleBase):
                     rank = int((s > tol).sum())
                 else:
                     U, s, Vt, rank = np.zeros((0, 0)), np.zeros(0), np.eye(self.n), 0
+                # full row rank: every b is consistent (A A⁺ = I), nothing to check per solve
+                self._full_rank = rank == A.shape[0]
                 self._N = np.ascontiguousarray(Vt[rank:].T)
                 self._pinv = (Vt[:rank].T / s[:rank]) @ U[:, :rank].T  # A⁺, shape (n, m)
+                self._pinvT = np.ascontiguousarray(self._pinv.T)  # for ν = −A⁺ᵀ(…)
                 self._mats.clear()
             self._eq_mats = mats
         if not same_A or P is not self._P_key:
@@ -233,15 +243,12 @@ class ReducedHandle(HandleBase):
         socs = [b for b in program.blocks if b.kind == "soc"]
         N = self._N
         imats = tuple(b.mats[0] for b in ineq)
-        # the same matrix objects as last time (the compiled loop's usual case): nothing to do
-        # (the factor of A and P was checked above)
         same_factor = self._N is N_before
-        if not (same_factor and _same_objects(imats, self._imats)):
-            # on the same N only the rows of the new matrices are refilled where it can be
-            if not (same_factor and self._new_rows(imats)):
-                self._all_rows(imats, N)
-            self._absGN = np.abs(self._GN)
-            self._imats = imats
+        if not same_factor:
+            self._rows_N = None  # every row of G N is to be made again
+        # G and G N are made when a solve needs them (_rows): a re-solve whose closed form
+        # holds every row needs only G x (_closed_form_answer)
+        self._pending = imats
         smats = tuple(m for b in socs for m in b.mats)
         if not (same_factor and _same_objects(smats, self._smats)):
             self._cones = self._cached("cones", smats, lambda: _Cones(socs, self.n))
@@ -250,11 +257,36 @@ class ReducedHandle(HandleBase):
             self._CN = self._cached("CN", smats, lambda: cones.C @ N)
             # dense (as F N and C N): one BLAS product each per solve, no sparse dispatch
             self._FCd = self._cached("FCd", smats, lambda: (cones.F.toarray(), cones.C.toarray()))
+            self._C_zero = cones.C.nnz == 0 or not self._FCd[1].any()  # t = e (the bounds)
             self._smats = smats
         self._h = np.concatenate([b.vecs[0] for b in ineq]) if ineq else np.zeros(0)
         self._g = np.concatenate([b.vecs[0] for b in socs]) if socs else np.zeros(0)
         self._e = np.concatenate([b.vecs[1] for b in socs]) if socs else np.zeros(0)
         self._setup_time = time.perf_counter() - t0
+
+    def _rows(self) -> None:
+        """``G`` (dense), ``G N`` and ``|G N|`` for the inequality matrices of the last
+        :meth:`update`, made here on first need (nothing when they are those of last time)."""
+        imats, N = self._pending, self._N
+        if self._rows_N is N and _same_objects(imats, self._imats):
+            return  # the same matrix objects as last time (the compiled loop's usual case)
+        # on the same N only the rows of the new matrices are refilled where it can be
+        if not (self._rows_N is N and self._new_rows(imats)):
+            self._all_rows(imats, N)
+        self._absGN = np.abs(self._GN)
+        self._imats = imats
+        self._rows_N = N
+
+    def _g_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``G x`` from the matrices of the last :meth:`update` (whether or not ``G`` is made)."""
+        imats = self._pending
+        if self._rows_N is self._N and _same_objects(imats, self._imats):
+            return self._Gd @ x
+        if not imats:
+            return np.zeros(0)
+        if len(imats) == 1:
+            return np.asarray(imats[0] @ x, dtype=np.float64).ravel()
+        return np.concatenate([np.asarray(m @ x, dtype=np.float64).ravel() for m in imats])
 
     def _all_rows(self, imats: tuple[Any, ...], N: NDArray[np.float64]) -> None:
         """``G`` (dense) and ``G N`` for the inequality matrices ``imats``."""
@@ -333,6 +365,76 @@ class ReducedHandle(HandleBase):
         return dict(HIGH_ACCURACY["clarabel"])
 
     # ------------------------------------------------------------------ solving
+    def _consistent(self, xeq: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+        """Whether ``A x_eq = b`` holds (``A`` rank-deficient: ``b`` may be outside its range)."""
+        res = self._A @ xeq - b
+        scale = max(
+            float(np.abs(b).max(initial=0.0)),
+            self._A_max * float(np.abs(xeq).max(initial=0.0)),
+        )
+        return not np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300)
+
+    def _closed_form_answer(
+        self, xeq: NDArray[np.float64], warm: bool, t0: float
+    ) -> Solution | None:
+        """The closed form ``x_eq`` as the answer, if it holds every row; else ``None``.
+
+        ``x_eq`` minimises the cost on ``A x = b`` alone, a relaxation of the program: when
+        it meets every inequality (``G x_eq ≤ h`` exactly) and every cone (to the SQP's own
+        relative ``CONE_TOL``) it is the program's optimum, with zero multipliers on every
+        inequality and cone: what the SQP returns after one subproblem on the empty active
+        set (``z = 0``), without forming that subproblem (tests/test_reduced.py). The state
+        carried to the next solve is the SQP's: an empty active set, and the half-planes of
+        the previous solve (warm) or those at ``x_eq`` (cold).
+        """
+        cones = self._cones
+        n_lin, n_c = self._h.size, cones.count
+        if n_lin and not (self._h - self._g_times(xeq) >= 0.0).all():  # NaN too
+            return None
+        dirs = None
+        if n_c:
+            Fd, Cd = self._FCd
+            X = Fd @ xeq + self._g
+            t = self._e if self._C_zero else Cd @ xeq + self._e  # C = 0: C x + e is e
+            nrm = cones.norms(X)
+            over = nrm - t
+            # every cone inside (the usual case): each relative violation below is zero
+            if not over.max(initial=0.0) <= 0.0:
+                viol = np.maximum(over, 0.0) / np.maximum(np.maximum(np.abs(t), nrm), 1e-300)
+                if not viol.max(initial=0.0) <= CONE_TOL:  # NaN too
+                    return None
+            prev = self._dirs
+            if not (warm and prev is not None and prev.size == X.size):
+                zero = nrm <= 0
+                dirs = X / cones.per_row(np.where(zero, 1.0, nrm))
+                if zero.any():  # a cone at its apex: any unit direction (the SQP's choice)
+                    dirs[cones.per_row(zero)] = 0.0
+                    dirs[cones.starts[zero]] = 1.0
+            else:
+                dirs = prev
+        self._sense = np.zeros(n_lin + n_c, dtype=np.int32)
+        if dirs is not None:
+            self._dirs = dirs
+        self.closed_form_hits += 1
+        x = xeq
+        t2 = time.perf_counter()
+        # duals: every multiplier of G and of the cones is zero; ν from stationarity
+        nu = -(self._pinvT @ (self._P @ x + self.program.q))
+        # every multiplier zero, as views of one array: μ, then every cone's w, then its u
+        zeros = np.zeros(n_lin + n_c + cones.F.shape[0])
+        w_all, u_all = zeros[n_lin : n_lin + n_c], zeros[n_lin + n_c :]
+        sol = self._solution(
+            x,
+            Status.OPTIMAL,
+            "solved",
+            (nu, zeros[:n_lin], self._batches(w_all, u_all)),
+            solve_time=t2 - t0,
+            iterations=0,
+            solver_time=t2 - t0,
+            info={"sqp_iterations": 0, "reduced_dim": int(self._N.shape[1]), "closed_form": True},
+        )
+        return self._stacked(sol, w_all, u_all)
+
     def solve(self, warm: bool = False, time_limit: float | None = None) -> Solution:
         """Solve; ``warm`` starts from the previous active set and cone half-planes."""
         limit = time_limit if time_limit is not None else self._time_limit
@@ -347,12 +449,7 @@ class ReducedHandle(HandleBase):
         b, q = program.b, program.q
         # the equality-constrained optimum (the closed form); A N = 0, so A x_eq = A A⁺ b
         xeq = self._Xb @ b + self._Xq @ q
-        res = self._A @ xeq - b
-        scale = max(
-            float(np.abs(b).max(initial=0.0)),
-            self._A_max * float(np.abs(xeq).max(initial=0.0)),
-        )
-        if np.abs(res).max(initial=0.0) > 1e-9 * max(scale, 1e-300):
+        if not self._full_rank and not self._consistent(xeq, b):
             return self._solution(
                 None,
                 Status.INFEASIBLE,
@@ -360,8 +457,14 @@ class ReducedHandle(HandleBase):
                 solve_time=time.perf_counter() - t0,
             )
         p = N.shape[1]
-        GN, cones = self._GN, self._cones
-        n_lin, n_c = GN.shape[0], cones.count
+        cones = self._cones
+        n_lin, n_c = self._h.size, cones.count
+        if p and (n_lin or n_c) and self.closed_form_first:
+            sol = self._closed_form_answer(xeq, warm, t0)
+            if sol is not None:
+                return sol
+        self._rows()
+        GN = self._GN
         dG = self._h - self._Gd @ xeq
         iterations = 0
         outer = 0
@@ -495,25 +598,41 @@ class ReducedHandle(HandleBase):
         grad = P @ x + q + mu_lin @ self._Gd
         if n_c:
             grad = grad + (cones.per_row(mu_c) * dirs) @ Fd - mu_c @ Cd
-        nu = -self._pinv.T @ grad
-        cone_duals = []
-        at = 0
-        for count, dim in cones.batches:
-            w = mu_c[at : at + count]
-            s0 = int(cones.starts[at]) if count else 0
-            u = -(np.repeat(w, dim) * dirs[s0 : s0 + count * dim])
-            cone_duals.append((w, u))
-            at += count
-        return self._solution(
+        nu = -(self._pinvT @ grad)
+        u_all = -(cones.per_row(mu_c) * dirs)  # every cone's u, stacked (views per batch)
+        sol = self._solution(
             x,
             Status.OPTIMAL,
             raw,
-            (nu, mu_lin, cone_duals),
+            (nu, mu_lin, self._batches(mu_c, u_all)),
             solve_time=t2 - t0,
             iterations=iterations,
             solver_time=t2 - t0,
             info={"sqp_iterations": outer, "reduced_dim": p},
         )
+        return self._stacked(sol, mu_c, u_all)
+
+    def _batches(
+        self, w_all: NDArray[np.float64], u_all: NDArray[np.float64]
+    ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        """Per cone batch ``(w, u)``, views of every cone's ``w`` and ``u`` stacked."""
+        cones = self._cones
+        out = []
+        at = 0
+        for count, dim in cones.batches:
+            u0 = int(cones.starts[at]) if count else 0
+            out.append((w_all[at : at + count], u_all[u0 : u0 + count * dim]))
+            at += count
+        return out
+
+    @staticmethod
+    def _stacked(sol: Solution, w_all: NDArray[np.float64], u_all: NDArray[np.float64]) -> Solution:
+        """``sol`` with its cone duals' stack (:attr:`Solution.cone_stack`: the check takes
+        ``w_all`` and ``u_all`` as they are while the batches are those handed out)."""
+        cones = sol.cone_duals
+        if cones:
+            sol.cone_stack = (cones, tuple(cones), w_all, u_all)
+        return sol
 
 
 def _verified_active_set(

@@ -40,7 +40,12 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _accel
 from .._validation import as_float_array
 from ..bernstein import bernstein_basis, derivative_matrix, hodograph_gram
-from ..exceptions import ConfigurationError, InvalidInputError
+from ..exceptions import (
+    ConfigurationError,
+    InfeasibleError,
+    InvalidInputError,
+    SolverFailedError,
+)
 from ..operator import DeformationOperator
 from ..trajectory import PiecewiseBezier
 from . import _fast
@@ -106,6 +111,27 @@ def _trusted_trajectory(
     traj._breakpoints = breakpoints
     traj._durations = durations
     return traj
+
+
+def _start_written(base_cp: FloatArray, change: FloatArray, n: int, h: float) -> FloatArray:
+    """``base_cp`` (k, n+1, 2) with the start state moved by ``change`` (r+1, 2; position,
+    velocity and, for r = 2, acceleration) written into its first r + 1 control points: the
+    planar start formulas in Python floats on the few numbers (the same operations in the
+    same order as on the arrays, so the same bits; tests/test_pfp_fast.py)."""
+    cp = base_cp.copy()
+    (b0x, b0y), (b1x, b1y), (b2x, b2y) = base_cp[0, :3].tolist()
+    ch = change.tolist()
+    step = h / n
+    q0 = [b0x + ch[0][0], b0y + ch[0][1]]
+    q1 = [b1x + ch[0][0] + ch[1][0] * step, b1y + ch[0][1] + ch[1][1] * step]
+    rows = [q0, q1]
+    if len(ch) > 2:  # the acceleration: own (from the control points) plus its change
+        to_a, from_a = n * (n - 1) / (h * h), h * h / (n * (n - 1))
+        ax = to_a * (b2x - 2 * b1x + b0x) + ch[2][0]
+        ay = to_a * (b2y - 2 * b1y + b0y) + ch[2][1]
+        rows.append([2.0 * q1[0] - q0[0] + ax * from_a, 2.0 * q1[1] - q0[1] + ay * from_a])
+    cp[0, : len(rows)] = rows
+    return cp
 
 
 def _segment_rows(E: FloatArray, width: int) -> tuple[NDArray[np.int64], FloatArray]:
@@ -1025,10 +1051,14 @@ class BTDPFPPlanner(_HorizonPlanner):
         )  # fmt: skip
         if python_finish:  # the shared finish, from the kernel's intermediate arrays
             S, f_att, disp, targets, f_rep = pts
-            K2, N2, R2 = cp.size, 2 * self._grid.size, 2 * self._g_s.shape[1]
-            parts = np.split(more, np.cumsum([K2, N2, N2, R2]))
-            base_cp = parts[0].reshape(cp.shape)
-            base_grid, delta, change, eps = (part.reshape(-1, 2) for part in parts[1:])
+            # views of the kernel's packed output: (K·2, (N+1)·2, (N+1)·2, (r+1)·2, rest)
+            a = cp.size
+            b = a + 2 * self._grid.size
+            c = b + 2 * self._grid.size
+            e = c + 2 * self._g_s.shape[1]
+            base_cp = more[:a].reshape(cp.shape)
+            base_grid, delta = more[a:b].reshape(-1, 2), more[b:c].reshape(-1, 2)
+            change, eps = more[c:e].reshape(-1, 2), more[e:].reshape(-1, 2)
             return self._finish_continuous(
                 start, t, S, base_cp, base_grid, change, eps, delta, f_att, rob_cov, obs_cov,
                 (disp, targets, f_rep, obs_at), goal, radii,
@@ -1122,21 +1152,12 @@ class BTDPFPPlanner(_HorizonPlanner):
         the solver reports the constrained problem infeasible or fails (the caller then uses
         the unconstrained operator solution and counts it in :attr:`fallbacks`).
         """
-        from ..exceptions import InfeasibleError, SolverFailedError
-
-        cfg = self.config
-        n, h = cfg.degree, self._h0
-        cp = base_cp.copy()
-        r1 = change.shape[0]
-        q0 = cp[0, 0] + change[0]
-        q1 = cp[0, 1] + change[0] + change[1] * (h / n)
-        cp[0, 0], cp[0, 1] = q0, q1
-        if r1 > 2:
-            own_a = (n * (n - 1) / (h * h)) * (base_cp[0, 2] - 2 * base_cp[0, 1] + base_cp[0, 0])
-            a = own_a + change[2]
-            cp[0, 2] = 2.0 * q1 - q0 + a * (h * h / (n * (n - 1)))
-        # the cycle's own finite arrays on the fixed layout: no re-validation
-        reference = _trusted_trajectory(cp, self._breakpoints_rel.copy())
+        cp = _start_written(base_cp, change, self.config.degree, self._h0)
+        # the cycle's own finite arrays on the fixed layout: no re-validation; the layout's
+        # own (read-only) breakpoints, which the compiled re-solve then knows at once
+        lay = self.compiled.layout
+        cp.setflags(write=False)
+        reference = _trusted_trajectory(cp, lay.breakpoints, lay.durations)
         relaxed = None
         if self._keep_relaxed > 0:  # shortly after a relaxed cycle: the subset that held
             self._keep_relaxed -= 1
