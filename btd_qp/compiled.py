@@ -52,6 +52,7 @@ from .problem import DeformationLayout, DeformationProblem
 from .qp import (
     Block,
     ConvexProgram,
+    _block,
     check_constraints,
     plugin_blocks,
     scaled_btd_rows,
@@ -101,10 +102,8 @@ def _small_dense(mat: sp.spmatrix) -> Any:
 
 def _btd_block(A0: sp.csr_matrix, b: NDArray[np.float64]) -> Block:
     """``Block("eq", "btd", (A0,), (b,), name="btd")`` without the frozen dataclass's
-    per-field ``object.__setattr__`` (the same fields; tests/test_compiled_resolve.py)."""
-    block = object.__new__(Block)
-    block.__dict__.update(kind="eq", source="btd", mats=(A0,), vecs=(b,), dim=0, name="btd")
-    return block
+    ``__init__`` (:func:`btd_qp.qp._block`; tests/test_compiled_resolve.py)."""
+    return _block("eq", "btd", (A0,), (b,), 0, "btd")
 
 
 class _CachedContext(FormulationContext):

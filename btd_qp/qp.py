@@ -125,7 +125,7 @@ class ConvexProgram:
             if all(b.kind != "cost" for b in blocks):
                 # without cost blocks the objective is the BTD part's: set here what the
                 # properties P, q and r would make at their first use (the compiled
-                # re-solve's programs read each of them once)
+                # re-solve builds its programs from their fields and sets them itself)
                 self.__dict__.update(P=P0, q=q0.copy(), r=float(r0))
 
     @cached_property
