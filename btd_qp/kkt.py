@@ -106,6 +106,10 @@ class _Banded:
 # view of them, wherever kept) is left. Taking it off the list (list.pop) is atomic: one
 # thread at a time gets it.
 _SPARE: list[NDArray[np.float64]] = []
+# The largest buffer kept for reuse, in float64 elements (64 MiB: the band of about 4e5
+# segments). A larger band is freed with its system, so one huge solve does not hold its
+# memory for the rest of the process.
+_SPARE_MAX = 8 * 2**20
 # The workspace of the compiled square solve (square_solve_checked): no array that kernel
 # returns views it, so it is taken off this list for the call and put back after.
 _SPARE_T: list[NDArray[np.float64]] = []
@@ -141,10 +145,13 @@ def _lend(buffer: NDArray[np.float64], pool: list[NDArray[np.float64]]) -> NDArr
 
 
 def _give_back(pool: list[NDArray[np.float64]], buffer: NDArray[np.float64]) -> None:
-    """Put ``buffer`` back in ``pool`` (which keeps one buffer: the larger). Called from any
+    """Put ``buffer`` back in ``pool`` (which keeps one buffer: the larger, and none of more
+    than ``_SPARE_MAX`` elements, which is simply freed). Called from any
     thread (finalizers run where the last view dies): another may take or give back a buffer
     meanwhile, which at worst drops one of two free buffers; only a buffer nothing views ever
     gets here."""
+    if buffer.size > _SPARE_MAX:
+        return
     try:
         kept = pool[-1]
     except IndexError:  # none, or just taken

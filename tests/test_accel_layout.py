@@ -149,6 +149,38 @@ def test_spare_band_is_reused_only_when_free(monkeypatch, mode) -> None:
 
 
 @pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
+def test_a_band_above_the_cap_is_freed_not_kept(monkeypatch, mode) -> None:
+    """The pool keeps a discarded system's band only up to ``_SPARE_MAX`` elements: a larger
+    one is freed with its system (a huge solve does not hold its memory), a smaller one is
+    kept and reused."""
+    import gc
+
+    from btd_qp import KKTSystem, kkt
+
+    monkeypatch.setenv(_accel.ENV, mode)
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    small, _ = _closed_form_case(2, {}, "square", seed=3, k=30)
+    large, _ = _closed_form_case(2, {}, "square", seed=4, k=60)
+    KKTSystem(large)  # made and dropped, uncapped: its band is kept; its size
+    gc.collect()
+    (band,) = kkt._SPARE
+    size = band.size
+    monkeypatch.setattr(kkt, "_SPARE", [])
+    monkeypatch.setattr(kkt, "_SPARE_MAX", size - 1)
+    big = KKTSystem(large)
+    del big
+    gc.collect()
+    assert kkt._SPARE == []  # above the cap: freed
+    kept = KKTSystem(small)
+    address = _band_address(kept)
+    del kept
+    gc.collect()
+    assert len(kkt._SPARE) == 1 and kkt._SPARE[0].size <= size - 1  # under the cap: kept
+    again = KKTSystem(small)
+    assert _band_address(again) == address  # and reused
+
+
+@pytest.mark.parametrize("mode", ["numpy", pytest.param("numba", marks=numba_only)])
 def test_two_live_systems_never_share_or_overwrite_a_band(monkeypatch, mode) -> None:
     """Systems alive at once each own their band, however many are made and dropped between
     them: the factors of both stay bit for bit those they were made with, and so do their
