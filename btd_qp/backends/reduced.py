@@ -299,7 +299,7 @@ class ReducedHandle(HandleBase):
 
     def _g_times(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """``G x`` from the matrices of the last :meth:`update` (whether or not ``G N`` is
-        made): the dense ``G`` when it is made or can be refilled (:meth:`_next_g`)."""
+        made): by the dense ``G`` when it is made for them, else by the sparse matrices."""
         imats = self._pending
         self._gx_with = None  # the dense G the product was made with (None: sparse)
         if self._rows_N is self._N and _same_objects(imats, self._imats):
@@ -307,10 +307,12 @@ class ReducedHandle(HandleBase):
             return self._Gd @ x
         if not imats:
             return np.zeros(0)
-        Gd = self._next_g(imats)
-        if Gd is not None:
-            self._gx_with = Gd
-            return Gd @ x
+        hit = self._g_next  # refilled for these matrices already
+        if hit is not None and _same_objects(imats, hit[0]):
+            self._gx_with = hit[1]
+            return hit[1] @ x
+        # else the sparse products: cheaper than a refill when the closed form holds (the
+        # refill, when a subproblem needs G, is _rows')
         if len(imats) == 1:
             return np.asarray(imats[0] @ x, dtype=np.float64).ravel()
         return np.concatenate([np.asarray(m @ x, dtype=np.float64).ravel() for m in imats])
