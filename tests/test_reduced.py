@@ -333,11 +333,14 @@ def test_the_closed_form_stop_equals_the_sqp_and_a_wrong_one_is_still_refused() 
     traj = gentle_reference()
     times, _ = inner_targets(traj)
     hits = sqp = 0
-    for speed in (6.0, 2.0):  # loose, then binding in some calls
+    # loose, then binding in some calls; warm starts on the active set alone (the default)
+    # and at the previous half-planes too
+    for speed, half_planes in ((6.0, False), (2.0, False), (6.0, True), (2.0, True)):
         plugins = [CurvatureBound(1.0), VelocityBound(speed), SoftTargets(10.0)]
         fast = CompiledDeformation(traj, times, plugins, METHOD)
         plain = CompiledDeformation(traj, times, plugins, METHOD)
         plain._handle.closed_form_first = False
+        fast._handle.warm_half_planes = plain._handle.warm_half_planes = half_planes
         for targets in _targets(traj, times, count=6, seed=2, scale=0.05):
             before = fast._handle.closed_form_hits
             a, b = fast.solve(traj, targets), plain.solve(traj, targets)
@@ -349,7 +352,10 @@ def test_the_closed_form_stop_equals_the_sqp_and_a_wrong_one_is_still_refused() 
             assert a.info["optimality"] <= 1e-9  # accept() checked its KKT residual
             ha, hb = fast._handle, plain._handle
             np.testing.assert_array_equal(ha._sense, hb._sense)
-            np.testing.assert_array_equal(ha._dirs, hb._dirs)
+            if half_planes:
+                np.testing.assert_array_equal(ha._dirs, hb._dirs)
+            else:
+                assert ha._dirs is None and hb._dirs is None  # nothing kept for a warm start
         assert plain._handle.closed_form_hits == 0
     assert hits > 0 and sqp > 0  # both branches were taken
 

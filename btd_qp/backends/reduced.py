@@ -462,8 +462,9 @@ class ReducedHandle(HandleBase):
         relative ``CONE_TOL``) it is the program's optimum, with zero multipliers on every
         inequality and cone: what the SQP returns after one subproblem on the empty active
         set (``z = 0``), without forming that subproblem (tests/test_reduced.py). The state
-        carried to the next solve is the SQP's: an empty active set, and the half-planes of
-        the previous solve (warm, with ``warm_half_planes``) or those at ``x_eq``.
+        carried to the next solve is the SQP's: an empty active set and, with
+        ``warm_half_planes``, the half-planes of the previous solve (warm) or those at
+        ``x_eq`` (none are kept without it).
         """
         cones = self._cones
         n_lin, n_c = self._h.size, cones.count
@@ -486,7 +487,10 @@ class ReducedHandle(HandleBase):
                 if not viol.max(initial=0.0) <= CONE_TOL:  # NaN too
                     return None
             prev = self._dirs
-            if not (warm and self.warm_half_planes and prev is not None and prev.size == X.size):
+            if not self.warm_half_planes:
+                dirs = None  # carried only for a warm start at them (none is kept)
+                self._dirs = None
+            elif not (warm and prev is not None and prev.size == X.size):
                 zero = nrm <= 0
                 dirs = X / cones.per_row(np.where(zero, 1.0, nrm))
                 if zero.any():  # a cone at its apex: any unit direction (the SQP's choice)
@@ -688,8 +692,8 @@ class ReducedHandle(HandleBase):
                     break
             if status == Status.OPTIMAL:
                 self._sense = sense
-                if n_c:
-                    self._dirs = dirs.copy()
+                if n_c:  # the half-planes, kept only for a warm start at them
+                    self._dirs = dirs.copy() if self.warm_half_planes else None
         x = xeq + N @ z if p else xeq
         t2 = time.perf_counter()
         if status != Status.OPTIMAL:
