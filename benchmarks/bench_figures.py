@@ -29,7 +29,10 @@ Prints, with the machine and the load average before and after:
    of compilations (1: never rebuilt) and of fallbacks is printed, and the share of the
    re-solves that ``reduced:daqp`` answered by the closed form alone (no bound binds: the
    equality-constrained optimum holds every row, so no subproblem is formed; its "solver"
-   time is then that check). With numba also the same
+   time is then that check). A second ``reduced:daqp`` planner has the bounds tightened to
+   ``CurvatureBound(0.1)``, ``AccelerationBound(0.5)``, ``VelocityBound(1.8)`` (``BINDING``),
+   which bind in about 80 % of these re-solves (its closed-form share: about 20 %); the p90
+   of the wall time is printed too. With numba also the same
    re-solve with the answer check and ``CurvatureBound``'s design in numpy (they follow
    ``BTD_QP_ACCELERATOR`` at each call), interleaved: what their compiled calls save.
 
