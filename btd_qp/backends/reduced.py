@@ -14,7 +14,10 @@ closed form solves. This backend eliminates them once per structure:
 
 That small dense QP is solved by DAQP (Arnström, Bemporad, Axehill, "A dual active-set solver
 for embedded quadratic programming using recursive LDLᵀ updates", IEEE TAC 67(8), 2022),
-warm-started with the active set of the previous solve.
+warm-started with the active set of the previous solve. Before DAQP is called, that active
+set (amended a row at a time, up to ``GUESS_CHANGES`` times) is tried by one KKT solve and
+taken when it meets the subproblem's KKT conditions (its unique optimum; a DAQP call costs
+several such solves on the planner's subproblems).
 
 Second-order cones ``||F_i x + g_i|| ≤ c_i x + e_i`` are handled by sequential quadratic
 programming (SQP) on the same elimination: each iteration replaces every cone by its
