@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Collection, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -76,6 +76,18 @@ def strictly_increasing(times: NDArray[np.float64], name: str) -> None:
             f"{name} must be strictly increasing; {name}[{i}] = {float(times[i]):g} and "
             f"{name}[{i + 1}] = {float(times[i + 1]):g}"
         )
+
+
+def frozen(array: NDArray[Any]) -> bool:
+    """Whether ``array``'s numbers cannot change in place: it and every array it is a view
+    of are read-only (a read-only view of a writable array changes with it, so such an
+    array can be found again by identity only if this holds)."""
+    a: Any = array
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            return False
+        a = a.base
+    return a is None
 
 
 def read_only(array: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -31,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from ._validation import frozen
 from .backends.base import Solution, Status
 from .exceptions import InfeasibleError, SolverFailedError, SolverTimeoutError
 from .problem import DeformationLayout, DeformationProblem
@@ -613,7 +614,7 @@ class _Evaluation:
             self._work = np.empty(plan.work_size)
             cp = problem.trajectory.control_points
             ref = plan.reference  # (control points, max |Q|) of the last reference
-            if ref[0] is not cp:
+            if ref[0] is not cp or not frozen(cp):  # (a view of a writable array can change)
                 ref = plan.reference = (cp, float(np.abs(cp).max(initial=0.0)))
             nu, mu, w_all, u_all = _NO_DUALS if duals is None else duals
             self.coords, self.xmax, kkt, self.soft_miss = kernels.check(

@@ -40,7 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_float_array
+from ._validation import as_float_array, frozen, read_only
 from .answer import DeformationResult, _kernels, accept, check_tolerances
 from .backends import check_supports, parse_method
 from .backends._patterns import PatternGrew, block_patterns, same_entries
@@ -263,6 +263,10 @@ class CompiledDeformation:
         # the plugins to re-evaluate when only the targets change
         self._by_targets = any(c.uses_targets for c in self.constraints)
         self._checked_breakpoints: Any = None  # the last breakpoints found equal the layout's
+        # the layout's breakpoints as compiled (a copy where they could change in place: a
+        # read-only view of a writable array, PiecewiseBezier(..., copy=False))
+        bp0 = self.layout.breakpoints
+        self._breakpoints = bp0 if frozen(bp0) else read_only(bp0.copy())
         self._checked_trajectory: Any = None  # the last reference checked (_check_reference)
         self._no_start_change: NDArray[np.float64] | None = None  # (0 or r+1, d) zeros, shared
         self._cost_terms = False  # whether a plugin adds cost terms (P ≠ P0)
@@ -414,7 +418,7 @@ class CompiledDeformation:
         """The program of this call (new numbers on the compiled structure)."""
         lay = self.layout
         if trajectory is self._checked_trajectory and trajectory.control_points is self._ref_cp:
-            # the reference of the last call again (read-only arrays): checked then, unchanged
+            # the reference of the last call again (frozen arrays): checked then, unchanged
             cp = self._ref_cp
             changed = False
         else:
@@ -458,7 +462,8 @@ class CompiledDeformation:
         problem = self._problem(trajectory, targets, None if fused is None else fused[3])
         if changed or self._by_targets or not self._plugin_blocks:
             self._evaluate_plugins(problem, changed)
-        self._ref_cp = cp
+        if cp is not self._ref_cp:  # kept frozen: a copy where cp could change in place
+            self._ref_cp = cp if frozen(cp) else read_only(cp.copy())
         b, q, r = self._btd_data(problem.targets) if fused is None else fused[:3]
         if self._A0 is None:  # d is fixed by the first call (checked above)
             self._A0 = scaled_btd_rows(lay, self._dim)
@@ -503,15 +508,21 @@ class CompiledDeformation:
                 f"this CompiledDeformation was compiled for d = {self._dim}, got a "
                 f"{trajectory.dim}-D trajectory"
             )
-        bp = trajectory.breakpoints  # read-only: the same object has the same numbers
+        bp = trajectory.breakpoints  # found again by identity only where frozen
+        bp0 = self._breakpoints
         if trajectory.degree != lay.degree or (
-            bp is not lay.breakpoints
-            and bp is not self._checked_breakpoints
-            and not np.array_equal(bp, lay.breakpoints)
+            bp is not bp0 and bp is not self._checked_breakpoints and not np.array_equal(bp, bp0)
         ):  # the constructor's message
             DeformationProblem(trajectory, lay.target_times, targets, layout=lay)
-        self._checked_breakpoints = bp
-        self._checked_trajectory = trajectory
+            raise InvalidInputError(  # the layout's own breakpoints changed in place since
+                "the trajectory's breakpoints do not match those this CompiledDeformation "
+                f"was compiled for ({bp0.tolist()}, got {bp.tolist()}); a breakpoints array "
+                "changed in place also changes the layout built on it: build a new "
+                "CompiledDeformation"
+            )
+        self._checked_breakpoints = bp if frozen(bp) else None
+        # found again by identity (_program) only while its breakpoints cannot change
+        self._checked_trajectory = trajectory if self._checked_breakpoints is not None else None
 
     def _problem(
         self,

@@ -1,0 +1,124 @@
+"""The compiled re-solve's identity shortcuts against in-place edits (review of issue 13).
+
+Each test changes the numbers of an object the compiled path has seen before *in place*
+(the targets array, a trajectory's control points or breakpoints through a writable base,
+a plugin's right-hand side) and compares the re-solve with a fresh :func:`btd_qp.deform`:
+the same answer, or a refusal, never the answer of the old numbers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from btd_qp import available_methods, deform
+from btd_qp.compiled import CompiledDeformation
+from btd_qp.constraints import CurvatureBound, SoftTargets, VelocityBound
+from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows
+from btd_qp.trajectory import PiecewiseBezier
+
+from .test_compiled_resolve import MODES
+from .test_constraints_problems import gentle_reference, inner_targets
+
+pytestmark = pytest.mark.skipif(
+    "direct:clarabel" not in available_methods(), reason="clarabel is not installed"
+)
+METHOD = "direct:clarabel"
+
+
+def _plugins() -> list[Constraint]:
+    return [CurvatureBound(1.0), VelocityBound(2.0), SoftTargets(10.0)]
+
+
+def _close(a: PiecewiseBezier, b: PiecewiseBezier) -> bool:
+    return bool(np.allclose(a.control_points, b.control_points, atol=1e-5, rtol=1e-5))
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_targets_changed_in_place_give_the_fresh_answer(monkeypatch, mode: str) -> None:
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    T = targets.copy()
+    comp = CompiledDeformation(traj, times, _plugins(), METHOD)
+    comp.solve(traj, T)
+    T[:, 1] *= -0.5  # the same array object, new numbers
+    got = comp.solve(traj, T)
+    want = deform(traj, times, T.copy(), constraints=_plugins(), method=METHOD)
+    assert _close(got.trajectory, want.trajectory)
+    T[0, 0] = np.nan  # and a NaN written in place is refused, in both modes
+    with pytest.raises(Exception, match="NaN"):
+        comp.solve(traj, T)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_control_points_changed_through_a_writable_base(monkeypatch, mode: str) -> None:
+    """``PiecewiseBezier(..., copy=False)`` marks the view read-only, not its base: the
+    same trajectory object can come back with other control points."""
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    base = ref.control_points.copy()
+    traj = PiecewiseBezier(base[...], ref.breakpoints.copy(), copy=False)
+    comp = CompiledDeformation(traj, times, _plugins(), METHOD)
+    comp.solve(traj, targets)
+    base[..., 1] += 0.2  # the trajectory's control points, changed in place
+    got = comp.solve(traj, targets)
+    fresh = PiecewiseBezier(base.copy(), ref.breakpoints)
+    want = deform(fresh, times, targets, constraints=_plugins(), method=METHOD)
+    assert _close(got.trajectory, want.trajectory)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_breakpoints_changed_through_a_writable_base_are_refused(monkeypatch, mode) -> None:
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    bp = ref.breakpoints.copy()
+    traj = PiecewiseBezier(ref.control_points.copy(), bp[...], copy=False)
+    comp = CompiledDeformation(traj, times, _plugins(), METHOD)
+    comp.solve(traj, targets)
+    bp[-1] += 1.0  # the last segment now lasts 1 s longer: not the compiled layout
+    with pytest.raises(Exception, match="breakpoints"):
+        comp.solve(traj, targets)
+
+
+class OwnFloor(Constraint):
+    """``y ≥ floor`` on every control point, its right-hand side an array it keeps and
+    hands out itself (a third-party plugin that updates its arrays in place)."""
+
+    kind = "linear"
+
+    def __init__(self, floor: float, uses_targets: bool) -> None:
+        self.floor = floor
+        self.uses_targets = uses_targets
+        self.rhs: np.ndarray | None = None
+
+    def terms(self, ctx):
+        y = ctx.control_points().select(..., 1)
+        if self.rhs is None:
+            self.rhs = np.empty(y.offset.shape)
+        self.rhs[:] = y.offset - self.floor  # in place: the same object every call
+        return ConstraintTerms(inequalities=[LinearRows(-y.matrix, self.rhs)])
+
+    def violation(self, trajectory, problem=None):
+        return float(self.floor - trajectory.sample(2000)[1][:, 1].min())
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_plugin_that_rewrites_its_right_hand_side_in_place(monkeypatch, mode: str) -> None:
+    """Re-evaluated every call (it reads the targets), the plugin hands back the same vector
+    object with new numbers: the solver and the check take the new ones."""
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    plugin = OwnFloor(-0.5, uses_targets=True)
+    comp = CompiledDeformation(ref, times, [plugin, SoftTargets(10.0)], METHOD)
+    comp.solve(ref, targets)
+    plugin.floor = 0.1  # binding now (the targets pull one point to y < 0)
+    got = comp.solve(ref, targets)
+    want = deform(
+        ref, times, targets, constraints=[OwnFloor(0.1, True), SoftTargets(10.0)], method=METHOD
+    )
+    assert _close(got.trajectory, want.trajectory)
+    assert got.trajectory.sample(500)[1][:, 1].min() >= 0.1 - 1e-6
