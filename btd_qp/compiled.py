@@ -428,6 +428,9 @@ class CompiledDeformation:
                 cp is not self._ref_cp and not np.array_equal(cp, self._ref_cp)
             )
         if changed or self._ref_parts is None:
+            # until this call's plugins are evaluated, no reference is current: a call
+            # refused on the way (a plugin's error) leaves the next one to start afresh
+            self._ref_cp = None
             # the reference's share of the data, kept while the reference stays the same
             Q = cp.reshape(-1, trajectory.dim)
             bq, cq = self._BQ @ Q, self._CQ @ Q

@@ -14,6 +14,7 @@ import pytest
 from btd_qp import available_methods, deform
 from btd_qp.compiled import CompiledDeformation
 from btd_qp.constraints import CurvatureBound, SoftTargets, VelocityBound
+from btd_qp.exceptions import InvalidInputError
 from btd_qp.plugin import Constraint, ConstraintTerms, LinearRows
 from btd_qp.trajectory import PiecewiseBezier
 
@@ -47,7 +48,7 @@ def test_targets_changed_in_place_give_the_fresh_answer(monkeypatch, mode: str) 
     want = deform(traj, times, T.copy(), constraints=_plugins(), method=METHOD)
     assert _close(got.trajectory, want.trajectory)
     T[0, 0] = np.nan  # and a NaN written in place is refused, in both modes
-    with pytest.raises(Exception, match="NaN"):
+    with pytest.raises(InvalidInputError, match="NaN"):
         comp.solve(traj, T)
 
 
@@ -59,7 +60,7 @@ def test_control_points_changed_through_a_writable_base(monkeypatch, mode: str) 
     ref = gentle_reference()
     times, targets = inner_targets(ref)
     base = ref.control_points.copy()
-    traj = PiecewiseBezier(base[...], ref.breakpoints.copy(), copy=False)
+    traj = ref.with_control_points(base[...])  # copy=False: a read-only view of base
     comp = CompiledDeformation(traj, times, _plugins(), METHOD)
     comp.solve(traj, targets)
     base[..., 1] += 0.2  # the trajectory's control points, changed in place
@@ -79,7 +80,7 @@ def test_breakpoints_changed_through_a_writable_base_are_refused(monkeypatch, mo
     comp = CompiledDeformation(traj, times, _plugins(), METHOD)
     comp.solve(traj, targets)
     bp[-1] += 1.0  # the last segment now lasts 1 s longer: not the compiled layout
-    with pytest.raises(Exception, match="breakpoints"):
+    with pytest.raises(InvalidInputError, match="breakpoints"):
         comp.solve(traj, targets)
 
 
@@ -122,3 +123,42 @@ def test_a_plugin_that_rewrites_its_right_hand_side_in_place(monkeypatch, mode: 
     )
     assert _close(got.trajectory, want.trajectory)
     assert got.trajectory.sample(500)[1][:, 1].min() >= 0.1 - 1e-6
+
+
+class Picky(Constraint):
+    """``y ≥ floor`` on every control point; refuses (NaN in its rows) a reference whose
+    first control point has ``x > 0.5`` (a plugin that raises for some references)."""
+
+    kind = "linear"
+    uses_targets = False
+
+    def __init__(self, floor: float) -> None:
+        self.floor = floor
+
+    def terms(self, ctx):
+        y = ctx.control_points().select(..., 1)
+        bad = ctx.reference.control_points[0, 0, 0] > 0.5
+        rhs = y.offset - self.floor + (np.nan if bad else 0.0)
+        return ConstraintTerms(inequalities=[LinearRows(-y.matrix, rhs)])
+
+    def violation(self, trajectory, problem=None):
+        return float(self.floor - trajectory.sample(2000)[1][:, 1].min())
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_refused_reference_leaves_nothing_behind(monkeypatch, mode: str) -> None:
+    """A re-solve refused while its plugins are evaluated, then the previous reference again
+    (a planner's fallback): the answer of that reference, not a mix with the refused one."""
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    plugins = [OwnFloor(-0.2, uses_targets=False), Picky(-0.2), SoftTargets(10.0)]
+    comp = CompiledDeformation(ref, times, plugins, METHOD)
+    comp.solve(ref, targets)
+    moved = ref.with_control_points(ref.control_points + np.array([1.0, 0.3]))
+    with pytest.raises(InvalidInputError, match="NaN"):
+        comp.solve(moved, targets)
+    got = comp.solve(ref, targets)
+    fresh = [OwnFloor(-0.2, uses_targets=False), Picky(-0.2), SoftTargets(10.0)]
+    want = deform(ref, times, targets, constraints=fresh, method=METHOD)
+    assert _close(got.trajectory, want.trajectory)
