@@ -162,3 +162,56 @@ def test_a_refused_reference_leaves_nothing_behind(monkeypatch, mode: str) -> No
     fresh = [OwnFloor(-0.2, uses_targets=False), Picky(-0.2), SoftTargets(10.0)]
     want = deform(ref, times, targets, constraints=fresh, method=METHOD)
     assert _close(got.trajectory, want.trajectory)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_targets_in_any_layout_give_the_same_answer(monkeypatch, mode: str) -> None:
+    """The fused BTD data (numba mode) takes C-ordered float64 targets only; Fortran-ordered,
+    strided or integer-valued targets take the numpy path: the same answer either way."""
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    comp = CompiledDeformation(ref, times, _plugins(), METHOD)
+    want = comp.solve(ref, targets).trajectory
+    wide = np.zeros((targets.shape[0], 2 * targets.shape[1]))
+    wide[:, ::2] = targets
+    for variant in (np.asfortranarray(targets), wide[:, ::2], targets.tolist()):
+        assert _close(comp.solve(ref, variant).trajectory, want)
+    rounded = np.round(targets)
+    got = comp.solve(ref, rounded.astype(np.int64)).trajectory
+    assert _close(got, comp.solve(ref, rounded).trajectory)
+
+
+def test_two_compiled_deformations_in_two_threads() -> None:
+    """The answer check's plans are cached module-wide (the last one by identity): two
+    CompiledDeformations re-solving at once in two threads get their own answers."""
+    import threading
+
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    rng = np.random.default_rng(5)
+    sets = [targets + rng.normal(scale=0.1, size=targets.shape) for _ in range(20)]
+    configs = [_plugins(), [CurvatureBound(0.6), VelocityBound(1.5), SoftTargets(3.0)]]
+    want = [
+        [deform(ref, times, t, constraints=c, method=METHOD).trajectory for t in sets]
+        for c in configs
+    ]
+    comps = [CompiledDeformation(ref, times, c, METHOD) for c in configs]
+    got: list[list] = [[], []]
+    errors: list[BaseException] = []
+
+    def run(j: int) -> None:
+        try:
+            for _ in range(3):
+                got[j] += [comps[j].solve(ref, t).trajectory for t in sets]
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(j,)) for j in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for j in range(2):
+        assert all(_close(g, w) for g, w in zip(got[j], want[j] * 3, strict=True))
