@@ -75,11 +75,27 @@ _DENSE_MAPS = 400
 
 # ---------------------------------------------------------------------- plugin terms
 def _reuse(new: Block, old: Block) -> Block:
-    """``new`` with each matrix replaced by ``old``'s where their entries are equal."""
-    mats = tuple(o if same_entries(m, o) else m for m, o in zip(new.mats, old.mats, strict=True))
+    """``new`` with each matrix replaced by ``old``'s where their entries are equal (and
+    provably so: not where the two share a writable array, which a plugin rewriting its
+    buffers in place changes under both; the backends then see the new matrix)."""
+    mats = tuple(
+        o if same_entries(m, o) and _unshared(m, o) else m
+        for m, o in zip(new.mats, old.mats, strict=True)
+    )
     if all(m is n for m, n in zip(mats, new.mats, strict=True)):
         return new
     return dataclasses.replace(new, mats=mats)
+
+
+def _unshared(new: Any, old: Any) -> bool:
+    """Whether no array of ``new`` (a CSR matrix) could be a writable array of ``old``."""
+    for name in ("data", "indices", "indptr"):
+        a, b = getattr(new, name, None), getattr(old, name, None)
+        if a is None or b is None:
+            return False
+        if not frozen(a) and np.may_share_memory(a, b):
+            return False
+    return True
 
 
 def _same_matrices(new: list[Block], old: list[Block]) -> bool:

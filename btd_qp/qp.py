@@ -27,6 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from ._validation import frozen
 from .exceptions import InvalidInputError
 from .plugin import Constraint, ConstraintTerms, FormulationContext, SecondOrderCones
 from .problem import DeformationLayout, DeformationProblem, effective_weights
@@ -399,8 +400,9 @@ def _same_pattern(value: object, last: sp.csr_matrix) -> sp.csr_matrix | None:
 
 
 def _same_index(a: NDArray[Any], b: NDArray[Any]) -> bool:
-    """Whether two index arrays are equal: at once when they are one read-only array."""
-    return (a is b and not a.flags.writeable) or np.array_equal(a, b)
+    """Whether two index arrays are equal: at once when they are one frozen array (read-only
+    down its base chain: a read-only view of a writable array can change under it)."""
+    return (a is b and frozen(a)) or np.array_equal(a, b)
 
 
 def plugin_blocks(

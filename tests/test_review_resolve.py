@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from btd_qp import available_methods, deform
 from btd_qp.compiled import CompiledDeformation
@@ -215,3 +216,86 @@ def test_two_compiled_deformations_in_two_threads() -> None:
     assert not errors
     for j in range(2):
         assert all(_close(g, w) for g, w in zip(got[j], want[j] * 3, strict=True))
+
+
+class MovingPick(Constraint):
+    """``x_j ≤ cap`` for one unknown ``j``, the matrix built each call on index arrays that
+    are read-only views of arrays this plugin rewrites in place (its pattern moves with
+    ``pick``): a new matrix object whose index arrays are the same objects as last time."""
+
+    kind = "linear"
+    uses_targets = True
+
+    def __init__(self, pick: int, cap: float) -> None:
+        self.cap = cap
+        self._ind = np.array([pick], dtype=np.int32)
+        self._ptr = np.array([0, 1], dtype=np.int32)
+        self.ind_view, self.ptr_view = self._ind[:], self._ptr[:]
+        self.ind_view.setflags(write=False)
+        self.ptr_view.setflags(write=False)
+
+    def pick(self, j: int) -> None:
+        self._ind[0] = j  # the base: the views change with it
+
+    def terms(self, ctx):
+        mat = sp.csr_matrix((np.ones(1), self.ind_view, self.ptr_view), shape=(1, ctx.n_vars))
+        return ConstraintTerms(inequalities=[LinearRows(mat, np.array([self.cap]))])
+
+    def violation(self, trajectory, problem=None):
+        return 0.0
+
+
+def test_a_pattern_changed_through_shared_index_views_is_seen(monkeypatch) -> None:
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    n = ref.control_points.size
+    # the y coordinates of the control points in the middle (the swerve moves them most)
+    j0, j1 = 2 * (n // 4) + 1, 2 * (n // 4) + 3
+    plugin = MovingPick(j0, 0.0)
+    comp = CompiledDeformation(ref, times, [plugin, SoftTargets(10.0)], METHOD)
+    comp.solve(ref, targets)
+    plugin.pick(j1)
+    got = comp.solve(ref, targets)
+    want = deform(
+        ref, times, targets, constraints=[MovingPick(j1, 0.0), SoftTargets(10.0)], method=METHOD
+    )
+    assert _close(got.trajectory, want.trajectory)
+
+
+class BufferedRow(Constraint):
+    """``a x_j ≤ 0``: a new matrix object each call, on a data buffer the plugin rewrites in
+    place (so the matrix of last time changes with it)."""
+
+    kind = "linear"
+    uses_targets = True
+
+    def __init__(self, j: int, a: float) -> None:
+        self.j = j
+        self.data = np.array([a])
+
+    def terms(self, ctx):
+        mat = sp.csr_matrix(
+            (self.data, np.array([self.j], dtype=np.int32), np.array([0, 1], dtype=np.int32)),
+            shape=(1, ctx.n_vars),
+        )
+        return ConstraintTerms(inequalities=[LinearRows(mat, np.zeros(1))])
+
+    def violation(self, trajectory, problem=None):
+        return 0.0
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_matrix_on_a_buffer_rewritten_in_place_is_seen(monkeypatch, mode: str) -> None:
+    monkeypatch.setenv("BTD_QP_ACCELERATOR", mode)
+    ref = gentle_reference()
+    times, targets = inner_targets(ref)
+    n = ref.control_points.size
+    j = 2 * (n // 4) + 1
+    plugin = BufferedRow(j, 1.0)  # y_j ≤ 0
+    comp = CompiledDeformation(ref, times, [plugin, SoftTargets(10.0)], METHOD)
+    comp.solve(ref, targets)
+    plugin.data[0] = -1.0  # y_j ≥ 0 now, written into the buffer of the last matrix too
+    got = comp.solve(ref, targets)
+    fresh = [BufferedRow(j, -1.0), SoftTargets(10.0)]
+    want = deform(ref, times, targets, constraints=fresh, method=METHOD)
+    assert _close(got.trajectory, want.trajectory)
