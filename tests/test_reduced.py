@@ -564,3 +564,42 @@ def test_an_amended_warm_active_set_gives_daqps_optimum_or_nothing() -> None:
             assert _rel(mult, np.maximum(lam, 0.0)) <= 1e-12 * max(1.0, np.abs(lam).max())
         assert _verified_active_set(H, f, M, d, wrong) is None  # not amended: refused
     assert answered > 0 and refused > 0
+
+
+def test_g_refilled_by_position_after_a_whole_stack_keeps_no_stale_entries() -> None:
+    """A block's sparsity pattern changes in a solve that rebuilds the whole stack (another
+    block changed its shape), then comes back: the refill by the kept positions of the
+    first pattern must not leave the second pattern's entries in ``G``."""
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    plugins = [CurvatureBound(1.0, linear=True), VelocityBound(3.0, norm="inf")]
+    comp = CompiledDeformation(traj, times, plugins, METHOD)
+    comp.solve(traj, targets)
+    h = comp._handle
+    h._rows()
+    rest = [m.tocsr() for m in h._imats[1:]]
+    rows, n = h._imats[0].shape
+    rng = np.random.default_rng(3)
+
+    def pattern():  # three entries per row, columns sorted: canonical CSR
+        cols = [np.sort(rng.choice(n, 3, replace=False)) for _ in range(rows)]
+        return np.concatenate(cols), np.arange(rows + 1) * 3
+
+    def new(p):  # new numbers on pattern p
+        return sp.csr_matrix((rng.normal(size=p[0].size), *p), shape=(rows, n))
+
+    first, second = pattern(), pattern()
+    short = rest[-1][:-1]  # the last block loses a row: G is made again from every block
+    for mats in (
+        [new(first), *rest],
+        [new(first), *rest],
+        [new(first), *rest],  # the positions of `first` are kept from here
+        [new(second), *rest[:-1], short],
+        [new(first), *rest[:-1], short],
+        [new(first), *rest[:-1], short],
+    ):
+        h._pending = tuple(mats)
+        h._rows()
+        G = sp.vstack(mats, format="csr").toarray()
+        np.testing.assert_array_equal(h._Gd, G)
+        np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())

@@ -381,6 +381,9 @@ class ReducedHandle(HandleBase):
 
     def _all_rows(self, imats: tuple[Any, ...], N: NDArray[np.float64]) -> None:
         """``G`` (dense) and ``G N`` for the inequality matrices ``imats``."""
+        # the kept patterns are those of blocks of the G made before: a block's positions
+        # from them would write into this G, whose block may be of another pattern
+        self._patterns.clear()
         # G dense (G N is dense anyway): Gᵀμ as μᵀG, no sparse transpose per new matrix
         self._Gd = self._cached("G", imats, lambda: _stack(list(imats), self.n).toarray())
 
