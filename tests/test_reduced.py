@@ -603,3 +603,48 @@ def test_g_refilled_by_position_after_a_whole_stack_keeps_no_stale_entries() -> 
         G = sp.vstack(mats, format="csr").toarray()
         np.testing.assert_array_equal(h._Gd, G)
         np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())
+
+
+def test_g_refilled_over_random_sequences_of_blocks_equals_the_whole_stack() -> None:
+    """Blocks dropped, added, reshaped, given new numbers or another of a few patterns, in
+    random order, with ``G x`` asked with or without a subproblem's ``G``: every ``G x``,
+    ``G`` and ``G N`` equals that of the stacked matrices (the refill's kept state never
+    goes stale)."""
+    traj = gentle_reference()
+    times, targets = inner_targets(traj)
+    plugins = [CurvatureBound(1.0, linear=True), VelocityBound(3.0, norm="inf")]
+    comp = CompiledDeformation(traj, times, plugins, METHOD)
+    comp.solve(traj, targets)
+    h = comp._handle
+    n = h.n
+    rng = np.random.default_rng(7)
+    patterns: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def block(rows: int, which: int) -> sp.csr_matrix:  # new numbers on a kept pattern
+        if (rows, which) not in patterns:
+            cols = [np.sort(rng.choice(n, 3, replace=False)) for _ in range(rows)]
+            patterns[rows, which] = (np.concatenate(cols), np.arange(rows + 1) * 3)
+        p = patterns[rows, which]
+        return sp.csr_matrix((rng.normal(size=p[0].size), *p), shape=(rows, n))
+
+    current = [block(rows, 0) for rows in (10, 12, 8)]
+    for _ in range(400):
+        mats = list(current)
+        u = rng.random()
+        if u < 0.1 and len(mats) > 1:
+            mats.pop(int(rng.integers(len(mats))))
+        elif u < 0.2 and len(mats) < 4:
+            mats.insert(int(rng.integers(len(mats) + 1)), block(9, 0))
+        for i, m in enumerate(mats):
+            if rng.random() < 0.4:
+                rows = m.shape[0] + (int(rng.integers(-1, 2)) if rng.random() < 0.1 else 0)
+                mats[i] = block(max(rows, 1), int(rng.integers(3)))
+        G = sp.vstack(mats, format="csr").toarray()
+        x = rng.normal(size=n)
+        h._pending = tuple(mats)
+        np.testing.assert_allclose(h._g_times(x), G @ x, rtol=0, atol=1e-13 * np.abs(G @ x).max())
+        if rng.random() < 0.7:  # a subproblem needs G
+            h._rows()
+            np.testing.assert_array_equal(h._Gd, G)
+            np.testing.assert_allclose(h._GN, G @ h._N, rtol=0, atol=1e-13 * np.abs(G).max())
+            current = mats
