@@ -566,16 +566,22 @@ def test_an_amended_warm_active_set_gives_daqps_optimum_or_nothing() -> None:
     assert answered > 0 and refused > 0
 
 
-def test_g_refilled_by_position_after_a_whole_stack_keeps_no_stale_entries() -> None:
-    """A block's sparsity pattern changes in a solve that rebuilds the whole stack (another
-    block changed its shape), then comes back: the refill by the kept positions of the
-    first pattern must not leave the second pattern's entries in ``G``."""
+def _refill_handle():
+    """The ``reduced:daqp`` handle of a compiled curvature + velocity problem, solved once:
+    the subject of the refill tests below."""
     traj = gentle_reference()
     times, targets = inner_targets(traj)
     plugins = [CurvatureBound(1.0, linear=True), VelocityBound(3.0, norm="inf")]
     comp = CompiledDeformation(traj, times, plugins, METHOD)
     comp.solve(traj, targets)
-    h = comp._handle
+    return comp._handle
+
+
+def test_g_refilled_by_position_after_a_whole_stack_keeps_no_stale_entries() -> None:
+    """A block's sparsity pattern changes in a solve that rebuilds the whole stack (another
+    block changed its shape), then comes back: the refill by the kept positions of the
+    first pattern must not leave the second pattern's entries in ``G``."""
+    h = _refill_handle()
     h._rows()
     rest = [m.tocsr() for m in h._imats[1:]]
     rows, n = h._imats[0].shape
@@ -610,12 +616,7 @@ def test_g_refilled_over_random_sequences_of_blocks_equals_the_whole_stack() -> 
     random order, with ``G x`` asked with or without a subproblem's ``G``: every ``G x``,
     ``G`` and ``G N`` equals that of the stacked matrices (the refill's kept state never
     goes stale)."""
-    traj = gentle_reference()
-    times, targets = inner_targets(traj)
-    plugins = [CurvatureBound(1.0, linear=True), VelocityBound(3.0, norm="inf")]
-    comp = CompiledDeformation(traj, times, plugins, METHOD)
-    comp.solve(traj, targets)
-    h = comp._handle
+    h = _refill_handle()
     n = h.n
     rng = np.random.default_rng(7)
     patterns: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
