@@ -1041,15 +1041,10 @@ def accept(
 
 def _deformed(reference: PiecewiseBezier, eps: NDArray[np.float64]) -> PiecewiseBezier:
     """``S_ε = α + ε`` on ``α``'s breakpoints, without re-validating them: the reference was
-    validated when it was built and ``ε`` is finite (:attr:`Solution.success`). Equal to
-    ``PiecewiseBezier(α.control_points + ε, α.breakpoints)`` (tests/test_reduced.py)."""
-    cp = reference.control_points + eps
-    cp.setflags(write=False)
-    out = object.__new__(PiecewiseBezier)
-    out._control_points = cp
-    out._breakpoints = reference.breakpoints  # read-only arrays, shared
-    out._durations = reference.durations
-    return out
+    validated when it was built and ``ε`` is finite (:attr:`Solution.success`)."""
+    return PiecewiseBezier._trusted(
+        reference.control_points + eps, reference.breakpoints, reference.durations
+    )
 
 
 def _result(

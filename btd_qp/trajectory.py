@@ -126,6 +126,29 @@ class PiecewiseBezier:
         durations.setflags(write=False)
         self._durations = durations
 
+    @classmethod
+    def _trusted(
+        cls,
+        control_points: NDArray[np.float64],
+        breakpoints: NDArray[np.float64],
+        durations: NDArray[np.float64] | None = None,
+    ) -> PiecewiseBezier:
+        """``PiecewiseBezier(control_points, breakpoints, copy=False)`` without its checks,
+        for the library's own hot paths (a deformation's result, a planner cycle), whose
+        arrays are float64 of the right shapes, finite, with increasing breakpoints. The
+        arrays are shared and marked read-only; ``durations``, when given, must be the
+        breakpoints' differences (else they are computed as ``np.diff`` does). Equal,
+        attribute by attribute, to the checked constructor (tests/test_trajectory.py)."""
+        out = object.__new__(cls)
+        if durations is None:
+            durations = breakpoints[1:] - breakpoints[:-1]  # np.diff's own subtraction
+        for a in (control_points, breakpoints, durations):
+            a.setflags(write=False)
+        out._control_points = control_points
+        out._breakpoints = breakpoints
+        out._durations = durations
+        return out
+
     def __reduce__(self) -> tuple[type[PiecewiseBezier], tuple[NDArray, NDArray]]:
         # rebuilt through the constructor: validated and read-only again after unpickling
         return (PiecewiseBezier, (self._control_points, self._breakpoints))

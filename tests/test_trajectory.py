@@ -163,3 +163,28 @@ def test_arc_length_validates_its_tolerance() -> None:
     for bad in (0.0, -1.0, 1.5, np.nan, "tight"):
         with pytest.raises(InvalidInputError, match="rtol"):
             traj.arc_length(bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("give_durations", [False, True])
+def test_trusted_construction_equals_the_checked_constructor(give_durations) -> None:
+    """``PiecewiseBezier._trusted`` (the hot paths' unchecked build) gives the object the
+    checked constructor gives, attribute by attribute and point by point, with every array
+    read-only and shared rather than copied."""
+    rng = np.random.default_rng(4)
+    cp = rng.normal(size=(5, 4, 2))
+    bp = np.cumsum(rng.uniform(0.2, 1.5, size=6))
+    want = PiecewiseBezier(cp, bp)
+    durations = None
+    if give_durations:
+        durations = np.diff(bp)
+        durations.setflags(write=False)
+    got = PiecewiseBezier._trusted(cp.copy(), bp.copy(), durations)
+    for name in ("control_points", "breakpoints", "durations"):
+        a, b = getattr(got, name), getattr(want, name)
+        np.testing.assert_array_equal(a, b)
+        assert not a.flags.writeable
+    t = np.linspace(bp[0], bp[-1], 101)
+    np.testing.assert_array_equal(got(t), want(t))
+    mine = rng.normal(size=(5, 4, 2))
+    shared = PiecewiseBezier._trusted(mine, bp.copy())
+    assert shared.control_points is mine and not mine.flags.writeable  # shared, frozen

@@ -95,24 +95,6 @@ def _read_only(a: FloatArray) -> FloatArray:
     return a
 
 
-def _trusted_trajectory(
-    cp: FloatArray, breakpoints: FloatArray, durations: FloatArray | None = None
-) -> PiecewiseBezier:
-    """``PiecewiseBezier(cp, breakpoints, copy=False)`` without its checks, for the cycle's
-    own arrays (finite control points of the fixed layout, increasing breakpoints shifted by
-    a finite ``t_now``): the same object, attribute by attribute. ``durations``: the
-    breakpoints' differences, given read-only with them (the compiled cycle's)."""
-    traj = object.__new__(PiecewiseBezier)
-    if durations is None:
-        durations = breakpoints[1:] - breakpoints[:-1]  # np.diff's own subtraction
-        for a in (cp, breakpoints, durations):
-            a.setflags(write=False)
-    traj._control_points = cp
-    traj._breakpoints = breakpoints
-    traj._durations = durations
-    return traj
-
-
 def _start_written(base_cp: FloatArray, change: FloatArray, n: int, h: float) -> FloatArray:
     """``base_cp`` (k, n+1, 2) with the start state moved by ``change`` (r+1, 2; position,
     velocity and, for r = 2, acceleration) written into its first r + 1 control points: the
@@ -1006,7 +988,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         elif self._turn is not None:
             eps = self._bend(base_cp, change, delta, eps)
         cp = base_cp + eps.reshape(base_cp.shape)
-        trajectory = _trusted_trajectory(cp, self._breakpoints_rel + t)
+        trajectory = PiecewiseBezier._trusted(cp, self._breakpoints_rel + t)
         self._remember(t, trajectory)
         return self._make_plan(
             start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
@@ -1067,7 +1049,9 @@ class BTDPFPPlanner(_HorizonPlanner):
             a.setflags(write=False)  # their views (the plan's arrays) are read-only too
         S, f_att, disp, targets, f_rep = pts
         m, k = self._m, cp.shape[0]
-        trajectory = _trusted_trajectory(cp, times[m : m + k + 1], times[m + k + 1 : m + 2 * k + 1])
+        trajectory = PiecewiseBezier._trusted(
+            cp, times[m : m + k + 1], times[m + k + 1 : m + 2 * k + 1]
+        )
         self._remember(t, trajectory)
         return self._frozen_plan(
             start, t, trajectory, times[:m], S, rob_cov, obs_cov, f_att, disp, targets, f_rep,
@@ -1156,8 +1140,7 @@ class BTDPFPPlanner(_HorizonPlanner):
         # the cycle's own finite arrays on the fixed layout: no re-validation; the layout's
         # own (read-only) breakpoints, which the compiled re-solve then knows at once
         lay = self.compiled.layout
-        cp.setflags(write=False)
-        reference = _trusted_trajectory(cp, lay.breakpoints, lay.durations)
+        reference = PiecewiseBezier._trusted(cp, lay.breakpoints, lay.durations)
         relaxed = None
         if self._keep_relaxed > 0:  # shortly after a relaxed cycle: the subset that held
             self._keep_relaxed -= 1
@@ -1288,7 +1271,9 @@ class PFPPlanner(_HorizonPlanner):
             )
         S = np.ascontiguousarray(states[:, :2])
         # the polyline through the points (through_points(S, times, degree=1), unchecked)
-        trajectory = _trusted_trajectory(np.stack([S[:-1], S[1:]], axis=1), self._rel_times + t)
+        trajectory = PiecewiseBezier._trusted(
+            np.stack([S[:-1], S[1:]], axis=1), self._rel_times + t
+        )
         instants = (np.zeros_like(S), S.copy(), f_rep, obs_pos)
         return self._make_plan(
             start, t, trajectory, S, rob_cov, obs_cov, f_att, instants, goal, radii
