@@ -123,11 +123,6 @@ class ConvexProgram:
         self.plain = blocks is None or len(blocks) == 1
         if P0 is not None and q0 is not None and blocks is not None:
             self.__dict__.update(P0=P0, q0=q0, r0=float(r0), blocks=blocks)
-            if all(b.kind != "cost" for b in blocks):
-                # without cost blocks the objective is the BTD part's: set here what the
-                # properties P, q and r would make at their first use (the compiled
-                # re-solve builds its programs from their fields and sets them itself)
-                self.__dict__.update(P=P0, q=q0.copy(), r=float(r0))
 
     @cached_property
     def _parts(self) -> tuple[sp.csc_matrix, NDArray[np.float64], float, list[Block]]:
